@@ -1,0 +1,53 @@
+"""pixorjax: exact, differentiable direct volume rendering with colour groups in JAX,
+and fast transfer-function re-rendering by ray classification (PixOrNet+OpNet)."""
+
+from pixorjax.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
+from pixorjax.image import psnr, save_png, ssim
+from pixorjax.readers import load_volume
+from pixorjax.render import (
+    composite,
+    eq4_transmittance,
+    fast_pow,
+    group_contributions,
+    group_counts,
+    recolor,
+    trilinear,
+)
+from pixorjax.renderer import (
+    RenderConfig,
+    ViewSamples,
+    make_contributions_fn,
+    make_recomposite_fn,
+    make_render_fn,
+    make_render_rays_fn,
+    make_sample_fn,
+    render,
+)
+from pixorjax.scenes import SCENE_NAMES, make_scene
+from pixorjax.tf import (
+    Palette,
+    TransferFunction,
+    classify,
+    default_palette,
+    gaussian_tf,
+    group_mean_alpha,
+    load_paraview_colors,
+    load_tf,
+    make_tf,
+    random_tf,
+    save_tf,
+)
+from pixorjax.volume import Volume, VolumeError, volume_from_array
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Camera", "Palette", "RenderConfig", "Rays", "SCENE_NAMES", "TransferFunction",
+    "ViewSamples", "Volume", "VolumeError", "classify", "composite", "default_palette",
+    "eq4_transmittance", "fast_pow", "gaussian_tf", "generate_rays", "group_contributions",
+    "group_counts", "group_mean_alpha", "intersect_box", "load_paraview_colors", "load_tf",
+    "load_volume", "make_contributions_fn", "make_recomposite_fn", "make_render_fn",
+    "make_render_rays_fn", "make_sample_fn", "make_scene", "make_tf", "psnr", "random_tf",
+    "recolor", "render", "save_png", "save_tf", "sphere_views", "ssim", "trilinear",
+    "volume_from_array",
+]

@@ -1,0 +1,402 @@
+"""Rendering maths: trilinear sampling, Eq. 1 compositing, Eq. 2 contributions, Eq. 4.
+
+Everything here is pure jnp and undecorated; jit happens at the boundary (see
+:mod:`pixorjax.pipeline`-level factories such as :func:`make_render_fn`).
+
+Batching convention: "dtype, meaning, [shape]"; R rays, n samples per ray, m colour
+groups. Functions broadcast over leading dimensions unless stated otherwise.
+
+Sampling: sample i of a ray sits at ``t_near + i * dt`` for ``i < n_valid``, with
+``dt = step * volume.voxel_size``; positions past the chord are padding, stored as the
+value ``PAD`` (below every group, so "no sample", alpha 0).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from pixorjax.camera import Rays
+from pixorjax.tf import TransferFunction, classify
+
+PAD = -1.0  # sample value past the end of a ray: below every colour group
+
+
+# --------------------------------------------------------------------------- sampling
+
+def trilinear(data, idx):
+    """Trilinear interpolation at fractional voxel indices (clamped to the grid).
+
+    Args:
+      data: float32, volume, [Z, Y, X].
+      idx: float32, (x, y, z) voxel-index coordinates, [..., 3].
+
+    Returns:
+      float32, interpolated values, [...].
+    """
+    nz, ny, nx = data.shape
+    hi = jnp.array([nx - 1, ny - 1, nz - 1], jnp.float32)
+    p = jnp.clip(idx, 0.0, hi)
+    i0 = jnp.minimum(jnp.floor(p), jnp.maximum(hi - 1, 0)).astype(jnp.int32)
+    f = p - i0
+    x0, y0, z0 = i0[..., 0], i0[..., 1], i0[..., 2]
+    fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
+    flat = data.reshape(-1)
+    base = (z0 * ny + y0) * nx + x0
+    sx, sy, sz = (1 if nx > 1 else 0), (nx if ny > 1 else 0), (nx * ny if nz > 1 else 0)
+
+    def at(o):
+        return flat[base + o]
+
+    c00 = at(0) * (1 - fx) + at(sx) * fx
+    c10 = at(sy) * (1 - fx) + at(sy + sx) * fx
+    c01 = at(sz) * (1 - fx) + at(sz + sx) * fx
+    c11 = at(sz + sy) * (1 - fx) + at(sz + sy + sx) * fx
+    c0 = c00 * (1 - fy) + c10 * fy
+    c1 = c01 * (1 - fy) + c11 * fy
+    return c0 * (1 - fz) + c1 * fz
+
+
+@struct.dataclass
+class RayGeometry:
+    """Per-ray sampling set-up in voxel-index space (derived from :class:`Rays`).
+
+    Attributes:
+      start: float32, index coordinates of sample 0, [R, 3].
+      delta: float32, index-space increment per sample, [R, 3].
+      n_valid: int32, samples inside the chord (0 for rays missing the box), [R].
+    """
+
+    start: jnp.ndarray
+    delta: jnp.ndarray
+    n_valid: jnp.ndarray
+
+
+def ray_geometry(rays: Rays, data_shape, box_min, box_max, dt: float, n_max: int) -> RayGeometry:
+    """Convert world rays into index-space sample positions.
+
+    Args:
+      rays: R rays with their box chords.
+      data_shape: (Z, Y, X) of the volume.
+      box_min, box_max: world box corners (x, y, z).
+      dt: world distance between samples.
+      n_max: the scene's maximum samples per ray (caps n_valid).
+    """
+    nz, ny, nx = data_shape
+    bmin = jnp.asarray(box_min, jnp.float32)
+    bmax = jnp.asarray(box_max, jnp.float32)
+    scale = jnp.array([nx - 1, ny - 1, nz - 1], jnp.float32) / (bmax - bmin)
+    p0 = rays.origins + rays.directions * rays.t_near[:, None]
+    start = (p0 - bmin) * scale
+    delta = rays.directions * (dt * scale)
+    chord = jnp.maximum(rays.t_far - rays.t_near, 0.0)
+    n = jnp.floor(chord / dt * (1 + 1e-6)).astype(jnp.int32) + 1
+    n_valid = jnp.where(rays.hit, jnp.minimum(n, n_max), 0)
+    return RayGeometry(start=start, delta=delta, n_valid=n_valid)
+
+
+def sample_rays(data, geom: RayGeometry, n: int):
+    """Values of samples 0..n-1 on each ray (PAD past the chord), float32 [R, n]."""
+    i = jnp.arange(n, dtype=jnp.float32)
+    idx = geom.start[:, None, :] + i[None, :, None] * geom.delta[:, None, :]
+    v = trilinear(data, idx)
+    return jnp.where(jnp.arange(n)[None, :] < geom.n_valid[:, None], v, PAD)
+
+
+# --------------------------------------------------------------------------- compositing
+
+def exclusive_transmittance(alpha, early_stop: float = 0.0):
+    """T_i = prod_{j<i} (1 - alpha_j) along the last axis (Eq. 1), float32 [..., n].
+
+    With ``early_stop > 0`` a sample whose incoming transmittance is already below
+    ``early_stop`` gets T_i = 0 (early ray termination: that sample and all behind it are
+    dropped). The error this adds to any channel is < early_stop.
+    """
+    t = jnp.cumprod(1.0 - alpha, axis=-1)
+    t = jnp.concatenate([jnp.ones_like(t[..., :1]), t[..., :-1]], axis=-1)
+    if early_stop > 0:
+        t = jnp.where(t < early_stop, 0.0, t)
+    return t
+
+
+def composite(rgb, alpha, early_stop: float = 0.0):
+    """Front-to-back compositing, Eq. 1.
+
+    Args:
+      rgb: float32, sample colours, [..., n, 3].
+      alpha: float32, sample opacities, [..., n].
+      early_stop: transmittance threshold for early ray termination (0 disables).
+
+    Returns:
+      float32, premultiplied RGBA, [..., 4].
+    """
+    w = alpha * exclusive_transmittance(alpha, early_stop)
+    color = jnp.sum(w[..., None] * rgb, axis=-2)
+    return jnp.concatenate([color, jnp.sum(w, axis=-1, keepdims=True)], axis=-1)
+
+
+def group_contributions(ids, alpha, m: int, early_stop: float = 0.0):
+    """Each group's alpha contribution along a ray, Eq. 2.
+
+    Args:
+      ids: int32, colour-group ids 0..m, [..., n].
+      alpha: float32, opacities, [..., n].
+      m: number of groups.
+
+    Returns:
+      contrib: float32, sum over the group's samples of alpha_i T_i, [..., m].
+      transmittance: float32, 1 - alpha_acc of the ray, [...].
+    """
+    w = alpha * exclusive_transmittance(alpha, early_stop)
+    contrib = jnp.stack([jnp.sum(jnp.where(ids == g, w, 0.0), axis=-1)
+                         for g in range(1, m + 1)], axis=-1)
+    return contrib, 1.0 - jnp.sum(w, axis=-1)
+
+
+def recolor(contrib, colors):
+    """Pixel RGB from group contributions and group colours, Eq. 2: float32 [..., 3].
+
+    Args:
+      contrib: float32, group contributions, [..., m].
+      colors: float32, group colours, [m, 3].
+    """
+    return contrib @ colors
+
+
+def group_counts(ids, m: int):
+    """Samples of each group on each ray, int32 [..., m] (the n_i of Eq. 4)."""
+    return jnp.stack([jnp.sum(ids == g, axis=-1, dtype=jnp.int32) for g in range(1, m + 1)],
+                     axis=-1)
+
+
+# --------------------------------------------------------------------------- Eq. 4
+
+def num_bits(n: int) -> int:
+    """Bits needed to write the integer n >= 0 (at least 1)."""
+    return max(1, math.ceil(math.log2(n + 1)))
+
+
+def fast_pow(base, exponent, max_exponent: int):
+    """base ** exponent by exponentiation by squaring: O(log max_exponent) multiplies.
+
+    Args:
+      base: float32, [...].
+      exponent: int32, 0 <= exponent <= max_exponent, [...] (broadcast with base).
+      max_exponent: static bound (the scene's samples per ray) fixing the loop length.
+
+    Only products of values in [0, 1] occur, so the result is finite for base in [0, 1]
+    (it underflows to 0 gracefully) and so is its gradient.
+    """
+    e = jnp.asarray(exponent, jnp.int32)
+    result = jnp.ones(jnp.broadcast_shapes(jnp.shape(base), e.shape), jnp.float32)
+    b = jnp.asarray(base, jnp.float32)
+    for bit in range(num_bits(max_exponent)):
+        result = jnp.where((e >> bit) & 1, result * b, result)
+        if bit + 1 < num_bits(max_exponent):
+            b = b * b
+    return result
+
+
+def eq4_transmittance(counts, group_alpha, max_samples: int):
+    """Approximate 1 - alpha_acc of a ray from its group counts, Eq. 4.
+
+    ``prod_g (1 - alpha_g) ** n_g`` with O(m log n) multiplies.
+
+    Args:
+      counts: int32, samples per group on each ray, [..., m].
+      group_alpha: float32, one alpha per group (e.g. :func:`group_mean_alpha`), [..., m].
+      max_samples: static, the scene's maximum samples per ray.
+
+    Returns:
+      float32, approximate transmittance 1 - alpha_acc, [...].
+    """
+    return jnp.prod(fast_pow(1.0 - group_alpha, counts, max_samples), axis=-1)
+
+
+# --------------------------------------------------------------------------- fast sampling
+
+def pack_corners(data):
+    """The 8 trilinear corners of every cell side by side, float32 [Z * Y * X, 8].
+
+    Entry ``(z, y, x)`` holds ``data[z + dz, y + dy, x + dx]`` for (dz, dy, dx) in
+    {0, 1}^3 (x fastest), edge-clamped; one contiguous gather then serves a sample.
+    Costs 8x the volume's memory; pure jnp, so differentiable with respect to ``data``.
+    """
+    nz, ny, nx = data.shape
+    p = jnp.pad(data, ((0, 1), (0, 1), (0, 1)), mode="edge")
+    corners = [p[dz:dz + nz, dy:dy + ny, dx:dx + nx]
+               for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)]
+    return jnp.stack(corners, axis=-1).reshape(-1, 8)
+
+
+def trilinear_packed(packed, shape, idx):
+    """:func:`trilinear` from :func:`pack_corners` output (same values, one gather).
+
+    Args:
+      packed: float32, corner table, [Z * Y * X, 8].
+      shape: static (Z, Y, X) of the volume.
+      idx: float32, (x, y, z) voxel-index coordinates, [..., 3].
+    """
+    nz, ny, nx = shape
+    hi = jnp.array([nx - 1, ny - 1, nz - 1], jnp.float32)
+    p = jnp.clip(idx, 0.0, hi)
+    i0 = jnp.minimum(jnp.floor(p), jnp.maximum(hi - 1, 0)).astype(jnp.int32)
+    f = p - i0
+    base = (i0[..., 2] * ny + i0[..., 1]) * nx + i0[..., 0]
+    c = packed.at[base].get(mode="promise_in_bounds")  # [..., 8], x fastest
+    fx, fy, fz = f[..., 0:1], f[..., 1:2], f[..., 2]
+    c = c.reshape(c.shape[:-1] + (4, 2))
+    c = c[..., 0] * (1 - fx) + c[..., 1] * fx  # [..., 4]: (z, y)
+    c = c.reshape(c.shape[:-1] + (2, 2))
+    c = c[..., 0] * (1 - fy) + c[..., 1] * fy  # [..., 2]: z
+    return c[..., 0] * (1 - fz) + c[..., 1] * fz
+
+
+def occupancy(data, threshold, brick: int):
+    """Bricks that may hold a sample at or above ``threshold``, dilated by one brick.
+
+    A trilinear sample inside brick b only reads voxels in [b B, (b + 1) B] per axis, so
+    the brick's max over that range bounds it; the dilation covers samples between two
+    coarse probes of :func:`ray_ranges`.
+
+    Returns:
+      bool, [ceil(Z / B), ceil(Y / B), ceil(X / B)].
+    """
+    nz, ny, nx = data.shape
+    b = brick
+    pads = [(0, (-n) % b + b) for n in (nz, ny, nx)]
+    p = jnp.pad(data, pads, mode="edge")
+    gz, gy, gx = (-(-n // b) for n in (nz, ny, nx))
+    blocks = p[: gz * b, : gy * b, : gx * b].reshape(gz, b, gy, b, gx, b).max(axis=(1, 3, 5))
+    # include the shared face (voxel (b + 1) B) of the next brick
+    nxt = jnp.pad(blocks, ((0, 1), (0, 1), (0, 1)), mode="edge")
+    mx = blocks
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                mx = jnp.maximum(mx, nxt[dz:dz + gz, dy:dy + gy, dx:dx + gx])
+    occ = mx >= threshold
+    # dilate by one brick in every direction
+    o = jnp.pad(occ, ((1, 1), (1, 1), (1, 1)))
+    out = occ
+    for dz in (0, 1, 2):
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                out = out | o[dz:dz + gz, dy:dy + gy, dx:dx + gx]
+    return out
+
+
+def ray_ranges(occ, geom: RayGeometry, brick: int, step: float, n_max: int):
+    """Per-ray sample range [first, last) that holds every sample not in empty space.
+
+    Probes the dilated occupancy grid every ``stride = floor(brick / step)`` samples
+    (index-space moves per sample are <= step per axis, so a sample between two probes
+    lies in a brick next to the earlier probe's). Leading and trailing empty space is
+    then skipped exactly: every sample outside the range is "no sample".
+
+    Returns:
+      first, last: int32, [R] (first == last for a ray that meets nothing).
+    """
+    stride = max(1, int(math.floor(brick / step)))
+    n_probe = -(-n_max // stride) + 1
+    k = jnp.arange(n_probe, dtype=jnp.int32) * stride  # [P]
+    idx = geom.start[:, None, :] + k[None, :, None].astype(jnp.float32) * geom.delta[:, None, :]
+    gz, gy, gx = occ.shape
+    cell = jnp.floor(idx / brick).astype(jnp.int32)
+    cx = jnp.clip(cell[..., 0], 0, gx - 1)
+    cy = jnp.clip(cell[..., 1], 0, gy - 1)
+    cz = jnp.clip(cell[..., 2], 0, gz - 1)
+    hit = occ[cz, cy, cx] & (k[None, :] < geom.n_valid[:, None])  # [R, P]
+    any_hit = jnp.any(hit, axis=-1)
+    first_p = jnp.argmax(hit, axis=-1)
+    last_p = n_probe - 1 - jnp.argmax(hit[:, ::-1], axis=-1)
+    first = jnp.where(any_hit, first_p * stride, 0)
+    last = jnp.where(any_hit, jnp.minimum((last_p + 1) * stride + 1, geom.n_valid), 0)
+    return first.astype(jnp.int32), last.astype(jnp.int32)
+
+
+# --------------------------------------------------------------------------- marching
+
+def composite_block(rgb, trans, ids, alpha, color_table, early_stop: float = 0.0):
+    """Front-to-back compositing (Eq. 1) of S consecutive samples per ray, unrolled.
+
+    Args:
+      rgb: float32, accumulated premultiplied colour, [R, 3].
+      trans: float32, transmittance before the block, [R].
+      ids: int32, group ids of the block's samples, [R, S].
+      alpha: float32, their opacities (0 for samples to skip), [R, S].
+      color_table: float32, colour of each group id (row 0 = no sample), [m + 1, 3].
+      early_stop: rays whose transmittance fell below it take no more samples.
+
+    Returns:
+      (rgb, trans) after the block.
+    """
+    col = color_table[ids]  # [R, S, 3]
+    for s in range(ids.shape[-1]):
+        a = alpha[:, s]
+        if early_stop > 0:
+            a = jnp.where(trans >= early_stop, a, 0.0)
+        rgb = rgb + (trans * a)[:, None] * col[:, s]
+        trans = trans * (1.0 - a)
+    return rgb, trans
+
+
+def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block: int = 16,
+          early_stop: float = 0.0, differentiable: bool = False, first=None, last=None):
+    """Exact DVR of a batch of rays, marching front to back S samples at a time.
+
+    Ray r takes samples ``first[r] + j`` for ``j = 0, 1, ...`` while below ``last[r]``
+    (default the whole chord: 0 and ``n_valid``).
+
+    Args:
+      sampler: maps float32 index coordinates [R, S, 3] to values [R, S].
+      tf: transfer function.
+      geom: ray set-up for R rays.
+      n_max: static, maximum samples per ray.
+      block: static, S, samples per ray per loop iteration.
+      early_stop: transmittance threshold for early ray termination (0 disables).
+      differentiable: a fixed-length ``lax.scan`` over ceil(n_max / S) blocks (reverse-mode
+        differentiable); otherwise a ``lax.while_loop`` that ends once every ray of the batch
+        is done or terminated (faster, forward only).
+
+    Returns:
+      float32, premultiplied RGBA, [R, 4].
+    """
+    r = geom.n_valid.shape[0]
+    first = jnp.zeros((r,), jnp.int32) if first is None else first
+    last = geom.n_valid if last is None else last
+    color_table = jnp.concatenate([jnp.zeros((1, 3), tf.colors.dtype), tf.colors], axis=0)
+    offs = jnp.arange(block, dtype=jnp.int32)
+
+    def body(carry, j0):
+        rgb, trans = carry
+        k = first[:, None] + j0 + offs[None, :]  # [R, S] absolute sample index
+        idx = geom.start[:, None, :] + k[..., None].astype(jnp.float32) * geom.delta[:, None, :]
+        v = jnp.where(k < last[:, None], sampler(idx), PAD)
+        ids, alpha = classify(v, tf)
+        return composite_block(rgb, trans, ids, alpha, color_table, early_stop), None
+
+    init = (jnp.zeros((r, 3), jnp.float32), jnp.ones((r,), jnp.float32))
+    if differentiable:
+        n_blocks = -(-n_max // block)
+        (rgb, trans), _ = jax.lax.scan(body, init, jnp.arange(n_blocks, dtype=jnp.int32) * block)
+    else:
+        length = jnp.max(last - first)
+
+        def cond(state):
+            j0, (_, trans) = state
+            go = j0 < length
+            if early_stop > 0:
+                go = go & jnp.any((trans >= early_stop) & (first + j0 < last))
+            return go
+
+        def loop(state):
+            j0, carry = state
+            carry, _ = body(carry, j0)
+            return j0 + block, carry
+
+        _, (rgb, trans) = jax.lax.while_loop(cond, loop, (jnp.int32(0), init))
+    return jnp.concatenate([rgb, (1.0 - trans)[:, None]], axis=-1)

@@ -1,0 +1,261 @@
+"""Jitted entry points of the exact renderer, built once per static configuration.
+
+The maths lives undecorated in :mod:`pixorjax.render`; the factories here close over a
+:class:`RenderConfig` and return functions jitted once (multinerf ``create_train_step``
+style). All images are premultiplied RGBA, float32 [H, W, 4], rays in row-major order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from pixorjax import render as R
+from pixorjax.camera import Camera, Rays, generate_rays
+from pixorjax.tf import TransferFunction, check_tf, classify
+from pixorjax.volume import Volume
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    """Static settings of the exact renderer.
+
+    Attributes:
+      step: distance between samples in voxel units (of the finest axis); with the scene
+        it fixes n, the maximum samples per ray (:meth:`Volume.max_samples`).
+      early_stop: transmittance below which a ray stops (early ray termination); 0 keeps
+        the render exact. The error it adds to any channel is below this value.
+      chunk: rays per chunk; peak memory scales with it, not with the image.
+      block: samples per ray per loop iteration of the marcher.
+      skip_empty: skip leading and trailing empty space (exact: only "no sample" is skipped).
+      brick: voxels per side of the empty-space bricks.
+      differentiable: fixed-length scan (reverse-mode AD) instead of the early-exit loop.
+      packed: read the 8 trilinear corners with one gather from a corner-packed copy of
+        the volume (8x its memory, faster on CPU); ignored when ``differentiable``.
+    """
+
+    step: float = 1.0
+    early_stop: float = 0.0
+    chunk: int = 8192
+    block: int = 16
+    skip_empty: bool = True
+    brick: int = 8
+    differentiable: bool = False
+    packed: bool = True
+
+    def __post_init__(self):
+        if not self.step > 0:
+            raise ValueError(f"step must be > 0 voxel units, got {self.step}")
+        if not 0 <= self.early_stop < 1:
+            raise ValueError(f"early_stop must be in [0, 1), got {self.early_stop}")
+        for name in ("chunk", "block", "brick"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+
+@struct.dataclass
+class ViewSamples:
+    """One sampling pass of a view: everything later stages read (DESIGN.md).
+
+    Attributes:
+      values: float32, sample values along each ray, ``render.PAD`` past the chord and in
+        skipped empty space, [R, n].
+      hit: bool, the ray meets the box, [R].
+      width, height: static image size (R = width * height).
+    """
+
+    values: jnp.ndarray
+    hit: jnp.ndarray
+    width: int = struct.field(pytree_node=False, default=0)
+    height: int = struct.field(pytree_node=False, default=0)
+
+    def pattern(self, tf_or_edges) -> jnp.ndarray:
+        """int32, colour-group id of every sample (the ray pattern), [R, n]."""
+        edges = getattr(tf_or_edges, "edges", tf_or_edges)
+        return jnp.sum(self.values[..., None] >= edges[:-1], axis=-1).astype(jnp.int32)
+
+    def background(self, tf_or_edges) -> jnp.ndarray:
+        """bool, rays that miss the box or meet no sample of any group, [R]."""
+        edges = getattr(tf_or_edges, "edges", tf_or_edges)
+        return ~jnp.any(self.values >= edges[0], axis=-1)
+
+
+# --------------------------------------------------------------------------- helpers
+
+def _view_geometry(volume: Volume, camera: Camera, cfg: RenderConfig):
+    n_max = volume.max_samples(cfg.step)
+    rays = generate_rays(camera, volume.box_min, volume.box_max)
+    geom = R.ray_geometry(rays, volume.data.shape, volume.box_min, volume.box_max,
+                          cfg.step * volume.voxel_size, n_max)
+    return rays, geom, n_max
+
+
+def _chunked(fn, trees, chunk: int, fill):
+    """Apply ``fn`` to ``trees`` (leading axis R) in chunks of ``chunk`` with lax.map."""
+    r = jax.tree.leaves(trees)[0].shape[0]
+    c = min(chunk, r)
+    n = -(-r // c)
+    pad = n * c - r
+
+    def prep(x, f):
+        x = jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], f, x.dtype)]) if pad else x
+        return x.reshape((n, c) + x.shape[1:])
+
+    xs = jax.tree.map(prep, trees, fill)
+    out = jax.lax.map(fn, xs)
+    return jax.tree.map(lambda y: y.reshape((n * c,) + y.shape[2:])[:r], out)
+
+
+def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_max: int,
+                 cfg: RenderConfig):
+    """float32, premultiplied RGBA of every ray, [R, 4]."""
+    data = volume.data
+    if cfg.skip_empty:
+        occ = R.occupancy(data, tf.edges[0], cfg.brick)
+        first, last = R.ray_ranges(occ, geom, cfg.brick, cfg.step, n_max)
+    else:
+        first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
+    if cfg.differentiable or not cfg.packed:
+        sampler = functools.partial(R.trilinear, data)
+    else:
+        packed = R.pack_corners(data)
+        sampler = functools.partial(R.trilinear_packed, packed, data.shape)
+    # Chunks of rays with similar lengths finish their loops together.
+    order = jnp.argsort(last - first)
+    inv = jnp.argsort(order)
+    per_ray = (geom.start[order], geom.delta[order], geom.n_valid[order], first[order],
+               last[order])
+
+    def one(xs):
+        start, delta, n_valid, f, la = xs
+        g = R.RayGeometry(start=start, delta=delta, n_valid=n_valid)
+        return R.march(sampler, tf, g, n_max, block=cfg.block, early_stop=cfg.early_stop,
+                       differentiable=cfg.differentiable, first=f, last=la)
+
+    rgba = _chunked(one, per_ray, cfg.chunk, (0.0, 0.0, 0, 0, 0))
+    return rgba[inv]
+
+
+# --------------------------------------------------------------------------- factories
+
+def make_render_fn(cfg: RenderConfig = RenderConfig()):
+    """Exact DVR (Eq. 1): ``fn(volume, camera, tf) -> float32 RGBA [H, W, 4]``, jitted."""
+
+    def fn(volume: Volume, camera: Camera, tf: TransferFunction):
+        _, geom, n_max = _view_geometry(volume, camera, cfg)
+        rgba = _render_rays(volume, geom, tf, n_max, cfg)
+        return rgba.reshape(camera.height, camera.width, 4)
+
+    return jax.jit(fn)
+
+
+def make_render_rays_fn(cfg: RenderConfig = RenderConfig()):
+    """Exact DVR of given rays: ``fn(volume, rays, tf) -> float32 RGBA [R, 4]``, jitted."""
+
+    def fn(volume: Volume, rays: Rays, tf: TransferFunction):
+        n_max = volume.max_samples(cfg.step)
+        geom = R.ray_geometry(rays, volume.data.shape, volume.box_min, volume.box_max,
+                              cfg.step * volume.voxel_size, n_max)
+        return _render_rays(volume, geom, tf, n_max, cfg)
+
+    return jax.jit(fn)
+
+
+def make_sample_fn(cfg: RenderConfig = RenderConfig()):
+    """The one sampling pass: ``fn(volume, camera, edges) -> ViewSamples``, jitted.
+
+    ``edges`` (the palette partition, [m + 1]) is only used to skip empty space; values
+    in skipped space are stored as ``render.PAD`` (below ``edges[0]``, so no sample).
+    """
+
+    def fn(volume: Volume, camera: Camera, edges):
+        rays, geom, n_max = _view_geometry(volume, camera, cfg)
+        data = volume.data
+        if cfg.skip_empty:
+            occ = R.occupancy(data, edges[0], cfg.brick)
+            first, last = R.ray_ranges(occ, geom, cfg.brick, cfg.step, n_max)
+        else:
+            first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
+        k = jnp.arange(n_max, dtype=jnp.int32)
+
+        def one(xs):
+            start, delta, f, la = xs
+            idx = start[:, None, :] + k[None, :, None].astype(jnp.float32) * delta[:, None, :]
+            keep = (k[None, :] >= f[:, None]) & (k[None, :] < la[:, None])
+            return jnp.where(keep, R.trilinear(data, idx), R.PAD)
+
+        chunk = max(1, cfg.chunk // 4)  # [chunk, n, 8] gathers per map step
+        values = _chunked(one, (geom.start, geom.delta, first, last), chunk, (0.0, 0.0, 0, 0))
+        return ViewSamples(values=values, hit=rays.hit, width=camera.width,
+                           height=camera.height)
+
+    return jax.jit(fn)
+
+
+def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
+    """Exact re-render from cached samples (no volume access): ``fn(values, tf) -> [R, 4]``.
+
+    The honest time reference for every later speed claim: the same Eq. 1 result as a
+    full render, at the cost of classification and compositing only.
+    """
+
+    def fn(values, tf: TransferFunction):
+        n = values.shape[-1]
+        color_table = jnp.concatenate([jnp.zeros((1, 3), tf.colors.dtype), tf.colors], axis=0)
+        pad = (-n) % cfg.block
+        vals = jnp.pad(values, ((0, 0), (0, pad)), constant_values=R.PAD) if pad else values
+
+        def one(v):
+            blocks = v.reshape(v.shape[0], -1, cfg.block).transpose(1, 0, 2)  # [B, C, S]
+            init = (jnp.zeros((v.shape[0], 3), jnp.float32), jnp.ones((v.shape[0],)))
+
+            def body(carry, vb):
+                ids, alpha = classify(vb, tf)
+                return R.composite_block(*carry, ids, alpha, color_table, cfg.early_stop), None
+
+            (rgb, trans), _ = jax.lax.scan(body, init, blocks)
+            return jnp.concatenate([rgb, (1.0 - trans)[:, None]], axis=-1)
+
+        return _chunked(one, vals, cfg.chunk, R.PAD)
+
+    return jax.jit(fn)
+
+
+def make_contributions_fn(cfg: RenderConfig = RenderConfig()):
+    """Eq. 2 terms from cached samples: ``fn(values, tf) -> (contrib [R, m], trans [R],
+    counts [R, m])``, jitted. ``recolor(contrib, colors)`` then re-renders any palette."""
+
+    def fn(values, tf: TransferFunction):
+        m = tf.num_groups
+
+        def one(v):
+            ids, alpha = classify(v, tf)
+            contrib, trans = R.group_contributions(ids, alpha, m, cfg.early_stop)
+            return contrib, trans, R.group_counts(ids, m)
+
+        return _chunked(one, values, max(1, cfg.chunk // 4), R.PAD)
+
+    return jax.jit(fn)
+
+
+# --------------------------------------------------------------------------- convenience
+
+@functools.lru_cache(maxsize=32)
+def _cached_render_fn(cfg: RenderConfig):
+    return make_render_fn(cfg)
+
+
+def render(volume: Volume, camera: Camera, tf: TransferFunction, **settings) -> jnp.ndarray:
+    """Exact DVR image, float32 premultiplied RGBA [H, W, 4].
+
+    ``settings`` are :class:`RenderConfig` fields; the jitted function is built once per
+    distinct configuration. Pass ``differentiable=True`` to take gradients through it.
+    """
+    if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tf)):
+        check_tf(tf)
+    return _cached_render_fn(RenderConfig(**settings))(volume, camera, tf)

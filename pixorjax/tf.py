@@ -1,0 +1,372 @@
+"""Transfer functions built on a palette of colour groups (paper Sec. 3.1, 4.1).
+
+A palette partitions the normalized value range into m intervals (the colour groups).
+Values below the first interval are "no sample" (group id 0, alpha 0). Each group owns
+an RGB colour and an opacity mapping inside its interval: K piecewise-linear control
+points (uniformly spaced over the interval, values in [0, 1]) scaled into the group's
+alpha range [a, b]:
+
+    alpha(v) = a_g + (b_g - a_g) * pl_g((v - e_{g-1}) / (e_g - e_{g-1}))
+
+Arrays are "dtype, meaning, [shape]"; m groups, K control points per group.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+TF_FORMAT = "pixorjax-tf"
+TF_VERSION = 1
+
+
+@struct.dataclass
+class Palette:
+    """A colour-group partition and its colours.
+
+    Attributes:
+      edges: float32, increasing interval edges in [0, 1]; group g (1-based) owns
+        [edges[g-1], edges[g]) (the last one closed), [m + 1].
+      colors: float32, RGB in [0, 1] per group, [m, 3].
+    """
+
+    edges: jnp.ndarray
+    colors: jnp.ndarray
+
+    @property
+    def num_groups(self) -> int:
+        return int(self.colors.shape[-2])
+
+
+@struct.dataclass
+class TransferFunction:
+    """Colour-group transfer function (a pytree: every field is differentiable).
+
+    Attributes:
+      edges: float32, group partition, [m + 1] (see :class:`Palette`).
+      colors: float32, RGB per group, [m, 3].
+      alpha_range: float32, per-group opacity bounds (a, b) with a, b in [0, 1], [m, 2].
+      control: float32, opacity shape inside each group, values in [0, 1], [m, K], K >= 2.
+    """
+
+    edges: jnp.ndarray
+    colors: jnp.ndarray
+    alpha_range: jnp.ndarray
+    control: jnp.ndarray
+
+    @property
+    def num_groups(self) -> int:
+        return int(self.colors.shape[-2])
+
+    @property
+    def palette(self) -> Palette:
+        return Palette(edges=self.edges, colors=self.colors)
+
+    def with_colors(self, colors) -> TransferFunction:
+        return self.replace(colors=jnp.asarray(colors, jnp.float32))
+
+
+# --------------------------------------------------------------------------- palettes
+
+def _ramp_colors(m: int) -> np.ndarray:
+    """m distinct colours along a perceptual-ish ramp (dark blue -> teal -> yellow -> red)."""
+    stops = np.array([[0.18, 0.20, 0.55], [0.15, 0.55, 0.65], [0.35, 0.75, 0.35],
+                      [0.95, 0.85, 0.25], [0.90, 0.35, 0.20], [0.95, 0.95, 0.95]])
+    t = np.linspace(0.0, 1.0, m) * (len(stops) - 1)
+    i = np.minimum(np.floor(t).astype(int), len(stops) - 2)
+    f = (t - i)[:, None]
+    return stops[i] * (1 - f) + stops[i + 1] * f
+
+
+def validate_edges(edges, *, what: str = "edges") -> np.ndarray:
+    """Check a partition: >= 2 finite, strictly increasing values in [0, 1]."""
+    e = np.asarray(edges, dtype=np.float64)
+    if e.ndim != 1 or e.size < 2:
+        raise ValueError(f"{what}: need a 1-D list of at least 2 edges, got shape {e.shape}")
+    if not np.all(np.isfinite(e)) or e.min() < 0 or e.max() > 1:
+        raise ValueError(f"{what}: edges must be finite and within [0, 1], got {e.tolist()}")
+    if not np.all(np.diff(e) > 0):
+        raise ValueError(f"{what}: edges must be strictly increasing, got {e.tolist()}")
+    return e
+
+
+def default_palette(volume, groups: int | None = None) -> Palette:
+    """The default palette of a volume.
+
+    Uses the volume's suggested ``palette_edges`` (procedural scenes carry one) when
+    ``groups`` is None or matches it; otherwise splits the values above the volume's
+    ``background`` level into ``groups`` intervals holding equal numbers of voxels
+    (quantiles), so that every group is populated.
+    """
+    suggested = getattr(volume, "palette_edges", None)
+    if suggested is not None and (groups is None or groups == len(suggested) - 1):
+        edges = validate_edges(suggested, what=f"{volume.name} palette_edges")
+    else:
+        m = 9 if groups is None else int(groups)
+        if m < 1:
+            raise ValueError(f"groups must be >= 1, got {groups}")
+        edges = quantile_edges(np.asarray(volume.data), volume.background, m)
+    m = len(edges) - 1
+    return Palette(edges=jnp.asarray(edges, jnp.float32),
+                   colors=jnp.asarray(_ramp_colors(m), jnp.float32))
+
+
+def quantile_edges(data: np.ndarray, background: float, m: int) -> np.ndarray:
+    """m intervals over (background, 1] holding equal voxel counts, [m + 1]."""
+    fg = data[data >= background]
+    if fg.size == 0:
+        raise ValueError(f"no voxel is at or above the background level {background:g}")
+    q = np.quantile(fg, np.linspace(0, 1, m + 1))
+    q[0], q[-1] = background, 1.0
+    # Ties (e.g. a flat region) would give empty groups: enforce a minimal spread.
+    for i in range(1, m + 1):
+        q[i] = max(q[i], q[i - 1] + 1e-4)
+    if q[-1] > 1.0:  # squeeze back into [background, 1]
+        q = background + (q - background) * (1.0 - background) / (q[-1] - background)
+    return q
+
+
+# --------------------------------------------------------------------------- building TFs
+
+def make_tf(palette: Palette, alpha_range=None, control=None, *, control_points: int = 2
+            ) -> TransferFunction:
+    """A TF from a palette; default a linear ramp from a=0.05 to b=0.5 in every group."""
+    m = palette.num_groups
+    if alpha_range is None:
+        alpha_range = np.tile([0.05, 0.5], (m, 1))
+    if control is None:
+        control = np.tile(np.linspace(0.0, 1.0, control_points), (m, 1))
+    tf = TransferFunction(
+        edges=jnp.asarray(palette.edges, jnp.float32),
+        colors=jnp.asarray(palette.colors, jnp.float32),
+        alpha_range=jnp.asarray(alpha_range, jnp.float32),
+        control=jnp.asarray(control, jnp.float32),
+    )
+    check_tf(tf)
+    return tf
+
+
+def check_tf(tf: TransferFunction, *, what: str = "transfer function") -> None:
+    """Validate shapes and ranges (host-side; call outside jit)."""
+    m = tf.colors.shape[0] if tf.colors.ndim == 2 else -1
+    validate_edges(np.asarray(tf.edges), what=f"{what} edges")
+    if tf.colors.ndim != 2 or tf.colors.shape[1] != 3:
+        raise ValueError(f"{what}: colors must have shape [m, 3], got {tf.colors.shape}")
+    if tf.edges.shape != (m + 1,):
+        raise ValueError(f"{what}: {m} colours need {m + 1} edges, got {tf.edges.shape[0]}")
+    if tf.alpha_range.shape != (m, 2):
+        raise ValueError(f"{what}: alpha_range must have shape [{m}, 2], "
+                         f"got {tf.alpha_range.shape}")
+    if tf.control.ndim != 2 or tf.control.shape[0] != m or tf.control.shape[1] < 2:
+        raise ValueError(f"{what}: control must have shape [{m}, K>=2], got {tf.control.shape}")
+    for name, arr in (("colors", tf.colors), ("alpha_range", tf.alpha_range),
+                      ("control", tf.control)):
+        a = np.asarray(arr)
+        if not np.all(np.isfinite(a)) or a.min() < 0 or a.max() > 1:
+            raise ValueError(f"{what}: {name} must be finite and within [0, 1]")
+
+
+def random_tf(key: jax.Array, palette: Palette, *, control_points: int = 4,
+              alpha_max: float = 1.0) -> TransferFunction:
+    """A random TF for training, tests and evaluation (paper Sec. 4.1).
+
+    Colours are uniform in [0, 1]^3; each group draws a range [a, b] uniformly in
+    [0, alpha_max] (sorted); the opacity shape inside a group is K random control points.
+
+    Args:
+      key: a ``jax.random.key``; the same key gives the same TF.
+      palette: the colour-group partition (its colours are replaced).
+      control_points: K, control points per group (>= 2).
+      alpha_max: upper bound of every group's opacity range, in (0, 1].
+    """
+    if control_points < 2:
+        raise ValueError(f"control_points must be >= 2, got {control_points}")
+    if not 0 < alpha_max <= 1:
+        raise ValueError(f"alpha_max must be in (0, 1], got {alpha_max}")
+    m = palette.num_groups
+    kc, ka, kk = jax.random.split(key, 3)
+    colors = jax.random.uniform(kc, (m, 3))
+    ab = jnp.sort(jax.random.uniform(ka, (m, 2), maxval=alpha_max), axis=-1)
+    control = jax.random.uniform(kk, (m, control_points))
+    return TransferFunction(edges=jnp.asarray(palette.edges, jnp.float32), colors=colors,
+                            alpha_range=ab, control=control)
+
+
+def gaussian_tf(palette: Palette, centers, widths, peaks, *, control_points: int = 16
+                ) -> TransferFunction:
+    """A TF whose opacity is a sum of Gaussians (Kniss et al. 2003, the paper's ref. [14]).
+
+    The opacity ``sum_k peaks_k * exp(-(v - centers_k)^2 / (2 widths_k^2))`` (clipped to
+    [0, 1]) is sampled at ``control_points`` knots per group; each group's [a, b] is the
+    min and max over its knots, so the piecewise-linear TF interpolates the Gaussians.
+
+    Args:
+      centers, widths, peaks: float, one per Gaussian in normalized value units, [G].
+    """
+    c, w, p = (np.atleast_1d(np.asarray(x, np.float64)) for x in (centers, widths, peaks))
+    if not (c.shape == w.shape == p.shape) or np.any(w <= 0):
+        raise ValueError("centers, widths and peaks need equal lengths and widths > 0")
+    e = np.asarray(palette.edges, np.float64)
+    u = np.linspace(0.0, 1.0, control_points)
+    v = e[:-1, None] + (e[1:] - e[:-1])[:, None] * u[None, :]  # [m, K]
+    op = np.clip((p * np.exp(-0.5 * ((v[..., None] - c) / w) ** 2)).sum(-1), 0.0, 1.0)
+    lo, hi = op.min(-1), op.max(-1)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    control = np.where((hi > lo)[:, None], (op - lo[:, None]) / span[:, None], 0.0)
+    return make_tf(palette, np.stack([lo, hi], -1), control)
+
+
+# --------------------------------------------------------------------------- evaluation
+
+def classify(values, tf: TransferFunction):
+    """Colour-group id and opacity of each sample.
+
+    Args:
+      values: float32, normalized sample values (anything < edges[0], e.g. the -1 padding
+        sentinel, is "no sample"), [...].
+      tf: the transfer function.
+
+    Returns:
+      ids: int32, group id in 0..m (0 = no sample), [...].
+      alpha: float32, opacity in [0, 1] (0 where id is 0), [...].
+    """
+    edges = tf.edges
+    m = tf.colors.shape[-2]
+    k = tf.control.shape[-1]
+    v = values[..., None]
+    ids = jnp.sum(v >= edges[:-1], axis=-1).astype(jnp.int32)
+    g = jnp.clip(ids - 1, 0, m - 1)
+    lo = edges[g]
+    hi = edges[g + 1]
+    u = jnp.clip((values - lo) / (hi - lo), 0.0, 1.0)
+    pos = u * (k - 1)
+    j = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, k - 2)
+    f = pos - j
+    flat = tf.control.reshape(-1)
+    c0 = flat[g * k + j]
+    c1 = flat[g * k + j + 1]
+    shape = c0 + (c1 - c0) * f
+    a = tf.alpha_range[g, 0]
+    b = tf.alpha_range[g, 1]
+    alpha = jnp.where(ids > 0, a + (b - a) * shape, 0.0)
+    return ids, alpha
+
+
+def opacity_bounds(tf: TransferFunction):
+    """Per-group min and max opacity over the group's interval, float32 [m] each."""
+    a, b = tf.alpha_range[:, 0], tf.alpha_range[:, 1]
+    cmin, cmax = tf.control.min(-1), tf.control.max(-1)
+    x1 = a + (b - a) * cmin
+    x2 = a + (b - a) * cmax
+    return jnp.minimum(x1, x2), jnp.maximum(x1, x2)
+
+
+def group_mean_alpha(tf: TransferFunction, mode: str = "midrange"):
+    """The per-group alpha used by Eq. 4, float32 [m].
+
+    Modes:
+      "midrange": (min + max) / 2 of the group's opacity, as the paper suggests (Sec. 3.5.1).
+      "mean": the average of the piecewise-linear opacity over the interval (exact for
+        values spread uniformly inside the group).
+    """
+    if mode == "midrange":
+        lo, hi = opacity_bounds(tf)
+        return 0.5 * (lo + hi)
+    if mode == "mean":
+        c = tf.control
+        trap = (0.5 * (c[:, :-1] + c[:, 1:])).mean(-1)
+        a, b = tf.alpha_range[:, 0], tf.alpha_range[:, 1]
+        return a + (b - a) * trap
+    raise ValueError(f"mode must be 'midrange' or 'mean', got {mode!r}")
+
+
+# --------------------------------------------------------------------------- JSON I/O
+
+def tf_to_dict(tf: TransferFunction) -> dict:
+    return {
+        "format": TF_FORMAT,
+        "version": TF_VERSION,
+        "edges": np.asarray(tf.edges, np.float64).tolist(),
+        "colors": np.asarray(tf.colors, np.float64).tolist(),
+        "alpha_range": np.asarray(tf.alpha_range, np.float64).tolist(),
+        "control": np.asarray(tf.control, np.float64).tolist(),
+    }
+
+
+def tf_from_dict(d: dict, *, what: str = "transfer function") -> TransferFunction:
+    if not isinstance(d, dict) or d.get("format") != TF_FORMAT:
+        raise ValueError(f"{what}: not a pixorjax TF (expected \"format\": \"{TF_FORMAT}\")")
+    if d.get("version") != TF_VERSION:
+        raise ValueError(f"{what}: unsupported TF version {d.get('version')!r} "
+                         f"(this pixorjax reads version {TF_VERSION})")
+    missing = [k for k in ("edges", "colors", "alpha_range", "control") if k not in d]
+    if missing:
+        raise ValueError(f"{what}: missing fields {missing}")
+    try:
+        tf = TransferFunction(**{k: jnp.asarray(np.asarray(d[k], np.float64), jnp.float32)
+                                 for k in ("edges", "colors", "alpha_range", "control")})
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{what}: malformed arrays ({err})") from err
+    check_tf(tf, what=what)
+    return tf
+
+
+def save_tf(tf: TransferFunction, path) -> Path:
+    """Write ``tf`` as JSON atomically (temp file + rename)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(tf_to_dict(tf), indent=1))
+    os.replace(tmp, path)
+    return path
+
+
+def load_tf(path) -> TransferFunction:
+    """Read a TF written by :func:`save_tf`; errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such TF file")
+    try:
+        d = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    return tf_from_dict(d, what=str(path))
+
+
+def load_paraview_colors(path, palette: Palette) -> Palette:
+    """Group colours from a ParaView colormap JSON (its ``RGBPoints``).
+
+    The colormap's x range is stretched over the palette's value range [edges[0], edges[m]]
+    and sampled (linear interpolation in RGB) at each group's interval centre.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such colormap file")
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    entry = doc[0] if isinstance(doc, list) and doc else doc
+    if not isinstance(entry, dict) or "RGBPoints" not in entry:
+        raise ValueError(f"{path}: no 'RGBPoints' in the ParaView colormap")
+    pts = np.asarray(entry["RGBPoints"], np.float64)
+    if pts.ndim != 1 or pts.size < 8 or pts.size % 4:
+        raise ValueError(f"{path}: RGBPoints must hold x,r,g,b quadruples (>= 2 points)")
+    pts = pts.reshape(-1, 4)
+    order = np.argsort(pts[:, 0], kind="stable")
+    pts = pts[order]
+    if not np.all(np.isfinite(pts)):
+        raise ValueError(f"{path}: RGBPoints has non-finite values")
+    e = np.asarray(palette.edges, np.float64)
+    centers = 0.5 * (e[:-1] + e[1:])
+    t = (centers - e[0]) / (e[-1] - e[0])
+    x0, x1 = pts[0, 0], pts[-1, 0]
+    x = x0 + t * (x1 - x0) if x1 > x0 else np.full_like(t, x0)
+    rgb = np.stack([np.interp(x, pts[:, 0], pts[:, c]) for c in (1, 2, 3)], -1)
+    return Palette(edges=palette.edges, colors=jnp.asarray(np.clip(rgb, 0, 1), jnp.float32))
+
