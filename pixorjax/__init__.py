@@ -4,7 +4,7 @@ and fast transfer-function re-rendering by ray classification (PixOrNet+OpNet)."
 from pixorjax.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
 from pixorjax.image import psnr, save_png, ssim
 from pixorjax.readers import load_volume
-from pixorjax.render import (
+from pixorjax.dvr import (
     composite,
     eq4_transmittance,
     fast_pow,

@@ -1,6 +1,6 @@
 """Jitted entry points of the exact renderer, built once per static configuration.
 
-The maths lives undecorated in :mod:`pixorjax.render`; the factories here close over a
+The maths lives undecorated in :mod:`pixorjax.dvr`; the factories here close over a
 :class:`RenderConfig` and return functions jitted once (multinerf ``create_train_step``
 style). All images are premultiplied RGBA, float32 [H, W, 4], rays in row-major order.
 """
@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from pixorjax import render as R
+from pixorjax import dvr as R
 from pixorjax.camera import Camera, Rays, generate_rays
 from pixorjax.tf import TransferFunction, check_tf, classify
 from pixorjax.volume import Volume
@@ -63,7 +63,7 @@ class ViewSamples:
     """One sampling pass of a view: everything later stages read (DESIGN.md).
 
     Attributes:
-      values: float32, sample values along each ray, ``render.PAD`` past the chord and in
+      values: float32, sample values along each ray, ``dvr.PAD`` past the chord and in
         skipped empty space, [R, n].
       hit: bool, the ray meets the box, [R].
       width, height: static image size (R = width * height).
@@ -170,7 +170,7 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
     """The one sampling pass: ``fn(volume, camera, edges) -> ViewSamples``, jitted.
 
     ``edges`` (the palette partition, [m + 1]) is only used to skip empty space; values
-    in skipped space are stored as ``render.PAD`` (below ``edges[0]``, so no sample).
+    in skipped space are stored as ``dvr.PAD`` (below ``edges[0]``, so no sample).
     """
 
     def fn(volume: Volume, camera: Camera, edges):

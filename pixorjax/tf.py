@@ -354,7 +354,10 @@ def load_paraview_colors(path, palette: Palette) -> Palette:
     entry = doc[0] if isinstance(doc, list) and doc else doc
     if not isinstance(entry, dict) or "RGBPoints" not in entry:
         raise ValueError(f"{path}: no 'RGBPoints' in the ParaView colormap")
-    pts = np.asarray(entry["RGBPoints"], np.float64)
+    try:
+        pts = np.asarray(entry["RGBPoints"], np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: RGBPoints must be a list of numbers ({err})") from err
     if pts.ndim != 1 or pts.size < 8 or pts.size % 4:
         raise ValueError(f"{path}: RGBPoints must hold x,r,g,b quadruples (>= 2 points)")
     pts = pts.reshape(-1, 4)

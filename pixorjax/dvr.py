@@ -1,7 +1,7 @@
 """Rendering maths: trilinear sampling, Eq. 1 compositing, Eq. 2 contributions, Eq. 4.
 
-Everything here is pure jnp and undecorated; jit happens at the boundary (see
-:mod:`pixorjax.pipeline`-level factories such as :func:`make_render_fn`).
+Everything here is pure jnp and undecorated; jit happens at the boundary, in the
+factories of :mod:`pixorjax.renderer`.
 
 Batching convention: "dtype, meaning, [shape]"; R rays, n samples per ray, m colour
 groups. Functions broadcast over leading dimensions unless stated otherwise.

@@ -1,0 +1,459 @@
+"""Command-line entry point: ``pixorjax render | demo | info`` and ``pixorjax --version``.
+
+A thin layer: it parses arguments, calls the library and prints. All maths lives in the
+library modules. Bad input (malformed options, missing or unreadable files, unknown
+scenes, out-of-range values) ends with a one-line ``error:`` message on stderr and exit
+status 2, never a traceback.
+
+Default transfer function (``render`` without ``--tf`` / ``--random-tf``): the ramp colours
+of ``default_palette(volume, --groups)`` with an opacity rising linearly from 0 to 0.1
+inside every group (``make_tf(palette, alpha_range=[[0, 0.1]] * m)``): translucent enough
+to show inner structure at step 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import pixorjax as pj
+from pixorjax.scenes import DEFAULT_SCENE
+
+EXIT_USAGE = 2
+DEFAULT_ALPHA_RANGE = (0.0, 0.1)  # per-group opacity range of the default TF
+RANDOM_ALPHA_MAX = 0.3  # default upper opacity bound of random TFs (--random-tf, demo)
+RECOLOR_REPEATS = 20  # timing repeats of the recolor step in the demo (median)
+FULL_REPEATS = 3  # timing repeats of the matching full render in the demo (median)
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but usage errors are one line: ``PROG: error: MESSAGE (see PROG -h)``."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} -h')\n")
+
+
+def _numbers(text: str, count: int, form: str) -> list[float]:
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = []
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}")
+    return values
+
+
+def _view(text: str) -> tuple[float, float]:
+    az, el = _numbers(text, 2, "AZ,EL in degrees (e.g. 30,20)")
+    if not -90.0 < el < 90.0:
+        raise argparse.ArgumentTypeError(f"elevation must be in (-90, 90) degrees, got {text!r}")
+    return az, el
+
+
+def _size(text: str) -> tuple[int, int]:
+    parts = text.split(",")
+    try:
+        wh = [int(p) for p in parts]
+    except ValueError:
+        wh = []
+    if len(wh) == 1:
+        wh = wh * 2
+    if len(wh) != 2 or min(wh) < 1:
+        raise argparse.ArgumentTypeError(
+            f"expected W,H (or N for N,N) as positive integers, got {text!r}")
+    return wh[0], wh[1]
+
+
+def _rgb(text: str) -> tuple[float, float, float]:
+    rgb = _numbers(text, 3, "R,G,B with each value in [0, 1]")
+    if not all(0.0 <= c <= 1.0 for c in rgb):
+        raise argparse.ArgumentTypeError(f"expected R,G,B with each value in [0, 1], got {text!r}")
+    return rgb[0], rgb[1], rgb[2]
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return v
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+
+
+def _early_stop(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text!r}")
+    return v
+
+
+def _alpha_max(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.0 < v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text!r}")
+    return v
+
+
+def _fov(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.0 < v < 180.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 180) degrees, got {text!r}")
+    return v
+
+
+def _add_camera_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--distance", type=_positive_float, default=4.0, metavar="D",
+                   help="camera distance from the box centre, world units (default 4; the "
+                        "box's longest side spans [-1, 1])")
+    p.add_argument("--fov", type=_fov, default=35.0, metavar="DEG",
+                   help="vertical field of view in degrees (default 35)")
+    p.add_argument("--ortho", action="store_true", help="orthographic (parallel) projection")
+    p.add_argument("--step", type=_positive_float, default=1.0, metavar="S",
+                   help="sample spacing in voxel units (default 1)")
+    p.add_argument("--early-stop", type=_early_stop, default=0.0, metavar="T",
+                   help="stop a ray once its transmittance drops below T (default 0: exact)")
+    p.add_argument("--groups", type=_positive_int, default=None, metavar="M",
+                   help="number of colour groups of the default palette (default: the "
+                        "volume's suggested palette, else 9 quantile groups)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="pixorjax", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"pixorjax {pj.__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("render", help="render one image of a volume",
+                       description="Render one exact DVR image of VOLUME to a PNG.")
+    r.add_argument("volume", metavar="VOLUME",
+                   help="volume file (.raw, .nrrd, .nhdr, .nii, .nii.gz, .npy) or scene:NAME"
+                        " (e.g. scene:tooth, scene:tooth?resolution=64)")
+    tf_group = r.add_mutually_exclusive_group()
+    tf_group.add_argument("--tf", metavar="TF.json", help="transfer function file (save_tf "
+                          "format); it carries its own palette edges")
+    tf_group.add_argument("--random-tf", type=_int, metavar="SEED",
+                          help="random TF from jax.random.key(SEED) on the default palette")
+    r.add_argument("--alpha-max", type=_alpha_max, default=RANDOM_ALPHA_MAX, metavar="A",
+                   help=f"upper opacity bound of --random-tf (default {RANDOM_ALPHA_MAX})")
+    r.add_argument("--view", type=_view, default=(30.0, 20.0), metavar="AZ,EL",
+                   help="azimuth and elevation in degrees (default 30,20; write negative "
+                        "values as --view=-30,-20)")
+    r.add_argument("--size", type=_size, default=(256, 256), metavar="W,H",
+                   help="image size in pixels (default 256,256)")
+    _add_camera_options(r)
+    r.add_argument("--background", type=_rgb, default=(0.0, 0.0, 0.0), metavar="R,G,B",
+                   help="opaque colour behind the volume, values in [0, 1] (default 0,0,0)")
+    r.add_argument("--out", required=True, metavar="IMAGE.png", help="output PNG (RGB)")
+    r.add_argument("--save-tf", metavar="TF.json", help="also write the TF used as JSON")
+    r.set_defaults(func=_cmd_render)
+
+    d = sub.add_parser("demo", help="render the embedded scene under several views and TFs",
+                       description="Render a scene from several views under several random "
+                                   "TFs, check the Eq. 2 recolour, write PNGs, TFs and "
+                                   "report.json into a folder.")
+    d.add_argument("--out", default="demo_out", metavar="DIR",
+                   help="output folder (default demo_out)")
+    d.add_argument("--scene", default=f"scene:{DEFAULT_SCENE}", metavar="VOLUME",
+                   help=f"scene or volume file (default scene:{DEFAULT_SCENE})")
+    d.add_argument("--views", type=_positive_int, default=3, metavar="V",
+                   help="number of views, spread over the sphere (default 3)")
+    d.add_argument("--tfs", type=_positive_int, default=3, metavar="T",
+                   help="number of random TFs (default 3)")
+    d.add_argument("--size", type=_size, default=(256, 256), metavar="N",
+                   help="image size: N (square) or W,H (default 256)")
+    d.add_argument("--seed", type=_int, default=0, help="PRNG seed of the TFs (default 0)")
+    d.add_argument("--alpha-max", type=_alpha_max, default=RANDOM_ALPHA_MAX, metavar="A",
+                   help=f"upper opacity bound of the random TFs (default {RANDOM_ALPHA_MAX})")
+    _add_camera_options(d)
+    d.set_defaults(func=_cmd_demo)
+
+    i = sub.add_parser("info", help="describe a volume",
+                       description="Print shape, dtype, value range, spacing, box, "
+                                   "background, palette and samples per ray of VOLUME.")
+    i.add_argument("volume", metavar="VOLUME", help="volume file or scene:NAME")
+    i.add_argument("--groups", type=_positive_int, default=None, metavar="M",
+                   help="number of colour groups of the palette shown (default: suggested)")
+    i.set_defaults(func=_cmd_info)
+    return parser
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _compile(jitted, *args):
+    """Ahead-of-time compile ``jitted`` for ``args``: (executable, seconds)."""
+    t0 = time.perf_counter()
+    exe = jitted.lower(*args).compile()
+    return exe, time.perf_counter() - t0
+
+
+def _timed(fn, *args):
+    """Call ``fn`` and wait for its result: (result, seconds)."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t0
+
+
+def _median_time(fn, *args, repeats: int) -> float:
+    return float(np.median([_timed(fn, *args)[1] for _ in range(repeats)]))
+
+
+def _default_tf(volume, groups):
+    palette = pj.default_palette(volume, groups)
+    return pj.make_tf(palette, alpha_range=[list(DEFAULT_ALPHA_RANGE)] * palette.num_groups)
+
+
+def _check_out_file(path: Path, option: str) -> None:
+    if path.is_dir():
+        raise ValueError(f"{option} {path}: is a directory, expected a file name")
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _fmt(values, digits: int = 4) -> str:
+    return "(" + ", ".join(f"{float(v):.{digits}g}" for v in values) + ")"
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def _cmd_render(args) -> int:
+    out = Path(args.out)
+    _check_out_file(out, "--out")
+    if args.save_tf:
+        _check_out_file(Path(args.save_tf), "--save-tf")
+    volume = pj.load_volume(args.volume)
+    if args.tf:
+        tf = pj.load_tf(args.tf)
+        if args.groups is not None and args.groups != tf.num_groups:
+            print(f"pixorjax: note: --groups {args.groups} ignored, {args.tf} has its own "
+                  f"{tf.num_groups} groups", file=sys.stderr)
+    elif args.random_tf is not None:
+        tf = pj.random_tf(jax.random.key(args.random_tf), pj.default_palette(volume, args.groups),
+                          alpha_max=args.alpha_max)
+    else:
+        tf = _default_tf(volume, args.groups)
+    camera = pj.Camera.orbit(args.view[0], args.view[1], args.distance, fov=args.fov,
+                             size=args.size, orthographic=args.ortho)
+    cfg = pj.RenderConfig(step=args.step, early_stop=args.early_stop)
+    exe, compile_s = _compile(pj.make_render_fn(cfg), volume, camera, tf)
+    image, render_s = _timed(exe, volume, camera, tf)
+    pj.save_png(out, image, background=args.background)
+    print(out)
+    if args.save_tf:
+        pj.save_tf(tf, args.save_tf)
+        print(args.save_tf)
+    w, h = args.size
+    print(f"rendered {w}x{h}, {tf.num_groups} groups, n = {volume.max_samples(args.step)} "
+          f"samples per ray in {render_s:.3f} s (compile {compile_s:.2f} s)")
+    return 0
+
+
+def _cmd_info(args) -> int:
+    v = pj.load_volume(args.volume)
+    z, y, x = v.data.shape
+    data = np.asarray(v.data)
+    palette = pj.default_palette(v, args.groups)
+    edges = np.asarray(palette.edges)
+    source = "suggested by the volume" if (
+        v.palette_edges is not None and len(v.palette_edges) == len(edges)
+        and np.allclose(v.palette_edges, edges)) else "quantiles above the background"
+    print(f"volume:       {v.name}")
+    print(f"shape:        {z} x {y} x {x} [z, y, x] (X={x}, Y={y}, Z={z}), "
+          f"{data.size} voxels")
+    print(f"dtype:        {v.dtype} (stored normalized as float32)")
+    print(f"value range:  {v.value_range[0]:.6g} .. {v.value_range[1]:.6g} (original units); "
+          f"normalized data {data.min():.4g} .. {data.max():.4g}")
+    print(f"spacing:      {_fmt(v.spacing)} (sx, sy, sz)")
+    print(f"box:          {_fmt(v.box_min)} .. {_fmt(v.box_max)} (x, y, z world units)")
+    print(f"background:   {v.background:.4g} (normalized; below it = no sample)")
+    print(f"palette:      {palette.num_groups} groups ({source}), edges "
+          f"{_fmt(edges)}")
+    print(f"samples/ray:  {v.max_samples(1.0)} at step 1 (voxel size "
+          f"{v.voxel_size:.4g} world units)")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    t_start = time.perf_counter()
+    out_dir = Path(args.out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir}: exists and is not a folder")
+    volume = pj.load_volume(args.scene)
+    palette = pj.default_palette(volume, args.groups)
+    m = palette.num_groups
+    cfg = pj.RenderConfig(step=args.step, early_stop=args.early_stop)
+    n = volume.max_samples(args.step)
+    w, h = args.size
+
+    views = pj.sphere_views(args.views)
+    cams = [pj.Camera.orbit(float(az), float(el), args.distance, fov=args.fov, size=(w, h),
+                            orthographic=args.ortho) for az, el in views]
+    keys = jax.random.split(jax.random.key(args.seed), args.tfs + 1)
+    tfs = [pj.random_tf(keys[j], palette, alpha_max=args.alpha_max) for j in range(args.tfs)]
+    new_colors = pj.random_tf(keys[args.tfs], palette).colors  # recolour check palette
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tf_files = []
+    for j, tf in enumerate(tfs):
+        name = f"tf{j}.json"
+        pj.save_tf(tf, out_dir / name)
+        tf_files.append(name)
+
+    print(f"demo: {volume.name} {tuple(volume.data.shape)} [z, y, x], {m} groups, "
+          f"n = {n} samples per ray, {args.views} views x {args.tfs} TFs at {w}x{h}",
+          flush=True)
+
+    # One sampling pass per view: the background rays (no sample of any group).
+    sample_exe, sample_compile_s = _compile(pj.make_sample_fn(cfg), volume, cams[0],
+                                            palette.edges)
+    view_records, samples0 = [], None
+    for i, cam in enumerate(cams):
+        samples, sample_s = _timed(sample_exe, volume, cam, palette.edges)
+        if i == 0:
+            samples0 = samples
+        view_records.append({
+            "index": i, "azimuth": float(views[i, 0]), "elevation": float(views[i, 1]),
+            "background_fraction": float(samples.background(palette.edges).mean()),
+            "sample_s": sample_s,
+        })
+        del samples
+
+    # Exact renders.
+    render_exe, render_compile_s = _compile(pj.make_render_fn(cfg), volume, cams[0], tfs[0])
+    images = []
+    for i, cam in enumerate(cams):
+        for j, tf in enumerate(tfs):
+            image, render_s = _timed(render_exe, volume, cam, tf)
+            name = f"view{i}_tf{j}.png"
+            pj.save_png(out_dir / name, image)
+            images.append({
+                "file": name, "view": i, "azimuth": view_records[i]["azimuth"],
+                "elevation": view_records[i]["elevation"], "tf": tf_files[j],
+                "render_s": render_s,
+                "background_fraction": view_records[i]["background_fraction"],
+                "transparent_fraction": float(np.mean(np.asarray(image[..., 3]) == 0.0)),
+            })
+            print(f"  {name}: {render_s:.3f} s", flush=True)
+
+    # Eq. 2 check on view 0, TF 0: contributions once, then recolour vs full re-render.
+    contrib_exe, contrib_compile_s = _compile(pj.make_contributions_fn(cfg), samples0.values,
+                                              tfs[0])
+    (contrib, trans, _counts), contrib_s = _timed(contrib_exe, samples0.values, tfs[0])
+    recolor_exe, _ = _compile(jax.jit(pj.recolor), contrib, new_colors)
+    recolored = recolor_exe(contrib, new_colors)
+    recolor_s = _median_time(recolor_exe, contrib, new_colors, repeats=RECOLOR_REPEATS)
+    tf_new = tfs[0].with_colors(new_colors)
+    full, _ = _timed(render_exe, volume, cams[0], tf_new)
+    full_s = _median_time(render_exe, volume, cams[0], tf_new, repeats=FULL_REPEATS)
+    full = np.asarray(full)
+    rgb_diff = float(np.max(np.abs(np.asarray(recolored).reshape(h, w, 3) - full[..., :3])))
+    alpha_diff = float(np.max(np.abs((1.0 - np.asarray(trans)).reshape(h, w) - full[..., 3])))
+    pj.save_png(out_dir / "view0_tf0_recolored.png", full)
+    recolor_record = {
+        "view": 0, "tf": tf_files[0], "colors_key": f"split(key({args.seed}), {args.tfs + 1})"
+        f"[{args.tfs}]", "image": "view0_tf0_recolored.png",
+        "max_abs_diff": max(rgb_diff, alpha_diff), "max_abs_diff_rgb": rgb_diff,
+        "max_abs_diff_alpha": alpha_diff, "contributions_s": contrib_s,
+        "recolor_s": recolor_s, "full_render_s": full_s,
+        "speedup": full_s / recolor_s if recolor_s > 0 else None,
+    }
+
+    report = {
+        "pixorjax_version": pj.__version__,
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0].device_kind),
+        "scene": volume.name,
+        "volume_shape_zyx": [int(s) for s in volume.data.shape],
+        "groups": m,
+        "palette_edges": [float(e) for e in np.asarray(palette.edges)],
+        "samples_per_ray": n,
+        "step": args.step,
+        "early_stop": args.early_stop,
+        "image_size": [w, h],
+        "camera": {"distance": args.distance, "fov": args.fov, "orthographic": args.ortho},
+        "seed": args.seed,
+        "alpha_max": args.alpha_max,
+        "compile_s": {"sample": sample_compile_s, "render": render_compile_s,
+                      "contributions": contrib_compile_s},
+        "views": view_records,
+        "tfs": tf_files,
+        "images": images,
+        "recolor_check": recolor_record,
+        "total_s": time.perf_counter() - t_start,
+    }
+    _write_json(out_dir / "report.json", report)
+    print(f"  recolour check (view 0, tf0): max |diff| {recolor_record['max_abs_diff']:.2e}, "
+          f"recolour {recolor_s * 1e3:.2f} ms vs full render {full_s * 1e3:.1f} ms "
+          f"({recolor_record['speedup']:.0f}x)")
+    print(f"  total {report['total_s']:.1f} s; report.json, {len(images)} images, "
+          f"{len(tf_files)} TFs in")
+    print(out_dir.resolve())
+    return 0
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 ok, 2 bad input)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: --help/--version (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    try:
+        return args.func(args)
+    except (OSError, ValueError) as exc:  # FileNotFoundError, VolumeError, bad TF, ...
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"pixorjax: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("pixorjax: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,383 @@
+"""The exact renderer against the independent numpy reference (tests/reference.py)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pixorjax as pj
+from pixorjax import dvr as R
+from pixorjax.renderer import RenderConfig, make_render_fn
+from tests import reference as ref
+
+jax.config.update("jax_enable_x64", False)
+
+
+# --------------------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="module")
+def scene():
+    vol = pj.make_scene("tooth", resolution=20, seed=1)
+    pal = pj.default_palette(vol)
+    return vol, pal
+
+
+def _tf(pal, seed, alpha_max=0.6):
+    return pj.random_tf(jax.random.key(seed), pal, alpha_max=alpha_max)
+
+
+def _cam(size=24, az=35.0, el=25.0, **kw):
+    return pj.Camera.orbit(az, el, 3.2, size=(size, size), **kw)
+
+
+def _near_edge(values, edges, tol=2e-4):
+    """True for rays with a sample within ``tol`` of a group edge (float32 may flip them)."""
+    e = np.asarray(edges, np.float64)
+    return np.array([np.any(np.abs(v[:, None] - e[None, :]) < tol) if v.size else False
+                     for v in values])
+
+
+def _reference_image(vol, cam, tf, step=1.0):
+    rays = pj.generate_rays(cam, vol.box_min, vol.box_max)
+    o, d = np.asarray(rays.origins, np.float64), np.asarray(rays.directions, np.float64)
+    dt = step * vol.voxel_size
+    n_max = vol.max_samples(step)
+    out, vals = [], []
+    for r in range(o.shape[0]):
+        rgba, v = ref.render_ray(np.asarray(vol.data), vol.box_min, vol.box_max, o[r], d[r], dt,
+                                 n_max, tf.edges, tf.colors, tf.alpha_range, tf.control)
+        out.append(rgba)
+        vals.append(v)
+    return np.asarray(out).reshape(cam.height, cam.width, 4), vals
+
+
+# --------------------------------------------------------------------------- sampling
+
+@pytest.mark.parametrize("shape", [(2, 2, 2), (5, 6, 7), (9, 4, 3)])
+def test_trilinear_matches_numpy(shape):
+    rng = np.random.default_rng(0)
+    data = rng.random(shape).astype(np.float32)
+    nz, ny, nx = shape
+    idx = rng.uniform(-1, 1, (500, 3)) + rng.random((500, 3)) * [nx, ny, nz]
+    idx[:8] = [[0, 0, 0], [nx - 1, ny - 1, nz - 1], [nx - 1, 0, 0], [0, ny - 1, 0],
+               [0, 0, nz - 1], [nx - 1.5, 0.5, 0.25], [-3, -3, -3], [nx + 5, ny + 5, nz + 5]]
+    want = ref.trilinear(data, idx)
+    got_eager = np.asarray(R.trilinear(jnp.asarray(data), jnp.asarray(idx, jnp.float32)))
+    got_jit = np.asarray(jax.jit(R.trilinear)(jnp.asarray(data), jnp.asarray(idx, jnp.float32)))
+    packed = jax.jit(lambda d, i: R.trilinear_packed(R.pack_corners(d), shape, i))(
+        jnp.asarray(data), jnp.asarray(idx, jnp.float32))
+    for got in (got_eager, got_jit, np.asarray(packed)):
+        np.testing.assert_allclose(got, want, atol=2e-6)
+    # Exact at grid points.
+    gi = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1)
+    gi = gi.reshape(-1, 3)
+    np.testing.assert_allclose(np.asarray(R.trilinear(jnp.asarray(data), jnp.asarray(gi, float))),
+                               data[gi[:, 2], gi[:, 1], gi[:, 0]], atol=1e-7)
+
+
+def test_max_samples_follow_the_scene(scene):
+    vol, _ = scene
+    for step in (0.5, 1.0, 2.0):
+        n = vol.max_samples(step)
+        dt = step * vol.voxel_size
+        assert n == int(np.floor(vol.diagonal / dt * (1 + 1e-6))) + 1
+        # The main diagonal is the longest chord: a ray along it takes n samples.
+        o = np.asarray(vol.box_min) - 0.5 * np.asarray(vol.box_max)
+        d = np.asarray(vol.box_max) - np.asarray(vol.box_min)
+        d = d / np.linalg.norm(d)
+        rays = pj.Rays(origins=jnp.asarray([o], jnp.float32), directions=jnp.asarray([d]),
+                       t_near=None, t_far=None, hit=None)
+        tn, tf_, hit = pj.intersect_box(rays.origins, rays.directions, vol.box_min, vol.box_max)
+        rays = rays.replace(t_near=tn, t_far=tf_, hit=hit)
+        g = R.ray_geometry(rays, vol.data.shape, vol.box_min, vol.box_max, dt, n)
+        assert abs(int(g.n_valid[0]) - n) <= 1
+    with pytest.raises(ValueError, match="step"):
+        vol.max_samples(0.0)
+
+
+# --------------------------------------------------------------------------- Eq. 1, 2
+
+def _random_alpha(rng, shape):
+    a = rng.random(shape)
+    a[rng.random(shape) < 0.15] = 0.0
+    a[rng.random(shape) < 0.05] = 1.0
+    return a
+
+
+@pytest.mark.parametrize("n", [1, 7, 64])
+def test_composite_matches_loop(n):
+    rng = np.random.default_rng(n)
+    alpha = _random_alpha(rng, (20, n))
+    rgb = rng.random((20, n, 3))
+    got = np.asarray(jax.jit(R.composite)(jnp.asarray(rgb, jnp.float32),
+                                          jnp.asarray(alpha, jnp.float32)))
+    for r in range(20):
+        c, a = ref.composite_ray(rgb[r], alpha[r])
+        np.testing.assert_allclose(got[r, :3], c, atol=1e-5)
+        np.testing.assert_allclose(got[r, 3], a, atol=1e-5)
+
+
+@pytest.mark.parametrize("threshold", [1e-3, 1e-2, 0.1])
+def test_early_termination_error_is_bounded(threshold):
+    rng = np.random.default_rng(3)
+    alpha = jnp.asarray(rng.random((200, 80)) * 0.3, jnp.float32)
+    rgb = jnp.asarray(rng.random((200, 80, 3)), jnp.float32)
+    exact = R.composite(rgb, alpha)
+    ert = R.composite(rgb, alpha, early_stop=threshold)
+    err = float(jnp.abs(exact - ert).max())
+    assert err <= threshold + 1e-6
+    assert err > 0  # it does change the result for these dense rays
+
+
+@pytest.mark.parametrize("m", [1, 3, 9])
+def test_group_contributions_and_recolor_are_exact(m):
+    rng = np.random.default_rng(m)
+    n = 40
+    ids = rng.integers(0, m + 1, (30, n))
+    alpha = _random_alpha(rng, (30, n)) * (ids > 0)
+    contrib, trans = jax.jit(R.group_contributions, static_argnums=2)(
+        jnp.asarray(ids, jnp.int32), jnp.asarray(alpha, jnp.float32), m)
+    for r in range(30):
+        np.testing.assert_allclose(np.asarray(contrib[r]), ref.contributions_ray(ids[r], alpha[r], m),
+                                   atol=1e-5)
+        np.testing.assert_allclose(float(trans[r]), np.prod(1 - alpha[r]), atol=1e-5)
+    # Recolouring with any palette equals a full Eq. 1 composite with those colours.
+    for seed in range(3):
+        colors = np.random.default_rng(seed).random((m, 3))
+        table = np.concatenate([np.zeros((1, 3)), colors])
+        full = R.composite(jnp.asarray(table[ids], jnp.float32), jnp.asarray(alpha, jnp.float32))
+        rec = R.recolor(contrib, jnp.asarray(colors, jnp.float32))
+        np.testing.assert_allclose(np.asarray(rec), np.asarray(full[:, :3]), atol=1e-5)
+    counts = R.group_counts(jnp.asarray(ids, jnp.int32), m)
+    np.testing.assert_array_equal(np.asarray(counts),
+                                  np.stack([(ids == g).sum(-1) for g in range(1, m + 1)], -1))
+
+
+# --------------------------------------------------------------------------- Eq. 4
+
+@pytest.mark.parametrize("n_max", [1, 2, 187, 2048])
+def test_fast_pow_matches_float64_power(n_max):
+    rng = np.random.default_rng(n_max)
+    base = np.concatenate([[0.0, 1.0, 0.5, 1e-7, 1 - 1e-7], rng.random(400)])
+    expo = rng.integers(0, n_max + 1, base.shape)
+    expo[:5] = [0, n_max, n_max, 1, n_max]
+    got = np.asarray(jax.jit(R.fast_pow, static_argnums=2)(
+        jnp.asarray(base, jnp.float32), jnp.asarray(expo, jnp.int32), n_max))
+    want = np.power(base.astype(np.float32).astype(np.float64), expo)
+    assert np.all(np.isfinite(got))
+    # Relative error grows like (number of multiplies) * eps; absolute error stays tiny.
+    np.testing.assert_allclose(got, want, rtol=4 * np.log2(n_max + 1) * 1.2e-7 * 8, atol=1e-30)
+    assert np.abs(got - want).max() < 1e-5
+
+
+def test_eq4_is_exact_for_constant_group_alpha_and_finite_gradients():
+    rng = np.random.default_rng(7)
+    m, n = 9, 2048
+    counts = rng.multinomial(n, np.ones(m) / m, size=16)
+    ga = rng.random((16, m))
+    ga[0] = 0.0
+    ga[1] = 1.0
+    ga[2, :4] = 1.0
+    got = R.eq4_transmittance(jnp.asarray(counts, jnp.int32), jnp.asarray(ga, jnp.float32), n)
+    want = np.prod(np.power(1 - ga.astype(np.float32).astype(np.float64), counts), -1)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-30)
+    g = jax.grad(lambda a: R.eq4_transmittance(jnp.asarray(counts, jnp.int32), a, n).sum())(
+        jnp.asarray(ga, jnp.float32))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+# --------------------------------------------------------------------------- full renders
+
+def test_render_matches_numpy_reference(scene):
+    vol, pal = scene
+    tf = _tf(pal, 0)
+    cam = _cam(20)
+    want, vals = _reference_image(vol, cam, tf)
+    got = np.asarray(pj.render(vol, cam, tf))
+    risky = _near_edge(vals, tf.edges).reshape(cam.height, cam.width)
+    assert risky.mean() < 0.1
+    np.testing.assert_allclose(got[~risky], want[~risky], atol=5e-5)
+    assert (want[..., 3] > 0.05).mean() > 0.1  # the view actually shows the object
+
+
+def test_render_orthographic_and_inside_camera(scene):
+    vol, pal = scene
+    tf = _tf(pal, 1)
+    for cam in (_cam(16, orthographic=True), pj.Camera.orbit(10, 5, 0.3, size=(16, 16))):
+        want, vals = _reference_image(vol, cam, tf)
+        got = np.asarray(pj.render(vol, cam, tf))
+        risky = _near_edge(vals, tf.edges).reshape(cam.height, cam.width)
+        np.testing.assert_allclose(got[~risky], want[~risky], atol=5e-5)
+
+
+CONFIGS = [
+    dict(skip_empty=False),
+    dict(packed=False),
+    dict(chunk=37),  # does not divide the ray count
+    dict(block=5, chunk=100),
+    dict(differentiable=True, chunk=128),
+    dict(step=0.5),
+]
+
+
+@pytest.mark.parametrize("kw", CONFIGS, ids=[str(c) for c in CONFIGS])
+def test_render_configurations_agree(scene, kw):
+    vol, pal = scene
+    tf = _tf(pal, 2)
+    cam = _cam(24)
+    base = np.asarray(make_render_fn(RenderConfig(step=kw.get("step", 1.0)))(vol, cam, tf))
+    got = np.asarray(make_render_fn(RenderConfig(**kw))(vol, cam, tf))
+    diff = np.abs(got - base).max(-1)
+    # Identical sampling arithmetic: only float noise, and at most a rare edge flip.
+    assert np.mean(diff > 1e-5) <= 0.01
+    assert np.quantile(diff, 0.99) < 1e-5
+
+
+def test_early_stop_error_in_renders(scene):
+    vol, pal = scene
+    tf = _tf(pal, 3, alpha_max=1.0)
+    cam = _cam(24)
+    exact = np.asarray(pj.render(vol, cam, tf))
+    for thr in (1e-3, 1e-2, 5e-2):
+        approx = np.asarray(pj.render(vol, cam, tf, early_stop=thr))
+        assert np.abs(approx - exact).max() <= thr + 1e-5
+
+
+def test_samples_recomposite_and_recolor_equal_render(scene):
+    vol, pal = scene
+    tf = _tf(pal, 4)
+    cam = _cam(24)
+    cfg = RenderConfig()
+    img = np.asarray(pj.render(vol, cam, tf)).reshape(-1, 4)
+    vs = pj.make_sample_fn(cfg)(vol, cam, tf.edges)
+    assert vs.values.shape == (cam.num_rays, vol.max_samples(1.0))
+    rec = np.asarray(pj.make_recomposite_fn(cfg)(vs.values, tf))
+    diff = np.abs(rec - img).max(-1)
+    assert np.mean(diff > 1e-5) <= 0.01 and np.quantile(diff, 0.99) < 1e-5
+    contrib, trans, counts = pj.make_contributions_fn(cfg)(vs.values, tf)
+    np.testing.assert_allclose(1 - np.asarray(trans), rec[:, 3], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(R.recolor(contrib, tf.colors)), rec[:, :3], atol=1e-5)
+    # Any new palette: recolour from cached contributions == full render with it.
+    new = tf.with_colors(jax.random.uniform(jax.random.key(9), tf.colors.shape))
+    full = np.asarray(pj.render(vol, cam, new)).reshape(-1, 4)
+    d2 = np.abs(np.asarray(R.recolor(contrib, new.colors)) - full[:, :3]).max(-1)
+    assert np.mean(d2 > 1e-5) <= 0.01 and np.quantile(d2, 0.99) < 1e-5
+    # Counts agree with the pattern.
+    pat = np.asarray(vs.pattern(tf))
+    np.testing.assert_array_equal(np.asarray(counts),
+                                  np.stack([(pat == g).sum(-1) for g in range(1, 10)], -1))
+
+
+def test_background_rays(scene):
+    vol, pal = scene
+    tf = _tf(pal, 5)
+    cam = _cam(24)
+    vs = pj.make_sample_fn(RenderConfig())(vol, cam, tf.edges)
+    bg = np.asarray(vs.background(tf))
+    hit = np.asarray(vs.hit)
+    img = np.asarray(pj.render(vol, cam, tf)).reshape(-1, 4)
+    assert bg[~hit].all()  # missing the box -> background
+    assert bg.any() and (~bg).any()
+    assert (bg & hit).any()  # some rays cross the box through air only
+    np.testing.assert_array_equal(img[bg], 0.0)
+    values = np.asarray(vs.values)
+    assert np.all(values[bg] < float(tf.edges[0]))
+    # A camera looking away from the box sees only background.
+    away = pj.Camera(eye=jnp.array([0.0, 0.0, 3.0]), forward=jnp.array([0.0, 0.0, 1.0]),
+                     right=jnp.array([1.0, 0.0, 0.0]), up=jnp.array([0.0, 1.0, 0.0]),
+                     width=8, height=8)
+    vs2 = pj.make_sample_fn(RenderConfig())(vol, away, tf.edges)
+    assert np.asarray(vs2.background(tf)).all()
+
+
+def test_empty_space_skipping_is_exact_on_samples(scene):
+    vol, pal = scene
+    cam = _cam(24)
+    a = pj.make_sample_fn(RenderConfig(skip_empty=True))(vol, cam, pal.edges)
+    b = pj.make_sample_fn(RenderConfig(skip_empty=False))(vol, cam, pal.edges)
+    e0 = float(pal.edges[0])
+    # Every sample that is a sample (>= e0) without skipping is kept, bit for bit.
+    keep = np.asarray(b.values) >= e0
+    np.testing.assert_array_equal(np.asarray(a.values)[keep], np.asarray(b.values)[keep])
+    assert np.all(np.asarray(a.values)[~keep] < e0)
+
+
+# --------------------------------------------------------------------------- gradients
+
+def _fd(f, x, eps):
+    x = np.asarray(x, np.float64)
+    g = np.zeros_like(x)
+    for i in np.ndindex(x.shape):
+        xp, xm = x.copy(), x.copy()
+        xp[i] += eps
+        xm[i] -= eps
+        g[i] = (f(xp) - f(xm)) / (2 * eps)
+    return g
+
+
+def test_gradients_match_finite_differences(scene):
+    vol, pal = scene
+    tf = pj.make_tf(pal, np.tile([0.1, 0.5], (9, 1)), np.tile([0.2, 0.9, 0.4], (9, 1)))
+    cam = _cam(12)
+    w = jax.random.uniform(jax.random.key(0), (12, 12, 4))
+    fn = make_render_fn(RenderConfig(differentiable=True, chunk=64))
+
+    def loss(t, data):
+        return jnp.sum(w * fn(vol.replace(data=data), cam, t))
+
+    g_tf, g_data = jax.jit(jax.grad(loss, argnums=(0, 1)))(tf, vol.data)
+    for name, eps in (("colors", 1e-2), ("alpha_range", 1e-3), ("control", 1e-3)):
+        def f(x, name=name):
+            return float(loss(tf.replace(**{name: jnp.asarray(x, jnp.float32)}), vol.data))
+        fd = _fd(f, getattr(tf, name), eps)
+        got = np.asarray(getattr(g_tf, name))
+        assert np.all(np.isfinite(got))
+        np.testing.assert_allclose(got, fd, rtol=0.05, atol=2e-2 * np.abs(fd).max() + 1e-4)
+    # Volume values: a few voxels with the largest gradient (away from group edges).
+    gd = np.asarray(g_data)
+    assert np.all(np.isfinite(gd)) and np.abs(gd).max() > 0
+    data = np.asarray(vol.data)
+    flat_edges = np.asarray(pal.edges)
+    candidates = np.argsort(-np.abs(gd).ravel())[:40]
+    checked = 0
+    for c in candidates:
+        z, y, x = np.unravel_index(c, data.shape)
+        if np.min(np.abs(data[z, y, x] - flat_edges)) < 0.02:
+            continue
+
+        def f(val, z=z, y=y, x=x):
+            d = data.copy()
+            d[z, y, x] = val
+            return float(loss(tf, jnp.asarray(d)))
+
+        fd = (f(data[z, y, x] + 2e-3) - f(data[z, y, x] - 2e-3)) / 4e-3
+        np.testing.assert_allclose(gd[z, y, x], fd, rtol=0.1, atol=1e-3 * np.abs(gd).max())
+        checked += 1
+        if checked == 3:
+            break
+    assert checked >= 1
+
+
+@pytest.mark.parametrize("a", [0.0, 1.0])
+def test_gradients_finite_at_extreme_opacity(scene, a):
+    vol, pal = scene
+    tf = pj.make_tf(pal, np.full((9, 2), a))
+    cam = _cam(10)
+    fn = make_render_fn(RenderConfig(differentiable=True, chunk=64))
+    g_tf, g_data = jax.grad(lambda t, d: fn(vol.replace(data=d), cam, t).sum(), argnums=(0, 1))(
+        tf, vol.data)
+    for leaf in jax.tree.leaves(g_tf) + [g_data]:
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    if a == 1.0:  # an opaque first sample: colour gradient is the hit mask
+        img = np.asarray(fn(vol, cam, tf))
+        assert np.asarray(g_tf.colors).sum() == pytest.approx(3 * img[..., 3].sum(), rel=1e-4)
+
+
+def test_render_through_jit_and_grad_wrapper(scene):
+    vol, pal = scene
+    tf = _tf(pal, 6)
+    cam = _cam(8)
+    g = jax.grad(lambda t: pj.render(vol, cam, t, differentiable=True, chunk=64).sum())(tf)
+    assert np.all(np.isfinite(np.asarray(g.colors)))
