@@ -2,8 +2,6 @@
 and fast transfer-function re-rendering by ray classification (PixOrNet+OpNet)."""
 
 from pixorjax.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
-from pixorjax.image import psnr, save_png, ssim
-from pixorjax.readers import load_volume
 from pixorjax.dvr import (
     composite,
     eq4_transmittance,
@@ -13,6 +11,8 @@ from pixorjax.dvr import (
     recolor,
     trilinear,
 )
+from pixorjax.image import psnr, save_png, ssim
+from pixorjax.readers import load_volume
 from pixorjax.renderer import (
     RenderConfig,
     ViewSamples,

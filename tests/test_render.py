@@ -140,8 +140,8 @@ def test_group_contributions_and_recolor_are_exact(m):
     contrib, trans = jax.jit(R.group_contributions, static_argnums=2)(
         jnp.asarray(ids, jnp.int32), jnp.asarray(alpha, jnp.float32), m)
     for r in range(30):
-        np.testing.assert_allclose(np.asarray(contrib[r]), ref.contributions_ray(ids[r], alpha[r], m),
-                                   atol=1e-5)
+        np.testing.assert_allclose(np.asarray(contrib[r]),
+                                   ref.contributions_ray(ids[r], alpha[r], m), atol=1e-5)
         np.testing.assert_allclose(float(trans[r]), np.prod(1 - alpha[r]), atol=1e-5)
     # Recolouring with any palette equals a full Eq. 1 composite with those colours.
     for seed in range(3):
@@ -317,17 +317,28 @@ def _fd(f, x, eps):
     return g
 
 
-def test_gradients_match_finite_differences(scene):
-    vol, pal = scene
-    tf = pj.make_tf(pal, np.tile([0.1, 0.5], (9, 1)), np.tile([0.2, 0.9, 0.4], (9, 1)))
-    cam = _cam(12)
-    w = jax.random.uniform(jax.random.key(0), (12, 12, 4))
-    fn = make_render_fn(RenderConfig(differentiable=True, chunk=64))
+GRAD_SIZE = 10
+
+
+@pytest.fixture(scope="module")
+def grad_setup(scene):
+    """One jitted loss and its gradient, shared by the gradient tests (compiled once)."""
+    vol, _ = scene
+    cam = _cam(GRAD_SIZE)
+    w = jax.random.uniform(jax.random.key(0), (GRAD_SIZE, GRAD_SIZE, 4))
 
     def loss(t, data):
-        return jnp.sum(w * fn(vol.replace(data=data), cam, t))
+        img = pj.render(vol.replace(data=data), cam, t, differentiable=True, chunk=64, block=4)
+        return jnp.sum(w * img)
 
-    g_tf, g_data = jax.jit(jax.grad(loss, argnums=(0, 1)))(tf, vol.data)
+    return jax.jit(loss), jax.jit(jax.grad(loss, argnums=(0, 1))), cam
+
+
+def test_gradients_match_finite_differences(scene, grad_setup):
+    vol, pal = scene
+    loss, grad, _ = grad_setup
+    tf = pj.make_tf(pal, np.tile([0.1, 0.5], (9, 1)), np.tile([0.2, 0.9, 0.4], (9, 1)))
+    g_tf, g_data = grad(tf, vol.data)
     for name, eps in (("colors", 1e-2), ("alpha_range", 1e-3), ("control", 1e-3)):
         def f(x, name=name):
             return float(loss(tf.replace(**{name: jnp.asarray(x, jnp.float32)}), vol.data))
@@ -340,9 +351,8 @@ def test_gradients_match_finite_differences(scene):
     assert np.all(np.isfinite(gd)) and np.abs(gd).max() > 0
     data = np.asarray(vol.data)
     flat_edges = np.asarray(pal.edges)
-    candidates = np.argsort(-np.abs(gd).ravel())[:40]
     checked = 0
-    for c in candidates:
+    for c in np.argsort(-np.abs(gd).ravel())[:40]:
         z, y, x = np.unravel_index(c, data.shape)
         if np.min(np.abs(data[z, y, x] - flat_edges)) < 0.02:
             continue
@@ -361,23 +371,15 @@ def test_gradients_match_finite_differences(scene):
 
 
 @pytest.mark.parametrize("a", [0.0, 1.0])
-def test_gradients_finite_at_extreme_opacity(scene, a):
+def test_gradients_finite_at_extreme_opacity(scene, grad_setup, a):
     vol, pal = scene
-    tf = pj.make_tf(pal, np.full((9, 2), a))
-    cam = _cam(10)
-    fn = make_render_fn(RenderConfig(differentiable=True, chunk=64))
-    g_tf, g_data = jax.grad(lambda t, d: fn(vol.replace(data=d), cam, t).sum(), argnums=(0, 1))(
-        tf, vol.data)
+    _, grad, cam = grad_setup
+    tf = pj.make_tf(pal, np.full((9, 2), a), np.tile([0.2, 0.9, 0.4], (9, 1)))
+    g_tf, g_data = grad(tf, vol.data)
     for leaf in jax.tree.leaves(g_tf) + [g_data]:
         assert np.all(np.isfinite(np.asarray(leaf)))
-    if a == 1.0:  # an opaque first sample: colour gradient is the hit mask
-        img = np.asarray(fn(vol, cam, tf))
-        assert np.asarray(g_tf.colors).sum() == pytest.approx(3 * img[..., 3].sum(), rel=1e-4)
-
-
-def test_render_through_jit_and_grad_wrapper(scene):
-    vol, pal = scene
-    tf = _tf(pal, 6)
-    cam = _cam(8)
-    g = jax.grad(lambda t: pj.render(vol, cam, t, differentiable=True, chunk=64).sum())(tf)
-    assert np.all(np.isfinite(np.asarray(g.colors)))
+    if a == 1.0:  # an opaque first sample: d loss / d colour is the weight at hit pixels
+        img = np.asarray(pj.render(vol, cam, tf))
+        w = np.asarray(jax.random.uniform(jax.random.key(0), (GRAD_SIZE, GRAD_SIZE, 4)))
+        hitw = (w[..., :3] * (img[..., 3:4] > 0.5)).sum((0, 1))
+        np.testing.assert_allclose(np.asarray(g_tf.colors).sum(0), hitw, rtol=1e-4)
