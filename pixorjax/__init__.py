@@ -14,8 +14,10 @@ from pixorjax.dvr import (
 from pixorjax.image import psnr, save_png, ssim
 from pixorjax.readers import load_volume
 from pixorjax.renderer import (
+    ForegroundSamples,
     RenderConfig,
     ViewSamples,
+    foreground,
     make_contributions_fn,
     make_recomposite_fn,
     make_render_fn,
@@ -42,12 +44,12 @@ from pixorjax.volume import Volume, VolumeError, volume_from_array
 __version__ = "0.1.0"
 
 __all__ = [
-    "Camera", "Palette", "RenderConfig", "Rays", "SCENE_NAMES", "TransferFunction",
-    "ViewSamples", "Volume", "VolumeError", "classify", "composite", "default_palette",
-    "eq4_transmittance", "fast_pow", "gaussian_tf", "generate_rays", "group_contributions",
-    "group_counts", "group_mean_alpha", "intersect_box", "load_paraview_colors", "load_tf",
-    "load_volume", "make_contributions_fn", "make_recomposite_fn", "make_render_fn",
-    "make_render_rays_fn", "make_sample_fn", "make_scene", "make_tf", "psnr", "random_tf",
-    "recolor", "render", "save_png", "save_tf", "sphere_views", "ssim", "trilinear",
-    "volume_from_array",
+    "Camera", "ForegroundSamples", "Palette", "Rays", "RenderConfig", "SCENE_NAMES",
+    "TransferFunction", "ViewSamples", "Volume", "VolumeError", "classify", "composite",
+    "default_palette", "eq4_transmittance", "fast_pow", "foreground", "gaussian_tf",
+    "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "intersect_box",
+    "load_paraview_colors", "load_tf", "load_volume", "make_contributions_fn",
+    "make_recomposite_fn", "make_render_fn", "make_render_rays_fn", "make_sample_fn", "make_scene",
+    "make_tf", "psnr", "random_tf", "recolor", "render", "save_png", "save_tf", "sphere_views",
+    "ssim", "trilinear", "volume_from_array",
 ]

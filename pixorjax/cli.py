@@ -14,6 +14,7 @@ to show inner structure at step 1.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -32,6 +33,7 @@ DEFAULT_ALPHA_RANGE = (0.0, 0.1)  # per-group opacity range of the default TF
 RANDOM_ALPHA_MAX = 0.3  # default upper opacity bound of random TFs (--random-tf, demo)
 RECOLOR_REPEATS = 20  # timing repeats of the recolor step in the demo (median)
 FULL_REPEATS = 3  # timing repeats of the matching full render in the demo (median)
+RECOLOR_TOL = 1e-4  # demo: pixels where Eq. 2 and the full render differ by more are counted
 
 
 # --------------------------------------------------------------------------- parsing
@@ -218,6 +220,18 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------- helpers
 
 
+@functools.lru_cache(maxsize=16)
+def _jitted(factory, cfg):
+    """``factory(cfg)``, built once per (factory, config) so that repeated in-process calls
+    (tests, notebooks calling ``main``) reuse XLA's compilation."""
+    return factory(cfg)
+
+
+@functools.cache
+def _jitted_recolor():
+    return jax.jit(pj.recolor)
+
+
 def _compile(jitted, *args):
     """Ahead-of-time compile ``jitted`` for ``args``: (executable, seconds)."""
     t0 = time.perf_counter()
@@ -234,6 +248,18 @@ def _timed(fn, *args):
 
 def _median_time(fn, *args, repeats: int) -> float:
     return float(np.median([_timed(fn, *args)[1] for _ in range(repeats)]))
+
+
+def _load_volume(source: str):
+    """``load_volume``; errors that do not name the source get it as a prefix."""
+    try:
+        return pj.load_volume(source)
+    except FileNotFoundError:
+        raise
+    except ValueError as exc:
+        if source in str(exc):
+            raise
+        raise ValueError(f"{source}: {exc}") from exc
 
 
 def _default_tf(volume, groups):
@@ -264,7 +290,7 @@ def _cmd_render(args) -> int:
     _check_out_file(out, "--out")
     if args.save_tf:
         _check_out_file(Path(args.save_tf), "--save-tf")
-    volume = pj.load_volume(args.volume)
+    volume = _load_volume(args.volume)
     if args.tf:
         tf = pj.load_tf(args.tf)
         if args.groups is not None and args.groups != tf.num_groups:
@@ -278,7 +304,7 @@ def _cmd_render(args) -> int:
     camera = pj.Camera.orbit(args.view[0], args.view[1], args.distance, fov=args.fov,
                              size=args.size, orthographic=args.ortho)
     cfg = pj.RenderConfig(step=args.step, early_stop=args.early_stop)
-    exe, compile_s = _compile(pj.make_render_fn(cfg), volume, camera, tf)
+    exe, compile_s = _compile(_jitted(pj.make_render_fn, cfg), volume, camera, tf)
     image, render_s = _timed(exe, volume, camera, tf)
     pj.save_png(out, image, background=args.background)
     print(out)
@@ -292,7 +318,7 @@ def _cmd_render(args) -> int:
 
 
 def _cmd_info(args) -> int:
-    v = pj.load_volume(args.volume)
+    v = _load_volume(args.volume)
     z, y, x = v.data.shape
     data = np.asarray(v.data)
     palette = pj.default_palette(v, args.groups)
@@ -321,7 +347,7 @@ def _cmd_demo(args) -> int:
     out_dir = Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"--out {out_dir}: exists and is not a folder")
-    volume = pj.load_volume(args.scene)
+    volume = _load_volume(args.scene)
     palette = pj.default_palette(volume, args.groups)
     m = palette.num_groups
     cfg = pj.RenderConfig(step=args.step, early_stop=args.early_stop)
@@ -347,7 +373,7 @@ def _cmd_demo(args) -> int:
           flush=True)
 
     # One sampling pass per view: the background rays (no sample of any group).
-    sample_exe, sample_compile_s = _compile(pj.make_sample_fn(cfg), volume, cams[0],
+    sample_exe, sample_compile_s = _compile(_jitted(pj.make_sample_fn, cfg), volume, cams[0],
                                             palette.edges)
     view_records, samples0 = [], None
     for i, cam in enumerate(cams):
@@ -362,7 +388,8 @@ def _cmd_demo(args) -> int:
         del samples
 
     # Exact renders.
-    render_exe, render_compile_s = _compile(pj.make_render_fn(cfg), volume, cams[0], tfs[0])
+    render_exe, render_compile_s = _compile(_jitted(pj.make_render_fn, cfg), volume, cams[0],
+                                            tfs[0])
     images = []
     for i, cam in enumerate(cams):
         for j, tf in enumerate(tfs):
@@ -378,27 +405,48 @@ def _cmd_demo(args) -> int:
             })
             print(f"  {name}: {render_s:.3f} s", flush=True)
 
-    # Eq. 2 check on view 0, TF 0: contributions once, then recolour vs full re-render.
-    contrib_exe, contrib_compile_s = _compile(pj.make_contributions_fn(cfg), samples0.values,
+    # Eq. 2 check on view 0, TF 0: contributions once, then recolour to new colours and
+    # compare with (a) the exact recomposite of the same cached samples and (b) a full
+    # render. (b) can differ on a few pixels whose samples sit within float rounding of a
+    # group edge: the full renderer recomputes the sample positions, so such a sample may
+    # fall into the neighbouring group; "pixels_over_tol" counts them.
+    values = samples0.values
+    contrib_exe, contrib_compile_s = _compile(_jitted(pj.make_contributions_fn, cfg), values,
                                               tfs[0])
-    (contrib, trans, _counts), contrib_s = _timed(contrib_exe, samples0.values, tfs[0])
-    recolor_exe, _ = _compile(jax.jit(pj.recolor), contrib, new_colors)
-    recolored = recolor_exe(contrib, new_colors)
+    (contrib, trans, _counts), contrib_s = _timed(contrib_exe, values, tfs[0])
+    recolor_exe, _ = _compile(_jitted_recolor(), contrib, new_colors)
+    recolored = np.asarray(recolor_exe(contrib, new_colors)).reshape(h, w, 3)
     recolor_s = _median_time(recolor_exe, contrib, new_colors, repeats=RECOLOR_REPEATS)
+    eq2_alpha = (1.0 - np.asarray(trans)).reshape(h, w)
     tf_new = tfs[0].with_colors(new_colors)
-    full, _ = _timed(render_exe, volume, cams[0], tf_new)
+    fg = pj.foreground(samples0, palette.edges)
+    recomp_exe, _ = _compile(_jitted(pj.make_recomposite_fn, cfg), fg, tf_new)
+    recomp = np.asarray(recomp_exe(fg, tf_new)).reshape(h, w, 4)
+    recomp_s = _median_time(recomp_exe, fg, tf_new, repeats=FULL_REPEATS)
+    full = np.asarray(render_exe(volume, cams[0], tf_new))
     full_s = _median_time(render_exe, volume, cams[0], tf_new, repeats=FULL_REPEATS)
-    full = np.asarray(full)
-    rgb_diff = float(np.max(np.abs(np.asarray(recolored).reshape(h, w, 3) - full[..., :3])))
-    alpha_diff = float(np.max(np.abs((1.0 - np.asarray(trans)).reshape(h, w) - full[..., 3])))
     pj.save_png(out_dir / "view0_tf0_recolored.png", full)
+
+    def diff(ref):  # float, per-pixel max abs difference of Eq. 2 RGBA against ref, [H, W]
+        return np.maximum(np.abs(recolored - ref[..., :3]).max(-1),
+                          np.abs(eq2_alpha - ref[..., 3]))
+
+    d_full, d_recomp = diff(full), diff(recomp)
     recolor_record = {
-        "view": 0, "tf": tf_files[0], "colors_key": f"split(key({args.seed}), {args.tfs + 1})"
-        f"[{args.tfs}]", "image": "view0_tf0_recolored.png",
-        "max_abs_diff": max(rgb_diff, alpha_diff), "max_abs_diff_rgb": rgb_diff,
-        "max_abs_diff_alpha": alpha_diff, "contributions_s": contrib_s,
-        "recolor_s": recolor_s, "full_render_s": full_s,
-        "speedup": full_s / recolor_s if recolor_s > 0 else None,
+        "view": 0, "tf": tf_files[0],
+        "colors_key": f"split(key({args.seed}), {args.tfs + 1})[{args.tfs}]",
+        "image": "view0_tf0_recolored.png",
+        "max_abs_diff": float(d_full.max()),
+        "tolerance": RECOLOR_TOL,
+        "pixels_over_tol": int((d_full > RECOLOR_TOL).sum()),
+        "fraction_over_tol": float((d_full > RECOLOR_TOL).mean()),
+        "max_abs_diff_recomposite": float(d_recomp.max()),
+        "contributions_s": contrib_s,
+        "recolor_s": recolor_s,
+        "full_render_s": full_s,
+        "recomposite_s": recomp_s,
+        "speedup_vs_full": full_s / recolor_s if recolor_s > 0 else None,
+        "speedup_vs_recomposite": recomp_s / recolor_s if recolor_s > 0 else None,
     }
 
     report = {
@@ -425,9 +473,12 @@ def _cmd_demo(args) -> int:
         "total_s": time.perf_counter() - t_start,
     }
     _write_json(out_dir / "report.json", report)
-    print(f"  recolour check (view 0, tf0): max |diff| {recolor_record['max_abs_diff']:.2e}, "
-          f"recolour {recolor_s * 1e3:.2f} ms vs full render {full_s * 1e3:.1f} ms "
-          f"({recolor_record['speedup']:.0f}x)")
+    rc = recolor_record
+    print(f"  Eq. 2 recolour (view 0, tf0): max |diff| {rc['max_abs_diff_recomposite']:.1e} vs "
+          f"exact recomposite, {rc['max_abs_diff']:.1e} vs full render "
+          f"({rc['pixels_over_tol']} of {w * h} pixels over {RECOLOR_TOL:g})")
+    print(f"  recolour {recolor_s * 1e3:.2f} ms vs full render {full_s * 1e3:.1f} ms "
+          f"({full_s / recolor_s:.0f}x) and recomposite {recomp_s * 1e3:.1f} ms")
     print(f"  total {report['total_s']:.1f} s; report.json, {len(images)} images, "
           f"{len(tf_files)} TFs in")
     print(out_dir.resolve())

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from pixorjax.camera import Rays
-from pixorjax.tf import TransferFunction, classify
+from pixorjax.tf import TransferFunction, classify, sample_colors
 
 PAD = -1.0  # sample value past the end of a ray: below every colour group
 
@@ -320,7 +320,7 @@ def ray_ranges(occ, geom: RayGeometry, brick: int, step: float, n_max: int):
 
 # --------------------------------------------------------------------------- marching
 
-def composite_block(rgb, trans, ids, alpha, color_table, early_stop: float = 0.0):
+def composite_block(rgb, trans, ids, alpha, colors, early_stop: float = 0.0):
     """Front-to-back compositing (Eq. 1) of S consecutive samples per ray, unrolled.
 
     Args:
@@ -328,13 +328,13 @@ def composite_block(rgb, trans, ids, alpha, color_table, early_stop: float = 0.0
       trans: float32, transmittance before the block, [R].
       ids: int32, group ids of the block's samples, [R, S].
       alpha: float32, their opacities (0 for samples to skip), [R, S].
-      color_table: float32, colour of each group id (row 0 = no sample), [m + 1, 3].
+      colors: float32, group colours, [m, 3].
       early_stop: rays whose transmittance fell below it take no more samples.
 
     Returns:
       (rgb, trans) after the block.
     """
-    col = color_table[ids]  # [R, S, 3]
+    col = sample_colors(ids, colors)  # [R, S, 3]
     for s in range(ids.shape[-1]):
         a = alpha[:, s]
         if early_stop > 0:
@@ -368,7 +368,6 @@ def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block
     r = geom.n_valid.shape[0]
     first = jnp.zeros((r,), jnp.int32) if first is None else first
     last = geom.n_valid if last is None else last
-    color_table = jnp.concatenate([jnp.zeros((1, 3), tf.colors.dtype), tf.colors], axis=0)
     offs = jnp.arange(block, dtype=jnp.int32)
 
     def body(carry, j0):
@@ -376,8 +375,11 @@ def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block
         k = first[:, None] + j0 + offs[None, :]  # [R, S] absolute sample index
         idx = geom.start[:, None, :] + k[..., None].astype(jnp.float32) * geom.delta[:, None, :]
         v = jnp.where(k < last[:, None], sampler(idx), PAD)
+        # Keep the gathers out of the classification's fused loop (XLA would otherwise
+        # recompute them inside it, unvectorized).
+        v = jax.lax.optimization_barrier(v)
         ids, alpha = classify(v, tf)
-        return composite_block(rgb, trans, ids, alpha, color_table, early_stop), None
+        return composite_block(rgb, trans, ids, alpha, tf.colors, early_stop), None
 
     init = (jnp.zeros((r, 3), jnp.float32), jnp.ones((r,), jnp.float32))
     if differentiable:

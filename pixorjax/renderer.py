@@ -12,6 +12,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from pixorjax import dvr as R
@@ -197,16 +198,40 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
     return jax.jit(fn)
 
 
-def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
-    """Exact re-render from cached samples (no volume access): ``fn(values, tf) -> [R, 4]``.
+@struct.dataclass
+class ForegroundSamples:
+    """The cached samples of a view's non-background rays (background rays are memoized:
+    they stay transparent under every TF of the same partition).
 
-    The honest time reference for every later speed claim: the same Eq. 1 result as a
-    full render, at the cost of classification and compositing only.
+    Attributes:
+      values: float32, sample values of the foreground rays, [F, n].
+      index: int32, their ray (pixel) indices in the view, [F].
+      num_rays: static, R, rays of the whole view.
     """
 
-    def fn(values, tf: TransferFunction):
+    values: jnp.ndarray
+    index: jnp.ndarray
+    num_rays: int = struct.field(pytree_node=False, default=0)
+
+
+def foreground(samples: ViewSamples, edges) -> ForegroundSamples:
+    """Keep the rays of ``samples`` that meet at least one sample (host-side compaction)."""
+    fg = np.flatnonzero(~np.asarray(samples.background(edges)))
+    return ForegroundSamples(values=samples.values[fg], index=jnp.asarray(fg, jnp.int32),
+                             num_rays=int(samples.values.shape[0]))
+
+
+def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
+    """Exact re-render from cached samples (no volume access), jitted:
+    ``fn(fg: ForegroundSamples, tf) -> float32 RGBA [R, 4]`` (background rays stay 0).
+
+    The honest time reference for every later speed claim: the same Eq. 1 result as a
+    full render, at the cost of classification and compositing of the foreground rays.
+    """
+
+    def fn(fg: ForegroundSamples, tf: TransferFunction):
+        values = fg.values
         n = values.shape[-1]
-        color_table = jnp.concatenate([jnp.zeros((1, 3), tf.colors.dtype), tf.colors], axis=0)
         pad = (-n) % cfg.block
         vals = jnp.pad(values, ((0, 0), (0, pad)), constant_values=R.PAD) if pad else values
 
@@ -216,12 +241,13 @@ def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
 
             def body(carry, vb):
                 ids, alpha = classify(vb, tf)
-                return R.composite_block(*carry, ids, alpha, color_table, cfg.early_stop), None
+                return R.composite_block(*carry, ids, alpha, tf.colors, cfg.early_stop), None
 
             (rgb, trans), _ = jax.lax.scan(body, init, blocks)
             return jnp.concatenate([rgb, (1.0 - trans)[:, None]], axis=-1)
 
-        return _chunked(one, vals, cfg.chunk, R.PAD)
+        rgba = _chunked(one, vals, cfg.chunk, R.PAD)
+        return jnp.zeros((fg.num_rays, 4), jnp.float32).at[fg.index].set(rgba)
 
     return jax.jit(fn)
 

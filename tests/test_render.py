@@ -253,7 +253,9 @@ def test_samples_recomposite_and_recolor_equal_render(scene):
     img = np.asarray(pj.render(vol, cam, tf)).reshape(-1, 4)
     vs = pj.make_sample_fn(cfg)(vol, cam, tf.edges)
     assert vs.values.shape == (cam.num_rays, vol.max_samples(1.0))
-    rec = np.asarray(pj.make_recomposite_fn(cfg)(vs.values, tf))
+    fg = pj.foreground(vs, tf.edges)
+    assert 0 < fg.values.shape[0] < cam.num_rays
+    rec = np.asarray(pj.make_recomposite_fn(cfg)(fg, tf))
     diff = np.abs(rec - img).max(-1)
     assert np.mean(diff > 1e-5) <= 0.01 and np.quantile(diff, 0.99) < 1e-5
     contrib, trans, counts = pj.make_contributions_fn(cfg)(vs.values, tf)

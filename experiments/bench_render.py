@@ -1,0 +1,166 @@
+"""Benchmark of the exact renderer, Eq. 2 recolouring, the exact recomposite and Eq. 4.
+
+Prints one JSON object. Every time is measured in this one run, side by side; compare
+ratios, not lone absolute times.
+
+    python experiments/bench_render.py [--size 512] [--repeats 5] [--volumes ../shared/volumes]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import pixorjax as pj
+from pixorjax import dvr
+from pixorjax.bench import machine_info, peak_rss_mb, time_call
+from pixorjax.renderer import RenderConfig
+
+REAL = "vispy_mri_head_256x256x256_uint8.raw"
+
+
+def dvr_figures(vol, size, repeats, key):
+    """DVR, recolour and recomposite timings for one volume and one view."""
+    pal = pj.default_palette(vol)
+    tf = pj.random_tf(key, pal, alpha_max=0.3)
+    cam = pj.Camera.orbit(30.0, 20.0, 3.5, size=(size, size))
+    cfg = RenderConfig()
+    render = pj.make_render_fn(cfg)
+    t_dvr = time_call(render, vol, cam, tf, repeats=repeats)
+    # Sample counts: in-chord samples (what a ray caster without skipping must take),
+    # samples actually marched after exact empty-space skipping, and rays x n_max.
+    n_max = vol.max_samples(cfg.step)
+    rays = pj.generate_rays(cam, vol.box_min, vol.box_max)
+    geom = dvr.ray_geometry(rays, vol.data.shape, vol.box_min, vol.box_max,
+                            cfg.step * vol.voxel_size, n_max)
+    occ = dvr.occupancy(vol.data, tf.edges[0], cfg.brick)
+    first, last = dvr.ray_ranges(occ, geom, cfg.brick, cfg.step, n_max)
+    in_chord = int(geom.n_valid.sum())
+    marched = int((last - first).sum())
+    t_noskip = time_call(pj.make_render_fn(RenderConfig(skip_empty=False)), vol, cam, tf,
+                         repeats=repeats)
+    t_ert = time_call(pj.make_render_fn(RenderConfig(early_stop=1e-2)), vol, cam, tf,
+                      repeats=repeats)
+    img = render(vol, cam, tf)
+    ert_err = float(jnp.abs(pj.make_render_fn(RenderConfig(early_stop=1e-2))(vol, cam, tf)
+                            - img).max())
+    # One sampling pass, then the exact recomposite and Eq. 2 from the cache.
+    samples = pj.make_sample_fn(cfg)(vol, cam, tf.edges)
+    recomp = pj.make_recomposite_fn(cfg)
+    fg = pj.foreground(samples, tf.edges)
+    t_recomp = time_call(recomp, fg, tf, repeats=repeats)
+    contrib, trans, counts = pj.make_contributions_fn(cfg)(samples.values, tf)
+    recolor = jax.jit(dvr.recolor)
+    new_colors = jax.random.uniform(jax.random.fold_in(key, 1), tf.colors.shape)
+    t_recolor = time_call(recolor, contrib, new_colors, repeats=max(repeats, 20))
+    full_new = pj.make_render_fn(cfg)(vol, cam, tf.with_colors(new_colors)).reshape(-1, 4)
+    recolor_err = np.abs(np.asarray(recolor(contrib, new_colors)) - np.asarray(full_new[:, :3]))
+    recomp_err = np.abs(np.asarray(recomp(fg, tf)) - np.asarray(img.reshape(-1, 4)))
+    return {
+        "volume": vol.name,
+        "shape_xyz": list(vol.shape_xyz),
+        "image": [size, size],
+        "samples_per_ray_max": n_max,
+        "rays_hitting_box": int(geom.n_valid.astype(bool).sum()),
+        "background_rays": int(samples.background(tf).sum()),
+        "in_chord_samples": in_chord,
+        "marched_samples": marched,
+        "dvr_s": t_dvr["median_s"],
+        "dvr_no_skip_s": t_noskip["median_s"],
+        "dvr_ert_1e-2_s": t_ert["median_s"],
+        "ert_1e-2_max_abs_error": ert_err,
+        "recomposite_s": t_recomp["median_s"],
+        "recolor_s": t_recolor["median_s"],
+        "msamples_per_s": in_chord / t_dvr["median_s"] / 1e6,
+        "msamples_per_s_no_skip": in_chord / t_noskip["median_s"] / 1e6,
+        "msamples_per_s_marched": marched / t_dvr["median_s"] / 1e6,
+        "msamples_per_s_ert": in_chord / t_ert["median_s"] / 1e6,
+        "recolor_speedup": t_dvr["median_s"] / t_recolor["median_s"],
+        "recomposite_speedup": t_dvr["median_s"] / t_recomp["median_s"],
+        "recolor_max_abs_error_p999": float(np.quantile(recolor_err.max(-1), 0.999)),
+        "recomposite_max_abs_error_p999": float(np.quantile(recomp_err.max(-1), 0.999)),
+        "_samples": samples,
+        "_counts": counts,
+    }
+
+
+def eq4_figures(samples, counts, pal, key, n_tfs=10):
+    """Eq. 4 against the exact Eq. 3 product: arithmetic and approximation errors."""
+    n = samples.values.shape[-1]
+    # Arithmetic: fast exponentiation against float64 power, n up to 2048, alpha in [0, 1].
+    rng = np.random.default_rng(0)
+    base = np.concatenate([[0.0, 1.0, 1e-7, 1 - 1e-7], rng.random(100_000)]).astype(np.float32)
+    expo = np.concatenate([[2048, 2048, 2048, 2048], rng.integers(0, 2049, 100_000)])
+    fp = np.asarray(jax.jit(dvr.fast_pow, static_argnums=2)(base, expo, 2048), np.float64)
+    arith = float(np.abs(fp - np.power(base.astype(np.float64), expo)).max())
+    # Approximation: per-group mean alpha instead of each sample's alpha, on real rays.
+    fg = ~np.asarray(samples.background(pal.edges))
+    vals = samples.values[fg]
+    cnt = counts[fg]
+    out = {"eq4_max_abs_error": arith, "eq4_finite": bool(np.all(np.isfinite(fp)))}
+    for mode in ("midrange", "mean"):
+        errs = []
+        for i in range(n_tfs):
+            tf = pj.random_tf(jax.random.fold_in(key, 100 + i), pal, alpha_max=0.3)
+            _, alpha = pj.classify(vals, tf)
+            exact = jnp.prod(1.0 - alpha, axis=-1)  # Eq. 3
+            approx = dvr.eq4_transmittance(cnt, pj.group_mean_alpha(tf, mode), n)
+            errs.append(np.abs(np.asarray(approx) - np.asarray(exact)))
+        e = np.concatenate(errs)
+        out[f"eq4_approx_{mode}"] = {"mean_abs_error": float(e.mean()),
+                                     "p95_abs_error": float(np.quantile(e, 0.95)),
+                                     "max_abs_error": float(e.max())}
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--size", type=int, default=512)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--volumes", default=str(Path(__file__).resolve().parents[1].parent
+                                            / "shared" / "volumes"))
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    key = jax.random.key(args.seed)
+    vol = pj.load_volume("scene:tooth")
+    d = dvr_figures(vol, args.size, args.repeats, key)
+    samples, counts = d.pop("_samples"), d.pop("_counts")
+    eq4 = eq4_figures(samples, counts, pj.default_palette(vol), key)
+    del samples
+    out = {
+        "dvr_msamples_per_s": d["msamples_per_s"],
+        "dvr_msamples_per_s_real": None,
+        "recolor_speedup": d["recolor_speedup"],
+        "recomposite_speedup": d["recomposite_speedup"],
+        "eq4_max_abs_error": eq4["eq4_max_abs_error"],
+        "default_scene": d,
+        "eq4": eq4,
+    }
+    real = Path(args.volumes) / REAL
+    if real.is_file():
+        rv = pj.load_volume(real)
+        r = dvr_figures(rv, args.size, args.repeats, key)
+        r.pop("_samples"), r.pop("_counts")
+        out["dvr_msamples_per_s_real"] = r["msamples_per_s"]
+        out["real_volume"] = r
+    else:
+        out["real_volume"] = f"not found: {real}"
+    out["samples_definition"] = (
+        "msamples_per_s = in-chord samples (every sample a ray caster without empty-space "
+        "skipping takes: sum over rays of the samples inside the box) / median DVR time; "
+        "_no_skip disables the exact empty-space skipping, _marched counts only the samples "
+        "actually marched, _ert uses early ray termination at 1e-2 (not exact)")
+    out["peak_rss_mb"] = peak_rss_mb()
+    out["machine"] = machine_info()
+    json.dump(out, sys.stdout, indent=1)
+    print()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,262 @@
+"""Tests for the command line (pixorjax.cli), run in-process through ``main([...])``.
+
+Tiny inputs only: a 24-voxel tooth scene and 32x24 (or smaller) images. Compilation
+dominates the run time, so the tests share a few shapes and settings (the CLI caches its
+jitted functions per configuration, and XLA reuses them for equal shapes).
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from PIL import Image
+
+from pixorjax import __version__
+from pixorjax.cli import main
+
+TOOTH = "scene:tooth?resolution=24"
+SIZE = "32,24"
+DEMO_ARGS = ["--scene", TOOTH, "--views", "2", "--tfs", "2", "--size", "24", "--seed", "1"]
+
+
+def _render(tmp_path, name, *extra, volume=TOOTH):
+    out = tmp_path / name
+    rc = main(["render", volume, "--size", SIZE, "--out", str(out), *extra])
+    assert rc == 0
+    return out
+
+
+def _one_line_error(err: str) -> str:
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert "error:" in lines[0]
+    return lines[0]
+
+
+# --------------------------------------------------------------------------- render
+
+
+def test_render_writes_png_of_requested_size(tmp_path, capsys):
+    out = tmp_path / "img.png"
+    assert main(["render", TOOTH, "--size", SIZE, "--out", str(out)]) == 0
+    with Image.open(out) as im:
+        assert im.format == "PNG"
+        assert im.size == (32, 24)
+        assert im.mode == "RGB"
+        assert im.getextrema() != ((0, 0), (0, 0), (0, 0))  # something was drawn
+    stdout = capsys.readouterr().out
+    assert str(out) in stdout
+    assert " s " in stdout or " s (" in stdout  # the render time
+
+
+def test_random_tf_is_deterministic(tmp_path):
+    a = _render(tmp_path, "a.png", "--random-tf", "7")
+    b = _render(tmp_path, "b.png", "--random-tf", "7")
+    c = _render(tmp_path, "c.png", "--random-tf", "8")
+    assert a.read_bytes() == b.read_bytes()
+    assert a.read_bytes() != c.read_bytes()
+
+
+def test_save_tf_then_tf_reproduces_the_image(tmp_path):
+    tf_path = tmp_path / "used.json"
+    a = _render(tmp_path, "a.png", "--random-tf", "3", "--save-tf", str(tf_path))
+    assert json.loads(tf_path.read_text())["format"] == "pixorjax-tf"
+    b = _render(tmp_path, "b.png", "--tf", str(tf_path))
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_default_tf_can_be_saved_and_reused(tmp_path):
+    tf_path = tmp_path / "default.json"
+    a = _render(tmp_path, "a.png", "--save-tf", str(tf_path))
+    b = _render(tmp_path, "b.png", "--tf", str(tf_path))
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_tf_with_other_groups_or_edges_is_usable(tmp_path, capsys):
+    tf3 = tmp_path / "three.json"
+    _render(tmp_path, "a.png", "--random-tf", "1", "--groups", "3", "--save-tf", str(tf3))
+    assert len(json.loads(tf3.read_text())["colors"]) == 3
+    # A TF with 3 groups on the tooth (whose palette has 9), and --groups disagreeing.
+    _render(tmp_path, "b.png", "--tf", str(tf3), "--groups", "5")
+    assert "ignored" in capsys.readouterr().err
+    # A TF whose edges differ from the volume's palette (e.g. made for another volume):
+    # its own edges are used.
+    tf9, tf_other = tmp_path / "nine.json", tmp_path / "other.json"
+    a = _render(tmp_path, "c.png", "--random-tf", "2", "--save-tf", str(tf9))
+    d = json.loads(tf9.read_text())
+    d["edges"] = [0.3 + 0.07 * k for k in range(len(d["edges"]))]
+    tf_other.write_text(json.dumps(d))
+    b = _render(tmp_path, "d.png", "--tf", str(tf_other))
+    assert a.read_bytes() != b.read_bytes()
+
+
+def test_render_camera_and_background_options(tmp_path):
+    out = _render(tmp_path, "o.png", "--view=-30,-20", "--ortho", "--background", "1,1,1",
+                  "--step", "2", "--early-stop", "0.01", "--fov", "50", "--distance", "3")
+    with Image.open(out) as im:
+        assert im.getpixel((0, 0)) == (255, 255, 255)  # corner ray misses: background
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--view", "30"], "--view"),
+        (["--view", "a,b"], "--view"),
+        (["--view", "0,90"], "--view"),
+        (["--size", "0,32"], "--size"),
+        (["--size", "32x32"], "--size"),
+        (["--background", "1,0"], "--background"),
+        (["--background", "2,0,0"], "--background"),
+        (["--step", "0"], "--step"),
+        (["--step", "-1"], "--step"),
+        (["--early-stop", "1"], "--early-stop"),
+        (["--groups", "0"], "--groups"),
+        (["--fov", "180"], "--fov"),
+        (["--distance", "0"], "--distance"),
+        (["--random-tf", "x"], "--random-tf"),
+        (["--alpha-max", "0"], "--alpha-max"),
+        (["--tf", "t.json", "--random-tf", "1"], "--random-tf"),
+    ],
+)
+def test_render_bad_options(tmp_path, capsys, args, named):
+    rc = main(["render", TOOTH, "--out", str(tmp_path / "x.png"), *args])
+    assert rc == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert named in line
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_render_missing_out(capsys):
+    assert main(["render", TOOTH]) == 2
+    assert "--out" in _one_line_error(capsys.readouterr().err)
+
+
+def _bad_tf_files(tmp_path):
+    (tmp_path / "notjson.json").write_text("{ not json")
+    (tmp_path / "wrong.json").write_text(json.dumps({"format": "something-else"}))
+    (tmp_path / "short.json").write_text(json.dumps(
+        {"format": "pixorjax-tf", "version": 1, "edges": [0.1, 0.5, 1.0],
+         "colors": [[1, 0, 0]], "alpha_range": [[0, 1]], "control": [[0, 1]]}))
+
+
+@pytest.mark.parametrize(
+    ("volume", "extra", "named"),
+    [
+        ("{tmp}/missing_8x8x8_uint8.raw", [], "missing_8x8x8_uint8.raw"),
+        ("{tmp}/volume.xyz", [], "volume.xyz"),
+        ("scene:nope", [], "nope"),
+        ("scene:tooth?res=3", [], "res"),
+        ("scene:tooth?resolution=4", [], "scene:tooth?resolution=4"),
+        (TOOTH, ["--tf", "{tmp}/absent.json"], "absent.json"),
+        (TOOTH, ["--tf", "{tmp}/notjson.json"], "notjson.json"),
+        (TOOTH, ["--tf", "{tmp}/wrong.json"], "wrong.json"),
+        (TOOTH, ["--tf", "{tmp}/short.json"], "short.json"),
+    ],
+)
+def test_render_bad_files(tmp_path, capsys, volume, extra, named):
+    _bad_tf_files(tmp_path)
+    (tmp_path / "volume.xyz").write_bytes(b"\0" * 64)
+    fill = lambda s: s.replace("{tmp}", str(tmp_path))
+    rc = main(["render", fill(volume), "--out", str(tmp_path / "x.png"),
+               *[fill(a) for a in extra]])
+    assert rc == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert line.startswith("pixorjax: error:")
+    assert named in line
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_render_out_is_a_directory(tmp_path, capsys):
+    assert main(["render", TOOTH, "--size", "8,8", "--out", str(tmp_path)]) == 2
+    assert "--out" in _one_line_error(capsys.readouterr().err)
+
+
+def test_no_command_and_unknown_command(capsys):
+    assert main([]) == 2
+    _one_line_error(capsys.readouterr().err)
+    assert main(["paint"]) == 2
+    assert "paint" in _one_line_error(capsys.readouterr().err)
+
+
+# --------------------------------------------------------------------------- demo
+
+
+def test_demo_tiny(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), *DEMO_ARGS]) == 0
+    stdout = capsys.readouterr().out
+    assert stdout.strip().splitlines()[-1] == str(out.resolve())
+    for i in range(2):
+        for j in range(2):
+            with Image.open(out / f"view{i}_tf{j}.png") as im:
+                assert im.size == (24, 24)
+    assert (out / "tf0.json").is_file() and (out / "tf1.json").is_file()
+    assert not list(out.glob("*.tmp"))
+    report = json.loads((out / "report.json").read_text())
+    assert report["scene"] == "scene:tooth"
+    assert report["volume_shape_zyx"] == [24, 18, 18]
+    assert len(report["palette_edges"]) == report["groups"] + 1
+    assert report["samples_per_ray"] > 1
+    assert report["image_size"] == [24, 24]
+    assert len(report["views"]) == 2
+    assert len(report["images"]) == 4
+    for img in report["images"]:
+        assert {"file", "azimuth", "elevation", "tf", "render_s",
+                "background_fraction"} <= img.keys()
+        assert (out / img["file"]).is_file() and (out / img["tf"]).is_file()
+        assert img["render_s"] > 0
+        assert 0.0 <= img["background_fraction"] <= 1.0
+    assert 0.0 < report["views"][0]["background_fraction"] < 1.0  # corners miss, centre hits
+    rc_ = report["recolor_check"]
+    assert rc_["max_abs_diff_recomposite"] < 1e-4  # Eq. 2 == exact recomposite
+    assert rc_["fraction_over_tol"] <= 0.01  # full render: only edge-rounding outliers
+    assert rc_["recolor_s"] > 0 and rc_["full_render_s"] > 0
+    assert rc_["speedup_vs_full"] > 0
+
+
+def test_demo_same_seed_same_images(tmp_path):
+    assert main(["demo", "--out", str(tmp_path / "a"), *DEMO_ARGS]) == 0
+    assert main(["demo", "--out", str(tmp_path / "b"), *DEMO_ARGS]) == 0
+    for name in ("view1_tf1.png", "tf1.json"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--views", "0"], "--views"),
+        (["--tfs", "-2"], "--tfs"),
+        (["--size", "0"], "--size"),
+        (["--scene", "scene:nope"], "nope"),
+    ],
+)
+def test_demo_bad_input(tmp_path, capsys, args, named):
+    assert main(["demo", "--out", str(tmp_path / "d"), *args]) == 2
+    assert named in _one_line_error(capsys.readouterr().err)
+
+
+# --------------------------------------------------------------------------- info, version
+
+
+def test_info_prints_shape(capsys):
+    assert main(["info", TOOTH]) == 0
+    out = capsys.readouterr().out
+    assert "24 x 18 x 18" in out
+    for word in ("dtype", "value range", "spacing", "box", "background", "palette",
+                 "samples/ray"):
+        assert word in out
+
+
+def test_info_missing_file(tmp_path, capsys):
+    assert main(["info", str(tmp_path / "nothing.npy")]) == 2
+    assert "nothing.npy" in _one_line_error(capsys.readouterr().err)
+
+
+def test_version(capsys):
+    assert main(["--version"]) == 0
+    assert __version__ in capsys.readouterr().out
