@@ -1,0 +1,68 @@
+"""The Volume type: normalization, placement in [-1, 1]^3, step sizes, pytree behaviour."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from pixorjax.volume import VolumeError, volume_from_array
+
+
+@pytest.mark.parametrize("shape,spacing", [((10, 20, 40), (1, 1, 1)), ((8, 8, 8), (0.5, 1, 2)),
+                                           ((30, 5, 5), (1, 1, 1))])
+def test_box_keeps_aspect_ratio(shape, spacing):
+    a = np.random.default_rng(0).random(shape)
+    vol = volume_from_array(a, spacing=spacing)
+    z, y, x = shape
+    ext = np.array([(x - 1) * spacing[0], (y - 1) * spacing[1], (z - 1) * spacing[2]])
+    np.testing.assert_allclose(vol.box_max, ext / ext.max())
+    np.testing.assert_allclose(vol.box_min, -ext / ext.max())
+    assert max(vol.box_max) == pytest.approx(1.0)
+    # One voxel unit is the finest world-space voxel edge.
+    assert vol.voxel_size == pytest.approx(min(2 * ext / ext.max() / (np.array([x, y, z]) - 1)))
+    assert vol.diagonal == pytest.approx(2 * math.sqrt(sum(b * b for b in vol.box_max)))
+
+
+def test_normalization_keeps_original_range_and_dtype():
+    a = np.array([[[-5, 0], [5, 15]], [[10, 15], [-5, 0]]], np.int16)
+    vol = volume_from_array(a)
+    assert vol.dtype == "int16" and vol.value_range == (-5.0, 15.0)
+    np.testing.assert_allclose(np.asarray(vol.data), (a + 5) / 20.0, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(vol.original_values()), a, atol=1e-5)
+    assert vol.data.dtype == np.float32
+
+
+def test_background_defaults_from_otsu_and_can_be_given():
+    a = np.zeros((16, 16, 16))
+    a[4:12, 4:12, 4:12] = 1.0
+    vol = volume_from_array(a + 0.01 * np.random.default_rng(0).random(a.shape))
+    assert 0.0 < vol.background < 0.5
+    assert volume_from_array(a, background=0.2).background == 0.2
+
+
+def test_volume_is_a_pytree_with_static_metadata():
+    vol = volume_from_array(np.random.default_rng(1).random((4, 5, 6)), spacing=(1, 2, 3),
+                            name="x")
+    leaves, treedef = jax.tree.flatten(vol)
+    assert len(leaves) == 1
+    back = jax.tree.unflatten(treedef, leaves)
+    assert back.spacing == (1.0, 2.0, 3.0) and back.name == "x"
+    out = jax.jit(lambda v: v.data.sum() * v.box_max[0])(vol)
+    assert np.isfinite(float(out))
+
+
+@pytest.mark.parametrize("bad,match", [
+    (np.zeros((4, 4)), "3-D"), (np.zeros((0, 3, 3)), "empty"), (np.ones((3, 3, 3)), "constant"),
+    (np.zeros((1, 3, 3)) + np.arange(3), "at least 2"),
+])
+def test_bad_arrays(bad, match):
+    with pytest.raises(VolumeError, match=match):
+        volume_from_array(bad, name="thing.npy")
+
+
+def test_bad_spacing():
+    with pytest.raises(VolumeError, match="spacing"):
+        volume_from_array(np.random.default_rng(0).random((3, 3, 3)), spacing=(1, 0, 1))
