@@ -344,6 +344,39 @@ def composite_block(rgb, trans, ids, alpha, colors, early_stop: float = 0.0):
     return rgb, trans
 
 
+def sample_block(sampler, geom: RayGeometry, k, first, last):
+    """Values of samples ``k`` (absolute indices, int32 [R, S]) on each ray, PAD outside
+    [first, last): float32 [R, S]. The one place sample positions are computed, shared by
+    the streaming render and the cached sampling pass.
+
+    The two are compiled separately, so XLA may contract a multiply-add differently and
+    a position can differ by one float ulp; a sample that lies within ~1e-6 of a group
+    edge can then land in the neighbouring group (about 1 pixel in 10^4-10^5 here)."""
+    idx = geom.start[:, None, :] + k[..., None].astype(jnp.float32) * geom.delta[:, None, :]
+    keep = (k >= first[:, None]) & (k < last[:, None])
+    v = jnp.where(keep, sampler(idx), PAD)
+    # Keep the gathers out of the consumers' fused loops (XLA would otherwise recompute
+    # them there, unvectorized).
+    return jax.lax.optimization_barrier(v)
+
+
+def collect_samples(sampler, geom: RayGeometry, n_max: int, *, block: int = 16, first=None,
+                    last=None):
+    """All sample values of each ray, float32 [R, n_max] (PAD outside [first, last))."""
+    r = geom.n_valid.shape[0]
+    first = jnp.zeros((r,), jnp.int32) if first is None else first
+    last = geom.n_valid if last is None else last
+    offs = jnp.arange(block, dtype=jnp.int32)
+    n_blocks = -(-n_max // block)
+
+    def body(_, j0):
+        k = jnp.broadcast_to(j0 + offs[None, :], (r, block))
+        return None, sample_block(sampler, geom, k, first, last)
+
+    _, v = jax.lax.scan(body, None, jnp.arange(n_blocks, dtype=jnp.int32) * block)
+    return v.transpose(1, 0, 2).reshape(r, n_blocks * block)[:, :n_max]
+
+
 def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block: int = 16,
           early_stop: float = 0.0, differentiable: bool = False, first=None, last=None):
     """Exact DVR of a batch of rays, marching front to back S samples at a time.
@@ -373,11 +406,7 @@ def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block
     def body(carry, j0):
         rgb, trans = carry
         k = first[:, None] + j0 + offs[None, :]  # [R, S] absolute sample index
-        idx = geom.start[:, None, :] + k[..., None].astype(jnp.float32) * geom.delta[:, None, :]
-        v = jnp.where(k < last[:, None], sampler(idx), PAD)
-        # Keep the gathers out of the classification's fused loop (XLA would otherwise
-        # recompute them inside it, unvectorized).
-        v = jax.lax.optimization_barrier(v)
+        v = sample_block(sampler, geom, k, first, last)
         ids, alpha = classify(v, tf)
         return composite_block(rgb, trans, ids, alpha, tf.colors, early_stop), None
 

@@ -112,6 +112,14 @@ def _chunked(fn, trees, chunk: int, fill):
     return jax.tree.map(lambda y: y.reshape((n * c,) + y.shape[2:])[:r], out)
 
 
+def _sampler(data, cfg: RenderConfig):
+    """Index coordinates [..., 3] -> trilinear values [...] (packed for speed unless the
+    render must be differentiable)."""
+    if cfg.differentiable or not cfg.packed:
+        return functools.partial(R.trilinear, data)
+    return functools.partial(R.trilinear_packed, R.pack_corners(data), data.shape)
+
+
 def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_max: int,
                  cfg: RenderConfig):
     """float32, premultiplied RGBA of every ray, [R, 4]."""
@@ -121,11 +129,7 @@ def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_ma
         first, last = R.ray_ranges(occ, geom, cfg.brick, cfg.step, n_max)
     else:
         first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
-    if cfg.differentiable or not cfg.packed:
-        sampler = functools.partial(R.trilinear, data)
-    else:
-        packed = R.pack_corners(data)
-        sampler = functools.partial(R.trilinear_packed, packed, data.shape)
+    sampler = _sampler(data, cfg)
     # Chunks of rays with similar lengths finish their loops together.
     order = jnp.argsort(last - first)
     inv = jnp.argsort(order)
@@ -182,16 +186,15 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
             first, last = R.ray_ranges(occ, geom, cfg.brick, cfg.step, n_max)
         else:
             first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
-        k = jnp.arange(n_max, dtype=jnp.int32)
+        sampler = _sampler(data, cfg)
 
         def one(xs):
-            start, delta, f, la = xs
-            idx = start[:, None, :] + k[None, :, None].astype(jnp.float32) * delta[:, None, :]
-            keep = (k[None, :] >= f[:, None]) & (k[None, :] < la[:, None])
-            return jnp.where(keep, R.trilinear(data, idx), R.PAD)
+            start, delta, n_valid, f, la = xs
+            g = R.RayGeometry(start=start, delta=delta, n_valid=n_valid)
+            return R.collect_samples(sampler, g, n_max, block=cfg.block, first=f, last=la)
 
-        chunk = max(1, cfg.chunk // 4)  # [chunk, n, 8] gathers per map step
-        values = _chunked(one, (geom.start, geom.delta, first, last), chunk, (0.0, 0.0, 0, 0))
+        values = _chunked(one, (geom.start, geom.delta, geom.n_valid, first, last),
+                          max(1, cfg.chunk // 4), (0.0, 0.0, 0, 0, 0))
         return ViewSamples(values=values, hit=rays.hit, width=camera.width,
                            height=camera.height)
 

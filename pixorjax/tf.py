@@ -262,7 +262,7 @@ def classify(values, tf: TransferFunction):
     shape = zero
     for j in range(k):  # piecewise-linear interpolation as a sum of hat functions
         shape = shape + jnp.maximum(0.0, 1.0 - jnp.abs(pos - j)) * ctrl[j]
-    return ids, base + scale * shape
+    return ids, jnp.where(ids > 0, base + scale * shape, 0.0)
 
 
 def sample_colors(ids, colors):

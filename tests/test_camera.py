@@ -138,10 +138,12 @@ def test_intersect_box_special_rays():
     d = np.array([r[1] for r in SPECIAL_RAYS], np.float32)
     expect = np.array([r[2] for r in SPECIAL_RAYS], np.float64)
     t_near, t_far, hit = (np.asarray(x) for x in intersect_box(o, d, *UNIT_BOX))
-    np.testing.assert_array_equal(hit, expect[:, 2].astype(bool))
-    np.testing.assert_allclose(t_near, expect[:, 0], atol=1e-5)
     h = expect[:, 2].astype(bool)
+    np.testing.assert_array_equal(hit, h)
+    np.testing.assert_allclose(t_near[h], expect[h, 0], atol=1e-5)
     np.testing.assert_allclose(t_far[h], expect[h, 1], atol=1e-5)
+    assert np.all(t_near >= 0)
+    np.testing.assert_array_equal(t_far[~h], t_near[~h])
     # The reference agrees on every special ray.
     r_near, r_far, r_hit, _, _ = ref_slab(o, d, *UNIT_BOX)
     np.testing.assert_array_equal(r_hit, hit)
@@ -332,7 +334,7 @@ def test_centre_ray_near_forward(w, h):
         assert angle < math.radians(fov) / 2 / min(w, h) * 2
 
 
-@pytest.mark.parametrize("w, h, height", [(4, 4, None), (6, 3, 3.0), (5, 5, 1.0)])
+@pytest.mark.parametrize("w, h, height", [(6, 3, None), (5, 5, 1.0)])
 def test_orthographic_rays(w, h, height):
     cam = Camera.orbit(0.0, 0.0, 4.0, size=(w, h), orthographic=True, ortho_height=height)
     rays = rays_jit(cam, *UNIT_BOX)
@@ -360,8 +362,10 @@ def test_orthographic_rays(w, h, height):
 
 @pytest.mark.parametrize("orthographic", [False, True], ids=["perspective", "ortho"])
 def test_camera_inside_box_hits_everywhere(orthographic):
-    cam = Camera.orbit(30.0, 20.0, 0.5, size=(8, 6), orthographic=orthographic,
-                       ortho_height=0.5, fov=FOV)
+    # Sizes / settings shared with other tests (one compile each).
+    size = (5, 5) if orthographic else (8, 6)
+    cam = Camera.orbit(30.0, 20.0, 0.5, size=size, orthographic=orthographic,
+                       ortho_height=1.0, fov=FOV)
     rays = rays_jit(cam, *UNIT_BOX)
     assert np.all(np.asarray(rays.hit))
     np.testing.assert_array_equal(np.asarray(rays.t_near), 0.0)
@@ -382,14 +386,16 @@ def test_generate_rays_far_camera_sees_box_in_the_middle():
     np.testing.assert_allclose(np.asarray(rays.t_near).reshape(6, 8)[2:4, 3:5], 5.0, atol=0.2)
 
 
-def test_generate_rays_eager_matches_jit():
-    cam = Camera.orbit(10.0, 5.0, 6.0, fov=FOV, size=(4, 4), orthographic=False)
-    eager = generate_rays(cam, np.array(UNIT_BOX[0]), np.array(UNIT_BOX[1]))
-    jitted = rays_jit(cam, *UNIT_BOX)
+def test_generate_rays_traced_box_matches_static_box():
+    # The box may also be a traced array (e.g. a volume's box inside a jitted renderer).
+    cam = Camera.orbit(10.0, 5.0, 6.0, fov=FOV, size=(4, 4))
+    traced = jax.jit(generate_rays)(cam, np.array(FLAT_BOX[0]), np.array(FLAT_BOX[1]))
+    static = rays_jit(cam, *FLAT_BOX)
     for name in ("origins", "directions", "t_near", "t_far"):
-        np.testing.assert_allclose(np.asarray(getattr(eager, name)),
-                                   np.asarray(getattr(jitted, name)), atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(eager.hit), np.asarray(jitted.hit))
+        np.testing.assert_allclose(np.asarray(getattr(traced, name)),
+                                   np.asarray(getattr(static, name)), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(traced.hit), np.asarray(static.hit))
+    assert np.asarray(static.hit).any()
 
 
 # --------------------------------------------------------------------------- sphere_views

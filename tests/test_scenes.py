@@ -260,7 +260,8 @@ def test_default_resolution_is_fast(name):
     vol = make_scene(name)
     elapsed = time.perf_counter() - t0
     assert max(vol.data.shape) == DEFAULT_RESOLUTION[name]
-    assert elapsed < 3.0, f"{name}: {elapsed:.2f} s"
+    # A loose guard (CI machines are shared and noisy): generation must stay interactive.
+    assert elapsed < 15.0, f"{name}: {elapsed:.2f} s"
 
 
 def test_default_scene_builds():

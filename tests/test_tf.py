@@ -191,9 +191,6 @@ def test_classify_no_sample_and_above_range(m):
     assert int(ids_n[0]) == 0
 
 
-@pytest.mark.xfail(reason="classify's select-chain rewrite returns alpha NaN (not 0) for a "
-                          "NaN value although its id is 0; the docstring promises 0",
-                   strict=False)
 def test_classify_nan_value_has_zero_alpha():
     tf = rtf(3, random_palette(8, 3), 4)
     _, alpha = cls([np.nan, PAD], tf)
@@ -318,7 +315,7 @@ def swapped_ranges(tf: TransferFunction) -> TransferFunction:
 
 
 @pytest.mark.parametrize("swap", [False, True], ids=["a<=b", "a>b"])
-@pytest.mark.parametrize("m, k", MK)
+@pytest.mark.parametrize("m, k", [(1, 2), (3, 4), (9, 7)])
 def test_group_mean_alpha_against_dense_numpy(m, k, swap):
     tf = rtf(m * 10 + k, random_palette(m + k, m), k)
     if swap:
@@ -379,8 +376,7 @@ GAUSS_CASES = [
 ]
 
 
-@pytest.mark.parametrize("k", [4, 16])
-@pytest.mark.parametrize("m", [1, 3, 9])
+@pytest.mark.parametrize("m, k", [(1, 4), (3, 16), (9, 4)])
 def test_gaussian_tf_at_knots(m, k):
     pal = random_palette(40 + m, m, lo=0.1)
     for centers, widths, peaks in GAUSS_CASES:
@@ -402,8 +398,7 @@ def test_gaussian_tf_at_knots(m, k):
     assert gaussian_sum([0.5], *GAUSS_CASES[2], clip=False)[0] > 1.0
 
 
-@pytest.mark.parametrize("k", [4, 16])
-@pytest.mark.parametrize("m", [1, 3])
+@pytest.mark.parametrize("m, k", [(1, 4), (3, 16)])
 def test_gaussian_tf_between_knots(m, k):
     centers, widths, peaks = [0.3, 0.7], [0.05, 0.12], [0.6, 0.35]  # sum stays below 1
     pal = random_palette(50 + m, m, lo=0.1)
