@@ -354,10 +354,7 @@ def sample_block(sampler, geom: RayGeometry, k, first, last):
     edge can then land in the neighbouring group (about 1 pixel in 10^4-10^5 here)."""
     idx = geom.start[:, None, :] + k[..., None].astype(jnp.float32) * geom.delta[:, None, :]
     keep = (k >= first[:, None]) & (k < last[:, None])
-    v = jnp.where(keep, sampler(idx), PAD)
-    # Keep the gathers out of the consumers' fused loops (XLA would otherwise recompute
-    # them there, unvectorized).
-    return jax.lax.optimization_barrier(v)
+    return jnp.where(keep, sampler(idx), PAD)
 
 
 def collect_samples(sampler, geom: RayGeometry, n_max: int, *, block: int = 16, first=None,

@@ -236,33 +236,30 @@ def classify(values, tf: TransferFunction):
       ids: int32, group id in 0..m (0 = no sample), [...].
       alpha: float32, opacity in [0, 1] (0 where id is 0), [...].
 
-    Implementation: the per-group parameters are picked with a chain of m selects (one
-    comparison per lower edge) rather than table gathers; on CPU this fuses into a single
-    vectorized loop and is several times faster than gathering from small tables.
+    The group parameters come from small-table gathers. (A chain of m selects is faster
+    on CPU for whole [R, n] arrays but slower inside the renderer's marching loop, which
+    is what matters; measured with experiments/bench_render.py.)
     """
     edges = tf.edges
     m = tf.colors.shape[-2]
     k = tf.control.shape[-1]
-    a = tf.alpha_range[:, 0]
-    span = tf.alpha_range[:, 1] - a
-    inv_width = (k - 1) / (edges[1:] - edges[:-1])
-    zero = jnp.zeros(jnp.shape(values), jnp.float32)
-    ids = jnp.zeros(jnp.shape(values), jnp.int32)
-    lo, iw, base, scale = zero, zero, zero, zero
-    ctrl = [zero] * k
-    for g in range(m):
-        inside = values >= edges[g]
-        ids = ids + inside.astype(jnp.int32)
-        lo = jnp.where(inside, edges[g], lo)
-        iw = jnp.where(inside, inv_width[g], iw)
-        base = jnp.where(inside, a[g], base)
-        scale = jnp.where(inside, span[g], scale)
-        ctrl = [jnp.where(inside, tf.control[g, j], ctrl[j]) for j in range(k)]
-    pos = jnp.clip((values - lo) * iw, 0.0, k - 1.0)  # position among the K knots
-    shape = zero
-    for j in range(k):  # piecewise-linear interpolation as a sum of hat functions
-        shape = shape + jnp.maximum(0.0, 1.0 - jnp.abs(pos - j)) * ctrl[j]
-    return ids, jnp.where(ids > 0, base + scale * shape, 0.0)
+    v = values[..., None]
+    ids = jnp.sum(v >= edges[:-1], axis=-1).astype(jnp.int32)
+    g = jnp.clip(ids - 1, 0, m - 1)
+    lo = edges[g]
+    hi = edges[g + 1]
+    u = jnp.clip((values - lo) / (hi - lo), 0.0, 1.0)
+    pos = u * (k - 1)
+    j = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, k - 2)
+    f = pos - j
+    flat = tf.control.reshape(-1)
+    c0 = flat[g * k + j]
+    c1 = flat[g * k + j + 1]
+    shape = c0 + (c1 - c0) * f
+    a = tf.alpha_range[g, 0]
+    b = tf.alpha_range[g, 1]
+    alpha = jnp.where(ids > 0, a + (b - a) * shape, 0.0)
+    return ids, alpha
 
 
 def sample_colors(ids, colors):
@@ -272,10 +269,8 @@ def sample_colors(ids, colors):
       ids: int32, group ids 0..m, [...].
       colors: float32, group colours, [m, 3].
     """
-    out = jnp.zeros(jnp.shape(ids) + (3,), jnp.float32)
-    for g in range(colors.shape[-2]):
-        out = jnp.where((ids == g + 1)[..., None], colors[g], out)
-    return out
+    table = jnp.concatenate([jnp.zeros((1, 3), jnp.float32), colors], axis=0)
+    return table[ids]
 
 
 def opacity_bounds(tf: TransferFunction):
