@@ -78,6 +78,7 @@ def dvr_figures(vol, size, repeats, key):
         "recomposite_s": t_recomp["median_s"],
         "recolor_s": t_recolor["median_s"],
         "msamples_per_s": in_chord / t_dvr["median_s"] / 1e6,
+        "msamples_per_s_grid": size * size * n_max / t_dvr["median_s"] / 1e6,
         "msamples_per_s_no_skip": in_chord / t_noskip["median_s"] / 1e6,
         "msamples_per_s_marched": marched / t_dvr["median_s"] / 1e6,
         "msamples_per_s_ert": in_chord / t_ert["median_s"] / 1e6,
@@ -135,6 +136,7 @@ def main(argv=None):
     del samples
     out = {
         "dvr_msamples_per_s": d["msamples_per_s"],
+        "dvr_msamples_per_s_grid": d["msamples_per_s_grid"],
         "dvr_msamples_per_s_real": None,
         "recolor_speedup": d["recolor_speedup"],
         "recomposite_speedup": d["recomposite_speedup"],
@@ -154,6 +156,7 @@ def main(argv=None):
     out["samples_definition"] = (
         "msamples_per_s = in-chord samples (every sample a ray caster without empty-space "
         "skipping takes: sum over rays of the samples inside the box) / median DVR time; "
+        "_grid counts rays x max samples per ray instead (every ray, every step); "
         "_no_skip disables the exact empty-space skipping, _marched counts only the samples "
         "actually marched, _ert uses early ray termination at 1e-2 (not exact)")
     out["peak_rss_mb"] = peak_rss_mb()

@@ -85,16 +85,6 @@ def _rgb(text: str) -> tuple[float, float, float]:
     return rgb[0], rgb[1], rgb[2]
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
-    return v
-
-
 def _positive_int(text: str) -> int:
     try:
         v = int(text)
@@ -112,34 +102,28 @@ def _int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
 
 
-def _early_stop(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not 0.0 <= v < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text!r}")
-    return v
+def _float_in(lo: float, hi: float, *, lo_open: bool, hi_open: bool, unit: str = ""):
+    """An argparse type: a finite float in the interval (lo|[lo, hi)|hi]."""
+    text_range = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}{unit}"
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and (
+            v < hi if hi_open else v <= hi)
+        if not ok:
+            raise argparse.ArgumentTypeError(f"must be in {text_range}, got {text!r}")
+        return v
+
+    return parse
 
 
-def _alpha_max(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not 0.0 < v <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text!r}")
-    return v
-
-
-def _fov(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not 0.0 < v < 180.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 180) degrees, got {text!r}")
-    return v
+_positive_float = _float_in(0.0, math.inf, lo_open=True, hi_open=True)
+_early_stop = _float_in(0.0, 1.0, lo_open=False, hi_open=True)
+_alpha_max = _float_in(0.0, 1.0, lo_open=True, hi_open=False)
+_fov = _float_in(0.0, 180.0, lo_open=True, hi_open=True, unit=" degrees")
 
 
 def _add_camera_options(p: argparse.ArgumentParser) -> None:

@@ -302,20 +302,46 @@ def ray_ranges(occ, geom: RayGeometry, brick: int, step: float, n_max: int):
     """
     stride = max(1, int(math.floor(brick / step)))
     n_probe = -(-n_max // stride) + 1
-    k = jnp.arange(n_probe, dtype=jnp.int32) * stride  # [P]
-    idx = geom.start[:, None, :] + k[None, :, None].astype(jnp.float32) * geom.delta[:, None, :]
     gz, gy, gx = occ.shape
-    cell = jnp.floor(idx / brick).astype(jnp.int32)
-    cx = jnp.clip(cell[..., 0], 0, gx - 1)
-    cy = jnp.clip(cell[..., 1], 0, gy - 1)
-    cz = jnp.clip(cell[..., 2], 0, gz - 1)
-    hit = occ[cz, cy, cx] & (k[None, :] < geom.n_valid[:, None])  # [R, P]
-    any_hit = jnp.any(hit, axis=-1)
-    first_p = jnp.argmax(hit, axis=-1)
-    last_p = n_probe - 1 - jnp.argmax(hit[:, ::-1], axis=-1)
+    flat = occ.reshape(-1)
+    r = geom.n_valid.shape[0]
+
+    def probe(p, state):  # one probe for every ray: vectorized over R, contiguous
+        first_p, last_p = state
+        k = p * stride
+        idx = geom.start + k.astype(jnp.float32) * geom.delta
+        cell = jnp.floor(idx * (1.0 / brick)).astype(jnp.int32)
+        cx = jnp.clip(cell[:, 0], 0, gx - 1)
+        cy = jnp.clip(cell[:, 1], 0, gy - 1)
+        cz = jnp.clip(cell[:, 2], 0, gz - 1)
+        hit = flat.at[(cz * gy + cy) * gx + cx].get(mode="promise_in_bounds")
+        hit = hit & (k < geom.n_valid)
+        return jnp.where(hit, jnp.minimum(first_p, p), first_p), jnp.where(hit, p, last_p)
+
+    init = (jnp.full((r,), n_probe, jnp.int32), jnp.full((r,), -1, jnp.int32))
+    first_p, last_p = jax.lax.fori_loop(0, n_probe, probe, init)
+    any_hit = last_p >= 0
     first = jnp.where(any_hit, first_p * stride, 0)
     last = jnp.where(any_hit, jnp.minimum((last_p + 1) * stride + 1, geom.n_valid), 0)
     return first.astype(jnp.int32), last.astype(jnp.int32)
+
+
+def bucket_positions(keys, num_buckets: int):
+    """Stable counting sort: the position of each item when sorted by an integer key.
+
+    Args:
+      keys: int32, bucket of each item in 0..num_buckets-1, [R].
+      num_buckets: static.
+
+    Returns:
+      int32, position of each item in the sorted order (a permutation of 0..R-1), [R].
+      Much cheaper than ``argsort`` on CPU for a few dozen buckets.
+    """
+    onehot = keys[:, None] == jnp.arange(num_buckets, dtype=keys.dtype)[None, :]  # [R, B]
+    counts = onehot.sum(0, dtype=jnp.int32)
+    offsets = jnp.cumsum(counts) - counts
+    rank = jnp.cumsum(onehot, axis=0, dtype=jnp.int32) - 1  # rank within own bucket
+    return offsets[keys] + jnp.take_along_axis(rank, keys[:, None], axis=1)[:, 0]
 
 
 # --------------------------------------------------------------------------- marching

@@ -44,7 +44,7 @@ class RenderConfig:
     chunk: int = 8192
     block: int = 16
     skip_empty: bool = True
-    brick: int = 8
+    brick: int = 4
     differentiable: bool = False
     packed: bool = True
 
@@ -130,11 +130,14 @@ def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_ma
     else:
         first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
     sampler = _sampler(data, cfg)
-    # Chunks of rays with similar lengths finish their loops together.
-    order = jnp.argsort(last - first)
-    inv = jnp.argsort(order)
-    per_ray = (geom.start[order], geom.delta[order], geom.n_valid[order], first[order],
-               last[order])
+    # Chunks of rays with similar lengths (in blocks) finish their loops together.
+    n_blocks = -(-n_max // cfg.block)
+    pos = R.bucket_positions(-(-(last - first) // cfg.block), n_blocks + 1)
+
+    def sort(x):
+        return jnp.zeros_like(x).at[pos].set(x, unique_indices=True)
+
+    per_ray = tuple(sort(x) for x in (geom.start, geom.delta, geom.n_valid, first, last))
 
     def one(xs):
         start, delta, n_valid, f, la = xs
@@ -143,7 +146,7 @@ def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_ma
                        differentiable=cfg.differentiable, first=f, last=la)
 
     rgba = _chunked(one, per_ray, cfg.chunk, (0.0, 0.0, 0, 0, 0))
-    return rgba[inv]
+    return rgba[pos]
 
 
 # --------------------------------------------------------------------------- factories

@@ -341,16 +341,19 @@ def save_tf(tf: TransferFunction, path) -> Path:
     return path
 
 
+def _read_json(path: Path, what: str):
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such {what} file")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+
+
 def load_tf(path) -> TransferFunction:
     """Read a TF written by :func:`save_tf`; errors name the file."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such TF file")
-    try:
-        d = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
-    return tf_from_dict(d, what=str(path))
+    return tf_from_dict(_read_json(path, "TF"), what=str(path))
 
 
 def load_paraview_colors(path, palette: Palette) -> Palette:
@@ -360,12 +363,7 @@ def load_paraview_colors(path, palette: Palette) -> Palette:
     and sampled (linear interpolation in RGB) at each group's interval centre.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such colormap file")
-    try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    doc = _read_json(path, "colormap")
     entry = doc[0] if isinstance(doc, list) and doc else doc
     if not isinstance(entry, dict) or "RGBPoints" not in entry:
         raise ValueError(f"{path}: no 'RGBPoints' in the ParaView colormap")

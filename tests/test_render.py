@@ -385,3 +385,12 @@ def test_gradients_finite_at_extreme_opacity(scene, grad_setup, a):
         w = np.asarray(jax.random.uniform(jax.random.key(0), (GRAD_SIZE, GRAD_SIZE, 4)))
         hitw = (w[..., :3] * (img[..., 3:4] > 0.5)).sum((0, 1))
         np.testing.assert_allclose(np.asarray(g_tf.colors).sum(0), hitw, rtol=1e-4)
+
+
+@pytest.mark.parametrize("r,b", [(1, 1), (100, 3), (1000, 13)])
+def test_bucket_positions_is_a_stable_counting_sort(r, b):
+    keys = np.random.default_rng(r).integers(0, b, r)
+    pos = np.asarray(jax.jit(R.bucket_positions, static_argnums=1)(jnp.asarray(keys), b))
+    want = np.empty(r, int)
+    want[np.argsort(keys, kind="stable")] = np.arange(r)
+    np.testing.assert_array_equal(pos, want)
