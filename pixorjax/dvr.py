@@ -216,44 +216,7 @@ def eq4_transmittance(counts, group_alpha, max_samples: int):
     return jnp.prod(fast_pow(1.0 - group_alpha, counts, max_samples), axis=-1)
 
 
-# --------------------------------------------------------------------------- fast sampling
-
-def pack_corners(data):
-    """The 8 trilinear corners of every cell side by side, float32 [Z * Y * X, 8].
-
-    Entry ``(z, y, x)`` holds ``data[z + dz, y + dy, x + dx]`` for (dz, dy, dx) in
-    {0, 1}^3 (x fastest), edge-clamped; one contiguous gather then serves a sample.
-    Costs 8x the volume's memory; pure jnp, so differentiable with respect to ``data``.
-    """
-    nz, ny, nx = data.shape
-    p = jnp.pad(data, ((0, 1), (0, 1), (0, 1)), mode="edge")
-    corners = [p[dz:dz + nz, dy:dy + ny, dx:dx + nx]
-               for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)]
-    return jnp.stack(corners, axis=-1).reshape(-1, 8)
-
-
-def trilinear_packed(packed, shape, idx):
-    """:func:`trilinear` from :func:`pack_corners` output (same values, one gather).
-
-    Args:
-      packed: float32, corner table, [Z * Y * X, 8].
-      shape: static (Z, Y, X) of the volume.
-      idx: float32, (x, y, z) voxel-index coordinates, [..., 3].
-    """
-    nz, ny, nx = shape
-    hi = jnp.array([nx - 1, ny - 1, nz - 1], jnp.float32)
-    p = jnp.clip(idx, 0.0, hi)
-    i0 = jnp.minimum(jnp.floor(p), jnp.maximum(hi - 1, 0)).astype(jnp.int32)
-    f = p - i0
-    base = (i0[..., 2] * ny + i0[..., 1]) * nx + i0[..., 0]
-    c = packed.at[base].get(mode="promise_in_bounds")  # [..., 8], x fastest
-    fx, fy, fz = f[..., 0:1], f[..., 1:2], f[..., 2]
-    c = c.reshape(c.shape[:-1] + (4, 2))
-    c = c[..., 0] * (1 - fx) + c[..., 1] * fx  # [..., 4]: (z, y)
-    c = c.reshape(c.shape[:-1] + (2, 2))
-    c = c[..., 0] * (1 - fy) + c[..., 1] * fy  # [..., 2]: z
-    return c[..., 0] * (1 - fz) + c[..., 1] * fz
-
+# --------------------------------------------------------------------------- empty space
 
 def occupancy(data, threshold, brick: int):
     """Bricks that may hold a sample at or above ``threshold``, dilated by one brick.
@@ -289,40 +252,57 @@ def occupancy(data, threshold, brick: int):
     return out
 
 
-def ray_ranges(occ, geom: RayGeometry, brick: int, step: float, n_max: int):
-    """Per-ray sample range [first, last) that holds every sample not in empty space.
+def _probe(occ, brick: int, geom: RayGeometry, base, stride: int, count: int):
+    """Probe the dilated occupancy grid at samples ``base + i * stride``, i < count.
 
-    Probes the dilated occupancy grid every ``stride = floor(brick / step)`` samples
-    (index-space moves per sample are <= step per axis, so a sample between two probes
-    lies in a brick next to the earlier probe's). Leading and trailing empty space is
-    then skipped exactly: every sample outside the range is "no sample".
-
-    Returns:
-      first, last: int32, [R] (first == last for a ray that meets nothing).
-    """
-    stride = max(1, int(math.floor(brick / step)))
-    n_probe = -(-n_max // stride) + 1
+    Returns the first and last occupied probe number (count / -1 where none), int32 [R].
+    One fori_loop step per probe, vectorized over the rays (contiguous, cheap)."""
     gz, gy, gx = occ.shape
     flat = occ.reshape(-1)
     r = geom.n_valid.shape[0]
 
-    def probe(p, state):  # one probe for every ray: vectorized over R, contiguous
-        first_p, last_p = state
-        k = p * stride
-        idx = geom.start + k.astype(jnp.float32) * geom.delta
+    def step(i, state):
+        first, last = state
+        k = base + i * stride
+        idx = geom.start + k[:, None].astype(jnp.float32) * geom.delta
         cell = jnp.floor(idx * (1.0 / brick)).astype(jnp.int32)
         cx = jnp.clip(cell[:, 0], 0, gx - 1)
         cy = jnp.clip(cell[:, 1], 0, gy - 1)
         cz = jnp.clip(cell[:, 2], 0, gz - 1)
         hit = flat.at[(cz * gy + cy) * gx + cx].get(mode="promise_in_bounds")
         hit = hit & (k < geom.n_valid)
-        return jnp.where(hit, jnp.minimum(first_p, p), first_p), jnp.where(hit, p, last_p)
+        return jnp.where(hit, jnp.minimum(first, i), first), jnp.where(hit, i, last)
 
-    init = (jnp.full((r,), n_probe, jnp.int32), jnp.full((r,), -1, jnp.int32))
-    first_p, last_p = jax.lax.fori_loop(0, n_probe, probe, init)
-    any_hit = last_p >= 0
-    first = jnp.where(any_hit, first_p * stride, 0)
-    last = jnp.where(any_hit, jnp.minimum((last_p + 1) * stride + 1, geom.n_valid), 0)
+    init = (jnp.full((r,), count, jnp.int32), jnp.full((r,), -1, jnp.int32))
+    return jax.lax.fori_loop(0, count, step, init)
+
+
+def ray_ranges(data, threshold, geom: RayGeometry, brick: int, step: float, n_max: int):
+    """Per-ray sample range [first, last) that holds every sample at or above ``threshold``.
+
+    Every sample outside the range is "no sample", so skipping it is exact. Probes of the
+    dilated :func:`occupancy` grid spaced ``stride = floor(brick / step)`` samples apart
+    bound the samples (index-space moves per sample are <= step per axis, so a sample
+    between two probes lies in a brick next to the earlier probe's). (A two-level variant
+    with coarse bricks first probed less but bounded the ranges more loosely, and was
+    slower overall.)
+
+    Args:
+      data: float32, volume, [Z, Y, X].
+      threshold: float, the palette's first edge (values below it are no sample).
+      geom: R rays.
+      brick, step, n_max: brick size (voxels), sample step (voxel units), n.
+
+    Returns:
+      first, last: int32, [R] (first == last == 0 for a ray that meets nothing).
+    """
+    stride = max(1, int(math.floor(brick / step)))
+    occ = occupancy(data, threshold, brick)
+    fp, lp = _probe(occ, brick, geom, jnp.zeros_like(geom.n_valid), stride,
+                    -(-n_max // stride) + 1)
+    any_hit = lp >= 0
+    first = jnp.where(any_hit, fp * stride, 0)
+    last = jnp.where(any_hit, jnp.minimum((lp + 1) * stride + 1, geom.n_valid), 0)
     return first.astype(jnp.int32), last.astype(jnp.int32)
 
 

@@ -35,8 +35,6 @@ class RenderConfig:
       skip_empty: skip leading and trailing empty space (exact: only "no sample" is skipped).
       brick: voxels per side of the empty-space bricks.
       differentiable: fixed-length scan (reverse-mode AD) instead of the early-exit loop.
-      packed: read the 8 trilinear corners with one gather from a corner-packed copy of
-        the volume (8x its memory, faster on CPU); ignored when ``differentiable``.
     """
 
     step: float = 1.0
@@ -46,7 +44,6 @@ class RenderConfig:
     skip_empty: bool = True
     brick: int = 4
     differentiable: bool = False
-    packed: bool = True
 
     def __post_init__(self):
         if not self.step > 0:
@@ -112,32 +109,24 @@ def _chunked(fn, trees, chunk: int, fill):
     return jax.tree.map(lambda y: y.reshape((n * c,) + y.shape[2:])[:r], out)
 
 
-def _sampler(data, cfg: RenderConfig):
-    """Index coordinates [..., 3] -> trilinear values [...] (packed for speed unless the
-    render must be differentiable)."""
-    if cfg.differentiable or not cfg.packed:
-        return functools.partial(R.trilinear, data)
-    return functools.partial(R.trilinear_packed, R.pack_corners(data), data.shape)
-
-
 def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_max: int,
                  cfg: RenderConfig):
     """float32, premultiplied RGBA of every ray, [R, 4]."""
     data = volume.data
     if cfg.skip_empty:
-        occ = R.occupancy(data, tf.edges[0], cfg.brick)
-        first, last = R.ray_ranges(occ, geom, cfg.brick, cfg.step, n_max)
+        first, last = R.ray_ranges(data, tf.edges[0], geom, cfg.brick, cfg.step, n_max)
     else:
         first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
-    sampler = _sampler(data, cfg)
+    sampler = functools.partial(R.trilinear, data)
     # Chunks of rays with similar lengths (in blocks) finish their loops together.
     n_blocks = -(-n_max // cfg.block)
     pos = R.bucket_positions(-(-(last - first) // cfg.block), n_blocks + 1)
 
-    def sort(x):
-        return jnp.zeros_like(x).at[pos].set(x, unique_indices=True)
-
-    per_ray = tuple(sort(x) for x in (geom.start, geom.delta, geom.n_valid, first, last))
+    # One int32 scatter for the inverse permutation, then cheap gathers (XLA's CPU scatter
+    # is slow; gathers are not).
+    order = jnp.zeros_like(pos).at[pos].set(jnp.arange(pos.shape[0], dtype=pos.dtype),
+                                            unique_indices=True)
+    per_ray = tuple(x[order] for x in (geom.start, geom.delta, geom.n_valid, first, last))
 
     def one(xs):
         start, delta, n_valid, f, la = xs
@@ -185,11 +174,10 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
         rays, geom, n_max = _view_geometry(volume, camera, cfg)
         data = volume.data
         if cfg.skip_empty:
-            occ = R.occupancy(data, edges[0], cfg.brick)
-            first, last = R.ray_ranges(occ, geom, cfg.brick, cfg.step, n_max)
+            first, last = R.ray_ranges(data, edges[0], geom, cfg.brick, cfg.step, n_max)
         else:
             first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
-        sampler = _sampler(data, cfg)
+        sampler = functools.partial(R.trilinear, data)
 
         def one(xs):
             start, delta, n_valid, f, la = xs

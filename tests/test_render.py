@@ -66,9 +66,7 @@ def test_trilinear_matches_numpy(shape):
     want = ref.trilinear(data, idx)
     got_eager = np.asarray(R.trilinear(jnp.asarray(data), jnp.asarray(idx, jnp.float32)))
     got_jit = np.asarray(jax.jit(R.trilinear)(jnp.asarray(data), jnp.asarray(idx, jnp.float32)))
-    packed = jax.jit(lambda d, i: R.trilinear_packed(R.pack_corners(d), shape, i))(
-        jnp.asarray(data), jnp.asarray(idx, jnp.float32))
-    for got in (got_eager, got_jit, np.asarray(packed)):
+    for got in (got_eager, got_jit):
         np.testing.assert_allclose(got, want, atol=2e-6)
     # Exact at grid points.
     gi = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1)
@@ -214,7 +212,7 @@ def test_render_orthographic_and_inside_camera(scene):
 
 CONFIGS = [
     dict(skip_empty=False),
-    dict(packed=False),
+    dict(brick=2),
     dict(chunk=37),  # does not divide the ray count
     dict(block=5, chunk=100),
     dict(differentiable=True, chunk=128),
