@@ -98,12 +98,21 @@ def eq4_figures(samples, counts, pal, key, n_tfs=10):
     base = np.concatenate([[0.0, 1.0, 1e-7, 1 - 1e-7], rng.random(100_000)]).astype(np.float32)
     expo = np.concatenate([[2048, 2048, 2048, 2048], rng.integers(0, 2049, 100_000)])
     fp = np.asarray(jax.jit(dvr.fast_pow, static_argnums=2)(base, expo, 2048), np.float64)
-    arith = float(np.abs(fp - np.power(base.astype(np.float64), expo)).max())
+    exact = np.power(base.astype(np.float64), expo)
+    arith = float(np.abs(fp - exact).max())
+    # For scale: the same powers as a sequential float32 product (what Eq. 3 computes).
+    sub = slice(0, 2000)
+    naive = np.array([np.prod(np.full(e, b, np.float32), dtype=np.float32)
+                      for b, e in zip(base[sub], expo[sub], strict=True)], np.float64)
+    naive_err = float(np.abs(naive - exact[sub]).max())
+    fp_err_sub = float(np.abs(fp[sub] - exact[sub]).max())
     # Approximation: per-group mean alpha instead of each sample's alpha, on real rays.
     fg = ~np.asarray(samples.background(pal.edges))
     vals = samples.values[fg]
     cnt = counts[fg]
-    out = {"eq4_max_abs_error": arith, "eq4_finite": bool(np.all(np.isfinite(fp)))}
+    out = {"eq4_max_abs_error": arith, "eq4_finite": bool(np.all(np.isfinite(fp))),
+           "eq4_fast_pow_vs_float64_first2000": fp_err_sub,
+           "eq4_float32_sequential_product_vs_float64_first2000": naive_err}
     for mode in ("midrange", "mean"):
         errs = []
         for i in range(n_tfs):

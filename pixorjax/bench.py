@@ -37,13 +37,28 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def timed(fn, *args):
+    """Call ``fn`` and wait for its result: (result, seconds)."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t0
+
+
+def compile_timed(jitted, *args):
+    """Ahead-of-time compile ``jitted`` for ``args``: (executable, seconds)."""
+    t0 = time.perf_counter()
+    exe = jitted.lower(*args).compile()
+    return exe, time.perf_counter() - t0
+
+
+def median_time(fn, *args, repeats: int) -> float:
+    """Median wall time of ``repeats`` calls of ``fn(*args)``, seconds."""
+    return statistics.median(timed(fn, *args)[1] for _ in range(repeats))
+
+
 def time_call(fn, *args, repeats: int = 5, warmup: int = 1) -> dict:
-    """Median and min wall time of ``fn(*args)`` (outputs blocked until ready), seconds."""
+    """Median and min wall time of ``fn(*args)`` after ``warmup`` calls, seconds."""
     for _ in range(warmup):
-        jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
+        timed(fn, *args)
+    times = [timed(fn, *args)[1] for _ in range(repeats)]
     return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}

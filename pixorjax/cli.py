@@ -15,25 +15,21 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import math
-import os
 import sys
-import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
 import pixorjax as pj
+from pixorjax.bench import compile_timed, timed
+from pixorjax.renderer import cached_fn
 from pixorjax.scenes import DEFAULT_SCENE
 
 EXIT_USAGE = 2
 DEFAULT_ALPHA_RANGE = (0.0, 0.1)  # per-group opacity range of the default TF
 RANDOM_ALPHA_MAX = 0.3  # default upper opacity bound of random TFs (--random-tf, demo)
-RECOLOR_REPEATS = 20  # timing repeats of the recolor step in the demo (median)
-FULL_REPEATS = 3  # timing repeats of the matching full render in the demo (median)
-RECOLOR_TOL = 1e-4  # demo: pixels where Eq. 2 and the full render differ by more are counted
 
 
 # --------------------------------------------------------------------------- parsing
@@ -204,36 +200,6 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------- helpers
 
 
-@functools.lru_cache(maxsize=16)
-def _jitted(factory, cfg):
-    """``factory(cfg)``, built once per (factory, config) so that repeated in-process calls
-    (tests, notebooks calling ``main``) reuse XLA's compilation."""
-    return factory(cfg)
-
-
-@functools.cache
-def _jitted_recolor():
-    return jax.jit(pj.recolor)
-
-
-def _compile(jitted, *args):
-    """Ahead-of-time compile ``jitted`` for ``args``: (executable, seconds)."""
-    t0 = time.perf_counter()
-    exe = jitted.lower(*args).compile()
-    return exe, time.perf_counter() - t0
-
-
-def _timed(fn, *args):
-    """Call ``fn`` and wait for its result: (result, seconds)."""
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    return out, time.perf_counter() - t0
-
-
-def _median_time(fn, *args, repeats: int) -> float:
-    return float(np.median([_timed(fn, *args)[1] for _ in range(repeats)]))
-
-
 def _load_volume(source: str):
     """``load_volume``; errors that do not name the source get it as a prefix."""
     try:
@@ -254,12 +220,6 @@ def _default_tf(volume, groups):
 def _check_out_file(path: Path, option: str) -> None:
     if path.is_dir():
         raise ValueError(f"{option} {path}: is a directory, expected a file name")
-
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
 
 
 def _fmt(values, digits: int = 4) -> str:
@@ -288,8 +248,8 @@ def _cmd_render(args) -> int:
     camera = pj.Camera.orbit(args.view[0], args.view[1], args.distance, fov=args.fov,
                              size=args.size, orthographic=args.ortho)
     cfg = pj.RenderConfig(step=args.step, early_stop=args.early_stop)
-    exe, compile_s = _compile(_jitted(pj.make_render_fn, cfg), volume, camera, tf)
-    image, render_s = _timed(exe, volume, camera, tf)
+    exe, compile_s = compile_timed(cached_fn(pj.make_render_fn, cfg), volume, camera, tf)
+    image, render_s = timed(exe, volume, camera, tf)
     pj.save_png(out, image, background=args.background)
     print(out)
     if args.save_tf:
@@ -327,145 +287,14 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    t_start = time.perf_counter()
-    out_dir = Path(args.out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"--out {out_dir}: exists and is not a folder")
-    volume = _load_volume(args.scene)
-    palette = pj.default_palette(volume, args.groups)
-    m = palette.num_groups
-    cfg = pj.RenderConfig(step=args.step, early_stop=args.early_stop)
-    n = volume.max_samples(args.step)
-    w, h = args.size
+    from pixorjax.demo import DemoConfig, run_demo
 
-    views = pj.sphere_views(args.views)
-    cams = [pj.Camera.orbit(float(az), float(el), args.distance, fov=args.fov, size=(w, h),
-                            orthographic=args.ortho) for az, el in views]
-    keys = jax.random.split(jax.random.key(args.seed), args.tfs + 1)
-    tfs = [pj.random_tf(keys[j], palette, alpha_max=args.alpha_max) for j in range(args.tfs)]
-    new_colors = pj.random_tf(keys[args.tfs], palette).colors  # recolour check palette
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tf_files = []
-    for j, tf in enumerate(tfs):
-        name = f"tf{j}.json"
-        pj.save_tf(tf, out_dir / name)
-        tf_files.append(name)
-
-    print(f"demo: {volume.name} {tuple(volume.data.shape)} [z, y, x], {m} groups, "
-          f"n = {n} samples per ray, {args.views} views x {args.tfs} TFs at {w}x{h}",
-          flush=True)
-
-    # One sampling pass per view: the background rays (no sample of any group).
-    sample_exe, sample_compile_s = _compile(_jitted(pj.make_sample_fn, cfg), volume, cams[0],
-                                            palette.edges)
-    view_records, samples0 = [], None
-    for i, cam in enumerate(cams):
-        samples, sample_s = _timed(sample_exe, volume, cam, palette.edges)
-        if i == 0:
-            samples0 = samples
-        view_records.append({
-            "index": i, "azimuth": float(views[i, 0]), "elevation": float(views[i, 1]),
-            "background_fraction": float(samples.background(palette.edges).mean()),
-            "sample_s": sample_s,
-        })
-        del samples
-
-    # Exact renders.
-    render_exe, render_compile_s = _compile(_jitted(pj.make_render_fn, cfg), volume, cams[0],
-                                            tfs[0])
-    images = []
-    for i, cam in enumerate(cams):
-        for j, tf in enumerate(tfs):
-            image, render_s = _timed(render_exe, volume, cam, tf)
-            name = f"view{i}_tf{j}.png"
-            pj.save_png(out_dir / name, image)
-            images.append({
-                "file": name, "view": i, "azimuth": view_records[i]["azimuth"],
-                "elevation": view_records[i]["elevation"], "tf": tf_files[j],
-                "render_s": render_s,
-                "background_fraction": view_records[i]["background_fraction"],
-                "transparent_fraction": float(np.mean(np.asarray(image[..., 3]) == 0.0)),
-            })
-            print(f"  {name}: {render_s:.3f} s", flush=True)
-
-    # Eq. 2 check on view 0, TF 0: contributions once, then recolour to new colours and
-    # compare with (a) the exact recomposite of the same cached samples and (b) a full
-    # render. (b) can differ on a few pixels whose samples sit within float rounding of a
-    # group edge: the full renderer recomputes the sample positions, so such a sample may
-    # fall into the neighbouring group; "pixels_over_tol" counts them.
-    values = samples0.values
-    contrib_exe, contrib_compile_s = _compile(_jitted(pj.make_contributions_fn, cfg), values,
-                                              tfs[0])
-    (contrib, trans, _counts), contrib_s = _timed(contrib_exe, values, tfs[0])
-    recolor_exe, _ = _compile(_jitted_recolor(), contrib, new_colors)
-    recolored = np.asarray(recolor_exe(contrib, new_colors)).reshape(h, w, 3)
-    recolor_s = _median_time(recolor_exe, contrib, new_colors, repeats=RECOLOR_REPEATS)
-    eq2_alpha = (1.0 - np.asarray(trans)).reshape(h, w)
-    tf_new = tfs[0].with_colors(new_colors)
-    fg = pj.foreground(samples0, palette.edges)
-    recomp_exe, _ = _compile(_jitted(pj.make_recomposite_fn, cfg), fg, tf_new)
-    recomp = np.asarray(recomp_exe(fg, tf_new)).reshape(h, w, 4)
-    recomp_s = _median_time(recomp_exe, fg, tf_new, repeats=FULL_REPEATS)
-    full = np.asarray(render_exe(volume, cams[0], tf_new))
-    full_s = _median_time(render_exe, volume, cams[0], tf_new, repeats=FULL_REPEATS)
-    pj.save_png(out_dir / "view0_tf0_recolored.png", full)
-
-    def diff(ref):  # float, per-pixel max abs difference of Eq. 2 RGBA against ref, [H, W]
-        return np.maximum(np.abs(recolored - ref[..., :3]).max(-1),
-                          np.abs(eq2_alpha - ref[..., 3]))
-
-    d_full, d_recomp = diff(full), diff(recomp)
-    recolor_record = {
-        "view": 0, "tf": tf_files[0],
-        "colors_key": f"split(key({args.seed}), {args.tfs + 1})[{args.tfs}]",
-        "image": "view0_tf0_recolored.png",
-        "max_abs_diff": float(d_full.max()),
-        "tolerance": RECOLOR_TOL,
-        "pixels_over_tol": int((d_full > RECOLOR_TOL).sum()),
-        "fraction_over_tol": float((d_full > RECOLOR_TOL).mean()),
-        "max_abs_diff_recomposite": float(d_recomp.max()),
-        "contributions_s": contrib_s,
-        "recolor_s": recolor_s,
-        "full_render_s": full_s,
-        "recomposite_s": recomp_s,
-        "speedup_vs_full": full_s / recolor_s if recolor_s > 0 else None,
-        "speedup_vs_recomposite": recomp_s / recolor_s if recolor_s > 0 else None,
-    }
-
-    report = {
-        "pixorjax_version": pj.__version__,
-        "backend": jax.default_backend(),
-        "device": str(jax.devices()[0].device_kind),
-        "scene": volume.name,
-        "volume_shape_zyx": [int(s) for s in volume.data.shape],
-        "groups": m,
-        "palette_edges": [float(e) for e in np.asarray(palette.edges)],
-        "samples_per_ray": n,
-        "step": args.step,
-        "early_stop": args.early_stop,
-        "image_size": [w, h],
-        "camera": {"distance": args.distance, "fov": args.fov, "orthographic": args.ortho},
-        "seed": args.seed,
-        "alpha_max": args.alpha_max,
-        "compile_s": {"sample": sample_compile_s, "render": render_compile_s,
-                      "contributions": contrib_compile_s},
-        "views": view_records,
-        "tfs": tf_files,
-        "images": images,
-        "recolor_check": recolor_record,
-        "total_s": time.perf_counter() - t_start,
-    }
-    _write_json(out_dir / "report.json", report)
-    rc = recolor_record
-    print(f"  Eq. 2 recolour (view 0, tf0): max |diff| {rc['max_abs_diff_recomposite']:.1e} vs "
-          f"exact recomposite, {rc['max_abs_diff']:.1e} vs full render "
-          f"({rc['pixels_over_tol']} of {w * h} pixels over {RECOLOR_TOL:g})")
-    print(f"  recolour {recolor_s * 1e3:.2f} ms vs full render {full_s * 1e3:.1f} ms "
-          f"({full_s / recolor_s:.0f}x) and recomposite {recomp_s * 1e3:.1f} ms")
-    print(f"  total {report['total_s']:.1f} s; report.json, {len(images)} images, "
-          f"{len(tf_files)} TFs in")
-    print(out_dir.resolve())
+    cfg = DemoConfig(scene=args.scene, views=args.views, tfs=args.tfs, size=tuple(args.size),
+                     seed=args.seed, alpha_max=args.alpha_max, groups=args.groups,
+                     step=args.step, early_stop=args.early_stop, distance=args.distance,
+                     fov=args.fov, ortho=args.ortho)
+    run_demo(cfg, args.out, volume=_load_volume(args.scene),
+             log=functools.partial(print, flush=True))
     return 0
 
 

@@ -266,8 +266,10 @@ def make_contributions_fn(cfg: RenderConfig = RenderConfig()):
 # --------------------------------------------------------------------------- convenience
 
 @functools.lru_cache(maxsize=32)
-def _cached_render_fn(cfg: RenderConfig):
-    return make_render_fn(cfg)
+def cached_fn(factory, cfg: RenderConfig):
+    """``factory(cfg)`` built once per (factory, config), so that repeated calls (CLI,
+    notebooks, tests) reuse the compiled function."""
+    return factory(cfg)
 
 
 def render(volume: Volume, camera: Camera, tf: TransferFunction, **settings) -> jnp.ndarray:
@@ -278,4 +280,4 @@ def render(volume: Volume, camera: Camera, tf: TransferFunction, **settings) -> 
     """
     if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tf)):
         check_tf(tf)
-    return _cached_render_fn(RenderConfig(**settings))(volume, camera, tf)
+    return cached_fn(make_render_fn, RenderConfig(**settings))(volume, camera, tf)
