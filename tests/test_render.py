@@ -392,3 +392,20 @@ def test_bucket_positions_is_a_stable_counting_sort(r, b):
     want = np.empty(r, int)
     want[np.argsort(keys, kind="stable")] = np.arange(r)
     np.testing.assert_array_equal(pos, want)
+
+
+def test_peak_memory_is_bounded_by_the_chunk(scene):
+    """XLA's compiled temp memory: O(rays x a few words) + O(chunk x block), never
+    O(rays x n) as a whole-image [R, n] sample array would be."""
+    vol, pal = scene
+    tf = _tf(pal, 7)
+    step = 0.25
+    n = vol.max_samples(step)
+
+    def temp_bytes(size, chunk):
+        fn = make_render_fn(RenderConfig(chunk=chunk, step=step))
+        return fn.lower(vol, _cam(size), tf).compile().memory_analysis().temp_size_in_bytes
+
+    assert temp_bytes(64, 128) < temp_bytes(64, 4096)  # the chunk sets the working set
+    per_ray = (temp_bytes(128, 128) - temp_bytes(64, 128)) / (128 * 128 - 64 * 64)
+    assert per_ray < 0.5 * n * 4  # bytes per extra ray: far below one float per sample
