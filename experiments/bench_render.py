@@ -46,6 +46,10 @@ def dvr_figures(vol, size, repeats, key):
                          repeats=repeats)
     t_ert = time_call(pj.make_render_fn(RenderConfig(early_stop=1e-2)), vol, cam, tf,
                       repeats=repeats)
+    # The empty-space settings, swept: (brick voxels, probe spacing in bricks) -> seconds.
+    sweep = {f"brick{b}_probe{q}": time_call(pj.make_render_fn(RenderConfig(brick=b, probe=q)),
+                                             vol, cam, tf, repeats=repeats)["median_s"]
+             for b, q in ((2, 1), (2, 2), (4, 1), (4, 2), (8, 1))}
     img = render(vol, cam, tf)
     ert_err = float(jnp.abs(pj.make_render_fn(RenderConfig(early_stop=1e-2))(vol, cam, tf)
                             - img).max())
@@ -73,6 +77,7 @@ def dvr_figures(vol, size, repeats, key):
         "dvr_s": t_dvr["median_s"],
         "dvr_no_skip_s": t_noskip["median_s"],
         "dvr_ert_1e-2_s": t_ert["median_s"],
+        "dvr_s_by_empty_space_setting": sweep,
         "ert_1e-2_max_abs_error": ert_err,
         "recomposite_s": t_recomp["median_s"],
         "recolor_s": t_recolor["median_s"],

@@ -13,6 +13,7 @@ value ``PAD`` (below every group, so "no sample", alpha 0).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -218,12 +219,13 @@ def eq4_transmittance(counts, group_alpha, max_samples: int):
 
 # --------------------------------------------------------------------------- empty space
 
-def occupancy(data, threshold, brick: int):
-    """Bricks that may hold a sample at or above ``threshold``, dilated by one brick.
+def occupancy(data, threshold, brick: int, dilation: int = 1):
+    """Bricks that may hold a sample at or above ``threshold``, dilated by ``dilation``
+    bricks.
 
     A trilinear sample inside brick b only reads voxels in [b B, (b + 1) B] per axis, so
     the brick's max over that range bounds it; the dilation covers samples between two
-    coarse probes of :func:`ray_ranges`.
+    probes of :func:`ray_ranges`.
 
     Returns:
       bool, [ceil(Z / B), ceil(Y / B), ceil(X / B)].
@@ -242,14 +244,15 @@ def occupancy(data, threshold, brick: int):
             for dx in (0, 1):
                 mx = jnp.maximum(mx, nxt[dz:dz + gz, dy:dy + gy, dx:dx + gx])
     occ = mx >= threshold
-    # dilate by one brick in every direction
-    o = jnp.pad(occ, ((1, 1), (1, 1), (1, 1)))
-    out = occ
-    for dz in (0, 1, 2):
-        for dy in (0, 1, 2):
-            for dx in (0, 1, 2):
-                out = out | o[dz:dz + gz, dy:dy + gy, dx:dx + gx]
-    return out
+    # dilate by ``dilation`` bricks in every direction (separably, one axis at a time)
+    d = dilation
+    for axis, size in enumerate((gz, gy, gx)):
+        pad = [(0, 0)] * 3
+        pad[axis] = (d, d)
+        o = jnp.pad(occ, pad)
+        occ = functools.reduce(jnp.logical_or, [jax.lax.slice_in_dim(o, i, i + size, axis=axis)
+                                                for i in range(2 * d + 1)])
+    return occ
 
 
 def _probe(occ, brick: int, geom: RayGeometry, base, stride: int, count: int):
@@ -277,13 +280,15 @@ def _probe(occ, brick: int, geom: RayGeometry, base, stride: int, count: int):
     return jax.lax.fori_loop(0, count, step, init)
 
 
-def ray_ranges(data, threshold, geom: RayGeometry, brick: int, step: float, n_max: int):
+def ray_ranges(data, threshold, geom: RayGeometry, brick: int, step: float, n_max: int,
+               probe: int = 1):
     """Per-ray sample range [first, last) that holds every sample at or above ``threshold``.
 
     Every sample outside the range is "no sample", so skipping it is exact. Probes of the
-    dilated :func:`occupancy` grid spaced ``stride = floor(brick / step)`` samples apart
-    bound the samples (index-space moves per sample are <= step per axis, so a sample
-    between two probes lies in a brick next to the earlier probe's). (A two-level variant
+    :func:`occupancy` grid spaced ``stride = floor(probe * brick / step)`` samples apart
+    bound the samples: index-space moves per sample are <= step per axis, so a sample
+    between two probes lies within ``ceil(stride * step / brick)`` bricks of the earlier
+    probe's, which is the grid's dilation. (A two-level variant
     with coarse bricks first probed less but bounded the ranges more loosely, and was
     slower overall.)
 
@@ -292,12 +297,13 @@ def ray_ranges(data, threshold, geom: RayGeometry, brick: int, step: float, n_ma
       threshold: float, the palette's first edge (values below it are no sample).
       geom: R rays.
       brick, step, n_max: brick size (voxels), sample step (voxel units), n.
+      probe: probe spacing in bricks (fewer probes, a more dilated grid).
 
     Returns:
       first, last: int32, [R] (first == last == 0 for a ray that meets nothing).
     """
-    stride = max(1, int(math.floor(brick / step)))
-    occ = occupancy(data, threshold, brick)
+    stride = max(1, int(math.floor(probe * brick / step)))
+    occ = occupancy(data, threshold, brick, dilation=max(1, math.ceil(stride * step / brick)))
     fp, lp = _probe(occ, brick, geom, jnp.zeros_like(geom.n_valid), stride,
                     -(-n_max // stride) + 1)
     any_hit = lp >= 0

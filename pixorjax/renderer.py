@@ -34,6 +34,7 @@ class RenderConfig:
       block: samples per ray per loop iteration of the marcher.
       skip_empty: skip leading and trailing empty space (exact: only "no sample" is skipped).
       brick: voxels per side of the empty-space bricks.
+      probe: spacing of the empty-space probes along a ray, in bricks.
       differentiable: fixed-length scan (reverse-mode AD) instead of the early-exit loop.
     """
 
@@ -43,6 +44,7 @@ class RenderConfig:
     block: int = 16
     skip_empty: bool = True
     brick: int = 4
+    probe: int = 1
     differentiable: bool = False
 
     def __post_init__(self):
@@ -50,7 +52,7 @@ class RenderConfig:
             raise ValueError(f"step must be > 0 voxel units, got {self.step}")
         if not 0 <= self.early_stop < 1:
             raise ValueError(f"early_stop must be in [0, 1), got {self.early_stop}")
-        for name in ("chunk", "block", "brick"):
+        for name in ("chunk", "block", "brick", "probe"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -114,7 +116,8 @@ def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_ma
     """float32, premultiplied RGBA of every ray, [R, 4]."""
     data = volume.data
     if cfg.skip_empty:
-        first, last = R.ray_ranges(data, tf.edges[0], geom, cfg.brick, cfg.step, n_max)
+        first, last = R.ray_ranges(data, tf.edges[0], geom, cfg.brick, cfg.step, n_max,
+                                       probe=cfg.probe)
     else:
         first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
     sampler = functools.partial(R.trilinear, data)
@@ -174,7 +177,8 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
         rays, geom, n_max = _view_geometry(volume, camera, cfg)
         data = volume.data
         if cfg.skip_empty:
-            first, last = R.ray_ranges(data, edges[0], geom, cfg.brick, cfg.step, n_max)
+            first, last = R.ray_ranges(data, edges[0], geom, cfg.brick, cfg.step, n_max,
+                                           probe=cfg.probe)
         else:
             first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
         sampler = functools.partial(R.trilinear, data)
