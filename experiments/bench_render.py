@@ -25,6 +25,14 @@ from pixorjax.renderer import RenderConfig
 REAL = "vispy_mri_head_256x256x256_uint8.raw"
 
 
+def _error_stats(err):
+    """Per-pixel max abs errors over the foreground pixels: quantiles and counts."""
+    return {"pixels": int(err.size), "p50": float(np.quantile(err, 0.5)),
+            "p999": float(np.quantile(err, 0.999)), "max": float(err.max()),
+            "pixels_over_1e-4": int((err > 1e-4).sum()),
+            "pixels_over_1e-3": int((err > 1e-3).sum())}
+
+
 def dvr_figures(vol, size, repeats, key):
     """DVR, recolour and recomposite timings for one volume and one view."""
     pal = pj.default_palette(vol)
@@ -65,6 +73,8 @@ def dvr_figures(vol, size, repeats, key):
     full_new = pj.make_render_fn(cfg)(vol, cam, tf.with_colors(new_colors)).reshape(-1, 4)
     recolor_err = np.abs(np.asarray(recolor(contrib, new_colors)) - np.asarray(full_new[:, :3]))
     recomp_err = np.abs(np.asarray(recomp(fg, tf)) - np.asarray(img.reshape(-1, 4)))
+    fg_mask = np.zeros(recomp_err.shape[0], bool)
+    fg_mask[np.asarray(fg.index)] = True
     return {
         "volume": vol.name,
         "shape_xyz": list(vol.shape_xyz),
@@ -88,8 +98,8 @@ def dvr_figures(vol, size, repeats, key):
         "msamples_per_s_ert": in_chord / t_ert["median_s"] / 1e6,
         "recolor_speedup": t_dvr["median_s"] / t_recolor["median_s"],
         "recomposite_speedup": t_dvr["median_s"] / t_recomp["median_s"],
-        "recolor_max_abs_error_p999": float(np.quantile(recolor_err.max(-1), 0.999)),
-        "recomposite_max_abs_error_p999": float(np.quantile(recomp_err.max(-1), 0.999)),
+        "recolor_error_foreground": _error_stats(recolor_err.max(-1)[fg_mask]),
+        "recomposite_error_foreground": _error_stats(recomp_err.max(-1)[fg_mask]),
         "_samples": samples,
         "_counts": counts,
     }

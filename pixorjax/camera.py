@@ -67,9 +67,15 @@ class Camera:
           ortho_height: world height of the orthographic view; default covers the box
             diagonal (2 sqrt 3).
         """
-        w, h = (int(s) for s in size)
-        if w < 1 or h < 1:
+        try:
+            w, h = size
+        except (TypeError, ValueError):
+            raise ValueError(f"size must be (width, height), got {size!r}") from None
+        if not all(float(v).is_integer() and v >= 1 for v in (w, h)):
             raise ValueError(f"size must be two positive integers (width, height), got {size}")
+        w, h = int(w), int(h)
+        if ortho_height is not None and not (ortho_height > 0 and math.isfinite(ortho_height)):
+            raise ValueError(f"ortho_height must be > 0, got {ortho_height}")
         if not distance > 0:
             raise ValueError(f"distance must be > 0, got {distance}")
         if not -90.0 < elevation < 90.0:

@@ -445,3 +445,11 @@ def test_sphere_views_deterministic():
 def test_sphere_views_bad_n(n):
     with pytest.raises(ValueError, match="n must be >= 1"):
         sphere_views(n)
+
+
+@pytest.mark.parametrize("kw,match", [({"size": (10.5, 10)}, "size"), ({"size": 5}, "size"),
+                                      ({"orthographic": True, "ortho_height": 0.0},
+                                       "ortho_height")])
+def test_orbit_rejects_fractional_size_and_bad_ortho_height(kw, match):
+    with pytest.raises(ValueError, match=match):
+        Camera.orbit(0.0, 0.0, 4.0, **kw)
