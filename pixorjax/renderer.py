@@ -34,7 +34,9 @@ class RenderConfig:
       block: samples per ray per loop iteration of the marcher.
       skip_empty: skip leading and trailing empty space (exact: only "no sample" is skipped).
       brick: voxels per side of the empty-space bricks.
-      probe: spacing of the empty-space probes along a ray, in bricks.
+      probe: spacing of the empty-space probes along a ray, in bricks. The defaults
+        (2, 2) were the fastest on the default scene in the sweep that
+        experiments/bench_render.py prints (``dvr_s_by_empty_space_setting``).
       differentiable: fixed-length scan (reverse-mode AD) instead of the early-exit loop.
     """
 
@@ -43,8 +45,8 @@ class RenderConfig:
     chunk: int = 8192
     block: int = 16
     skip_empty: bool = True
-    brick: int = 4
-    probe: int = 1
+    brick: int = 2
+    probe: int = 2
     differentiable: bool = False
 
     def __post_init__(self):
