@@ -200,25 +200,44 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
 
 @struct.dataclass
 class ForegroundSamples:
-    """The cached samples of a view's non-background rays (background rays are memoized:
-    they stay transparent under every TF of the same partition).
+    """The cached samples of a view's non-background rays, packed for re-rendering.
+
+    Background rays are memoized (they stay transparent under every TF of the same
+    partition). Each kept ray's samples are shifted to start at its first sample of any
+    group (what precedes it has alpha 0 under every TF, so compositing is unchanged) and
+    rays are ordered by their number of samples, so chunks of rays end together.
 
     Attributes:
-      values: float32, sample values of the foreground rays, [F, n].
-      index: int32, their ray (pixel) indices in the view, [F].
+      values: float32, shifted sample values (``dvr.PAD`` after each ray's end), [F, L].
+      length: int32, samples from the first to the last sample of any group, [F].
+      index: int32, the ray (pixel) index of each row in the view, [F].
       num_rays: static, R, rays of the whole view.
     """
 
     values: jnp.ndarray
+    length: jnp.ndarray
     index: jnp.ndarray
     num_rays: int = struct.field(pytree_node=False, default=0)
 
 
 def foreground(samples: ViewSamples, edges) -> ForegroundSamples:
-    """Keep the rays of ``samples`` that meet at least one sample (host-side compaction)."""
-    fg = np.flatnonzero(~np.asarray(samples.background(edges)))
-    return ForegroundSamples(values=samples.values[fg], index=jnp.asarray(fg, jnp.int32),
-                             num_rays=int(samples.values.shape[0]))
+    """Pack the rays of ``samples`` that meet at least one sample (host-side, numpy)."""
+    values = np.asarray(samples.values)
+    is_sample = values >= float(np.asarray(edges)[0])
+    keep = np.flatnonzero(is_sample.any(axis=1))
+    is_sample = is_sample[keep]
+    n = values.shape[1]
+    first = is_sample.argmax(axis=1)
+    length = n - is_sample[:, ::-1].argmax(axis=1) - first
+    order = np.argsort(length, kind="stable")
+    keep, first, length = keep[order], first[order], length[order]
+    width = int(length.max()) if keep.size else 0
+    cols = first[:, None] + np.arange(width)[None, :]
+    shifted = np.take_along_axis(values[keep], np.minimum(cols, n - 1), axis=1)
+    shifted = np.where(np.arange(width)[None, :] < length[:, None], shifted, R.PAD)
+    return ForegroundSamples(values=jnp.asarray(shifted, jnp.float32),
+                             length=jnp.asarray(length, jnp.int32),
+                             index=jnp.asarray(keep, jnp.int32), num_rays=int(values.shape[0]))
 
 
 def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
@@ -226,27 +245,39 @@ def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
     ``fn(fg: ForegroundSamples, tf) -> float32 RGBA [R, 4]`` (background rays stay 0).
 
     The honest time reference for every later speed claim: the same Eq. 1 result as a
-    full render, at the cost of classification and compositing of the foreground rays.
+    full render, at the cost of classifying and compositing the foreground rays' samples
+    (each chunk stops at its longest ray, or once every ray terminated with early_stop).
     """
 
     def fn(fg: ForegroundSamples, tf: TransferFunction):
-        values = fg.values
-        n = values.shape[-1]
-        pad = (-n) % cfg.block
-        vals = jnp.pad(values, ((0, 0), (0, pad)), constant_values=R.PAD) if pad else values
+        width = fg.values.shape[-1]
+        pad = (-width) % cfg.block + cfg.block  # room for a last dynamic slice
+        vals = jnp.pad(fg.values, ((0, 0), (0, pad)), constant_values=R.PAD)
 
-        def one(v):
-            blocks = v.reshape(v.shape[0], -1, cfg.block).transpose(1, 0, 2)  # [B, C, S]
-            init = (jnp.zeros((v.shape[0], 3), jnp.float32), jnp.ones((v.shape[0],)))
+        def one(xs):
+            v, length = xs
+            c = v.shape[0]
+            init = (jnp.int32(0), jnp.zeros((c, 3), jnp.float32), jnp.ones((c,), jnp.float32))
+            end = jnp.max(length)
 
-            def body(carry, vb):
+            def cond(state):
+                j0, _, trans = state
+                go = j0 < end
+                if cfg.early_stop > 0:
+                    go = go & jnp.any((trans >= cfg.early_stop) & (j0 < length))
+                return go
+
+            def body(state):
+                j0, rgb, trans = state
+                vb = jax.lax.dynamic_slice_in_dim(v, j0, cfg.block, axis=1)
                 ids, alpha = classify(vb, tf)
-                return R.composite_block(*carry, ids, alpha, tf.colors, cfg.early_stop), None
+                rgb, trans = R.composite_block(rgb, trans, ids, alpha, tf.colors, cfg.early_stop)
+                return j0 + cfg.block, rgb, trans
 
-            (rgb, trans), _ = jax.lax.scan(body, init, blocks)
+            _, rgb, trans = jax.lax.while_loop(cond, body, init)
             return jnp.concatenate([rgb, (1.0 - trans)[:, None]], axis=-1)
 
-        rgba = _chunked(one, vals, cfg.chunk, R.PAD)
+        rgba = _chunked(one, (vals, fg.length), cfg.chunk, (R.PAD, 0))
         return jnp.zeros((fg.num_rays, 4), jnp.float32).at[fg.index].set(rgba)
 
     return jax.jit(fn)

@@ -253,12 +253,23 @@ def test_samples_recomposite_and_recolor_equal_render(scene):
     assert vs.values.shape == (cam.num_rays, vol.max_samples(1.0))
     fg = pj.foreground(vs, tf.edges)
     assert 0 < fg.values.shape[0] < cam.num_rays
+    # Packing: each row holds the ray's samples from its first to its last group sample.
+    vals, e0 = np.asarray(vs.values), float(tf.edges[0])
+    for row in (0, fg.values.shape[0] // 2, fg.values.shape[0] - 1):
+        ray = vals[int(fg.index[row])]
+        hits = np.flatnonzero(ray >= e0)
+        seg = ray[hits[0]:hits[-1] + 1]
+        assert int(fg.length[row]) == seg.size
+        np.testing.assert_array_equal(np.asarray(fg.values[row, :seg.size]), seg)
+        assert np.all(np.asarray(fg.values[row, seg.size:]) == R.PAD)
     rec = np.asarray(pj.make_recomposite_fn(cfg)(fg, tf))
     diff = np.abs(rec - img).max(-1)
     assert np.mean(diff > 1e-5) <= 0.01 and np.quantile(diff, 0.99) < 1e-5
     contrib, trans, counts = pj.make_contributions_fn(cfg)(vs.values, tf)
     np.testing.assert_allclose(1 - np.asarray(trans), rec[:, 3], atol=1e-5)
     np.testing.assert_allclose(np.asarray(R.recolor(contrib, tf.colors)), rec[:, :3], atol=1e-5)
+    ert = np.asarray(pj.make_recomposite_fn(RenderConfig(early_stop=1e-2))(fg, tf))
+    assert np.abs(ert - rec).max() <= 1e-2 + 1e-6
     # Any new palette: recolour from cached contributions == full render with it.
     new = tf.with_colors(jax.random.uniform(jax.random.key(9), tf.colors.shape))
     full = np.asarray(pj.render(vol, cam, new)).reshape(-1, 4)
