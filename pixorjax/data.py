@@ -1,0 +1,177 @@
+"""Training data for PixOrNet+OpNet: ray patterns from many views, and test cases.
+
+A *ray pattern* is the colour-group id of every sample along a ray (paper Sec. 3.2), int8
+[n] with 0 for "no sample" and as padding. A *test case* (Sec. 4.1) is a pattern drawn
+from the pool plus alphas: each colour group draws a range [a, b] in [0, 1], and every
+occurrence of the group gets an alpha drawn uniformly in [a, b]. Its targets are the
+exact per-group alpha contributions (Eq. 2) and 1 - alpha_acc, computed with the
+renderer's own maths (:func:`pixorjax.dvr.group_contributions`).
+
+Test cases are addressed by an integer id and generated on the fly from
+``fold_in(key, id)``, so millions of them never sit in memory and the same (key, id)
+always gives the same case. Ids are split 4:1:1 into train / validation / test.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pixorjax import dvr
+from pixorjax.camera import Camera, sphere_views
+from pixorjax.renderer import RenderConfig, cached_fn, make_sample_fn
+from pixorjax.tf import Palette
+
+
+@dataclasses.dataclass(frozen=True)
+class PatternConfig:
+    """How ray patterns are collected.
+
+    Attributes:
+      views: camera positions spread evenly over the sphere (Fibonacci lattice).
+      size: image side in pixels for each view (one ray per pixel).
+      distance: camera distance from the centre, world units.
+      step: sample step in voxel units (fixes n with the scene).
+      align: "first" shifts each pattern to start at its first sample of any group
+        (leading no-sample samples carry nothing: alpha 0 under every TF), "entry" keeps
+        samples indexed from the box entry as the paper does.
+    """
+
+    views: int = 24
+    size: int = 128
+    distance: float = 3.5
+    step: float = 1.0
+    align: str = "first"
+
+    def __post_init__(self):
+        if self.views < 1 or self.size < 1:
+            raise ValueError(f"views and size must be >= 1, got {self.views}, {self.size}")
+        if self.align not in ("first", "entry"):
+            raise ValueError(f"align must be 'first' or 'entry', got {self.align!r}")
+
+
+def align_first(pattern: np.ndarray) -> np.ndarray:
+    """Shift each row so that it starts at its first non-zero id (zero-padded), [P, n]."""
+    p = np.asarray(pattern)
+    nz = p != 0
+    first = np.where(nz.any(1), nz.argmax(1), 0)
+    cols = first[:, None] + np.arange(p.shape[1])[None, :]
+    out = np.take_along_axis(p, np.minimum(cols, p.shape[1] - 1), axis=1)
+    return np.where(cols < p.shape[1], out, 0).astype(p.dtype)
+
+
+def collect_patterns(volume, palette: Palette, cfg: PatternConfig = PatternConfig(), *,
+                     progress=None) -> np.ndarray:
+    """The unique non-background ray patterns seen from ``cfg.views`` views.
+
+    Args:
+      volume: the scene.
+      palette: the colour-group partition (its edges define the ids).
+      cfg: views, image size, step, alignment.
+      progress: optional callable ``progress(done, total)`` after each view.
+
+    Returns:
+      int8, unique patterns (rows sorted lexicographically), [P, n] with
+      n = ``volume.max_samples(cfg.step)``.
+    """
+    m = palette.num_groups
+    if m > 127:
+        raise ValueError(f"at most 127 colour groups fit int8 patterns, got {m}")
+    sample = cached_fn(make_sample_fn, RenderConfig(step=cfg.step))
+    edges = palette.edges
+    found = []
+    views = sphere_views(cfg.views)
+    for i, (az, el) in enumerate(views):
+        cam = Camera.orbit(float(az), float(el), cfg.distance, size=(cfg.size, cfg.size))
+        samples = sample(volume, cam, edges)
+        pat = np.asarray(samples.pattern(edges), np.int8)
+        pat = pat[(pat != 0).any(axis=1)]  # background rays carry no pattern
+        if cfg.align == "first":
+            pat = align_first(pat)
+        found.append(np.unique(pat, axis=0))
+        if progress is not None:
+            progress(i + 1, len(views))
+    n = volume.max_samples(cfg.step)
+    if not found or sum(f.shape[0] for f in found) == 0:
+        return np.zeros((0, n), np.int8)
+    return np.unique(np.concatenate(found), axis=0)
+
+
+# --------------------------------------------------------------------------- test cases
+
+SPLITS = ("train", "validation", "test")
+
+
+def split_ids(num_cases: int, split: str) -> np.ndarray:
+    """Case ids of a split, 4:1:1 over ``0 .. num_cases - 1``, int64 [N_split]."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if num_cases < 6:
+        raise ValueError(f"need at least 6 test cases for a 4:1:1 split, got {num_cases}")
+    a, b = (4 * num_cases) // 6, (5 * num_cases) // 6
+    lo, hi = {"train": (0, a), "validation": (a, b), "test": (b, num_cases)}[split]
+    return np.arange(lo, hi)
+
+
+def test_case(key: jax.Array, case_id, pool, m: int):
+    """One test case, for vmap.
+
+    Args:
+      key: base key of the data set.
+      case_id: int, the case's id.
+      pool: int8, unique patterns, [P, n].
+      m: static, number of groups.
+
+    Returns:
+      pattern: int32, [n]; alphas: float32, [n]; target: float32, m contributions then
+      1 - alpha_acc, [m + 1]; ranges: float32, each group's [a, b], [m, 2].
+    """
+    k = jax.random.fold_in(key, case_id)
+    kp, kr, ka = jax.random.split(k, 3)
+    pattern = pool[jax.random.randint(kp, (), 0, pool.shape[0])].astype(jnp.int32)
+    ranges = jnp.sort(jax.random.uniform(kr, (m, 2)), axis=-1)
+    lo = jnp.concatenate([jnp.zeros(1), ranges[:, 0]])[pattern]
+    hi = jnp.concatenate([jnp.zeros(1), ranges[:, 1]])[pattern]
+    alphas = lo + (hi - lo) * jax.random.uniform(ka, pattern.shape)
+    alphas = jnp.where(pattern > 0, alphas, 0.0)
+    contrib, trans = dvr.group_contributions(pattern, alphas, m)
+    return pattern, alphas, jnp.concatenate([contrib, trans[None]]), ranges
+
+
+@functools.lru_cache(maxsize=8)
+def make_batch_fn(m: int):
+    """``fn(key, case_ids [B], pool [P, n]) -> (patterns, alphas, targets, ranges)``,
+    the vmapped :func:`test_case`, jitted once per m."""
+    return jax.jit(jax.vmap(lambda key, i, pool: test_case(key, i, pool, m),
+                            in_axes=(None, 0, None)))
+
+
+def batches(key: jax.Array, pool, m: int, num_cases: int, split: str, batch: int, *,
+            shuffle_key: jax.Array | None = None):
+    """Yield (patterns, alphas, targets) batches of a split, generated on the fly.
+
+    Args:
+      key: base key of the data set (fixes every case).
+      pool: int8, unique patterns, [P, n].
+      m: number of colour groups.
+      num_cases: total test cases across the three splits.
+      split: "train", "validation" or "test".
+      batch: cases per batch (the last batch may be smaller).
+      shuffle_key: if given, the split's ids are visited in a permutation drawn from it
+        (a new key per epoch gives a new order); otherwise in order.
+    """
+    ids = split_ids(num_cases, split)
+    if shuffle_key is not None:
+        ids = np.asarray(jax.random.permutation(shuffle_key, ids))
+    if pool.shape[0] == 0:
+        raise ValueError("the pattern pool is empty")
+    fn = make_batch_fn(m)
+    pool_j = jnp.asarray(pool)
+    for s in range(0, ids.size, batch):
+        p, a, t, _ = fn(key, jnp.asarray(ids[s:s + batch]), pool_j)
+        yield p, a, t
+
