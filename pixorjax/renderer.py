@@ -113,15 +113,18 @@ def _chunked(fn, trees, chunk: int, fill):
     return jax.tree.map(lambda y: y.reshape((n * c,) + y.shape[2:])[:r], out)
 
 
+def _ranges(data, threshold, geom: R.RayGeometry, n_max: int, cfg: RenderConfig):
+    """Per-ray [first, last) sample range: exact empty-space skipping, or the chord."""
+    if cfg.skip_empty:
+        return R.ray_ranges(data, threshold, geom, cfg.brick, cfg.step, n_max, probe=cfg.probe)
+    return jnp.zeros_like(geom.n_valid), geom.n_valid
+
+
 def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_max: int,
                  cfg: RenderConfig):
     """float32, premultiplied RGBA of every ray, [R, 4]."""
     data = volume.data
-    if cfg.skip_empty:
-        first, last = R.ray_ranges(data, tf.edges[0], geom, cfg.brick, cfg.step, n_max,
-                                       probe=cfg.probe)
-    else:
-        first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
+    first, last = _ranges(data, tf.edges[0], geom, n_max, cfg)
     sampler = functools.partial(R.trilinear, data)
     # Chunks of rays with similar lengths (in blocks) finish their loops together.
     n_blocks = -(-n_max // cfg.block)
@@ -178,11 +181,7 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
     def fn(volume: Volume, camera: Camera, edges):
         rays, geom, n_max = _view_geometry(volume, camera, cfg)
         data = volume.data
-        if cfg.skip_empty:
-            first, last = R.ray_ranges(data, edges[0], geom, cfg.brick, cfg.step, n_max,
-                                           probe=cfg.probe)
-        else:
-            first, last = jnp.zeros_like(geom.n_valid), geom.n_valid
+        first, last = _ranges(data, edges[0], geom, n_max, cfg)
         sampler = functools.partial(R.trilinear, data)
 
         def one(xs):

@@ -238,7 +238,7 @@ def classify(values, tf: TransferFunction):
 
     The group parameters come from small-table gathers. (A chain of m selects is faster
     on CPU for whole [R, n] arrays but slower inside the renderer's marching loop, which
-    is what matters; measured with experiments/bench_render.py.)
+    is what matters; measured with throwaway timing scripts during development.)
     """
     edges = tf.edges
     m = tf.colors.shape[-2]
