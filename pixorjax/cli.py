@@ -1,4 +1,5 @@
-"""Command-line entry point: ``pixorjax render | demo | info`` and ``pixorjax --version``.
+"""Command-line entry point: ``pixorjax render | demo | info | train`` and
+``pixorjax --version``.
 
 A thin layer: it parses arguments, calls the library and prints. All maths lives in the
 library modules. Bad input (malformed options, missing or unreadable files, unknown
@@ -194,7 +195,82 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--groups", type=_positive_int, default=None, metavar="M",
                    help="number of colour groups of the palette shown (default: suggested)")
     i.set_defaults(func=_cmd_info)
+    _add_train_parser(sub)
     return parser
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        w = tuple(int(p) for p in text.split(","))
+    except ValueError:
+        w = ()
+    if not w or min(w) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, "
+                                         f"got {text!r}")
+    return w
+
+
+def _add_train_parser(sub) -> None:
+    from pixorjax.data import PatternConfig
+    from pixorjax.evaluate import QualityConfig
+    from pixorjax.models import ModelConfig
+    from pixorjax.train import TrainConfig
+
+    pc, tc, mc, qc = PatternConfig(), TrainConfig(), ModelConfig(1, 1), QualityConfig()
+    t = sub.add_parser(
+        "train", help="train PixOrNet+OpNet on a volume",
+        description="Collect the ray patterns of VOLUME from views over the sphere, train "
+                    "PixOrNet+OpNet on random test cases (early stopping on the validation "
+                    "loss), then score it: contribution errors on the test split (paper "
+                    "Table 2) and the network as the renderer against exact DVR (Table 3). "
+                    "Writes run.json, patterns.npy, checkpoint/ and report.json into --out.")
+    t.add_argument("volume", metavar="VOLUME", help="volume file or scene:NAME")
+    t.add_argument("--out", required=True, metavar="DIR", help="run folder")
+    t.add_argument("--groups", type=_positive_int, default=None, metavar="M",
+                   help="colour groups of the default palette (default: the volume's)")
+    t.add_argument("--resume", action="store_true",
+                   help="continue the run saved in --out (same settings; --epochs and "
+                        "--max-minutes may change)")
+    g = t.add_argument_group("ray patterns")
+    g.add_argument("--views", type=_positive_int, default=pc.views, metavar="V",
+                   help=f"views over the sphere (default {pc.views})")
+    g.add_argument("--size", type=_positive_int, default=pc.size, metavar="N",
+                   help=f"image side per view, one ray per pixel (default {pc.size})")
+    g.add_argument("--step", type=_positive_float, default=pc.step, metavar="S",
+                   help=f"sample spacing in voxel units (default {pc.step:g})")
+    g.add_argument("--align", choices=("first", "entry"), default=pc.align,
+                   help="patterns start at the first sample (default) or at the box entry "
+                        "(the paper)")
+    g = t.add_argument_group("model")
+    g.add_argument("--widths", type=_widths, default=mc.widths, metavar="W,W,L",
+                   help=f"PixOrNet layer widths, the last is the latent size (default "
+                        f"{','.join(map(str, mc.widths))})")
+    g.add_argument("--opnet-widths", type=_widths, default=mc.opnet_widths, metavar="W,W,W",
+                   help=f"OpNet hidden widths (default {','.join(map(str, mc.opnet_widths))})")
+    g = t.add_argument_group("training")
+    g.add_argument("--num-cases", type=_positive_int, default=tc.num_cases, metavar="N",
+                   help=f"test cases over the 4:1:1 splits (default {tc.num_cases})")
+    g.add_argument("--batch", type=_positive_int, default=tc.batch,
+                   help=f"cases per step (default {tc.batch})")
+    g.add_argument("--epochs", type=_positive_int, default=tc.epochs,
+                   help=f"at most this many epochs (default {tc.epochs})")
+    g.add_argument("--patience", type=_positive_int, default=tc.patience,
+                   help=f"early-stopping patience in epochs (default {tc.patience})")
+    g.add_argument("--lr-pixornet", type=_positive_float, default=tc.lr_pixornet,
+                   metavar="LR", help=f"Adam learning rate of PixOrNet (default "
+                                      f"{tc.lr_pixornet:g})")
+    g.add_argument("--lr-opnet", type=_positive_float, default=tc.lr_opnet, metavar="LR",
+                   help=f"Adam learning rate of OpNet (default {tc.lr_opnet:g})")
+    g.add_argument("--max-minutes", type=_positive_float, default=None, metavar="MIN",
+                   help="stop after the epoch that passes this training time")
+    g.add_argument("--seed", type=_int, default=tc.seed, help=f"PRNG seed (default {tc.seed})")
+    g = t.add_argument_group("evaluation")
+    g.add_argument("--no-eval", action="store_true", help="skip the scoring after training")
+    g.add_argument("--eval-tfs", type=_positive_int, default=qc.tfs, metavar="T",
+                   help=f"random TFs per view for Table 3 (default {qc.tfs})")
+    g.add_argument("--eval-size", type=_positive_int, default=qc.size, metavar="N",
+                   help=f"image side for Table 3 (default {qc.size})")
+    t.set_defaults(func=_cmd_train)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -295,6 +371,48 @@ def _cmd_demo(args) -> int:
                      fov=args.fov, ortho=args.ortho)
     run_demo(cfg, args.out, volume=_load_volume(args.scene),
              log=functools.partial(print, flush=True))
+    return 0
+
+
+def _cmd_train(args) -> int:
+    import dataclasses
+    import json
+
+    from pixorjax import evaluate, train
+    from pixorjax.data import PatternConfig
+
+    volume = _load_volume(args.volume)
+    patterns = PatternConfig(views=args.views, size=args.size, step=args.step, align=args.align)
+    cfg = train.TrainConfig(num_cases=args.num_cases, batch=args.batch, epochs=args.epochs,
+                            patience=args.patience, lr_pixornet=args.lr_pixornet,
+                            lr_opnet=args.lr_opnet, seed=args.seed,
+                            max_time_s=None if args.max_minutes is None
+                            else 60.0 * args.max_minutes)
+    model, history, pool, palette = train.train_volume(
+        volume, args.out, groups=args.groups, patterns=patterns, cfg=cfg, resume=args.resume,
+        model={"widths": args.widths, "opnet_widths": args.opnet_widths})
+    out = Path(args.out)
+    best = min(history, key=lambda h: h["val_loss"]) if history else None
+    print(f"{len(pool)} unique ray patterns (n = {model.cfg.samples}); "
+          f"{len(history)} epochs in {history[-1]['seconds']:.0f} s; best validation loss "
+          f"{best['val_loss']:.3g} (epoch {best['epoch']})" if history else "no epoch run")
+    print(out / "checkpoint")
+    if args.no_eval:
+        return 0
+    errors = evaluate.contribution_errors(model, pool, train.data_key(cfg.seed), cfg.num_cases)
+    qcfg = dataclasses.replace(evaluate.QualityConfig(), tfs=args.eval_tfs, size=args.eval_size)
+    quality = evaluate.network_quality(model, volume, palette, qcfg, step=args.step,
+                                       align=args.align)
+    report = {"volume": volume.name, "unique_patterns": int(len(pool)), "epochs": len(history),
+              "training_seconds": history[-1]["seconds"] if history else 0.0,
+              "table2": errors, "table3": quality}
+    tmp = out / "report.json.tmp"
+    tmp.write_text(json.dumps(report, indent=1))
+    tmp.replace(out / "report.json")
+    print(f"Table 2: |error| mean {errors['mean']:.3g}, variance {errors['variance']:.3g}; "
+          f"Table 3: PSNR median {quality['psnr_median']:.2f} dB (min "
+          f"{quality['psnr_min']:.2f}), SSIM median {quality['ssim_median']:.4f}")
+    print(out / "report.json")
     return 0
 
 

@@ -101,6 +101,17 @@ def collect_patterns(volume, palette: Palette, cfg: PatternConfig = PatternConfi
     return np.unique(np.concatenate(found), axis=0)
 
 
+def trim(pool: np.ndarray) -> np.ndarray:
+    """The pool cut after its last column holding any non-zero id (at least one column).
+
+    Every dropped column is id 0 ("no sample", alpha 0), so test cases and model outputs
+    are unchanged (the networks accept [..., k] inputs with k <= n); only the work shrinks.
+    """
+    pool = np.asarray(pool)
+    cols = np.flatnonzero((pool != 0).any(axis=0))
+    return pool[:, : (int(cols[-1]) + 1 if cols.size else 1)]
+
+
 # --------------------------------------------------------------------------- test cases
 
 SPLITS = ("train", "validation", "test")

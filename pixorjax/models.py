@@ -21,6 +21,14 @@ Design choices:
 * Padding: id-0 ("no sample") entries are ordinary tokens (embedding row 0) and stay in
   the max-pool, as the paper pads patterns with 0 and feeds them through the network;
   no masking is applied.
+* Evaluation (exact, not an approximation): a sample's input depends on its
+  (group id, index) only, so the per-sample layers run once on the (m + 1) x n grid of
+  all such pairs (:meth:`PixOrNet.table`) and each ray gathers its rows before the
+  max-pool. The cost no longer grows with batch x n x width^2 but with batch x n x L
+  (a gather); on the 2-core CPU this made a training step of the default scene about
+  7x faster (throwaway timing during development; ``experiments/train_sweep.py`` reports
+  the step rate). Inputs may be cut after their last non-zero column (k <= n); the
+  missing tail counts as id-0 samples with alpha 0, which gives the same outputs.
 * The last affine layer has no ReLU: its output is max-pooled over the sample axis and
   then passed through the final sigmoid, so the latent lies in (0, 1).
 
@@ -135,27 +143,58 @@ class PixOrNet(nnx.Module):
         """Encode ray patterns.
 
         Args:
-            pattern: int32, colour-group id per sample (0 = no sample, 1..m), [..., n].
+            pattern: int32, colour-group id per sample (0 = no sample, 1..m; other values
+                are clipped into 0..m), [..., k] with k <= n: samples k..n-1 are "no
+                sample", so a batch may be cut after its last non-zero column; the
+                result is the same as for the zero-padded [..., n] pattern.
 
         Returns:
             float32, latent ray encoding in (0, 1), [..., widths[-1]].
         """
         cfg = self.cfg
         pattern = jnp.asarray(pattern)
-        if pattern.ndim < 1 or pattern.shape[-1] != cfg.samples:
+        if pattern.ndim < 1 or not 1 <= pattern.shape[-1] <= cfg.samples:
             raise ValueError(
-                f"pattern must have shape [..., {cfg.samples}], got {pattern.shape}"
+                f"pattern must have shape [..., k] with 1 <= k <= {cfg.samples}, "
+                f"got {pattern.shape}"
             )
-        x = self.embed(pattern.astype(jnp.int32)).astype(jnp.float32)  # [..., n, embed]
+        n, k = cfg.samples, pattern.shape[-1]
+        table = self.table()  # [m + 1, n, L]
+        width = table.shape[-1]
+        flat = table[:, :k].reshape((cfg.groups + 1) * k, width)
+        rows = jnp.clip(pattern.astype(jnp.int32), 0, cfg.groups) * k + jnp.arange(k)
+        # Max-pool over samples. The winning sample per feature is found without
+        # gradient, then re-gathered, so the backward pass scatters [..., L] values into
+        # the table rather than [..., n, L].
+        winner = jnp.argmax(jax.lax.stop_gradient(flat)[rows], axis=-2)  # [..., L]
+        best = jnp.take_along_axis(rows, winner, axis=-1)  # [..., L] table rows
+        pooled = flat[best, jnp.arange(width)]
+        if k < n:  # the cut tail is all id 0: its max is one vector
+            pooled = jnp.maximum(pooled, jnp.max(table[0, k:], axis=0))
+        return jax.nn.sigmoid(pooled)
+
+    def table(self) -> jax.Array:
+        """float32, the per-sample layers' output for every (group id, sample index),
+        [m + 1, n, L].
+
+        The affine-mapping layers act on each sample alone, and a sample's input is a
+        function of (its group id, its index) only, so PixOrNet is evaluated on this
+        (m + 1) x n grid once per call and each ray gathers its n rows: the same network
+        as applying the layers per sample, at a cost independent of the batch size.
+        """
+        cfg = self.cfg
+        emb = self.embed.embedding[...].astype(jnp.float32)  # [m + 1, embed]
         pe = sinusoidal_encoding(cfg.samples, cfg.pos_features)  # [n, P]
-        pe = jnp.broadcast_to(pe, (*x.shape[:-1], cfg.pos_features))
-        h = jnp.concatenate([x, pe], axis=-1)  # [..., n, embed + P]
+        h = jnp.concatenate([
+            jnp.broadcast_to(emb[:, None, :], (cfg.groups + 1, cfg.samples, cfg.embed)),
+            jnp.broadcast_to(pe[None], (cfg.groups + 1, cfg.samples, cfg.pos_features)),
+        ], axis=-1)
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
             h = layer(h)
             if i < last:
                 h = jax.nn.relu(h)
-        return jax.nn.sigmoid(jnp.max(h, axis=-2))  # max-pool over samples
+        return h
 
 
 class OpNet(nnx.Module):
@@ -177,7 +216,8 @@ class OpNet(nnx.Module):
         """Predict per-group alpha contributions.
 
         Args:
-            alphas: float32, alpha value of each sample along the ray, [..., n].
+            alphas: float32, alpha value of each sample along the ray, [..., k] with
+                k <= n; samples k..n-1 have alpha 0 (the same result as zero padding).
             latent: float32, PixOrNet ray encoding, [..., L].
 
         Returns:
@@ -187,19 +227,18 @@ class OpNet(nnx.Module):
         cfg = self.cfg
         alphas = jnp.asarray(alphas, jnp.float32)
         latent = jnp.asarray(latent, jnp.float32)
-        if alphas.ndim < 1 or alphas.shape[-1] != cfg.samples:
-            raise ValueError(f"alphas must have shape [..., {cfg.samples}], got {alphas.shape}")
+        if alphas.ndim < 1 or not 1 <= alphas.shape[-1] <= cfg.samples:
+            raise ValueError(f"alphas must have shape [..., k] with 1 <= k <= {cfg.samples}, "
+                             f"got {alphas.shape}")
         if latent.ndim < 1 or latent.shape[-1] != cfg.latent:
             raise ValueError(f"latent must have shape [..., {cfg.latent}], got {latent.shape}")
-        batch = jnp.broadcast_shapes(alphas.shape[:-1], latent.shape[:-1])
-        h = jnp.concatenate(
-            [
-                jnp.broadcast_to(alphas, (*batch, cfg.samples)),
-                jnp.broadcast_to(latent, (*batch, cfg.latent)),
-            ],
-            axis=-1,
-        )
-        for layer in self.hidden:
+        # First layer on concat(alphas zero-padded to n, latent), without building it:
+        # the kernel's rows for the k given alphas and for the latent, summed.
+        first, k = self.hidden[0], alphas.shape[-1]
+        kernel = first.kernel[...]
+        h = alphas @ kernel[:k] + latent @ kernel[cfg.samples:] + first.bias[...]
+        h = jax.nn.relu(h)
+        for layer in self.hidden[1:]:
             h = jax.nn.relu(layer(h))
         return jax.nn.sigmoid(self.out(h))
 
@@ -216,7 +255,7 @@ class PixOrOpNet(nnx.Module):
         """Latent encoding of ray patterns.
 
         Args:
-            pattern: int32, colour-group id per sample (0 = no sample), [..., n].
+            pattern: int32, colour-group id per sample (0 = no sample), [..., k], k <= n.
 
         Returns:
             float32, latent ray encoding in (0, 1), [..., L].
@@ -227,8 +266,9 @@ class PixOrOpNet(nnx.Module):
         """Predict per-group alpha contributions of rays.
 
         Args:
-            pattern: int32, colour-group id per sample (0 = no sample), [..., n].
-            alphas: float32, alpha value of each sample, [..., n].
+            pattern: int32, colour-group id per sample (0 = no sample), [..., k], k <= n
+                (samples past k are "no sample" with alpha 0).
+            alphas: float32, alpha value of each sample, [..., k].
 
         Returns:
             float32, alpha contributions of groups 1..m then 1 - alpha_acc, [..., m + 1].

@@ -97,8 +97,10 @@ def _view_geometry(volume: Volume, camera: Camera, cfg: RenderConfig):
     return rays, geom, n_max
 
 
-def _chunked(fn, trees, chunk: int, fill):
-    """Apply ``fn`` to ``trees`` (leading axis R) in chunks of ``chunk`` with lax.map."""
+def map_chunks(fn, trees, chunk: int, fill):
+    """Apply ``fn`` to ``trees`` (leading axis R) in chunks of ``chunk`` rays with
+    ``lax.map``, padding the last chunk with ``fill`` (one fill per tree leaf); peak memory
+    follows the chunk, not R. For use inside a jitted function."""
     r = jax.tree.leaves(trees)[0].shape[0]
     c = min(chunk, r)
     n = -(-r // c)
@@ -142,7 +144,7 @@ def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_ma
         return R.march(sampler, tf, g, n_max, block=cfg.block, early_stop=cfg.early_stop,
                        differentiable=cfg.differentiable, first=f, last=la)
 
-    rgba = _chunked(one, per_ray, cfg.chunk, (0.0, 0.0, 0, 0, 0))
+    rgba = map_chunks(one, per_ray, cfg.chunk, (0.0, 0.0, 0, 0, 0))
     return rgba[pos]
 
 
@@ -189,7 +191,7 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
             g = R.RayGeometry(start=start, delta=delta, n_valid=n_valid)
             return R.collect_samples(sampler, g, n_max, block=cfg.block, first=f, last=la)
 
-        values = _chunked(one, (geom.start, geom.delta, geom.n_valid, first, last),
+        values = map_chunks(one, (geom.start, geom.delta, geom.n_valid, first, last),
                           max(1, cfg.chunk // 4), (0.0, 0.0, 0, 0, 0))
         return ViewSamples(values=values, hit=rays.hit, width=camera.width,
                            height=camera.height)
@@ -202,9 +204,10 @@ class ForegroundSamples:
     """The cached samples of a view's non-background rays, packed for re-rendering.
 
     Background rays are memoized (they stay transparent under every TF of the same
-    partition). Each kept ray's samples are shifted to start at its first sample of any
-    group (what precedes it has alpha 0 under every TF, so compositing is unchanged) and
-    rays are ordered by their number of samples, so chunks of rays end together.
+    partition). Each kept ray's samples are shifted (unless ``shift=False``) to start at
+    its first sample of any group (what precedes it has alpha 0 under every TF, so
+    compositing is unchanged) and rays are ordered by their number of samples, so chunks
+    of rays end together.
 
     Attributes:
       values: float32, shifted sample values (``dvr.PAD`` after each ray's end), [F, L].
@@ -219,14 +222,18 @@ class ForegroundSamples:
     num_rays: int = struct.field(pytree_node=False, default=0)
 
 
-def foreground(samples: ViewSamples, edges) -> ForegroundSamples:
-    """Pack the rays of ``samples`` that meet at least one sample (host-side, numpy)."""
+def foreground(samples: ViewSamples, edges, *, shift: bool = True) -> ForegroundSamples:
+    """Pack the rays of ``samples`` that meet at least one sample (host-side, numpy).
+
+    ``shift=False`` keeps each ray's samples indexed from the box entry (the paper's
+    pattern alignment); ``length`` is then the index of the last sample plus one.
+    """
     values = np.asarray(samples.values)
     is_sample = values >= float(np.asarray(edges)[0])
     keep = np.flatnonzero(is_sample.any(axis=1))
     is_sample = is_sample[keep]
     n = values.shape[1]
-    first = is_sample.argmax(axis=1)
+    first = is_sample.argmax(axis=1) if shift else np.zeros(keep.size, np.int64)
     length = n - is_sample[:, ::-1].argmax(axis=1) - first
     order = np.argsort(length, kind="stable")
     keep, first, length = keep[order], first[order], length[order]
@@ -276,7 +283,7 @@ def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
             _, rgb, trans = jax.lax.while_loop(cond, body, init)
             return jnp.concatenate([rgb, (1.0 - trans)[:, None]], axis=-1)
 
-        rgba = _chunked(one, (vals, fg.length), cfg.chunk, (R.PAD, 0))
+        rgba = map_chunks(one, (vals, fg.length), cfg.chunk, (R.PAD, 0))
         return jnp.zeros((fg.num_rays, 4), jnp.float32).at[fg.index].set(rgba)
 
     return jax.jit(fn)
@@ -294,7 +301,7 @@ def make_contributions_fn(cfg: RenderConfig = RenderConfig()):
             contrib, trans = R.group_contributions(ids, alpha, m, cfg.early_stop)
             return contrib, trans, R.group_counts(ids, m)
 
-        return _chunked(one, values, max(1, cfg.chunk // 4), R.PAD)
+        return map_chunks(one, values, max(1, cfg.chunk // 4), R.PAD)
 
     return jax.jit(fn)
 

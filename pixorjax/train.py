@@ -41,6 +41,9 @@ class TrainConfig:
       patience: epochs without an improvement of at least ``min_delta`` before stopping
         (paper 10 and 3e-6).
       lr_pixornet, lr_opnet: Adam learning rates (paper 4e-4 and 8e-5).
+      lr_patience: after this many epochs without improvement both learning rates are
+        multiplied by ``lr_decay`` (reduce on plateau); 0 keeps them constant (the paper).
+      lr_decay: the factor of each reduction, in (0, 1].
       seed: fixes the model initialisation, the test cases and the shuffles.
       max_time_s: optional wall-time budget; training stops after the epoch that passes it.
     """
@@ -52,6 +55,8 @@ class TrainConfig:
     min_delta: float = 3e-6
     lr_pixornet: float = 4e-4
     lr_opnet: float = 8e-5
+    lr_patience: int = 0
+    lr_decay: float = 0.5
     seed: int = 0
     max_time_s: float | None = None
 
@@ -62,10 +67,15 @@ class TrainConfig:
         for name in ("lr_pixornet", "lr_opnet"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.lr_patience < 0:
+            raise ValueError(f"lr_patience must be >= 0, got {self.lr_patience}")
+        if not 0 < self.lr_decay <= 1:
+            raise ValueError(f"lr_decay must be in (0, 1], got {self.lr_decay}")
 
 
-def scene_metadata(volume, palette, step: float) -> dict:
-    """What a checkpoint must match: groups, samples per ray, step, partition, volume."""
+def scene_metadata(volume, palette, step: float, align: str = "first") -> dict:
+    """What a checkpoint must match: groups, samples per ray, step, partition, volume and
+    the pattern alignment (:class:`pixorjax.data.PatternConfig`)."""
     digest = hashlib.sha256(np.asarray(volume.data).tobytes()).hexdigest()[:16]
     return {
         "volume": volume.name,
@@ -75,6 +85,7 @@ def scene_metadata(volume, palette, step: float) -> dict:
         "samples": volume.max_samples(step),
         "step": float(step),
         "edges": [round(float(e), 7) for e in np.asarray(palette.edges)],
+        "align": align,
     }
 
 
@@ -114,73 +125,141 @@ def mean_loss(evaluate, params, pool, m, key, num_cases, split, batch) -> float:
     return total / max(count, 1)
 
 
+def _keys(seed: int):
+    """(init, data, shuffle) keys of a run: the same seed gives the same run."""
+    return jax.random.split(jax.random.key(seed), 3)
+
+
+def data_key(seed: int) -> jax.Array:
+    """The key that fixes every test case of a run with this seed (for evaluation)."""
+    return _keys(seed)[1]
+
+
+# Fields that only bound a run; a resumed run may change them.
+RUN_BOUNDS = ("epochs", "max_time_s")
+
+
 def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
-          out: str | os.PathLike | None = None, progress: bool = True):
+          out: str | os.PathLike | None = None, resume: bool = False, progress: bool = True,
+          callback=None, checkpoint_every_s: float = 60.0):
     """Train a PixOrOpNet on test cases drawn from ``pool``; keep the best model.
 
     Args:
       pool: int8, unique ray patterns, [P, n] with n == model_cfg.samples.
       model_cfg, cfg: model and training settings.
       metadata: :func:`scene_metadata` of the scene (saved with the checkpoint).
-      out: folder for the best checkpoint, its config and the loss history (optional).
+      out: checkpoint folder: the best model, the latest training state, the config and
+        the loss history; written atomically after an improvement once every
+        ``checkpoint_every_s`` seconds and at the end.
+      resume: continue the run saved in ``out`` (same scene, model and training
+        settings except ``epochs`` and ``max_time_s``); the result equals an
+        uninterrupted run. Without a checkpoint in ``out`` it starts afresh.
       progress: show a tqdm bar with train and validation loss.
+      callback: optional ``callback(record, model) -> dict | None`` after each epoch; a
+        returned dict is merged into the epoch's history record. Its time is not counted
+        in the record's ``seconds`` (training wall time).
 
     Returns:
       (model, history): the best model and a list of per-epoch dicts
-      (epoch, train_loss, val_loss, seconds).
+      (epoch, train_loss, val_loss, seconds, steps).
     """
     pool = np.asarray(pool)
     if pool.ndim != 2 or pool.shape[1] != model_cfg.samples:
         raise ValueError(f"pattern pool has shape {pool.shape}, the model expects "
                          f"[P, {model_cfg.samples}]")
+    pool = data.trim(pool)  # same cases and outputs, less work (see data.trim)
     m = model_cfg.groups
-    key = jax.random.key(cfg.seed)
-    k_init, k_data, k_shuffle = jax.random.split(key, 3)
-    model = create_model(model_cfg, k_init)
-    graphdef, p_pix, p_op, rest = _split(model)
-    tx_pix, tx_op = optax.adam(cfg.lr_pixornet), optax.adam(cfg.lr_opnet)
+    k_init, k_data, k_shuffle = _keys(cfg.seed)
+    graphdef, p_pix, p_op, rest = _split(create_model(model_cfg, k_init))
+    adam = optax.inject_hyperparams(optax.adam)  # the rate lives in the optimizer state
+    tx_pix, tx_op = adam(learning_rate=cfg.lr_pixornet), adam(learning_rate=cfg.lr_opnet)
     o_pix, o_op = tx_pix.init(p_pix), tx_op.init(p_op)
+    run = {"epoch": 0, "best_val": math.inf, "stale": 0, "steps": 0, "seconds": 0.0,
+           "lr_scale": 1.0, "since_lr_change": 0}
+    best, history = (p_pix, p_op), []
+    if resume and out is not None and (Path(out) / "config.json").is_file():
+        conf = _check_resumable(out, model_cfg, cfg, metadata)
+        latest, best = _restore_state(out, (p_pix, p_op, o_pix, o_op))
+        p_pix, p_op, o_pix, o_op = latest
+        run, history = conf["run"], conf["history"]
     step, evaluate = make_train_step(graphdef, tx_pix, tx_op)
-    best, best_val, stale, history = (p_pix, p_op), math.inf, 0, []
-    t0 = time.perf_counter()
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=cfg.epochs, desc="training", unit="epoch")
-    for epoch in range(cfg.epochs):
-        losses = []
+        bar = tqdm(total=cfg.epochs, initial=run["epoch"], desc="training", unit="epoch")
+    spent, last_save, stop = 0.0, -math.inf, False  # this call's training seconds
+    while run["epoch"] < cfg.epochs and not stop:
+        t_epoch = time.perf_counter()
+        epoch, losses = run["epoch"], []
         for b in data.batches(k_data, pool, m, cfg.num_cases, "train", cfg.batch,
                               shuffle_key=jax.random.fold_in(k_shuffle, epoch)):
             p_pix, p_op, o_pix, o_op, loss = step(p_pix, p_op, rest, o_pix, o_op, b)
             losses.append(float(loss))
         val = mean_loss(evaluate, (p_pix, p_op, rest), pool, m, k_data, cfg.num_cases,
                         "validation", cfg.batch)
-        history.append({"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": val,
-                        "seconds": time.perf_counter() - t0})
-        if val < best_val - cfg.min_delta:
-            best, best_val, stale = (p_pix, p_op), val, 0
+        run["steps"] += len(losses)
+        run["epoch"] = epoch + 1
+        if val < run["best_val"] - cfg.min_delta:
+            best, run["best_val"], run["stale"], improved = (p_pix, p_op), val, 0, True
         else:
-            stale += 1
+            run["stale"], improved = run["stale"] + 1, False
+        run["since_lr_change"] = 0 if improved else run["since_lr_change"] + 1
+        if cfg.lr_patience and run["since_lr_change"] >= cfg.lr_patience:
+            run["lr_scale"] *= cfg.lr_decay
+            run["since_lr_change"] = 0
+            o_pix = _set_lr(o_pix, cfg.lr_pixornet * run["lr_scale"])
+            o_op = _set_lr(o_op, cfg.lr_opnet * run["lr_scale"])
+        dt = time.perf_counter() - t_epoch
+        stop = run["stale"] >= cfg.patience or (cfg.max_time_s is not None
+                                                and spent + dt > cfg.max_time_s)
+        last = stop or run["epoch"] >= cfg.epochs
+        if out is not None and (last or (improved and spent + dt - last_save
+                                         >= checkpoint_every_s)):
+            record = _record(epoch, losses, val, run, run["seconds"] + dt)
+            save_checkpoint(out, nnx.merge(graphdef, best[0], best[1], rest), model_cfg, cfg,
+                            metadata, history + [record], run=dict(run, seconds=record[
+                                "seconds"]), state=(p_pix, p_op, o_pix, o_op))
+            dt = time.perf_counter() - t_epoch
+            last_save = spent + dt
+        spent += dt
+        run["seconds"] += dt
+        record = _record(epoch, losses, val, run, run["seconds"])
+        if callback is not None:
+            record.update(callback(dict(record), nnx.merge(graphdef, p_pix, p_op, rest))
+                          or {})
+        history.append(record)
         if bar is not None:
-            bar.set_postfix(train=f"{history[-1]['train_loss']:.2e}", val=f"{val:.2e}")
+            bar.set_postfix(train=f"{record['train_loss']:.2e}", val=f"{val:.2e}")
             bar.update(1)
-        if stale >= cfg.patience or (cfg.max_time_s is not None
-                                     and time.perf_counter() - t0 > cfg.max_time_s):
-            break
     if bar is not None:
         bar.close()
-    model = nnx.merge(graphdef, best[0], best[1], rest)
-    if out is not None:
-        save_checkpoint(out, model, model_cfg, cfg, metadata, history)
-    return model, history
+    if out is not None and history and callback is not None:
+        # the history with the callback's fields, next to the final state
+        _rewrite_history(out, history)
+    return nnx.merge(graphdef, best[0], best[1], rest), history
+
+
+def _set_lr(opt_state, lr: float):
+    hp = dict(opt_state.hyperparams)
+    hp["learning_rate"] = jnp.asarray(lr, jnp.asarray(hp["learning_rate"]).dtype)
+    return opt_state._replace(hyperparams=hp)
+
+
+def _record(epoch, losses, val, run, seconds) -> dict:
+    return {"epoch": epoch, "train_loss": float(np.mean(losses)) if losses else math.nan,
+            "val_loss": float(val), "seconds": float(seconds), "steps": run["steps"],
+            "lr_scale": run["lr_scale"]}
 
 
 # --------------------------------------------------------------------------- checkpoints
 
 def save_checkpoint(out, model, model_cfg: ModelConfig, cfg: TrainConfig, metadata: dict,
-                    history=()) -> Path:
-    """Write ``out/`` = orbax params + ``config.json`` atomically (temp folder + rename)."""
+                    history=(), *, run: dict | None = None, state=None) -> Path:
+    """Write ``out/`` atomically (a temporary folder, then renames): ``params/`` (orbax,
+    the model's parameters), ``config.json`` (format, model and training settings, scene
+    metadata, history) and, for resuming, ``state/`` (the latest parameters and optimizer
+    states) with ``run`` (epoch, best validation loss, patience counter) in the JSON."""
     import orbax.checkpoint as ocp
 
     out = Path(out).resolve()
@@ -188,14 +267,15 @@ def save_checkpoint(out, model, model_cfg: ModelConfig, cfg: TrainConfig, metada
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    state = nnx.state(model, nnx.Param)
     ckptr = ocp.StandardCheckpointer()
-    ckptr.save(tmp / "params", nnx.to_pure_dict(state))
+    ckptr.save(tmp / "params", nnx.to_pure_dict(nnx.state(model, nnx.Param)))
+    if state is not None:
+        ckptr.save(tmp / "state", _state_tree(state))
     ckptr.wait_until_finished()
-    (tmp / "config.json").write_text(json.dumps({
-        "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-        "model": dataclasses.asdict(model_cfg), "train": dataclasses.asdict(cfg),
-        "scene": metadata, "history": list(history)}, indent=1))
+    conf = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "model": dataclasses.asdict(model_cfg), "train": dataclasses.asdict(cfg),
+            "scene": metadata, "run": run, "history": list(history)}
+    (tmp / "config.json").write_text(json.dumps(conf, indent=1))
     if out.exists():
         old = out.with_name(out.name + ".old")
         if old.exists():
@@ -208,15 +288,54 @@ def save_checkpoint(out, model, model_cfg: ModelConfig, cfg: TrainConfig, metada
     return out
 
 
-def load_checkpoint(path, metadata: dict | None = None):
-    """Load a checkpoint; refuse one whose scene metadata differs from ``metadata``.
+def _state_tree(state) -> dict:
+    """(p_pix, p_op, o_pix, o_op) as a dict of leaves orbax can store."""
+    return {f"{i:04d}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
 
-    Returns:
-      (model, config dict).
-    """
+
+def _restore_state(out, template):
+    """(latest (p_pix, p_op, o_pix, o_op), best (p_pix, p_op)) from ``out``."""
     import orbax.checkpoint as ocp
 
-    path = Path(path).resolve()
+    out = Path(out).resolve()
+    ckptr = ocp.StandardCheckpointer()
+    leaves, treedef = jax.tree.flatten(template)
+    got = ckptr.restore(out / "state", _state_tree(template))
+    latest = jax.tree.unflatten(treedef, [jnp.asarray(got[f"{i:04d}"])
+                                          for i in range(len(leaves))])
+    model, _ = load_checkpoint(out)
+    _, b_pix, b_op, _ = _split(model)
+    return latest, (b_pix, b_op)
+
+
+def _check_resumable(out, model_cfg: ModelConfig, cfg: TrainConfig, metadata: dict) -> dict:
+    """The checkpoint's config if ``out`` can be resumed with these settings, else raise."""
+    conf = _read_config(Path(out).resolve())
+    _check_scene(out, conf, metadata)
+    if conf.get("run") is None or not (Path(out) / "state").is_dir():
+        raise ValueError(f"{out}: the checkpoint holds no training state to resume from")
+    diff = []
+    want = json.loads(json.dumps(dataclasses.asdict(model_cfg)))
+    diff += [f"model.{k}: checkpoint {conf['model'].get(k)!r} vs {v!r}" for k, v in want.items()
+             if conf["model"].get(k) != v]
+    want = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    diff += [f"train.{k}: checkpoint {conf['train'].get(k)!r} vs {v!r}" for k, v in want.items()
+             if k not in RUN_BOUNDS and conf["train"].get(k) != v]
+    if diff:
+        raise ValueError(f"{out}: cannot resume, the settings differ ({', '.join(diff)}); "
+                         f"only {' and '.join(RUN_BOUNDS)} may change")
+    return conf
+
+
+def _rewrite_history(out, history) -> None:
+    """Replace the history in ``out/config.json`` (atomic file replace)."""
+    path = Path(out) / "config.json"
+    conf = json.loads(path.read_text())
+    conf["history"] = list(history)
+    _atomic_json(path, conf)
+
+
+def _read_config(path: Path) -> dict:
     cfg_file = path / "config.json"
     if not cfg_file.is_file():
         raise FileNotFoundError(f"{path}: not a pixorjax checkpoint (no config.json)")
@@ -226,13 +345,30 @@ def load_checkpoint(path, metadata: dict | None = None):
         raise ValueError(f"{cfg_file}: not valid JSON ({err})") from err
     if conf.get("format") != CHECKPOINT_FORMAT or conf.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} checkpoint")
-    if metadata is not None:
-        diff = {k: (conf["scene"].get(k), v) for k, v in metadata.items()
-                if k != "volume" and conf["scene"].get(k) != v}
-        if diff:
-            lines = ", ".join(f"{k}: checkpoint {a!r} vs scene {b!r}"
-                              for k, (a, b) in diff.items())
-            raise ValueError(f"{path}: checkpoint does not match the scene ({lines})")
+    return conf
+
+
+def _check_scene(path, conf: dict, metadata: dict | None) -> None:
+    if metadata is None:
+        return
+    diff = {k: (conf["scene"].get(k), v) for k, v in metadata.items()
+            if k != "volume" and conf["scene"].get(k) != v}
+    if diff:
+        lines = ", ".join(f"{k}: checkpoint {a!r} vs scene {b!r}" for k, (a, b) in diff.items())
+        raise ValueError(f"{path}: checkpoint does not match the scene ({lines})")
+
+
+def load_checkpoint(path, metadata: dict | None = None):
+    """Load a checkpoint; refuse one whose scene metadata differs from ``metadata``.
+
+    Returns:
+      (model, config dict).
+    """
+    import orbax.checkpoint as ocp
+
+    path = Path(path).resolve()
+    conf = _read_config(path)
+    _check_scene(path, conf, metadata)
     t = conf["model"]
     model_cfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in t.items()})
     model = create_model(model_cfg, jax.random.key(0))
@@ -241,3 +377,66 @@ def load_checkpoint(path, metadata: dict | None = None):
     nnx.replace_by_pure_dict(state, restored)
     nnx.update(model, state)
     return model, conf
+
+
+# --------------------------------------------------------------------------- whole runs
+
+def train_volume(volume, out, *, palette=None, groups: int | None = None,
+                 patterns: data.PatternConfig | None = None, model: dict | None = None,
+                 cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True,
+                 callback=None):
+    """Collect the patterns of ``volume``, train, and keep everything in the run folder.
+
+    ``out/`` receives ``run.json`` (pattern, model and training settings, scene metadata,
+    pool size), ``patterns.npy`` (the unique patterns) and ``checkpoint/`` (see
+    :func:`train`). ``model`` overrides :class:`ModelConfig` fields other than groups and
+    samples, which follow from the palette and the scene (n = ``volume.max_samples``).
+
+    Returns:
+      (model, history, pool, palette).
+    """
+    from pixorjax.tf import default_palette
+
+    patterns = patterns if patterns is not None else data.PatternConfig()
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    palette = palette if palette is not None else default_palette(volume, groups)
+    overrides = dict(model or {})
+    for k in ("groups", "samples"):
+        if k in overrides:
+            raise ValueError(f"model setting {k!r} follows from the scene and cannot be set")
+    model_cfg = ModelConfig(groups=palette.num_groups, samples=volume.max_samples(patterns.step),
+                            **overrides)
+    metadata = scene_metadata(volume, palette, patterns.step, patterns.align)
+    if resume and (out / "checkpoint" / "config.json").is_file():
+        _check_resumable(out / "checkpoint", model_cfg, cfg, metadata)  # fail before work
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=patterns.views, desc="ray patterns", unit="view")
+    pool = data.collect_patterns(volume, palette, patterns,
+                                 progress=(lambda d, t: bar.update(1)) if bar else None)
+    if bar is not None:
+        bar.close()
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_npy(out / "patterns.npy", pool)
+    _atomic_json(out / "run.json", {
+        "patterns": dataclasses.asdict(patterns), "model": dataclasses.asdict(model_cfg),
+        "train": dataclasses.asdict(cfg), "scene": metadata, "unique_patterns": int(len(pool))})
+    trained, history = train(pool, model_cfg, cfg, metadata=metadata, out=out / "checkpoint",
+                             resume=resume, progress=progress, callback=callback)
+    return trained, history, pool, palette
+
+
+def _atomic_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def _atomic_npy(path: Path, arr) -> None:
+    tmp = path.with_name(path.name + ".tmp.npy")
+    np.save(tmp, arr)
+    os.replace(tmp, path)

@@ -260,3 +260,50 @@ def test_info_missing_file(tmp_path, capsys):
 def test_version(capsys):
     assert main(["--version"]) == 0
     assert __version__ in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- train
+
+TRAIN_ARGS = ["train", "scene:tooth?resolution=16", "--views", "2", "--size", "10",
+              "--num-cases", "600", "--batch", "100", "--widths", "4,4,8", "--opnet-widths",
+              "8", "--lr-pixornet", "3e-3", "--lr-opnet", "3e-3", "--eval-tfs", "2",
+              "--eval-size", "12"]
+
+
+def test_train_tiny_then_resume(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main([*TRAIN_ARGS, "--out", str(out), "--epochs", "2"]) == 0
+    for name in ("run.json", "patterns.npy", "checkpoint/config.json", "report.json"):
+        assert (out / name).exists(), name
+    report = json.loads((out / "report.json").read_text())
+    assert report["epochs"] == 2 and report["unique_patterns"] > 0
+    assert 0 < report["table2"]["mean"] < 1
+    assert len(report["table3"]["images"]) == 2 * 2  # 2 views x 2 TFs
+    assert "Table 3: PSNR median" in capsys.readouterr().out
+    assert main([*TRAIN_ARGS, "--out", str(out), "--epochs", "3", "--resume",
+                 "--no-eval"]) == 0
+    conf = json.loads((out / "checkpoint" / "config.json").read_text())
+    assert [h["epoch"] for h in conf["history"]] == [0, 1, 2]
+    # Resuming with another model is refused, with the reason, before any work.
+    capsys.readouterr()
+    rc = main([*TRAIN_ARGS, "--out", str(out), "--resume", "--widths", "4,4,4"])
+    assert rc == 2
+    assert "widths" in _one_line_error(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize(("args", "named"), [
+    (["--widths", "4,0"], "--widths"),
+    (["--num-cases", "0"], "--num-cases"),
+    (["--align", "middle"], "--align"),
+])
+def test_train_bad_options(tmp_path, capsys, args, named):
+    rc = main([*TRAIN_ARGS, "--out", str(tmp_path / "r"), *args])
+    assert rc == 2
+    assert named in _one_line_error(capsys.readouterr().err)
+
+
+def test_train_out_is_a_file(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main([*TRAIN_ARGS, "--out", str(f)]) == 2
+    assert str(f) in _one_line_error(capsys.readouterr().err)

@@ -108,8 +108,71 @@ def test_submodules_and_broadcast(model):
 def test_wrong_length_raises(model):
     with pytest.raises(ValueError, match="pattern"):
         model.encode(jnp.zeros((2, N + 1), jnp.int32))
+    with pytest.raises(ValueError, match="pattern"):
+        model.encode(jnp.zeros((2, 0), jnp.int32))
     with pytest.raises(ValueError, match="alphas"):
-        model(jnp.zeros((2, N), jnp.int32), jnp.zeros((2, N - 1)))
+        model(jnp.zeros((2, N), jnp.int32), jnp.zeros((2, N + 1)))
+
+
+def _dense_reference(model, pattern, alphas):
+    """PixOrNet+OpNet applied literally (per sample, then concat), in numpy float64."""
+    p = {k: np.asarray(v, np.float64) for k, v in nnx.to_flat_state(
+        nnx.state(model, nnx.Param))}
+    p = {"/".join(map(str, k)): v for k, v in p.items()}
+    pat, a = np.asarray(pattern), np.asarray(alphas, np.float64)
+    x = np.concatenate([p["pixornet/embed/embedding"][pat],
+                        np.broadcast_to(np.asarray(sinusoidal_encoding(N, CFG.pos_features)),
+                                        (*pat.shape, CFG.pos_features))], -1)
+    nl = len(CFG.widths)
+    for i in range(nl):
+        x = x @ p[f"pixornet/layers/{i}/kernel"] + p[f"pixornet/layers/{i}/bias"]
+        if i < nl - 1:
+            x = np.maximum(x, 0)
+    latent = 1 / (1 + np.exp(-x.max(-2)))
+    h = np.concatenate([a, latent], -1)
+    for i in range(len(CFG.opnet_widths)):
+        h = np.maximum(h @ p[f"opnet/hidden/{i}/kernel"] + p[f"opnet/hidden/{i}/bias"], 0)
+    return 1 / (1 + np.exp(-(h @ p["opnet/out/kernel"] + p["opnet/out/bias"])))
+
+
+def test_matches_dense_per_sample_reference(model):
+    pattern, alphas = _inputs(jax.random.key(11), (7,))
+    got = jax.jit(lambda p, a: model(p, a))(pattern, alphas)
+    np.testing.assert_allclose(np.asarray(got), _dense_reference(model, pattern, alphas),
+                               rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("k", [1, 5, N - 1])
+def test_cut_inputs_equal_zero_padded(model, k):
+    pattern, alphas = _inputs(jax.random.key(12), (6,))
+    pattern = pattern.at[:, k:].set(0)
+    alphas = alphas.at[:, k:].set(0.0)
+    full = model(pattern, alphas)
+    cut = model(pattern[:, :k], alphas[:, :k])
+    np.testing.assert_allclose(np.asarray(cut), np.asarray(full), rtol=1e-6, atol=1e-7)
+
+
+def test_gradients_match_dense_formulation(model):
+    """Gradients of the table+gather max-pool equal those of jnp.max on dense features."""
+    pattern, alphas = _inputs(jax.random.key(13), (9,))
+    graphdef, state = nnx.split(model)
+
+    def loss_table(st):
+        return jnp.sum(nnx.merge(graphdef, st)(pattern, alphas) ** 2)
+
+    def loss_dense(st):
+        net = nnx.merge(graphdef, st)
+        x = jnp.concatenate([net.pixornet.embed(pattern), jnp.broadcast_to(
+            sinusoidal_encoding(N, CFG.pos_features), (*pattern.shape, CFG.pos_features))], -1)
+        for i, layer in enumerate(net.pixornet.layers):
+            x = layer(x)
+            x = jax.nn.relu(x) if i < len(net.pixornet.layers) - 1 else x
+        return jnp.sum(net.opnet(alphas, jax.nn.sigmoid(x.max(-2))) ** 2)
+
+    ga = jax.tree.leaves(jax.jit(jax.grad(loss_table))(state))
+    gb = jax.tree.leaves(jax.jit(jax.grad(loss_dense))(state))
+    for x, y in zip(ga, gb, strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
 
 
 def test_sinusoidal_encoding():

@@ -71,12 +71,72 @@ def test_same_seed_same_weights(setup, trained):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_resume_equals_an_uninterrupted_run(setup, tmp_path):
+    _, _, pool, mcfg, meta = setup
+    cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": 4})
+    straight, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
+    out = tmp_path / "run"
+    half = train.TrainConfig(**{**TCFG.__dict__, "epochs": 2})
+    train.train(pool, mcfg, half, metadata=meta, out=out, progress=False)
+    assert json.loads((out / "config.json").read_text())["run"]["epoch"] == 2
+    resumed, hist2 = train.train(pool, mcfg, cfg, metadata=meta, out=out, resume=True,
+                                 progress=False)
+    assert [h["epoch"] for h in hist2] == [0, 1, 2, 3]
+    np.testing.assert_array_equal([h["val_loss"] for h in hist2], [h["val_loss"] for h in hist])
+    for x, y in zip(jax.tree.leaves(pj_state(straight)), jax.tree.leaves(pj_state(resumed)),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # A changed learning rate cannot resume the run; a changed epoch bound can.
+    other = train.TrainConfig(**{**cfg.__dict__, "lr_opnet": 1e-2})
+    with pytest.raises(ValueError, match="lr_opnet"):
+        train.train(pool, mcfg, other, metadata=meta, out=out, resume=True, progress=False)
+    with pytest.raises(ValueError, match="widths"):
+        train.train(pool, ModelConfig(**{**mcfg.__dict__, "widths": (8, 8, 8)}), cfg,
+                    metadata=meta, out=out, resume=True, progress=False)
+    with pytest.raises(ValueError, match="align"):
+        train.train(pool, mcfg, cfg, metadata=dict(meta, align="entry"), out=out,
+                    resume=True, progress=False)
+
+
+def test_callback_records_and_early_stopping(setup):
+    _, _, pool, mcfg, meta = setup
+    seen = []
+
+    def cb(record, model):
+        seen.append(record["epoch"])
+        return {"extra": record["epoch"] * 2}
+
+    cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": 50, "patience": 2, "lr_patience": 1,
+                               "min_delta": 1.0})  # nothing counts as improvement
+    _, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False, callback=cb)
+    assert len(hist) == 3 and seen == [0, 1, 2]  # first epoch improves on inf, then 2 stale
+    assert [h["extra"] for h in hist] == [0, 2, 4]
+    assert [h["lr_scale"] for h in hist] == [1.0, 0.5, 0.25]  # reduce on plateau
+    assert all(h["seconds"] > 0 for h in hist) and hist[-1]["steps"] == 3 * 4
+
+
 def pj_state(model):
     from flax import nnx
 
     return nnx.state(model, nnx.Param)
 
 
+def test_set_lr_changes_the_update():
+    import optax
+
+    tx = optax.inject_hyperparams(optax.adam)(learning_rate=1e-2)
+    params = {"w": np.ones(3, np.float32)}
+    grads = {"w": np.full(3, 0.5, np.float32)}
+    state = tx.init(params)
+    u1, _ = tx.update(grads, state, params)
+    u2, _ = tx.update(grads, train._set_lr(state, 2.5e-3), params)
+    np.testing.assert_allclose(np.asarray(u2["w"]), np.asarray(u1["w"]) / 4, rtol=1e-6)
+
+
 def test_bad_config():
     with pytest.raises(ValueError, match="batch"):
         train.TrainConfig(batch=0)
+    with pytest.raises(ValueError, match="lr_decay"):
+        train.TrainConfig(lr_decay=0.0)
+    with pytest.raises(ValueError, match="lr_patience"):
+        train.TrainConfig(lr_patience=-1)

@@ -1,0 +1,93 @@
+"""The network renderer and the Table 2 / Table 3 scores (tiny scene, tiny model)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import pixorjax as pj
+from pixorjax import data, evaluate
+from pixorjax.models import ModelConfig, create_model
+from pixorjax.renderer import RenderConfig, cached_fn, foreground, make_sample_fn
+
+
+@pytest.fixture(scope="module")
+def setup():
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    pal = pj.default_palette(vol)
+    pool = data.collect_patterns(vol, pal, data.PatternConfig(views=2, size=10))
+    model = create_model(ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0),
+                                     widths=(6, 6, 8), opnet_widths=(12,)), jax.random.key(3))
+    return vol, pal, pool, model
+
+
+@pytest.mark.parametrize("shift", [True, False])
+def test_network_render_equals_the_model_applied_per_ray(setup, shift):
+    vol, pal, _, model = setup
+    cam = pj.Camera.orbit(20.0, 10.0, 3.5, size=(12, 9))
+    samples = cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges)
+    fg = foreground(samples, pal.edges, shift=shift)
+    tf = pj.random_tf(jax.random.key(1), pal)
+    got = np.asarray(evaluate.make_network_render_fn(model, chunk=7)(fg, tf))
+    assert got.shape == (12 * 9, 4)
+    # Independent path: pattern and alphas of each ray, zero-padded to n, one at a time.
+    m, n = pal.num_groups, model.cfg.samples
+    ids, alpha = (np.asarray(x) for x in pj.classify(fg.values, tf))
+    want = np.zeros_like(got)
+    for r in range(ids.shape[0]):
+        p = np.zeros(n, np.int32)
+        a = np.zeros(n, np.float32)
+        p[: ids.shape[1]], a[: ids.shape[1]] = ids[r], alpha[r]
+        out = np.asarray(model(p[None], a[None]))[0].astype(np.float64)
+        want[fg.index[r], :3] = out[:m] @ np.asarray(tf.colors, np.float64)
+        want[fg.index[r], 3] = 1.0 - out[m]
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    background = np.setdiff1d(np.arange(12 * 9), np.asarray(fg.index))
+    assert background.size > 0 and np.all(got[background] == 0)
+
+
+def test_network_render_refuses_other_groups(setup):
+    vol, pal, _, model = setup
+    cam = pj.Camera.orbit(20.0, 10.0, 3.5, size=(6, 6))
+    fg = foreground(cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges), pal.edges)
+    other = pj.random_tf(jax.random.key(0), pj.default_palette(vol, 4))
+    with pytest.raises(ValueError, match="groups"):
+        evaluate.make_network_render_fn(model)(fg, other)
+
+
+def test_contribution_errors_match_a_direct_computation(setup):
+    _, pal, pool, model = setup
+    key, num = jax.random.key(7), 120
+    got = evaluate.contribution_errors(model, pool, key, num, batch=7)
+    p, a, t, _ = data.make_batch_fn(pal.num_groups)(key, data.split_ids(num, "test"), pool)
+    err = np.abs(np.asarray(model(p, a), np.float64) - np.asarray(t, np.float64))
+    e = err[:, : pal.num_groups].ravel()
+    assert got["cases"] == 20
+    np.testing.assert_allclose(got["mean"], e.mean(), rtol=1e-6)
+    np.testing.assert_allclose(got["variance"], e.var(), rtol=1e-5)
+    lo, hi = got["sd_ranges"]["2sd"]
+    np.testing.assert_allclose([lo, hi], [e.mean() - 2 * e.std(), e.mean() + 2 * e.std()],
+                               rtol=1e-5)
+    np.testing.assert_allclose(got["transmittance_mean"], err[:, -1].mean(), rtol=1e-6)
+    f = got["fraction_within_sd_range"]
+    assert 0 < f["1sd"] <= f["2sd"] <= f["3sd"] <= 1
+
+
+def test_network_quality_scores_against_exact_dvr(setup):
+    vol, pal, _, model = setup
+    cfg = dataclasses.replace(evaluate.QualityConfig(), views=((30.0, 10.0),), size=10, tfs=2)
+    got = evaluate.network_quality(model, vol, pal, cfg)
+    assert len(got["images"]) == 2
+    # Recompute one score independently.
+    cam = pj.Camera.orbit(30.0, 10.0, cfg.distance, size=(10, 10))
+    tf = pj.random_tf(jax.random.split(jax.random.key(cfg.seed), 2)[1], pal)
+    ref = pj.image.over_background(np.asarray(pj.render(vol, cam, tf)))
+    samples = cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges)
+    img = np.asarray(evaluate.make_network_render_fn(model)(foreground(samples, pal.edges), tf))
+    img = pj.image.over_background(img.reshape(10, 10, 4))
+    np.testing.assert_allclose(got["images"][1]["psnr"], pj.psnr(ref, img), rtol=1e-6)
+    assert got["psnr_min"] <= got["psnr_median"] and np.isfinite(got["psnr_min"])
+    assert -1 <= got["ssim_min"] <= got["ssim_median"] <= 1
