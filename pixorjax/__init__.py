@@ -2,6 +2,7 @@
 and fast transfer-function re-rendering by ray classification (PixOrNet+OpNet)."""
 
 from pixorjax.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
+from pixorjax.data import PatternConfig, collect_patterns
 from pixorjax.dvr import (
     composite,
     eq4_transmittance,
@@ -11,7 +12,9 @@ from pixorjax.dvr import (
     recolor,
     trilinear,
 )
+from pixorjax.evaluate import make_network_render_fn
 from pixorjax.image import psnr, save_png, ssim
+from pixorjax.models import ModelConfig, PixOrOpNet, create_model
 from pixorjax.readers import load_volume
 from pixorjax.renderer import (
     ForegroundSamples,
@@ -39,17 +42,20 @@ from pixorjax.tf import (
     random_tf,
     save_tf,
 )
+from pixorjax.train import TrainConfig, load_checkpoint, train_volume
 from pixorjax.volume import Volume, VolumeError, volume_from_array
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Camera", "ForegroundSamples", "Palette", "Rays", "RenderConfig", "SCENE_NAMES",
-    "TransferFunction", "ViewSamples", "Volume", "VolumeError", "classify", "composite",
+    "Camera", "ForegroundSamples", "ModelConfig", "Palette", "PatternConfig", "PixOrOpNet",
+    "Rays", "RenderConfig", "SCENE_NAMES", "TrainConfig", "TransferFunction", "ViewSamples",
+    "Volume", "VolumeError", "classify", "collect_patterns", "composite", "create_model",
     "default_palette", "eq4_transmittance", "fast_pow", "foreground", "gaussian_tf",
     "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "intersect_box",
-    "load_paraview_colors", "load_tf", "load_volume", "make_contributions_fn",
+    "load_checkpoint", "load_paraview_colors", "load_tf", "load_volume", "make_contributions_fn",
+    "make_network_render_fn",
     "make_recomposite_fn", "make_render_fn", "make_render_rays_fn", "make_sample_fn", "make_scene",
     "make_tf", "psnr", "random_tf", "recolor", "render", "save_png", "save_tf", "sphere_views",
-    "ssim", "trilinear", "volume_from_array",
+    "ssim", "train_volume", "trilinear", "volume_from_array",
 ]

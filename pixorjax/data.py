@@ -153,12 +153,30 @@ def test_case(key: jax.Array, case_id, pool, m: int):
     return pattern, alphas, jnp.concatenate([contrib, trans[None]]), ranges
 
 
+def cases(key: jax.Array, case_ids, pool, m: int):
+    """:func:`test_case` for a batch of ids (vmapped, not jitted: for use inside a jitted
+    function such as the training step). Returns (patterns, alphas, targets, ranges)."""
+    return jax.vmap(lambda i: test_case(key, i, pool, m))(case_ids)
+
+
 @functools.lru_cache(maxsize=8)
 def make_batch_fn(m: int):
     """``fn(key, case_ids [B], pool [P, n]) -> (patterns, alphas, targets, ranges)``,
-    the vmapped :func:`test_case`, jitted once per m."""
-    return jax.jit(jax.vmap(lambda key, i, pool: test_case(key, i, pool, m),
-                            in_axes=(None, 0, None)))
+    the jitted :func:`cases`, built once per m."""
+    return jax.jit(lambda key, ids, pool: cases(key, ids, pool, m))
+
+
+def batch_ids(num_cases: int, split: str, batch: int, *, shuffle_key: jax.Array | None = None):
+    """Yield the case ids of a split in batches (the last may be smaller), int32 [B].
+
+    With ``shuffle_key`` the ids come in a permutation drawn from it (a new key per epoch
+    gives a new order); otherwise in order.
+    """
+    ids = split_ids(num_cases, split)
+    if shuffle_key is not None:
+        ids = np.asarray(jax.random.permutation(shuffle_key, ids))
+    for s in range(0, ids.size, batch):
+        yield jnp.asarray(ids[s:s + batch], jnp.int32)
 
 
 def batches(key: jax.Array, pool, m: int, num_cases: int, split: str, batch: int, *,
@@ -172,17 +190,12 @@ def batches(key: jax.Array, pool, m: int, num_cases: int, split: str, batch: int
       num_cases: total test cases across the three splits.
       split: "train", "validation" or "test".
       batch: cases per batch (the last batch may be smaller).
-      shuffle_key: if given, the split's ids are visited in a permutation drawn from it
-        (a new key per epoch gives a new order); otherwise in order.
+      shuffle_key: see :func:`batch_ids`.
     """
-    ids = split_ids(num_cases, split)
-    if shuffle_key is not None:
-        ids = np.asarray(jax.random.permutation(shuffle_key, ids))
     if pool.shape[0] == 0:
         raise ValueError("the pattern pool is empty")
     fn = make_batch_fn(m)
     pool_j = jnp.asarray(pool)
-    for s in range(0, ids.size, batch):
-        p, a, t, _ = fn(key, jnp.asarray(ids[s:s + batch]), pool_j)
+    for ids in batch_ids(num_cases, split, batch, shuffle_key=shuffle_key):
+        p, a, t, _ = fn(key, ids, pool_j)
         yield p, a, t
-

@@ -16,7 +16,7 @@ from flax import nnx
 from pixorjax import data
 from pixorjax.camera import Camera
 from pixorjax.dvr import recolor
-from pixorjax.image import over_background, psnr, ssim
+from pixorjax.image import psnr, ssim
 from pixorjax.renderer import (
     ForegroundSamples,
     RenderConfig,
@@ -136,8 +136,9 @@ def network_quality(model, volume, palette: Palette, cfg: QualityConfig = Qualit
                     step: float = 1.0, align: str = "first", progress=None) -> dict:
     """PSNR and SSIM (scikit-image) of the network renderer against exact DVR.
 
-    Both images are composited over black and compared in RGB. Returns per-image scores
-    and their median and minimum.
+    The images are compared as premultiplied RGBA (4 channels, so the predicted
+    1 - alpha_acc counts as well as the colours). Returns per-image scores and their
+    median and minimum.
     """
     rcfg = RenderConfig(step=step)
     sample = cached_fn(make_sample_fn, rcfg)
@@ -152,9 +153,8 @@ def network_quality(model, volume, palette: Palette, cfg: QualityConfig = Qualit
         fg = foreground(sample(volume, cam, palette.edges), palette.edges,
                         shift=align == "first")
         for i, tf in enumerate(tfs):
-            ref = over_background(np.asarray(exact(volume, cam, tf)))
+            ref = np.asarray(exact(volume, cam, tf))
             img = np.asarray(net(fg, tf)).reshape(cam.height, cam.width, 4)
-            img = over_background(img)
             scores.append({"view": [az, el], "tf": i, "psnr": psnr(ref, img),
                            "ssim": ssim(ref, img)})
             if progress is not None:

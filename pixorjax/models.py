@@ -23,12 +23,13 @@ Design choices:
   no masking is applied.
 * Evaluation (exact, not an approximation): a sample's input depends on its
   (group id, index) only, so the per-sample layers run once on the (m + 1) x n grid of
-  all such pairs (:meth:`PixOrNet.table`) and each ray gathers its rows before the
+  all such pairs (:meth:`PixOrNet.table`) and each ray takes its entries in the
   max-pool. The cost no longer grows with batch x n x width^2 but with batch x n x L
-  (a gather); on the 2-core CPU this made a training step of the default scene about
-  7x faster (throwaway timing during development; ``experiments/train_sweep.py`` reports
-  the step rate). Inputs may be cut after their last non-zero column (k <= n); the
-  missing tail counts as id-0 samples with alpha 0, which gives the same outputs.
+  (lookups); on the 2-core CPU this made a training step of the default scene about
+  10x faster than the literal per-sample layers (throwaway timing during development;
+  ``experiments/train_sweep.py`` reports the step rate of every run). Inputs may be
+  cut after their last non-zero column (k <= n); the missing tail counts as id-0
+  samples with alpha 0, which gives the same outputs.
 * The last affine layer has no ReLU: its output is max-pooled over the sample axis and
   then passed through the final sigmoid, so the latent lies in (0, 1).
 
@@ -161,16 +162,31 @@ class PixOrNet(nnx.Module):
         n, k = cfg.samples, pattern.shape[-1]
         table = self.table()  # [m + 1, n, L]
         width = table.shape[-1]
-        flat = table[:, :k].reshape((cfg.groups + 1) * k, width)
-        rows = jnp.clip(pattern.astype(jnp.int32), 0, cfg.groups) * k + jnp.arange(k)
-        # Max-pool over samples. The winning sample per feature is found without
-        # gradient, then re-gathered, so the backward pass scatters [..., L] values into
-        # the table rather than [..., n, L].
-        winner = jnp.argmax(jax.lax.stop_gradient(flat)[rows], axis=-2)  # [..., L]
-        best = jnp.take_along_axis(rows, winner, axis=-1)  # [..., L] table rows
-        pooled = flat[best, jnp.arange(width)]
+        batch = pattern.shape[:-1]
+        ids = jnp.clip(pattern.astype(jnp.int32), 0, cfg.groups).reshape(-1, k)  # [B, k]
+        # Max-pool over samples in two passes. (1) Without gradient, a scan over the k
+        # positions keeps each feature's running max and its position: every step gathers
+        # from one position's small [m + 1, L] slice of the table, and no [B, k, L] array
+        # is formed (4-5x faster than gather-then-argmax on the CPU; throwaway timing).
+        # (2) The winning entries are gathered again, so gradients reach the table.
+        by_pos = jnp.swapaxes(jax.lax.stop_gradient(table[:, :k]), 0, 1)  # [k, m + 1, L]
+
+        def keep_max(carry, xs):
+            best, arg = carry
+            t_i, c_i, i = xs
+            v = t_i[c_i]  # [B, L]
+            up = v > best  # strict: the first maximum wins, as argmax
+            return (jnp.where(up, v, best), jnp.where(up, i, arg)), None
+
+        init = (jnp.full((ids.shape[0], width), -jnp.inf, jnp.float32),
+                jnp.zeros((ids.shape[0], width), jnp.int32))
+        (_, arg), _ = jax.lax.scan(keep_max, init, (by_pos, ids.T, jnp.arange(k)),
+                                   unroll=min(k, 16))
+        winner = jnp.take_along_axis(ids, arg, axis=-1)  # [B, L] group id at the winner
+        pooled = table[winner, arg, jnp.arange(width)]  # [B, L], differentiable
         if k < n:  # the cut tail is all id 0: its max is one vector
             pooled = jnp.maximum(pooled, jnp.max(table[0, k:], axis=0))
+        pooled = pooled.reshape(*batch, width)
         return jax.nn.sigmoid(pooled)
 
     def table(self) -> jax.Array:

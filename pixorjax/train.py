@@ -48,7 +48,7 @@ class TrainConfig:
       max_time_s: optional wall-time budget; training stops after the epoch that passes it.
     """
 
-    num_cases: int = 60_000
+    num_cases: int = 600_000
     batch: int = 2048
     epochs: int = 1000
     patience: int = 10
@@ -93,36 +93,42 @@ def _split(model):
     return nnx.split(model, nnx.All(nnx.Param, nnx.PathContains("pixornet")), nnx.Param, ...)
 
 
-def make_train_step(graphdef, tx_pix, tx_op):
-    """The jitted step ``(p_pix, p_op, rest, o_pix, o_op, batch) -> (..., loss)``."""
+def make_train_step(graphdef, tx_pix, tx_op, m: int):
+    """The jitted training step and validation sum, test cases generated inside:
 
-    def loss_fn(p_pix, p_op, rest, batch):
-        pattern, alphas, target = batch
+    ``step(p_pix, p_op, rest, o_pix, o_op, key, ids, pool) -> (p_pix, p_op, o_pix, o_op,
+    loss)`` and ``evaluate(p_pix, p_op, rest, key, ids, pool) -> sum of per-case MSE``,
+    with ``key`` the data key, ``ids`` int32 case ids [B] and ``pool`` the patterns.
+    """
+
+    def loss_fn(p_pix, p_op, rest, key, ids, pool):
+        pattern, alphas, target, _ = data.cases(key, ids, pool, m)
         pred = nnx.merge(graphdef, p_pix, p_op, rest)(pattern, alphas)
         return jnp.mean((pred - target) ** 2)
 
     @jax.jit
-    def step(p_pix, p_op, rest, o_pix, o_op, batch):
-        loss, (g_pix, g_op) = jax.value_and_grad(loss_fn, argnums=(0, 1))(p_pix, p_op, rest,
-                                                                          batch)
+    def step(p_pix, p_op, rest, o_pix, o_op, key, ids, pool):
+        loss, (g_pix, g_op) = jax.value_and_grad(loss_fn, argnums=(0, 1))(
+            p_pix, p_op, rest, key, ids, pool)
         u_pix, o_pix = tx_pix.update(g_pix, o_pix, p_pix)
         u_op, o_op = tx_op.update(g_op, o_op, p_op)
         return (optax.apply_updates(p_pix, u_pix), optax.apply_updates(p_op, u_op), o_pix,
                 o_op, loss)
 
     @jax.jit
-    def evaluate(p_pix, p_op, rest, batch):
-        return loss_fn(p_pix, p_op, rest, batch) * batch[0].shape[0]
+    def evaluate(p_pix, p_op, rest, key, ids, pool):
+        return loss_fn(p_pix, p_op, rest, key, ids, pool) * ids.shape[0]
 
     return step, evaluate
 
 
-def mean_loss(evaluate, params, pool, m, key, num_cases, split, batch) -> float:
-    total, count = 0.0, 0
-    for b in data.batches(key, pool, m, num_cases, split, batch):
-        total += float(evaluate(*params, b))
-        count += b[0].shape[0]
-    return total / max(count, 1)
+def mean_loss(evaluate, params, pool, key, num_cases, split, batch) -> float:
+    """Mean per-case MSE over a split."""
+    total, count = [], 0
+    for ids in data.batch_ids(num_cases, split, batch):
+        total.append(evaluate(*params, key, ids, pool))
+        count += ids.shape[0]
+    return float(np.sum(jax.device_get(total))) / max(count, 1)
 
 
 def _keys(seed: int):
@@ -167,6 +173,8 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
     if pool.ndim != 2 or pool.shape[1] != model_cfg.samples:
         raise ValueError(f"pattern pool has shape {pool.shape}, the model expects "
                          f"[P, {model_cfg.samples}]")
+    if pool.shape[0] == 0:
+        raise ValueError("the pattern pool is empty: no view met a sample of any group")
     pool = data.trim(pool)  # same cases and outputs, less work (see data.trim)
     m = model_cfg.groups
     k_init, k_data, k_shuffle = _keys(cfg.seed)
@@ -182,7 +190,8 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
         latest, best = _restore_state(out, (p_pix, p_op, o_pix, o_op))
         p_pix, p_op, o_pix, o_op = latest
         run, history = conf["run"], conf["history"]
-    step, evaluate = make_train_step(graphdef, tx_pix, tx_op)
+    step, evaluate = make_train_step(graphdef, tx_pix, tx_op, m)
+    pool_j = jnp.asarray(pool)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -192,11 +201,13 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
     while run["epoch"] < cfg.epochs and not stop:
         t_epoch = time.perf_counter()
         epoch, losses = run["epoch"], []
-        for b in data.batches(k_data, pool, m, cfg.num_cases, "train", cfg.batch,
-                              shuffle_key=jax.random.fold_in(k_shuffle, epoch)):
-            p_pix, p_op, o_pix, o_op, loss = step(p_pix, p_op, rest, o_pix, o_op, b)
-            losses.append(float(loss))
-        val = mean_loss(evaluate, (p_pix, p_op, rest), pool, m, k_data, cfg.num_cases,
+        for ids in data.batch_ids(cfg.num_cases, "train", cfg.batch,
+                                  shuffle_key=jax.random.fold_in(k_shuffle, epoch)):
+            p_pix, p_op, o_pix, o_op, loss = step(p_pix, p_op, rest, o_pix, o_op, k_data,
+                                                  ids, pool_j)
+            losses.append(loss)  # no host sync per step
+        losses = [float(x) for x in jax.device_get(losses)]
+        val = mean_loss(evaluate, (p_pix, p_op, rest), pool_j, k_data, cfg.num_cases,
                         "validation", cfg.batch)
         run["steps"] += len(losses)
         run["epoch"] = epoch + 1

@@ -84,10 +84,10 @@ def test_network_quality_scores_against_exact_dvr(setup):
     # Recompute one score independently.
     cam = pj.Camera.orbit(30.0, 10.0, cfg.distance, size=(10, 10))
     tf = pj.random_tf(jax.random.split(jax.random.key(cfg.seed), 2)[1], pal)
-    ref = pj.image.over_background(np.asarray(pj.render(vol, cam, tf)))
+    ref = np.asarray(pj.render(vol, cam, tf))
     samples = cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges)
     img = np.asarray(evaluate.make_network_render_fn(model)(foreground(samples, pal.edges), tf))
-    img = pj.image.over_background(img.reshape(10, 10, 4))
+    img = img.reshape(10, 10, 4)
     np.testing.assert_allclose(got["images"][1]["psnr"], pj.psnr(ref, img), rtol=1e-6)
     assert got["psnr_min"] <= got["psnr_median"] and np.isfinite(got["psnr_min"])
     assert -1 <= got["ssim_min"] <= got["ssim_median"] <= 1
