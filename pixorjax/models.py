@@ -64,22 +64,30 @@ def _is_pos_int(x: object) -> bool:
 class ModelConfig:
     """Hyper-parameters of PixOrNet + OpNet.
 
+    Default widths, by measurement (``experiments/train_sweep.py widths``,
+    results/train_widths.json): five sizes from 12k to 685k parameters, 3 minutes of
+    training each on the default scene. Quality rose with size up to PixOrNet 64-64-64 /
+    OpNet 256-256-256 (208k parameters; validation MSE 3.0e-4 against 3.8e-4 for the
+    paper's 32-32-64 / 128-128-128) and fell for the next size up (685k parameters,
+    2.2x fewer steps per second), so that is the smallest size at the plateau of what
+    this CPU trains in minutes. The latent stays 64 (the paper's).
+
     Attributes:
         groups: number of colour groups m (pattern ids are 0..m, 0 = no sample).
         samples: number of samples per ray n (pattern / alpha length).
         embed: size of each group-embedding vector (paper: 8).
         pos_features: size of the sinusoidal positional encoding concatenated per sample.
         widths: output widths of PixOrNet's per-sample affine-mapping layers; the last one
-            is the latent size L (paper: 64).
-        opnet_widths: widths of OpNet's hidden fully connected layers.
+            is the latent size L (paper: 32, 32, 64).
+        opnet_widths: widths of OpNet's hidden fully connected layers (paper: 128 x 3).
     """
 
     groups: int
     samples: int
     embed: int = 8
     pos_features: int = 8
-    widths: tuple[int, ...] = (32, 32, 64)
-    opnet_widths: tuple[int, ...] = (128, 128, 128)
+    widths: tuple[int, ...] = (64, 64, 64)
+    opnet_widths: tuple[int, ...] = (256, 256, 256)
 
     def __post_init__(self) -> None:
         for name in ("groups", "samples", "embed", "pos_features"):

@@ -32,7 +32,14 @@ CHECKPOINT_VERSION = 1
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Training settings (paper defaults where the paper gives one).
+    """Training settings.
+
+    The paper's values are kept for batch (2048), patience (10), min_delta (3e-6) and
+    epochs (1000). The learning rates were measured by ``experiments/train_sweep.py lr``
+    (results/train_lr.json): with the same 3 minutes on the default scene, 5e-3 / 2.5e-3
+    reached a validation MSE of 3.8e-4 and the paper's 4e-4 / 8e-5 reached 3.0e-3;
+    reduce-on-plateau did not help at that budget. 600k test cases (the paper used 3M)
+    make an epoch 196 steps, a few seconds here, so early stopping checks often.
 
     Attributes:
       num_cases: test cases over the three splits (4:1:1).
@@ -40,7 +47,8 @@ class TrainConfig:
       epochs: upper bound on epochs (paper 1000).
       patience: epochs without an improvement of at least ``min_delta`` before stopping
         (paper 10 and 3e-6).
-      lr_pixornet, lr_opnet: Adam learning rates (paper 4e-4 and 8e-5).
+      lr_pixornet, lr_opnet: Adam learning rates (paper 4e-4 and 8e-5, which are slow
+        for a run of minutes).
       lr_patience: after this many epochs without improvement both learning rates are
         multiplied by ``lr_decay`` (reduce on plateau); 0 keeps them constant (the paper).
       lr_decay: the factor of each reduction, in (0, 1].
@@ -53,8 +61,8 @@ class TrainConfig:
     epochs: int = 1000
     patience: int = 10
     min_delta: float = 3e-6
-    lr_pixornet: float = 4e-4
-    lr_opnet: float = 8e-5
+    lr_pixornet: float = 5e-3
+    lr_opnet: float = 2.5e-3
     lr_patience: int = 0
     lr_decay: float = 0.5
     seed: int = 0
@@ -156,7 +164,8 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
       metadata: :func:`scene_metadata` of the scene (saved with the checkpoint).
       out: checkpoint folder: the best model, the latest training state, the config and
         the loss history; written atomically after an improvement once every
-        ``checkpoint_every_s`` seconds and at the end.
+        ``checkpoint_every_s`` seconds, at the end, and on KeyboardInterrupt (the state
+        after the last finished epoch, so ``resume`` continues exactly).
       resume: continue the run saved in ``out`` (same scene, model and training
         settings except ``epochs`` and ``max_time_s``); the result equals an
         uninterrupted run. Without a checkpoint in ``out`` it starts afresh.
@@ -198,51 +207,61 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
 
         bar = tqdm(total=cfg.epochs, initial=run["epoch"], desc="training", unit="epoch")
     spent, last_save, stop = 0.0, -math.inf, False  # this call's training seconds
-    while run["epoch"] < cfg.epochs and not stop:
-        t_epoch = time.perf_counter()
-        epoch, losses = run["epoch"], []
-        for ids in data.batch_ids(cfg.num_cases, "train", cfg.batch,
-                                  shuffle_key=jax.random.fold_in(k_shuffle, epoch)):
-            p_pix, p_op, o_pix, o_op, loss = step(p_pix, p_op, rest, o_pix, o_op, k_data,
-                                                  ids, pool_j)
-            losses.append(loss)  # no host sync per step
-        losses = [float(x) for x in jax.device_get(losses)]
-        val = mean_loss(evaluate, (p_pix, p_op, rest), pool_j, k_data, cfg.num_cases,
-                        "validation", cfg.batch)
-        run["steps"] += len(losses)
-        run["epoch"] = epoch + 1
-        if val < run["best_val"] - cfg.min_delta:
-            best, run["best_val"], run["stale"], improved = (p_pix, p_op), val, 0, True
-        else:
-            run["stale"], improved = run["stale"] + 1, False
-        run["since_lr_change"] = 0 if improved else run["since_lr_change"] + 1
-        if cfg.lr_patience and run["since_lr_change"] >= cfg.lr_patience:
-            run["lr_scale"] *= cfg.lr_decay
-            run["since_lr_change"] = 0
-            o_pix = _set_lr(o_pix, cfg.lr_pixornet * run["lr_scale"])
-            o_op = _set_lr(o_op, cfg.lr_opnet * run["lr_scale"])
-        dt = time.perf_counter() - t_epoch
-        stop = run["stale"] >= cfg.patience or (cfg.max_time_s is not None
-                                                and spent + dt > cfg.max_time_s)
-        last = stop or run["epoch"] >= cfg.epochs
-        if out is not None and (last or (improved and spent + dt - last_save
-                                         >= checkpoint_every_s)):
-            record = _record(epoch, losses, val, run, run["seconds"] + dt)
-            save_checkpoint(out, nnx.merge(graphdef, best[0], best[1], rest), model_cfg, cfg,
-                            metadata, history + [record], run=dict(run, seconds=record[
-                                "seconds"]), state=(p_pix, p_op, o_pix, o_op))
+    done = None  # the state at the end of the last finished epoch
+    try:
+        while run["epoch"] < cfg.epochs and not stop:
+            t_epoch = time.perf_counter()
+            epoch, losses = run["epoch"], []
+            for ids in data.batch_ids(cfg.num_cases, "train", cfg.batch,
+                                      shuffle_key=jax.random.fold_in(k_shuffle, epoch)):
+                p_pix, p_op, o_pix, o_op, loss = step(p_pix, p_op, rest, o_pix, o_op, k_data,
+                                                      ids, pool_j)
+                losses.append(loss)  # no host sync per step
+            losses = [float(x) for x in jax.device_get(losses)]
+            val = mean_loss(evaluate, (p_pix, p_op, rest), pool_j, k_data, cfg.num_cases,
+                            "validation", cfg.batch)
+            run["steps"] += len(losses)
+            run["epoch"] = epoch + 1
+            if val < run["best_val"] - cfg.min_delta:
+                best, run["best_val"], run["stale"], improved = (p_pix, p_op), val, 0, True
+            else:
+                run["stale"], improved = run["stale"] + 1, False
+            run["since_lr_change"] = 0 if improved else run["since_lr_change"] + 1
+            if cfg.lr_patience and run["since_lr_change"] >= cfg.lr_patience:
+                run["lr_scale"] *= cfg.lr_decay
+                run["since_lr_change"] = 0
+                o_pix = _set_lr(o_pix, cfg.lr_pixornet * run["lr_scale"])
+                o_op = _set_lr(o_op, cfg.lr_opnet * run["lr_scale"])
             dt = time.perf_counter() - t_epoch
-            last_save = spent + dt
-        spent += dt
-        run["seconds"] += dt
-        record = _record(epoch, losses, val, run, run["seconds"])
-        if callback is not None:
-            record.update(callback(dict(record), nnx.merge(graphdef, p_pix, p_op, rest))
-                          or {})
-        history.append(record)
-        if bar is not None:
-            bar.set_postfix(train=f"{record['train_loss']:.2e}", val=f"{val:.2e}")
-            bar.update(1)
+            stop = run["stale"] >= cfg.patience or (cfg.max_time_s is not None
+                                                    and spent + dt > cfg.max_time_s)
+            last = stop or run["epoch"] >= cfg.epochs
+            if out is not None and (last or (improved and spent + dt - last_save
+                                             >= checkpoint_every_s)):
+                record = _record(epoch, losses, val, run, run["seconds"] + dt)
+                save_checkpoint(out, nnx.merge(graphdef, best[0], best[1], rest), model_cfg, cfg,
+                                metadata, history + [record], run=dict(run, seconds=record[
+                                    "seconds"]), state=(p_pix, p_op, o_pix, o_op))
+                dt = time.perf_counter() - t_epoch
+                last_save = spent + dt
+            spent += dt
+            run["seconds"] += dt
+            record = _record(epoch, losses, val, run, run["seconds"])
+            if callback is not None:
+                record.update(callback(dict(record), nnx.merge(graphdef, p_pix, p_op, rest))
+                              or {})
+            history.append(record)
+            if bar is not None:
+                bar.set_postfix(train=f"{record['train_loss']:.2e}", val=f"{val:.2e}")
+                bar.update(1)
+            done = (p_pix, p_op, o_pix, o_op, dict(run), list(history), best)
+    except KeyboardInterrupt:
+        if out is not None and done is not None:  # keep the finished epochs, then stop
+            d_pix, d_op, d_opix, d_oop, d_run, d_hist, d_best = done
+            save_checkpoint(out, nnx.merge(graphdef, d_best[0], d_best[1], rest), model_cfg,
+                            cfg, metadata, d_hist, run=d_run,
+                            state=(d_pix, d_op, d_opix, d_oop))
+        raise
     if bar is not None:
         bar.close()
     if out is not None and history and callback is not None:

@@ -46,8 +46,8 @@ def model():
 def test_config_defaults():
     cfg = ModelConfig(groups=4, samples=32)
     assert cfg.embed == 8 and cfg.pos_features == 8
-    assert cfg.widths == (32, 32, 64) and cfg.latent == 64
-    assert cfg.opnet_widths == (128, 128, 128)
+    assert cfg.widths == (64, 64, 64) and cfg.latent == 64
+    assert cfg.opnet_widths == (256, 256, 256)
 
 
 def test_config_list_coerced_to_tuple():

@@ -86,6 +86,19 @@ def test_resume_equals_an_uninterrupted_run(setup, tmp_path):
     for x, y in zip(jax.tree.leaves(pj_state(straight)), jax.tree.leaves(pj_state(resumed)),
                     strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # Ctrl-C during epoch 2 keeps the two finished epochs, and resuming continues exactly.
+    def interrupt(record, model):
+        if record["epoch"] == 2:
+            raise KeyboardInterrupt
+
+    out2 = tmp_path / "interrupted"
+    with pytest.raises(KeyboardInterrupt):
+        train.train(pool, mcfg, cfg, metadata=meta, out=out2, progress=False,
+                    callback=interrupt)
+    assert json.loads((out2 / "config.json").read_text())["run"]["epoch"] == 2
+    _, hist3 = train.train(pool, mcfg, cfg, metadata=meta, out=out2, resume=True,
+                           progress=False)
+    np.testing.assert_array_equal([h["val_loss"] for h in hist3], [h["val_loss"] for h in hist])
     # A changed learning rate cannot resume the run; a changed epoch bound can.
     other = train.TrainConfig(**{**cfg.__dict__, "lr_opnet": 1e-2})
     with pytest.raises(ValueError, match="lr_opnet"):
