@@ -201,13 +201,15 @@ def _plot(out):
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     for s in out["scenes"]:
         h = s["history"]
-        a.semilogy([r["seconds"] for r in h], [r["val_loss"] for r in h], label=s["volume"])
+        name = Path(s["volume"]).name.split(".")[0]
+        a.semilogy([r["seconds"] for r in h], [r["val_loss"] for r in h], label=name)
         q = [r for r in h if "psnr_median" in r]
-        b.plot([r["seconds"] for r in q], [r["psnr_median"] for r in q], "o-", label=s["volume"])
+        b.plot([r["seconds"] for r in q], [r["psnr_median"] for r in q], "o-", label=name)
     a.set(xlabel="training wall time (s)", ylabel="validation MSE")
-    b.set(xlabel="training wall time (s)", ylabel="network-renderer PSNR, median (dB)")
-    a.legend()
-    b.legend()
+    b.set(xlabel="training wall time (s)",
+          ylabel="network-renderer PSNR, median (dB)\n(1 view, 5 TFs, 128x128)")
+    a.legend(fontsize=8)
+    b.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     path = RESULTS / "time_to_quality.png"
     fig.savefig(path.with_name(path.name + ".tmp.png"), dpi=110)
@@ -265,6 +267,7 @@ def cmd_report(args):
             pts = [f"{h['seconds']:.0f} s: {h['val_loss']:.1e}, {h['psnr_median']:.1f} dB"
                    for h in r["history"] if "psnr_median" in h]
             print(f"- {Path(r['volume']).name}: " + "; ".join(pts))
+        _plot(sc)  # the figure again, from the JSON
 
 
 def main(argv=None):

@@ -196,6 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="number of colour groups of the palette shown (default: suggested)")
     i.set_defaults(func=_cmd_info)
     _add_train_parser(sub)
+    _add_evaluate_parser(sub)
     return parser
 
 
@@ -208,6 +209,54 @@ def _widths(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, "
                                          f"got {text!r}")
     return w
+
+
+def _ratio(text: str) -> float:
+    return _float_in(0.0, 1.0, lo_open=True, hi_open=False)(text)
+
+
+def _ratios(text: str) -> tuple[float, ...]:
+    return tuple(_ratio(p) for p in text.split(","))
+
+
+def _add_evaluate_parser(sub) -> None:
+    from pixorjax.pipeline import METHODS, EvalConfig
+
+    ec = EvalConfig()
+    e = sub.add_parser(
+        "evaluate", help="Algorithm 1 against its baselines at the same ray budget",
+        description="Cluster a view's rays by their PixOrNet latents (and by each baseline) "
+                    "at the same ray budget, re-render under random TFs, and score every "
+                    "method against exact DVR (PSNR, SSIM) with side-by-side timings. "
+                    "Without --model a model is trained first (CPU-budget defaults).")
+    e.add_argument("volume", metavar="VOLUME", help="volume file or scene:NAME")
+    e.add_argument("--model", metavar="DIR",
+                   help="a run folder of 'pixorjax train' (or its checkpoint/ folder)")
+    e.add_argument("--train-out", metavar="DIR", default=None,
+                   help="where to train a model when --model is not given (default "
+                        "runs/<volume>)")
+    e.add_argument("--max-minutes", type=_positive_float, default=10.0, metavar="MIN",
+                   help="training budget when --model is not given (default 10)")
+    e.add_argument("--ratio", type=_ratio, default=ec.ratio,
+                   help=f"rays ray-cast / foreground rays (default {ec.ratio:g})")
+    e.add_argument("--ratios", type=_ratios, default=(), metavar="R,R,...",
+                   help="further ratios to sweep for the figures (e.g. 0.02,0.05,0.15,0.3)")
+    e.add_argument("--tfs", type=_positive_int, default=ec.tfs,
+                   help=f"random TFs scored (default {ec.tfs})")
+    e.add_argument("--size", type=_positive_int, default=ec.size, metavar="N",
+                   help=f"image side (default {ec.size})")
+    e.add_argument("--view", type=_view, default=ec.view, metavar="AZ,EL",
+                   help="azimuth and elevation in degrees (default 30,20)")
+    e.add_argument("--seed", type=_int, default=ec.seed, help="PRNG seed (default 0)")
+    e.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=ec.kmeans,
+                   help="scikit-learn KMeans or MiniBatchKMeans (default kmeans)")
+    e.add_argument("--methods", default=",".join(ec.methods), metavar="A,B,...",
+                   help=f"methods to run (default all: {','.join(METHODS)})")
+    e.add_argument("--json", metavar="REPORT.json", default=None,
+                   help="write the report here (default: print a summary only)")
+    e.add_argument("--figures", metavar="DIR", default=None,
+                   help="write Fig. 4 and the speed-accuracy chart (needs --ratios)")
+    e.set_defaults(func=_cmd_evaluate)
 
 
 def _add_train_parser(sub) -> None:
@@ -413,6 +462,58 @@ def _cmd_train(args) -> int:
           f"Table 3: PSNR median {quality['psnr_median']:.2f} dB (min "
           f"{quality['psnr_min']:.2f}), SSIM median {quality['ssim_median']:.4f}")
     print(out / "report.json")
+    return 0
+
+
+def _load_model(path: Path, volume):
+    """A model from a run folder or checkpoint folder, checked against ``volume``."""
+    from pixorjax import train
+
+    ckpt = path / "checkpoint" if (path / "checkpoint" / "config.json").is_file() else path
+    conf = train.read_checkpoint_config(ckpt)
+    scene = conf["scene"]
+    palette = pj.default_palette(volume, scene["groups"])
+    meta = train.scene_metadata(volume, palette, scene["step"], scene.get("align", "first"))
+    model, conf = train.load_checkpoint(ckpt, meta)
+    return model, palette, scene["step"], scene.get("align", "first")
+
+
+def _cmd_evaluate(args) -> int:
+    import json
+
+    from pixorjax import pipeline, train
+
+    if args.json:
+        _check_out_file(Path(args.json), "--json")
+    if args.figures and not args.ratios:
+        raise ValueError("--figures needs --ratios (the ray budgets to plot)")
+    methods = tuple(m for m in args.methods.split(",") if m)
+    volume = _load_volume(args.volume)
+    if args.model:
+        model, palette, step, align = _load_model(Path(args.model), volume)
+    else:
+        out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
+        print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")
+        cfg = train.TrainConfig(max_time_s=60.0 * args.max_minutes)
+        model, _, _, palette = train.train_volume(volume, out, cfg=cfg)
+        step, align = 1.0, "first"
+    ecfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
+                               view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
+                               methods=methods, step=step, align=align)
+    report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
+                                    log=functools.partial(print, flush=True))
+    report["volume"] = volume.name
+    print(pipeline.markdown_tables(report))
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(report, indent=1))
+        tmp.replace(path)
+        print(path)
+    if args.figures:
+        for p in pipeline.plot_report(report, args.figures):
+            print(p)
     return 0
 
 

@@ -17,7 +17,7 @@ from flax import struct
 
 from pixorjax import dvr as R
 from pixorjax.camera import Camera, Rays, generate_rays
-from pixorjax.tf import TransferFunction, check_tf, classify
+from pixorjax.tf import TransferFunction, check_tf, classify, group_ids
 from pixorjax.volume import Volume
 
 
@@ -78,8 +78,7 @@ class ViewSamples:
 
     def pattern(self, tf_or_edges) -> jnp.ndarray:
         """int32, colour-group id of every sample (the ray pattern), [R, n]."""
-        edges = getattr(tf_or_edges, "edges", tf_or_edges)
-        return jnp.sum(self.values[..., None] >= edges[:-1], axis=-1).astype(jnp.int32)
+        return group_ids(self.values, getattr(tf_or_edges, "edges", tf_or_edges))
 
     def background(self, tf_or_edges) -> jnp.ndarray:
         """bool, rays that miss the box or meet no sample of any group, [R]."""
@@ -192,7 +191,7 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
             return R.collect_samples(sampler, g, n_max, block=cfg.block, first=f, last=la)
 
         values = map_chunks(one, (geom.start, geom.delta, geom.n_valid, first, last),
-                          max(1, cfg.chunk // 4), (0.0, 0.0, 0, 0, 0))
+                            max(1, cfg.chunk // 4), (0.0, 0.0, 0, 0, 0))
         return ViewSamples(values=values, hit=rays.hit, width=camera.width,
                            height=camera.height)
 

@@ -224,6 +224,12 @@ def gaussian_tf(palette: Palette, centers, widths, peaks, *, control_points: int
 
 # --------------------------------------------------------------------------- evaluation
 
+def group_ids(values, edges):
+    """Colour-group id of each value: int32 in 0..m (0 below ``edges[0]``, "no sample"),
+    [...], for float32 values [...] and edges [m + 1] (the pattern of Sec. 3.2)."""
+    return jnp.sum(values[..., None] >= edges[:-1], axis=-1).astype(jnp.int32)
+
+
 def classify(values, tf: TransferFunction):
     """Colour-group id and opacity of each sample.
 
@@ -243,8 +249,7 @@ def classify(values, tf: TransferFunction):
     edges = tf.edges
     m = tf.colors.shape[-2]
     k = tf.control.shape[-1]
-    v = values[..., None]
-    ids = jnp.sum(v >= edges[:-1], axis=-1).astype(jnp.int32)
+    ids = group_ids(values, edges)
     g = jnp.clip(ids - 1, 0, m - 1)
     lo = edges[g]
     hi = edges[g + 1]

@@ -365,6 +365,11 @@ def _rewrite_history(out, history) -> None:
     _atomic_json(path, conf)
 
 
+def read_checkpoint_config(path) -> dict:
+    """The ``config.json`` of a checkpoint folder (format checked), without loading it."""
+    return _read_config(Path(path).resolve())
+
+
 def _read_config(path: Path) -> dict:
     cfg_file = path / "config.json"
     if not cfg_file.is_file():

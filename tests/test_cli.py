@@ -307,3 +307,53 @@ def test_train_out_is_a_file(tmp_path, capsys):
     f.write_text("x")
     assert main([*TRAIN_ARGS, "--out", str(f)]) == 2
     assert str(f) in _one_line_error(capsys.readouterr().err)
+
+
+# --------------------------------------------------------------------------- evaluate
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("evalrun") / "run"
+    assert main([*TRAIN_ARGS, "--out", str(out), "--epochs", "1", "--no-eval"]) == 0
+    return out
+
+
+def test_evaluate_tiny(tiny_run, tmp_path, capsys):
+    js = tmp_path / "report.json"
+    figs = tmp_path / "figs"
+    rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tiny_run), "--size",
+               "16", "--tfs", "2", "--ratio", "0.2", "--ratios", "0.5", "--json", str(js),
+               "--figures", str(figs)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "Table 4" in out and "Table 5" in out
+    rep = json.loads(js.read_text())
+    assert set(rep["rays"]) == {"total", "background", "rendered", "ratio"}
+    for name in ("pixornet", "slic", "lowres", "histogram", "probe", "opnet"):
+        assert len(rep["methods"][name]["psnr"]) == 2
+        assert rep["timing_s"][name] > 0
+    assert rep["timing_s"]["pixornet_alpha_update"] > 0
+    assert (figs / "fig4_psnr_vs_rays.png").is_file() and (figs / "speed_accuracy.png").is_file()
+
+
+@pytest.mark.parametrize(("args", "named"), [
+    (["--ratio", "0"], "--ratio"),
+    (["--ratio", "1.5"], "--ratio"),
+    (["--ratios", "0.1,2"], "--ratios"),
+    (["--figures", "x"], "--ratios"),
+    (["--methods", "pixornet,magic"], "magic"),
+])
+def test_evaluate_bad_options(tiny_run, capsys, args, named):
+    rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tiny_run), "--size", "8",
+               "--tfs", "1", *args])
+    assert rc == 2
+    assert named in _one_line_error(capsys.readouterr().err)
+
+
+def test_evaluate_refuses_unreadable_or_mismatched_model(tiny_run, tmp_path, capsys):
+    rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tmp_path / "none")])
+    assert rc == 2
+    assert "none" in _one_line_error(capsys.readouterr().err)
+    rc = main(["evaluate", "scene:tooth?resolution=20", "--model", str(tiny_run)])
+    assert rc == 2
+    assert "does not match" in _one_line_error(capsys.readouterr().err)

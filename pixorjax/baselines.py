@@ -1,0 +1,127 @@
+"""Baselines for ray classification at the same ray budget (no network).
+
+Feature baselines feed :func:`pixorjax.cluster.cluster_rays` and the same Algorithm 1
+re-render as PixOrNet's latents:
+
+* :func:`histogram_features`: counts of each colour group in depth bins of the ray;
+* :func:`probe_features`: the ray's exact Eq. 2 contributions and 1 - alpha_acc under K
+  fixed random "probe" TFs.
+
+Image-space baselines:
+
+* :func:`slic_clustering`: SLIC superpixels (scikit-image) of the image under the initial
+  TF, restricted to the foreground; each superpixel's pixel nearest to its centre is the
+  representative;
+* :func:`lowres_size` and :func:`upsample`: an exact render with the same number of rays
+  on a coarser grid, upsampled bicubically.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pixorjax.cluster import Clustering, nearest_members
+from pixorjax.renderer import ForegroundSamples, RenderConfig, cached_fn, make_contributions_fn
+from pixorjax.tf import Palette, group_ids, random_tf
+
+
+def histogram_features(fg: ForegroundSamples, edges, bins: int) -> np.ndarray:
+    """Per-ray counts of each group in ``bins`` equal depth bins, float32 [F, m * bins].
+
+    Depth is the sample index from the ray's first sample (``fg`` is aligned there), the
+    bins split the longest foreground ray's length.
+    """
+    if bins < 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    edges = jnp.asarray(edges, jnp.float32)
+    m = int(edges.shape[0]) - 1
+    ids = np.asarray(group_ids(fg.values, edges))  # [F, L]
+    f, length = ids.shape
+    b = (np.arange(length) * bins) // max(length, 1)  # [L]
+    flat = (ids - 1) * bins + b[None, :]  # id 0 -> negative, dropped
+    rows = np.broadcast_to(np.arange(f)[:, None], ids.shape)
+    keep = ids > 0
+    out = np.zeros((f, m * bins), np.float32)
+    np.add.at(out, (rows[keep], flat[keep]), 1.0)
+    return out
+
+
+def probe_tfs(key: jax.Array, palette: Palette, count: int, *, alpha_max: float = 1.0):
+    """``count`` fixed random TFs (``random_tf`` of split keys)."""
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    return [random_tf(k, palette, alpha_max=alpha_max) for k in jax.random.split(key, count)]
+
+
+def probe_features(fg: ForegroundSamples, tfs, cfg: RenderConfig | None = None
+                   ) -> np.ndarray:
+    """Exact group contributions and 1 - alpha_acc of each ray under each probe TF,
+    float32 [F, len(tfs) * (m + 1)]."""
+    fn = cached_fn(make_contributions_fn, cfg or RenderConfig())
+    parts = []
+    for tf in tfs:
+        contrib, trans, _ = fn(fg.values, tf)
+        parts += [np.asarray(contrib), np.asarray(trans)[:, None]]
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
+                    compactness: float = 1.0) -> Clustering:
+    """SLIC superpixels of the foreground of an image, as a clustering of its rays.
+
+    Args:
+      image_rgb: float, the view under the initial TF (e.g. premultiplied RGB), [H, W, 3].
+      fg: the view's foreground rays (``fg.index`` are the pixels to segment).
+      num_segments: requested superpixels (the cluster count of the other methods).
+      compactness: SLIC's compactness (1: colour matters most).
+
+    Returns:
+      Clustering over the rows of ``fg``: labels, representatives (the member pixel
+      nearest to each superpixel's centre of mass) and centres (pixel coordinates).
+    """
+    from skimage.segmentation import slic
+
+    img = np.asarray(image_rgb, np.float64)
+    h, w = img.shape[:2]
+    index = np.asarray(fg.index)
+    if index.size == 0:
+        raise ValueError("the view has no foreground pixel to segment")
+    mask = np.zeros(h * w, bool)
+    mask[index] = True
+    seg = slic(img, n_segments=int(num_segments), compactness=compactness,
+               mask=mask.reshape(h, w), start_label=1, channel_axis=-1)
+    labels = seg.reshape(-1)[index]
+    if np.any(labels == 0):  # SLIC leaves no masked pixel unlabelled; be safe anyway
+        raise RuntimeError("SLIC left foreground pixels without a superpixel")
+    used, labels = np.unique(labels, return_inverse=True)
+    yx = np.stack([index // w, index % w], axis=1).astype(np.float64)
+    counts = np.bincount(labels, minlength=used.size)[:, None]
+    centers = np.stack([np.bincount(labels, yx[:, j], used.size) for j in range(2)], 1) / counts
+    rep = nearest_members(yx, labels, centers)
+    return Clustering(labels=jnp.asarray(labels, jnp.int32),
+                      representative=jnp.asarray(rep, jnp.int32),
+                      centers=jnp.asarray(centers, jnp.float32))
+
+
+def lowres_size(width: int, height: int, rays: int) -> tuple[int, int]:
+    """The coarse grid (w, h) with w * h <= ``rays`` closest to the image's aspect."""
+    if rays < 1:
+        raise ValueError(f"rays must be >= 1, got {rays}")
+    s = math.sqrt(rays / (width * height))
+    w = max(1, min(width, int(math.floor(width * s))))
+    h = max(1, min(height, rays // w))
+    return w, h
+
+
+def upsample(rgba, height: int, width: int) -> np.ndarray:
+    """Bicubic upsampling (scikit-image ``resize``, order 3) of premultiplied RGBA,
+    clipped to [0, 1], float32 [height, width, 4]."""
+    from skimage.transform import resize
+
+    out = resize(np.asarray(rgba, np.float64), (height, width, 4), order=3, mode="edge",
+                 anti_aliasing=False)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)

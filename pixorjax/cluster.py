@@ -1,0 +1,218 @@
+"""Ray classification and the cluster renderer (paper Sec. 3.5.1, Algorithm 1).
+
+A view's foreground rays (:class:`~pixorjax.renderer.ForegroundSamples`) are described by
+feature vectors (the PixOrNet latent, or a baseline's features) and grouped with k-means;
+each cluster's *representative* is its member nearest to the centroid. Under a new TF
+only the representatives are composited exactly from their cached samples, every member
+takes its representative's RGB, and every ray gets its own alpha from Eq. 4 with its own
+group counts (background rays stay transparent).
+
+Pipeline layer: scikit-learn does the clustering on the host; the re-render is one jitted
+function per configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx, struct
+
+from pixorjax.dvr import eq4_transmittance, group_counts
+from pixorjax.renderer import ForegroundSamples, RenderConfig, make_recomposite_fn, map_chunks
+from pixorjax.tf import TransferFunction, group_ids, group_mean_alpha
+
+METHODS = ("kmeans", "minibatch")
+
+
+@struct.dataclass
+class Clustering:
+    """Clusters of a view's foreground rays.
+
+    Attributes:
+      labels: int32, cluster of each foreground ray (row of the ForegroundSamples), [F].
+      representative: int32, row of each cluster's member nearest to its centroid, [k].
+      centers: float32, cluster centroids in feature space, [k, D].
+    """
+
+    labels: jnp.ndarray
+    representative: jnp.ndarray
+    centers: jnp.ndarray
+
+    @property
+    def num_clusters(self) -> int:
+        return int(self.representative.shape[0])
+
+
+def num_clusters_for(num_rays: int, ratio: float) -> int:
+    """Clusters for a ray budget: ``round(ratio * num_rays)``, at least 1.
+
+    Raises ValueError unless 0 < ratio <= 1 and num_rays >= 1.
+    """
+    if not 0 < ratio <= 1:
+        raise ValueError(f"ratio must be in (0, 1], got {ratio}")
+    if num_rays < 1:
+        raise ValueError("the view has no foreground ray to cluster")
+    return max(1, int(round(ratio * num_rays)))
+
+
+def make_encode_fn(model, *, chunk: int = 16384):
+    """PixOrNet latents of foreground rays, jitted once per model:
+    ``fn(fg: ForegroundSamples, edges [m + 1]) -> float32 [F, L]``."""
+    graphdef, state = nnx.split(model)
+
+    @jax.jit
+    def fn(state, fg: ForegroundSamples, edges):
+        net = nnx.merge(graphdef, state)
+        ids = group_ids(fg.values, edges)
+        return map_chunks(net.encode, ids, chunk, 0)
+
+    def call(fg: ForegroundSamples, edges):
+        if fg.values.shape[-1] > model.cfg.samples:
+            raise ValueError(f"rays hold {fg.values.shape[-1]} samples but the model was "
+                             f"trained for n = {model.cfg.samples}: other step or scene?")
+        return fn(state, fg, jnp.asarray(edges, jnp.float32))
+
+    return call
+
+
+def nearest_members(features, labels, centers) -> np.ndarray:
+    """For each cluster, the row of its member nearest to its centre, int64 [k].
+
+    Every cluster must have a member (``labels`` covers 0..k-1).
+    """
+    f = np.asarray(features, np.float64)
+    lab = np.asarray(labels)
+    d = np.sum((f - np.asarray(centers, np.float64)[lab]) ** 2, axis=1)
+    order = np.lexsort((d, lab))  # by label, then by distance
+    first = np.flatnonzero(np.r_[True, np.diff(lab[order]) != 0])
+    return order[first]
+
+
+def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: int = 0,
+                 n_init: int = 1, verbose: bool = False) -> Clustering:
+    """k-means on per-ray features (scikit-learn), with each cluster's representative.
+
+    Args:
+      features: float, one feature vector per foreground ray, [F, D].
+      num_clusters: k, 1 <= k <= F.
+      method: "kmeans" (``KMeans``, Lloyd) or "minibatch" (``MiniBatchKMeans``).
+      seed: the k-means ``random_state``; the same seed gives the same clusters.
+      n_init: k-means restarts.
+      verbose: let scikit-learn report its iterations (long runs on large views).
+
+    Clusters that end empty (possible with mini-batches) are dropped, so the result may
+    have fewer than ``num_clusters`` clusters, never an empty one.
+    """
+    from sklearn.cluster import KMeans, MiniBatchKMeans
+
+    x = np.asarray(features, np.float32)
+    if x.ndim != 2 or x.shape[0] < 1:
+        raise ValueError(f"features must have shape [F, D] with F >= 1, got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("features hold NaN or Inf")
+    if not 1 <= num_clusters <= x.shape[0]:
+        raise ValueError(f"num_clusters must be in [1, {x.shape[0]}] (the foreground rays), "
+                         f"got {num_clusters}")
+    if method == "kmeans":
+        km = KMeans(n_clusters=num_clusters, n_init=n_init, random_state=seed,
+                    verbose=int(verbose))
+    elif method == "minibatch":
+        km = MiniBatchKMeans(n_clusters=num_clusters, n_init=n_init, random_state=seed,
+                             batch_size=4096, verbose=int(verbose))
+    else:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    labels = km.fit_predict(x)
+    used, labels = np.unique(labels, return_inverse=True)  # drop empty clusters
+    centers = km.cluster_centers_[used]
+    rep = nearest_members(x, labels, centers)
+    return Clustering(labels=jnp.asarray(labels, jnp.int32),
+                      representative=jnp.asarray(rep, jnp.int32),
+                      centers=jnp.asarray(centers, jnp.float32))
+
+
+def assign(features, centers, *, chunk: int = 65536) -> np.ndarray:
+    """Nearest centre of each feature vector (view-independent mode), int64 [F]."""
+    from sklearn.metrics import pairwise_distances_argmin
+
+    f = np.asarray(features, np.float32)
+    c = np.asarray(centers, np.float32)
+    return np.concatenate([pairwise_distances_argmin(f[s:s + chunk], c)
+                           for s in range(0, f.shape[0], chunk)]) if f.shape[0] else \
+        np.zeros(0, np.int64)
+
+
+# --------------------------------------------------------------------------- Algorithm 1
+
+@struct.dataclass
+class ClusterView:
+    """Everything Algorithm 1 keeps of a view between TF changes.
+
+    Attributes:
+      representatives: the cached samples of each cluster's representative ray
+        (``index`` = 0..k-1, ``num_rays`` = k), [k, L].
+      labels: int32, cluster of each foreground ray, [F].
+      counts: int32, samples of each group on each foreground ray (Eq. 4's n_i), [F, m].
+      index: int32, pixel of each foreground ray, [F].
+      num_rays: static, R, pixels of the view.
+      max_samples: static, the scene's n (bounds Eq. 4's exponents).
+    """
+
+    representatives: ForegroundSamples
+    labels: jnp.ndarray
+    counts: jnp.ndarray
+    index: jnp.ndarray
+    num_rays: int = struct.field(pytree_node=False, default=0)
+    max_samples: int = struct.field(pytree_node=False, default=0)
+
+
+def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_samples: int
+                 ) -> ClusterView:
+    """Pack a view for re-rendering with a clustering of its foreground rays."""
+    m = int(np.asarray(edges).shape[0]) - 1
+    rep = np.asarray(clustering.representative)
+    reps = ForegroundSamples(values=fg.values[rep], length=fg.length[rep],
+                             index=jnp.arange(rep.size, dtype=jnp.int32), num_rays=int(rep.size))
+    counts = group_counts(group_ids(fg.values, jnp.asarray(edges, jnp.float32)), m)
+    return ClusterView(representatives=reps, labels=clustering.labels, counts=counts,
+                       index=fg.index, num_rays=fg.num_rays, max_samples=max_samples)
+
+
+@dataclasses.dataclass(frozen=True)
+class ClusterRenderConfig:
+    """Static settings of the cluster renderer.
+
+    Attributes:
+      render: settings of the exact compositing of the representatives.
+      alpha_mode: the per-group alpha of Eq. 4 (:func:`pixorjax.tf.group_mean_alpha`):
+        "midrange" (the paper) or "mean".
+    """
+
+    render: RenderConfig = RenderConfig()
+    alpha_mode: str = "midrange"
+
+
+def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
+    """Algorithm 1, jitted once per configuration. Returns three functions:
+
+    ``render(view, tf) -> float32 RGBA [R, 4]`` (the whole re-render),
+    ``rgb(view, tf) -> float32 [F, 3]`` (representatives composited, RGB shared) and
+    ``alpha(view, tf) -> float32 [F]`` (Eq. 4 with each ray's own counts), so that the
+    alpha update can be timed on its own (paper Table 4).
+    """
+    recomposite = make_recomposite_fn(cfg.render)
+
+    def rgb(view: ClusterView, tf: TransferFunction):
+        return recomposite(view.representatives, tf)[view.labels, :3]
+
+    def alpha(view: ClusterView, tf: TransferFunction):
+        ga = group_mean_alpha(tf, cfg.alpha_mode)
+        return 1.0 - eq4_transmittance(view.counts, ga, view.max_samples)
+
+    def render(view: ClusterView, tf: TransferFunction):
+        rgba = jnp.concatenate([rgb(view, tf), alpha(view, tf)[:, None]], axis=-1)
+        return jnp.zeros((view.num_rays, 4), jnp.float32).at[view.index].set(rgba)
+
+    return jax.jit(render), jax.jit(rgb), jax.jit(alpha)

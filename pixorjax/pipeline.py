@@ -1,0 +1,306 @@
+"""Algorithm 1 against its baselines on one view (paper Sec. 4.4, 5.2; Tables 4-5).
+
+:func:`evaluate_view` samples a view once, clusters its foreground rays with every
+method at the same ray budget, re-renders under many random TFs and scores each image
+against the exact DVR image (PSNR, SSIM on premultiplied RGBA), timing every re-render
+side by side. The JSON-ready result has the schema of issue 4: ``rays``, ``methods``
+(per-TF ``psnr`` / ``ssim`` lists), ``timing_s``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from pixorjax import baselines, cluster
+from pixorjax.bench import time_call
+from pixorjax.camera import Camera
+from pixorjax.evaluate import make_network_render_fn
+from pixorjax.image import psnr, ssim
+from pixorjax.renderer import (
+    RenderConfig,
+    cached_fn,
+    foreground,
+    make_recomposite_fn,
+    make_render_fn,
+    make_sample_fn,
+)
+from pixorjax.tf import Palette, random_tf
+
+METHODS = ("pixornet", "slic", "lowres", "histogram", "probe", "opnet")
+CLUSTER_METHODS = ("pixornet", "slic", "histogram", "probe")  # share Algorithm 1
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """One view, many TFs, every method at the same ray budget.
+
+    Attributes:
+      ratio: rays ray-cast per re-render / foreground rays (paper 8.5%).
+      tfs: random TFs scored (each method gets the same TFs).
+      size: image side in pixels.
+      view: (azimuth, elevation) in degrees.
+      distance: camera distance.
+      seed: fixes the TFs, the initial TF of SLIC, the probe TFs and k-means.
+      alpha_max: upper bound of the random TFs' opacities.
+      kmeans: "kmeans" or "minibatch" (scikit-learn).
+      probe_tfs: K, TFs of the probe-TF features.
+      hist_bins: depth bins of the histogram features.
+      repeats: timing repeats (median).
+      methods: which methods to run (see METHODS).
+      step: sample spacing in voxel units (must match the model's).
+      align: the model's pattern alignment ("first" or "entry").
+    """
+
+    ratio: float = 0.085
+    tfs: int = 20
+    size: int = 512
+    view: tuple[float, float] = (30.0, 20.0)
+    distance: float = 3.5
+    seed: int = 0
+    alpha_max: float = 1.0
+    kmeans: str = "kmeans"
+    probe_tfs: int = 8
+    hist_bins: int = 8
+    repeats: int = 5
+    methods: tuple[str, ...] = METHODS
+    step: float = 1.0
+    align: str = "first"
+
+    def __post_init__(self):
+        if not 0 < self.ratio <= 1:
+            raise ValueError(f"ratio must be in (0, 1], got {self.ratio}")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad:
+            raise ValueError(f"unknown methods {bad}; known: {', '.join(METHODS)}")
+        for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def _median(fn, *args, repeats: int) -> float:
+    """Median seconds of ``fn(*args)`` after one warm-up call (compilation)."""
+    return time_call(fn, *args, repeats=repeats, warmup=1)["median_s"]
+
+
+def _scores(ref, img) -> tuple[float, float]:
+    return psnr(ref, img), ssim(ref, img)
+
+
+def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(), *,
+                  ratios=(), log=None) -> dict:
+    """Score and time every method of ``cfg.methods`` on one view (see module docstring).
+
+    Args:
+      model: a trained PixOrOpNet (needed by "pixornet" and "opnet"; may be None
+        otherwise).
+      volume, palette: the scene and its colour groups (the model's).
+      cfg: the evaluation settings; ``cfg.ratio`` gives the main report.
+      ratios: further ray budgets to sweep (Fig. 4, speed against accuracy); each adds
+        an entry to ``sweep`` with the same TFs, references and features.
+      log: optional ``log(str)`` for progress lines.
+
+    Returns:
+      dict with ``rays``, ``methods`` (NAME: ``psnr``, ``ssim`` lists over the TFs and
+      ``rays_cast``), ``timing_s`` (median re-render seconds per method, plus ``dvr``,
+      ``recomposite`` and ``pixornet_alpha_update``), ``setup_s`` (features and
+      clustering, once per view), ``sweep`` (one such dict per ratio) and ``config``.
+    """
+    say = log or (lambda s: None)
+    needs_model = {"pixornet", "opnet"} & set(cfg.methods)
+    if needs_model and model is None:
+        raise ValueError(f"methods {sorted(needs_model)} need a trained model")
+    for r in ratios:
+        if not 0 < r <= 1:
+            raise ValueError(f"ratios must be in (0, 1], got {r}")
+    rcfg = RenderConfig(step=cfg.step)
+    edges = palette.edges
+    cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(cfg.size, cfg.size))
+    h, w = cam.height, cam.width
+    exact_fn = cached_fn(make_render_fn, rcfg)
+    samples = cached_fn(make_sample_fn, rcfg)(volume, cam, edges)
+    fg = foreground(samples, edges, shift=cfg.align == "first")
+    num_fg = int(fg.values.shape[0])
+    if num_fg == 0:
+        raise ValueError(f"view {cfg.view} of {volume.name} shows no sample of any group")
+    k_tfs, k_init, k_probe = jax.random.split(jax.random.key(cfg.seed), 3)
+    tfs = [random_tf(kk, palette, alpha_max=cfg.alpha_max)
+           for kk in jax.random.split(k_tfs, cfg.tfs)]
+    say(f"view {cfg.view}: {num_fg} foreground rays of {h * w}, {cfg.tfs} TFs")
+    refs = [np.asarray(exact_fn(volume, cam, tf)) for tf in tfs]
+    base_timing = {"dvr": _median(exact_fn, volume, cam, tfs[0], repeats=cfg.repeats),
+                   "recomposite": _median(cached_fn(make_recomposite_fn, rcfg), fg, tfs[0],
+                                          repeats=cfg.repeats)}
+    render, _, alpha = cluster.make_cluster_render_fns(
+        cluster.ClusterRenderConfig(render=rcfg))
+    features, setup_s = {}, {}
+
+    def get_features(name):  # once per view, whatever the ratio
+        if name not in features:
+            t0 = time.perf_counter()
+            if name == "slic":  # the image under an initial TF
+                initial = exact_fn(volume, cam, random_tf(k_init, palette,
+                                                          alpha_max=cfg.alpha_max))
+                features[name] = np.asarray(initial)[..., :3]
+            elif name == "pixornet":
+                features[name] = np.asarray(cluster.make_encode_fn(model)(fg, edges))
+            elif name == "histogram":
+                features[name] = baselines.histogram_features(fg, edges, cfg.hist_bins)
+            else:  # probe
+                ptfs = baselines.probe_tfs(k_probe, palette, cfg.probe_tfs,
+                                           alpha_max=cfg.alpha_max)
+                features[name] = baselines.probe_features(fg, ptfs, rcfg)
+            setup_s[f"{name}_features"] = time.perf_counter() - t0
+        return features[name]
+
+    opnet_cache = {}
+
+    def one_ratio(ratio):
+        k = cluster.num_clusters_for(num_fg, ratio)
+        say(f"  ratio {100 * ratio:g}%: {k} rays ray-cast")
+        methods, timing = {}, dict(base_timing)
+        for name in cfg.methods:
+            if name in CLUSTER_METHODS:
+                feats = get_features(name)
+                t0 = time.perf_counter()
+                if name == "slic":
+                    clustering = baselines.slic_clustering(feats, fg, k)
+                else:
+                    clustering = cluster.cluster_rays(feats, k, method=cfg.kmeans, seed=cfg.seed)
+                setup_s[f"{name}_clustering_{ratio:g}"] = time.perf_counter() - t0
+                view = cluster.cluster_view(fg, clustering, edges, volume.max_samples(cfg.step))
+                imgs = [np.asarray(render(view, tf)).reshape(h, w, 4) for tf in tfs]
+                timing[name] = _median(render, view, tfs[0], repeats=cfg.repeats)
+                if name == "pixornet":
+                    timing["pixornet_alpha_update"] = _median(alpha, view, tfs[0],
+                                                              repeats=cfg.repeats)
+                cast = clustering.num_clusters
+            elif name == "lowres":
+                lw, lh = baselines.lowres_size(w, h, k)
+                low_cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(lw, lh))
+
+                def lowres(tf, low_cam=low_cam):
+                    return baselines.upsample(exact_fn(volume, low_cam, tf), h, w)
+
+                imgs = [lowres(tf) for tf in tfs]
+                timing[name] = _median(lowres, tfs[0], repeats=cfg.repeats)
+                cast = lw * lh
+            else:  # opnet: every ray through the network, independent of the ratio
+                if not opnet_cache:
+                    net = make_network_render_fn(model)
+                    opnet_cache["imgs"] = [np.asarray(net(fg, tf)).reshape(h, w, 4)
+                                           for tf in tfs]
+                    opnet_cache["t"] = _median(net, fg, tfs[0], repeats=cfg.repeats)
+                imgs, timing[name], cast = opnet_cache["imgs"], opnet_cache["t"], num_fg
+            s = [_scores(r, i) for r, i in zip(refs, imgs, strict=True)]
+            methods[name] = {"psnr": [a for a, _ in s], "ssim": [b for _, b in s],
+                             "rays_cast": int(cast)}
+            say(f"    {name:9s} PSNR median {np.median(methods[name]['psnr']):6.2f} dB, "
+                f"re-render {timing[name] * 1e3:8.2f} ms")
+        return {"rays": {"total": h * w, "background": h * w - num_fg, "rendered": k,
+                         "ratio": ratio}, "methods": methods, "timing_s": timing}
+
+    main = one_ratio(cfg.ratio)
+    main["sweep"] = [one_ratio(r) for r in ratios]
+    main["setup_s"] = setup_s
+    main["config"] = dataclasses.asdict(cfg)
+    return main
+
+
+# --------------------------------------------------------------------------- reports
+
+def _stats(values) -> dict:
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)] if np.isfinite(v).any() else v
+    return {"median": float(np.median(v)), "p5": float(np.percentile(v, 5)),
+            "min": float(v.min())}
+
+
+def summary(report: dict) -> dict:
+    """Median / 5th percentile / min of PSNR and SSIM per method, and the timing ratios."""
+    t = report["timing_s"]
+    out = {}
+    for name, m in report["methods"].items():
+        out[name] = {"psnr": _stats(m["psnr"]), "ssim": _stats(m["ssim"]),
+                     "time_s": t[name], "time_vs_dvr": t[name] / t["dvr"],
+                     "rays_cast": m["rays_cast"]}
+    return out
+
+
+def markdown_tables(report: dict) -> str:
+    """Tables 4 (re-render time) and 5 (image quality) of one report, as markdown."""
+    rays, t, s = report["rays"], report["timing_s"], summary(report)
+    fg = rays["total"] - rays["background"]
+    name = report.get("volume", "")
+    lines = [f"Table 4 ({name}, {fg} foreground rays of {rays['total']}):", "",
+             "| method | re-render | (alpha update) | rays cast | % of rays | % of DVR time "
+             "| % of recomposite time |", "|---|---|---|---|---|---|---|"]
+    for m, v in s.items():
+        extra = f"+{t['pixornet_alpha_update'] * 1e3:.3f} ms" if m == "pixornet" and \
+            "pixornet_alpha_update" in t else ""
+        lines.append(f"| {m} | {v['time_s'] * 1e3:.2f} ms | {extra} | {v['rays_cast']} | "
+                     f"{100 * v['rays_cast'] / fg:.2f}% | {100 * v['time_vs_dvr']:.2f}% | "
+                     f"{100 * v['time_s'] / t['recomposite']:.1f}% |")
+    lines.append(f"| exact DVR | {t['dvr'] * 1e3:.2f} ms | | {fg} | 100% | 100% | |")
+    lines.append(f"| exact recomposite | {t['recomposite'] * 1e3:.2f} ms | | {fg} | 100% | "
+                 f"{100 * t['recomposite'] / t['dvr']:.2f}% | 100% |")
+    n_tf = len(next(iter(report["methods"].values()))["psnr"])
+    lines += ["", f"Table 5 ({name}, {n_tf} random TFs; median / 5th percentile / min):", "",
+              "| method | PSNR (dB) | SSIM |", "|---|---|---|"]
+    for m, v in s.items():
+        p, q = v["psnr"], v["ssim"]
+        lines.append(f"| {m} | {p['median']:.2f} / {p['p5']:.2f} / {p['min']:.2f} | "
+                     f"{q['median']:.4f} / {q['p5']:.4f} / {q['min']:.4f} |")
+    return "\n".join(lines)
+
+
+def plot_report(report: dict, folder) -> list:
+    """Fig. 4 (median PSNR against % of rays ray-cast, every method) and the
+    speed-accuracy chart (median PSNR against re-render time / DVR time, log x) as PNGs
+    in ``folder``; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    runs = sorted([report, *report.get("sweep", [])], key=lambda r: r["rays"]["ratio"])
+    names = list(report["methods"])
+    paths = []
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in names:
+        fg = [r["rays"]["total"] - r["rays"]["background"] for r in runs]
+        x = [100 * r["methods"][m]["rays_cast"] / f for r, f in zip(runs, fg, strict=True)]
+        y = [np.median(r["methods"][m]["psnr"]) for r in runs]
+        ax.plot(x, y, "o-", label=m)
+    ax.set(xlabel="% of foreground rays ray-cast", ylabel="median PSNR (dB)",
+           title=f"Fig. 4: {Path(report.get('volume', '')).name}")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(_save(fig, folder / "fig4_psnr_vs_rays.png"))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in names:
+        x = [r["timing_s"][m] / r["timing_s"]["dvr"] for r in runs]
+        y = [np.median(r["methods"][m]["psnr"]) for r in runs]
+        ax.plot(x, y, "o", label=m)
+    ax.set_xscale("log")
+    ax.set(xlabel="re-render time / exact DVR time", ylabel="median PSNR (dB)",
+           title=f"speed against accuracy: {Path(report.get('volume', '')).name}")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(_save(fig, folder / "speed_accuracy.png"))
+    plt.close("all")
+    return paths
+
+
+def _save(fig, path):
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    os.replace(tmp, path)
+    return path

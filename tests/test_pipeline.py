@@ -1,0 +1,70 @@
+"""Algorithm 1 against the baselines on one tiny view: the report's schema and sanity."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import pixorjax as pj
+from pixorjax import pipeline
+from pixorjax.models import ModelConfig, create_model
+
+
+@pytest.fixture(scope="module")
+def report():
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    pal = pj.default_palette(vol)
+    model = create_model(ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0),
+                                     widths=(4, 4, 6), opnet_widths=(8,)), jax.random.key(0))
+    cfg = pipeline.EvalConfig(ratio=0.2, tfs=2, size=16, repeats=1, probe_tfs=2, hist_bins=2,
+                              distance=3.0)
+    return pipeline.evaluate_view(model, vol, pal, cfg, ratios=(0.5,)), cfg
+
+
+def test_report_schema(report):
+    rep, cfg = report
+    json.dumps(rep)  # JSON-ready
+    rays = rep["rays"]
+    assert set(rays) == {"total", "background", "rendered", "ratio"}
+    assert rays["total"] == 16 * 16 and 0 < rays["background"] < rays["total"]
+    assert rays["rendered"] == round(0.2 * (rays["total"] - rays["background"]))
+    assert set(rep["methods"]) == set(pipeline.METHODS)
+    for name, m in rep["methods"].items():
+        assert len(m["psnr"]) == len(m["ssim"]) == cfg.tfs, name
+        assert all(np.isfinite(m["ssim"])), name
+        assert m["rays_cast"] <= rays["rendered"] or name == "opnet"
+    for name in (*pipeline.METHODS, "dvr", "recomposite", "pixornet_alpha_update"):
+        assert rep["timing_s"][name] > 0, name
+    (half,) = rep["sweep"]
+    assert half["rays"]["ratio"] == 0.5 and half["rays"]["rendered"] > rays["rendered"]
+    assert set(half["methods"]) == set(pipeline.METHODS)
+    # OpNet does not depend on the ratio; the same TFs give the same scores
+    assert half["methods"]["opnet"]["psnr"] == rep["methods"]["opnet"]["psnr"]
+
+
+def test_more_rays_is_not_worse_for_probe_features(report):
+    """Sanity: with every ray its own cluster, probe-feature clustering is near exact."""
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    pal = pj.default_palette(vol)
+    _, cfg = report
+    full = dataclasses.replace(cfg, ratio=1.0, methods=("probe",))
+    rep = pipeline.evaluate_view(None, vol, pal, full)
+    low = report[0]["methods"]["probe"]["psnr"]
+    assert np.median(rep["methods"]["probe"]["psnr"]) >= np.median(low)
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="ratio"):
+        pipeline.EvalConfig(ratio=0.0)
+    with pytest.raises(ValueError, match="ratio"):
+        pipeline.EvalConfig(ratio=1.2)
+    with pytest.raises(ValueError, match="unknown methods"):
+        pipeline.EvalConfig(methods=("pixornet", "magic"))
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    with pytest.raises(ValueError, match="trained model"):
+        pipeline.evaluate_view(None, vol, pj.default_palette(vol),
+                               pipeline.EvalConfig(size=8, tfs=1))
