@@ -103,6 +103,9 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
       n_init: k-means restarts.
       verbose: let scikit-learn report its iterations (long runs on large views).
 
+    Rays with identical features (common: equal patterns give equal latents) are
+    clustered once, weighted by their count, so k-means never splits identical points;
+    with fewer distinct vectors than ``num_clusters`` each distinct vector is a cluster.
     Clusters that end empty (possible with mini-batches) are dropped, so the result may
     have fewer than ``num_clusters`` clusters, never an empty one.
     """
@@ -116,17 +119,24 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     if not 1 <= num_clusters <= x.shape[0]:
         raise ValueError(f"num_clusters must be in [1, {x.shape[0]}] (the foreground rays), "
                          f"got {num_clusters}")
-    if method == "kmeans":
-        km = KMeans(n_clusters=num_clusters, n_init=n_init, random_state=seed,
-                    verbose=int(verbose))
-    elif method == "minibatch":
-        km = MiniBatchKMeans(n_clusters=num_clusters, n_init=n_init, random_state=seed,
-                             batch_size=4096, verbose=int(verbose))
-    else:
+    if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    labels = km.fit_predict(x)
-    used, labels = np.unique(labels, return_inverse=True)  # drop empty clusters
-    centers = km.cluster_centers_[used]
+    uniq, inverse, weight = np.unique(x, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    k = min(num_clusters, uniq.shape[0])
+    if k == uniq.shape[0]:  # every distinct feature vector is its own cluster
+        labels_u, centers = np.arange(k), uniq
+    else:
+        if method == "kmeans":
+            km = KMeans(n_clusters=k, n_init=n_init, random_state=seed, verbose=int(verbose))
+        else:
+            km = MiniBatchKMeans(n_clusters=k, n_init=n_init, random_state=seed,
+                                 batch_size=4096, verbose=int(verbose))
+        labels_u = km.fit_predict(uniq, sample_weight=weight)
+        centers = km.cluster_centers_
+    used, labels = np.unique(labels_u[inverse], return_inverse=True)  # drop empty clusters
+    labels = labels.reshape(-1)
+    centers = np.asarray(centers)[used]
     rep = nearest_members(x, labels, centers)
     return Clustering(labels=jnp.asarray(labels, jnp.int32),
                       representative=jnp.asarray(rep, jnp.int32),

@@ -189,7 +189,7 @@ class PixOrNet(nnx.Module):
         init = (jnp.full((ids.shape[0], width), -jnp.inf, jnp.float32),
                 jnp.zeros((ids.shape[0], width), jnp.int32))
         (_, arg), _ = jax.lax.scan(keep_max, init, (by_pos, ids.T, jnp.arange(k)),
-                                   unroll=min(k, 16))
+                                   unroll=min(k, 8))
         winner = jnp.take_along_axis(ids, arg, axis=-1)  # [B, L] group id at the winner
         pooled = table[winner, arg, jnp.arange(width)]  # [B, L], differentiable
         if k < n:  # the cut tail is all id 0: its max is one vector

@@ -9,6 +9,7 @@ merges, differentiates and updates. Test cases come from :mod:`pixorjax.data`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -130,6 +131,17 @@ def make_train_step(graphdef, tx_pix, tx_op, m: int):
     return step, evaluate
 
 
+@functools.lru_cache(maxsize=16)
+def _train_fns(model_cfg: ModelConfig):
+    """The jitted step and evaluation of a model configuration, built once per config so
+    that repeated runs (sweeps, resumes, tests) reuse the compiled programs. The Adam
+    learning rates are read from the optimizer states (``inject_hyperparams``), so one
+    step serves every rate."""
+    graphdef = _split(create_model(model_cfg, jax.random.key(0)))[0]
+    tx = optax.inject_hyperparams(optax.adam)(learning_rate=1.0)  # rate from the state
+    return make_train_step(graphdef, tx, tx, model_cfg.groups)
+
+
 def mean_loss(evaluate, params, pool, key, num_cases, split, batch) -> float:
     """Mean per-case MSE over a split."""
     total, count = [], 0
@@ -185,12 +197,11 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
     if pool.shape[0] == 0:
         raise ValueError("the pattern pool is empty: no view met a sample of any group")
     pool = data.trim(pool)  # same cases and outputs, less work (see data.trim)
-    m = model_cfg.groups
     k_init, k_data, k_shuffle = _keys(cfg.seed)
     graphdef, p_pix, p_op, rest = _split(create_model(model_cfg, k_init))
     adam = optax.inject_hyperparams(optax.adam)  # the rate lives in the optimizer state
-    tx_pix, tx_op = adam(learning_rate=cfg.lr_pixornet), adam(learning_rate=cfg.lr_opnet)
-    o_pix, o_op = tx_pix.init(p_pix), tx_op.init(p_op)
+    o_pix = adam(learning_rate=cfg.lr_pixornet).init(p_pix)
+    o_op = adam(learning_rate=cfg.lr_opnet).init(p_op)
     run = {"epoch": 0, "best_val": math.inf, "stale": 0, "steps": 0, "seconds": 0.0,
            "lr_scale": 1.0, "since_lr_change": 0}
     best, history = (p_pix, p_op), []
@@ -199,7 +210,7 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
         latest, best = _restore_state(out, (p_pix, p_op, o_pix, o_op))
         p_pix, p_op, o_pix, o_op = latest
         run, history = conf["run"], conf["history"]
-    step, evaluate = make_train_step(graphdef, tx_pix, tx_op, m)
+    step, evaluate = _train_fns(model_cfg)
     pool_j = jnp.asarray(pool)
     bar = None
     if progress:

@@ -270,16 +270,34 @@ TRAIN_ARGS = ["train", "scene:tooth?resolution=16", "--views", "2", "--size", "1
               "--eval-size", "12"]
 
 
-def test_train_tiny_then_resume(tmp_path, capsys):
-    out = tmp_path / "run"
-    assert main([*TRAIN_ARGS, "--out", str(out), "--epochs", "2"]) == 0
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """One tiny 'pixorjax train' run (2 epochs, scored), shared by the train and
+    evaluate tests; returns (run folder, what it printed)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("trainrun") / "run"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main([*TRAIN_ARGS, "--out", str(out), "--epochs", "2"]) == 0
+    return out, buf.getvalue()
+
+
+@pytest.mark.xdist_group("tiny_run")  # one worker trains the shared run
+def test_train_tiny_then_resume(tiny_run, tmp_path, capsys):
+    import shutil
+
+    run, printed = tiny_run
     for name in ("run.json", "patterns.npy", "checkpoint/config.json", "report.json"):
-        assert (out / name).exists(), name
-    report = json.loads((out / "report.json").read_text())
+        assert (run / name).exists(), name
+    report = json.loads((run / "report.json").read_text())
     assert report["epochs"] == 2 and report["unique_patterns"] > 0
     assert 0 < report["table2"]["mean"] < 1
     assert len(report["table3"]["images"]) == 2 * 2  # 2 views x 2 TFs
-    assert "Table 3: PSNR median" in capsys.readouterr().out
+    assert "Table 3: PSNR median" in printed
+    out = tmp_path / "run"
+    shutil.copytree(run, out)
     assert main([*TRAIN_ARGS, "--out", str(out), "--epochs", "3", "--resume",
                  "--no-eval"]) == 0
     conf = json.loads((out / "checkpoint" / "config.json").read_text())
@@ -311,17 +329,11 @@ def test_train_out_is_a_file(tmp_path, capsys):
 
 # --------------------------------------------------------------------------- evaluate
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("evalrun") / "run"
-    assert main([*TRAIN_ARGS, "--out", str(out), "--epochs", "1", "--no-eval"]) == 0
-    return out
-
-
+@pytest.mark.xdist_group("tiny_run")  # one worker trains the shared run
 def test_evaluate_tiny(tiny_run, tmp_path, capsys):
     js = tmp_path / "report.json"
     figs = tmp_path / "figs"
-    rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tiny_run), "--size",
+    rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tiny_run[0]), "--size",
                "16", "--tfs", "2", "--ratio", "0.2", "--ratios", "0.5", "--json", str(js),
                "--figures", str(figs)])
     assert rc == 0
@@ -336,6 +348,7 @@ def test_evaluate_tiny(tiny_run, tmp_path, capsys):
     assert (figs / "fig4_psnr_vs_rays.png").is_file() and (figs / "speed_accuracy.png").is_file()
 
 
+@pytest.mark.xdist_group("tiny_run")  # one worker trains the shared run
 @pytest.mark.parametrize(("args", "named"), [
     (["--ratio", "0"], "--ratio"),
     (["--ratio", "1.5"], "--ratio"),
@@ -344,16 +357,17 @@ def test_evaluate_tiny(tiny_run, tmp_path, capsys):
     (["--methods", "pixornet,magic"], "magic"),
 ])
 def test_evaluate_bad_options(tiny_run, capsys, args, named):
-    rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tiny_run), "--size", "8",
-               "--tfs", "1", *args])
+    rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tiny_run[0]), "--size",
+               "8", "--tfs", "1", *args])
     assert rc == 2
     assert named in _one_line_error(capsys.readouterr().err)
 
 
+@pytest.mark.xdist_group("tiny_run")  # one worker trains the shared run
 def test_evaluate_refuses_unreadable_or_mismatched_model(tiny_run, tmp_path, capsys):
     rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tmp_path / "none")])
     assert rc == 2
     assert "none" in _one_line_error(capsys.readouterr().err)
-    rc = main(["evaluate", "scene:tooth?resolution=20", "--model", str(tiny_run)])
+    rc = main(["evaluate", "scene:tooth?resolution=20", "--model", str(tiny_run[0])])
     assert rc == 2
     assert "does not match" in _one_line_error(capsys.readouterr().err)

@@ -115,3 +115,16 @@ def test_encode_matches_the_model(view):
     ids = pj.tf.group_ids(fg.values, pal.edges)
     np.testing.assert_allclose(lat, np.asarray(model.encode(ids)), atol=1e-6)
     assert lat.shape == (fg.values.shape[0], 6)
+
+
+def test_duplicate_features_are_never_split():
+    f = np.repeat(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [5.0, 5.0]]), [10, 3, 3, 1],
+                  axis=0)
+    c = cluster.cluster_rays(f, 8)  # more clusters than distinct vectors
+    labels = np.asarray(c.labels)
+    assert c.num_clusters == 4
+    for v in np.unique(f, axis=0):
+        assert len(set(labels[(f == v).all(1)])) == 1
+    c2 = cluster.cluster_rays(f, 2, seed=1)
+    labels = np.asarray(c2.labels)
+    assert c2.num_clusters == 2 and len(set(labels[:10])) == 1
