@@ -9,16 +9,6 @@ import pytest
 import pixorjax as pj
 from pixorjax import cluster
 from pixorjax.models import ModelConfig, create_model
-from pixorjax.renderer import RenderConfig, cached_fn, foreground, make_sample_fn
-
-
-@pytest.fixture(scope="module")
-def view():
-    vol = pj.make_scene("tooth", resolution=16, seed=0)
-    pal = pj.default_palette(vol)
-    cam = pj.Camera.orbit(25.0, 15.0, 3.5, size=(14, 12))
-    fg = foreground(cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges), pal.edges)
-    return vol, pal, cam, fg
 
 
 def test_nearest_members_brute_force():
