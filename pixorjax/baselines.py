@@ -70,13 +70,14 @@ def probe_features(fg: ForegroundSamples, tfs, cfg: RenderConfig | None = None
 
 
 def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
-                    compactness: float = 1.0) -> Clustering:
+                    compactness: float = 1.0, tries: int = 10) -> Clustering:
     """SLIC superpixels of the foreground of an image, as a clustering of its rays.
 
     Args:
       image_rgb: float, the view under the initial TF (e.g. premultiplied RGB), [H, W, 3].
       fg: the view's foreground rays (``fg.index`` are the pixels to segment).
-      num_segments: requested superpixels (the cluster count of the other methods).
+      num_segments: the superpixel budget (the cluster count of the other methods); SLIC's
+        request is rescaled up to ``tries`` times so the count comes close to it.
       compactness: SLIC's compactness (1: colour matters most).
 
     Returns:
@@ -92,9 +93,26 @@ def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
         raise ValueError("the view has no foreground pixel to segment")
     mask = np.zeros(h * w, bool)
     mask[index] = True
-    seg = slic(img, n_segments=int(num_segments), compactness=compactness,
-               mask=mask.reshape(h, w), start_label=1, channel_axis=-1)
-    labels = seg.reshape(-1)[index]
+    mask = mask.reshape(h, w)
+    # SLIC with a mask does not make the number of superpixels asked for, and not even
+    # monotonically (on a 256^2 tooth view: 481 for 1632 asked, 12839 for 6000), so the
+    # request is bisected (in log space) for the largest count within the budget.
+    want, best = int(num_segments), None
+    lo, hi, request = 1.0, 16.0 * want, float(want)
+    for _ in range(tries):
+        seg = slic(img, n_segments=max(1, int(round(request))), compactness=compactness,
+                   mask=mask, start_label=1, channel_axis=-1)
+        labels = seg.reshape(-1)[index]
+        got = np.unique(labels).size
+        if got <= want and (best is None or got > best[0]):
+            best = (got, labels)
+        if want * 0.95 <= got <= want:
+            break
+        lo, hi = (request, hi) if got < want else (lo, request)
+        request = math.sqrt(lo * hi)
+    if best is None:  # every try overshot: the smallest budget SLIC can make
+        best = (got, labels)
+    labels = best[1]
     if np.any(labels == 0):  # SLIC leaves no masked pixel unlabelled; be safe anyway
         raise RuntimeError("SLIC left foreground pixels without a superpixel")
     used, labels = np.unique(labels, return_inverse=True)

@@ -42,7 +42,8 @@ def test_slic_never_covers_background(view):
     c = baselines.slic_clustering(img, fg, 12)
     labels, rep = np.asarray(c.labels), np.asarray(c.representative)
     assert labels.shape == (fg.values.shape[0],)
-    assert set(labels) == set(range(c.num_clusters)) and 1 < c.num_clusters <= 30
+    # the budget is met closely from below (SLIC alone would make far fewer)
+    assert set(labels) == set(range(c.num_clusters)) and 9 <= c.num_clusters <= 12
     np.testing.assert_array_equal(labels[rep], np.arange(c.num_clusters))
     # representatives are foreground rays (rows of fg), so never background pixels
     assert np.all(np.isin(np.asarray(fg.index)[rep], np.asarray(fg.index)))
