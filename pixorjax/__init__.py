@@ -2,6 +2,7 @@
 and fast transfer-function re-rendering by ray classification (PixOrNet+OpNet)."""
 
 from pixorjax.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
+from pixorjax.cluster import cluster_rays, make_cluster_render_fns
 from pixorjax.data import PatternConfig, collect_patterns
 from pixorjax.dvr import (
     composite,
@@ -15,6 +16,7 @@ from pixorjax.dvr import (
 from pixorjax.evaluate import make_network_render_fn
 from pixorjax.image import psnr, save_png, ssim
 from pixorjax.models import ModelConfig, PixOrOpNet, create_model
+from pixorjax.pipeline import EvalConfig, evaluate_view
 from pixorjax.readers import load_volume
 from pixorjax.renderer import (
     ForegroundSamples,
@@ -48,13 +50,15 @@ from pixorjax.volume import Volume, VolumeError, volume_from_array
 __version__ = "0.1.0"
 
 __all__ = [
-    "Camera", "ForegroundSamples", "ModelConfig", "Palette", "PatternConfig", "PixOrOpNet",
+    "Camera", "EvalConfig", "ForegroundSamples", "ModelConfig", "Palette", "PatternConfig",
+    "PixOrOpNet",
     "Rays", "RenderConfig", "SCENE_NAMES", "TrainConfig", "TransferFunction", "ViewSamples",
-    "Volume", "VolumeError", "classify", "collect_patterns", "composite", "create_model",
+    "Volume", "VolumeError", "classify", "cluster_rays", "collect_patterns", "composite",
+    "create_model", "evaluate_view",
     "default_palette", "eq4_transmittance", "fast_pow", "foreground", "gaussian_tf",
     "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "intersect_box",
     "load_checkpoint", "load_paraview_colors", "load_tf", "load_volume", "make_contributions_fn",
-    "make_network_render_fn",
+    "make_cluster_render_fns", "make_network_render_fn",
     "make_recomposite_fn", "make_render_fn", "make_render_rays_fn", "make_sample_fn", "make_scene",
     "make_tf", "psnr", "random_tf", "recolor", "render", "save_png", "save_tf", "sphere_views",
     "ssim", "train_volume", "trilinear", "volume_from_array",
