@@ -13,11 +13,12 @@ Image-space baselines:
   TF, restricted to the foreground; each superpixel's pixel nearest to its centre is the
   representative;
 * :func:`lowres_size` and :func:`upsample`: an exact render with the same number of rays
-  on a coarser grid, upsampled bicubically.
+  on a coarser grid, upsampled bicubically (Keys cubic convolution).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -135,11 +136,16 @@ def lowres_size(width: int, height: int, rays: int) -> tuple[int, int]:
     return w, h
 
 
-def upsample(rgba, height: int, width: int) -> np.ndarray:
-    """Bicubic upsampling (scikit-image ``resize``, order 3) of premultiplied RGBA,
-    clipped to [0, 1], float32 [height, width, 4]."""
-    from skimage.transform import resize
+@functools.lru_cache(maxsize=16)
+def _resize_fn(shape_in, height: int, width: int):
+    return jax.jit(lambda x: jnp.clip(jax.image.resize(
+        x, (height, width, shape_in[-1]), method="cubic", antialias=False), 0.0, 1.0))
 
-    out = resize(np.asarray(rgba, np.float64), (height, width, 4), order=3, mode="edge",
-                 anti_aliasing=False)
-    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+def upsample(rgba, height: int, width: int) -> np.ndarray:
+    """Bicubic upsampling (Keys cubic convolution, ``jax.image.resize``) of premultiplied
+    RGBA, clipped to [0, 1], float32 [height, width, 4]. Jitted once per shape; for
+    40^2 -> 256^2 it took 1.2 ms here against 132 ms for scikit-image's spline
+    ``resize`` (throwaway timing), which had made the baseline's time mostly upsampling."""
+    x = jnp.asarray(rgba, jnp.float32)
+    return np.asarray(_resize_fn(tuple(x.shape), int(height), int(width))(x))

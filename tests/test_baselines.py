@@ -56,5 +56,14 @@ def test_lowres_size_and_upsample():
     assert baselines.lowres_size(512, 512, 1024) == (32, 32)
     flat = np.full((4, 5, 4), 0.25, np.float32)
     np.testing.assert_allclose(baselines.upsample(flat, 9, 11), 0.25, atol=1e-6)
+    # cubic convolution reproduces a linear ramp away from the borders (pixel centres at
+    # (i + 0.5) * scale - 0.5 in input coordinates)
+    ramp = np.broadcast_to((0.1 + 0.05 * np.arange(10, dtype=np.float32))[None, :, None],
+                           (6, 10, 4))
+    up = baselines.upsample(ramp, 6, 40)
+    x = (np.arange(40) + 0.5) / 4.0 - 0.5
+    inner = (x > 2) & (x < 7)
+    np.testing.assert_allclose(up[:, inner, 0], np.broadcast_to(0.1 + 0.05 * x[inner],
+                                                                (6, inner.sum())), atol=1e-5)
     with pytest.raises(ValueError, match="rays"):
         baselines.lowres_size(4, 4, 0)
