@@ -482,6 +482,7 @@ def _cmd_evaluate(args) -> int:
     import json
 
     from pixorjax import pipeline, train
+    from pixorjax.data import PatternConfig
 
     if args.json:
         _check_out_file(Path(args.json), "--json")
@@ -495,8 +496,9 @@ def _cmd_evaluate(args) -> int:
         out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
         print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")
         cfg = train.TrainConfig(max_time_s=60.0 * args.max_minutes)
-        model, _, _, palette = train.train_volume(volume, out, cfg=cfg)
-        step, align = 1.0, "first"
+        patterns = PatternConfig()
+        model, _, _, palette = train.train_volume(volume, out, patterns=patterns, cfg=cfg)
+        step, align = patterns.step, patterns.align
     ecfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
                                view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
                                methods=methods, step=step, align=align)

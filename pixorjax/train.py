@@ -102,8 +102,10 @@ def _split(model):
     return nnx.split(model, nnx.All(nnx.Param, nnx.PathContains("pixornet")), nnx.Param, ...)
 
 
-def make_train_step(graphdef, tx_pix, tx_op, m: int):
-    """The jitted training step and validation sum, test cases generated inside:
+def make_train_step(graphdef, tx, m: int):
+    """The jitted training step and validation sum, test cases generated inside; ``tx``
+    updates both networks, each with its own state (and so its own learning rate, with
+    ``optax.inject_hyperparams``):
 
     ``step(p_pix, p_op, rest, o_pix, o_op, key, ids, pool) -> (p_pix, p_op, o_pix, o_op,
     loss)`` and ``evaluate(p_pix, p_op, rest, key, ids, pool) -> sum of per-case MSE``,
@@ -119,8 +121,8 @@ def make_train_step(graphdef, tx_pix, tx_op, m: int):
     def step(p_pix, p_op, rest, o_pix, o_op, key, ids, pool):
         loss, (g_pix, g_op) = jax.value_and_grad(loss_fn, argnums=(0, 1))(
             p_pix, p_op, rest, key, ids, pool)
-        u_pix, o_pix = tx_pix.update(g_pix, o_pix, p_pix)
-        u_op, o_op = tx_op.update(g_op, o_op, p_op)
+        u_pix, o_pix = tx.update(g_pix, o_pix, p_pix)
+        u_op, o_op = tx.update(g_op, o_op, p_op)
         return (optax.apply_updates(p_pix, u_pix), optax.apply_updates(p_op, u_op), o_pix,
                 o_op, loss)
 
@@ -139,7 +141,7 @@ def _train_fns(model_cfg: ModelConfig):
     step serves every rate."""
     graphdef = _split(create_model(model_cfg, jax.random.key(0)))[0]
     tx = optax.inject_hyperparams(optax.adam)(learning_rate=1.0)  # rate from the state
-    return make_train_step(graphdef, tx, tx, model_cfg.groups)
+    return make_train_step(graphdef, tx, model_cfg.groups)
 
 
 def mean_loss(evaluate, params, pool, key, num_cases, split, batch) -> float:
