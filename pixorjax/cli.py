@@ -120,6 +120,7 @@ def _float_in(lo: float, hi: float, *, lo_open: bool, hi_open: bool, unit: str =
 _positive_float = _float_in(0.0, math.inf, lo_open=True, hi_open=True)
 _early_stop = _float_in(0.0, 1.0, lo_open=False, hi_open=True)
 _alpha_max = _float_in(0.0, 1.0, lo_open=True, hi_open=False)
+_unit_closed = _float_in(0.0, 1.0, lo_open=False, hi_open=False)
 _fov = _float_in(0.0, 180.0, lo_open=True, hi_open=True, unit=" degrees")
 
 
@@ -248,6 +249,12 @@ def _add_evaluate_parser(sub) -> None:
     e.add_argument("--view", type=_view, default=ec.view, metavar="AZ,EL",
                    help="azimuth and elevation in degrees (default 30,20)")
     e.add_argument("--seed", type=_int, default=ec.seed, help="PRNG seed (default 0)")
+    e.add_argument("--spread", type=_unit_closed, default=ec.spread, metavar="S",
+                   help="within-group opacity spread of the random TFs, in [0, 1] (1, the "
+                        "default: the full range; 0: constant opacity per group)")
+    e.add_argument("--fit-views", type=_positive_int, default=ec.fit_views, metavar="V",
+                   help="views whose ray patterns fit the view-independent centroids "
+                        f"(pixornet_views; default {ec.fit_views}, as training collects)")
     e.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=ec.kmeans,
                    help="scikit-learn KMeans or MiniBatchKMeans (default kmeans)")
     e.add_argument("--methods", default=",".join(ec.methods), metavar="A,B,...",
@@ -501,7 +508,8 @@ def _cmd_evaluate(args) -> int:
         step, align = patterns.step, patterns.align
     ecfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
                                view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
-                               methods=methods, step=step, align=align)
+                               methods=methods, step=step, align=align, spread=args.spread,
+                               fit_views=args.fit_views)
     report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
                                     log=functools.partial(print, flush=True))
     report["volume"] = volume.name

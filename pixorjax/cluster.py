@@ -70,12 +70,40 @@ def make_encode_fn(model, *, chunk: int = 16384):
         return map_chunks(net.encode, ids, chunk, 0)
 
     def call(fg: ForegroundSamples, edges):
-        if fg.values.shape[-1] > model.cfg.samples:
-            raise ValueError(f"rays hold {fg.values.shape[-1]} samples but the model was "
-                             f"trained for n = {model.cfg.samples}: other step or scene?")
+        _check_samples(fg.values.shape[-1], model)
         return fn(state, fg, jnp.asarray(edges, jnp.float32))
 
     return call
+
+
+def make_pattern_encode_fn(model, *, chunk: int = 16384):
+    """PixOrNet latents of ray patterns, jitted once per model:
+    ``fn(patterns int [P, k], k <= n) -> float32 [P, L]``. P is padded to a multiple of
+    ``chunk`` so that pattern sets of any size share one compilation."""
+    graphdef, state = nnx.split(model)
+
+    @jax.jit
+    def fn(state, ids):
+        return map_chunks(nnx.merge(graphdef, state).encode, ids, chunk, 0)
+
+    def call(patterns):
+        p = np.asarray(patterns)
+        if p.ndim != 2:
+            raise ValueError(f"patterns must have shape [P, k], got {p.shape}")
+        _check_samples(p.shape[1], model)
+        if p.shape[0] == 0:
+            return np.zeros((0, model.cfg.widths[-1]), np.float32)
+        pad = (-p.shape[0]) % chunk
+        ids = np.pad(p.astype(np.int32), ((0, pad), (0, model.cfg.samples - p.shape[1])))
+        return np.asarray(fn(state, jnp.asarray(ids)))[: p.shape[0]]
+
+    return call
+
+
+def _check_samples(k: int, model) -> None:
+    if k > model.cfg.samples:
+        raise ValueError(f"rays hold {k} samples but the model was trained for "
+                         f"n = {model.cfg.samples}: other step or scene?")
 
 
 def nearest_members(features, labels, centers) -> np.ndarray:
@@ -92,7 +120,7 @@ def nearest_members(features, labels, centers) -> np.ndarray:
 
 
 def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: int = 0,
-                 n_init: int = 1, verbose: bool = False) -> Clustering:
+                 n_init: int = 1, weights=None, progress=None) -> Clustering:
     """k-means on per-ray features (scikit-learn), with each cluster's representative.
 
     Args:
@@ -101,7 +129,12 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
       method: "kmeans" (``KMeans``, Lloyd) or "minibatch" (``MiniBatchKMeans``).
       seed: the k-means ``random_state``; the same seed gives the same clusters.
       n_init: k-means restarts.
-      verbose: let scikit-learn report its iterations (long runs on large views).
+      weights: optional float, the number of rays each row stands for, [F] (rows that
+        are distinct patterns of many views, say); default one ray each.
+      progress: optional ``progress(iterations, inertia)``, called every
+        ``PROGRESS_ITERATIONS`` Lloyd iterations of "kmeans" (the run is resumed from
+        its centres, which gives the same result as one uninterrupted run) and once at
+        the end of "minibatch".
 
     Rays with identical features (common: equal patterns give equal latents) are
     clustered once, weighted by their count, so k-means never splits identical points;
@@ -121,19 +154,27 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
                          f"got {num_clusters}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    uniq, inverse, weight = np.unique(x, axis=0, return_inverse=True, return_counts=True)
+    w = np.ones(x.shape[0]) if weights is None else np.asarray(weights, np.float64)
+    if w.shape != (x.shape[0],) or not np.all(np.isfinite(w)) or w.min() <= 0:
+        raise ValueError(f"weights must be positive and finite, one per row ({x.shape[0]})")
+    uniq, inverse = np.unique(x, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
+    weight = np.bincount(inverse, weights=w)
     k = min(num_clusters, uniq.shape[0])
     if k == uniq.shape[0]:  # every distinct feature vector is its own cluster
         labels_u, centers = np.arange(k), uniq
+    elif method == "kmeans" and progress is not None and n_init == 1:
+        labels_u, centers = _lloyd_with_progress(uniq, weight, k, seed, progress)
     else:
         if method == "kmeans":
-            km = KMeans(n_clusters=k, n_init=n_init, random_state=seed, verbose=int(verbose))
+            km = KMeans(n_clusters=k, n_init=n_init, random_state=seed)
         else:
             km = MiniBatchKMeans(n_clusters=k, n_init=n_init, random_state=seed,
-                                 batch_size=4096, verbose=int(verbose))
+                                 batch_size=4096)
         labels_u = km.fit_predict(uniq, sample_weight=weight)
         centers = km.cluster_centers_
+        if progress is not None:
+            progress(int(km.n_iter_), float(km.inertia_))
     used, labels = np.unique(labels_u[inverse], return_inverse=True)  # drop empty clusters
     labels = labels.reshape(-1)
     centers = np.asarray(centers)[used]
@@ -141,6 +182,51 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     return Clustering(labels=jnp.asarray(labels, jnp.int32),
                       representative=jnp.asarray(rep, jnp.int32),
                       centers=jnp.asarray(centers, jnp.float32))
+
+
+PROGRESS_ITERATIONS = 10  # Lloyd iterations between progress reports
+
+
+def _lloyd_with_progress(x, weight, k, seed, progress, max_iter: int = 300):
+    """scikit-learn's Lloyd k-means (k-means++ seeding, its default tolerance), run
+    ``PROGRESS_ITERATIONS`` iterations at a time from the previous centres."""
+    from sklearn.cluster import KMeans
+
+    init, done = "k-means++", 0
+    while True:
+        step = min(PROGRESS_ITERATIONS, max_iter - done)
+        km = KMeans(n_clusters=k, init=init, n_init=1, max_iter=step, random_state=seed)
+        labels = km.fit_predict(x, sample_weight=weight)
+        done += int(km.n_iter_)
+        progress(done, float(km.inertia_))
+        if km.n_iter_ < step or done >= max_iter:
+            return labels, km.cluster_centers_
+        init = km.cluster_centers_
+
+
+def clustering_from_centers(features, centers) -> Clustering:
+    """View-independent mode (paper Sec. 3.5.1): every ray joins its nearest centre
+    (centres fitted on the latents of other views); centres with no member in this view
+    are dropped, and each remaining cluster's representative is its member nearest to
+    the centre.
+
+    Args:
+      features: float, one feature vector per foreground ray of this view, [F, D].
+      centers: float, the fitted centres, [K, D].
+    """
+    x = np.asarray(features, np.float32)
+    c = np.asarray(centers, np.float32)
+    if x.ndim != 2 or x.shape[0] < 1:
+        raise ValueError(f"features must have shape [F, D] with F >= 1, got {x.shape}")
+    if c.ndim != 2 or c.shape[0] < 1 or c.shape[1] != x.shape[1]:
+        raise ValueError(f"centers must have shape [K, {x.shape[1]}] with K >= 1, "
+                         f"got {c.shape}")
+    used, labels = np.unique(assign(x, c), return_inverse=True)
+    labels = labels.reshape(-1)
+    rep = nearest_members(x, labels, c[used])
+    return Clustering(labels=jnp.asarray(labels, jnp.int32),
+                      representative=jnp.asarray(rep, jnp.int32),
+                      centers=jnp.asarray(c[used], jnp.float32))
 
 
 def assign(features, centers, *, chunk: int = 65536) -> np.ndarray:

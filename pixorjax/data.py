@@ -65,7 +65,7 @@ def align_first(pattern: np.ndarray) -> np.ndarray:
 
 
 def collect_patterns(volume, palette: Palette, cfg: PatternConfig = PatternConfig(), *,
-                     progress=None) -> np.ndarray:
+                     progress=None, return_counts: bool = False):
     """The unique non-background ray patterns seen from ``cfg.views`` views.
 
     Args:
@@ -73,10 +73,11 @@ def collect_patterns(volume, palette: Palette, cfg: PatternConfig = PatternConfi
       palette: the colour-group partition (its edges define the ids).
       cfg: views, image size, step, alignment.
       progress: optional callable ``progress(done, total)`` after each view.
+      return_counts: also return how many rays of all the views have each pattern.
 
     Returns:
       int8, unique patterns (rows sorted lexicographically), [P, n] with
-      n = ``volume.max_samples(cfg.step)``.
+      n = ``volume.max_samples(cfg.step)``; with ``return_counts`` also int64 [P].
     """
     m = palette.num_groups
     if m > 127:
@@ -92,13 +93,19 @@ def collect_patterns(volume, palette: Palette, cfg: PatternConfig = PatternConfi
         pat = pat[(pat != 0).any(axis=1)]  # background rays carry no pattern
         if cfg.align == "first":
             pat = align_first(pat)
-        found.append(np.unique(pat, axis=0))
+        found.append(np.unique(pat, axis=0, return_counts=True))
         if progress is not None:
             progress(i + 1, len(views))
     n = volume.max_samples(cfg.step)
-    if not found or sum(f.shape[0] for f in found) == 0:
-        return np.zeros((0, n), np.int8)
-    return np.unique(np.concatenate(found), axis=0)
+    if not found or sum(f.shape[0] for f, _ in found) == 0:
+        empty = np.zeros((0, n), np.int8)
+        return (empty, np.zeros(0, np.int64)) if return_counts else empty
+    pool, inverse = np.unique(np.concatenate([f for f, _ in found]), axis=0,
+                              return_inverse=True)
+    if not return_counts:
+        return pool
+    counts = np.bincount(inverse.reshape(-1), weights=np.concatenate([c for _, c in found]))
+    return pool, counts.astype(np.int64)
 
 
 def trim(pool: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ import numpy as np
 from pixorjax import baselines, cluster
 from pixorjax.bench import time_call
 from pixorjax.camera import Camera
+from pixorjax.data import PatternConfig, collect_patterns, trim
 from pixorjax.evaluate import make_network_render_fn
 from pixorjax.image import psnr, ssim
 from pixorjax.renderer import (
@@ -32,8 +33,9 @@ from pixorjax.renderer import (
 )
 from pixorjax.tf import Palette, random_tf
 
-METHODS = ("pixornet", "slic", "lowres", "histogram", "probe", "opnet")
-CLUSTER_METHODS = ("pixornet", "slic", "histogram", "probe")  # share Algorithm 1
+METHODS = ("pixornet", "pixornet_views", "slic", "lowres", "histogram", "probe", "opnet")
+CLUSTER_METHODS = ("pixornet", "pixornet_views", "slic", "histogram", "probe")  # Algorithm 1
+_PATTERNS = PatternConfig()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +57,12 @@ class EvalConfig:
       methods: which methods to run (see METHODS).
       step: sample spacing in voxel units (must match the model's).
       align: the model's pattern alignment ("first" or "entry").
+      fit_views, fit_size: "pixornet_views" (the view-independent mode) fits its
+        centroids on the ray patterns of this many views over the sphere at this image
+        side, each pattern weighted by its ray count; the defaults are the views the
+        training collects its patterns from (:class:`~pixorjax.data.PatternConfig`).
+      spread: the random TFs' within-group opacity spread (:func:`random_tf`; 1 = the
+        full range, 0 = constant opacity inside each group).
     """
 
     ratio: float = 0.085
@@ -71,14 +79,20 @@ class EvalConfig:
     methods: tuple[str, ...] = METHODS
     step: float = 1.0
     align: str = "first"
+    fit_views: int = _PATTERNS.views
+    fit_size: int = _PATTERNS.size
+    spread: float = 1.0
 
     def __post_init__(self):
+        if not 0 <= self.spread <= 1:
+            raise ValueError(f"spread must be in [0, 1], got {self.spread}")
         if not 0 < self.ratio <= 1:
             raise ValueError(f"ratio must be in (0, 1], got {self.ratio}")
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise ValueError(f"unknown methods {bad}; known: {', '.join(METHODS)}")
-        for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats"):
+        for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats", "fit_views",
+                     "fit_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -112,7 +126,7 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
       clustering, once per view), ``sweep`` (one such dict per ratio) and ``config``.
     """
     say = log or (lambda s: None)
-    needs_model = {"pixornet", "opnet"} & set(cfg.methods)
+    needs_model = {"pixornet", "pixornet_views", "opnet"} & set(cfg.methods)
     if needs_model and model is None:
         raise ValueError(f"methods {sorted(needs_model)} need a trained model")
     for r in ratios:
@@ -129,7 +143,7 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     if num_fg == 0:
         raise ValueError(f"view {cfg.view} of {volume.name} shows no sample of any group")
     k_tfs, k_init, k_probe = jax.random.split(jax.random.key(cfg.seed), 3)
-    tfs = [random_tf(kk, palette, alpha_max=cfg.alpha_max)
+    tfs = [random_tf(kk, palette, alpha_max=cfg.alpha_max, spread=cfg.spread)
            for kk in jax.random.split(k_tfs, cfg.tfs)]
     say(f"view {cfg.view}: {num_fg} foreground rays of {h * w}, {cfg.tfs} TFs")
     refs = [np.asarray(exact_fn(volume, cam, tf)) for tf in tfs]
@@ -140,7 +154,18 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         cluster.ClusterRenderConfig(render=rcfg))
     features, setup_s = {}, {}
 
+    def progress(name):  # k-means reports, once it has run for a few seconds
+        t0 = time.perf_counter()
+
+        def report(iterations, inertia):
+            if (dt := time.perf_counter() - t0) > 5:
+                say(f"      k-means ({name}): {iterations} iterations in {dt:.0f} s, "
+                    f"inertia {inertia:.4g}")
+        return report
+
     def get_features(name):  # once per view, whatever the ratio
+        if name == "pixornet_views":  # this view's latents, assigned to fitted centres
+            name = "pixornet"
         if name not in features:
             t0 = time.perf_counter()
             if name == "slic":  # the image under an initial TF
@@ -158,7 +183,25 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
             setup_s[f"{name}_features"] = time.perf_counter() - t0
         return features[name]
 
-    opnet_cache = {}
+    opnet_cache, fit = {}, {}
+
+    def fit_centers(k):  # view-independent centroids: latents of many views
+        if not fit:
+            t0 = time.perf_counter()
+            pcfg = PatternConfig(views=cfg.fit_views, size=cfg.fit_size, distance=cfg.distance,
+                                 step=cfg.step, align=cfg.align)
+            pats, counts = collect_patterns(volume, palette, pcfg, return_counts=True)
+            fit["x"] = cluster.make_pattern_encode_fn(model)(trim(pats))
+            fit["w"] = counts
+            setup_s["pixornet_views_fit_features"] = time.perf_counter() - t0
+            say(f"  view-independent fit: {pats.shape[0]} patterns of {int(counts.sum())} "
+                f"rays from {cfg.fit_views} views")
+        t0 = time.perf_counter()
+        centers = cluster.cluster_rays(fit["x"], min(k, fit["x"].shape[0]), method=cfg.kmeans,
+                                       seed=cfg.seed, weights=fit["w"],
+                                       progress=progress("pixornet_views fit")).centers
+        setup_s[f"pixornet_views_fit_{k}"] = time.perf_counter() - t0
+        return centers
 
     def one_ratio(ratio):
         k = cluster.num_clusters_for(num_fg, ratio)
@@ -170,8 +213,13 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
                 t0 = time.perf_counter()
                 if name == "slic":
                     clustering = baselines.slic_clustering(feats, fg, k)
+                elif name == "pixornet_views":
+                    centers = fit_centers(k)
+                    t0 = time.perf_counter()
+                    clustering = cluster.clustering_from_centers(feats, centers)
                 else:
-                    clustering = cluster.cluster_rays(feats, k, method=cfg.kmeans, seed=cfg.seed)
+                    clustering = cluster.cluster_rays(feats, k, method=cfg.kmeans, seed=cfg.seed,
+                                                      progress=progress(name))
                 setup_s[f"{name}_clustering_{ratio:g}"] = time.perf_counter() - t0
                 view = cluster.cluster_view(fg, clustering, edges, volume.max_samples(cfg.step))
                 imgs = [np.asarray(render(view, tf)).reshape(h, w, 4) for tf in tfs]

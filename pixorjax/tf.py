@@ -173,7 +173,7 @@ def check_tf(tf: TransferFunction, *, what: str = "transfer function") -> None:
 
 
 def random_tf(key: jax.Array, palette: Palette, *, control_points: int = 4,
-              alpha_max: float = 1.0) -> TransferFunction:
+              alpha_max: float = 1.0, spread: float = 1.0) -> TransferFunction:
     """A random TF for training, tests and evaluation (paper Sec. 4.1).
 
     Colours are uniform in [0, 1]^3; each group draws a range [a, b] uniformly in
@@ -184,15 +184,24 @@ def random_tf(key: jax.Array, palette: Palette, *, control_points: int = 4,
       palette: the colour-group partition (its colours are replaced).
       control_points: K, control points per group (>= 2).
       alpha_max: upper bound of every group's opacity range, in (0, 1].
+      spread: in [0, 1], shrinks each range [a, b] about its midpoint: 1 keeps it, 0
+        makes every group's opacity constant (the within-group variation that a
+        pattern of group ids cannot see; the stability sweep of ray classification).
+        The same key gives the same midpoints and shapes for every spread.
     """
     if control_points < 2:
         raise ValueError(f"control_points must be >= 2, got {control_points}")
     if not 0 < alpha_max <= 1:
         raise ValueError(f"alpha_max must be in (0, 1], got {alpha_max}")
+    if not 0 <= spread <= 1:
+        raise ValueError(f"spread must be in [0, 1], got {spread}")
     m = palette.num_groups
     kc, ka, kk = jax.random.split(key, 3)
     colors = jax.random.uniform(kc, (m, 3))
     ab = jnp.sort(jax.random.uniform(ka, (m, 2), maxval=alpha_max), axis=-1)
+    if spread != 1.0:
+        mid = ab.mean(-1, keepdims=True)
+        ab = mid + spread * (ab - mid)
     control = jax.random.uniform(kk, (m, control_points))
     return TransferFunction(edges=jnp.asarray(palette.edges, jnp.float32), colors=colors,
                             alpha_range=ab, control=control)

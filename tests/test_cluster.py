@@ -86,6 +86,24 @@ def test_one_cluster_per_ray_reproduces_the_exact_rgb(view):
     assert np.asarray(rgb(cv, tf)).shape == (fg.values.shape[0], 3)
 
 
+def test_equal_patterns_share_rgb_when_opacity_is_constant_in_each_group(view):
+    """Why pattern clustering works, and where it stops: with one cluster per distinct
+    pattern, the shared RGB is exact under a TF whose opacity is constant inside each
+    group (spread 0), and not under the full random TFs (values differ inside groups)."""
+    vol, pal, cam, fg = view
+    ids = np.asarray(pj.tf.group_ids(fg.values, pal.edges)).astype(np.float32)
+    by_pattern = cluster.cluster_rays(ids, np.unique(ids, axis=0).shape[0])
+    cv = cluster.cluster_view(fg, by_pattern, pal.edges, vol.max_samples(1.0))
+    render, _, _ = cluster.make_cluster_render_fns()
+    errors = {}
+    for spread in (0.0, 1.0):
+        tf = pj.random_tf(jax.random.key(4), pal, spread=spread)
+        got = np.asarray(render(cv, tf))[:, :3]
+        errors[spread] = np.abs(got - np.asarray(pj.render(vol, cam, tf)).reshape(-1, 4)[:, :3])
+    assert errors[0.0].max() < 2e-5
+    assert errors[1.0].max() > 1e-3
+
+
 def test_one_cluster_gives_one_colour(view):
     vol, pal, _, fg = view
     f = fg.values.shape[0]
@@ -118,3 +136,72 @@ def test_duplicate_features_are_never_split():
     c2 = cluster.cluster_rays(f, 2, seed=1)
     labels = np.asarray(c2.labels)
     assert c2.num_clusters == 2 and len(set(labels[:10])) == 1
+
+
+def test_pattern_encode_matches_the_ray_encode(view):
+    vol, pal, _, fg = view
+    model = create_model(ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0),
+                                     widths=(4, 4, 6), opnet_widths=(4,)), jax.random.key(1))
+    ids = np.asarray(pj.tf.group_ids(fg.values, pal.edges))
+    want = np.asarray(cluster.make_encode_fn(model)(fg, pal.edges))
+    enc = cluster.make_pattern_encode_fn(model, chunk=7)
+    np.testing.assert_allclose(enc(ids.astype(np.int8)), want, atol=1e-6)
+    cut = ids[:, :ids.shape[1] - 2]  # shorter patterns: the tail is "no sample"
+    np.testing.assert_allclose(enc(cut), np.asarray(model.encode(cut)), atol=1e-6)
+    assert enc(ids[:0]).shape == (0, 6)
+    with pytest.raises(ValueError, match="samples"):
+        enc(np.zeros((2, vol.max_samples(1.0) + 1), np.int8))
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_lloyd_with_progress_is_one_uninterrupted_run(seed, monkeypatch):
+    from sklearn.cluster import KMeans
+
+    rng = np.random.default_rng(seed)
+    f = np.unique(rng.normal(size=(400, 3)).astype(np.float32), axis=0)  # rows as clustered
+    monkeypatch.setattr(cluster, "PROGRESS_ITERATIONS", 2)
+    calls = []
+    got = cluster.cluster_rays(f, 12, seed=seed, progress=lambda i, e: calls.append((i, e)))
+    plain = KMeans(n_clusters=12, n_init=1, random_state=seed).fit(f)
+    np.testing.assert_array_equal(np.asarray(got.labels), plain.labels_)
+    np.testing.assert_allclose(np.asarray(got.centers), plain.cluster_centers_, atol=1e-5)
+    its = [i for i, _ in calls]
+    assert len(calls) >= 2 and its == sorted(its) and its[-1] >= plain.n_iter_
+    inertia = [e for _, e in calls]
+    assert all(a >= b - 1e-3 for a, b in zip(inertia, inertia[1:], strict=False))
+    np.testing.assert_allclose(inertia[-1], plain.inertia_, rtol=1e-5)
+    seen = []
+    cluster.cluster_rays(f, 12, method="minibatch", progress=lambda i, e: seen.append(i))
+    assert len(seen) == 1 and seen[0] >= 1
+
+
+def test_weights_count_rays():
+    f = np.array([[0.0, 0.0], [1.0, 0.0]])
+    c = cluster.cluster_rays(f, 1, weights=[3.0, 1.0])
+    np.testing.assert_allclose(np.asarray(c.centers), [[0.25, 0.0]], atol=1e-6)
+    same = cluster.cluster_rays(np.array([[0.0, 0.0]] * 3 + [[1.0, 0.0]]), 1)
+    np.testing.assert_allclose(np.asarray(same.centers), np.asarray(c.centers), atol=1e-6)
+    for bad in ([1.0], [1.0, 0.0], [1.0, np.nan]):
+        with pytest.raises(ValueError, match="weights"):
+            cluster.cluster_rays(f, 1, weights=bad)
+
+
+def test_clustering_from_centers_brute_force():
+    rng = np.random.default_rng(2)
+    f = rng.normal(size=(60, 4))
+    centers = rng.normal(size=(9, 4)) * 3  # far apart: some get no member
+    got = cluster.clustering_from_centers(f, centers)
+    nearest = ((f[:, None] - centers[None]) ** 2).sum(-1).argmin(1)
+    used = np.unique(nearest)
+    assert got.num_clusters == used.size
+    np.testing.assert_allclose(np.asarray(got.centers), centers[used], atol=1e-6)
+    labels = np.asarray(got.labels)
+    np.testing.assert_array_equal(used[labels], nearest)
+    for c, row in enumerate(np.asarray(got.representative)):
+        members = np.flatnonzero(labels == c)
+        d = ((f[members] - centers[used[c]]) ** 2).sum(1)
+        assert row == members[np.argmin(d)]
+    with pytest.raises(ValueError, match="centers"):
+        cluster.clustering_from_centers(f, centers[:, :3])
+    with pytest.raises(ValueError, match="features"):
+        cluster.clustering_from_centers(f[:0], centers)

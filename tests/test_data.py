@@ -39,6 +39,24 @@ def test_collect_patterns(scene, pool):
     np.testing.assert_array_equal(np.unique(data.align_first(entry), axis=0), pool)
 
 
+def test_collect_pattern_counts(scene, pool):
+    vol, pal = scene
+    cfg = data.PatternConfig(views=4, size=16)
+    got, counts = data.collect_patterns(vol, pal, cfg, return_counts=True)
+    np.testing.assert_array_equal(got, pool)
+    # Brute force: every foreground ray of every view, counted in a dict.
+    sample = pj.make_sample_fn(pj.RenderConfig())
+    seen = {}
+    for az, el in pj.sphere_views(cfg.views):
+        cam = pj.Camera.orbit(float(az), float(el), cfg.distance, size=(cfg.size, cfg.size))
+        pat = np.asarray(sample(vol, cam, pal.edges).pattern(pal.edges), np.int8)
+        for row in data.align_first(pat[(pat != 0).any(1)]):
+            seen[row.tobytes()] = seen.get(row.tobytes(), 0) + 1
+    assert counts.dtype == np.int64 and counts.shape == (pool.shape[0],)
+    assert [seen[row.tobytes()] for row in pool] == counts.tolist()
+    assert counts.sum() == sum(seen.values())
+
+
 def test_align_first():
     p = np.array([[0, 0, 3, 1, 0], [2, 0, 1, 0, 0], [0, 0, 0, 0, 4]], np.int8)
     np.testing.assert_array_equal(data.align_first(p),

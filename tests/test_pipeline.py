@@ -21,7 +21,7 @@ def report():
     model = create_model(ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0),
                                      widths=(4, 4, 6), opnet_widths=(8,)), jax.random.key(0))
     cfg = pipeline.EvalConfig(ratio=0.2, tfs=2, size=16, repeats=1, probe_tfs=2, hist_bins=2,
-                              distance=3.0)
+                              distance=3.0, fit_views=3, fit_size=12)
     return pipeline.evaluate_view(model, vol, pal, cfg, ratios=(0.5,)), cfg
 
 
@@ -64,6 +64,10 @@ def test_bad_config():
         pipeline.EvalConfig(ratio=1.2)
     with pytest.raises(ValueError, match="unknown methods"):
         pipeline.EvalConfig(methods=("pixornet", "magic"))
+    with pytest.raises(ValueError, match="spread"):
+        pipeline.EvalConfig(spread=1.5)
+    with pytest.raises(ValueError, match="fit_views"):
+        pipeline.EvalConfig(fit_views=0)
     vol = pj.make_scene("tooth", resolution=16, seed=0)
     with pytest.raises(ValueError, match="trained model"):
         pipeline.evaluate_view(None, vol, pj.default_palette(vol),

@@ -291,10 +291,32 @@ def test_random_tf_alpha_max_is_respected_over_many_keys():
     ({"alpha_max": -0.5}, "alpha_max"),
     ({"alpha_max": 1.5}, "alpha_max"),
     ({"alpha_max": float("nan")}, "alpha_max"),
+    ({"spread": -0.1}, "spread"),
+    ({"spread": 1.5}, "spread"),
+    ({"spread": float("nan")}, "spread"),
 ])
 def test_random_tf_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         random_tf(jax.random.key(0), random_palette(0, 3), **kwargs)
+
+
+@pytest.mark.parametrize("spread", [0.0, 0.3, 1.0])
+def test_random_tf_spread_shrinks_ranges_about_their_midpoints(spread):
+    pal = random_palette(2, 5)
+    full = rtf(3, pal, 4)
+    tf = rtf(3, pal, 4, spread=spread)
+    _, c0, ar0, k0 = np_tf(full)
+    _, c1, ar1, k1 = np_tf(tf)
+    np.testing.assert_array_equal(c0, c1)
+    np.testing.assert_array_equal(k0, k1)
+    np.testing.assert_allclose(ar1.mean(-1), ar0.mean(-1), atol=1e-6)
+    np.testing.assert_allclose(ar1[:, 1] - ar1[:, 0], spread * (ar0[:, 1] - ar0[:, 0]),
+                               atol=1e-6)
+    if spread == 0:  # constant opacity inside every group, whatever the value
+        lo, hi = np.asarray(pal.edges[:-1]), np.asarray(pal.edges[1:])
+        x = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.01, 0.99, 7)
+        _, a = tfm.classify(jnp.asarray(x, jnp.float32), tf)
+        np.testing.assert_allclose(np.asarray(a), np.repeat(ar1[:, :1], 7, axis=1), atol=1e-6)
 
 
 # --------------------------------------------------------------------------- group alpha
