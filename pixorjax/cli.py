@@ -472,19 +472,6 @@ def _cmd_train(args) -> int:
     return 0
 
 
-def _load_model(path: Path, volume):
-    """A model from a run folder or checkpoint folder, checked against ``volume``."""
-    from pixorjax import train
-
-    ckpt = path / "checkpoint" if (path / "checkpoint" / "config.json").is_file() else path
-    conf = train.read_checkpoint_config(ckpt)
-    scene = conf["scene"]
-    palette = pj.default_palette(volume, scene["groups"])
-    meta = train.scene_metadata(volume, palette, scene["step"], scene.get("align", "first"))
-    model, conf = train.load_checkpoint(ckpt, meta)
-    return model, palette, scene["step"], scene.get("align", "first")
-
-
 def _cmd_evaluate(args) -> int:
     import json
 
@@ -498,7 +485,7 @@ def _cmd_evaluate(args) -> int:
     methods = tuple(m for m in args.methods.split(",") if m)
     volume = _load_volume(args.volume)
     if args.model:
-        model, palette, step, align = _load_model(Path(args.model), volume)
+        model, palette, step, align = train.load_run(Path(args.model), volume)
     else:
         out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
         print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")

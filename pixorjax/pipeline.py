@@ -307,6 +307,75 @@ def markdown_tables(report: dict) -> str:
     return "\n".join(lines)
 
 
+def target_checks(report: dict) -> dict:
+    """Issue 4's targets on one report (its main ratio): each as value, target, met.
+
+    PSNR gaps compare medians over the TFs; the floor is pixornet's 5th percentile;
+    times are median re-render times measured side by side.
+    """
+    s, t = summary(report), report["timing_s"]
+    out = {}
+
+    def check(name, value, target, higher=True):
+        out[name] = {"value": value, "target": target,
+                     "met": bool(value >= target if higher else value <= target)}
+
+    if "pixornet" not in s:
+        return out
+    med = {m: v["psnr"]["median"] for m, v in s.items()}
+    for other, gap in (("slic", 8.0), ("lowres", 4.0), ("probe", 0.0)):
+        if other in med:
+            check(f"pixornet - {other} (dB)", med["pixornet"] - med[other], gap)
+    check("pixornet p5 (dB)", s["pixornet"]["psnr"]["p5"], 28.0)
+    check("pixornet time / dvr", t["pixornet"] / t["dvr"], 1 / 12, higher=False)
+    check("pixornet time / recomposite", t["pixornet"] / t["recomposite"], 1.0, higher=False)
+    return out
+
+
+def volume_tables(reports: list) -> str:
+    """Tables 4, 5 and the targets over several volumes (one report each), markdown."""
+    reports = list(reports)
+    names = [m for m in METHODS if any(m in r["methods"] for r in reports)]
+    head = ["Table 4 (re-render time, median; pixornet's alpha update in parentheses):", "",
+            "| volume | foreground rays | rays cast | pixornet | DVR | recomposite "
+            "| % of rays | % of DVR time | % of recomposite |", "|---" * 9 + "|"]
+    for r in reports:
+        t, rays = r["timing_s"], r["rays"]
+        fg = rays["total"] - rays["background"]
+        cast = r["methods"].get("pixornet", {}).get("rays_cast", rays["rendered"])
+        px = t.get("pixornet", float("nan"))
+        au = t.get("pixornet_alpha_update", float("nan"))
+        head.append(f"| {_vol(r)} | {fg} | {cast} | {px * 1e3:.2f} ms (+{au * 1e3:.2f} ms) | "
+                    f"{t['dvr'] * 1e3:.1f} ms | {t['recomposite'] * 1e3:.1f} ms | "
+                    f"{100 * cast / fg:.2f}% | {100 * px / t['dvr']:.2f}% | "
+                    f"{100 * px / t['recomposite']:.1f}% |")
+    n_tf = len(next(iter(reports[0]["methods"].values()))["psnr"]) if reports else 0
+    head += ["", f"Table 5 (PSNR in dB, median (5th percentile) over {n_tf} random TFs; "
+             "SSIM median):", "", "| volume | " + " | ".join(names) + " |",
+             "|---|" + "---|" * len(names)]
+    for r in reports:
+        s = summary(r)
+        cells = [f"{s[m]['psnr']['median']:.2f} ({s[m]['psnr']['p5']:.2f}), "
+                 f"{s[m]['ssim']['median']:.3f}" if m in s else "" for m in names]
+        head.append(f"| {_vol(r)} | " + " | ".join(cells) + " |")
+    checks = [target_checks(r) for r in reports]
+    keys = list(dict.fromkeys(k for c in checks for k in c))
+    head += ["", "Targets (value, and whether it meets the target):", "",
+             "| volume | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    head.append("| target | " + " | ".join(
+        ("<= " if "time" in k else ">= ") + f"{next(c[k] for c in checks if k in c)['target']:.3g}"
+        for k in keys) + " |")
+    for r, c in zip(reports, checks, strict=True):
+        head.append(f"| {_vol(r)} | " + " | ".join(
+            f"{c[k]['value']:.3g} {'yes' if c[k]['met'] else '**no**'}" if k in c else ""
+            for k in keys) + " |")
+    return "\n".join(head)
+
+
+def _vol(report: dict) -> str:
+    return Path(str(report.get("volume", "?"))).name
+
+
 def plot_report(report: dict, folder) -> list:
     """Fig. 4 (median PSNR against % of rays ray-cast, every method) and the
     speed-accuracy chart (median PSNR against re-render time / DVR time, log x) as PNGs
@@ -345,6 +414,35 @@ def plot_report(report: dict, folder) -> list:
     paths.append(_save(fig, folder / "speed_accuracy.png"))
     plt.close("all")
     return paths
+
+
+def plot_stability(runs: dict, path) -> Path:
+    """Median PSNR (bars: 5th percentile to median) against the TFs' within-group
+    opacity spread, one panel per volume; ``runs`` maps a volume name to a list of
+    reports of :func:`evaluate_view` with different ``config.spread``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(runs), figsize=(4.2 * len(runs), 3.6), squeeze=False)
+    for ax, (vol, reports) in zip(axes[0], runs.items(), strict=True):
+        reports = sorted(reports, key=lambda r: r["config"]["spread"])
+        x = [r["config"]["spread"] for r in reports]
+        for m in reports[0]["methods"]:
+            med = np.array([np.median(r["methods"][m]["psnr"]) for r in reports])
+            p5 = np.array([np.percentile(r["methods"][m]["psnr"], 5) for r in reports])
+            ax.errorbar(x, med, yerr=[med - p5, np.zeros_like(med)], fmt="o-", capsize=3,
+                        label=m)
+        ax.set(xlabel="within-group opacity spread of the TFs", ylabel="PSNR (dB)",
+               title=Path(vol).name)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = _save(fig, path)
+    plt.close("all")
+    return out
 
 
 def _save(fig, path):

@@ -427,6 +427,25 @@ def load_checkpoint(path, metadata: dict | None = None):
     return model, conf
 
 
+def load_run(path, volume):
+    """The model of a run folder (or of its ``checkpoint/`` folder), checked against
+    ``volume``: refuses a checkpoint of another scene, palette, step or alignment.
+
+    Returns:
+      (model, palette, step, align): the palette is the volume's default one with the
+      run's number of groups, as training built it.
+    """
+    from pixorjax.tf import default_palette
+
+    path = Path(path)
+    ckpt = path / "checkpoint" if (path / "checkpoint" / "config.json").is_file() else path
+    scene = read_checkpoint_config(ckpt)["scene"]
+    palette = default_palette(volume, scene["groups"])
+    align = scene.get("align", "first")
+    model, _ = load_checkpoint(ckpt, scene_metadata(volume, palette, scene["step"], align))
+    return model, palette, scene["step"], align
+
+
 # --------------------------------------------------------------------------- whole runs
 
 def train_volume(volume, out, *, palette=None, groups: int | None = None,

@@ -72,3 +72,48 @@ def test_bad_config():
     with pytest.raises(ValueError, match="trained model"):
         pipeline.evaluate_view(None, vol, pj.default_palette(vol),
                                pipeline.EvalConfig(size=8, tfs=1))
+
+
+def test_target_checks_follow_the_report(report):
+    rep, _ = report
+    checks = pipeline.target_checks(rep)
+    s = pipeline.summary(rep)
+    gap = s["pixornet"]["psnr"]["median"] - s["slic"]["psnr"]["median"]
+    c = checks["pixornet - slic (dB)"]
+    assert c["value"] == pytest.approx(gap) and c["target"] == 8.0 and c["met"] == (gap >= 8)
+    t = rep["timing_s"]
+    c = checks["pixornet time / dvr"]
+    assert c["value"] == pytest.approx(t["pixornet"] / t["dvr"])
+    assert c["met"] == (t["pixornet"] / t["dvr"] <= 1 / 12)
+    assert checks["pixornet p5 (dB)"]["value"] == pytest.approx(
+        np.percentile(rep["methods"]["pixornet"]["psnr"], 5))
+    assert pipeline.target_checks({**rep, "methods": {"slic": rep["methods"]["slic"]}}) == {}
+
+
+def test_volume_tables_and_figures(report, tmp_path):
+    rep, _ = report
+    two = [{**rep, "volume": "scene:a"}, {**rep, "volume": "b.raw"}]
+    md = pipeline.volume_tables(two)
+    for name in ("Table 4", "Table 5", "Targets", "| scene:a |", "| b.raw |", "pixornet_views"):
+        assert name in md
+    med = np.median(rep["methods"]["probe"]["psnr"])
+    assert f"{med:.2f}" in md
+    paths = pipeline.plot_report(rep, tmp_path)
+    low = {**rep, "config": {**rep["config"], "spread": 0.0}}
+    paths.append(pipeline.plot_stability({"a": [rep, low]}, tmp_path / "s.png"))
+    for p in paths:
+        assert p.is_file() and p.stat().st_size > 1000
+
+
+def test_spread_zero_makes_pattern_clustering_exact_for_rgb():
+    """With constant opacity per group, a cluster per distinct pattern (histograms with a
+    bin per sample) is exact: shared RGB and the Eq. 4 alpha (its midrange is then the
+    opacity itself); under the full random TFs it is not."""
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    pal = pj.default_palette(vol)
+    cfg = pipeline.EvalConfig(ratio=1.0, tfs=2, size=16, repeats=1, methods=("histogram",),
+                              hist_bins=vol.max_samples(1.0), distance=3.0)
+    flat = pipeline.evaluate_view(None, vol, pal, dataclasses.replace(cfg, spread=0.0))
+    full = pipeline.evaluate_view(None, vol, pal, cfg)
+    assert min(flat["methods"]["histogram"]["psnr"]) > 90  # float32 round-off only
+    assert max(full["methods"]["histogram"]["psnr"]) < 60

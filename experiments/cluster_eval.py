@@ -1,0 +1,159 @@
+"""Ray classification (Algorithm 1) against its baselines on every scene: Tables 4-5,
+Fig. 4, the speed-accuracy chart, and the stability of the methods over the TFs.
+
+  run        for each volume with a trained model in experiments/runs/ (``pixorjax
+             train`` or ``train_sweep.py scenes``), ``evaluate_view`` at the main ratio
+             and a sweep of ratios: results/cluster_<volume>.json and the figures in
+             results/cluster_<volume>/ (fig4_psnr_vs_rays.png, speed_accuracy.png);
+  stability  the cluster methods at the main ratio under random TFs whose within-group
+             opacity spread goes from 0 (constant opacity per group: what a pattern of
+             group ids sees) to 1 (the full random TFs): results/cluster_stability.json
+             and results/cluster_stability.png;
+  report     Tables 4, 5 and the issue's targets over the volumes, as markdown.
+
+  .venv/bin/python experiments/cluster_eval.py run [--volumes A,B] [--size 512] ...
+  .venv/bin/python experiments/cluster_eval.py stability [--volumes A,B] [--size 256]
+  .venv/bin/python experiments/cluster_eval.py report
+
+Every number is measured in the run on this machine (described in the JSON). Logic lives
+in pixorjax (pipeline, cluster, baselines); this file only orchestrates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import pixorjax as pj
+from pixorjax import pipeline, train
+from pixorjax.bench import machine_info, peak_rss_mb
+
+ROOT = Path(__file__).resolve().parent
+RESULTS = ROOT / "results"
+RUNS = ROOT / "runs"
+VOLUMES = ROOT.parent.parent / "shared" / "volumes"
+# volume argument -> run folder name (as `pixorjax train --out runs/NAME` names them)
+DEFAULT = ["scene:tooth", "scene:vertebra", "scene:miranda", "scene:richtmyer",
+           "scene:marschner_lobb", "volpack_brainsmall_128x128x84_uint8.raw",
+           "vtkjs_headsq_64x64x93_int16.raw"]
+RATIOS = (0.02, 0.05, 0.15, 0.3)  # with the main 8.5%: Fig. 4's 2-30%
+SPREADS = (0.0, 0.25, 0.5, 1.0)
+
+
+def _spec(name: str) -> str:
+    return name if name.startswith("scene:") else str(VOLUMES / name)
+
+
+def _run_folder(name: str) -> Path:
+    for cand in (name.replace(":", "_"), name.removesuffix(".raw")):
+        if (RUNS / cand / "checkpoint" / "config.json").is_file():
+            return RUNS / cand
+    out = RUNS / _stem(name)
+    raise FileNotFoundError(f"no trained model for {name} in {RUNS} (train one with "
+                            f"'pixorjax train {_spec(name)} --out {out}')")
+
+
+def _stem(name: str) -> str:
+    return name.replace(":", "_").removesuffix(".raw")
+
+
+def _write(path: Path, obj) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+    print(path, file=sys.stderr, flush=True)
+    return path
+
+
+def _load(name: str):
+    volume = pj.load_volume(_spec(name))
+    model, palette, step, align = train.load_run(_run_folder(name), volume)
+    return volume, model, palette, step, align
+
+
+def cmd_run(args) -> None:
+    log = functools.partial(print, flush=True)
+    for name in args.volumes:
+        volume, model, palette, step, align = _load(name)
+        cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
+                                  align=align, kmeans=args.kmeans, seed=args.seed)
+        log(f"== {name} ({volume.name})")
+        t0 = time.perf_counter()
+        report = pipeline.evaluate_view(model, volume, palette, cfg, ratios=args.ratios, log=log)
+        report.update(volume=volume.name, run=str(_run_folder(name).relative_to(ROOT)),
+                      seconds=time.perf_counter() - t0, machine=machine_info(),
+                      peak_rss_mb=peak_rss_mb())
+        _write(RESULTS / f"cluster_{_stem(name)}.json", report)
+        for p in pipeline.plot_report(report, RESULTS / f"cluster_{_stem(name)}"):
+            print(p, file=sys.stderr)
+        print(pipeline.markdown_tables(report), flush=True)
+
+
+def cmd_stability(args) -> None:
+    log = functools.partial(print, flush=True)
+    out = {"spreads": list(args.spreads), "machine": machine_info(), "volumes": {}}
+    path = RESULTS / "cluster_stability.json"
+    for name in args.volumes:
+        volume, model, palette, step, align = _load(name)
+        reports = []
+        for spread in args.spreads:
+            cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
+                                      align=align, seed=args.seed, spread=spread, repeats=1,
+                                      methods=args.methods)
+            log(f"== {name}, spread {spread:g}")
+            reports.append(pipeline.evaluate_view(model, volume, palette, cfg, log=log))
+        out["volumes"][volume.name] = reports
+        _write(path, out)  # after each volume: nothing measured is lost
+    pipeline.plot_stability(out["volumes"], RESULTS / "cluster_stability.png")
+    for vol, reports in out["volumes"].items():
+        print(f"{vol}: " + "; ".join(
+            f"spread {r['config']['spread']:g}: " + ", ".join(
+                f"{m} {v['psnr']['median']:.2f}" for m, v in pipeline.summary(r).items())
+            for r in reports))
+
+
+def cmd_report(args) -> None:
+    reports = []
+    for name in args.volumes:
+        path = RESULTS / f"cluster_{_stem(name)}.json"
+        if path.is_file():
+            reports.append(json.loads(path.read_text()))
+        else:
+            print(f"(no {path.name} yet)", file=sys.stderr)
+    print(pipeline.volume_tables(reports))
+
+
+def main(argv=None) -> None:
+    ec = pipeline.EvalConfig()
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("part", choices=("run", "stability", "report"))
+    ap.add_argument("--volumes", default=",".join(DEFAULT),
+                    help="scene:NAME or a file name in shared/volumes, comma-separated")
+    ap.add_argument("--size", type=int, default=None,
+                    help=f"image side (default {ec.size} for run, 256 for stability)")
+    ap.add_argument("--tfs", type=int, default=ec.tfs)
+    ap.add_argument("--ratio", type=float, default=ec.ratio)
+    ap.add_argument("--ratios", default=",".join(map(str, RATIOS)))
+    ap.add_argument("--spreads", default=",".join(map(str, SPREADS)))
+    ap.add_argument("--methods", default="pixornet,slic,histogram,probe",
+                    help="stability: the methods compared")
+    ap.add_argument("--kmeans", default=ec.kmeans, choices=("kmeans", "minibatch"))
+    ap.add_argument("--seed", type=int, default=ec.seed)
+    args = ap.parse_args(argv)
+    args.volumes = [v for v in args.volumes.split(",") if v]
+    args.ratios = tuple(float(r) for r in args.ratios.split(",") if r)
+    args.spreads = tuple(float(r) for r in args.spreads.split(",") if r)
+    args.methods = tuple(m for m in args.methods.split(",") if m)
+    if args.size is None:
+        args.size = ec.size if args.part == "run" else 256
+    {"run": cmd_run, "stability": cmd_stability, "report": cmd_report}[args.part](args)
+
+
+if __name__ == "__main__":
+    main()
