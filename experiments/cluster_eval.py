@@ -3,13 +3,15 @@ Fig. 4, the speed-accuracy chart, and the stability of the methods over the TFs.
 
   run        for each volume with a trained model in experiments/runs/ (``pixorjax
              train`` or ``train_sweep.py scenes``), ``evaluate_view`` at the main ratio
-             and a sweep of ratios: results/cluster_<volume>.json and the figures in
-             results/cluster_<volume>/ (fig4_psnr_vs_rays.png, speed_accuracy.png);
+             and a sweep of ratios: results/cluster/<volume>_<size>.json and, with a
+             sweep, the figures in results/cluster/<volume>_<size>/
+             (fig4_psnr_vs_rays.png, speed_accuracy.png);
   stability  the cluster methods at the main ratio under random TFs whose within-group
              opacity spread goes from 0 (constant opacity per group: what a pattern of
-             group ids sees) to 1 (the full random TFs): results/cluster_stability.json
-             and results/cluster_stability.png;
-  report     Tables 4, 5 and the issue's targets over the volumes, as markdown.
+             group ids sees) to 1 (the full random TFs): results/cluster/stability_<size>
+             .json and .png;
+  report     Tables 4, 5 and the issue's targets over the volumes (the reports of one
+             --size), as markdown.
 
   .venv/bin/python experiments/cluster_eval.py run [--volumes A,B] [--size 512] ...
   .venv/bin/python experiments/cluster_eval.py stability [--volumes A,B] [--size 256]
@@ -89,16 +91,18 @@ def cmd_run(args) -> None:
         report.update(volume=volume.name, run=str(_run_folder(name).relative_to(ROOT)),
                       seconds=time.perf_counter() - t0, machine=machine_info(),
                       peak_rss_mb=peak_rss_mb())
-        _write(RESULTS / f"cluster_{_stem(name)}.json", report)
-        for p in pipeline.plot_report(report, RESULTS / f"cluster_{_stem(name)}"):
-            print(p, file=sys.stderr)
+        out = RESULTS / "cluster" / f"{_stem(name)}_{args.size}"
+        _write(out.with_suffix(".json"), report)
+        if args.ratios:
+            for p in pipeline.plot_report(report, out):
+                print(p, file=sys.stderr)
         print(pipeline.markdown_tables(report), flush=True)
 
 
 def cmd_stability(args) -> None:
     log = functools.partial(print, flush=True)
     out = {"spreads": list(args.spreads), "machine": machine_info(), "volumes": {}}
-    path = RESULTS / "cluster_stability.json"
+    path = RESULTS / "cluster" / f"stability_{args.size}.json"
     for name in args.volumes:
         volume, model, palette, step, align = _load(name)
         reports = []
@@ -110,7 +114,7 @@ def cmd_stability(args) -> None:
             reports.append(pipeline.evaluate_view(model, volume, palette, cfg, log=log))
         out["volumes"][volume.name] = reports
         _write(path, out)  # after each volume: nothing measured is lost
-    pipeline.plot_stability(out["volumes"], RESULTS / "cluster_stability.png")
+    pipeline.plot_stability(out["volumes"], RESULTS / "cluster" / f"stability_{args.size}.png")
     for vol, reports in out["volumes"].items():
         print(f"{vol}: " + "; ".join(
             f"spread {r['config']['spread']:g}: " + ", ".join(
@@ -121,7 +125,7 @@ def cmd_stability(args) -> None:
 def cmd_report(args) -> None:
     reports = []
     for name in args.volumes:
-        path = RESULTS / f"cluster_{_stem(name)}.json"
+        path = RESULTS / "cluster" / f"{_stem(name)}_{args.size}.json"
         if path.is_file():
             reports.append(json.loads(path.read_text()))
         else:
@@ -136,10 +140,12 @@ def main(argv=None) -> None:
     ap.add_argument("--volumes", default=",".join(DEFAULT),
                     help="scene:NAME or a file name in shared/volumes, comma-separated")
     ap.add_argument("--size", type=int, default=None,
-                    help=f"image side (default {ec.size} for run, 256 for stability)")
+                    help=f"image side (default {ec.size} for run and report, 256 for "
+                         "stability)")
     ap.add_argument("--tfs", type=int, default=ec.tfs)
     ap.add_argument("--ratio", type=float, default=ec.ratio)
-    ap.add_argument("--ratios", default=",".join(map(str, RATIOS)))
+    ap.add_argument("--ratios", default=",".join(map(str, RATIOS)),
+                    help="run: further ratios for the figures ('' for none)")
     ap.add_argument("--spreads", default=",".join(map(str, SPREADS)))
     ap.add_argument("--methods", default="pixornet,slic,histogram,probe",
                     help="stability: the methods compared")
@@ -151,7 +157,7 @@ def main(argv=None) -> None:
     args.spreads = tuple(float(r) for r in args.spreads.split(",") if r)
     args.methods = tuple(m for m in args.methods.split(",") if m)
     if args.size is None:
-        args.size = ec.size if args.part == "run" else 256
+        args.size = 256 if args.part == "stability" else ec.size
     {"run": cmd_run, "stability": cmd_stability, "report": cmd_report}[args.part](args)
 
 

@@ -335,13 +335,14 @@ def test_evaluate_tiny(tiny_run, tmp_path, capsys):
     figs = tmp_path / "figs"
     rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tiny_run[0]), "--size",
                "16", "--tfs", "2", "--ratio", "0.2", "--ratios", "0.5", "--json", str(js),
-               "--figures", str(figs)])
+               "--figures", str(figs), "--fit-views", "3", "--spread", "0.5"])
     assert rc == 0
     out = capsys.readouterr().out
     assert "Table 4" in out and "Table 5" in out
     rep = json.loads(js.read_text())
     assert set(rep["rays"]) == {"total", "background", "rendered", "ratio"}
-    for name in ("pixornet", "slic", "lowres", "histogram", "probe", "opnet"):
+    assert rep["config"]["spread"] == 0.5 and rep["config"]["fit_views"] == 3
+    for name in ("pixornet", "pixornet_views", "slic", "lowres", "histogram", "probe", "opnet"):
         assert len(rep["methods"][name]["psnr"]) == 2
         assert rep["timing_s"][name] > 0
     assert rep["timing_s"]["pixornet_alpha_update"] > 0
@@ -355,6 +356,8 @@ def test_evaluate_tiny(tiny_run, tmp_path, capsys):
     (["--ratios", "0.1,2"], "--ratios"),
     (["--figures", "x"], "--ratios"),
     (["--methods", "pixornet,magic"], "magic"),
+    (["--spread", "1.5"], "--spread"),
+    (["--fit-views", "0"], "--fit-views"),
 ])
 def test_evaluate_bad_options(tiny_run, capsys, args, named):
     rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(tiny_run[0]), "--size",
