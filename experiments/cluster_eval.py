@@ -31,6 +31,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 import pixorjax as pj
 from pixorjax import pipeline, train
 from pixorjax.bench import machine_info, peak_rss_mb
@@ -101,25 +103,25 @@ def cmd_run(args) -> None:
 
 def cmd_stability(args) -> None:
     log = functools.partial(print, flush=True)
-    out = {"spreads": list(args.spreads), "machine": machine_info(), "volumes": {}}
+    out = {"machine": machine_info(), "volumes": {}}
     path = RESULTS / "cluster" / f"stability_{args.size}.json"
     for name in args.volumes:
         volume, model, palette, step, align = _load(name)
-        reports = []
-        for spread in args.spreads:
-            cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
-                                      align=align, seed=args.seed, spread=spread, repeats=1,
-                                      methods=args.methods)
-            log(f"== {name}, spread {spread:g}")
-            reports.append(pipeline.evaluate_view(model, volume, palette, cfg, log=log))
-        out["volumes"][volume.name] = reports
+        cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
+                                  align=align, seed=args.seed, repeats=1, methods=args.methods,
+                                  kmeans=args.kmeans)
+        log(f"== {name}: spreads {args.spreads}")
+        report = pipeline.evaluate_view(model, volume, palette, cfg, spreads=args.spreads,
+                                        log=log)
+        report["volume"] = volume.name
+        out["volumes"][volume.name] = report
         _write(path, out)  # after each volume: nothing measured is lost
-    pipeline.plot_stability(out["volumes"], RESULTS / "cluster" / f"stability_{args.size}.png")
-    for vol, reports in out["volumes"].items():
+    pipeline.plot_stability(out["volumes"], path.with_suffix(".png"))
+    for vol, report in out["volumes"].items():
         print(f"{vol}: " + "; ".join(
-            f"spread {r['config']['spread']:g}: " + ", ".join(
-                f"{m} {v['psnr']['median']:.2f}" for m, v in pipeline.summary(r).items())
-            for r in reports))
+            f"spread {r['spread']:g}: " + ", ".join(
+                f"{m} {np.median(v['psnr']):.2f}" for m, v in r["methods"].items())
+            for r in report["spreads"]))
 
 
 def cmd_report(args) -> None:

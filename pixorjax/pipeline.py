@@ -107,7 +107,7 @@ def _scores(ref, img) -> tuple[float, float]:
 
 
 def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(), *,
-                  ratios=(), log=None) -> dict:
+                  ratios=(), spreads=(), log=None) -> dict:
     """Score and time every method of ``cfg.methods`` on one view (see module docstring).
 
     Args:
@@ -117,13 +117,18 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
       cfg: the evaluation settings; ``cfg.ratio`` gives the main report.
       ratios: further ray budgets to sweep (Fig. 4, speed against accuracy); each adds
         an entry to ``sweep`` with the same TFs, references and features.
+      spreads: within-group opacity spreads of further TF sets (the stability study):
+        each adds an entry to ``spreads`` (``spread``, ``rays``, ``methods``, no
+        timing) that scores the main ratio's clusterings under TFs drawn from the same
+        keys with that spread.
       log: optional ``log(str)`` for progress lines.
 
     Returns:
       dict with ``rays``, ``methods`` (NAME: ``psnr``, ``ssim`` lists over the TFs and
       ``rays_cast``), ``timing_s`` (median re-render seconds per method, plus ``dvr``,
       ``recomposite`` and ``pixornet_alpha_update``), ``setup_s`` (features and
-      clustering, once per view), ``sweep`` (one such dict per ratio) and ``config``.
+      clustering, once per view), ``sweep`` (one such dict per ratio), ``spreads`` and
+      ``config``.
     """
     say = log or (lambda s: None)
     needs_model = {"pixornet", "pixornet_views", "opnet"} & set(cfg.methods)
@@ -132,6 +137,9 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     for r in ratios:
         if not 0 < r <= 1:
             raise ValueError(f"ratios must be in (0, 1], got {r}")
+    for sp in spreads:
+        if not 0 <= sp <= 1:
+            raise ValueError(f"spreads must be in [0, 1], got {sp}")
     rcfg = RenderConfig(step=cfg.step)
     edges = palette.edges
     cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(cfg.size, cfg.size))
@@ -143,8 +151,12 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     if num_fg == 0:
         raise ValueError(f"view {cfg.view} of {volume.name} shows no sample of any group")
     k_tfs, k_init, k_probe = jax.random.split(jax.random.key(cfg.seed), 3)
-    tfs = [random_tf(kk, palette, alpha_max=cfg.alpha_max, spread=cfg.spread)
-           for kk in jax.random.split(k_tfs, cfg.tfs)]
+
+    def tf_set(spread):  # the same keys for every spread: paired comparisons
+        return [random_tf(kk, palette, alpha_max=cfg.alpha_max, spread=spread)
+                for kk in jax.random.split(k_tfs, cfg.tfs)]
+
+    tfs = tf_set(cfg.spread)
     say(f"view {cfg.view}: {num_fg} foreground rays of {h * w}, {cfg.tfs} TFs")
     refs = [np.asarray(exact_fn(volume, cam, tf)) for tf in tfs]
     base_timing = {"dvr": _median(exact_fn, volume, cam, tfs[0], repeats=cfg.repeats),
@@ -183,7 +195,7 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
             setup_s[f"{name}_features"] = time.perf_counter() - t0
         return features[name]
 
-    opnet_cache, fit = {}, {}
+    opnet_cache, fit = {}, {}  # opnet images per TF set; view-independent fit data
 
     def fit_centers(k):  # view-independent centroids: latents of many views
         if not fit:
@@ -203,31 +215,40 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         setup_s[f"pixornet_views_fit_{k}"] = time.perf_counter() - t0
         return centers
 
-    def one_ratio(ratio):
+    clusterings = {}  # (method, ratio) -> (ClusterView, rays cast), whatever the TFs
+
+    def clustered(name, ratio, k):
+        if (name, ratio) not in clusterings:
+            feats = get_features(name)
+            t0 = time.perf_counter()
+            if name == "slic":
+                clustering = baselines.slic_clustering(feats, fg, k)
+            elif name == "pixornet_views":
+                centers = fit_centers(k)
+                t0 = time.perf_counter()
+                clustering = cluster.clustering_from_centers(feats, centers)
+            else:
+                clustering = cluster.cluster_rays(feats, k, method=cfg.kmeans, seed=cfg.seed,
+                                                  progress=progress(name))
+            setup_s[f"{name}_clustering_{ratio:g}"] = time.perf_counter() - t0
+            clusterings[(name, ratio)] = (
+                cluster.cluster_view(fg, clustering, edges, volume.max_samples(cfg.step)),
+                clustering.num_clusters)
+        return clusterings[(name, ratio)]
+
+    def one_ratio(ratio, tfs, refs, timed=True, tag=None):
         k = cluster.num_clusters_for(num_fg, ratio)
         say(f"  ratio {100 * ratio:g}%: {k} rays ray-cast")
         methods, timing = {}, dict(base_timing)
         for name in cfg.methods:
             if name in CLUSTER_METHODS:
-                feats = get_features(name)
-                t0 = time.perf_counter()
-                if name == "slic":
-                    clustering = baselines.slic_clustering(feats, fg, k)
-                elif name == "pixornet_views":
-                    centers = fit_centers(k)
-                    t0 = time.perf_counter()
-                    clustering = cluster.clustering_from_centers(feats, centers)
-                else:
-                    clustering = cluster.cluster_rays(feats, k, method=cfg.kmeans, seed=cfg.seed,
-                                                      progress=progress(name))
-                setup_s[f"{name}_clustering_{ratio:g}"] = time.perf_counter() - t0
-                view = cluster.cluster_view(fg, clustering, edges, volume.max_samples(cfg.step))
+                view, cast = clustered(name, ratio, k)
                 imgs = [np.asarray(render(view, tf)).reshape(h, w, 4) for tf in tfs]
-                timing[name] = _median(render, view, tfs[0], repeats=cfg.repeats)
-                if name == "pixornet":
-                    timing["pixornet_alpha_update"] = _median(alpha, view, tfs[0],
-                                                              repeats=cfg.repeats)
-                cast = clustering.num_clusters
+                if timed:
+                    timing[name] = _median(render, view, tfs[0], repeats=cfg.repeats)
+                    if name == "pixornet":
+                        timing["pixornet_alpha_update"] = _median(alpha, view, tfs[0],
+                                                                  repeats=cfg.repeats)
             elif name == "lowres":
                 lw, lh = baselines.lowres_size(w, h, k)
                 low_cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(lw, lh))
@@ -236,25 +257,40 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
                     return baselines.upsample(exact_fn(volume, low_cam, tf), h, w)
 
                 imgs = [lowres(tf) for tf in tfs]
-                timing[name] = _median(lowres, tfs[0], repeats=cfg.repeats)
+                if timed:
+                    timing[name] = _median(lowres, tfs[0], repeats=cfg.repeats)
                 cast = lw * lh
             else:  # opnet: every ray through the network, independent of the ratio
-                if not opnet_cache:
+                key = tag  # the TF set
+                if key not in opnet_cache:
                     net = make_network_render_fn(model)
-                    opnet_cache["imgs"] = [np.asarray(net(fg, tf)).reshape(h, w, 4)
-                                           for tf in tfs]
-                    opnet_cache["t"] = _median(net, fg, tfs[0], repeats=cfg.repeats)
-                imgs, timing[name], cast = opnet_cache["imgs"], opnet_cache["t"], num_fg
+                    opnet_cache[key] = ([np.asarray(net(fg, tf)).reshape(h, w, 4) for tf in tfs],
+                                        _median(net, fg, tfs[0], repeats=cfg.repeats)
+                                        if timed else None)
+                imgs, t_net = opnet_cache[key]
+                if timed:
+                    timing[name] = t_net
+                cast = num_fg
             s = [_scores(r, i) for r, i in zip(refs, imgs, strict=True)]
             methods[name] = {"psnr": [a for a, _ in s], "ssim": [b for _, b in s],
                              "rays_cast": int(cast)}
-            say(f"    {name:9s} PSNR median {np.median(methods[name]['psnr']):6.2f} dB, "
-                f"re-render {timing[name] * 1e3:8.2f} ms")
-        return {"rays": {"total": h * w, "background": h * w - num_fg, "rendered": k,
-                         "ratio": ratio}, "methods": methods, "timing_s": timing}
+            say(f"    {name:9s} PSNR median {np.median(methods[name]['psnr']):6.2f} dB" + (
+                f", re-render {timing[name] * 1e3:8.2f} ms" if timed else ""))
+        out = {"rays": {"total": h * w, "background": h * w - num_fg, "rendered": k,
+                        "ratio": ratio}, "methods": methods}
+        if timed:
+            out["timing_s"] = timing
+        return out
 
-    main = one_ratio(cfg.ratio)
-    main["sweep"] = [one_ratio(r) for r in ratios]
+    main = one_ratio(cfg.ratio, tfs, refs)
+    main["sweep"] = [one_ratio(r, tfs, refs) for r in ratios]
+    main["spreads"] = []
+    for spread in spreads:  # the same clusterings under TFs of another spread
+        say(f"  TFs with within-group opacity spread {spread:g}")
+        tfs_s = tf_set(spread)
+        refs_s = [np.asarray(exact_fn(volume, cam, tf)) for tf in tfs_s]
+        main["spreads"].append({"spread": spread, **one_ratio(cfg.ratio, tfs_s, refs_s,
+                                                               timed=False, tag=spread)})
     main["setup_s"] = setup_s
     main["config"] = dataclasses.asdict(cfg)
     return main
@@ -416,22 +452,22 @@ def plot_report(report: dict, folder) -> list:
     return paths
 
 
-def plot_stability(runs: dict, path) -> Path:
+def plot_stability(reports: dict, path) -> Path:
     """Median PSNR (bars: 5th percentile to median) against the TFs' within-group
-    opacity spread, one panel per volume; ``runs`` maps a volume name to a list of
-    reports of :func:`evaluate_view` with different ``config.spread``."""
+    opacity spread, one panel per volume; ``reports`` maps a volume name to a report of
+    :func:`evaluate_view` with ``spreads``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(runs), figsize=(4.2 * len(runs), 3.6), squeeze=False)
-    for ax, (vol, reports) in zip(axes[0], runs.items(), strict=True):
-        reports = sorted(reports, key=lambda r: r["config"]["spread"])
-        x = [r["config"]["spread"] for r in reports]
-        for m in reports[0]["methods"]:
-            med = np.array([np.median(r["methods"][m]["psnr"]) for r in reports])
-            p5 = np.array([np.percentile(r["methods"][m]["psnr"], 5) for r in reports])
+    fig, axes = plt.subplots(1, len(reports), figsize=(4.2 * len(reports), 3.6), squeeze=False)
+    for ax, (vol, report) in zip(axes[0], reports.items(), strict=True):
+        runs = sorted(report["spreads"], key=lambda r: r["spread"])
+        x = [r["spread"] for r in runs]
+        for m in runs[0]["methods"]:
+            med = np.array([np.median(r["methods"][m]["psnr"]) for r in runs])
+            p5 = np.array([np.percentile(r["methods"][m]["psnr"], 5) for r in runs])
             ax.errorbar(x, med, yerr=[med - p5, np.zeros_like(med)], fmt="o-", capsize=3,
                         label=m)
         ax.set(xlabel="within-group opacity spread of the TFs", ylabel="PSNR (dB)",

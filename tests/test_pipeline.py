@@ -42,6 +42,7 @@ def test_report_schema(report):
     (half,) = rep["sweep"]
     assert half["rays"]["ratio"] == 0.5 and half["rays"]["rendered"] > rays["rendered"]
     assert set(half["methods"]) == set(pipeline.METHODS)
+    assert rep["spreads"] == []
     # OpNet does not depend on the ratio; the same TFs give the same scores
     assert half["methods"]["opnet"]["psnr"] == rep["methods"]["opnet"]["psnr"]
 
@@ -99,8 +100,8 @@ def test_volume_tables_and_figures(report, tmp_path):
     med = np.median(rep["methods"]["probe"]["psnr"])
     assert f"{med:.2f}" in md
     paths = pipeline.plot_report(rep, tmp_path)
-    low = {**rep, "config": {**rep["config"], "spread": 0.0}}
-    paths.append(pipeline.plot_stability({"a": [rep, low]}, tmp_path / "s.png"))
+    runs = [{"spread": sp, "methods": rep["methods"]} for sp in (0.0, 1.0)]
+    paths.append(pipeline.plot_stability({"a": {**rep, "spreads": runs}}, tmp_path / "s.png"))
     for p in paths:
         assert p.is_file() and p.stat().st_size > 1000
 
@@ -113,7 +114,14 @@ def test_spread_zero_makes_pattern_clustering_exact_for_rgb():
     pal = pj.default_palette(vol)
     cfg = pipeline.EvalConfig(ratio=1.0, tfs=2, size=16, repeats=1, methods=("histogram",),
                               hist_bins=vol.max_samples(1.0), distance=3.0)
-    flat = pipeline.evaluate_view(None, vol, pal, dataclasses.replace(cfg, spread=0.0))
-    full = pipeline.evaluate_view(None, vol, pal, cfg)
+    rep = pipeline.evaluate_view(None, vol, pal, cfg, spreads=(0.0, 1.0))
+    flat, full = rep["spreads"]
+    assert flat["spread"] == 0.0 and "timing_s" not in flat
     assert min(flat["methods"]["histogram"]["psnr"]) > 90  # float32 round-off only
     assert max(full["methods"]["histogram"]["psnr"]) < 60
+    # spread 1 is the default TF set: the same scores as the main report
+    assert full["methods"]["histogram"]["psnr"] == rep["methods"]["histogram"]["psnr"]
+    alone = pipeline.evaluate_view(None, vol, pal, dataclasses.replace(cfg, spread=0.0))
+    assert alone["methods"]["histogram"]["psnr"] == flat["methods"]["histogram"]["psnr"]
+    with pytest.raises(ValueError, match="spreads"):
+        pipeline.evaluate_view(None, vol, pal, cfg, spreads=(2.0,))
