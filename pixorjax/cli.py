@@ -297,6 +297,9 @@ def _add_train_parser(sub) -> None:
     g.add_argument("--align", choices=("first", "entry"), default=pc.align,
                    help="patterns start at the first sample (default) or at the box entry "
                         "(the paper)")
+    g.add_argument("--refine", type=_positive_int, default=1, metavar="S",
+                   help="value-aware patterns: split every colour group into S equal parts "
+                        "(default 1: the paper's patterns of group ids)")
     g = t.add_argument_group("model")
     g.add_argument("--widths", type=_widths, default=mc.widths, metavar="W,W,L",
                    help=f"PixOrNet layer widths, the last is the latent size (default "
@@ -445,7 +448,8 @@ def _cmd_train(args) -> int:
                             max_time_s=None if args.max_minutes is None
                             else 60.0 * args.max_minutes)
     model, history, pool, palette = train.train_volume(
-        volume, args.out, groups=args.groups, patterns=patterns, cfg=cfg, resume=args.resume,
+        volume, args.out, groups=args.groups, refine=args.refine, patterns=patterns, cfg=cfg,
+        resume=args.resume,
         model={"widths": args.widths, "opnet_widths": args.opnet_widths})
     out = Path(args.out)
     best = min(history, key=lambda h: h["val_loss"]) if history else None

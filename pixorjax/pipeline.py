@@ -21,7 +21,7 @@ from pixorjax import baselines, cluster
 from pixorjax.bench import time_call
 from pixorjax.camera import Camera
 from pixorjax.data import PatternConfig, collect_patterns, trim
-from pixorjax.evaluate import make_network_render_fn
+from pixorjax.evaluate import make_network_render_fn, refine_factor
 from pixorjax.image import psnr, ssim
 from pixorjax.renderer import (
     RenderConfig,
@@ -31,7 +31,7 @@ from pixorjax.renderer import (
     make_render_fn,
     make_sample_fn,
 )
-from pixorjax.tf import Palette, random_tf
+from pixorjax.tf import Palette, random_tf, refine_palette
 
 METHODS = ("pixornet", "pixornet_views", "slic", "lowres", "histogram", "probe", "opnet")
 CLUSTER_METHODS = ("pixornet", "pixornet_views", "slic", "histogram", "probe")  # Algorithm 1
@@ -134,6 +134,9 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     needs_model = {"pixornet", "pixornet_views", "opnet"} & set(cfg.methods)
     if needs_model and model is None:
         raise ValueError(f"methods {sorted(needs_model)} need a trained model")
+    # the model's patterns: the TF's colour groups, or a refinement (value-aware patterns)
+    model_palette = refine_palette(palette, refine_factor(model, palette.num_groups)) \
+        if needs_model else palette
     for r in ratios:
         if not 0 < r <= 1:
             raise ValueError(f"ratios must be in (0, 1], got {r}")
@@ -185,7 +188,8 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
                                                           alpha_max=cfg.alpha_max))
                 features[name] = np.asarray(initial)[..., :3]
             elif name == "pixornet":
-                features[name] = np.asarray(cluster.make_encode_fn(model)(fg, edges))
+                features[name] = np.asarray(cluster.make_encode_fn(model)(fg,
+                                                                          model_palette.edges))
             elif name == "histogram":
                 features[name] = baselines.histogram_features(fg, edges, cfg.hist_bins)
             else:  # probe
@@ -202,7 +206,7 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
             t0 = time.perf_counter()
             pcfg = PatternConfig(views=cfg.fit_views, size=cfg.fit_size, distance=cfg.distance,
                                  step=cfg.step, align=cfg.align)
-            pats, counts = collect_patterns(volume, palette, pcfg, return_counts=True)
+            pats, counts = collect_patterns(volume, model_palette, pcfg, return_counts=True)
             fit["x"] = cluster.make_pattern_encode_fn(model)(trim(pats))
             fit["w"] = counts
             setup_s["pixornet_views_fit_features"] = time.perf_counter() - t0

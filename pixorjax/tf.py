@@ -117,6 +117,34 @@ def default_palette(volume, groups: int | None = None) -> Palette:
                    colors=jnp.asarray(_ramp_colors(m), jnp.float32))
 
 
+def refine_edges(edges, factor: int):
+    """Split every group interval into ``factor`` equal sub-intervals.
+
+    Args:
+      edges: float32, a partition, [m + 1].
+      factor: static int >= 1.
+
+    Returns:
+      float32, the refined partition, [m * factor + 1]: refined group j (1-based) lies
+      inside group ``(j - 1) // factor + 1`` and every original edge is kept.
+    """
+    e = jnp.asarray(edges, jnp.float32)
+    t = jnp.arange(factor, dtype=jnp.float32) / factor
+    inner = e[:-1, None] + (e[1:] - e[:-1])[:, None] * t[None, :]
+    return jnp.concatenate([inner.reshape(-1), e[-1:]])
+
+
+def refine_palette(palette: Palette, factor: int) -> Palette:
+    """A palette whose groups split each of ``palette``'s into ``factor`` equal parts
+    (each part keeps its parent's colour). Patterns over it carry where a sample's value
+    lies inside its colour group: the value-aware patterns of ray classification."""
+    if int(factor) != factor or factor < 1:
+        raise ValueError(f"refine factor must be an integer >= 1, got {factor}")
+    factor = int(factor)
+    return Palette(edges=refine_edges(palette.edges, factor),
+                   colors=jnp.repeat(jnp.asarray(palette.colors, jnp.float32), factor, axis=0))
+
+
 def quantile_edges(data: np.ndarray, background: float, m: int) -> np.ndarray:
     """m intervals over (background, 1] holding equal voxel counts, [m + 1]."""
     fg = data[data >= background]

@@ -82,11 +82,14 @@ class TrainConfig:
             raise ValueError(f"lr_decay must be in (0, 1], got {self.lr_decay}")
 
 
-def scene_metadata(volume, palette, step: float, align: str = "first") -> dict:
+def scene_metadata(volume, palette, step: float, align: str = "first", refine: int = 1
+                   ) -> dict:
     """What a checkpoint must match: groups, samples per ray, step, partition, volume and
-    the pattern alignment (:class:`pixorjax.data.PatternConfig`)."""
+    the pattern alignment (:class:`pixorjax.data.PatternConfig`); ``palette`` is the
+    model's (a refinement by ``refine`` of the scene's colour groups when refine > 1)."""
     digest = hashlib.sha256(np.asarray(volume.data).tobytes()).hexdigest()[:16]
-    return {
+    extra = {"refine": int(refine)} if refine != 1 else {}
+    return {**extra,
         "volume": volume.name,
         "volume_sha256_16": digest,
         "shape_xyz": list(volume.shape_xyz),
@@ -433,22 +436,26 @@ def load_run(path, volume):
 
     Returns:
       (model, palette, step, align): the palette is the volume's default one with the
-      run's number of groups, as training built it.
+      run's number of colour groups, as training built it; for a run trained on value-
+      aware patterns (``refine`` > 1) it is the unrefined palette, the one TFs are
+      drawn on, and ``model.cfg.groups`` is ``refine`` times its groups.
     """
-    from pixorjax.tf import default_palette
+    from pixorjax.tf import default_palette, refine_palette
 
     path = Path(path)
     ckpt = path / "checkpoint" if (path / "checkpoint" / "config.json").is_file() else path
     scene = read_checkpoint_config(ckpt)["scene"]
-    palette = default_palette(volume, scene["groups"])
+    refine = int(scene.get("refine", 1))
+    palette = default_palette(volume, scene["groups"] // refine)
     align = scene.get("align", "first")
-    model, _ = load_checkpoint(ckpt, scene_metadata(volume, palette, scene["step"], align))
+    model, _ = load_checkpoint(ckpt, scene_metadata(volume, refine_palette(palette, refine),
+                                                    scene["step"], align, refine))
     return model, palette, scene["step"], align
 
 
 # --------------------------------------------------------------------------- whole runs
 
-def train_volume(volume, out, *, palette=None, groups: int | None = None,
+def train_volume(volume, out, *, palette=None, groups: int | None = None, refine: int = 1,
                  patterns: data.PatternConfig | None = None, model: dict | None = None,
                  cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True,
                  callback=None):
@@ -458,24 +465,28 @@ def train_volume(volume, out, *, palette=None, groups: int | None = None,
     pool size), ``patterns.npy`` (the unique patterns) and ``checkpoint/`` (see
     :func:`train`). ``model`` overrides :class:`ModelConfig` fields other than groups and
     samples, which follow from the palette and the scene (n = ``volume.max_samples``).
+    ``refine`` > 1 trains on value-aware patterns: the palette's groups split into
+    ``refine`` equal parts each (:func:`pixorjax.tf.refine_palette`), so that the latent
+    tells apart rays whose samples lie in different parts of their colour groups.
 
     Returns:
-      (model, history, pool, palette).
+      (model, history, pool, palette): the palette is the unrefined one.
     """
-    from pixorjax.tf import default_palette
+    from pixorjax.tf import default_palette, refine_palette
 
     patterns = patterns if patterns is not None else data.PatternConfig()
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a folder")
     palette = palette if palette is not None else default_palette(volume, groups)
+    base, palette = palette, refine_palette(palette, refine)
     overrides = dict(model or {})
     for k in ("groups", "samples"):
         if k in overrides:
             raise ValueError(f"model setting {k!r} follows from the scene and cannot be set")
     model_cfg = ModelConfig(groups=palette.num_groups, samples=volume.max_samples(patterns.step),
                             **overrides)
-    metadata = scene_metadata(volume, palette, patterns.step, patterns.align)
+    metadata = scene_metadata(volume, palette, patterns.step, patterns.align, refine)
     if resume and (out / "checkpoint" / "config.json").is_file():
         _check_resumable(out / "checkpoint", model_cfg, cfg, metadata)  # fail before work
     bar = None
@@ -494,7 +505,7 @@ def train_volume(volume, out, *, palette=None, groups: int | None = None,
         "train": dataclasses.asdict(cfg), "scene": metadata, "unique_patterns": int(len(pool))})
     trained, history = train(pool, model_cfg, cfg, metadata=metadata, out=out / "checkpoint",
                              resume=resume, progress=progress, callback=callback)
-    return trained, history, pool, palette
+    return trained, history, pool, base
 
 
 def _atomic_json(path: Path, obj) -> None:

@@ -49,6 +49,35 @@ def test_network_render_equals_the_model_applied_per_ray(setup, shift):
     assert background.size > 0 and np.all(got[background] == 0)
 
 
+def test_network_render_of_a_value_aware_model_sums_the_refined_groups(setup):
+    vol, pal, _, _ = setup
+    s, m = 3, pal.num_groups
+    model = create_model(ModelConfig(groups=s * m, samples=vol.max_samples(1.0),
+                                     widths=(6, 6, 8), opnet_widths=(12,)), jax.random.key(4))
+    cam = pj.Camera.orbit(40.0, 5.0, 3.5, size=(8, 7))
+    fg = foreground(cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges), pal.edges)
+    tf = pj.random_tf(jax.random.key(2), pal)
+    got = np.asarray(evaluate.make_network_render_fn(model)(fg, tf))
+    # numpy: refined ids by hand, the TF's own alphas, refined outputs summed per group
+    e = np.asarray(pal.edges, np.float64)
+    fine = np.concatenate([np.linspace(e[g], e[g + 1], s + 1)[:-1] for g in range(m)] + [e[-1:]])
+    v = np.asarray(fg.values, np.float64)
+    ids = np.where(v >= e[0], np.clip(np.searchsorted(fine, v, side="right"), 1, s * m), 0)
+    _, alpha = (np.asarray(x) for x in pj.classify(fg.values, tf))
+    n = model.cfg.samples
+    p = np.zeros((ids.shape[0], n), np.int32)
+    a = np.zeros((ids.shape[0], n), np.float32)
+    p[:, : ids.shape[1]], a[:, : ids.shape[1]] = ids, alpha
+    out = np.asarray(model(p, a), np.float64)
+    want = np.zeros_like(got)
+    want[fg.index, :3] = out[:, : s * m].reshape(-1, m, s).sum(-1) @ np.asarray(tf.colors)
+    want[fg.index, 3] = 1.0 - out[:, s * m]
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    assert evaluate.refine_factor(model, m) == s
+    with pytest.raises(ValueError, match="multiple"):
+        evaluate.refine_factor(model, m + 1)
+
+
 def test_network_render_refuses_other_groups(setup):
     vol, pal, _, model = setup
     cam = pj.Camera.orbit(20.0, 10.0, 3.5, size=(6, 6))

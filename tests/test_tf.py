@@ -893,3 +893,26 @@ def test_grad_wrt_values(m, k):
     g_pad = grad_fn(jnp.asarray([PAD, 0.5 * float(tf.edges[0])] * 12, jnp.float32))
     np.testing.assert_array_equal(np.asarray(g_pad), 0.0)
     assert math.isfinite(float(jnp.sum(g_pad)))
+
+
+# --------------------------------------------------------------------------- refinement
+
+@pytest.mark.parametrize("factor", [1, 2, 5])
+def test_refine_palette_splits_every_group_equally(factor):
+    pal = random_palette(3, 4)
+    fine = tfm.refine_palette(pal, factor)
+    e, fe = np.asarray(pal.edges, np.float64), np.asarray(fine.edges, np.float64)
+    assert fine.num_groups == 4 * factor and fe.shape == (4 * factor + 1,)
+    np.testing.assert_allclose(fe[::factor], e, atol=1e-7)  # every edge is kept
+    want = np.concatenate([np.linspace(e[g], e[g + 1], factor + 1)[:-1] for g in range(4)]
+                          + [e[-1:]])
+    np.testing.assert_allclose(fe, want, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(fine.colors),
+                                  np.repeat(np.asarray(pal.colors), factor, axis=0))
+    # a value's refined group lies inside its colour group
+    x = np.random.default_rng(0).uniform(e[0], 1.0, 500).astype(np.float32)
+    g = np.asarray(tfm.group_ids(x, pal.edges))
+    gf = np.asarray(tfm.group_ids(x, fine.edges))
+    np.testing.assert_array_equal((gf - 1) // factor + 1, g)
+    with pytest.raises(ValueError, match="refine"):
+        tfm.refine_palette(pal, 0)

@@ -153,3 +153,25 @@ def test_bad_config():
         train.TrainConfig(lr_decay=0.0)
     with pytest.raises(ValueError, match="lr_patience"):
         train.TrainConfig(lr_patience=-1)
+
+
+def test_value_aware_run_round_trip(tmp_path):
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    cfg = train.TrainConfig(num_cases=600, batch=200, epochs=1, seed=0)
+    pcfg = data.PatternConfig(views=2, size=10)
+    model, _, pool, base = train.train_volume(vol, tmp_path / "run", refine=2, patterns=pcfg,
+                                              cfg=cfg, model={"widths": (4, 4, 6),
+                                                              "opnet_widths": (8,)},
+                                              progress=False)
+    m = pj.default_palette(vol).num_groups
+    assert base.num_groups == m and model.cfg.groups == 2 * m and pool.max() > m
+    conf = json.loads((tmp_path / "run" / "run.json").read_text())["scene"]
+    assert conf["refine"] == 2 and conf["groups"] == 2 * m
+    loaded, pal, step, align = train.load_run(tmp_path / "run", vol)
+    np.testing.assert_array_equal(np.asarray(pal.edges), np.asarray(base.edges))
+    p = np.asarray(pool[:5], np.int32)
+    a = np.full(p.shape, 0.3, np.float32)
+    np.testing.assert_array_equal(np.asarray(loaded(p, a)), np.asarray(model(p, a)))
+    assert (step, align) == (1.0, "first")
+    with pytest.raises(ValueError, match="does not match"):
+        train.load_run(tmp_path / "run", pj.make_scene("tooth", resolution=18, seed=0))
