@@ -238,6 +238,9 @@ def _add_evaluate_parser(sub) -> None:
                         "runs/<volume>)")
     e.add_argument("--max-minutes", type=_positive_float, default=10.0, metavar="MIN",
                    help="training budget when --model is not given (default 10)")
+    e.add_argument("--refine", type=_positive_int, default=1, metavar="S",
+                   help="when --model is not given: train on value-aware patterns, every "
+                        "colour group split into S parts (default 1, the paper's)")
     e.add_argument("--ratio", type=_ratio, default=ec.ratio,
                    help=f"rays ray-cast / foreground rays (default {ec.ratio:g})")
     e.add_argument("--ratios", type=_ratios, default=(), metavar="R,R,...",
@@ -495,7 +498,8 @@ def _cmd_evaluate(args) -> int:
         print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")
         cfg = train.TrainConfig(max_time_s=60.0 * args.max_minutes)
         patterns = PatternConfig()
-        model, _, _, palette = train.train_volume(volume, out, patterns=patterns, cfg=cfg)
+        model, _, _, palette = train.train_volume(volume, out, patterns=patterns, cfg=cfg,
+                                                  refine=args.refine)
         step, align = patterns.step, patterns.align
     ecfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
                                view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,

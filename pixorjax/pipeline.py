@@ -297,6 +297,10 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
                                                                timed=False, tag=spread)})
     main["setup_s"] = setup_s
     main["config"] = dataclasses.asdict(cfg)
+    if needs_model:
+        main["model"] = {"groups": model.cfg.groups, "samples": model.cfg.samples,
+                         "refine": model_palette.num_groups // palette.num_groups,
+                         "widths": list(model.cfg.widths)}
     return main
 
 

@@ -43,6 +43,7 @@ def test_report_schema(report):
     assert half["rays"]["ratio"] == 0.5 and half["rays"]["rendered"] > rays["rendered"]
     assert set(half["methods"]) == set(pipeline.METHODS)
     assert rep["spreads"] == []
+    assert rep["model"]["refine"] == 1 and rep["model"]["groups"] == 9
     # OpNet does not depend on the ratio; the same TFs give the same scores
     assert half["methods"]["opnet"]["psnr"] == rep["methods"]["opnet"]["psnr"]
 
