@@ -75,25 +75,30 @@ def _write(path: Path, obj) -> Path:
     return path
 
 
-def _load(name: str):
+def _load(name: str, run: str | None = None):
     volume = pj.load_volume(_spec(name))
-    model, palette, step, align = train.load_run(_run_folder(name), volume)
+    model, palette, step, align = train.load_run(RUNS / run if run else _run_folder(name),
+                                                 volume)
     return volume, model, palette, step, align
 
 
 def cmd_run(args) -> None:
     log = functools.partial(print, flush=True)
+    if args.run and len(args.volumes) != 1:
+        raise SystemExit("--run names the model of one volume")
     for name in args.volumes:
-        volume, model, palette, step, align = _load(name)
+        volume, model, palette, step, align = _load(name, args.run)
         cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
-                                  align=align, kmeans=args.kmeans, seed=args.seed)
+                                  align=align, kmeans=args.kmeans, seed=args.seed,
+                                  methods=args.methods or pipeline.METHODS)
         log(f"== {name} ({volume.name})")
         t0 = time.perf_counter()
         report = pipeline.evaluate_view(model, volume, palette, cfg, ratios=args.ratios, log=log)
-        report.update(volume=volume.name, run=str(_run_folder(name).relative_to(ROOT)),
+        folder = RUNS / args.run if args.run else _run_folder(name)
+        report.update(volume=volume.name, run=str(folder.relative_to(ROOT)),
                       seconds=time.perf_counter() - t0, machine=machine_info(),
                       peak_rss_mb=peak_rss_mb())
-        out = RESULTS / "cluster" / f"{_stem(name)}_{args.size}"
+        out = RESULTS / "cluster" / f"{args.run or _stem(name)}_{args.size}"
         _write(out.with_suffix(".json"), report)
         if args.ratios:
             for p in pipeline.plot_report(report, out):
@@ -149,15 +154,21 @@ def main(argv=None) -> None:
     ap.add_argument("--ratios", default=",".join(map(str, RATIOS)),
                     help="run: further ratios for the figures ('' for none)")
     ap.add_argument("--spreads", default=",".join(map(str, SPREADS)))
-    ap.add_argument("--methods", default="pixornet,slic,histogram,probe",
-                    help="stability: the methods compared")
+    ap.add_argument("--methods", default=None,
+                    help="the methods compared (default: all for run; pixornet, slic, "
+                         "histogram, probe for stability)")
+    ap.add_argument("--run", default=None,
+                    help="run: the model's folder in experiments/runs/ (one volume; its name "
+                         "names the results), instead of the volume's default run")
     ap.add_argument("--kmeans", default=ec.kmeans, choices=("kmeans", "minibatch"))
     ap.add_argument("--seed", type=int, default=ec.seed)
     args = ap.parse_args(argv)
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.ratios = tuple(float(r) for r in args.ratios.split(",") if r)
     args.spreads = tuple(float(r) for r in args.spreads.split(",") if r)
-    args.methods = tuple(m for m in args.methods.split(",") if m)
+    if args.methods is None and args.part == "stability":
+        args.methods = "pixornet,slic,histogram,probe"
+    args.methods = tuple(m for m in (args.methods or "").split(",") if m)
     if args.size is None:
         args.size = 256 if args.part == "stability" else ec.size
     {"run": cmd_run, "stability": cmd_stability, "report": cmd_report}[args.part](args)
