@@ -126,7 +126,10 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     Args:
       features: float, one feature vector per foreground ray, [F, D].
       num_clusters: k, 1 <= k <= F.
-      method: "kmeans" (``KMeans``, Lloyd) or "minibatch" (``MiniBatchKMeans``).
+      method: "kmeans" (``KMeans``, Lloyd) or "minibatch" (``MiniBatchKMeans``; when it
+        leaves clusters empty, up to ``PROGRESS_ITERATIONS`` Lloyd iterations from its
+        centres follow, which move empty clusters onto the points farthest from their
+        centres, so that the ray budget is used).
       seed: the k-means ``random_state``; the same seed gives the same clusters.
       n_init: k-means restarts.
       weights: optional float, the number of rays each row stands for, [F] (rows that
@@ -173,6 +176,12 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
                                  batch_size=4096)
         labels_u = km.fit_predict(uniq, sample_weight=weight)
         centers = km.cluster_centers_
+        if method == "minibatch" and np.unique(labels_u).size < k:
+            # Mini-batches leave clusters empty when k nears the distinct points; a few
+            # Lloyd iterations from its centres move them onto the farthest points.
+            km = KMeans(n_clusters=k, init=centers, n_init=1, max_iter=PROGRESS_ITERATIONS)
+            labels_u = km.fit_predict(uniq, sample_weight=weight)
+            centers = km.cluster_centers_
         if progress is not None:
             progress(int(km.n_iter_), float(km.inertia_))
     used, labels = np.unique(labels_u[inverse], return_inverse=True)  # drop empty clusters

@@ -205,3 +205,11 @@ def test_clustering_from_centers_brute_force():
         cluster.clustering_from_centers(f, centers[:, :3])
     with pytest.raises(ValueError, match="features"):
         cluster.clustering_from_centers(f[:0], centers)
+
+
+def test_minibatch_uses_the_budget_when_k_nears_the_distinct_points():
+    rng = np.random.default_rng(5)
+    f = np.repeat(rng.normal(size=(300, 4)), rng.integers(1, 20, 300), axis=0)
+    for method in cluster.METHODS:
+        c = cluster.cluster_rays(f, 240, method=method, seed=0)
+        assert c.num_clusters >= 235, method  # (sklearn may still leave a rare one empty)
