@@ -44,7 +44,7 @@ from pixorjax.tf import (
     random_tf,
     save_tf,
 )
-from pixorjax.train import TrainConfig, load_checkpoint, train_volume
+from pixorjax.train import TrainConfig, load_checkpoint, load_run, train_volume
 from pixorjax.volume import Volume, VolumeError, volume_from_array
 
 __version__ = "0.1.0"
@@ -57,7 +57,8 @@ __all__ = [
     "create_model", "evaluate_view",
     "default_palette", "eq4_transmittance", "fast_pow", "foreground", "gaussian_tf",
     "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "intersect_box",
-    "load_checkpoint", "load_paraview_colors", "load_tf", "load_volume", "make_contributions_fn",
+    "load_checkpoint", "load_paraview_colors", "load_run", "load_tf", "load_volume",
+    "make_contributions_fn",
     "make_cluster_render_fns", "make_network_render_fn",
     "make_recomposite_fn", "make_render_fn", "make_render_rays_fn", "make_sample_fn", "make_scene",
     "make_tf", "psnr", "random_tf", "recolor", "render", "save_png", "save_tf", "sphere_views",
