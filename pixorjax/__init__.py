@@ -3,6 +3,16 @@ and fast transfer-function re-rendering by ray classification (PixOrNet+OpNet)."
 
 from pixorjax.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
 from pixorjax.cluster import cluster_rays, make_cluster_render_fns
+from pixorjax.compress import (
+    CodecError,
+    cluster_ids,
+    decode_image,
+    decode_stream,
+    encode_image,
+    encode_stream,
+    rgba_to_ids,
+    to_rgba,
+)
 from pixorjax.data import PatternConfig, collect_patterns
 from pixorjax.dvr import (
     composite,
@@ -50,17 +60,19 @@ from pixorjax.volume import Volume, VolumeError, volume_from_array
 __version__ = "0.1.0"
 
 __all__ = [
-    "Camera", "EvalConfig", "ForegroundSamples", "ModelConfig", "Palette", "PatternConfig",
-    "PixOrOpNet",
+    "Camera", "CodecError", "EvalConfig", "ForegroundSamples", "ModelConfig", "Palette",
+    "PatternConfig", "PixOrOpNet",
     "Rays", "RenderConfig", "SCENE_NAMES", "TrainConfig", "TransferFunction", "ViewSamples",
-    "Volume", "VolumeError", "classify", "cluster_rays", "collect_patterns", "composite",
-    "create_model", "evaluate_view",
+    "Volume", "VolumeError", "classify", "cluster_ids", "cluster_rays", "collect_patterns",
+    "composite",
+    "create_model", "decode_image", "decode_stream", "encode_image", "encode_stream",
+    "evaluate_view",
     "default_palette", "eq4_transmittance", "fast_pow", "foreground", "gaussian_tf",
     "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "intersect_box",
     "load_checkpoint", "load_paraview_colors", "load_run", "load_tf", "load_volume",
     "make_contributions_fn",
     "make_cluster_render_fns", "make_network_render_fn",
     "make_recomposite_fn", "make_render_fn", "make_render_rays_fn", "make_sample_fn", "make_scene",
-    "make_tf", "psnr", "random_tf", "recolor", "render", "save_png", "save_tf", "sphere_views",
-    "ssim", "train_volume", "trilinear", "volume_from_array",
+    "make_tf", "psnr", "random_tf", "recolor", "render", "rgba_to_ids", "save_png", "save_tf",
+    "sphere_views", "ssim", "to_rgba", "train_volume", "trilinear", "volume_from_array",
 ]

@@ -1,5 +1,5 @@
-"""Command-line entry point: ``pixorjax render | demo | info | train`` and
-``pixorjax --version``.
+"""Command-line entry point: ``pixorjax render | demo | info | train | evaluate |
+compress | decompress`` and ``pixorjax --version``.
 
 A thin layer: it parses arguments, calls the library and prints. All maths lives in the
 library modules. Bad input (malformed options, missing or unreadable files, unknown
@@ -198,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=_cmd_info)
     _add_train_parser(sub)
     _add_evaluate_parser(sub)
+    _add_compress_parsers(sub)
     return parser
 
 
@@ -267,6 +268,49 @@ def _add_evaluate_parser(sub) -> None:
     e.add_argument("--figures", metavar="DIR", default=None,
                    help="write Fig. 4 and the speed-accuracy chart (needs --ratios)")
     e.set_defaults(func=_cmd_evaluate)
+
+
+def _add_compress_parsers(sub) -> None:
+    from pixorjax.applications import ClusterSettings
+
+    cs = ClusterSettings()
+    c = sub.add_parser(
+        "compress", help="lossless compression of a cluster-rendered image (PXJC)",
+        description="Compress a cluster-rendered image losslessly (paper Sec. 3.5.2): each "
+                    "pixel's RGB becomes its cluster id (0 = background), and the id and "
+                    "alpha streams are run-length + Huffman coded. INPUT is an RGBA PNG "
+                    "(its distinct RGB colours become the ids, at most 65535 besides "
+                    "black), or with --model a volume whose view is rendered by "
+                    "Algorithm 1 (PixOrNet clusters at --ratio) under a random TF.")
+    c.add_argument("input", metavar="INPUT", help="IMAGE.png, or VOLUME with --model")
+    c.add_argument("-o", "--out", required=True, metavar="OUT.pxjc", help="output file")
+    c.add_argument("--paper", action="store_true",
+                   help="the paper's flattened streams only (no 2-D prediction)")
+    g = c.add_argument_group("cluster rendering (with --model)")
+    g.add_argument("--model", metavar="DIR",
+                   help="a run folder of 'pixorjax train' for VOLUME")
+    g.add_argument("--size", type=_positive_int, default=cs.size, metavar="N",
+                   help=f"image side (default {cs.size})")
+    g.add_argument("--ratio", type=_ratio, default=cs.ratio,
+                   help=f"rays ray-cast / foreground rays (default {cs.ratio:g})")
+    g.add_argument("--view", type=_view, default=cs.view, metavar="AZ,EL",
+                   help="azimuth and elevation in degrees (default 30,20)")
+    g.add_argument("--distance", type=_positive_float, default=cs.distance, metavar="D",
+                   help=f"camera distance (default {cs.distance:g})")
+    g.add_argument("--tf-seed", type=_int, default=0, metavar="SEED",
+                   help="random TF from jax.random.key(SEED) (default 0)")
+    g.add_argument("--alpha-max", type=_alpha_max, default=1.0, metavar="A",
+                   help="upper opacity bound of the random TF (default 1)")
+    g.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=cs.kmeans,
+                   help=f"scikit-learn KMeans or MiniBatchKMeans (default {cs.kmeans})")
+    g.add_argument("--seed", type=_int, default=cs.seed, help="k-means seed (default 0)")
+    c.set_defaults(func=_cmd_compress)
+    d = sub.add_parser("decompress", help="decode a PXJC file to an RGBA PNG",
+                       description="Decode a file of 'pixorjax compress' to the 8-bit "
+                                   "RGBA PNG it holds (bit for bit).")
+    d.add_argument("input", metavar="IN.pxjc", help="compressed file")
+    d.add_argument("-o", "--out", required=True, metavar="OUT.png", help="output RGBA PNG")
+    d.set_defaults(func=_cmd_decompress)
 
 
 def _add_train_parser(sub) -> None:
@@ -519,6 +563,83 @@ def _cmd_evaluate(args) -> int:
     if args.figures:
         for p in pipeline.plot_report(report, args.figures):
             print(p)
+    return 0
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
+def _read_rgba(path: Path) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGBA"))
+    except (UnidentifiedImageError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable image ({exc}); to compress a volume's "
+                         f"cluster-rendered view give --model DIR") from None
+
+
+def _cmd_compress(args) -> int:
+    from pixorjax import compress
+
+    out = Path(args.out)
+    _check_out_file(out, "--out")
+    filters = "none" if args.paper else "auto"
+    if args.model:
+        from pixorjax import applications, train
+
+        volume = _load_volume(args.input)
+        model, palette, step, align = train.load_run(Path(args.model), volume)
+        settings = applications.ClusterSettings(
+            ratio=args.ratio, size=args.size, view=tuple(args.view), distance=args.distance,
+            step=step, align=align, kmeans=args.kmeans, seed=args.seed)
+        cv = applications.cluster_view_for(model, volume, palette, settings)
+        tf = pj.random_tf(jax.random.key(args.tf_seed), palette, alpha_max=args.alpha_max)
+        ids, alpha, colors = compress.cluster_ids(cv.image(tf), cv.index, cv.labels)
+        what = f"{cv.num_clusters} clusters"
+    else:
+        src = Path(args.input)
+        try:
+            ids, alpha, colors = compress.rgba_to_ids(_read_rgba(src))
+        except compress.CodecError as exc:
+            raise ValueError(f"{src}: {exc}") from None
+        what = "image"
+    data = compress.encode_image(ids, alpha, colors, filters=filters)
+    _write_atomic(out, data)
+    s = compress.sizes(data)
+    h, w = ids.shape
+    print(out)
+    print(f"{w}x{h} {what}, {colors.shape[0]} colours: {s['total']} bytes = "
+          f"{100 * s['total'] / (4 * h * w):.2f}% of RGBA (ids {s['ids']}, colours "
+          f"{s['colors']}, alpha {s['alpha']}; filters {s['id_filter']}/{s['alpha_filter']})")
+    return 0
+
+
+def _cmd_decompress(args) -> int:
+    from PIL import Image
+
+    from pixorjax import compress
+
+    src, out = Path(args.input), Path(args.out)
+    _check_out_file(out, "--out")
+    if not src.is_file():
+        raise FileNotFoundError(f"{src}: no such file")
+    try:
+        rgba = compress.to_rgba(*compress.decode_image(src.read_bytes()))
+    except compress.CodecError as exc:
+        raise ValueError(f"{src}: {exc}") from None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    Image.fromarray(rgba).save(tmp, format="PNG")
+    tmp.replace(out)
+    print(out)
     return 0
 
 

@@ -2,10 +2,44 @@
 
 from __future__ import annotations
 
-import pytest
+import os
+import shutil
+import tempfile
 
-import pixorjax as pj
-from pixorjax.renderer import RenderConfig, cached_fn, foreground, make_sample_fn
+# The tests run tiny programs, so XLA's LLVM optimisation costs far more than it saves:
+# compile at -O0 unless XLA_FLAGS says otherwise (set before jax starts its backend).
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
+                                                      "--xla_backend_optimization_level=0"]))
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import pixorjax as pj  # noqa: E402
+from pixorjax.renderer import (  # noqa: E402
+    RenderConfig,
+    cached_fn,
+    foreground,
+    make_sample_fn,
+)
+
+
+def pytest_configure(config):
+    """One persistent XLA compilation cache per test run, shared by the xdist workers
+    (they inherit the controller's environment): the suite compiles the same small
+    programs in many tests and both processes, and compiling dominates its CPU time.
+    A fresh folder per run, so a run never depends on an earlier one."""
+    if "PIXORJAX_TEST_JAX_CACHE" not in os.environ:  # the controller (or a plain run)
+        os.environ["PIXORJAX_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="pixorjax-jax-cache-")
+        config._pixorjax_cache_owner = True
+    jax.config.update("jax_compilation_cache_dir", os.environ["PIXORJAX_TEST_JAX_CACHE"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_unconfigure(config):
+    if getattr(config, "_pixorjax_cache_owner", False):
+        shutil.rmtree(os.environ.pop("PIXORJAX_TEST_JAX_CACHE"), ignore_errors=True)
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,392 @@
+"""The lossless codec of cluster-rendered images (paper Sec. 3.5.2, Table 6): property
+tests of the stream and image round trips, adversarial and corrupted inputs, the RGBA
+round trip of a tiny cluster-rendered scene, the comparisons and the command line.
+
+Small arrays only; the one 262k-symbol stream checks the speed the issue asks for."""
+
+from __future__ import annotations
+
+import heapq
+import struct
+import time
+import zlib
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from PIL import Image
+
+import pixorjax as pj
+from pixorjax import applications, baselines, compare_codecs
+from pixorjax import compress as C
+from pixorjax.cli import main
+from pixorjax.image import to_uint8
+
+FAST = settings(max_examples=60, deadline=None,
+                suppress_health_check=[HealthCheck.too_slow])
+
+
+@st.composite
+def run_arrays(draw):
+    """Runs of every length (1..3000) of values up to the uint16 maximum."""
+    values = draw(st.lists(st.integers(0, 65535), min_size=1, max_size=30))
+    lengths = draw(st.lists(st.integers(1, 3000), min_size=len(values), max_size=len(values)))
+    return np.repeat(np.asarray(values, np.int64), np.asarray(lengths, np.int64))
+
+
+# --------------------------------------------------------------------------- streams
+
+@FAST
+@given(st.one_of(hnp.arrays(np.uint16, st.integers(0, 400)),
+                 hnp.arrays(np.uint8, st.integers(0, 400), elements=st.integers(0, 3)),
+                 run_arrays()))
+def test_stream_round_trip(s):
+    data = C.encode_stream(s)
+    np.testing.assert_array_equal(C.decode_stream(data), s.astype(np.int64))
+
+
+@pytest.mark.parametrize("s", [
+    np.zeros(0, np.uint16),  # empty
+    np.array([7], np.uint16),  # one symbol
+    np.full(1000, 65535, np.uint16),  # one value, the maximum id
+    np.arange(65536, dtype=np.uint16)[np.random.default_rng(0).permutation(65536)],  # distinct
+    np.array([0, 65535] * 50, np.uint16),  # alternating extremes: no run at all
+    np.repeat(np.array([3, 0, 3], np.uint16), [1, (1 << 21) + 3, 1]),  # a very long run
+    np.repeat(np.arange(40, dtype=np.uint16), 2 ** np.arange(40) % 997 + 1),  # odd lengths
+], ids=["empty", "one", "max", "distinct", "alternating", "long-run", "odd-runs"])
+def test_stream_adversarial(s):
+    data = C.encode_stream(s)
+    np.testing.assert_array_equal(C.decode_stream(data), s.astype(np.int64))
+
+
+def test_stream_refuses_bad_symbols():
+    with pytest.raises(C.CodecError, match="non-negative"):
+        C.encode_stream(np.array([1, -1]))
+    with pytest.raises(C.CodecError, match="integers"):
+        C.encode_stream(np.array([1.5]))
+
+
+def _huffman_cost(freq) -> int:
+    """Reference: weighted code length of a Huffman code built with a heap."""
+    heap = [int(f) for f in freq if f > 0]
+    if len(heap) == 1:
+        return heap[0]
+    heapq.heapify(heap)
+    cost = 0
+    while len(heap) > 1:
+        a, b = heapq.heappop(heap), heapq.heappop(heap)
+        cost += a + b
+        heapq.heappush(heap, a + b)
+    return cost
+
+
+@FAST
+@given(st.lists(st.integers(0, 10 ** 6), min_size=1, max_size=300).filter(any))
+def test_huffman_lengths_are_optimal_and_complete(freq):
+    f = np.asarray(freq)
+    ln = C.huffman_lengths(f)
+    assert np.all((ln > 0) == (f > 0))
+    kraft = np.sum(2.0 ** -ln[ln > 0])
+    assert kraft == pytest.approx(1.0) or (f > 0).sum() == 1
+    if ln.max() <= C.MAX_BITS:
+        assert int((ln * f).sum()) == _huffman_cost(f)
+
+
+def test_huffman_length_limit_keeps_a_prefix_code():
+    fib = [1, 1]
+    while len(fib) < 24:
+        fib.append(fib[-1] + fib[-2])
+    f = np.asarray(fib)  # 121392 symbols whose Huffman code is 23 bits deep
+    assert C.huffman_lengths(f, max_bits=64).max() == 23
+    ln = C.huffman_lengths(f, max_bits=12)
+    assert ln.max() == 12 and np.sum(2.0 ** -ln) == 1.0
+    s = np.repeat(np.arange(24), f)
+    np.random.default_rng(1).shuffle(s)  # MAX_BITS = 20 < 23: the limit is used
+    np.testing.assert_array_equal(C.decode_stream(C.encode_stream(s)), s)
+
+
+def test_size_against_the_entropy():
+    """Independent check of the Huffman coder: with no two equal neighbours every symbol
+    is a token, and the stream's size lies between the order-0 entropy and the entropy
+    + 1 bit a symbol + the header and code table."""
+    rng = np.random.default_rng(2)
+    p = 0.5 ** np.arange(1, 13)
+    s = rng.choice(12, size=20000, p=p / p.sum())
+    s = s[np.r_[True, s[1:] != s[:-1]]]  # no runs
+    bits = 8 * len(C.encode_stream(s))
+    h = C.entropy_bits(s)
+    assert h <= bits <= h + s.size + 8 * 64, (h / s.size, bits / s.size)
+    # runs: far below the order-0 entropy of the pixels
+    r = np.repeat(rng.integers(0, 50, 500), rng.integers(20, 200, 500))
+    assert 8 * len(C.encode_stream(r)) < 0.1 * C.entropy_bits(r)
+
+
+def test_stream_speed_262k_symbols():
+    rng = np.random.default_rng(3)
+    s = np.repeat(rng.integers(0, 4000, 80000), rng.integers(1, 6, 80000))[:262144]
+    t0 = time.perf_counter()
+    data = C.encode_stream(s)
+    t1 = time.perf_counter()
+    np.testing.assert_array_equal(C.decode_stream(data), s)
+    t2 = time.perf_counter()
+    assert t1 - t0 < 5 and t2 - t1 < 5, (t1 - t0, t2 - t1)  # ~0.1 s each when idle
+
+
+@FAST
+@given(st.data())
+def test_corrupted_stream_raises_codec_error_only(data):
+    s = data.draw(st.one_of(hnp.arrays(np.uint16, st.integers(1, 200)), run_arrays()))
+    enc = bytearray(C.encode_stream(s))
+    cut = data.draw(st.integers(0, len(enc) - 1))
+    with pytest.raises(C.CodecError):
+        C.decode_stream(bytes(enc[:cut]))  # every truncation is detected
+    with pytest.raises(C.CodecError):
+        C.decode_stream(bytes(enc) + b"\0")
+    at = data.draw(st.integers(0, len(enc) - 1))
+    enc[at] ^= data.draw(st.integers(1, 255))
+    try:  # without a checksum a flip may decode to other symbols, but never crashes
+        C.decode_stream(bytes(enc), max_symbols=1 << 20)
+    except C.CodecError:
+        pass
+
+
+# --------------------------------------------------------------------------- images
+
+@st.composite
+def images(draw):
+    h, w = draw(st.integers(0, 12)), draw(st.integers(0, 12))
+    n = draw(st.integers(1, 70))
+    ids = draw(hnp.arrays(np.uint16, (h, w), elements=st.integers(0, n - 1)))
+    alpha = draw(hnp.arrays(np.uint8, (h, w)))
+    colors = draw(hnp.arrays(np.uint8, (n, 3)))
+    return ids, alpha, colors
+
+
+@FAST
+@given(images(), st.sampled_from(["auto", "none", ("up", "grad"), ("none", "sub"),
+                                  ("up", "up")]))
+def test_image_round_trip(img, filters):
+    ids, alpha, colors = img
+    data = C.encode_image(ids, alpha, colors, filters=filters)
+    i2, a2, c2 = C.decode_image(data)
+    assert i2.dtype == np.uint16 and a2.dtype == np.uint8 and c2.dtype == np.uint8
+    np.testing.assert_array_equal(i2, ids)
+    np.testing.assert_array_equal(a2, alpha)
+    np.testing.assert_array_equal(c2, colors)
+    s = C.sizes(data)
+    assert s["total"] == len(data) == s["header"] + s["colors"] + s["ids"] + s["alpha"]
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 37), (41, 1), (7, 13), (0, 5)])
+def test_image_odd_shapes_and_max_id(shape):
+    rng = np.random.default_rng(4)
+    ids = rng.integers(0, 65536, shape).astype(np.uint16)
+    ids.reshape(-1)[:1] = 65535
+    colors = rng.integers(0, 256, (65536, 3)).astype(np.uint8)
+    alpha = rng.integers(0, 256, shape).astype(np.uint8)
+    out = C.decode_image(C.encode_image(ids, alpha, colors))
+    np.testing.assert_array_equal(C.to_rgba(*out), C.to_rgba(ids, alpha, colors))
+
+
+def test_encode_image_refuses_bad_input():
+    ids = np.array([[0, 3]], np.uint16)
+    a = np.zeros((1, 2), np.uint8)
+    with pytest.raises(C.CodecError, match="colour table"):
+        C.encode_image(ids, a, np.zeros((3, 3), np.uint8))
+    with pytest.raises(C.CodecError, match="alpha"):
+        C.encode_image(ids, a.astype(np.float32), np.zeros((4, 3), np.uint8))
+    with pytest.raises(C.CodecError, match="colors"):
+        C.encode_image(ids, a, np.zeros((4, 4), np.uint8))
+    with pytest.raises(C.CodecError, match="filters"):
+        C.encode_image(ids, a, np.zeros((4, 3), np.uint8), filters=("left", "none"))
+
+
+@pytest.fixture(scope="module")
+def small_file():
+    rng = np.random.default_rng(5)
+    ids = np.repeat(rng.integers(0, 9, (6, 5)), 3, axis=1).astype(np.uint16)
+    alpha = rng.integers(0, 256, ids.shape).astype(np.uint8)
+    colors = rng.integers(0, 256, (9, 3)).astype(np.uint8)
+    return C.encode_image(ids, alpha, colors), (ids, alpha, colors)
+
+
+def test_every_flip_and_truncation_is_an_error(small_file):
+    data, _ = small_file
+    for cut in range(len(data)):
+        with pytest.raises(C.CodecError):
+            C.decode_image(data[:cut])
+    for at in range(len(data)):
+        for bit in (0, 7):
+            bad = bytearray(data)
+            bad[at] ^= 1 << bit
+            with pytest.raises(C.CodecError):
+                C.decode_image(bytes(bad))
+
+
+def _with_crc(head: bytes, body: bytes) -> bytes:
+    crc = zlib.crc32(body, zlib.crc32(head[:-4]))
+    return head[:-4] + struct.pack("<I", crc) + body
+
+
+def test_decode_errors_name_the_problem(small_file):
+    data, (ids, alpha, colors) = small_file
+    hs = C._HEADER.size
+    with pytest.raises(C.CodecError, match="bad magic"):
+        C.decode_image(b"PNG0" + data[4:])
+    with pytest.raises(C.CodecError, match="unknown PXJC version 9"):
+        C.decode_image(_with_crc(data[:4] + b"\x09" + data[5:hs], data[hs:]))
+    with pytest.raises(C.CodecError, match="checksum"):
+        C.decode_image(data[:-1] + bytes([data[-1] ^ 1]))
+    with pytest.raises(C.CodecError, match="truncated"):
+        C.decode_image(data[:-3])
+    with pytest.raises(C.CodecError, match="after"):
+        C.decode_image(data + b"\0")
+    # a well-formed file (right sizes and checksum) whose ids point past its colour table
+    col = b"".join(C.encode_stream(colors[:4, c]) for c in range(3))
+    body = col + C.encode_stream(ids) + C.encode_stream(alpha)
+    head = C._HEADER.pack(C.MAGIC, C.VERSION, 0, 0, 0, 0, *ids.shape, 4, len(col),
+                          len(body) - len(col) - len(C.encode_stream(alpha)),
+                          len(C.encode_stream(alpha)), 0)
+    with pytest.raises(C.CodecError, match="outside the colour table of 4"):
+        C.decode_image(_with_crc(head, body))
+    assert C.sizes(data)["num_colors"] == 9 and ids.max() >= 4
+
+
+def test_rgba_to_ids_round_trip_and_limit():
+    rng = np.random.default_rng(6)
+    rgba = rng.integers(0, 256, (9, 11, 4)).astype(np.uint8)
+    rgba[:3, :3] = 0
+    ids, alpha, colors = C.rgba_to_ids(rgba)
+    np.testing.assert_array_equal(C.to_rgba(ids, alpha, colors), rgba)
+    assert np.all(colors[0] == 0) and np.all(ids[:3, :3] == 0)
+    keys = C._key(colors[1:])
+    assert np.all(np.diff(keys) > 0)  # colour order
+    many = np.zeros((256, 257, 4), np.uint8)
+    k = np.arange(256 * 257) + 1
+    many[..., 0], many[..., 1], many[..., 2] = ((k >> 16) & 255).reshape(256, 257), \
+        ((k >> 8) & 255).reshape(256, 257), (k & 255).reshape(256, 257)
+    with pytest.raises(C.CodecError, match="65535"):
+        C.rgba_to_ids(many)
+
+
+# --------------------------------------------------------------------------- cluster images
+
+SETTINGS = applications.ClusterSettings(size=16, ratio=0.2, distance=3.0, kmeans="kmeans")
+SPEC = "scene:tooth?resolution=16"
+
+
+@pytest.fixture(scope="module")
+def cluster_image():
+    """A tiny cluster-rendered view: 16-voxel tooth, 16x16 pixels, an untrained PixOrNet
+    (one model and one set of shapes for every test here: compilation dominates)."""
+    from pixorjax.models import ModelConfig, create_model
+
+    vol = pj.load_volume(SPEC)
+    pal = pj.default_palette(vol)
+    mcfg = ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0), widths=(4, 4, 6),
+                       opnet_widths=(8,))
+    model = create_model(mcfg, jax.random.key(0))
+    cv = applications.cluster_view_for(model, vol, pal, SETTINGS)
+    return (vol, pal, model, mcfg), cv, cv.image(pj.random_tf(jax.random.key(1), pal))
+
+
+@pytest.mark.parametrize("merge", [True, False])
+def test_cluster_image_round_trip_bit_for_bit(cluster_image, merge):
+    _, cv, img = cluster_image
+    assert img.shape == (16, 16, 4) and 0 < cv.num_clusters < cv.index.size
+    ids, alpha, colors = C.cluster_ids(img, cv.index, cv.labels, merge=merge)
+    if not merge:  # the paper's ids: one per cluster, 0 on the background
+        assert colors.shape[0] == cv.num_clusters + 1
+        bg = np.ones(256, bool)
+        bg[cv.index] = False
+        assert np.all(ids.reshape(-1)[bg] == 0) and np.all(ids.reshape(-1)[~bg] > 0)
+    for filters in ("auto", "none"):
+        data = C.encode_image(ids, alpha, colors, filters=filters)
+        np.testing.assert_array_equal(C.to_rgba(*C.decode_image(data)), to_uint8(img))
+
+
+def test_cluster_ids_with_baseline_features_and_refusals(cluster_image):
+    (vol, pal, _, _), _, _ = cluster_image
+    cv = applications.cluster_view_for(
+        None, vol, pal, SETTINGS, features=lambda fg, e: baselines.histogram_features(fg, e, 2))
+    img = cv.image(pj.random_tf(jax.random.key(2), pal))
+    ids, alpha, colors = C.cluster_ids(img, cv.index, cv.labels)
+    np.testing.assert_array_equal(C.to_rgba(ids, alpha, colors), to_uint8(img))
+    other = np.roll(cv.labels, 1)  # not this image's clusters
+    with pytest.raises(C.CodecError, match="different 8-bit RGB"):
+        C.cluster_ids(img, cv.index, other)
+
+
+def test_codec_comparisons(cluster_image):
+    _, cv, img = cluster_image
+    ids, alpha, colors = C.cluster_ids(img, cv.index, cv.labels)
+    sizes = compare_codecs.codec_sizes(ids, alpha, colors)
+    assert set(sizes) >= {"ours", "ours_paper", "png", "webp", "zlib", "lzma", "jpeg75",
+                          "jpeg95"}
+    for name in compare_codecs.LOSSLESS:
+        if name in sizes:
+            assert sizes[name]["lossless"], name
+    assert np.isfinite(sizes["jpeg75"]["psnr"]) and sizes["jpeg75"]["psnr"] > 5
+    t = compare_codecs.table6_entry(sizes["ours"], 16, 16)
+    assert t["rate"] == pytest.approx(1024 / sizes["ours"]["bytes"])
+    # Table 6's split: 0.75 * id % + 0.25 * alpha % = total % less the header
+    header_pct = 100 * C._HEADER.size / 1024
+    assert 0.75 * t["id_pct"] + 0.25 * t["alpha_pct"] + header_pct == pytest.approx(t["pct"])
+
+
+# --------------------------------------------------------------------------- CLI
+
+def _one_line_error(err: str) -> str:
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "error:" in lines[0], err
+    return lines[0]
+
+
+def test_cli_png_round_trip_and_errors(tmp_path, capsys, cluster_image):
+    _, _, img = cluster_image
+    rgba = to_uint8(img)
+    png = tmp_path / "in.png"
+    Image.fromarray(rgba).save(png)
+    out, back = tmp_path / "x.pxjc", tmp_path / "back.png"
+    assert main(["compress", str(png), "-o", str(out)]) == 0
+    assert main(["decompress", str(out), "-o", str(back)]) == 0
+    with Image.open(back) as im:
+        assert im.mode == "RGBA"
+        np.testing.assert_array_equal(np.asarray(im), rgba)
+    assert "% of RGBA" in capsys.readouterr().out
+    assert not list(tmp_path.glob("*.tmp"))
+    bad = tmp_path / "bad.pxjc"
+    bad.write_bytes(out.read_bytes()[:-5])
+    for args, named in [(["decompress", str(bad), "-o", str(back)], "truncated"),
+                        (["decompress", str(png), "-o", str(back)], "bad magic"),
+                        (["decompress", str(tmp_path / "none.pxjc"), "-o", str(back)],
+                         "no such file"),
+                        (["compress", str(out), "-o", str(tmp_path / "y.pxjc")], "image"),
+                        (["compress", str(png)], "--out")]:
+        capsys.readouterr()
+        assert main(args) == 2, args
+        line = _one_line_error(capsys.readouterr().err)
+        assert named in line, line
+        if args[0] != "compress" or "-o" in args:
+            assert args[1] in line, line
+
+
+def test_cli_compress_volume_with_model(tmp_path, capsys, cluster_image):
+    from pixorjax import train
+
+    (vol, pal, model, mcfg), cv, _ = cluster_image
+    run = tmp_path / "run"
+    train.save_checkpoint(run / "checkpoint", model, mcfg, train.TrainConfig(),
+                          train.scene_metadata(vol, pal, 1.0))
+    out = tmp_path / "v.pxjc"
+    assert main(["compress", SPEC, "--model", str(run), "--size", "16", "--distance", "3",
+                 "--ratio", "0.2", "--kmeans", "kmeans", "--tf-seed", "3", "-o",
+                 str(out)]) == 0
+    assert f"{cv.num_clusters} clusters" in capsys.readouterr().out
+    ids, alpha, colors = C.decode_image(out.read_bytes())
+    assert ids.shape == (16, 16) and np.any(alpha > 0)
+    assert np.all(ids.reshape(-1)[np.setdiff1d(np.arange(256), cv.index)] == 0)
