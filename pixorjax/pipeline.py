@@ -435,25 +435,33 @@ def plot_report(report: dict, folder) -> list:
     names = list(report["methods"])
     paths = []
     fig, ax = plt.subplots(figsize=(6, 4))
-    for m in names:
-        fg = [r["rays"]["total"] - r["rays"]["background"] for r in runs]
+    fg = [r["rays"]["total"] - r["rays"]["background"] for r in runs]
+    levels = []  # methods that cast every ray at every budget (opnet): a level, no curve
+    for i, m in enumerate(names):
         x = [100 * r["methods"][m]["rays_cast"] / f for r, f in zip(runs, fg, strict=True)]
         y = [np.median(r["methods"][m]["psnr"]) for r in runs]
-        ax.plot(x, y, "o-", label=m)
+        if min(x) >= 100:
+            levels.append((i, m, float(np.median(y))))
+        else:
+            ax.plot(x, y, "o-", color=f"C{i}", label=m)
+    for i, m, y in levels:
+        ax.axhline(y, ls="--", color=f"C{i}", label=f"{m} (every ray)")
+        lo, hi = ax.get_ylim()
+        ax.set_ylim(min(lo, y - 1), max(hi, y + 1))
     ax.set(xlabel="% of foreground rays ray-cast", ylabel="median PSNR (dB)",
            title=f"Fig. 4: {Path(report.get('volume', '')).name}")
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     paths.append(_save(fig, folder / "fig4_psnr_vs_rays.png"))
     fig, ax = plt.subplots(figsize=(6, 4))
-    for m in names:
+    for m in names:  # one line per method through its budgets, smallest first
         x = [r["timing_s"][m] / r["timing_s"]["dvr"] for r in runs]
         y = [np.median(r["methods"][m]["psnr"]) for r in runs]
-        ax.plot(x, y, "o", label=m)
+        ax.plot(x, y, "o-", lw=0.8, label=m)
     ax.set_xscale("log")
-    ax.set(xlabel="re-render time / exact DVR time", ylabel="median PSNR (dB)",
+    ax.set(xlabel="re-render time / exact DVR time (same run)", ylabel="median PSNR (dB)",
            title=f"speed against accuracy: {Path(report.get('volume', '')).name}")
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     paths.append(_save(fig, folder / "speed_accuracy.png"))
     plt.close("all")
