@@ -41,6 +41,16 @@ from pixorjax.renderer import (
     render,
 )
 from pixorjax.scenes import SCENE_NAMES, make_scene
+from pixorjax.superres import (
+    SRConfig,
+    SRNet,
+    SRTrainConfig,
+    create_sr,
+    load_sr,
+    make_partial_cluster_fn,
+    make_partial_exact_fn,
+    train_sr,
+)
 from pixorjax.tf import (
     Palette,
     TransferFunction,
@@ -62,17 +72,21 @@ __version__ = "0.1.0"
 __all__ = [
     "Camera", "CodecError", "EvalConfig", "ForegroundSamples", "ModelConfig", "Palette",
     "PatternConfig", "PixOrOpNet",
-    "Rays", "RenderConfig", "SCENE_NAMES", "TrainConfig", "TransferFunction", "ViewSamples",
+    "Rays", "RenderConfig", "SCENE_NAMES", "SRConfig", "SRNet", "SRTrainConfig", "TrainConfig",
+    "TransferFunction", "ViewSamples",
     "Volume", "VolumeError", "classify", "cluster_ids", "cluster_rays", "collect_patterns",
     "composite",
-    "create_model", "decode_image", "decode_stream", "encode_image", "encode_stream",
+    "create_model", "create_sr", "decode_image", "decode_stream", "encode_image",
+    "encode_stream",
     "evaluate_view",
     "default_palette", "eq4_transmittance", "fast_pow", "foreground", "gaussian_tf",
     "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "intersect_box",
-    "load_checkpoint", "load_paraview_colors", "load_run", "load_tf", "load_volume",
+    "load_checkpoint", "load_paraview_colors", "load_run", "load_sr", "load_tf", "load_volume",
     "make_contributions_fn",
-    "make_cluster_render_fns", "make_network_render_fn",
+    "make_cluster_render_fns", "make_network_render_fn", "make_partial_cluster_fn",
+    "make_partial_exact_fn",
     "make_recomposite_fn", "make_render_fn", "make_render_rays_fn", "make_sample_fn", "make_scene",
     "make_tf", "psnr", "random_tf", "recolor", "render", "rgba_to_ids", "save_png", "save_tf",
-    "sphere_views", "ssim", "to_rgba", "train_volume", "trilinear", "volume_from_array",
+    "sphere_views", "ssim", "to_rgba", "train_sr", "train_volume", "trilinear",
+    "volume_from_array",
 ]

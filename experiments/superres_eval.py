@@ -1,0 +1,176 @@
+"""Super-resolution from partially rendered images (paper Sec. 3.5.3, 5.5, Fig. 6-7).
+
+For each volume and upscale factor: train an SR network on pairs of pattern images and
+full-res exact DVR images of random views and TFs (or load it from
+<sr-root>/<run>/sr_x<scale>/), then over --views random views x --tfs random TFs (other
+views and TFs than the training ones): the time of the partial image by (a) DVR of the
+pattern's rays, (a) recompositing their cached samples and (b) the cluster renderer
+(only the covered clusters' representatives), the SR inference time and the totals, and
+PSNR/SSIM against the full-res exact image of SR(a), SR(b) and bicubic. The clustering
+is fitted per view (setup, reported apart in ``setup_s``).
+
+  .venv/bin/python experiments/superres_eval.py [--volumes A,B] [--scales 2,4] [--size 256]
+      [--views 10 --tfs 2] [--train-steps 2000 --train-time 600] [--features histogram]
+
+Writes results/superres/<run>_<size>.json, <run>_<size>_fig6_latency.png and
+<run>_<size>_fig7_comparison.png. Every number is measured in the run on this machine
+(described in the JSON). Logic lives in pixorjax.superres; this file only orchestrates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import sys
+import time
+from pathlib import Path
+
+import jax
+from cluster_eval import DEFAULT, RESULTS, RUNS, _load, _run_folder, _spec, _stem, _write
+
+import pixorjax as pj
+from pixorjax import baselines
+from pixorjax import superres as S
+from pixorjax.bench import machine_info, peak_rss_mb
+
+
+def _scene(name: str, features: str):
+    """(volume, PixOrNet model or None, palette, step, align, run name)."""
+    if features == "pixornet":
+        volume, model, palette, step, align = _load(name)
+        return volume, model, palette, step, align, _run_folder(name).name
+    volume = pj.load_volume(_spec(name))
+    return volume, None, pj.default_palette(volume), 1.0, "first", _stem(name)
+
+
+def _sr_model(volume, palette, scale, tcfg, net, folder: Path, images, retrain, log):
+    """Load the SR network of ``folder`` (refusing another scene, scale or image size) or
+    train it on ``images()`` and save it there: (model, info dict)."""
+    meta = S.sr_metadata(volume, palette, scale, tcfg)
+    if (folder / "config.json").is_file() and not retrain:
+        try:
+            model, conf = S.load_sr(folder, meta)
+        except ValueError as err:
+            raise SystemExit(f"{err}\n(pass --retrain to train a new one there)") from None
+        log(f"  x{scale}: loaded {folder}")
+        hist = conf["history"]
+        return model, {"checkpoint": str(folder), "loaded": True, "model": conf["model"],
+                       "train": conf["train"], "final_loss": hist[-1]["loss"] if hist else None,
+                       "train_seconds": hist[-1]["seconds"] if hist else None,
+                       "params": S.param_count(model)}
+    cfg = dataclasses.replace(net, scale=scale)
+    log(f"  x{scale}: training {cfg} ({tcfg.steps} steps"
+        + (f", at most {tcfg.max_time_s:g} s" if tcfg.max_time_s else "") + ")")
+    model, hist = S.train_sr(images(), cfg, tcfg, metadata=meta, out=folder)
+    return model, {"checkpoint": str(folder), "loaded": False,
+                   "model": dataclasses.asdict(cfg), "train": dataclasses.asdict(tcfg),
+                   "final_loss": hist[-1]["loss"], "train_seconds": hist[-1]["seconds"],
+                   "steps": hist[-1]["step"], "params": S.param_count(model)}
+
+
+def run_volume(name: str, args, log) -> dict:
+    t0 = time.perf_counter()
+    volume, model, palette, step, align, run = _scene(name, args.features)
+    log(f"== {name} ({volume.name}), SR x{args.scales} at {args.size}x{args.size}")
+    tcfg = S.SRTrainConfig(steps=args.train_steps, max_time_s=args.train_time,
+                           batch=args.batch, patch=args.patch or None, lr=args.lr,
+                           loss=args.loss, views=args.train_views,
+                           tfs_per_view=args.train_tfs, size=args.size,
+                           distance=args.distance, step=step, seed=args.seed)
+    net = S.SRConfig(width=args.width, blocks=args.blocks)
+
+    @functools.cache
+    def images():  # once per volume, shared by the scales
+        t = time.perf_counter()
+        imgs = S.render_training_images(volume, palette, tcfg)
+        log(f"  {len(imgs)} training images in {time.perf_counter() - t:.1f} s")
+        return imgs
+
+    sr_models, sr_info = {}, {}
+    for s in args.scales:
+        folder = args.sr_root / run / f"sr_x{s}"
+        sr_models[s], sr_info[str(s)] = _sr_model(volume, palette, s, tcfg, net, folder,
+                                                  images, args.retrain, log)
+    features = None
+    if args.features == "histogram":
+        features = lambda fg, e: baselines.histogram_features(fg, e, args.hist_bins)
+    views = S.random_views(jax.random.fold_in(jax.random.key(args.seed), 1000), args.views)
+    report = S.evaluate_superres(
+        model, volume, palette, sr_models, views, tfs_per_view=args.tfs, size=args.size,
+        distance=args.distance, step=step, align=align, ratio=args.ratio, kmeans=args.kmeans,
+        seed=args.seed, repeats=args.repeats, features=features, log=log)
+    images_fig = report.pop("images")
+    report.update(volume=volume.name, run=run, features=args.features, sr=sr_info,
+                  seconds=time.perf_counter() - t0, machine=machine_info(),
+                  peak_rss_mb=peak_rss_mb())
+    out = args.results / f"{run}_{args.size}"
+    _write(out.with_suffix(".json"), report)
+    if report["pairs"]:
+        title = f"{volume.name}, {args.size}x{args.size}, {len(report['pairs'])} view/TF pairs"
+        for p in (S.plot_latency(report["summary"], Path(f"{out}_fig6_latency.png"), title),
+                  S.plot_comparison(images_fig, Path(f"{out}_fig7_comparison.png"),
+                                    f"{volume.name}, first view/TF pair")):
+            print(p, file=sys.stderr)
+    for s, sm in report["summary"].items():
+        t, sc = sm["median_time_s"], sm["median_scores"]
+        log(f"  x{s} ({sm['pairs']} pairs, median): full DVR {t['full_dvr'] * 1e3:.1f} ms | "
+            f"(a) DVR {t['partial_a_dvr'] * 1e3:.1f} + SR {t['sr'] * 1e3:.1f} = "
+            f"{t['total_a_dvr'] * 1e3:.1f} ms | (a) cached {t['partial_a_cached'] * 1e3:.1f} "
+            f"ms | (b) cluster {t['partial_b_cluster'] * 1e3:.1f} ms "
+            f"({sm['median_rays']['cast_b']:.0f} of {sm['median_rays']['pattern_foreground']:.0f}"
+            f" rays) | PSNR SR(a) {sc['sr_a']['psnr']:.2f}, SR(b) {sc['sr_b']['psnr']:.2f}, "
+            f"bicubic(a) {sc['bicubic_a']['psnr']:.2f} dB")
+    return report
+
+
+def main(argv=None) -> None:
+    tc, nc = S.SRTrainConfig(), S.SRConfig()
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--volumes", default=",".join(DEFAULT),
+                    help="scene:NAME or a file name in shared/volumes, comma-separated")
+    ap.add_argument("--scales", default="2,4")
+    ap.add_argument("--size", type=int, default=256, help="full-res image side")
+    ap.add_argument("--views", type=int, default=10, help="evaluation views")
+    ap.add_argument("--tfs", type=int, default=2, help="random TFs per evaluation view")
+    ap.add_argument("--distance", type=float, default=tc.distance)
+    ap.add_argument("--ratio", type=float, default=0.085, help="clusters / foreground rays")
+    ap.add_argument("--kmeans", default="minibatch", choices=("kmeans", "minibatch"))
+    ap.add_argument("--features", default="pixornet", choices=("pixornet", "histogram"),
+                    help="clustering features: the trained PixOrNet of experiments/runs, or "
+                         "the histogram baseline (no model needed)")
+    ap.add_argument("--hist-bins", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=3, help="timed calls per measurement")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--train-steps", type=int, default=tc.steps)
+    ap.add_argument("--train-time", type=float, default=600.0,
+                    help="wall-time budget of each SR training, seconds (0: none)")
+    ap.add_argument("--train-views", type=int, default=tc.views)
+    ap.add_argument("--train-tfs", type=int, default=tc.tfs_per_view)
+    ap.add_argument("--batch", type=int, default=tc.batch)
+    ap.add_argument("--patch", type=int, default=tc.patch, help="low-res crop side (0: whole)")
+    ap.add_argument("--lr", type=float, default=tc.lr)
+    ap.add_argument("--loss", default=tc.loss, choices=S.LOSSES)
+    ap.add_argument("--width", type=int, default=nc.width)
+    ap.add_argument("--blocks", type=int, default=nc.blocks)
+    ap.add_argument("--retrain", action="store_true",
+                    help="train new SR networks even where a checkpoint exists")
+    ap.add_argument("--sr-root", type=Path, default=RUNS,
+                    help="SR checkpoints go to SR_ROOT/<run>/sr_x<scale>/")
+    ap.add_argument("--results", type=Path, default=RESULTS / "superres")
+    args = ap.parse_args(argv)
+    args.volumes = [v for v in args.volumes.split(",") if v]
+    args.scales = [int(s) for s in args.scales.split(",") if s]
+    args.train_time = args.train_time or None
+    if args.views * args.tfs < 20:
+        print(f"note: {args.views * args.tfs} view/TF pairs (the issue asks for >= 20)",
+              file=sys.stderr)
+    for s in args.scales:
+        S.check_scale(args.size, args.size, s)
+    log = functools.partial(print, flush=True)
+    for name in args.volumes:
+        run_volume(name, args, log)
+
+
+if __name__ == "__main__":
+    main()

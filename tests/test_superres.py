@@ -1,0 +1,191 @@
+"""Super-resolution from partially rendered images (Sec. 3.5.3, 5.5): network shapes,
+the sampling pattern, inputs (a) and (b), training, checkpoints and refusals (tiny scene,
+tiny network)."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+import pixorjax as pj
+from pixorjax import applications, baselines, cluster
+from pixorjax import superres as S
+from pixorjax.renderer import RenderConfig, cached_fn, foreground, make_sample_fn
+
+SIZE = 16
+VIEW = (25.0, 15.0)
+DIST = 3.0
+TCFG = S.SRTrainConfig(steps=60, batch=4, patch=None, lr=3e-3, loss="l2", views=2,
+                       tfs_per_view=2, size=SIZE, distance=DIST, seed=1, log_every=10)
+NET = S.SRConfig(scale=2, width=8, blocks=1)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    return vol, pj.default_palette(vol)
+
+
+@pytest.fixture(scope="module")
+def clustered(scene):
+    """A 16x16 view clustered by histogram features, and its clustering (to know which
+    pixels' rays are representatives)."""
+    vol, pal = scene
+    cam = pj.Camera.orbit(*VIEW, DIST, size=(SIZE, SIZE))
+    fg = foreground(cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges), pal.edges)
+    feats = baselines.histogram_features(fg, pal.edges, 2)
+    k = cluster.num_clusters_for(int(fg.values.shape[0]), 0.3)
+    clustering = cluster.cluster_rays(feats, k, method="kmeans", seed=0)
+    view = cluster.cluster_view(fg, clustering, pal.edges, vol.max_samples(1.0))
+    cv = applications.ClusteredView(view=view, height=SIZE, width=SIZE,
+                                    num_clusters=clustering.num_clusters, setup_s={})
+    rep_pixels = np.asarray(fg.index)[np.asarray(clustering.representative)]
+    return cam, cv, rep_pixels
+
+
+@pytest.fixture(scope="module")
+def trained(scene, tmp_path_factory):
+    vol, pal = scene
+    images = S.render_training_images(vol, pal, TCFG)
+    meta = S.sr_metadata(vol, pal, NET.scale, TCFG)
+    out = tmp_path_factory.mktemp("sr") / "sr_x2"
+    model, hist = S.train_sr(images, NET, TCFG, metadata=meta, out=out, progress=False)
+    return images, model, hist, meta, out
+
+
+def test_config_validation():
+    assert S.SRConfig(scale=4).stages == (2, 2) and S.SRConfig(scale=3).stages == (3,)
+    for bad in ({"scale": 1}, {"scale": 2.0}, {"width": 0}, {"blocks": -1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            S.SRConfig(**bad)
+    with pytest.raises(ValueError, match="loss"):
+        S.SRTrainConfig(loss="l3")
+    with pytest.raises(ValueError, match="patch"):
+        S.SRTrainConfig(patch=0)
+
+
+@pytest.mark.parametrize("scale", [2, 4])
+def test_shapes_and_the_untrained_net_is_bicubic(scale):
+    model = S.create_sr(S.SRConfig(scale=scale, width=8, blocks=1), jax.random.key(0))
+    x = jax.random.uniform(jax.random.key(1), (2, 4, 3, 4))
+    y, up = jax.jit(lambda x: (model(x), S.upsample(x, scale)))(x)  # one compilation
+    assert y.shape == (2, 4 * scale, 3 * scale, 4) and y.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(y), np.asarray(up), atol=1e-6)  # zero tail
+    o = scale // 2  # the bicubic upsampling interpolates the pattern pixels
+    np.testing.assert_allclose(np.asarray(up[:, o::scale, o::scale]), np.asarray(x),
+                               atol=1e-5)
+    assert S.make_sr_fn(model)(x[0]).shape == (4 * scale, 3 * scale, 4)
+
+
+def test_outputs_and_gradients_are_finite():
+    model = S.create_sr(S.SRConfig(scale=2, width=8, blocks=2), jax.random.key(0))
+    x = jax.random.uniform(jax.random.key(2), (1, 4, 4, 4))
+    target = jax.random.uniform(jax.random.key(3), (1, 8, 8, 4))
+    graphdef, params = nnx.split(model, nnx.Param)
+
+    def loss(p):
+        return jnp.mean((nnx.merge(graphdef, p)(x) - target) ** 2)
+
+    grads = jax.jit(jax.grad(loss))(params)
+    leaves = jax.tree.leaves(grads)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
+    assert float(jnp.abs(grads["tail"]["kernel"][...]).max()) > 0
+
+
+def test_sampling_pattern_and_bad_scales(scene):
+    np.testing.assert_array_equal(S.lowres_pixels(4, 4, 2), [5, 7, 13, 15])
+    np.testing.assert_array_equal(S.lowres_pixels(4, 8, 4), [18, 22])
+    vol, pal = scene
+    cam = pj.Camera.orbit(*VIEW, DIST, size=(SIZE, SIZE))
+    tf = pj.random_tf(jax.random.key(0), pal)
+    for bad in (3, 5, 32):
+        with pytest.raises(ValueError, match=f"scale {bad} does not divide"):
+            S.partial_exact(vol, cam, tf, bad)
+    with pytest.raises(ValueError, match="scale must be an integer >= 2"):
+        S.lowres_pixels(16, 16, 1)
+
+
+def test_input_a_is_the_full_image_at_the_pattern(scene):
+    vol, pal = scene
+    cam = pj.Camera.orbit(*VIEW, DIST, size=(SIZE, SIZE))
+    tf = pj.random_tf(jax.random.key(4), pal)
+    full = np.asarray(pj.render(vol, cam, tf))
+    for s in (2, 4):
+        a = np.asarray(S.partial_exact(vol, cam, tf, s))
+        assert a.shape == (SIZE // s, SIZE // s, 4)
+        np.testing.assert_allclose(a, S.lowres_image(full, s), atol=1e-5)
+        fgp = S.pattern_foreground(vol, cam, pal.edges, s)  # the cached reference
+        cached = pj.make_recomposite_fn()(fgp, tf)
+        np.testing.assert_allclose(np.asarray(cached).reshape(a.shape), a, atol=1e-5)
+
+
+def test_input_b_equals_input_a_where_the_ray_is_a_representative(scene, clustered):
+    vol, pal = scene
+    cam, cv, rep_pixels = clustered
+    s = 2
+    pv = S.partial_cluster_view(cv, s)
+    pix = S.lowres_pixels(SIZE, SIZE, s)
+    fg_low = np.isin(pix, cv.index)
+    on_rep = np.flatnonzero(np.isin(pix, rep_pixels))
+    assert on_rep.size >= 1 and pv.pixel.shape[0] == fg_low.sum()
+    # only the covered clusters' representatives are cast
+    row = {int(p): r for r, p in enumerate(cv.index)}
+    covered = np.unique([cv.labels[row[int(p)]] for p in pix[fg_low]])
+    assert pv.num_cast == covered.size < cv.num_clusters
+    fn = S.make_partial_cluster_fn()
+    for key, spread in ((5, 0.0), (6, 1.0)):
+        tf = pj.random_tf(jax.random.key(key), pal, spread=spread)
+        a = np.asarray(S.partial_exact(vol, cam, tf, s)).reshape(-1, 4)
+        b = np.asarray(fn(pv, tf)).reshape(-1, 4)
+        np.testing.assert_allclose(b, np.asarray(S.partial_cluster(cv, tf, s)).reshape(-1, 4))
+        # RGB is the representative's exact RGB; with constant opacity per group
+        # (spread 0) Eq. 4 is exact, so the whole RGBA matches
+        chans = slice(None) if spread == 0 else slice(0, 3)
+        np.testing.assert_allclose(b[on_rep, chans], a[on_rep, chans], atol=1e-5)
+        np.testing.assert_array_equal(b[~fg_low], 0.0)
+        np.testing.assert_allclose(a[~fg_low], 0.0, atol=1e-6)
+
+
+def test_training_lowers_the_loss(trained):
+    images, model, hist, _, out = trained
+    assert images.shape == (4, SIZE, SIZE, 4)
+    assert [h["step"] for h in hist] == list(range(10, 61, 10))
+    assert hist[-1]["loss"] < 0.7 * hist[0]["loss"]
+    low = jnp.asarray(S.lowres_image(images, 2))  # the whole set, against the start
+    start = float(jnp.mean((S.upsample(low, 2) - images) ** 2))  # the untrained net
+    assert float(jnp.mean((model(low) - images) ** 2)) < 0.7 * start
+    assert not out.with_name(out.name + ".tmp").exists()
+
+
+def test_checkpoint_round_trip_and_refusals(scene, trained, tmp_path):
+    vol, pal = scene
+    images, model, _, meta, out = trained
+    conf = json.loads((out / "config.json").read_text())
+    assert conf["scene"]["scale"] == 2 and conf["model"]["width"] == NET.width
+    loaded, _ = S.load_sr(out, meta)
+    x = jnp.asarray(S.lowres_image(images[:1], 2))
+    np.testing.assert_array_equal(np.asarray(model(x)), np.asarray(loaded(x)))
+    with pytest.raises(ValueError, match="scale: checkpoint 2 vs scene 4"):
+        S.load_sr(out, dict(meta, scale=4))
+    other = pj.make_scene("vertebra", resolution=16, seed=0)
+    with pytest.raises(ValueError, match="volume_sha256_16"):
+        S.load_sr(out, S.sr_metadata(other, pj.default_palette(other), 2, TCFG))
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        S.load_sr(tmp_path / "missing", meta)
+    with pytest.raises(ValueError, match="metadata"):
+        S.train_sr(images, NET, TCFG, out=tmp_path / "x", progress=False)
+    with pytest.raises(ValueError, match="scale 2 does not divide"):
+        S.train_sr(images[:, :15], NET, TCFG, progress=False)
+
+
+def test_evaluation_refuses_missing_models(scene):
+    vol, pal = scene
+    with pytest.raises(ValueError, match="PixOrNet model"):
+        S.evaluate_superres(None, vol, pal, {2: None}, [VIEW])
+    with pytest.raises(ValueError, match="no super-resolution model"):
+        S.evaluate_superres(None, vol, pal, {}, [VIEW], features=lambda fg, e: None)
