@@ -44,6 +44,25 @@ def timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
+def time_round_robin(calls: dict, *, repeats: int = 5, warmup: int = 1) -> dict:
+    """Median wall time of each call in ``calls`` (name -> (fn, args)), seconds.
+
+    After ``warmup`` calls of each, the calls are timed in ``repeats`` rounds of one
+    call each, in turn, so that a burst of load on the machine hits every method alike
+    and the ratios between them stay meaningful.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    for fn, args in calls.values():
+        for _ in range(warmup):
+            timed(fn, *args)
+    times = {name: [] for name in calls}
+    for _ in range(repeats):
+        for name, (fn, args) in calls.items():
+            times[name].append(timed(fn, *args)[1])
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
 def compile_timed(jitted, *args):
     """Ahead-of-time compile ``jitted`` for ``args``: (executable, seconds)."""
     t0 = time.perf_counter()

@@ -3,8 +3,10 @@
 :func:`evaluate_view` samples a view once, clusters its foreground rays with every
 method at the same ray budget, re-renders under many random TFs and scores each image
 against the exact DVR image (PSNR, SSIM on premultiplied RGBA), timing every re-render
-side by side. The JSON-ready result has the schema of issue 4: ``rays``, ``methods``
-(per-TF ``psnr`` / ``ssim`` lists), ``timing_s``.
+side by side (round-robin: one call of each method and of the exact references in turn,
+so that load on the machine hits all of them alike). The JSON-ready result has the
+schema of issue 4: ``rays``, ``methods`` (per-TF ``psnr`` / ``ssim`` lists),
+``timing_s``.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import jax
 import numpy as np
 
 from pixorjax import baselines, cluster
-from pixorjax.bench import time_call
+from pixorjax.bench import time_round_robin
 from pixorjax.camera import Camera
 from pixorjax.data import PatternConfig, collect_patterns, trim
 from pixorjax.evaluate import make_network_render_fn, refine_factor
@@ -97,11 +99,6 @@ class EvalConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
-def _median(fn, *args, repeats: int) -> float:
-    """Median seconds of ``fn(*args)`` after one warm-up call (compilation)."""
-    return time_call(fn, *args, repeats=repeats, warmup=1)["median_s"]
-
-
 def _scores(ref, img) -> tuple[float, float]:
     return psnr(ref, img), ssim(ref, img)
 
@@ -162,9 +159,9 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     tfs = tf_set(cfg.spread)
     say(f"view {cfg.view}: {num_fg} foreground rays of {h * w}, {cfg.tfs} TFs")
     refs = [np.asarray(exact_fn(volume, cam, tf)) for tf in tfs]
-    base_timing = {"dvr": _median(exact_fn, volume, cam, tfs[0], repeats=cfg.repeats),
-                   "recomposite": _median(cached_fn(make_recomposite_fn, rcfg), fg, tfs[0],
-                                          repeats=cfg.repeats)}
+    # the references of every timing round (timed with the methods, in turn)
+    base_calls = {"dvr": (exact_fn, (volume, cam, tfs[0])),
+                  "recomposite": (cached_fn(make_recomposite_fn, rcfg), (fg, tfs[0]))}
     render, _, alpha = cluster.make_cluster_render_fns(
         cluster.ClusterRenderConfig(render=rcfg))
     features, setup_s = {}, {}
@@ -200,6 +197,7 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         return features[name]
 
     opnet_cache, fit = {}, {}  # opnet images per TF set; view-independent fit data
+    opnet_time = [None]  # opnet does not depend on the ratio: timed once
 
     def fit_centers(k):  # view-independent centroids: latents of many views
         if not fit:
@@ -243,16 +241,14 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     def one_ratio(ratio, tfs, refs, timed=True, tag=None):
         k = cluster.num_clusters_for(num_fg, ratio)
         say(f"  ratio {100 * ratio:g}%: {k} rays ray-cast")
-        methods, timing = {}, dict(base_timing)
+        methods, calls = {}, dict(base_calls)  # calls: what this ratio's rounds time
         for name in cfg.methods:
             if name in CLUSTER_METHODS:
                 view, cast = clustered(name, ratio, k)
                 imgs = [np.asarray(render(view, tf)).reshape(h, w, 4) for tf in tfs]
-                if timed:
-                    timing[name] = _median(render, view, tfs[0], repeats=cfg.repeats)
-                    if name == "pixornet":
-                        timing["pixornet_alpha_update"] = _median(alpha, view, tfs[0],
-                                                                  repeats=cfg.repeats)
+                calls[name] = (render, (view, tfs[0]))
+                if name == "pixornet":
+                    calls["pixornet_alpha_update"] = (alpha, (view, tfs[0]))
             elif name == "lowres":
                 lw, lh = baselines.lowres_size(w, h, k)
                 low_cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(lw, lh))
@@ -261,28 +257,29 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
                     return baselines.upsample(exact_fn(volume, low_cam, tf), h, w)
 
                 imgs = [lowres(tf) for tf in tfs]
-                if timed:
-                    timing[name] = _median(lowres, tfs[0], repeats=cfg.repeats)
+                calls[name] = (lowres, (tfs[0],))
                 cast = lw * lh
             else:  # opnet: every ray through the network, independent of the ratio
                 key = tag  # the TF set
                 if key not in opnet_cache:
                     net = make_network_render_fn(model)
-                    opnet_cache[key] = ([np.asarray(net(fg, tf)).reshape(h, w, 4) for tf in tfs],
-                                        _median(net, fg, tfs[0], repeats=cfg.repeats)
-                                        if timed else None)
-                imgs, t_net = opnet_cache[key]
-                if timed:
-                    timing[name] = t_net
+                    opnet_cache[key] = [np.asarray(net(fg, tf)).reshape(h, w, 4) for tf in tfs]
+                    calls[name] = (net, (fg, tfs[0]))  # timed with the first ratio only
+                imgs = opnet_cache[key]
                 cast = num_fg
             s = [_scores(r, i) for r, i in zip(refs, imgs, strict=True)]
             methods[name] = {"psnr": [a for a, _ in s], "ssim": [b for _, b in s],
                              "rays_cast": int(cast)}
-            say(f"    {name:9s} PSNR median {np.median(methods[name]['psnr']):6.2f} dB" + (
-                f", re-render {timing[name] * 1e3:8.2f} ms" if timed else ""))
+            say(f"    {name:9s} PSNR median {np.median(methods[name]['psnr']):6.2f} dB")
         out = {"rays": {"total": h * w, "background": h * w - num_fg, "rendered": k,
                         "ratio": ratio}, "methods": methods}
-        if timed:
+        if timed:  # every method and both references in turn, round by round
+            timing = time_round_robin(calls, repeats=cfg.repeats)
+            if "opnet" in cfg.methods and "opnet" not in timing:
+                timing["opnet"] = opnet_time[0]
+            opnet_time[:] = [timing.get("opnet")]
+            say("    re-render (median of round-robin calls): " + ", ".join(
+                f"{n} {1e3 * t:.2f} ms" for n, t in timing.items()))
             out["timing_s"] = timing
         return out
 
