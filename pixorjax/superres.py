@@ -35,7 +35,6 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import shutil
 import time
 from pathlib import Path
@@ -605,16 +604,9 @@ def save_sr(out, model: SRNet, cfg: SRTrainConfig, metadata: dict, history=()) -
             "model": dataclasses.asdict(model.cfg), "train": dataclasses.asdict(cfg),
             "scene": metadata, "history": list(history)}
     (tmp / "config.json").write_text(json.dumps(conf, indent=1))
-    if out.exists():
-        old = out.with_name(out.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, out)
-    return out
+    from pixorjax.train import replace_dir
+
+    return replace_dir(tmp, out)
 
 
 def read_sr_config(path) -> dict:

@@ -322,6 +322,12 @@ def save_checkpoint(out, model, model_cfg: ModelConfig, cfg: TrainConfig, metada
             "model": dataclasses.asdict(model_cfg), "train": dataclasses.asdict(cfg),
             "scene": metadata, "run": run, "history": list(history)}
     (tmp / "config.json").write_text(json.dumps(conf, indent=1))
+    return replace_dir(tmp, out)
+
+
+def replace_dir(tmp: Path, out: Path) -> Path:
+    """Put the finished folder ``tmp`` in place of ``out`` (atomic renames; an existing
+    ``out`` is kept aside until the new one is in place)."""
     if out.exists():
         old = out.with_name(out.name + ".old")
         if old.exists():
