@@ -611,17 +611,10 @@ def save_sr(out, model: SRNet, cfg: SRTrainConfig, metadata: dict, history=()) -
 
 def read_sr_config(path) -> dict:
     """The ``config.json`` of an SR checkpoint folder (format checked), without loading."""
-    path = Path(path).resolve()
-    cfg_file = path / "config.json"
-    if not cfg_file.is_file():
-        raise FileNotFoundError(f"{path}: not a super-resolution checkpoint (no config.json)")
-    try:
-        conf = json.loads(cfg_file.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{cfg_file}: not valid JSON ({err})") from err
-    if conf.get("format") != CHECKPOINT_FORMAT or conf.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} checkpoint")
-    return conf
+    from pixorjax.train import _read_config
+
+    return _read_config(Path(path).resolve(), CHECKPOINT_FORMAT, CHECKPOINT_VERSION,
+                        "super-resolution")
 
 
 def load_sr(path, metadata: dict | None = None):

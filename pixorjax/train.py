@@ -392,16 +392,19 @@ def read_checkpoint_config(path) -> dict:
     return _read_config(Path(path).resolve())
 
 
-def _read_config(path: Path) -> dict:
+def _read_config(path: Path, fmt: str = CHECKPOINT_FORMAT, version: int = CHECKPOINT_VERSION,
+                 kind: str = "pixorjax") -> dict:
+    """The ``config.json`` of checkpoint folder ``path``, checked to be ``fmt`` v``version``
+    (``kind`` names the checkpoint in the errors)."""
     cfg_file = path / "config.json"
     if not cfg_file.is_file():
-        raise FileNotFoundError(f"{path}: not a pixorjax checkpoint (no config.json)")
+        raise FileNotFoundError(f"{path}: not a {kind} checkpoint (no config.json)")
     try:
         conf = json.loads(cfg_file.read_text())
     except json.JSONDecodeError as err:
         raise ValueError(f"{cfg_file}: not valid JSON ({err})") from err
-    if conf.get("format") != CHECKPOINT_FORMAT or conf.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} checkpoint")
+    if conf.get("format") != fmt or conf.get("version") != version:
+        raise ValueError(f"{path}: not a {fmt} v{version} checkpoint")
     return conf
 
 
