@@ -187,7 +187,31 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--alpha-max", type=_alpha_max, default=RANDOM_ALPHA_MAX, metavar="A",
                    help=f"upper opacity bound of the random TFs (default {RANDOM_ALPHA_MAX})")
     _add_camera_options(d)
-    d.set_defaults(func=_cmd_demo)
+    from pixorjax.demo import DemoConfig
+
+    dc = DemoConfig()
+    d.add_argument("--model", metavar="DIR",
+                   help="PixOrNet checkpoint or run folder (default: the shipped one if it "
+                        "matches the scene, else train one)")
+    d.add_argument("--train", action="store_true",
+                   help="train a model here even where the shipped one matches")
+    d.add_argument("--train-seconds", type=_float_in(0.0, 1e9, lo_open=True, hi_open=False,
+                                                     unit="s"),
+                   default=dc.train_seconds, metavar="S",
+                   help=f"training budget when a model is trained (default {dc.train_seconds:g})")
+    d.add_argument("--train-cases", type=_positive_int, default=dc.train_cases, metavar="N",
+                   help=f"test cases when a model is trained (default {dc.train_cases})")
+    d.add_argument("--eval-size", type=_positive_int, default=dc.eval_size, metavar="N",
+                   help=f"image side of the ray-classification view (default {dc.eval_size})")
+    d.add_argument("--eval-tfs", type=_positive_int, default=dc.eval_tfs, metavar="T",
+                   help=f"new random TFs scored there (default {dc.eval_tfs})")
+    d.add_argument("--ratio", type=_ratio, default=dc.ratio,
+                   help=f"rays ray-cast / foreground rays (default {dc.ratio})")
+    d.add_argument("--ratios", type=_ratios, default=dc.ratios, metavar="R,R,...",
+                   help="further budgets for Fig. 4 and the speed chart (default "
+                        + ",".join(f"{r:g}" for r in dc.ratios) + ")")
+    d.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=dc.kmeans)
+    d.set_defaults(func=_cmd_demo, distance=dc.distance)  # the patterns' distance
 
     i = sub.add_parser("info", help="describe a volume",
                        description="Print shape, dtype, value range, spacing, box, "
@@ -474,7 +498,10 @@ def _cmd_demo(args) -> int:
     cfg = DemoConfig(scene=args.scene, views=args.views, tfs=args.tfs, size=tuple(args.size),
                      seed=args.seed, alpha_max=args.alpha_max, groups=args.groups,
                      step=args.step, early_stop=args.early_stop, distance=args.distance,
-                     fov=args.fov, ortho=args.ortho)
+                     fov=args.fov, ortho=args.ortho, model=args.model, train=args.train,
+                     train_seconds=args.train_seconds, train_cases=args.train_cases,
+                     eval_size=args.eval_size, eval_tfs=args.eval_tfs, ratio=args.ratio,
+                     ratios=tuple(args.ratios), kmeans=args.kmeans)
     run_demo(cfg, args.out, volume=_load_volume(args.scene),
              log=functools.partial(print, flush=True))
     return 0

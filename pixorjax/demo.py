@@ -1,9 +1,19 @@
-"""The demo pipeline behind ``make demo`` / ``pixorjax demo``.
+"""The demo pipeline behind ``make demo`` / ``pixorjax demo``: the whole method, once.
 
-Renders the embedded default scene from a few views spread over the sphere under a few
-random TFs, and checks Eq. 2 recolouring on one view against the exact recomposite and
-a full render. Writes PNGs, the TFs and ``report.json`` (which carries the config) into
-a folder. Later issues extend it to the whole pipeline.
+1. Exact DVR of the embedded default scene from a few views spread over the sphere
+   under a few random TFs, and the Eq. 2 recolour check on one view against the exact
+   recomposite and a full render.
+2. A PixOrNet+OpNet model of the scene: the checkpoint shipped in
+   ``pixorjax/assets/demo_model`` (made by ``experiments/make_demo_model.py``) when it
+   matches the scene, palette and step, else one trained here within a time budget.
+3. Algorithm 1 on one view (:func:`pixorjax.pipeline.evaluate_view`): the rays are
+   clustered by their latents, only the representatives are ray-cast under new random
+   TFs, against SLIC superpixels and the low-resolution render at the same ray budget,
+   at the main budget and a sweep of budgets, all timed side by side with exact DVR.
+
+Writes the PNGs (exact, PixOrNet, SLIC, low-res and a side-by-side), the TFs, Fig. 4,
+the speed-against-accuracy chart, ``report.md`` (Tables 4-5) and ``report.json`` (with
+the config) into a folder.
 """
 
 from __future__ import annotations
@@ -18,9 +28,13 @@ import jax
 import numpy as np
 
 import pixorjax as pj
-from pixorjax.bench import compile_timed, median_time, timed
+from pixorjax import pipeline, train
+from pixorjax.bench import compile_timed, machine_info, median_time, timed
 from pixorjax.renderer import cached_fn
 from pixorjax.scenes import DEFAULT_SCENE
+
+DEMO_MODEL = Path(__file__).resolve().parent / "assets" / "demo_model"
+DEMO_METHODS = ("pixornet", "slic", "lowres")
 
 RECOLOR_REPEATS = 20  # timing repeats of the recolor step (median)
 FULL_REPEATS = 3  # timing repeats of the matching full render (median)
@@ -43,9 +57,21 @@ class DemoConfig:
     groups: int | None = None
     step: float = 1.0
     early_stop: float = 0.0
-    distance: float = 4.0
+    distance: float = 3.5
     fov: float = 35.0
     ortho: bool = False
+    # the ray-classification part (3.); model None: the shipped one if it fits, else train
+    model: str | None = None
+    train: bool = False
+    train_seconds: float = 60.0
+    train_cases: int = 200_000
+    eval_size: int = 256
+    eval_tfs: int = 10
+    view: tuple[float, float] = (30.0, 20.0)
+    ratio: float = 0.085
+    ratios: tuple[float, ...] = (0.02, 0.05, 0.15)
+    kmeans: str = "minibatch"
+    repeats: int = 3
 
 
 def _write_json(path: Path, obj) -> None:
@@ -72,6 +98,8 @@ def run_demo(cfg: DemoConfig, out, *, volume=None, log=print) -> dict:
     rcfg = pj.RenderConfig(step=cfg.step, early_stop=cfg.early_stop)
     n = volume.max_samples(cfg.step)
     w, h = cfg.size
+
+    model, model_info = demo_model(cfg, volume, palette, out_dir, log)  # fails before work
 
     views = pj.sphere_views(cfg.views)
     cams = [pj.Camera.orbit(float(az), float(el), cfg.distance, fov=cfg.fov, size=(w, h),
@@ -192,6 +220,9 @@ def run_demo(cfg: DemoConfig, out, *, volume=None, log=print) -> dict:
         "recolor_check": recolor_record,
         "total_s": time.perf_counter() - t_start,
     }
+    report["pipeline"] = _pipeline(cfg, volume, palette, model, model_info, out_dir, log)
+    report["machine"] = machine_info()
+    report["total_s"] = time.perf_counter() - t_start
     _write_json(out_dir / "report.json", report)
     rc = recolor_record
     log(f"  Eq. 2 recolour (view 0, tf0): max |diff| {rc['max_abs_diff_recomposite']:.1e} vs "
@@ -199,9 +230,92 @@ def run_demo(cfg: DemoConfig, out, *, volume=None, log=print) -> dict:
           f"({rc['pixels_over_tol']} of {w * h} pixels over {RECOLOR_TOL:g})")
     log(f"  recolour {recolor_s * 1e3:.2f} ms vs full render {full_s * 1e3:.1f} ms "
           f"({full_s / recolor_s:.0f}x) and recomposite {recomp_s * 1e3:.1f} ms")
-    log(f"  total {report['total_s']:.1f} s; report.json, {len(images)} images, "
-          f"{len(tf_files)} TFs in")
+    pl = report["pipeline"]
+    for name, v in pl["summary"].items():
+        log(f"  {name:8s} {v['rays_cast']:6d} rays: PSNR median {v['psnr']['median']:6.2f} dB, "
+            f"re-render {100 * v['time_vs_dvr']:.1f}% of exact DVR time")
+    log(f"  total {report['total_s']:.1f} s; report.json, report.md, "
+        f"{len(images) + len(pl['images'])} images, {len(pl['figures'])} charts, "
+        f"{len(tf_files)} TFs in")
     log(str(out_dir.resolve()))
     return report
 
 
+
+
+def demo_model(cfg: DemoConfig, volume, palette, out_dir: Path, log=print):
+    """The PixOrNet+OpNet model of the demo: (model, info dict).
+
+    ``cfg.model`` (a checkpoint or run folder) if given; else the shipped checkpoint when
+    its scene metadata matches (volume digest, palette, samples per ray, step); else one
+    trained into ``out_dir/model`` for at most ``cfg.train_seconds``.
+    """
+    meta = train.scene_metadata(volume, palette, cfg.step)
+    if cfg.model is not None:
+        path = Path(cfg.model)
+        if (path / "checkpoint" / "config.json").is_file():
+            path = path / "checkpoint"
+        model, conf = train.load_checkpoint(path, meta)
+        log(f"model: {path}")
+        return model, {"source": str(path), "trained_here": False,
+                       "train_seconds": _trained_s(conf)}
+    if not cfg.train and (DEMO_MODEL / "config.json").is_file():
+        try:
+            model, conf = train.load_checkpoint(DEMO_MODEL, meta)
+        except ValueError as err:
+            log(f"model: the shipped one does not fit ({err}); training one")
+        else:
+            log(f"model: shipped checkpoint {DEMO_MODEL} "
+                f"({_trained_s(conf):.0f} s of training, made by "
+                f"experiments/make_demo_model.py)")
+            return model, {"source": "shipped", "path": str(DEMO_MODEL), "trained_here": False,
+                           "train_seconds": _trained_s(conf)}
+    patterns = pj.PatternConfig(size=min(128, cfg.eval_size), step=cfg.step,
+                                distance=cfg.distance)
+    tcfg = pj.TrainConfig(num_cases=cfg.train_cases, max_time_s=cfg.train_seconds,
+                          seed=cfg.seed)
+    log(f"model: training for at most {cfg.train_seconds:g} s on {cfg.train_cases} test "
+        f"cases into {out_dir / 'model'}")
+    t0 = time.perf_counter()
+    model, hist, pool, _ = train.train_volume(volume, out_dir / "model", palette=palette,
+                                              patterns=patterns, cfg=tcfg)
+    return model, {"source": str(out_dir / "model"), "trained_here": True,
+                   "train_seconds": hist[-1]["seconds"], "epochs": len(hist),
+                   "unique_patterns": int(len(pool)), "wall_s": time.perf_counter() - t0}
+
+
+def _trained_s(conf: dict) -> float:
+    hist = conf.get("history") or []
+    return float(hist[-1]["seconds"]) if hist else 0.0
+
+
+def _pipeline(cfg: DemoConfig, volume, palette, model, info: dict, out_dir: Path, log
+              ) -> dict:
+    """Step 3 of the module docstring: returns the JSON-ready part of the report."""
+    t0 = time.perf_counter()
+    ecfg = pipeline.EvalConfig(ratio=cfg.ratio, tfs=cfg.eval_tfs, size=cfg.eval_size,
+                               view=cfg.view, distance=cfg.distance, seed=cfg.seed,
+                               kmeans=cfg.kmeans, repeats=cfg.repeats, methods=DEMO_METHODS,
+                               step=cfg.step)
+    log(f"ray classification: view {cfg.view}, {cfg.eval_size}x{cfg.eval_size}, "
+        f"{cfg.eval_tfs} new random TFs, {100 * cfg.ratio:g}% of the rays "
+        f"(and {', '.join(f'{100 * r:g}%' for r in cfg.ratios)})")
+    rep = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=cfg.ratios,
+                                 keep_images=True, log=lambda s: log("  " + s))
+    rep["volume"] = volume.name
+    images = rep.pop("images")
+    files = []
+    for name, img in images.items():
+        files.append(pj.save_png(out_dir / f"classified_{name}.png", img).name)
+    figures = [p.name for p in (
+        pipeline.plot_images({**rep, "images": images}, out_dir / "classified_comparison.png",
+                             f"{volume.name}, first new TF, {100 * cfg.ratio:g}% of the rays"),
+        *pipeline.plot_report(rep, out_dir))]
+    md = pipeline.markdown_tables(rep)
+    (out_dir / "report.md.tmp").write_text(
+        f"# pixorjax demo: {volume.name}\n\nModel: {info['source']}. Machine: "
+        f"{machine_info()['cpu']}.\n\n{md}\n")
+    os.replace(out_dir / "report.md.tmp", out_dir / "report.md")
+    return {"model": info, "summary": pipeline.summary(rep),
+            "targets": pipeline.target_checks(rep), "evaluation": rep, "images": files,
+            "figures": figures, "seconds": time.perf_counter() - t0}

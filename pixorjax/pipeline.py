@@ -104,7 +104,7 @@ def _scores(ref, img) -> tuple[float, float]:
 
 
 def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(), *,
-                  ratios=(), spreads=(), log=None) -> dict:
+                  ratios=(), spreads=(), keep_images: bool = False, log=None) -> dict:
     """Score and time every method of ``cfg.methods`` on one view (see module docstring).
 
     Args:
@@ -118,6 +118,8 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         each adds an entry to ``spreads`` (``spread``, ``rays``, ``methods``, no
         timing) that scores the main ratio's clusterings under TFs drawn from the same
         keys with that spread.
+      keep_images: also return ``images``: float32 RGBA [H, W, 4] of the first TF at the
+        main ratio, ``exact`` and one per method (not JSON; pop it before writing).
       log: optional ``log(str)`` for progress lines.
 
     Returns:
@@ -238,7 +240,9 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
                 clustering.num_clusters)
         return clusterings[(name, ratio)]
 
-    def one_ratio(ratio, tfs, refs, timed=True, tag=None):
+    kept = {}  # the first TF's image per method at the main ratio (keep_images)
+
+    def one_ratio(ratio, tfs, refs, timed=True, tag=None, keep=False):
         k = cluster.num_clusters_for(num_fg, ratio)
         say(f"  ratio {100 * ratio:g}%: {k} rays ray-cast")
         methods, calls = {}, dict(base_calls)  # calls: what this ratio's rounds time
@@ -267,6 +271,8 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
                     calls[name] = (net, (fg, tfs[0]))  # timed with the first ratio only
                 imgs = opnet_cache[key]
                 cast = num_fg
+            if keep:
+                kept[name] = np.asarray(imgs[0], np.float32)
             s = [_scores(r, i) for r, i in zip(refs, imgs, strict=True)]
             methods[name] = {"psnr": [a for a, _ in s], "ssim": [b for _, b in s],
                              "rays_cast": int(cast)}
@@ -283,7 +289,7 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
             out["timing_s"] = timing
         return out
 
-    main = one_ratio(cfg.ratio, tfs, refs)
+    main = one_ratio(cfg.ratio, tfs, refs, keep=keep_images)
     main["sweep"] = [one_ratio(r, tfs, refs) for r in ratios]
     main["spreads"] = []
     for spread in spreads:  # the same clusterings under TFs of another spread
@@ -294,6 +300,8 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
                                                                timed=False, tag=spread)})
     main["setup_s"] = setup_s
     main["config"] = dataclasses.asdict(cfg)
+    if keep_images:
+        main["images"] = {"exact": refs[0].astype(np.float32), **kept}
     if needs_model:
         main["model"] = {"groups": model.cfg.groups, "samples": model.cfg.samples,
                          "refine": model_palette.num_groups // palette.num_groups,
@@ -463,6 +471,37 @@ def plot_report(report: dict, folder) -> list:
     paths.append(_save(fig, folder / "speed_accuracy.png"))
     plt.close("all")
     return paths
+
+
+def plot_images(report: dict, path, title: str = "") -> Path:
+    """The first TF's images of a report made with ``keep_images`` side by side (exact
+    DVR first), each titled with its method, rays cast and PSNR, as one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pixorjax.image import over_background
+
+    images = report["images"]
+    fig, axes = plt.subplots(1, len(images), figsize=(3.2 * len(images), 3.6), squeeze=False)
+    for ax, (name, img) in zip(axes[0], images.items(), strict=True):
+        ax.imshow(np.clip(over_background(img), 0, 1))
+        if name == "exact":
+            label = "exact DVR"
+        else:
+            m = report["methods"][name]
+            label = f"{name}\n{m['rays_cast']} rays, {m['psnr'][0]:.2f} dB"
+        ax.set_title(label, fontsize=9)
+        ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.92) if title else None)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = _save(fig, path)
+    plt.close("all")
+    return out
 
 
 def plot_stability(reports: dict, path) -> Path:

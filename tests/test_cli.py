@@ -17,7 +17,9 @@ from pixorjax.cli import main
 
 TOOTH = "scene:tooth?resolution=24"
 SIZE = "32,24"
-DEMO_ARGS = ["--scene", TOOTH, "--views", "2", "--tfs", "2", "--size", "24", "--seed", "1"]
+DEMO_ARGS = ["--scene", TOOTH, "--views", "2", "--tfs", "2", "--size", "24", "--seed", "1",
+             "--eval-size", "24", "--eval-tfs", "2", "--ratios", "0.3"]
+DEMO_TRAIN = ["--train-seconds", "1", "--train-cases", "1200"]  # a tiny model, one epoch
 
 
 def _render(tmp_path, name, *extra, volume=TOOTH):
@@ -186,11 +188,24 @@ def test_no_command_and_unknown_command(capsys):
 # --------------------------------------------------------------------------- demo
 
 
-def test_demo_tiny(tmp_path, capsys):
-    out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), *DEMO_ARGS]) == 0
-    stdout = capsys.readouterr().out
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    """One tiny demo run (it trains its model: the shipped one is of the full-size
+    scene): (output folder, stdout)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["demo", "--out", str(out), *DEMO_ARGS, *DEMO_TRAIN]) == 0
+    return out, buf.getvalue()
+
+
+def test_demo_tiny(demo_run):
+    out, stdout = demo_run
     assert stdout.strip().splitlines()[-1] == str(out.resolve())
+    assert "the shipped one does not fit" in stdout  # the 24-voxel scene is not its scene
     for i in range(2):
         for j in range(2):
             with Image.open(out / f"view{i}_tf{j}.png") as im:
@@ -219,11 +234,60 @@ def test_demo_tiny(tmp_path, capsys):
     assert rc_["speedup_vs_full"] > 0
 
 
-def test_demo_same_seed_same_images(tmp_path):
-    assert main(["demo", "--out", str(tmp_path / "a"), *DEMO_ARGS]) == 0
-    assert main(["demo", "--out", str(tmp_path / "b"), *DEMO_ARGS]) == 0
-    for name in ("view1_tf1.png", "tf1.json"):
-        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+def test_demo_pipeline(demo_run):
+    """Step 3: the model, Algorithm 1 against SLIC and low-res, images, charts, report."""
+    out, _ = demo_run
+    report = json.loads((out / "report.json").read_text())
+    pl = report["pipeline"]
+    assert pl["model"]["trained_here"] and (out / "model" / "checkpoint" / "config.json").is_file()
+    assert set(pl["summary"]) == {"pixornet", "slic", "lowres"}
+    ev = pl["evaluation"]
+    fg = ev["rays"]["total"] - ev["rays"]["background"]
+    assert ev["methods"]["pixornet"]["rays_cast"] == ev["rays"]["rendered"] == round(0.085 * fg)
+    assert [r["rays"]["ratio"] for r in ev["sweep"]] == [0.3]
+    for name in ("exact", "pixornet", "slic", "lowres"):
+        with Image.open(out / f"classified_{name}.png") as im:
+            assert im.size == (24, 24)
+    for name in ("classified_comparison.png", "fig4_psnr_vs_rays.png", "speed_accuracy.png"):
+        assert name in pl["figures"] and (out / name).stat().st_size > 0
+    assert "Table 4" in (out / "report.md").read_text()
+    for v in pl["summary"].values():
+        assert len(ev["methods"]) == 3 and v["time_s"] > 0 and v["psnr"]["median"] > 10
+
+
+def test_demo_same_seed_same_images(demo_run, tmp_path, capsys):
+    """A second run, with the first run's model (--model): the same renders and TFs."""
+    a, _ = demo_run
+    b = tmp_path / "b"
+    assert main(["demo", "--out", str(b), *DEMO_ARGS, "--model", str(a / "model")]) == 0
+    assert "model: " + str(a / "model" / "checkpoint") in capsys.readouterr().out
+    for name in ("view1_tf1.png", "tf1.json", "classified_exact.png"):
+        assert (a / name).read_bytes() == (b / name).read_bytes()
+    ra, rb = (json.loads((d / "report.json").read_text())["pipeline"]["evaluation"]
+              for d in (a, b))
+    assert ra["methods"]["pixornet"]["psnr"] == pytest.approx(rb["methods"]["pixornet"]["psnr"])
+
+
+def test_demo_model_mismatch(demo_run, tmp_path, capsys):
+    """--model of another scene is refused with the reason, before any work."""
+    a, _ = demo_run
+    assert main(["demo", "--out", str(tmp_path / "c"), *DEMO_ARGS, "--groups", "3",
+                 "--model", str(a / "model")]) == 2
+    assert "does not match the scene" in _one_line_error(capsys.readouterr().err)
+
+
+def test_shipped_demo_model_fits_the_default_scene():
+    """``make demo`` on a fresh clone loads the shipped checkpoint instead of training."""
+    import pixorjax as pj
+    from pixorjax import train
+    from pixorjax.demo import DEMO_MODEL, DemoConfig
+
+    cfg = DemoConfig()
+    vol = pj.load_volume(cfg.scene)
+    model, conf = train.load_checkpoint(
+        DEMO_MODEL, train.scene_metadata(vol, pj.default_palette(vol, cfg.groups), cfg.step))
+    assert model.cfg.samples == vol.max_samples(cfg.step)
+    assert conf["history"] and not (DEMO_MODEL / "state").exists()
 
 
 @pytest.mark.parametrize(
@@ -233,6 +297,10 @@ def test_demo_same_seed_same_images(tmp_path):
         (["--tfs", "-2"], "--tfs"),
         (["--size", "0"], "--size"),
         (["--scene", "scene:nope"], "nope"),
+        (["--ratios", "0.1,2"], "--ratios"),
+        (["--eval-tfs", "0"], "--eval-tfs"),
+        (["--train-seconds", "-1"], "--train-seconds"),
+        (["--model", "/nonexistent/model"], "nonexistent"),
     ],
 )
 def test_demo_bad_input(tmp_path, capsys, args, named):
