@@ -27,6 +27,7 @@ import argparse
 import functools
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -54,7 +55,7 @@ def _spec(name: str) -> str:
 
 
 def _run_folder(name: str) -> Path:
-    for cand in (name.replace(":", "_"), name.removesuffix(".raw")):
+    for cand in (_stem(name), name.replace(":", "_"), name.removesuffix(".raw")):
         if (RUNS / cand / "checkpoint" / "config.json").is_file():
             return RUNS / cand
     out = RUNS / _stem(name)
@@ -63,7 +64,27 @@ def _run_folder(name: str) -> Path:
 
 
 def _stem(name: str) -> str:
-    return name.replace(":", "_").removesuffix(".raw")
+    """A volume argument as a file name: scene:tooth -> scene_tooth,
+    scene:tooth?resolution=48 -> scene_tooth_resolution_48, X.raw -> X."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).removesuffix(".raw")
+
+
+def add_root_options(ap: argparse.ArgumentParser) -> None:
+    """--runs, --results, --volumes-dir: where the scripts find models and volumes and
+    write results (run_all.py points them elsewhere for its quick mode)."""
+    ap.add_argument("--runs", type=Path, default=None,
+                    help=f"run folders of the trained models (default {RUNS})")
+    ap.add_argument("--results", type=Path, default=None,
+                    help=f"results root (default {RESULTS})")
+    ap.add_argument("--volumes-dir", type=Path, default=None,
+                    help=f"folder of the real volumes (default {VOLUMES})")
+
+
+def apply_root_options(args) -> None:
+    global RUNS, RESULTS, VOLUMES
+    RUNS = args.runs or RUNS
+    RESULTS = args.results or RESULTS
+    VOLUMES = args.volumes_dir or VOLUMES
 
 
 def _write(path: Path, obj) -> Path:
@@ -95,7 +116,7 @@ def cmd_run(args) -> None:
         t0 = time.perf_counter()
         report = pipeline.evaluate_view(model, volume, palette, cfg, ratios=args.ratios, log=log)
         folder = RUNS / args.run if args.run else _run_folder(name)
-        report.update(volume=volume.name, run=str(folder.relative_to(ROOT)),
+        report.update(volume=volume.name, run=str(folder),
                       seconds=time.perf_counter() - t0, machine=machine_info(),
                       peak_rss_mb=peak_rss_mb())
         out = RESULTS / "cluster" / f"{args.run or _stem(name)}_{args.size}"
@@ -140,7 +161,7 @@ def cmd_report(args) -> None:
     print(pipeline.volume_tables(reports))
 
 
-def main(argv=None) -> None:
+def build_parser() -> argparse.ArgumentParser:
     ec = pipeline.EvalConfig()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("part", choices=("run", "stability", "report"))
@@ -162,7 +183,14 @@ def main(argv=None) -> None:
                          "names the results), instead of the volume's default run")
     ap.add_argument("--kmeans", default=ec.kmeans, choices=("kmeans", "minibatch"))
     ap.add_argument("--seed", type=int, default=ec.seed)
+    add_root_options(ap)
+    return ap
+
+
+def main(argv=None) -> None:
+    ap = build_parser()
     args = ap.parse_args(argv)
+    apply_root_options(args)
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.ratios = tuple(float(r) for r in args.ratios.split(",") if r)
     args.spreads = tuple(float(r) for r in args.spreads.split(",") if r)
@@ -170,7 +198,7 @@ def main(argv=None) -> None:
         args.methods = "pixornet,slic,histogram,probe"
     args.methods = tuple(m for m in (args.methods or "").split(",") if m)
     if args.size is None:
-        args.size = 256 if args.part == "stability" else ec.size
+        args.size = 256 if args.part == "stability" else pipeline.EvalConfig().size
     {"run": cmd_run, "stability": cmd_stability, "report": cmd_report}[args.part](args)
 
 

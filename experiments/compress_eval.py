@@ -33,7 +33,8 @@ from pixorjax.bench import machine_info, peak_rss_mb
 from pixorjax.image import to_uint8
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from cluster_eval import DEFAULT, RESULTS, _load, _stem, _write  # noqa: E402
+import cluster_eval as ce  # noqa: E402
+from cluster_eval import DEFAULT, _load, _stem, _write  # noqa: E402
 
 CODECS = compare_codecs.LOSSLESS + compare_codecs.LOSSY
 SHOWN = ("ours", "ours_paper", "jpeg75", "jpeg95", "jpeg95_444", "png", "webp", "zlib", "lzma",
@@ -134,7 +135,7 @@ def markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> None:
+def build_parser() -> argparse.ArgumentParser:
     cs = applications.ClusterSettings()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("part", nargs="?", default="run", choices=("run", "report"))
@@ -150,14 +151,22 @@ def main(argv=None) -> None:
     ap.add_argument("--kmeans", default="minibatch", choices=("kmeans", "minibatch"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None,
-                    help="results JSON (default results/compress/table6_<size>.json)")
+                    help="results JSON (default <results>/compress/table6_<size>.json)")
+    ce.add_root_options(ap)
+    return ap
+
+
+def main(argv=None) -> None:
+    ap = build_parser()
     args = ap.parse_args(argv)
-    path = Path(args.out) if args.out else RESULTS / "compress" / f"table6_{args.size}.json"
+    ce.apply_root_options(args)
+    path = Path(args.out) if args.out else ce.RESULTS / "compress" / f"table6_{args.size}.json"
     if args.part == "report":
         print(markdown(json.loads(path.read_text())))
         return
     volumes = [v for v in args.volumes.split(",") if v]
-    config = {k: v for k, v in vars(args).items() if k not in ("part", "out")}
+    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()
+              if k not in ("part", "out")}
     config["volumes"] = volumes
     report = {"command": " ".join([sys.executable, *sys.argv]), "config": config,
               "machine": machine_info(), "volumes": {}}

@@ -26,8 +26,9 @@ import sys
 import time
 from pathlib import Path
 
+import cluster_eval as ce
 import jax
-from cluster_eval import DEFAULT, RESULTS, RUNS, _load, _run_folder, _spec, _stem, _write
+from cluster_eval import DEFAULT, _load, _run_folder, _spec, _stem, _write
 
 import pixorjax as pj
 from pixorjax import baselines
@@ -124,7 +125,7 @@ def run_volume(name: str, args, log) -> dict:
     return report
 
 
-def main(argv=None) -> None:
+def build_parser() -> argparse.ArgumentParser:
     tc, nc = S.SRTrainConfig(), S.SRConfig()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--volumes", default=",".join(DEFAULT),
@@ -155,10 +156,18 @@ def main(argv=None) -> None:
     ap.add_argument("--blocks", type=int, default=nc.blocks)
     ap.add_argument("--retrain", action="store_true",
                     help="train new SR networks even where a checkpoint exists")
-    ap.add_argument("--sr-root", type=Path, default=RUNS,
-                    help="SR checkpoints go to SR_ROOT/<run>/sr_x<scale>/")
-    ap.add_argument("--results", type=Path, default=RESULTS / "superres")
+    ap.add_argument("--sr-root", type=Path, default=None,
+                    help="SR checkpoints go to SR_ROOT/<run>/sr_x<scale>/ (default: --runs)")
+    ce.add_root_options(ap)
+    return ap
+
+
+def main(argv=None) -> None:
+    ap = build_parser()
     args = ap.parse_args(argv)
+    ce.apply_root_options(args)
+    args.sr_root = args.sr_root or ce.RUNS
+    args.results = ce.RESULTS / "superres"
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.scales = [int(s) for s in args.scales.split(",") if s]
     args.train_time = args.train_time or None

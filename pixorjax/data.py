@@ -119,6 +119,47 @@ def trim(pool: np.ndarray) -> np.ndarray:
     return pool[:, : (int(cols[-1]) + 1 if cols.size else 1)]
 
 
+def subsample_patterns(pool: np.ndarray, k: int, key: jax.Array) -> np.ndarray:
+    """``k`` rows of ``pool`` drawn without replacement, fixed by ``key`` (the unique-
+    pattern sweep of the paper's Fig. 5b).
+
+    The draws of one key are nested: the rows for a smaller ``k`` are among those for a
+    larger one (the first ``k`` of one permutation), so a sweep over ``k`` adds patterns
+    rather than swapping them. The rows keep the pool's order.
+
+    Args:
+      pool: unique patterns, [P, n].
+      k: how many to keep, >= 1; ``k >= P`` keeps the whole pool.
+      key: fixes the draw.
+
+    Returns:
+      the kept rows, [min(k, P), n], same dtype.
+    """
+    pool = np.asarray(pool)
+    if isinstance(k, bool) or int(k) != k or k < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    if pool.ndim != 2:
+        raise ValueError(f"pool must be [P, n], got shape {pool.shape}")
+    if k >= pool.shape[0]:
+        return pool.copy()
+    order = np.asarray(jax.random.permutation(key, pool.shape[0]))
+    return pool[np.sort(order[: int(k)])]
+
+
+def angle_to_views(view, cfg: PatternConfig = PatternConfig()) -> float:
+    """Degrees between the direction of ``view`` (azimuth, elevation, degrees) and the
+    nearest of the views ``cfg`` collects its patterns from: how far an evaluation view
+    is from every training view (0 for a training view)."""
+
+    def unit(az, el):
+        az, el = np.radians(az), np.radians(el)
+        return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+
+    v = unit(*np.asarray(view, np.float64))
+    train_dirs = unit(*sphere_views(cfg.views).T)
+    return float(np.degrees(np.arccos(np.clip(train_dirs @ v, -1.0, 1.0)).min()))
+
+
 # --------------------------------------------------------------------------- test cases
 
 SPLITS = ("train", "validation", "test")

@@ -177,3 +177,36 @@ def network_quality(model, volume, palette: Palette, cfg: QualityConfig = Qualit
     return {"psnr_median": float(np.median(p)), "psnr_min": float(p.min()),
             "ssim_median": float(np.median(s)), "ssim_min": float(s.min()),
             "images": scores, "config": dataclasses.asdict(cfg)}
+
+
+# --------------------------------------------------------------------------- sweeps
+
+def plateau(values, scores, tol_db: float = 0.5) -> dict:
+    """Where a sweep's quality plateaus: the smallest of ``values`` whose score is at
+    most ``tol_db`` below the best score (the rule of the Fig. 5 and model-size sweeps,
+    with scores the median PSNR in dB and values the test cases, unique patterns or
+    parameter counts). NaN scores are left out.
+
+    Returns:
+      dict with ``value`` and ``score`` (the plateau point), ``best_value`` and
+      ``best_score`` (the best score, at its smallest value) and ``tol_db``.
+    """
+    v = np.asarray(values, np.float64)
+    s = np.asarray(scores, np.float64)
+    if v.shape != s.shape or v.ndim != 1:
+        raise ValueError(f"values and scores must be 1-D and of one length, got {v.shape} "
+                         f"and {s.shape}")
+    if not tol_db >= 0:
+        raise ValueError(f"tol_db must be >= 0, got {tol_db}")
+    ok = ~np.isnan(s)
+    if not ok.any():
+        raise ValueError("no score to find a plateau in")
+    idx = np.flatnonzero(ok)
+    best = float(s[idx].max())
+    at_best = idx[s[idx] == best]
+    near = idx[s[idx] >= best - tol_db]
+    i = near[np.argmin(v[near])]
+    b = at_best[np.argmin(v[at_best])]
+    given = np.asarray(values)  # the values as given (ints stay ints)
+    return {"value": given[i].item(), "score": float(s[i]), "best_value": given[b].item(),
+            "best_score": best, "tol_db": float(tol_db)}

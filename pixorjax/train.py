@@ -286,6 +286,61 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
     return nnx.merge(graphdef, best[0], best[1], rest), history
 
 
+def precompile(pool, model_cfg: ModelConfig, cfg: TrainConfig) -> float:
+    """Compile what :func:`train` will run for ``(pool, model_cfg, cfg)`` — the training
+    step and the validation sum for every batch shape of the run, and the epoch
+    shuffle — so that the run's training seconds hold no compilation (XLA compiles once
+    per shape, and the last batch of a split usually has its own). :func:`train` reuses
+    the compiled programs (:func:`_train_fns` is cached per model configuration).
+    Nothing of the run changes.
+
+    Returns:
+      the seconds it took (mostly compilation; about zero when all is compiled already).
+    """
+    t0 = time.perf_counter()
+    pool_j = jnp.asarray(data.trim(np.asarray(pool)))
+    k_init, k_data, k_shuffle = _keys(cfg.seed)
+    _, p_pix, p_op, rest = _split(create_model(model_cfg, k_init))
+    adam = optax.inject_hyperparams(optax.adam)
+    o_pix = adam(learning_rate=cfg.lr_pixornet).init(p_pix)
+    o_op = adam(learning_rate=cfg.lr_opnet).init(p_op)
+    step, evaluate = _train_fns(model_cfg)
+
+    def one_per_shape(split, shuffle_key=None):  # the run's own id batches, one per shape
+        shapes = {}
+        for ids in data.batch_ids(cfg.num_cases, split, cfg.batch, shuffle_key=shuffle_key):
+            shapes.setdefault(ids.shape, ids)
+        return shapes.values()
+
+    for ids in one_per_shape("train", jax.random.fold_in(k_shuffle, 0)):
+        state = (p_pix, p_op, o_pix, o_op)
+        for _ in range(2):  # fresh state, then a step's outputs (their types may differ)
+            out = step(state[0], state[1], rest, state[2], state[3], k_data, ids, pool_j)
+            state = jax.block_until_ready(out[:4])
+    for ids in one_per_shape("validation"):
+        for params in ((p_pix, p_op), state[:2]):
+            jax.block_until_ready(evaluate(*params, rest, k_data, ids, pool_j))
+    return time.perf_counter() - t0
+
+
+def stop_reason(history, cfg: TrainConfig) -> str:
+    """Why a run of :func:`train` with ``cfg`` ended after ``history``, replaying its
+    early-stopping rule on the validation losses: "early_stopping" (``patience`` epochs
+    without an improvement of at least ``min_delta``), "epochs" (``cfg.epochs`` reached)
+    or "max_time" (the ``max_time_s`` budget; "interrupted" when there is none)."""
+    best, stale = math.inf, 0
+    for rec in history:
+        if rec["val_loss"] < best - cfg.min_delta:
+            best, stale = rec["val_loss"], 0
+        else:
+            stale += 1
+    if history and stale >= cfg.patience:
+        return "early_stopping"
+    if len(history) >= cfg.epochs:
+        return "epochs"
+    return "max_time" if cfg.max_time_s is not None else "interrupted"
+
+
 def _set_lr(opt_state, lr: float):
     hp = dict(opt_state.hyperparams)
     hp["learning_rate"] = jnp.asarray(lr, jnp.asarray(hp["learning_rate"]).dtype)

@@ -107,3 +107,37 @@ def test_splits_and_batches(scene, pool):
         data.split_ids(60, "dev")
     with pytest.raises(ValueError, match="align"):
         data.PatternConfig(align="middle")
+
+
+def test_subsample_patterns_is_seeded_nested_and_within_the_pool(pool):
+    key = jax.random.key(11)
+    k = pool.shape[0] // 3
+    got = data.subsample_patterns(pool, k, key)
+    assert got.dtype == pool.dtype and got.shape == (k, pool.shape[1])
+    # Rows of the pool, each once, in the pool's (sorted) order.
+    idx = [int(np.flatnonzero((pool == row).all(1))[0]) for row in got]
+    assert idx == sorted(set(idx))
+    np.testing.assert_array_equal(got, data.subsample_patterns(pool, k, key))
+    other = data.subsample_patterns(pool, k, jax.random.key(12))
+    assert not np.array_equal(got, other)
+    # Nested: a smaller draw of the same key is a subset of a larger one.
+    small = data.subsample_patterns(pool, k // 2, key)
+    assert {r.tobytes() for r in small} <= {r.tobytes() for r in got}
+    np.testing.assert_array_equal(data.subsample_patterns(pool, pool.shape[0] + 5, key), pool)
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="positive integer"):
+            data.subsample_patterns(pool, bad, key)
+
+
+def test_angle_to_views():
+    cfg = data.PatternConfig(views=24)
+    for az, el in pj.sphere_views(24)[[0, 7, 23]]:
+        assert data.angle_to_views((az, el), cfg) < 1e-5
+        # A view 360 degrees round is the same direction.
+        assert data.angle_to_views((az + 360.0, el), cfg) < 1e-5
+    # One view at the north pole: the angle is 90 - elevation.
+    one = data.PatternConfig(views=1)
+    el0 = float(pj.sphere_views(1)[0, 1])
+    np.testing.assert_allclose(data.angle_to_views((123.0, 89.999), one), 89.999 - el0,
+                               atol=1e-3)
+    assert data.angle_to_views((30.0, 20.0), cfg) > 5  # the evaluation view of the sweeps

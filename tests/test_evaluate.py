@@ -120,3 +120,24 @@ def test_network_quality_scores_against_exact_dvr(setup):
     np.testing.assert_allclose(got["images"][1]["psnr"], pj.psnr(ref, img), rtol=1e-6)
     assert got["psnr_min"] <= got["psnr_median"] and np.isfinite(got["psnr_min"])
     assert -1 <= got["ssim_min"] <= got["ssim_median"] <= 1
+
+
+def test_plateau_is_the_smallest_value_within_the_tolerance_of_the_best():
+    got = evaluate.plateau([1000, 3000, 10000, 30000], [30.0, 33.0, 34.8, 35.0], 0.5)
+    assert got == {"value": 10000, "score": 34.8, "best_value": 30000, "best_score": 35.0,
+                   "tol_db": 0.5}
+    assert isinstance(got["value"], int)
+    # Order of the points does not matter; the smallest value wins among ties.
+    got = evaluate.plateau([40, 10, 20, 30], [36.0, 30.0, 36.0, 35.9], 0.0)
+    assert (got["value"], got["best_value"]) == (20, 20)
+    assert evaluate.plateau([40, 10, 20, 30], [36.0, 30.0, 36.0, 35.9], 0.1)["value"] == 20
+    assert evaluate.plateau([40, 10, 20, 30], [36.0, 30.0, 36.0, 35.9], 6.0)["value"] == 10
+    # NaN scores are left out; a lone point is its own plateau.
+    assert evaluate.plateau([1, 2, 3], [np.nan, 20.0, 19.8], 0.5)["value"] == 2
+    assert evaluate.plateau(np.array([5.0]), [12.0])["value"] == 5.0
+    with pytest.raises(ValueError, match="length"):
+        evaluate.plateau([1, 2], [1.0])
+    with pytest.raises(ValueError, match="no score"):
+        evaluate.plateau([1, 2], [np.nan, np.nan])
+    with pytest.raises(ValueError, match="tol_db"):
+        evaluate.plateau([1, 2], [1.0, 2.0], -0.1)

@@ -41,6 +41,7 @@ def test_training_lowers_the_loss(trained):
     assert len(hist) == TCFG.epochs
     assert hist[-1]["train_loss"] < 0.7 * hist[0]["train_loss"]
     assert min(h["val_loss"] for h in hist) < hist[0]["val_loss"]
+    assert train.stop_reason(hist, TCFG) == "epochs"
 
 
 def test_checkpoint_round_trip_and_refusal(setup, trained):
@@ -126,6 +127,28 @@ def test_callback_records_and_early_stopping(setup):
     assert [h["extra"] for h in hist] == [0, 2, 4]
     assert [h["lr_scale"] for h in hist] == [1.0, 0.5, 0.25]  # reduce on plateau
     assert all(h["seconds"] > 0 for h in hist) and hist[-1]["steps"] == 3 * 4
+    assert train.stop_reason(hist, cfg) == "early_stopping"
+    # A time budget that ends the run before the patience runs out.
+    timed = train.TrainConfig(**{**cfg.__dict__, "max_time_s": 1e-9})
+    _, hist = train.train(pool, mcfg, timed, metadata=meta, progress=False)
+    assert len(hist) == 1 and train.stop_reason(hist, timed) == "max_time"
+
+
+def test_stop_reason_replays_the_early_stopping_rule():
+    cfg = train.TrainConfig(epochs=6, patience=2, min_delta=0.1)
+
+    def hist(*vals):
+        return [{"val_loss": v} for v in vals]
+
+    # 0.45 and 0.44 improve on 0.5 by less than min_delta: two stale epochs.
+    assert train.stop_reason(hist(1.0, 0.5, 0.45, 0.44), cfg) == "early_stopping"
+    assert train.stop_reason(hist(1.0, 0.5, 0.45), cfg) == "interrupted"
+    timed = train.TrainConfig(**{**cfg.__dict__, "max_time_s": 60.0})
+    assert train.stop_reason(hist(1.0, 0.5, 0.45), timed) == "max_time"
+    assert train.stop_reason(hist(1.0, 0.8, 0.6, 0.4, 0.2, 0.05), cfg) == "epochs"
+    # Stale counting restarts after an improvement.
+    assert train.stop_reason(hist(1.0, 0.95, 0.5, 0.45), timed) == "max_time"
+    assert train.stop_reason([], timed) == "max_time"
 
 
 def pj_state(model):
@@ -175,3 +198,29 @@ def test_value_aware_run_round_trip(tmp_path):
     assert (step, align) == (1.0, "first")
     with pytest.raises(ValueError, match="does not match"):
         train.load_run(tmp_path / "run", pj.make_scene("tooth", resolution=18, seed=0))
+
+
+def test_precompile_leaves_nothing_to_compile_in_the_run(setup):
+    _, _, pool, mcfg, meta = setup
+    # 1300 cases: train 866 = 4 x 200 + 66, validation 217 = 200 + 17 (new shapes).
+    cfg = train.TrainConfig(**{**TCFG.__dict__, "num_cases": 1300, "epochs": 2})
+    assert train.precompile(pool, mcfg, cfg) > 0
+    compiles = []
+
+    def listen(event, seconds, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(seconds)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        model, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == [] and len(hist) == 2
+    # The run is the one without precompiling (same seed, same weights).
+    train._train_fns.cache_clear()
+    again, hist2 = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
+    assert [h["val_loss"] for h in hist] == [h["val_loss"] for h in hist2]
+    for x, y in zip(jax.tree.leaves(pj_state(model)), jax.tree.leaves(pj_state(again)),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

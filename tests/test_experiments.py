@@ -1,0 +1,71 @@
+"""experiments/run_all.py: its config, and that every call it makes parses in the script
+it calls (so the driver cannot drift from the scripts). Nothing is run here: the scripts
+are the benchmarks, ``run_all.py --quick`` their smoke run."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import pytest
+
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+sys.path.insert(0, str(EXPERIMENTS))
+
+import run_all  # noqa: E402
+
+from pixorjax.cli import build_parser as cli_parser  # noqa: E402
+
+
+def _parser_of(fn):
+    """The argparse parser behind a script's ``main`` (or the pixorjax CLI's)."""
+    if fn is run_all.pixorjax_main:
+        return cli_parser()
+    return sys.modules[fn.__module__].build_parser()
+
+
+def test_overrides_parse_each_field_type():
+    cfg = run_all.apply_overrides(run_all.RunAllConfig(), [
+        "tfs=7", "train_minutes=0.5", "volumes=scene:tooth", "smoke=true"])
+    assert (cfg.tfs, cfg.train_minutes, cfg.volumes, cfg.smoke) == (7, 0.5, "scene:tooth", True)
+    assert run_all.apply_overrides(cfg, ["smoke=0"]).smoke is False
+
+
+@pytest.mark.parametrize("pair", ["tfs", "nope=3", "tfs=many", "smoke=maybe"])
+def test_bad_override_names_it(pair):
+    with pytest.raises(SystemExit, match="--set"):
+        run_all.apply_overrides(run_all.RunAllConfig(), [pair])
+
+
+@pytest.mark.parametrize("quick", [False, True])
+@pytest.mark.parametrize("step", [s for s in run_all.STEPS if s != "train"])
+def test_every_call_parses_in_its_script(step, quick, tmp_path):
+    cfg = run_all.RunAllConfig(**run_all.QUICK) if quick else run_all.RunAllConfig()
+    cfg = dataclasses.replace(cfg, runs=str(tmp_path / "runs"), results=str(tmp_path / "r"))
+    calls = run_all.step_calls(step, cfg)
+    assert calls
+    for label, fn, argv in calls:
+        args = _parser_of(fn).parse_args(argv)  # SystemExit(2) on any drift
+        if "--results" in argv:
+            assert str(args.results) == cfg.results, label
+        if quick and "--size" in argv:
+            assert args.size <= 64, label  # the smoke run stays small
+
+
+def test_train_step_trains_only_volumes_without_a_run(tmp_path):
+    runs = tmp_path / "runs"
+    ckpt = runs / "scene_tooth" / "checkpoint"
+    ckpt.mkdir(parents=True)
+    (ckpt / "config.json").write_text("{}")
+    cfg = dataclasses.replace(run_all.RunAllConfig(), runs=str(runs),
+                              volumes="scene:tooth,scene:vertebra", train_minutes=2.0)
+    calls = run_all.step_calls("train", cfg)
+    assert [label for label, _, _ in calls] == ["pixorjax train scene:vertebra"]
+    args = cli_parser().parse_args(calls[0][2])
+    assert args.max_minutes == 2.0 and args.out == str(runs / "scene_vertebra")
+
+
+def test_unknown_step_is_refused(capsys):
+    with pytest.raises(SystemExit, match="--only"):
+        run_all.main(["--only", "cluster,paint"])
