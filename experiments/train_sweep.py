@@ -362,8 +362,36 @@ def _sweep_header(args, pcfg, pool, pattern_s, cfg, ecfg) -> dict:
         "points": []}
 
 
+_SAME = ("minutes_each", "seed", "scene", "patterns", "eval", "model")  # for --append
+
+
+def _start_points(args, out, name, free=()):
+    """--append: the points of the existing ``name`` (measured with the same settings;
+    ``free`` lists the train settings the sweep varies), else none."""
+    old = _load(name) if args.append else None
+    if not old:
+        return
+    diff = [k for k in _SAME if old.get(k) != json.loads(json.dumps(out.get(k)))]
+    diff += [f"train.{k}" for k, v in json.loads(json.dumps(out["train"])).items()
+             if k not in free and old["train"].get(k) != v]
+    if diff:
+        raise SystemExit(f"--append: {RESULTS / name} was measured with other settings "
+                         f"({', '.join(diff)})")
+    out["points"] = old["points"]
+    print(f"  --append: {len(old['points'])} points of {RESULTS / name} kept", flush=True)
+
+
+def _have(out, **values) -> bool:
+    """Whether a point with these values is measured already (--append skips it)."""
+    found = any(all(p.get(k) == v for k, v in values.items()) for p in out["points"])
+    if found:
+        print(f"  {values}: measured already, skipped", flush=True)
+    return found
+
+
 def _finish_point(out, name, key):
     """Plateau over the points so far (values ``key``), peak memory, then the JSON."""
+    out["points"].sort(key=lambda p: p[key])
     pts = out["points"]
     out["plateau"] = evaluate.plateau([p[key] for p in pts], [p["psnr_median"] for p in pts],
                                       out["tol_db"])
@@ -387,7 +415,10 @@ def cmd_cases(args):
     pts = _points(args)
     print(f"{vol.name}: {len(pool)} unique patterns, n = {pool.shape[1]}; "
           f"test cases {pts}", flush=True)
+    _start_points(args, out, "train_cases.json", free=("num_cases",))
     for i, num in enumerate(pts):
+        if _have(out, num_cases=num):
+            continue
         print(f"[{i + 1}/{len(pts)}] {num} test cases", flush=True)
         cfg = dataclasses.replace(cfg0, num_cases=num)
         res = _point(vol, pal, pool, mcfg, cfg, ecfg, pcfg.step)
@@ -412,7 +443,10 @@ def cmd_patterns(args):
     pts = _points(args)
     print(f"{vol.name}: {len(full)} unique patterns, n = {full.shape[1]}; {num} test "
           f"cases; patterns {pts}", flush=True)
+    _start_points(args, out, "train_patterns.json")
     for i, k in enumerate(pts):
+        if _have(out, requested=k or "all"):
+            continue
         pool = data.subsample_patterns(full, k or len(full), key)
         print(f"[{i + 1}/{len(pts)}] {len(pool)} unique patterns", flush=True)
         res = _point(vol, pal, pool, mcfg, cfg, ecfg, pcfg.step)
@@ -433,7 +467,10 @@ def cmd_models(args):
     pts = _points(args)
     print(f"{vol.name}: {len(pool)} unique patterns, n = {pool.shape[1]}; {num} test "
           f"cases; {len(pts)} models", flush=True)
+    _start_points(args, out, "train_models.json")
     for i, (w, ow) in enumerate(pts):
+        if _have(out, widths=list(w), opnet_widths=list(ow)):
+            continue
         mcfg = ModelConfig(groups=pal.num_groups, samples=pool.shape[1], widths=w,
                            opnet_widths=ow)
         print(f"[{i + 1}/{len(pts)}] PixOrNet {w} (latent {w[-1]}), OpNet {ow}", flush=True)
@@ -753,6 +790,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training seed, pattern subsample and evaluation TFs (default 0)")
     g.add_argument("--quick", action="store_true",
                    help="a smoke run: three tiny points, small caps, small evaluation")
+    g.add_argument("--append", action="store_true",
+                   help="keep the points of the existing JSON (same settings) and measure "
+                        "only the new ones")
     g = p.add_argument_group("tables (Tables 2-3 of trained run folders)")
     g.add_argument("--volumes", default=None,
                    help="comma-separated volumes (default: cluster_eval.py's seven)")
