@@ -11,6 +11,7 @@ is fitted per view (setup, reported apart in ``setup_s``).
 
   .venv/bin/python experiments/superres_eval.py [--volumes A,B] [--scales 2,4] [--size 256]
       [--views 10 --tfs 2] [--train-steps 2000 --train-time 600] [--features histogram]
+  .venv/bin/python experiments/superres_eval.py --report [--size 256]   # the table
 
 Writes results/superres/<run>_<size>.json, <run>_<size>_fig6_latency.png and
 <run>_<size>_fig7_comparison.png. Every number is measured in the run on this machine
@@ -125,9 +126,37 @@ def run_volume(name: str, args, log) -> dict:
     return report
 
 
+def report(results: Path, size: int) -> str:
+    """The latency and quality table over every results/superres/<run>_<size>.json, as
+    markdown (medians over the view/TF pairs)."""
+    import json
+
+    lines = ["| volume | x | pairs | full DVR | (a) ray-cast | (a) cached | (b) cluster | "
+             "(b) rays of the pattern's | (a) / (b) | SR | total (a) | total (b) | "
+             "PSNR SR(a) | PSNR SR(b) | PSNR bicubic(a) | SSIM SR(a) / SR(b) |",
+             "|---" * 16 + "|"]
+    for path in sorted(results.glob(f"*_{size}.json")):
+        r = json.loads(path.read_text())
+        for s, sm in r["summary"].items():
+            t, sc, ry = sm["median_time_s"], sm["median_scores"], sm["median_rays"]
+            lines.append(
+                f"| {Path(r['volume']).name} | {s} | {sm['pairs']} | {1e3 * t['full_dvr']:.1f} | "
+                f"{1e3 * t['partial_a_dvr']:.1f} | {1e3 * t['partial_a_cached']:.2f} | "
+                f"{1e3 * t['partial_b_cluster']:.2f} | {ry['cast_b']:.0f} of "
+                f"{ry['pattern_foreground']:.0f} | "
+                f"{t['partial_a_dvr'] / t['partial_b_cluster']:.1f} | {1e3 * t['sr']:.1f} | "
+                f"{1e3 * t['total_a_dvr']:.1f} | {1e3 * t['total_b_cluster']:.1f} | "
+                f"{sc['sr_a']['psnr']:.2f} | {sc['sr_b']['psnr']:.2f} | "
+                f"{sc['bicubic_a']['psnr']:.2f} | {sc['sr_a']['ssim']:.3f} / "
+                f"{sc['sr_b']['ssim']:.3f} |")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     tc, nc = S.SRTrainConfig(), S.SRConfig()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--report", action="store_true",
+                    help="print the table of the results of --size and stop")
     ap.add_argument("--volumes", default=",".join(DEFAULT),
                     help="scene:NAME or a file name in shared/volumes, comma-separated")
     ap.add_argument("--scales", default="2,4")
@@ -168,6 +197,9 @@ def main(argv=None) -> None:
     ce.apply_root_options(args)
     args.sr_root = args.sr_root or ce.RUNS
     args.results = ce.RESULTS / "superres"
+    if args.report:
+        print(report(args.results, args.size))
+        return
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.scales = [int(s) for s in args.scales.split(",") if s]
     args.train_time = args.train_time or None

@@ -530,6 +530,10 @@ def _plot_fig5():
         tw.set_ylabel("training time (min)", color="tab:red")
         tw.tick_params(axis="y", colors="tab:red")
         tw.set_ylim(bottom=0)
+        from matplotlib.ticker import NullFormatter
+
+        for a_ in (ax, tw):  # decades only: the minor labels of 2e4, 3e4, ... overlap
+            a_.xaxis.set_minor_formatter(NullFormatter())
         fixed = (f"all {d['unique_patterns']:,} patterns" if key == "num_cases"
                  else f"{d['train']['num_cases']:,} test cases")
         ax.set_title(f"({tag}) {d['scene']}, {fixed}; {d['eval']['tfs']} TFs, "
