@@ -1,6 +1,13 @@
 """pixorjax: exact, differentiable direct volume rendering with colour groups in JAX,
 and fast transfer-function re-rendering by ray classification (PixOrNet+OpNet)."""
 
+from pixorjax.applications import (
+    ClusteredView,
+    ClusterSettings,
+    cluster_view_for,
+    explore_tf,
+    slic_view_for,
+)
 from pixorjax.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
 from pixorjax.cluster import cluster_rays, make_cluster_render_fns
 from pixorjax.compress import (
@@ -24,7 +31,8 @@ from pixorjax.dvr import (
     trilinear,
 )
 from pixorjax.evaluate import make_network_render_fn
-from pixorjax.image import psnr, save_png, ssim
+from pixorjax.fit import FitFns, fit_tf, make_fit_fns
+from pixorjax.image import over_background, psnr, save_png, ssim
 from pixorjax.models import ModelConfig, PixOrOpNet, create_model
 from pixorjax.pipeline import EvalConfig, evaluate_view
 from pixorjax.readers import load_volume
@@ -58,6 +66,7 @@ from pixorjax.tf import (
     default_palette,
     gaussian_tf,
     group_mean_alpha,
+    group_tf,
     load_paraview_colors,
     load_tf,
     make_tf,
@@ -70,23 +79,28 @@ from pixorjax.volume import Volume, VolumeError, volume_from_array
 __version__ = "0.1.0"
 
 __all__ = [
-    "Camera", "CodecError", "EvalConfig", "ForegroundSamples", "ModelConfig", "Palette",
+    "Camera", "ClusterSettings", "ClusteredView", "CodecError", "EvalConfig", "FitFns",
+    "ForegroundSamples", "ModelConfig", "Palette",
     "PatternConfig", "PixOrOpNet",
     "Rays", "RenderConfig", "SCENE_NAMES", "SRConfig", "SRNet", "SRTrainConfig", "TrainConfig",
     "TransferFunction", "ViewSamples",
-    "Volume", "VolumeError", "classify", "cluster_ids", "cluster_rays", "collect_patterns",
+    "Volume", "VolumeError", "classify", "cluster_ids", "cluster_rays", "cluster_view_for",
+    "collect_patterns",
     "composite",
     "create_model", "create_sr", "decode_image", "decode_stream", "encode_image",
     "encode_stream",
-    "evaluate_view",
-    "default_palette", "eq4_transmittance", "fast_pow", "foreground", "gaussian_tf",
-    "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "intersect_box",
+    "evaluate_view", "explore_tf",
+    "default_palette", "eq4_transmittance", "fast_pow", "fit_tf", "foreground", "gaussian_tf",
+    "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "group_tf",
+    "intersect_box",
     "load_checkpoint", "load_paraview_colors", "load_run", "load_sr", "load_tf", "load_volume",
     "make_contributions_fn",
-    "make_cluster_render_fns", "make_network_render_fn", "make_partial_cluster_fn",
+    "make_cluster_render_fns", "make_fit_fns", "make_network_render_fn",
+    "make_partial_cluster_fn",
     "make_partial_exact_fn",
     "make_recomposite_fn", "make_render_fn", "make_render_rays_fn", "make_sample_fn", "make_scene",
-    "make_tf", "psnr", "random_tf", "recolor", "render", "rgba_to_ids", "save_png", "save_tf",
+    "make_tf", "over_background", "psnr", "random_tf", "recolor", "render", "rgba_to_ids",
+    "save_png", "save_tf", "slic_view_for",
     "sphere_views", "ssim", "to_rgba", "train_sr", "train_volume", "trilinear",
     "volume_from_array",
 ]

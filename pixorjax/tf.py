@@ -180,6 +180,61 @@ def make_tf(palette: Palette, alpha_range=None, control=None, *, control_points:
     return tf
 
 
+def group_tf(base, colors=None, opacities=None) -> TransferFunction:
+    """A TF set group by group (what the TF explorer's colour and opacity controls give).
+
+    Args:
+      base: a :class:`Palette` (its edges and colours, with :func:`make_tf`'s default
+        opacities) or a :class:`TransferFunction` (everything not replaced is kept).
+      colors: RGB per group, float in [0, 1], [m, 3]; or m colour strings that matplotlib
+        reads (``"#1f77b4"``, ``"tab:red"``, as an ipywidgets ColorPicker gives); None
+        keeps ``base``'s.
+      opacities: float in [0, 1] per group: [m], a constant opacity inside each group;
+        or [m, 2], each group's opacity range (a, b), the base's opacity shape inside the
+        group kept (a linear ramp from a to b for a Palette); None keeps ``base``'s.
+
+    Returns:
+      a validated TransferFunction with ``base``'s edges.
+
+    Raises ValueError, naming the argument, for a wrong shape, an unreadable colour or a
+    value outside [0, 1].
+    """
+    if isinstance(base, Palette):
+        tf = make_tf(base)
+    elif isinstance(base, TransferFunction):
+        check_tf(base, what="base")
+        tf = base
+    else:
+        raise ValueError(f"base must be a Palette or a TransferFunction, got {type(base).__name__}")
+    m = tf.num_groups
+    if colors is not None:
+        if len(colors) and all(isinstance(c, str) for c in colors):
+            from matplotlib.colors import to_rgb
+
+            try:
+                colors = [to_rgb(c) for c in colors]
+            except ValueError as err:
+                raise ValueError(f"colors: {err}") from None
+        c = np.asarray(colors, np.float64)
+        if c.shape != (m, 3):
+            raise ValueError(f"colors: need RGB for each of the {m} groups, shape [{m}, 3], "
+                             f"got shape {c.shape}")
+        if not np.all(np.isfinite(c)) or c.min() < 0 or c.max() > 1:
+            raise ValueError("colors: values must be finite and within [0, 1]")
+        tf = tf.replace(colors=jnp.asarray(c, jnp.float32))
+    if opacities is not None:
+        o = np.asarray(opacities, np.float64)
+        if o.shape == (m,):
+            o = np.stack([o, o], axis=-1)
+        elif o.shape != (m, 2):
+            raise ValueError(f"opacities: need one opacity per group [{m}] or a range per "
+                             f"group [{m}, 2], got shape {o.shape}")
+        if not np.all(np.isfinite(o)) or o.min() < 0 or o.max() > 1:
+            raise ValueError("opacities: values must be finite and within [0, 1]")
+        tf = tf.replace(alpha_range=jnp.asarray(o, jnp.float32))
+    return tf
+
+
 def check_tf(tf: TransferFunction, *, what: str = "transfer function") -> None:
     """Validate shapes and ranges (host-side; call outside jit)."""
     m = tf.colors.shape[0] if tf.colors.ndim == 2 else -1
