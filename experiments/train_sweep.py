@@ -316,6 +316,22 @@ def _progress(every_s: float):
     return cb
 
 
+def _untrained(vol, pal, mcfg, ecfg, seed) -> dict:
+    """The reference of zero training: PSNR after ray classification with the latents of
+    the freshly initialised model (what training adds is measured against this)."""
+    from pixorjax.models import create_model
+
+    print("untrained model (initialisation only)", flush=True)
+    model = create_model(mcfg, train._keys(seed)[0])  # the init of every trained point
+    rep = pipeline.evaluate_view(model, vol, pal, ecfg,
+                                 log=lambda line: print("   ", line, flush=True))
+    s = pipeline.summary(rep)["pixornet"]
+    print(f"  untrained: PSNR median {s['psnr']['median']:.2f} dB", flush=True)
+    return {"psnr_median": s["psnr"]["median"], "psnr_p5": s["psnr"]["p5"],
+            "psnr_min": s["psnr"]["min"], "ssim_median": s["ssim"]["median"],
+            "psnr": rep["methods"]["pixornet"]["psnr"]}
+
+
 def _point(vol, pal, pool, mcfg, cfg, ecfg, step) -> dict:
     """Train one point of a sweep and score it after ray classification. XLA compiles
     first (train.precompile, timed apart), so the training seconds and the --minutes cap
@@ -416,6 +432,12 @@ def cmd_cases(args):
     print(f"{vol.name}: {len(pool)} unique patterns, n = {pool.shape[1]}; "
           f"test cases {pts}", flush=True)
     _start_points(args, out, "train_cases.json", free=("num_cases",))
+    if args.untrained:
+        out["untrained"] = _untrained(vol, pal, mcfg, ecfg, args.seed)
+        if out["points"]:  # the plateau too (--append with every point measured)
+            _finish_point(out, "train_cases.json", "num_cases")
+        else:
+            _write("train_cases.json", out, show=False)
     for i, num in enumerate(pts):
         if _have(out, num_cases=num):
             continue
@@ -622,6 +644,10 @@ def _report_sweeps():
         _table(["test cases", "train cases"] + COMMON, _sweep_rows(
             cs, lambda p: [f"{p['num_cases']:,}", f"{p['train_cases']:,}"]))
         _plateau_line(cs, "test cases", lambda v: f"{v:,}", "num_cases")
+        if "untrained" in cs:
+            u = cs["untrained"]
+            print(f"Zero training (the initialised model's latents): PSNR median "
+                  f"{u['psnr_median']:.2f} dB, 5th percentile {u['psnr_p5']:.2f} dB.\n")
     ps = _load("train_patterns.json")
     if ps and ps["points"]:
         print(f"Fig. 5b, unique patterns ({ps['scene']}, of {ps['unique_patterns']:,}; "
@@ -794,6 +820,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training seed, pattern subsample and evaluation TFs (default 0)")
     g.add_argument("--quick", action="store_true",
                    help="a smoke run: three tiny points, small caps, small evaluation")
+    g.add_argument("--untrained", action="store_true",
+                   help="cases: also score the untrained model (zero training)")
     g.add_argument("--append", action="store_true",
                    help="keep the points of the existing JSON (same settings) and measure "
                         "only the new ones")
