@@ -106,8 +106,8 @@ def run_volume(name: str, args, log) -> dict:
     report.update(volume=volume.name, run=run, features=args.features, sr=sr_info,
                   seconds=time.perf_counter() - t0, machine=machine_info(),
                   peak_rss_mb=peak_rss_mb())
-    out = args.results / f"{run}_{args.size}"
-    _write(out.with_suffix(".json"), report)
+    out = args.results / f"{_stem(name)}_{args.size}"  # the names cluster_eval gives
+    _write(Path(f"{out}.json"), report)
     if report["pairs"]:
         title = f"{volume.name}, {args.size}x{args.size}, {len(report['pairs'])} view/TF pairs"
         for p in (S.plot_latency(report["summary"], Path(f"{out}_fig6_latency.png"), title),
