@@ -50,16 +50,20 @@ RATIOS = (0.02, 0.05, 0.15, 0.3)  # with the main 8.5%: Fig. 4's 2-30%
 SPREADS = (0.0, 0.25, 0.5, 1.0)
 
 
-def _spec(name: str) -> str:
-    return name if name.startswith("scene:") else str(VOLUMES / name)
+def _spec(name: str, volumes: Path | None = None) -> str:
+    """A volume argument as pixorjax.load_volume takes it (files are in ``volumes``,
+    default VOLUMES)."""
+    return name if name.startswith("scene:") else str((volumes or VOLUMES) / name)
 
 
-def _run_folder(name: str) -> Path:
+def _run_folder(name: str, runs: Path | None = None) -> Path:
+    """The run folder of a volume argument in ``runs`` (default RUNS)."""
+    runs = runs or RUNS
     for cand in (_stem(name), name.replace(":", "_"), name.removesuffix(".raw")):
-        if (RUNS / cand / "checkpoint" / "config.json").is_file():
-            return RUNS / cand
-    out = RUNS / _stem(name)
-    raise FileNotFoundError(f"no trained model for {name} in {RUNS} (train one with "
+        if (runs / cand / "checkpoint" / "config.json").is_file():
+            return runs / cand
+    out = runs / _stem(name)
+    raise FileNotFoundError(f"no trained model for {name} in {runs} (train one with "
                             f"'pixorjax train {_spec(name)} --out {out}')")
 
 

@@ -33,7 +33,6 @@ import argparse
 import contextlib
 import dataclasses
 import io
-import json
 import os
 import sys
 import time
@@ -168,14 +167,11 @@ def step_calls(step: str, cfg: RunAllConfig) -> list[tuple[str, object, list[str
         calls = []
         for name in _volumes(cfg):
             try:  # a run folder already there: its model is used as it is
-                cluster_eval.apply_root_options(argparse.Namespace(
-                    runs=Path(cfg.runs), results=Path(cfg.results),
-                    volumes_dir=Path(cfg.volumes_dir)))
-                cluster_eval._run_folder(name)
+                cluster_eval._run_folder(name, Path(cfg.runs))
                 continue
             except FileNotFoundError:
                 pass
-            spec = name if name.startswith("scene:") else str(Path(cfg.volumes_dir) / name)
+            spec = cluster_eval._spec(name, Path(cfg.volumes_dir))
             out = str(Path(cfg.runs) / cluster_eval._stem(name))
             calls.append((f"pixorjax train {name}", pixorjax_main,
                           ["train", spec, "--out", out, "--max-minutes", str(cfg.train_minutes),
@@ -222,13 +218,6 @@ def step_calls(step: str, cfg: RunAllConfig) -> list[tuple[str, object, list[str
     raise ValueError(f"unknown step {step!r}; steps: {', '.join(STEPS)}")
 
 
-def _write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="the smoke run (minutes)")
@@ -273,7 +262,7 @@ def main(argv=None) -> int:
                 print(buf.getvalue(), flush=True)
             manifest["steps"].append(record)
             manifest["seconds"] = time.perf_counter() - t_all
-            _write_json(path, manifest)
+            cluster_eval._write(path, manifest)  # atomic, after every call
             print(f"#### {label}: {record['status']} in {record['seconds']:.0f} s", flush=True)
     if report_md:
         md = results / "report.md"

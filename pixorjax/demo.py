@@ -252,9 +252,7 @@ def demo_model(cfg: DemoConfig, volume, palette, out_dir: Path, log=print):
     """
     meta = train.scene_metadata(volume, palette, cfg.step)
     if cfg.model is not None:
-        path = Path(cfg.model)
-        if (path / "checkpoint" / "config.json").is_file():
-            path = path / "checkpoint"
+        path = train.checkpoint_folder(cfg.model)
         model, conf = train.load_checkpoint(path, meta)
         log(f"model: {path}")
         return model, {"source": str(path), "trained_here": False,

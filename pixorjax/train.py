@@ -494,6 +494,12 @@ def load_checkpoint(path, metadata: dict | None = None):
     return model, conf
 
 
+def checkpoint_folder(path) -> Path:
+    """The checkpoint of a run folder (its ``checkpoint/``) or ``path`` itself."""
+    path = Path(path)
+    return path / "checkpoint" if (path / "checkpoint" / "config.json").is_file() else path
+
+
 def load_run(path, volume):
     """The model of a run folder (or of its ``checkpoint/`` folder), checked against
     ``volume``: refuses a checkpoint of another scene, palette, step or alignment.
@@ -506,8 +512,7 @@ def load_run(path, volume):
     """
     from pixorjax.tf import default_palette, refine_palette
 
-    path = Path(path)
-    ckpt = path / "checkpoint" if (path / "checkpoint" / "config.json").is_file() else path
+    ckpt = checkpoint_folder(path)
     scene = read_checkpoint_config(ckpt)["scene"]
     refine = int(scene.get("refine", 1))
     palette = default_palette(volume, scene["groups"] // refine)
