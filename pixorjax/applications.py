@@ -21,10 +21,11 @@ import time
 
 import numpy as np
 
-from pixorjax import baselines, cluster
+from pixorjax import classifiers, cluster
 from pixorjax.camera import Camera
-from pixorjax.evaluate import refine_factor
+from pixorjax.classifiers.methods import Slic
 from pixorjax.image import psnr
+from pixorjax.pipeline import EvalConfig
 from pixorjax.renderer import (
     RenderConfig,
     cached_fn,
@@ -32,7 +33,7 @@ from pixorjax.renderer import (
     make_render_fn,
     make_sample_fn,
 )
-from pixorjax.tf import Palette, TransferFunction, check_tf, group_tf, refine_palette
+from pixorjax.tf import Palette, TransferFunction, check_tf, group_tf
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,8 +147,26 @@ def explore_tf(clustered: ClusteredView, volume, base, colors=None, opacities=No
     return clustered.compare(volume, group_tf(base, colors, opacities))
 
 
-def _sample_view(volume, palette: Palette, settings: ClusterSettings):
-    """The view's camera, render settings and foreground rays, timed."""
+class _Features(classifiers.Classifier):
+    """A classifier from a ``features(fg, edges) -> float [F, D]`` callback."""
+
+    name = "features"
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def features(self, view):
+        return self.fn(view.fg, view.palette.edges)
+
+
+def _clustered(method, models: dict, volume, palette: Palette, settings: ClusterSettings,
+               keys: dict | None = None) -> ClusteredView:
+    """Sample the view of ``settings`` once and cluster it with ``method`` (a registered
+    name or a :class:`~pixorjax.classifiers.Classifier`)."""
+    method = classifiers.get(method) if isinstance(method, str) else method
+    if not isinstance(method, classifiers.Classifier):
+        raise ValueError(f"method {method.name!r} is not a ray classifier (it makes no "
+                         "clusters to re-render)")
     rcfg = RenderConfig(step=settings.step)
     cam = settings.camera()
     t0 = time.perf_counter()
@@ -155,46 +174,51 @@ def _sample_view(volume, palette: Palette, settings: ClusterSettings):
     fg = foreground(samples, palette.edges, shift=settings.align == "first")
     if int(fg.values.shape[0]) == 0:
         raise ValueError(f"view {settings.view} of {volume.name} shows no sample of any group")
-    return cam, rcfg, fg, {"sample": time.perf_counter() - t0}
-
-
-def _packed(volume, palette, settings, cam, rcfg, fg, clustering, setup) -> ClusteredView:
-    view = cluster.cluster_view(fg, clustering, palette.edges, volume.max_samples(settings.step))
-    render, _, _ = cluster.make_cluster_render_fns(cluster.ClusterRenderConfig(render=rcfg))
-    return ClusteredView(view=view, height=cam.height, width=cam.width,
-                         num_clusters=clustering.num_clusters, setup_s=setup, _render=render,
+    sample_s = time.perf_counter() - t0
+    ecfg = EvalConfig(ratio=settings.ratio, size=settings.size, view=settings.view,
+                      distance=settings.distance, step=settings.step, align=settings.align,
+                      kmeans=settings.kmeans, seed=settings.seed, methods=("probe",))
+    view = classifiers.View(volume=volume, palette=palette, camera=cam, fg=fg, render_config=rcfg,
+                         settings=ecfg, models=models,
+                         keys=keys or classifiers.view_keys(settings.seed)[1])
+    k = cluster.num_clusters_for(view.num_fg, settings.ratio)
+    prepared = method.prepare(view, k)
+    render, _, _ = view.cluster_fns()
+    return ClusteredView(view=prepared.cluster_view, height=cam.height, width=cam.width,
+                         num_clusters=prepared.clustering.num_clusters,
+                         setup_s={"sample": sample_s, **view.setup_s}, _render=render,
                          camera=cam, render_config=rcfg)
 
 
 def cluster_view_for(model, volume, palette: Palette,
-                     settings: ClusterSettings = ClusterSettings(), *, features=None
-                     ) -> ClusteredView:
-    """Cluster one view's foreground rays by their PixOrNet latents (Algorithm 1's setup).
+                     settings: ClusterSettings = ClusterSettings(), *, features=None,
+                     method="pixornet") -> ClusteredView:
+    """Cluster one view's foreground rays (Algorithm 1's setup) with a ray classifier.
 
     Args:
-      model: a trained PixOrOpNet of ``volume`` (may be None when ``features`` is given).
+      model: a trained PixOrOpNet of ``volume`` (the "pixornet" model), a dict of trained
+        models by kind, or None for a method that needs none.
       volume, palette: the scene and its colour groups (the model's, unrefined).
       settings: view, ray budget and k-means settings.
-      features: optional ``features(fg, edges) -> float [F, D]`` replacing the PixOrNet
-        latents (a baseline's features; tests use it to avoid training a model).
+      features: optional ``features(fg, edges) -> float [F, D]`` replacing the method's
+        features (tests use it to avoid training a model).
+      method: a registered classifier's name (``pixorjax.classifiers.names()``; default
+        the paper's "pixornet" latents) or a :class:`~pixorjax.classifiers.Classifier`.
 
-    Raises ValueError when the view shows no sample of any group.
+    Raises ValueError when the view shows no sample of any group, or when the method needs
+    a model that was not given.
     """
-    if model is None and features is None:
-        raise ValueError("model: a trained PixOrOpNet is needed unless features= is given")
-    cam, rcfg, fg, setup = _sample_view(volume, palette, settings)
-    t0 = time.perf_counter()
-    if features is None:
-        model_palette = refine_palette(palette, refine_factor(model, palette.num_groups))
-        feats = np.asarray(cluster.make_encode_fn(model)(fg, model_palette.edges))
-    else:
-        feats = np.asarray(features(fg, palette.edges))
-    setup["features"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    k = cluster.num_clusters_for(int(fg.values.shape[0]), settings.ratio)
-    clustering = cluster.cluster_rays(feats, k, method=settings.kmeans, seed=settings.seed)
-    setup["clustering"] = time.perf_counter() - t0
-    return _packed(volume, palette, settings, cam, rcfg, fg, clustering, setup)
+    if features is not None:
+        method = _Features(features)
+    models = model if isinstance(model, dict) else ({} if model is None else
+                                                    {"pixornet": model})
+    needs = classifiers.get(method).needs if isinstance(method, str) else method.needs
+    for kind in needs:
+        if models.get(kind) is None:
+            raise ValueError(f"model: a trained {kind} model is needed by method "
+                             f"{method if isinstance(method, str) else method.name!r} "
+                             "unless features= is given")
+    return _clustered(method, models, volume, palette, settings)
 
 
 def slic_view_for(volume, palette: Palette, initial_tf: TransferFunction,
@@ -211,12 +235,4 @@ def slic_view_for(volume, palette: Palette, initial_tf: TransferFunction,
     Raises ValueError when the view shows no sample of any group.
     """
     check_tf(initial_tf, what="initial_tf")
-    cam, rcfg, fg, setup = _sample_view(volume, palette, settings)
-    t0 = time.perf_counter()
-    image = np.asarray(cached_fn(make_render_fn, rcfg)(volume, cam, initial_tf))[..., :3]
-    setup["features"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    k = cluster.num_clusters_for(int(fg.values.shape[0]), settings.ratio)
-    clustering = baselines.slic_clustering(image, fg, k)
-    setup["clustering"] = time.perf_counter() - t0
-    return _packed(volume, palette, settings, cam, rcfg, fg, clustering, setup)
+    return _clustered(Slic(initial_tf), {}, volume, palette, settings)

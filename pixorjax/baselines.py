@@ -5,7 +5,8 @@ re-render as PixOrNet's latents:
 
 * :func:`histogram_features`: counts of each colour group in depth bins of the ray;
 * :func:`probe_features`: the ray's exact Eq. 2 contributions and 1 - alpha_acc under K
-  fixed random "probe" TFs.
+  fixed random "probe" TFs (:func:`pca_reduce` shortens many of them);
+* :func:`unit_variance`: one block of features scaled so that blocks can be concatenated.
 
 Image-space baselines:
 
@@ -68,6 +69,29 @@ def probe_features(fg: ForegroundSamples, tfs, cfg: RenderConfig | None = None
         contrib, trans, _ = fn(fg.values, tf)
         parts += [np.asarray(contrib), np.asarray(trans)[:, None]]
     return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def pca_reduce(features, dims: int, *, seed: int = 0) -> np.ndarray:
+    """The features projected on their first ``dims`` principal components (scikit-learn
+    PCA), float32 [F, min(dims, D, F)]; unchanged when they have at most ``dims`` columns.
+    Euclidean distances, and so k-means, change only by what the dropped components held."""
+    from sklearn.decomposition import PCA
+
+    x = np.asarray(features, np.float32)
+    if dims < 1:
+        raise ValueError(f"dims must be >= 1, got {dims}")
+    if x.shape[1] <= dims:
+        return x
+    d = min(dims, x.shape[0])
+    return PCA(n_components=d, random_state=seed).fit_transform(x).astype(np.float32)
+
+
+def unit_variance(features) -> np.ndarray:
+    """float32 features scaled so that their total variance (the mean squared distance to
+    the mean, summed over columns) is 1 (unchanged when it is 0), [F, D]."""
+    x = np.asarray(features, np.float32)
+    total = float(x.var(axis=0).sum())
+    return x / np.float32(np.sqrt(total)) if total > 0 else x
 
 
 def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,

@@ -245,8 +245,29 @@ def _ratios(text: str) -> tuple[float, ...]:
     return tuple(_ratio(p) for p in text.split(","))
 
 
+def _methods(text: str) -> tuple[str, ...]:
+    from pixorjax.classifiers import check_names
+
+    try:
+        return check_names(m for m in text.split(",") if m)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _families(text: str) -> tuple[str, ...]:
+    from pixorjax.tf import TF_FAMILIES
+
+    fams = tuple(f for f in text.split(",") if f)
+    bad = [f for f in fams if f not in TF_FAMILIES]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown TF families {bad}; known: "
+                                         f"{', '.join(TF_FAMILIES)}")
+    return fams
+
+
 def _add_evaluate_parser(sub) -> None:
-    from pixorjax.pipeline import METHODS, EvalConfig
+    from pixorjax.classifiers import names as method_names
+    from pixorjax.pipeline import EvalConfig
 
     ec = EvalConfig()
     e = sub.add_parser(
@@ -285,8 +306,12 @@ def _add_evaluate_parser(sub) -> None:
                         f"(pixornet_views; default {ec.fit_views}, as training collects)")
     e.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=ec.kmeans,
                    help="scikit-learn KMeans or MiniBatchKMeans (default kmeans)")
-    e.add_argument("--methods", default=",".join(ec.methods), metavar="A,B,...",
-                   help=f"methods to run (default all: {','.join(METHODS)})")
+    e.add_argument("--methods", type=_methods, default=ec.methods, metavar="A,B,...",
+                   help=f"methods to run (default {','.join(ec.methods)}; registered: "
+                        f"{','.join(method_names())})")
+    e.add_argument("--families", type=_families, default=(), metavar="F,F,...",
+                   help="further TF families scored with the same clusterings (e.g. "
+                        "gaussian: narrow opacity peaks)")
     e.add_argument("--json", metavar="REPORT.json", default=None,
                    help="write the report here (default: print a summary only)")
     e.add_argument("--figures", metavar="DIR", default=None,
@@ -560,7 +585,7 @@ def _cmd_evaluate(args) -> int:
         _check_out_file(Path(args.json), "--json")
     if args.figures and not args.ratios:
         raise ValueError("--figures needs --ratios (the ray budgets to plot)")
-    methods = tuple(m for m in args.methods.split(",") if m)
+    methods = args.methods
     volume = _load_volume(args.volume)
     if args.model:
         model, palette, step, align = train.load_run(Path(args.model), volume)
@@ -577,6 +602,7 @@ def _cmd_evaluate(args) -> int:
                                methods=methods, step=step, align=align, spread=args.spread,
                                fit_views=args.fit_views)
     report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
+                                    families=args.families,
                                     log=functools.partial(print, flush=True))
     report["volume"] = volume.name
     print(pipeline.markdown_tables(report))

@@ -1,29 +1,28 @@
 """Algorithm 1 against its baselines on one view (paper Sec. 4.4, 5.2; Tables 4-5).
 
-:func:`evaluate_view` samples a view once, clusters its foreground rays with every
-method at the same ray budget, re-renders under many random TFs and scores each image
-against the exact DVR image (PSNR, SSIM on premultiplied RGBA), timing every re-render
-side by side (round-robin: one call of each method and of the exact references in turn,
-so that load on the machine hits all of them alike). The JSON-ready result has the
-schema of issue 4: ``rays``, ``methods`` (per-TF ``psnr`` / ``ssim`` lists),
-``timing_s``.
+:func:`evaluate_view` samples a view once, makes every registered method of
+``cfg.methods`` ready at the same ray budget (:mod:`pixorjax.classifiers`: one interface,
+no per-method branches), re-renders under many random TFs and scores each image against
+the exact DVR image (PSNR, SSIM on premultiplied RGBA), timing every re-render side by
+side (round-robin: one call of each method and of the exact references in turn, so that
+load on the machine hits all of them alike). The JSON-ready result has the schema of
+issue 4: ``rays``, ``methods`` (per-TF ``psnr`` / ``ssim`` lists), ``timing_s``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
-import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from pixorjax import baselines, cluster
+from pixorjax import classifiers, cluster
 from pixorjax.bench import time_round_robin
 from pixorjax.camera import Camera
-from pixorjax.data import PatternConfig, collect_patterns, trim
-from pixorjax.evaluate import make_network_render_fn, refine_factor
+from pixorjax.data import PatternConfig
+from pixorjax.evaluate import refine_factor
 from pixorjax.image import psnr, ssim
 from pixorjax.renderer import (
     RenderConfig,
@@ -33,10 +32,11 @@ from pixorjax.renderer import (
     make_render_fn,
     make_sample_fn,
 )
-from pixorjax.tf import Palette, random_tf, refine_palette
+from pixorjax.tf import TF_FAMILIES, Palette, family_tf
 
+# The paper's rows and the baselines of issue 4 (the default set), then issue 14's
+# stronger non-learned bars and the oracle ceiling; ``classifiers.names()`` lists all.
 METHODS = ("pixornet", "pixornet_views", "slic", "lowres", "histogram", "probe", "opnet")
-CLUSTER_METHODS = ("pixornet", "pixornet_views", "slic", "histogram", "probe")  # Algorithm 1
 _PATTERNS = PatternConfig()
 
 
@@ -56,7 +56,7 @@ class EvalConfig:
       probe_tfs: K, TFs of the probe-TF features.
       hist_bins: depth bins of the histogram features.
       repeats: timing repeats (median).
-      methods: which methods to run (see METHODS).
+      methods: which registered methods to run (``pixorjax.classifiers.names()``).
       step: sample spacing in voxel units (must match the model's).
       align: the model's pattern alignment ("first" or "entry").
       fit_views, fit_size: "pixornet_views" (the view-independent mode) fits its
@@ -65,6 +65,8 @@ class EvalConfig:
         training collects its patterns from (:class:`~pixorjax.data.PatternConfig`).
       spread: the random TFs' within-group opacity spread (:func:`random_tf`; 1 = the
         full range, 0 = constant opacity inside each group).
+      family: the TF family of the main report (``pixorjax.tf.TF_FAMILIES``: "random",
+        or "gaussian", narrow opacity peaks).
     """
 
     ratio: float = 0.085
@@ -84,15 +86,19 @@ class EvalConfig:
     fit_views: int = _PATTERNS.views
     fit_size: int = _PATTERNS.size
     spread: float = 1.0
+    family: str = "random"
 
     def __post_init__(self):
         if not 0 <= self.spread <= 1:
             raise ValueError(f"spread must be in [0, 1], got {self.spread}")
         if not 0 < self.ratio <= 1:
             raise ValueError(f"ratio must be in (0, 1], got {self.ratio}")
-        bad = [m for m in self.methods if m not in METHODS]
-        if bad:
-            raise ValueError(f"unknown methods {bad}; known: {', '.join(METHODS)}")
+        object.__setattr__(self, "methods", classifiers.check_names(self.methods))
+        if self.family not in TF_FAMILIES:
+            raise ValueError(f"unknown TF family {self.family!r}; known: "
+                             f"{', '.join(TF_FAMILIES)}")
+        if self.kmeans not in cluster.METHODS:
+            raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
         for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats", "fit_views",
                      "fit_size"):
             if getattr(self, name) < 1:
@@ -103,210 +109,174 @@ def _scores(ref, img) -> tuple[float, float]:
     return psnr(ref, img), ssim(ref, img)
 
 
+def _models(model) -> dict:
+    """The trained models by kind: a PixOrOpNet is the "pixornet" model; a dict is taken
+    as it is (``{"pixornet": ..., "metric": ...}``)."""
+    if model is None:
+        return {}
+    return dict(model) if isinstance(model, dict) else {"pixornet": model}
+
+
+def _sample_view(volume, palette: Palette, cfg: EvalConfig, models: dict, say):
+    """The view of ``cfg`` sampled once, as a :class:`classifiers.View`, and the TFs' key."""
+    rcfg = RenderConfig(step=cfg.step)
+    cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(cfg.size, cfg.size))
+    samples = cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges)
+    fg = foreground(samples, palette.edges, shift=cfg.align == "first")
+    if int(fg.values.shape[0]) == 0:
+        raise ValueError(f"view {cfg.view} of {volume.name} shows no sample of any group")
+    k_tfs, keys = classifiers.view_keys(cfg.seed)
+    view = classifiers.View(volume=volume, palette=palette, camera=cam, fg=fg,
+                         render_config=rcfg, settings=cfg, models=models, keys=keys, log=say)
+    return view, k_tfs
+
+
+class _Scoring:
+    """The methods of one evaluation, prepared once per budget, scored on TF sets."""
+
+    def __init__(self, view, methods, cfg: EvalConfig, k_tfs):
+        self.view, self.methods, self.cfg, self.k_tfs = view, methods, cfg, k_tfs
+        self.prepared, self.once_timed = {}, {}  # (name, k) -> Prepared; every_ray times
+        self.exact = cached_fn(make_render_fn, view.render_config)
+        self.recomposite = cached_fn(make_recomposite_fn, view.render_config)
+
+    def tf_set(self, family: str, spread: float):
+        """(TFs, exact images) of a family; the same keys for every set (paired)."""
+        cfg, v = self.cfg, self.view
+        tfs = [family_tf(family, kk, v.palette, alpha_max=cfg.alpha_max, spread=spread)
+               for kk in jax.random.split(self.k_tfs, cfg.tfs)]
+        return tfs, [np.asarray(self.exact(v.volume, v.camera, tf)) for tf in tfs]
+
+    def prepare(self, method, k):
+        if (method.name, k) not in self.prepared:
+            self.prepared[(method.name, k)] = method.prepare(self.view, k)
+        return self.prepared[(method.name, k)]
+
+    def score(self, ratio, tf_set, *, timed=True, keep=False, worst=False) -> dict:
+        """Every method at one budget on one TF set: the report entry of that budget."""
+        v, (tfs, refs) = self.view, tf_set
+        k = cluster.num_clusters_for(v.num_fg, ratio)
+        v.say(f"  ratio {100 * ratio:g}%: {k} rays ray-cast")
+        methods, kept, worst_images = {}, {}, {}
+        calls = {"dvr": (self.exact, (v.volume, v.camera, tfs[0])),
+                 "recomposite": (self.recomposite, (v.fg, tfs[0]))}
+        for method in self.methods:
+            p = self.prepare(method, k)
+            imgs = [p.image(tf) for tf in tfs]
+            if not (method.every_ray and method.name in self.once_timed):
+                calls.update(p.calls(tfs[0]))
+            s = [_scores(r, i) for r, i in zip(refs, imgs, strict=True)]
+            methods[method.name] = {"psnr": [a for a, _ in s], "ssim": [b for _, b in s],
+                                    "rays_cast": int(p.rays_cast)}
+            if keep:
+                kept[method.name] = np.asarray(imgs[0], np.float32)
+            if worst:
+                i = int(np.argmin(methods[method.name]["psnr"]))
+                worst_images[method.name] = {"tf": i, "exact": refs[i].astype(np.float32),
+                                             "image": np.asarray(imgs[i], np.float32)}
+            v.say(f"    {method.name:15s} PSNR median "
+                  f"{np.median(methods[method.name]['psnr']):6.2f} dB")
+        out = {"rays": {"total": v.height * v.width, "background": v.height * v.width - v.num_fg,
+                        "rendered": k, "ratio": ratio}, "methods": methods}
+        if timed:
+            out["timing_s"] = self._time(calls)
+        if keep:
+            out["images"] = {"exact": refs[0].astype(np.float32), **kept}
+        if worst:
+            out["worst_images"] = worst_images
+        return out
+
+    def _time(self, calls) -> dict:
+        """Round-robin times; a budget-free method is timed at its first budget only."""
+        timing = time_round_robin(calls, repeats=self.cfg.repeats)
+        for method in self.methods:
+            if method.every_ray:
+                self.once_timed.setdefault(method.name, timing.get(method.name))
+                timing[method.name] = self.once_timed[method.name]
+        self.view.say("    re-render (median of round-robin calls): " + ", ".join(
+            f"{n} {1e3 * t:.2f} ms" for n, t in timing.items() if t is not None))
+        return timing
+
+
 def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(), *,
-                  ratios=(), spreads=(), keep_images: bool = False, log=None) -> dict:
+                  ratios=(), spreads=(), families=(), keep_images: bool = False,
+                  keep_worst: bool = False, log=None) -> dict:
     """Score and time every method of ``cfg.methods`` on one view (see module docstring).
 
     Args:
-      model: a trained PixOrOpNet (needed by "pixornet" and "opnet"; may be None
-        otherwise).
+      model: a trained PixOrOpNet (the "pixornet" model), or a dict of trained models by
+        kind (``{"pixornet": ..., "metric": ...}``), or None; each method says which
+        kinds it needs (:attr:`pixorjax.classifiers.Method.needs`).
       volume, palette: the scene and its colour groups (the model's).
       cfg: the evaluation settings; ``cfg.ratio`` gives the main report.
       ratios: further ray budgets to sweep (Fig. 4, speed against accuracy); each adds
         an entry to ``sweep`` with the same TFs, references and features.
-      spreads: within-group opacity spreads of further TF sets (the stability study):
-        each adds an entry to ``spreads`` (``spread``, ``rays``, ``methods``, no
+      spreads: within-group opacity spreads of further random TF sets (the stability
+        study): each adds an entry to ``spreads`` (``spread``, ``rays``, ``methods``, no
         timing) that scores the main ratio's clusterings under TFs drawn from the same
         keys with that spread.
+      families: further TF families (``pixorjax.tf.TF_FAMILIES``) scored the same way,
+        each an entry of ``families`` (``family``, ``rays``, ``methods``).
       keep_images: also return ``images``: float32 RGBA [H, W, 4] of the first TF at the
         main ratio, ``exact`` and one per method (not JSON; pop it before writing).
+      keep_worst: also return ``worst_images`` in the main report and in each family's
+        entry: per method its worst TF's index, exact image and re-render (not JSON).
       log: optional ``log(str)`` for progress lines.
 
     Returns:
       dict with ``rays``, ``methods`` (NAME: ``psnr``, ``ssim`` lists over the TFs and
-      ``rays_cast``), ``timing_s`` (median re-render seconds per method, plus ``dvr``,
-      ``recomposite`` and ``pixornet_alpha_update``), ``setup_s`` (features and
-      clustering, once per view), ``sweep`` (one such dict per ratio), ``spreads`` and
-      ``config``.
+      ``rays_cast``), ``timing_s`` (median re-render seconds per timed method, plus
+      ``dvr``, ``recomposite`` and ``pixornet_alpha_update``), ``setup_s`` (features,
+      fits and clusterings, once per view), ``sweep`` (one such dict per ratio),
+      ``spreads``, ``families`` and ``config``.
     """
     say = log or (lambda s: None)
-    needs_model = {"pixornet", "pixornet_views", "opnet"} & set(cfg.methods)
-    if needs_model and model is None:
-        raise ValueError(f"methods {sorted(needs_model)} need a trained model")
-    # the model's patterns: the TF's colour groups, or a refinement (value-aware patterns)
-    model_palette = refine_palette(palette, refine_factor(model, palette.num_groups)) \
-        if needs_model else palette
+    methods = [classifiers.get(name) for name in cfg.methods]
+    models = _models(model)
+    missing = sorted({m.name for m in methods for kind in m.needs if models.get(kind) is None})
+    if missing:
+        raise ValueError(f"methods {missing} need a trained model")
     for r in ratios:
         if not 0 < r <= 1:
             raise ValueError(f"ratios must be in (0, 1], got {r}")
     for sp in spreads:
         if not 0 <= sp <= 1:
             raise ValueError(f"spreads must be in [0, 1], got {sp}")
-    rcfg = RenderConfig(step=cfg.step)
-    edges = palette.edges
-    cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(cfg.size, cfg.size))
-    h, w = cam.height, cam.width
-    exact_fn = cached_fn(make_render_fn, rcfg)
-    samples = cached_fn(make_sample_fn, rcfg)(volume, cam, edges)
-    fg = foreground(samples, edges, shift=cfg.align == "first")
-    num_fg = int(fg.values.shape[0])
-    if num_fg == 0:
-        raise ValueError(f"view {cfg.view} of {volume.name} shows no sample of any group")
-    k_tfs, k_init, k_probe = jax.random.split(jax.random.key(cfg.seed), 3)
-
-    def tf_set(spread):  # the same keys for every spread: paired comparisons
-        return [random_tf(kk, palette, alpha_max=cfg.alpha_max, spread=spread)
-                for kk in jax.random.split(k_tfs, cfg.tfs)]
-
-    tfs = tf_set(cfg.spread)
-    say(f"view {cfg.view}: {num_fg} foreground rays of {h * w}, {cfg.tfs} TFs")
-    refs = [np.asarray(exact_fn(volume, cam, tf)) for tf in tfs]
-    # the references of every timing round (timed with the methods, in turn)
-    base_calls = {"dvr": (exact_fn, (volume, cam, tfs[0])),
-                  "recomposite": (cached_fn(make_recomposite_fn, rcfg), (fg, tfs[0]))}
-    render, _, alpha = cluster.make_cluster_render_fns(
-        cluster.ClusterRenderConfig(render=rcfg))
-    features, setup_s = {}, {}
-
-    def progress(name):  # k-means reports, once it has run for a few seconds
-        t0 = time.perf_counter()
-
-        def report(iterations, inertia):
-            if (dt := time.perf_counter() - t0) > 5:
-                say(f"      k-means ({name}): {iterations} iterations in {dt:.0f} s, "
-                    f"inertia {inertia:.4g}")
-        return report
-
-    def get_features(name):  # once per view, whatever the ratio
-        if name == "pixornet_views":  # this view's latents, assigned to fitted centres
-            name = "pixornet"
-        if name not in features:
-            t0 = time.perf_counter()
-            if name == "slic":  # the image under an initial TF
-                initial = exact_fn(volume, cam, random_tf(k_init, palette,
-                                                          alpha_max=cfg.alpha_max))
-                features[name] = np.asarray(initial)[..., :3]
-            elif name == "pixornet":
-                features[name] = np.asarray(cluster.make_encode_fn(model)(fg,
-                                                                          model_palette.edges))
-            elif name == "histogram":
-                features[name] = baselines.histogram_features(fg, edges, cfg.hist_bins)
-            else:  # probe
-                ptfs = baselines.probe_tfs(k_probe, palette, cfg.probe_tfs,
-                                           alpha_max=cfg.alpha_max)
-                features[name] = baselines.probe_features(fg, ptfs, rcfg)
-            setup_s[f"{name}_features"] = time.perf_counter() - t0
-        return features[name]
-
-    opnet_cache, fit = {}, {}  # opnet images per TF set; view-independent fit data
-    opnet_time = [None]  # opnet does not depend on the ratio: timed once
-
-    def fit_centers(k):  # view-independent centroids: latents of many views
-        if not fit:
-            t0 = time.perf_counter()
-            pcfg = PatternConfig(views=cfg.fit_views, size=cfg.fit_size, distance=cfg.distance,
-                                 step=cfg.step, align=cfg.align)
-            pats, counts = collect_patterns(volume, model_palette, pcfg, return_counts=True)
-            fit["x"] = cluster.make_pattern_encode_fn(model)(trim(pats))
-            fit["w"] = counts
-            setup_s["pixornet_views_fit_features"] = time.perf_counter() - t0
-            say(f"  view-independent fit: {pats.shape[0]} patterns of {int(counts.sum())} "
-                f"rays from {cfg.fit_views} views")
-        t0 = time.perf_counter()
-        centers = cluster.cluster_rays(fit["x"], min(k, fit["x"].shape[0]), method=cfg.kmeans,
-                                       seed=cfg.seed, weights=fit["w"],
-                                       progress=progress("pixornet_views fit")).centers
-        setup_s[f"pixornet_views_fit_{k}"] = time.perf_counter() - t0
-        return centers
-
-    clusterings = {}  # (method, ratio) -> (ClusterView, rays cast), whatever the TFs
-
-    def clustered(name, ratio, k):
-        if (name, ratio) not in clusterings:
-            feats = get_features(name)
-            t0 = time.perf_counter()
-            if name == "slic":
-                clustering = baselines.slic_clustering(feats, fg, k)
-            elif name == "pixornet_views":
-                centers = fit_centers(k)
-                t0 = time.perf_counter()
-                clustering = cluster.clustering_from_centers(feats, centers)
-            else:
-                clustering = cluster.cluster_rays(feats, k, method=cfg.kmeans, seed=cfg.seed,
-                                                  progress=progress(name))
-            setup_s[f"{name}_clustering_{ratio:g}"] = time.perf_counter() - t0
-            clusterings[(name, ratio)] = (
-                cluster.cluster_view(fg, clustering, edges, volume.max_samples(cfg.step)),
-                clustering.num_clusters)
-        return clusterings[(name, ratio)]
-
-    kept = {}  # the first TF's image per method at the main ratio (keep_images)
-
-    def one_ratio(ratio, tfs, refs, timed=True, tag=None, keep=False):
-        k = cluster.num_clusters_for(num_fg, ratio)
-        say(f"  ratio {100 * ratio:g}%: {k} rays ray-cast")
-        methods, calls = {}, dict(base_calls)  # calls: what this ratio's rounds time
-        for name in cfg.methods:
-            if name in CLUSTER_METHODS:
-                view, cast = clustered(name, ratio, k)
-                imgs = [np.asarray(render(view, tf)).reshape(h, w, 4) for tf in tfs]
-                calls[name] = (render, (view, tfs[0]))
-                if name == "pixornet":
-                    calls["pixornet_alpha_update"] = (alpha, (view, tfs[0]))
-            elif name == "lowres":
-                lw, lh = baselines.lowres_size(w, h, k)
-                low_cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(lw, lh))
-
-                def lowres(tf, low_cam=low_cam):
-                    return baselines.upsample(exact_fn(volume, low_cam, tf), h, w)
-
-                imgs = [lowres(tf) for tf in tfs]
-                calls[name] = (lowres, (tfs[0],))
-                cast = lw * lh
-            else:  # opnet: every ray through the network, independent of the ratio
-                key = tag  # the TF set
-                if key not in opnet_cache:
-                    net = make_network_render_fn(model)
-                    opnet_cache[key] = [np.asarray(net(fg, tf)).reshape(h, w, 4) for tf in tfs]
-                    calls[name] = (net, (fg, tfs[0]))  # timed with the first ratio only
-                imgs = opnet_cache[key]
-                cast = num_fg
-            if keep:
-                kept[name] = np.asarray(imgs[0], np.float32)
-            s = [_scores(r, i) for r, i in zip(refs, imgs, strict=True)]
-            methods[name] = {"psnr": [a for a, _ in s], "ssim": [b for _, b in s],
-                             "rays_cast": int(cast)}
-            say(f"    {name:9s} PSNR median {np.median(methods[name]['psnr']):6.2f} dB")
-        out = {"rays": {"total": h * w, "background": h * w - num_fg, "rendered": k,
-                        "ratio": ratio}, "methods": methods}
-        if timed:  # every method and both references in turn, round by round
-            timing = time_round_robin(calls, repeats=cfg.repeats)
-            if "opnet" in cfg.methods and "opnet" not in timing:
-                timing["opnet"] = opnet_time[0]
-            opnet_time[:] = [timing.get("opnet")]
-            say("    re-render (median of round-robin calls): " + ", ".join(
-                f"{n} {1e3 * t:.2f} ms" for n, t in timing.items()))
-            out["timing_s"] = timing
-        return out
-
-    main = one_ratio(cfg.ratio, tfs, refs, keep=keep_images)
-    main["sweep"] = [one_ratio(r, tfs, refs) for r in ratios]
-    main["spreads"] = []
+    for fam in families:
+        if fam not in TF_FAMILIES:
+            raise ValueError(f"unknown TF family {fam!r}; known: {', '.join(TF_FAMILIES)}")
+    view, k_tfs = _sample_view(volume, palette, cfg, models, say)
+    run = _Scoring(view, methods, cfg, k_tfs)
+    say(f"view {cfg.view}: {view.num_fg} foreground rays of {view.height * view.width}, "
+        f"{cfg.tfs} {cfg.family} TFs")
+    main_set = run.tf_set(cfg.family, cfg.spread)
+    main = run.score(cfg.ratio, main_set, keep=keep_images, worst=keep_worst)
+    main["sweep"] = [run.score(r, main_set) for r in ratios]
+    main["spreads"], main["families"] = [], []
     for spread in spreads:  # the same clusterings under TFs of another spread
         say(f"  TFs with within-group opacity spread {spread:g}")
-        tfs_s = tf_set(spread)
-        refs_s = [np.asarray(exact_fn(volume, cam, tf)) for tf in tfs_s]
-        main["spreads"].append({"spread": spread, **one_ratio(cfg.ratio, tfs_s, refs_s,
-                                                               timed=False, tag=spread)})
-    main["setup_s"] = setup_s
+        main["spreads"].append({"spread": spread, **run.score(
+            cfg.ratio, run.tf_set("random", spread), timed=False)})
+    for fam in families:
+        say(f"  TF family {fam}")
+        main["families"].append({"family": fam, **run.score(
+            cfg.ratio, run.tf_set(fam, 1.0), timed=False, worst=keep_worst)})
+    main["setup_s"] = view.setup_s
     main["config"] = dataclasses.asdict(cfg)
-    if keep_images:
-        main["images"] = {"exact": refs[0].astype(np.float32), **kept}
-    if needs_model:
-        main["model"] = {"groups": model.cfg.groups, "samples": model.cfg.samples,
-                         "refine": model_palette.num_groups // palette.num_groups,
-                         "widths": list(model.cfg.widths)}
+    main["model"] = _model_info(models, palette)
+    if not main["model"]:
+        del main["model"]
     return main
+
+
+def _model_info(models: dict, palette: Palette) -> dict:
+    """What the report says of the PixOrNet model (empty without one)."""
+    model = models.get("pixornet")
+    if model is None:
+        return {}
+    return {"groups": model.cfg.groups, "samples": model.cfg.samples,
+            "refine": refine_factor(model, palette.num_groups),
+            "widths": list(model.cfg.widths)}
 
 
 # --------------------------------------------------------------------------- reports
@@ -320,11 +290,13 @@ def _stats(values) -> dict:
 
 def summary(report: dict) -> dict:
     """Median / 5th percentile / min of PSNR and SSIM per method, and the timing ratios."""
-    t = report["timing_s"]
+    t = report.get("timing_s", {})
     out = {}
     for name, m in report["methods"].items():
+        time_s = t.get(name)  # None: not timed (a reference, or an untimed TF set)
         out[name] = {"psnr": _stats(m["psnr"]), "ssim": _stats(m["ssim"]),
-                     "time_s": t[name], "time_vs_dvr": t[name] / t["dvr"],
+                     "time_s": time_s,
+                     "time_vs_dvr": None if time_s is None else time_s / t["dvr"],
                      "rays_cast": m["rays_cast"]}
     return out
 
@@ -338,8 +310,11 @@ def markdown_tables(report: dict) -> str:
              "| method | re-render | (alpha update) | rays cast | % of rays | % of DVR time "
              "| % of recomposite time |", "|---|---|---|---|---|---|---|"]
     for m, v in s.items():
-        extra = f"+{t['pixornet_alpha_update'] * 1e3:.3f} ms" if m == "pixornet" and \
-            "pixornet_alpha_update" in t else ""
+        extra = f"+{t[m + '_alpha_update'] * 1e3:.3f} ms" if m + "_alpha_update" in t else ""
+        if v["time_s"] is None:  # a reference (the oracle): scored, not timed
+            lines.append(f"| {m} | not timed | | {v['rays_cast']} | "
+                         f"{100 * v['rays_cast'] / fg:.2f}% | | |")
+            continue
         lines.append(f"| {m} | {v['time_s'] * 1e3:.2f} ms | {extra} | {v['rays_cast']} | "
                      f"{100 * v['rays_cast'] / fg:.2f}% | {100 * v['time_vs_dvr']:.2f}% | "
                      f"{100 * v['time_s'] / t['recomposite']:.1f}% |")
@@ -384,7 +359,7 @@ def target_checks(report: dict) -> dict:
 def volume_tables(reports: list) -> str:
     """Tables 4, 5 and the targets over several volumes (one report each), markdown."""
     reports = list(reports)
-    names = [m for m in METHODS if any(m in r["methods"] for r in reports)]
+    names = [m for m in classifiers.names() if any(m in r["methods"] for r in reports)]
     head = ["Table 4 (re-render time, median; pixornet's alpha update in parentheses):", "",
             "| volume | foreground rays | rays cast | pixornet | DVR | recomposite "
             "| % of rays | % of DVR time | % of recomposite |", "|---" * 9 + "|"]

@@ -314,6 +314,56 @@ def gaussian_tf(palette: Palette, centers, widths, peaks, *, control_points: int
     return make_tf(palette, np.stack([lo, hi], -1), control)
 
 
+def random_gaussian_tf(key: jax.Array, palette: Palette, *, peaks: tuple[int, int] = (1, 3),
+                       width: tuple[float, float] = (0.01, 0.03), alpha_max: float = 1.0,
+                       control_points: int = 32) -> TransferFunction:
+    """A random TF of narrow opacity peaks (:func:`gaussian_tf`): a TF family that fixed
+    probe TFs of :func:`random_tf` do not resemble (isosurface-like images).
+
+    ``peaks`` (inclusive range) Gaussians with centres uniform over the palette's value
+    range [edges[0], edges[-1]], standard deviations uniform in ``width`` (normalized
+    value units), heights uniform in [0.2, 1] * ``alpha_max``; colours uniform in
+    [0, 1]^3 per group. The same key gives the same TF.
+    """
+    lo_p, hi_p = peaks
+    if not 1 <= lo_p <= hi_p:
+        raise ValueError(f"peaks must be a range (lo, hi) with 1 <= lo <= hi, got {peaks}")
+    if not 0 < width[0] <= width[1]:
+        raise ValueError(f"width must be a range (lo, hi) with 0 < lo <= hi, got {width}")
+    if not 0 < alpha_max <= 1:
+        raise ValueError(f"alpha_max must be in (0, 1], got {alpha_max}")
+    kn, kc, kw, kh, kcol = jax.random.split(key, 5)
+    e = np.asarray(palette.edges, np.float64)
+    count = int(jax.random.randint(kn, (), lo_p, hi_p + 1))
+    centers = e[0] + (e[-1] - e[0]) * np.asarray(jax.random.uniform(kc, (count,)))
+    widths = width[0] + (width[1] - width[0]) * np.asarray(jax.random.uniform(kw, (count,)))
+    heights = alpha_max * (0.2 + 0.8 * np.asarray(jax.random.uniform(kh, (count,))))
+    tf = gaussian_tf(palette, centers, widths, heights, control_points=control_points)
+    return tf.with_colors(jax.random.uniform(kcol, (palette.num_groups, 3)))
+
+
+def _random_family(key, palette, *, alpha_max=1.0, spread=1.0):
+    return random_tf(key, palette, alpha_max=alpha_max, spread=spread)
+
+
+def _gaussian_family(key, palette, *, alpha_max=1.0, spread=1.0):
+    del spread  # a peak has no within-group range to shrink
+    return random_gaussian_tf(key, palette, alpha_max=alpha_max)
+
+
+# TF families of the evaluation: name -> fn(key, palette, *, alpha_max, spread) -> TF
+TF_FAMILIES = {"random": _random_family, "gaussian": _gaussian_family}
+
+
+def family_tf(family: str, key: jax.Array, palette: Palette, *, alpha_max: float = 1.0,
+              spread: float = 1.0) -> TransferFunction:
+    """A TF of a named family (:data:`TF_FAMILIES`: "random" is :func:`random_tf`,
+    "gaussian" is :func:`random_gaussian_tf`); ValueError for an unknown family."""
+    if family not in TF_FAMILIES:
+        raise ValueError(f"unknown TF family {family!r}; known: {', '.join(TF_FAMILIES)}")
+    return TF_FAMILIES[family](key, palette, alpha_max=alpha_max, spread=spread)
+
+
 # --------------------------------------------------------------------------- evaluation
 
 def group_ids(values, edges):

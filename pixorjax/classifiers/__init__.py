@@ -1,0 +1,22 @@
+"""Ray classifiers and baselines behind one interface, registered by name.
+
+``get(name).prepare(view, k)`` makes any method ready to re-render a sampled view at a
+ray budget; see :mod:`pixorjax.classifiers.base` for the interface and
+:mod:`pixorjax.classifiers.methods` for the entries.
+"""
+
+from pixorjax.classifiers import methods  # noqa: F401  (registers the entries)
+from pixorjax.classifiers.base import (
+    Classifier,
+    Method,
+    Prepared,
+    View,
+    check_names,
+    get,
+    names,
+    register,
+    view_keys,
+)
+
+__all__ = ["Classifier", "Method", "Prepared", "View", "check_names", "get", "names",
+           "register", "view_keys"]
