@@ -50,6 +50,8 @@ class ClusterSettings:
       align: the model's pattern alignment ("first" or "entry").
       kmeans: "kmeans" or "minibatch" (scikit-learn).
       seed: the k-means seed.
+      alpha_bins: Algorithm 1's alpha, Eq. 4 over this many value bins per colour group
+        (1: the paper's; :func:`pixorjax.cluster.ray_alpha`).
     """
 
     ratio: float = 0.085
@@ -60,8 +62,11 @@ class ClusterSettings:
     align: str = "first"
     kmeans: str = "minibatch"
     seed: int = 0
+    alpha_bins: int = 1
 
     def __post_init__(self):
+        if self.alpha_bins < 1:
+            raise ValueError(f"alpha_bins must be >= 1, got {self.alpha_bins}")
         if not 0 < self.ratio <= 1:
             raise ValueError(f"ratio must be in (0, 1], got {self.ratio}")
         if self.size < 1:
@@ -177,7 +182,8 @@ def _clustered(method, models: dict, volume, palette: Palette, settings: Cluster
     sample_s = time.perf_counter() - t0
     ecfg = EvalConfig(ratio=settings.ratio, size=settings.size, view=settings.view,
                       distance=settings.distance, step=settings.step, align=settings.align,
-                      kmeans=settings.kmeans, seed=settings.seed, methods=("probe",))
+                      kmeans=settings.kmeans, seed=settings.seed, methods=("probe",),
+                      alpha_bins=settings.alpha_bins)
     view = classifiers.View(volume=volume, palette=palette, camera=cam, fg=fg, render_config=rcfg,
                          settings=ecfg, models=models,
                          keys=keys or classifiers.view_keys(settings.seed)[1])

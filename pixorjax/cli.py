@@ -309,6 +309,9 @@ def _add_evaluate_parser(sub) -> None:
     e.add_argument("--methods", type=_methods, default=ec.methods, metavar="A,B,...",
                    help=f"methods to run (default {','.join(ec.methods)}; registered: "
                         f"{','.join(method_names())})")
+    e.add_argument("--alpha-bins", type=_positive_int, default=ec.alpha_bins, metavar="Q",
+                   help="Algorithm 1's alpha: Eq. 4 over Q value bins per colour group "
+                        "(default 1, the paper's one alpha per group)")
     e.add_argument("--families", type=_families, default=(), metavar="F,F,...",
                    help="further TF families scored with the same clusterings (e.g. "
                         "gaussian: narrow opacity peaks)")
@@ -600,7 +603,7 @@ def _cmd_evaluate(args) -> int:
     ecfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
                                view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
                                methods=methods, step=step, align=align, spread=args.spread,
-                               fit_views=args.fit_views)
+                               fit_views=args.fit_views, alpha_bins=args.alpha_bins)
     report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
                                     families=args.families,
                                     log=functools.partial(print, flush=True))

@@ -22,7 +22,13 @@ from flax import nnx, struct
 
 from pixorjax.dvr import eq4_transmittance, group_counts
 from pixorjax.renderer import ForegroundSamples, RenderConfig, make_recomposite_fn, map_chunks
-from pixorjax.tf import TransferFunction, group_ids, group_mean_alpha
+from pixorjax.tf import (
+    TransferFunction,
+    bin_mean_alpha,
+    group_ids,
+    group_mean_alpha,
+    refine_edges,
+)
 
 METHODS = ("kmeans", "minibatch")
 
@@ -259,10 +265,12 @@ class ClusterView:
       representatives: the cached samples of each cluster's representative ray
         (``index`` = 0..k-1, ``num_rays`` = k), [k, L].
       labels: int32, cluster of each foreground ray, [F].
-      counts: int32, samples of each group on each foreground ray (Eq. 4's n_i), [F, m].
+      counts: int32, samples of each value bin on each foreground ray (Eq. 4's n_i; a bin
+        is a colour group when ``alpha_bins`` is 1), [F, m * alpha_bins].
       index: int32, pixel of each foreground ray, [F].
       num_rays: static, R, pixels of the view.
       max_samples: static, the scene's n (bounds Eq. 4's exponents).
+      alpha_bins: static, equal value bins per colour group of Eq. 4 (1: the paper's).
     """
 
     representatives: ForegroundSamples
@@ -271,18 +279,39 @@ class ClusterView:
     index: jnp.ndarray
     num_rays: int = struct.field(pytree_node=False, default=0)
     max_samples: int = struct.field(pytree_node=False, default=0)
+    alpha_bins: int = struct.field(pytree_node=False, default=1)
 
 
-def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_samples: int
-                 ) -> ClusterView:
-    """Pack a view for re-rendering with a clustering of its foreground rays."""
-    m = int(np.asarray(edges).shape[0]) - 1
+def bin_counts(values, edges, alpha_bins: int = 1):
+    """int32, samples of each value bin on each ray (``alpha_bins`` equal bins per colour
+    group, group-major), [..., m * alpha_bins]: Eq. 4's n_i."""
+    e = refine_edges(jnp.asarray(edges, jnp.float32), alpha_bins)
+    return group_counts(group_ids(values, e), int(e.shape[0]) - 1)
+
+
+def ray_alpha(counts, tf: TransferFunction, max_samples: int, *, alpha_bins: int = 1,
+              mode: str = "midrange"):
+    """Each ray's alpha from its own bin counts by fast exponentiation (Eq. 4), float32
+    [...]. With one bin per group the per-group alpha is the paper's ``mode``
+    (:func:`pixorjax.tf.group_mean_alpha`); with ``alpha_bins`` > 1 every bin takes the
+    TF's mean opacity over it (:func:`pixorjax.tf.bin_mean_alpha`), which tends to the
+    exact Eq. 3 product as the bins narrow (value-binned Eq. 4)."""
+    ga = group_mean_alpha(tf, mode) if alpha_bins == 1 else bin_mean_alpha(tf, alpha_bins)
+    return 1.0 - eq4_transmittance(counts, ga, max_samples)
+
+
+def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_samples: int,
+                 *, alpha_bins: int = 1) -> ClusterView:
+    """Pack a view for re-rendering with a clustering of its foreground rays (its Eq. 4
+    counts over ``alpha_bins`` value bins per colour group)."""
+    if alpha_bins < 1:
+        raise ValueError(f"alpha_bins must be >= 1, got {alpha_bins}")
     rep = np.asarray(clustering.representative)
     reps = ForegroundSamples(values=fg.values[rep], length=fg.length[rep],
                              index=jnp.arange(rep.size, dtype=jnp.int32), num_rays=int(rep.size))
-    counts = group_counts(group_ids(fg.values, jnp.asarray(edges, jnp.float32)), m)
-    return ClusterView(representatives=reps, labels=clustering.labels, counts=counts,
-                       index=fg.index, num_rays=fg.num_rays, max_samples=max_samples)
+    return ClusterView(representatives=reps, labels=clustering.labels,
+                       counts=bin_counts(fg.values, edges, alpha_bins), index=fg.index,
+                       num_rays=fg.num_rays, max_samples=max_samples, alpha_bins=alpha_bins)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,8 +342,8 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
         return recomposite(view.representatives, tf)[view.labels, :3]
 
     def alpha(view: ClusterView, tf: TransferFunction):
-        ga = group_mean_alpha(tf, cfg.alpha_mode)
-        return 1.0 - eq4_transmittance(view.counts, ga, view.max_samples)
+        return ray_alpha(view.counts, tf, view.max_samples, alpha_bins=view.alpha_bins,
+                         mode=cfg.alpha_mode)
 
     def render(view: ClusterView, tf: TransferFunction):
         rgba = jnp.concatenate([rgb(view, tf), alpha(view, tf)[:, None]], axis=-1)

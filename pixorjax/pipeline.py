@@ -67,6 +67,9 @@ class EvalConfig:
         full range, 0 = constant opacity inside each group).
       family: the TF family of the main report (``pixorjax.tf.TF_FAMILIES``: "random",
         or "gaussian", narrow opacity peaks).
+      alpha_bins: Algorithm 1's alpha: Eq. 4 over this many equal value bins per colour
+        group (1: the paper's Eq. 4 with one alpha per group; see
+        :func:`pixorjax.cluster.ray_alpha`).
     """
 
     ratio: float = 0.085
@@ -87,6 +90,7 @@ class EvalConfig:
     fit_size: int = _PATTERNS.size
     spread: float = 1.0
     family: str = "random"
+    alpha_bins: int = 1
 
     def __post_init__(self):
         if not 0 <= self.spread <= 1:
@@ -100,7 +104,7 @@ class EvalConfig:
         if self.kmeans not in cluster.METHODS:
             raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
         for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats", "fit_views",
-                     "fit_size"):
+                     "fit_size", "alpha_bins"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -472,6 +476,40 @@ def plot_images(report: dict, path, title: str = "") -> Path:
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.92) if title else None)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = _save(fig, path)
+    plt.close("all")
+    return out
+
+
+def plot_worst(worst: dict, report: dict, path, title: str = "") -> Path:
+    """Where each method fails, shown: per method (columns) its worst TF's exact image
+    (top) and its re-render (bottom), titled with the TF and the PSNR, as one PNG.
+
+    ``worst`` is a ``worst_images`` entry of :func:`evaluate_view` (``keep_worst``) and
+    ``report`` the report (or TF-family entry) it came with."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pixorjax.image import over_background
+
+    names = list(worst)
+    fig, axes = plt.subplots(2, len(names), figsize=(2.6 * len(names), 5.6), squeeze=False)
+    for j, name in enumerate(names):
+        w, m = worst[name], report["methods"][name]
+        for i, (img, label) in enumerate(((w["exact"], f"exact, TF {w['tf']}"),
+                                          (w["image"], f"{name}\n{m['psnr'][w['tf']]:.2f} dB "
+                                                       f"({m['rays_cast']} rays)"))):
+            ax = axes[i][j]
+            ax.imshow(np.clip(over_background(img), 0, 1))
+            ax.set_title(label, fontsize=8)
+            ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94) if title else None)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     out = _save(fig, path)

@@ -46,8 +46,7 @@ import optax
 from flax import nnx, struct
 
 from pixorjax.camera import Camera, generate_rays
-from pixorjax.cluster import ClusterRenderConfig
-from pixorjax.dvr import eq4_transmittance
+from pixorjax.cluster import ClusterRenderConfig, ray_alpha
 from pixorjax.renderer import (
     ForegroundSamples,
     RenderConfig,
@@ -59,7 +58,7 @@ from pixorjax.renderer import (
     make_render_rays_fn,
     make_sample_fn,
 )
-from pixorjax.tf import Palette, TransferFunction, group_mean_alpha, random_tf
+from pixorjax.tf import Palette, TransferFunction, random_tf
 
 CHECKPOINT_FORMAT = "pixorjax-superres"
 CHECKPOINT_VERSION = 1
@@ -277,7 +276,8 @@ class PartialClusterView:
       representatives: cached samples of the representatives of the covered clusters
         only (``index`` = 0..c-1, ``num_rays`` = c), [c, L].
       labels: int32, covered cluster (0..c-1) of each foreground pattern pixel, [P].
-      counts: int32, samples of each group on each foreground pattern pixel's ray, [P, m].
+      counts: int32, Eq. 4's counts of each foreground pattern pixel's ray (its value
+        bins: ``alpha_bins`` per group), [P, m * alpha_bins].
       pixel: int32, low-res pixel (row-major) of each foreground pattern pixel, [P].
       height, width: static, low-res image size.
       max_samples: static, the scene's n (bounds Eq. 4's exponents).
@@ -290,6 +290,7 @@ class PartialClusterView:
     height: int = struct.field(pytree_node=False, default=0)
     width: int = struct.field(pytree_node=False, default=0)
     max_samples: int = struct.field(pytree_node=False, default=0)
+    alpha_bins: int = struct.field(pytree_node=False, default=1)
 
     @property
     def num_cast(self) -> int:
@@ -322,7 +323,7 @@ def partial_cluster_view(clustered, scale: int) -> PartialClusterView:
         representatives=sub, labels=jnp.asarray(local.reshape(-1), jnp.int32),
         counts=jnp.asarray(np.asarray(view.counts)[rows], jnp.int32),
         pixel=jnp.asarray(low, jnp.int32), height=height // scale, width=width // scale,
-        max_samples=view.max_samples)
+        max_samples=view.max_samples, alpha_bins=view.alpha_bins)
 
 
 def make_partial_cluster_fn(cfg: ClusterRenderConfig = DEFAULT_CLUSTER):
@@ -339,8 +340,8 @@ def make_partial_cluster_fn(cfg: ClusterRenderConfig = DEFAULT_CLUSTER):
         if pv.labels.shape[0] == 0:  # static: no foreground pixel on the pattern
             return out.reshape(pv.height, pv.width, 4)
         rgb = recomposite(pv.representatives, tf)[pv.labels, :3]
-        ga = group_mean_alpha(tf, cfg.alpha_mode)
-        alpha = 1.0 - eq4_transmittance(pv.counts, ga, pv.max_samples)
+        alpha = ray_alpha(pv.counts, tf, pv.max_samples, alpha_bins=pv.alpha_bins,
+                          mode=cfg.alpha_mode)
         rgba = jnp.concatenate([rgb, alpha[:, None]], axis=-1)
         return out.at[pv.pixel].set(rgba).reshape(pv.height, pv.width, 4)
 

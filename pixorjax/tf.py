@@ -388,24 +388,8 @@ def classify(values, tf: TransferFunction):
     on CPU for whole [R, n] arrays but slower inside the renderer's marching loop, which
     is what matters; measured with throwaway timing scripts during development.)
     """
-    edges = tf.edges
-    m = tf.colors.shape[-2]
-    k = tf.control.shape[-1]
-    ids = group_ids(values, edges)
-    g = jnp.clip(ids - 1, 0, m - 1)
-    lo = edges[g]
-    hi = edges[g + 1]
-    u = jnp.clip((values - lo) / (hi - lo), 0.0, 1.0)
-    pos = u * (k - 1)
-    j = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, k - 2)
-    f = pos - j
-    flat = tf.control.reshape(-1)
-    c0 = flat[g * k + j]
-    c1 = flat[g * k + j + 1]
-    shape = c0 + (c1 - c0) * f
-    a = tf.alpha_range[g, 0]
-    b = tf.alpha_range[g, 1]
-    alpha = jnp.where(ids > 0, a + (b - a) * shape, 0.0)
+    ids = group_ids(values, tf.edges)
+    alpha = jnp.where(ids > 0, _opacity(values, ids, tf), 0.0)
     return ids, alpha
 
 
@@ -446,6 +430,32 @@ def group_mean_alpha(tf: TransferFunction, mode: str = "midrange"):
         a, b = tf.alpha_range[:, 0], tf.alpha_range[:, 1]
         return a + (b - a) * trap
     raise ValueError(f"mode must be 'midrange' or 'mean', got {mode!r}")
+
+
+def bin_mean_alpha(tf: TransferFunction, bins: int, points: int = 16):
+    """The mean opacity of each of ``bins`` equal value bins of every group, float32
+    [m * bins] (group-major: group 1's bins first), by the midpoint rule with ``points``
+    values per bin. The alpha of value-binned Eq. 4: with ``bins`` = 1 it is
+    :func:`group_mean_alpha` "mean" up to the quadrature."""
+    m = tf.num_groups
+    e = refine_edges(tf.edges, bins)
+    u = (jnp.arange(points, dtype=jnp.float32) + 0.5) / points
+    v = e[:-1, None] + (e[1:] - e[:-1])[:, None] * u[None, :]  # [m * bins, points]
+    g = jnp.repeat(jnp.arange(1, m + 1), bins)[:, None]  # each bin's group, exactly
+    return jnp.mean(_opacity(v, jnp.broadcast_to(g, v.shape), tf), axis=-1)
+
+
+def _opacity(values, ids, tf: TransferFunction):
+    """The opacity of ``values`` taken as samples of the groups ``ids`` (1..m)."""
+    m, k = tf.colors.shape[-2], tf.control.shape[-1]
+    g = jnp.clip(ids - 1, 0, m - 1)
+    lo, hi = tf.edges[g], tf.edges[g + 1]
+    pos = jnp.clip((values - lo) / (hi - lo), 0.0, 1.0) * (k - 1)
+    j = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, k - 2)
+    flat = tf.control.reshape(-1)
+    c0, c1 = flat[g * k + j], flat[g * k + j + 1]
+    a, b = tf.alpha_range[g, 0], tf.alpha_range[g, 1]
+    return a + (b - a) * (c0 + (c1 - c0) * (pos - j))
 
 
 # --------------------------------------------------------------------------- JSON I/O

@@ -38,7 +38,7 @@ def every_method(scene):
     return rep, cfg
 
 
-def test_every_registered_method_writes_the_table5_schema(every_method):
+def test_every_registered_method_writes_the_table5_schema(every_method, tmp_path):
     rep, cfg = every_method
     worst = rep.pop("worst_images")
     fam = rep["families"][0]
@@ -57,6 +57,8 @@ def test_every_registered_method_writes_the_table5_schema(every_method):
         assert pj.psnr(w["exact"], w["image"]) == pytest.approx(m["psnr"][w["tf"]], abs=1e-6)
     assert fam["family"] == "gaussian" and set(fam["methods"]) == set(cfg.methods)
     assert set(fam_worst) == set(cfg.methods)
+    png = pipeline.plot_worst(worst, rep, tmp_path / "worst.png", "tiny")
+    assert png.stat().st_size > 1000
     s = pipeline.summary(rep)
     assert s["oracle"]["time_s"] is None and s["probe"]["time_s"] > 0
     assert "not timed" in pipeline.markdown_tables(rep)
@@ -152,3 +154,100 @@ def test_cluster_view_for_takes_any_registered_classifier(scene):
         pj.cluster_view_for(None, vol, pal, settings, method="pixornet")
     with pytest.raises(ValueError, match="not a ray classifier"):
         pj.cluster_view_for(None, vol, pal, settings, method="lowres")
+
+
+# --------------------------------------------------------------------------- value-binned Eq. 4
+
+def _numpy_binned_transmittance(values, tf, bins, points=16):
+    """Independent reference: numpy counts per value bin and mean opacity per bin."""
+    e = np.asarray(tf.edges, np.float64)
+    sub = np.concatenate([np.concatenate([np.linspace(e[g], e[g + 1], bins + 1)[:-1]
+                                          for g in range(len(e) - 1)]), e[-1:]])
+    v = np.asarray(values, np.float64)
+    idx = np.searchsorted(sub, v, side="right") - 1  # bin of each sample, -1 below
+    idx = np.where(v >= e[-1], len(sub) - 2, idx)
+    counts = np.stack([(idx == b).sum(-1) for b in range(len(sub) - 1)], -1)
+    alpha = []
+    for b in range(len(sub) - 1):
+        u = sub[b] + (sub[b + 1] - sub[b]) * (np.arange(points) + 0.5) / points
+        g = b // bins  # the bin's group (0-based)
+        lo, hi = e[g], e[g + 1]
+        c = np.asarray(tf.control[g], np.float64)
+        shape = np.interp((u - lo) / (hi - lo), np.linspace(0, 1, c.size), c)
+        a, bb = np.asarray(tf.alpha_range[g], np.float64)
+        alpha.append(np.mean(a + (bb - a) * shape))
+    return np.prod((1.0 - np.asarray(alpha)) ** counts, axis=-1)
+
+
+def _exact_transmittance(values, tf):
+    _, a = pj.classify(jnp_f32(values), tf)
+    return np.prod(1.0 - np.asarray(a, np.float64), axis=-1)
+
+
+def jnp_f32(x):
+    import jax.numpy as jnp
+
+    return jnp.asarray(x, jnp.float32)
+
+
+@pytest.mark.parametrize("bins", [1, 3, 8])
+def test_value_binned_eq4_matches_numpy(scene, bins):
+    from pixorjax import cluster
+
+    vol, pal = scene
+    cfg = _tiny_cfg()
+    view, _ = pipeline._sample_view(vol, pal, cfg, {}, None)
+    tf = pj.tf.random_gaussian_tf(jax.random.key(4), pal)
+    counts = cluster.bin_counts(view.fg.values, pal.edges, bins)
+    assert counts.shape == (view.num_fg, pal.num_groups * bins)
+    ref_counts_total = np.sum(np.asarray(view.fg.values) >= float(pal.edges[0]), axis=-1)
+    np.testing.assert_array_equal(np.asarray(counts).sum(-1), ref_counts_total)
+    got = 1.0 - np.asarray(cluster.ray_alpha(counts, tf, view.max_samples, alpha_bins=bins,
+                                             mode="mean"))
+    if bins == 1:  # one bin per group: the paper's per-group alpha ("mean" mode)
+        ga = np.asarray(pj.group_mean_alpha(tf, "mean"), np.float64)
+        ref = np.prod((1.0 - ga) ** np.asarray(counts), axis=-1)
+        np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-6)
+    else:
+        ref = _numpy_binned_transmittance(view.fg.values, tf, bins)
+        np.testing.assert_allclose(got, ref, rtol=1e-3, atol=1e-5)
+
+
+def test_value_binned_eq4_tends_to_the_exact_alpha(scene):
+    """Narrow opacity peaks: more bins, closer to Eq. 3's exact product; the paper's one
+    alpha per group is far off there."""
+    from pixorjax import cluster
+
+    vol, pal = scene
+    view, _ = pipeline._sample_view(vol, pal, _tiny_cfg(), {}, None)
+    errors = {}
+    for bins in (1, 4, 16):
+        counts = cluster.bin_counts(view.fg.values, pal.edges, bins)
+        e = []
+        for seed in range(4):
+            tf = pj.tf.random_gaussian_tf(jax.random.key(seed), pal)
+            exact = _exact_transmittance(view.fg.values, tf)
+            got = 1.0 - np.asarray(cluster.ray_alpha(counts, tf, view.max_samples,
+                                                     alpha_bins=bins))
+            e.append(np.mean(np.abs(got - exact)))
+        errors[bins] = float(np.mean(e))
+    assert errors[16] < errors[4] < errors[1]
+    assert errors[16] < 0.25 * errors[1]
+
+
+def test_alpha_bins_reach_the_cluster_render(scene):
+    """Every ray its own cluster: RGB exact whatever the bins; alpha nearer the exact one
+    with bins than with the paper's one alpha per group."""
+    vol, pal = scene
+    tf = pj.tf.random_gaussian_tf(jax.random.key(7), pal)
+    err = {}
+    for bins in (1, 8):
+        settings = pj.ClusterSettings(ratio=1.0, size=16, distance=3.0, alpha_bins=bins)
+        cv = pj.cluster_view_for(None, vol, pal, settings, method="probe")
+        assert cv.view.counts.shape[1] == pal.num_groups * bins
+        approx, exact, _ = cv.compare(vol, tf)
+        np.testing.assert_allclose(approx[..., :3], exact[..., :3], atol=2e-5)
+        err[bins] = float(np.abs(approx[..., 3] - exact[..., 3]).mean())
+    assert err[8] < 0.5 * err[1]
+    with pytest.raises(ValueError, match="alpha_bins"):
+        pj.ClusterSettings(alpha_bins=0)

@@ -77,6 +77,12 @@ class View:
         """The scene's n at the view's step (bounds Eq. 4's exponents)."""
         return self.volume.max_samples(self.render_config.step)
 
+    def pack(self, clustering: cluster.Clustering) -> cluster.ClusterView:
+        """Algorithm 1's view of a clustering (Eq. 4 over ``settings.alpha_bins`` value
+        bins per group)."""
+        return cluster.cluster_view(self.fg, clustering, self.palette.edges, self.max_samples,
+                                    alpha_bins=getattr(self.settings, "alpha_bins", 1))
+
     def say(self, line: str) -> None:
         if self.log is not None:
             self.log(line)
@@ -184,8 +190,7 @@ class Classifier(Method):
     def prepare(self, view: View, k: int) -> Prepared:
         name = self.name
         clustering = view.once(f"{name}_clustering_k{k}", lambda: self.clustering(view, k))
-        cv = view.once(f"{name}_pack_k{k}", lambda: cluster.cluster_view(
-            view.fg, clustering, view.palette.edges, view.max_samples))
+        cv = view.once(f"{name}_pack_k{k}", lambda: view.pack(clustering))
         render, _, alpha = view.cluster_fns()
         h, w = view.height, view.width
 

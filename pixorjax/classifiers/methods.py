@@ -183,8 +183,7 @@ class Oracle(Method):
         def image(tf):
             rgba = np.asarray(recomposite(view.fg, tf))[index]
             c = view.kmeans(self.name, rgba, k)
-            cv = cluster.cluster_view(view.fg, c, view.palette.edges, view.max_samples)
-            return np.asarray(render(cv, tf)).reshape(h, w, 4)
+            return np.asarray(render(view.pack(c), tf)).reshape(h, w, 4)
 
         return Prepared(image=image, rays_cast=k)
 
