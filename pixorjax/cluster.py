@@ -255,6 +255,88 @@ def assign(features, centers, *, chunk: int = 65536) -> np.ndarray:
         np.zeros(0, np.int64)
 
 
+# --------------------------------------------------------------------------- interpolation
+
+# Relative ridge of the representatives' regression (``interpolation``): lambda = RIDGE x
+# the mean diagonal of X_r^T X_r. From experiments/interpolation_sweep.py (the JSON beside
+# it): PSNR is flat within 0.1 dB from 1e-5 to 1e-2 on the volumes swept and drops past it.
+RIDGE = 1e-3
+
+
+@struct.dataclass
+class Interpolation:
+    """How each ray's RGB follows from the representatives' exact RGB under any TF
+    (TF-independent, built once per view by :func:`interpolation`).
+
+    Under a TF, with Y the representatives' RGB [k, 3]:
+    ``rgb_i = sum_j weights[i, j] Y[neighbours[i, j]] + delta[i] @ (solve @ Y)``: the
+    inverse-distance mean of the q representatives nearest the ray in feature space,
+    corrected by a ridge regression of RGB on the features fitted on the representatives
+    (exact at the representatives' own rays up to the regression's residual, which
+    their zero ``delta`` cancels).
+
+    Attributes:
+      neighbours: int32, the q nearest representatives (cluster ids), [F, q].
+      weights: float32, their weights (rows sum to 1), [F, q].
+      delta: float32, the ray's features (and a bias 1) minus the weighted features of
+        its neighbours, [F, D + 1] (None: no regression).
+      solve: float32, the ridge operator (X_r^T X_r + lambda I)^-1 X_r^T of the
+        representatives' features X_r (with the bias column), [D + 1, k] (None: none).
+    """
+
+    neighbours: jnp.ndarray
+    weights: jnp.ndarray
+    delta: jnp.ndarray | None = None
+    solve: jnp.ndarray | None = None
+
+
+def interpolation(features, clustering: Clustering, *, neighbours: int = 4,
+                  ridge: float | None = RIDGE) -> Interpolation:
+    """The interpolation of a clustering's representatives for every ray (host-side).
+
+    Args:
+      features: float, the features the rays were clustered on, [F, D].
+      clustering: its clustering (the representatives are rows of ``features``).
+      neighbours: q, representatives averaged per ray (1: the nearest one only).
+      ridge: relative ridge of the linear correction (lambda = ridge x the mean diagonal
+        of X_r^T X_r); None: no correction, the weighted mean only.
+    """
+    from sklearn.neighbors import NearestNeighbors
+
+    x = np.asarray(features, np.float64)
+    rep = np.asarray(clustering.representative)
+    if x.ndim != 2 or x.shape[0] != np.asarray(clustering.labels).shape[0]:
+        raise ValueError(f"features must have one row per clustered ray, got {x.shape}")
+    if neighbours < 1:
+        raise ValueError(f"neighbours must be >= 1, got {neighbours}")
+    q = min(neighbours, rep.size)
+    dist, nb = NearestNeighbors(n_neighbors=q).fit(x[rep]).kneighbors(x)
+    scale = max(float(np.mean(dist ** 2)), 1e-30)
+    w = 1.0 / (dist ** 2 + 1e-9 * scale)
+    w /= w.sum(axis=1, keepdims=True)
+    out = Interpolation(neighbours=jnp.asarray(nb, jnp.int32),
+                        weights=jnp.asarray(w, jnp.float32))
+    if ridge is None:
+        return out
+    xb = np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
+    xr = xb[rep]
+    gram = xr.T @ xr
+    lam = ridge * np.trace(gram) / gram.shape[0]
+    solve = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xr.T)
+    delta = xb - np.einsum("fq,fqd->fd", w, xr[nb])
+    return out.replace(delta=jnp.asarray(delta, jnp.float32),
+                       solve=jnp.asarray(solve, jnp.float32))
+
+
+def interpolate_rgb(interp: Interpolation, rep_rgb):
+    """float32, every ray's RGB from the representatives' ``rep_rgb`` [k, 3] (see
+    :class:`Interpolation`), clipped to [0, 1], [F, 3]."""
+    rgb = jnp.einsum("fq,fqc->fc", interp.weights, rep_rgb[interp.neighbours])
+    if interp.solve is not None:
+        rgb = rgb + interp.delta @ (interp.solve @ rep_rgb)
+    return jnp.clip(rgb, 0.0, 1.0)
+
+
 # --------------------------------------------------------------------------- Algorithm 1
 
 @struct.dataclass
@@ -271,6 +353,8 @@ class ClusterView:
       num_rays: static, R, pixels of the view.
       max_samples: static, the scene's n (bounds Eq. 4's exponents).
       alpha_bins: static, equal value bins per colour group of Eq. 4 (1: the paper's).
+      interp: how members' RGB follow from the representatives' (:class:`Interpolation`);
+        None: every member takes its representative's RGB (the paper's Algorithm 1).
     """
 
     representatives: ForegroundSamples
@@ -280,6 +364,7 @@ class ClusterView:
     num_rays: int = struct.field(pytree_node=False, default=0)
     max_samples: int = struct.field(pytree_node=False, default=0)
     alpha_bins: int = struct.field(pytree_node=False, default=1)
+    interp: Interpolation | None = None
 
 
 def bin_counts(values, edges, alpha_bins: int = 1):
@@ -301,9 +386,10 @@ def ray_alpha(counts, tf: TransferFunction, max_samples: int, *, alpha_bins: int
 
 
 def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_samples: int,
-                 *, alpha_bins: int = 1) -> ClusterView:
+                 *, alpha_bins: int = 1, interp: Interpolation | None = None) -> ClusterView:
     """Pack a view for re-rendering with a clustering of its foreground rays (its Eq. 4
-    counts over ``alpha_bins`` value bins per colour group)."""
+    counts over ``alpha_bins`` value bins per colour group; members' RGB copied from
+    their representative, or interpolated by ``interp``)."""
     if alpha_bins < 1:
         raise ValueError(f"alpha_bins must be >= 1, got {alpha_bins}")
     rep = np.asarray(clustering.representative)
@@ -311,7 +397,8 @@ def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_sampl
                              index=jnp.arange(rep.size, dtype=jnp.int32), num_rays=int(rep.size))
     return ClusterView(representatives=reps, labels=clustering.labels,
                        counts=bin_counts(fg.values, edges, alpha_bins), index=fg.index,
-                       num_rays=fg.num_rays, max_samples=max_samples, alpha_bins=alpha_bins)
+                       num_rays=fg.num_rays, max_samples=max_samples, alpha_bins=alpha_bins,
+                       interp=interp)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -332,14 +419,18 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
     """Algorithm 1, jitted once per configuration. Returns three functions:
 
     ``render(view, tf) -> float32 RGBA [R, 4]`` (the whole re-render),
-    ``rgb(view, tf) -> float32 [F, 3]`` (representatives composited, RGB shared) and
+    ``rgb(view, tf) -> float32 [F, 3]`` (representatives composited, RGB shared, or
+    interpolated when the view carries an :class:`Interpolation`) and
     ``alpha(view, tf) -> float32 [F]`` (Eq. 4 with each ray's own counts), so that the
     alpha update can be timed on its own (paper Table 4).
     """
     recomposite = make_recomposite_fn(cfg.render)
 
     def rgb(view: ClusterView, tf: TransferFunction):
-        return recomposite(view.representatives, tf)[view.labels, :3]
+        rep_rgb = recomposite(view.representatives, tf)[:, :3]
+        if view.interp is None:
+            return rep_rgb[view.labels]
+        return interpolate_rgb(view.interp, rep_rgb)
 
     def alpha(view: ClusterView, tf: TransferFunction):
         return ray_alpha(view.counts, tf, view.max_samples, alpha_bins=view.alpha_bins,

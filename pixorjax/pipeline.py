@@ -70,6 +70,11 @@ class EvalConfig:
       alpha_bins: Algorithm 1's alpha: Eq. 4 over this many equal value bins per colour
         group (1: the paper's Eq. 4 with one alpha per group; see
         :func:`pixorjax.cluster.ray_alpha`).
+      rgb_neighbours, rgb_regression: Algorithm 1's RGB: 1 and False copy each member's
+        representative (the paper); otherwise members take the inverse-distance mean of
+        the ``rgb_neighbours`` representatives nearest in feature space, corrected (with
+        ``rgb_regression``) by a ridge regression of RGB on the features fitted on the
+        representatives under each TF (:func:`pixorjax.cluster.interpolation`).
     """
 
     ratio: float = 0.085
@@ -91,6 +96,8 @@ class EvalConfig:
     spread: float = 1.0
     family: str = "random"
     alpha_bins: int = 1
+    rgb_neighbours: int = 1
+    rgb_regression: bool = False
 
     def __post_init__(self):
         if not 0 <= self.spread <= 1:
@@ -104,7 +111,7 @@ class EvalConfig:
         if self.kmeans not in cluster.METHODS:
             raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
         for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats", "fit_views",
-                     "fit_size", "alpha_bins"):
+                     "fit_size", "alpha_bins", "rgb_neighbours"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -135,26 +142,41 @@ def _sample_view(volume, palette: Palette, cfg: EvalConfig, models: dict, say):
     return view, k_tfs
 
 
+# Algorithm 1's rendering settings: they change how a clustering re-renders, not the
+# clustering, so that ``variants`` of them are scored on the same clusterings.
+RENDER_FIELDS = ("alpha_bins", "rgb_neighbours", "rgb_regression")
+
+
 class _Scoring:
     """The methods of one evaluation, prepared once per budget, scored on TF sets."""
 
     def __init__(self, view, methods, cfg: EvalConfig, k_tfs):
         self.view, self.methods, self.cfg, self.k_tfs = view, methods, cfg, k_tfs
-        self.prepared, self.once_timed = {}, {}  # (name, k) -> Prepared; every_ray times
+        self.prepared, self.once_timed = {}, {}  # (name, k, render) -> Prepared; every_ray
+        self.tf_sets = {}
         self.exact = cached_fn(make_render_fn, view.render_config)
         self.recomposite = cached_fn(make_recomposite_fn, view.render_config)
 
     def tf_set(self, family: str, spread: float):
         """(TFs, exact images) of a family; the same keys for every set (paired)."""
-        cfg, v = self.cfg, self.view
-        tfs = [family_tf(family, kk, v.palette, alpha_max=cfg.alpha_max, spread=spread)
-               for kk in jax.random.split(self.k_tfs, cfg.tfs)]
-        return tfs, [np.asarray(self.exact(v.volume, v.camera, tf)) for tf in tfs]
+        if (family, spread) not in self.tf_sets:
+            cfg, v = self.cfg, self.view
+            tfs = [family_tf(family, kk, v.palette, alpha_max=cfg.alpha_max, spread=spread)
+                   for kk in jax.random.split(self.k_tfs, cfg.tfs)]
+            self.tf_sets[(family, spread)] = (tfs, [np.asarray(self.exact(v.volume, v.camera, tf))
+                                                    for tf in tfs])
+        return self.tf_sets[(family, spread)]
+
+    def use(self, render: dict) -> None:
+        """Score with these rendering settings (RENDER_FIELDS) from now on."""
+        self.cfg = dataclasses.replace(self.cfg, **render)
+        self.view.settings = self.cfg
 
     def prepare(self, method, k):
-        if (method.name, k) not in self.prepared:
-            self.prepared[(method.name, k)] = method.prepare(self.view, k)
-        return self.prepared[(method.name, k)]
+        key = (method.name, k, tuple(getattr(self.cfg, f) for f in RENDER_FIELDS))
+        if key not in self.prepared:
+            self.prepared[key] = method.prepare(self.view, k)
+        return self.prepared[key]
 
     def score(self, ratio, tf_set, *, timed=True, keep=False, worst=False) -> dict:
         """Every method at one budget on one TF set: the report entry of that budget."""
@@ -203,7 +225,7 @@ class _Scoring:
 
 
 def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(), *,
-                  ratios=(), spreads=(), families=(), keep_images: bool = False,
+                  ratios=(), spreads=(), families=(), variants=(), keep_images: bool = False,
                   keep_worst: bool = False, log=None) -> dict:
     """Score and time every method of ``cfg.methods`` on one view (see module docstring).
 
@@ -221,6 +243,11 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         keys with that spread.
       families: further TF families (``pixorjax.tf.TF_FAMILIES``) scored the same way,
         each an entry of ``families`` (``family``, ``rays``, ``methods``).
+      variants: further settings of Algorithm 1's rendering (dicts of RENDER_FIELDS:
+        ``alpha_bins``, ``rgb_neighbours``, ``rgb_regression``) scored, timed, on the
+        same clusterings at the main ratio, under the main TFs and every family: each an
+        entry of ``variants`` (``settings``, ``rays``, ``methods``, ``timing_s``,
+        ``families``); reference methods (the oracle) are left out of them.
       keep_images: also return ``images``: float32 RGBA [H, W, 4] of the first TF at the
         main ratio, ``exact`` and one per method (not JSON; pop it before writing).
       keep_worst: also return ``worst_images`` in the main report and in each family's
@@ -249,6 +276,12 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     for fam in families:
         if fam not in TF_FAMILIES:
             raise ValueError(f"unknown TF family {fam!r}; known: {', '.join(TF_FAMILIES)}")
+    variants = [dict(v) for v in variants]
+    for v in variants:
+        bad = sorted(set(v) - set(RENDER_FIELDS))
+        if bad:
+            raise ValueError(f"variants may set {', '.join(RENDER_FIELDS)}, not {bad}")
+        dataclasses.replace(cfg, **v)  # validates the values
     view, k_tfs = _sample_view(volume, palette, cfg, models, say)
     run = _Scoring(view, methods, cfg, k_tfs)
     say(f"view {cfg.view}: {view.num_fg} foreground rays of {view.height * view.width}, "
@@ -265,12 +298,27 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         say(f"  TF family {fam}")
         main["families"].append({"family": fam, **run.score(
             cfg.ratio, run.tf_set(fam, 1.0), timed=False, worst=keep_worst)})
+    main["variants"] = [_variant(run, v, main_set, families) for v in variants]
+    run.use({f: getattr(cfg, f) for f in RENDER_FIELDS})
     main["setup_s"] = view.setup_s
     main["config"] = dataclasses.asdict(cfg)
     main["model"] = _model_info(models, palette)
     if not main["model"]:
         del main["model"]
     return main
+
+
+def _variant(run: _Scoring, render: dict, main_set, families) -> dict:
+    """One entry of ``variants``: the same clusterings rendered with ``render``."""
+    keep = run.methods
+    run.use(render)
+    run.methods = [m for m in keep if not m.reference]
+    run.view.say(f"  rendering variant {render}")
+    out = {"settings": render, **run.score(run.cfg.ratio, main_set)}
+    out["families"] = [{"family": f, **run.score(run.cfg.ratio, run.tf_set(f, 1.0),
+                                                 timed=False)} for f in families]
+    run.methods = keep
+    return out
 
 
 def _model_info(models: dict, palette: Palette) -> dict:

@@ -77,11 +77,28 @@ class View:
         """The scene's n at the view's step (bounds Eq. 4's exponents)."""
         return self.volume.max_samples(self.render_config.step)
 
-    def pack(self, clustering: cluster.Clustering) -> cluster.ClusterView:
-        """Algorithm 1's view of a clustering (Eq. 4 over ``settings.alpha_bins`` value
-        bins per group)."""
+    def pack_key(self, name: str, k: int) -> str:
+        """The ``setup_s`` / cache name of packing ``name``'s k clusters with the current
+        rendering settings."""
+        s = self.settings
+        return (f"{name}_pack_k{k}_a{getattr(s, 'alpha_bins', 1)}"
+                f"_q{getattr(s, 'rgb_neighbours', 1)}"
+                f"{'_r' if getattr(s, 'rgb_regression', False) else ''}")
+
+    def pack(self, clustering: cluster.Clustering, features=None) -> cluster.ClusterView:
+        """Algorithm 1's view of a clustering: Eq. 4 over ``settings.alpha_bins`` value
+        bins per group; members' RGB copied from their representative (the paper), or,
+        given the rays' ``features`` [F, D] and ``settings.rgb_neighbours`` > 1 or
+        ``settings.rgb_regression``, interpolated from the representatives nearest in
+        feature space (:func:`pixorjax.cluster.interpolation`)."""
+        s = self.settings
+        q, reg = getattr(s, "rgb_neighbours", 1), getattr(s, "rgb_regression", False)
+        interp = None
+        if features is not None and (q > 1 or reg):
+            interp = cluster.interpolation(features, clustering, neighbours=q,
+                                           ridge=cluster.RIDGE if reg else None)
         return cluster.cluster_view(self.fg, clustering, self.palette.edges, self.max_samples,
-                                    alpha_bins=getattr(self.settings, "alpha_bins", 1))
+                                    alpha_bins=getattr(s, "alpha_bins", 1), interp=interp)
 
     def say(self, line: str) -> None:
         if self.log is not None:
@@ -182,6 +199,11 @@ class Classifier(Method):
         """:meth:`features`, computed once per view (``setup_s[NAME_features]``)."""
         return view.once(f"{self.name}_features", lambda: np.asarray(self.features(view)))
 
+    def ray_features(self, view: View) -> np.ndarray:
+        """float, the per-ray features in which members interpolate their representatives'
+        RGB, [F, D] (default: the clustering features)."""
+        return self.view_features(view)
+
     def clustering(self, view: View, k: int) -> cluster.Clustering:
         """At most k clusters of the view's foreground rays (default: k-means on the
         features)."""
@@ -190,7 +212,8 @@ class Classifier(Method):
     def prepare(self, view: View, k: int) -> Prepared:
         name = self.name
         clustering = view.once(f"{name}_clustering_k{k}", lambda: self.clustering(view, k))
-        cv = view.once(f"{name}_pack_k{k}", lambda: view.pack(clustering))
+        cv = view.once(view.pack_key(name, k),
+                       lambda: view.pack(clustering, self.ray_features(view)))
         render, _, alpha = view.cluster_fns()
         h, w = view.height, view.width
 

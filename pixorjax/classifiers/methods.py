@@ -51,6 +51,9 @@ class PixOrNetViews(Classifier):
             "pixornet_views fit", fit[0], min(k, fit[0].shape[0]), weights=fit[1]).centers)
         return cluster.clustering_from_centers(latents, centers)
 
+    def ray_features(self, view):
+        return PIXORNET.view_features(view)
+
     @staticmethod
     def _fit_data(view):
         s = view.settings
@@ -118,6 +121,12 @@ class Slic(Classifier):
 
     def clustering(self, view, k):
         return baselines.slic_clustering(self.view_features(view), view.fg, k)
+
+    def ray_features(self, view):
+        """Image space: the ray's pixel (row, column), so members interpolate the
+        superpixel representatives around them."""
+        index = np.asarray(view.fg.index)
+        return np.stack([index // view.width, index % view.width], axis=1).astype(np.float32)
 
 
 class LowRes(Method):
