@@ -178,8 +178,10 @@ class _Scoring:
             self.prepared[key] = method.prepare(self.view, k)
         return self.prepared[key]
 
-    def score(self, ratio, tf_set, *, timed=True, keep=False, worst=False) -> dict:
-        """Every method at one budget on one TF set: the report entry of that budget."""
+    def score(self, ratio, tf_set, *, timed=True, keep=False, worst=False,
+              references=True) -> dict:
+        """Every method (without the references such as the oracle, unless
+        ``references``) at one budget on one TF set: the report entry of that budget."""
         v, (tfs, refs) = self.view, tf_set
         k = cluster.num_clusters_for(v.num_fg, ratio)
         v.say(f"  ratio {100 * ratio:g}%: {k} rays ray-cast")
@@ -187,6 +189,8 @@ class _Scoring:
         calls = {"dvr": (self.exact, (v.volume, v.camera, tfs[0])),
                  "recomposite": (self.recomposite, (v.fg, tfs[0]))}
         for method in self.methods:
+            if method.reference and not references:
+                continue
             p = self.prepare(method, k)
             imgs = [p.image(tf) for tf in tfs]
             if not (method.every_ray and method.name in self.once_timed):
@@ -236,7 +240,8 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
       volume, palette: the scene and its colour groups (the model's).
       cfg: the evaluation settings; ``cfg.ratio`` gives the main report.
       ratios: further ray budgets to sweep (Fig. 4, speed against accuracy); each adds
-        an entry to ``sweep`` with the same TFs, references and features.
+        an entry to ``sweep`` with the same TFs, exact images and features (reference
+        methods, the oracle, are left out of it).
       spreads: within-group opacity spreads of further random TF sets (the stability
         study): each adds an entry to ``spreads`` (``spread``, ``rays``, ``methods``, no
         timing) that scores the main ratio's clusterings under TFs drawn from the same
@@ -288,7 +293,7 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         f"{cfg.tfs} {cfg.family} TFs")
     main_set = run.tf_set(cfg.family, cfg.spread)
     main = run.score(cfg.ratio, main_set, keep=keep_images, worst=keep_worst)
-    main["sweep"] = [run.score(r, main_set) for r in ratios]
+    main["sweep"] = [run.score(r, main_set, references=False) for r in ratios]
     main["spreads"], main["families"] = [], []
     for spread in spreads:  # the same clusterings under TFs of another spread
         say(f"  TFs with within-group opacity spread {spread:g}")
@@ -310,14 +315,12 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
 
 def _variant(run: _Scoring, render: dict, main_set, families) -> dict:
     """One entry of ``variants``: the same clusterings rendered with ``render``."""
-    keep = run.methods
     run.use(render)
-    run.methods = [m for m in keep if not m.reference]
     run.view.say(f"  rendering variant {render}")
-    out = {"settings": render, **run.score(run.cfg.ratio, main_set)}
+    out = {"settings": render, **run.score(run.cfg.ratio, main_set, references=False)}
     out["families"] = [{"family": f, **run.score(run.cfg.ratio, run.tf_set(f, 1.0),
-                                                 timed=False)} for f in families]
-    run.methods = keep
+                                                 timed=False, references=False)}
+                       for f in families]
     return out
 
 

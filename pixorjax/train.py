@@ -522,6 +522,112 @@ def load_run(path, volume):
     return model, palette, scene["step"], align
 
 
+# --------------------------------------------------------------------------- metric nets
+
+METRIC_FORMAT = "pixorjax-metric"
+
+
+def save_metric(out, model, info: dict, metadata: dict) -> Path:
+    """Write a :class:`~pixorjax.learn.metric.MetricNet` to folder ``out`` atomically:
+    ``state/`` (orbax: parameters, probe TFs, standardization) and ``config.json``
+    (format, MetricConfig, scene metadata, training info)."""
+    import orbax.checkpoint as ocp
+
+    out = Path(out).resolve()
+    tmp = out.with_name(out.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    ckptr = ocp.StandardCheckpointer()
+    ckptr.save(tmp / "state", nnx.to_pure_dict(nnx.state(model)))
+    ckptr.wait_until_finished()
+    conf = {"format": METRIC_FORMAT, "version": CHECKPOINT_VERSION,
+            "metric": dataclasses.asdict(model.cfg), "scene": metadata,
+            "descriptor": int(model.mean.shape[-1]),
+            "probe_shapes": {k: list(np.shape(v)) for k, v in
+                             dataclasses.asdict(model.probe.get_value()).items()},
+            "info": {k: v for k, v in info.items() if k != "history"},
+            "history": info.get("history", [])}
+    (tmp / "config.json").write_text(json.dumps(conf, indent=1))
+    return replace_dir(tmp, out)
+
+
+def load_metric(path, metadata: dict | None = None):
+    """A MetricNet saved by :func:`save_metric`; refuses one of another scene.
+
+    Returns:
+      (model, config dict).
+    """
+    import orbax.checkpoint as ocp
+
+    from pixorjax.learn.metric import MetricConfig, MetricNet
+    from pixorjax.tf import TransferFunction
+
+    path = Path(path).resolve()
+    conf = _read_config(path, METRIC_FORMAT, CHECKPOINT_VERSION, "metric")
+    _check_scene(path, conf, metadata)
+    mcfg = MetricConfig(**conf["metric"])
+    probe = TransferFunction(**{k: jnp.zeros(v, jnp.float32)
+                                for k, v in conf["probe_shapes"].items()})
+    d = conf["descriptor"]
+    model = MetricNet(mcfg, probe, np.zeros(d), np.ones(d), rngs=nnx.Rngs(params=0))
+    state = nnx.state(model)
+    restored = ocp.StandardCheckpointer().restore(path / "state", nnx.to_pure_dict(state))
+    nnx.replace_by_pure_dict(state, restored)
+    nnx.update(model, state)
+    return model, conf
+
+
+def checkpoint_kind(path) -> str:
+    """"pixornet" or "metric": the kind of model in a run or checkpoint folder."""
+    conf = json.loads((checkpoint_folder(path) / "config.json").read_text()) \
+        if (checkpoint_folder(path) / "config.json").is_file() else {}
+    return "metric" if conf.get("format") == METRIC_FORMAT else "pixornet"
+
+
+def metric_volume(volume, out, *, palette=None, groups: int | None = None, cfg=None,
+                  step: float = 1.0, align: str = "first", progress: bool = True, log=None):
+    """Train a MetricNet for ``volume`` into run folder ``out`` (``checkpoint/``, with
+    ``run.json``); returns (model, info, palette)."""
+    from pixorjax.learn.metric import MetricConfig, param_count, train_metric
+    from pixorjax.renderer import RenderConfig
+    from pixorjax.tf import default_palette
+
+    cfg = cfg or MetricConfig()
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    palette = palette if palette is not None else default_palette(volume, groups)
+    metadata = scene_metadata(volume, palette, step, align)
+    model, info = train_metric(volume, palette, cfg, rcfg=RenderConfig(step=step), align=align,
+                               progress=progress, log=log)
+    info["parameters"] = param_count(model)
+    out.mkdir(parents=True, exist_ok=True)
+    save_metric(out / "checkpoint", model, info, metadata)
+    _atomic_json(out / "run.json", {"metric": dataclasses.asdict(cfg), "scene": metadata,
+                                    **{k: v for k, v in info.items() if k != "history"}})
+    return model, info, palette
+
+
+def read_metric_config(path) -> dict:
+    """The ``config.json`` of a metric run or checkpoint folder (format checked)."""
+    return _read_config(checkpoint_folder(path).resolve(), METRIC_FORMAT, CHECKPOINT_VERSION,
+                        "metric")
+
+
+def load_metric_run(path, volume):
+    """The MetricNet of a run folder, checked against ``volume``: (model, palette, step,
+    align)."""
+    from pixorjax.tf import default_palette
+
+    ckpt = checkpoint_folder(path)
+    scene = _read_config(ckpt, METRIC_FORMAT, CHECKPOINT_VERSION, "metric")["scene"]
+    palette = default_palette(volume, scene["groups"])
+    align = scene.get("align", "first")
+    model, _ = load_metric(ckpt, scene_metadata(volume, palette, scene["step"], align))
+    return model, palette, scene["step"], align
+
+
 # --------------------------------------------------------------------------- whole runs
 
 def train_volume(volume, out, *, palette=None, groups: int | None = None, refine: int = 1,

@@ -5,7 +5,8 @@ ray budget; see :mod:`pixorjax.classifiers.base` for the interface and
 :mod:`pixorjax.classifiers.methods` for the entries.
 """
 
-from pixorjax.classifiers import methods  # noqa: F401  (registers the entries)
+from pixorjax.classifiers import methods  # noqa: I001, F401  (registers the entries)
+from pixorjax.classifiers import learned  # noqa: F401  (after them: the learned rows)
 from pixorjax.classifiers.base import (
     Classifier,
     Method,
