@@ -277,8 +277,9 @@ def _add_evaluate_parser(sub) -> None:
                     "method against exact DVR (PSNR, SSIM) with side-by-side timings. "
                     "Without --model a model is trained first (CPU-budget defaults).")
     e.add_argument("volume", metavar="VOLUME", help="volume file or scene:NAME")
-    e.add_argument("--model", metavar="DIR",
-                   help="a run folder of 'pixorjax train' (or its checkpoint/ folder)")
+    e.add_argument("--model", metavar="DIR", action="append", default=None,
+                   help="a run folder of 'pixorjax train' (or its checkpoint/ folder); "
+                        "repeat it to give a PixOrNet and a metric model")
     e.add_argument("--train-out", metavar="DIR", default=None,
                    help="where to train a model when --model is not given (default "
                         "runs/<volume>)")
@@ -383,6 +384,10 @@ def _add_train_parser(sub) -> None:
     t.add_argument("--out", required=True, metavar="DIR", help="run folder")
     t.add_argument("--groups", type=_positive_int, default=None, metavar="M",
                    help="colour groups of the default palette (default: the volume's)")
+    t.add_argument("--embedding", choices=("pixornet", "metric"), default="pixornet",
+                   help="pixornet: the paper's PixOrNet+OpNet (default); metric: the learned "
+                        "metric embedding of 'evaluate --methods metric' (pixorjax.learn."
+                        "metric; its options: --max-minutes, --seed, --views, --step)")
     t.add_argument("--resume", action="store_true",
                    help="continue the run saved in --out (same settings; --epochs and "
                         "--max-minutes may change)")
@@ -543,6 +548,8 @@ def _cmd_train(args) -> int:
     from pixorjax.data import PatternConfig
 
     volume = _load_volume(args.volume)
+    if args.embedding == "metric":
+        return _train_metric(args, volume)
     patterns = PatternConfig(views=args.views, size=args.size, step=args.step, align=args.align)
     cfg = train.TrainConfig(num_cases=args.num_cases, batch=args.batch, epochs=args.epochs,
                             patience=args.patience, lr_pixornet=args.lr_pixornet,
@@ -578,6 +585,45 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _train_metric(args, volume) -> int:
+    from pixorjax import train
+    from pixorjax.learn import MetricConfig
+
+    minutes = 5.0 if args.max_minutes is None else args.max_minutes
+    cfg = MetricConfig(views=args.views, seed=args.seed, max_time_s=60.0 * minutes)
+    model, info, _ = train.metric_volume(volume, args.out, groups=args.groups, cfg=cfg,
+                                         step=args.step, align=args.align,
+                                         log=functools.partial(print, flush=True))
+    print(f"metric embedding: {info['parameters']} parameters, {info['steps']} steps in "
+          f"{info['train_s']:.0f} s on {info['train_rays']} rays; best validation loss "
+          f"{info['best_val_loss']:.3g}")
+    print(Path(args.out) / "checkpoint")
+    return 0
+
+
+def _load_models(dirs, volume):
+    """The models of run folders (``--model``, repeatable): {kind: model}, with the
+    palette, step and alignment they agree on."""
+    from pixorjax import train
+
+    models, found = {}, None
+    for d in dirs:
+        if train.checkpoint_kind(Path(d)) == "metric":
+            model, palette, step, align = train.load_metric_run(Path(d), volume)
+            kind = "metric"
+        else:
+            model, palette, step, align = train.load_run(Path(d), volume)
+            kind = "pixornet"
+        if kind in models:
+            raise ValueError(f"--model {d}: a second {kind} model")
+        if found is not None and (found[0].num_groups, found[1], found[2]) != (
+                palette.num_groups, step, align):
+            raise ValueError(f"--model {d}: its groups, step or alignment differ from the "
+                             "other model's")
+        models[kind], found = model, (palette, step, align)
+    return models, found
+
+
 def _cmd_evaluate(args) -> int:
     import json
 
@@ -588,10 +634,22 @@ def _cmd_evaluate(args) -> int:
         _check_out_file(Path(args.json), "--json")
     if args.figures and not args.ratios:
         raise ValueError("--figures needs --ratios (the ray budgets to plot)")
+    from pixorjax.classifiers import get as method
+
     methods = args.methods
+    needs = {kind for m in methods for kind in method(m).needs}
     volume = _load_volume(args.volume)
     if args.model:
-        model, palette, step, align = train.load_run(Path(args.model), volume)
+        model, (palette, step, align) = _load_models(args.model, volume)
+        missing = sorted(needs - set(model))
+        if missing:
+            raise ValueError(f"--methods needs a {' and a '.join(missing)} model: give its "
+                             "run folder with --model")
+    elif needs - {"pixornet"}:
+        raise ValueError("--methods metric needs --model DIR (a run of 'pixorjax train "
+                         "--embedding metric')")
+    elif not needs:  # no method needs a model: nothing to train
+        model, palette, step, align = None, pj.default_palette(volume), 1.0, "first"
     else:
         out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
         print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")

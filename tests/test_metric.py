@@ -1,0 +1,163 @@
+"""The learned metric embedding (issue 14): its geometry, losses, training, checkpoint and
+its rows in the evaluation and the tables."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+import pixorjax as pj
+from pixorjax import pipeline, train
+from pixorjax.classifiers import report as rp
+from pixorjax.learn import MetricConfig, metric
+from pixorjax.renderer import RenderConfig
+
+TINY = MetricConfig(views=3, size=12, max_steps=60, val_every=20, teacher_tfs=6, probe_tfs=3,
+                    widths=(16,), latent=4, batch=64)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    return vol, pj.default_palette(vol)
+
+
+@pytest.fixture(scope="module")
+def trained(scene, tmp_path_factory):
+    vol, pal = scene
+    out = tmp_path_factory.mktemp("metric") / "run"
+    model, info, _ = train.metric_volume(vol, out, palette=pal, cfg=TINY, progress=False)
+    return model, info, out
+
+
+def test_rgb_features_distance_is_the_expected_rgb_error_under_random_colours(scene):
+    """Monte Carlo over uniform colours (numpy) against the closed form of the features."""
+    vol, pal = scene
+    values = metric.training_rays(vol, pal, TINY, RenderConfig())[:40]
+    tfs = [pj.random_tf(jax.random.key(s), pal) for s in range(2)]
+    f = metric.rgb_features(values, tfs)
+    fn = pj.make_contributions_fn(RenderConfig())
+    rng = np.random.default_rng(0)
+    i, j = 3, 17
+    want = []
+    for tf in tfs:
+        contrib = np.asarray(fn(values, tf)[0], np.float64)
+        dc = contrib[i] - contrib[j]
+        cols = rng.uniform(size=(200_000, pal.num_groups, 3))
+        want.append(np.mean(np.sum(np.einsum("g,sgc->sc", dc, cols) ** 2, -1)))
+    got = float(np.sum((f[i] - f[j]) ** 2))
+    assert got == pytest.approx(np.mean(want), rel=0.02)
+    assert got > 1e-4  # the two rays differ
+
+
+def test_losses_match_numpy_on_a_few_pairs():
+    rng = np.random.default_rng(0)
+    probe = metric._stack([pj.random_tf(jax.random.key(0), pj.Palette(
+        edges=jnp.linspace(0.1, 1, 3), colors=jnp.zeros((2, 3))))])
+    cfg = MetricConfig(latent=3, widths=(5,), probe_tfs=1)
+    net = metric.MetricNet(cfg, probe, np.zeros(4), np.ones(4), rngs=nnx.Rngs(params=1))
+    x = rng.normal(size=(5, 4)).astype(np.float32)
+    y = rng.normal(size=(5, 3)).astype(np.float32)
+    z = np.asarray(net(jnp.asarray(x)), np.float64)
+    yy = y.astype(np.float64)
+    # distill: mean squared distance to the teacher's coordinates
+    ref = np.mean(np.sum((z - yy) ** 2, -1))
+    assert float(metric._loss_fn("distill")(net, jnp.asarray(x), jnp.asarray(y))) == \
+        pytest.approx(ref, rel=1e-5)
+    # pairwise: stress on the square roots of squared distances, off-diagonal pairs
+    terms = []
+    for a in range(5):
+        for b in range(5):
+            if a != b:
+                dz = np.sum((z[a] - z[b]) ** 2)
+                dy = np.sum((yy[a] - yy[b]) ** 2)
+                terms.append((np.sqrt(dz + 1e-6) - np.sqrt(dy + 1e-6)) ** 2)
+    assert float(metric._loss_fn("pairwise")(net, jnp.asarray(x), jnp.asarray(y))) == \
+        pytest.approx(np.mean(terms), rel=1e-4)
+
+
+def test_descriptor_is_value_aware(trained, scene):
+    """Two rays with the same pattern of group ids but other values inside the groups."""
+    model, _, _ = trained
+    _, pal = scene
+    e = np.asarray(pal.edges)
+    lo = e[1:3] + 0.1 * (e[2:4] - e[1:3])  # groups 2 and 3, low in each
+    hi = e[1:3] + 0.9 * (e[2:4] - e[1:3])  # the same groups, high in each
+    ray_a = np.array([lo[0]] * 5 + [lo[1]] * 5, np.float32)
+    ray_b = np.array([hi[0]] * 5 + [hi[1]] * 5, np.float32)
+    ids = pj.tf.group_ids(jnp.asarray(np.stack([ray_a, ray_b])), pal.edges)
+    assert np.array_equal(np.asarray(ids[0]), np.asarray(ids[1]))  # equal patterns
+    d = model.descriptor(np.stack([ray_a, ray_b]))
+    z = np.asarray(model(jnp.asarray(d)))
+    assert np.abs(d[0] - d[1]).max() > 1e-3
+    assert np.abs(z[0] - z[1]).max() > 1e-4
+
+
+def test_training_lowers_the_loss_and_the_checkpoint_round_trips(trained, scene):
+    model, info, out = trained
+    vol, _ = scene
+    h = info["history"]
+    assert h[-1]["val_loss"] < h[0]["val_loss"] or info["best_val_loss"] < h[0]["val_loss"]
+    assert info["parameters"] == metric.param_count(model) > 0
+    again, _, step, align = train.load_metric_run(out, vol)
+    x = np.random.default_rng(0).uniform(size=(6, 20)).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(model(jnp.asarray(model.descriptor(x)))),
+                                  np.asarray(again(jnp.asarray(again.descriptor(x)))))
+    assert train.checkpoint_kind(out) == "metric" and step == 1.0 and align == "first"
+    other = pj.make_scene("tooth", resolution=16, seed=1)
+    with pytest.raises(ValueError, match="does not match the scene"):
+        train.load_metric_run(out, other)
+
+
+def test_metric_rows_in_the_evaluation_and_the_tables(trained, scene):
+    model, _, _ = trained
+    vol, pal = scene
+    cfg = pipeline.EvalConfig(ratio=0.2, tfs=3, size=16, repeats=1, probe_tfs=2, hist_bins=2,
+                              distance=3.0, methods=("probe", "probe16", "metric", "oracle"),
+                              alpha_bins=4, rgb_neighbours=2, rgb_regression=True)
+    rep = pipeline.evaluate_view({"metric": model}, vol, pal, cfg, families=("gaussian",),
+                                 variants=[{"alpha_bins": 1, "rgb_neighbours": 1,
+                                            "rgb_regression": False}])
+    rep["volume"] = vol.name
+    ms = rep["methods"]
+    assert len(ms["metric"]["psnr"]) == 3 and "metric" in rep["timing_s"]
+    c = rp.target_checks(rep, "random")
+    assert c["method"] == "metric"
+    want = np.median(ms["metric"]["psnr"]) - np.median(ms["probe"]["psnr"])
+    assert c["median - probe median (dB)"]["value"] == pytest.approx(want)
+    assert c["min (dB)"]["target"] == max(25.0, min(ms["probe"]["psnr"]))
+    assert "gaussian" in rp.targets_table([rep])
+    ablation = rp.ablation_table([rep], methods=("probe", "metric"))
+    assert ablation.count("\n") == 3  # header, rule, the variant and the main settings
+    assert "4 bin(s)/group, RGB 2-NN + ridge" in ablation
+    assert "metric" in rp.quality_table([rep], "gaussian")
+    with pytest.raises(ValueError, match="metric model is needed"):
+        pj.cluster_view_for(None, vol, pal, pj.ClusterSettings(size=16), method="metric")
+
+
+def test_bad_metric_config():
+    with pytest.raises(ValueError, match="objective"):
+        MetricConfig(objective="triplet")
+    with pytest.raises(ValueError, match="latent"):
+        MetricConfig(latent=0)
+    with pytest.raises(ValueError, match="gaussian_fraction"):
+        MetricConfig(gaussian_fraction=2.0)
+
+
+def test_cli_evaluates_a_metric_run(trained, tmp_path, capsys):
+    from pixorjax.cli import main
+
+    _, _, out = trained
+    rep = tmp_path / "r.json"
+    spec = "scene:tooth?resolution=16&seed=0"
+    assert main(["evaluate", spec, "--model", str(out), "--methods", "probe,metric",
+                 "--size", "16", "--tfs", "2", "--alpha-bins", "2", "--json", str(rep)]) == 0
+    import json
+
+    r = json.loads(rep.read_text())
+    assert set(r["methods"]) == {"probe", "metric"} and r["config"]["alpha_bins"] == 2
+    assert main(["evaluate", spec, "--methods", "metric", "--size", "16"]) == 2
+    assert "needs --model" in capsys.readouterr().err
