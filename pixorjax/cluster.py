@@ -257,9 +257,9 @@ def assign(features, centers, *, chunk: int = 65536) -> np.ndarray:
 
 # --------------------------------------------------------------------------- interpolation
 
-# Relative ridge of the representatives' regression (``interpolation``): lambda = RIDGE x
-# the mean diagonal of X_r^T X_r. From experiments/interpolation_sweep.py (the JSON beside
-# it): PSNR is flat within 0.1 dB from 1e-5 to 1e-2 on the volumes swept and drops past it.
+# Default relative ridge of the representatives' regression (``interpolation``): lambda =
+# RIDGE x the mean diagonal of X_r^T X_r; chosen by experiments/interpolation_sweep.py
+# (results/interpolation_sweep.json; the README gives the table).
 RIDGE = 1e-3
 
 

@@ -74,7 +74,8 @@ class EvalConfig:
         representative (the paper); otherwise members take the inverse-distance mean of
         the ``rgb_neighbours`` representatives nearest in feature space, corrected (with
         ``rgb_regression``) by a ridge regression of RGB on the features fitted on the
-        representatives under each TF (:func:`pixorjax.cluster.interpolation`).
+        representatives under each TF (:func:`pixorjax.cluster.interpolation`), with
+        the relative ridge ``rgb_ridge``.
     """
 
     ratio: float = 0.085
@@ -98,6 +99,7 @@ class EvalConfig:
     alpha_bins: int = 1
     rgb_neighbours: int = 1
     rgb_regression: bool = False
+    rgb_ridge: float = cluster.RIDGE
 
     def __post_init__(self):
         if not 0 <= self.spread <= 1:
@@ -108,6 +110,8 @@ class EvalConfig:
         if self.family not in TF_FAMILIES:
             raise ValueError(f"unknown TF family {self.family!r}; known: "
                              f"{', '.join(TF_FAMILIES)}")
+        if not (self.rgb_ridge > 0 and np.isfinite(self.rgb_ridge)):
+            raise ValueError(f"rgb_ridge must be > 0, got {self.rgb_ridge}")
         if self.kmeans not in cluster.METHODS:
             raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
         for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats", "fit_views",
@@ -144,7 +148,7 @@ def _sample_view(volume, palette: Palette, cfg: EvalConfig, models: dict, say):
 
 # Algorithm 1's rendering settings: they change how a clustering re-renders, not the
 # clustering, so that ``variants`` of them are scored on the same clusterings.
-RENDER_FIELDS = ("alpha_bins", "rgb_neighbours", "rgb_regression")
+RENDER_FIELDS = ("alpha_bins", "rgb_neighbours", "rgb_regression", "rgb_ridge")
 
 
 class _Scoring:

@@ -81,9 +81,10 @@ class View:
         """The ``setup_s`` / cache name of packing ``name``'s k clusters with the current
         rendering settings."""
         s = self.settings
+        ridge = getattr(s, "rgb_ridge", cluster.RIDGE)
+        reg = f"_r{ridge:g}" if getattr(s, "rgb_regression", False) else ""
         return (f"{name}_pack_k{k}_a{getattr(s, 'alpha_bins', 1)}"
-                f"_q{getattr(s, 'rgb_neighbours', 1)}"
-                f"{'_r' if getattr(s, 'rgb_regression', False) else ''}")
+                f"_q{getattr(s, 'rgb_neighbours', 1)}{reg}")
 
     def pack(self, clustering: cluster.Clustering, features=None) -> cluster.ClusterView:
         """Algorithm 1's view of a clustering: Eq. 4 over ``settings.alpha_bins`` value
@@ -95,8 +96,9 @@ class View:
         q, reg = getattr(s, "rgb_neighbours", 1), getattr(s, "rgb_regression", False)
         interp = None
         if features is not None and (q > 1 or reg):
+            ridge = getattr(s, "rgb_ridge", cluster.RIDGE)
             interp = cluster.interpolation(features, clustering, neighbours=q,
-                                           ridge=cluster.RIDGE if reg else None)
+                                           ridge=ridge if reg else None)
         return cluster.cluster_view(self.fg, clustering, self.palette.edges, self.max_samples,
                                     alpha_bins=getattr(s, "alpha_bins", 1), interp=interp)
 

@@ -123,7 +123,8 @@ def ablation_table(reports: list, methods=("probe", "probe64", "metric", "histog
     rows = {}
     for r in reports:
         settings = [(v["settings"], v) for v in r.get("variants", [])]
-        main = {k: r["config"][k] for k in ("alpha_bins", "rgb_neighbours", "rgb_regression")}
+        main = {k: r["config"][k] for k in ("alpha_bins", "rgb_neighbours", "rgb_regression")
+                if k in r["config"]}
         settings.append((main, r))
         for s, entry in settings:
             label = _settings_label(s)
