@@ -12,9 +12,12 @@ baselines on every volume, under two TF families, with the worst TF shown.
           worst-TF grids results/embedding/<volume>_<size>_worst_<family>.png.
   report  the tables: quality per family, issue 14's targets, the ablation of the
           rendering settings, re-render times and the learned models' training cost.
+  sweep   the learned embedding's size and objective (SWEEP), each trained for
+          --train-minutes, beside probe: results/embedding/metric_sweep_<size>.json.
 
   .venv/bin/python experiments/embedding_eval.py run [--volumes A,B] [--train-minutes 3]
   .venv/bin/python experiments/embedding_eval.py report
+  .venv/bin/python experiments/embedding_eval.py sweep --volumes scene:tooth --size 128
 
 Logic lives in pixorjax (classifiers, learn.metric, pipeline); this file orchestrates.
 """
@@ -89,16 +92,20 @@ def run_volume(name: str, args, log) -> dict:
                                  variants=VARIANTS, keep_worst=True,
                                  ratios=args.ratios if name in FIG4 else (), log=log)
     out = ce.RESULTS / "embedding" / f"{ce._stem(name)}_{args.size}"
-    for entry in (rep, *rep["families"]):
-        fam = entry.get("family", cfg.family)
-        pipeline.plot_worst(entry.pop("worst_images"), entry,
-                            out.with_name(f"{out.name}_worst_{fam}.png"),
-                            f"{volume.name}: each method's worst {fam} TF")
+    worst = {e.get("family", cfg.family): (e.pop("worst_images"), e)
+             for e in (rep, *rep["families"])}
     rep.update(volume=volume.name, metric_training=info, seconds=time.perf_counter() - t0,
                machine=machine_info(), peak_rss_mb=peak_rss_mb())
-    if rep["sweep"]:
-        pipeline.plot_report(rep, out)
-    ce._write(out.with_suffix(".json"), rep)
+    ce._write(out.with_suffix(".json"), rep)  # the numbers first, then the figures
+    figures = [lambda: pipeline.plot_report(rep, out)] if rep["sweep"] else []
+    figures += [lambda f=f, w=w: pipeline.plot_worst(
+        w[0], w[1], out.with_name(f"{out.name}_worst_{f}.png"),
+        f"{volume.name}: each method's worst {f} TF") for f, w in worst.items()]
+    for draw in figures:
+        try:
+            draw()
+        except Exception:  # a figure that fails is reported; the JSON is kept
+            traceback.print_exc()
     return rep
 
 
@@ -151,9 +158,64 @@ def cmd_report(args) -> None:
               f"{t.get('train_s', float('nan')):.0f} | {t.get('data_s', float('nan')):.0f} |")
 
 
+# The size and objective sweep of the learned metric embedding: (label, MetricConfig fields)
+SWEEP = (("distill 256-256 / 64 (default)", {}),
+         ("distill 64 / 64", {"widths": (64,)}),
+         ("distill 512-512-512 / 64", {"widths": (512, 512, 512)}),
+         ("distill 256-256 / 16", {"latent": 16}),
+         ("pairwise 256-256 / 64", {"objective": "pairwise"}))
+
+
+def cmd_sweep(args) -> None:
+    """Each SWEEP entry trained for ``--train-minutes`` on each volume and scored at the
+    main settings beside probe (``--size``): results/embedding/metric_sweep_<size>.json."""
+    log = functools.partial(print, flush=True)
+    path = ce.RESULTS / "embedding" / f"metric_sweep_{args.size}.json"
+    out = {"machine": machine_info(), "size": args.size, "volumes": {}}
+    for name in args.volumes:
+        volume = pj.load_volume(ce._spec(name))
+        palette = pj.default_palette(volume)
+        rows = {}
+        for label, fields in SWEEP:
+            mcfg = MetricConfig(max_time_s=60.0 * args.train_minutes, **fields)
+            log(f"== {name}: {label}")
+            model, info = pj.train_metric(volume, palette, mcfg, progress=False, log=log)
+            cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
+                                      kmeans="minibatch", seed=args.seed, repeats=1,
+                                      methods=("probe", "metric") if not rows else ("metric",),
+                                      **MAIN)
+            rep = pipeline.evaluate_view({"metric": model}, volume, palette, cfg,
+                                         families=FAMILIES, log=log)
+            fams = rp.family_entries(rep)
+            if not rows:
+                rows["probe (8 TFs, no training)"] = {
+                    f: rp.stats(e["methods"]["probe"]["psnr"]) for f, e in fams.items()}
+            rows[label] = {f: rp.stats(e["methods"]["metric"]["psnr"]) for f, e in fams.items()}
+            rows[label]["training"] = {
+                "parameters": pj.learn.metric.param_count(model), "steps": info["steps"],
+                "train_s": info["train_s"], "best_val_loss": info["best_val_loss"]}
+            out["volumes"][volume.name] = rows
+            ce._write(path, out)  # after each model: nothing measured is lost
+    print(sweep_table(out))
+
+
+def sweep_table(out: dict) -> str:
+    lines = ["| volume | model | random median / p5 / min | gaussian median / p5 / min | "
+             "parameters | steps | training (s) |", "|---|---|---|---|---|---|---|"]
+    for vol, rows in out["volumes"].items():
+        for label, r in rows.items():
+            t = r.get("training", {})
+            cells = [f"{r[f]['median']:.2f} / {r[f]['p5']:.2f} / {r[f]['min']:.2f}"
+                     for f in ("random", "gaussian")]
+            lines.append(f"| {Path(vol).name} | {label} | {cells[0]} | {cells[1]} | "
+                         f"{t.get('parameters', '')} | {t.get('steps', '')} | "
+                         f"{t.get('train_s', 0):.0f} |")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("part", choices=("run", "report"))
+    ap.add_argument("part", choices=("run", "report", "sweep"))
     ap.add_argument("--volumes", default=",".join(ce.DEFAULT),
                     help="scene:NAME or a file name in shared/volumes, comma-separated")
     ap.add_argument("--size", type=int, default=256)
@@ -173,7 +235,7 @@ def main(argv=None) -> None:
     ce.apply_root_options(args)
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.ratios = tuple(float(r) for r in args.ratios.split(",") if r)
-    {"run": cmd_run, "report": cmd_report}[args.part](args)
+    {"run": cmd_run, "report": cmd_report, "sweep": cmd_sweep}[args.part](args)
 
 
 if __name__ == "__main__":

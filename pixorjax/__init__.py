@@ -33,6 +33,7 @@ from pixorjax.dvr import (
 from pixorjax.evaluate import make_network_render_fn
 from pixorjax.fit import FitFns, fit_tf, make_fit_fns
 from pixorjax.image import over_background, psnr, save_png, ssim
+from pixorjax.learn import MetricConfig, MetricNet, train_metric
 from pixorjax.models import ModelConfig, PixOrOpNet, create_model
 from pixorjax.pipeline import EvalConfig, evaluate_view
 from pixorjax.readers import load_volume
@@ -64,12 +65,14 @@ from pixorjax.tf import (
     TransferFunction,
     classify,
     default_palette,
+    family_tf,
     gaussian_tf,
     group_mean_alpha,
     group_tf,
     load_paraview_colors,
     load_tf,
     make_tf,
+    random_gaussian_tf,
     random_tf,
     save_tf,
 )
@@ -80,7 +83,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Camera", "ClusterSettings", "ClusteredView", "CodecError", "EvalConfig", "FitFns",
-    "ForegroundSamples", "ModelConfig", "Palette",
+    "ForegroundSamples", "MetricConfig", "MetricNet", "ModelConfig", "Palette",
     "PatternConfig", "PixOrOpNet",
     "Rays", "RenderConfig", "SCENE_NAMES", "SRConfig", "SRNet", "SRTrainConfig", "TrainConfig",
     "TransferFunction", "ViewSamples",
@@ -90,7 +93,8 @@ __all__ = [
     "create_model", "create_sr", "decode_image", "decode_stream", "encode_image",
     "encode_stream",
     "evaluate_view", "explore_tf",
-    "default_palette", "eq4_transmittance", "fast_pow", "fit_tf", "foreground", "gaussian_tf",
+    "default_palette", "eq4_transmittance", "family_tf", "fast_pow", "fit_tf", "foreground",
+    "gaussian_tf",
     "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "group_tf",
     "intersect_box",
     "load_checkpoint", "load_paraview_colors", "load_run", "load_sr", "load_tf", "load_volume",
@@ -99,8 +103,9 @@ __all__ = [
     "make_partial_cluster_fn",
     "make_partial_exact_fn",
     "make_recomposite_fn", "make_render_fn", "make_render_rays_fn", "make_sample_fn", "make_scene",
-    "make_tf", "over_background", "psnr", "random_tf", "recolor", "render", "rgba_to_ids",
+    "make_tf", "over_background", "psnr", "random_gaussian_tf", "random_tf", "recolor",
+    "render", "rgba_to_ids",
     "save_png", "save_tf", "slic_view_for",
-    "sphere_views", "ssim", "to_rgba", "train_sr", "train_volume", "trilinear",
+    "sphere_views", "ssim", "to_rgba", "train_metric", "train_sr", "train_volume", "trilinear",
     "volume_from_array",
 ]

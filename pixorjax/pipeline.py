@@ -471,7 +471,8 @@ def plot_report(report: dict, folder) -> list:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     runs = sorted([report, *report.get("sweep", [])], key=lambda r: r["rays"]["ratio"])
-    names = list(report["methods"])
+    # the methods scored at every budget (references such as the oracle are not swept)
+    names = [m for m in report["methods"] if all(m in r["methods"] for r in runs)]
     paths = []
     fig, ax = plt.subplots(figsize=(6, 4))
     fg = [r["rays"]["total"] - r["rays"]["background"] for r in runs]
@@ -493,7 +494,9 @@ def plot_report(report: dict, folder) -> list:
     fig.tight_layout()
     paths.append(_save(fig, folder / "fig4_psnr_vs_rays.png"))
     fig, ax = plt.subplots(figsize=(6, 4))
-    for m in names:  # one line per method through its budgets, smallest first
+    for m in names:  # one line per timed method through its budgets, smallest first
+        if not all(m in r.get("timing_s", {}) for r in runs):
+            continue
         x = [r["timing_s"][m] / r["timing_s"]["dvr"] for r in runs]
         y = [np.median(r["methods"][m]["psnr"]) for r in runs]
         ax.plot(x, y, "o-", lw=0.8, label=m)

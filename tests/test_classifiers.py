@@ -324,3 +324,12 @@ def test_variants_score_the_same_clusterings_as_a_run_with_those_settings(scene)
     assert rep["config"]["alpha_bins"] == 4
     with pytest.raises(ValueError, match="variants may set"):
         pipeline.evaluate_view(None, vol, pal, main, variants=[{"ratio": 0.5}])
+
+
+def test_a_sweep_without_the_oracle_still_plots(scene, tmp_path):
+    vol, pal = scene
+    rep = pipeline.evaluate_view(None, vol, pal, _tiny_cfg(methods=("probe", "oracle")),
+                                 ratios=(0.5,))
+    assert "oracle" in rep["methods"] and "oracle" not in rep["sweep"][0]["methods"]
+    paths = pipeline.plot_report(rep, tmp_path)
+    assert all(p.stat().st_size > 1000 for p in paths)
