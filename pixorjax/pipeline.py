@@ -558,8 +558,8 @@ def plot_worst(worst: dict, report: dict, path, title: str = "") -> Path:
     fig, axes = plt.subplots(2, len(names), figsize=(2.6 * len(names), 5.6), squeeze=False)
     for j, name in enumerate(names):
         w, m = worst[name], report["methods"][name]
-        for i, (img, label) in enumerate(((w["exact"], f"exact, TF {w['tf']}"),
-                                          (w["image"], f"{name}\n{m['psnr'][w['tf']]:.2f} dB "
+        for i, (img, label) in enumerate(((w["exact"], f"{name}\nexact, TF {w['tf']}"),
+                                          (w["image"], f"{m['psnr'][w['tf']]:.2f} dB "
                                                        f"({m['rays_cast']} rays)"))):
             ax = axes[i][j]
             ax.imshow(np.clip(over_background(img), 0, 1))

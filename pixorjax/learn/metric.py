@@ -221,10 +221,12 @@ def _loss_fn(objective: str):
     def distill(model, x, y):
         return jnp.mean(jnp.sum((model(x) - y) ** 2, axis=-1))
 
+    def sqdist(a):  # pairwise squared distances through the Gram matrix: [B, B]
+        sq = jnp.sum(a * a, axis=-1)
+        return jnp.maximum(sq[:, None] + sq[None, :] - 2.0 * a @ a.T, 0.0)
+
     def pairwise(model, x, y):
-        z = model(x)
-        dz = jnp.sum((z[:, None] - z[None]) ** 2, -1)
-        dy = jnp.sum((y[:, None] - y[None]) ** 2, -1)
+        dz, dy = sqdist(model(x)), sqdist(y)
         eps = 1e-6
         off = 1.0 - jnp.eye(x.shape[0])
         return jnp.sum(off * (jnp.sqrt(dz + eps) - jnp.sqrt(dy + eps)) ** 2) / jnp.sum(off)
