@@ -82,10 +82,10 @@ def run_volume(name: str, args, log) -> dict:
     log(f"== {name} ({volume.name})")
     t0 = time.perf_counter()
     metric, info = _metric_model(name, volume, palette, args.train_minutes, log)
-    models, methods = {"metric": metric}, METHODS
+    models, methods = {"metric": metric}, args.methods
     pix = _pixornet(name, volume)
     if pix is not None:
-        models["pixornet"], methods = pix, PIXORNET_METHODS + METHODS
+        models["pixornet"], methods = pix, PIXORNET_METHODS + methods
     cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
                               kmeans="minibatch", seed=args.seed, methods=methods, **MAIN)
     rep = pipeline.evaluate_view(models, volume, palette, cfg, families=FAMILIES,
@@ -226,6 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-minutes", type=float, default=3.0,
                     help="training budget of each learned metric embedding")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--methods", default=",".join(METHODS),
+                    help="run: the methods (default all of METHODS; leaving out the oracle "
+                         "saves a k-means per TF on the largest views)")
     ce.add_root_options(ap)
     return ap
 
@@ -235,6 +238,7 @@ def main(argv=None) -> None:
     ce.apply_root_options(args)
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.ratios = tuple(float(r) for r in args.ratios.split(",") if r)
+    args.methods = tuple(m for m in args.methods.split(",") if m)
     {"run": cmd_run, "report": cmd_report, "sweep": cmd_sweep}[args.part](args)
 
 

@@ -28,7 +28,7 @@ import pixorjax as pj  # noqa: E402
 from pixorjax import pipeline  # noqa: E402
 from pixorjax.bench import machine_info  # noqa: E402
 
-METHODS = ("probe", "probe64")
+METHODS = ("probe", "probe64", "exact_rgb")
 BASE = {"alpha_bins": 1, "rgb_neighbours": 1, "rgb_regression": False, "rgb_ridge": 1e-3}
 GRID = ([{"alpha_bins": b} for b in (2, 4, 8, 16)]
         + [{"alpha_bins": 8, "rgb_neighbours": q} for q in (2, 4, 8, 16)]
@@ -61,11 +61,13 @@ def _rows(rep: dict):
 
 
 def table(out: dict) -> str:
-    """Median PSNR per setting (random / gaussian TFs) and the re-render time of probe64
-    as % of the DVR time, per volume (markdown)."""
+    """Median PSNR per setting (random / gaussian TFs; exact_rgb: every ray's exact RGB
+    with the setting's alpha, the cap of the alpha alone) and the re-render time of
+    probe64 as % of the DVR time, per volume (markdown)."""
     vols = list(out["volumes"])
     head = ("| Eq. 4 bins | neighbours | ridge | " + " | ".join(
-        f"{Path(v).name}: probe / probe64 random, gaussian; probe64 time" for v in vols)
+        f"{Path(v).name}: probe / probe64 / exact_rgb, random then gaussian TFs; probe64 "
+        "re-render / DVR" for v in vols)
         + " |")
     lines = [head, "|---|---|---|" + "---|" * len(vols)]
     keys = [tuple(s[k] for k in BASE) for s, _ in _rows(out["volumes"][vols[0]])]
@@ -79,8 +81,9 @@ def table(out: dict) -> str:
             med = {m: np.median(e["methods"][m]["psnr"]) for m in METHODS}
             gmed = {m: np.median(fam[m]["psnr"]) for m in METHODS}
             t = e["timing_s"]
-            cells.append(f"{med['probe']:.2f} / {med['probe64']:.2f}, {gmed['probe']:.2f} / "
-                         f"{gmed['probe64']:.2f}; {100 * t['probe64'] / t['dvr']:.1f}%")
+            cells.append(f"{med['probe']:.2f} / {med['probe64']:.2f} / {med['exact_rgb']:.2f}, "
+                         f"{gmed['probe']:.2f} / {gmed['probe64']:.2f} / "
+                         f"{gmed['exact_rgb']:.2f}; {100 * t['probe64'] / t['dvr']:.1f}%")
         ridge = f"{s['rgb_ridge']:g}" if s["rgb_regression"] else "-"
         lines.append(f"| {s['alpha_bins']} | {s['rgb_neighbours']} | {ridge} | "
                      + " | ".join(cells) + " |")

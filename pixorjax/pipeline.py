@@ -184,8 +184,9 @@ class _Scoring:
 
     def score(self, ratio, tf_set, *, timed=True, keep=False, worst=False,
               references=True) -> dict:
-        """Every method (without the references such as the oracle, unless
-        ``references``) at one budget on one TF set: the report entry of that budget."""
+        """Every method (without the references whose every image costs a clustering,
+        the oracle, unless ``references``) at one budget on one TF set: the report entry
+        of that budget."""
         v, (tfs, refs) = self.view, tf_set
         k = cluster.num_clusters_for(v.num_fg, ratio)
         v.say(f"  ratio {100 * ratio:g}%: {k} rays ray-cast")
@@ -193,7 +194,7 @@ class _Scoring:
         calls = {"dvr": (self.exact, (v.volume, v.camera, tfs[0])),
                  "recomposite": (self.recomposite, (v.fg, tfs[0]))}
         for method in self.methods:
-            if method.reference and not references:
+            if method.per_tf_cost and not references:
                 continue
             p = self.prepare(method, k)
             imgs = [p.image(tf) for tf in tfs]
@@ -256,7 +257,7 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         ``alpha_bins``, ``rgb_neighbours``, ``rgb_regression``) scored, timed, on the
         same clusterings at the main ratio, under the main TFs and every family: each an
         entry of ``variants`` (``settings``, ``rays``, ``methods``, ``timing_s``,
-        ``families``); reference methods (the oracle) are left out of them.
+        ``families``); the oracle (a clustering per TF) is left out of them.
       keep_images: also return ``images``: float32 RGBA [H, W, 4] of the first TF at the
         main ratio, ``exact`` and one per method (not JSON; pop it before writing).
       keep_worst: also return ``worst_images`` in the main report and in each family's

@@ -333,3 +333,41 @@ def test_a_sweep_without_the_oracle_still_plots(scene, tmp_path):
     assert "oracle" in rep["methods"] and "oracle" not in rep["sweep"][0]["methods"]
     paths = pipeline.plot_report(rep, tmp_path)
     assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_a_new_classifier_is_an_entry_not_a_branch(scene):
+    """The README's example: a subclass registered by name runs everywhere."""
+    from pixorjax.classifiers import base
+
+    class Depth(classifiers.Classifier):
+        name = "depth_test"
+
+        def features(self, view):
+            return np.asarray(view.fg.length, np.float32)[:, None]
+
+    vol, pal = scene
+    classifiers.register(Depth())
+    try:
+        rep = pipeline.evaluate_view(None, vol, pal, _tiny_cfg(methods=("depth_test",)))
+        assert len(rep["methods"]["depth_test"]["psnr"]) == 2
+        cv = pj.cluster_view_for(None, vol, pal, pj.ClusterSettings(size=16, distance=3.0),
+                                 method="depth_test")
+        assert cv.num_clusters >= 1
+    finally:
+        base._REGISTRY.pop("depth_test")
+
+
+def test_exact_rgb_has_the_exact_rgb_and_algorithm_1s_alpha(scene):
+    from pixorjax import cluster
+
+    vol, pal = scene
+    cfg = _tiny_cfg(methods=("exact_rgb",), alpha_bins=4)
+    view, _ = pipeline._sample_view(vol, pal, cfg, {}, None)
+    tf = pj.tf.random_gaussian_tf(jax.random.key(5), pal)
+    img = classifiers.get("exact_rgb").prepare(view, 3).image(tf)
+    exact = np.asarray(pj.render(vol, view.camera, tf))
+    np.testing.assert_allclose(img[..., :3], exact[..., :3], atol=2e-5)
+    counts = cluster.bin_counts(view.fg.values, pal.edges, 4)
+    want = np.asarray(cluster.ray_alpha(counts, tf, view.max_samples, alpha_bins=4))
+    np.testing.assert_allclose(img.reshape(-1, 4)[np.asarray(view.fg.index), 3], want,
+                               atol=1e-6)

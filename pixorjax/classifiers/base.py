@@ -172,12 +172,15 @@ class Method:
         clusters): scored, never timed, never a competitor in the target checks.
       every_ray: its cost does not depend on the budget (the network as the renderer):
         timed once per view, not per budget.
+      per_tf_cost: a reference whose every image costs a clustering (the oracle): left
+        out of budget sweeps and rendering variants.
     """
 
     name: str = ""
     needs: tuple[str, ...] = ()
     reference: bool = False
     every_ray: bool = False
+    per_tf_cost: bool = False
 
     def prepare(self, view: View, k: int) -> Prepared:
         raise NotImplementedError

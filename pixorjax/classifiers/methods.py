@@ -182,7 +182,7 @@ class Oracle(Method):
     per-ray RGBA (known only after rendering, so no method), then Algorithm 1 as usual
     (representative's RGB shared, Eq. 4 alpha per ray)."""
 
-    name, reference = "oracle", True
+    name, reference, per_tf_cost = "oracle", True, True
 
     def prepare(self, view, k):
         recomposite = cached_fn(make_recomposite_fn, view.render_config)
@@ -197,6 +197,28 @@ class Oracle(Method):
         return Prepared(image=image, rays_cast=k)
 
 
+class ExactRGB(Method):
+    """Every ray's exact RGB with Algorithm 1's alpha (Eq. 4 at the view's settings): no
+    method, the cap that the alpha approximation alone puts on any clustering."""
+
+    name, reference = "exact_rgb", True
+
+    def prepare(self, view, k):
+        recomposite = cached_fn(make_recomposite_fn, view.render_config)
+        _, _, alpha = view.cluster_fns()
+        cv = view.once(view.pack_key("exact_rgb", 1), lambda: view.pack(cluster.Clustering(
+            labels=np.zeros(view.num_fg, np.int32), representative=np.zeros(1, np.int32),
+            centers=np.zeros((1, 1), np.float32))), timed=False)
+        index, h, w = np.asarray(view.fg.index), view.height, view.width
+
+        def image(tf):
+            rgba = np.asarray(recomposite(view.fg, tf))
+            rgba[index, 3] = np.asarray(alpha(cv, tf))
+            return rgba.reshape(h, w, 4)
+
+        return Prepared(image=image, rays_cast=view.num_fg)
+
+
 PIXORNET = register(PixOrNet())
 register(PixOrNetViews())
 SLIC = register(Slic())
@@ -208,3 +230,4 @@ for _k in (16, 32, 64):  # the stronger non-learned bars: more probes, PCA to th
     register(Probe(f"probe{_k}", tfs=_k, pca=64))
 register(ProbeHistogram())
 register(Oracle())
+register(ExactRGB())
