@@ -158,3 +158,20 @@ def timing_table(reports: list) -> str:
         lines.append(f"| {_vol(r)} | {1e3 * t['dvr']:.1f} | " + " | ".join(
             f"{100 * t[m] / t['dvr']:.2f}%" if m in t else "" for m in cols) + " |")
     return "\n".join(lines)
+
+
+def setup_table(reports: list) -> str:
+    """Per-view setup of each classifier at the main budget: features and clustering
+    seconds (``setup_s``; the first feature pass of a run also holds compilation)."""
+    cols = [m for m in names() if any(f"{m}_features" in r.get("setup_s", {})
+                                      for r in reports)]
+    lines = ["| volume | " + " | ".join(f"{m} features + clustering (s)" for m in cols) + " |",
+             "|---|" + "---|" * len(cols)]
+    for r in reports:
+        s, k = r.get("setup_s", {}), r["rays"]["rendered"]
+        cells = []
+        for m in cols:
+            f, c = s.get(f"{m}_features"), s.get(f"{m}_clustering_k{k}")
+            cells.append(f"{f:.1f} + {c:.1f}" if f is not None and c is not None else "")
+        lines.append(f"| {_vol(r)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
