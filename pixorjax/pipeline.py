@@ -564,11 +564,11 @@ def plot_worst(worst: dict, report: dict, path, title: str = "") -> Path:
                                                        f"({m['rays_cast']} rays)"))):
             ax = axes[i][j]
             ax.imshow(np.clip(over_background(img), 0, 1))
-            ax.set_title(label, fontsize=8)
+            ax.set_title(label, fontsize=8, y=1.0 if i == 0 else -0.16)  # re-render: below
             ax.axis("off")
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.94) if title else None)
+    fig.tight_layout(rect=(0, 0.02, 1, 0.94) if title else (0, 0.02, 1, 1))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     out = _save(fig, path)
