@@ -212,7 +212,7 @@ class ExactRGB(Method):
         index, h, w = np.asarray(view.fg.index), view.height, view.width
 
         def image(tf):
-            rgba = np.asarray(recomposite(view.fg, tf))
+            rgba = np.array(recomposite(view.fg, tf))  # a writable copy
             rgba[index, 3] = np.asarray(alpha(cv, tf))
             return rgba.reshape(h, w, 4)
 
