@@ -33,9 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
-import shutil
 import time
 from pathlib import Path
 
@@ -591,23 +589,13 @@ def sr_metadata(volume, palette: Palette, scale: int, cfg: SRTrainConfig) -> dic
 def save_sr(out, model: SRNet, cfg: SRTrainConfig, metadata: dict, history=()) -> Path:
     """Write ``out/`` atomically (a temporary folder, then renames): ``params/`` (orbax)
     and ``config.json`` (format, SRConfig, SRTrainConfig, scene metadata, history)."""
-    import orbax.checkpoint as ocp
+    from pixorjax.train import write_checkpoint
 
-    out = Path(out).resolve()
-    tmp = out.with_name(out.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    ckptr = ocp.StandardCheckpointer()
-    ckptr.save(tmp / "params", nnx.to_pure_dict(nnx.state(model, nnx.Param)))
-    ckptr.wait_until_finished()
     conf = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "model": dataclasses.asdict(model.cfg), "train": dataclasses.asdict(cfg),
             "scene": metadata, "history": list(history)}
-    (tmp / "config.json").write_text(json.dumps(conf, indent=1))
-    from pixorjax.train import replace_dir
-
-    return replace_dir(tmp, out)
+    return write_checkpoint(out, {"params": nnx.to_pure_dict(nnx.state(model, nnx.Param))},
+                            conf)
 
 
 def read_sr_config(path) -> dict:

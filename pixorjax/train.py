@@ -361,6 +361,19 @@ def save_checkpoint(out, model, model_cfg: ModelConfig, cfg: TrainConfig, metada
     the model's parameters), ``config.json`` (format, model and training settings, scene
     metadata, history) and, for resuming, ``state/`` (the latest parameters and optimizer
     states) with ``run`` (epoch, best validation loss, patience counter) in the JSON."""
+    trees = {"params": nnx.to_pure_dict(nnx.state(model, nnx.Param))}
+    if state is not None:
+        trees["state"] = _state_tree(state)
+    conf = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "model": dataclasses.asdict(model_cfg), "train": dataclasses.asdict(cfg),
+            "scene": metadata, "run": run, "history": list(history)}
+    return write_checkpoint(out, trees, conf)
+
+
+def write_checkpoint(out, trees: dict, conf: dict) -> Path:
+    """The one checkpoint writer: each pytree of ``trees`` in its orbax sub-folder and
+    ``conf`` as ``config.json``, in ``out.tmp``, which then replaces ``out``
+    (:func:`replace_dir`), so that a crash leaves the old or the new checkpoint."""
     import orbax.checkpoint as ocp
 
     out = Path(out).resolve()
@@ -369,13 +382,9 @@ def save_checkpoint(out, model, model_cfg: ModelConfig, cfg: TrainConfig, metada
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     ckptr = ocp.StandardCheckpointer()
-    ckptr.save(tmp / "params", nnx.to_pure_dict(nnx.state(model, nnx.Param)))
-    if state is not None:
-        ckptr.save(tmp / "state", _state_tree(state))
+    for name, tree in trees.items():
+        ckptr.save(tmp / name, tree)
     ckptr.wait_until_finished()
-    conf = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-            "model": dataclasses.asdict(model_cfg), "train": dataclasses.asdict(cfg),
-            "scene": metadata, "run": run, "history": list(history)}
     (tmp / "config.json").write_text(json.dumps(conf, indent=1))
     return replace_dir(tmp, out)
 
@@ -531,16 +540,6 @@ def save_metric(out, model, info: dict, metadata: dict) -> Path:
     """Write a :class:`~pixorjax.learn.metric.MetricNet` to folder ``out`` atomically:
     ``state/`` (orbax: parameters, probe TFs, standardization) and ``config.json``
     (format, MetricConfig, scene metadata, training info)."""
-    import orbax.checkpoint as ocp
-
-    out = Path(out).resolve()
-    tmp = out.with_name(out.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    ckptr = ocp.StandardCheckpointer()
-    ckptr.save(tmp / "state", nnx.to_pure_dict(nnx.state(model)))
-    ckptr.wait_until_finished()
     conf = {"format": METRIC_FORMAT, "version": CHECKPOINT_VERSION,
             "metric": dataclasses.asdict(model.cfg), "scene": metadata,
             "descriptor": int(model.mean.shape[-1]),
@@ -548,8 +547,7 @@ def save_metric(out, model, info: dict, metadata: dict) -> Path:
                              dataclasses.asdict(model.probe.get_value()).items()},
             "info": {k: v for k, v in info.items() if k != "history"},
             "history": info.get("history", [])}
-    (tmp / "config.json").write_text(json.dumps(conf, indent=1))
-    return replace_dir(tmp, out)
+    return write_checkpoint(out, {"state": nnx.to_pure_dict(nnx.state(model))}, conf)
 
 
 def load_metric(path, metadata: dict | None = None):
