@@ -148,6 +148,8 @@ def cmd_report(args) -> None:
     print(rp.ablation_table(reports, families=families))
     print("\nRe-render time, % of the exact DVR time (round-robin, main settings):\n")
     print(rp.timing_table(reports))
+    print("\nWhat each rendering setting costs (round-robin within each setting):\n")
+    print(rp.ablation_time_table(reports))
     print("\nPer-view setup (features + clustering, seconds):\n")
     print(rp.setup_table(reports))
     print("\nLearned metric embedding, training cost:\n")

@@ -175,3 +175,27 @@ def setup_table(reports: list) -> str:
             cells.append(f"{f:.1f} + {c:.1f}" if f is not None and c is not None else "")
         lines.append(f"| {_vol(r)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def ablation_time_table(reports: list, method: str = "probe64") -> str:
+    """Re-render time of one method as % of the exact DVR time (same round-robin run)
+    under each rendering setting, per volume: what each ingredient costs."""
+    labels, cells = [], {}
+    for r in reports:
+        settings = [(v["settings"], v) for v in r.get("variants", [])]
+        main = {k: r["config"][k] for k in ("alpha_bins", "rgb_neighbours", "rgb_regression")
+                if k in r["config"]}
+        for st, e in [*settings, (main, r)]:
+            t = e.get("timing_s", {})
+            if method in t:
+                lab = _settings_label(st)
+                labels.append(lab)
+                cells[(lab, _vol(r))] = 100 * t[method] / t["dvr"]
+    labels = list(dict.fromkeys(labels))
+    vols = [_vol(r) for r in reports]
+    lines = [f"| {method} re-render / DVR | " + " | ".join(vols) + " |",
+             "|---|" + "---|" * len(vols)]
+    for lab in labels:
+        lines.append(f"| {lab} | " + " | ".join(
+            f"{cells[(lab, v)]:.2f}%" if (lab, v) in cells else "" for v in vols) + " |")
+    return "\n".join(lines)
