@@ -54,7 +54,7 @@ FAMILIES = ("gaussian",)
 FIG4 = ("scene:vertebra", "volpack_brainsmall_128x128x84_uint8.raw")
 
 
-def _metric_model(name: str, volume, palette, minutes: float, log):
+def _metric_model(name: str, volume, palette, minutes: float, widths, log):
     """The volume's learned metric embedding: reused from its run folder, else trained."""
     folder = ce.RUNS / f"{ce._stem(name)}_metric"
     if (folder / "checkpoint" / "config.json").is_file():
@@ -63,8 +63,9 @@ def _metric_model(name: str, volume, palette, minutes: float, log):
         log(f"  metric model: {folder} (reused)")
         return model, {**conf["info"], "run": str(folder), "reused": True}
     log(f"  metric model: training into {folder} (at most {minutes:g} min)")
-    model, info, _ = train.metric_volume(volume, folder, palette=palette,
-                                         cfg=MetricConfig(max_time_s=60.0 * minutes), log=log)
+    model, info, _ = train.metric_volume(volume, folder, palette=palette, log=log,
+                                         cfg=MetricConfig(max_time_s=60.0 * minutes,
+                                                          widths=widths))
     return model, {k: v for k, v in info.items() if k != "history"} | {"run": str(folder)}
 
 
@@ -81,7 +82,8 @@ def run_volume(name: str, args, log) -> dict:
     palette = pj.default_palette(volume)
     log(f"== {name} ({volume.name})")
     t0 = time.perf_counter()
-    metric, info = _metric_model(name, volume, palette, args.train_minutes, log)
+    metric, info = _metric_model(name, volume, palette, args.train_minutes, args.metric_widths,
+                                 log)
     models, methods = {"metric": metric}, args.methods
     pix = _pixornet(name, volume)
     if pix is not None:
@@ -163,11 +165,11 @@ def cmd_report(args) -> None:
 
 
 # The size and objective sweep of the learned metric embedding: (label, MetricConfig fields)
-SWEEP = (("distill 256-256 / 64 (default)", {}),
+SWEEP = (("distill 256-256 / 64", {"widths": (256, 256)}),
          ("distill 64 / 64", {"widths": (64,)}),
          ("distill 512-512-512 / 64", {"widths": (512, 512, 512)}),
-         ("distill 256-256 / 16", {"latent": 16}),
-         ("pairwise 256-256 / 64", {"objective": "pairwise"}))
+         ("distill 256-256 / 16", {"widths": (256, 256), "latent": 16}),
+         ("pairwise 256-256 / 64", {"widths": (256, 256), "objective": "pairwise"}))
 
 
 def cmd_sweep(args) -> None:
@@ -230,6 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-minutes", type=float, default=3.0,
                     help="training budget of each learned metric embedding")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--metric-widths", default=",".join(map(str, MetricConfig().widths)),
+                    help="run: hidden widths of the learned embedding (the committed tables: "
+                         "256,256, the default before the sweep)")
     ap.add_argument("--methods", default=",".join(METHODS),
                     help="run: the methods (default all of METHODS; leaving out the oracle "
                          "saves a k-means per TF on the largest views)")
@@ -243,6 +248,7 @@ def main(argv=None) -> None:
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.ratios = tuple(float(r) for r in args.ratios.split(",") if r)
     args.methods = tuple(m for m in args.methods.split(",") if m)
+    args.metric_widths = tuple(int(w) for w in args.metric_widths.split(",") if w)
     {"run": cmd_run, "report": cmd_report, "sweep": cmd_sweep}[args.part](args)
 
 

@@ -60,7 +60,11 @@ class MetricConfig:
 
     Attributes:
       latent: embedding width (the paper's latent is 64).
-      widths: hidden widths of the MLP (ReLU).
+      widths: hidden widths of the MLP (ReLU). From ``embedding_eval.py sweep`` (tooth,
+        128x128, 90 s each; results/embedding/metric_sweep_128.json): one layer of 64
+        (9k parameters) scored 42.2 dB, 256-256 40.1 and 512-512-512 40.2: the smallest
+        net, nearest to a linear map of its descriptor, keeps most of what the descriptor
+        tells apart.
       probe_tfs: fixed random TFs of the input descriptor.
       teacher_tfs: TFs of the teacher embedding; ``gaussian_fraction`` of them of the
         narrow-peak family, the rest of ``random_tf``'s.
@@ -75,7 +79,7 @@ class MetricConfig:
     """
 
     latent: int = 64
-    widths: tuple[int, ...] = (256, 256)
+    widths: tuple[int, ...] = (64,)
     probe_tfs: int = 8
     teacher_tfs: int = 128
     gaussian_fraction: float = 0.25
