@@ -250,7 +250,9 @@ def train_metric(volume, palette: Palette, cfg: MetricConfig = MetricConfig(), *
     rcfg = rcfg or RenderConfig()
     say = log or (lambda s: None)
     t0 = time.perf_counter()
-    k_probe, k_teacher, k_init, k_batch = jax.random.split(jax.random.key(cfg.seed), 4)
+    # the fourth key is unused (batches come from numpy, seeded by cfg.seed); the split
+    # stays 4-way so that the probe, teacher and init keys of existing runs are unchanged
+    k_probe, k_teacher, k_init, _ = jax.random.split(jax.random.key(cfg.seed), 4)
     values = training_rays(volume, palette, cfg, rcfg, align)
     probe = draw_tfs(k_probe, palette, cfg.probe_tfs, 0.0, cfg.alpha_max)
     desc = rgb_features(values, probe, rcfg)
@@ -266,13 +268,13 @@ def train_metric(volume, palette: Palette, cfg: MetricConfig = MetricConfig(), *
         f"teacher {teacher.shape[1]} dims ({data_s:.1f} s)")
     model = MetricNet(cfg, _stack(probe), desc[tr].mean(0), desc[tr].std(0) + 1e-6,
                       rngs=nnx.Rngs(params=k_init))
-    best, history, info = _fit(model, desc, target, tr, val, cfg, k_batch, progress)
+    best, history, info = _fit(model, desc, target, tr, val, cfg, progress)
     nnx.update(model, best)
     info.update(train_rays=int(n), data_s=data_s, history=history)
     return model, info
 
 
-def _fit(model, desc, target, tr, val, cfg: MetricConfig, key, progress):
+def _fit(model, desc, target, tr, val, cfg: MetricConfig, progress):
     """Adam on batches of ``tr`` with early stopping on ``val``; returns the best state."""
     loss_fn = _loss_fn(cfg.objective)
     opt = nnx.Optimizer(model, optax.adam(cfg.lr), wrt=nnx.Param)
@@ -295,7 +297,6 @@ def _fit(model, desc, target, tr, val, cfg: MetricConfig, key, progress):
 
         bar = tqdm(total=cfg.max_steps, desc="metric", unit="step")
     t0, steps, losses, rng = time.perf_counter(), 0, [], np.random.default_rng(cfg.seed + 1)
-    del key  # batches come from the numpy generator seeded by cfg.seed
     while steps < cfg.max_steps:
         idx = rng.choice(tr, size=min(cfg.batch, tr.size), replace=False)
         losses.append(step(model, opt, jnp.asarray(desc[idx]), jnp.asarray(target[idx])))
