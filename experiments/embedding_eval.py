@@ -25,6 +25,7 @@ Logic lives in pixorjax (classifiers, learn.metric, pipeline); this file orchest
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -54,19 +55,22 @@ FAMILIES = ("gaussian",)
 FIG4 = ("scene:vertebra", "volpack_brainsmall_128x128x84_uint8.raw")
 
 
-def _metric_model(name: str, volume, palette, minutes: float, widths, log):
-    """The volume's learned metric embedding: reused from its run folder, else trained."""
+def _metric_model(name: str, volume, palette, minutes: float, fields: dict, log):
+    """The volume's learned metric embedding (MetricConfig ``fields``): reused from its run
+    folder, else trained."""
     folder = ce.RUNS / f"{ce._stem(name)}_metric"
     if (folder / "checkpoint" / "config.json").is_file():
         model, _, _, _ = train.load_metric_run(folder, volume)
         conf = train.read_metric_config(folder)
         log(f"  metric model: {folder} (reused)")
-        return model, {**conf["info"], "run": str(folder), "reused": True}
+        return model, {**conf["info"], "run": str(folder), "reused": True,
+                       "config": conf["metric"]}
     log(f"  metric model: training into {folder} (at most {minutes:g} min)")
     model, info, _ = train.metric_volume(volume, folder, palette=palette, log=log,
                                          cfg=MetricConfig(max_time_s=60.0 * minutes,
-                                                          widths=widths))
-    return model, {k: v for k, v in info.items() if k != "history"} | {"run": str(folder)}
+                                                          **fields))
+    return model, {k: v for k, v in info.items() if k != "history"} | {
+        "run": str(folder), "config": dataclasses.asdict(model.cfg)}
 
 
 def _pixornet(name: str, volume):
@@ -82,8 +86,9 @@ def run_volume(name: str, args, log) -> dict:
     palette = pj.default_palette(volume)
     log(f"== {name} ({volume.name})")
     t0 = time.perf_counter()
-    metric, info = _metric_model(name, volume, palette, args.train_minutes, args.metric_widths,
-                                 log)
+    fields = {**METRIC_PRESETS[args.metric],
+              **({"widths": args.metric_widths} if args.metric_widths else {})}
+    metric, info = _metric_model(name, volume, palette, args.train_minutes, fields, log)
     models, methods = {"metric": metric}, args.methods
     pix = _pixornet(name, volume)
     if pix is not None:
@@ -164,42 +169,71 @@ def cmd_report(args) -> None:
               f"{t.get('train_s', float('nan')):.0f} | {t.get('data_s', float('nan')):.0f} |")
 
 
-# The size and objective sweep of the learned metric embedding: (label, MetricConfig fields)
-SWEEP = (("distill 256-256 / 64", {"widths": (256, 256)}),
-         ("distill 64 / 64", {"widths": (64,)}),
-         ("distill 512-512-512 / 64", {"widths": (512, 512, 512)}),
-         ("distill 256-256 / 16", {"widths": (256, 256), "latent": 16}),
-         ("pairwise 256-256 / 64", {"widths": (256, 256), "objective": "pairwise"}))
+# The sweeps of the learned metric embedding: (label, MetricConfig fields) per set, every
+# field that differs from the defaults of the time spelled out, so that the labels stay true.
+# "size": widths and objective of the distilled net (results/embedding/metric_sweep_128.json,
+# run with the DISTILL defaults of the time).
+# "objective": the objectives of pixorjax.learn.objectives on the recipe of STRESS
+# (results/embedding/metric_sweep_objective_128.json); its best, "stress, random pairs",
+# became MetricConfig's defaults.
+DISTILL = {"objective": "distill", "probe_tfs": 8, "widths": (64,), "activation": "relu",
+           "skip": False, "views": 24, "batch": 1024, "schedule": "constant",
+           "max_steps": 20000, "gaussian_fraction": 0.25}
+STRESS = {"objective": "stress", "probe_tfs": 16, "widths": (256, 256, 256),
+          "activation": "gelu", "skip": True, "views": 12, "bank_tfs": 512, "step_tfs": 64,
+          "neighbours": 3, "batch": 512, "schedule": "cosine", "max_steps": 4000,
+          "gaussian_fraction": 0.0}
+SWEEP = {
+    "size": (("distill 256-256 / 64", {**DISTILL, "widths": (256, 256)}),
+             ("distill 64 / 64", DISTILL),
+             ("distill 512-512-512 / 64", {**DISTILL, "widths": (512, 512, 512)}),
+             ("distill 256-256 / 16", {**DISTILL, "widths": (256, 256), "latent": 16}),
+             ("pairwise 256-256 / 64", {**DISTILL, "widths": (256, 256),
+                                        "objective": "pairwise"})),
+    "objective": (("stress", STRESS),
+                  ("stress, 8 probe TFs", {**STRESS, "probe_tfs": 8}),
+                  ("stress, no skip path", {**STRESS, "skip": False}),
+                  ("stress, random pairs", {**STRESS, "neighbours": 0}),
+                  ("stress, 25% narrow peaks", {**STRESS, "gaussian_fraction": 0.25}),
+                  ("decoder (TF-conditioned)", {**STRESS, "objective": "decoder"}),
+                  ("stress+decoder", {**STRESS, "objective": "stress+decoder"}),
+                  ("distill 64 / 64", DISTILL)),
+}
+METRIC_PRESETS = {"default": {}, "distill": DISTILL}
+SWEEP_REFERENCES = ("probe", "probe64")  # non-learned rows scored beside each sweep
 
 
 def cmd_sweep(args) -> None:
-    """Each SWEEP entry trained for ``--train-minutes`` on each volume and scored at the
-    main settings beside probe (``--size``): results/embedding/metric_sweep_<size>.json."""
+    """Each entry of SWEEP[--sweep] trained for at most ``--train-minutes`` on each volume
+    and scored at the main settings beside SWEEP_REFERENCES (``--size``):
+    results/embedding/metric_sweep[_<set>]_<size>.json, written after each model."""
     log = functools.partial(print, flush=True)
-    path = ce.RESULTS / "embedding" / f"metric_sweep_{args.size}.json"
-    out = {"machine": machine_info(), "size": args.size, "volumes": {}}
+    tag = "" if args.sweep == "size" else f"_{args.sweep}"
+    path = ce.RESULTS / "embedding" / f"metric_sweep{tag}_{args.size}.json"
+    out = {"machine": machine_info(), "size": args.size, "sweep": args.sweep, "volumes": {}}
     for name in args.volumes:
         volume = pj.load_volume(ce._spec(name))
         palette = pj.default_palette(volume)
         rows = {}
-        for label, fields in SWEEP:
+        for label, fields in SWEEP[args.sweep]:
             mcfg = MetricConfig(max_time_s=60.0 * args.train_minutes, **fields)
             log(f"== {name}: {label}")
             model, info = pj.train_metric(volume, palette, mcfg, progress=False, log=log)
+            refs = () if rows else SWEEP_REFERENCES
             cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
                                       kmeans="minibatch", seed=args.seed, repeats=1,
-                                      methods=("probe", "metric") if not rows else ("metric",),
-                                      **MAIN)
+                                      methods=(*refs, "metric"), **MAIN)
             rep = pipeline.evaluate_view({"metric": model}, volume, palette, cfg,
                                          families=FAMILIES, log=log)
             fams = rp.family_entries(rep)
-            if not rows:
-                rows["probe (8 TFs, no training)"] = {
-                    f: rp.stats(e["methods"]["probe"]["psnr"]) for f, e in fams.items()}
+            for ref in refs:
+                rows[f"{ref} (no training)"] = {
+                    f: rp.stats(e["methods"][ref]["psnr"]) for f, e in fams.items()}
             rows[label] = {f: rp.stats(e["methods"]["metric"]["psnr"]) for f, e in fams.items()}
             rows[label]["training"] = {
                 "parameters": pj.learn.metric.param_count(model), "steps": info["steps"],
-                "train_s": info["train_s"], "best_val_loss": info["best_val_loss"]}
+                "train_s": info["train_s"], "data_s": info["data_s"],
+                "best_val_loss": info["best_val_loss"], "config": fields}
             out["volumes"][volume.name] = rows
             ce._write(path, out)  # after each model: nothing measured is lost
     print(sweep_table(out))
@@ -232,9 +266,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-minutes", type=float, default=3.0,
                     help="training budget of each learned metric embedding")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--metric-widths", default=",".join(map(str, MetricConfig().widths)),
-                    help="run: hidden widths of the learned embedding (the committed tables: "
-                         "256,256, the default before the sweep)")
+    ap.add_argument("--sweep", choices=tuple(SWEEP), default="size",
+                    help="sweep: which set of SWEEP")
+    ap.add_argument("--metric", choices=tuple(METRIC_PRESETS), default="default",
+                    help="run: the learned embedding's recipe: MetricConfig's defaults "
+                         "(stress), or the distilled net of the first tables (with "
+                         "--metric-widths 256,256: results/embedding)")
+    ap.add_argument("--metric-widths", default="",
+                    help="run: hidden widths of the learned embedding (default the recipe's)")
     ap.add_argument("--methods", default=",".join(METHODS),
                     help="run: the methods (default all of METHODS; leaving out the oracle "
                          "saves a k-means per TF on the largest views)")

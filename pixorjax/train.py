@@ -564,7 +564,7 @@ def load_metric(path, metadata: dict | None = None):
     path = Path(path).resolve()
     conf = _read_config(path, METRIC_FORMAT, CHECKPOINT_VERSION, "metric")
     _check_scene(path, conf, metadata)
-    mcfg = MetricConfig(**conf["metric"])
+    mcfg = MetricConfig.from_dict(conf["metric"])
     probe = TransferFunction(**{k: jnp.zeros(v, jnp.float32)
                                 for k, v in conf["probe_shapes"].items()})
     d = conf["descriptor"]

@@ -3,6 +3,8 @@ its rows in the evaluation and the tables."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,11 +14,12 @@ from flax import nnx
 import pixorjax as pj
 from pixorjax import pipeline, train
 from pixorjax.classifiers import report as rp
-from pixorjax.learn import MetricConfig, metric
+from pixorjax.learn import MetricConfig, metric, objectives
+from pixorjax.learn.objectives import OBJECTIVES
 from pixorjax.renderer import RenderConfig
 
 TINY = MetricConfig(views=3, size=12, max_steps=60, val_every=20, teacher_tfs=6, probe_tfs=3,
-                    widths=(16,), latent=4, batch=64)
+                    widths=(16,), latent=4, batch=64, bank_tfs=8, step_tfs=4)
 
 
 @pytest.fixture(scope="module")
@@ -53,30 +56,128 @@ def test_rgb_features_distance_is_the_expected_rgb_error_under_random_colours(sc
     assert got > 1e-4  # the two rays differ
 
 
+def _net(cfg, dims=4, groups=2, seed=1):
+    palette = pj.Palette(edges=jnp.linspace(0.1, 1, groups + 1), colors=jnp.zeros((groups, 3)))
+    probe = metric._stack([pj.random_tf(jax.random.key(0), palette)])
+    return metric.MetricNet(cfg, probe, np.zeros(dims), np.ones(dims),
+                            rngs=nnx.Rngs(params=seed)), palette
+
+
+def _np_pairs(z, y, fn):
+    """The mean over the off-diagonal pairs of fn(latent squared distance, target's)."""
+    return np.mean([fn(np.sum((z[a] - z[b]) ** 2), np.sum((y[a] - y[b]) ** 2))
+                    for a in range(len(z)) for b in range(len(z)) if a != b])
+
+
 def test_losses_match_numpy_on_a_few_pairs():
     rng = np.random.default_rng(0)
-    probe = metric._stack([pj.random_tf(jax.random.key(0), pj.Palette(
-        edges=jnp.linspace(0.1, 1, 3), colors=jnp.zeros((2, 3))))])
-    cfg = MetricConfig(latent=3, widths=(5,), probe_tfs=1)
-    net = metric.MetricNet(cfg, probe, np.zeros(4), np.ones(4), rngs=nnx.Rngs(params=1))
+    net, _ = _net(MetricConfig(latent=3, widths=(5,), probe_tfs=1))
     x = rng.normal(size=(5, 4)).astype(np.float32)
     y = rng.normal(size=(5, 3)).astype(np.float32)
     z = np.asarray(net(jnp.asarray(x)), np.float64)
     yy = y.astype(np.float64)
+    batch = (jnp.asarray(x), jnp.asarray(y))
     # distill: mean squared distance to the teacher's coordinates
     ref = np.mean(np.sum((z - yy) ** 2, -1))
-    assert float(metric._loss_fn("distill")(net, jnp.asarray(x), jnp.asarray(y))) == \
-        pytest.approx(ref, rel=1e-5)
+    assert float(OBJECTIVES["distill"].loss(net, batch)) == pytest.approx(ref, rel=1e-5)
     # pairwise: stress on the square roots of squared distances, off-diagonal pairs
-    terms = []
-    for a in range(5):
-        for b in range(5):
-            if a != b:
-                dz = np.sum((z[a] - z[b]) ** 2)
-                dy = np.sum((yy[a] - yy[b]) ** 2)
-                terms.append((np.sqrt(dz + 1e-6) - np.sqrt(dy + 1e-6)) ** 2)
-    assert float(metric._loss_fn("pairwise")(net, jnp.asarray(x), jnp.asarray(y))) == \
-        pytest.approx(np.mean(terms), rel=1e-4)
+    ref = _np_pairs(z, yy, lambda dz, dy: (np.sqrt(dz + 1e-6) - np.sqrt(dy + 1e-6)) ** 2)
+    assert float(OBJECTIVES["pairwise"].loss(net, batch)) == pytest.approx(ref, rel=1e-4)
+
+
+def test_stress_and_decoder_losses_match_numpy():
+    """The log-ratio stress against the mean over a batch's TFs, and the decoder's relative
+    error, each recomputed in float64 numpy (the decoder's layers by hand)."""
+    rng = np.random.default_rng(1)
+    cfg = MetricConfig(latent=3, widths=(5,), probe_tfs=1, objective="stress+decoder",
+                       decoder_widths=(6,), tf_code_bins=2, decoder_tfs=2, decoder_weight=0.7,
+                       activation="gelu")
+    net, _ = _net(cfg, groups=2)
+    x = rng.normal(size=(5, 4)).astype(np.float32)
+    y = rng.uniform(size=(5, 3, 3)).astype(np.float32)  # [B, T, m + 1]
+    code = rng.uniform(size=(3, 4)).astype(np.float32)  # [T, m * bins]
+    batch = {"x": jnp.asarray(x), "y": jnp.asarray(y), "code": jnp.asarray(code)}
+    z = np.asarray(net(jnp.asarray(x)), np.float64)
+    target = y.reshape(5, -1).astype(np.float64) / np.sqrt(3)
+    stress = _np_pairs(z, target, lambda dz, dy: (np.log(dz + 1e-5) - np.log(dy + 1e-5)) ** 2)
+    assert float(OBJECTIVES["stress"].loss(net, batch)) == pytest.approx(stress, rel=1e-4)
+    (k1, b1), (k2, b2) = [(np.asarray(layer.kernel[...], np.float64),
+                           np.asarray(layer.bias[...], np.float64))
+                          for layer in net.decoder.layers]
+    gelu = lambda v: np.asarray(jax.nn.gelu(jnp.asarray(v)), np.float64)  # noqa: E731
+    pred = np.stack([[gelu(np.concatenate([z[b], code[t]]) @ k1 + b1) @ k2 + b2
+                      for t in range(2)] for b in range(5)])
+    recon = np.sum((pred - y[:, :2]) ** 2) / np.sum(y[:, :2].astype(np.float64) ** 2)
+    assert float(OBJECTIVES["decoder"].loss(net, batch)) == pytest.approx(recon, rel=1e-4)
+    assert float(OBJECTIVES["stress+decoder"].loss(net, batch)) == \
+        pytest.approx(stress + 0.7 * recon, rel=1e-4)
+
+
+def test_tf_conditioned_decoder_follows_the_tf_alone():
+    """Same latents, only the TF changes: the decoder's output changes; the same TF twice
+    gives the same output."""
+    cfg = MetricConfig(latent=3, widths=(5,), probe_tfs=1, objective="decoder",
+                       decoder_widths=(8,), tf_code_bins=4)
+    net, palette = _net(cfg, groups=2)
+    z = jnp.asarray(np.random.default_rng(2).normal(size=(4, 3)), jnp.float32)
+    tfs = [pj.random_tf(jax.random.key(s), palette) for s in (3, 4)]
+    codes = jnp.stack([metric.tf_code(tf, 4) for tf in (*tfs, tfs[0])])
+    out = np.asarray(net.decode(z, codes))
+    assert out.shape == (4, 3, 3)
+    assert np.abs(out[:, 0] - out[:, 1]).max() > 1e-4
+    np.testing.assert_allclose(out[:, 0], out[:, 2])
+    assert np.abs(np.asarray(codes[0] - codes[1])).max() > 1e-3
+
+
+def test_skip_path_starts_at_the_descriptor_metric():
+    """With the linear path at the principal axes and the MLP's last layer at zero, the
+    untrained latent's distances are the descriptor's (latent >= descriptor width)."""
+    rng = np.random.default_rng(3)
+    desc = rng.normal(size=(30, 4)) * np.array([3.0, 1.0, 0.2, 0.05])
+    desc = desc.astype(np.float32)
+    cfg = MetricConfig(latent=4, widths=(7,), probe_tfs=1, skip=True)
+    palette = pj.Palette(edges=jnp.linspace(0.1, 1, 4), colors=jnp.zeros((3, 3)))
+    probe = metric._stack([pj.random_tf(jax.random.key(0), palette)])
+    net = metric.MetricNet(cfg, probe, desc.mean(0), desc.std(0), rngs=nnx.Rngs(params=0))
+    net.init_linear(desc)
+    z = np.asarray(net(jnp.asarray(desc)), np.float64)
+    d = desc.astype(np.float64)
+    dz = np.sum((z[:, None] - z[None]) ** 2, -1)
+    dd = np.sum((d[:, None] - d[None]) ** 2, -1)
+    np.testing.assert_allclose(dz, dd, rtol=1e-4, atol=1e-5)
+    assert MetricConfig.from_dict({"latent": 4}).skip is False  # runs saved before the field
+
+
+def test_near_neighbours_are_the_nearest():
+    rng = np.random.default_rng(4)
+    f = rng.normal(size=(50, 6)).astype(np.float32)
+    got = objectives.neighbours(f, 3, seed=0)
+    d = np.sum((f[:, None] - f[None]) ** 2, -1)
+    np.fill_diagonal(d, np.inf)
+    want = np.argsort(d, axis=1)[:, :3]
+    np.testing.assert_array_equal(np.sort(got, 1), np.sort(want, 1))
+
+
+@pytest.mark.parametrize("objective", sorted(OBJECTIVES))
+def test_every_objective_trains_and_round_trips(scene, tmp_path, objective):
+    vol, pal = scene
+    cfg = dataclasses.replace(TINY, objective=objective, bank_tfs=6, step_tfs=4, skip=True,
+                              neighbours=2, decoder_widths=(8,), decoder_tfs=2,
+                              activation="gelu", schedule="cosine")
+    model, info, _ = train.metric_volume(vol, tmp_path / "run", palette=pal, cfg=cfg,
+                                         progress=False)
+    assert info["best_val_loss"] < info["history"][0]["val_loss"] or \
+        info["history"][-1]["val_loss"] < info["history"][0]["val_loss"]
+    again, _, _, _ = train.load_metric_run(tmp_path / "run", vol)
+    assert again.cfg == cfg and (again.decoder is None) == (not cfg.has_decoder)
+    x = np.random.default_rng(0).uniform(size=(6, 20)).astype(np.float32)
+    z = model(jnp.asarray(model.descriptor(x)))
+    np.testing.assert_array_equal(np.asarray(z), np.asarray(again(jnp.asarray(
+        again.descriptor(x)))))
+    if model.decoder is not None:
+        code = jnp.stack([metric.tf_code(pj.random_tf(jax.random.key(5), pal), 16)])
+        np.testing.assert_array_equal(np.asarray(model.decode(z, code)),
+                                      np.asarray(again.decode(z, code)))
 
 
 def test_descriptor_is_value_aware(trained, scene):
@@ -145,6 +246,12 @@ def test_bad_metric_config():
         MetricConfig(latent=0)
     with pytest.raises(ValueError, match="gaussian_fraction"):
         MetricConfig(gaussian_fraction=2.0)
+    with pytest.raises(ValueError, match="activation"):
+        MetricConfig(activation="tanh")
+    with pytest.raises(ValueError, match="neighbours"):
+        MetricConfig(neighbours=-1)
+    with pytest.raises(ValueError, match="decoder_tfs"):
+        MetricConfig(decoder_tfs=0)
 
 
 def test_cli_evaluates_a_metric_run(trained, tmp_path, capsys):

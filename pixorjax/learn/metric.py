@@ -18,11 +18,14 @@ computes it for any set.
 the same under ``teacher_tfs`` TFs of both families (:data:`pixorjax.tf.TF_FAMILIES`),
 computed on the foreground rays of ``views`` training views (never the evaluated one):
 
-* ``objective="distill"``: the latent regresses the teacher's first ``latent`` principal
-  components (PCA fitted on the training rays);
-* ``objective="pairwise"``: squared latent distances regress the teacher's squared
-  distances over the pairs of a batch (stress on their square roots, which weighs near
-  neighbours, what k-means at a small budget separates).
+with the training objective ``objective`` (:mod:`pixorjax.learn.objectives`): ``distill``
+(the teacher's principal components), ``pairwise`` and ``stress`` (latent distances against
+the teacher's; ``stress`` on a bank of ``bank_tfs`` TFs with near-neighbour batches),
+``decoder`` (a TF-conditioned decoder, :class:`TFDecoder`, reconstructs the ray's
+contributions under any TF from the latent) and ``stress+decoder``. With ``skip`` the
+network is a linear map started at the descriptor's principal components (k-means on it is
+then ``probe`` with PCA) plus an MLP whose last layer starts at zero, so training starts at
+the probe metric and only has to improve on it.
 
 Models layer: flax NNX and optax, the renderer's contributions below it.
 """
@@ -41,6 +44,7 @@ from flax import nnx
 
 from pixorjax.camera import Camera, sphere_views
 from pixorjax.dvr import PAD
+from pixorjax.learn.objectives import DECODER_OBJECTIVES, OBJECTIVES
 from pixorjax.renderer import (
     ForegroundSamples,
     RenderConfig,
@@ -49,47 +53,76 @@ from pixorjax.renderer import (
     make_contributions_fn,
     make_sample_fn,
 )
-from pixorjax.tf import Palette, TransferFunction, family_tf
+from pixorjax.tf import Palette, TransferFunction, bin_mean_alpha, family_tf
 
-OBJECTIVES = ("distill", "pairwise")
+ACTIVATIONS = {"relu": jax.nn.relu, "gelu": jax.nn.gelu}
+SCHEDULES = ("constant", "cosine")
+# MetricConfig fields added after the first saved runs, with the values those runs used
+LEGACY = {"skip": False, "activation": "relu", "schedule": "constant"}
 
 
 @dataclasses.dataclass(frozen=True)
 class MetricConfig:
     """The metric embedding and its training.
 
+    The defaults are the best of ``embedding_eval.py sweep --sweep objective`` (tooth,
+    128x128; results/embedding/metric_sweep_objective_128.json): the log-ratio ``stress``
+    on a bank of 512 random TFs, random pairs, a 16-TF descriptor, a skip path and three
+    GELU layers of 256, 4000 steps (about 100 s on one core).
+
     Attributes:
       latent: embedding width (the paper's latent is 64).
-      widths: hidden widths of the MLP (ReLU). From ``embedding_eval.py sweep`` (tooth,
-        128x128, 90 s each; results/embedding/metric_sweep_128.json): one layer of 64
-        (9k parameters) scored 42.2 dB, 256-256 40.1 and 512-512-512 40.2: the smallest
-        net, nearest to a linear map of its descriptor, keeps most of what the descriptor
-        tells apart.
+      widths: hidden widths of the MLP (with ``distill``, the size sweep of
+        results/embedding/metric_sweep_128.json found one layer of 64 best, 42.2 dB,
+        against 40.1 for 256-256: the distilled net must stay near a linear map; with
+        ``skip`` the linear map is built in and the MLP only corrects it).
+      activation: "relu" or "gelu".
+      skip: add a linear path started at the descriptor's first ``latent`` principal
+        components, and start the MLP's last layer at zero (module docstring).
       probe_tfs: fixed random TFs of the input descriptor.
-      teacher_tfs: TFs of the teacher embedding; ``gaussian_fraction`` of them of the
-        narrow-peak family, the rest of ``random_tf``'s.
+      teacher_tfs: TFs of the teacher embedding of ``distill`` and ``pairwise``;
+        ``gaussian_fraction`` of them (and of the bank) of the narrow-peak family, the rest
+        of ``random_tf``'s.
       gaussian_fraction: in [0, 1].
-      objective: "distill" or "pairwise" (module docstring).
+      objective: one of :data:`pixorjax.learn.objectives.OBJECTIVES`.
+      bank_tfs, step_tfs: the bank of TFs of ``stress`` and ``decoder``, and the TFs of it
+        drawn for each step's target.
+      neighbours: near neighbours of each anchor in a ``stress`` batch (0: random pairs).
+      decoder_widths, tf_code_bins, decoder_weight, decoder_tfs: the TF-conditioned
+        decoder's hidden widths, the opacity bins per group of its TF code, its term's
+        weight in ``stress+decoder``, and how many of a step's TFs it decodes (its cost per
+        step grows with batch x TFs).
       views, size, distance: training views over the sphere, image side, camera distance.
-      batch, lr: Adam steps on batches of rays.
+      batch, lr, schedule: Adam steps on batches of rays, the learning rate constant or
+        decayed along a cosine over ``max_steps`` (after a 5% warm-up).
       max_steps, max_time_s: bounds of the run; ``patience`` validations (every
         ``val_every`` steps) without improvement stop it earlier.
       alpha_max: opacity bound of every TF drawn.
-      seed: fixes the probe and teacher TFs, the initialisation and the batches.
+      seed: fixes the probe, teacher and bank TFs, the initialisation and the batches.
     """
 
     latent: int = 64
-    widths: tuple[int, ...] = (64,)
-    probe_tfs: int = 8
+    widths: tuple[int, ...] = (256, 256, 256)
+    activation: str = "gelu"
+    skip: bool = True
+    probe_tfs: int = 16
     teacher_tfs: int = 128
-    gaussian_fraction: float = 0.25
-    objective: str = "distill"
-    views: int = 24
+    gaussian_fraction: float = 0.0
+    objective: str = "stress"
+    bank_tfs: int = 512
+    step_tfs: int = 64
+    neighbours: int = 0
+    decoder_widths: tuple[int, ...] = (128, 128)
+    tf_code_bins: int = 16
+    decoder_weight: float = 1.0
+    decoder_tfs: int = 16
+    views: int = 12
     size: int = 64
     distance: float = 3.5
-    batch: int = 1024
+    batch: int = 512
     lr: float = 1e-3
-    max_steps: int = 20000
+    schedule: str = "cosine"
+    max_steps: int = 4000
     max_time_s: float = 300.0
     val_every: int = 250
     patience: int = 8
@@ -97,22 +130,45 @@ class MetricConfig:
     seed: int = 0
 
     def __post_init__(self):
-        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        for name in ("widths", "decoder_widths"):
+            object.__setattr__(self, name, tuple(int(w) for w in getattr(self, name)))
         for name in ("latent", "probe_tfs", "teacher_tfs", "views", "size", "batch",
-                     "max_steps", "val_every", "patience"):
+                     "max_steps", "val_every", "patience", "bank_tfs", "step_tfs",
+                     "tf_code_bins", "decoder_tfs"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.widths or min(self.widths) < 1:
-            raise ValueError(f"widths must be positive, got {self.widths}")
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if self.neighbours < 0 or self.neighbours + 1 > self.batch:
+            raise ValueError(f"neighbours must be in [0, batch - 1], got {self.neighbours}")
+        for name in ("widths", "decoder_widths"):
+            if not getattr(self, name) or min(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name, value, known in (("objective", self.objective, tuple(OBJECTIVES)),
+                                   ("activation", self.activation, tuple(ACTIVATIONS)),
+                                   ("schedule", self.schedule, SCHEDULES)):
+            if value not in known:
+                raise ValueError(f"{name} must be one of {known}, got {value!r}")
         if not 0 <= self.gaussian_fraction <= 1:
             raise ValueError(f"gaussian_fraction must be in [0, 1], got "
                              f"{self.gaussian_fraction}")
-        if not (self.lr > 0 and self.max_time_s > 0 and self.distance > 0):
-            raise ValueError("lr, max_time_s and distance must be > 0")
+        if not (self.lr > 0 and self.max_time_s > 0 and self.distance > 0
+                and self.decoder_weight >= 0):
+            raise ValueError("lr, max_time_s and distance must be > 0, decoder_weight >= 0")
         if not 0 < self.alpha_max <= 1:
             raise ValueError(f"alpha_max must be in (0, 1], got {self.alpha_max}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MetricConfig:
+        """The config saved as ``d`` (fields added since take the values older runs used,
+        :data:`LEGACY`)."""
+        return cls(**{**LEGACY, **d})
+
+    @property
+    def uses_bank(self) -> bool:
+        return OBJECTIVES[self.objective].bank
+
+    @property
+    def has_decoder(self) -> bool:
+        return self.objective in DECODER_OBJECTIVES
 
 
 # --------------------------------------------------------------------------- features
@@ -161,8 +217,50 @@ def training_rays(volume, palette: Palette, cfg: MetricConfig, rcfg: RenderConfi
 
 # --------------------------------------------------------------------------- the network
 
+def tf_code(tf: TransferFunction, bins: int):
+    """float32, what the TF-conditioned decoder reads of a TF: each group's mean opacity in
+    ``bins`` equal value bins, [m * bins] (colours need no code: Eq. 2 recolours)."""
+    return bin_mean_alpha(tf, bins)
+
+
+def _mlp(sizes, rngs: nnx.Rngs, zero_last: bool = False) -> nnx.List:
+    layers = [nnx.Linear(a, b, rngs=rngs) for a, b in zip(sizes[:-1], sizes[1:], strict=True)]
+    if zero_last:
+        layers[-1].kernel.set_value(jnp.zeros_like(layers[-1].kernel.get_value()))
+    return nnx.List(layers)
+
+
+def _run(layers, h, act):
+    for i, layer in enumerate(layers):
+        h = layer(h)
+        if i < len(layers) - 1:
+            h = act(h)
+    return h
+
+
+class TFDecoder(nnx.Module):
+    """The TF-conditioned decoder: (latent [..., latent], TF code [..., C]) -> the ray's
+    weighted Eq. 2 contributions and opacity under that TF, float32 [..., m + 1] (the
+    layout of :func:`rgb_features` for one TF)."""
+
+    def __init__(self, cfg: MetricConfig, code_dims: int, outputs: int, *, rngs: nnx.Rngs):
+        self.act = ACTIVATIONS[cfg.activation]
+        self.layers = _mlp((cfg.latent + code_dims, *cfg.decoder_widths, outputs), rngs)
+
+    def __call__(self, z, code):
+        """float32 [B, T, m + 1] of latents ``z`` [B, latent] and TF codes ``code`` [T, C].
+        The first layer is applied to each part apart and the two summed, which is the
+        layer on their concatenation without forming the [B, T, latent + C] array."""
+        first, rest = self.layers[0], self.layers[1:]
+        k = first.kernel[...]
+        n = z.shape[-1]
+        h = (z @ k[:n])[:, None, :] + (code @ k[n:])[None, :, :] + first.bias[...]
+        return _run(rest, self.act(h), self.act) if len(rest) else h
+
+
 class MetricNet(nnx.Module):
-    """The learned embedding: standardized probe descriptor -> MLP (ReLU) -> latent.
+    """The learned embedding: standardized probe descriptor -> MLP (plus a linear path with
+    ``cfg.skip``) -> latent; with a decoder objective, also a :class:`TFDecoder`.
 
     Attributes (besides the layers): ``probe`` (the fixed probe TFs, stacked),
     ``mean`` and ``std`` (the descriptor's standardization), all non-trainable.
@@ -174,18 +272,35 @@ class MetricNet(nnx.Module):
         self.probe = nnx.Variable(jax.tree.map(jnp.asarray, probe))
         self.mean = nnx.Variable(jnp.asarray(mean, jnp.float32))
         self.std = nnx.Variable(jnp.asarray(std, jnp.float32))
-        sizes = (int(self.mean.shape[-1]), *cfg.widths, cfg.latent)
-        self.layers = nnx.List([nnx.Linear(a, b, rngs=rngs)
-                                for a, b in zip(sizes[:-1], sizes[1:], strict=True)])
+        dims = int(self.mean.shape[-1])
+        self.act = ACTIVATIONS[cfg.activation]
+        self.layers = _mlp((dims, *cfg.widths, cfg.latent), rngs, zero_last=cfg.skip)
+        self.linear = nnx.Linear(dims, cfg.latent, rngs=rngs) if cfg.skip else None
+        m = int(probe.colors.shape[-2])
+        self.decoder = TFDecoder(cfg, m * cfg.tf_code_bins, m + 1, rngs=rngs) \
+            if cfg.has_decoder else None
 
     def __call__(self, descriptor):
         """float32 latent [..., latent] of float32 descriptors [..., D]."""
         h = (descriptor - self.mean[...]) / self.std[...]
-        for i, layer in enumerate(self.layers):
-            h = layer(h)
-            if i < len(self.layers) - 1:
-                h = jax.nn.relu(h)
-        return h
+        z = _run(self.layers, h, self.act)
+        return z + self.linear(h) if self.linear is not None else z
+
+    def decode(self, z, code):
+        """float32, the decoder's weighted contributions of latents ``z`` [B, latent] under
+        the TFs of codes ``code`` [T, C], [B, T, m + 1]."""
+        return self.decoder(z, code)
+
+    def init_linear(self, descriptor: np.ndarray) -> None:
+        """Start the linear path at the principal axes of ``descriptor`` [N, D] (unscaled:
+        latent distances are then the descriptor's distances in that subspace)."""
+        x = descriptor - descriptor.mean(0)
+        _, _, vt = np.linalg.svd(x, full_matrices=False)
+        w = np.zeros((x.shape[1], self.cfg.latent), np.float32)
+        d = min(self.cfg.latent, vt.shape[0])
+        w[:, :d] = np.asarray(self.std[...])[:, None] * vt[:d].T
+        self.linear.kernel.set_value(jnp.asarray(w))
+        self.linear.bias.set_value(jnp.zeros(self.cfg.latent, jnp.float32))
 
     def probe_tfs(self) -> list[TransferFunction]:
         """The fixed probe TFs of the descriptor."""
@@ -221,21 +336,27 @@ def _pca(x: np.ndarray, dims: int, seed: int) -> np.ndarray:
     return np.pad(z, ((0, 0), (0, dims - d)))
 
 
-def _loss_fn(objective: str):
-    def distill(model, x, y):
-        return jnp.mean(jnp.sum((model(x) - y) ** 2, axis=-1))
+def _arrays(values, palette, cfg: MetricConfig, rcfg, keys) -> tuple[dict, dict]:
+    """What the objective's batches draw from, for the training rays' samples ``values``:
+    the descriptor and either the teacher (its PCA for ``distill``) or the bank of per-TF
+    contributions with the bank TFs' codes. Returns (arrays, sizes for the log)."""
+    k_probe, k_teacher = keys
+    probe = draw_tfs(k_probe, palette, cfg.probe_tfs, 0.0, cfg.alpha_max)
+    out = {"probe": probe, "desc": rgb_features(values, probe, rcfg)}
+    if cfg.uses_bank:
+        tfs = draw_tfs(k_teacher, palette, cfg.bank_tfs, cfg.gaussian_fraction, cfg.alpha_max)
+        out["bank"] = np.stack([rgb_features(values, [tf], rcfg) for tf in tfs], axis=1)
+        out["code"] = np.stack([np.asarray(tf_code(tf, cfg.tf_code_bins)) for tf in tfs])
+        return out, {"bank": tuple(out["bank"].shape)}
+    teacher = rgb_features(values, draw_tfs(k_teacher, palette, cfg.teacher_tfs,
+                                            cfg.gaussian_fraction, cfg.alpha_max), rcfg)
+    out["target"] = _pca(teacher, cfg.latent, cfg.seed) if cfg.objective == "distill" \
+        else teacher
+    return out, {"teacher": teacher.shape[1]}
 
-    def sqdist(a):  # pairwise squared distances through the Gram matrix: [B, B]
-        sq = jnp.sum(a * a, axis=-1)
-        return jnp.maximum(sq[:, None] + sq[None, :] - 2.0 * a @ a.T, 0.0)
 
-    def pairwise(model, x, y):
-        dz, dy = sqdist(model(x)), sqdist(y)
-        eps = 1e-6
-        off = 1.0 - jnp.eye(x.shape[0])
-        return jnp.sum(off * (jnp.sqrt(dz + eps) - jnp.sqrt(dy + eps)) ** 2) / jnp.sum(off)
-
-    return {"distill": distill, "pairwise": pairwise}[objective]
+def _split(arrays: dict, rows) -> dict:
+    return {k: (v[rows] if k in ("desc", "target", "bank") else v) for k, v in arrays.items()}
 
 
 def train_metric(volume, palette: Palette, cfg: MetricConfig = MetricConfig(), *,
@@ -250,59 +371,67 @@ def train_metric(volume, palette: Palette, cfg: MetricConfig = MetricConfig(), *
     rcfg = rcfg or RenderConfig()
     say = log or (lambda s: None)
     t0 = time.perf_counter()
-    # the fourth key is unused (batches come from numpy, seeded by cfg.seed); the split
-    # stays 4-way so that the probe, teacher and init keys of existing runs are unchanged
-    k_probe, k_teacher, k_init, _ = jax.random.split(jax.random.key(cfg.seed), 4)
+    k_probe, k_teacher, k_init, k_batch = jax.random.split(jax.random.key(cfg.seed), 4)
     values = training_rays(volume, palette, cfg, rcfg, align)
-    probe = draw_tfs(k_probe, palette, cfg.probe_tfs, 0.0, cfg.alpha_max)
-    desc = rgb_features(values, probe, rcfg)
-    teacher = rgb_features(values, draw_tfs(k_teacher, palette, cfg.teacher_tfs,
-                                            cfg.gaussian_fraction, cfg.alpha_max), rcfg)
-    target = _pca(teacher, cfg.latent, cfg.seed) if cfg.objective == "distill" else teacher
-    data_s = time.perf_counter() - t0
-    n = desc.shape[0]
+    arrays, sizes = _arrays(values, palette, cfg, rcfg, (k_probe, k_teacher))
+    n = values.shape[0]
     order = np.random.default_rng(cfg.seed).permutation(n)
-    n_val = max(1, min(n // 10, 8192))
-    val, tr = order[:n_val], order[n_val:]
-    say(f"metric: {n} training rays from {cfg.views} views, descriptor {desc.shape[1]}, "
-        f"teacher {teacher.shape[1]} dims ({data_s:.1f} s)")
-    model = MetricNet(cfg, _stack(probe), desc[tr].mean(0), desc[tr].std(0) + 1e-6,
+    n_val = max(2, min(n // 10, 8192))
+    val, tr = np.sort(order[:n_val]), np.sort(order[n_val:])
+    obj = OBJECTIVES[cfg.objective]
+    data, vdata = obj.data(_split(arrays, tr), cfg), obj.data(_split(arrays, val), cfg)
+    arrays.pop("bank", None)  # the device copies in data and vdata are all that is kept
+    data_s = time.perf_counter() - t0
+    desc = arrays["desc"]
+    say(f"metric ({cfg.objective}): {n} training rays from {cfg.views} views, descriptor "
+        f"{desc.shape[1]}, " + ", ".join(f"{k} {v}" for k, v in sizes.items())
+        + f" ({data_s:.1f} s)")
+    model = MetricNet(cfg, _stack(arrays["probe"]), desc[tr].mean(0), desc[tr].std(0) + 1e-6,
                       rngs=nnx.Rngs(params=k_init))
-    best, history, info = _fit(model, desc, target, tr, val, cfg, progress)
+    if cfg.skip:
+        model.init_linear(desc[tr])
+    best, history, info = _fit(model, obj, data, vdata, cfg, k_batch, progress)
     nnx.update(model, best)
     info.update(train_rays=int(n), data_s=data_s, history=history)
     return model, info
 
 
-def _fit(model, desc, target, tr, val, cfg: MetricConfig, progress):
-    """Adam on batches of ``tr`` with early stopping on ``val``; returns the best state."""
-    loss_fn = _loss_fn(cfg.objective)
-    opt = nnx.Optimizer(model, optax.adam(cfg.lr), wrt=nnx.Param)
+def _schedule(cfg: MetricConfig):
+    if cfg.schedule == "constant":
+        return cfg.lr
+    return optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(1, cfg.max_steps // 20),
+                                              cfg.max_steps)
+
+
+def _fit(model, obj, data, vdata, cfg: MetricConfig, key, progress):
+    """Adam on batches of ``data`` with early stopping on ``vdata``; returns the best state.
+    The validation loss is the mean over 4 fixed batches of ``vdata``."""
+    opt = nnx.Optimizer(model, optax.adam(_schedule(cfg)), wrt=nnx.Param)
 
     @nnx.jit
-    def step(model, opt, x, y):
-        loss, grads = nnx.value_and_grad(loss_fn)(model, x, y)
+    def step(model, opt, data, key):
+        loss, grads = nnx.value_and_grad(obj.loss)(model, obj.batch(data, key, cfg))
         opt.update(model, grads)
         return loss
 
     @nnx.jit
-    def evaluate(model, x, y):
-        return loss_fn(model, x, y)
+    def evaluate(model, vdata, keys):
+        return jnp.mean(jnp.stack([obj.loss(model, obj.batch(vdata, k, cfg)) for k in keys]))
 
-    xv, yv = jnp.asarray(desc[val][:2048]), jnp.asarray(target[val][:2048])
+    k_val, key = jax.random.split(key)
+    val_keys = list(jax.random.split(k_val, 4))
     best_val, best, stale, history = math.inf, nnx.state(model), 0, []
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=cfg.max_steps, desc="metric", unit="step")
-    t0, steps, losses, rng = time.perf_counter(), 0, [], np.random.default_rng(cfg.seed + 1)
+    t0, steps, losses = time.perf_counter(), 0, []
     while steps < cfg.max_steps:
-        idx = rng.choice(tr, size=min(cfg.batch, tr.size), replace=False)
-        losses.append(step(model, opt, jnp.asarray(desc[idx]), jnp.asarray(target[idx])))
+        losses.append(step(model, opt, data, jax.random.fold_in(key, steps)))
         steps += 1
         if steps % cfg.val_every == 0 or steps == cfg.max_steps:
-            v = float(evaluate(model, xv, yv))
+            v = float(evaluate(model, vdata, val_keys))
             rec = {"step": steps, "train_loss": float(np.mean(jax.device_get(losses))),
                    "val_loss": v, "seconds": time.perf_counter() - t0}
             history.append(rec)
