@@ -387,13 +387,15 @@ def _add_train_parser(sub) -> None:
     t.add_argument("--embedding", choices=("pixornet", "metric"), default="pixornet",
                    help="pixornet: the paper's PixOrNet+OpNet (default); metric: the learned "
                         "metric embedding of 'evaluate --methods metric' (pixorjax.learn."
-                        "metric; its options: --max-minutes, --seed, --views, --step)")
+                        "metric, MetricConfig's defaults: the log-ratio stress on a bank of "
+                        "TFs; its options: --max-minutes, --seed, --views, --step)")
     t.add_argument("--resume", action="store_true",
                    help="continue the run saved in --out (same settings; --epochs and "
                         "--max-minutes may change)")
     g = t.add_argument_group("ray patterns")
-    g.add_argument("--views", type=_positive_int, default=pc.views, metavar="V",
-                   help=f"views over the sphere (default {pc.views})")
+    g.add_argument("--views", type=_positive_int, default=None, metavar="V",
+                   help=f"views over the sphere (default {pc.views}; with --embedding "
+                        f"metric {pj.MetricConfig().views})")
     g.add_argument("--size", type=_positive_int, default=pc.size, metavar="N",
                    help=f"image side per view, one ray per pixel (default {pc.size})")
     g.add_argument("--step", type=_positive_float, default=pc.step, metavar="S",
@@ -550,7 +552,8 @@ def _cmd_train(args) -> int:
     volume = _load_volume(args.volume)
     if args.embedding == "metric":
         return _train_metric(args, volume)
-    patterns = PatternConfig(views=args.views, size=args.size, step=args.step, align=args.align)
+    patterns = PatternConfig(views=args.views or PatternConfig().views, size=args.size,
+                             step=args.step, align=args.align)
     cfg = train.TrainConfig(num_cases=args.num_cases, batch=args.batch, epochs=args.epochs,
                             patience=args.patience, lr_pixornet=args.lr_pixornet,
                             lr_opnet=args.lr_opnet, seed=args.seed,
@@ -590,7 +593,8 @@ def _train_metric(args, volume) -> int:
     from pixorjax.learn import MetricConfig
 
     minutes = 5.0 if args.max_minutes is None else args.max_minutes
-    cfg = MetricConfig(views=args.views, seed=args.seed, max_time_s=60.0 * minutes)
+    cfg = MetricConfig(views=args.views or MetricConfig().views, seed=args.seed,
+                       max_time_s=60.0 * minutes)
     model, info, _ = train.metric_volume(volume, args.out, groups=args.groups, cfg=cfg,
                                          step=args.step, align=args.align,
                                          log=functools.partial(print, flush=True))
