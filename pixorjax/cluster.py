@@ -30,7 +30,7 @@ from pixorjax.tf import (
     refine_edges,
 )
 
-METHODS = ("kmeans", "minibatch")
+METHODS = ("kmeans", "minibatch", "jax")
 
 
 @struct.dataclass
@@ -135,7 +135,8 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
       method: "kmeans" (``KMeans``, Lloyd) or "minibatch" (``MiniBatchKMeans``; when it
         leaves clusters empty, up to ``PROGRESS_ITERATIONS`` Lloyd iterations from its
         centres follow, which move empty clusters onto the points farthest from their
-        centres, so that the ray budget is used).
+        centres, so that the ray budget is used), or "jax" (:mod:`pixorjax.kmeans`:
+        k-means++ and Lloyd in jitted JAX, where the renderer runs).
       seed: the k-means ``random_state``; the same seed gives the same clusters.
       n_init: k-means restarts.
       weights: optional float, the number of rays each row stands for, [F] (rows that
@@ -172,6 +173,8 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     k = min(num_clusters, uniq.shape[0])
     if k == uniq.shape[0]:  # every distinct feature vector is its own cluster
         labels_u, centers = np.arange(k), uniq
+    elif method == "jax":
+        labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress)
     elif method == "kmeans" and progress is not None and n_init == 1:
         labels_u, centers = _lloyd_with_progress(uniq, weight, k, seed, progress)
     else:
@@ -200,6 +203,22 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
 
 
 PROGRESS_ITERATIONS = 10  # Lloyd iterations between progress reports
+
+
+def _jax_kmeans(x, weight, k, seed, n_init, progress):
+    """The best of ``n_init`` runs of :mod:`pixorjax.kmeans` (keys folded from ``seed``)."""
+    from pixorjax.kmeans import cached_kmeans_fn
+
+    fn = cached_kmeans_fn(int(k))
+    xj, wj = jnp.asarray(x, jnp.float32), jnp.asarray(weight, jnp.float32)
+    best = None
+    for i in range(n_init):
+        lab, cen, inertia, iters = fn(xj, wj, jax.random.fold_in(jax.random.key(seed), i))
+        if best is None or float(inertia) < best[2]:
+            best = (np.asarray(lab), np.asarray(cen), float(inertia), int(iters))
+    if progress is not None:
+        progress(best[3], best[2])
+    return best[0], best[1]
 
 
 def _lloyd_with_progress(x, weight, k, seed, progress, max_iter: int = 300):

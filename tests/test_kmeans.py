@@ -1,0 +1,73 @@
+"""The JAX k-means (issue 15) against scikit-learn and plain numpy."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sklearn.cluster import KMeans
+from sklearn.datasets import make_blobs
+from sklearn.metrics import adjusted_rand_score
+
+from pixorjax import cluster
+from pixorjax import kmeans as K
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_same_partition_and_inertia_as_scikit_learn_on_blobs(seed):
+    x, truth = make_blobs(1500, centers=9, n_features=4, cluster_std=0.4, random_state=seed)
+    x = x.astype(np.float32)
+    ours = cluster.cluster_rays(x, 9, method="jax", seed=seed, n_init=3)
+    ref = KMeans(9, n_init=3, random_state=seed).fit(x)
+    lab = np.asarray(ours.labels)
+    assert adjusted_rand_score(ref.labels_, lab) == 1.0  # the same partition, relabelled
+    assert adjusted_rand_score(truth, lab) == 1.0
+    inertia = np.sum((x - np.asarray(ours.centers)[lab]) ** 2)
+    assert inertia == pytest.approx(ref.inertia_, rel=0.01)
+
+
+def test_a_lloyd_step_against_numpy_with_an_empty_cluster():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(40, 3)).astype(np.float32)
+    w = rng.uniform(0.5, 2.0, 40).astype(np.float32)
+    c = x[:4].copy()
+    c[3] = 100.0  # nobody's nearest: empty
+    got = np.asarray(K._update(jnp.asarray(x), jnp.asarray(w), jnp.asarray(c), 16))
+    d = ((x[:, None].astype(np.float64) - c[None]) ** 2).sum(-1)
+    lab = d.argmin(1)
+    for j in range(3):
+        m = lab == j
+        np.testing.assert_allclose(got[j], (w[m, None] * x[m]).sum(0) / w[m].sum(), rtol=1e-5)
+    farthest = np.argmax(d[np.arange(40), lab])
+    np.testing.assert_array_equal(got[3], x[farthest])
+
+
+def test_weights_are_repeated_rows():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(30, 2)).astype(np.float32)
+    reps = rng.integers(1, 4, 30)
+    fn = K.make_kmeans_fn(3)
+    a = fn(jnp.asarray(x), jnp.asarray(reps, jnp.float32), jax.random.key(0))
+    lab, centers = np.asarray(a[0]), np.asarray(a[1])
+    for j in range(3):  # each centre is the weighted mean of its members (converged)
+        m = lab == j
+        if m.any():
+            np.testing.assert_allclose(centers[j], np.average(x[m], 0, reps[m]), atol=1e-4)
+    assert float(a[2]) == pytest.approx(float(np.sum(reps * ((x - centers[lab]) ** 2).sum(1))),
+                                        rel=1e-4)
+
+
+def test_seeding_picks_distinct_data_points_and_follows_the_key():
+    x = jnp.asarray(np.random.default_rng(5).normal(size=(200, 3)), jnp.float32)
+    w = jnp.ones(200)
+    a = np.asarray(K.kmeans_plusplus(x, w, 10, jax.random.key(1)))
+    b = np.asarray(K.kmeans_plusplus(x, w, 10, jax.random.key(1)))
+    np.testing.assert_array_equal(a, b)
+    rows = [np.flatnonzero((np.asarray(x) == r).all(1)) for r in a]
+    assert all(r.size == 1 for r in rows) and len({int(r[0]) for r in rows}) == 10
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="max_iter"):
+        K.KMeansConfig(max_iter=0)
