@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 import pixorjax as pj
+from pixorjax import cluster
 from pixorjax.bench import compile_timed, timed
 from pixorjax.renderer import cached_fn
 from pixorjax.scenes import DEFAULT_SCENE
@@ -210,7 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--ratios", type=_ratios, default=dc.ratios, metavar="R,R,...",
                    help="further budgets for Fig. 4 and the speed chart (default "
                         + ",".join(f"{r:g}" for r in dc.ratios) + ")")
-    d.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=dc.kmeans)
+    d.add_argument("--kmeans", choices=cluster.METHODS, default=dc.kmeans)
     d.set_defaults(func=_cmd_demo, distance=dc.distance)  # the patterns' distance
 
     i = sub.add_parser("info", help="describe a volume",
@@ -305,8 +306,9 @@ def _add_evaluate_parser(sub) -> None:
     e.add_argument("--fit-views", type=_positive_int, default=ec.fit_views, metavar="V",
                    help="views whose ray patterns fit the view-independent centroids "
                         f"(pixornet_views; default {ec.fit_views}, as training collects)")
-    e.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=ec.kmeans,
-                   help="scikit-learn KMeans or MiniBatchKMeans (default kmeans)")
+    e.add_argument("--kmeans", choices=cluster.METHODS, default=ec.kmeans,
+                   help="scikit-learn KMeans or MiniBatchKMeans, or the JAX k-means of "
+                        "pixorjax.kmeans (default kmeans)")
     e.add_argument("--methods", type=_methods, default=ec.methods, metavar="A,B,...",
                    help=f"methods to run (default {','.join(ec.methods)}; registered: "
                         f"{','.join(method_names())})")
