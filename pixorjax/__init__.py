@@ -8,6 +8,7 @@ from pixorjax.applications import (
     explore_tf,
     slic_view_for,
 )
+from pixorjax.apps import Viewer
 from pixorjax.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
 from pixorjax.cluster import cluster_rays, make_cluster_render_fns
 from pixorjax.compress import (
@@ -87,7 +88,8 @@ __all__ = [
     "PatternConfig", "PixOrOpNet",
     "Rays", "RenderConfig", "SCENE_NAMES", "SRConfig", "SRNet", "SRTrainConfig", "TrainConfig",
     "TransferFunction", "ViewSamples",
-    "Volume", "VolumeError", "classify", "cluster_ids", "cluster_rays", "cluster_view_for",
+    "Viewer", "Volume", "VolumeError", "classify", "cluster_ids", "cluster_rays",
+    "cluster_view_for",
     "collect_patterns",
     "composite",
     "create_model", "create_sr", "decode_image", "decode_stream", "encode_image",

@@ -48,10 +48,13 @@ class ClusterSettings:
       distance: camera distance.
       step: sample spacing in voxel units (must match the model's).
       align: the model's pattern alignment ("first" or "entry").
-      kmeans: "kmeans" or "minibatch" (scikit-learn).
+      kmeans: "kmeans" or "minibatch" (scikit-learn), or "jax" (:mod:`pixorjax.kmeans`).
       seed: the k-means seed.
       alpha_bins: Algorithm 1's alpha, Eq. 4 over this many value bins per colour group
         (1: the paper's; :func:`pixorjax.cluster.ray_alpha`).
+      rgb_neighbours, rgb_regression: members' RGB from this many nearest representatives
+        in feature space, and the ridge correction fitted on them per TF
+        (:func:`pixorjax.cluster.interpolation`; 1 and False: the paper's copy rule).
     """
 
     ratio: float = 0.085
@@ -63,8 +66,12 @@ class ClusterSettings:
     kmeans: str = "minibatch"
     seed: int = 0
     alpha_bins: int = 1
+    rgb_neighbours: int = 1
+    rgb_regression: bool = False
 
     def __post_init__(self):
+        if self.rgb_neighbours < 1:
+            raise ValueError(f"rgb_neighbours must be >= 1, got {self.rgb_neighbours}")
         if self.alpha_bins < 1:
             raise ValueError(f"alpha_bins must be >= 1, got {self.alpha_bins}")
         if not 0 < self.ratio <= 1:
@@ -73,6 +80,8 @@ class ClusterSettings:
             raise ValueError(f"size must be >= 1, got {self.size}")
         if self.align not in ("first", "entry"):
             raise ValueError(f"align must be 'first' or 'entry', got {self.align!r}")
+        if self.kmeans not in cluster.METHODS:
+            raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
 
     def camera(self) -> Camera:
         """The camera of the clustered view (orbit at ``view``, ``distance``, size x size)."""
@@ -165,25 +174,27 @@ class _Features(classifiers.Classifier):
 
 
 def _clustered(method, models: dict, volume, palette: Palette, settings: ClusterSettings,
-               keys: dict | None = None) -> ClusteredView:
-    """Sample the view of ``settings`` once and cluster it with ``method`` (a registered
-    name or a :class:`~pixorjax.classifiers.Classifier`)."""
+               keys: dict | None = None, camera: Camera | None = None) -> ClusteredView:
+    """Sample the view of ``settings`` (or ``camera``) once and cluster it with ``method``
+    (a registered name or a :class:`~pixorjax.classifiers.Classifier`)."""
     method = classifiers.get(method) if isinstance(method, str) else method
     if not isinstance(method, classifiers.Classifier):
         raise ValueError(f"method {method.name!r} is not a ray classifier (it makes no "
                          "clusters to re-render)")
     rcfg = RenderConfig(step=settings.step)
-    cam = settings.camera()
+    cam = camera if camera is not None else settings.camera()
     t0 = time.perf_counter()
     samples = cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges)
     fg = foreground(samples, palette.edges, shift=settings.align == "first")
     if int(fg.values.shape[0]) == 0:
-        raise ValueError(f"view {settings.view} of {volume.name} shows no sample of any group")
+        where = settings.view if camera is None else "of this camera"
+        raise ValueError(f"view {where} of {volume.name} shows no sample of any group")
     sample_s = time.perf_counter() - t0
-    ecfg = EvalConfig(ratio=settings.ratio, size=settings.size, view=settings.view,
+    ecfg = EvalConfig(ratio=settings.ratio, size=cam.width, view=settings.view,
                       distance=settings.distance, step=settings.step, align=settings.align,
                       kmeans=settings.kmeans, seed=settings.seed, methods=("probe",),
-                      alpha_bins=settings.alpha_bins)
+                      alpha_bins=settings.alpha_bins, rgb_neighbours=settings.rgb_neighbours,
+                      rgb_regression=settings.rgb_regression)
     view = classifiers.View(volume=volume, palette=palette, camera=cam, fg=fg, render_config=rcfg,
                          settings=ecfg, models=models,
                          keys=keys or classifiers.view_keys(settings.seed)[1])
@@ -198,7 +209,7 @@ def _clustered(method, models: dict, volume, palette: Palette, settings: Cluster
 
 def cluster_view_for(model, volume, palette: Palette,
                      settings: ClusterSettings = ClusterSettings(), *, features=None,
-                     method="pixornet") -> ClusteredView:
+                     method="pixornet", camera: Camera | None = None) -> ClusteredView:
     """Cluster one view's foreground rays (Algorithm 1's setup) with a ray classifier.
 
     Args:
@@ -210,6 +221,8 @@ def cluster_view_for(model, volume, palette: Palette,
         features (tests use it to avoid training a model).
       method: a registered classifier's name (``pixorjax.classifiers.names()``; default
         the paper's "pixornet" latents) or a :class:`~pixorjax.classifiers.Classifier`.
+      camera: the view's camera (default ``settings.camera()``, the orbit of
+        ``settings.view``).
 
     Raises ValueError when the view shows no sample of any group, or when the method needs
     a model that was not given.
@@ -224,7 +237,9 @@ def cluster_view_for(model, volume, palette: Palette,
             raise ValueError(f"model: a trained {kind} model is needed by method "
                              f"{method if isinstance(method, str) else method.name!r} "
                              "unless features= is given")
-    return _clustered(method, models, volume, palette, settings)
+    if camera is not None and not isinstance(camera, Camera):
+        raise ValueError(f"camera must be a pixorjax Camera, got {type(camera).__name__}")
+    return _clustered(method, models, volume, palette, settings, camera=camera)
 
 
 def slic_view_for(volume, palette: Palette, initial_tf: TransferFunction,

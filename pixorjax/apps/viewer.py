@@ -1,0 +1,102 @@
+"""The interactive loop of ray classification (issue 15): the user moves the camera now and
+then and changes the TF often. :class:`Viewer` pays each camera's setup once (sampling,
+features, clustering, Algorithm 1's cluster view; cached for the last few cameras) and
+re-renders every TF change of the current view from its representatives.
+
+Applications layer: built on :func:`pixorjax.applications.cluster_view_for`.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+
+import numpy as np
+
+from pixorjax import classifiers
+from pixorjax.applications import ClusteredView, ClusterSettings, cluster_view_for
+from pixorjax.camera import Camera
+from pixorjax.tf import Palette, TransferFunction, check_tf, default_palette
+
+
+def camera_key(camera: Camera) -> tuple:
+    """A hashable key of a camera: its frame (float32 bytes) and static fields."""
+    arrays = tuple(np.asarray(a, np.float32).tobytes()
+                   for a in (camera.eye, camera.forward, camera.right, camera.up))
+    return (*arrays, camera.width, camera.height, camera.fov, camera.orthographic,
+            camera.ortho_height)
+
+
+class Viewer:
+    """Cluster-rendered views of one volume, each camera's setup paid once.
+
+    Args:
+      volume: the scene.
+      models: None, a trained model (the "pixornet" kind) or a dict of models by kind,
+        as ``cluster_view_for`` takes them.
+      palette: the colour groups (default the volume's default palette).
+      method: a registered ray classifier (``pixorjax.classifiers.names()``).
+      settings: ray budget, k-means and Algorithm 1's rendering settings (default
+        ``ClusterSettings()``; its ``view`` and ``size`` are not used: the camera gives
+        them).
+      cache: how many cameras' setups are kept (least recently used dropped).
+
+    Attributes:
+      log: one dict per :meth:`view` call: ``setup_s`` (0 when cached), ``cached``,
+        ``rays`` (foreground) and ``clusters``.
+    """
+
+    def __init__(self, volume, models=None, *, palette: Palette | None = None,
+                 method: str = "probe", settings: ClusterSettings | None = None,
+                 cache: int = 8):
+        classifiers.check_names((method,))
+        if cache < 1:
+            raise ValueError(f"cache must be >= 1, got {cache}")
+        self.volume, self.models, self.method = volume, models, method
+        self.palette = palette if palette is not None else default_palette(volume)
+        self.settings, self.cache = settings or ClusterSettings(), cache
+        self._views: collections.OrderedDict = collections.OrderedDict()
+        self._current: ClusteredView | None = None
+        self.log: list[dict] = []
+
+    def view(self, camera: Camera) -> ClusteredView:
+        """Make ``camera`` the current view, clustering it unless it is cached."""
+        if not isinstance(camera, Camera):
+            raise ValueError(f"camera must be a pixorjax Camera, got {type(camera).__name__}")
+        key = camera_key(camera)
+        t0 = time.perf_counter()
+        cached = key in self._views
+        if cached:
+            self._views.move_to_end(key)
+        else:
+            self._views[key] = cluster_view_for(self.models, self.volume, self.palette,
+                                                self.settings, method=self.method,
+                                                camera=camera)
+            while len(self._views) > self.cache:
+                self._views.popitem(last=False)
+        self._current = self._views[key]
+        self.log.append({"setup_s": 0.0 if cached else time.perf_counter() - t0,
+                         "cached": cached, "rays": int(self._current.labels.size),
+                         "clusters": self._current.num_clusters})
+        return self._current
+
+    @property
+    def current(self) -> ClusteredView:
+        """The current view's clustering (raises before the first :meth:`view`)."""
+        if self._current is None:
+            raise ValueError("no view yet: call Viewer.view(camera) first")
+        return self._current
+
+    def render(self, tf: TransferFunction) -> np.ndarray:
+        """float32, the current view cluster-rendered under ``tf``, premultiplied RGBA
+        [H, W, 4]."""
+        view = self.current
+        check_tf(tf, what="tf")
+        if tf.num_groups != self.palette.num_groups:
+            raise ValueError(f"tf has {tf.num_groups} colour groups, the viewer's palette "
+                             f"{self.palette.num_groups}")
+        return view.image(tf)
+
+    def exact(self, tf: TransferFunction) -> np.ndarray:
+        """float32, the exact DVR image of the current view under ``tf``, [H, W, 4]."""
+        return self.current.exact(self.volume, tf)

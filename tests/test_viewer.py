@@ -1,0 +1,65 @@
+"""The interactive viewer (issue 15): each camera's setup once, renders as
+cluster_view_for's, clear errors."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+import pixorjax as pj
+from pixorjax.applications import ClusterSettings, cluster_view_for
+
+SETTINGS = ClusterSettings(ratio=0.2, kmeans="jax", alpha_bins=4, rgb_neighbours=2,
+                           rgb_regression=True)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    return vol, pj.default_palette(vol)
+
+
+def _cam(az, size=16):
+    return pj.Camera.orbit(az, 20.0, 3.0, size=(size, size))
+
+
+def test_viewer_renders_what_cluster_view_for_renders_and_caches_setups(scene):
+    vol, pal = scene
+    viewer = pj.Viewer(vol, palette=pal, method="probe", settings=SETTINGS, cache=1)
+    tf = pj.random_tf(jax.random.key(3), pal)
+    a = viewer.view(_cam(30.0))
+    img = viewer.render(tf)
+    ref = cluster_view_for(None, vol, pal, SETTINGS, method="probe", camera=_cam(30.0))
+    np.testing.assert_allclose(img, ref.image(tf), atol=1e-6)
+    assert img.shape == (16, 16, 4) and img[..., 3].max() > 0
+    assert viewer.view(_cam(30.0)) is a and viewer.log[-1]["cached"]
+    assert viewer.log[-1]["setup_s"] == 0.0 and not viewer.log[0]["cached"]
+    viewer.view(_cam(120.0))  # cache=1: the first view is dropped
+    assert not viewer.log[-1]["cached"]
+    viewer.view(_cam(30.0))
+    assert not viewer.log[-1]["cached"]
+    # the exact image of the current view, and the cluster render near it
+    assert pj.psnr(viewer.exact(tf), viewer.render(tf)) > 20.0
+
+
+def test_viewer_errors(scene):
+    vol, pal = scene
+    viewer = pj.Viewer(vol, palette=pal, settings=SETTINGS)
+    tf = pj.random_tf(jax.random.key(0), pal)
+    with pytest.raises(ValueError, match="no view yet"):
+        viewer.render(tf)
+    with pytest.raises(ValueError, match="camera must be a pixorjax Camera"):
+        viewer.view((30.0, 20.0))
+    away = pj.Camera.orbit(30.0, 20.0, 3.0, size=(8, 8))
+    away = away.replace(forward=-away.forward)  # looking away from the volume
+    with pytest.raises(ValueError, match="shows no sample"):
+        viewer.view(away)
+    viewer.view(_cam(30.0))
+    other = pj.random_tf(jax.random.key(0), pj.default_palette(vol, 3))
+    with pytest.raises(ValueError, match="colour groups"):
+        viewer.render(other)
+    with pytest.raises(ValueError, match="unknown|known"):
+        pj.Viewer(vol, method="nope")
+    with pytest.raises(ValueError, match="kmeans"):
+        ClusterSettings(kmeans="faiss")
