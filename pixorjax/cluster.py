@@ -206,14 +206,14 @@ PROGRESS_ITERATIONS = 10  # Lloyd iterations between progress reports
 
 
 def _jax_kmeans(x, weight, k, seed, n_init, progress):
-    """The best of ``n_init`` runs of :mod:`pixorjax.kmeans` (keys folded from ``seed``)."""
-    from pixorjax.kmeans import cached_kmeans_fn
+    """The best of ``n_init`` runs of :func:`pixorjax.kmeans.kmeans` (keys folded from
+    ``seed``)."""
+    from pixorjax.kmeans import kmeans
 
-    fn = cached_kmeans_fn(int(k))
-    xj, wj = jnp.asarray(x, jnp.float32), jnp.asarray(weight, jnp.float32)
     best = None
     for i in range(n_init):
-        lab, cen, inertia, iters = fn(xj, wj, jax.random.fold_in(jax.random.key(seed), i))
+        lab, cen, inertia, iters = kmeans(x, weight, int(k),
+                                          jax.random.fold_in(jax.random.key(seed), i))
         if best is None or float(inertia) < best[2]:
             best = (np.asarray(lab), np.asarray(cen), float(inertia), int(iters))
     if progress is not None:

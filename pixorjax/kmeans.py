@@ -3,7 +3,7 @@ chunked matrix products, so that the per-view clustering of Algorithm 1 runs whe
 renderer runs (CPU now, an accelerator later) instead of in scikit-learn on the host.
 
 :func:`make_kmeans_fn` builds the jitted function once per (k, settings);
-``cluster.cluster_rays(method="jax")`` calls it (deduplication of equal rows, dropping
+``cluster.cluster_rays(method="jax")`` calls :func:`kmeans` (deduplication of equal rows, dropping
 empty clusters and the representatives stay there, shared with scikit-learn's methods).
 
 Maths layer: pure jnp, one jit at the factory.
@@ -44,27 +44,13 @@ def sq_distances(x, c):
                        + jnp.sum(c * c, -1)[None, :], 0.0)
 
 
-def _nearest(x, c, chunk: int):
-    """(int32 label [N], float32 squared distance [N]) of each row's nearest centre."""
-    n = x.shape[0]
-    pad = (-n) % chunk
-    xb = jnp.pad(x, ((0, pad), (0, 0))).reshape(-1, chunk, x.shape[1])
-
-    def block(xs):
-        d = sq_distances(xs, c)
-        lab = jnp.argmin(d, axis=1)
-        return lab.astype(jnp.int32), jnp.take_along_axis(d, lab[:, None], 1)[:, 0]
-
-    lab, dist = jax.lax.map(block, xb)
-    return lab.reshape(-1)[:n], dist.reshape(-1)[:n]
-
-
-def kmeans_plusplus(x, w, k: int, key):
-    """k-means++ seeding (one candidate per step, weighted by ``w``), float32 [k, D]."""
+def kmeans_plusplus(x, w, k, kmax: int, key):
+    """k-means++ seeding (one candidate per step, weighted by ``w``): float32 [kmax, D],
+    the first ``k`` rows seeded (``k`` may be traced; the rest stay zero)."""
     n = x.shape[0]
     k0, key = jax.random.split(key)
     first = jax.random.choice(k0, n, p=w / jnp.sum(w))
-    centers = jnp.zeros((k, x.shape[1]), x.dtype).at[0].set(x[first])
+    centers = jnp.zeros((kmax, x.shape[1]), x.dtype).at[0].set(x[first])
     d2 = jnp.sum((x - x[first]) ** 2, -1)
 
     def body(i, state):
@@ -77,26 +63,49 @@ def kmeans_plusplus(x, w, k: int, key):
     return jax.lax.fori_loop(1, k, body, (centers, d2))[0]
 
 
-def _update(x, w, centers, chunk: int):
-    """One Lloyd step: weighted means of the members; an empty cluster takes the point
-    farthest from its centre (the farthest first, as scikit-learn relocates them)."""
+def _nearest(x, c, active, chunk: int):
+    """(int32 label [N], float32 squared distance [N]) of each row's nearest active centre
+    (``active``: bool [k]), in blocks of ``chunk`` rows."""
+    n = x.shape[0]
+    pad = (-n) % chunk
+    xb = jnp.pad(x, ((0, pad), (0, 0))).reshape(-1, chunk, x.shape[1])
+
+    def block(xs):
+        d = jnp.where(active[None, :], sq_distances(xs, c), jnp.inf)
+        lab = jnp.argmin(d, axis=1)
+        return lab.astype(jnp.int32), jnp.take_along_axis(d, lab[:, None], 1)[:, 0]
+
+    lab, dist = jax.lax.map(block, xb)
+    return lab.reshape(-1)[:n], dist.reshape(-1)[:n]
+
+
+def _update(x, w, centers, chunk: int, active=None):
+    """One Lloyd step: weighted means of the members; an empty active cluster takes the
+    point farthest from its centre (the farthest first, as scikit-learn relocates them;
+    rows of weight 0 are padding, never taken)."""
     k = centers.shape[0]
-    lab, dist = _nearest(x, centers, chunk)
+    active = jnp.ones(k, bool) if active is None else active
+    lab, dist = _nearest(x, centers, active, chunk)
     sums = jax.ops.segment_sum(w[:, None] * x, lab, k)
     counts = jax.ops.segment_sum(w, lab, k)
     new = jnp.where(counts[:, None] > 0, sums / jnp.maximum(counts, 1e-30)[:, None], centers)
-    empty = counts <= 0
-    far = jnp.argsort(-dist)[:k]  # rows from the farthest
+    empty = (counts <= 0) & active
+    far = jnp.argsort(-jnp.where(w > 0, dist, -jnp.inf))[:k]  # rows from the farthest
     rank = jnp.clip(jnp.cumsum(empty) - 1, 0, k - 1)
     return jnp.where(empty[:, None], x[far[rank]], new)
 
 
-def make_kmeans_fn(k: int, cfg: KMeansConfig = KMeansConfig()):
-    """``fn(x [N, D], w [N], key) -> (labels int32 [N], centers float32 [k, D], inertia,
-    iterations)``, jitted: k-means++ then Lloyd until the shift criterion or
-    ``cfg.max_iter``. Requires N >= k."""
+def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
+    """``fn(x [N, D], w [N], k, key) -> (labels int32 [N], centers float32 [kmax, D],
+    inertia, iterations)``, jitted: k-means++ then Lloyd until the shift criterion or
+    ``cfg.max_iter``, with ``k <= kmax`` clusters (a traced value: the first k rows of
+    ``centers`` are the clusters, labels lie in 0..k-1). Rows of weight 0 are padding: they
+    move no centre and are never seeded, so callers pad N and k to buckets
+    (:func:`bucket`) and one compilation serves many views. Requires k <= rows of
+    weight > 0."""
 
-    def fn(x, w, key):
+    def fn(x, w, k, key):
+        active = jnp.arange(kmax) < k
         mean = jnp.sum(w[:, None] * x, 0) / jnp.sum(w)
         var = jnp.sum(w[:, None] * (x - mean) ** 2) / jnp.sum(w) / x.shape[1]
         tol = cfg.tol * var  # the mean per-feature variance, as scikit-learn
@@ -107,18 +116,40 @@ def make_kmeans_fn(k: int, cfg: KMeansConfig = KMeansConfig()):
 
         def body(state):
             c, _, it = state
-            new = _update(x, w, c, cfg.chunk)
+            new = _update(x, w, c, cfg.chunk, active)
             return new, jnp.sum((new - c) ** 2), it + 1
 
-        c0 = kmeans_plusplus(x, w, k, key)
+        c0 = kmeans_plusplus(x, w, k, kmax, key)
         centers, _, iters = jax.lax.while_loop(cond, body, (c0, jnp.inf, 0))
-        lab, dist = _nearest(x, centers, cfg.chunk)
+        lab, dist = _nearest(x, centers, active, cfg.chunk)
         return lab, centers, jnp.sum(w * dist), iters
 
     return jax.jit(fn)
 
 
+def bucket(n: int, step: int) -> int:
+    """``n`` rounded up to a multiple of ``step`` (>= step)."""
+    return max(step, -(-int(n) // step) * step)
+
+
 @functools.lru_cache(maxsize=64)
-def cached_kmeans_fn(k: int, cfg: KMeansConfig = KMeansConfig()):
-    """:func:`make_kmeans_fn`, built once per (k, cfg)."""
-    return make_kmeans_fn(k, cfg)
+def cached_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
+    """:func:`make_kmeans_fn`, built once per (kmax, cfg)."""
+    return make_kmeans_fn(kmax, cfg)
+
+
+K_BUCKET = 256  # clusters per compilation bucket
+N_BUCKET = 8192  # rows per compilation bucket (the default chunk)
+
+
+def kmeans(x, w, k: int, key, cfg: KMeansConfig = KMeansConfig()):
+    """Weighted k-means of ``x`` [N, D] (float32) with weights ``w`` [N] into ``k``
+    clusters, N and k padded to buckets so that views of similar sizes share one
+    compilation: (labels int32 [N], centers float32 [k, D], inertia, iterations)."""
+    n = x.shape[0]
+    rows = bucket(n, N_BUCKET)
+    xp = jnp.pad(jnp.asarray(x, jnp.float32), ((0, rows - n), (0, 0)))
+    wp = jnp.pad(jnp.asarray(w, jnp.float32), (0, rows - n))
+    lab, centers, inertia, iters = cached_kmeans_fn(bucket(k, K_BUCKET), cfg)(
+        xp, wp, jnp.int32(k), key)
+    return lab[:n], centers[:k], inertia, iters

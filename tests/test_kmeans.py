@@ -34,6 +34,14 @@ def test_a_lloyd_step_against_numpy_with_an_empty_cluster():
     c = x[:4].copy()
     c[3] = 100.0  # nobody's nearest: empty
     got = np.asarray(K._update(jnp.asarray(x), jnp.asarray(w), jnp.asarray(c), 16))
+    # padding rows (weight 0) and inactive centres change nothing
+    xp = np.concatenate([x, np.full((5, 3), 1e3, np.float32)])
+    wp = np.concatenate([w, np.zeros(5, np.float32)])
+    cp = np.concatenate([c, np.zeros((2, 3), np.float32)])
+    padded = K._update(jnp.asarray(xp), jnp.asarray(wp), jnp.asarray(cp), 16,
+                       jnp.arange(6) < 4)
+    np.testing.assert_allclose(np.asarray(padded)[:4], got, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(padded)[4:], 0.0)
     d = ((x[:, None].astype(np.float64) - c[None]) ** 2).sum(-1)
     lab = d.argmin(1)
     for j in range(3):
@@ -47,8 +55,7 @@ def test_weights_are_repeated_rows():
     rng = np.random.default_rng(4)
     x = rng.normal(size=(30, 2)).astype(np.float32)
     reps = rng.integers(1, 4, 30)
-    fn = K.make_kmeans_fn(3)
-    a = fn(jnp.asarray(x), jnp.asarray(reps, jnp.float32), jax.random.key(0))
+    a = K.kmeans(x, reps, 3, jax.random.key(0))
     lab, centers = np.asarray(a[0]), np.asarray(a[1])
     for j in range(3):  # each centre is the weighted mean of its members (converged)
         m = lab == j
@@ -61,11 +68,23 @@ def test_weights_are_repeated_rows():
 def test_seeding_picks_distinct_data_points_and_follows_the_key():
     x = jnp.asarray(np.random.default_rng(5).normal(size=(200, 3)), jnp.float32)
     w = jnp.ones(200)
-    a = np.asarray(K.kmeans_plusplus(x, w, 10, jax.random.key(1)))
-    b = np.asarray(K.kmeans_plusplus(x, w, 10, jax.random.key(1)))
+    a = np.asarray(K.kmeans_plusplus(x, w, 10, 12, jax.random.key(1)))
+    b = np.asarray(K.kmeans_plusplus(x, w, 10, 12, jax.random.key(1)))
+    np.testing.assert_array_equal(a[10:], 0.0)
+    a, b = a[:10], b[:10]
     np.testing.assert_array_equal(a, b)
     rows = [np.flatnonzero((np.asarray(x) == r).all(1)) for r in a]
     assert all(r.size == 1 for r in rows) and len({int(r[0]) for r in rows}) == 10
+
+
+def test_views_of_similar_size_share_one_compilation():
+    rng = np.random.default_rng(6)
+    K.cached_kmeans_fn.cache_clear()
+    for n, k in ((900, 40), (1000, 50), (1200, 60)):
+        lab, centers, _, _ = K.kmeans(rng.normal(size=(n, 3)), np.ones(n), k, jax.random.key(0))
+        assert lab.shape == (n,) and centers.shape == (k, 3)
+        assert int(lab.max()) < k and np.unique(np.asarray(lab)).size == k
+    assert K.cached_kmeans_fn.cache_info().currsize == 1
 
 
 def test_bad_config():

@@ -1,0 +1,75 @@
+"""A camera path timed end to end (issue 15): what a user pays who moves the camera along
+a path and changes the TF ``n`` times at each view, against rendering every frame with the
+exact DVR.
+
+At each view the :class:`~pixorjax.apps.viewer.Viewer` pays its setup, then re-renders
+the TFs one by one; the exact renderer renders the same frames, round-robin with it (view
+by view). The path with ``n`` changes per view is the prefix of the longest one, so one
+pass gives every ``n`` of ``changes``: each total is a sum of measured times of the frames
+it holds.
+
+Applications layer.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from pixorjax.apps.viewer import Viewer
+from pixorjax.image import psnr
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = np.asarray(fn(*args))  # np.asarray waits for the device
+    return out, time.perf_counter() - t0
+
+
+def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None) -> dict:
+    """Time ``viewer`` along ``cameras`` with ``max(changes)`` TF changes per view.
+
+    Args:
+      viewer: a fresh viewer (nothing cached) of the volume; its renderers should be
+        compiled already (render one frame of another camera first).
+      cameras: the path, a list of :class:`~pixorjax.camera.Camera`.
+      tfs: the TFs, used in turn (frame j of every view takes ``tfs[j % len(tfs)]``).
+      changes: the numbers of TF changes per view to report.
+      log: optional ``log(line)`` after each view.
+
+    Returns:
+      dict: ``views`` (per view: setup_s, render_s and exact_s lists, psnr list) and
+      ``paths`` {n: viewer_s, exact_s, speedup, mean_psnr, min_psnr, setup_s}.
+    """
+    changes = tuple(sorted({int(n) for n in changes}))
+    if not cameras or not tfs or changes[0] < 1:
+        raise ValueError("cameras and tfs must be non-empty and changes >= 1")
+    n_max, views = changes[-1], []
+    for i, cam in enumerate(cameras):
+        t0 = time.perf_counter()
+        viewer.view(cam)
+        rec = {"setup_s": time.perf_counter() - t0, "render_s": [], "exact_s": [], "psnr": []}
+        for j in range(n_max):
+            tf = tfs[j % len(tfs)]
+            img, dt = _timed(viewer.render, tf)
+            ref, de = _timed(viewer.exact, tf)
+            rec["render_s"].append(dt)
+            rec["exact_s"].append(de)
+            rec["psnr"].append(psnr(ref, img))
+        views.append(rec)
+        if log is not None:
+            log(f"  view {i + 1}/{len(cameras)}: setup {rec['setup_s']:.2f} s, render "
+                f"{1e3 * np.median(rec['render_s']):.1f} ms, exact "
+                f"{1e3 * np.median(rec['exact_s']):.1f} ms, PSNR {np.mean(rec['psnr']):.2f} dB")
+    return {"views": views, "paths": {n: path_totals(views, n) for n in changes}}
+
+
+def path_totals(views: list, n: int) -> dict:
+    """The totals of the path with the first ``n`` TF changes of every view."""
+    setup = sum(v["setup_s"] for v in views)
+    ours = setup + sum(sum(v["render_s"][:n]) for v in views)
+    exact = sum(sum(v["exact_s"][:n]) for v in views)
+    p = [x for v in views for x in v["psnr"][:n]]
+    return {"viewer_s": ours, "exact_s": exact, "speedup": exact / ours, "setup_s": setup,
+            "mean_psnr": float(np.mean(p)), "min_psnr": float(np.min(p))}
