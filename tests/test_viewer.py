@@ -63,3 +63,24 @@ def test_viewer_errors(scene):
         pj.Viewer(vol, method="nope")
     with pytest.raises(ValueError, match="kmeans"):
         ClusterSettings(kmeans="faiss")
+
+
+def test_camera_path_totals_are_prefix_sums_of_measured_frames(scene):
+    from pixorjax.apps.path import camera_path, path_totals
+
+    vol, pal = scene
+    viewer = pj.Viewer(vol, palette=pal, settings=SETTINGS)
+    tfs = [pj.random_tf(jax.random.key(s), pal) for s in range(3)]
+    out = camera_path(viewer, [_cam(a) for a in (10.0, 100.0)], tfs, changes=(1, 4))
+    v = out["views"]
+    assert len(v) == 2 and all(len(x["render_s"]) == 4 and len(x["psnr"]) == 4 for x in v)
+    p1, p4 = out["paths"][1], out["paths"][4]
+    want = sum(x["setup_s"] + x["render_s"][0] for x in v)
+    assert p1["viewer_s"] == pytest.approx(want)
+    assert p4["exact_s"] == pytest.approx(sum(sum(x["exact_s"]) for x in v))
+    assert p4["speedup"] == pytest.approx(p4["exact_s"] / p4["viewer_s"])
+    assert p4["min_psnr"] <= p4["mean_psnr"] and p1 == path_totals(v, 1)
+    # frame 3 of a view reuses tfs[0]: the same image as frame 0 of that view, same PSNR
+    assert v[0]["psnr"][3] == pytest.approx(v[0]["psnr"][0])
+    with pytest.raises(ValueError, match="non-empty"):
+        camera_path(viewer, [], tfs)

@@ -40,7 +40,9 @@ def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None) 
 
     Returns:
       dict: ``views`` (per view: setup_s, render_s and exact_s lists, psnr list) and
-      ``paths`` {n: viewer_s, exact_s, speedup, mean_psnr, min_psnr, setup_s}.
+      ``paths`` {n: viewer_s, exact_s, speedup, mean_psnr, min_psnr, setup_s,
+      first_image_s (the mean over the views of setup + first re-render: what a camera
+      move costs before the first fast frame)}.
     """
     changes = tuple(sorted({int(n) for n in changes}))
     if not cameras or not tfs or changes[0] < 1:
@@ -71,5 +73,7 @@ def path_totals(views: list, n: int) -> dict:
     ours = setup + sum(sum(v["render_s"][:n]) for v in views)
     exact = sum(sum(v["exact_s"][:n]) for v in views)
     p = [x for v in views for x in v["psnr"][:n]]
+    first = [v["setup_s"] + v["render_s"][0] for v in views]
     return {"viewer_s": ours, "exact_s": exact, "speedup": exact / ours, "setup_s": setup,
-            "mean_psnr": float(np.mean(p)), "min_psnr": float(np.min(p))}
+            "first_image_s": float(np.mean(first)), "mean_psnr": float(np.mean(p)),
+            "min_psnr": float(np.min(p))}

@@ -1,0 +1,182 @@
+"""Issue 15: a camera path timed end to end. Along VIEWS views of an orbit, the user
+changes the TF n times per view (n in --changes); each method pays its per-view setup
+(sampling, features, k-means, cluster view) and then re-renders, against the exact DVR of
+every frame, round-robin per view (pixorjax.apps.path.camera_path). Writes
+results/viewer/<volume>_<size>.json after each method (a failing method is recorded) and a
+chart of total time against TF changes per view, one line per method.
+
+  .venv/bin/python experiments/viewer_bench.py [--volumes scene:tooth,...] [--size 256]
+      [--methods probe:minibatch,probe:jax,metric:jax] [--metric-runs experiments/runs/stress]
+
+Logic lives in pixorjax (apps.viewer, apps.path); this file orchestrates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+import traceback
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT))
+
+import cluster_eval as ce  # noqa: E402
+
+import pixorjax as pj  # noqa: E402
+from pixorjax import train  # noqa: E402
+from pixorjax.apps.path import camera_path  # noqa: E402
+from pixorjax.bench import machine_info  # noqa: E402
+
+MAIN = {"alpha_bins": 8, "rgb_neighbours": 4, "rgb_regression": True}  # embedding_eval's
+VIEWS = 8  # views along the orbit, 45 degrees apart, elevation 20
+WARMUP_AZIMUTH = 5.0  # a view off the path that compiles every function first
+
+
+def _models(name: str, volume, method: str, runs: Path) -> dict | None:
+    if method != "metric":
+        return None
+    model, _, _, _ = train.load_metric_run(runs / f"{ce._stem(name)}_metric", volume)
+    return {"metric": model}
+
+
+def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
+    settings = pj.ClusterSettings(ratio=args.ratio, kmeans=kmeans, **MAIN)
+    models = _models(name, volume, method, args.metric_runs)
+    tfs = [pj.random_tf(k, palette) for k in jax.random.split(jax.random.key(args.seed), 20)]
+    cam = functools.partial(pj.Camera.orbit, elevation=20.0, distance=3.5,
+                            size=(args.size, args.size))
+    warm = pj.Viewer(volume, models, palette=palette, method=method, settings=settings)
+    warm.view(cam(WARMUP_AZIMUTH))
+    np.asarray(warm.render(tfs[0]))
+    np.asarray(warm.exact(tfs[0]))
+    viewer = pj.Viewer(volume, models, palette=palette, method=method, settings=settings)
+    path = [cam(30.0 + 45.0 * i) for i in range(VIEWS)]
+    return camera_path(viewer, path, tfs, args.changes, log=log)
+
+
+def plot(rep: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    exact = None
+    for label, r in rep["methods"].items():
+        if "paths" not in r:
+            continue
+        ns = sorted(int(n) for n in r["paths"])
+        ax.plot(ns, [r["paths"][str(n)]["viewer_s"] for n in ns], "o-",
+                label=f"{label} ({np.mean([r['paths'][str(n)]['mean_psnr'] for n in ns]):.1f}"
+                      " dB)")
+        exact = [r["paths"][str(n)]["exact_s"] for n in ns], ns
+    if exact:
+        ax.plot(exact[1], exact[0], "k--", label="exact DVR of every frame")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("TF changes per view")
+    ax.set_ylabel(f"total time of the {VIEWS}-view path (s)")
+    ax.set_title(f"{Path(rep['volume']).name}, {rep['size']}x{rep['size']}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def parse(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    ce.apply_root_options(args)
+    args.volumes = [v for v in args.volumes.split(",") if v]
+    args.changes = tuple(int(n) for n in args.changes.split(",") if n)
+    args.methods = [m for m in args.methods.split(",") if m]
+    for spec in args.methods:  # refused before any work
+        method, _, kmeans = spec.partition(":")
+        if method not in pj.classifiers.names() or kmeans not in pj.cluster.METHODS:
+            ap.error(f"--methods: {spec!r} is not METHOD:KMEANS (methods: "
+                     f"{', '.join(pj.classifiers.names())}; k-means: "
+                     f"{', '.join(pj.cluster.METHODS)})")
+    if not args.changes or min(args.changes) < 1:
+        ap.error("--changes: positive integers, comma-separated")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    log = functools.partial(print, flush=True)
+    for name in args.volumes:
+        volume = pj.load_volume(ce._spec(name))
+        palette = pj.default_palette(volume)
+        out = ce.RESULTS / "viewer" / f"{ce._stem(name)}_{args.size}"
+        rep = {"volume": volume.name, "size": args.size, "ratio": args.ratio, "views": VIEWS,
+               "changes": list(args.changes), "settings": MAIN, "machine": machine_info(),
+               "methods": {}}
+        for spec in args.methods:
+            method, kmeans = spec.split(":")
+            log(f"== {name}: {method}, k-means {kmeans}")
+            try:
+                r = run_method(name, volume, palette, method, kmeans, args, log)
+                r["paths"] = {str(n): v for n, v in r["paths"].items()}
+            except Exception as err:  # recorded, not fatal
+                traceback.print_exc()
+                r = {"error": f"{type(err).__name__}: {err}"}
+            rep["methods"][spec] = r
+            ce._write(out.with_suffix(".json"), rep)
+            for n, p in r.get("paths", {}).items():
+                log(f"  {n} changes/view: {p['viewer_s']:.1f} s against {p['exact_s']:.1f} s "
+                    f"exact ({p['speedup']:.2f}x), {p['mean_psnr']:.2f} dB mean")
+        plot(rep, out.with_suffix(".png"))
+
+
+def report(paths) -> str:
+    """The README table of every results/viewer JSON given."""
+    lines = ["| volume | method:k-means | setup per view (s) | first image after a move (s) | "
+             "render / exact frame (ms) | " + " | ".join(
+        f"{n} changes/view: speed-up, mean PSNR" for n in (1, 10, 50)) + " |",
+             "|---|---|---|---|---|---|---|---|"]
+    for p in paths:
+        rep = json.loads(Path(p).read_text())
+        for label, r in rep["methods"].items():
+            if "paths" not in r:
+                lines.append(f"| {Path(rep['volume']).name} | {label} | {r.get('error')} |")
+                continue
+            setup = np.mean([v["setup_s"] for v in r["views"]])
+            first = next(iter(r["paths"].values()))["first_image_s"]
+            ren = np.median([x for v in r["views"] for x in v["render_s"][1:]] or [np.nan])
+            ex = np.median([x for v in r["views"] for x in v["exact_s"]])
+            cells = [f"{r['paths'][str(n)]['speedup']:.2f}x, "
+                     f"{r['paths'][str(n)]['mean_psnr']:.2f} dB"
+                     if str(n) in r["paths"] else "" for n in (1, 10, 50)]
+            lines.append(f"| {Path(rep['volume']).name} | {label} | {setup:.2f} | {first:.2f} | "
+                         f"{1e3 * ren:.1f} / {1e3 * ex:.1f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--volumes", default="scene:tooth,volpack_brainsmall_128x128x84_uint8.raw")
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--ratio", type=float, default=0.085)
+    ap.add_argument("--changes", default="1,10,50")
+    ap.add_argument("--methods", default="probe:minibatch,probe:jax,metric:jax",
+                    help="METHOD:KMEANS, comma-separated (KMEANS: kmeans, minibatch, jax)")
+    ap.add_argument("--metric-runs", type=Path, default=ROOT / "runs" / "stress",
+                    help="run folders <volume>_metric of the learned embedding")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--report", nargs="*", default=None,
+                    help="print the table of these JSON files and exit")
+    ce.add_root_options(ap)
+    return ap
+
+
+if __name__ == "__main__":
+    if "--report" in sys.argv:
+        print(report(build_parser().parse_args().report))
+    else:
+        main()
