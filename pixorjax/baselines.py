@@ -11,8 +11,8 @@ re-render as PixOrNet's latents:
 Image-space baselines:
 
 * :func:`slic_clustering`: SLIC superpixels (scikit-image) of the image under the initial
-  TF, restricted to the foreground; each superpixel's pixel nearest to its centre is the
-  representative;
+  TF, restricted to the foreground (pixels SLIC leaves out join the nearest superpixel);
+  each superpixel's pixel nearest to its centre is the representative;
 * :func:`lowres_size` and :func:`upsample`: an exact render with the same number of rays
   on a coarser grid, upsampled bicubically (Keys cubic convolution).
 """
@@ -94,6 +94,35 @@ def unit_variance(features) -> np.ndarray:
     return x / np.float32(np.sqrt(total)) if total > 0 else x
 
 
+def fill_unlabelled(segments, mask) -> np.ndarray:
+    """Superpixel labels with every pixel of ``mask`` labelled, int [H, W].
+
+    Masked SLIC leaves a pixel unlabelled (label <= 0) when no seed lies within about two
+    seed spacings of it (a speck or the end of a thin line far from the rest; every pixel
+    when it is asked for one superpixel). Each such pixel takes the label of the nearest
+    labelled mask pixel (Euclidean, in pixels; scipy's ``distance_transform_edt``); when
+    no mask pixel is labelled, the whole mask is superpixel 1. Pixels outside the mask
+    are 0.
+
+    Args:
+      segments: int, SLIC's labels (>= 1 for a superpixel), [H, W].
+      mask: bool, the pixels to label, [H, W].
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    seg = np.where(mask, np.asarray(segments), 0)
+    labelled = mask & (seg > 0)
+    missing = mask & ~labelled
+    if not missing.any():
+        return seg
+    if not labelled.any():
+        return mask.astype(seg.dtype)
+    # the indices of the nearest zero of ~labelled, i.e. of the nearest labelled pixel
+    near = distance_transform_edt(~labelled, return_distances=False, return_indices=True)
+    seg[missing] = seg[near[0][missing], near[1][missing]]
+    return seg
+
+
 def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
                     compactness: float = 1.0, tries: int = 10) -> Clustering:
     """SLIC superpixels of the foreground of an image, as a clustering of its rays.
@@ -107,7 +136,9 @@ def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
 
     Returns:
       Clustering over the rows of ``fg``: labels, representatives (the member pixel
-      nearest to each superpixel's centre of mass) and centres (pixel coordinates).
+      nearest to each superpixel's centre of mass) and centres (pixel coordinates). Every
+      foreground pixel has a superpixel: the ones SLIC leaves out join the nearest
+      superpixel (:func:`fill_unlabelled`).
     """
     from skimage.segmentation import slic
 
@@ -127,7 +158,7 @@ def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
     for _ in range(tries):
         seg = slic(img, n_segments=max(1, int(round(request))), compactness=compactness,
                    mask=mask, start_label=1, channel_axis=-1)
-        labels = seg.reshape(-1)[index]
+        labels = fill_unlabelled(seg, mask).reshape(-1)[index]
         got = np.unique(labels).size
         if got <= want and (best is None or got > best[0]):
             best = (got, labels)
@@ -138,8 +169,6 @@ def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
     if best is None:  # every try overshot: the smallest budget SLIC can make
         best = (got, labels)
     labels = best[1]
-    if np.any(labels == 0):  # SLIC leaves no masked pixel unlabelled; be safe anyway
-        raise RuntimeError("SLIC left foreground pixels without a superpixel")
     used, labels = np.unique(labels, return_inverse=True)
     yx = np.stack([index // w, index % w], axis=1).astype(np.float64)
     counts = np.bincount(labels, minlength=used.size)[:, None]

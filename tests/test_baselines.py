@@ -67,3 +67,87 @@ def test_lowres_size_and_upsample():
                                                                 (6, inner.sum())), atol=1e-5)
     with pytest.raises(ValueError, match="rays"):
         baselines.lowres_size(4, 4, 0)
+
+
+def _thin_and_disconnected_mask():
+    """A 64^2 mask with a block, two 1-pixel lines and six isolated pixels, on which
+    masked SLIC leaves pixels unlabelled (all of them when asked for one superpixel)."""
+    mask = np.zeros((64, 64), bool)
+    mask[8:28, 6:26] = True
+    mask[40, :] = True
+    mask[:, 50] = True
+    for y, x in [(2, 2), (60, 3), (5, 60), (58, 33), (30, 40), (20, 62)]:
+        mask[y, x] = True
+    return mask
+
+
+def test_fill_unlabelled_takes_the_nearest_labelled_pixel():
+    mask = _thin_and_disconnected_mask()
+    rng = np.random.default_rng(0)
+    seg = np.where(mask & (rng.random(mask.shape) < 0.3), rng.integers(1, 6, mask.shape), 0)
+    seg[0, 0] = 7  # outside the mask: ignored, and 0 in the result
+    got = baselines.fill_unlabelled(seg, mask)
+    assert got[0, 0] == 0 and np.all(got[~mask] == 0) and np.all(got[mask] > 0)
+    lab = np.argwhere(mask & (seg > 0))
+    for y, x in np.argwhere(mask & (seg <= 0)):
+        d = ((lab - [y, x]) ** 2).sum(1)
+        # the label is one of the labelled pixels at the smallest distance (ties allowed)
+        assert got[y, x] in seg[tuple(lab[d == d.min()].T)]
+    np.testing.assert_array_equal(got[mask & (seg > 0)], seg[mask & (seg > 0)])
+    np.testing.assert_array_equal(baselines.fill_unlabelled(np.zeros((64, 64), int), mask),
+                                  mask.astype(int))
+
+
+def _nearest_labels(seg, mask, final):
+    """For each pixel SLIC left out, the final labels of its nearest labelled pixels."""
+    lab = np.argwhere(mask & (seg > 0))
+    out = {}
+    for y, x in np.argwhere(mask & (seg <= 0)):
+        d = ((lab - [y, x]) ** 2).sum(1)
+        out[(y, x)] = set(final[tuple(lab[d == d.min()].T)].tolist())
+    return out
+
+
+@pytest.mark.parametrize("budget", [1, 5, 50, 100])
+def test_slic_labels_every_pixel_of_thin_and_disconnected_masks(budget, monkeypatch):
+    import skimage.segmentation
+
+    from pixorjax.renderer import ForegroundSamples
+
+    raw_slic, calls = skimage.segmentation.slic, []
+    monkeypatch.setattr(skimage.segmentation, "slic",
+                        lambda *a, **kw: calls.append(raw_slic(*a, **kw)) or calls[-1])
+    mask = _thin_and_disconnected_mask()
+    img = np.random.default_rng(0).random((64, 64, 3))
+    index = np.flatnonzero(mask)
+    fg = ForegroundSamples(values=np.zeros((index.size, 1), np.float32),
+                           length=np.ones(index.size, np.int32), index=index,
+                           num_rays=mask.size)
+    c = baselines.slic_clustering(img, fg, budget)
+    labels, rep, k = np.asarray(c.labels), np.asarray(c.representative), c.num_clusters
+    assert labels.shape == (index.size,) and 1 <= k <= budget
+    assert set(labels.tolist()) == set(range(k))  # every pixel labelled, no empty cluster
+    np.testing.assert_array_equal(labels[rep], np.arange(k))
+    # the SLIC run kept is one whose superpixels are the clusters on the pixels it
+    # labelled (asked for one superpixel, SLIC labels nothing and the mask is one
+    # cluster); each pixel it left out joined (one of) its nearest labelled pixels'
+    final = np.full(mask.shape, -1)
+    final.flat[index] = labels
+    def same_clusters(s):
+        on = mask & (s > 0)
+        return on.any() and len(np.unique(s[on] * (k + 1) + final[on])) == len(np.unique(s[on]))
+
+    kept = [s for s in calls if same_clusters(s)]
+    if budget > 1:
+        kept = [s for s in kept if np.any(s[mask] <= 0)]
+        assert kept  # SLIC did leave pixels out in the run kept
+        assert any(all(final[p] in near for p, near in _nearest_labels(s, mask, final).items())
+                   for s in kept)
+    else:
+        assert np.all(calls[-1][mask] <= 0) and k == 1
+    yx = np.stack([index // 64, index % 64], 1).astype(np.float64)
+    for j in range(k):  # each representative is the member nearest the centroid
+        members = yx[labels == j]
+        d = ((members - members.mean(0)) ** 2).sum(1)
+        assert ((yx[rep[j]] - members.mean(0)) ** 2).sum() == pytest.approx(d.min())
+        np.testing.assert_allclose(np.asarray(c.centers)[j], members.mean(0), rtol=1e-6)
