@@ -4,7 +4,8 @@ compress | decompress`` and ``pixorjax --version``.
 A thin layer: it parses arguments, calls the library and prints. All maths lives in the
 library modules. Bad input (malformed options, missing or unreadable files, unknown
 scenes, out-of-range values) ends with a one-line ``error:`` message on stderr and exit
-status 2, never a traceback.
+status 2, never a traceback. ``evaluate`` exits 1, with one ``error:`` line, when some
+methods failed; its report then holds the other methods' scores and the errors.
 
 Default transfer function (``render`` without ``--tf`` / ``--random-tf``): the ramp colours
 of ``default_palette(volume, --groups)`` with an opacity rising linearly from 0 to 0.1
@@ -662,22 +663,36 @@ def _cmd_evaluate(args) -> int:
                                view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
                                methods=methods, step=step, align=align, spread=args.spread,
                                fit_views=args.fit_views, alpha_bins=args.alpha_bins)
-    report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
-                                    families=args.families,
-                                    log=functools.partial(print, flush=True))
-    report["volume"] = volume.name
-    print(pipeline.markdown_tables(report))
-    if args.json:
+    write = None
+    if args.json:  # written as results arrive ("partial": true), so a crash keeps them
         path = Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(report, indent=1))
-        tmp.replace(path)
+
+        def write(rep):
+            _write_atomic(path, json.dumps({**rep, "volume": volume.name}, indent=1).encode())
+
+    report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
+                                    families=args.families,
+                                    log=functools.partial(print, flush=True), on_result=write)
+    report["volume"] = volume.name
+    print(pipeline.markdown_tables(report))
+    if write is not None:
+        write(report)
         print(path)
     if args.figures:
         for p in pipeline.plot_report(report, args.figures):
             print(p)
-    return 0
+    return _report_errors(report["errors"], len(methods))
+
+
+def _report_errors(errors: dict, count: int) -> int:
+    """Exit status of an evaluation: 0, or 1 with one ``error:`` line naming each method
+    that failed (the report holds the others' scores and the errors)."""
+    if not errors:
+        return 0
+    print(f"pixorjax: error: {len(errors)} of {count} methods failed (the report holds the "
+          "others): " + "; ".join(f"{m}: {msg}" for m, msg in errors.items()), file=sys.stderr)
+    return 1
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -761,7 +776,8 @@ def _cmd_decompress(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status (0 ok, 2 bad input)."""
+    """Run the command line; returns the exit status (0 ok, 1 some evaluated methods
+    failed, 2 bad input, 130 interrupted)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

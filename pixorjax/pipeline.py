@@ -12,6 +12,7 @@ issue 4: ``rays``, ``methods`` (per-TF ``psnr`` / ``ssim`` lists), ``timing_s``.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from pathlib import Path
 
@@ -151,13 +152,28 @@ def _sample_view(volume, palette: Palette, cfg: EvalConfig, models: dict, say):
 RENDER_FIELDS = ("alpha_bins", "rgb_neighbours", "rgb_regression", "rgb_ridge")
 
 
+def error_text(exc: BaseException) -> str:
+    """One line for a failure in a report: ``"Type: message"`` (its first line)."""
+    if isinstance(exc, _Repeated):
+        return str(exc)
+    first = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {first[0]}" if first else type(exc).__name__
+
+
 class _Scoring:
-    """The methods of one evaluation, prepared once per budget, scored on TF sets."""
+    """The methods of one evaluation, prepared once per budget, scored on TF sets.
+
+    A method that raises (an ``Exception``, not Ctrl-C) while it is prepared, renders or
+    is scored is left out of that entry and recorded in the entry's ``errors`` and in
+    :attr:`errors` (its first failure); the other methods go on. A failed preparation
+    is kept, so the entries that reuse it record the same error without retrying it.
+    """
 
     def __init__(self, view, methods, cfg: EvalConfig, k_tfs):
         self.view, self.methods, self.cfg, self.k_tfs = view, methods, cfg, k_tfs
         self.prepared, self.once_timed = {}, {}  # (name, k, render) -> Prepared; every_ray
         self.tf_sets = {}
+        self.errors = {}  # method name -> "Type: message", its first failure
         self.exact = cached_fn(make_render_fn, view.render_config)
         self.recomposite = cached_fn(make_recomposite_fn, view.render_config)
 
@@ -177,42 +193,71 @@ class _Scoring:
         self.view.settings = self.cfg
 
     def prepare(self, method, k):
+        """``method.prepare(view, k)``, once per budget and rendering settings; a failure
+        is kept and raised again (as a ``RuntimeError`` with the first one's text)."""
         key = (method.name, k, tuple(getattr(self.cfg, f) for f in RENDER_FIELDS))
         if key not in self.prepared:
-            self.prepared[key] = method.prepare(self.view, k)
-        return self.prepared[key]
+            try:
+                self.prepared[key] = method.prepare(self.view, k)
+            except Exception as exc:
+                self.prepared[key] = error_text(exc)
+                raise
+        p = self.prepared[key]
+        if isinstance(p, str):
+            raise _Repeated(p)
+        return p
+
+    def _one(self, method, k, tfs, refs, timed: bool):
+        """One method's (scores entry, images, timing calls) at budget k; raises on failure."""
+        p = self.prepare(method, k)
+        imgs = [p.image(tf) for tf in tfs]
+        calls = {}
+        if timed and not (method.every_ray and method.name in self.once_timed):
+            calls = p.calls(tfs[0])
+            for fn, args in calls.values():  # fails here, not in the timing rounds
+                jax.block_until_ready(fn(*args))
+        s = [_scores(r, i) for r, i in zip(refs, imgs, strict=True)]
+        entry = {"psnr": [a for a, _ in s], "ssim": [b for _, b in s],
+                 "rays_cast": int(p.rays_cast)}
+        return entry, imgs, calls
 
     def score(self, ratio, tf_set, *, timed=True, keep=False, worst=False,
-              references=True) -> dict:
+              references=True, progress=None) -> dict:
         """Every method (without the references whose every image costs a clustering,
         the oracle, unless ``references``) at one budget on one TF set: the report entry
-        of that budget."""
+        of that budget. ``progress(entry)``, if given, gets the entry so far (``rays``,
+        ``methods``, ``errors``) after each method."""
         v, (tfs, refs) = self.view, tf_set
         k = cluster.num_clusters_for(v.num_fg, ratio)
         v.say(f"  ratio {100 * ratio:g}%: {k} rays ray-cast")
-        methods, kept, worst_images = {}, {}, {}
+        methods, kept, worst_images, errors = {}, {}, {}, {}
+        out = {"rays": {"total": v.height * v.width, "background": v.height * v.width - v.num_fg,
+                        "rendered": k, "ratio": ratio}, "methods": methods, "errors": errors}
         calls = {"dvr": (self.exact, (v.volume, v.camera, tfs[0])),
                  "recomposite": (self.recomposite, (v.fg, tfs[0]))}
         for method in self.methods:
             if method.per_tf_cost and not references:
                 continue
-            p = self.prepare(method, k)
-            imgs = [p.image(tf) for tf in tfs]
-            if not (method.every_ray and method.name in self.once_timed):
-                calls.update(p.calls(tfs[0]))
-            s = [_scores(r, i) for r, i in zip(refs, imgs, strict=True)]
-            methods[method.name] = {"psnr": [a for a, _ in s], "ssim": [b for _, b in s],
-                                    "rays_cast": int(p.rays_cast)}
+            try:
+                entry, imgs, more = self._one(method, k, tfs, refs, timed)
+            except Exception as exc:
+                errors[method.name] = error_text(exc)
+                self.errors.setdefault(method.name, errors[method.name])
+                v.say(f"    {method.name:15s} FAILED: {errors[method.name]}")
+                if progress is not None:
+                    progress(out)
+                continue
+            methods[method.name] = entry
+            calls.update(more)
             if keep:
                 kept[method.name] = np.asarray(imgs[0], np.float32)
             if worst:
-                i = int(np.argmin(methods[method.name]["psnr"]))
+                i = int(np.argmin(entry["psnr"]))
                 worst_images[method.name] = {"tf": i, "exact": refs[i].astype(np.float32),
                                              "image": np.asarray(imgs[i], np.float32)}
-            v.say(f"    {method.name:15s} PSNR median "
-                  f"{np.median(methods[method.name]['psnr']):6.2f} dB")
-        out = {"rays": {"total": v.height * v.width, "background": v.height * v.width - v.num_fg,
-                        "rendered": k, "ratio": ratio}, "methods": methods}
+            v.say(f"    {method.name:15s} PSNR median {np.median(entry['psnr']):6.2f} dB")
+            if progress is not None:
+                progress(out)
         if timed:
             out["timing_s"] = self._time(calls)
         if keep:
@@ -225,7 +270,7 @@ class _Scoring:
         """Round-robin times; a budget-free method is timed at its first budget only."""
         timing = time_round_robin(calls, repeats=self.cfg.repeats)
         for method in self.methods:
-            if method.every_ray:
+            if method.every_ray and (method.name in timing or method.name in self.once_timed):
                 self.once_timed.setdefault(method.name, timing.get(method.name))
                 timing[method.name] = self.once_timed[method.name]
         self.view.say("    re-render (median of round-robin calls): " + ", ".join(
@@ -233,9 +278,13 @@ class _Scoring:
         return timing
 
 
+class _Repeated(RuntimeError):
+    """A preparation that failed before, raised again with its first text."""
+
+
 def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(), *,
                   ratios=(), spreads=(), families=(), variants=(), keep_images: bool = False,
-                  keep_worst: bool = False, log=None) -> dict:
+                  keep_worst: bool = False, log=None, on_result=None) -> dict:
     """Score and time every method of ``cfg.methods`` on one view (see module docstring).
 
     Args:
@@ -263,17 +312,64 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
       keep_worst: also return ``worst_images`` in the main report and in each family's
         entry: per method its worst TF's index, exact image and re-render (not JSON).
       log: optional ``log(str)`` for progress lines.
+      on_result: optional ``on_result(partial)``, called after each method of each entry
+        with the report so far: a JSON-ready copy (no images) with ``"partial": True``
+        and the entry in progress in its place (the main entry's keys, or the last item
+        of ``sweep``, ``spreads`` or ``families``; ``variants`` after each variant).
+        Write it to keep what was measured when a long run dies.
 
     Returns:
       dict with ``rays``, ``methods`` (NAME: ``psnr``, ``ssim`` lists over the TFs and
-      ``rays_cast``), ``timing_s`` (median re-render seconds per timed method, plus
-      ``dvr``, ``recomposite`` and ``pixornet_alpha_update``), ``setup_s`` (features,
-      fits and clusterings, once per view), ``sweep`` (one such dict per ratio),
-      ``spreads``, ``families`` and ``config``.
+      ``rays_cast``), ``errors`` (NAME: ``"Type: message"``, each method that raised,
+      its first failure: such a method is missing from the entries where it failed,
+      each of which lists it in its own ``errors``, and the others are scored as
+      usual), ``timing_s`` (median re-render seconds per timed method, plus ``dvr``,
+      ``recomposite`` and ``pixornet_alpha_update``), ``setup_s`` (features, fits and
+      clusterings, once per view), ``sweep`` (one such dict per ratio), ``spreads``,
+      ``families`` and ``config``.
     """
     say = log or (lambda s: None)
-    methods = [classifiers.get(name) for name in cfg.methods]
     models = _models(model)
+    methods, variants = _checked_args(cfg, models, ratios, spreads, families, variants)
+    view, k_tfs = _sample_view(volume, palette, cfg, models, say)
+    run = _Scoring(view, methods, cfg, k_tfs)
+    say(f"view {cfg.view}: {view.num_fg} foreground rays of {view.height * view.width}, "
+        f"{cfg.tfs} {cfg.family} TFs")
+    main = {}
+    publish = _publisher(main, run, cfg, on_result)
+    main_set = run.tf_set(cfg.family, cfg.spread)
+    main.update(run.score(cfg.ratio, main_set, keep=keep_images, worst=keep_worst,
+                          progress=publish(None)))
+    main["sweep"], main["spreads"], main["families"], main["variants"] = [], [], [], []
+    for r in ratios:
+        main["sweep"].append(run.score(r, main_set, references=False,
+                                       progress=publish("sweep")))
+    for spread in spreads:  # the same clusterings under TFs of another spread
+        say(f"  TFs with within-group opacity spread {spread:g}")
+        main["spreads"].append({"spread": spread, **run.score(
+            cfg.ratio, run.tf_set("random", spread), timed=False,
+            progress=publish("spreads", spread=spread))})
+    for fam in families:
+        say(f"  TF family {fam}")
+        main["families"].append({"family": fam, **run.score(
+            cfg.ratio, run.tf_set(fam, 1.0), timed=False, worst=keep_worst,
+            progress=publish("families", family=fam))})
+    for v in variants:
+        main["variants"].append(_variant(run, v, main_set, families))
+        publish("variants")(None)
+    run.use({f: getattr(cfg, f) for f in RENDER_FIELDS})
+    main["setup_s"] = view.setup_s
+    main["config"] = dataclasses.asdict(cfg)
+    main["model"] = _model_info(models, palette)
+    if not main["model"]:
+        del main["model"]
+    main["errors"] = dict(run.errors)
+    return main
+
+
+def _checked_args(cfg: EvalConfig, models: dict, ratios, spreads, families, variants):
+    """The methods of ``cfg`` and the variants as dicts; ValueError for a bad argument."""
+    methods = [classifiers.get(name) for name in cfg.methods]
     missing = sorted({m.name for m in methods for kind in m.needs if models.get(kind) is None})
     if missing:
         raise ValueError(f"methods {missing} need a trained model")
@@ -292,30 +388,42 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         if bad:
             raise ValueError(f"variants may set {', '.join(RENDER_FIELDS)}, not {bad}")
         dataclasses.replace(cfg, **v)  # validates the values
-    view, k_tfs = _sample_view(volume, palette, cfg, models, say)
-    run = _Scoring(view, methods, cfg, k_tfs)
-    say(f"view {cfg.view}: {view.num_fg} foreground rays of {view.height * view.width}, "
-        f"{cfg.tfs} {cfg.family} TFs")
-    main_set = run.tf_set(cfg.family, cfg.spread)
-    main = run.score(cfg.ratio, main_set, keep=keep_images, worst=keep_worst)
-    main["sweep"] = [run.score(r, main_set, references=False) for r in ratios]
-    main["spreads"], main["families"] = [], []
-    for spread in spreads:  # the same clusterings under TFs of another spread
-        say(f"  TFs with within-group opacity spread {spread:g}")
-        main["spreads"].append({"spread": spread, **run.score(
-            cfg.ratio, run.tf_set("random", spread), timed=False)})
-    for fam in families:
-        say(f"  TF family {fam}")
-        main["families"].append({"family": fam, **run.score(
-            cfg.ratio, run.tf_set(fam, 1.0), timed=False, worst=keep_worst)})
-    main["variants"] = [_variant(run, v, main_set, families) for v in variants]
-    run.use({f: getattr(cfg, f) for f in RENDER_FIELDS})
-    main["setup_s"] = view.setup_s
-    main["config"] = dataclasses.asdict(cfg)
-    main["model"] = _model_info(models, palette)
-    if not main["model"]:
-        del main["model"]
-    return main
+    return methods, variants
+
+
+_NOT_JSON = ("images", "worst_images")
+
+
+def _json_part(entry: dict) -> dict:
+    """``entry`` without its images, and its ``families`` items without theirs."""
+    out = {k: v for k, v in entry.items() if k not in _NOT_JSON}
+    if "families" in out:
+        out["families"] = [_json_part(e) for e in out["families"]]
+    return out
+
+
+def _publisher(main: dict, run: _Scoring, cfg: EvalConfig, on_result):
+    """``publish(key, **extra)``: a ``progress(entry)`` callback for :meth:`_Scoring.score`
+    that calls ``on_result`` with the report so far: ``entry`` in progress as the main
+    entry (``key`` None) or as the last item of ``main[key]`` (after the ``extra`` keys);
+    ``progress(None)`` publishes ``main`` as it is."""
+
+    def publish(key, **extra):
+        def progress(entry):
+            if on_result is None:
+                return
+            rep = _json_part(main)
+            if key is None and entry is not None:
+                rep.update(_json_part(entry))
+            elif key is not None and entry is not None:
+                rep[key] = [*rep.get(key, []), _json_part({**extra, **entry})]
+            rep.update(setup_s=dict(run.view.setup_s), config=dataclasses.asdict(cfg),
+                       errors=dict(run.errors), partial=True)
+            on_result(json.loads(json.dumps(rep)))  # a copy that later results leave alone
+
+        return progress
+
+    return publish
 
 
 def _variant(run: _Scoring, render: dict, main_set, families) -> dict:
@@ -378,17 +486,33 @@ def markdown_tables(report: dict) -> str:
         lines.append(f"| {m} | {v['time_s'] * 1e3:.2f} ms | {extra} | {v['rays_cast']} | "
                      f"{100 * v['rays_cast'] / fg:.2f}% | {100 * v['time_vs_dvr']:.2f}% | "
                      f"{100 * v['time_s'] / t['recomposite']:.1f}% |")
+    failed = _failed(report)
+    lines += [f"| {m} | failed: {msg} | | | | | |" for m, msg in failed.items()]
     lines.append(f"| exact DVR | {t['dvr'] * 1e3:.2f} ms | | {fg} | 100% | 100% | |")
     lines.append(f"| exact recomposite | {t['recomposite'] * 1e3:.2f} ms | | {fg} | 100% | "
                  f"{100 * t['recomposite'] / t['dvr']:.2f}% | 100% |")
-    n_tf = len(next(iter(report["methods"].values()))["psnr"])
-    lines += ["", f"Table 5 ({name}, {n_tf} random TFs; median / 5th percentile / min):", "",
-              "| method | PSNR (dB) | SSIM |", "|---|---|---|"]
+    lines += ["", f"Table 5 ({name}, {_num_tfs(report)} random TFs; median / 5th percentile "
+              "/ min):", "", "| method | PSNR (dB) | SSIM |", "|---|---|---|"]
     for m, v in s.items():
         p, q = v["psnr"], v["ssim"]
         lines.append(f"| {m} | {p['median']:.2f} / {p['p5']:.2f} / {p['min']:.2f} | "
                      f"{q['median']:.4f} / {q['p5']:.4f} / {q['min']:.4f} |")
+    lines += [f"| {m} | failed: {msg} | |" for m, msg in failed.items()]
     return "\n".join(lines)
+
+
+def _failed(report: dict) -> dict:
+    """The methods that failed in this report entry and have no scores there: NAME:
+    ``"Type: message"``, with ``|`` escaped for markdown."""
+    return {m: msg.replace("|", "\\|") for m, msg in report.get("errors", {}).items()
+            if m not in report["methods"]}
+
+
+def _num_tfs(report: dict) -> int:
+    """The TFs each method of a report was scored on."""
+    for m in report["methods"].values():
+        return len(m["psnr"])
+    return int(report.get("config", {}).get("tfs", 0))
 
 
 def target_checks(report: dict) -> dict:
@@ -419,7 +543,8 @@ def target_checks(report: dict) -> dict:
 def volume_tables(reports: list) -> str:
     """Tables 4, 5 and the targets over several volumes (one report each), markdown."""
     reports = list(reports)
-    names = [m for m in classifiers.names() if any(m in r["methods"] for r in reports)]
+    names = [m for m in classifiers.names()
+             if any(m in r["methods"] or m in r.get("errors", {}) for r in reports)]
     head = ["Table 4 (re-render time, median; pixornet's alpha update in parentheses):", "",
             "| volume | foreground rays | rays cast | pixornet | DVR | recomposite "
             "| % of rays | % of DVR time | % of recomposite |", "|---" * 9 + "|"]
@@ -433,14 +558,16 @@ def volume_tables(reports: list) -> str:
                     f"{t['dvr'] * 1e3:.1f} ms | {t['recomposite'] * 1e3:.1f} ms | "
                     f"{100 * cast / fg:.2f}% | {100 * px / t['dvr']:.2f}% | "
                     f"{100 * px / t['recomposite']:.1f}% |")
-    n_tf = len(next(iter(reports[0]["methods"].values()))["psnr"]) if reports else 0
+    n_tf = _num_tfs(reports[0]) if reports else 0
     head += ["", f"Table 5 (PSNR in dB, median (5th percentile) over {n_tf} random TFs; "
              "SSIM median):", "", "| volume | " + " | ".join(names) + " |",
              "|---|" + "---|" * len(names)]
     for r in reports:
         s = summary(r)
+        failed = _failed(r)
         cells = [f"{s[m]['psnr']['median']:.2f} ({s[m]['psnr']['p5']:.2f}), "
-                 f"{s[m]['ssim']['median']:.3f}" if m in s else "" for m in names]
+                 f"{s[m]['ssim']['median']:.3f}" if m in s else
+                 "failed" if m in failed else "" for m in names]
         head.append(f"| {_vol(r)} | " + " | ".join(cells) + " |")
     checks = [target_checks(r) for r in reports]
     keys = list(dict.fromkeys(k for c in checks for k in c))

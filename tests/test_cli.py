@@ -442,3 +442,64 @@ def test_evaluate_refuses_unreadable_or_mismatched_model(tiny_run, tmp_path, cap
     rc = main(["evaluate", "scene:tooth?resolution=20", "--model", str(tiny_run[0])])
     assert rc == 2
     assert "does not match" in _one_line_error(capsys.readouterr().err)
+
+
+@pytest.fixture
+def failing_methods():
+    """Two methods registered for one test: 'broken_cli' raises an error, 'crash_cli' a
+    Ctrl-C (what a crash late in a long run looks like from the report's side)."""
+    import numpy as np
+
+    from pixorjax import classifiers
+    from pixorjax.classifiers import base
+
+    class Broken(classifiers.Classifier):
+        name = "broken_cli"
+
+        def features(self, view):
+            raise RuntimeError("no features here")
+
+    class Crash(classifiers.Classifier):
+        name = "crash_cli"
+
+        def features(self, view):
+            raise KeyboardInterrupt
+
+    class Depth(classifiers.Classifier):
+        name = "depth_cli"
+
+        def features(self, view):
+            return np.asarray(view.fg.length, np.float32)[:, None]
+
+    for c in (Broken, Crash, Depth):
+        classifiers.register(c())
+    yield
+    for c in (Broken, Crash, Depth):
+        base._REGISTRY.pop(c.name)
+
+
+EVAL_TINY = ["evaluate", "scene:tooth?resolution=16", "--size", "16", "--tfs", "2",
+             "--ratio", "0.2"]
+
+
+def test_evaluate_keeps_the_others_when_a_method_fails(failing_methods, tmp_path, capsys):
+    js = tmp_path / "report.json"
+    rc = main([*EVAL_TINY, "--methods", "histogram,broken_cli,depth_cli", "--json", str(js)])
+    assert rc == 1
+    out, err = capsys.readouterr()
+    line = _one_line_error(err)
+    assert "1 of 3 methods failed" in line and "broken_cli: RuntimeError: no features" in line
+    assert "| broken_cli | failed: RuntimeError: no features here |" in out
+    rep = json.loads(js.read_text())
+    assert "partial" not in rep and rep["errors"] == {"broken_cli":
+                                                      "RuntimeError: no features here"}
+    assert set(rep["methods"]) == {"histogram", "depth_cli"}
+    assert all(len(m["psnr"]) == 2 for m in rep["methods"].values())
+    # a crash after the first methods: the JSON holds what was measured before it
+    js2 = tmp_path / "crash.json"
+    rc = main([*EVAL_TINY, "--methods", "histogram,broken_cli,crash_cli", "--json", str(js2)])
+    assert rc == 130
+    part = json.loads(js2.read_text())
+    assert part["partial"] is True and part["volume"] == rep["volume"]
+    assert part["methods"]["histogram"]["psnr"] == rep["methods"]["histogram"]["psnr"]
+    assert set(part["errors"]) == {"broken_cli"}

@@ -126,3 +126,91 @@ def test_spread_zero_makes_pattern_clustering_exact_for_rgb():
     assert alone["methods"]["histogram"]["psnr"] == flat["methods"]["histogram"]["psnr"]
     with pytest.raises(ValueError, match="spreads"):
         pipeline.evaluate_view(None, vol, pal, cfg, spreads=(2.0,))
+
+
+# --------------------------------------------------------------------------- failing methods
+
+class _Broken:
+    """Test classifiers registered for one test: one that always raises, one that raises
+    only above a budget (so it fails in the sweep, not in the main entry)."""
+
+    def __init__(self):
+        from pixorjax import classifiers
+
+        calls = self.calls = []
+
+        class Broken(classifiers.Classifier):
+            name = "broken_test"
+
+            def features(self, view):
+                calls.append(view.num_fg)
+                raise RuntimeError("no features here\nsecond line")
+
+        class Greedy(classifiers.Classifier):
+            name = "greedy_test"
+
+            def features(self, view):
+                return np.asarray(view.fg.length, np.float32)[:, None]
+
+            def clustering(self, view, k):
+                if k > 0.3 * view.num_fg:
+                    raise MemoryError("too many clusters")
+                return super().clustering(view, k)
+
+        self.classes = (Broken, Greedy)
+
+    def __enter__(self):
+        from pixorjax import classifiers
+
+        for c in self.classes:
+            classifiers.register(c())
+        return self
+
+    def __exit__(self, *exc):
+        from pixorjax.classifiers import base
+
+        for c in self.classes:
+            base._REGISTRY.pop(c.name, None)
+
+
+def test_a_failing_method_is_recorded_and_the_others_are_scored():
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    pal = pj.default_palette(vol)
+    cfg = pipeline.EvalConfig(ratio=0.2, tfs=2, size=16, repeats=1, probe_tfs=2, hist_bins=2,
+                              distance=3.0, methods=("probe", "histogram"))
+    alone = pipeline.evaluate_view(None, vol, pal, cfg, ratios=(0.5,), families=("gaussian",))
+    partials = []
+    with _Broken() as broken:
+        bad = dataclasses.replace(cfg, methods=("probe", "broken_test", "greedy_test",
+                                                "histogram"))
+        rep = pipeline.evaluate_view(None, vol, pal, bad, ratios=(0.5,), families=("gaussian",),
+                                     keep_images=True, keep_worst=True,
+                                     on_result=partials.append)
+        # the failing preparation is not retried where it is reused (the family entry)
+        assert len(broken.calls) == 2
+        md = pipeline.markdown_tables(rep)
+    assert rep["errors"] == {"broken_test": "RuntimeError: no features here",
+                             "greedy_test": "MemoryError: too many clusters"}
+    (half,), (fam,) = rep["sweep"], rep["families"]
+    assert set(rep["methods"]) == set(fam["methods"]) == {"probe", "greedy_test", "histogram"}
+    assert set(half["methods"]) == {"probe", "histogram"}
+    assert set(half["errors"]) == {"broken_test", "greedy_test"}
+    assert set(fam["errors"]) == {"broken_test"}
+    assert set(rep["images"]) == {"exact", "probe", "greedy_test", "histogram"}
+    assert "broken_test" not in rep["timing_s"] and rep["timing_s"]["histogram"] > 0
+    # the others score exactly as in a run without the failing methods
+    for entry, ref in ((rep, alone), (half, alone["sweep"][0]),
+                       (fam, alone["families"][0])):
+        for name in ("probe", "histogram"):
+            assert entry["methods"][name]["psnr"] == ref["methods"][name]["psnr"], name
+    assert "| broken_test | failed: RuntimeError: no features here |" in md
+    assert "| greedy_test | failed" not in md  # scored at the main ratio
+    # results were published as they arrived, JSON-ready, each a superset of the last
+    assert all(p["partial"] and "images" not in p for p in partials)
+    json.dumps(partials)
+    assert set(partials[0]["methods"]) == {"probe"} and partials[0]["errors"] == {}
+    assert partials[1]["errors"] == {"broken_test": "RuntimeError: no features here"}
+    assert partials[-1]["families"][0]["methods"] == json.loads(json.dumps(fam["methods"]))
+    assert [len(p["sweep"]) for p in partials if "sweep" in p][0] == 1
+    for a, b in zip(partials, partials[1:], strict=False):
+        assert set(a["methods"]) <= set(b["methods"]) and set(a["errors"]) <= set(b["errors"])
