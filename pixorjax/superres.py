@@ -598,31 +598,41 @@ def save_sr(out, model: SRNet, cfg: SRTrainConfig, metadata: dict, history=()) -
                             conf)
 
 
+_SR_FIELDS = {"model": dict, "train": dict, "scene": dict, "history": list}
+
+
 def read_sr_config(path) -> dict:
-    """The ``config.json`` of an SR checkpoint folder (format checked), without loading."""
+    """The ``config.json`` of an SR checkpoint folder (format and fields checked; after
+    a save that died, of its newest complete state), without loading."""
+    from pixorjax.checkpoint import locate
     from pixorjax.train import _read_config
 
-    return _read_config(Path(path).resolve(), CHECKPOINT_FORMAT, CHECKPOINT_VERSION,
-                        "super-resolution")
+    return _read_config(locate(path, "super-resolution"), CHECKPOINT_FORMAT,
+                        CHECKPOINT_VERSION, "super-resolution", _SR_FIELDS)
 
 
 def load_sr(path, metadata: dict | None = None):
-    """Load an SR checkpoint; refuse (ValueError naming the fields) one whose scene
-    metadata differs from ``metadata`` (compared on the keys ``metadata`` holds).
+    """Load an SR checkpoint (files checked against its manifest, see
+    :mod:`pixorjax.checkpoint`); refuse (ValueError naming the fields) one whose scene
+    metadata differs from ``metadata`` (compared on the keys ``metadata`` holds), and
+    damaged files (ValueError naming the file).
 
     Returns:
       (model, config dict).
     """
-    import orbax.checkpoint as ocp
-
+    from pixorjax import checkpoint as ckpt
     from pixorjax.train import _check_scene
 
-    path = Path(path).resolve()
+    path = ckpt.locate(path, "super-resolution")
+    ckpt.verify(path)
     conf = read_sr_config(path)
     _check_scene(path, conf, metadata)
-    model = create_sr(SRConfig(**conf["model"]), jax.random.key(0))
+    try:
+        model = create_sr(SRConfig(**conf["model"]), jax.random.key(0))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path / 'config.json'}: damaged 'model' settings ({err})") from None
     state = nnx.state(model, nnx.Param)
-    restored = ocp.StandardCheckpointer().restore(path / "params", nnx.to_pure_dict(state))
+    restored = ckpt.restore_tree(path, "params", nnx.to_pure_dict(state))
     nnx.replace_by_pure_dict(state, restored)
     nnx.update(model, state)
     return model, conf

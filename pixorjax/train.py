@@ -14,7 +14,6 @@ import hashlib
 import json
 import math
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -24,7 +23,9 @@ import numpy as np
 import optax
 from flax import nnx
 
+from pixorjax import checkpoint as ckpt
 from pixorjax import data
+from pixorjax.checkpoint import replace_dir, write_checkpoint  # noqa: F401  (the writer)
 from pixorjax.models import ModelConfig, create_model
 
 CHECKPOINT_FORMAT = "pixorjax-pixornet"
@@ -184,8 +185,9 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
         ``checkpoint_every_s`` seconds, at the end, and on KeyboardInterrupt (the state
         after the last finished epoch, so ``resume`` continues exactly).
       resume: continue the run saved in ``out`` (same scene, model and training
-        settings except ``epochs`` and ``max_time_s``); the result equals an
-        uninterrupted run. Without a checkpoint in ``out`` it starts afresh.
+        settings except ``epochs`` and ``max_time_s``; after a save that died, from its
+        newest complete state); the result equals an uninterrupted run. Without a
+        checkpoint in ``out`` it raises ValueError (it never restarts silently).
       progress: show a tqdm bar with train and validation loss.
       callback: optional ``callback(record, model) -> dict | None`` after each epoch; a
         returned dict is merged into the epoch's history record. Its time is not counted
@@ -210,7 +212,9 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
     run = {"epoch": 0, "best_val": math.inf, "stale": 0, "steps": 0, "seconds": 0.0,
            "lr_scale": 1.0, "since_lr_change": 0}
     best, history = (p_pix, p_op), []
-    if resume and out is not None and (Path(out) / "config.json").is_file():
+    if resume and out is None:
+        raise ValueError("resume needs the checkpoint folder (out) of the run to continue")
+    if resume:
         conf = _check_resumable(out, model_cfg, cfg, metadata)
         latest, best = _restore_state(out, (p_pix, p_op, o_pix, o_op))
         p_pix, p_op, o_pix, o_op = latest
@@ -370,40 +374,6 @@ def save_checkpoint(out, model, model_cfg: ModelConfig, cfg: TrainConfig, metada
     return write_checkpoint(out, trees, conf)
 
 
-def write_checkpoint(out, trees: dict, conf: dict) -> Path:
-    """The one checkpoint writer: each pytree of ``trees`` in its orbax sub-folder and
-    ``conf`` as ``config.json``, in ``out.tmp``, which then replaces ``out``
-    (:func:`replace_dir`), so that a crash leaves the old or the new checkpoint."""
-    import orbax.checkpoint as ocp
-
-    out = Path(out).resolve()
-    tmp = out.with_name(out.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    ckptr = ocp.StandardCheckpointer()
-    for name, tree in trees.items():
-        ckptr.save(tmp / name, tree)
-    ckptr.wait_until_finished()
-    (tmp / "config.json").write_text(json.dumps(conf, indent=1))
-    return replace_dir(tmp, out)
-
-
-def replace_dir(tmp: Path, out: Path) -> Path:
-    """Put the finished folder ``tmp`` in place of ``out`` (atomic renames; an existing
-    ``out`` is kept aside until the new one is in place)."""
-    if out.exists():
-        old = out.with_name(out.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, out)
-    return out
-
-
 def _state_tree(state) -> dict:
     """(p_pix, p_op, o_pix, o_op) as a dict of leaves orbax can store."""
     return {f"{i:04d}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
@@ -411,12 +381,9 @@ def _state_tree(state) -> dict:
 
 def _restore_state(out, template):
     """(latest (p_pix, p_op, o_pix, o_op), best (p_pix, p_op)) from ``out``."""
-    import orbax.checkpoint as ocp
-
     out = Path(out).resolve()
-    ckptr = ocp.StandardCheckpointer()
     leaves, treedef = jax.tree.flatten(template)
-    got = ckptr.restore(out / "state", _state_tree(template))
+    got = ckpt.restore_tree(out, "state", _state_tree(template))
     latest = jax.tree.unflatten(treedef, [jnp.asarray(got[f"{i:04d}"])
                                           for i in range(len(leaves))])
     model, _ = load_checkpoint(out)
@@ -425,11 +392,19 @@ def _restore_state(out, template):
 
 
 def _check_resumable(out, model_cfg: ModelConfig, cfg: TrainConfig, metadata: dict) -> dict:
-    """The checkpoint's config if ``out`` can be resumed with these settings, else raise."""
-    conf = _read_config(Path(out).resolve())
+    """The checkpoint's config if ``out`` can be resumed with these settings, else raise
+    (ValueError: nothing to resume, damaged files, other settings)."""
+    out = Path(out)
+    if ckpt.recover(out) is None or not (out / "config.json").is_file():
+        raise ValueError(f"{out}: nothing to resume (no config.json there, nor a "
+                         f"{out.name}.tmp or {out.name}.old left by a save that died); "
+                         "start a new run without resume")
+    ckpt.verify(out.resolve())
+    conf = _read_config(out.resolve())
     _check_scene(out, conf, metadata)
-    if conf.get("run") is None or not (Path(out) / "state").is_dir():
+    if conf.get("run") is None or not (out / "state").is_dir():
         raise ValueError(f"{out}: the checkpoint holds no training state to resume from")
+    ckpt.check_fields(out / "config.json", conf["run"], _RUN_FIELDS, "run.")
     diff = []
     want = json.loads(json.dumps(dataclasses.asdict(model_cfg)))
     diff += [f"model.{k}: checkpoint {conf['model'].get(k)!r} vs {v!r}" for k, v in want.items()
@@ -444,31 +419,36 @@ def _check_resumable(out, model_cfg: ModelConfig, cfg: TrainConfig, metadata: di
 
 
 def _rewrite_history(out, history) -> None:
-    """Replace the history in ``out/config.json`` (atomic file replace)."""
-    path = Path(out) / "config.json"
-    conf = json.loads(path.read_text())
+    """Replace the history in ``out/config.json`` (swapped in like a save, with its
+    manifest)."""
+    conf = json.loads((Path(out) / "config.json").read_text())
     conf["history"] = list(history)
-    _atomic_json(path, conf)
+    ckpt.update_config(out, conf)
+
+
+# What each reader needs of a config.json (key: type), checked before it is used.
+_FIELDS = {CHECKPOINT_FORMAT: {"model": dict, "train": dict, "scene": dict, "history": list,
+                               "run": (dict, type(None))}}
+_SCENE_FIELDS = {"groups": int, "step": (int, float)}
+_RUN_FIELDS = {"epoch": int, "best_val": (int, float), "stale": int, "steps": int,
+               "seconds": (int, float), "lr_scale": (int, float), "since_lr_change": int}
 
 
 def read_checkpoint_config(path) -> dict:
-    """The ``config.json`` of a checkpoint folder (format checked), without loading it."""
-    return _read_config(Path(path).resolve())
+    """The ``config.json`` of a checkpoint folder (format and fields checked; after a
+    save that died, of its newest complete state), without loading it."""
+    return _read_config(ckpt.locate(path))
 
 
 def _read_config(path: Path, fmt: str = CHECKPOINT_FORMAT, version: int = CHECKPOINT_VERSION,
-                 kind: str = "pixorjax") -> dict:
+                 kind: str = "pixorjax", fields: dict | None = None) -> dict:
     """The ``config.json`` of checkpoint folder ``path``, checked to be ``fmt`` v``version``
-    (``kind`` names the checkpoint in the errors)."""
-    cfg_file = path / "config.json"
-    if not cfg_file.is_file():
-        raise FileNotFoundError(f"{path}: not a {kind} checkpoint (no config.json)")
-    try:
-        conf = json.loads(cfg_file.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{cfg_file}: not valid JSON ({err})") from err
-    if conf.get("format") != fmt or conf.get("version") != version:
-        raise ValueError(f"{path}: not a {fmt} v{version} checkpoint")
+    with the keys and types its reader needs (``fields``, default: those of ``fmt``);
+    ``kind`` names the checkpoint in the errors."""
+    conf = ckpt.read_config(path, fmt, version, kind,
+                            _FIELDS.get(fmt, {}) if fields is None else fields)
+    if isinstance(conf.get("scene"), dict):
+        ckpt.check_fields(Path(path) / "config.json", conf["scene"], _SCENE_FIELDS, "scene.")
     return conf
 
 
@@ -483,30 +463,42 @@ def _check_scene(path, conf: dict, metadata: dict | None) -> None:
 
 
 def load_checkpoint(path, metadata: dict | None = None):
-    """Load a checkpoint; refuse one whose scene metadata differs from ``metadata``.
+    """Load a checkpoint (after a save that died, its newest complete state; the files
+    checked against the manifest); refuse one whose scene metadata differs from
+    ``metadata``, and damaged files, with a ValueError naming the file.
 
     Returns:
       (model, config dict).
     """
-    import orbax.checkpoint as ocp
-
-    path = Path(path).resolve()
+    path = ckpt.locate(path)
+    ckpt.verify(path)
     conf = _read_config(path)
     _check_scene(path, conf, metadata)
-    t = conf["model"]
-    model_cfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in t.items()})
+    try:
+        model_cfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                   for k, v in conf["model"].items()})
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path / 'config.json'}: damaged 'model' settings ({err})") from None
     model = create_model(model_cfg, jax.random.key(0))
     state = nnx.state(model, nnx.Param)
-    restored = ocp.StandardCheckpointer().restore(path / "params", nnx.to_pure_dict(state))
+    restored = ckpt.restore_tree(path, "params", nnx.to_pure_dict(state))
     nnx.replace_by_pure_dict(state, restored)
     nnx.update(model, state)
     return model, conf
 
 
 def checkpoint_folder(path) -> Path:
-    """The checkpoint of a run folder (its ``checkpoint/``) or ``path`` itself."""
+    """The checkpoint of a run folder (its ``checkpoint/``, also when only the
+    ``checkpoint.tmp`` or ``checkpoint.old`` of a save that died are left) or ``path``
+    itself."""
     path = Path(path)
-    return path / "checkpoint" if (path / "checkpoint" / "config.json").is_file() else path
+    sub = path / "checkpoint"
+    if (sub / "config.json").is_file():
+        return sub
+    if not (path / "config.json").is_file() and any(
+            p.is_dir() for p in (sub, path / "checkpoint.tmp", path / "checkpoint.old")):
+        return sub
+    return path
 
 
 def load_run(path, volume):
@@ -521,13 +513,15 @@ def load_run(path, volume):
     """
     from pixorjax.tf import default_palette, refine_palette
 
-    ckpt = checkpoint_folder(path)
-    scene = read_checkpoint_config(ckpt)["scene"]
-    refine = int(scene.get("refine", 1))
+    folder = ckpt.locate(checkpoint_folder(path))
+    scene = _read_config(folder)["scene"]
+    refine = scene.get("refine", 1)
+    if not isinstance(refine, int) or refine < 1 or scene["groups"] % refine:
+        raise ValueError(f"{folder / 'config.json'}: damaged, scene.refine is {refine!r}")
     palette = default_palette(volume, scene["groups"] // refine)
     align = scene.get("align", "first")
-    model, _ = load_checkpoint(ckpt, scene_metadata(volume, refine_palette(palette, refine),
-                                                    scene["step"], align, refine))
+    model, _ = load_checkpoint(folder, scene_metadata(volume, refine_palette(palette, refine),
+                                                      scene["step"], align, refine))
     return model, palette, scene["step"], align
 
 
@@ -550,27 +544,34 @@ def save_metric(out, model, info: dict, metadata: dict) -> Path:
     return write_checkpoint(out, {"state": nnx.to_pure_dict(nnx.state(model))}, conf)
 
 
+_FIELDS[METRIC_FORMAT] = {"metric": dict, "scene": dict, "descriptor": int,
+                          "probe_shapes": dict}
+
+
 def load_metric(path, metadata: dict | None = None):
-    """A MetricNet saved by :func:`save_metric`; refuses one of another scene.
+    """A MetricNet saved by :func:`save_metric` (files checked like
+    :func:`load_checkpoint`); refuses one of another scene.
 
     Returns:
       (model, config dict).
     """
-    import orbax.checkpoint as ocp
-
     from pixorjax.learn.metric import MetricConfig, MetricNet
     from pixorjax.tf import TransferFunction
 
-    path = Path(path).resolve()
+    path = ckpt.locate(path, "metric")
+    ckpt.verify(path)
     conf = _read_config(path, METRIC_FORMAT, CHECKPOINT_VERSION, "metric")
     _check_scene(path, conf, metadata)
-    mcfg = MetricConfig(**conf["metric"])
-    probe = TransferFunction(**{k: jnp.zeros(v, jnp.float32)
-                                for k, v in conf["probe_shapes"].items()})
-    d = conf["descriptor"]
-    model = MetricNet(mcfg, probe, np.zeros(d), np.ones(d), rngs=nnx.Rngs(params=0))
+    try:
+        mcfg = MetricConfig(**conf["metric"])
+        probe = TransferFunction(**{k: jnp.zeros(v, jnp.float32)
+                                    for k, v in conf["probe_shapes"].items()})
+        d = conf["descriptor"]
+        model = MetricNet(mcfg, probe, np.zeros(d), np.ones(d), rngs=nnx.Rngs(params=0))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path / 'config.json'}: damaged metric settings ({err})") from None
     state = nnx.state(model)
-    restored = ocp.StandardCheckpointer().restore(path / "state", nnx.to_pure_dict(state))
+    restored = ckpt.restore_tree(path, "state", nnx.to_pure_dict(state))
     nnx.replace_by_pure_dict(state, restored)
     nnx.update(model, state)
     return model, conf
@@ -578,9 +579,15 @@ def load_metric(path, metadata: dict | None = None):
 
 def checkpoint_kind(path) -> str:
     """"pixornet" or "metric": the kind of model in a run or checkpoint folder."""
-    conf = json.loads((checkpoint_folder(path) / "config.json").read_text()) \
-        if (checkpoint_folder(path) / "config.json").is_file() else {}
-    return "metric" if conf.get("format") == METRIC_FORMAT else "pixornet"
+    found = ckpt.newest_complete(checkpoint_folder(path))
+    conf = {}
+    if found is not None and (found / "config.json").is_file():
+        try:
+            conf = json.loads((found / "config.json").read_text())
+        except (ValueError, UnicodeDecodeError):
+            conf = {}  # the loader names the damage
+    return "metric" if isinstance(conf, dict) and conf.get("format") == METRIC_FORMAT \
+        else "pixornet"
 
 
 def metric_volume(volume, out, *, palette=None, groups: int | None = None, cfg=None,
@@ -609,8 +616,8 @@ def metric_volume(volume, out, *, palette=None, groups: int | None = None, cfg=N
 
 def read_metric_config(path) -> dict:
     """The ``config.json`` of a metric run or checkpoint folder (format checked)."""
-    return _read_config(checkpoint_folder(path).resolve(), METRIC_FORMAT, CHECKPOINT_VERSION,
-                        "metric")
+    return _read_config(ckpt.locate(checkpoint_folder(path), "metric"), METRIC_FORMAT,
+                        CHECKPOINT_VERSION, "metric")
 
 
 def load_metric_run(path, volume):
@@ -618,11 +625,11 @@ def load_metric_run(path, volume):
     align)."""
     from pixorjax.tf import default_palette
 
-    ckpt = checkpoint_folder(path)
-    scene = _read_config(ckpt, METRIC_FORMAT, CHECKPOINT_VERSION, "metric")["scene"]
+    folder = ckpt.locate(checkpoint_folder(path), "metric")
+    scene = _read_config(folder, METRIC_FORMAT, CHECKPOINT_VERSION, "metric")["scene"]
     palette = default_palette(volume, scene["groups"])
     align = scene.get("align", "first")
-    model, _ = load_metric(ckpt, scene_metadata(volume, palette, scene["step"], align))
+    model, _ = load_metric(folder, scene_metadata(volume, palette, scene["step"], align))
     return model, palette, scene["step"], align
 
 
@@ -660,8 +667,8 @@ def train_volume(volume, out, *, palette=None, groups: int | None = None, refine
     model_cfg = ModelConfig(groups=palette.num_groups, samples=volume.max_samples(patterns.step),
                             **overrides)
     metadata = scene_metadata(volume, palette, patterns.step, patterns.align, refine)
-    if resume and (out / "checkpoint" / "config.json").is_file():
-        _check_resumable(out / "checkpoint", model_cfg, cfg, metadata)  # fail before work
+    if resume:  # fail before the work: nothing to resume, damage, other settings
+        _check_resumable(out / "checkpoint", model_cfg, cfg, metadata)
     bar = None
     if progress:
         from tqdm.auto import tqdm

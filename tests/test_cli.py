@@ -503,3 +503,40 @@ def test_evaluate_keeps_the_others_when_a_method_fails(failing_methods, tmp_path
     assert part["partial"] is True and part["volume"] == rep["volume"]
     assert part["methods"]["histogram"]["psnr"] == rep["methods"]["histogram"]["psnr"]
     assert set(part["errors"]) == {"broken_cli"}
+
+
+def test_train_resume_with_nothing_to_resume_says_so(tmp_path, capsys):
+    out = tmp_path / "empty"
+    rc = main([*TRAIN_ARGS, "--out", str(out), "--resume"])
+    assert rc == 2
+    assert "nothing to resume" in _one_line_error(capsys.readouterr().err)
+    assert not (out / "run.json").exists()
+
+
+@pytest.mark.xdist_group("tiny_run")  # one worker trains the shared run
+@pytest.mark.parametrize("damage", ["flip", "empty", "delete", "config"])
+def test_evaluate_with_a_damaged_checkpoint_names_the_file(tiny_run, tmp_path, capsys, damage):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run)
+    files = [p for p in (run / "checkpoint" / "params").rglob("*") if p.is_file()]
+    f = max(files, key=lambda p: p.stat().st_size)
+    if damage == "flip":
+        data = bytearray(f.read_bytes())
+        data[len(data) // 2] ^= 1
+        f.write_bytes(bytes(data))
+    elif damage == "empty":
+        f.write_bytes(b"")
+    elif damage == "delete":
+        f.unlink()
+    else:
+        f = run / "checkpoint" / "config.json"
+        conf = json.loads(f.read_text())
+        del conf["scene"]["groups"]
+        f.write_text(json.dumps(conf))
+    rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(run), "--size", "8",
+               "--tfs", "1", "--methods", "pixornet"])
+    assert rc == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert str(f) in line and ("damaged" in line or "missing" in line)

@@ -224,3 +224,52 @@ def test_precompile_leaves_nothing_to_compile_in_the_run(setup):
     for x, y in zip(jax.tree.leaves(pj_state(model)), jax.tree.leaves(pj_state(again)),
                     strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_resume_never_restarts_silently(setup, tmp_path):
+    vol, _, pool, mcfg, meta = setup
+    with pytest.raises(ValueError, match="nothing to resume"):
+        train.train(pool, mcfg, TCFG, metadata=meta, out=tmp_path / "none", resume=True,
+                    progress=False)
+    with pytest.raises(ValueError, match="needs the checkpoint folder"):
+        train.train(pool, mcfg, TCFG, metadata=meta, resume=True, progress=False)
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match="nothing to resume"):  # before any work
+        train.train_volume(vol, out, patterns=data.PatternConfig(views=2, size=10),
+                           cfg=TCFG, resume=True, progress=False)
+    assert not (out / "run.json").exists() and not (out / "patterns.npy").exists()
+
+
+def test_resume_after_a_crash_between_the_two_renames(setup, tmp_path, monkeypatch):
+    """kill -9 between the renames of a save (no checkpoint/, only checkpoint.old and a
+    complete checkpoint.tmp): loading gets the new state, resuming continues from it and
+    ends as an uninterrupted run."""
+    from pixorjax import checkpoint as ckpt
+
+    _, _, pool, mcfg, meta = setup
+    cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": 4})
+    _, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
+    out = tmp_path / "run" / "checkpoint"
+    train.train(pool, mcfg, train.TrainConfig(**{**TCFG.__dict__, "epochs": 2}),
+                metadata=meta, out=out, progress=False)
+    real = ckpt._rename
+
+    def crash_on_the_second(src, dst):
+        if src.name == "checkpoint.tmp" and dst == out.resolve():
+            raise SystemExit("killed")  # not caught by train's KeyboardInterrupt handler
+        real(src, dst)
+
+    monkeypatch.setattr(ckpt, "_rename", crash_on_the_second)
+    with pytest.raises(SystemExit):
+        train.train(pool, mcfg, train.TrainConfig(**{**TCFG.__dict__, "epochs": 3}),
+                    metadata=meta, out=out, resume=True, progress=False)
+    monkeypatch.undo()
+    assert sorted(p.name for p in out.parent.iterdir()) == ["checkpoint.old", "checkpoint.tmp"]
+    with pytest.warns(UserWarning, match="interrupted"):
+        _, conf = train.load_checkpoint(out, meta)
+    assert conf["run"]["epoch"] == 3
+    _, hist2 = train.train(pool, mcfg, cfg, metadata=meta, out=out, resume=True,
+                           progress=False)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["checkpoint"]
+    assert [h["epoch"] for h in hist2] == [0, 1, 2, 3]
+    np.testing.assert_array_equal([h["val_loss"] for h in hist2], [h["val_loss"] for h in hist])
