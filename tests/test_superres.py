@@ -181,6 +181,21 @@ def test_checkpoint_round_trip_and_refusals(scene, trained, tmp_path):
         S.train_sr(images, NET, TCFG, out=tmp_path / "x", progress=False)
     with pytest.raises(ValueError, match="scale 2 does not divide"):
         S.train_sr(images[:, :15], NET, TCFG, progress=False)
+    # a flipped byte in the parameters is refused, naming the file (checksum manifest)
+    import shutil
+
+    from pixorjax import checkpoint as ckpt
+
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    assert ckpt.verify(bad)
+    f = max((p for p in (bad / "params").rglob("*") if p.is_file()),
+            key=lambda p: p.stat().st_size)
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 4
+    f.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=f"{f.name}: damaged, its sha256"):
+        S.load_sr(bad, meta)
 
 
 def test_evaluation_refuses_missing_models(scene):
