@@ -26,10 +26,13 @@ Pipeline layer: host-side file handling around orbax; no maths.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
+import signal
+import threading
 import warnings
 from pathlib import Path
 
@@ -185,6 +188,22 @@ def update_config(out, conf: dict) -> Path:
     _write_file(tmp / "config.json", json.dumps(conf, indent=1))
     write_manifest(tmp)
     return replace_dir(tmp, out)
+
+
+@contextlib.contextmanager
+def no_interrupts():
+    """Ignore Ctrl-C (SIGINT) inside the block, e.g. the save after a first Ctrl-C, so
+    that a second one does not break orbax's writer threads mid-save (pages of their
+    tracebacks); the handler is restored after. Only in the main thread (elsewhere
+    signals cannot be set, and the block runs as it is)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 # --------------------------------------------------------------------------- finding, recovery

@@ -278,9 +278,10 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
     except KeyboardInterrupt:
         if out is not None and done is not None:  # keep the finished epochs, then stop
             d_pix, d_op, d_opix, d_oop, d_run, d_hist, d_best = done
-            save_checkpoint(out, nnx.merge(graphdef, d_best[0], d_best[1], rest), model_cfg,
-                            cfg, metadata, d_hist, run=d_run,
-                            state=(d_pix, d_op, d_opix, d_oop))
+            with ckpt.no_interrupts():  # a second Ctrl-C waits for the save
+                save_checkpoint(out, nnx.merge(graphdef, d_best[0], d_best[1], rest),
+                                model_cfg, cfg, metadata, d_hist, run=d_run,
+                                state=(d_pix, d_op, d_opix, d_oop))
         raise
     if bar is not None:
         bar.close()

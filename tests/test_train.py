@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 
 import jax
 import numpy as np
@@ -72,7 +73,7 @@ def test_same_seed_same_weights(setup, trained):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-def test_resume_equals_an_uninterrupted_run(setup, tmp_path):
+def test_resume_equals_an_uninterrupted_run(setup, tmp_path, monkeypatch):
     _, _, pool, mcfg, meta = setup
     cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": 4})
     straight, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
@@ -93,10 +94,21 @@ def test_resume_equals_an_uninterrupted_run(setup, tmp_path):
             raise KeyboardInterrupt
 
     out2 = tmp_path / "interrupted"
+    seen_handlers, real_save = [], train.save_checkpoint
+
+    def save(*args, **kwargs):
+        seen_handlers.append(signal.getsignal(signal.SIGINT))
+        return real_save(*args, **kwargs)
+
+    monkeypatch.setattr(train, "save_checkpoint", save)
     with pytest.raises(KeyboardInterrupt):
         train.train(pool, mcfg, cfg, metadata=meta, out=out2, progress=False,
                     callback=interrupt)
+    monkeypatch.undo()
     assert json.loads((out2 / "config.json").read_text())["run"]["epoch"] == 2
+    # a second Ctrl-C waits for the save after the first one (not for the others)
+    assert seen_handlers[-1] == signal.SIG_IGN and signal.SIG_IGN not in seen_handlers[:-1]
+    assert signal.getsignal(signal.SIGINT) is not signal.SIG_IGN  # and was restored
     _, hist3 = train.train(pool, mcfg, cfg, metadata=meta, out=out2, resume=True,
                            progress=False)
     np.testing.assert_array_equal([h["val_loss"] for h in hist3], [h["val_loss"] for h in hist])
