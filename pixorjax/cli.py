@@ -391,7 +391,11 @@ def _add_train_parser(sub) -> None:
                         "metric; its options: --max-minutes, --seed, --views, --step)")
     t.add_argument("--resume", action="store_true",
                    help="continue the run saved in --out (same settings; --epochs and "
-                        "--max-minutes may change)")
+                        "--max-minutes may change; after a save that died, from its newest "
+                        "complete state)")
+    t.add_argument("--overwrite", action="store_true",
+                   help="replace the run already in --out (without it, and without "
+                        "--resume, such a folder is refused)")
     g = t.add_argument_group("ray patterns")
     g.add_argument("--views", type=_positive_int, default=pc.views, metavar="V",
                    help=f"views over the sphere (default {pc.views})")
@@ -458,8 +462,25 @@ def _default_tf(volume, groups):
 
 
 def _check_out_file(path: Path, option: str) -> None:
-    if path.is_dir():
-        raise ValueError(f"{option} {path}: is a directory, expected a file name")
+    """Refuse, before any work, an output that cannot be written as a file: a directory,
+    a device node or FIFO, a path under a file (:func:`pixorjax.safe_io.check_output`)."""
+    from pixorjax.safe_io import check_output
+
+    check_output(path, option)
+
+
+def _check_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
+    """``train --out``: a folder (or one to make), and not a run with a checkpoint to
+    replace unless ``--overwrite`` (``--resume`` continues it)."""
+    from pixorjax.safe_io import check_folder
+
+    check_folder(out, "--out")
+    if resume or overwrite:
+        return
+    held = [n for n in ("checkpoint", "checkpoint.tmp", "checkpoint.old") if (out / n).exists()]
+    if held:
+        raise ValueError(f"--out {out}: holds a run ({', '.join(held)}); give --resume to "
+                         "continue it or --overwrite to replace it")
 
 
 def _fmt(values, digits: int = 4) -> str:
@@ -536,6 +557,9 @@ def _cmd_demo(args) -> int:
                      train_seconds=args.train_seconds, train_cases=args.train_cases,
                      eval_size=args.eval_size, eval_tfs=args.eval_tfs, ratio=args.ratio,
                      ratios=tuple(args.ratios), kmeans=args.kmeans)
+    from pixorjax.safe_io import check_folder
+
+    check_folder(args.out, "--out")
     run_demo(cfg, args.out, volume=_load_volume(args.scene),
              log=functools.partial(print, flush=True))
     return 0
@@ -548,6 +572,10 @@ def _cmd_train(args) -> int:
     from pixorjax import evaluate, train
     from pixorjax.data import PatternConfig
 
+    _check_run_folder(Path(args.out), args.resume, args.overwrite)
+    if args.embedding == "metric" and args.resume:
+        raise ValueError("--resume: a metric embedding run cannot be resumed (give "
+                         "--overwrite to train it again)")
     volume = _load_volume(args.volume)
     if args.embedding == "metric":
         return _train_metric(args, volume)
@@ -576,9 +604,7 @@ def _cmd_train(args) -> int:
     report = {"volume": volume.name, "unique_patterns": int(len(pool)), "epochs": len(history),
               "training_seconds": history[-1]["seconds"] if history else 0.0,
               "table2": errors, "table3": quality}
-    tmp = out / "report.json.tmp"
-    tmp.write_text(json.dumps(report, indent=1))
-    tmp.replace(out / "report.json")
+    _write_atomic(out / "report.json", json.dumps(report, indent=1).encode())
     print(f"Table 2: |error| mean {errors['mean']:.3g}, variance {errors['variance']:.3g}; "
           f"Table 3: PSNR median {quality['psnr_median']:.2f} dB (min "
           f"{quality['psnr_min']:.2f}), SSIM median {quality['ssim_median']:.4f}")
@@ -633,6 +659,10 @@ def _cmd_evaluate(args) -> int:
 
     if args.json:
         _check_out_file(Path(args.json), "--json")
+    if args.figures:
+        from pixorjax.safe_io import check_folder
+
+        check_folder(args.figures, "--figures")
     if args.figures and not args.ratios:
         raise ValueError("--figures needs --ratios (the ray budgets to plot)")
     from pixorjax.classifiers import get as method
@@ -666,7 +696,6 @@ def _cmd_evaluate(args) -> int:
     write = None
     if args.json:  # written as results arrive ("partial": true), so a crash keeps them
         path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
 
         def write(rep):
             _write_atomic(path, json.dumps({**rep, "volume": volume.name}, indent=1).encode())
@@ -696,10 +725,9 @@ def _report_errors(errors: dict, count: int) -> int:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+    from pixorjax.safe_io import write_bytes
+
+    write_bytes(path, data, what="")
 
 
 def _read_rgba(path: Path) -> np.ndarray:
@@ -764,10 +792,9 @@ def _cmd_decompress(args) -> int:
         rgba = compress.to_rgba(*compress.decode_image(src.read_bytes()))
     except compress.CodecError as exc:
         raise ValueError(f"{src}: {exc}") from None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    Image.fromarray(rgba).save(tmp, format="PNG")
-    tmp.replace(out)
+    from pixorjax.safe_io import write_atomic
+
+    write_atomic(out, lambda tmp: Image.fromarray(rgba).save(tmp, format="PNG"), what="")
     print(out)
     return 0
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import pixorjax as pj
 from pixorjax import pipeline, train
 from pixorjax.bench import compile_timed, machine_info, median_time, timed
 from pixorjax.renderer import cached_fn
+from pixorjax.safe_io import write_text
 from pixorjax.scenes import DEFAULT_SCENE
 
 DEMO_MODEL = Path(__file__).resolve().parent / "assets" / "demo_model"
@@ -75,9 +75,7 @@ class DemoConfig:
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_text(path, json.dumps(obj, indent=1) + "\n", what="")
 
 
 
@@ -310,10 +308,8 @@ def _pipeline(cfg: DemoConfig, volume, palette, model, info: dict, out_dir: Path
                              f"{volume.name}, first new TF, {100 * cfg.ratio:g}% of the rays"),
         *pipeline.plot_report(rep, out_dir))]
     md = pipeline.markdown_tables(rep)
-    (out_dir / "report.md.tmp").write_text(
-        f"# pixorjax demo: {volume.name}\n\nModel: {info['source']}. Machine: "
-        f"{machine_info()['cpu']}.\n\n{md}\n")
-    os.replace(out_dir / "report.md.tmp", out_dir / "report.md")
+    write_text(out_dir / "report.md", f"# pixorjax demo: {volume.name}\n\nModel: "
+               f"{info['source']}. Machine: {machine_info()['cpu']}.\n\n{md}\n", what="")
     return {"model": info, "summary": pipeline.summary(rep),
             "targets": pipeline.target_checks(rep), "evaluation": rep, "images": files,
             "figures": figures, "seconds": time.perf_counter() - t0}

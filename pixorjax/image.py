@@ -5,7 +5,6 @@ Arrays are "dtype, meaning, [shape]"; images are premultiplied RGBA float32 [H, 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -24,15 +23,15 @@ def to_uint8(x) -> np.ndarray:
 
 
 def save_png(path, rgba, background=(0.0, 0.0, 0.0)) -> Path:
-    """Write a premultiplied RGBA image as an RGB PNG over ``background``, atomically."""
+    """Write a premultiplied RGBA image as an RGB PNG over ``background``, atomically
+    (:func:`pixorjax.safe_io.write_atomic`: through a symlink; a device or FIFO is
+    refused)."""
     from PIL import Image
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    Image.fromarray(to_uint8(over_background(rgba, background))).save(tmp, format="PNG")
-    os.replace(tmp, path)
-    return path
+    from pixorjax.safe_io import write_atomic
+
+    pixels = Image.fromarray(to_uint8(over_background(rgba, background)))
+    return write_atomic(Path(path), lambda tmp: pixels.save(tmp, format="PNG"), what="")
 
 
 def psnr(reference, image, data_range: float = 1.0) -> float:

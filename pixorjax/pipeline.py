@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -733,7 +732,7 @@ def plot_stability(reports: dict, path) -> Path:
 
 
 def _save(fig, path):
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
-    return path
+    from pixorjax.safe_io import write_atomic
+
+    return write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), what="",
+                        suffix=".tmp.png")

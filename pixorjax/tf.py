@@ -14,7 +14,6 @@ Arrays are "dtype, meaning, [shape]"; m groups, K control points per group.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -490,12 +489,11 @@ def tf_from_dict(d: dict, *, what: str = "transfer function") -> TransferFunctio
 
 
 def save_tf(tf: TransferFunction, path) -> Path:
-    """Write ``tf`` as JSON atomically (temp file + rename)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(tf_to_dict(tf), indent=1))
-    os.replace(tmp, path)
-    return path
+    """Write ``tf`` as JSON atomically (:func:`pixorjax.safe_io.write_atomic`: temp file
+    + rename, through a symlink; a device or FIFO is refused)."""
+    from pixorjax.safe_io import write_text
+
+    return write_text(Path(path), json.dumps(tf_to_dict(tf), indent=1), what="")
 
 
 def _read_json(path: Path, what: str):

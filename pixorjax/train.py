@@ -24,7 +24,7 @@ import optax
 from flax import nnx
 
 from pixorjax import checkpoint as ckpt
-from pixorjax import data
+from pixorjax import data, safe_io
 from pixorjax.checkpoint import replace_dir, write_checkpoint  # noqa: F401  (the writer)
 from pixorjax.models import ModelConfig, create_model
 
@@ -690,12 +690,8 @@ def train_volume(volume, out, *, palette=None, groups: int | None = None, refine
 
 
 def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    safe_io.write_text(path, json.dumps(obj, indent=1), what="")
 
 
 def _atomic_npy(path: Path, arr) -> None:
-    tmp = path.with_name(path.name + ".tmp.npy")
-    np.save(tmp, arr)
-    os.replace(tmp, path)
+    safe_io.write_atomic(path, lambda tmp: np.save(tmp, arr), what="", suffix=".tmp.npy")

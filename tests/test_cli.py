@@ -178,6 +178,46 @@ def test_render_out_is_a_directory(tmp_path, capsys):
     assert "--out" in _one_line_error(capsys.readouterr().err)
 
 
+def test_render_writes_through_a_symlink_and_refuses_a_fifo(tmp_path, capsys):
+    import os
+    import stat
+
+    real = tmp_path / "images" / "real.png"
+    real.parent.mkdir()
+    link = tmp_path / "link.png"
+    link.symlink_to(real)
+    assert main(["render", TOOTH, "--size", "8,8", "--out", str(link)]) == 0
+    assert link.is_symlink() and Image.open(real).size == (8, 8)
+    fifo = tmp_path / "pipe.png"
+    os.mkfifo(fifo)
+    capsys.readouterr()
+    # refused before any work, never replaced (a device node the same way: not tried
+    # here, where a broken check would replace /dev/null)
+    assert main(["render", TOOTH, "--size", "8,8", "--out", str(fifo)]) == 2
+    assert "not a regular file" in _one_line_error(capsys.readouterr().err)
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+    # compress and decompress refuse it the same way
+    assert main(["compress", str(real), "-o", str(fifo)]) == 2
+    assert "not a regular file" in _one_line_error(capsys.readouterr().err)
+    assert main(["decompress", str(real), "-o", str(fifo)]) == 2
+    assert "not a regular file" in _one_line_error(capsys.readouterr().err)
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+
+
+def test_render_checks_every_output_before_the_work(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    out = tmp_path / "x.png"
+    rc = main(["render", TOOTH, "--size", "8,8", "--out", str(out), "--save-tf",
+               str(afile / "tf.json")])
+    assert rc == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert "--save-tf" in line and f"{afile} is a file, not a folder" in line
+    assert not out.exists()  # the PNG was not written first
+    assert main(["render", TOOTH, "--size", "8,8", "--out", str(afile / "x.png")]) == 2
+    assert "is a file, not a folder" in _one_line_error(capsys.readouterr().err)
+
+
 def test_no_command_and_unknown_command(capsys):
     assert main([]) == 2
     _one_line_error(capsys.readouterr().err)
@@ -540,3 +580,26 @@ def test_evaluate_with_a_damaged_checkpoint_names_the_file(tiny_run, tmp_path, c
     assert rc == 2
     line = _one_line_error(capsys.readouterr().err)
     assert str(f) in line and ("damaged" in line or "missing" in line)
+
+
+@pytest.mark.xdist_group("tiny_run")  # one worker trains the shared run
+def test_train_into_a_run_refuses_unless_overwrite(tiny_run, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(tiny_run[0], out)
+    before = (out / "checkpoint" / "config.json").read_text()
+    rc = main([*TRAIN_ARGS, "--out", str(out), "--epochs", "1", "--no-eval"])
+    assert rc == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert "holds a run" in line and "--overwrite" in line and "--resume" in line
+    assert (out / "checkpoint" / "config.json").read_text() == before
+    assert main([*TRAIN_ARGS, "--out", str(out), "--epochs", "1", "--no-eval",
+                 "--overwrite"]) == 0
+    conf = json.loads((out / "checkpoint" / "config.json").read_text())
+    assert len(conf["history"]) == 1
+    capsys.readouterr()
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert main([*TRAIN_ARGS, "--out", str(afile)]) == 2
+    assert "not a folder" in _one_line_error(capsys.readouterr().err)
