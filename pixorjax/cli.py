@@ -4,7 +4,8 @@ compress | decompress`` and ``pixorjax --version``.
 A thin layer: it parses arguments, calls the library and prints. All maths lives in the
 library modules. Bad input (malformed options, missing or unreadable files, unknown
 scenes, out-of-range values) ends with a one-line ``error:`` message on stderr and exit
-status 2, never a traceback.
+status 2, never a traceback. ``evaluate`` exits 1, with one ``error:`` line, when some
+methods failed; its report then holds the other methods' scores and the errors.
 
 Default transfer function (``render`` without ``--tf`` / ``--random-tf``): the ramp colours
 of ``default_palette(volume, --groups)`` with an opacity rising linearly from 0 to 0.1
@@ -393,7 +394,11 @@ def _add_train_parser(sub) -> None:
                         "TFs; its options: --max-minutes, --seed, --views, --step)")
     t.add_argument("--resume", action="store_true",
                    help="continue the run saved in --out (same settings; --epochs and "
-                        "--max-minutes may change)")
+                        "--max-minutes may change; after a save that died, from its newest "
+                        "complete state)")
+    t.add_argument("--overwrite", action="store_true",
+                   help="replace the run already in --out (without it, and without "
+                        "--resume, such a folder is refused)")
     g = t.add_argument_group("ray patterns")
     g.add_argument("--views", type=_positive_int, default=None, metavar="V",
                    help=f"views over the sphere (default {pc.views}; with --embedding "
@@ -461,8 +466,25 @@ def _default_tf(volume, groups):
 
 
 def _check_out_file(path: Path, option: str) -> None:
-    if path.is_dir():
-        raise ValueError(f"{option} {path}: is a directory, expected a file name")
+    """Refuse, before any work, an output that cannot be written as a file: a directory,
+    a device node or FIFO, a path under a file (:func:`pixorjax.safe_io.check_output`)."""
+    from pixorjax.safe_io import check_output
+
+    check_output(path, option)
+
+
+def _check_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
+    """``train --out``: a folder (or one to make), and not a run with a checkpoint to
+    replace unless ``--overwrite`` (``--resume`` continues it)."""
+    from pixorjax.safe_io import check_folder
+
+    check_folder(out, "--out")
+    if resume or overwrite:
+        return
+    held = [n for n in ("checkpoint", "checkpoint.tmp", "checkpoint.old") if (out / n).exists()]
+    if held:
+        raise ValueError(f"--out {out}: holds a run ({', '.join(held)}); give --resume to "
+                         "continue it or --overwrite to replace it")
 
 
 def _fmt(values, digits: int = 4) -> str:
@@ -539,6 +561,9 @@ def _cmd_demo(args) -> int:
                      train_seconds=args.train_seconds, train_cases=args.train_cases,
                      eval_size=args.eval_size, eval_tfs=args.eval_tfs, ratio=args.ratio,
                      ratios=tuple(args.ratios), kmeans=args.kmeans)
+    from pixorjax.safe_io import check_folder
+
+    check_folder(args.out, "--out")
     run_demo(cfg, args.out, volume=_load_volume(args.scene),
              log=functools.partial(print, flush=True))
     return 0
@@ -551,6 +576,10 @@ def _cmd_train(args) -> int:
     from pixorjax import evaluate, train
     from pixorjax.data import PatternConfig
 
+    _check_run_folder(Path(args.out), args.resume, args.overwrite)
+    if args.embedding == "metric" and args.resume:
+        raise ValueError("--resume: a metric embedding run cannot be resumed (give "
+                         "--overwrite to train it again)")
     volume = _load_volume(args.volume)
     if args.embedding == "metric":
         return _train_metric(args, volume)
@@ -580,9 +609,7 @@ def _cmd_train(args) -> int:
     report = {"volume": volume.name, "unique_patterns": int(len(pool)), "epochs": len(history),
               "training_seconds": history[-1]["seconds"] if history else 0.0,
               "table2": errors, "table3": quality}
-    tmp = out / "report.json.tmp"
-    tmp.write_text(json.dumps(report, indent=1))
-    tmp.replace(out / "report.json")
+    _write_atomic(out / "report.json", json.dumps(report, indent=1).encode())
     print(f"Table 2: |error| mean {errors['mean']:.3g}, variance {errors['variance']:.3g}; "
           f"Table 3: PSNR median {quality['psnr_median']:.2f} dB (min "
           f"{quality['psnr_min']:.2f}), SSIM median {quality['ssim_median']:.4f}")
@@ -638,6 +665,10 @@ def _cmd_evaluate(args) -> int:
 
     if args.json:
         _check_out_file(Path(args.json), "--json")
+    if args.figures:
+        from pixorjax.safe_io import check_folder
+
+        check_folder(args.figures, "--figures")
     if args.figures and not args.ratios:
         raise ValueError("--figures needs --ratios (the ray budgets to plot)")
     from pixorjax.classifiers import get as method
@@ -668,29 +699,41 @@ def _cmd_evaluate(args) -> int:
                                view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
                                methods=methods, step=step, align=align, spread=args.spread,
                                fit_views=args.fit_views, alpha_bins=args.alpha_bins)
+    write = None
+    if args.json:  # written as results arrive ("partial": true), so a crash keeps them
+        path = Path(args.json)
+
+        def write(rep):
+            _write_atomic(path, json.dumps({**rep, "volume": volume.name}, indent=1).encode())
+
     report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
                                     families=args.families,
-                                    log=functools.partial(print, flush=True))
+                                    log=functools.partial(print, flush=True), on_result=write)
     report["volume"] = volume.name
     print(pipeline.markdown_tables(report))
-    if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(report, indent=1))
-        tmp.replace(path)
+    if write is not None:
+        write(report)
         print(path)
     if args.figures:
         for p in pipeline.plot_report(report, args.figures):
             print(p)
-    return 0
+    return _report_errors(report["errors"], len(methods))
+
+
+def _report_errors(errors: dict, count: int) -> int:
+    """Exit status of an evaluation: 0, or 1 with one ``error:`` line naming each method
+    that failed (the report holds the others' scores and the errors)."""
+    if not errors:
+        return 0
+    print(f"pixorjax: error: {len(errors)} of {count} methods failed (the report holds the "
+          "others): " + "; ".join(f"{m}: {msg}" for m, msg in errors.items()), file=sys.stderr)
+    return 1
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+    from pixorjax.safe_io import write_bytes
+
+    write_bytes(path, data, what="")
 
 
 def _read_rgba(path: Path) -> np.ndarray:
@@ -755,10 +798,9 @@ def _cmd_decompress(args) -> int:
         rgba = compress.to_rgba(*compress.decode_image(src.read_bytes()))
     except compress.CodecError as exc:
         raise ValueError(f"{src}: {exc}") from None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    Image.fromarray(rgba).save(tmp, format="PNG")
-    tmp.replace(out)
+    from pixorjax.safe_io import write_atomic
+
+    write_atomic(out, lambda tmp: Image.fromarray(rgba).save(tmp, format="PNG"), what="")
     print(out)
     return 0
 
@@ -767,7 +809,8 @@ def _cmd_decompress(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status (0 ok, 2 bad input)."""
+    """Run the command line; returns the exit status (0 ok, 1 some evaluated methods
+    failed, 2 bad input, 130 interrupted)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

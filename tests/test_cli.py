@@ -178,6 +178,46 @@ def test_render_out_is_a_directory(tmp_path, capsys):
     assert "--out" in _one_line_error(capsys.readouterr().err)
 
 
+def test_render_writes_through_a_symlink_and_refuses_a_fifo(tmp_path, capsys):
+    import os
+    import stat
+
+    real = tmp_path / "images" / "real.png"
+    real.parent.mkdir()
+    link = tmp_path / "link.png"
+    link.symlink_to(real)
+    assert main(["render", TOOTH, "--size", "8,8", "--out", str(link)]) == 0
+    assert link.is_symlink() and Image.open(real).size == (8, 8)
+    fifo = tmp_path / "pipe.png"
+    os.mkfifo(fifo)
+    capsys.readouterr()
+    # refused before any work, never replaced (a device node the same way: not tried
+    # here, where a broken check would replace /dev/null)
+    assert main(["render", TOOTH, "--size", "8,8", "--out", str(fifo)]) == 2
+    assert "not a regular file" in _one_line_error(capsys.readouterr().err)
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+    # compress and decompress refuse it the same way
+    assert main(["compress", str(real), "-o", str(fifo)]) == 2
+    assert "not a regular file" in _one_line_error(capsys.readouterr().err)
+    assert main(["decompress", str(real), "-o", str(fifo)]) == 2
+    assert "not a regular file" in _one_line_error(capsys.readouterr().err)
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+
+
+def test_render_checks_every_output_before_the_work(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    out = tmp_path / "x.png"
+    rc = main(["render", TOOTH, "--size", "8,8", "--out", str(out), "--save-tf",
+               str(afile / "tf.json")])
+    assert rc == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert "--save-tf" in line and f"{afile} is a file, not a folder" in line
+    assert not out.exists()  # the PNG was not written first
+    assert main(["render", TOOTH, "--size", "8,8", "--out", str(afile / "x.png")]) == 2
+    assert "is a file, not a folder" in _one_line_error(capsys.readouterr().err)
+
+
 def test_no_command_and_unknown_command(capsys):
     assert main([]) == 2
     _one_line_error(capsys.readouterr().err)
@@ -442,3 +482,124 @@ def test_evaluate_refuses_unreadable_or_mismatched_model(tiny_run, tmp_path, cap
     rc = main(["evaluate", "scene:tooth?resolution=20", "--model", str(tiny_run[0])])
     assert rc == 2
     assert "does not match" in _one_line_error(capsys.readouterr().err)
+
+
+@pytest.fixture
+def failing_methods():
+    """Two methods registered for one test: 'broken_cli' raises an error, 'crash_cli' a
+    Ctrl-C (what a crash late in a long run looks like from the report's side)."""
+    import numpy as np
+
+    from pixorjax import classifiers
+    from pixorjax.classifiers import base
+
+    class Broken(classifiers.Classifier):
+        name = "broken_cli"
+
+        def features(self, view):
+            raise RuntimeError("no features here")
+
+    class Crash(classifiers.Classifier):
+        name = "crash_cli"
+
+        def features(self, view):
+            raise KeyboardInterrupt
+
+    class Depth(classifiers.Classifier):
+        name = "depth_cli"
+
+        def features(self, view):
+            return np.asarray(view.fg.length, np.float32)[:, None]
+
+    for c in (Broken, Crash, Depth):
+        classifiers.register(c())
+    yield
+    for c in (Broken, Crash, Depth):
+        base._REGISTRY.pop(c.name)
+
+
+EVAL_TINY = ["evaluate", "scene:tooth?resolution=16", "--size", "16", "--tfs", "2",
+             "--ratio", "0.2"]
+
+
+def test_evaluate_keeps_the_others_when_a_method_fails(failing_methods, tmp_path, capsys):
+    js = tmp_path / "report.json"
+    rc = main([*EVAL_TINY, "--methods", "histogram,broken_cli,depth_cli", "--json", str(js)])
+    assert rc == 1
+    out, err = capsys.readouterr()
+    line = _one_line_error(err)
+    assert "1 of 3 methods failed" in line and "broken_cli: RuntimeError: no features" in line
+    assert "| broken_cli | failed: RuntimeError: no features here |" in out
+    rep = json.loads(js.read_text())
+    assert "partial" not in rep and rep["errors"] == {"broken_cli":
+                                                      "RuntimeError: no features here"}
+    assert set(rep["methods"]) == {"histogram", "depth_cli"}
+    assert all(len(m["psnr"]) == 2 for m in rep["methods"].values())
+    # a crash after the first methods: the JSON holds what was measured before it
+    js2 = tmp_path / "crash.json"
+    rc = main([*EVAL_TINY, "--methods", "histogram,broken_cli,crash_cli", "--json", str(js2)])
+    assert rc == 130
+    part = json.loads(js2.read_text())
+    assert part["partial"] is True and part["volume"] == rep["volume"]
+    assert part["methods"]["histogram"]["psnr"] == rep["methods"]["histogram"]["psnr"]
+    assert set(part["errors"]) == {"broken_cli"}
+
+
+def test_train_resume_with_nothing_to_resume_says_so(tmp_path, capsys):
+    out = tmp_path / "empty"
+    rc = main([*TRAIN_ARGS, "--out", str(out), "--resume"])
+    assert rc == 2
+    assert "nothing to resume" in _one_line_error(capsys.readouterr().err)
+    assert not (out / "run.json").exists()
+
+
+@pytest.mark.xdist_group("tiny_run")  # one worker trains the shared run
+@pytest.mark.parametrize("damage", ["flip", "empty", "delete", "config"])
+def test_evaluate_with_a_damaged_checkpoint_names_the_file(tiny_run, tmp_path, capsys, damage):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run)
+    files = [p for p in (run / "checkpoint" / "params").rglob("*") if p.is_file()]
+    f = max(files, key=lambda p: p.stat().st_size)
+    if damage == "flip":
+        data = bytearray(f.read_bytes())
+        data[len(data) // 2] ^= 1
+        f.write_bytes(bytes(data))
+    elif damage == "empty":
+        f.write_bytes(b"")
+    elif damage == "delete":
+        f.unlink()
+    else:
+        f = run / "checkpoint" / "config.json"
+        conf = json.loads(f.read_text())
+        del conf["scene"]["groups"]
+        f.write_text(json.dumps(conf))
+    rc = main(["evaluate", "scene:tooth?resolution=16", "--model", str(run), "--size", "8",
+               "--tfs", "1", "--methods", "pixornet"])
+    assert rc == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert str(f) in line and ("damaged" in line or "missing" in line)
+
+
+@pytest.mark.xdist_group("tiny_run")  # one worker trains the shared run
+def test_train_into_a_run_refuses_unless_overwrite(tiny_run, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(tiny_run[0], out)
+    before = (out / "checkpoint" / "config.json").read_text()
+    rc = main([*TRAIN_ARGS, "--out", str(out), "--epochs", "1", "--no-eval"])
+    assert rc == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert "holds a run" in line and "--overwrite" in line and "--resume" in line
+    assert (out / "checkpoint" / "config.json").read_text() == before
+    assert main([*TRAIN_ARGS, "--out", str(out), "--epochs", "1", "--no-eval",
+                 "--overwrite"]) == 0
+    conf = json.loads((out / "checkpoint" / "config.json").read_text())
+    assert len(conf["history"]) == 1
+    capsys.readouterr()
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert main([*TRAIN_ARGS, "--out", str(afile)]) == 2
+    assert "not a folder" in _one_line_error(capsys.readouterr().err)
