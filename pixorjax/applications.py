@@ -100,6 +100,8 @@ class ClusteredView:
       setup_s: seconds of the sampling, the features and the clustering.
       camera: the view's camera (None when built by hand; :meth:`exact` needs it).
       render_config: the exact renderer's settings of the view (its step).
+      render_view: the view :meth:`image` renders (None: ``view``; :meth:`bucketed` sets
+        it to ``view`` padded to buckets).
     """
 
     view: cluster.ClusterView
@@ -110,6 +112,14 @@ class ClusteredView:
     _render: object = dataclasses.field(repr=False, compare=False, default=None)
     camera: Camera | None = dataclasses.field(repr=False, compare=False, default=None)
     render_config: RenderConfig = RenderConfig()
+    render_view: cluster.ClusterView | None = dataclasses.field(repr=False, compare=False,
+                                                                default=None)
+
+    def bucketed(self) -> ClusteredView:
+        """The same view, re-rendered from arrays padded to buckets
+        (:func:`pixorjax.cluster.pad_view`): views of similar sizes then share one
+        compilation of the re-render, so a camera move costs no compile."""
+        return dataclasses.replace(self, render_view=cluster.pad_view(self.view))
 
     @property
     def index(self) -> np.ndarray:
@@ -123,7 +133,8 @@ class ClusteredView:
 
     def image(self, tf) -> np.ndarray:
         """float32, the cluster-rendered premultiplied RGBA image under ``tf``, [H, W, 4]."""
-        return np.asarray(self._render(self.view, tf)).reshape(self.height, self.width, 4)
+        view = self.view if self.render_view is None else self.render_view
+        return np.asarray(self._render(view, tf)).reshape(self.height, self.width, 4)
 
     def exact(self, volume, tf) -> np.ndarray:
         """float32, the exact DVR image of the same view under ``tf``, [H, W, 4]."""

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
-from pixorjax.dvr import eq4_transmittance, group_counts
+from pixorjax.dvr import PAD, eq4_transmittance, group_counts
 from pixorjax.renderer import ForegroundSamples, RenderConfig, make_recomposite_fn, map_chunks
 from pixorjax.tf import (
     TransferFunction,
@@ -420,6 +420,42 @@ def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_sampl
                        interp=interp)
 
 
+def _pad_rows(x, rows: int, value=0):
+    x = jnp.asarray(x)
+    return jnp.pad(x, ((0, rows - x.shape[0]),) + ((0, 0),) * (x.ndim - 1),
+                   constant_values=value)
+
+
+def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 256,
+             samples_step: int = 64) -> ClusterView:
+    """The same view with its arrays padded to buckets (foreground rays to a multiple of
+    ``rays_step``, clusters of ``clusters_step``, samples per ray of ``samples_step``), so
+    that the jitted re-render of views of similar sizes compiles once (what a camera move
+    costs before its first frame). The image is unchanged: padded rays write no pixel
+    (their index lies past the view), padded representatives are empty and referenced
+    by no ray."""
+    from pixorjax.kmeans import bucket
+
+    reps = view.representatives
+    k, width = int(reps.values.shape[0]), int(reps.values.shape[1])
+    kp, wp = bucket(k, clusters_step), bucket(width, samples_step)
+    vals = jnp.pad(reps.values, ((0, kp - k), (0, wp - width)), constant_values=PAD)
+    reps = ForegroundSamples(values=vals, length=_pad_rows(reps.length, kp),
+                             index=jnp.arange(kp, dtype=jnp.int32), num_rays=kp)
+    f = int(view.labels.shape[0])
+    fp = bucket(f, rays_step)
+    interp = view.interp
+    if interp is not None:
+        interp = Interpolation(
+            neighbours=_pad_rows(interp.neighbours, fp), weights=_pad_rows(interp.weights, fp),
+            delta=None if interp.delta is None else _pad_rows(interp.delta, fp),
+            solve=None if interp.solve is None else
+            jnp.pad(interp.solve, ((0, 0), (0, kp - k))))
+    return view.replace(representatives=reps, labels=_pad_rows(view.labels, fp),
+                        counts=_pad_rows(view.counts, fp),
+                        index=_pad_rows(view.index, fp, view.num_rays), interp=interp)
+
+
 @dataclasses.dataclass(frozen=True)
 class ClusterRenderConfig:
     """Static settings of the cluster renderer.
@@ -457,6 +493,8 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
 
     def render(view: ClusterView, tf: TransferFunction):
         rgba = jnp.concatenate([rgb(view, tf), alpha(view, tf)[:, None]], axis=-1)
-        return jnp.zeros((view.num_rays, 4), jnp.float32).at[view.index].set(rgba)
+        # mode="drop": the rows of pad_view write no pixel
+        return jnp.zeros((view.num_rays, 4), jnp.float32).at[view.index].set(rgba,
+                                                                              mode="drop")
 
     return jax.jit(render), jax.jit(rgb), jax.jit(alpha)

@@ -84,3 +84,18 @@ def test_camera_path_totals_are_prefix_sums_of_measured_frames(scene):
     assert v[0]["psnr"][3] == pytest.approx(v[0]["psnr"][0])
     with pytest.raises(ValueError, match="non-empty"):
         camera_path(viewer, [], tfs)
+
+
+def test_padded_view_renders_the_same_image(scene):
+    vol, pal = scene
+    cv = cluster_view_for(None, vol, pal, SETTINGS, method="probe", camera=_cam(60.0))
+    padded = pj.cluster.pad_view(cv.view, rays_step=64, clusters_step=16, samples_step=8)
+    assert padded.labels.shape[0] % 64 == 0 and padded.labels.shape[0] > cv.labels.size
+    assert padded.representatives.values.shape[0] % 16 == 0
+    assert (np.asarray(padded.index)[cv.labels.size:] >= 16 * 16).all()  # write no pixel
+    for seed in range(3):
+        tf = pj.random_tf(jax.random.key(seed), pal)
+        want = cv.image(tf)
+        got = np.asarray(cv._render(padded, tf)).reshape(want.shape)
+        np.testing.assert_allclose(got, want, atol=1e-6)
+        np.testing.assert_allclose(cv.bucketed().image(tf), want, atol=1e-6)

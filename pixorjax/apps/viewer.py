@@ -1,7 +1,8 @@
 """The interactive loop of ray classification (issue 15): the user moves the camera now and
 then and changes the TF often. :class:`Viewer` pays each camera's setup once (sampling,
 features, clustering, Algorithm 1's cluster view; cached for the last few cameras) and
-re-renders every TF change of the current view from its representatives.
+re-renders every TF change of the current view from its representatives, from arrays
+padded to buckets so that a new view does not recompile the re-render.
 
 Applications layer: built on :func:`pixorjax.applications.cluster_view_for`.
 """
@@ -71,7 +72,7 @@ class Viewer:
         else:
             self._views[key] = cluster_view_for(self.models, self.volume, self.palette,
                                                 self.settings, method=self.method,
-                                                camera=camera)
+                                                camera=camera).bucketed()
             while len(self._views) > self.cache:
                 self._views.popitem(last=False)
         self._current = self._views[key]
