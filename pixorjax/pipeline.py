@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import jax
@@ -136,14 +137,37 @@ def _sample_view(volume, palette: Palette, cfg: EvalConfig, models: dict, say):
     """The view of ``cfg`` sampled once, as a :class:`classifiers.View`, and the TFs' key."""
     rcfg = RenderConfig(step=cfg.step)
     cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(cfg.size, cfg.size))
-    samples = cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges)
+    sample = cached_fn(make_sample_fn, rcfg)
+    jax.block_until_ready(sample(volume, cam, palette.edges))  # compiled before the timing
+    t0 = time.perf_counter()
+    samples = sample(volume, cam, palette.edges)
     fg = foreground(samples, palette.edges, shift=cfg.align == "first")
     if int(fg.values.shape[0]) == 0:
         raise ValueError(f"view {cfg.view} of {volume.name} shows no sample of any group")
+    sample_s = time.perf_counter() - t0
     k_tfs, keys = classifiers.view_keys(cfg.seed)
     view = classifiers.View(volume=volume, palette=palette, camera=cam, fg=fg,
-                         render_config=rcfg, settings=cfg, models=models, keys=keys, log=say)
+                         render_config=rcfg, settings=cfg, models=models, keys=keys, log=say,
+                         setup_s={"sample": sample_s})
     return view, k_tfs
+
+
+def user_costs(setup_s: dict, used: dict, timing: dict) -> dict:
+    """What a camera move costs each timed method (issue 15): ``setup_total_s`` (the
+    view's sampling pass plus every per-view step the method used: features, fits,
+    clustering, packing, in ``setup_s``), ``first_image_s`` (that plus one re-render)
+    and ``break_even_tfs`` (TF changes on one view before the method beats rendering
+    each exactly: setup / (DVR - re-render); None if it never does), each {NAME: value}."""
+    out = {"setup_total_s": {}, "first_image_s": {}, "break_even_tfs": {}}
+    for name, keys in used.items():
+        if timing.get(name) is None or "dvr" not in timing:
+            continue
+        setup = setup_s.get("sample", 0.0) + sum(setup_s.get(k, 0.0) for k in set(keys))
+        gain = timing["dvr"] - timing[name]
+        out["setup_total_s"][name] = setup
+        out["first_image_s"][name] = setup + timing[name]
+        out["break_even_tfs"][name] = setup / gain if gain > 0 else None
+    return out
 
 
 # Algorithm 1's rendering settings: they change how a clustering re-renders, not the
@@ -171,6 +195,7 @@ class _Scoring:
     def __init__(self, view, methods, cfg: EvalConfig, k_tfs):
         self.view, self.methods, self.cfg, self.k_tfs = view, methods, cfg, k_tfs
         self.prepared, self.once_timed = {}, {}  # (name, k, render) -> Prepared; every_ray
+        self.used = {}  # (name, k, render) -> the View.once names its preparation used
         self.tf_sets = {}
         self.errors = {}  # method name -> "Type: message", its first failure
         self.exact = cached_fn(make_render_fn, view.render_config)
@@ -196,11 +221,14 @@ class _Scoring:
         is kept and raised again (as a ``RuntimeError`` with the first one's text)."""
         key = (method.name, k, tuple(getattr(self.cfg, f) for f in RENDER_FIELDS))
         if key not in self.prepared:
+            self.view.trace = []  # the per-view steps this preparation uses (user_costs)
             try:
                 self.prepared[key] = method.prepare(self.view, k)
             except Exception as exc:
                 self.prepared[key] = error_text(exc)
                 raise
+            finally:
+                self.used[key], self.view.trace = self.view.trace, None
         p = self.prepared[key]
         if isinstance(p, str):
             raise _Repeated(p)
@@ -259,6 +287,9 @@ class _Scoring:
                 progress(out)
         if timed:
             out["timing_s"] = self._time(calls)
+            render = tuple(getattr(self.cfg, f) for f in RENDER_FIELDS)
+            out.update(user_costs(v.setup_s, {n: self.used.get((n, k, render), [])
+                                              for n in methods}, out["timing_s"]))
         if keep:
             out["images"] = {"exact": refs[0].astype(np.float32), **kept}
         if worst:
@@ -497,7 +528,27 @@ def markdown_tables(report: dict) -> str:
         lines.append(f"| {m} | {p['median']:.2f} / {p['p5']:.2f} / {p['min']:.2f} | "
                      f"{q['median']:.4f} / {q['p5']:.4f} / {q['min']:.4f} |")
     lines += [f"| {m} | failed: {msg} | |" for m, msg in failed.items()]
-    return "\n".join(lines)
+    return "\n".join(lines + _camera_move_table(report))
+
+
+def _camera_move_table(report: dict) -> list:
+    """What a camera move costs each timed method (``user_costs``), as markdown lines."""
+    first = report.get("first_image_s", {})
+    if not first:
+        return []
+    lines = ["", f"A camera move ({name_of(report)}; sampling pass "
+             f"{report['setup_s'].get('sample', 0.0):.2f} s):", "",
+             "| method | setup (s) | first image after the move (s) | break-even TF changes |",
+             "|---|---|---|---|"]
+    for m, f in first.items():
+        b = report["break_even_tfs"].get(m)
+        lines.append(f"| {m} | {report['setup_total_s'][m]:.2f} | {f:.2f} | "
+                     f"{'never' if b is None else f'{b:.0f}'} |")
+    return lines
+
+
+def name_of(report: dict) -> str:
+    return report.get("volume", "")
 
 
 def _failed(report: dict) -> dict:

@@ -64,6 +64,29 @@ def test_every_registered_method_writes_the_table5_schema(every_method, tmp_path
     assert "not timed" in pipeline.markdown_tables(rep)
 
 
+def test_what_a_camera_move_costs_each_method(every_method):
+    """setup_total_s, first_image_s and break_even_tfs (issue 15) recomputed from the
+    breakdown in setup_s: a method pays the sampling pass and every step it used,
+    including the features another method computed first (probe_histogram)."""
+    rep, _ = every_method
+    s, t, k = rep["setup_s"], rep["timing_s"], rep["rays"]["rendered"]
+    assert s["sample"] > 0
+    pack = [n for n in s if n.startswith(f"probe_pack_k{k}_")]
+    assert len(pack) == 1
+    want = s["sample"] + s["probe_features"] + s[f"probe_clustering_k{k}"] + s[pack[0]]
+    assert rep["setup_total_s"]["probe"] == pytest.approx(want)
+    assert rep["first_image_s"]["probe"] == pytest.approx(want + t["probe"])
+    gain = t["dvr"] - t["probe"]
+    assert rep["break_even_tfs"]["probe"] == (pytest.approx(want / gain) if gain > 0 else None)
+    both = s["probe_features"] + s["histogram_features"]  # probe_histogram's own inputs
+    assert rep["setup_total_s"]["probe_histogram"] > s["sample"] + both
+    timed = {n for n in rep["methods"] if not classifiers.get(n).reference}
+    assert set(rep["first_image_s"]) == timed
+    table = pipeline.markdown_tables(rep)
+    assert "first image after the move" in table
+    assert f"| probe | {rep['setup_total_s']['probe']:.2f} |" in table
+
+
 def test_unknown_method_names_are_refused_with_the_known_ones():
     with pytest.raises(ValueError, match="unknown method 'magic'; known: pixornet"):
         classifiers.get("magic")

@@ -43,8 +43,11 @@ class View:
         :class:`~pixorjax.learn.metric.MetricNet`, ...).
       keys: named PRNG keys of the view's random choices (``"init"``: SLIC's initial TF,
         ``"probe"``: the probe TFs).
-      setup_s: seconds of every per-view step, by name (features, clusterings, fits).
+      setup_s: seconds of every per-view step, by name (the sampling pass, features,
+        clusterings, fits).
       log: optional ``log(str)`` for progress lines.
+      trace: None, or a list to which :meth:`once` appends every step's name it is asked
+        for, computed or kept (what one method's preparation uses).
     """
 
     volume: object
@@ -57,6 +60,7 @@ class View:
     keys: dict = dataclasses.field(default_factory=dict)
     setup_s: dict = dataclasses.field(default_factory=dict)
     log: Callable | None = None
+    trace: list | None = None
     _memo: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
@@ -116,6 +120,8 @@ class View:
     def once(self, name: str, fn: Callable, *, timed: bool = True):
         """``fn()`` computed once per view and kept; its seconds go to ``setup_s[name]``
         (unless ``timed`` is False)."""
+        if self.trace is not None:
+            self.trace.append(name)
         if name not in self._memo:
             t0 = time.perf_counter()
             self._memo[name] = fn()
