@@ -39,7 +39,8 @@ def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None) 
       log: optional ``log(line)`` after each view.
 
     Returns:
-      dict: ``views`` (per view: setup_s, render_s and exact_s lists, psnr list) and
+      dict: ``views`` (per view: setup_s, its steps setup_steps_s (sampling, features,
+      clustering, packing), render_s and exact_s lists, psnr list) and
       ``paths`` {n: viewer_s, exact_s, speedup, mean_psnr, min_psnr, setup_s,
       first_image_s (the mean over the views of setup + first re-render: what a camera
       move costs before the first fast frame)}.
@@ -51,7 +52,8 @@ def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None) 
     for i, cam in enumerate(cameras):
         t0 = time.perf_counter()
         viewer.view(cam)
-        rec = {"setup_s": time.perf_counter() - t0, "render_s": [], "exact_s": [], "psnr": []}
+        rec = {"setup_s": time.perf_counter() - t0, "render_s": [], "exact_s": [], "psnr": [],
+               "setup_steps_s": dict(viewer.current.setup_s)}
         for j in range(n_max):
             tf = tfs[j % len(tfs)]
             img, dt = _timed(viewer.render, tf)
