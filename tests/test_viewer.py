@@ -35,8 +35,9 @@ def test_viewer_renders_what_cluster_view_for_renders_and_caches_setups(scene):
     assert img.shape == (16, 16, 4) and img[..., 3].max() > 0
     assert viewer.view(_cam(30.0)) is a and viewer.log[-1]["cached"]
     assert viewer.log[-1]["setup_s"] == 0.0 and not viewer.log[0]["cached"]
-    viewer.view(_cam(120.0))  # cache=1: the first view is dropped
+    b = viewer.view(_cam(120.0))  # cache=1: the first view is dropped
     assert not viewer.log[-1]["cached"]
+    assert b._render is a._render  # one jitted re-render for every view (compiled once)
     viewer.view(_cam(30.0))
     assert not viewer.log[-1]["cached"]
     # the exact image of the current view, and the cluster render near it

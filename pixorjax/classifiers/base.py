@@ -24,7 +24,7 @@ import numpy as np
 
 from pixorjax import cluster
 from pixorjax.camera import Camera
-from pixorjax.renderer import ForegroundSamples, RenderConfig
+from pixorjax.renderer import ForegroundSamples, RenderConfig, cached_fn
 from pixorjax.tf import Palette, TransferFunction
 
 
@@ -131,8 +131,9 @@ class View:
 
     def cluster_fns(self):
         """Algorithm 1's jitted (render, rgb, alpha) for this view's settings, built once."""
-        return self.once("cluster_fns", lambda: cluster.make_cluster_render_fns(
-            cluster.ClusterRenderConfig(render=self.render_config)), timed=False)
+        # cached across views too: a new view reuses the compiled re-render (pad_view)
+        return cached_fn(cluster.make_cluster_render_fns,
+                         cluster.ClusterRenderConfig(render=self.render_config))
 
     def kmeans(self, name: str, features, k: int, **kwargs) -> cluster.Clustering:
         """``cluster.cluster_rays`` with the view's k-means settings and a progress line
