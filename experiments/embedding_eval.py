@@ -175,7 +175,7 @@ def cmd_report(args) -> None:
 # run with the DISTILL defaults of the time).
 # "objective": the objectives of pixorjax.learn.objectives on the recipe of STRESS
 # (results/embedding/metric_sweep_objective_128.json); its best, "stress, random pairs",
-# became MetricConfig's defaults.
+# became MetricConfig's defaults, whose size "stress_size" then sweeps.
 DISTILL = {"objective": "distill", "probe_tfs": 8, "widths": (64,), "activation": "relu",
            "skip": False, "views": 24, "batch": 1024, "schedule": "constant",
            "max_steps": 20000, "gaussian_fraction": 0.25}
@@ -198,6 +198,11 @@ SWEEP = {
                   ("decoder (TF-conditioned)", {**STRESS, "objective": "decoder"}),
                   ("stress+decoder", {**STRESS, "objective": "stress+decoder"}),
                   ("distill 64 / 64", DISTILL)),
+    # "stress_size": the default recipe's size (results/embedding/metric_sweep_stress_size_128.json)
+    "stress_size": (("stress 256-256-256 / 64 (default)", {}),
+                    ("stress 64 / 64", {"widths": (64,)}),
+                    ("stress 256-256-256 / 32", {"latent": 32}),
+                    ("stress 512-512-512 / 64", {"widths": (512, 512, 512)})),
 }
 METRIC_PRESETS = {"default": {}, "distill": DISTILL}
 SWEEP_REFERENCES = ("probe", "probe64")  # non-learned rows scored beside each sweep
