@@ -126,7 +126,8 @@ def nearest_members(features, labels, centers) -> np.ndarray:
 
 
 def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: int = 0,
-                 n_init: int = 1, weights=None, progress=None) -> Clustering:
+                 n_init: int = 1, weights=None, progress=None,
+                 max_iter: int | None = None) -> Clustering:
     """k-means on per-ray features (scikit-learn), with each cluster's representative.
 
     Args:
@@ -145,6 +146,8 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
         ``PROGRESS_ITERATIONS`` Lloyd iterations of "kmeans" (the run is resumed from
         its centres, which gives the same result as one uninterrupted run) and once at
         the end of "minibatch".
+      max_iter: "jax" only: Lloyd iterations at most (default
+        :class:`pixorjax.kmeans.KMeansConfig`'s).
 
     Rays with identical features (common: equal patterns give equal latents) are
     clustered once, weighted by their count, so k-means never splits identical points;
@@ -174,7 +177,7 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     if k == uniq.shape[0]:  # every distinct feature vector is its own cluster
         labels_u, centers = np.arange(k), uniq
     elif method == "jax":
-        labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress)
+        labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress, max_iter)
     elif method == "kmeans" and progress is not None and n_init == 1:
         labels_u, centers = _lloyd_with_progress(uniq, weight, k, seed, progress)
     else:
@@ -205,15 +208,16 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
 PROGRESS_ITERATIONS = 10  # Lloyd iterations between progress reports
 
 
-def _jax_kmeans(x, weight, k, seed, n_init, progress):
+def _jax_kmeans(x, weight, k, seed, n_init, progress, max_iter=None):
     """The best of ``n_init`` runs of :func:`pixorjax.kmeans.kmeans` (keys folded from
     ``seed``)."""
-    from pixorjax.kmeans import kmeans
+    from pixorjax.kmeans import KMeansConfig, kmeans
 
+    cfg = KMeansConfig() if max_iter is None else KMeansConfig(max_iter=int(max_iter))
     best = None
     for i in range(n_init):
         lab, cen, inertia, iters = kmeans(x, weight, int(k),
-                                          jax.random.fold_in(jax.random.key(seed), i))
+                                          jax.random.fold_in(jax.random.key(seed), i), cfg)
         if best is None or float(inertia) < best[2]:
             best = (np.asarray(lab), np.asarray(cen), float(inertia), int(iters))
     if progress is not None:

@@ -87,6 +87,17 @@ def test_views_of_similar_size_share_one_compilation():
     assert K.cached_kmeans_fn.cache_info().currsize == 1
 
 
+def test_max_iter_bounds_the_lloyd_iterations():
+    x, _ = make_blobs(800, centers=20, n_features=3, cluster_std=2.0, random_state=2)
+    seen = []
+    for it in (1, 100):
+        c = cluster.cluster_rays(x, 20, method="jax", seed=0, max_iter=it,
+                                 progress=lambda n, inertia: seen.append((n, inertia)))
+        assert c.num_clusters == 20
+    (n1, i1), (n100, i100) = seen
+    assert n1 == 1 < n100 and i100 < i1  # more iterations, lower inertia
+
+
 def test_bad_config():
     with pytest.raises(ValueError, match="max_iter"):
         K.KMeansConfig(max_iter=0)

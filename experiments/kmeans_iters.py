@@ -1,0 +1,87 @@
+"""Issue 15: how few Lloyd iterations the per-view k-means needs. One view, `probe`
+features (8 TFs), 8.5% of the rays, main rendering settings; the JAX k-means at each
+--iters bound against scikit-learn's KMeans and MiniBatchKMeans on the same features:
+clustering seconds (second call, compiled) and the median PSNR over --tfs random TFs.
+Writes results/kmeans_iters_<volume>_<size>.json.
+
+  .venv/bin/python experiments/kmeans_iters.py [--volumes scene:tooth,...] [--size 256]
+
+Logic lives in pixorjax (baselines, cluster, kmeans); this file orchestrates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT))
+
+import cluster_eval as ce  # noqa: E402
+
+import pixorjax as pj  # noqa: E402
+from pixorjax import baselines, cluster  # noqa: E402
+from pixorjax.bench import machine_info  # noqa: E402
+
+
+def score(fg, feats, clustering, tfs, refs, edges, max_samples):
+    interp = cluster.interpolation(feats, clustering, neighbours=4, ridge=cluster.RIDGE)
+    view = cluster.cluster_view(fg, clustering, edges, max_samples, alpha_bins=8,
+                                interp=interp)
+    render = pj.make_cluster_render_fns()[0]
+    h, w = refs[0].shape[:2]
+    return [pj.psnr(r, np.asarray(render(view, tf)).reshape(h, w, 4))
+            for tf, r in zip(tfs, refs, strict=True)]
+
+
+def run(name, args, log) -> dict:
+    vol = pj.load_volume(ce._spec(name))
+    pal = pj.default_palette(vol)
+    cam = pj.Camera.orbit(30.0, 20.0, 3.5, size=(args.size, args.size))
+    fg = pj.foreground(pj.make_sample_fn(pj.RenderConfig())(vol, cam, pal.edges), pal.edges)
+    feats = baselines.probe_features(fg, baselines.probe_tfs(jax.random.key(1), pal, 8))
+    k = cluster.num_clusters_for(int(fg.values.shape[0]), 0.085)
+    tfs = [pj.random_tf(kk, pal) for kk in jax.random.split(jax.random.key(7), args.tfs)]
+    refs = [np.asarray(pj.render(vol, cam, tf)) for tf in tfs]
+    runs = [("jax", it) for it in args.iters] + [("kmeans", None), ("minibatch", None)]
+    out = {"volume": vol.name, "size": args.size, "rays": int(fg.values.shape[0]), "k": k,
+           "machine": machine_info(), "rows": {}}
+    for method, it in runs:
+        fit = functools.partial(cluster.cluster_rays, feats, k, method=method, seed=0,
+                                **({"max_iter": it} if it else {}))
+        fit()  # compiled (jax) and warm
+        t0 = time.perf_counter()
+        c = fit()
+        dt = time.perf_counter() - t0
+        p = score(fg, feats, c, tfs, refs, pal.edges, vol.max_samples(1.0))
+        label = f"jax, <= {it} iterations" if it else method
+        out["rows"][label] = {"seconds": dt, "psnr": p, "clusters": c.num_clusters}
+        log(f"  {label:24s} {dt:6.2f} s, PSNR median {np.median(p):.2f} dB")
+        ce._write(ce.RESULTS / f"kmeans_iters_{ce._stem(name)}_{args.size}.json", out)
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--volumes", default="scene:tooth,volpack_brainsmall_128x128x84_uint8.raw")
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--tfs", type=int, default=10)
+    ap.add_argument("--iters", default="2,5,10,20,100")
+    ce.add_root_options(ap)
+    args = ap.parse_args(argv)
+    ce.apply_root_options(args)
+    args.iters = tuple(int(i) for i in args.iters.split(","))
+    log = functools.partial(print, flush=True)
+    for name in args.volumes.split(","):
+        log(f"== {name}")
+        run(name, args, log)
+
+
+if __name__ == "__main__":
+    main()
