@@ -28,13 +28,14 @@ import cluster_eval as ce  # noqa: E402
 import pixorjax as pj  # noqa: E402
 from pixorjax import baselines, cluster  # noqa: E402
 from pixorjax.bench import machine_info  # noqa: E402
+from pixorjax.renderer import cached_fn  # noqa: E402
 
 
 def score(fg, feats, clustering, tfs, refs, edges, max_samples):
     interp = cluster.interpolation(feats, clustering, neighbours=4, ridge=cluster.RIDGE)
     view = cluster.cluster_view(fg, clustering, edges, max_samples, alpha_bins=8,
                                 interp=interp)
-    render = pj.make_cluster_render_fns()[0]
+    render = cached_fn(cluster.make_cluster_render_fns, cluster.ClusterRenderConfig())[0]
     h, w = refs[0].shape[:2]
     return [pj.psnr(r, np.asarray(render(view, tf)).reshape(h, w, 4))
             for tf, r in zip(tfs, refs, strict=True)]

@@ -21,6 +21,7 @@ import numpy as np
 from flax import nnx, struct
 
 from pixorjax.dvr import PAD, eq4_transmittance, group_counts
+from pixorjax.kmeans import KMeansConfig, bucket, kmeans
 from pixorjax.renderer import ForegroundSamples, RenderConfig, make_recomposite_fn, map_chunks
 from pixorjax.tf import (
     TransferFunction,
@@ -211,8 +212,6 @@ PROGRESS_ITERATIONS = 10  # Lloyd iterations between progress reports
 def _jax_kmeans(x, weight, k, seed, n_init, progress, max_iter=None):
     """The best of ``n_init`` runs of :func:`pixorjax.kmeans.kmeans` (keys folded from
     ``seed``)."""
-    from pixorjax.kmeans import KMeansConfig, kmeans
-
     cfg = KMeansConfig() if max_iter is None else KMeansConfig(max_iter=int(max_iter))
     best = None
     for i in range(n_init):
@@ -438,8 +437,6 @@ def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 2
     costs before its first frame). The image is unchanged: padded rays write no pixel
     (their index lies past the view), padded representatives are empty and referenced
     by no ray."""
-    from pixorjax.kmeans import bucket
-
     reps = view.representatives
     k, width = int(reps.values.shape[0]), int(reps.values.shape[1])
     kp, wp = bucket(k, clusters_step), bucket(width, samples_step)

@@ -90,7 +90,7 @@ def _update(x, w, centers, chunk: int, active=None):
     counts = jax.ops.segment_sum(w, lab, k)
     new = jnp.where(counts[:, None] > 0, sums / jnp.maximum(counts, 1e-30)[:, None], centers)
     empty = (counts <= 0) & active
-    far = jnp.argsort(-jnp.where(w > 0, dist, -jnp.inf))[:k]  # rows from the farthest
+    far = jax.lax.top_k(jnp.where(w > 0, dist, -jnp.inf), k)[1]  # rows from the farthest
     rank = jnp.clip(jnp.cumsum(empty) - 1, 0, k - 1)
     return jnp.where(empty[:, None], x[far[rank]], new)
 
@@ -139,15 +139,15 @@ def cached_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
 
 
 K_BUCKET = 256  # clusters per compilation bucket
-N_BUCKET = 8192  # rows per compilation bucket (the default chunk)
 
 
 def kmeans(x, w, k: int, key, cfg: KMeansConfig = KMeansConfig()):
     """Weighted k-means of ``x`` [N, D] (float32) with weights ``w`` [N] into ``k``
-    clusters, N and k padded to buckets so that views of similar sizes share one
+    clusters, N padded to a multiple of ``cfg.chunk`` (so no block is padded again inside
+    the Lloyd loop) and k to one of K_BUCKET, so that views of similar sizes share one
     compilation: (labels int32 [N], centers float32 [k, D], inertia, iterations)."""
     n = x.shape[0]
-    rows = bucket(n, N_BUCKET)
+    rows = bucket(n, cfg.chunk)
     xp = jnp.pad(jnp.asarray(x, jnp.float32), ((0, rows - n), (0, 0)))
     wp = jnp.pad(jnp.asarray(w, jnp.float32), (0, rows - n))
     lab, centers, inertia, iters = cached_kmeans_fn(bucket(k, K_BUCKET), cfg)(

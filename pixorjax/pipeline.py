@@ -536,7 +536,7 @@ def _camera_move_table(report: dict) -> list:
     first = report.get("first_image_s", {})
     if not first:
         return []
-    lines = ["", f"A camera move ({name_of(report)}; sampling pass "
+    lines = ["", f"A camera move ({_vol(report)}; sampling pass "
              f"{report['setup_s'].get('sample', 0.0):.2f} s):", "",
              "| method | setup (s) | first image after the move (s) | break-even TF changes |",
              "|---|---|---|---|"]
@@ -545,10 +545,6 @@ def _camera_move_table(report: dict) -> list:
         lines.append(f"| {m} | {report['setup_total_s'][m]:.2f} | {f:.2f} | "
                      f"{'never' if b is None else f'{b:.0f}'} |")
     return lines
-
-
-def name_of(report: dict) -> str:
-    return report.get("volume", "")
 
 
 def _failed(report: dict) -> dict:

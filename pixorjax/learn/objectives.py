@@ -32,6 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pixorjax.kmeans import sq_distances
+
 LOG_EPS = 1e-5  # floor of the squared distances in the log-ratio stress (contributions in [0, 1])
 REFERENCE_TFS = 64  # bank TFs whose features pick each anchor's near neighbours
 
@@ -50,10 +52,8 @@ class Objective:
 
 
 def sqdist(a):
-    """float32, the squared Euclidean distances of the rows of ``a`` [B, D], [B, B]
-    (through the Gram matrix)."""
-    sq = jnp.sum(a * a, axis=-1)
-    return jnp.maximum(sq[:, None] + sq[None, :] - 2.0 * a @ a.T, 0.0)
+    """float32, the squared Euclidean distances of the rows of ``a`` [B, D], [B, B]."""
+    return sq_distances(a, a)
 
 
 def _off_mean(r):
