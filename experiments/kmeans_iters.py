@@ -77,7 +77,13 @@ def main(argv=None) -> None:
     ce.add_root_options(ap)
     args = ap.parse_args(argv)
     ce.apply_root_options(args)
-    args.iters = tuple(int(i) for i in args.iters.split(","))
+    raw = args.iters
+    try:
+        args.iters = tuple(int(i) for i in raw.split(",") if i)
+    except ValueError:
+        args.iters = ()
+    if not args.iters or min(args.iters) < 1:
+        ap.error(f"--iters: positive integers, comma-separated, got {raw!r}")
     log = functools.partial(print, flush=True)
     for name in args.volumes.split(","):
         log(f"== {name}")
