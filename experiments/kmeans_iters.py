@@ -5,6 +5,7 @@ clustering seconds (second call, compiled) and the median PSNR over --tfs random
 Writes results/kmeans_iters_<volume>_<size>.json.
 
   .venv/bin/python experiments/kmeans_iters.py [--volumes scene:tooth,...] [--size 256]
+      [--iters 2,5,10,20,100] [--seed-batches 1,16,64]
 
 Logic lives in pixorjax (baselines, cluster, kmeans); this file orchestrates.
 """
@@ -50,21 +51,35 @@ def run(name, args, log) -> dict:
     k = cluster.num_clusters_for(int(fg.values.shape[0]), 0.085)
     tfs = [pj.random_tf(kk, pal) for kk in jax.random.split(jax.random.key(7), args.tfs)]
     refs = [np.asarray(pj.render(vol, cam, tf)) for tf in tfs]
-    runs = [("jax", it) for it in args.iters] + [("kmeans", None), ("minibatch", None)]
+    runs = ([("jax", it, b) for b in args.seed_batches for it in args.iters]
+            + [("kmeans", None, 1), ("minibatch", None, 1)])
     out = {"volume": vol.name, "size": args.size, "rays": int(fg.values.shape[0]), "k": k,
            "machine": machine_info(), "rows": {}}
-    for method, it in runs:
+    for method, it, b in runs:
         fit = functools.partial(cluster.cluster_rays, feats, k, method=method, seed=0,
-                                **({"max_iter": it} if it else {}))
+                                **({"max_iter": it, "seed_batch": b}
+                                   if method == "jax" else {}))
         fit()  # compiled (jax) and warm
         t0 = time.perf_counter()
         c = fit()
         dt = time.perf_counter() - t0
         p = score(fg, feats, c, tfs, refs, pal.edges, vol.max_samples(1.0))
-        label = f"jax, <= {it} iterations" if it else method
-        out["rows"][label] = {"seconds": dt, "psnr": p, "clusters": c.num_clusters}
+        label = (f"jax, <= {it} iterations" + (f", seeding {b} per round" if b > 1 else "")
+                 if method == "jax" else method)
+        out["rows"][label] = {"seconds": dt, "psnr": p, "clusters": c.num_clusters,
+                              "max_iter": it, "seed_batch": b}
         log(f"  {label:24s} {dt:6.2f} s, PSNR median {np.median(p):.2f} dB")
         ce._write(ce.RESULTS / f"kmeans_iters_{ce._stem(name)}_{args.size}.json", out)
+    return out
+
+
+def _ints(ap, name: str, raw: str, low: int) -> tuple[int, ...]:
+    try:
+        out = tuple(int(i) for i in raw.split(",") if i)
+    except ValueError:
+        out = ()
+    if not out or min(out) < low:
+        ap.error(f"{name}: integers >= {low}, comma-separated, got {raw!r}")
     return out
 
 
@@ -74,16 +89,15 @@ def main(argv=None) -> None:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--tfs", type=int, default=10)
     ap.add_argument("--iters", default="2,5,10,20,100")
+    ap.add_argument("--seed-batches", default="1",
+                    help="k-means++ centres per seeding round, comma-separated powers of 2")
     ce.add_root_options(ap)
     args = ap.parse_args(argv)
     ce.apply_root_options(args)
-    raw = args.iters
-    try:
-        args.iters = tuple(int(i) for i in raw.split(",") if i)
-    except ValueError:
-        args.iters = ()
-    if not args.iters or min(args.iters) < 1:
-        ap.error(f"--iters: positive integers, comma-separated, got {raw!r}")
+    args.iters = _ints(ap, "--iters", args.iters, 0)
+    args.seed_batches = _ints(ap, "--seed-batches", args.seed_batches, 1)
+    if any(b & (b - 1) for b in args.seed_batches):
+        ap.error(f"--seed-batches: powers of 2, got {args.seed_batches}")
     log = functools.partial(print, flush=True)
     for name in args.volumes.split(","):
         log(f"== {name}")

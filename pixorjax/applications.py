@@ -25,6 +25,7 @@ from pixorjax import classifiers, cluster
 from pixorjax.camera import Camera
 from pixorjax.classifiers.methods import Slic
 from pixorjax.image import psnr
+from pixorjax.kmeans import KMeansConfig, check_settings
 from pixorjax.pipeline import EvalConfig
 from pixorjax.renderer import (
     RenderConfig,
@@ -49,6 +50,8 @@ class ClusterSettings:
       step: sample spacing in voxel units (must match the model's).
       align: the model's pattern alignment ("first" or "entry").
       kmeans: "kmeans" or "minibatch" (scikit-learn), or "jax" (:mod:`pixorjax.kmeans`).
+      kmeans_iter, kmeans_seed_batch: "jax" only: Lloyd iterations at most (0: the
+        seeds are the centres) and k-means++ centres per seeding round.
       seed: the k-means seed.
       alpha_bins: Algorithm 1's alpha, Eq. 4 over this many value bins per colour group
         (1: the paper's; :func:`pixorjax.cluster.ray_alpha`).
@@ -64,6 +67,8 @@ class ClusterSettings:
     step: float = 1.0
     align: str = "first"
     kmeans: str = "minibatch"
+    kmeans_iter: int = KMeansConfig.max_iter
+    kmeans_seed_batch: int = 1
     seed: int = 0
     alpha_bins: int = 1
     rgb_neighbours: int = 1
@@ -82,6 +87,7 @@ class ClusterSettings:
             raise ValueError(f"align must be 'first' or 'entry', got {self.align!r}")
         if self.kmeans not in cluster.METHODS:
             raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
+        check_settings(self.kmeans_iter, self.kmeans_seed_batch)
 
     def camera(self) -> Camera:
         """The camera of the clustered view (orbit at ``view``, ``distance``, size x size)."""
@@ -203,7 +209,9 @@ def _clustered(method, models: dict, volume, palette: Palette, settings: Cluster
     sample_s = time.perf_counter() - t0
     ecfg = EvalConfig(ratio=settings.ratio, size=cam.width, view=settings.view,
                       distance=settings.distance, step=settings.step, align=settings.align,
-                      kmeans=settings.kmeans, seed=settings.seed, methods=("probe",),
+                      kmeans=settings.kmeans, kmeans_iter=settings.kmeans_iter,
+                      kmeans_seed_batch=settings.kmeans_seed_batch, seed=settings.seed,
+                      methods=("probe",),
                       alpha_bins=settings.alpha_bins, rgb_neighbours=settings.rgb_neighbours,
                       rgb_regression=settings.rgb_regression)
     view = classifiers.View(volume=volume, palette=palette, camera=cam, fg=fg, render_config=rcfg,

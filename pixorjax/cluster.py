@@ -14,15 +14,23 @@ function per configuration.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
+from pixorjax.buckets import bucket, geometric
 from pixorjax.dvr import PAD, eq4_transmittance, group_counts
-from pixorjax.kmeans import KMeansConfig, bucket, kmeans
-from pixorjax.renderer import ForegroundSamples, RenderConfig, make_recomposite_fn, map_chunks
+from pixorjax.kmeans import K_BUCKET, KMeansConfig, kmeans, make_nearest_k_fn
+from pixorjax.renderer import (
+    ForegroundSamples,
+    RenderConfig,
+    make_recomposite_fn,
+    map_chunks,
+    pad_foreground,
+)
 from pixorjax.tf import (
     TransferFunction,
     bin_mean_alpha,
@@ -128,7 +136,7 @@ def nearest_members(features, labels, centers) -> np.ndarray:
 
 def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: int = 0,
                  n_init: int = 1, weights=None, progress=None,
-                 max_iter: int | None = None) -> Clustering:
+                 max_iter: int | None = None, seed_batch: int = 1) -> Clustering:
     """k-means on per-ray features (scikit-learn), with each cluster's representative.
 
     Args:
@@ -148,7 +156,10 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
         its centres, which gives the same result as one uninterrupted run) and once at
         the end of "minibatch".
       max_iter: "jax" only: Lloyd iterations at most (default
-        :class:`pixorjax.kmeans.KMeansConfig`'s).
+        :class:`pixorjax.kmeans.KMeansConfig`'s; 0: the k-means++ seeds are the
+        centres).
+      seed_batch: "jax" only: centres per round of the k-means++ seeding (1: classic
+        k-means++; :class:`pixorjax.kmeans.KMeansConfig`).
 
     Rays with identical features (common: equal patterns give equal latents) are
     clustered once, weighted by their count, so k-means never splits identical points;
@@ -178,7 +189,9 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     if k == uniq.shape[0]:  # every distinct feature vector is its own cluster
         labels_u, centers = np.arange(k), uniq
     elif method == "jax":
-        labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress, max_iter)
+        cfg = KMeansConfig(seed_batch=seed_batch, **({} if max_iter is None else
+                                                     {"max_iter": int(max_iter)}))
+        labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress, cfg)
     elif method == "kmeans" and progress is not None and n_init == 1:
         labels_u, centers = _lloyd_with_progress(uniq, weight, k, seed, progress)
     else:
@@ -209,10 +222,9 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
 PROGRESS_ITERATIONS = 10  # Lloyd iterations between progress reports
 
 
-def _jax_kmeans(x, weight, k, seed, n_init, progress, max_iter=None):
+def _jax_kmeans(x, weight, k, seed, n_init, progress, cfg: KMeansConfig):
     """The best of ``n_init`` runs of :func:`pixorjax.kmeans.kmeans` (keys folded from
     ``seed``)."""
-    cfg = KMeansConfig() if max_iter is None else KMeansConfig(max_iter=int(max_iter))
     best = None
     for i in range(n_init):
         lab, cen, inertia, iters = kmeans(x, weight, int(k),
@@ -314,7 +326,8 @@ class Interpolation:
 
 def interpolation(features, clustering: Clustering, *, neighbours: int = 4,
                   ridge: float | None = RIDGE) -> Interpolation:
-    """The interpolation of a clustering's representatives for every ray (host-side).
+    """The interpolation of a clustering's representatives for every ray (jitted JAX on
+    rows padded to buckets; the small ridge solve on the host, in float64).
 
     Args:
       features: float, the features the rays were clustered on, [F, D].
@@ -323,8 +336,6 @@ def interpolation(features, clustering: Clustering, *, neighbours: int = 4,
       ridge: relative ridge of the linear correction (lambda = ridge x the mean diagonal
         of X_r^T X_r); None: no correction, the weighted mean only.
     """
-    from sklearn.neighbors import NearestNeighbors
-
     x = np.asarray(features, np.float64)
     rep = np.asarray(clustering.representative)
     if x.ndim != 2 or x.shape[0] != np.asarray(clustering.labels).shape[0]:
@@ -332,22 +343,44 @@ def interpolation(features, clustering: Clustering, *, neighbours: int = 4,
     if neighbours < 1:
         raise ValueError(f"neighbours must be >= 1, got {neighbours}")
     q = min(neighbours, rep.size)
-    dist, nb = NearestNeighbors(n_neighbors=q).fit(x[rep]).kneighbors(x)
-    scale = max(float(np.mean(dist ** 2)), 1e-30)
-    w = 1.0 / (dist ** 2 + 1e-9 * scale)
-    w /= w.sum(axis=1, keepdims=True)
-    out = Interpolation(neighbours=jnp.asarray(nb, jnp.int32),
-                        weights=jnp.asarray(w, jnp.float32))
+    f, k = x.shape[0], rep.size
+    fp, kp = geometric(f), bucket(k, K_BUCKET)  # buckets: one compilation for many views
+    xp = np.pad(x.astype(np.float32), ((0, fp - f), (0, 0)))
+    xr = np.pad(x[rep].astype(np.float32), ((0, kp - k), (0, 0)))
+    nb, w, delta = (np.asarray(a)[:f] for a in _interp_fn(q, ridge is not None)(
+        xp, xr, np.arange(kp) < k, np.arange(fp) < f))
+    out = Interpolation(neighbours=nb, weights=w)
     if ridge is None:
         return out
-    xb = np.concatenate([x, np.ones((x.shape[0], 1))], axis=1)
-    xr = xb[rep]
-    gram = xr.T @ xr
+    xb = np.concatenate([x[rep], np.ones((k, 1))], axis=1)  # the representatives, bias
+    gram = xb.T @ xb
     lam = ridge * np.trace(gram) / gram.shape[0]
-    solve = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xr.T)
-    delta = xb - np.einsum("fq,fqd->fd", w, xr[nb])
-    return out.replace(delta=jnp.asarray(delta, jnp.float32),
-                       solve=jnp.asarray(solve, jnp.float32))
+    solve = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xb.T)
+    return out.replace(delta=delta, solve=solve.astype(np.float32))
+
+
+@functools.lru_cache(maxsize=8)
+def _interp_fn(q: int, regression: bool):
+    """Jitted: (neighbours int32 [F, q], weights float32 [F, q], delta float32 [F, D + 1]
+    or None) of :func:`interpolation` from padded rows ``x`` [F, D], representatives
+    ``xr`` [K, D] and their masks (``active`` [K], ``valid`` [F])."""
+
+    def fn(x, xr, active, valid):
+        nb = make_nearest_k_fn(q)(x, xr, active)
+        d2 = jnp.sum((x[:, None, :] - xr[nb]) ** 2, axis=-1)  # exact, no cancellation
+        order = jnp.argsort(d2, axis=1, stable=True)
+        nb, d2 = jnp.take_along_axis(nb, order, 1), jnp.take_along_axis(d2, order, 1)
+        scale = jnp.maximum(jnp.sum(jnp.where(valid[:, None], d2, 0.0))
+                            / (jnp.sum(valid) * q), 1e-30)
+        w = 1.0 / (d2 + 1e-9 * scale)
+        w = w / jnp.sum(w, axis=1, keepdims=True)
+        if not regression:
+            return nb, w, jnp.zeros((x.shape[0], 0), jnp.float32)
+        xb = jnp.concatenate([x, jnp.ones((x.shape[0], 1), x.dtype)], axis=1)
+        xrb = jnp.concatenate([xr, jnp.ones((xr.shape[0], 1), xr.dtype)], axis=1)
+        return nb, w, xb - jnp.einsum("fq,fqd->fd", w, xrb[nb])
+
+    return jax.jit(fn)
 
 
 def interpolate_rgb(interp: Interpolation, rep_rgb):
@@ -393,7 +426,20 @@ def bin_counts(values, edges, alpha_bins: int = 1):
     """int32, samples of each value bin on each ray (``alpha_bins`` equal bins per colour
     group, group-major), [..., m * alpha_bins]: Eq. 4's n_i."""
     e = refine_edges(jnp.asarray(edges, jnp.float32), alpha_bins)
-    return group_counts(group_ids(values, e), int(e.shape[0]) - 1)
+    bins = int(e.shape[0]) - 1
+    if bins <= 16:
+        return group_counts(group_ids(values, e), bins)
+    # many bins: a binary search and a histogram per ray instead of one pass per bin
+    ids = jnp.searchsorted(e[:-1], values, side="right")  # == group_ids(values, e)
+    flat = ids.reshape(-1, ids.shape[-1])
+    counts = jax.vmap(lambda r: jnp.bincount(r, length=bins + 1))(flat)[:, 1:]
+    return counts.astype(jnp.int32).reshape(*ids.shape[:-1], bins)
+
+
+@functools.lru_cache(maxsize=8)
+def _bin_counts_fn(alpha_bins: int):
+    """:func:`bin_counts`, jitted once per ``alpha_bins`` (rows padded by the caller)."""
+    return jax.jit(functools.partial(bin_counts, alpha_bins=alpha_bins))
 
 
 def ray_alpha(counts, tf: TransferFunction, max_samples: int, *, alpha_bins: int = 1,
@@ -415,18 +461,23 @@ def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_sampl
     if alpha_bins < 1:
         raise ValueError(f"alpha_bins must be >= 1, got {alpha_bins}")
     rep = np.asarray(clustering.representative)
-    reps = ForegroundSamples(values=fg.values[rep], length=fg.length[rep],
-                             index=jnp.arange(rep.size, dtype=jnp.int32), num_rays=int(rep.size))
+    # host-side gathers and slices: eager device ops would compile for every view's shape
+    reps = ForegroundSamples(values=np.asarray(fg.values)[rep],
+                             length=np.asarray(fg.length)[rep],
+                             index=np.arange(rep.size, dtype=np.int32), num_rays=int(rep.size))
+    f = int(fg.values.shape[0])
+    counts = np.asarray(_bin_counts_fn(alpha_bins)(pad_foreground(fg).values,
+                                                   np.asarray(edges, np.float32)))[:f]
     return ClusterView(representatives=reps, labels=clustering.labels,
-                       counts=bin_counts(fg.values, edges, alpha_bins), index=fg.index,
+                       counts=counts, index=fg.index,
                        num_rays=fg.num_rays, max_samples=max_samples, alpha_bins=alpha_bins,
                        interp=interp)
 
 
 def _pad_rows(x, rows: int, value=0):
-    x = jnp.asarray(x)
-    return jnp.pad(x, ((0, rows - x.shape[0]),) + ((0, 0),) * (x.ndim - 1),
-                   constant_values=value)
+    x = np.asarray(x)  # on the host (no eager compile per shape)
+    return np.pad(x, ((0, rows - x.shape[0]),) + ((0, 0),) * (x.ndim - 1),
+                  constant_values=value)
 
 
 def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 256,
@@ -440,9 +491,10 @@ def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 2
     reps = view.representatives
     k, width = int(reps.values.shape[0]), int(reps.values.shape[1])
     kp, wp = bucket(k, clusters_step), bucket(width, samples_step)
-    vals = jnp.pad(reps.values, ((0, kp - k), (0, wp - width)), constant_values=PAD)
+    vals = np.pad(np.asarray(reps.values), ((0, kp - k), (0, wp - width)),
+                  constant_values=PAD)
     reps = ForegroundSamples(values=vals, length=_pad_rows(reps.length, kp),
-                             index=jnp.arange(kp, dtype=jnp.int32), num_rays=kp)
+                             index=np.arange(kp, dtype=np.int32), num_rays=kp)
     f = int(view.labels.shape[0])
     fp = bucket(f, rays_step)
     interp = view.interp
@@ -451,7 +503,7 @@ def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 2
             neighbours=_pad_rows(interp.neighbours, fp), weights=_pad_rows(interp.weights, fp),
             delta=None if interp.delta is None else _pad_rows(interp.delta, fp),
             solve=None if interp.solve is None else
-            jnp.pad(interp.solve, ((0, 0), (0, kp - k))))
+            np.pad(np.asarray(interp.solve), ((0, 0), (0, kp - k))))
     return view.replace(representatives=reps, labels=_pad_rows(view.labels, fp),
                         counts=_pad_rows(view.counts, fp),
                         index=_pad_rows(view.index, fp, view.num_rays), interp=interp)

@@ -16,6 +16,9 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from pixorjax.buckets import block, bucket, geometric
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,19 +26,37 @@ class KMeansConfig:
     """Settings of the JAX k-means.
 
     Attributes:
-      max_iter: Lloyd iterations at most.
+      max_iter: Lloyd iterations at most (0: the seeds are the centres, every row joins
+        its nearest seed).
       tol: stop when the weighted squared centre shift falls below ``tol`` times the
         data's mean weighted variance (scikit-learn's criterion and default).
       chunk: rows per block of the [rows, k] distance products (memory bound).
+      seed_batch: centres drawn per round of the k-means++ seeding (1: the classic
+        one-at-a-time k-means++; b > 1: ceil(k / b) rounds, each drawing b centres by D^2
+        sampling without replacement, :func:`kmeans_plusplus_rounds`).
     """
 
     max_iter: int = 100
     tol: float = 1e-4
     chunk: int = 8192
+    seed_batch: int = 1
 
     def __post_init__(self):
-        if self.max_iter < 1 or self.chunk < 1 or not self.tol >= 0:
-            raise ValueError(f"max_iter and chunk must be >= 1 and tol >= 0, got {self}")
+        if self.max_iter < 0 or self.chunk < 1 or not self.tol >= 0:
+            raise ValueError(f"max_iter must be >= 0, chunk >= 1 and tol >= 0, got {self}")
+        if self.seed_batch < 1 or self.seed_batch & (self.seed_batch - 1):
+            raise ValueError(f"seed_batch must be a power of two >= 1, got {self.seed_batch}")
+
+
+def check_settings(kmeans_iter: int, kmeans_seed_batch: int) -> None:
+    """ValueError naming the setting unless ``kmeans_iter`` >= 0 and ``kmeans_seed_batch``
+    is a power of two >= 1 (the evaluation's and the viewer's names of
+    :class:`KMeansConfig`'s ``max_iter`` and ``seed_batch``)."""
+    if not isinstance(kmeans_iter, int) or kmeans_iter < 0:
+        raise ValueError(f"kmeans_iter must be an integer >= 0, got {kmeans_iter!r}")
+    b = kmeans_seed_batch
+    if not isinstance(b, int) or b < 1 or b & (b - 1):
+        raise ValueError(f"kmeans_seed_batch must be a power of two >= 1, got {b!r}")
 
 
 def sq_distances(x, c):
@@ -63,6 +84,51 @@ def kmeans_plusplus(x, w, k, kmax: int, key):
     return jax.lax.fori_loop(1, k, body, (centers, d2))[0]
 
 
+def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int, chunk: int):
+    """k-means++ seeding in rounds: (centres float32 [kmax, D], the first ``k`` rows
+    seeded; each row's nearest seed, int32 [N], and its squared distance, float32 [N]).
+
+    Each round draws ``batch`` rows by D^2 sampling (probability proportional to
+    ``w * d2``, d2 the squared distance to the nearest centre so far; the first round by
+    ``w`` alone) without replacement (Gumbel top-``batch``), then updates d2 with one
+    [rows, batch] distance product: ceil(k / batch) sequential steps instead of k, at
+    the cost of one Lloyd step in all. ``batch`` = 1 is k-means++ itself. ``kmax`` must
+    be a multiple of ``batch``.
+    """
+    n = x.shape[0]
+    centers = jnp.zeros((kmax, x.shape[1]), x.dtype)
+
+    def body(r, state):
+        centers, lab, d2 = state
+        logp = jnp.log(w * d2)  # -inf for padding rows and rows already taken
+        g = jax.random.gumbel(jax.random.fold_in(key, r), (n,))
+        _, j = jax.lax.top_k(jnp.where(jnp.isfinite(logp), logp + g, -jnp.inf), batch)
+        new = x[j]
+        centers = jax.lax.dynamic_update_slice(centers, new, (r * batch, 0))
+        d = _blocked(x, new, chunk)
+        slot = r * batch + jnp.arange(batch)
+        d = jnp.where((slot < k)[None, :], d, jnp.inf)  # the last round's extra draws
+        near, d_new = jnp.argmin(d, axis=1), jnp.min(d, axis=1)
+        closer = (d_new < d2) | (r == 0)
+        return (centers, jnp.where(closer, slot[near], lab).astype(jnp.int32),
+                jnp.where(closer, d_new, d2))
+
+    rounds = (k + batch - 1) // batch
+    init = (centers, jnp.zeros((n,), jnp.int32), jnp.ones((n,), x.dtype))
+    centers, lab, d2 = jax.lax.fori_loop(0, rounds, body, init)
+    return jnp.where((jnp.arange(kmax) < k)[:, None], centers, 0.0), lab, d2
+
+
+def _blocked(x, c, chunk: int):
+    """float32, squared distances of rows ``x`` [N, D] to ``c`` [b, D] in blocks of
+    ``chunk`` rows (N a multiple of ``chunk`` or smaller than it), [N, b]."""
+    n = x.shape[0]
+    if n <= chunk or n % chunk:
+        return sq_distances(x, c)
+    return jax.lax.map(lambda xs: sq_distances(xs, c),
+                       x.reshape(-1, chunk, x.shape[1])).reshape(n, -1)
+
+
 def _nearest(x, c, active, chunk: int):
     """(int32 label [N], float32 squared distance [N]) of each row's nearest active centre
     (``active``: bool [k]), in blocks of ``chunk`` rows."""
@@ -83,15 +149,22 @@ def _update(x, w, centers, chunk: int, active=None):
     """One Lloyd step: weighted means of the members; an empty active cluster takes the
     point farthest from its centre (the farthest first, as scikit-learn relocates them;
     rows of weight 0 are padding, never taken)."""
-    k = centers.shape[0]
-    active = jnp.ones(k, bool) if active is None else active
+    active = jnp.ones(centers.shape[0], bool) if active is None else active
     lab, dist = _nearest(x, centers, active, chunk)
+    return _means(x, w, lab, dist, centers, active)
+
+
+def _means(x, w, lab, dist, centers, active):
+    """The Lloyd update from a known assignment (``lab``, ``dist``: each row's nearest
+    active centre and squared distance to it): see :func:`_update`."""
+    k = centers.shape[0]
     sums = jax.ops.segment_sum(w[:, None] * x, lab, k)
     counts = jax.ops.segment_sum(w, lab, k)
     new = jnp.where(counts[:, None] > 0, sums / jnp.maximum(counts, 1e-30)[:, None], centers)
     empty = (counts <= 0) & active
-    far = jax.lax.top_k(jnp.where(w > 0, dist, -jnp.inf), k)[1]  # rows from the farthest
-    rank = jnp.clip(jnp.cumsum(empty) - 1, 0, k - 1)
+    top = min(k, x.shape[0])
+    far = jax.lax.top_k(jnp.where(w > 0, dist, -jnp.inf), top)[1]  # rows from the farthest
+    rank = jnp.clip(jnp.cumsum(empty) - 1, 0, top - 1)
     return jnp.where(empty[:, None], x[far[rank]], new)
 
 
@@ -105,31 +178,70 @@ def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
     weight > 0."""
 
     def fn(x, w, k, key):
+        chunk = block(x.shape[0], cfg.chunk)
         active = jnp.arange(kmax) < k
         mean = jnp.sum(w[:, None] * x, 0) / jnp.sum(w)
         var = jnp.sum(w[:, None] * (x - mean) ** 2) / jnp.sum(w) / x.shape[1]
         tol = cfg.tol * var  # the mean per-feature variance, as scikit-learn
 
         def cond(state):
-            _, shift, it = state
-            return (it < cfg.max_iter) & (shift > tol)
+            return (state[4] < cfg.max_iter) & (state[3] > tol)
 
-        def body(state):
-            c, _, it = state
-            new = _update(x, w, c, cfg.chunk, active)
-            return new, jnp.sum((new - c) ** 2), it + 1
+        def body(state):  # assignment -> means -> assignment: one product per iteration
+            c, lab, dist, _, it = state
+            new = _means(x, w, lab, dist, c, active)
+            lab, dist = _nearest(x, new, active, chunk)
+            return new, lab, dist, jnp.sum((new - c) ** 2), it + 1
 
-        c0 = kmeans_plusplus(x, w, k, kmax, key)
-        centers, _, iters = jax.lax.while_loop(cond, body, (c0, jnp.inf, 0))
-        lab, dist = _nearest(x, centers, active, cfg.chunk)
+        if cfg.seed_batch == 1:
+            c0 = kmeans_plusplus(x, w, k, kmax, key)
+            lab, dist = _nearest(x, c0, active, chunk)
+        else:  # the seeding assigns every row as it goes
+            c0, lab, dist = kmeans_plusplus_rounds(x, w, k, kmax, key, cfg.seed_batch,
+                                                   chunk)
+        centers, lab, dist, _, iters = jax.lax.while_loop(
+            cond, body, (c0, lab, dist, jnp.inf, 0))
         return lab, centers, jnp.sum(w * dist), iters
 
     return jax.jit(fn)
 
 
-def bucket(n: int, step: int) -> int:
-    """``n`` rounded up to a multiple of ``step`` (>= step)."""
-    return max(step, -(-int(n) // step) * step)
+def make_nearest_k_fn(q: int, chunk: int = 8192):
+    """``fn(x [N, D], c [K, D], active bool [K]) -> int32 [N, q]``, jitted: the ``q``
+    active centres nearest each row, nearest first, in blocks of at most ``chunk`` rows
+    (:func:`pixorjax.buckets.block`)."""
+
+    def fn(x, c, active):
+        def nearest(xs):
+            d = jnp.where(active[None, :], sq_distances(xs, c), jnp.inf)
+            return jax.lax.top_k(-d, q)[1].astype(jnp.int32)
+
+        n = x.shape[0]
+        b = block(n, chunk)
+        return jax.lax.map(nearest, x.reshape(-1, b, x.shape[1])).reshape(n, q)
+
+    return jax.jit(fn)
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_nearest_k_fn(q: int, chunk: int):
+    return make_nearest_k_fn(q, chunk)
+
+
+def nearest_k(x, c, q: int, *, chunk: int = 8192):
+    """int32, the ``q`` rows of ``c`` [K, D] nearest each row of ``x`` [N, D] (squared
+    Euclidean, nearest first; q <= K), [N, q]. Rows are padded to a geometric bucket
+    (:func:`pixorjax.buckets.geometric`) and centres to a multiple of K_BUCKET, so that
+    calls of similar sizes share a compilation."""
+    x = np.asarray(x, np.float32)  # padded on the host: an eager op on the device
+    c = np.asarray(c, np.float32)  # would compile for every new shape
+    n, k = int(x.shape[0]), int(c.shape[0])
+    if not 1 <= q <= k:
+        raise ValueError(f"q must be in [1, {k}] (the centres), got {q}")
+    rows, kp = geometric(n), bucket(k, K_BUCKET)
+    xp = np.pad(x, ((0, rows - n), (0, 0)))
+    cp = np.pad(c, ((0, kp - k), (0, 0)))
+    return np.asarray(_cached_nearest_k_fn(int(q), chunk)(xp, cp, np.arange(kp) < k))[:n]
 
 
 @functools.lru_cache(maxsize=64)
@@ -143,13 +255,15 @@ K_BUCKET = 256  # clusters per compilation bucket
 
 def kmeans(x, w, k: int, key, cfg: KMeansConfig = KMeansConfig()):
     """Weighted k-means of ``x`` [N, D] (float32) with weights ``w`` [N] into ``k``
-    clusters, N padded to a multiple of ``cfg.chunk`` (so no block is padded again inside
-    the Lloyd loop) and k to one of K_BUCKET, so that views of similar sizes share one
-    compilation: (labels int32 [N], centers float32 [k, D], inertia, iterations)."""
+    clusters, N padded to a geometric bucket (:func:`pixorjax.buckets.geometric`; the
+    blocks of the Lloyd loop divide it) and k to a multiple of K_BUCKET, so that views of
+    similar sizes share one compilation: (labels int32 [N], centers float32 [k, D],
+    inertia, iterations)."""
     n = x.shape[0]
-    rows = bucket(n, cfg.chunk)
-    xp = jnp.pad(jnp.asarray(x, jnp.float32), ((0, rows - n), (0, 0)))
-    wp = jnp.pad(jnp.asarray(w, jnp.float32), (0, rows - n))
-    lab, centers, inertia, iters = cached_kmeans_fn(bucket(k, K_BUCKET), cfg)(
+    rows = geometric(n)
+    xp = np.pad(np.asarray(x, np.float32), ((0, rows - n), (0, 0)))  # on the host: no
+    wp = np.pad(np.asarray(w, np.float32), (0, rows - n))  # eager compile per shape
+    kmax = bucket(k, max(K_BUCKET, cfg.seed_batch))  # a multiple of the seeding's rounds
+    lab, centers, inertia, iters = cached_kmeans_fn(kmax, cfg)(
         xp, wp, jnp.int32(k), key)
-    return lab[:n], centers[:k], inertia, iters
+    return np.asarray(lab)[:n], np.asarray(centers)[:k], float(inertia), int(iters)

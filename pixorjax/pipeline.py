@@ -25,6 +25,7 @@ from pixorjax.camera import Camera
 from pixorjax.data import PatternConfig
 from pixorjax.evaluate import refine_factor
 from pixorjax.image import psnr, ssim
+from pixorjax.kmeans import KMeansConfig, check_settings
 from pixorjax.renderer import (
     RenderConfig,
     cached_fn,
@@ -53,7 +54,10 @@ class EvalConfig:
       distance: camera distance.
       seed: fixes the TFs, the initial TF of SLIC, the probe TFs and k-means.
       alpha_max: upper bound of the random TFs' opacities.
-      kmeans: "kmeans" or "minibatch" (scikit-learn).
+      kmeans: "kmeans" or "minibatch" (scikit-learn), or "jax" (:mod:`pixorjax.kmeans`).
+      kmeans_iter, kmeans_seed_batch: "jax" only: Lloyd iterations at most (0: the
+        seeds are the centres) and k-means++ centres per seeding round
+        (:class:`pixorjax.kmeans.KMeansConfig`).
       probe_tfs: K, TFs of the probe-TF features.
       hist_bins: depth bins of the histogram features.
       repeats: timing repeats (median).
@@ -87,6 +91,8 @@ class EvalConfig:
     seed: int = 0
     alpha_max: float = 1.0
     kmeans: str = "kmeans"
+    kmeans_iter: int = KMeansConfig.max_iter
+    kmeans_seed_batch: int = 1
     probe_tfs: int = 8
     hist_bins: int = 8
     repeats: int = 5
@@ -115,6 +121,7 @@ class EvalConfig:
             raise ValueError(f"rgb_ridge must be > 0, got {self.rgb_ridge}")
         if self.kmeans not in cluster.METHODS:
             raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
+        check_settings(self.kmeans_iter, self.kmeans_seed_batch)
         for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats", "fit_views",
                      "fit_size", "alpha_bins", "rgb_neighbours"):
             if getattr(self, name) < 1:

@@ -16,6 +16,7 @@ import numpy as np
 from flax import struct
 
 from pixorjax import dvr as R
+from pixorjax.buckets import geometric
 from pixorjax.camera import Camera, Rays, generate_rays
 from pixorjax.tf import TransferFunction, check_tf, classify, group_ids
 from pixorjax.volume import Volume
@@ -243,6 +244,25 @@ def foreground(samples: ViewSamples, edges, *, shift: bool = True) -> Foreground
     return ForegroundSamples(values=jnp.asarray(shifted, jnp.float32),
                              length=jnp.asarray(length, jnp.int32),
                              index=jnp.asarray(keep, jnp.int32), num_rays=int(values.shape[0]))
+
+
+def pad_foreground(fg: ForegroundSamples) -> ForegroundSamples:
+    """``fg`` with rays and samples padded to geometric buckets
+    (:func:`pixorjax.buckets.geometric`: at most 25% more), so that a jitted per-view
+    function compiles once for views of similar sizes (a camera move costs no compile).
+    Padded rows hold no sample (length 0, values ``dvr.PAD``) and index ``num_rays``
+    (past the view: they write no pixel); the first F rows are ``fg``'s."""
+    f, width = (int(d) for d in fg.values.shape)
+    fp, wp = geometric(f), geometric(width)
+    if (fp, wp) == (f, width):
+        return fg
+    # padded on the host: an eager device op would compile for every new shape
+    return ForegroundSamples(
+        values=np.pad(np.asarray(fg.values), ((0, fp - f), (0, wp - width)),
+                      constant_values=R.PAD),
+        length=np.pad(np.asarray(fg.length), (0, fp - f)),
+        index=np.pad(np.asarray(fg.index), (0, fp - f), constant_values=fg.num_rays),
+        num_rays=fg.num_rays)
 
 
 def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):

@@ -151,3 +151,28 @@ def test_slic_labels_every_pixel_of_thin_and_disconnected_masks(budget, monkeypa
         d = ((members - members.mean(0)) ** 2).sum(1)
         assert ((yx[rep[j]] - members.mean(0)) ** 2).sum() == pytest.approx(d.min())
         np.testing.assert_allclose(np.asarray(c.centers)[j], members.mean(0), rtol=1e-6)
+
+
+def test_probe_features_are_each_tfs_contributions_in_order(view):
+    _, pal, _, fg = view
+    tfs = baselines.probe_tfs(jax.random.key(2), pal, 3)
+    f = baselines.probe_features(fg, tfs)  # one call on rows padded to a bucket
+    fn = pj.make_contributions_fn(pj.RenderConfig())
+    m = pal.num_groups
+    for t, tf in enumerate(tfs):  # TF-major blocks: contributions then transmittance
+        contrib, trans, _ = fn(fg.values, tf)
+        block = f[:, t * (m + 1):(t + 1) * (m + 1)]
+        np.testing.assert_allclose(block[:, :m], np.asarray(contrib), atol=1e-6)
+        np.testing.assert_allclose(block[:, m], np.asarray(trans), atol=1e-6)
+
+
+def test_padded_foreground_adds_only_empty_rows(view):
+    _, pal, _, fg = view
+    padded = pj.renderer.pad_foreground(fg)
+    f, w = fg.values.shape
+    assert padded.values.shape[0] >= f and padded.values.shape[1] >= w
+    np.testing.assert_array_equal(np.asarray(padded.values)[:f, :w], np.asarray(fg.values))
+    assert (np.asarray(padded.values)[f:] < pal.edges[0]).all()  # no sample
+    assert (np.asarray(padded.values)[:, w:] < pal.edges[0]).all()
+    assert (np.asarray(padded.length)[f:] == 0).all()
+    assert (np.asarray(padded.index)[f:] == fg.num_rays).all()  # past the view

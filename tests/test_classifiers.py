@@ -394,3 +394,29 @@ def test_exact_rgb_has_the_exact_rgb_and_algorithm_1s_alpha(scene):
     want = np.asarray(cluster.ray_alpha(counts, tf, view.max_samples, alpha_bins=4))
     np.testing.assert_allclose(img.reshape(-1, 4)[np.asarray(view.fg.index), 3], want,
                                atol=1e-6)
+
+
+def test_a_step_computed_inside_another_is_counted_once():
+    """View.once: the features a clustering computes on the way are its own step, not
+    also part of the clustering's seconds (the steps add up to the setup)."""
+    import time
+
+    view = classifiers.View(None, None, None, None, None, None)
+
+    def features():
+        time.sleep(0.1)
+        return 1
+
+    def clustering():
+        view.once("features", features)
+        time.sleep(0.02)
+        return 2
+
+    t0 = time.perf_counter()
+    view.once("clustering", clustering)
+    total = time.perf_counter() - t0
+    assert view.setup_s["features"] >= 0.1
+    assert 0.02 <= view.setup_s["clustering"] < 0.08  # not 0.12: features left out
+    assert sum(view.setup_s.values()) == pytest.approx(total, abs=0.01)
+    view.once("clustering", clustering)  # kept: nothing recomputed or re-timed
+    assert sum(view.setup_s.values()) == pytest.approx(total, abs=0.01)

@@ -213,3 +213,19 @@ def test_minibatch_uses_the_budget_when_k_nears_the_distinct_points():
     for method in cluster.METHODS:
         c = cluster.cluster_rays(f, 240, method=method, seed=0)
         assert c.num_clusters >= 235, method  # (sklearn may still leave a rare one empty)
+
+
+@pytest.mark.parametrize("bins", [1, 2, 8])  # 8: 72 bins, the histogram path
+def test_bin_counts_brute_force(view, bins):
+    _, pal, _, fg = view
+    got = np.asarray(cluster.bin_counts(fg.values, pal.edges, bins))
+    e = np.asarray(pj.tf.refine_edges(pal.edges, bins))
+    v = np.asarray(fg.values)
+    want = np.zeros((v.shape[0], e.size - 1), np.int64)
+    for r in range(v.shape[0]):
+        for x in v[r]:
+            j = int(np.sum(x >= e[:-1]))  # 0: no sample
+            if j:
+                want[r, j - 1] += 1
+    np.testing.assert_array_equal(got, want)
+    assert got.dtype == np.int32

@@ -14,11 +14,11 @@ from pixorjax import cluster
 from pixorjax import kmeans as K
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_same_partition_and_inertia_as_scikit_learn_on_blobs(seed):
+@pytest.mark.parametrize("seed,seed_batch", [(0, 1), (1, 1), (0, 2), (1, 2)])
+def test_same_partition_and_inertia_as_scikit_learn_on_blobs(seed, seed_batch):
     x, truth = make_blobs(1500, centers=9, n_features=4, cluster_std=0.4, random_state=seed)
     x = x.astype(np.float32)
-    ours = cluster.cluster_rays(x, 9, method="jax", seed=seed, n_init=3)
+    ours = cluster.cluster_rays(x, 9, method="jax", seed=seed, n_init=3, seed_batch=seed_batch)
     ref = KMeans(9, n_init=3, random_state=seed).fit(x)
     lab = np.asarray(ours.labels)
     assert adjusted_rand_score(ref.labels_, lab) == 1.0  # the same partition, relabelled
@@ -80,11 +80,12 @@ def test_seeding_picks_distinct_data_points_and_follows_the_key():
 def test_views_of_similar_size_share_one_compilation():
     rng = np.random.default_rng(6)
     K.cached_kmeans_fn.cache_clear()
-    for n, k in ((900, 40), (1000, 50), (1200, 60)):
+    for n, k in ((900, 40), (960, 50), (1020, 60)):  # one row bucket (1024), one k bucket
         lab, centers, _, _ = K.kmeans(rng.normal(size=(n, 3)), np.ones(n), k, jax.random.key(0))
         assert lab.shape == (n,) and centers.shape == (k, 3)
         assert int(lab.max()) < k and np.unique(np.asarray(lab)).size == k
     assert K.cached_kmeans_fn.cache_info().currsize == 1
+    assert K.cached_kmeans_fn(K.K_BUCKET, K.KMeansConfig())._cache_size() == 1  # compiled once
 
 
 def test_max_iter_bounds_the_lloyd_iterations():
@@ -100,4 +101,58 @@ def test_max_iter_bounds_the_lloyd_iterations():
 
 def test_bad_config():
     with pytest.raises(ValueError, match="max_iter"):
-        K.KMeansConfig(max_iter=0)
+        K.KMeansConfig(max_iter=-1)
+    with pytest.raises(ValueError, match="seed_batch"):
+        K.KMeansConfig(seed_batch=3)
+
+
+@pytest.mark.parametrize("k,batch", [(10, 4), (12, 4), (7, 1)])
+def test_seeding_in_rounds_assigns_every_row_to_its_nearest_seed(k, batch):
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(64, 3)).astype(np.float32)
+    w = np.ones(64, np.float32)
+    w[50:] = 0.0  # padding rows: never seeded
+    c, lab, d2 = (np.asarray(a) for a in K.kmeans_plusplus_rounds(
+        jnp.asarray(x), jnp.asarray(w), k, 16, jax.random.key(3), batch, 16))
+    np.testing.assert_array_equal(c[k:], 0.0)  # the last round's extra draws are dropped
+    rows = [np.flatnonzero((x == r).all(1)) for r in c[:k]]
+    assert all(r.size == 1 and r[0] < 50 for r in rows)  # data rows of weight > 0 ...
+    assert len({int(r[0]) for r in rows}) == k  # ... all distinct
+    d = ((x[:, None].astype(np.float64) - c[None, :k]) ** 2).sum(-1)
+    np.testing.assert_array_equal(lab, d.argmin(1))
+    np.testing.assert_allclose(d2, d.min(1), rtol=1e-4, atol=1e-5)
+    again = np.asarray(K.kmeans_plusplus_rounds(jnp.asarray(x), jnp.asarray(w), k, 16,
+                                                jax.random.key(3), batch, 16)[0])
+    np.testing.assert_array_equal(again, c)
+
+
+def test_seeding_in_rounds_follows_d2_sampling():
+    # two far groups: after the first round the next seeds come from the uncovered group
+    x = np.concatenate([np.zeros((100, 2)), np.full((100, 2), 10.0)]).astype(np.float32)
+    x += np.random.default_rng(8).normal(scale=0.01, size=x.shape).astype(np.float32)
+    hits = 0
+    for s in range(20):
+        c = np.asarray(K.kmeans_plusplus_rounds(jnp.asarray(x), jnp.ones(200), 2, 2,
+                                                jax.random.key(s), 1, 256)[0])
+        hits += (c[0, 0] > 5) != (c[1, 0] > 5)
+    assert hits == 20  # D^2 sampling: the second seed lies in the other group every time
+
+
+def test_zero_iterations_keep_the_seeds_as_centres():
+    x, _ = make_blobs(600, centers=12, n_features=3, random_state=3)
+    x = x.astype(np.float32)
+    c = cluster.cluster_rays(x, 12, method="jax", seed=0, max_iter=0, seed_batch=4)
+    rep = np.asarray(c.representative)
+    np.testing.assert_allclose(np.asarray(c.centers), x[rep], atol=1e-6)  # seeds are rows
+    d = ((x[:, None] - x[rep][None]) ** 2).sum(-1)
+    np.testing.assert_array_equal(np.asarray(c.labels), d.argmin(1))
+
+
+def test_nearest_k_against_brute_force():
+    rng = np.random.default_rng(9)
+    x, c = rng.normal(size=(300, 5)), rng.normal(size=(40, 5))
+    got = np.asarray(K.nearest_k(x, c, 4, chunk=64))
+    want = np.argsort(((x[:, None] - c[None]) ** 2).sum(-1), axis=1)[:, :4]
+    np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="q must be"):
+        K.nearest_k(x, c, 41)

@@ -62,6 +62,7 @@ class View:
     log: Callable | None = None
     trace: list | None = None
     _memo: dict = dataclasses.field(default_factory=dict, repr=False)
+    _nested_s: float = dataclasses.field(default=0.0, repr=False)
 
     @property
     def height(self) -> int:
@@ -118,15 +119,23 @@ class View:
         return model
 
     def once(self, name: str, fn: Callable, *, timed: bool = True):
-        """``fn()`` computed once per view and kept; its seconds go to ``setup_s[name]``
-        (unless ``timed`` is False)."""
+        """``fn()`` computed once per view and kept; its own seconds (less those of the
+        timed steps it computed inside) go to ``setup_s[name]`` (unless ``timed`` is
+        False)."""
         if self.trace is not None:
             self.trace.append(name)
         if name not in self._memo:
+            outer, self._nested_s = self._nested_s, 0.0
             t0 = time.perf_counter()
-            self._memo[name] = fn()
+            try:
+                self._memo[name] = fn()
+            finally:
+                dt, inner = time.perf_counter() - t0, self._nested_s
+                # a step's own seconds leave out the timed steps it computed on the way
+                # (features inside a clustering), so that the steps add up to the setup
+                self._nested_s = outer + (dt if timed else inner)
             if timed:
-                self.setup_s[name] = time.perf_counter() - t0
+                self.setup_s[name] = dt - inner
         return self._memo[name]
 
     def cluster_fns(self):
@@ -145,8 +154,12 @@ class View:
                 self.say(f"      k-means ({name}): {iterations} iterations in {dt:.0f} s, "
                          f"inertia {inertia:.4g}")
 
-        return cluster.cluster_rays(features, k, method=self.settings.kmeans,
-                                    seed=self.settings.seed, progress=report, **kwargs)
+        s = self.settings
+        if s.kmeans == "jax":
+            kwargs.setdefault("max_iter", getattr(s, "kmeans_iter", None))
+            kwargs.setdefault("seed_batch", getattr(s, "kmeans_seed_batch", 1))
+        return cluster.cluster_rays(features, k, method=s.kmeans, seed=s.seed,
+                                    progress=report, **kwargs)
 
 
 @dataclasses.dataclass(frozen=True)
