@@ -376,16 +376,23 @@ def sample_block(sampler, geom: RayGeometry, k, first, last):
 
 def collect_samples(sampler, geom: RayGeometry, n_max: int, *, block: int = 16, first=None,
                     last=None):
-    """All sample values of each ray, float32 [R, n_max] (PAD outside [first, last))."""
+    """All sample values of each ray, float32 [R, n_max] (PAD outside [first, last)); the
+    blocks that no ray of the batch reaches are not sampled."""
     r = geom.n_valid.shape[0]
     first = jnp.zeros((r,), jnp.int32) if first is None else first
     last = geom.n_valid if last is None else last
     offs = jnp.arange(block, dtype=jnp.int32)
     n_blocks = -(-n_max // block)
 
+    some = first < last  # rays with a range; the blocks outside every range stay PAD
+    lo = jnp.min(jnp.where(some, first, n_max))
+    hi = jnp.max(jnp.where(some, last, 0))
+
     def body(_, j0):
         k = jnp.broadcast_to(j0 + offs[None, :], (r, block))
-        return None, sample_block(sampler, geom, k, first, last)
+        inside = (j0 + block > lo) & (j0 < hi)
+        return None, jax.lax.cond(inside, lambda: sample_block(sampler, geom, k, first, last),
+                                  lambda: jnp.full((r, block), PAD, jnp.float32))
 
     _, v = jax.lax.scan(body, None, jnp.arange(n_blocks, dtype=jnp.int32) * block)
     return v.transpose(1, 0, 2).reshape(r, n_blocks * block)[:, :n_max]

@@ -84,7 +84,7 @@ def kmeans_plusplus(x, w, k, kmax: int, key):
     return jax.lax.fori_loop(1, k, body, (centers, d2))[0]
 
 
-def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int, chunk: int):
+def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int):
     """k-means++ seeding in rounds: (centres float32 [kmax, D], the first ``k`` rows
     seeded; each row's nearest seed, int32 [N], and its squared distance, float32 [N]).
 
@@ -92,7 +92,7 @@ def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int, chunk: int):
     ``w * d2``, d2 the squared distance to the nearest centre so far; the first round by
     ``w`` alone) without replacement (Gumbel top-``batch``), then updates d2 with one
     [rows, batch] distance product: ceil(k / batch) sequential steps instead of k, at
-    the cost of one Lloyd step in all. ``batch`` = 1 is k-means++ itself. ``kmax`` must
+    the cost of one Lloyd assignment in all. ``batch`` = 1 is k-means++ itself. ``kmax`` must
     be a multiple of ``batch``.
     """
     n = x.shape[0]
@@ -105,10 +105,8 @@ def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int, chunk: int):
         _, j = jax.lax.top_k(jnp.where(jnp.isfinite(logp), logp + g, -jnp.inf), batch)
         new = x[j]
         centers = jax.lax.dynamic_update_slice(centers, new, (r * batch, 0))
-        d = _blocked(x, new, chunk)
         slot = r * batch + jnp.arange(batch)
-        d = jnp.where((slot < k)[None, :], d, jnp.inf)  # the last round's extra draws
-        near, d_new = jnp.argmin(d, axis=1), jnp.min(d, axis=1)
+        near, d_new = _nearest(x, new, slot < k, 512)  # the last round's extra draws left out
         closer = (d_new < d2) | (r == 0)
         return (centers, jnp.where(closer, slot[near], lab).astype(jnp.int32),
                 jnp.where(closer, d_new, d2))
@@ -119,30 +117,30 @@ def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int, chunk: int):
     return jnp.where((jnp.arange(kmax) < k)[:, None], centers, 0.0), lab, d2
 
 
-def _blocked(x, c, chunk: int):
-    """float32, squared distances of rows ``x`` [N, D] to ``c`` [b, D] in blocks of
-    ``chunk`` rows (N a multiple of ``chunk`` or smaller than it), [N, b]."""
-    n = x.shape[0]
-    if n <= chunk or n % chunk:
-        return sq_distances(x, c)
-    return jax.lax.map(lambda xs: sq_distances(xs, c),
-                       x.reshape(-1, chunk, x.shape[1])).reshape(n, -1)
+NEAREST_BLOCK = 128  # rows per block of the assignment (fastest of 128-4096 on CPU)
 
 
-def _nearest(x, c, active, chunk: int):
+def _nearest(x, c, active, chunk: int = NEAREST_BLOCK):
     """(int32 label [N], float32 squared distance [N]) of each row's nearest active centre
-    (``active``: bool [k]), in blocks of ``chunk`` rows."""
+    (``active``: bool [k]; ties go to the lowest index), in blocks of at most ``chunk``
+    rows.
+
+    Per block, ``|c|^2 - 2 c.x`` is laid out [k, rows] and reduced over centres with a
+    min and then an integer min over the indices attaining it: on XLA's CPU backend this
+    is about 4x faster than one argmin over [rows, k] (a variadic reduction)."""
     n = x.shape[0]
-    pad = (-n) % chunk
-    xb = jnp.pad(x, ((0, pad), (0, 0))).reshape(-1, chunk, x.shape[1])
+    b = block(n, chunk)
+    cn = jnp.where(active, jnp.sum(c * c, -1), jnp.inf)
+    iota = jnp.arange(c.shape[0], dtype=jnp.int32)[:, None]
 
-    def block(xs):
-        d = jnp.where(active[None, :], sq_distances(xs, c), jnp.inf)
-        lab = jnp.argmin(d, axis=1)
-        return lab.astype(jnp.int32), jnp.take_along_axis(d, lab[:, None], 1)[:, 0]
+    def nearest(xs):
+        d = cn[:, None] - 2.0 * (c @ xs.T)  # [k, rows], |x|^2 left out
+        m = jnp.min(d, axis=0)
+        lab = jnp.min(jnp.where(d == m[None, :], iota, c.shape[0]), axis=0)
+        return lab, jnp.maximum(m + jnp.sum(xs * xs, -1), 0.0)
 
-    lab, dist = jax.lax.map(block, xb)
-    return lab.reshape(-1)[:n], dist.reshape(-1)[:n]
+    lab, dist = jax.lax.map(nearest, x.reshape(-1, b, x.shape[1]))
+    return lab.reshape(n), dist.reshape(n)
 
 
 def _update(x, w, centers, chunk: int, active=None):
@@ -197,8 +195,7 @@ def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
             c0 = kmeans_plusplus(x, w, k, kmax, key)
             lab, dist = _nearest(x, c0, active, chunk)
         else:  # the seeding assigns every row as it goes
-            c0, lab, dist = kmeans_plusplus_rounds(x, w, k, kmax, key, cfg.seed_batch,
-                                                   chunk)
+            c0, lab, dist = kmeans_plusplus_rounds(x, w, k, kmax, key, cfg.seed_batch)
         centers, lab, dist, _, iters = jax.lax.while_loop(
             cond, body, (c0, lab, dist, jnp.inf, 0))
         return lab, centers, jnp.sum(w * dist), iters
@@ -206,7 +203,7 @@ def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
     return jax.jit(fn)
 
 
-def make_nearest_k_fn(q: int, chunk: int = 8192):
+def make_nearest_k_fn(q: int, chunk: int = 128):
     """``fn(x [N, D], c [K, D], active bool [K]) -> int32 [N, q]``, jitted: the ``q``
     active centres nearest each row, nearest first, in blocks of at most ``chunk`` rows
     (:func:`pixorjax.buckets.block`)."""
@@ -228,7 +225,7 @@ def _cached_nearest_k_fn(q: int, chunk: int):
     return make_nearest_k_fn(q, chunk)
 
 
-def nearest_k(x, c, q: int, *, chunk: int = 8192):
+def nearest_k(x, c, q: int, *, chunk: int = 128):
     """int32, the ``q`` rows of ``c`` [K, D] nearest each row of ``x`` [N, D] (squared
     Euclidean, nearest first; q <= K), [N, q]. Rows are padded to a geometric bucket
     (:func:`pixorjax.buckets.geometric`) and centres to a multiple of K_BUCKET, so that

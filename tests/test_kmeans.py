@@ -113,7 +113,7 @@ def test_seeding_in_rounds_assigns_every_row_to_its_nearest_seed(k, batch):
     w = np.ones(64, np.float32)
     w[50:] = 0.0  # padding rows: never seeded
     c, lab, d2 = (np.asarray(a) for a in K.kmeans_plusplus_rounds(
-        jnp.asarray(x), jnp.asarray(w), k, 16, jax.random.key(3), batch, 16))
+        jnp.asarray(x), jnp.asarray(w), k, 16, jax.random.key(3), batch))
     np.testing.assert_array_equal(c[k:], 0.0)  # the last round's extra draws are dropped
     rows = [np.flatnonzero((x == r).all(1)) for r in c[:k]]
     assert all(r.size == 1 and r[0] < 50 for r in rows)  # data rows of weight > 0 ...
@@ -122,7 +122,7 @@ def test_seeding_in_rounds_assigns_every_row_to_its_nearest_seed(k, batch):
     np.testing.assert_array_equal(lab, d.argmin(1))
     np.testing.assert_allclose(d2, d.min(1), rtol=1e-4, atol=1e-5)
     again = np.asarray(K.kmeans_plusplus_rounds(jnp.asarray(x), jnp.asarray(w), k, 16,
-                                                jax.random.key(3), batch, 16)[0])
+                                                jax.random.key(3), batch)[0])
     np.testing.assert_array_equal(again, c)
 
 
@@ -133,7 +133,7 @@ def test_seeding_in_rounds_follows_d2_sampling():
     hits = 0
     for s in range(20):
         c = np.asarray(K.kmeans_plusplus_rounds(jnp.asarray(x), jnp.ones(200), 2, 2,
-                                                jax.random.key(s), 1, 256)[0])
+                                                jax.random.key(s), 1)[0])
         hits += (c[0, 0] > 5) != (c[1, 0] > 5)
     assert hits == 20  # D^2 sampling: the second seed lies in the other group every time
 
