@@ -6,7 +6,8 @@ results/viewer/<volume>_<size>.json after each method (a failing method is recor
 chart of total time against TF changes per view, one line per method.
 
   .venv/bin/python experiments/viewer_bench.py [--volumes scene:tooth,...] [--size 256]
-      [--methods probe:minibatch,probe:jax,metric:jax] [--metric-runs experiments/runs/stress]
+      [--methods probe:minibatch,probe:interactive,metric:interactive]
+      [--metric-runs experiments/runs/stress]   (KMEANS: a k-means method or "interactive")
 
 Logic lives in pixorjax (apps.viewer, apps.path); this file orchestrates.
 """
@@ -34,6 +35,10 @@ from pixorjax.apps.path import camera_path  # noqa: E402
 from pixorjax.bench import machine_info  # noqa: E402
 
 MAIN = {"alpha_bins": 8, "rgb_neighbours": 4, "rgb_regression": True}  # embedding_eval's
+# KMEANS of METHOD:KMEANS: a k-means of pixorjax.cluster, or "interactive" (the JAX k-means
+# with ClusterSettings.interactive()'s iterations and seeding)
+KMEANS = {**{m: {"kmeans": m} for m in pj.cluster.METHODS},
+          "interactive": {"kmeans": "jax", **pj.applications.INTERACTIVE_KMEANS}}
 VIEWS = 8  # views along the orbit, 45 degrees apart, elevation 20
 WARMUP_AZIMUTH = 5.0  # a view off the path that compiles every function first
 
@@ -46,7 +51,7 @@ def _models(name: str, volume, method: str, runs: Path) -> dict | None:
 
 
 def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
-    settings = pj.ClusterSettings(ratio=args.ratio, kmeans=kmeans, **MAIN)
+    settings = pj.ClusterSettings(ratio=args.ratio, **KMEANS[kmeans], **MAIN)
     models = _models(name, volume, method, args.metric_runs)
     tfs = [pj.random_tf(k, palette) for k in jax.random.split(jax.random.key(args.seed), 20)]
     cam = functools.partial(pj.Camera.orbit, elevation=20.0, distance=3.5,
@@ -98,10 +103,9 @@ def parse(argv=None):
     args.methods = [m for m in args.methods.split(",") if m]
     for spec in args.methods:  # refused before any work
         method, _, kmeans = spec.partition(":")
-        if method not in pj.classifiers.names() or kmeans not in pj.cluster.METHODS:
+        if method not in pj.classifiers.names() or kmeans not in KMEANS:
             ap.error(f"--methods: {spec!r} is not METHOD:KMEANS (methods: "
-                     f"{', '.join(pj.classifiers.names())}; k-means: "
-                     f"{', '.join(pj.cluster.METHODS)})")
+                     f"{', '.join(pj.classifiers.names())}; k-means: {', '.join(KMEANS)})")
     if not args.changes or min(args.changes) < 1:
         ap.error("--changes: positive integers, comma-separated")
     return args
@@ -126,6 +130,7 @@ def main(argv=None) -> None:
             except Exception as err:  # recorded, not fatal
                 traceback.print_exc()
                 r = {"error": f"{type(err).__name__}: {err}"}
+            r["kmeans"] = KMEANS[kmeans]
             rep["methods"][spec] = r
             ce._write(out.with_suffix(".json"), rep)
             for n, p in r.get("paths", {}).items():
@@ -164,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--ratio", type=float, default=0.085)
     ap.add_argument("--changes", default="1,10,50")
-    ap.add_argument("--methods", default="probe:minibatch,probe:jax,metric:jax",
+    ap.add_argument("--methods", default="probe:minibatch,probe:interactive,metric:interactive",
                     help="METHOD:KMEANS, comma-separated (KMEANS: kmeans, minibatch, jax)")
     ap.add_argument("--metric-runs", type=Path, default=ROOT / "runs" / "stress",
                     help="run folders <volume>_metric of the learned embedding")

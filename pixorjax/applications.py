@@ -36,6 +36,10 @@ from pixorjax.renderer import (
 )
 from pixorjax.tf import Palette, TransferFunction, check_tf, group_tf
 
+# experiments/kmeans_iters.py (README, "The interactive loop"): one Lloyd iteration after
+# a seeding of 16 centres per round
+INTERACTIVE_KMEANS = {"kmeans_iter": 1, "kmeans_seed_batch": 16}
+
 
 @dataclasses.dataclass(frozen=True)
 class ClusterSettings:
@@ -88,6 +92,17 @@ class ClusterSettings:
         if self.kmeans not in cluster.METHODS:
             raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
         check_settings(self.kmeans_iter, self.kmeans_seed_batch)
+
+    @classmethod
+    def interactive(cls, **overrides) -> ClusterSettings:
+        """The settings of the interactive loop (:class:`~pixorjax.apps.viewer.Viewer`):
+        the JAX k-means with ``INTERACTIVE_KMEANS`` (Lloyd iterations and seeding rounds
+        from ``experiments/kmeans_iters.py``: within 0.3 dB of scikit-learn's ``KMeans``
+        at a fraction of its time) and the main rendering settings (value-binned Eq. 4,
+        4 interpolating representatives with the ridge correction); ``overrides`` are
+        fields."""
+        return cls(**{"kmeans": "jax", **INTERACTIVE_KMEANS, "alpha_bins": 8,
+                      "rgb_neighbours": 4, "rgb_regression": True, **overrides})
 
     def camera(self) -> Camera:
         """The camera of the clustered view (orbit at ``view``, ``distance``, size x size)."""

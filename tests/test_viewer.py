@@ -100,3 +100,32 @@ def test_padded_view_renders_the_same_image(scene):
         got = np.asarray(cv._render(padded, tf)).reshape(want.shape)
         np.testing.assert_allclose(got, want, atol=1e-6)
         np.testing.assert_allclose(cv.bucketed().image(tf), want, atol=1e-6)
+
+
+def test_the_interactive_settings_reach_the_jax_kmeans(scene, monkeypatch):
+    vol, pal = scene
+    s = ClusterSettings.interactive(ratio=0.2)
+    assert s.kmeans == "jax" and s.ratio == 0.2
+    assert (s.kmeans_iter, s.kmeans_seed_batch) == (
+        pj.applications.INTERACTIVE_KMEANS["kmeans_iter"],
+        pj.applications.INTERACTIVE_KMEANS["kmeans_seed_batch"])
+    seen = []
+    real = pj.cluster.cluster_rays
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pj.cluster, "cluster_rays", spy)
+    pj.Viewer(vol, palette=pal, method="probe").view(_cam(40.0))  # default: interactive
+    assert seen and seen[0]["max_iter"] == s.kmeans_iter
+    assert seen[0]["seed_batch"] == s.kmeans_seed_batch
+
+
+@pytest.mark.parametrize("field,value", [("kmeans_iter", -1), ("kmeans_seed_batch", 3),
+                                         ("kmeans_seed_batch", 0)])
+def test_bad_kmeans_settings_are_refused_by_name(field, value):
+    with pytest.raises(ValueError, match=field):
+        ClusterSettings(**{field: value})
+    with pytest.raises(ValueError, match=field):
+        pj.EvalConfig(**{field: value})

@@ -38,8 +38,8 @@ class Viewer:
       palette: the colour groups (default the volume's default palette).
       method: a registered ray classifier (``pixorjax.classifiers.names()``).
       settings: ray budget, k-means and Algorithm 1's rendering settings (default
-        ``ClusterSettings()``; its ``view`` and ``size`` are not used: the camera gives
-        them).
+        ``ClusterSettings.interactive()``: the fast JAX k-means and the main rendering
+        settings; its ``view`` and ``size`` are not used: the camera gives them).
       cache: how many cameras' setups are kept (least recently used dropped).
 
     Attributes:
@@ -55,7 +55,7 @@ class Viewer:
             raise ValueError(f"cache must be >= 1, got {cache}")
         self.volume, self.models, self.method = volume, models, method
         self.palette = palette if palette is not None else default_palette(volume)
-        self.settings, self.cache = settings or ClusterSettings(), cache
+        self.settings, self.cache = settings or ClusterSettings.interactive(), cache
         self._views: collections.OrderedDict = collections.OrderedDict()
         self._current: ClusteredView | None = None
         self.log: list[dict] = []
