@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from pixorjax import limits
+
 
 @struct.dataclass
 class Camera:
@@ -66,6 +68,9 @@ class Camera:
           orthographic: parallel projection.
           ortho_height: world height of the orthographic view; default covers the box
             diagonal (2 sqrt 3).
+
+        Every number must be finite (NaN or Inf: ValueError), and the image must fit
+        int32 ray indices and the memory available (:mod:`pixorjax.limits`).
         """
         try:
             w, h = size
@@ -74,6 +79,11 @@ class Camera:
         if not all(float(v).is_integer() and v >= 1 for v in (w, h)):
             raise ValueError(f"size must be two positive integers (width, height), got {size}")
         w, h = int(w), int(h)
+        rays = limits.image_rays(w, h)
+        limits.check_memory(limits.render_bytes(rays), f"size {w}x{h} ({rays} rays)",
+                            device=True)
+        limits.check_finite("Camera.orbit", azimuth=azimuth, elevation=elevation,
+                            distance=distance, fov=fov, target=target)
         if ortho_height is not None and not (ortho_height > 0 and math.isfinite(ortho_height)):
             raise ValueError(f"ortho_height must be > 0, got {ortho_height}")
         if not distance > 0:
@@ -87,6 +97,11 @@ class Camera:
                               math.sin(el)])
         tgt = np.asarray(target, np.float64)
         eye = tgt + distance * direction
+        with np.errstate(over="ignore"):
+            eye32 = eye.astype(np.float32)
+        if not np.isfinite(eye32).all():
+            raise ValueError(f"Camera.orbit: distance {distance:g} from target {tuple(tgt)} "
+                             "puts the camera beyond float32's range")
         forward = -direction
         world_up = np.array([0.0, 0.0, 1.0])
         right = np.cross(forward, world_up)

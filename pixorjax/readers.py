@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pixorjax import limits
 from pixorjax.volume import Volume, VolumeError, volume_from_array
 
 SCENE_PREFIX = "scene:"
@@ -56,6 +57,8 @@ def load_volume(
     resolution: int | None = None,
     seed: int = 0,
     spacing: tuple[float, float, float] | None = None,
+    value_range: tuple[float, float] | None = None,
+    clip_percentile: float | None = None,
 ) -> Volume:
     """Load a volume from a file or build a procedural scene.
 
@@ -67,6 +70,11 @@ def load_volume(
       seed: int, random seed passed to ``make_scene``; ignored for files.
       spacing: optional (sx, sy, sz) floats > 0 overriding the spacing stored in the file
         (or the default (1, 1, 1)); not accepted for scenes.
+      value_range: optional (lo, hi) of the file's values mapped to [0, 1] (values
+        outside are clipped), instead of their min and max; for volumes with fill values
+        or outliers. Not accepted for scenes.
+      clip_percentile: optional p in [0, 50): the range is the p-th and (100 - p)-th
+        percentiles of the values instead. Not accepted for scenes.
 
     Returns:
       A :class:`Volume` with ``data`` float32 in [0, 1], [Z, Y, X], named ``str(source)``.
@@ -74,11 +82,14 @@ def load_volume(
     Raises:
       FileNotFoundError: the file does not exist (message names the path).
       VolumeError: unreadable, malformed or unusable file or array (message names it).
-      ValueError: malformed ``scene:`` source (bad option or value).
+      ValueError: malformed ``scene:`` source (bad option or value), or a volume or
+        scene too large for the memory available (the message gives the estimate).
     """
     if isinstance(source, str) and source.startswith(SCENE_PREFIX):
-        if spacing is not None:
-            raise ValueError(f"{source}: spacing= is not supported for procedural scenes")
+        given = [k for k, v in (("spacing", spacing), ("value_range", value_range),
+                                ("clip_percentile", clip_percentile)) if v is not None]
+        if given:
+            raise ValueError(f"{source}: {given[0]}= is not supported for procedural scenes")
         name, options = parse_scene_source(source)
         kwargs = {"resolution": resolution, "seed": seed, **options}
         from pixorjax.scenes import make_scene  # lazy: scenes pull in more of the package
@@ -98,7 +109,8 @@ def load_volume(
             f"{', '.join(SUPPORTED_SUFFIXES)} or 'scene:NAME'"
         )
     array, file_spacing = reader(path)
-    return _finish(array, spacing if spacing is not None else file_spacing, path)
+    return _finish(array, spacing if spacing is not None else file_spacing, path,
+                   value_range=value_range, clip_percentile=clip_percentile)
 
 
 def parse_scene_source(source: str) -> tuple[str, dict[str, int]]:
@@ -191,6 +203,7 @@ def read_raw(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
             f"{path}: size mismatch ({kind} than the name implies): expected {expected} bytes "
             f"({nx}x{ny}x{nz} x {dtype.itemsize} bytes), got {actual} bytes"
         )
+    _check_size(path, (nz, ny, nx), dtype)
     return np.fromfile(path, dtype=dtype).reshape(nz, ny, nx), (1.0, 1.0, 1.0)
 
 
@@ -250,6 +263,13 @@ def read_nrrd(path: Path) -> tuple[np.ndarray, tuple[float, ...]]:
     import nrrd
 
     try:
+        header = nrrd.read_header(str(path))
+        shape, itemsize = [int(n) for n in header["sizes"]], _nrrd_itemsize(header)
+    except Exception:  # let the full read below report what is wrong
+        shape = None
+    if shape is not None:
+        limits.check_volume_shape(shape[::-1], itemsize, str(path))
+    try:
         data, header = nrrd.read(str(path), index_order="C")
     except Exception as exc:  # pynrrd raises NRRDError, ValueError, OSError, zlib.error...
         raise VolumeError(f"{path}: cannot read NRRD file: {exc}") from exc
@@ -278,9 +298,14 @@ def read_nifti(path: Path) -> tuple[np.ndarray, tuple[float, ...]]:
 
     try:
         img = nib.load(str(path))
+        shape, dtype = img.shape, img.get_data_dtype()
+    except Exception as exc:  # ImageFileError, EOFError, OSError, ValueError...
+        raise VolumeError(f"{path}: cannot read NIfTI file: {exc}") from exc
+    _check_size(path, shape[::-1], dtype)
+    try:
         data = np.asanyarray(img.dataobj)
         zooms = [float(z) for z in img.header.get_zooms()]
-    except Exception as exc:  # ImageFileError, EOFError, OSError, ValueError (short data)...
+    except Exception as exc:  # EOFError, OSError, ValueError (short data)...
         raise VolumeError(f"{path}: cannot read NIfTI file: {exc}") from exc
     data = np.asarray(data)
     while data.ndim > 3 and data.shape[-1] == 1:
@@ -303,6 +328,9 @@ def read_nifti(path: Path) -> tuple[np.ndarray, tuple[float, ...]]:
 
 def read_npy(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
     """Read a ``.npy`` file holding an array already indexed [Z, Y, X]; spacing 1."""
+    header = _npy_header(path)
+    if header is not None:
+        _check_size(path, *header)
     try:
         data = np.load(path, allow_pickle=False)
     except Exception as exc:  # ValueError (bad header / pickled), EOFError, OSError...
@@ -334,6 +362,30 @@ def _suffix(path: Path) -> str:
     return path.suffix.lower()
 
 
+def _nrrd_itemsize(header) -> int:
+    """Bytes per sample of an NRRD header's type (8 when pynrrd cannot say)."""
+    import nrrd
+
+    try:
+        return int(nrrd.reader._determine_datatype(header).itemsize)
+    except Exception:  # a private helper of pynrrd: any failure means "unknown"
+        return 8
+
+
+def _npy_header(path: Path):
+    """(shape, dtype) from a ``.npy`` header, None when it cannot be read (np.load then
+    says what is wrong)."""
+    fmt = np.lib.format
+    try:
+        with open(path, "rb") as f:
+            version = fmt.read_magic(f)
+            read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+            shape, _, dtype = read(f)
+    except Exception:  # bad magic or header, pickled dtypes, ...
+        return None
+    return shape, dtype
+
+
 def _finite_or_one(value) -> float:
     v = float(value)
     return v if (v > 0 and math.isfinite(v)) else 1.0
@@ -357,9 +409,14 @@ def _drop_extra_singletons(data: np.ndarray, spacing: list[float]):
     return data, tuple(spacing[:3])
 
 
-def _finish(array: np.ndarray, spacing, path: Path) -> Volume:
+def _finish(array: np.ndarray, spacing, path: Path, **normalize) -> Volume:
     """Native byte order, then normalize/check via :func:`volume_from_array`."""
     array = np.asarray(array)
     if array.dtype.byteorder not in ("=", "|"):
         array = array.astype(array.dtype.newbyteorder("="))
-    return volume_from_array(array, spacing=tuple(spacing), name=str(path))
+    return volume_from_array(array, spacing=tuple(spacing), name=str(path), **normalize)
+
+
+def _check_size(path: Path, shape, dtype) -> None:
+    """Refuse, before reading, a volume too large to load (:mod:`pixorjax.limits`)."""
+    limits.check_volume_shape(shape, np.dtype(dtype).itemsize, str(path))

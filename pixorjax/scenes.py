@@ -28,6 +28,7 @@ import math
 import numpy as np
 from scipy import ndimage
 
+from pixorjax import limits
 from pixorjax.volume import Volume, volume_from_array
 
 SCENE_NAMES = ("tooth", "vertebra", "miranda", "richtmyer", "marschner_lobb")
@@ -88,8 +89,11 @@ def make_scene(name: str, resolution: int | None = None, seed: int = 0) -> Volum
     Args:
       name: one of :data:`SCENE_NAMES`.
       resolution: int >= 8, the largest grid side; None uses :data:`DEFAULT_RESOLUTION`.
-      seed: seed of ``np.random.default_rng``; same (seed, resolution) gives the same
-        volume. Unused by ``marschner_lobb``.
+      seed: int >= 0, seed of ``np.random.default_rng``; same (seed, resolution) gives
+        the same volume. Unused by ``marschner_lobb``.
+
+    Raises ValueError for a grid of more than ``limits.MAX_VOXELS`` voxels or one whose
+    generation cannot fit in the memory available (the message gives the estimate).
 
     Returns:
       A Volume whose ``data`` is float32 in [0, 1], shape :func:`scene_shape`, with
@@ -97,7 +101,10 @@ def make_scene(name: str, resolution: int | None = None, seed: int = 0) -> Volum
     """
     name = _check_name(name)
     shape = scene_shape(name, resolution)
-    rng = np.random.default_rng(seed)
+    res = max(shape)
+    limits.check_volume_shape(shape, 0, f"resolution {res}",
+                              per_voxel=limits.SCENE_VOXEL_BYTES)
+    rng = np.random.default_rng(limits.check_int(seed, "seed", 0, 2**63 - 1))
     build = {
         "tooth": _tooth,
         "vertebra": _vertebra,

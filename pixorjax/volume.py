@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from pixorjax import limits
+
 
 class VolumeError(ValueError):
     """A volume (file or array) that cannot be used, with a message naming it."""
@@ -81,12 +83,10 @@ class Volume:
         """Maximum samples per ray for a step of ``step`` voxel units (longest chord / step).
 
         Samples sit at ``t_near + i * dt`` for ``i = 0 .. n - 1`` inside the chord, so a
-        chord of length L holds ``floor(L / dt) + 1`` samples.
+        chord of length L holds ``floor(L / dt) + 1`` samples. ValueError for a step that
+        is not positive and finite or gives more than ``limits.MAX_SAMPLES``.
         """
-        if not (step > 0 and math.isfinite(step)):
-            raise ValueError(f"step must be a positive number of voxel units, got {step!r}")
-        dt = step * self.voxel_size
-        return int(math.floor(self.diagonal / dt * (1 + 1e-6))) + 1
+        return limits.samples_per_ray(self, step)
 
     def original_values(self) -> jnp.ndarray:
         """float32, the data in the original value range, [Z, Y, X]."""
@@ -102,56 +102,44 @@ def volume_from_array(
     background: float | None = None,
     palette_edges=None,
     value_range=None,
+    clip_percentile: float | None = None,
 ) -> Volume:
     """Build a :class:`Volume` from a numpy array indexed [Z, Y, X].
 
     Args:
-      array: numeric, raw values, [Z, Y, X].
+      array: real numeric, raw values, [Z, Y, X].
       spacing: float, physical voxel spacing (sx, sy, sz), each > 0.
       name: str, used in error messages and metadata.
       background: float, normalized "no sample" threshold; None picks half of Otsu's
         threshold of the normalized data (air/tissue split, kept on the air side so that
         faint structures still count as samples).
       palette_edges: optional suggested partition (see :class:`Volume`).
-      value_range: (lo, hi) used for normalization; default the finite min and max.
+      value_range: (lo, hi), lo < hi, mapped to [0, 1] (values outside are clipped);
+        default the min and max of the valid values.
+      clip_percentile: p in [0, 50): the range is the p-th and (100 - p)-th percentiles
+        of the valid values instead (not with ``value_range``).
 
-    Non-finite values (NaN, +-Inf) are replaced by the lowest finite value ("no sample")
-    with a warning. A constant volume, a non-3-D array or an empty one is refused.
+    Missing values are "no sample" (normalized 0), with a warning naming their count:
+    NaN, +-Inf and fill values of magnitude >= float32's max (``FLT_MAX``). When the
+    range comes from the data, values set far apart from all the others (outliers that
+    squeeze them into a sliver of [0, 1]) are named in a warning that suggests a
+    ``value_range``. A complex, constant, non-3-D or empty array is refused.
     """
     arr = np.asarray(array)
-    if arr.ndim != 3:
-        raise VolumeError(f"{name}: expected a 3-D volume, got {arr.ndim} dimensions {arr.shape}")
-    if arr.size == 0:
-        raise VolumeError(f"{name}: the volume is empty (shape {arr.shape})")
-    if min(arr.shape) < 2:
-        raise VolumeError(f"{name}: every side needs at least 2 voxels, got shape {arr.shape}")
-    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
-        raise VolumeError(f"{name}: unsupported data type {arr.dtype}")
+    _check_array(arr, name)
     spacing = tuple(float(s) for s in spacing)
     if len(spacing) != 3 or not all(s > 0 and math.isfinite(s) for s in spacing):
         raise VolumeError(f"{name}: spacing must be three positive numbers, got {spacing}")
-    orig_dtype = str(arr.dtype)
     work = arr.astype(np.float64)
-    finite = np.isfinite(work)
-    if not finite.all():
-        if not finite.any():
-            raise VolumeError(f"{name}: every value is NaN or infinite")
-        bad = int((~finite).sum())
-        warnings.warn(
-            f"{name}: {bad} non-finite values (NaN/Inf) replaced by the minimum finite value "
-            "(treated as 'no sample')",
-            stacklevel=2,
-        )
-        work = np.where(finite, work, work[finite].min())
-    if value_range is None:
-        lo, hi = float(work.min()), float(work.max())
-    else:
-        lo, hi = (float(v) for v in value_range)
-    if not hi > lo:
-        raise VolumeError(
-            f"{name}: the volume is constant (every value is {lo:g}); nothing to render"
-        )
-    norm = np.clip((work - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
+    valid = _valid_mask(work, name)
+    lo, hi = _normalization_range(work, valid, name, value_range, clip_percentile)
+    work -= lo
+    work /= hi - lo
+    np.clip(work, 0.0, 1.0, out=work)
+    if valid is not None:
+        work[~valid] = 0.0
+    norm = work.astype(np.float32)
+    del work
     if background is None:
         background = default_background(norm)
     if palette_edges is not None:
@@ -160,11 +148,139 @@ def volume_from_array(
         data=jnp.asarray(norm),
         spacing=spacing,
         value_range=(lo, hi),
-        dtype=orig_dtype,
+        dtype=str(arr.dtype),
         name=name,
         background=float(background),
         palette_edges=palette_edges,
     )
+
+
+FILL_MAGNITUDE = float(np.finfo(np.float32).max)  # |v| >= FLT_MAX: a fill value
+OUTLIER_GAP = 50.0  # a gap this many times the others' spread sets values apart
+OUTLIER_SHARE = 1e-3  # ... if they are a single value or at most this share of the voxels
+
+
+def _check_array(arr: np.ndarray, name: str) -> None:
+    if arr.ndim != 3:
+        raise VolumeError(f"{name}: expected a 3-D volume, got {arr.ndim} dimensions {arr.shape}")
+    if arr.size == 0:
+        raise VolumeError(f"{name}: the volume is empty (shape {arr.shape})")
+    if min(arr.shape) < 2:
+        raise VolumeError(f"{name}: every side needs at least 2 voxels, got shape {arr.shape}")
+    if np.iscomplexobj(arr):
+        raise VolumeError(f"{name}: complex values ({arr.dtype}) are not supported; give "
+                          "a real volume (e.g. np.abs(a) or a.real)")
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+        raise VolumeError(f"{name}: unsupported data type {arr.dtype}")
+
+
+def _valid_mask(work: np.ndarray, name: str) -> np.ndarray | None:
+    """bool, values that are neither NaN, +-Inf nor a fill value (None: all are), same
+    shape; warns with the count of the others, refuses a volume without valid ones."""
+    if work.max() < FILL_MAGNITUDE and work.min() > -FILL_MAGNITUDE:
+        return None  # nothing missing (a NaN fails both tests)
+    valid = np.isfinite(work) & (np.abs(work) < FILL_MAGNITUDE)
+    if not valid.any():
+        raise VolumeError(f"{name}: every value is NaN, infinite or a fill value "
+                          f"(|v| >= {FILL_MAGNITUDE:.7g})")
+    nan, inf = int(np.isnan(work).sum()), int(np.isinf(work).sum())
+    fill = int(work.size - valid.sum()) - nan - inf
+    parts = [f"{c} {k}" for c, k in ((nan, "NaN"), (inf, "infinite"), (
+        fill, f"fill value{'s' if fill > 1 else ''} (|v| >= FLT_MAX, {FILL_MAGNITUDE:.7g})"))
+        if c]
+    warnings.warn(f"{name}: values treated as 'no sample' (normalized 0) and left out of "
+                  f"the value range: {', '.join(parts)}", stacklevel=3)
+    return valid
+
+
+def _normalization_range(work, valid, name, value_range, clip_percentile):
+    """(lo, hi) mapped to [0, 1]: given, percentiles, or the valid min and max (then
+    warning about outliers)."""
+    if value_range is not None and clip_percentile is not None:
+        raise VolumeError(f"{name}: give value_range or clip_percentile, not both")
+    vals = work if valid is None else work[valid]
+    if value_range is not None:
+        lo, hi = _checked_range(value_range, name)
+    elif clip_percentile is not None:
+        p = float(clip_percentile)
+        if not 0.0 <= p < 50.0:
+            raise VolumeError(f"{name}: clip_percentile must be in [0, 50), got "
+                              f"{clip_percentile!r}")
+        lo, hi = (float(v) for v in np.percentile(vals, [p, 100.0 - p]))
+    else:
+        lo, hi = float(vals.min()), float(vals.max())
+        _warn_outliers(vals, lo, hi, name)
+    if not hi > lo:
+        how = "" if value_range is None and clip_percentile is None else " in the range"
+        raise VolumeError(f"{name}: the volume is constant{how} (every value is {lo:g}); "
+                          "nothing to render")
+    return lo, hi
+
+
+def _checked_range(value_range, name) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in value_range)
+    except (TypeError, ValueError):
+        lo = hi = math.nan
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise VolumeError(f"{name}: value_range must be two finite numbers lo < hi, got "
+                          f"{value_range!r}")
+    return lo, hi
+
+
+def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8) -> tuple[float, float]:
+    """(lo, hi) of the values left after peeling, from either end, outliers: values set
+    apart from all the others by a gap more than ``gap`` times the others' spread, that
+    are one repeated value (a fill value) or at most ``OUTLIER_SHARE`` of the voxels (a
+    well-separated mode of a phantom is kept); the min and max when there are none.
+
+    Args:
+      values: float, finite, any shape.
+    """
+    v = np.asarray(values)
+    lo, hi = float(v.min()), float(v.max())
+    for _ in range(rounds):
+        span = hi - lo
+        if not span > 0:
+            break
+        top = float(np.max(v, where=v <= lo + span / gap, initial=lo))  # the rest's max?
+        bottom = float(np.min(v, where=v >= hi - span / gap, initial=hi))  # or its min?
+        if top > lo and _apart(v, top, hi, above=True, spread=top - lo, gap=gap):
+            hi = top
+        elif bottom < hi and _apart(v, bottom, lo, above=False, spread=hi - bottom, gap=gap):
+            lo = bottom
+        else:
+            break
+    return lo, hi
+
+
+def _apart(v, edge: float, end: float, *, above: bool, spread: float, gap: float) -> bool:
+    """Do the values beyond ``edge`` (above it, or below) start more than ``gap`` times
+    ``spread`` away from it, and are they one value (reaching ``end``) or few?"""
+    far = v > edge if above else v < edge
+    nearest = float(np.min(v, where=far, initial=end) if above else
+                    np.max(v, where=far, initial=end))
+    if not abs(nearest - edge) > gap * spread:
+        return False
+    return nearest == end or np.count_nonzero(far) <= OUTLIER_SHARE * v.size
+
+
+def _warn_outliers(vals, lo, hi, name) -> None:
+    """Warn when a few values squeeze the others into a sliver of [0, 1]."""
+    if vals.dtype == np.bool_ or vals.size < 2:
+        return
+    clo, chi = core_range(vals)
+    if (clo, chi) == (lo, hi):
+        return
+    far = (vals < clo) | (vals > chi)
+    shown = np.unique(vals[far])
+    text = ", ".join(f"{x:.7g}" for x in shown[:3]) + (", ..." if shown.size > 3 else "")
+    warnings.warn(
+        f"{name}: {int(far.sum())} voxels ({text}) lie far outside the other values "
+        f"({clo:.7g} .. {chi:.7g}), which they squeeze into {(chi - clo) / (hi - lo):.2g} "
+        f"of the normalized range; if they are fill values give value_range=({clo:.7g}, "
+        f"{chi:.7g}) (CLI: --value-range {clo:.7g},{chi:.7g}) or clip_percentile=",
+        stacklevel=4)
 
 
 def default_background(norm: np.ndarray) -> float:
