@@ -3,8 +3,10 @@ compress | decompress`` and ``pixorjax --version``.
 
 A thin layer: it parses arguments, calls the library and prints. All maths lives in the
 library modules. Bad input (malformed options, missing or unreadable files, unknown
-scenes, out-of-range values) ends with a one-line ``error:`` message on stderr and exit
-status 2, never a traceback. ``evaluate`` exits 1, with one ``error:`` line, when some
+scenes, out-of-range values, requests whose memory estimate (:mod:`pixorjax.limits`)
+exceeds what is free) ends with a one-line ``error:`` message on stderr and exit
+status 2, before any work or output, never a traceback; warnings print as one
+``warning:`` line. ``evaluate`` exits 1, with one ``error:`` line, when some
 methods failed; its report then holds the other methods' scores and the errors.
 
 Default transfer function (``render`` without ``--tf`` / ``--random-tf``): the ramp colours
@@ -19,13 +21,14 @@ import argparse
 import functools
 import math
 import sys
+import warnings
 from pathlib import Path
 
 import jax
 import numpy as np
 
 import pixorjax as pj
-from pixorjax import cluster
+from pixorjax import cluster, limits
 from pixorjax.bench import compile_timed, timed
 from pixorjax.renderer import cached_fn
 from pixorjax.scenes import DEFAULT_SCENE
@@ -74,7 +77,48 @@ def _size(text: str) -> tuple[int, int]:
     if len(wh) != 2 or min(wh) < 1:
         raise argparse.ArgumentTypeError(
             f"expected W,H (or N for N,N) as positive integers, got {text!r}")
+    _check(limits.image_rays, wh[0], wh[1], "")
     return wh[0], wh[1]
+
+
+def _check(fn, *args):
+    """``fn(*args)`` with its ValueError as an argparse error."""
+    try:
+        return fn(*args)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err).strip()) from None
+
+
+def _int_in(lo: int, hi: int, why: str = ""):
+    """An argparse type: an integer in [lo, hi]."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = None
+        if v is None or not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {hi}]{why}, got "
+                                             f"{text!r}")
+        return v
+
+    return parse
+
+
+_positive_int = _int_in(1, limits.INT32_MAX)
+_seed = _int_in(0, limits.MAX_SEED, " (32-bit seeds)")
+_groups = _int_in(1, limits.MAX_GROUPS)
+
+
+def _side(text: str, least: int = 1) -> int:
+    """An image side N (N x N rays)."""
+    n = _int_in(least, limits.INT32_MAX, "" if least == 1 else " (SSIM's 7x7 window)")(text)
+    _check(limits.image_rays, n, n, "")
+    return n
+
+
+def _eval_side(text: str) -> int:
+    return _side(text, limits.MIN_SSIM_SIDE)
 
 
 def _rgb(text: str) -> tuple[float, float, float]:
@@ -84,21 +128,11 @@ def _rgb(text: str) -> tuple[float, float, float]:
     return rgb[0], rgb[1], rgb[2]
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
-    return v
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+def _value_range(text: str) -> tuple[float, float]:
+    lo, hi = _numbers(text, 2, "LO,HI as two finite numbers (e.g. 0,255)")
+    if not lo < hi:
+        raise argparse.ArgumentTypeError(f"LO must be below HI, got {text!r}")
+    return lo, hi
 
 
 def _float_in(lo: float, hi: float, *, lo_open: bool, hi_open: bool, unit: str = ""):
@@ -124,6 +158,17 @@ _early_stop = _float_in(0.0, 1.0, lo_open=False, hi_open=True)
 _alpha_max = _float_in(0.0, 1.0, lo_open=True, hi_open=False)
 _unit_closed = _float_in(0.0, 1.0, lo_open=False, hi_open=False)
 _fov = _float_in(0.0, 180.0, lo_open=True, hi_open=True, unit=" degrees")
+_percentile = _float_in(0.0, 50.0, lo_open=False, hi_open=True)
+
+
+def _add_value_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--value-range", type=_value_range, default=None, metavar="LO,HI",
+                   help="file values mapped to [0, 1] (outside: clipped), instead of their "
+                        "min and max: for fill values or outliers (not for scenes)")
+    g.add_argument("--clip-percentile", type=_percentile, default=None, metavar="P",
+                   help="map the P-th to the (100 - P)-th percentile to [0, 1] (not for "
+                        "scenes)")
 
 
 def _add_camera_options(p: argparse.ArgumentParser) -> None:
@@ -137,7 +182,7 @@ def _add_camera_options(p: argparse.ArgumentParser) -> None:
                    help="sample spacing in voxel units (default 1)")
     p.add_argument("--early-stop", type=_early_stop, default=0.0, metavar="T",
                    help="stop a ray once its transmittance drops below T (default 0: exact)")
-    p.add_argument("--groups", type=_positive_int, default=None, metavar="M",
+    p.add_argument("--groups", type=_groups, default=None, metavar="M",
                    help="number of colour groups of the default palette (default: the "
                         "volume's suggested palette, else 9 quantile groups)")
 
@@ -155,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     tf_group = r.add_mutually_exclusive_group()
     tf_group.add_argument("--tf", metavar="TF.json", help="transfer function file (save_tf "
                           "format); it carries its own palette edges")
-    tf_group.add_argument("--random-tf", type=_int, metavar="SEED",
+    tf_group.add_argument("--random-tf", type=_seed, metavar="SEED",
                           help="random TF from jax.random.key(SEED) on the default palette")
     r.add_argument("--alpha-max", type=_alpha_max, default=RANDOM_ALPHA_MAX, metavar="A",
                    help=f"upper opacity bound of --random-tf (default {RANDOM_ALPHA_MAX})")
@@ -167,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_camera_options(r)
     r.add_argument("--background", type=_rgb, default=(0.0, 0.0, 0.0), metavar="R,G,B",
                    help="opaque colour behind the volume, values in [0, 1] (default 0,0,0)")
+    _add_value_options(r)
     r.add_argument("--out", required=True, metavar="IMAGE.png", help="output PNG (RGB)")
     r.add_argument("--save-tf", metavar="TF.json", help="also write the TF used as JSON")
     r.set_defaults(func=_cmd_render)
@@ -185,13 +231,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="number of random TFs (default 3)")
     d.add_argument("--size", type=_size, default=(256, 256), metavar="N",
                    help="image size: N (square) or W,H (default 256)")
-    d.add_argument("--seed", type=_int, default=0, help="PRNG seed of the TFs (default 0)")
+    d.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the TFs (default 0)")
     d.add_argument("--alpha-max", type=_alpha_max, default=RANDOM_ALPHA_MAX, metavar="A",
                    help=f"upper opacity bound of the random TFs (default {RANDOM_ALPHA_MAX})")
     _add_camera_options(d)
     from pixorjax.demo import DemoConfig
 
     dc = DemoConfig()
+    _add_value_options(d)
     d.add_argument("--model", metavar="DIR",
                    help="PixOrNet checkpoint or run folder (default: the shipped one if it "
                         "matches the scene, else train one)")
@@ -203,7 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"training budget when a model is trained (default {dc.train_seconds:g})")
     d.add_argument("--train-cases", type=_positive_int, default=dc.train_cases, metavar="N",
                    help=f"test cases when a model is trained (default {dc.train_cases})")
-    d.add_argument("--eval-size", type=_positive_int, default=dc.eval_size, metavar="N",
+    d.add_argument("--eval-size", type=_eval_side, default=dc.eval_size, metavar="N",
                    help=f"image side of the ray-classification view (default {dc.eval_size})")
     d.add_argument("--eval-tfs", type=_positive_int, default=dc.eval_tfs, metavar="T",
                    help=f"new random TFs scored there (default {dc.eval_tfs})")
@@ -219,7 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Print shape, dtype, value range, spacing, box, "
                                    "background, palette and samples per ray of VOLUME.")
     i.add_argument("volume", metavar="VOLUME", help="volume file or scene:NAME")
-    i.add_argument("--groups", type=_positive_int, default=None, metavar="M",
+    _add_value_options(i)
+    i.add_argument("--groups", type=_groups, default=None, metavar="M",
                    help="number of colour groups of the palette shown (default: suggested)")
     i.set_defaults(func=_cmd_info)
     _add_train_parser(sub)
@@ -279,6 +327,7 @@ def _add_evaluate_parser(sub) -> None:
                     "method against exact DVR (PSNR, SSIM) with side-by-side timings. "
                     "Without --model a model is trained first (CPU-budget defaults).")
     e.add_argument("volume", metavar="VOLUME", help="volume file or scene:NAME")
+    _add_value_options(e)
     e.add_argument("--model", metavar="DIR", action="append", default=None,
                    help="a run folder of 'pixorjax train' (or its checkpoint/ folder); "
                         "repeat it to give a PixOrNet and a metric model")
@@ -296,11 +345,11 @@ def _add_evaluate_parser(sub) -> None:
                    help="further ratios to sweep for the figures (e.g. 0.02,0.05,0.15,0.3)")
     e.add_argument("--tfs", type=_positive_int, default=ec.tfs,
                    help=f"random TFs scored (default {ec.tfs})")
-    e.add_argument("--size", type=_positive_int, default=ec.size, metavar="N",
+    e.add_argument("--size", type=_eval_side, default=ec.size, metavar="N",
                    help=f"image side (default {ec.size})")
     e.add_argument("--view", type=_view, default=ec.view, metavar="AZ,EL",
                    help="azimuth and elevation in degrees (default 30,20)")
-    e.add_argument("--seed", type=_int, default=ec.seed, help="PRNG seed (default 0)")
+    e.add_argument("--seed", type=_seed, default=ec.seed, help="PRNG seed (default 0)")
     e.add_argument("--spread", type=_unit_closed, default=ec.spread, metavar="S",
                    help="within-group opacity spread of the random TFs, in [0, 1] (1, the "
                         "default: the full range; 0: constant opacity per group)")
@@ -343,9 +392,10 @@ def _add_compress_parsers(sub) -> None:
     c.add_argument("--paper", action="store_true",
                    help="the paper's flattened streams only (no 2-D prediction)")
     g = c.add_argument_group("cluster rendering (with --model)")
+    _add_value_options(g)
     g.add_argument("--model", metavar="DIR",
                    help="a run folder of 'pixorjax train' for VOLUME")
-    g.add_argument("--size", type=_positive_int, default=cs.size, metavar="N",
+    g.add_argument("--size", type=_side, default=cs.size, metavar="N",
                    help=f"image side (default {cs.size})")
     g.add_argument("--ratio", type=_ratio, default=cs.ratio,
                    help=f"rays ray-cast / foreground rays (default {cs.ratio:g})")
@@ -353,13 +403,13 @@ def _add_compress_parsers(sub) -> None:
                    help="azimuth and elevation in degrees (default 30,20)")
     g.add_argument("--distance", type=_positive_float, default=cs.distance, metavar="D",
                    help=f"camera distance (default {cs.distance:g})")
-    g.add_argument("--tf-seed", type=_int, default=0, metavar="SEED",
+    g.add_argument("--tf-seed", type=_seed, default=0, metavar="SEED",
                    help="random TF from jax.random.key(SEED) (default 0)")
     g.add_argument("--alpha-max", type=_alpha_max, default=1.0, metavar="A",
                    help="upper opacity bound of the random TF (default 1)")
     g.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=cs.kmeans,
                    help=f"scikit-learn KMeans or MiniBatchKMeans (default {cs.kmeans})")
-    g.add_argument("--seed", type=_int, default=cs.seed, help="k-means seed (default 0)")
+    g.add_argument("--seed", type=_seed, default=cs.seed, help="k-means seed (default 0)")
     c.set_defaults(func=_cmd_compress)
     d = sub.add_parser("decompress", help="decode a PXJC file to an RGBA PNG",
                        description="Decode a file of 'pixorjax compress' to the 8-bit "
@@ -385,7 +435,8 @@ def _add_train_parser(sub) -> None:
                     "Writes run.json, patterns.npy, checkpoint/ and report.json into --out.")
     t.add_argument("volume", metavar="VOLUME", help="volume file or scene:NAME")
     t.add_argument("--out", required=True, metavar="DIR", help="run folder")
-    t.add_argument("--groups", type=_positive_int, default=None, metavar="M",
+    _add_value_options(t)
+    t.add_argument("--groups", type=_groups, default=None, metavar="M",
                    help="colour groups of the default palette (default: the volume's)")
     t.add_argument("--embedding", choices=("pixornet", "metric"), default="pixornet",
                    help="pixornet: the paper's PixOrNet+OpNet (default); metric: the learned "
@@ -403,7 +454,7 @@ def _add_train_parser(sub) -> None:
     g.add_argument("--views", type=_positive_int, default=None, metavar="V",
                    help=f"views over the sphere (default {pc.views}; with --embedding "
                         f"metric {pj.MetricConfig().views})")
-    g.add_argument("--size", type=_positive_int, default=pc.size, metavar="N",
+    g.add_argument("--size", type=_side, default=pc.size, metavar="N",
                    help=f"image side per view, one ray per pixel (default {pc.size})")
     g.add_argument("--step", type=_positive_float, default=pc.step, metavar="S",
                    help=f"sample spacing in voxel units (default {pc.step:g})")
@@ -435,12 +486,12 @@ def _add_train_parser(sub) -> None:
                    help=f"Adam learning rate of OpNet (default {tc.lr_opnet:g})")
     g.add_argument("--max-minutes", type=_positive_float, default=None, metavar="MIN",
                    help="stop after the epoch that passes this training time")
-    g.add_argument("--seed", type=_int, default=tc.seed, help=f"PRNG seed (default {tc.seed})")
+    g.add_argument("--seed", type=_seed, default=tc.seed, help=f"PRNG seed (default {tc.seed})")
     g = t.add_argument_group("evaluation")
     g.add_argument("--no-eval", action="store_true", help="skip the scoring after training")
     g.add_argument("--eval-tfs", type=_positive_int, default=qc.tfs, metavar="T",
                    help=f"random TFs per view for Table 3 (default {qc.tfs})")
-    g.add_argument("--eval-size", type=_positive_int, default=qc.size, metavar="N",
+    g.add_argument("--eval-size", type=_eval_side, default=qc.size, metavar="N",
                    help=f"image side for Table 3 (default {qc.size})")
     t.set_defaults(func=_cmd_train)
 
@@ -448,16 +499,33 @@ def _add_train_parser(sub) -> None:
 # --------------------------------------------------------------------------- helpers
 
 
-def _load_volume(source: str):
-    """``load_volume``; errors that do not name the source get it as a prefix."""
+def _load_volume(source: str, args=None):
+    """``load_volume`` with ``--value-range`` / ``--clip-percentile`` from ``args``; errors
+    that do not name the source get it as a prefix."""
+    kwargs = {k: getattr(args, k) for k in ("value_range", "clip_percentile")
+              if getattr(args, k, None) is not None}
     try:
-        return pj.load_volume(source)
+        return pj.load_volume(source, **kwargs)
     except FileNotFoundError:
         raise
     except ValueError as exc:
         if source in str(exc):
             raise
         raise ValueError(f"{source}: {exc}") from exc
+
+
+def _check_view(volume, side: int, step: float, groups: int, option: str, *,
+                alpha_bins: int = 1, views: int = 1) -> int:
+    """Samples per ray at ``step``; refuses (ValueError) a sampling pass of ``side`` x
+    ``side`` rays (``views`` of them, pooled as int8 patterns) that cannot fit."""
+    n = limits.samples_per_ray(volume, step, "--step")
+    rays = side * side
+    need = limits.sampling_bytes(rays, n) + rays * groups * alpha_bins * 8
+    if views > 1:
+        need += views * rays * n
+    limits.check_memory(need, f"{option} {side} ({rays} rays x {n} samples per ray"
+                        + (f", {views} views" if views > 1 else "") + ")", device=True)
+    return n
 
 
 def _default_tf(volume, groups):
@@ -499,7 +567,10 @@ def _cmd_render(args) -> int:
     _check_out_file(out, "--out")
     if args.save_tf:
         _check_out_file(Path(args.save_tf), "--save-tf")
-    volume = _load_volume(args.volume)
+    w, h = args.size
+    limits.check_memory(limits.render_bytes(w * h), f"--size {w},{h}", device=True)
+    volume = _load_volume(args.volume, args)
+    n = limits.samples_per_ray(volume, args.step, "--step")
     if args.tf:
         tf = pj.load_tf(args.tf)
         if args.groups is not None and args.groups != tf.num_groups:
@@ -510,6 +581,8 @@ def _cmd_render(args) -> int:
                           alpha_max=args.alpha_max)
     else:
         tf = _default_tf(volume, args.groups)
+    limits.check_memory(limits.render_bytes(w * h, tf.num_groups),
+                        f"--size {w},{h} with {tf.num_groups} groups", device=True)
     camera = pj.Camera.orbit(args.view[0], args.view[1], args.distance, fov=args.fov,
                              size=args.size, orthographic=args.ortho)
     cfg = pj.RenderConfig(step=args.step, early_stop=args.early_stop)
@@ -520,14 +593,13 @@ def _cmd_render(args) -> int:
     if args.save_tf:
         pj.save_tf(tf, args.save_tf)
         print(args.save_tf)
-    w, h = args.size
-    print(f"rendered {w}x{h}, {tf.num_groups} groups, n = {volume.max_samples(args.step)} "
+    print(f"rendered {w}x{h}, {tf.num_groups} groups, n = {n} "
           f"samples per ray in {render_s:.3f} s (compile {compile_s:.2f} s)")
     return 0
 
 
 def _cmd_info(args) -> int:
-    v = _load_volume(args.volume)
+    v = _load_volume(args.volume, args)
     z, y, x = v.data.shape
     data = np.asarray(v.data)
     palette = pj.default_palette(v, args.groups)
@@ -546,8 +618,11 @@ def _cmd_info(args) -> int:
     print(f"background:   {v.background:.4g} (normalized; below it = no sample)")
     print(f"palette:      {palette.num_groups} groups ({source}), edges "
           f"{_fmt(edges)}")
-    print(f"samples/ray:  {v.max_samples(1.0)} at step 1 (voxel size "
-          f"{v.voxel_size:.4g} world units)")
+    try:
+        n = str(v.max_samples(1.0))
+    except ValueError:  # extreme spacing: say so instead of failing
+        n = f"more than {limits.MAX_SAMPLES} (too many: render it with a larger --step)"
+    print(f"samples/ray:  {n} at step 1 (voxel size {v.voxel_size:.4g} world units)")
     return 0
 
 
@@ -564,8 +639,12 @@ def _cmd_demo(args) -> int:
     from pixorjax.safe_io import check_folder
 
     check_folder(args.out, "--out")
-    run_demo(cfg, args.out, volume=_load_volume(args.scene),
-             log=functools.partial(print, flush=True))
+    w, h = args.size
+    limits.check_memory(limits.render_bytes(w * h), f"--size {w},{h}", device=True)
+    volume = _load_volume(args.scene, args)
+    limits.samples_per_ray(volume, args.step, "--step")
+    _check_view(volume, args.eval_size, args.step, args.groups or 9, "--eval-size")
+    run_demo(cfg, args.out, volume=volume, log=functools.partial(print, flush=True))
     return 0
 
 
@@ -580,11 +659,14 @@ def _cmd_train(args) -> int:
     if args.embedding == "metric" and args.resume:
         raise ValueError("--resume: a metric embedding run cannot be resumed (give "
                          "--overwrite to train it again)")
-    volume = _load_volume(args.volume)
+    volume = _load_volume(args.volume, args)
     if args.embedding == "metric":
+        _check_view(volume, pj.MetricConfig().size, args.step, args.groups or 9, "size",
+                    views=args.views or pj.MetricConfig().views)
         return _train_metric(args, volume)
     patterns = PatternConfig(views=args.views or PatternConfig().views, size=args.size,
                              step=args.step, align=args.align)
+    _check_training(args, volume, patterns.views)
     cfg = train.TrainConfig(num_cases=args.num_cases, batch=args.batch, epochs=args.epochs,
                             patience=args.patience, lr_pixornet=args.lr_pixornet,
                             lr_opnet=args.lr_opnet, seed=args.seed,
@@ -615,6 +697,18 @@ def _cmd_train(args) -> int:
           f"{quality['psnr_min']:.2f}), SSIM median {quality['ssim_median']:.4f}")
     print(out / "report.json")
     return 0
+
+
+def _check_training(args, volume, views: int) -> None:
+    """Refuse, before anything is written, a run whose pattern collection, training
+    step or scoring cannot fit in memory."""
+    m = (args.groups or 9) * args.refine
+    n = _check_view(volume, args.size, args.step, m, "--size", views=views)
+    step_bytes = args.batch * n * (sum(args.widths) + m) * limits.ACTIVATION_BYTES
+    limits.check_memory(step_bytes + args.num_cases * 8,
+                        f"--batch {args.batch} ({n} samples per pattern)", device=True)
+    if not args.no_eval:
+        _check_view(volume, args.eval_size, args.step, m, "--eval-size")
 
 
 def _train_metric(args, volume) -> int:
@@ -675,23 +769,31 @@ def _cmd_evaluate(args) -> int:
 
     methods = args.methods
     needs = {kind for m in methods for kind in method(m).needs}
-    volume = _load_volume(args.volume)
+    volume = _load_volume(args.volume, args)
+
+    def check(step, palette):  # the view's sampling pass, before any work
+        _check_view(volume, args.size, step, palette.num_groups, "--size",
+                    alpha_bins=args.alpha_bins)
+
     if args.model:
         model, (palette, step, align) = _load_models(args.model, volume)
         missing = sorted(needs - set(model))
         if missing:
             raise ValueError(f"--methods needs a {' and a '.join(missing)} model: give its "
                              "run folder with --model")
+        check(step, palette)
     elif needs - {"pixornet"}:
         raise ValueError("--methods metric needs --model DIR (a run of 'pixorjax train "
                          "--embedding metric')")
     elif not needs:  # no method needs a model: nothing to train
         model, palette, step, align = None, pj.default_palette(volume), 1.0, "first"
+        check(step, palette)
     else:
+        patterns = PatternConfig()
+        check(patterns.step, pj.default_palette(volume))
         out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
         print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")
         cfg = train.TrainConfig(max_time_s=60.0 * args.max_minutes)
-        patterns = PatternConfig()
         model, _, _, palette = train.train_volume(volume, out, patterns=patterns, cfg=cfg,
                                                   refine=args.refine)
         step, align = patterns.step, patterns.align
@@ -737,16 +839,17 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 
 def _read_rgba(path: Path) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
+    """8-bit RGBA of an image to compress (:func:`pixorjax.image.read_rgba8`: size and
+    memory checked first, more than 8 bits per sample refused)."""
+    from pixorjax.image import read_rgba8
 
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
     try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGBA"))
-    except (UnidentifiedImageError, OSError) as exc:
-        raise ValueError(f"{path}: not a readable image ({exc}); to compress a volume's "
-                         f"cluster-rendered view give --model DIR") from None
+        return read_rgba8(path, per_pixel=limits.PIXEL_BYTES)
+    except ValueError as exc:
+        if "not a readable image" not in str(exc):
+            raise
+        raise ValueError(f"{exc}; to compress a volume's cluster-rendered view give "
+                         "--model DIR") from None
 
 
 def _cmd_compress(args) -> int:
@@ -758,8 +861,10 @@ def _cmd_compress(args) -> int:
     if args.model:
         from pixorjax import applications, train
 
-        volume = _load_volume(args.input)
+        volume = _load_volume(args.input, args)
         model, palette, step, align = train.load_run(Path(args.model), volume)
+        _check_view(volume, args.size, step, palette.num_groups, "--size")
+        limits.check_memory(args.size ** 2 * limits.PIXEL_BYTES, f"--size {args.size}")
         settings = applications.ClusterSettings(
             ratio=args.ratio, size=args.size, view=tuple(args.view), distance=args.distance,
             step=step, align=align, kmeans=args.kmeans, seed=args.seed)
@@ -816,6 +921,8 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help/--version (0) or a usage error (2)
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    shown = warnings.formatwarning
+    warnings.formatwarning = _format_warning
     try:
         return args.func(args)
     except (OSError, ValueError) as exc:  # FileNotFoundError, VolumeError, bad TF, ...
@@ -825,6 +932,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("pixorjax: interrupted", file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = shown
+
+
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    """A warning as one ``pixorjax: warning:`` line (no source line)."""
+    return f"pixorjax: warning: {' '.join(str(message).split())}\n"
 
 
 if __name__ == "__main__":

@@ -156,6 +156,19 @@ def test_flt_max_fill_value_does_not_blank_the_volume():
     assert data.max() == 1.0 and np.median(data) > 0.3  # the rest spans [0, 1]
 
 
+def test_render_with_a_fill_value_is_not_blank():
+    a = _ramp((8, 8, 8))
+    b = a.copy()
+    b[4, 4, 4] = FLT_MAX
+    clean = volume_from_array(a, background=0.1)
+    with pytest.warns(UserWarning, match="1 fill value"):
+        filled = volume_from_array(b, background=0.1)
+    tf = pj.make_tf(pj.default_palette(clean), alpha_range=[[0.0, 0.5]] * 9)
+    cam = pj.Camera.orbit(size=(8, 8))
+    alpha = [float(np.asarray(pj.render(v, cam, tf))[..., 3].sum()) for v in (clean, filled)]
+    assert alpha[0] > 1.0 and alpha[1] > 0.5 * alpha[0]  # was all black: alpha 0
+
+
 def test_outlier_is_named_and_value_range_or_percentile_fix_it(tmp_path):
     a = _ramp()
     a[0, 0, 0] = 1e20
