@@ -621,7 +621,7 @@ def _cmd_info(args) -> int:
     try:
         n = str(v.max_samples(1.0))
     except ValueError:  # extreme spacing: say so instead of failing
-        n = f"more than {limits.MAX_SAMPLES} (too many: render it with a larger --step)"
+        n = f"more than the {limits.MAX_SAMPLES} supported (give a larger --step)"
     print(f"samples/ray:  {n} at step 1 (voxel size {v.voxel_size:.4g} world units)")
     return 0
 
@@ -899,8 +899,13 @@ def _cmd_decompress(args) -> int:
     _check_out_file(out, "--out")
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such file")
+    data = src.read_bytes()
     try:
-        rgba = compress.to_rgba(*compress.decode_image(src.read_bytes()))
+        shape = compress.sizes(data)
+        h, w = shape["height"], shape["width"]
+        limits.image_rays(w, h, f"{src}: an image of")
+        limits.check_memory(w * h * limits.PIXEL_BYTES, f"{src} ({w}x{h} pixels)")
+        rgba = compress.to_rgba(*compress.decode_image(data))
     except compress.CodecError as exc:
         raise ValueError(f"{src}: {exc}") from None
     from pixorjax.safe_io import write_atomic

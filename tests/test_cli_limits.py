@@ -115,6 +115,19 @@ def test_compress_refusals(tmp_path, capsys, monkeypatch):
     assert "ok.png (10x8 pixels) needs about 10.6 kB" in _error(capsys)
 
 
+def test_decompress_too_large_for_memory(tmp_path, capsys, monkeypatch):
+    from pixorjax import compress
+
+    src, out = tmp_path / "a.pxjc", tmp_path / "a.png"
+    ids = np.zeros((8, 10), np.uint16)
+    src.write_bytes(compress.encode_image(ids, ids.astype(np.uint8), np.zeros((1, 3), np.uint8)))
+    monkeypatch.setattr(limits, "UNCHECKED_BYTES", 0)
+    monkeypatch.setattr(limits, "available_bytes", lambda device=False: 1000)
+    assert main(["decompress", str(src), "-o", str(out)]) == 2
+    assert "a.pxjc (10x8 pixels) needs about 10.2 kB" in _error(capsys)
+    assert not out.exists()
+
+
 def test_info_of_a_volume_with_a_fill_value_and_value_range(tmp_path, capsys):
     a = np.linspace(0, 100, 512, dtype=np.float32).reshape(8, 8, 8)
     a[3, 3, 3] = np.finfo(np.float32).max
@@ -131,3 +144,15 @@ def test_info_of_a_volume_with_a_fill_value_and_value_range(tmp_path, capsys):
 def test_warnings_print_as_one_line():
     line = cli._format_warning("a: 1 fill value\n  (|v| >= FLT_MAX)", UserWarning, "f", 1)
     assert line == "pixorjax: warning: a: 1 fill value (|v| >= FLT_MAX)\n"
+
+
+def test_extreme_spacing_is_described_and_refused_at_render(tmp_path, capsys):
+    import nrrd
+
+    path = tmp_path / "thin.nrrd"
+    nrrd.write(str(path), np.linspace(0, 1, 512).reshape(8, 8, 8), {"spacings": [1, 1, 1e-6]})
+    assert main(["info", str(path)]) == 0
+    assert "samples/ray:  more than the 1048576 supported" in capsys.readouterr().out
+    assert main(["render", str(path), "--out", str(tmp_path / "x.png")]) == 2
+    line = _error(capsys)
+    assert "--step 1 gives" in line and "spacing 1, 1, 1e-06" in line
