@@ -94,7 +94,8 @@ def run_volume(name: str, args, log) -> dict:
     if pix is not None:
         models["pixornet"], methods = pix, PIXORNET_METHODS + methods
     cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
-                              kmeans="minibatch", seed=args.seed, methods=methods, **MAIN)
+                              seed=args.seed, methods=methods,
+                              **pj.applications.kmeans_fields(args.kmeans), **MAIN)
     rep = pipeline.evaluate_view(models, volume, palette, cfg, families=FAMILIES,
                                  variants=VARIANTS, keep_worst=True,
                                  ratios=args.ratios if name in FIG4 else (), log=log)
@@ -271,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-minutes", type=float, default=3.0,
                     help="training budget of each learned metric embedding")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--kmeans", choices=pj.applications.KMEANS_CHOICES, default="minibatch",
+                    help="the k-means of every clustering (default minibatch, as the 256x256 "
+                         "tables; interactive: the Viewer's JAX k-means)")
     ap.add_argument("--sweep", choices=tuple(SWEEP), default="size",
                     help="sweep: which set of SWEEP")
     ap.add_argument("--metric", choices=tuple(METRIC_PRESETS), default="default",

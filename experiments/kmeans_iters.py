@@ -5,7 +5,8 @@ clustering seconds (second call, compiled) and the median PSNR over --tfs random
 Writes results/kmeans_iters_<volume>_<size>.json.
 
   .venv/bin/python experiments/kmeans_iters.py [--volumes scene:tooth,...] [--size 256]
-      [--iters 2,5,10,20,100] [--seed-batches 1,16,64]
+      [--iters 0,1,2,5,100] [--seed-batches 1,16,32,64]
+  .venv/bin/python experiments/kmeans_iters.py --report [results/kmeans_iters_*.json]
 
 Logic lives in pixorjax (baselines, cluster, kmeans); this file orchestrates.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 import sys
 import time
 from pathlib import Path
@@ -83,17 +85,42 @@ def _ints(ap, name: str, raw: str, low: int) -> tuple[int, ...]:
     return out
 
 
+def report(paths) -> str:
+    """The README table of the results JSON given: per row, seconds and median PSNR per
+    volume, and the difference to scikit-learn's KMeans."""
+    reps = [json.loads(Path(p).read_text()) for p in paths]
+    head = "| k-means | " + " | ".join(
+        f"{Path(r['volume']).name}: s, dB (vs KMeans)" for r in reps) + " |"
+    lines = [head, "|---" * (len(reps) + 1) + "|"]
+    for label in reps[0]["rows"]:
+        cells = []
+        for r in reps:
+            row, ref = r["rows"].get(label), r["rows"]["kmeans"]
+            if row is None:
+                cells.append("")
+                continue
+            p, q = np.median(row["psnr"]), np.median(ref["psnr"])
+            cells.append(f"{row['seconds']:.2f}, {p:.2f} ({p - q:+.2f})")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--volumes", default="scene:tooth,volpack_brainsmall_128x128x84_uint8.raw")
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--tfs", type=int, default=10)
     ap.add_argument("--iters", default="2,5,10,20,100")
+    ap.add_argument("--report", nargs="*", default=None,
+                    help="print the README table of these results JSON and exit")
     ap.add_argument("--seed-batches", default="1",
                     help="k-means++ centres per seeding round, comma-separated powers of 2")
     ce.add_root_options(ap)
     args = ap.parse_args(argv)
     ce.apply_root_options(args)
+    if args.report is not None:
+        print(report(args.report or sorted(ce.RESULTS.glob("kmeans_iters_*.json"))))
+        return
     args.iters = _ints(ap, "--iters", args.iters, 0)
     args.seed_batches = _ints(ap, "--seed-batches", args.seed_batches, 1)
     if any(b & (b - 1) for b in args.seed_batches):

@@ -35,10 +35,6 @@ from pixorjax.apps.path import camera_path  # noqa: E402
 from pixorjax.bench import machine_info  # noqa: E402
 
 MAIN = {"alpha_bins": 8, "rgb_neighbours": 4, "rgb_regression": True}  # embedding_eval's
-# KMEANS of METHOD:KMEANS: a k-means of pixorjax.cluster, or "interactive" (the JAX k-means
-# with ClusterSettings.interactive()'s iterations and seeding)
-KMEANS = {**{m: {"kmeans": m} for m in pj.cluster.METHODS},
-          "interactive": {"kmeans": "jax", **pj.applications.INTERACTIVE_KMEANS}}
 VIEWS = 8  # views along the orbit, 45 degrees apart, elevation 20
 WARMUP_AZIMUTH = 5.0  # a view off the path that compiles every function first
 
@@ -51,7 +47,7 @@ def _models(name: str, volume, method: str, runs: Path) -> dict | None:
 
 
 def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
-    settings = pj.ClusterSettings(ratio=args.ratio, **KMEANS[kmeans], **MAIN)
+    settings = pj.ClusterSettings(ratio=args.ratio, **pj.applications.kmeans_fields(kmeans), **MAIN)
     models = _models(name, volume, method, args.metric_runs)
     tfs = [pj.random_tf(k, palette) for k in jax.random.split(jax.random.key(args.seed), 20)]
     cam = functools.partial(pj.Camera.orbit, elevation=20.0, distance=3.5,
@@ -60,9 +56,17 @@ def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
     warm.view(cam(WARMUP_AZIMUTH))
     np.asarray(warm.render(tfs[0]))
     np.asarray(warm.exact(tfs[0]))
-    viewer = pj.Viewer(volume, models, palette=palette, method=method, settings=settings)
     path = [cam(30.0 + 45.0 * i) for i in range(VIEWS)]
-    return camera_path(viewer, path, tfs, args.changes, log=log)
+    runs = []
+    for i in range(args.passes):  # pass 1: every new shape bucket compiles on first use
+        if i:
+            log(f"  pass {i + 1}: the same path, a fresh viewer, everything compiled")
+        viewer = pj.Viewer(volume, models, palette=palette, method=method, settings=settings)
+        runs.append(camera_path(viewer, path, tfs, args.changes, log=log))
+    out = runs[0]
+    if len(runs) > 1:
+        out["compiled"] = runs[-1]
+    return out
 
 
 def plot(rep: dict, out: Path) -> None:
@@ -103,9 +107,10 @@ def parse(argv=None):
     args.methods = [m for m in args.methods.split(",") if m]
     for spec in args.methods:  # refused before any work
         method, _, kmeans = spec.partition(":")
-        if method not in pj.classifiers.names() or kmeans not in KMEANS:
+        choices = pj.applications.KMEANS_CHOICES
+        if method not in pj.classifiers.names() or kmeans not in choices:
             ap.error(f"--methods: {spec!r} is not METHOD:KMEANS (methods: "
-                     f"{', '.join(pj.classifiers.names())}; k-means: {', '.join(KMEANS)})")
+                     f"{', '.join(pj.classifiers.names())}; k-means: {', '.join(choices)})")
     if not args.changes or min(args.changes) < 1:
         ap.error("--changes: positive integers, comma-separated")
     return args
@@ -126,11 +131,13 @@ def main(argv=None) -> None:
             log(f"== {name}: {method}, k-means {kmeans}")
             try:
                 r = run_method(name, volume, palette, method, kmeans, args, log)
-                r["paths"] = {str(n): v for n, v in r["paths"].items()}
+                for x in (r, r.get("compiled", {})):
+                    if "paths" in x:
+                        x["paths"] = {str(n): v for n, v in x["paths"].items()}
             except Exception as err:  # recorded, not fatal
                 traceback.print_exc()
                 r = {"error": f"{type(err).__name__}: {err}"}
-            r["kmeans"] = KMEANS[kmeans]
+            r["kmeans"] = pj.applications.kmeans_fields(kmeans)
             rep["methods"][spec] = r
             ce._write(out.with_suffix(".json"), rep)
             for n, p in r.get("paths", {}).items():
@@ -139,27 +146,35 @@ def main(argv=None) -> None:
         plot(rep, out.with_suffix(".png"))
 
 
+def _row(volume: str, label: str, r: dict) -> str:
+    setup = [v["setup_s"] for v in r["views"]]
+    first = next(iter(r["paths"].values()))["first_image_s"]
+    ren = np.median([x for v in r["views"] for x in v["render_s"][1:]] or [np.nan])
+    ex = np.median([x for v in r["views"] for x in v["exact_s"]])
+    cells = [f"{r['paths'][str(n)]['speedup']:.2f}x, {r['paths'][str(n)]['mean_psnr']:.2f} dB"
+             if str(n) in r["paths"] else "" for n in (1, 10, 50)]
+    return (f"| {volume} | {label} | {np.mean(setup):.2f} ({np.mean(setup) / ex:.0f}) | "
+            f"{np.median(setup):.2f} ({np.median(setup) / ex:.0f}) | {first:.2f} | "
+            f"{1e3 * ren:.1f} / {1e3 * ex:.1f} | " + " | ".join(cells) + " |")
+
+
 def report(paths) -> str:
-    """The README table of every results/viewer JSON given."""
-    lines = ["| volume | method:k-means | setup per view (s) | first image after a move (s) | "
-             "render / exact frame (ms) | " + " | ".join(
-        f"{n} changes/view: speed-up, mean PSNR" for n in (1, 10, 50)) + " |",
-             "|---|---|---|---|---|---|---|---|"]
+    """The README table of every results/viewer JSON given (a method's second pass, with
+    everything compiled, on its own row)."""
+    lines = ["| volume | method:k-means | setup per view, mean (exact frames) | median "
+             "(frames) | first image after a move (s) | render / exact frame (ms) | "
+             + " | ".join(f"{n} changes/view: speed-up, mean PSNR" for n in (1, 10, 50)) + " |",
+             "|---" * 9 + "|"]
     for p in paths:
         rep = json.loads(Path(p).read_text())
+        name = Path(rep["volume"]).name
         for label, r in rep["methods"].items():
             if "paths" not in r:
-                lines.append(f"| {Path(rep['volume']).name} | {label} | {r.get('error')} |")
+                lines.append(f"| {name} | {label} | {r.get('error')} |")
                 continue
-            setup = np.mean([v["setup_s"] for v in r["views"]])
-            first = next(iter(r["paths"].values()))["first_image_s"]
-            ren = np.median([x for v in r["views"] for x in v["render_s"][1:]] or [np.nan])
-            ex = np.median([x for v in r["views"] for x in v["exact_s"]])
-            cells = [f"{r['paths'][str(n)]['speedup']:.2f}x, "
-                     f"{r['paths'][str(n)]['mean_psnr']:.2f} dB"
-                     if str(n) in r["paths"] else "" for n in (1, 10, 50)]
-            lines.append(f"| {Path(rep['volume']).name} | {label} | {setup:.2f} | {first:.2f} | "
-                         f"{1e3 * ren:.1f} / {1e3 * ex:.1f} | " + " | ".join(cells) + " |")
+            lines.append(_row(name, label, r))
+            if "compiled" in r:
+                lines.append(_row(name, f"{label}, 2nd pass", r["compiled"]))
     return "\n".join(lines)
 
 
@@ -170,10 +185,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--ratio", type=float, default=0.085)
     ap.add_argument("--changes", default="1,10,50")
     ap.add_argument("--methods", default="probe:minibatch,probe:interactive,metric:interactive",
-                    help="METHOD:KMEANS, comma-separated (KMEANS: kmeans, minibatch, jax)")
+                    help="METHOD:KMEANS, comma-separated (KMEANS: kmeans, minibatch, jax, "
+                         "interactive)")
     ap.add_argument("--metric-runs", type=Path, default=ROOT / "runs" / "stress",
                     help="run folders <volume>_metric of the learned embedding")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--passes", type=int, default=2, choices=(1, 2),
+                    help="2: the path again with a fresh viewer once everything compiled")
     ap.add_argument("--report", nargs="*", default=None,
                     help="print the table of these JSON files and exit")
     ce.add_root_options(ap)

@@ -39,6 +39,18 @@ from pixorjax.tf import Palette, TransferFunction, check_tf, group_tf
 # experiments/kmeans_iters.py (README, "The interactive loop"): one Lloyd iteration after
 # a seeding of 16 centres per round
 INTERACTIVE_KMEANS = {"kmeans_iter": 1, "kmeans_seed_batch": 16}
+KMEANS_CHOICES = (*cluster.METHODS, "interactive")
+
+
+def kmeans_fields(choice: str) -> dict:
+    """The ClusterSettings / EvalConfig k-means fields of a choice of KMEANS_CHOICES: a
+    method of :data:`pixorjax.cluster.METHODS` with its defaults, or "interactive" (the
+    JAX k-means as the Viewer runs it)."""
+    if choice == "interactive":
+        return {"kmeans": "jax", **INTERACTIVE_KMEANS}
+    if choice not in cluster.METHODS:
+        raise ValueError(f"kmeans must be one of {KMEANS_CHOICES}, got {choice!r}")
+    return {"kmeans": choice}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,7 +113,7 @@ class ClusterSettings:
         at a fraction of its time) and the main rendering settings (value-binned Eq. 4,
         4 interpolating representatives with the ridge correction); ``overrides`` are
         fields."""
-        return cls(**{"kmeans": "jax", **INTERACTIVE_KMEANS, "alpha_bins": 8,
+        return cls(**{**kmeans_fields("interactive"), "alpha_bins": 8,
                       "rgb_neighbours": 4, "rgb_regression": True, **overrides})
 
     def camera(self) -> Camera:

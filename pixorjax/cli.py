@@ -29,6 +29,7 @@ import numpy as np
 
 import pixorjax as pj
 from pixorjax import cluster, limits
+from pixorjax.applications import INTERACTIVE_KMEANS
 from pixorjax.bench import compile_timed, timed
 from pixorjax.renderer import cached_fn
 from pixorjax.scenes import DEFAULT_SCENE
@@ -108,6 +109,13 @@ def _int_in(lo: int, hi: int, why: str = ""):
 _positive_int = _int_in(1, limits.INT32_MAX)
 _seed = _int_in(0, limits.MAX_SEED, " (32-bit seeds)")
 _groups = _int_in(1, limits.MAX_GROUPS)
+
+
+def _seed_batch(text: str) -> int:
+    v = _int_in(1, 4096)(text)
+    if v & (v - 1):
+        raise argparse.ArgumentTypeError(f"must be a power of two, got {text!r}")
+    return v
 
 
 def _side(text: str, least: int = 1) -> int:
@@ -359,6 +367,14 @@ def _add_evaluate_parser(sub) -> None:
     e.add_argument("--kmeans", choices=cluster.METHODS, default=ec.kmeans,
                    help="scikit-learn KMeans or MiniBatchKMeans, or the JAX k-means of "
                         "pixorjax.kmeans (default kmeans)")
+    e.add_argument("--kmeans-iter", type=_int_in(0, 10_000), default=ec.kmeans_iter,
+                   metavar="N", help="--kmeans jax: Lloyd iterations at most (0: the seeds "
+                   f"are the centres; default {ec.kmeans_iter}; the Viewer uses "
+                   f"{INTERACTIVE_KMEANS['kmeans_iter']})")
+    e.add_argument("--kmeans-seed-batch", type=_seed_batch, default=ec.kmeans_seed_batch,
+                   metavar="B", help="--kmeans jax: k-means++ centres drawn per seeding round, "
+                   f"a power of two (default {ec.kmeans_seed_batch}: classic k-means++; the "
+                   f"Viewer uses {INTERACTIVE_KMEANS['kmeans_seed_batch']})")
     e.add_argument("--methods", type=_methods, default=ec.methods, metavar="A,B,...",
                    help=f"methods to run (default {','.join(ec.methods)}; registered: "
                         f"{','.join(method_names())})")
@@ -799,6 +815,8 @@ def _cmd_evaluate(args) -> int:
         step, align = patterns.step, patterns.align
     ecfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
                                view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
+                               kmeans_iter=args.kmeans_iter,
+                               kmeans_seed_batch=args.kmeans_seed_batch,
                                methods=methods, step=step, align=align, spread=args.spread,
                                fit_views=args.fit_views, alpha_bins=args.alpha_bins)
     write = None
