@@ -84,6 +84,23 @@ def add_root_options(ap: argparse.ArgumentParser) -> None:
                     help=f"folder of the real volumes (default {VOLUMES})")
 
 
+def add_report_option(ap) -> None:
+    ap.add_argument("--report", nargs="*", default=None, metavar="JSON",
+                    help="print the README table of these results JSON (default: all of "
+                         "this script's) and exit")
+
+
+def int_list(ap, name: str, raw: str, low: int) -> tuple[int, ...]:
+    """``raw`` ("1,2,3") as integers >= ``low``; ``ap.error`` naming ``name`` otherwise."""
+    try:
+        out = tuple(int(i) for i in raw.split(",") if i)
+    except ValueError:
+        out = ()
+    if not out or min(out) < low:
+        ap.error(f"{name}: integers >= {low}, comma-separated, got {raw!r}")
+    return out
+
+
 def apply_root_options(args) -> None:
     global RUNS, RESULTS, VOLUMES
     RUNS = args.runs or RUNS

@@ -75,16 +75,6 @@ def run(name, args, log) -> dict:
     return out
 
 
-def _ints(ap, name: str, raw: str, low: int) -> tuple[int, ...]:
-    try:
-        out = tuple(int(i) for i in raw.split(",") if i)
-    except ValueError:
-        out = ()
-    if not out or min(out) < low:
-        ap.error(f"{name}: integers >= {low}, comma-separated, got {raw!r}")
-    return out
-
-
 def report(paths) -> str:
     """The README table of the results JSON given: per row, seconds and median PSNR per
     volume, and the difference to scikit-learn's KMeans."""
@@ -111,8 +101,7 @@ def main(argv=None) -> None:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--tfs", type=int, default=10)
     ap.add_argument("--iters", default="2,5,10,20,100")
-    ap.add_argument("--report", nargs="*", default=None,
-                    help="print the README table of these results JSON and exit")
+    ce.add_report_option(ap)
     ap.add_argument("--seed-batches", default="1",
                     help="k-means++ centres per seeding round, comma-separated powers of 2")
     ce.add_root_options(ap)
@@ -121,8 +110,8 @@ def main(argv=None) -> None:
     if args.report is not None:
         print(report(args.report or sorted(ce.RESULTS.glob("kmeans_iters_*.json"))))
         return
-    args.iters = _ints(ap, "--iters", args.iters, 0)
-    args.seed_batches = _ints(ap, "--seed-batches", args.seed_batches, 1)
+    args.iters = ce.int_list(ap, "--iters", args.iters, 0)
+    args.seed_batches = ce.int_list(ap, "--seed-batches", args.seed_batches, 1)
     if any(b & (b - 1) for b in args.seed_batches):
         ap.error(f"--seed-batches: powers of 2, got {args.seed_batches}")
     log = functools.partial(print, flush=True)

@@ -27,13 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pixorjax.cluster import Clustering, nearest_members
-from pixorjax.renderer import (
-    ForegroundSamples,
-    RenderConfig,
-    cached_fn,
-    make_contributions_fn,
-    pad_foreground,
-)
+from pixorjax.renderer import ForegroundSamples, RenderConfig, contributions_under
 from pixorjax.tf import Palette, group_ids, random_tf
 
 
@@ -65,33 +59,13 @@ def probe_tfs(key: jax.Array, palette: Palette, count: int, *, alpha_max: float 
     return [random_tf(k, palette, alpha_max=alpha_max) for k in jax.random.split(key, count)]
 
 
-def make_probe_features_fn(cfg: RenderConfig):
-    """``fn(values [F, L], tfs) -> float32 [F, T * (m + 1)]``, jitted: each ray's Eq. 2
-    contributions and transmittance under each of the T probe TFs (``tfs``: one
-    TransferFunction whose arrays carry a leading axis T), TF by TF."""
-    contributions = make_contributions_fn(cfg)
-
-    def fn(values, tfs):
-        def one(tf):
-            contrib, trans, _ = contributions(values, tf)
-            return jnp.concatenate([contrib, trans[:, None]], axis=1)
-
-        out = jax.lax.map(one, tfs)  # [T, F, m + 1]
-        return jnp.moveaxis(out, 0, 1).reshape(values.shape[0], -1)
-
-    return jax.jit(fn)
-
-
 def probe_features(fg: ForegroundSamples, tfs, cfg: RenderConfig | None = None
                    ) -> np.ndarray:
     """Exact group contributions and 1 - alpha_acc of each ray under each probe TF,
-    float32 [F, len(tfs) * (m + 1)] (TF-major). One jitted call on rows padded to
-    buckets (:func:`~pixorjax.renderer.pad_foreground`), so new views reuse it."""
-    stacked = jax.tree.map(lambda *a: jnp.stack(a), *tfs)
-    f = int(fg.values.shape[0])
-    out = cached_fn(make_probe_features_fn, cfg or RenderConfig())(
-        pad_foreground(fg).values, stacked)
-    return np.asarray(out)[:f]
+    float32 [F, len(tfs) * (m + 1)] (TF-major; one jitted call,
+    :func:`~pixorjax.renderer.contributions_under`)."""
+    out = contributions_under(fg.values, tfs, cfg)
+    return out.reshape(out.shape[0], -1)
 
 
 def pca_reduce(features, dims: int, *, seed: int = 0) -> np.ndarray:

@@ -182,7 +182,8 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     w = np.ones(x.shape[0]) if weights is None else np.asarray(weights, np.float64)
     if w.shape != (x.shape[0],) or not np.all(np.isfinite(w)) or w.min() <= 0:
         raise ValueError(f"weights must be positive and finite, one per row ({x.shape[0]})")
-    uniq, inverse = np.unique(x, axis=0, return_inverse=True)
+    uniq, inverse = _unique_rows(x) if method == "jax" else np.unique(
+        x, axis=0, return_inverse=True)  # (scikit-learn's row order kept: results reproduce)
     inverse = inverse.reshape(-1)
     weight = np.bincount(inverse, weights=w)
     k = min(num_clusters, uniq.shape[0])
@@ -220,6 +221,16 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
 
 
 PROGRESS_ITERATIONS = 10  # Lloyd iterations between progress reports
+
+
+def _unique_rows(x):
+    """(distinct rows of float32 ``x`` [F, D] in byte order, index of each row's, [F]):
+    ``np.unique(x, axis=0)`` up to the order of the rows, 4-5x faster (one sort of
+    D*4-byte keys). -0.0 is made 0.0 first so that equal rows have equal bytes."""
+    x = np.ascontiguousarray(x + np.float32(0.0))
+    keys = x.view(np.dtype((np.void, x.dtype.itemsize * x.shape[1]))).reshape(-1)
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    return x[first], inverse.reshape(-1)
 
 
 def _jax_kmeans(x, weight, k, seed, n_init, progress, cfg: KMeansConfig):
@@ -410,6 +421,9 @@ class ClusterView:
       alpha_bins: static, equal value bins per colour group of Eq. 4 (1: the paper's).
       interp: how members' RGB follow from the representatives' (:class:`Interpolation`);
         None: every member takes its representative's RGB (the paper's Algorithm 1).
+      order: int32, row of cluster j's representative in ``representatives``, [k]
+        (:func:`cluster_view` sorts them by length, so that each chunk of the
+        re-render stops at its own longest ray); None: row j.
     """
 
     representatives: ForegroundSamples
@@ -420,6 +434,7 @@ class ClusterView:
     max_samples: int = struct.field(pytree_node=False, default=0)
     alpha_bins: int = struct.field(pytree_node=False, default=1)
     interp: Interpolation | None = None
+    order: jnp.ndarray | None = None
 
 
 def bin_counts(values, edges, alpha_bins: int = 1):
@@ -461,9 +476,13 @@ def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_sampl
     if alpha_bins < 1:
         raise ValueError(f"alpha_bins must be >= 1, got {alpha_bins}")
     rep = np.asarray(clustering.representative)
+    length = np.asarray(fg.length)
+    by_length = np.argsort(length[rep], kind="stable")  # representatives, shortest first
+    order = np.empty(rep.size, np.int32)
+    order[by_length] = np.arange(rep.size, dtype=np.int32)
+    rep = rep[by_length]
     # host-side gathers and slices: eager device ops would compile for every view's shape
-    reps = ForegroundSamples(values=np.asarray(fg.values)[rep],
-                             length=np.asarray(fg.length)[rep],
+    reps = ForegroundSamples(values=np.asarray(fg.values)[rep], length=length[rep],
                              index=np.arange(rep.size, dtype=np.int32), num_rays=int(rep.size))
     f = int(fg.values.shape[0])
     counts = np.asarray(_bin_counts_fn(alpha_bins)(pad_foreground(fg).values,
@@ -471,7 +490,7 @@ def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_sampl
     return ClusterView(representatives=reps, labels=clustering.labels,
                        counts=counts, index=fg.index,
                        num_rays=fg.num_rays, max_samples=max_samples, alpha_bins=alpha_bins,
-                       interp=interp)
+                       interp=interp, order=order)
 
 
 def _pad_rows(x, rows: int, value=0):
@@ -504,9 +523,16 @@ def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 2
             delta=None if interp.delta is None else _pad_rows(interp.delta, fp),
             solve=None if interp.solve is None else
             np.pad(np.asarray(interp.solve), ((0, 0), (0, kp - k))))
-    return view.replace(representatives=reps, labels=_pad_rows(view.labels, fp),
+    order = None if view.order is None else np.concatenate(
+        [np.asarray(view.order, np.int32), np.arange(k, kp, dtype=np.int32)])
+    return view.replace(representatives=reps, labels=_pad_rows(view.labels, fp), order=order,
                         counts=_pad_rows(view.counts, fp),
                         index=_pad_rows(view.index, fp, view.num_rays), interp=interp)
+
+
+# representatives per chunk of the re-render: experiments/rep_chunks.py (README, "The
+# interactive loop")
+REP_CHUNK = 512
 
 
 @dataclasses.dataclass(frozen=True)
@@ -517,10 +543,13 @@ class ClusterRenderConfig:
       render: settings of the exact compositing of the representatives.
       alpha_mode: the per-group alpha of Eq. 4 (:func:`pixorjax.tf.group_mean_alpha`):
         "midrange" (the paper) or "mean".
+      rep_chunk: representatives composited per chunk (each chunk stops at its longest
+        ray; the representatives are sorted by length).
     """
 
     render: RenderConfig = RenderConfig()
     alpha_mode: str = "midrange"
+    rep_chunk: int = REP_CHUNK
 
 
 def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
@@ -532,10 +561,12 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
     ``alpha(view, tf) -> float32 [F]`` (Eq. 4 with each ray's own counts), so that the
     alpha update can be timed on its own (paper Table 4).
     """
-    recomposite = make_recomposite_fn(cfg.render)
+    recomposite = make_recomposite_fn(dataclasses.replace(cfg.render, chunk=cfg.rep_chunk))
 
     def rgb(view: ClusterView, tf: TransferFunction):
         rep_rgb = recomposite(view.representatives, tf)[:, :3]
+        if view.order is not None:
+            rep_rgb = rep_rgb[view.order]
         if view.interp is None:
             return rep_rgb[view.labels]
         return interpolate_rgb(view.interp, rep_rgb)

@@ -325,6 +325,36 @@ def make_contributions_fn(cfg: RenderConfig = RenderConfig()):
     return jax.jit(fn)
 
 
+def make_multi_contributions_fn(cfg: RenderConfig = RenderConfig()):
+    """Eq. 2 terms under many TFs at once: ``fn(values [R, L], tfs) -> float32
+    [R, T, m + 1]`` (each TF's group contributions, then the transmittance), jitted;
+    ``tfs`` is one TransferFunction whose arrays carry a leading axis T."""
+    contributions = make_contributions_fn(cfg)
+
+    def fn(values, tfs: TransferFunction):
+        def one(tf):
+            contrib, trans, _ = contributions(values, tf)
+            return jnp.concatenate([contrib, trans[:, None]], axis=1)
+
+        return jnp.moveaxis(jax.lax.map(one, tfs), 0, 1)
+
+    return jax.jit(fn)
+
+
+def contributions_under(values, tfs, cfg: RenderConfig | None = None) -> np.ndarray:
+    """float32, every ray's Eq. 2 contributions and transmittance under each TF of the
+    list ``tfs``, [R, T, m + 1], from samples ``values`` [R, L]: one jitted call on rows
+    and samples padded to geometric buckets (on the host), so that new views reuse the
+    compilation."""
+    v = np.asarray(values, np.float32)
+    r, width = v.shape
+    v = np.pad(v, ((0, geometric(r) - r), (0, geometric(width) - width)),
+               constant_values=R.PAD)
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *tfs)
+    return np.asarray(cached_fn(make_multi_contributions_fn, cfg or RenderConfig())(
+        v, stacked))[:r]
+
+
 # --------------------------------------------------------------------------- convenience
 
 @functools.lru_cache(maxsize=32)

@@ -311,9 +311,10 @@ def partial_cluster_view(clustered, scale: int) -> PartialClusterView:
     rows = rows[low]
     covered, local = np.unique(np.asarray(view.labels)[rows], return_inverse=True)
     reps = view.representatives
-    length = np.asarray(reps.length)[covered]
+    at = covered if view.order is None else np.asarray(view.order)[covered]  # their rows
+    length = np.asarray(reps.length)[at]
     keep_w = max(1, int(length.max())) if covered.size else 1
-    sub = ForegroundSamples(values=jnp.asarray(np.asarray(reps.values)[covered, :keep_w]),
+    sub = ForegroundSamples(values=jnp.asarray(np.asarray(reps.values)[at, :keep_w]),
                             length=jnp.asarray(length, jnp.int32),
                             index=jnp.arange(covered.size, dtype=jnp.int32),
                             num_rays=int(covered.size))

@@ -229,3 +229,43 @@ def test_bin_counts_brute_force(view, bins):
                 want[r, j - 1] += 1
     np.testing.assert_array_equal(got, want)
     assert got.dtype == np.int32
+
+
+def test_unique_rows_equals_numpy_up_to_order():
+    rng = np.random.default_rng(4)
+    x = rng.integers(0, 3, size=(500, 4)).astype(np.float32)
+    x[0] = -0.0 * x[1]  # -0.0 and 0.0 are the same value
+    x[1] = 0.0 * x[1]
+    uniq, inverse = cluster._unique_rows(x)
+    want = np.unique(x, axis=0)
+    assert uniq.shape == want.shape
+    assert {tuple(r) for r in uniq} == {tuple(r) for r in want}
+    np.testing.assert_array_equal(uniq[inverse], x)
+
+
+@pytest.mark.parametrize("rep_chunk", [8, 64, 8192])
+def test_each_member_takes_its_own_representatives_rgb_in_any_chunking(view, rep_chunk):
+    """The representatives are composited sorted by length in chunks of rep_chunk; every
+    member still gets the exact RGB of its own cluster's representative (clusters whose
+    representatives are far from length order, so a wrong row would show)."""
+    vol, pal, cam, fg = view
+    f = fg.values.shape[0]
+    rng = np.random.default_rng(5)
+    k = max(2, f // 3)
+    labels = np.concatenate([np.arange(k), rng.integers(0, k, f - k)])
+    rng.shuffle(labels)
+    rep = np.array([rng.choice(np.flatnonzero(labels == j)) for j in range(k)])
+    c = cluster.Clustering(labels=labels.astype(np.int32), representative=rep.astype(np.int32),
+                           centers=np.zeros((k, 1), np.float32))
+    cv = cluster.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
+    lengths = np.asarray(cv.representatives.length)
+    assert np.all(np.diff(lengths) >= 0)  # sorted, shortest first
+    assert not np.array_equal(np.asarray(cv.order), np.arange(k))  # really permuted
+    tf = pj.random_tf(jax.random.key(4), pal)
+    fns = cluster.make_cluster_render_fns(cluster.ClusterRenderConfig(rep_chunk=rep_chunk))
+    got = np.asarray(fns[1](cv, tf))  # rgb [F, 3]
+    exact = np.asarray(pj.make_recomposite_fn()(fg, tf))[np.asarray(fg.index), :3]
+    want = exact[np.asarray(c.representative)[np.asarray(c.labels)]]
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    padded = fns[0](cluster.pad_view(cv, rays_step=16, clusters_step=16), tf)
+    np.testing.assert_allclose(np.asarray(padded), np.asarray(fns[0](cv, tf)), atol=1e-6)

@@ -14,17 +14,34 @@ from pixorjax import cluster
 from pixorjax import kmeans as K
 
 
-@pytest.mark.parametrize("seed,seed_batch", [(0, 1), (1, 1), (0, 2), (1, 2)])
-def test_same_partition_and_inertia_as_scikit_learn_on_blobs(seed, seed_batch):
+@pytest.mark.parametrize("seed", [0, 1])
+def test_same_partition_and_inertia_as_scikit_learn_on_blobs(seed):
     x, truth = make_blobs(1500, centers=9, n_features=4, cluster_std=0.4, random_state=seed)
     x = x.astype(np.float32)
-    ours = cluster.cluster_rays(x, 9, method="jax", seed=seed, n_init=3, seed_batch=seed_batch)
+    ours = cluster.cluster_rays(x, 9, method="jax", seed=seed, n_init=3)
     ref = KMeans(9, n_init=3, random_state=seed).fit(x)
     lab = np.asarray(ours.labels)
     assert adjusted_rand_score(ref.labels_, lab) == 1.0  # the same partition, relabelled
     assert adjusted_rand_score(truth, lab) == 1.0
     inertia = np.sum((x - np.asarray(ours.centers)[lab]) ** 2)
     assert inertia == pytest.approx(ref.inertia_, rel=0.01)
+
+
+@pytest.mark.parametrize("seed_batch", [4, 8])
+def test_seeding_in_rounds_matches_scikit_learn_on_continuous_data(seed_batch):
+    """On data without separated blobs (ray features are such), k-means++ in rounds ends
+    at scikit-learn's inertia. (On well-separated blobs it can miss a blob that
+    one-at-a-time k-means++ finds: two draws of a round may land in one blob.)"""
+    rng = np.random.default_rng(0)
+    x = (rng.normal(size=(4000, 8)) * np.linspace(1, 0.2, 8)).astype(np.float32)
+    ref = KMeans(64, n_init=1, random_state=0).fit(x).inertia_
+
+    def inertia(**kw):
+        c = cluster.cluster_rays(x, 64, method="jax", seed=0, seed_batch=seed_batch, **kw)
+        return np.sum((x - np.asarray(c.centers)[np.asarray(c.labels)]) ** 2)
+
+    assert inertia() == pytest.approx(ref, rel=0.03)
+    assert ref < inertia(max_iter=1) < 1.25 * ref  # one Lloyd step: close, not converged
 
 
 def test_a_lloyd_step_against_numpy_with_an_empty_cluster():

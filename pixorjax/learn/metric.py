@@ -42,6 +42,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from pixorjax.buckets import geometric
 from pixorjax.camera import Camera, sphere_views
 from pixorjax.dvr import PAD
 from pixorjax.learn.objectives import DECODER_OBJECTIVES, OBJECTIVES
@@ -49,8 +50,8 @@ from pixorjax.renderer import (
     ForegroundSamples,
     RenderConfig,
     cached_fn,
+    contributions_under,
     foreground,
-    make_contributions_fn,
     make_sample_fn,
 )
 from pixorjax.tf import Palette, TransferFunction, bin_mean_alpha, family_tf
@@ -177,15 +178,11 @@ def rgb_features(values, tfs, cfg: RenderConfig | None = None) -> np.ndarray:
     """The weighted contributions of each ray under each TF (module docstring), float32
     [R, len(tfs) * (m + 1)]: squared distances are the mean over the TFs of the
     expected squared RGB difference under random colours."""
-    fn = cached_fn(make_contributions_fn, cfg or RenderConfig())
+    out = np.array(contributions_under(values, tfs, cfg))  # [R, T, m + 1], writable
     scale = 1.0 / math.sqrt(len(tfs))
-    parts = []
-    for tf in tfs:
-        contrib, trans, _ = fn(values, tf)
-        c = np.asarray(contrib, np.float32)
-        a = 1.0 - np.asarray(trans, np.float32)
-        parts += [0.5 * scale * c, (math.sqrt(0.75) * scale * a)[:, None]]
-    return np.concatenate(parts, axis=1)
+    out[..., :-1] *= 0.5 * scale
+    out[..., -1] = math.sqrt(0.75) * scale * (1.0 - out[..., -1])
+    return out.reshape(out.shape[0], -1)
 
 
 def draw_tfs(key: jax.Array, palette: Palette, count: int, gaussian_fraction: float,
@@ -314,7 +311,9 @@ class MetricNet(nnx.Module):
     def embed(self, fg: ForegroundSamples, rcfg: RenderConfig | None = None) -> np.ndarray:
         """float32, the latent of every foreground ray, [F, latent]."""
         desc = self.descriptor(fg.values, rcfg)
-        return np.asarray(_apply(self, jnp.asarray(desc)))
+        f = desc.shape[0]  # rows padded to a bucket: a new view reuses the compilation
+        desc = np.pad(desc, ((0, geometric(f) - f), (0, 0)))
+        return np.asarray(_apply(self, jnp.asarray(desc)))[:f]
 
 
 @nnx.jit

@@ -1,0 +1,128 @@
+"""Issue 19: our renderer against the CPU ray caster a Python user already has, on the
+same image. For each volume and size, in one run, round-robin: our exact DVR, our DVR with
+early ray termination at 1e-2, our cluster re-render (Algorithm 1 at 8.5%, the Viewer's
+settings, `probe` features), and VTK's vtkFixedPointVolumeRayCastMapper with the same TF
+(tabulated at 4096 values), camera and sample distance (pixorjax.apps.vtk_peer). The
+PSNR between our exact image and VTK's is the check that both render the same thing.
+Writes results/bench_vtk.json (a list `runs`, one entry per volume and size).
+
+  pip install -e '.[bench]'     # VTK
+  .venv/bin/python experiments/bench_vtk.py [--volumes A,B] [--sizes 256,512]
+  .venv/bin/python experiments/bench_vtk.py --report [results/bench_vtk.json]
+
+Logic lives in pixorjax (apps.vtk_peer, apps.viewer, renderer, bench); this file
+orchestrates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT))
+
+import cluster_eval as ce  # noqa: E402
+
+import pixorjax as pj  # noqa: E402
+from pixorjax.apps import vtk_peer  # noqa: E402
+from pixorjax.bench import machine_info, peak_rss_mb, time_round_robin  # noqa: E402
+from pixorjax.renderer import cached_fn  # noqa: E402
+
+VOLUMES = "vispy_mri_head_256x256x256_uint8.raw,volpack_brainsmall_128x128x84_uint8.raw"
+CAMERA = {"azimuth": 30.0, "elevation": 20.0, "distance": 4.0, "fov": 35.0}  # the issue's
+EARLY_STOP = 1e-2
+
+
+def run(name: str, size: int, args, log) -> dict:
+    vol = pj.load_volume(ce._spec(name))
+    pal = pj.default_palette(vol)
+    tf = pj.random_tf(jax.random.key(0), pal, alpha_max=0.3)
+    cam = pj.Camera.orbit(size=(size, size), **CAMERA)
+    exact = cached_fn(pj.make_render_fn, pj.RenderConfig())
+    ert = cached_fn(pj.make_render_fn, pj.RenderConfig(early_stop=EARLY_STOP))
+    viewer = pj.Viewer(vol, palette=pal, method="probe",
+                       settings=pj.ClusterSettings.interactive(distance=CAMERA["distance"]))
+    viewer.view(cam)
+    peer = vtk_peer.VTKRayCaster(vol, (size, size), threads=args.vtk_threads)
+    peer.set_tf(tf)
+    peer.set_camera(cam)
+    calls = {"exact": (exact, (vol, cam, tf)), "ert": (ert, (vol, cam, tf)),
+             "cluster": (viewer.render, (tf,)), "vtk": (peer.render, ())}
+    rounds = [time_round_robin(calls, repeats=args.repeats) for _ in range(args.rounds)]
+    ours = np.asarray(exact(vol, cam, tf))
+    peer.render()
+    theirs = peer.image()
+    out = {"volume": vol.name, "size": size, "rays_cast_cluster": viewer.current.num_clusters,
+           **{f"{k}_s": float(np.median([r[k] for r in rounds])) for k in calls},
+           "rounds": rounds,
+           "psnr_vs_vtk": pj.psnr(ours[..., :3], theirs),
+           "psnr_ert_vs_exact": pj.psnr(ours, np.asarray(ert(vol, cam, tf))),
+           "mean_alpha": float(ours[..., 3].mean()), "peak_rss_mb": peak_rss_mb()}
+    log(f"  {Path(vol.name).name} {size}: exact {out['exact_s']:.3f} s, ERT {out['ert_s']:.3f}"
+        f" s, cluster {out['cluster_s']:.4f} s, VTK {out['vtk_s']:.3f} s; "
+        f"PSNR vs VTK {out['psnr_vs_vtk']:.1f} dB")
+    return out
+
+
+def report(path: Path) -> str:
+    rep = json.loads(Path(path).read_text())
+    lines = ["| volume | size | exact DVR (s) | with ERT 1e-2 (s) | cluster re-render (s) | VTK"
+             " (s) | exact / VTK | ERT / VTK | VTK / cluster | PSNR ours vs VTK (dB) |",
+             "|---" * 10 + "|"]
+    for r in rep["runs"]:
+        if "error" in r:
+            lines.append(f"| {r['volume']} | {r['size']} | {r['error']} |")
+            continue
+        lines.append(f"| {Path(r['volume']).name} | {r['size']} | {r['exact_s']:.3f} | "
+                     f"{r['ert_s']:.3f} | {r['cluster_s']:.4f} | {r['vtk_s']:.3f} | "
+                     f"{r['exact_s'] / r['vtk_s']:.2f} | {r['ert_s'] / r['vtk_s']:.2f} | "
+                     f"{r['vtk_s'] / r['cluster_s']:.1f} | {r['psnr_vs_vtk']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--volumes", default=VOLUMES)
+    ap.add_argument("--sizes", default="256,512")
+    ap.add_argument("--rounds", type=int, default=3, help="round-robin rounds (default 3)")
+    ap.add_argument("--repeats", type=int, default=5, help="frames per method per round")
+    ap.add_argument("--vtk-threads", type=int, default=None,
+                    help="VTK's worker threads (default: VTK's, every core it may use)")
+    ce.add_report_option(ap)
+    ce.add_root_options(ap)
+    args = ap.parse_args(argv)
+    ce.apply_root_options(args)
+    path = ce.RESULTS / "bench_vtk.json"
+    if args.report is not None:
+        print(report(Path(args.report[0]) if args.report else path))
+        return
+    sizes = ce.int_list(ap, "--sizes", args.sizes, 1)
+    if args.rounds < 1 or args.repeats < 1:
+        ap.error("--rounds and --repeats must be >= 1")
+    try:
+        vtk_peer.require_vtk()
+    except ImportError as err:
+        ap.exit(2, f"error: {err}\n")
+    log = functools.partial(print, flush=True)
+    out = {"machine": machine_info(), "camera": CAMERA, "early_stop": EARLY_STOP,
+           "tf": "random_tf(key(0), default_palette, alpha_max=0.3)", "runs": []}
+    for name in (v for v in args.volumes.split(",") if v):
+        for size in sizes:
+            try:
+                out["runs"].append(run(name, size, args, log))
+            except Exception as err:  # recorded, not fatal
+                out["runs"].append({"volume": name, "size": size,
+                                    "error": f"{type(err).__name__}: {err}"})
+                log(f"  {name} {size}: failed: {out['runs'][-1]['error']}")
+            ce._write(path, out)
+
+
+if __name__ == "__main__":
+    main()
