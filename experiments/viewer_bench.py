@@ -126,6 +126,9 @@ def main(argv=None) -> None:
         rep = {"volume": volume.name, "size": args.size, "ratio": args.ratio, "views": VIEWS,
                "changes": list(args.changes), "settings": MAIN, "machine": machine_info(),
                "methods": {}}
+        if args.merge and out.with_suffix(".json").is_file():  # rerun some methods only
+            old = json.loads(out.with_suffix(".json").read_text())
+            rep["methods"] = {k: v for k, v in old["methods"].items() if k not in args.methods}
         for spec in args.methods:
             method, kmeans = spec.split(":")
             log(f"== {name}: {method}, k-means {kmeans}")
@@ -190,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--metric-runs", type=Path, default=ROOT / "runs" / "stress",
                     help="run folders <volume>_metric of the learned embedding")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the other methods of an existing JSON (rerun these only)")
     ap.add_argument("--passes", type=int, default=2, choices=(1, 2),
                     help="2: the path again with a fresh viewer once everything compiled")
     ap.add_argument("--report", nargs="*", default=None,

@@ -32,10 +32,12 @@ from pixorjax.renderer import (
     pad_foreground,
 )
 from pixorjax.tf import (
+    REFERENCE_STEP,
     TransferFunction,
     bin_mean_alpha,
     group_ids,
     group_mean_alpha,
+    opacity_correction,
     refine_edges,
 )
 
@@ -458,14 +460,16 @@ def _bin_counts_fn(alpha_bins: int):
 
 
 def ray_alpha(counts, tf: TransferFunction, max_samples: int, *, alpha_bins: int = 1,
-              mode: str = "midrange"):
+              mode: str = "midrange", step: float = REFERENCE_STEP):
     """Each ray's alpha from its own bin counts by fast exponentiation (Eq. 4), float32
     [...]. With one bin per group the per-group alpha is the paper's ``mode``
     (:func:`pixorjax.tf.group_mean_alpha`); with ``alpha_bins`` > 1 every bin takes the
     TF's mean opacity over it (:func:`pixorjax.tf.bin_mean_alpha`), which tends to the
-    exact Eq. 3 product as the bins narrow (value-binned Eq. 4)."""
+    exact Eq. 3 product as the bins narrow (value-binned Eq. 4). ``step`` (static,
+    voxels) corrects the group alphas as the renderer corrects every sample's
+    (:func:`pixorjax.tf.opacity_correction`)."""
     ga = group_mean_alpha(tf, mode) if alpha_bins == 1 else bin_mean_alpha(tf, alpha_bins)
-    return 1.0 - eq4_transmittance(counts, ga, max_samples)
+    return 1.0 - eq4_transmittance(counts, opacity_correction(ga, step), max_samples)
 
 
 def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_samples: int,
@@ -573,7 +577,7 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
 
     def alpha(view: ClusterView, tf: TransferFunction):
         return ray_alpha(view.counts, tf, view.max_samples, alpha_bins=view.alpha_bins,
-                         mode=cfg.alpha_mode)
+                         mode=cfg.alpha_mode, step=cfg.render.step)
 
     def render(view: ClusterView, tf: TransferFunction):
         rgba = jnp.concatenate([rgb(view, tf), alpha(view, tf)[:, None]], axis=-1)

@@ -399,7 +399,8 @@ def collect_samples(sampler, geom: RayGeometry, n_max: int, *, block: int = 16, 
 
 
 def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block: int = 16,
-          early_stop: float = 0.0, differentiable: bool = False, first=None, last=None):
+          early_stop: float = 0.0, differentiable: bool = False, first=None, last=None,
+          step: float = 1.0):
     """Exact DVR of a batch of rays, marching front to back S samples at a time.
 
     Ray r takes samples ``first[r] + j`` for ``j = 0, 1, ...`` while below ``last[r]``
@@ -415,6 +416,8 @@ def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block
       differentiable: a fixed-length ``lax.scan`` over ceil(n_max / S) blocks (reverse-mode
         differentiable); otherwise a ``lax.while_loop`` that ends once every ray of the batch
         is done or terminated (faster, forward only).
+      step: static, the sample spacing in voxels (the TF's opacities are corrected to
+        it, :func:`pixorjax.tf.opacity_correction`).
 
     Returns:
       float32, premultiplied RGBA, [R, 4].
@@ -428,7 +431,7 @@ def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block
         rgb, trans = carry
         k = first[:, None] + j0 + offs[None, :]  # [R, S] absolute sample index
         v = sample_block(sampler, geom, k, first, last)
-        ids, alpha = classify(v, tf)
+        ids, alpha = classify(v, tf, step)
         return composite_block(rgb, trans, ids, alpha, tf.colors, early_stop), None
 
     init = (jnp.zeros((r, 3), jnp.float32), jnp.ones((r,), jnp.float32))

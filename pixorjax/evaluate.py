@@ -30,7 +30,7 @@ from pixorjax.renderer import (
 from pixorjax.tf import Palette, TransferFunction, classify, group_ids, random_tf, refine_edges
 
 
-def make_network_render_fn(model, *, chunk: int = 8192):
+def make_network_render_fn(model, *, chunk: int = 8192, step: float = 1.0):
     """PixOrNet+OpNet as the renderer (paper Sec. 3.4): every foreground ray goes
     through the network. Jitted once per model:
     ``fn(fg: ForegroundSamples, tf) -> float32 premultiplied RGBA [R, 4]``.
@@ -41,6 +41,8 @@ def make_network_render_fn(model, *, chunk: int = 8192):
     model was trained (``foreground(samples, edges, shift=align == "first")``). A model
     of value-aware patterns (``refine`` s: its groups are the TF's split in s parts)
     reads the refined ids, and its refined contributions are summed per colour group.
+    ``step`` (static, voxels): the sample spacing, to which the TF's opacities are
+    corrected (:func:`pixorjax.tf.opacity_correction`).
     """
     graphdef, state = nnx.split(model)
     m = model.cfg.groups
@@ -48,7 +50,7 @@ def make_network_render_fn(model, *, chunk: int = 8192):
     @functools.partial(jax.jit, static_argnums=3)
     def fn(state, fg: ForegroundSamples, tf: TransferFunction, refine: int):
         net = nnx.merge(graphdef, state)
-        ids, alpha = classify(fg.values, tf)  # padding (PAD) classifies as id 0, alpha 0
+        ids, alpha = classify(fg.values, tf, step)  # PAD: id 0, alpha 0
         if refine > 1:
             ids = group_ids(fg.values, refine_edges(tf.edges, refine))
         pred = map_chunks(lambda xs: net(*xs), (ids, alpha), chunk, (0, 0.0))
@@ -156,7 +158,7 @@ def network_quality(model, volume, palette: Palette, cfg: QualityConfig = Qualit
     rcfg = RenderConfig(step=step)
     sample = cached_fn(make_sample_fn, rcfg)
     exact = cached_fn(make_render_fn, rcfg)
-    net = make_network_render_fn(model)
+    net = make_network_render_fn(model, step=step)
     keys = jax.random.split(jax.random.key(cfg.seed), cfg.tfs)
     tfs = [random_tf(k, palette, alpha_max=cfg.alpha_max) for k in keys]
     scores = []

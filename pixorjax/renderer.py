@@ -142,7 +142,7 @@ def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_ma
         start, delta, n_valid, f, la = xs
         g = R.RayGeometry(start=start, delta=delta, n_valid=n_valid)
         return R.march(sampler, tf, g, n_max, block=cfg.block, early_stop=cfg.early_stop,
-                       differentiable=cfg.differentiable, first=f, last=la)
+                       differentiable=cfg.differentiable, first=f, last=la, step=cfg.step)
 
     rgba = map_chunks(one, per_ray, cfg.chunk, (0.0, 0.0, 0, 0, 0))
     return rgba[pos]
@@ -295,7 +295,7 @@ def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
             def body(state):
                 j0, rgb, trans = state
                 vb = jax.lax.dynamic_slice_in_dim(v, j0, cfg.block, axis=1)
-                ids, alpha = classify(vb, tf)
+                ids, alpha = classify(vb, tf, cfg.step)
                 rgb, trans = R.composite_block(rgb, trans, ids, alpha, tf.colors, cfg.early_stop)
                 return j0 + cfg.block, rgb, trans
 
@@ -316,7 +316,7 @@ def make_contributions_fn(cfg: RenderConfig = RenderConfig()):
         m = tf.num_groups
 
         def one(v):
-            ids, alpha = classify(v, tf)
+            ids, alpha = classify(v, tf, cfg.step)
             contrib, trans = R.group_contributions(ids, alpha, m, cfg.early_stop)
             return contrib, trans, R.group_counts(ids, m)
 

@@ -340,7 +340,7 @@ def make_partial_cluster_fn(cfg: ClusterRenderConfig = DEFAULT_CLUSTER):
             return out.reshape(pv.height, pv.width, 4)
         rgb = recomposite(pv.representatives, tf)[pv.labels, :3]
         alpha = ray_alpha(pv.counts, tf, pv.max_samples, alpha_bins=pv.alpha_bins,
-                          mode=cfg.alpha_mode)
+                          mode=cfg.alpha_mode, step=cfg.render.step)
         rgba = jnp.concatenate([rgb, alpha[:, None]], axis=-1)
         return out.at[pv.pixel].set(rgba).reshape(pv.height, pv.width, 4)
 

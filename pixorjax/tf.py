@@ -371,13 +371,31 @@ def group_ids(values, edges):
     return jnp.sum(values[..., None] >= edges[:-1], axis=-1).astype(jnp.int32)
 
 
-def classify(values, tf: TransferFunction):
+REFERENCE_STEP = 1.0  # voxels: the step at which a TF's opacities are per sample
+
+
+def opacity_correction(alpha, step: float):
+    """Opacities of a TF defined per ``REFERENCE_STEP`` taken at spacing ``step`` (static,
+    voxels): ``1 - (1 - alpha) ** (step / REFERENCE_STEP)``, so that the opacity of a
+    slab does not depend on the step (the standard correction). ``alpha`` itself at the
+    reference step (no arithmetic: images at step 1 are unchanged bit for bit)."""
+    if float(step) == REFERENCE_STEP:
+        return alpha
+    e = float(step) / REFERENCE_STEP
+    opaque = alpha >= 1.0
+    safe = jnp.where(opaque, 0.0, alpha)  # (the gradient stays finite at alpha 1)
+    return jnp.where(opaque, 1.0, -jnp.expm1(e * jnp.log1p(-safe)))  # accurate for small
+
+
+def classify(values, tf: TransferFunction, step: float = REFERENCE_STEP):
     """Colour-group id and opacity of each sample.
 
     Args:
       values: float32, normalized sample values (anything < edges[0], e.g. the -1 padding
         sentinel, is "no sample"), [...].
       tf: the transfer function.
+      step: static, the sample spacing in voxels: the opacities are corrected to it
+        (:func:`opacity_correction`; none at the reference step of 1 voxel).
 
     Returns:
       ids: int32, group id in 0..m (0 = no sample), [...].
@@ -388,7 +406,7 @@ def classify(values, tf: TransferFunction):
     is what matters; measured with throwaway timing scripts during development.)
     """
     ids = group_ids(values, tf.edges)
-    alpha = jnp.where(ids > 0, _opacity(values, ids, tf), 0.0)
+    alpha = jnp.where(ids > 0, opacity_correction(_opacity(values, ids, tf), step), 0.0)
     return ids, alpha
 
 
@@ -467,6 +485,7 @@ def tf_to_dict(tf: TransferFunction) -> dict:
         "colors": np.asarray(tf.colors, np.float64).tolist(),
         "alpha_range": np.asarray(tf.alpha_range, np.float64).tolist(),
         "control": np.asarray(tf.control, np.float64).tolist(),
+        "reference_step": REFERENCE_STEP,  # the opacities are per this step (voxels)
     }
 
 
@@ -479,6 +498,9 @@ def tf_from_dict(d: dict, *, what: str = "transfer function") -> TransferFunctio
     missing = [k for k in ("edges", "colors", "alpha_range", "control") if k not in d]
     if missing:
         raise ValueError(f"{what}: missing fields {missing}")
+    if d.get("reference_step", REFERENCE_STEP) != REFERENCE_STEP:  # older files: none
+        raise ValueError(f"{what}: opacities per {d['reference_step']!r} voxels; this "
+                         f"pixorjax's reference step is {REFERENCE_STEP:g}")
     try:
         tf = TransferFunction(**{k: jnp.asarray(np.asarray(d[k], np.float64), jnp.float32)
                                  for k in ("edges", "colors", "alpha_range", "control")})

@@ -27,6 +27,7 @@ from pixorjax import checkpoint as ckpt
 from pixorjax import data, safe_io
 from pixorjax.checkpoint import replace_dir, write_checkpoint  # noqa: F401  (the writer)
 from pixorjax.models import ModelConfig, create_model
+from pixorjax.tf import REFERENCE_STEP
 
 CHECKPOINT_FORMAT = "pixorjax-pixornet"
 CHECKPOINT_VERSION = 1
@@ -99,6 +100,7 @@ def scene_metadata(volume, palette, step: float, align: str = "first", refine: i
         "step": float(step),
         "edges": [round(float(e), 7) for e in np.asarray(palette.edges)],
         "align": align,
+        "reference_step": REFERENCE_STEP,  # the TFs' opacities are per this step
     }
 
 
@@ -453,11 +455,15 @@ def _read_config(path: Path, fmt: str = CHECKPOINT_FORMAT, version: int = CHECKP
     return conf
 
 
+SCENE_DEFAULTS = {"reference_step": 1.0}  # written before the opacity correction
+
+
 def _check_scene(path, conf: dict, metadata: dict | None) -> None:
     if metadata is None:
         return
-    diff = {k: (conf["scene"].get(k), v) for k, v in metadata.items()
-            if k != "volume" and conf["scene"].get(k) != v}
+    saved = {**SCENE_DEFAULTS, **conf["scene"]}  # fields older checkpoints lack
+    diff = {k: (saved.get(k), v) for k, v in metadata.items()
+            if k != "volume" and saved.get(k) != v}
     if diff:
         lines = ", ".join(f"{k}: checkpoint {a!r} vs scene {b!r}" for k, (a, b) in diff.items())
         raise ValueError(f"{path}: checkpoint does not match the scene ({lines})")

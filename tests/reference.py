@@ -93,10 +93,12 @@ def contributions_ray(ids, alpha, m):
 
 
 def render_ray(data, box_min, box_max, origin, direction, dt, n_max, edges, colors,
-               alpha_range, control):
-    """Premultiplied RGBA of one ray, float64 [4], and its sample values."""
+               alpha_range, control, step=1.0):
+    """Premultiplied RGBA of one ray, float64 [4], and its sample values; the TF's
+    opacities (per 1 voxel) corrected to the sample spacing ``step`` (voxels)."""
     v = ray_values(data, box_min, box_max, origin, direction, dt, n_max)
     ids, alpha = classify(v, edges, alpha_range, control)
+    alpha = 1.0 - (1.0 - alpha) ** step
     table = np.concatenate([np.zeros((1, 3)), np.asarray(colors, np.float64)])
     rgb, acc = composite_ray(table[ids], alpha)
     return np.concatenate([rgb, [acc]]), v

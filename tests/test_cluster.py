@@ -111,8 +111,18 @@ def test_one_cluster_gives_one_colour(view):
                              centers=np.zeros((1, 1), np.float32))
     cv = cluster.cluster_view(fg, one, pal.edges, vol.max_samples(1.0))
     render, _, _ = cluster.make_cluster_render_fns()
-    got = np.asarray(render(cv, pj.random_tf(jax.random.key(5), pal)))[np.asarray(fg.index)]
+    tf = pj.random_tf(jax.random.key(5), pal)
+    got = np.asarray(render(cv, tf))[np.asarray(fg.index)]
     assert np.unique(got[:, :3], axis=0).shape[0] == 1
+    # ... and every member keeps its own alpha: Eq. 4 with its own counts (numpy), which
+    # differ from the representative's (a member given the representative's counts fails)
+    ids = np.asarray(pj.tf.group_ids(fg.values, pal.edges))
+    counts = np.stack([(ids == g).sum(1) for g in range(1, pal.num_groups + 1)], 1)
+    assert (counts != counts[3]).any(axis=1).mean() > 0.5
+    lo, hi = (np.asarray(x, np.float64) for x in pj.tf.opacity_bounds(tf))
+    want = 1.0 - np.prod((1.0 - 0.5 * (lo + hi)) ** counts, axis=1)
+    np.testing.assert_allclose(got[:, 3], want, atol=1e-5)
+    assert np.unique(np.round(want, 4)).size > 3
 
 
 def test_encode_matches_the_model(view):

@@ -390,3 +390,22 @@ def test_cli_compress_volume_with_model(tmp_path, capsys, cluster_image):
     ids, alpha, colors = C.decode_image(out.read_bytes())
     assert ids.shape == (16, 16) and np.any(alpha > 0)
     assert np.all(ids.reshape(-1)[np.setdiff1d(np.arange(256), cv.index)] == 0)
+
+
+def test_auto_filters_keep_the_smallest_of_every_candidate():
+    """'auto' is no larger than any fixed (id filter, alpha filter) pair, and equals the
+    smallest of them (a chooser that took the largest, or the first, would fail)."""
+    rng = np.random.default_rng(11)
+    h, w = 24, 32
+    base = np.repeat(rng.integers(1, 40, (h, 1)), w, axis=1)  # rows: "same as above" wins
+    ids = np.where(rng.random((h, w)) < 0.1, rng.integers(1, 40, (h, w)), base)
+    alpha = np.clip(np.add.outer(np.arange(h) * 7, np.arange(w) * 3), 0, 255)  # a ramp
+    alpha = alpha.astype(np.uint8)
+    colors = rng.integers(0, 256, (40, 3)).astype(np.uint8)
+    auto = len(C.encode_image(ids, alpha, colors))
+    fixed = {(f, a): len(C.encode_image(ids, alpha, colors, filters=(f, a)))
+             for f in C.ID_FILTERS for a in C.ALPHA_FILTERS}
+    assert auto == min(fixed.values())
+    assert max(fixed.values()) > min(fixed.values())  # the choice matters here
+    chosen = C.sizes(C.encode_image(ids, alpha, colors))
+    assert fixed[(chosen["id_filter"], chosen["alpha_filter"])] == auto

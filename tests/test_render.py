@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
+from pixorjax import cluster
 from pixorjax import dvr as R
 from pixorjax.renderer import RenderConfig, make_render_fn
 from tests import reference as ref
@@ -47,7 +48,8 @@ def _reference_image(vol, cam, tf, step=1.0):
     out, vals = [], []
     for r in range(o.shape[0]):
         rgba, v = ref.render_ray(np.asarray(vol.data), vol.box_min, vol.box_max, o[r], d[r], dt,
-                                 n_max, tf.edges, tf.colors, tf.alpha_range, tf.control)
+                                 n_max, tf.edges, tf.colors, tf.alpha_range, tf.control,
+                                 step=step)
         out.append(rgba)
         vals.append(v)
     return np.asarray(out).reshape(cam.height, cam.width, 4), vals
@@ -168,6 +170,23 @@ def test_fast_pow_matches_float64_power(n_max):
     # Relative error grows like (number of multiplies) * eps; absolute error stays tiny.
     np.testing.assert_allclose(got, want, rtol=4 * np.log2(n_max + 1) * 1.2e-7 * 8, atol=1e-30)
     assert np.abs(got - want).max() < 1e-5
+
+
+def test_eq4_where_its_values_are_of_order_one():
+    """Few samples per group and moderate alphas: transmittances between about 0.01 and 1,
+    where a different approximation (a mean alpha per ray, a sum instead of a product, a
+    wrong exponent) shows."""
+    rng = np.random.default_rng(8)
+    m = 9
+    counts = rng.integers(0, 5, size=(64, m))
+    ga = rng.uniform(0.0, 0.15, size=(64, m))
+    got = np.asarray(R.eq4_transmittance(jnp.asarray(counts, jnp.int32),
+                                         jnp.asarray(ga, jnp.float32), 64))
+    want = np.prod((1.0 - ga.astype(np.float32).astype(np.float64)) ** counts, -1)
+    assert 1e-3 < want.min() and 0.05 < np.median(want) < 0.8  # order one, not underflow
+    np.testing.assert_allclose(got, want, rtol=2e-6, atol=0)
+    swapped = np.prod((1.0 - ga[:, ::-1]) ** counts, -1)  # the wrong group's alpha
+    assert np.abs(got - swapped).max() > 1e-2
 
 
 def test_eq4_is_exact_for_constant_group_alpha_and_finite_gradients():
@@ -403,6 +422,77 @@ def test_bucket_positions_is_a_stable_counting_sort(r, b):
     want = np.empty(r, int)
     want[np.argsort(keys, kind="stable")] = np.arange(r)
     np.testing.assert_array_equal(pos, want)
+
+
+# --------------------------------------------------------------------------- opacity correction
+
+def _slab_tf(alpha=0.1):
+    pal = pj.Palette(edges=jnp.asarray([0.1, 0.5, 1.0]), colors=jnp.asarray([[1.0, 0, 0],
+                                                                          [0, 1.0, 0]]))
+    return pj.TransferFunction(edges=pal.edges, colors=pal.colors,
+                               alpha_range=jnp.full((2, 2), alpha), control=jnp.ones((2, 2)))
+
+
+@pytest.mark.parametrize("step", [1.0, 0.5, 0.25, 0.125])
+def test_a_constant_slab_has_the_closed_form_opacity_at_every_step(step):
+    """32 voxels of opacity 0.1: 1 - 0.9^32 = 0.966 whatever the step (without the
+    correction: 0.9987 at step 0.5, 0.999998 at 0.25)."""
+    n = int(32 / step)
+    values = jnp.full((1, n), 0.3, jnp.float32)  # group 1 all along
+    _, trans, _ = pj.make_contributions_fn(RenderConfig(step=step))(values, _slab_tf())
+    assert float(1 - trans[0]) == pytest.approx(1 - 0.9 ** 32, rel=1e-4)  # float32, 256 steps
+    ids, alpha = pj.tf.classify(values, _slab_tf(), step)
+    np.testing.assert_allclose(np.asarray(alpha), 1 - 0.9 ** step, rtol=1e-6)
+    # Eq. 4 with the same counts: the same closed form
+    got = cluster.ray_alpha(jnp.asarray([[n, 0]], jnp.int32), _slab_tf(), n, step=step)
+    assert float(got[0]) == pytest.approx(1 - 0.9 ** 32, rel=1e-4)
+
+
+def test_opacity_correction_is_the_identity_at_the_reference_step():
+    a = jnp.linspace(0.0, 1.0, 11)
+    assert pj.tf.opacity_correction(a, 1.0) is a  # no arithmetic: step-1 images unchanged
+    half = np.asarray(pj.tf.opacity_correction(a, 0.5))
+    np.testing.assert_allclose(half, 1 - np.sqrt(1 - np.asarray(a)), atol=1e-6)
+    g = jax.grad(lambda x: pj.tf.opacity_correction(x, 0.5).sum())(a)
+    assert np.all(np.isfinite(np.asarray(g)))  # finite at alpha 1 too
+
+
+def test_render_at_half_a_voxel_matches_numpy_with_the_correction(scene):
+    vol, pal = scene
+    tf, cam = _tf(pal, 5), _cam(16)
+    want, vals = _reference_image(vol, cam, tf, step=0.5)
+    got = np.asarray(pj.render(vol, cam, tf, step=0.5))
+    risky = _near_edge(vals, tf.edges).reshape(cam.height, cam.width)
+    np.testing.assert_allclose(got[~risky], want[~risky], atol=5e-5)
+
+
+def test_finer_steps_converge(scene):
+    vol, pal = scene
+    tf, cam = _tf(pal, 6), _cam(24)
+    img = {s: np.asarray(pj.render(vol, cam, tf, step=s)) for s in (1.0, 0.5, 0.25, 0.125)}
+    coarse = np.abs(img[1.0] - img[0.5]).mean()
+    fine = np.abs(img[0.25] - img[0.125]).mean()
+    assert fine < 0.5 * coarse  # a limit, not ever more opaque
+    # the image's opacity stays put (without the correction it grows with 1 / step)
+    assert abs(img[0.125][..., 3].mean() - img[1.0][..., 3].mean()) < 0.05
+
+
+def test_recolour_and_eq4_exact_at_half_a_voxel(scene):
+    vol, pal = scene
+    tf, cam = _tf(pal, 8), _cam(20)
+    cfg = RenderConfig(step=0.5)
+    vs = pj.make_sample_fn(cfg)(vol, cam, tf.edges)
+    contrib, trans, counts = pj.make_contributions_fn(cfg)(vs.values, tf)
+    new = tf.with_colors(jax.random.uniform(jax.random.key(3), tf.colors.shape))
+    full = np.asarray(pj.render(vol, cam, new, step=0.5)).reshape(-1, 4)
+    d = np.abs(np.asarray(R.recolor(contrib, new.colors)) - full[:, :3]).max(-1)
+    assert np.mean(d > 1e-5) <= 0.01 and np.quantile(d, 0.99) < 1e-5
+    np.testing.assert_allclose(1 - np.asarray(trans), full[:, 3], atol=1e-5)
+    # Eq. 4 is exact where each group's opacity is constant: a TF with flat groups
+    flat = tf.replace(alpha_range=jnp.repeat(tf.alpha_range[:, :1], 2, axis=1))
+    ref_alpha = np.asarray(pj.render(vol, cam, flat, step=0.5)).reshape(-1, 4)[:, 3]
+    got = np.asarray(cluster.ray_alpha(counts, flat, vol.max_samples(0.5), step=0.5))
+    np.testing.assert_allclose(got, ref_alpha, atol=1e-5)
 
 
 def test_peak_memory_is_bounded_by_the_chunk(scene):

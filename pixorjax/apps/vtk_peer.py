@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from pixorjax.camera import Camera
-from pixorjax.tf import TransferFunction, classify
+from pixorjax.tf import REFERENCE_STEP, TransferFunction, classify
 
 
 def require_vtk():
@@ -89,7 +89,8 @@ class VTKRayCaster:
         self._prop = vtk.vtkVolumeProperty()
         self._prop.ShadeOff()
         self._prop.SetInterpolationTypeToLinear()
-        self._prop.SetScalarOpacityUnitDistance(float(sample_distance))
+        # opacities per REFERENCE_STEP voxels (pixorjax.tf.opacity_correction)
+        self._prop.SetScalarOpacityUnitDistance(REFERENCE_STEP * min(volume.spacing))
         actor = vtk.vtkVolume()
         actor.SetMapper(self._mapper)
         actor.SetProperty(self._prop)

@@ -162,8 +162,8 @@ class OpNet(Method):
     name, needs, every_ray = "opnet", ("pixornet",), True
 
     def prepare(self, view, k):
-        net = view.once("opnet_fn", lambda: make_network_render_fn(view.model("pixornet")),
-                        timed=False)
+        net = view.once("opnet_fn", lambda: make_network_render_fn(
+            view.model("pixornet"), step=view.render_config.step), timed=False)
         images = view.once("opnet_images", dict, timed=False)  # per TF: budget-free
         h, w = view.height, view.width
 
