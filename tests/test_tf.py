@@ -673,7 +673,13 @@ def test_valid_doc_loads_and_matches_tf_to_dict(tmp_path):
         np.testing.assert_array_equal(np.asarray(getattr(tf, k)), np.float32(doc[k]))
     again = tfm.tf_to_dict(tf)
     assert again["format"] == doc["format"] and again["version"] == doc["version"]
-    assert set(again) == set(doc)
+    assert set(again) == set(doc) | {"reference_step"}  # older files have none: 1 voxel
+    assert again["reference_step"] == tfm.REFERENCE_STEP == 1.0
+    path.write_text(json.dumps(again))
+    np.testing.assert_array_equal(np.asarray(load_tf(path).control), np.asarray(tf.control))
+    path.write_text(json.dumps({**again, "reference_step": 0.5}))
+    with pytest.raises(ValueError, match="reference step"):
+        load_tf(path)
 
 
 def _bad_docs():
