@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pixorjax import limits
 from pixorjax.cluster import Clustering, nearest_members
 from pixorjax.renderer import ForegroundSamples, RenderConfig, contributions_under
 from pixorjax.tf import Palette, group_ids, random_tf
@@ -153,7 +154,14 @@ def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
     want, best = int(num_segments), None
     lo, hi, request = 1.0, 16.0 * want, float(want)
     for _ in range(tries):
-        seg = slic(img, n_segments=max(1, int(round(request))), compactness=compactness,
+        n_seg = max(1, int(round(request)))
+        # scikit-image's masked initialisation compares every masked pixel with every
+        # seed in float64: refused up front when that cannot fit (the OOM killer would
+        # end the whole evaluation, not just this method)
+        limits.check_memory(8.0 * index.size * n_seg,
+                            f"SLIC's masked initialisation ({index.size} pixels x {n_seg} "
+                            "segments)")
+        seg = slic(img, n_segments=n_seg, compactness=compactness,
                    mask=mask, start_label=1, channel_axis=-1)
         labels = fill_unlabelled(seg, mask).reshape(-1)[index]
         got = np.unique(labels).size

@@ -176,3 +176,16 @@ def test_padded_foreground_adds_only_empty_rows(view):
     assert (np.asarray(padded.values)[:, w:] < pal.edges[0]).all()
     assert (np.asarray(padded.length)[f:] == 0).all()
     assert (np.asarray(padded.index)[f:] == fg.num_rays).all()  # past the view
+
+
+def test_slic_that_cannot_fit_is_refused_before_it_starts(view, monkeypatch):
+    """scikit-image's masked SLIC needs float64 pixels x segments: refused with a clear
+    ValueError (recorded as that method's error) instead of the OOM killer ending the run."""
+    from pixorjax import limits
+
+    vol, pal, cam, fg = view
+    img = np.asarray(pj.render(vol, cam, pj.random_tf(jax.random.key(0), pal)))[..., :3]
+    monkeypatch.setattr(limits, "available_bytes", lambda device=False: 1000)
+    monkeypatch.setattr(limits, "UNCHECKED_BYTES", 0)  # small requests are not checked
+    with pytest.raises(ValueError, match="SLIC's masked initialisation"):
+        baselines.slic_clustering(img, fg, 8)
