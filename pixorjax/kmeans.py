@@ -106,7 +106,7 @@ def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int):
         new = x[j]
         centers = jax.lax.dynamic_update_slice(centers, new, (r * batch, 0))
         slot = r * batch + jnp.arange(batch)
-        near, d_new = _nearest(x, new, slot < k, 512)  # the last round's extra draws left out
+        near, d_new = _nearest(x, new, slot < k, SEED_BLOCK)  # last round's extras left out
         closer = (d_new < d2) | (r == 0)
         return (centers, jnp.where(closer, slot[near], lab).astype(jnp.int32),
                 jnp.where(closer, d_new, d2))
@@ -118,6 +118,7 @@ def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int):
 
 
 NEAREST_BLOCK = 128  # rows per block of the assignment (fastest of 128-4096 on CPU)
+SEED_BLOCK = 512  # rows per block of a seeding round's [rows, B] product (512-2048 tied)
 
 
 def _nearest(x, c, active, chunk: int = NEAREST_BLOCK):
@@ -176,7 +177,7 @@ def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
     weight > 0."""
 
     def fn(x, w, k, key):
-        chunk = block(x.shape[0], cfg.chunk)
+        chunk = block(x.shape[0], cfg.chunk)  # Lloyd: cfg.chunk rows (see the README)
         active = jnp.arange(kmax) < k
         mean = jnp.sum(w[:, None] * x, 0) / jnp.sum(w)
         var = jnp.sum(w[:, None] * (x - mean) ** 2) / jnp.sum(w) / x.shape[1]
