@@ -21,6 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from pixorjax import limits
+
 TF_FORMAT = "pixorjax-tf"
 TF_VERSION = 1
 
@@ -101,15 +103,16 @@ def default_palette(volume, groups: int | None = None) -> Palette:
     Uses the volume's suggested ``palette_edges`` (procedural scenes carry one) when
     ``groups`` is None or matches it; otherwise splits the values above the volume's
     ``background`` level into ``groups`` intervals holding equal numbers of voxels
-    (quantiles), so that every group is populated.
+    (quantiles), so that every group is populated. ``groups`` must be an integer in
+    [1, :data:`pixorjax.limits.MAX_GROUPS`] (ValueError otherwise, before any work).
     """
+    if groups is not None:
+        groups = limits.check_int(groups, "groups", 1, limits.MAX_GROUPS)
     suggested = getattr(volume, "palette_edges", None)
     if suggested is not None and (groups is None or groups == len(suggested) - 1):
         edges = validate_edges(suggested, what=f"{volume.name} palette_edges")
     else:
-        m = 9 if groups is None else int(groups)
-        if m < 1:
-            raise ValueError(f"groups must be >= 1, got {groups}")
+        m = 9 if groups is None else groups
         edges = quantile_edges(np.asarray(volume.data), volume.background, m)
     m = len(edges) - 1
     return Palette(edges=jnp.asarray(edges, jnp.float32),

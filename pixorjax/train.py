@@ -24,7 +24,7 @@ import optax
 from flax import nnx
 
 from pixorjax import checkpoint as ckpt
-from pixorjax import data, safe_io
+from pixorjax import data, limits, safe_io
 from pixorjax.checkpoint import replace_dir, write_checkpoint  # noqa: F401  (the writer)
 from pixorjax.models import ModelConfig, create_model
 from pixorjax.tf import REFERENCE_STEP
@@ -72,6 +72,7 @@ class TrainConfig:
     max_time_s: float | None = None
 
     def __post_init__(self):
+        limits.check_seed(self.seed)
         for name in ("num_cases", "batch", "epochs", "patience"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

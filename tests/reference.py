@@ -102,3 +102,48 @@ def render_ray(data, box_min, box_max, origin, direction, dt, n_max, edges, colo
     table = np.concatenate([np.zeros((1, 3)), np.asarray(colors, np.float64)])
     rgb, acc = composite_ray(table[ids], alpha)
     return np.concatenate([rgb, [acc]]), v
+
+
+def group_counts(ids, m):
+    """Samples of each group 1..m on one ray, int [m]."""
+    return np.bincount(np.asarray(ids, np.int64), minlength=m + 1)[1:m + 1]
+
+
+def eq4_alpha(counts, alpha_range, control):
+    """Eq. 4 with the paper's per-group alpha (the midrange of the group's opacity):
+    1 - prod_g (1 - a_g) ** n_g by ``np.power``, float64 [...]."""
+    c = np.asarray(control, np.float64)
+    a, b = np.asarray(alpha_range, np.float64).T
+    x1, x2 = a + (b - a) * c.min(-1), a + (b - a) * c.max(-1)
+    mid = 0.5 * (np.minimum(x1, x2) + np.maximum(x1, x2))
+    return 1.0 - np.prod(np.power(1.0 - mid, np.asarray(counts, np.float64)), axis=-1)
+
+
+def keys_cubic(x):
+    """Keys' cubic convolution kernel (a = -0.5) of |x|."""
+    x = np.abs(x)
+    near = ((1.5 * x - 2.5) * x) * x + 1.0
+    far = ((-0.5 * x + 2.5) * x - 4.0) * x + 2.0
+    return np.where(x < 1, near, np.where(x < 2, far, 0.0))
+
+
+def resize_weights(n_in, n_out):
+    """[n_out, n_in] bicubic weights on pixel centres (output pixel j samples input
+    position (j + 0.5) n_in / n_out - 0.5), each row normalised to sum 1 over the input
+    pixels (no padding at the borders)."""
+    s = (np.arange(n_out) + 0.5) * n_in / n_out - 0.5
+    w = keys_cubic(s[:, None] - np.arange(n_in)[None, :])
+    return w / w.sum(axis=1, keepdims=True)
+
+
+def bicubic(image, height, width):
+    """Separable bicubic resize of [h, w, C] to [height, width, C], clipped to [0, 1]."""
+    img = np.asarray(image, np.float64)
+    wy, wx = resize_weights(img.shape[0], height), resize_weights(img.shape[1], width)
+    return np.clip(np.einsum("yi,xj,ijc->yxc", wy, wx, img), 0.0, 1.0)
+
+
+def psnr(reference, image):
+    """10 log10(1 / MSE) over every channel of every pixel (data range 1), dB."""
+    mse = np.mean((np.asarray(reference, np.float64) - np.asarray(image, np.float64)) ** 2)
+    return 10.0 * np.log10(1.0 / mse)

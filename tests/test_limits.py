@@ -67,6 +67,21 @@ def test_seed_range_is_where_jax_keys_differ():
     assert bool(np.all(same))
 
 
+@pytest.mark.parametrize("seed", [-1, 2**70, 1.5])
+def test_train_config_seed_checked_up_front(seed):
+    from pixorjax.train import TrainConfig
+
+    with pytest.raises(ValueError, match="seed must be an integer"):
+        TrainConfig(seed=seed)
+
+
+@pytest.mark.parametrize("groups", [0, -1, limits.MAX_GROUPS + 1, 100000, 2.5, "9"])
+def test_default_palette_groups_bounded(groups):
+    vol = pj.make_scene("tooth", resolution=8)
+    with pytest.raises(ValueError, match=r"groups must be an integer in \[1, 1024\]"):
+        pj.default_palette(vol, groups)
+
+
 # --------------------------------------------------------------------------- volumes
 
 
