@@ -11,8 +11,9 @@ re-render as PixOrNet's latents:
 Image-space baselines:
 
 * :func:`slic_clustering`: SLIC superpixels (scikit-image) of the image under the initial
-  TF, restricted to the foreground (pixels SLIC leaves out join the nearest superpixel);
-  each superpixel's pixel nearest to its centre is the representative;
+  TF, restricted to the foreground (pixels SLIC leaves out join the nearest superpixel),
+  the largest split by 2-means on pixel position until the count is the ray budget;
+  each cluster's pixel nearest to its centre is the representative;
 * :func:`lowres_size` and :func:`upsample`: an exact render with the same number of rays
   on a coarser grid, upsampled bicubically (Keys cubic convolution).
 """
@@ -121,37 +122,69 @@ def fill_unlabelled(segments, mask) -> np.ndarray:
     return seg
 
 
-def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
-                    compactness: float = 1.0, tries: int = 10) -> Clustering:
-    """SLIC superpixels of the foreground of an image, as a clustering of its rays.
+def _two_means(positions, iters: int = 10) -> np.ndarray:
+    """bool, the second part of a 2-means split of ``positions`` (float [N, 2], N >= 2
+    distinct points), [N]: first the points beyond the mean along the principal axis,
+    then up to ``iters`` Lloyd steps (a point goes to the second part when it is strictly
+    nearer its centroid); both parts stay non-empty."""
+    q = positions - positions.mean(0)
+    axis = np.linalg.eigh(q.T @ q)[1][:, -1]
+    side = q @ axis > 0
+    if side.all() or not side.any():  # no spread along any axis: halves in order
+        return np.arange(len(positions)) >= len(positions) // 2
+    for _ in range(iters):
+        c0, c1 = positions[~side].mean(0), positions[side].mean(0)
+        new = ((positions - c1) ** 2).sum(1) < ((positions - c0) ** 2).sum(1)
+        if np.array_equal(new, side) or new.all() or not new.any():
+            break
+        side = new
+    return side
+
+
+def split_largest(labels, positions, count: int) -> np.ndarray:
+    """Clusters split until there are ``count`` of them (or one per point), int64 [N].
+
+    Repeatedly, the cluster with the most points (the lowest label among equals) is split
+    in two by 2-means on its points' positions (:func:`_two_means`): the part beyond the
+    mean along its principal axis, refined by Lloyd steps. The first part keeps the
+    label, the second takes the next free one (k, k + 1, ...). A cluster of one point is
+    never split, so the result has ``min(count, N)`` clusters when it started with fewer,
+    and is ``labels`` unchanged when it started with ``count`` or more.
 
     Args:
-      image_rgb: float, the view under the initial TF (e.g. premultiplied RGB), [H, W, 3].
-      fg: the view's foreground rays (``fg.index`` are the pixels to segment).
-      num_segments: the superpixel budget (the cluster count of the other methods); SLIC's
-        request is rescaled up to ``tries`` times so the count comes close to it.
-      compactness: SLIC's compactness (1: colour matters most).
-
-    Returns:
-      Clustering over the rows of ``fg``: labels, representatives (the member pixel
-      nearest to each superpixel's centre of mass) and centres (pixel coordinates). Every
-      foreground pixel has a superpixel: the ones SLIC leaves out join the nearest
-      superpixel (:func:`fill_unlabelled`).
+      labels: int, cluster of each point, every one of 0..k-1 used, [N].
+      positions: float, each point's position (pixel row and column), distinct, [N, 2].
+      count: the number of clusters wanted.
     """
+    import heapq
+
+    out = np.asarray(labels, np.int64).copy()
+    pos = np.asarray(positions, np.float64)
+    order = np.argsort(out, kind="stable")
+    k = int(out.max()) + 1 if out.size else 0
+    members = np.split(order, np.flatnonzero(np.diff(out[order])) + 1) if out.size else []
+    heap = [(-m.size, lab) for lab, m in enumerate(members)]
+    heapq.heapify(heap)
+    while k < count and heap and -heap[0][0] >= 2:
+        _, lab = heapq.heappop(heap)
+        m = members[lab]
+        second = _two_means(pos[m])
+        members[lab] = m[~second]
+        members.append(m[second])
+        out[m[second]] = k
+        heapq.heappush(heap, (-members[lab].size, lab))
+        heapq.heappush(heap, (-members[k].size, k))
+        k += 1
+    return out
+
+
+def _slic_search(img, mask, index, want: int, compactness: float, tries: int, info: dict):
+    """The masked SLIC labelling (every foreground pixel labelled, :func:`fill_unlabelled`)
+    with the most superpixels at most ``want`` among up to ``tries`` requests, bisected
+    in log space; int [F] over ``index``, or None when every request made more."""
     from skimage.segmentation import slic
 
-    img = np.asarray(image_rgb, np.float64)
-    h, w = img.shape[:2]
-    index = np.asarray(fg.index)
-    if index.size == 0:
-        raise ValueError("the view has no foreground pixel to segment")
-    mask = np.zeros(h * w, bool)
-    mask[index] = True
-    mask = mask.reshape(h, w)
-    # SLIC with a mask does not make the number of superpixels asked for, and not even
-    # monotonically (on a 256^2 tooth view: 481 for 1632 asked, 12839 for 6000), so the
-    # request is bisected (in log space) for the largest count within the budget.
-    want, best = int(num_segments), None
+    best = None
     lo, hi, request = 1.0, 16.0 * want, float(want)
     for _ in range(tries):
         n_seg = max(1, int(round(request)))
@@ -165,19 +198,73 @@ def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
                    mask=mask, start_label=1, channel_axis=-1)
         labels = fill_unlabelled(seg, mask).reshape(-1)[index]
         got = np.unique(labels).size
+        info["requests"].append(n_seg)
+        info["counts"].append(got)
         if got <= want and (best is None or got > best[0]):
             best = (got, labels)
         if want * 0.95 <= got <= want:
             break
         lo, hi = (request, hi) if got < want else (lo, request)
         request = math.sqrt(lo * hi)
-    if best is None:  # every try overshot: the smallest budget SLIC can make
-        best = (got, labels)
-    labels = best[1]
+    return None if best is None else best[1]
+
+
+def slic_clustering(image_rgb, fg: ForegroundSamples, num_segments: int, *,
+                    compactness: float = 1.0, tries: int = 10,
+                    info: dict | None = None) -> Clustering:
+    """SLIC superpixels of the foreground of an image, split to the ray budget, as a
+    clustering of its rays.
+
+    1. *Search.* Masked SLIC (scikit-image, ``enforce_connectivity`` on) does not make the
+       number of superpixels it is asked for: with the mask its connectivity step merges
+       every piece smaller than half the mean superpixel size into a neighbour, so the
+       count is a step function of that size in whole pixels and barely depends on the
+       request in between, and the steps can jump over the budget
+       (``experiments/slic_counts.py`` measures them on a view). The request is bisected
+       in log space, up to ``tries`` SLIC runs, for the largest count at most the budget;
+       pixels SLIC leaves unlabelled join the nearest superpixel (:func:`fill_unlabelled`).
+       When every run made more than the budget, the search result is one superpixel, the
+       whole foreground.
+    2. *Top-up.* While there are fewer clusters than the budget, the largest is split in
+       two by 2-means on its pixels' positions (:func:`split_largest`), so the count is
+       exactly ``min(num_segments, F)``; the split parts need not be connected.
+
+    Args:
+      image_rgb: float, the view under the initial TF (e.g. premultiplied RGB), [H, W, 3].
+      fg: the view's foreground rays (``fg.index`` are the pixels to segment).
+      num_segments: the ray budget (the cluster count of the other methods).
+      compactness: SLIC's compactness (1: colour matters most).
+      tries: SLIC runs of the search at most.
+      info: optional dict, filled with ``requests`` and ``counts`` (each SLIC run's
+        request and superpixel count), ``slic_superpixels`` (the search result's count)
+        and ``split`` (clusters the top-up added).
+
+    Returns:
+      Clustering over the rows of ``fg``: labels, representatives (the member pixel
+      nearest to each cluster's centre of mass) and centres (pixel coordinates).
+    """
+    img = np.asarray(image_rgb, np.float64)
+    h, w = img.shape[:2]
+    index = np.asarray(fg.index)
+    if index.size == 0:
+        raise ValueError("the view has no foreground pixel to segment")
+    if num_segments < 1:
+        raise ValueError(f"num_segments must be >= 1, got {num_segments}")
+    info = {} if info is None else info
+    info.update(requests=[], counts=[])
+    mask = np.zeros(h * w, bool)
+    mask[index] = True
+    mask = mask.reshape(h, w)
+    want = int(num_segments)
+    labels = _slic_search(img, mask, index, want, compactness, tries, info)
+    labels = np.zeros(index.size, np.int64) if labels is None else labels
     used, labels = np.unique(labels, return_inverse=True)
     yx = np.stack([index // w, index % w], axis=1).astype(np.float64)
-    counts = np.bincount(labels, minlength=used.size)[:, None]
-    centers = np.stack([np.bincount(labels, yx[:, j], used.size) for j in range(2)], 1) / counts
+    labels = split_largest(labels, yx, want)
+    k = int(labels.max()) + 1
+    info.update(slic_superpixels=int(used.size), split=k - int(used.size))
+    counts = np.bincount(labels, minlength=k)[:, None]
+    centers = np.stack([np.bincount(labels, yx[:, j], k) for j in range(2)], 1) / counts
     rep = nearest_members(yx, labels, centers)
     return Clustering(labels=jnp.asarray(labels, jnp.int32),
                       representative=jnp.asarray(rep, jnp.int32),

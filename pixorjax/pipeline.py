@@ -252,7 +252,7 @@ class _Scoring:
                 jax.block_until_ready(fn(*args))
         s = [_scores(r, i) for r, i in zip(refs, imgs, strict=True)]
         entry = {"psnr": [a for a, _ in s], "ssim": [b for _, b in s],
-                 "rays_cast": int(p.rays_cast)}
+                 "rays_cast": int(p.rays_cast), **({"info": p.info} if p.info else {})}
         return entry, imgs, calls
 
     def score(self, ratio, tf_set, *, timed=True, keep=False, worst=False,
@@ -356,9 +356,11 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         Write it to keep what was measured when a long run dies.
 
     Returns:
-      dict with ``rays``, ``methods`` (NAME: ``psnr``, ``ssim`` lists over the TFs and
-      ``rays_cast``), ``errors`` (NAME: ``"Type: message"``, each method that raised,
-      its first failure: such a method is missing from the entries where it failed,
+      dict with ``rays``, ``methods`` (NAME: ``psnr``, ``ssim`` lists over the TFs,
+      ``rays_cast`` and, where the method gives one, ``info``: e.g. SLIC's superpixels and
+      splits, :meth:`pixorjax.classifiers.Classifier.clustering_info`), ``errors``
+      (NAME: ``"Type: message"``, each method that raised, its first failure: such a
+      method is missing from the entries where it failed,
       each of which lists it in its own ``errors``, and the others are scored as
       usual), ``timing_s`` (median re-render seconds per timed method, plus ``dvr``,
       ``recomposite`` and ``pixornet_alpha_update``), ``setup_s`` (features, fits and

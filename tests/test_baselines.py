@@ -42,8 +42,8 @@ def test_slic_never_covers_background(view):
     c = baselines.slic_clustering(img, fg, 12)
     labels, rep = np.asarray(c.labels), np.asarray(c.representative)
     assert labels.shape == (fg.values.shape[0],)
-    # the budget is met closely from below (SLIC alone would make far fewer)
-    assert set(labels) == set(range(c.num_clusters)) and 9 <= c.num_clusters <= 12
+    # the budget is met exactly (SLIC alone makes fewer; the largest are split)
+    assert set(labels) == set(range(c.num_clusters)) and c.num_clusters == 12
     np.testing.assert_array_equal(labels[rep], np.arange(c.num_clusters))
     # representatives are foreground rays (rows of fg), so never background pixels
     assert np.all(np.isin(np.asarray(fg.index)[rep], np.asarray(fg.index)))
@@ -98,59 +98,105 @@ def test_fill_unlabelled_takes_the_nearest_labelled_pixel():
                                   mask.astype(int))
 
 
-def _nearest_labels(seg, mask, final):
-    """For each pixel SLIC left out, the final labels of its nearest labelled pixels."""
-    lab = np.argwhere(mask & (seg > 0))
-    out = {}
-    for y, x in np.argwhere(mask & (seg <= 0)):
-        d = ((lab - [y, x]) ** 2).sum(1)
-        out[(y, x)] = set(final[tuple(lab[d == d.min()].T)].tolist())
-    return out
+def _ring_image(shape=(64, 64)):
+    """float64 RGB rings around (20, 30), [H, W, 3]: colour changes every few pixels, as
+    the ray-sampling rings of a rendered view do, so masked SLIC merges many pieces."""
+    yy, xx = np.mgrid[:shape[0], :shape[1]]
+    r = np.hypot(yy - 20.0, xx - 30.0)
+    return np.stack([0.5 + 0.5 * np.sin(1.7 * r + p) for p in (0, 2, 4)], -1)
 
 
-@pytest.mark.parametrize("budget", [1, 5, 50, 100])
-def test_slic_labels_every_pixel_of_thin_and_disconnected_masks(budget, monkeypatch):
-    import skimage.segmentation
-
+def _mask_fg(mask):
     from pixorjax.renderer import ForegroundSamples
+
+    index = np.flatnonzero(mask)
+    return ForegroundSamples(values=np.zeros((index.size, 1), np.float32),
+                             length=np.ones(index.size, np.int32), index=index,
+                             num_rays=mask.size)
+
+
+def _check_representatives(c, index, width):
+    labels, rep = np.asarray(c.labels), np.asarray(c.representative)
+    yx = np.stack([index // width, index % width], 1).astype(np.float64)
+    for j in range(c.num_clusters):  # each representative is the member nearest the centroid
+        members = yx[labels == j]
+        d = ((members - members.mean(0)) ** 2).sum(1)
+        assert ((yx[rep[j]] - members.mean(0)) ** 2).sum() == pytest.approx(d.min())
+        np.testing.assert_allclose(np.asarray(c.centers)[j], members.mean(0), rtol=1e-6)
+
+
+@pytest.mark.parametrize("budget", [1, 5, 20, 100, 400, 533, 600])
+def test_slic_reaches_its_budget_on_thin_and_disconnected_masks(budget, monkeypatch):
+    import skimage.segmentation
 
     raw_slic, calls = skimage.segmentation.slic, []
     monkeypatch.setattr(skimage.segmentation, "slic",
                         lambda *a, **kw: calls.append(raw_slic(*a, **kw)) or calls[-1])
     mask = _thin_and_disconnected_mask()
-    img = np.random.default_rng(0).random((64, 64, 3))
-    index = np.flatnonzero(mask)
-    fg = ForegroundSamples(values=np.zeros((index.size, 1), np.float32),
-                           length=np.ones(index.size, np.int32), index=index,
-                           num_rays=mask.size)
-    c = baselines.slic_clustering(img, fg, budget)
+    fg = _mask_fg(mask)
+    index = np.asarray(fg.index)
+    info = {}
+    c = baselines.slic_clustering(_ring_image(), fg, budget, info=info)
     labels, rep, k = np.asarray(c.labels), np.asarray(c.representative), c.num_clusters
-    assert labels.shape == (index.size,) and 1 <= k <= budget
+    # exactly the budget (one cluster per pixel when the budget is above the pixels)
+    assert k == min(budget, index.size) <= budget
     assert set(labels.tolist()) == set(range(k))  # every pixel labelled, no empty cluster
     np.testing.assert_array_equal(labels[rep], np.arange(k))
-    # the SLIC run kept is one whose superpixels are the clusters on the pixels it
-    # labelled (asked for one superpixel, SLIC labels nothing and the mask is one
-    # cluster); each pixel it left out joined (one of) its nearest labelled pixels'
-    final = np.full(mask.shape, -1)
-    final.flat[index] = labels
-    def same_clusters(s):
-        on = mask & (s > 0)
-        return on.any() and len(np.unique(s[on] * (k + 1) + final[on])) == len(np.unique(s[on]))
-
-    kept = [s for s in calls if same_clusters(s)]
-    if budget > 1:
-        kept = [s for s in kept if np.any(s[mask] <= 0)]
-        assert kept  # SLIC did leave pixels out in the run kept
-        assert any(all(final[p] in near for p, near in _nearest_labels(s, mask, final).items())
-                   for s in kept)
+    if budget in (20, 100, 400):
+        assert info["slic_superpixels"] < budget  # the top-up did the rest
+    assert info["split"] == k - info["slic_superpixels"]
+    assert info["counts"] and len(info["counts"]) == len(info["requests"]) == len(calls)
+    # the search kept the SLIC run with the most superpixels within the budget (pixels it
+    # left out joined the nearest superpixel), and the clusters refine that run's
+    # superpixels: each cluster lies inside one of them
+    runs = [(s, baselines.fill_unlabelled(s, mask).flat[index]) for s in calls]
+    within = [(s, f) for s, f in runs if np.unique(f).size <= budget]
+    if not within:
+        assert info["slic_superpixels"] == 1
     else:
-        assert np.all(calls[-1][mask] <= 0) and k == 1
-    yx = np.stack([index // 64, index % 64], 1).astype(np.float64)
-    for j in range(k):  # each representative is the member nearest the centroid
-        members = yx[labels == j]
-        d = ((members - members.mean(0)) ** 2).sum(1)
-        assert ((yx[rep[j]] - members.mean(0)) ** 2).sum() == pytest.approx(d.min())
-        np.testing.assert_allclose(np.asarray(c.centers)[j], members.mean(0), rtol=1e-6)
+        assert info["slic_superpixels"] == max(np.unique(f).size for _, f in within)
+        kept = [(s, f) for s, f in within if np.unique(f).size == info["slic_superpixels"]
+                and np.unique(np.stack([labels, f]), axis=1).shape[1] == k]
+        assert kept
+        if budget in (20, 100, 400):  # SLIC left pixels out there: fill_unlabelled ran
+            assert any(np.any(s[mask] <= 0) for s, _ in kept)
+    _check_representatives(c, index, 64)
+
+
+def test_slic_that_always_overshoots_starts_from_one_superpixel(monkeypatch):
+    """A SLIC that labels every pixel on its own never fits the budget: the search keeps
+    one superpixel (the whole foreground) and the splits make the budget, never more."""
+    import skimage.segmentation
+
+    def every_pixel(img, *, mask, start_label, **kw):
+        return np.where(mask, np.arange(mask.size).reshape(mask.shape) + start_label, 0)
+
+    monkeypatch.setattr(skimage.segmentation, "slic", every_pixel)
+    mask = _thin_and_disconnected_mask()
+    fg = _mask_fg(mask)
+    info = {}
+    c = baselines.slic_clustering(_ring_image(), fg, 37, info=info)
+    assert c.num_clusters == 37 and info["slic_superpixels"] == 1 and info["split"] == 36
+    assert min(info["counts"]) > 37
+    _check_representatives(c, np.asarray(fg.index), 64)
+
+
+def test_split_largest_halves_the_largest_along_its_long_axis():
+    yx = np.stack(np.mgrid[:4, :20], -1).reshape(-1, 2).astype(np.float64)  # 4 x 20
+    one = np.zeros(len(yx), int)
+    two = baselines.split_largest(one, yx, 2)
+    np.testing.assert_array_equal(two, (yx[:, 1] >= 10) != (two[0] == 1))
+    four = baselines.split_largest(one, yx, 4)
+    assert sorted(np.bincount(four).tolist()) == [20, 20, 20, 20]
+    for j in range(4):  # each part is a 4 x 5 block of columns
+        cols = np.unique(yx[four == j, 1])
+        assert cols.size == 5 and cols.max() - cols.min() == 4
+    # the largest goes first (a 2-point cluster waits for the 80-point one)
+    three = baselines.split_largest(np.r_[one, [1, 1]], np.r_[yx, [[9, 0], [9, 1]]], 3)
+    assert np.all(three[-2:] == 1) and np.unique(three[:-2]).size == 2
+    np.testing.assert_array_equal(baselines.split_largest(four, yx, 3), four)  # enough
+    every = baselines.split_largest(one, yx, 100)  # more than the points: one each
+    assert np.unique(every).size == len(yx)
 
 
 def test_probe_features_are_each_tfs_contributions_in_order(view):

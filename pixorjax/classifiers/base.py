@@ -173,6 +173,8 @@ class Prepared:
         method (``{}``: not timed, e.g. a reference that is no method).
       clustering: the clustering of the view's foreground rays (classifiers only).
       cluster_view: Algorithm 1's packed view (classifiers only).
+      info: JSON-ready facts about how the method was made ready (e.g. how SLIC reached
+        its budget), reported with its scores; empty for most methods.
     """
 
     image: Callable[[TransferFunction], np.ndarray]
@@ -180,6 +182,7 @@ class Prepared:
     calls: Callable[[TransferFunction], dict] = lambda tf: {}
     clustering: cluster.Clustering | None = None
     cluster_view: cluster.ClusterView | None = None
+    info: dict = dataclasses.field(default_factory=dict)
 
 
 class Method:
@@ -234,6 +237,11 @@ class Classifier(Method):
         features)."""
         return view.kmeans(self.name, self.view_features(view), k)
 
+    def clustering_info(self, view: View, k: int) -> dict:
+        """JSON-ready facts about the clustering at budget k (:attr:`Prepared.info`;
+        default none)."""
+        return {}
+
     def prepare(self, view: View, k: int) -> Prepared:
         name = self.name
         clustering = view.once(f"{name}_clustering_k{k}", lambda: self.clustering(view, k))
@@ -250,7 +258,8 @@ class Classifier(Method):
 
         return Prepared(image=lambda tf: np.asarray(render(cv, tf)).reshape(h, w, 4),
                         rays_cast=clustering.num_clusters, calls=calls,
-                        clustering=clustering, cluster_view=cv)
+                        clustering=clustering, cluster_view=cv,
+                        info=self.clustering_info(view, k))
 
 
 _REGISTRY: dict[str, Method] = {}

@@ -120,7 +120,20 @@ class Slic(Classifier):
         return np.asarray(image)[..., :3]
 
     def clustering(self, view, k):
-        return baselines.slic_clustering(self.view_features(view), view.fg, k)
+        """The superpixels of :func:`pixorjax.baselines.slic_clustering` at budget k (its
+        search, then splits of the largest up to k); how many came from each is kept for
+        :meth:`clustering_info` and said in the log."""
+        info = {}
+        c = baselines.slic_clustering(self.view_features(view), view.fg, k, info=info)
+        view.once(f"slic_info_k{k}", lambda: info, timed=False)
+        view.say(f"    slic: {info['slic_superpixels']} superpixels from {len(info['counts'])} "
+                 f"SLIC runs, {info['split']} more by splitting the largest: {k} clusters")
+        return c
+
+    def clustering_info(self, view, k):
+        """``slic_superpixels``, ``split``, ``requests`` and ``counts`` of the clustering at
+        budget k (:func:`pixorjax.baselines.slic_clustering`)."""
+        return view.once(f"slic_info_k{k}", dict, timed=False)
 
     def ray_features(self, view):
         """Image space: the ray's pixel (row, column), so members interpolate the
