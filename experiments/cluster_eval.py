@@ -10,12 +10,20 @@ Fig. 4, the speed-accuracy chart, and the stability of the methods over the TFs.
              opacity spread goes from 0 (constant opacity per group: what a pattern of
              group ids sees) to 1 (the full random TFs): results/cluster/stability_<size>
              .json and .png;
-  report     Tables 4, 5 and the issue's targets over the volumes (the reports of one
-             --size), as markdown.
+  report     Tables 4, 5, the rays each method cast and the issue's targets over the
+             volumes (the reports of one --size), as markdown; with --merge TAG, the
+             methods of the <volume>_<size>_<TAG>.json runs replace the main reports'
+             ones, and a table sets each against the main report's (before -> after).
 
   .venv/bin/python experiments/cluster_eval.py run [--volumes A,B] [--size 512] ...
   .venv/bin/python experiments/cluster_eval.py stability [--volumes A,B] [--size 256]
-  .venv/bin/python experiments/cluster_eval.py report
+  .venv/bin/python experiments/cluster_eval.py report [--merge TAG]
+
+Methods that need no trained model (``--methods slic,lowres,histogram,probe``) run
+without a run folder, on the volume's default palette with --groups, --step and --align
+(the defaults of ``pixorjax train``); --tag then keeps their results apart
+(<volume>_<size>_<TAG>.json). A run never replaces a results file that holds methods it
+does not run (the PixOrNet rows of an earlier run): give it a --tag.
 
 Every number is measured in the run on this machine (described in the JSON). Logic lives
 in pixorjax (pipeline, cluster, baselines); this file only orchestrates.
@@ -35,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 import pixorjax as pj
-from pixorjax import pipeline, train
+from pixorjax import classifiers, pipeline, train
 from pixorjax.bench import machine_info, peak_rss_mb
 
 ROOT = Path(__file__).resolve().parent
@@ -124,24 +132,62 @@ def _load(name: str, run: str | None = None):
     return volume, model, palette, step, align
 
 
+def needs_model(methods) -> bool:
+    """Whether any of ``methods`` (registered names) needs a trained model."""
+    return any(classifiers.get(m).needs for m in methods)
+
+
+def _load_for(name: str, args):
+    """(volume, model, palette, step, align, run folder) of a run: the trained model's,
+    or, when no method of ``args.methods`` needs one, no model and the volume's default
+    palette with ``args.groups`` colour groups, ``args.step`` and ``args.align``."""
+    if not needs_model(args.methods):
+        volume = pj.load_volume(_spec(name))
+        return (volume, None, pj.default_palette(volume, args.groups), args.step,
+                args.align, None)
+    folder = RUNS / args.run if args.run else _run_folder(name)
+    return (*_load(name, args.run), folder)
+
+
+def results_path(name: str, args) -> Path:
+    """<results>/cluster/<run or volume>_<size>[_<tag>].json of a run."""
+    tag = f"_{args.tag}" if args.tag else ""
+    return RESULTS / "cluster" / f"{args.run or _stem(name)}_{args.size}{tag}.json"
+
+
+def check_overwrite(path: Path, methods) -> None:
+    """SystemExit when ``path`` holds results of methods this run does not make (they
+    would be lost: a slic-only run over the PixOrNet rows); a --tag keeps them apart."""
+    if not path.is_file():
+        return
+    kept = set(json.loads(path.read_text()).get("methods", {})) - set(methods)
+    if kept:
+        raise SystemExit(f"{path} holds results of {sorted(kept)}, which this run does not "
+                         "make: give --tag NAME to write <volume>_<size>_<NAME>.json instead")
+
+
 def cmd_run(args) -> None:
     log = functools.partial(print, flush=True)
     if args.run and len(args.volumes) != 1:
         raise SystemExit("--run names the model of one volume")
     for name in args.volumes:
-        volume, model, palette, step, align = _load(name, args.run)
+        check_overwrite(results_path(name, args), args.methods)
+    for name in args.volumes:
+        volume, model, palette, step, align, folder = _load_for(name, args)
         cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
                                   align=align, kmeans=args.kmeans, seed=args.seed,
-                                  methods=args.methods or pipeline.METHODS)
+                                  methods=args.methods)
         log(f"== {name} ({volume.name})")
         t0 = time.perf_counter()
         report = pipeline.evaluate_view(model, volume, palette, cfg, ratios=args.ratios, log=log)
-        folder = RUNS / args.run if args.run else _run_folder(name)
-        report.update(volume=volume.name, run=str(folder),
+        report.update(volume=volume.name, run=None if folder is None else str(folder),
                       seconds=time.perf_counter() - t0, machine=machine_info(),
                       peak_rss_mb=peak_rss_mb())
-        out = RESULTS / "cluster" / f"{args.run or _stem(name)}_{args.size}"
-        _write(out.with_suffix(".json"), report)
+        if folder is None:
+            report["palette_groups"] = palette.num_groups
+        out = results_path(name, args)
+        _write(out, report)
+        out = out.with_suffix("")
         if args.ratios:
             for p in pipeline.plot_report(report, out):
                 print(p, file=sys.stderr)
@@ -172,14 +218,25 @@ def cmd_stability(args) -> None:
 
 
 def cmd_report(args) -> None:
-    reports = []
+    reports, merged = [], []
     for name in args.volumes:
         path = RESULTS / "cluster" / f"{_stem(name)}_{args.size}.json"
-        if path.is_file():
-            reports.append(json.loads(path.read_text()))
-        else:
+        if not path.is_file():
             print(f"(no {path.name} yet)", file=sys.stderr)
+            continue
+        report = json.loads(path.read_text())
+        other = path.with_name(f"{path.stem}_{args.merge}.json") if args.merge else None
+        if other is not None and other.is_file():
+            later = json.loads(other.read_text())
+            merged.append((report, later))
+            report = pipeline.merge_reports(report, later)
+        elif other is not None:
+            print(f"(no {other.name}: {_stem(name)} as it was)", file=sys.stderr)
+        reports.append(report)
     print(pipeline.volume_tables(reports))
+    if merged:
+        print(f"\nThe methods of the runs tagged {args.merge!r} against the main reports':\n")
+        print(pipeline.before_after_table(merged))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -204,6 +261,18 @@ def build_parser() -> argparse.ArgumentParser:
                          "names the results), instead of the volume's default run")
     ap.add_argument("--kmeans", default=ec.kmeans, choices=("kmeans", "minibatch"))
     ap.add_argument("--seed", type=int, default=ec.seed)
+    ap.add_argument("--tag", default=None,
+                    help="run: name the results <volume>_<size>_<TAG>.json (a run that "
+                         "leaves out methods of an existing results file needs one)")
+    ap.add_argument("--merge", default=None, metavar="TAG",
+                    help="report: the methods of the runs tagged TAG replace the main "
+                         "reports' ones, and a before -> after table follows")
+    m = ap.add_argument_group("runs without a trained model (only methods that need none)")
+    m.add_argument("--groups", type=int, default=None,
+                   help="colour groups of the default palette (default: the volume's, as "
+                        "'pixorjax train' builds it)")
+    m.add_argument("--step", type=float, default=ec.step, help=f"default {ec.step:g}")
+    m.add_argument("--align", default=ec.align, choices=("first", "entry"))
     add_root_options(ap)
     return ap
 
@@ -218,6 +287,14 @@ def main(argv=None) -> None:
     if args.methods is None and args.part == "stability":
         args.methods = "pixornet,slic,histogram,probe"
     args.methods = tuple(m for m in (args.methods or "").split(",") if m)
+    if args.part == "run":
+        args.methods = args.methods or pipeline.METHODS
+        try:
+            classifiers.check_names(args.methods)
+        except ValueError as exc:
+            ap.error(str(exc))
+    if args.tag is not None and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
+        ap.error(f"--tag: letters, digits, '_', '.', '-' only, got {args.tag!r}")
     if args.size is None:
         args.size = 256 if args.part == "stability" else pipeline.EvalConfig().size
     {"run": cmd_run, "stability": cmd_stability, "report": cmd_report}[args.part](args)

@@ -624,6 +624,7 @@ def volume_tables(reports: list) -> str:
                  f"{s[m]['ssim']['median']:.3f}" if m in s else
                  "failed" if m in failed else "" for m in names]
         head.append(f"| {_vol(r)} | " + " | ".join(cells) + " |")
+    head += ["", *rays_cast_table(reports, names)]
     checks = [target_checks(r) for r in reports]
     keys = list(dict.fromkeys(k for c in checks for k in c))
     head += ["", "Targets (value, and whether it meets the target):", "",
@@ -636,6 +637,97 @@ def volume_tables(reports: list) -> str:
             f"{c[k]['value']:.3g} {'yes' if c[k]['met'] else '**no**'}" if k in c else ""
             for k in keys) + " |")
     return "\n".join(head)
+
+
+def rays_cast_table(reports: list, names) -> list:
+    """Markdown lines: the rays each method of ``names`` cast per re-render in each
+    report, and that as % of the budget (``rays.rendered``, the clusters asked for)."""
+    lines = ["Rays cast per re-render (% of the budget):", "",
+             "| volume | budget | " + " | ".join(names) + " |",
+             "|---|---|" + "---|" * len(names)]
+
+    def cell(r, m):
+        fg, cast = r["rays"]["total"] - r["rays"]["background"], r["methods"][m]["rays_cast"]
+        return (f"{cast} (every ray)" if cast >= fg else
+                f"{cast} ({100 * cast / r['rays']['rendered']:.0f}%)")
+
+    for r in reports:
+        budget = r["rays"]["rendered"]
+        cells = [cell(r, m) if m in r["methods"] else "" for m in names]
+        lines.append(f"| {_vol(r)} | {budget} | " + " | ".join(cells) + " |")
+    return lines
+
+
+# what must agree between two reports of one view before their methods are compared
+SAME_VIEW = ("size", "view", "distance", "seed", "tfs", "ratio", "step", "align",
+             "alpha_max", "spread", "family")
+
+
+def _check_same_view(a: dict, b: dict) -> None:
+    """ValueError unless the reports score the same view, budget and TFs."""
+    ca, cb = (json.loads(json.dumps(r["config"])) for r in (a, b))  # tuples as lists
+    bad = [f for f in SAME_VIEW if ca.get(f) != cb.get(f)]
+    if bad or a["rays"] != b["rays"]:
+        raise ValueError(f"{_vol(a)}: the reports differ in {bad or 'their rays'}: they do "
+                         "not score the same view, budget and TFs")
+
+
+def _merge_entry(main: dict, later: dict) -> dict:
+    """``main`` with ``later``'s methods (scores, timing, errors) in place of its own."""
+    out = {**main, "methods": {**main["methods"], **later["methods"]},
+           "errors": {m: e for m, e in main.get("errors", {}).items()
+                      if m not in later["methods"]}}
+    for m, e in later.get("errors", {}).items():
+        if m not in later["methods"]:
+            out["methods"].pop(m, None)
+            out["errors"][m] = e
+    if "timing_s" in main:
+        out["timing_s"] = {**main["timing_s"], **{m: t for m, t in later.get(
+            "timing_s", {}).items() if m in later["methods"]}}
+    return out
+
+
+def merge_reports(main: dict, later: dict) -> dict:
+    """The report ``main`` with the methods of ``later``, a report of the same view,
+    budget and TFs (a re-run of some methods), in place of its own: at the main ratio and
+    at each swept ratio both have. ValueError when the two score different views or TFs.
+    ``merged`` lists the methods taken from ``later``."""
+    _check_same_view(main, later)
+    out = _merge_entry(main, later)
+    by_ratio = {e["rays"]["ratio"]: e for e in later.get("sweep", [])}
+    out["sweep"] = [_merge_entry(e, by_ratio[e["rays"]["ratio"]])
+                    if e["rays"]["ratio"] in by_ratio else e for e in main.get("sweep", [])]
+    out["merged"] = sorted(later["methods"])
+    return out
+
+
+def before_after_table(pairs) -> str:
+    """Markdown: for (main, later) report pairs of one view (:func:`merge_reports`), each
+    method of ``later`` at each ratio both have: the budget, the rays cast and the median
+    PSNR (5th percentile) and SSIM in ``main`` -> in ``later``; for SLIC, its own
+    superpixels and the splits that made up the rest (``info``)."""
+    lines = ["| volume | method | % of rays | budget | rays cast | of which SLIC's own / "
+             "split | PSNR median (p5), dB | SSIM median |", "|---" * 8 + "|"]
+    for main, later in pairs:
+        _check_same_view(main, later)
+        entries = [(main, later)] + [(e, f) for e in main.get("sweep", [])
+                                     for f in later.get("sweep", [])
+                                     if e["rays"]["ratio"] == f["rays"]["ratio"]]
+        for a, b in sorted(entries, key=lambda ab: ab[0]["rays"]["ratio"]):
+            sa, sb = summary(a), summary(b)
+            for m in later["methods"]:
+                if m not in sa or m not in sb:
+                    continue
+                info = b["methods"][m].get("info", {})
+                own = f"{info['slic_superpixels']} / {info['split']}" if info else ""
+                pa, pb = sa[m]["psnr"], sb[m]["psnr"]
+                lines.append(
+                    f"| {_vol(main)} | {m} | {100 * a['rays']['ratio']:g} | "
+                    f"{a['rays']['rendered']} | {sa[m]['rays_cast']} -> {sb[m]['rays_cast']} | "
+                    f"{own} | {pa['median']:.2f} ({pa['p5']:.2f}) -> {pb['median']:.2f} "
+                    f"({pb['p5']:.2f}) | {sa[m]['ssim']['median']:.3f} -> "
+                    f"{sb[m]['ssim']['median']:.3f} |")
+    return "\n".join(lines)
 
 
 def _vol(report: dict) -> str:

@@ -69,3 +69,30 @@ def test_train_step_trains_only_volumes_without_a_run(tmp_path):
 def test_unknown_step_is_refused(capsys):
     with pytest.raises(SystemExit, match="--only"):
         run_all.main(["--only", "cluster,paint"])
+
+
+def test_cluster_eval_model_free_runs_keep_the_main_results(tmp_path, monkeypatch):
+    """A run of methods that need no model gets none; a run that leaves out methods of an
+    existing results file is refused unless its --tag names another file."""
+    import json
+
+    import cluster_eval
+
+    assert not cluster_eval.needs_model(("slic", "lowres", "histogram", "probe"))
+    assert cluster_eval.needs_model(("slic", "pixornet"))
+    monkeypatch.setattr(cluster_eval, "RESULTS", tmp_path)
+    args = cluster_eval.build_parser().parse_args(
+        ["run", "--methods", "slic", "--size", "256", "--tag", "slic_budget"])
+    args.methods = ("slic",)
+    assert cluster_eval.results_path("scene:tooth", args) == \
+        tmp_path / "cluster" / "scene_tooth_256_slic_budget.json"
+    main = tmp_path / "cluster" / "scene_tooth_256.json"
+    main.parent.mkdir(parents=True)
+    main.write_text(json.dumps({"methods": {"pixornet": {}, "slic": {}}}))
+    cluster_eval.check_overwrite(cluster_eval.results_path("scene:tooth", args), ("slic",))
+    args.tag = None
+    with pytest.raises(SystemExit, match="pixornet"):
+        cluster_eval.check_overwrite(cluster_eval.results_path("scene:tooth", args), ("slic",))
+    cluster_eval.check_overwrite(main, ("pixornet", "slic", "probe"))  # a full re-run
+    with pytest.raises(SystemExit):
+        cluster_eval.main(["run", "--tag", "a/b", "--methods", "slic"])

@@ -46,6 +46,14 @@ def test_report_schema(report):
     assert rep["model"]["refine"] == 1 and rep["model"]["groups"] == 9
     # OpNet does not depend on the ratio; the same TFs give the same scores
     assert half["methods"]["opnet"]["psnr"] == rep["methods"]["opnet"]["psnr"]
+    # SLIC casts its budget: its own superpixels and the splits that made up the rest
+    for entry in (rep, half):
+        slic = entry["methods"]["slic"]
+        assert slic["rays_cast"] == entry["rays"]["rendered"]
+        info = slic["info"]
+        assert info["slic_superpixels"] + info["split"] == slic["rays_cast"]
+        assert len(info["requests"]) == len(info["counts"]) >= 1
+    assert all("info" not in m for n, m in rep["methods"].items() if n != "slic")
 
 
 def test_more_rays_is_not_worse_for_probe_features(report):
@@ -105,6 +113,62 @@ def test_volume_tables_and_figures(report, tmp_path):
     paths.append(pipeline.plot_stability({"a": {**rep, "spreads": runs}}, tmp_path / "s.png"))
     for p in paths:
         assert p.is_file() and p.stat().st_size > 1000
+
+
+def _rerun_of(rep, methods, shift):
+    """A copy of ``rep`` holding only ``methods``, their PSNRs raised by ``shift`` and one
+    ray fewer cast (a re-run of some methods on the same view)."""
+    def entry(e):
+        ms = {m: {**e["methods"][m], "psnr": [p + shift for p in e["methods"][m]["psnr"]],
+                  "rays_cast": e["methods"][m]["rays_cast"] - 1} for m in methods}
+        return {**e, "methods": ms, "errors": {},
+                "timing_s": {k: v for k, v in e["timing_s"].items()
+                             if k in (*methods, "dvr", "recomposite")}}
+
+    return json.loads(json.dumps({**entry(rep), "sweep": [entry(e) for e in rep["sweep"]]}))
+
+
+def test_merge_reports_replaces_the_rerun_methods_only(report):
+    rep, _ = report
+    later = _rerun_of(rep, ["slic", "lowres"], 1.5)
+    merged = pipeline.merge_reports(rep, later)
+    assert merged["merged"] == ["lowres", "slic"]
+    for entry, main, new in ((merged, rep, later),
+                             (merged["sweep"][0], rep["sweep"][0], later["sweep"][0])):
+        assert set(entry["methods"]) == set(main["methods"])
+        for m in entry["methods"]:
+            assert entry["methods"][m] == (new if m in ("slic", "lowres") else main)["methods"][m]
+    assert merged["timing_s"]["pixornet"] == rep["timing_s"]["pixornet"]
+    md = pipeline.before_after_table([(rep, later)])
+    s0, s1 = pipeline.summary(rep), pipeline.summary(later)
+    for m in ("slic", "lowres"):
+        assert f"| {s0[m]['rays_cast']} -> {s1[m]['rays_cast']} |" in md
+        assert f"{s0[m]['psnr']['median']:.2f} ({s0[m]['psnr']['p5']:.2f}) -> " \
+               f"{s1[m]['psnr']['median']:.2f}" in md
+    info = rep["methods"]["slic"]["info"]
+    assert f"| {info['slic_superpixels']} / {info['split']} |" in md
+    assert md.count("\n") == 1 + 2 * (1 + len(rep["sweep"]))  # 2 methods x 2 ratios
+    other = {**later, "config": {**later["config"], "seed": 1}}
+    with pytest.raises(ValueError, match="seed"):
+        pipeline.merge_reports(rep, other)
+    with pytest.raises(ValueError, match="rays"):
+        pipeline.merge_reports(rep, {**later, "rays": {**later["rays"], "rendered": 1}})
+
+
+def test_volume_tables_show_the_rays_each_method_cast(report):
+    rep, _ = report
+    md = pipeline.volume_tables([rep])
+    lines = md[md.index("Rays cast per re-render"):].splitlines()
+    head = lines[2].split(" | ")
+    row = next(line for line in lines if line.startswith("| ")
+               and not line.startswith("| volume")).strip("| ").split(" | ")
+    budget = rep["rays"]["rendered"]
+    assert row[1] == str(budget)
+    for name, cell in zip(head[2:], row[2:], strict=True):
+        cast = rep["methods"][name.strip(" |")]["rays_cast"]
+        assert cell.startswith(f"{cast} (")
+        assert cell.endswith("(every ray)") if name.strip(" |") == "opnet" else \
+            cell.endswith(f"({100 * cast / budget:.0f}%)")
 
 
 def test_spread_zero_makes_pattern_clustering_exact_for_rgb():
