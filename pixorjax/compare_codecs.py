@@ -18,8 +18,12 @@ The codecs (Pillow, the standard library, zstandard):
   these sizes flatter JPEG. ``jpeg75_444`` / ``jpeg95_444`` keep full-resolution chroma
   (4:4:4; the colour noise between neighbouring clusters is what 4:2:0 discards).
   ``jpeg75_rgba`` / ``jpeg95_rgba`` add the alpha as a second, greyscale JPEG at the same
-  quality (4:2:0 colour). Lossy: each comes with its PSNR (dB, 8-bit range)
-  against the channels it compresses.
+  quality (4:2:0 colour). ``jpeg75_pngalpha``, ``jpeg95_pngalpha``,
+  ``jpeg75_444_pngalpha`` and ``jpeg95_444_pngalpha`` store the same RGBA as every other
+  column: the JPEG of the RGB channels (as in ``jpeg75`` ...) and the alpha losslessly as
+  an 8-bit greyscale PNG (``optimize=True``, checked to decode bit for bit); their size
+  is the JPEG's bytes plus the PNG's (:func:`with_png_alpha`). Lossy: each comes with its
+  PSNR (dB, 8-bit range) against the RGB channels (``psnr_alpha`` for a JPEG alpha).
 * ``png``: RGBA PNG, ``optimize=True``. ``webp``: lossless WebP of the RGBA image
   (``method=6``, ``exact=True`` keeps the RGB of transparent pixels). Both are checked
   to decode to the same 8-bit RGBA.
@@ -40,7 +44,8 @@ from pixorjax import compress
 from pixorjax.image import psnr
 
 LOSSLESS = ("ours", "ours_paper", "png", "webp", "zlib", "lzma", "zstd")
-LOSSY = ("jpeg75", "jpeg95", "jpeg75_444", "jpeg95_444", "jpeg75_rgba", "jpeg95_rgba")
+LOSSY = ("jpeg75", "jpeg95", "jpeg75_444", "jpeg95_444", "jpeg75_rgba", "jpeg95_rgba",
+         "jpeg75_pngalpha", "jpeg95_pngalpha", "jpeg75_444_pngalpha", "jpeg95_444_pngalpha")
 
 
 def _pil_bytes(array, **save) -> bytes:
@@ -70,6 +75,48 @@ def _general(name: str):
     return zstandard.ZstdCompressor(level=22).compress
 
 
+def png_alpha(alpha) -> tuple[int, bool]:
+    """(bytes, decodes bit for bit) of the alpha plane (uint8 [H, W]) as an 8-bit
+    greyscale PNG (Pillow, ``optimize=True``)."""
+    a = np.ascontiguousarray(alpha, np.uint8)
+    data = _pil_bytes(a, format="PNG", optimize=True)
+    back = _pil_decode(data)
+    return len(data), bool(back.dtype == np.uint8 and np.array_equal(back, a))
+
+
+def with_png_alpha(jpeg: dict, alpha) -> dict:
+    """A JPEG entry of the RGB channels alone (``codec_sizes``' ``jpeg75`` ...) with the
+    alpha (uint8 [H, W]) stored next to it losslessly, as an 8-bit greyscale PNG: the
+    same entry with ``bytes`` = the JPEG's bytes + the PNG's, ``id_bytes`` = the JPEG's,
+    ``alpha_bytes`` = the PNG's and ``alpha_lossless`` (the PNG decoded bit for bit)."""
+    n, exact = png_alpha(alpha)
+    return {**jpeg, "bytes": jpeg["id_bytes"] + n, "alpha_bytes": n, "alpha_codec": "png",
+            "alpha_lossless": exact}
+
+
+def _jpeg(name: str, rgba, alpha, rgb_entries: dict) -> dict:
+    """One JPEG codec's entry (see the module docstring); the RGB-only JPEG of each
+    quality and subsampling is encoded once and kept in ``rgb_entries``."""
+    base = name.removesuffix("_pngalpha").removesuffix("_rgba")
+    q = int(name[4:6])
+    sub = 0 if base.endswith("_444") else 2  # 4:4:4 or Pillow's default 4:2:0
+    if base not in rgb_entries:
+        rgb = np.ascontiguousarray(rgba[..., :3])
+        data = _pil_bytes(rgb, format="JPEG", quality=q, subsampling=sub)
+        rgb_entries[base] = {"bytes": len(data), "id_bytes": len(data), "quality": q,
+                             "subsampling": "4:4:4" if sub == 0 else "4:2:0",
+                             "psnr": psnr(rgb, _pil_decode(data), data_range=255.0),
+                             "lossless": False}
+    entry = dict(rgb_entries[base])
+    if name.endswith("_pngalpha"):
+        return with_png_alpha(entry, alpha)
+    if name.endswith("_rgba"):
+        adata = _pil_bytes(np.ascontiguousarray(alpha), format="JPEG", quality=q)
+        entry.update(bytes=entry["bytes"] + len(adata), alpha_bytes=len(adata),
+                     psnr_alpha=psnr(alpha, _pil_decode(adata), data_range=255.0))
+    return entry
+
+
 def codec_sizes(ids, alpha, colors, *, codecs=LOSSLESS + LOSSY) -> dict:
     """Bytes of every codec on one cluster image (see the module docstring).
 
@@ -81,11 +128,12 @@ def codec_sizes(ids, alpha, colors, *, codecs=LOSSLESS + LOSSY) -> dict:
 
     Returns:
       dict NAME -> {``bytes`` (total), ``id_bytes``, ``alpha_bytes`` (the parts, where
-      the codec keeps them apart), ``psnr`` (lossy ones), ``lossless`` (checked)}; a codec
-      whose library is missing is left out.
+      the codec keeps them apart; a JPEG's id part is its RGB), ``psnr`` (lossy ones, of
+      the RGB), ``lossless`` (checked), ``alpha_lossless`` (``_pngalpha`` ones, checked)};
+      a codec whose library is missing is left out.
     """
     rgba = compress.to_rgba(ids, alpha, colors)
-    out = {}
+    out, rgb_entries = {}, {}
     for name in codecs:
         if name in ("ours", "ours_paper"):
             data = compress.encode_image(ids, alpha, colors,
@@ -111,19 +159,7 @@ def codec_sizes(ids, alpha, colors, *, codecs=LOSSLESS + LOSSY) -> dict:
             i, a = len(fn(id_raw)), len(fn(np.ascontiguousarray(alpha).tobytes()))
             out[name] = {"bytes": i + a, "id_bytes": i, "alpha_bytes": a, "lossless": True}
         elif name in LOSSY:
-            q = int(name[4:6])
-            sub = 0 if name.endswith("_444") else 2  # 4:4:4 or Pillow's default 4:2:0
-            rgb = np.ascontiguousarray(rgba[..., :3])
-            data = _pil_bytes(rgb, format="JPEG", quality=q, subsampling=sub)
-            entry = {"bytes": len(data), "id_bytes": len(data), "quality": q,
-                     "subsampling": "4:4:4" if sub == 0 else "4:2:0",
-                     "psnr": psnr(rgb, _pil_decode(data), data_range=255.0),
-                     "lossless": False}
-            if name.endswith("_rgba"):
-                adata = _pil_bytes(np.ascontiguousarray(alpha), format="JPEG", quality=q)
-                entry.update(bytes=len(data) + len(adata), alpha_bytes=len(adata),
-                             psnr_alpha=psnr(alpha, _pil_decode(adata), data_range=255.0))
-            out[name] = entry
+            out[name] = _jpeg(name, rgba, alpha, rgb_entries)
         else:
             raise ValueError(f"unknown codec {name!r}; known: {LOSSLESS + LOSSY}")
     return out

@@ -337,6 +337,40 @@ def test_codec_comparisons(cluster_image):
     assert 0.75 * t["id_pct"] + 0.25 * t["alpha_pct"] + header_pct == pytest.approx(t["pct"])
 
 
+def test_jpeg_with_png_alpha_stores_the_same_rgba(cluster_image):
+    """The ``_pngalpha`` JPEGs: the RGB JPEG of the plain entry plus the alpha as an 8-bit
+    greyscale PNG that decodes bit for bit; the size is the sum of the two parts."""
+    import io
+
+    from PIL import Image
+
+    _, cv, img = cluster_image
+    ids, alpha, colors = C.cluster_ids(img, cv.index, cv.labels)
+    sizes = compare_codecs.codec_sizes(ids, alpha, colors)
+    buf = io.BytesIO()
+    Image.fromarray(alpha).save(buf, format="PNG", optimize=True)
+    with Image.open(io.BytesIO(buf.getvalue())) as im:
+        assert im.mode == "L"
+        np.testing.assert_array_equal(np.asarray(im), alpha)
+    for name in ("jpeg75", "jpeg95", "jpeg75_444", "jpeg95_444"):
+        plain, both = sizes[name], sizes[name + "_pngalpha"]
+        assert both["alpha_lossless"] is True and both["alpha_codec"] == "png"
+        assert both["alpha_bytes"] == len(buf.getvalue())
+        assert both["id_bytes"] == plain["bytes"] == plain["id_bytes"]
+        assert both["bytes"] == plain["bytes"] + both["alpha_bytes"]
+        assert both["psnr"] == plain["psnr"] and both["subsampling"] == plain["subsampling"]
+        t = compare_codecs.table6_entry(both, *ids.shape)
+        assert t["pct"] == pytest.approx(100 * both["bytes"] / (4 * ids.size))
+    # every 8-bit value and a 1-pixel plane decode bit for bit
+    rng = np.random.default_rng(0)
+    for plane in (rng.integers(0, 256, (37, 23), dtype=np.uint8),
+                  np.arange(256, dtype=np.uint8).reshape(16, 16), np.full((1, 1), 7, np.uint8)):
+        n, exact = compare_codecs.png_alpha(plane)
+        assert exact and n > 0
+        entry = compare_codecs.with_png_alpha({"bytes": 10, "id_bytes": 10}, plane)
+        assert entry["bytes"] == 10 + n and entry["alpha_bytes"] == n
+
+
 # --------------------------------------------------------------------------- CLI
 
 def _one_line_error(err: str) -> str:
