@@ -123,13 +123,17 @@ def summarize(runs: list) -> dict:
 
 
 class _StandIn(classifiers.Classifier):
-    """k clusters of no meaning (ray i in cluster i mod k, ray i < k its representative):
-    Algorithm 1's alpha of every ray is its own Eq. 4 value, the same under any clustering."""
+    """``clusters`` clusters (at most the budget) of no meaning: ray i in cluster i mod
+    k, ray i < k its representative. Algorithm 1's alpha of every ray is its own Eq. 4
+    value, the same under any clustering."""
 
     name = "stand_in"
 
+    def __init__(self, clusters: int):
+        self.clusters = clusters
+
     def clustering(self, view, k):
-        f = view.num_fg
+        f, k = view.num_fg, min(k, self.clusters)
         return cluster.Clustering(labels=np.arange(f, dtype=np.int32) % k,
                                   representative=np.arange(k, dtype=np.int32),
                                   centers=np.zeros((k, 1), np.float32))
@@ -146,7 +150,8 @@ def add_png_alpha(name: str, v: dict, config: dict, args, log) -> dict:
     settings = applications.ClusterSettings(
         ratio=config["ratio"], size=config["size"], view=tuple(config["view"]),
         step=args.step, align=args.align, kmeans=config["kmeans"], seed=config["seed"])
-    cv = applications.cluster_view_for(None, volume, palette, settings, method=_StandIn())
+    cv = applications.cluster_view_for(None, volume, palette, settings,
+                                       method=_StandIn(v["clusters"]))
     if (cv.index.size, cv.num_clusters) != (v["foreground_rays"], v["clusters"]):
         raise SystemExit(f"{name}: {cv.index.size} foreground rays and {cv.num_clusters} "
                          f"clusters here, {v['foreground_rays']} and {v['clusters']} in the "
