@@ -10,10 +10,11 @@ Fig. 4, the speed-accuracy chart, and the stability of the methods over the TFs.
              opacity spread goes from 0 (constant opacity per group: what a pattern of
              group ids sees) to 1 (the full random TFs): results/cluster/stability_<size>
              .json and .png;
-  report     Tables 4, 5, the rays each method cast and the issue's targets over the
-             volumes (the reports of one --size), as markdown; with --merge TAG, the
-             methods of the <volume>_<size>_<TAG>.json runs replace the main reports'
-             ones, and a table sets each against the main report's (before -> after).
+  report     Tables 4, 5, the rays each method cast, the issue's targets and Fig. 4 (as
+             a table) over the volumes (the reports of one --size), as markdown; with
+             --merge TAG, the methods of the <volume>_<size>_<TAG>.json runs replace the
+             main reports' ones, a table sets each against the main report's (before ->
+             after), and Fig. 4 is drawn again in <volume>_<size>_merged_<TAG>/.
 
   .venv/bin/python experiments/cluster_eval.py run [--volumes A,B] [--size 512] ...
   .venv/bin/python experiments/cluster_eval.py stability [--volumes A,B] [--size 256]
@@ -230,10 +231,19 @@ def cmd_report(args) -> None:
             later = json.loads(other.read_text())
             merged.append((report, later))
             report = pipeline.merge_reports(report, later)
+            if report.get("sweep"):  # Fig. 4 again, with the re-run methods (no speed
+                # chart: the times of the re-run methods come from another run)
+                out = path.with_name(f"{path.stem}_merged_{args.merge}")
+                for p in pipeline.plot_report(report, out, speed=False):
+                    print(p, file=sys.stderr)
         elif other is not None:
             print(f"(no {other.name}: {_stem(name)} as it was)", file=sys.stderr)
         reports.append(report)
     print(pipeline.volume_tables(reports))
+    for r in reports:
+        if r.get("sweep"):
+            print(f"\nFig. 4 ({pipeline._vol(r)}; median PSNR in dB):\n")
+            print(pipeline.sweep_table(r))
     if merged:
         print(f"\nThe methods of the runs tagged {args.merge!r} against the main reports':\n")
         print(pipeline.before_after_table(merged))

@@ -658,14 +658,36 @@ def rays_cast_table(reports: list, names) -> list:
     return lines
 
 
+def sweep_table(report: dict) -> str:
+    """Fig. 4 as markdown: the median PSNR (dB) of each method at every budget of a
+    report with a sweep; a method that cast under 99% of the budget has its share of the
+    foreground rays in parentheses."""
+    runs = sorted([report, *report.get("sweep", [])], key=lambda r: r["rays"]["ratio"])
+    names = [m for m in report["methods"] if all(m in r["methods"] for r in runs)]
+    lines = [f"| % of rays | {' | '.join(names)} |", "|---|" + "---|" * len(names)]
+    for r in runs:
+        fg = r["rays"]["total"] - r["rays"]["background"]
+        cells = []
+        for m in names:
+            e = r["methods"][m]
+            cell = f"{np.median(e['psnr']):.2f}"
+            if e["rays_cast"] < 0.99 * r["rays"]["rendered"]:
+                cell += f" ({100 * e['rays_cast'] / fg:.1f}%)"
+            cells.append(cell)
+        lines.append(f"| {100 * r['rays']['ratio']:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 # what must agree between two reports of one view before their methods are compared
 SAME_VIEW = ("size", "view", "distance", "seed", "tfs", "ratio", "step", "align",
              "alpha_max", "spread", "family")
 
 
 def _check_same_view(a: dict, b: dict) -> None:
-    """ValueError unless the reports score the same view, budget and TFs."""
-    ca, cb = (json.loads(json.dumps(r["config"])) for r in (a, b))  # tuples as lists
+    """ValueError unless the reports score the same view, budget and TFs (a setting that
+    a report made before it existed does not name counts as its default)."""
+    base = dataclasses.asdict(EvalConfig())
+    ca, cb = (json.loads(json.dumps({**base, **r["config"]})) for r in (a, b))  # lists
     bad = [f for f in SAME_VIEW if ca.get(f) != cb.get(f)]
     if bad or a["rays"] != b["rays"]:
         raise ValueError(f"{_vol(a)}: the reports differ in {bad or 'their rays'}: they do "
@@ -734,10 +756,10 @@ def _vol(report: dict) -> str:
     return Path(str(report.get("volume", "?"))).name
 
 
-def plot_report(report: dict, folder) -> list:
-    """Fig. 4 (median PSNR against % of rays ray-cast, every method) and the
-    speed-accuracy chart (median PSNR against re-render time / DVR time, log x) as PNGs
-    in ``folder``; returns their paths."""
+def plot_report(report: dict, folder, *, speed: bool = True) -> list:
+    """Fig. 4 (median PSNR against % of rays ray-cast, every method) and, with ``speed``,
+    the speed-accuracy chart (median PSNR against re-render time / DVR time, log x) as
+    PNGs in ``folder``; returns their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -768,6 +790,9 @@ def plot_report(report: dict, folder) -> list:
     ax.legend(fontsize=8)
     fig.tight_layout()
     paths.append(_save(fig, folder / "fig4_psnr_vs_rays.png"))
+    if not speed:
+        plt.close("all")
+        return paths
     fig, ax = plt.subplots(figsize=(6, 4))
     for m in names:  # one line per timed method through its budgets, smallest first
         if not all(m in r.get("timing_s", {}) for r in runs):

@@ -278,3 +278,20 @@ def test_a_failing_method_is_recorded_and_the_others_are_scored():
     assert [len(p["sweep"]) for p in partials if "sweep" in p][0] == 1
     for a, b in zip(partials, partials[1:], strict=False):
         assert set(a["methods"]) <= set(b["methods"]) and set(a["errors"]) <= set(b["errors"])
+
+
+def test_sweep_table_gives_each_budget_and_the_share_cast(report):
+    rep, _ = report
+    md = pipeline.sweep_table(rep).splitlines()
+    names = [c.strip() for c in md[0].strip("| ").split(" | ")][1:]
+    assert len(md) == 2 + 1 + len(rep["sweep"])
+    for line, entry in zip(md[2:], sorted([rep, *rep["sweep"]],
+                                          key=lambda r: r["rays"]["ratio"]), strict=True):
+        cells = line.strip("| ").split(" | ")
+        assert cells[0] == f"{100 * entry['rays']['ratio']:g}"
+        fg = entry["rays"]["total"] - entry["rays"]["background"]
+        for name, cell in zip(names, cells[1:], strict=True):
+            e = entry["methods"][name]
+            assert cell.startswith(f"{np.median(e['psnr']):.2f}")
+            under = e["rays_cast"] < 0.99 * entry["rays"]["rendered"]
+            assert cell.endswith(f"({100 * e['rays_cast'] / fg:.1f}%)") == under, name
