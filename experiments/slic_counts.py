@@ -65,10 +65,12 @@ def run(name: str, args) -> dict:
 
 
 def markdown(report: dict) -> str:
-    lines = ["| volume | budget | superpixels over the requests (request: count) | "
-             "search: best count | top-up splits | clusters |", "|---|---|---|---|---|---|"]
+    lines = ["| volume | budget | superpixels over the requests (request (smallest piece "
+             "kept, pixels): count) | search: best count | top-up splits | clusters |",
+             "|---|---|---|---|---|---|"]
     for v in report["volumes"]:
-        steps = ", ".join(f"{r['request']}: {r['superpixels']}" for r in v["sweep"])
+        steps = ", ".join(f"{r['request']} ({r['min_piece']}): {r['superpixels']}"
+                          for r in v["sweep"])
         s = v["slic_clustering"]
         lines.append(f"| {Path(v['volume']).name} | {v['budget']} | {steps} | "
                      f"{s['slic_superpixels']} | {s['split']} | {s['clusters']} |")
