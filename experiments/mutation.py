@@ -8,26 +8,41 @@ the changed function against each. A *survivor* is a change no test notices.
 
   run     ``mutmut run`` module by module (``--modules``, in that order; results are
           kept by mutmut between runs, so a run that is stopped goes on where it was),
-          the summary rewritten after each module
+          the summary rewritten after each module. ``--sample N``: only N mutants of
+          each module drawn at random (``--seed``), the same N for the same seed
   report  the summary of what mutmut has checked so far, as markdown; ``--diffs``
           also writes every survivor's diff (``mutmut show``)
 
   .venv/bin/python experiments/mutation.py run [--modules dvr,cluster] [--children 1]
+  .venv/bin/python experiments/mutation.py run --sample 100 [--seed 0]
   .venv/bin/python experiments/mutation.py report [--diffs]
 
+All of them (4,277 mutants of the four modules) take hours on 2 cores: a survivor runs
+every test that reaches its function, each compiling its own XLA programs. A random
+sample estimates each module's survival rate (a Wilson 95% interval in the report).
+
+Survivors are judged by hand in ``mutation_triage.json`` (beside this file): each entry
+matches a survivor by module, function and the changed line before and after, and says
+``equivalent`` (no result can change: a performance setting, an axis written two ways,
+a path no caller takes) with why. The report counts survivors as equivalent or not.
+
 Writes results/mutation.json (counts per module and status, every survivor with its
-line) and, with --diffs, results/mutation_survivors.md. Not run in CI (hours on 2 cores).
+line, diff and verdict) and, with --diffs, results/mutation_survivors.md. Not in CI.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import subprocess
 import sys
 import time
 from collections import Counter
 from pathlib import Path
+
+import numpy as np
 
 from pixorjax import safe_io
 from pixorjax.bench import machine_info
@@ -37,6 +52,10 @@ REPO = ROOT.parent
 RESULTS = ROOT / "results"
 MODULES = ("dvr", "cluster", "baselines", "compress")
 MUTMUT = Path(sys.executable).with_name("mutmut")
+TRIAGE = ROOT / "mutation_triage.json"
+SAMPLE = RESULTS / "mutation_sample.json"
+# the XLA programs of unchanged code compile once for every mutant (tests/conftest.py)
+JAX_CACHE = REPO / "mutants" / "jax-cache"
 # mutmut's exit codes (mutmut.stats.status_by_exit_code), the ones a run gives
 STATUS = {None: "not checked", 0: "survived", 1: "killed", 3: "killed", 5: "no tests",
           33: "no tests", 34: "skipped", 36: "timeout", 24: "timeout", -24: "timeout",
@@ -44,30 +63,71 @@ STATUS = {None: "not checked", 0: "survived", 1: "killed", 3: "killed", 5: "no t
           -11: "segfault"}
 
 
-def module_results(mod: str) -> dict | None:
-    """mutmut's results for pixorjax/MOD.py: counts by status and the survivors (key,
-    function, line, the original line), or None before mutmut has made its mutants."""
+def _diff(key: str) -> tuple[str, str]:
+    """The changed line of a mutant, before and after (``mutmut show``)."""
+    out = subprocess.run([str(MUTMUT), "show", key], cwd=REPO, capture_output=True,
+                         text=True).stdout.splitlines()
+    old = [x[1:].strip() for x in out if x.startswith("-") and not x.startswith("---")]
+    new = [x[1:].strip() for x in out if x.startswith("+") and not x.startswith("+++")]
+    return " / ".join(old), " / ".join(new)
+
+
+def _verdict(mod: str, function: str, before: str, after: str, triage: list) -> dict | None:
+    for t in triage:
+        if (t["module"], t["function"], t["before"], t["after"]) == (mod, function, before,
+                                                                      after):
+            return {"verdict": t["verdict"], "why": t["why"]}
+    return None
+
+
+def wilson(hits: int, n: int, z: float = 1.96) -> list[float]:
+    """The Wilson score interval of a proportion hits / n (95% for z = 1.96)."""
+    if n == 0:
+        return [0.0, 1.0]
+    p = hits / n
+    mid = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [max(0.0, mid - half), min(1.0, mid + half)]
+
+
+def module_results(mod: str, keys=None, triage=()) -> dict | None:
+    """mutmut's results for pixorjax/MOD.py (only ``keys`` if given): counts by status and
+    the survivors (key, function, line, the changed line before and after, the verdict
+    of ``triage``), or None before mutmut has made its mutants."""
     meta = REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
     if not meta.is_file():
         return None
     data = json.loads(meta.read_text())
     codes, spans = data["exit_code_by_key"], data.get("source_span_by_key", {})
-    lines = (REPO / "pixorjax" / f"{mod}.py").read_text().splitlines()
+    if keys is not None:
+        codes = {k: codes[k] for k in keys if k in codes}
     counts = Counter(STATUS.get(c, "suspicious") for c in codes.values())
     survivors = []
     for key, code in sorted(codes.items()):
-        if code != 0:
+        if STATUS.get(code) not in ("survived", "no tests"):  # no test reaches it: one too
             continue
-        line = spans.get(key, [0])[0]
-        survivors.append({"key": key, "function": key.split(".x_")[-1].split("__mutmut_")[0],
-                          "line": line, "source": lines[line - 1].strip() if line else ""})
-    return {"mutants": len(codes), "counts": dict(counts), "survivors": survivors}
+        function = key.split(".x_")[-1].split("__mutmut_")[0]
+        before, after = _diff(key)
+        survivors.append({"key": key, "function": function, "status": STATUS[code],
+                          "line": spans.get(key, [0])[0], "before": before, "after": after,
+                          **(_verdict(mod, function, before, after, triage) or {})})
+    checked = sum(v for k, v in counts.items() if k != "not checked")
+    bad = sum(1 for s in survivors if s.get("verdict") != "equivalent")
+    return {"mutants": len(codes), "counts": dict(counts), "checked": checked,
+            "survivors_not_equivalent": bad,  # survived or no test, not judged equivalent
+            "survival_rate_95": wilson(len(survivors), checked),
+            "survivors": survivors}
 
 
 def summary(modules) -> dict:
-    out = {"machine": machine_info(), "modules": {}}
+    sample = json.loads(SAMPLE.read_text()) if SAMPLE.is_file() else None
+    triage = json.loads(TRIAGE.read_text()) if TRIAGE.is_file() else []
+    out = {"machine": machine_info(), "sample": sample and {k: v for k, v in sample.items()
+                                                              if k != "keys"},
+           "modules": {}}
     for mod in modules:
-        res = module_results(mod)
+        keys = sample["keys"].get(mod) if sample else None
+        res = module_results(mod, keys, triage)
         if res is not None:
             out["modules"][mod] = res
     return out
@@ -79,24 +139,55 @@ def write_summary(modules) -> Path:
     return path
 
 
+def _mutmut(names, children: int) -> int:
+    env = {**os.environ, "PIXORJAX_TEST_JAX_CACHE": str(JAX_CACHE)}
+    JAX_CACHE.mkdir(parents=True, exist_ok=True)
+    return subprocess.run([str(MUTMUT), "run", "--max-children", str(children), *names],
+                          cwd=REPO, env=env).returncode
+
+
+def draw_sample(mod: str, n: int, seed: int) -> list[str]:
+    """N mutant keys of pixorjax/MOD.py at random, added to results/mutation_sample.json.
+    Drawn from mutmut's mutants as the last ``mutmut run`` made them (every run remakes
+    those of changed files), so each module is drawn just before its own run."""
+    meta = REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
+    if not meta.is_file():
+        raise SystemExit(f"error: no mutants of {mod}.py yet: run "
+                         f"'experiments/mutation.py run --modules {mod}' once first")
+    all_keys = sorted(json.loads(meta.read_text())["exit_code_by_key"])
+    rng = np.random.default_rng([seed, MODULES.index(mod)])
+    keys = sorted(rng.choice(all_keys, size=min(n, len(all_keys)), replace=False).tolist())
+    old = json.loads(SAMPLE.read_text()) if SAMPLE.is_file() else {}
+    if (old.get("per_module"), old.get("seed")) != (n, seed):
+        old = {"per_module": n, "seed": seed, "keys": {}}
+    old["keys"][mod] = keys
+    safe_io.write_text(SAMPLE, json.dumps(old, indent=1))
+    return keys
+
+
 def cmd_run(args) -> None:
+    if not args.sample and SAMPLE.is_file():
+        SAMPLE.unlink()  # a full run: the summary counts every mutant
     for mod in args.modules:
         t0 = time.perf_counter()
         print(f"== mutmut on pixorjax/{mod}.py", flush=True)
-        rc = subprocess.run([str(MUTMUT), "run", "--max-children", str(args.children),
-                             f"pixorjax.{mod}.*"], cwd=REPO).returncode
+        names = (draw_sample(mod, args.sample, args.seed) if args.sample
+                 else [f"pixorjax.{mod}.*"])
+        rc = _mutmut(names, args.children)
         path = write_summary(MODULES)
         print(f"== {mod}: exit {rc} after {time.perf_counter() - t0:.0f} s; {path}", flush=True)
 
 
 def markdown(summ: dict) -> str:
     cols = ("killed", "survived", "no tests", "timeout", "suspicious", "not checked")
-    rows = ["| module | mutants | " + " | ".join(cols) + " |",
-            "|---|---|" + "---|" * len(cols)]
+    rows = ["| module | mutants | " + " | ".join(cols)
+            + " | survivors not equivalent | survived or untested (95% interval) |",
+            "|---|---|" + "---|" * (len(cols) + 2)]
     for mod, res in summ["modules"].items():
-        c = res["counts"]
+        c, (lo, hi) = res["counts"], res["survival_rate_95"]
         rows.append(f"| `{mod}.py` | {res['mutants']} | "
-                    + " | ".join(str(c.get(k, 0)) for k in cols) + " |")
+                    + " | ".join(str(c.get(k, 0)) for k in cols)
+                    + f" | {res['survivors_not_equivalent']} | {100 * lo:.0f}-{100 * hi:.0f}% |")
     return "\n".join(rows)
 
 
@@ -105,14 +196,13 @@ def cmd_report(args) -> None:
     summ = json.loads(path.read_text())
     print(markdown(summ))
     if args.diffs:
-        parts = []
-        for res in summ["modules"].values():
-            for s in res["survivors"]:
-                diff = subprocess.run([str(MUTMUT), "show", s["key"]], cwd=REPO,
-                                      capture_output=True, text=True).stdout
-                parts.append(f"### {s['key']} (line {s['line']})\n\n```diff\n{diff}\n```\n")
+        parts = [f"### {s['key']} (line {s['line']}, {s['status']}): "
+                 f"{s.get('verdict', 'not judged')}\n\n"
+                 f"- before: `{s['before']}`\n- after: `{s['after']}`\n"
+                 + (f"- why: {s['why']}\n" if "why" in s else "")
+                 for res in summ["modules"].values() for s in res["survivors"]]
         out = safe_io.write_text(RESULTS / "mutation_survivors.md", "\n".join(parts))
-        print(f"{len(parts)} survivors' diffs: {out}")
+        print(f"{len(parts)} survivors: {out}")
 
 
 def main(argv=None) -> None:
@@ -122,11 +212,16 @@ def main(argv=None) -> None:
     ap.add_argument("--children", type=int, default=1,
                     help="mutants run at once (one core each)")
     ap.add_argument("--diffs", action="store_true")
+    ap.add_argument("--sample", type=int, default=0,
+                    help="mutants drawn at random per module (0: every mutant)")
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     args.modules = [m for m in args.modules.split(",") if m]
     bad = [m for m in args.modules if m not in MODULES]
     if bad or not args.modules:
         ap.error(f"--modules: give some of {', '.join(MODULES)}, got {bad or 'none'}")
+    if args.sample < 0:
+        ap.error(f"--sample must be >= 0, got {args.sample}")
     if args.children < 1:
         ap.error(f"--children must be >= 1, got {args.children}")
     {"run": cmd_run, "report": cmd_report}[args.part](args)
