@@ -155,11 +155,19 @@ def draw_sample(mod: str, n: int, seed: int) -> list[str]:
         raise SystemExit(f"error: no mutants of {mod}.py yet: run "
                          f"'experiments/mutation.py run --modules {mod}' once first")
     all_keys = sorted(json.loads(meta.read_text())["exit_code_by_key"])
-    rng = np.random.default_rng([seed, MODULES.index(mod)])
-    keys = sorted(rng.choice(all_keys, size=min(n, len(all_keys)), replace=False).tolist())
     old = json.loads(SAMPLE.read_text()) if SAMPLE.is_file() else {}
     if (old.get("per_module"), old.get("seed")) != (n, seed):
         old = {"per_module": n, "seed": seed, "keys": {}}
+    if mod in old["keys"]:  # drawn before: the same mutants again (a rerun after fixes),
+        have = set(all_keys)  # less those whose function is gone
+        keys = [k for k in old["keys"][mod] if k in have]
+        if len(keys) < len(old["keys"][mod]):
+            print(f"   {len(old['keys'][mod]) - len(keys)} sampled mutants of {mod}.py no "
+                  "longer exist (their code changed or went)", flush=True)
+    else:
+        rng = np.random.default_rng([seed, MODULES.index(mod)])
+        keys = sorted(rng.choice(all_keys, size=min(n, len(all_keys)),
+                                 replace=False).tolist())
     old["keys"][mod] = keys
     safe_io.write_text(SAMPLE, json.dumps(old, indent=1))
     return keys

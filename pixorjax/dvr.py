@@ -99,14 +99,6 @@ def ray_geometry(rays: Rays, data_shape, box_min, box_max, dt: float, n_max: int
     return RayGeometry(start=start, delta=delta, n_valid=n_valid)
 
 
-def sample_rays(data, geom: RayGeometry, n: int):
-    """Values of samples 0..n-1 on each ray (PAD past the chord), float32 [R, n]."""
-    i = jnp.arange(n, dtype=jnp.float32)
-    idx = geom.start[:, None, :] + i[None, :, None] * geom.delta[:, None, :]
-    v = trilinear(data, idx)
-    return jnp.where(jnp.arange(n)[None, :] < geom.n_valid[:, None], v, PAD)
-
-
 # --------------------------------------------------------------------------- compositing
 
 def exclusive_transmittance(alpha, early_stop: float = 0.0):
@@ -229,8 +221,10 @@ def occupancy(data, threshold, brick: int, dilation: int = 1):
     bricks.
 
     A trilinear sample inside brick b only reads voxels in [b B, (b + 1) B] per axis, so
-    the brick's max over that range bounds it; the dilation covers samples between two
-    probes of :func:`ray_ranges`.
+    the max over that range bounds it; the grid takes the max over the brick and the
+    next one ([b B, (b + 2) B), which holds the shared face (b + 1) B, clipped at the
+    edge): looser, one reduction. The dilation covers samples between two probes of
+    :func:`ray_ranges`.
 
     Returns:
       bool, [ceil(Z / B), ceil(Y / B), ceil(X / B)].

@@ -109,14 +109,15 @@ def _random_alpha(rng, shape):
 @pytest.mark.parametrize("n", [1, 7, 64])
 def test_composite_matches_loop(n):
     rng = np.random.default_rng(n)
-    alpha = _random_alpha(rng, (20, n))
-    rgb = rng.random((20, n, 3))
+    alpha = _random_alpha(rng, (4, 5, n))  # [..., n]: a batch of any rank
+    rgb = rng.random((4, 5, n, 3))
     got = np.asarray(jax.jit(R.composite)(jnp.asarray(rgb, jnp.float32),
                                           jnp.asarray(alpha, jnp.float32)))
-    for r in range(20):
-        c, a = ref.composite_ray(rgb[r], alpha[r])
-        np.testing.assert_allclose(got[r, :3], c, atol=1e-5)
-        np.testing.assert_allclose(got[r, 3], a, atol=1e-5)
+    assert got.shape == (4, 5, 4)
+    for i, j in np.ndindex(4, 5):
+        c, a = ref.composite_ray(rgb[i, j], alpha[i, j])
+        np.testing.assert_allclose(got[i, j, :3], c, atol=1e-5)
+        np.testing.assert_allclose(got[i, j, 3], a, atol=1e-5)
 
 
 @pytest.mark.parametrize("threshold", [1e-3, 1e-2, 0.1])
@@ -178,14 +179,15 @@ def test_eq4_where_its_values_are_of_order_one():
     wrong exponent) shows."""
     rng = np.random.default_rng(8)
     m = 9
-    counts = rng.integers(0, 5, size=(64, m))
-    ga = rng.uniform(0.0, 0.15, size=(64, m))
+    counts = rng.integers(0, 5, size=(4, 16, m))  # [..., m]: a batch of any rank
+    ga = rng.uniform(0.0, 0.15, size=(4, 16, m))
     got = np.asarray(R.eq4_transmittance(jnp.asarray(counts, jnp.int32),
                                          jnp.asarray(ga, jnp.float32), 64))
     want = np.prod((1.0 - ga.astype(np.float32).astype(np.float64)) ** counts, -1)
     assert 1e-3 < want.min() and 0.05 < np.median(want) < 0.8  # order one, not underflow
     np.testing.assert_allclose(got, want, rtol=2e-6, atol=0)
-    swapped = np.prod((1.0 - ga[:, ::-1]) ** counts, -1)  # the wrong group's alpha
+    assert got.shape == (4, 16)
+    swapped = np.prod((1.0 - ga[..., ::-1]) ** counts, -1)  # the wrong group's alpha
     assert np.abs(got - swapped).max() > 1e-2
 
 
