@@ -72,12 +72,29 @@ def _diff(key: str) -> tuple[str, str]:
     return " / ".join(old), " / ".join(new)
 
 
+MESSAGE = ("raise ", "Error(", "warnings.warn(", ".say(", "print(", "log(")
+
+
 def _verdict(mod: str, function: str, before: str, after: str, triage: list) -> dict | None:
+    """The verdict of ``triage`` on one survivor; a message's words spelled otherwise
+    (mutmut's "XX" wrap or case change of a string on a line that raises, warns or logs)
+    is equivalent without an entry: the message still says the same to its reader."""
+    spelled = any(after == before.replace(q, r) for q in _strings(before)
+                  for r in (f"XX{q}XX", q.upper(), q.lower()) if r != q)
+    if spelled and any(m in before for m in MESSAGE):
+        return {"verdict": "equivalent", "why": "a message's text, spelled otherwise"}
     for t in triage:
         if (t["module"], t["function"], t["before"], t["after"]) == (mod, function, before,
                                                                       after):
             return {"verdict": t["verdict"], "why": t["why"]}
     return None
+
+
+def _strings(line: str) -> list[str]:
+    """The contents of the string literals of one line (without the quotes)."""
+    import re
+
+    return [m.group(2) for m in re.finditer(r"(['\"])(.*?)(?<!\\)\1", line) if m.group(2)]
 
 
 def wilson(hits: int, n: int, z: float = 1.96) -> list[float]:

@@ -276,56 +276,6 @@ def test_alpha_bins_reach_the_cluster_render(scene):
         pj.ClusterSettings(alpha_bins=0)
 
 
-# --------------------------------------------------------------------------- interpolation
-
-def _synthetic_clustering(x, k, seed=0):
-    from pixorjax import cluster
-
-    return cluster.cluster_rays(x, k, method="kmeans", seed=seed)
-
-
-def test_interpolation_is_exact_for_rgb_linear_in_the_features():
-    """RGB a linear function of the features: the ridge correction recovers every ray
-    (up to the small ridge), the plain copy does not."""
-    from pixorjax import cluster
-
-    rng = np.random.default_rng(0)
-    x = rng.normal(size=(400, 5)).astype(np.float32)
-    b = rng.normal(size=(5, 3)) * 0.05
-    y = np.clip(0.5 + x @ b, 0, 1)  # within (0, 1): the clip does nothing
-    assert 0 < y.min() and y.max() < 1
-    c = _synthetic_clustering(x, 40)
-    rep = np.asarray(c.representative)
-    interp = cluster.interpolation(x, c, neighbours=4, ridge=1e-6)
-    got = np.asarray(cluster.interpolate_rgb(interp, jnp_f32(y[rep])))
-    np.testing.assert_allclose(got, y, atol=2e-4)
-    copy = y[rep][np.asarray(c.labels)]
-    assert np.abs(copy - y).max() > 50 * np.abs(got - y).max()
-
-
-def test_interpolation_without_regression_is_the_inverse_distance_mean():
-    from pixorjax import cluster
-
-    rng = np.random.default_rng(1)
-    x = rng.normal(size=(300, 3))
-    c = _synthetic_clustering(x, 30)
-    rep = np.asarray(c.representative)
-    y = rng.uniform(size=(30, 3))
-    got = np.asarray(cluster.interpolate_rgb(
-        cluster.interpolation(x, c, neighbours=3, ridge=None), jnp_f32(y)))
-    d = np.sum((x[:, None] - x[rep][None]) ** 2, -1)  # numpy reference
-    nb = np.argsort(d, axis=1)[:, :3]
-    w = 1.0 / (np.take_along_axis(d, nb, 1) + 1e-9 * np.mean(np.take_along_axis(d, nb, 1)))
-    w /= w.sum(1, keepdims=True)
-    ref = np.einsum("fq,fqc->fc", w, y[nb])
-    np.testing.assert_allclose(got, ref, atol=1e-5)
-    # a representative keeps its own RGB
-    np.testing.assert_allclose(got[rep], y, atol=1e-5)
-    one = np.asarray(cluster.interpolate_rgb(
-        cluster.interpolation(x, c, neighbours=1, ridge=None), jnp_f32(y)))
-    np.testing.assert_allclose(one, y[np.argmin(d, axis=1)], atol=1e-6)
-
-
 def test_variants_score_the_same_clusterings_as_a_run_with_those_settings(scene):
     vol, pal = scene
     methods = ("probe", "histogram", "slic", "oracle")

@@ -169,10 +169,12 @@ def test_lloyd_with_progress_is_one_uninterrupted_run(seed, monkeypatch):
 
     rng = np.random.default_rng(seed)
     f = np.unique(rng.normal(size=(400, 3)).astype(np.float32), axis=0)  # rows as clustered
+    w = rng.integers(1, 5, f.shape[0]).astype(np.float64)  # rays per row: weighted Lloyd
     monkeypatch.setattr(cluster, "PROGRESS_ITERATIONS", 2)
     calls = []
-    got = cluster.cluster_rays(f, 12, seed=seed, progress=lambda i, e: calls.append((i, e)))
-    plain = KMeans(n_clusters=12, n_init=1, random_state=seed).fit(f)
+    got = cluster.cluster_rays(f, 12, seed=seed, weights=w,
+                               progress=lambda i, e: calls.append((i, e)))
+    plain = KMeans(n_clusters=12, n_init=1, random_state=seed).fit(f, sample_weight=w)
     np.testing.assert_array_equal(np.asarray(got.labels), plain.labels_)
     np.testing.assert_allclose(np.asarray(got.centers), plain.cluster_centers_, atol=1e-5)
     its = [i for i, _ in calls]
@@ -183,6 +185,52 @@ def test_lloyd_with_progress_is_one_uninterrupted_run(seed, monkeypatch):
     seen = []
     cluster.cluster_rays(f, 12, method="minibatch", progress=lambda i, e: seen.append(i))
     assert len(seen) == 1 and seen[0] >= 1
+
+
+def test_lloyd_with_progress_stops_at_max_iter(monkeypatch):
+    monkeypatch.setattr(cluster, "PROGRESS_ITERATIONS", 4)  # 4 + 2 iterations
+    rng = np.random.default_rng(4)
+    f = rng.normal(size=(600, 6)).astype(np.float32)  # far from converged in 6 iterations
+    calls = []
+    labels, centers = cluster._lloyd_with_progress(
+        f, np.ones(f.shape[0]), 40, 0, lambda i, e: calls.append(i), max_iter=6)
+    assert calls == [4, 6] and labels.shape == (600,) and centers.shape == (40, 6)
+
+
+def test_float64_features_are_clustered_as_float32():
+    """Rays whose features are equal in float32 are one point, whatever the caller's
+    dtype: 4 points each given twice, 1e-12 apart in float64."""
+    base = np.random.default_rng(3).normal(size=(4, 3))
+    x = np.concatenate([base, base + 1e-12])
+    for method in cluster.METHODS:
+        c = cluster.cluster_rays(x, 6, method=method, seed=0)
+        assert c.num_clusters == 4, method
+        labels = np.asarray(c.labels)
+        np.testing.assert_array_equal(labels[:4], labels[4:])
+
+
+def test_minibatch_without_an_empty_cluster_is_scikit_learns():
+    from sklearn.cluster import MiniBatchKMeans
+
+    rng = np.random.default_rng(6)
+    f = np.unique(rng.normal(size=(500, 3)).astype(np.float32), axis=0)
+    got = cluster.cluster_rays(f, 8, method="minibatch", seed=2)
+    km = MiniBatchKMeans(n_clusters=8, n_init=1, random_state=2, batch_size=4096)
+    want = km.fit_predict(f, sample_weight=np.ones(f.shape[0]))
+    assert np.unique(want).size == 8  # no empty cluster: no Lloyd follow-up
+    np.testing.assert_array_equal(np.asarray(got.labels), want)
+    np.testing.assert_allclose(np.asarray(got.centers), km.cluster_centers_, atol=1e-6)
+
+
+def test_small_counts_and_empty_inputs():
+    assert cluster.num_clusters_for(1, 0.085) == 1  # one foreground ray: one cluster
+    with pytest.raises(ValueError, match="no foreground ray"):
+        cluster.num_clusters_for(0, 0.5)
+    assert cluster.assign(np.zeros((0, 3)), np.ones((2, 3))).shape == (0,)
+    with pytest.raises(ValueError, match="patterns must have shape"):
+        cluster.make_pattern_encode_fn(create_model(ModelConfig(
+            groups=2, samples=4, widths=(4, 4, 6), opnet_widths=(8,)),
+            jax.random.key(0)))(np.zeros(3, np.int8))
 
 
 def test_weights_count_rays():
@@ -279,3 +327,83 @@ def test_each_member_takes_its_own_representatives_rgb_in_any_chunking(view, rep
     np.testing.assert_allclose(got, want, atol=2e-5)
     padded = fns[0](cluster.pad_view(cv, rays_step=16, clusters_step=16), tf)
     np.testing.assert_allclose(np.asarray(padded), np.asarray(fns[0](cv, tf)), atol=1e-6)
+
+
+# --------------------------------------------------------------------------- interpolation
+
+def _synthetic_clustering(x, k, seed=0):
+    return cluster.cluster_rays(x, k, method="kmeans", seed=seed)
+
+
+def test_interpolation_is_exact_for_rgb_linear_in_the_features():
+    """RGB a linear function of the features: the ridge correction recovers every ray
+    (up to the small ridge), the plain copy does not."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 5)).astype(np.float32)
+    b = rng.normal(size=(5, 3)) * 0.05
+    y = np.clip(0.5 + x @ b, 0, 1)  # within (0, 1): the clip does nothing
+    assert 0 < y.min() and y.max() < 1
+    c = _synthetic_clustering(x, 40)
+    rep = np.asarray(c.representative)
+    interp = cluster.interpolation(x, c, neighbours=4, ridge=1e-6)
+    got = np.asarray(cluster.interpolate_rgb(interp, _f32(y[rep])))
+    np.testing.assert_allclose(got, y, atol=2e-4)
+    copy = y[rep][np.asarray(c.labels)]
+    assert np.abs(copy - y).max() > 50 * np.abs(got - y).max()
+    # a steeper trend: the correction overshoots [0, 1] on some rays, and RGB is clipped
+    steep = 0.5 + x @ b * 8
+    raw = (np.einsum("fq,fqc->fc", np.asarray(interp.weights), steep[rep][interp.neighbours])
+           + np.asarray(interp.delta) @ (np.asarray(interp.solve) @ steep[rep]))
+    assert raw.max() > 1.05 and raw.min() < -0.05
+    got = np.asarray(cluster.interpolate_rgb(interp, _f32(steep[rep])))
+    np.testing.assert_allclose(got, np.clip(raw, 0, 1), atol=2e-4)
+
+
+def test_interpolation_without_regression_is_the_inverse_distance_mean():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(300, 3))
+    c = _synthetic_clustering(x, 30)
+    rep = np.asarray(c.representative)
+    y = rng.uniform(size=(30, 3))
+    got = np.asarray(cluster.interpolate_rgb(
+        cluster.interpolation(x, c, neighbours=3, ridge=None), _f32(y)))
+    d = np.sum((x[:, None] - x[rep][None]) ** 2, -1)  # numpy reference
+    nb = np.argsort(d, axis=1)[:, :3]
+    w = 1.0 / (np.take_along_axis(d, nb, 1) + 1e-9 * np.mean(np.take_along_axis(d, nb, 1)))
+    w /= w.sum(1, keepdims=True)
+    ref = np.einsum("fq,fqc->fc", w, y[nb])
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    # a representative keeps its own RGB
+    np.testing.assert_allclose(got[rep], y, atol=1e-5)
+    one = np.asarray(cluster.interpolate_rgb(
+        cluster.interpolation(x, c, neighbours=1, ridge=None), _f32(y)))
+    np.testing.assert_allclose(one, y[np.argmin(d, axis=1)], atol=1e-6)
+
+
+def _f32(x):
+    return jax.numpy.asarray(x, jax.numpy.float32)
+
+
+@pytest.mark.parametrize("ridge", [None, 1e-2])
+def test_the_cluster_render_takes_the_interpolated_rgb(view, ridge):
+    """With an interpolation packed in, every member's RGB is the interpolation of the
+    representatives' exact RGB (and the alpha its own Eq. 4), before and after padding."""
+    vol, pal, cam, fg = view
+    f = fg.values.shape[0]
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(f, 3)).astype(np.float32)
+    c = _synthetic_clustering(x, max(3, f // 4))
+    interp = cluster.interpolation(x, c, neighbours=3, ridge=ridge)
+    cv = cluster.cluster_view(fg, c, pal.edges, vol.max_samples(1.0), interp=interp)
+    plain = cluster.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
+    tf = pj.random_tf(jax.random.key(6), pal)
+    render, rgb, alpha = cluster.make_cluster_render_fns(cluster.ClusterRenderConfig())
+    exact = np.asarray(pj.make_recomposite_fn()(fg, tf))[np.asarray(fg.index), :3]
+    rep_rgb = exact[np.asarray(c.representative)]
+    want = np.asarray(cluster.interpolate_rgb(interp, _f32(rep_rgb)))
+    got = np.asarray(render(cv, tf)).reshape(-1, 4)[np.asarray(fg.index)]
+    np.testing.assert_allclose(got[:, :3], want, atol=2e-5)
+    np.testing.assert_allclose(got[:, 3], np.asarray(alpha(plain, tf)), atol=1e-6)
+    assert np.abs(np.asarray(rgb(plain, tf)) - want).max() > 1e-3  # not the plain copy
+    padded = render(cluster.pad_view(cv, rays_step=16, clusters_step=16, samples_step=8), tf)
+    np.testing.assert_allclose(np.asarray(padded), np.asarray(render(cv, tf)), atol=1e-6)
