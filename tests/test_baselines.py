@@ -235,3 +235,37 @@ def test_slic_that_cannot_fit_is_refused_before_it_starts(view, monkeypatch):
     monkeypatch.setattr(limits, "UNCHECKED_BYTES", 0)  # small requests are not checked
     with pytest.raises(ValueError, match="SLIC's masked initialisation"):
         baselines.slic_clustering(img, fg, 8)
+
+
+def test_slic_settings_that_change_the_segmentation():
+    """SLIC runs on float64 pixels (float32 input segments differently in scikit-image)
+    at compactness 1 (colour first); both are part of the baseline's definition."""
+    img = _ring_image() + np.random.default_rng(0).random((64, 64, 3)) * 0.2
+    mask = np.hypot(*(np.mgrid[:64, :64] - 32.0)) < 28
+    fg = _mask_fg(mask)
+    base = np.asarray(baselines.slic_clustering(img, fg, 150).labels)
+    as32 = baselines.slic_clustering(img.astype(np.float32), fg, 150)
+    np.testing.assert_array_equal(np.asarray(as32.labels), base)
+    one = baselines.slic_clustering(img, fg, 150, compactness=1.0)
+    np.testing.assert_array_equal(np.asarray(one.labels), base)
+    other = baselines.slic_clustering(img, fg, 150, compactness=2.0)
+    assert not np.array_equal(np.asarray(other.labels), base)
+    with pytest.raises(ValueError, match="no foreground pixel"):
+        baselines.slic_clustering(img, _mask_fg(np.zeros((64, 64), bool)), 5)
+
+
+def test_probe_tfs_keep_alpha_max_and_dims_are_checked(view):
+    _, pal, _, _ = view
+    tfs = baselines.probe_tfs(jax.random.key(0), pal, 4, alpha_max=0.2)
+    assert max(float(np.max(t.alpha_range)) for t in tfs) <= 0.2 + 1e-7
+    assert max(float(np.max(t.alpha_range)) for t in baselines.probe_tfs(
+        jax.random.key(0), pal, 4)) > 0.3
+    with pytest.raises(ValueError, match="dims must be >= 1"):
+        baselines.pca_reduce(np.ones((5, 3)), 0)
+
+
+def test_unit_variance_is_float32_of_total_variance_one():
+    x = np.random.default_rng(1).normal(size=(50, 4)) * [1.0, 2.0, 3.0, 0.5]
+    y = baselines.unit_variance(x)  # float64 in
+    assert y.dtype == np.float32
+    assert float(y.astype(np.float64).var(axis=0).sum()) == pytest.approx(1.0, rel=1e-5)
