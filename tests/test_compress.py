@@ -141,16 +141,36 @@ def test_corrupted_stream_raises_codec_error_only(data):
     s = data.draw(st.one_of(hnp.arrays(np.uint16, st.integers(1, 200)), run_arrays()))
     enc = bytearray(C.encode_stream(s))
     cut = data.draw(st.integers(0, len(enc) - 1))
-    with pytest.raises(C.CodecError):
+    with pytest.raises(C.CodecError) as err:
         C.decode_stream(bytes(enc[:cut]))  # every truncation is detected
-    with pytest.raises(C.CodecError):
+    _says_what(err.value)
+    with pytest.raises(C.CodecError) as err:
         C.decode_stream(bytes(enc) + b"\0")
+    _says_what(err.value)
     at = data.draw(st.integers(0, len(enc) - 1))
     enc[at] ^= data.draw(st.integers(1, 255))
     try:  # without a checksum a flip may decode to other symbols, but never crashes
         C.decode_stream(bytes(enc), max_symbols=1 << 20)
-    except C.CodecError:
-        pass
+    except C.CodecError as exc:
+        _says_what(exc)
+
+
+def _says_what(exc):
+    """A codec error is a sentence about the data, not a bare exception."""
+    text = str(exc)
+    assert text.startswith(("corrupted data", "truncated data")) and "None" not in text, text
+
+
+def test_a_cut_inside_the_code_table_says_so():
+    s = np.random.default_rng(2).integers(0, 300, 5000).astype(np.uint16)  # a raw table
+    enc = C.encode_stream(s)
+    said = set()
+    for cut in range(len(enc)):
+        with pytest.raises(C.CodecError) as err:
+            C.decode_stream(enc[:cut])
+        said.add(str(err.value))
+    # the code table is itself a stream with a raw (fixed-width) code table
+    assert "truncated data: the end came inside the stream's code table's code table" in said
 
 
 # --------------------------------------------------------------------------- images
@@ -255,6 +275,35 @@ def test_decode_errors_name_the_problem(small_file):
     assert C.sizes(data)["num_colors"] == 9 and ids.max() >= 4
 
 
+def _file(ids, alpha, channels, ncol):
+    """A well-formed file (sizes and checksum right) from the given streams' values."""
+    col = b"".join(C.encode_stream(c) for c in channels)
+    sid, sal = C.encode_stream(ids), C.encode_stream(alpha)
+    head = C._HEADER.pack(C.MAGIC, C.VERSION, 0, 0, 0, 0, *ids.shape, ncol, len(col),
+                          len(sid), len(sal), 0)
+    return _with_crc(head, col + sid + sal)
+
+
+def test_well_formed_files_with_wrong_contents_are_named(small_file):
+    _, (ids, alpha, colors) = small_file
+    ch = [colors[:, c].astype(np.uint16) for c in range(3)]
+    C.decode_image(_file(ids, alpha, ch, 9))  # the helper makes a valid file
+    wide = [c.copy() for c in ch]
+    wide[1][2] = 256  # a colour channel value past 8 bits
+    with pytest.raises(C.CodecError, match="corrupted data: .*colour table"):
+        C.decode_image(_file(ids, alpha, wide, 9))
+    with pytest.raises(C.CodecError, match="corrupted data: .*colour table"):
+        C.decode_image(_file(ids, alpha, [c[:8] for c in ch], 9))
+    with pytest.raises(C.CodecError, match="corrupted data: the alpha stream holds 29"):
+        C.decode_image(_file(ids, alpha.reshape(-1)[:29], ch, 9))
+    # the header's colour-table size one byte off (the id stream's one byte shorter)
+    good = _file(ids, alpha, ch, 9)
+    f = list(C._HEADER.unpack(good[:C._HEADER.size]))
+    f[-4], f[-3] = f[-4] + 1, f[-3] - 1
+    with pytest.raises(C.CodecError, match="colour table's size does not match"):
+        C.decode_image(_with_crc(C._HEADER.pack(*f), good[C._HEADER.size:]))
+
+
 def test_rgba_to_ids_round_trip_and_limit():
     rng = np.random.default_rng(6)
     rgba = rng.integers(0, 256, (9, 11, 4)).astype(np.uint8)
@@ -270,6 +319,14 @@ def test_rgba_to_ids_round_trip_and_limit():
         ((k >> 8) & 255).reshape(256, 257), (k & 255).reshape(256, 257)
     with pytest.raises(C.CodecError, match="65535"):
         C.rgba_to_ids(many)
+    # the limit exactly: 65535 non-black colours fit (id 0 is black), 65536 do not
+    for count, fits in ((65535, True), (65536, False)):
+        img = many.reshape(-1, 4)[:count].reshape(1, count, 4)
+        if fits:
+            assert int(C.rgba_to_ids(img)[0].max()) == 65535
+        else:
+            with pytest.raises(C.CodecError, match="65536 distinct non-black"):
+                C.rgba_to_ids(img)
 
 
 # --------------------------------------------------------------------------- cluster images
@@ -431,7 +488,7 @@ def test_auto_filters_keep_the_smallest_of_every_candidate():
     smallest of them (a chooser that took the largest, or the first, would fail)."""
     rng = np.random.default_rng(11)
     h, w = 24, 32
-    base = np.repeat(rng.integers(1, 40, (h, 1)), w, axis=1)  # rows: "same as above" wins
+    base = np.repeat(rng.integers(1, 40, (1, w)), h, axis=0)  # columns: "same as above"
     ids = np.where(rng.random((h, w)) < 0.1, rng.integers(1, 40, (h, w)), base)
     alpha = np.clip(np.add.outer(np.arange(h) * 7, np.arange(w) * 3), 0, 255)  # a ramp
     alpha = alpha.astype(np.uint8)
@@ -441,5 +498,56 @@ def test_auto_filters_keep_the_smallest_of_every_candidate():
              for f in C.ID_FILTERS for a in C.ALPHA_FILTERS}
     assert auto == min(fixed.values())
     assert max(fixed.values()) > min(fixed.values())  # the choice matters here
+    best = min(fixed, key=fixed.get)
+    assert best[0] != C.ID_FILTERS[0] and best[1] != C.ALPHA_FILTERS[0]  # not the first
     chosen = C.sizes(C.encode_image(ids, alpha, colors))
     assert fixed[(chosen["id_filter"], chosen["alpha_filter"])] == auto
+    # the colour table too: the smaller of its filters
+    for table in (colors, np.sort(colors, axis=0)):  # random: "none"; smooth: "delta"
+        per = {f: sum(len(C.encode_stream(c)) for c in C._color_filter(table, f))
+               for f in C.COLOR_FILTERS}
+        got = C.sizes(C.encode_image(ids, alpha, table))
+        assert got["colors"] == min(per.values())
+        assert per[got["color_filter"]] == min(per.values())
+    assert len({min(per, key=per.get), "none"}) == 2  # the sorted table needs "delta"
+
+
+def test_cluster_ids_merge_equal_colours_by_default():
+    rgba = np.zeros((2, 3, 4), np.float32)
+    rgba.reshape(-1, 4)[[0, 1, 2, 4]] = [[0.5, 0.2, 0.1, 0.9], [0.5, 0.2, 0.1, 0.4],
+                                         [0.1, 0.7, 0.3, 0.8], [0.1, 0.7, 0.3, 0.8]]
+    index, labels = np.array([0, 1, 2, 4]), np.array([0, 1, 2, 2])  # 0 and 1: one colour
+    ids, _, colors = C.cluster_ids(rgba, index, labels)
+    assert colors.shape[0] == 3 and ids.reshape(-1)[0] == ids.reshape(-1)[1]
+    ids, _, colors = C.cluster_ids(rgba, index, labels, merge=False)
+    assert colors.shape[0] == 4 and ids.reshape(-1)[0] != ids.reshape(-1)[1]
+
+
+@pytest.mark.parametrize("kind", ["ramp", "noise"])
+def test_each_stream_takes_its_smallest_filter(kind):
+    """The filter of every stream is the one with the fewest bytes, whichever it is (on
+    i.i.d. noise no predictor helps and "none" wins; on a ramp a predictor does)."""
+    rng = np.random.default_rng(12)
+    h, w = 20, 24
+    if kind == "ramp":
+        ids = np.repeat(rng.integers(1, 30, (1, w)), h, axis=0).astype(np.uint16)
+        alpha = np.add.outer(np.arange(h) * 5, np.arange(w) * 2).astype(np.uint8)
+    else:
+        ids = rng.integers(1, 30, (h, w)).astype(np.uint16)
+        alpha = rng.integers(0, 256, (h, w)).astype(np.uint8)
+    colors = rng.integers(0, 256, (30, 3)).astype(np.uint8)
+    got = C.sizes(C.encode_image(ids, alpha, colors))
+    per_id = {f: len(C.encode_stream(C._id_filter(ids, f, 30))) for f in C.ID_FILTERS}
+    per_alpha = {f: len(C.encode_stream(C._alpha_filter(alpha, f))) for f in C.ALPHA_FILTERS}
+    assert per_id[got["id_filter"]] == min(per_id.values())
+    assert per_alpha[got["alpha_filter"]] == min(per_alpha.values())
+    # the smallest is not the first name in any order here
+    assert len(set(per_alpha.values())) > 1
+
+
+def test_cluster_ids_and_varints_refuse_with_a_reason():
+    rgba = np.zeros((2, 2, 4), np.float32)
+    with pytest.raises(C.CodecError, match="index and labels must have one entry"):
+        C.cluster_ids(rgba, np.array([0, 9]), np.array([0, 0]))
+    with pytest.raises(ValueError, match="varints are unsigned"):
+        C._put_varint(bytearray(), -1)
