@@ -277,14 +277,20 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--merge", default=None, metavar="TAG",
                     help="report: the methods of the runs tagged TAG replace the main "
                          "reports' ones, and a before -> after table follows")
-    m = ap.add_argument_group("runs without a trained model (only methods that need none)")
+    add_model_free_options(ap, "runs without a trained model (only methods that need none)",
+                           ec.step, ec.align)
+    add_root_options(ap)
+    return ap
+
+
+def add_model_free_options(ap, title: str, step: float, align: str) -> None:
+    """--groups, --step, --align: the scene settings a trained model would otherwise give."""
+    m = ap.add_argument_group(title)
     m.add_argument("--groups", type=int, default=None,
                    help="colour groups of the default palette (default: the volume's, as "
                         "'pixorjax train' builds it)")
-    m.add_argument("--step", type=float, default=ec.step, help=f"default {ec.step:g}")
-    m.add_argument("--align", default=ec.align, choices=("first", "entry"))
-    add_root_options(ap)
-    return ap
+    m.add_argument("--step", type=float, default=step, help=f"default {step:g}")
+    m.add_argument("--align", default=align, choices=("first", "entry"))
 
 
 def main(argv=None) -> None:

@@ -254,12 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None,
                     help="results JSON (default <results>/compress/table6_<size>.json)")
-    g = ap.add_argument_group("alpha (the earlier run's view without its models)")
-    g.add_argument("--groups", type=int, default=None,
-                   help="colour groups of the default palette (default: the volume's, as "
-                        "'pixorjax train' builds it)")
-    g.add_argument("--step", type=float, default=cs.step, help=f"default {cs.step:g}")
-    g.add_argument("--align", default=cs.align, choices=("first", "entry"))
+    ce.add_model_free_options(ap, "alpha (the earlier run's view without its models)",
+                              cs.step, cs.align)
     ce.add_root_options(ap)
     return ap
 
