@@ -407,3 +407,37 @@ def test_the_cluster_render_takes_the_interpolated_rgb(view, ridge):
     assert np.abs(np.asarray(rgb(plain, tf)) - want).max() > 1e-3  # not the plain copy
     padded = render(cluster.pad_view(cv, rays_step=16, clusters_step=16, samples_step=8), tf)
     np.testing.assert_allclose(np.asarray(padded), np.asarray(render(cv, tf)), atol=1e-6)
+
+
+@pytest.mark.parametrize("mode,bins", [("midrange", 1), ("mean", 1), ("midrange", 4)])
+def test_ray_alpha_takes_its_mode_and_bins(view, mode, bins):
+    """Eq. 4 with the per-group alpha of ``mode`` (one bin) or the bins' mean opacities,
+    against np.power and the TF's opacity curve in numpy."""
+    _, pal, _, _ = view
+    tf = pj.random_tf(jax.random.key(7), pal, alpha_max=0.3)
+    m = tf.num_groups
+    counts = np.random.default_rng(1).integers(0, 3, (12, m * bins)) * (
+        np.random.default_rng(2).random((12, m * bins)) < 0.5 / bins)
+    got = np.asarray(cluster.ray_alpha(jnp_i32(counts), tf, 64, alpha_bins=bins, mode=mode))
+    a, b = np.asarray(tf.alpha_range, np.float64).T
+    c = np.asarray(tf.control, np.float64)
+    if bins == 1 and mode == "midrange":
+        ga = a + (b - a) * 0.5 * (c.min(1) + c.max(1))
+    elif bins == 1:
+        ga = a + (b - a) * (0.5 * (c[:, :-1] + c[:, 1:])).mean(1)  # the curve's mean
+    else:  # each bin's mean opacity: the curve sampled densely inside the bin
+        u = (np.arange(400) + 0.5) / 400
+        xs = np.linspace(0, 1, c.shape[1])
+        ga = np.concatenate([[a[g] + (b[g] - a[g]) * np.interp((j + u) / bins, xs, c[g]).mean()
+                              for j in range(bins)] for g in range(m)])
+    want = 1 - np.prod((1 - ga) ** counts, -1)
+    np.testing.assert_allclose(got, want, atol=2e-4 if bins > 1 else 2e-6)
+    assert 0.05 < np.median(want) < 0.95  # of order one, where mistakes show
+    if bins == 1:
+        other = cluster.ray_alpha(jnp_i32(counts), tf, 64,
+                                  mode="mean" if mode == "midrange" else "midrange")
+        assert np.abs(np.asarray(other) - got).max() > 1e-3  # the choice matters here
+
+
+def jnp_i32(x):
+    return jax.numpy.asarray(x, jax.numpy.int32)

@@ -134,6 +134,53 @@ def test_early_termination_error_is_bounded(threshold):
     assert err > 0  # it does change the result for these dense rays
 
 
+@pytest.mark.parametrize("threshold", [1e-2, 0.1])
+def test_early_termination_drops_every_sample_behind_the_threshold(threshold):
+    """The rule itself, by a loop: a sample counts while the transmittance in front of it
+    is at least the threshold; the first one below it and all behind add nothing."""
+    rng = np.random.default_rng(4)
+    alpha = rng.random((60, 50)) * 0.3
+    rgb = rng.random((60, 50, 3))
+    got = np.asarray(R.composite(jnp.asarray(rgb, jnp.float32), jnp.asarray(alpha, jnp.float32),
+                                 early_stop=threshold))
+    ids = np.ones((60, 5), np.int32)  # the marcher's unrolled block, one colour
+    dense = np.minimum(alpha[:, :5] * 3, 0.9)  # most rays end inside these 5 samples
+    one = rng.random(3)
+    blk_rgb, blk = (np.asarray(x) for x in R.composite_block(
+        jnp.zeros((60, 3)), jnp.ones(60), jnp.asarray(ids), jnp.asarray(dense, jnp.float32),
+        jnp.asarray(one[None], jnp.float32), early_stop=threshold))
+    for r in range(60):
+        c, t = np.zeros(3), 1.0
+        for a, col in zip(alpha[r], rgb[r], strict=True):
+            if t < threshold:
+                break
+            c, t = c + t * a * col, t * (1 - a)
+        np.testing.assert_allclose(got[r, :3], c, atol=1e-5)
+        np.testing.assert_allclose(got[r, 3], 1 - t, atol=1e-5)
+        c5, t5 = 0.0, 1.0
+        for a in dense[r]:
+            if t5 >= threshold:
+                c5, t5 = c5 + t5 * a, t5 * (1 - a)
+        assert blk[r] == pytest.approx(t5, abs=1e-5)
+        np.testing.assert_allclose(blk_rgb[r], c5 * one, atol=1e-5)
+    assert (blk < threshold).mean() > 0.2  # rays did end inside the block
+
+
+def test_render_of_a_box_filled_to_its_faces_matches_numpy():
+    """Every voxel, the border too, holds a sample: a ray's sample count comes from its
+    chord through the box, not from empty space around the object."""
+    data = 0.4 + 0.5 * np.random.default_rng(2).random((9, 12, 10)).astype(np.float32)
+    vol = pj.volume_from_array(data, name="full", background=0.0,
+                               palette_edges=[0.3, 0.6, 1.0])
+    tf = _tf(pj.default_palette(vol), 5, alpha_max=0.4)
+    for cam in (_cam(14), pj.Camera.orbit(-60.0, -30.0, 3.0, size=(14, 14))):
+        want, vals = _reference_image(vol, cam, tf)
+        got = np.asarray(pj.render(vol, cam, tf))
+        risky = _near_edge(vals, tf.edges).reshape(cam.height, cam.width)
+        np.testing.assert_allclose(got[~risky], want[~risky], atol=5e-5)
+        assert 0.1 < np.median(want[..., 3][want[..., 3] > 0]) < 0.999  # not saturated
+
+
 @pytest.mark.parametrize("m", [1, 3, 9])
 def test_group_contributions_and_recolor_are_exact(m):
     rng = np.random.default_rng(m)
