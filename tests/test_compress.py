@@ -161,6 +161,26 @@ def _says_what(exc):
     assert text.startswith(("corrupted data", "truncated data")) and "None" not in text, text
 
 
+def test_every_bit_flip_of_a_stream_is_refused_with_a_reason_or_decodes():
+    """Every single-bit flip of a run-length stream (no checksum at this level): either
+    some symbols, or a CodecError whose text says what is wrong, including a repeat
+    token with no value before it."""
+    rng = np.random.default_rng(0)
+    s = np.repeat(rng.integers(0, 5, 40), np.random.default_rng(9).integers(1, 6, 40))
+    enc = C.encode_stream(s.astype(np.uint16))
+    said = set()
+    for at in range(len(enc)):
+        for bit in range(8):
+            bad = bytearray(enc)
+            bad[at] ^= 1 << bit
+            try:
+                C.decode_stream(bytes(bad), max_symbols=1 << 16)
+            except C.CodecError as exc:
+                _says_what(exc)
+                said.add(str(exc))
+    assert "corrupted data: a repeat without a value in the stream" in said
+
+
 def test_a_cut_inside_the_code_table_says_so():
     s = np.random.default_rng(2).integers(0, 300, 5000).astype(np.uint16)  # a raw table
     enc = C.encode_stream(s)
