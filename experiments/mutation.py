@@ -116,6 +116,7 @@ def module_results(mod: str, keys=None, triage=()) -> dict | None:
         return None
     data = json.loads(meta.read_text())
     codes, spans = data["exit_code_by_key"], data.get("source_span_by_key", {})
+    total = len(codes)
     if keys is not None:
         codes = {k: codes[k] for k in keys if k in codes}
     counts = Counter(STATUS.get(c, "suspicious") for c in codes.values())
@@ -130,9 +131,11 @@ def module_results(mod: str, keys=None, triage=()) -> dict | None:
                           **(_verdict(mod, function, before, after, triage) or {})})
     checked = sum(v for k, v in counts.items() if k != "not checked")
     bad = sum(1 for s in survivors if s.get("verdict") != "equivalent")
-    return {"mutants": len(codes), "counts": dict(counts), "checked": checked,
+    return {"mutants": len(codes), "module_mutants": total, "counts": dict(counts),
+            "checked": checked,
             "survivors_not_equivalent": bad,  # survived or no test, not judged equivalent
             "survival_rate_95": wilson(len(survivors), checked),
+            "not_equivalent_rate_95": wilson(bad, checked),
             "survivors": survivors}
 
 
@@ -205,14 +208,18 @@ def cmd_run(args) -> None:
 
 def markdown(summ: dict) -> str:
     cols = ("killed", "survived", "no tests", "timeout", "suspicious", "not checked")
-    rows = ["| module | mutants | " + " | ".join(cols)
-            + " | survivors not equivalent | survived or untested (95% interval) |",
-            "|---|---|" + "---|" * (len(cols) + 2)]
+    rows = ["| module | mutants (of the module's) | " + " | ".join(cols)
+            + " | survivors not equivalent | survived or untested | not equivalent |",
+            "|---|---|" + "---|" * (len(cols) + 3)]
     for mod, res in summ["modules"].items():
         c, (lo, hi) = res["counts"], res["survival_rate_95"]
-        rows.append(f"| `{mod}.py` | {res['mutants']} | "
+        blo, bhi = res["not_equivalent_rate_95"]
+        rows.append(f"| `{mod}.py` | {res['mutants']} ({res['module_mutants']}) | "
                     + " | ".join(str(c.get(k, 0)) for k in cols)
-                    + f" | {res['survivors_not_equivalent']} | {100 * lo:.0f}-{100 * hi:.0f}% |")
+                    + f" | {res['survivors_not_equivalent']} | {100 * lo:.0f}-{100 * hi:.0f}% "
+                    f"| {100 * blo:.0f}-{100 * bhi:.1f}% |")
+    rows.append("\n(rates: Wilson 95% intervals of the module's share of mutants, from the "
+                "sample when there is one)")
     return "\n".join(rows)
 
 
