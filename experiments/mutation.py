@@ -53,7 +53,12 @@ RESULTS = ROOT / "results"
 MODULES = ("dvr", "cluster", "baselines", "compress")
 MUTMUT = Path(sys.executable).with_name("mutmut")
 TRIAGE = ROOT / "mutation_triage.json"
-SAMPLE = RESULTS / "mutation_sample.json"
+SAMPLE = RESULTS / "mutation_sample.json"  # seed 0's; another seed's: mutation_sample_seedS
+
+
+def _named(stem: str, seed: int, ext: str) -> Path:
+    """results/STEM.EXT for seed 0 (and a full run), results/STEM_seedS.EXT otherwise."""
+    return RESULTS / (f"{stem}.{ext}" if seed == 0 else f"{stem}_seed{seed}.{ext}")
 # the XLA programs of unchanged code compile once for every mutant (tests/conftest.py)
 JAX_CACHE = REPO / "mutants" / "jax-cache"
 # mutmut's exit codes (mutmut.stats.status_by_exit_code), the ones a run gives
@@ -139,8 +144,9 @@ def module_results(mod: str, keys=None, triage=()) -> dict | None:
             "survivors": survivors}
 
 
-def summary(modules) -> dict:
-    sample = json.loads(SAMPLE.read_text()) if SAMPLE.is_file() else None
+def summary(modules, seed: int = 0) -> dict:
+    path = _named("mutation_sample", seed, "json")
+    sample = json.loads(path.read_text()) if path.is_file() else None
     triage = json.loads(TRIAGE.read_text()) if TRIAGE.is_file() else []
     out = {"machine": machine_info(), "sample": sample and {k: v for k, v in sample.items()
                                                               if k != "keys"},
@@ -153,9 +159,9 @@ def summary(modules) -> dict:
     return out
 
 
-def write_summary(modules) -> Path:
-    path = RESULTS / "mutation.json"
-    safe_io.write_text(path, json.dumps(summary(modules), indent=1))
+def write_summary(modules, seed: int = 0) -> Path:
+    path = _named("mutation", seed, "json")
+    safe_io.write_text(path, json.dumps(summary(modules, seed), indent=1))
     return path
 
 
@@ -167,7 +173,8 @@ def _mutmut(names, children: int) -> int:
 
 
 def draw_sample(mod: str, n: int, seed: int) -> list[str]:
-    """N mutant keys of pixorjax/MOD.py at random, added to results/mutation_sample.json.
+    """N mutant keys of pixorjax/MOD.py at random, added to results/mutation_sample.json
+    (seed 0; mutation_sample_seedS.json for seed S).
     Drawn from mutmut's mutants as the last ``mutmut run`` made them (every run remakes
     those of changed files), so each module is drawn just before its own run."""
     meta = REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
@@ -175,7 +182,8 @@ def draw_sample(mod: str, n: int, seed: int) -> list[str]:
         raise SystemExit(f"error: no mutants of {mod}.py yet: run "
                          f"'experiments/mutation.py run --modules {mod}' once first")
     all_keys = sorted(json.loads(meta.read_text())["exit_code_by_key"])
-    old = json.loads(SAMPLE.read_text()) if SAMPLE.is_file() else {}
+    sample_path = _named("mutation_sample", seed, "json")
+    old = json.loads(sample_path.read_text()) if sample_path.is_file() else {}
     if (old.get("per_module"), old.get("seed")) != (n, seed):
         old = {"per_module": n, "seed": seed, "keys": {}}
     if mod in old["keys"]:  # drawn before: the same mutants again (a rerun after fixes),
@@ -189,20 +197,20 @@ def draw_sample(mod: str, n: int, seed: int) -> list[str]:
         keys = sorted(rng.choice(all_keys, size=min(n, len(all_keys)),
                                  replace=False).tolist())
     old["keys"][mod] = keys
-    safe_io.write_text(SAMPLE, json.dumps(old, indent=1))
+    safe_io.write_text(sample_path, json.dumps(old, indent=1))
     return keys
 
 
 def cmd_run(args) -> None:
     if not args.sample and SAMPLE.is_file():
-        SAMPLE.unlink()  # a full run: the summary counts every mutant
+        SAMPLE.unlink()  # a full run (named as seed 0): the summary counts every mutant
     for mod in args.modules:
         t0 = time.perf_counter()
         print(f"== mutmut on pixorjax/{mod}.py", flush=True)
         names = (draw_sample(mod, args.sample, args.seed) if args.sample
                  else [f"pixorjax.{mod}.*"])
         rc = _mutmut(names, args.children)
-        path = write_summary(MODULES)
+        path = write_summary(MODULES, args.seed)
         print(f"== {mod}: exit {rc} after {time.perf_counter() - t0:.0f} s; {path}", flush=True)
 
 
@@ -224,7 +232,7 @@ def markdown(summ: dict) -> str:
 
 
 def cmd_report(args) -> None:
-    path = write_summary(MODULES)
+    path = write_summary(MODULES, args.seed)
     summ = json.loads(path.read_text())
     print(markdown(summ))
     if args.diffs:
@@ -233,7 +241,8 @@ def cmd_report(args) -> None:
                  f"- before: `{s['before']}`\n- after: `{s['after']}`\n"
                  + (f"- why: {s['why']}\n" if "why" in s else "")
                  for res in summ["modules"].values() for s in res["survivors"]]
-        out = safe_io.write_text(RESULTS / "mutation_survivors.md", "\n".join(parts))
+        out = safe_io.write_text(_named("mutation_survivors", args.seed, "md"),
+                                 "\n".join(parts))
         print(f"{len(parts)} survivors: {out}")
 
 
