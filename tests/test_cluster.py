@@ -441,3 +441,79 @@ def test_ray_alpha_takes_its_mode_and_bins(view, mode, bins):
 
 def jnp_i32(x):
     return jax.numpy.asarray(x, jax.numpy.int32)
+
+
+def test_jax_kmeans_keeps_the_best_restart_and_reports_progress():
+    """method "jax": rows as _unique_rows orders them, restart i seeded by
+    fold_in(key(seed), i), the lowest inertia kept, and progress(iterations, inertia)."""
+    from pixorjax import kmeans
+
+    x = np.random.default_rng(3).normal(size=(300, 3)).astype(np.float32)
+    calls = []
+    got = cluster.cluster_rays(x, 9, method="jax", seed=2, n_init=3,
+                               progress=lambda i, e: calls.append((i, e)))
+    uniq, inverse = cluster._unique_rows(x)
+    runs = [kmeans.kmeans(uniq, np.ones(uniq.shape[0]), 9,
+                          jax.random.fold_in(jax.random.key(2), i)) for i in range(3)]
+    inertia = [float(r[2]) for r in runs]
+    best = runs[int(np.argmin(inertia))]
+    assert int(np.argmin(inertia)) != 0  # the best restart is not the first here
+    labels = np.asarray(best[0])[inverse]
+    np.testing.assert_array_equal(np.unique(labels, return_inverse=True)[1].reshape(-1),
+                                  np.asarray(got.labels))
+    ((iters, reported),) = calls
+    assert isinstance(iters, int) and iters >= 1
+    assert reported == pytest.approx(min(inertia), rel=1e-6)
+
+
+def test_cluster_rays_edges_of_its_ranges():
+    one = cluster.cluster_rays(np.ones((1, 3)), 1)  # a single ray
+    assert one.num_clusters == 1
+    x = np.random.default_rng(0).normal(size=(7, 2))
+    every = cluster.cluster_rays(x, 7)  # k = F: every ray its own cluster
+    assert every.num_clusters == 7
+    with pytest.raises(ValueError, match=r"features must have shape \[F, D\]"):
+        cluster.cluster_rays(np.zeros((0, 3)), 1)
+
+
+def test_minibatch_follow_up_starts_from_its_centres():
+    """When mini-batches leave clusters empty, Lloyd continues from their centres."""
+    from sklearn.cluster import KMeans, MiniBatchKMeans
+
+    rng = np.random.default_rng(5)
+    f = np.repeat(rng.normal(size=(300, 4)), rng.integers(1, 20, 300), axis=0)
+    uniq, inverse = np.unique(f.astype(np.float32), axis=0, return_inverse=True)
+    w = np.bincount(inverse.reshape(-1)).astype(np.float64)
+    mb = MiniBatchKMeans(n_clusters=240, n_init=1, random_state=0, batch_size=4096)
+    first = mb.fit_predict(uniq, sample_weight=w)
+    assert np.unique(first).size < 240  # the follow-up runs
+    km = KMeans(n_clusters=240, init=mb.cluster_centers_, n_init=1,
+                max_iter=cluster.PROGRESS_ITERATIONS)
+    want = km.fit_predict(uniq, sample_weight=w)[inverse.reshape(-1)]
+    got = np.asarray(cluster.cluster_rays(f, 240, method="minibatch", seed=0).labels)
+    np.testing.assert_array_equal(got, np.unique(want, return_inverse=True)[1].reshape(-1))
+
+
+def test_assign_and_bin_counts_at_the_edges(view):
+    # centres are float32 like the features: 1 - 1e-9 is 1.0, a tie that the first wins
+    assert cluster.assign(np.array([[0.5]]), np.array([[0.0], [1.0 - 1e-9]])).tolist() == [0]
+    _, pal, _, _ = view
+    e = np.asarray(pj.tf.refine_edges(pal.edges, 2))
+    values = np.concatenate([e[:-1], (e[:-1] + e[1:]) / 2])[None, :].astype(np.float32)
+    got = np.asarray(cluster.bin_counts(values, pal.edges, 2))[0]
+    # a value on an edge belongs to the bin above it (searchsorted side="right")
+    np.testing.assert_array_equal(got, np.full(e.size - 1, 2))
+
+
+def test_interpolation_ridge_is_the_documented_operator():
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=(120, 3))
+    c = _synthetic_clustering(x, 15)
+    rep = np.asarray(c.representative)
+    ridge = 0.3
+    interp = cluster.interpolation(x, c, neighbours=2, ridge=ridge)
+    xb = np.concatenate([x[rep], np.ones((rep.size, 1))], axis=1)
+    gram = xb.T @ xb
+    lam = ridge * np.trace(gram) / gram.shape[0]
+    want = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xb.T)
+    np.testing.assert_allclose(np.asarray(interp.solve), want, rtol=1e-4, atol=1e-6)

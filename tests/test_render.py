@@ -193,6 +193,12 @@ def test_group_contributions_and_recolor_are_exact(m):
         np.testing.assert_allclose(np.asarray(contrib[r]),
                                    ref.contributions_ray(ids[r], alpha[r], m), atol=1e-5)
         np.testing.assert_allclose(float(trans[r]), np.prod(1 - alpha[r]), atol=1e-5)
+    # [..., n]: a batch of rank 3 gives the same rays' contributions
+    c3, t3 = R.group_contributions(jnp.asarray(ids.reshape(5, 6, n), jnp.int32),
+                                   jnp.asarray(alpha.reshape(5, 6, n), jnp.float32), m)
+    assert c3.shape == (5, 6, m) and t3.shape == (5, 6)
+    np.testing.assert_allclose(np.asarray(t3).reshape(-1), np.asarray(trans), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(c3).reshape(30, m), np.asarray(contrib), atol=1e-6)
     # Recolouring with any palette equals a full Eq. 1 composite with those colours.
     for seed in range(3):
         colors = np.random.default_rng(seed).random((m, 3))
