@@ -242,7 +242,7 @@ def cmd_report(args) -> None:
     print(pipeline.volume_tables(reports))
     for r in reports:
         if r.get("sweep"):
-            print(f"\nFig. 4 ({pipeline._vol(r)}; median PSNR in dB):\n")
+            print(f"\nFig. 4 ({pipeline.volume_name(r)}; median PSNR in dB):\n")
             print(pipeline.sweep_table(r))
     if merged:
         print(f"\nThe methods of the runs tagged {args.merge!r} against the main reports':\n")

@@ -803,7 +803,7 @@ def plot_latency(summary: dict, path, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pixorjax.pipeline import _save
+    from pixorjax.classifiers.tables import _save
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -838,8 +838,8 @@ def plot_comparison(images: dict, path, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from pixorjax.classifiers.tables import _save
     from pixorjax.image import over_background
-    from pixorjax.pipeline import _save
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
