@@ -559,11 +559,11 @@ def _check_image(ids, alpha, colors):
             not 1 <= colors.shape[0] <= 65536:
         raise CodecError(f"colors must be uint8 [n, 3] with 1 <= n <= 65536, got "
                          f"{colors.dtype} {colors.shape}")
+    if max(ids.shape) >= 1 << 32:  # the header's uint32 height and width
+        raise CodecError(f"image too large: {ids.shape}")
     if ids.size and (int(ids.min()) < 0 or int(ids.max()) >= colors.shape[0]):
         raise CodecError(f"ids must be in [0, {colors.shape[0]}) (the colour table), got "
                          f"{int(ids.min())}..{int(ids.max())}")
-    if max(ids.shape) >= 1 << 32:
-        raise CodecError(f"image too large: {ids.shape}")
     return ids.astype(np.int64), alpha, colors
 
 
@@ -628,7 +628,7 @@ def _parse_header(data: bytes) -> dict:
                          f"{_HEADER.size}")
     _, _, flags, id_f, alpha_f, col_f, h, w, ncol, nc, ni, na, crc = _HEADER.unpack_from(data)
     head = {"height": h, "width": w, "colors": ncol, "id_filter": id_f,
-            "alpha_filter": alpha_f, "color_filter": col_f, "sizes": (nc, ni, na), "crc": crc}
+            "alpha_filter": alpha_f, "color_filter": col_f, "sizes": (nc, ni, na)}
     total = _HEADER.size + nc + ni + na
     if len(data) < total:
         raise CodecError(f"truncated data: {len(data)} bytes, the header announces {total}")

@@ -199,6 +199,88 @@ def test_split_largest_halves_the_largest_along_its_long_axis():
     assert np.unique(every).size == len(yx)
 
 
+def _scripted_slic(monkeypatch, count):
+    """Replace scikit-image's SLIC by one that makes ``count(n_segments, call)``
+    superpixels (mask pixels in raster order, labels shuffled per call), recording each
+    call's labels."""
+    import skimage.segmentation
+
+    made = []
+
+    def fake(img, n_segments, mask, **_):
+        g = min(int(count(n_segments, len(made))), int(mask.sum()))
+        lab = np.random.default_rng(len(made)).permutation(int(mask.sum())) % g + 1
+        seg = np.zeros(mask.shape, np.int64)
+        seg[mask] = lab
+        made.append(lab)
+        return seg
+
+    monkeypatch.setattr(skimage.segmentation, "slic", fake)
+    return made
+
+
+@pytest.mark.parametrize("count, want, requests", [
+    # twice the request: 200 > 100 so hi = 100, sqrt(1 * 100) = 10 -> 20; lo = 10,
+    # sqrt(10 * 100) = 31.6 -> 64; lo = 31.6, sqrt(3162) = 56.2 -> 112 > 100; hi = 56.2,
+    # sqrt(1778) = 42.2 -> 84; lo = 42.2, sqrt(2371) = 48.7 -> 98 >= 95: stop
+    (lambda n, _: 2 * n, 100, [100, 10, 32, 56, 42, 49]),
+    # half the request: 50, lo = 100, sqrt(100 * 1600) = 400 -> 200, hi = 400, 200 -> 100
+    (lambda n, _: n // 2, 100, [100, 400, 200]),
+    (lambda n, _: 95, 100, [100]),  # 95% of the budget is enough
+    (lambda n, _: n, 100, [100]),
+    (lambda n, _: n, 1, [1]),  # a budget of one asks for one
+])
+def test_slic_search_bisects_the_request_in_log_space(monkeypatch, count, want, requests):
+    mask = np.zeros((20, 20), bool)
+    mask[2:18, 1:19] = True
+    _scripted_slic(monkeypatch, count)
+    info = {}
+    c = baselines.slic_clustering(np.zeros((20, 20, 3)), _mask_fg(mask), want, info=info)
+    assert info["requests"] == requests
+    assert info["counts"] == [min(int(count(r, 0)), int(mask.sum())) for r in requests]
+    assert np.unique(np.asarray(c.labels)).size == want
+
+
+def test_slic_search_keeps_the_first_of_equal_counts_and_checks_memory(monkeypatch):
+    from pixorjax import limits
+
+    mask = np.ones((10, 10), bool)
+    made = _scripted_slic(monkeypatch, lambda n, call: [200, 50, 50][call] if call < 3
+                          else 200)
+    needs = []
+    monkeypatch.setattr(limits, "check_memory", lambda need, what: needs.append(need))
+    info = {"requests": [], "counts": []}
+    got = baselines._slic_search(np.zeros((10, 10, 3)), mask, np.arange(100), 80, 1.0, 5,
+                                 info)
+    assert info["counts"][:3] == [100, 50, 50]  # (capped at the 100 pixels)
+    np.testing.assert_array_equal(got, made[1])  # the first labelling of 50, not the second
+    # the estimate is scikit-image's float64 pixels x segments distance array
+    assert needs == [8.0 * 100 * r for r in info["requests"]]
+
+
+def test_two_means_refines_the_axis_split_and_keeps_both_parts():
+    x = np.r_[np.arange(9.0), 30.0]  # the mean (6.6) splits off {7, 8, 30}; Lloyd: {30}
+    side = baselines._two_means(np.stack([np.zeros(10), x], 1))
+    assert sorted([side.sum(), (~side).sum()]) == [1, 9] and side[-1] != side[0]
+    for n in (2, 3):  # identical points: halves in order, both non-empty
+        side = baselines._two_means(np.ones((n, 2)))
+        assert 0 < side.sum() < n
+
+
+def test_pca_reduce_keeps_distances_within_the_rank():
+    rng = np.random.default_rng(0)
+    x = (rng.normal(size=(200, 3)) @ rng.normal(size=(3, 10))).astype(np.float32)  # rank 3
+    y = baselines.pca_reduce(x, 3)
+    assert y.shape == (200, 3) and y.dtype == np.float32
+    d = lambda a: np.sum((a[:, None] - a[None]) ** 2, -1)  # noqa: E731
+    np.testing.assert_allclose(d(y), d(x), rtol=1e-3, atol=1e-3)
+    same = baselines.pca_reduce(x.astype(np.float64), 20)  # fewer columns: unchanged
+    assert same.shape == (200, 10) and same.dtype == np.float32
+    assert baselines.pca_reduce(x[:5], 8).shape == (5, 5)  # at most one per row
+    with pytest.raises(ValueError, match="dims"):
+        baselines.pca_reduce(x, 0)
+
+
 def test_probe_features_are_each_tfs_contributions_in_order(view):
     _, pal, _, fg = view
     tfs = baselines.probe_tfs(jax.random.key(2), pal, 3)

@@ -111,18 +111,6 @@ def test_oracle_with_every_ray_its_own_cluster_has_the_exact_rgb(scene):
     np.testing.assert_allclose(prepared.image(tf)[..., :3], exact[..., :3], atol=2e-5)
 
 
-def test_pca_reduce_keeps_distances_within_the_rank():
-    rng = np.random.default_rng(0)
-    x = (rng.normal(size=(200, 3)) @ rng.normal(size=(3, 10))).astype(np.float32)  # rank 3
-    y = baselines.pca_reduce(x, 3)
-    assert y.shape == (200, 3)
-    d = lambda a: np.sum((a[:, None] - a[None]) ** 2, -1)  # noqa: E731
-    np.testing.assert_allclose(d(y), d(x), rtol=1e-3, atol=1e-3)
-    assert baselines.pca_reduce(x, 20).shape == (200, 10)  # fewer columns: unchanged
-    with pytest.raises(ValueError, match="dims"):
-        baselines.pca_reduce(x, 0)
-
-
 def test_probe_histogram_gives_both_blocks_the_same_weight(scene):
     vol, pal = scene
     cfg = _tiny_cfg(methods=("probe_histogram",))

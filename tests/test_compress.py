@@ -571,3 +571,55 @@ def test_cluster_ids_and_varints_refuse_with_a_reason():
         C.cluster_ids(rgba, np.array([0, 9]), np.array([0, 0]))
     with pytest.raises(ValueError, match="varints are unsigned"):
         C._put_varint(bytearray(), -1)
+
+
+def test_header_fields_are_checked_at_their_boundaries(small_file):
+    """Each header field one past its range (its own, the others valid) is refused."""
+    data, (ids, alpha, colors) = small_file
+    with pytest.raises(C.CodecError, match="truncated data: the end came inside the header"):
+        C.decode_image(C.MAGIC)  # the magic alone
+    hs = C._HEADER.size
+    good = list(C._HEADER.unpack(data[:hs]))
+    for at, value in [(2, 1), (3, len(C.ID_FILTERS)), (4, len(C.ALPHA_FILTERS)),
+                      (5, len(C.COLOR_FILTERS)), (8, 0), (8, 65537)]:
+        f = list(good)
+        f[at] = value
+        with pytest.raises(C.CodecError, match="header fields out of range"):
+            C.decode_image(_with_crc(C._HEADER.pack(*f), data[hs:]))
+    for at, last in [(3, len(C.ID_FILTERS)), (4, len(C.ALPHA_FILTERS)),
+                     (5, len(C.COLOR_FILTERS))]:  # the last filter of each is accepted
+        f = list(good)
+        f[at] = last - 1
+        C.sizes(_with_crc(C._HEADER.pack(*f), data[hs:]))
+
+
+def test_an_up_escape_in_the_first_row_is_named(small_file):
+    _, (ids, alpha, colors) = small_file
+    ch = [colors[:, c].astype(np.uint16) for c in range(3)]
+    sym = ids.astype(np.uint16).copy()
+    sym[0, 1] = 9  # the escape of the 'up' filter (one past the 9 colours)
+    f = list(C._HEADER.unpack(_file(sym, alpha, ch, 9)[:C._HEADER.size]))
+    f[3] = C.ID_FILTERS.index("up")
+    body = _file(sym, alpha, ch, 9)[C._HEADER.size:]
+    with pytest.raises(C.CodecError, match="an 'up' escape in the first row of ids"):
+        C.decode_image(_with_crc(C._HEADER.pack(*f), body))
+
+
+def test_image_and_stream_limits_hold_at_the_boundary(monkeypatch):
+    a = np.zeros((1, 2), np.uint8)
+    with pytest.raises(C.CodecError, match=r"ids must be a 2-D integer array \[H, W\]"):
+        C.encode_image(np.zeros((1, 2, 1), np.uint16), a, np.zeros((1, 3), np.uint8))
+    wide = np.broadcast_to(np.zeros((1, 1), np.uint8), (1, 1 << 32))  # no memory
+    with pytest.raises(C.CodecError, match="image too large"):
+        C.encode_image(wide, wide, np.zeros((1, 3), np.uint8))
+    monkeypatch.setattr(C, "_MAX_SYMBOLS", 10)
+    C.encode_stream(np.zeros(10, np.uint8))  # exactly the limit
+    with pytest.raises(C.CodecError, match="at most 10 symbols per stream, got 11"):
+        C.encode_stream(np.zeros(11, np.uint8))
+
+
+def test_cluster_ids_refuse_an_index_one_past_the_image():
+    rgba = np.zeros((2, 2, 4), np.float32)
+    C.cluster_ids(rgba, np.array([3]), np.array([0]))  # the last pixel
+    with pytest.raises(C.CodecError, match="the index inside the image"):
+        C.cluster_ids(rgba, np.array([4]), np.array([0]))
