@@ -22,7 +22,7 @@ import numpy as np
 from flax import nnx, struct
 
 from pixorjax.buckets import bucket, geometric
-from pixorjax.dvr import PAD, eq4_transmittance, group_counts
+from pixorjax.dvr import PAD, eq4_transmittance, group_counts, num_bits
 from pixorjax.kmeans import K_BUCKET, KMeansConfig, kmeans, make_nearest_k_fn
 from pixorjax.renderer import (
     ForegroundSamples,
@@ -419,13 +419,19 @@ class ClusterView:
         is a colour group when ``alpha_bins`` is 1), [F, m * alpha_bins].
       index: int32, pixel of each foreground ray, [F].
       num_rays: static, R, pixels of the view.
-      max_samples: static, the scene's n (bounds Eq. 4's exponents).
+      max_samples: static, a bound on Eq. 4's exponents: the view's largest bin count
+        rounded up to 2^b - 1, at most the scene's n (fast exponentiation loops over its
+        b bits, so a view whose counts stay small pays fewer squarings).
       alpha_bins: static, equal value bins per colour group of Eq. 4 (1: the paper's).
       interp: how members' RGB follow from the representatives' (:class:`Interpolation`);
         None: every member takes its representative's RGB (the paper's Algorithm 1).
       order: int32, row of cluster j's representative in ``representatives``, [k]
         (:func:`cluster_view` sorts them by length, so that each chunk of the
         re-render stops at its own longest ray); None: row j.
+      pixel_row: int32, the foreground row of each pixel (``index`` inverted), the row
+        count F for a background pixel, [R]: the re-render gathers the image through it
+        (a scatter through ``index`` is several times slower on XLA's CPU backend);
+        None: scattered through ``index``.
     """
 
     representatives: ForegroundSamples
@@ -437,6 +443,17 @@ class ClusterView:
     alpha_bins: int = struct.field(pytree_node=False, default=1)
     interp: Interpolation | None = None
     order: jnp.ndarray | None = None
+    pixel_row: jnp.ndarray | None = None
+
+
+def pixel_rows(index, num_rays: int, rows: int) -> np.ndarray:
+    """int32, the row of each pixel among ``index`` (int, pixel of each row, [F]), ``rows``
+    (>= F) for a pixel of no row, [num_rays]."""
+    index = np.asarray(index, np.int64)
+    out = np.full(num_rays, rows, np.int32)
+    inside = index < num_rays  # padded rows lie past the view
+    out[index[inside]] = np.flatnonzero(inside).astype(np.int32)
+    return out
 
 
 def bin_counts(values, edges, alpha_bins: int = 1):
@@ -476,7 +493,8 @@ def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_sampl
                  *, alpha_bins: int = 1, interp: Interpolation | None = None) -> ClusterView:
     """Pack a view for re-rendering with a clustering of its foreground rays (its Eq. 4
     counts over ``alpha_bins`` value bins per colour group; members' RGB copied from
-    their representative, or interpolated by ``interp``)."""
+    their representative, or interpolated by ``interp``). ``max_samples`` is the scene's
+    n; the view keeps the smaller bound its own counts allow (:class:`ClusterView`)."""
     if alpha_bins < 1:
         raise ValueError(f"alpha_bins must be >= 1, got {alpha_bins}")
     rep = np.asarray(clustering.representative)
@@ -491,10 +509,13 @@ def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_sampl
     f = int(fg.values.shape[0])
     counts = np.asarray(_bin_counts_fn(alpha_bins)(pad_foreground(fg).values,
                                                    np.asarray(edges, np.float32)))[:f]
+    top = int(counts.max()) if counts.size else 0
+    bound = min(int(max_samples), (1 << num_bits(top)) - 1)  # the exponents' bits only
     return ClusterView(representatives=reps, labels=clustering.labels,
                        counts=counts, index=fg.index,
-                       num_rays=fg.num_rays, max_samples=max_samples, alpha_bins=alpha_bins,
-                       interp=interp, order=order)
+                       num_rays=fg.num_rays, max_samples=bound, alpha_bins=alpha_bins,
+                       interp=interp, order=order,
+                       pixel_row=pixel_rows(fg.index, fg.num_rays, f))
 
 
 def _pad_rows(x, rows: int, value=0):
@@ -529,9 +550,11 @@ def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 2
             np.pad(np.asarray(interp.solve), ((0, 0), (0, kp - k))))
     order = None if view.order is None else np.concatenate(
         [np.asarray(view.order, np.int32), np.arange(k, kp, dtype=np.int32)])
+    index = _pad_rows(view.index, fp, view.num_rays)
+    pixel_row = None if view.pixel_row is None else pixel_rows(index, view.num_rays, fp)
     return view.replace(representatives=reps, labels=_pad_rows(view.labels, fp), order=order,
-                        counts=_pad_rows(view.counts, fp),
-                        index=_pad_rows(view.index, fp, view.num_rays), interp=interp)
+                        counts=_pad_rows(view.counts, fp), index=index, interp=interp,
+                        pixel_row=pixel_row)
 
 
 # representatives per chunk of the re-render: experiments/rep_chunks.py (README, "The
@@ -581,6 +604,9 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
 
     def render(view: ClusterView, tf: TransferFunction):
         rgba = jnp.concatenate([rgb(view, tf), alpha(view, tf)[:, None]], axis=-1)
+        if view.pixel_row is not None:  # background pixels read the zero row past the rows
+            rgba = jnp.concatenate([rgba, jnp.zeros((1, 4), jnp.float32)])
+            return rgba.at[view.pixel_row].get(mode="promise_in_bounds")
         # mode="drop": the rows of pad_view write no pixel
         return jnp.zeros((view.num_rays, 4), jnp.float32).at[view.index].set(rgba,
                                                                               mode="drop")

@@ -96,3 +96,22 @@ def test_cluster_eval_model_free_runs_keep_the_main_results(tmp_path, monkeypatc
     cluster_eval.check_overwrite(main, ("pixornet", "slic", "probe"))  # a full re-run
     with pytest.raises(SystemExit):
         cluster_eval.main(["run", "--tag", "a/b", "--methods", "slic"])
+
+
+def test_rerender_parts_writes_every_part_and_its_report(tmp_path, capsys):
+    """The re-render's parts on a tiny view: every part timed, the images of a row agree,
+    and --report turns the JSON into the README table."""
+    import json
+
+    import rerender_parts
+
+    rerender_parts.main(["--volumes", "scene:tooth", "--size", "24", "--tfs", "1",
+                         "--repeats", "1", "--results", str(tmp_path)])
+    out = json.loads((tmp_path / "rerender_parts_24.json").read_text())
+    assert out["errors"] == {}
+    v = out["volumes"][0]
+    assert set(v["parts"]) == set(rerender_parts.PARTS) and v["max_abs_diff"] < 1e-6
+    assert v["eq4_bound"] <= v["scene_n"]
+    capsys.readouterr()
+    rerender_parts.main(["--report", str(tmp_path / "rerender_parts_24.json")])
+    assert "| scene:tooth | 24 |" in capsys.readouterr().out
