@@ -3,9 +3,8 @@ volume: one view, `probe` features, the Viewer's settings (ClusterSettings.inter
 8.5% of the rays; timed round-robin with the exact DVR (median of --repeats rounds over
 --tfs TFs):
 
-  whole          the re-render as the Viewer runs it (image gathered through pixel_row,
-                 Eq. 4's loop over the bits of the view's largest bin count)
-  scatter        the same image scattered through the rays' pixels (pixel_row None)
+  whole          the re-render as the Viewer runs it (Eq. 4's loop over the bits of the
+                 view's largest bin count)
   eq4_scene_n    the same with Eq. 4's loop over the bits of the scene's n
   rgb, alpha     its two parts: the representatives' RGB (composited, interpolated) and
                  Eq. 4's alpha of every ray
@@ -39,7 +38,7 @@ from pixorjax import cluster  # noqa: E402
 from pixorjax.bench import machine_info, time_round_robin  # noqa: E402
 from pixorjax.renderer import cached_fn  # noqa: E402
 
-PARTS = ("whole", "scatter", "eq4_scene_n", "rgb", "alpha")
+PARTS = ("whole", "eq4_scene_n", "rgb", "alpha")
 
 
 def run(name: str, args, log) -> dict:
@@ -49,8 +48,7 @@ def run(name: str, args, log) -> dict:
     cv = pj.cluster_view_for(None, vol, pal, pj.ClusterSettings.interactive(), method="probe",
                              camera=cam).bucketed()
     rv = cv.render_view
-    views = {"whole": rv, "scatter": rv.replace(pixel_row=None),
-             "eq4_scene_n": rv.replace(max_samples=vol.max_samples(1.0))}
+    views = {"whole": rv, "eq4_scene_n": rv.replace(max_samples=vol.max_samples(1.0))}
     render, rgb, alpha = cached_fn(cluster.make_cluster_render_fns,
                                    cluster.ClusterRenderConfig())
     exact = cached_fn(pj.make_render_fn, pj.RenderConfig())

@@ -428,10 +428,6 @@ class ClusterView:
       order: int32, row of cluster j's representative in ``representatives``, [k]
         (:func:`cluster_view` sorts them by length, so that each chunk of the
         re-render stops at its own longest ray); None: row j.
-      pixel_row: int32, the foreground row of each pixel (``index`` inverted), the row
-        count F for a background pixel, [R]: the re-render gathers the image through it
-        (a scatter through ``index`` is several times slower on XLA's CPU backend);
-        None: scattered through ``index``.
     """
 
     representatives: ForegroundSamples
@@ -443,17 +439,6 @@ class ClusterView:
     alpha_bins: int = struct.field(pytree_node=False, default=1)
     interp: Interpolation | None = None
     order: jnp.ndarray | None = None
-    pixel_row: jnp.ndarray | None = None
-
-
-def pixel_rows(index, num_rays: int, rows: int) -> np.ndarray:
-    """int32, the row of each pixel among ``index`` (int, pixel of each row, [F]), ``rows``
-    (>= F) for a pixel of no row, [num_rays]."""
-    index = np.asarray(index, np.int64)
-    out = np.full(num_rays, rows, np.int32)
-    inside = index < num_rays  # padded rows lie past the view
-    out[index[inside]] = np.flatnonzero(inside).astype(np.int32)
-    return out
 
 
 def bin_counts(values, edges, alpha_bins: int = 1):
@@ -514,8 +499,7 @@ def cluster_view(fg: ForegroundSamples, clustering: Clustering, edges, max_sampl
     return ClusterView(representatives=reps, labels=clustering.labels,
                        counts=counts, index=fg.index,
                        num_rays=fg.num_rays, max_samples=bound, alpha_bins=alpha_bins,
-                       interp=interp, order=order,
-                       pixel_row=pixel_rows(fg.index, fg.num_rays, f))
+                       interp=interp, order=order)
 
 
 def _pad_rows(x, rows: int, value=0):
@@ -550,11 +534,9 @@ def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 2
             np.pad(np.asarray(interp.solve), ((0, 0), (0, kp - k))))
     order = None if view.order is None else np.concatenate(
         [np.asarray(view.order, np.int32), np.arange(k, kp, dtype=np.int32)])
-    index = _pad_rows(view.index, fp, view.num_rays)
-    pixel_row = None if view.pixel_row is None else pixel_rows(index, view.num_rays, fp)
     return view.replace(representatives=reps, labels=_pad_rows(view.labels, fp), order=order,
-                        counts=_pad_rows(view.counts, fp), index=index, interp=interp,
-                        pixel_row=pixel_row)
+                        counts=_pad_rows(view.counts, fp),
+                        index=_pad_rows(view.index, fp, view.num_rays), interp=interp)
 
 
 # representatives per chunk of the re-render: experiments/rep_chunks.py (README, "The
@@ -604,9 +586,6 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
 
     def render(view: ClusterView, tf: TransferFunction):
         rgba = jnp.concatenate([rgb(view, tf), alpha(view, tf)[:, None]], axis=-1)
-        if view.pixel_row is not None:  # background pixels read the zero row past the rows
-            rgba = jnp.concatenate([rgba, jnp.zeros((1, 4), jnp.float32)])
-            return rgba.at[view.pixel_row].get(mode="promise_in_bounds")
         # mode="drop": the rows of pad_view write no pixel
         return jnp.zeros((view.num_rays, 4), jnp.float32).at[view.index].set(rgba,
                                                                               mode="drop")

@@ -327,13 +327,11 @@ def test_each_member_takes_its_own_representatives_rgb_in_any_chunking(view, rep
     np.testing.assert_allclose(got, want, atol=2e-5)
     padded = fns[0](cluster.pad_view(cv, rays_step=16, clusters_step=16), tf)
     np.testing.assert_allclose(np.asarray(padded), np.asarray(fns[0](cv, tf)), atol=1e-6)
-    # the image gathered through pixel_row: each ray's RGBA at its pixel, 0 elsewhere
+    # the image: each ray's RGBA at its pixel, 0 elsewhere
     img = np.zeros((fg.num_rays, 4), np.float32)
     img[np.asarray(fg.index)] = np.c_[got, np.asarray(fns[2](cv, tf))]
     assert f < fg.num_rays  # some background
     np.testing.assert_allclose(np.asarray(padded), img, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(fns[0](cv.replace(pixel_row=None), tf)), img,
-                               atol=1e-6)  # scattered through index
 
 
 @pytest.mark.parametrize("alpha_bins", [1, 6])
@@ -354,14 +352,6 @@ def test_eq4_bound_is_the_views_largest_count(view, alpha_bins):
     tiny = cluster.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, 3,
                                 alpha_bins=alpha_bins)
     assert tiny.max_samples == 3  # never above the scene's n
-
-
-def test_pixel_rows_invert_the_index():
-    index = np.array([7, 2, 5, 12, 12])  # the last a padded row, past the 12 pixels
-    rows = cluster.pixel_rows(index, 12, 5)
-    np.testing.assert_array_equal(rows[[7, 2, 5]], [0, 1, 2])
-    assert rows.dtype == np.int32 and rows.shape == (12,)
-    assert np.all(np.delete(rows, [7, 2, 5]) == 5)
 
 
 # --------------------------------------------------------------------------- interpolation
