@@ -32,7 +32,7 @@ import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
 from pixorjax.apps import vtk_peer  # noqa: E402
-from pixorjax.bench import machine_info, peak_rss_mb, time_round_robin  # noqa: E402
+from pixorjax.bench import machine_info, peak_rss_mb, reset_peak_rss, time_round_robin  # noqa: E402,E501
 from pixorjax.renderer import cached_fn  # noqa: E402
 
 VOLUMES = "vispy_mri_head_256x256x256_uint8.raw,volpack_brainsmall_128x128x84_uint8.raw"
@@ -40,7 +40,16 @@ CAMERA = {"azimuth": 30.0, "elevation": 20.0, "distance": 4.0, "fov": 35.0}  # t
 EARLY_STOP = 1e-2
 
 
+def peak_of(fn, *args) -> float:
+    """MiB, the process's peak resident memory during one call of ``fn`` (what it holds
+    already plus what the call adds)."""
+    reset_peak_rss()
+    jax.block_until_ready(fn(*args))
+    return peak_rss_mb()
+
+
 def run(name: str, size: int, args, log) -> dict:
+    reset_peak_rss()
     vol = pj.load_volume(ce._spec(name))
     pal = pj.default_palette(vol)
     tf = pj.random_tf(jax.random.key(0), pal, alpha_max=0.3)
@@ -53,9 +62,14 @@ def run(name: str, size: int, args, log) -> dict:
     peer = vtk_peer.VTKRayCaster(vol, (size, size), threads=args.vtk_threads)
     peer.set_tf(tf)
     peer.set_camera(cam)
+    # exact_rebuild: the exact DVR building its empty-space grid in every call (as before
+    # the grid was cached per volume and threshold)
     calls = {"exact": (exact, (vol, cam, tf)), "ert": (ert, (vol, cam, tf)),
-             "cluster": (viewer.render, (tf,)), "vtk": (peer.render, ())}
+             "cluster": (viewer.render, (tf,)), "vtk": (peer.render, ()),
+             "exact_rebuild": (exact.jitted, (vol, cam, tf, None))}
     rounds = [time_round_robin(calls, repeats=args.repeats) for _ in range(args.rounds)]
+    peaks = {"run": peak_rss_mb()}  # so far: loading, setups, VTK's copy, compiles, timing
+    peaks.update({k: peak_of(fn, *a) for k, (fn, a) in calls.items()})
     ours = np.asarray(exact(vol, cam, tf))
     peer.render()
     theirs = peer.image()
@@ -64,26 +78,35 @@ def run(name: str, size: int, args, log) -> dict:
            "rounds": rounds,
            "psnr_vs_vtk": pj.psnr(ours[..., :3], theirs),
            "psnr_ert_vs_exact": pj.psnr(ours, np.asarray(ert(vol, cam, tf))),
-           "mean_alpha": float(ours[..., 3].mean()), "peak_rss_mb": peak_rss_mb()}
+           "mean_alpha": float(ours[..., 3].mean()), "peak_rss_mb": peaks["run"],
+           "peak_rss_mb_by_method": peaks}
     log(f"  {Path(vol.name).name} {size}: exact {out['exact_s']:.3f} s, ERT {out['ert_s']:.3f}"
         f" s, cluster {out['cluster_s']:.4f} s, VTK {out['vtk_s']:.3f} s; "
         f"PSNR vs VTK {out['psnr_vs_vtk']:.1f} dB")
     return out
 
 
+def _cell(d: dict, key: str, fmt: str) -> str:
+    return format(d[key], fmt) if key in d else ""
+
+
 def report(path: Path) -> str:
     rep = json.loads(Path(path).read_text())
-    lines = ["| volume | size | exact DVR (s) | with ERT 1e-2 (s) | cluster re-render (s) | VTK"
-             " (s) | exact / VTK | ERT / VTK | VTK / cluster | PSNR ours vs VTK (dB) |",
-             "|---" * 10 + "|"]
+    lines = ["| volume | size | exact DVR (s) | grid rebuilt per call (s) | with ERT 1e-2 (s) |"
+             " cluster re-render (s) | VTK (s) | exact / VTK | ERT / VTK | VTK / cluster |"
+             " PSNR ours vs VTK (dB) | peak RSS: run, exact, VTK (MiB) |",
+             "|---" * 12 + "|"]
     for r in rep["runs"]:
         if "error" in r:
             lines.append(f"| {r['volume']} | {r['size']} | {r['error']} |")
             continue
+        peak = r.get("peak_rss_mb_by_method", {})
         lines.append(f"| {Path(r['volume']).name} | {r['size']} | {r['exact_s']:.3f} | "
+                     f"{_cell(r, 'exact_rebuild_s', '.3f')} | "
                      f"{r['ert_s']:.3f} | {r['cluster_s']:.4f} | {r['vtk_s']:.3f} | "
                      f"{r['exact_s'] / r['vtk_s']:.2f} | {r['ert_s'] / r['vtk_s']:.2f} | "
-                     f"{r['vtk_s'] / r['cluster_s']:.1f} | {r['psnr_vs_vtk']:.1f} |")
+                     f"{r['vtk_s'] / r['cluster_s']:.1f} | {r['psnr_vs_vtk']:.1f} | "
+                     + ", ".join(_cell(peak, k, ".0f") for k in ("run", "exact", "vtk")) + " |")
     return "\n".join(lines)
 
 

@@ -279,8 +279,15 @@ def _probe(occ, brick: int, geom: RayGeometry, base, stride: int, count: int):
     return jax.lax.fori_loop(0, count, step, init)
 
 
+def probe_spacing(brick: int, step: float, probe: int) -> tuple[int, int]:
+    """(stride, dilation) of :func:`ray_ranges`: samples between two probes, and the
+    bricks the :func:`occupancy` grid must be dilated by to cover them."""
+    stride = max(1, int(math.floor(probe * brick / step)))
+    return stride, max(1, math.ceil(stride * step / brick))
+
+
 def ray_ranges(data, threshold, geom: RayGeometry, brick: int, step: float, n_max: int,
-               probe: int = 1):
+               probe: int = 1, occ=None):
     """Per-ray sample range [first, last) that holds every sample at or above ``threshold``.
 
     Every sample outside the range is "no sample", so skipping it is exact. Probes of the
@@ -297,12 +304,15 @@ def ray_ranges(data, threshold, geom: RayGeometry, brick: int, step: float, n_ma
       geom: R rays.
       brick, step, n_max: brick size (voxels), sample step (voxel units), n.
       probe: probe spacing in bricks (fewer probes, a more dilated grid).
+      occ: optional bool, ``occupancy(data, threshold, brick, dilation)`` (dilation from
+        :func:`probe_spacing`) when the caller has it already; computed otherwise.
 
     Returns:
       first, last: int32, [R] (first == last == 0 for a ray that meets nothing).
     """
-    stride = max(1, int(math.floor(probe * brick / step)))
-    occ = occupancy(data, threshold, brick, dilation=max(1, math.ceil(stride * step / brick)))
+    stride, dilation = probe_spacing(brick, step, probe)
+    if occ is None:
+        occ = occupancy(data, threshold, brick, dilation=dilation)
     fp, lp = _probe(occ, brick, geom, jnp.zeros_like(geom.n_valid), stride,
                     -(-n_max // stride) + 1)
     any_hit = lp >= 0

@@ -7,8 +7,10 @@ style). All images are premultiplied RGBA, float32 [H, W, 4], rays in row-major 
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -115,18 +117,72 @@ def map_chunks(fn, trees, chunk: int, fill):
     return jax.tree.map(lambda y: y.reshape((n * c,) + y.shape[2:])[:r], out)
 
 
-def _ranges(data, threshold, geom: R.RayGeometry, n_max: int, cfg: RenderConfig):
+def _ranges(data, threshold, geom: R.RayGeometry, n_max: int, cfg: RenderConfig,
+            occ=None):
     """Per-ray [first, last) sample range: exact empty-space skipping, or the chord."""
     if cfg.skip_empty:
-        return R.ray_ranges(data, threshold, geom, cfg.brick, cfg.step, n_max, probe=cfg.probe)
+        return R.ray_ranges(data, threshold, geom, cfg.brick, cfg.step, n_max, probe=cfg.probe,
+                            occ=occ)
     return jnp.zeros_like(geom.n_valid), geom.n_valid
 
 
+SPACE_CACHE = 4  # occupancy grids kept per render function (volumes x thresholds)
+
+
+def _occupancy_cache(cfg: RenderConfig):
+    """``get(data, threshold) -> bool grid or None``: :func:`pixorjax.dvr.occupancy` of a
+    volume at a threshold, memoised for the last ``SPACE_CACHE`` (volume, threshold)
+    pairs. The grid depends only on them (and the static brick and dilation), not on
+    the camera, yet building it reads the whole volume (about 80 ms of a 256^3 frame
+    here). Only immutable concrete inputs are cached (a jax.Array volume, held by weak
+    reference so the cache keeps no volume alive); numpy volumes (mutable) and traced
+    values get None, and the jitted function builds the grid itself."""
+    _, dilation = R.probe_spacing(cfg.brick, cfg.step, cfg.probe)
+    build = jax.jit(functools.partial(R.occupancy, brick=cfg.brick, dilation=dilation))
+    entries: collections.OrderedDict = collections.OrderedDict()
+
+    def get(data, threshold):
+        if not cfg.skip_empty or not isinstance(data, jax.Array) or any(
+                isinstance(x, jax.core.Tracer) for x in (data, threshold)):
+            return None
+        key = (id(data), float(threshold))
+        hit = entries.get(key)
+        if hit is not None and hit[0]() is data:  # the same array, still alive
+            entries.move_to_end(key)
+            return hit[1]
+        grid = build(data, key[1])
+        entries[key] = (weakref.ref(data), grid)
+        while len(entries) > SPACE_CACHE:
+            entries.popitem(last=False)
+        return grid
+
+    return get
+
+
+def _with_occupancy(jitted, cfg: RenderConfig, threshold_of):
+    """``fn(volume, x, y)`` calling ``jitted(volume, x, y, occ)`` with the cached grid of
+    ``volume`` at ``threshold_of(y)`` (None: built inside); ``fn.lower`` lowers the same
+    call, ``fn.occupancy(volume, y)`` is the grid it passes, ``fn.jitted`` is
+    ``jitted``."""
+    occupancy_of = _occupancy_cache(cfg)
+
+    def grid(volume, y):
+        return occupancy_of(volume.data, threshold_of(y))
+
+    def fn(volume, x, y):
+        return jitted(volume, x, y, grid(volume, y))
+
+    fn.lower = lambda volume, x, y: jitted.lower(volume, x, y, grid(volume, y))
+    fn.occupancy = grid
+    fn.jitted = jitted
+    return fn
+
+
 def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_max: int,
-                 cfg: RenderConfig):
+                 cfg: RenderConfig, occ=None):
     """float32, premultiplied RGBA of every ray, [R, 4]."""
     data = volume.data
-    first, last = _ranges(data, tf.edges[0], geom, n_max, cfg)
+    first, last = _ranges(data, tf.edges[0], geom, n_max, cfg, occ)
     sampler = functools.partial(R.trilinear, data)
     # Chunks of rays with similar lengths (in blocks) finish their loops together.
     n_blocks = -(-n_max // cfg.block)
@@ -151,26 +207,27 @@ def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_ma
 # --------------------------------------------------------------------------- factories
 
 def make_render_fn(cfg: RenderConfig = RenderConfig()):
-    """Exact DVR (Eq. 1): ``fn(volume, camera, tf) -> float32 RGBA [H, W, 4]``, jitted."""
+    """Exact DVR (Eq. 1): ``fn(volume, camera, tf) -> float32 RGBA [H, W, 4]``, jitted
+    (the empty-space grid of a volume and TF threshold cached between calls)."""
 
-    def fn(volume: Volume, camera: Camera, tf: TransferFunction):
+    def fn(volume: Volume, camera: Camera, tf: TransferFunction, occ):
         _, geom, n_max = _view_geometry(volume, camera, cfg)
-        rgba = _render_rays(volume, geom, tf, n_max, cfg)
+        rgba = _render_rays(volume, geom, tf, n_max, cfg, occ)
         return rgba.reshape(camera.height, camera.width, 4)
 
-    return jax.jit(fn)
+    return _with_occupancy(jax.jit(fn), cfg, lambda tf: tf.edges[0])
 
 
 def make_render_rays_fn(cfg: RenderConfig = RenderConfig()):
     """Exact DVR of given rays: ``fn(volume, rays, tf) -> float32 RGBA [R, 4]``, jitted."""
 
-    def fn(volume: Volume, rays: Rays, tf: TransferFunction):
+    def fn(volume: Volume, rays: Rays, tf: TransferFunction, occ):
         n_max = volume.max_samples(cfg.step)
         geom = R.ray_geometry(rays, volume.data.shape, volume.box_min, volume.box_max,
                               cfg.step * volume.voxel_size, n_max)
-        return _render_rays(volume, geom, tf, n_max, cfg)
+        return _render_rays(volume, geom, tf, n_max, cfg, occ)
 
-    return jax.jit(fn)
+    return _with_occupancy(jax.jit(fn), cfg, lambda tf: tf.edges[0])
 
 
 def make_sample_fn(cfg: RenderConfig = RenderConfig()):
@@ -180,10 +237,10 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
     in skipped space are stored as ``dvr.PAD`` (below ``edges[0]``, so no sample).
     """
 
-    def fn(volume: Volume, camera: Camera, edges):
+    def fn(volume: Volume, camera: Camera, edges, occ):
         rays, geom, n_max = _view_geometry(volume, camera, cfg)
         data = volume.data
-        first, last = _ranges(data, edges[0], geom, n_max, cfg)
+        first, last = _ranges(data, edges[0], geom, n_max, cfg, occ)
         sampler = functools.partial(R.trilinear, data)
 
         def one(xs):
@@ -196,7 +253,7 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
         return ViewSamples(values=values, hit=rays.hit, width=camera.width,
                            height=camera.height)
 
-    return jax.jit(fn)
+    return _with_occupancy(jax.jit(fn), cfg, lambda edges: edges[0])
 
 
 @struct.dataclass

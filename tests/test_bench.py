@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from pixorjax import bench
@@ -33,3 +34,14 @@ def test_round_robin_interleaves_and_takes_medians(monkeypatch):
 def test_round_robin_bad_repeats():
     with pytest.raises(ValueError, match="repeats"):
         bench.time_round_robin({"a": (lambda: 0, ())}, repeats=0)
+
+
+def test_peak_rss_resets_to_the_current_memory():
+    from pixorjax.bench import peak_rss_mb, reset_peak_rss
+
+    big = np.ones(64 * 2**20 // 8)  # 64 MiB, touched
+    high = peak_rss_mb()
+    del big
+    if not reset_peak_rss():
+        pytest.skip("no peak reset on this system")
+    assert peak_rss_mb() < high - 32  # the freed 64 MiB no longer counts
