@@ -159,11 +159,39 @@ def _occupancy_cache(cfg: RenderConfig):
     return get
 
 
+class _Compiled:
+    """The executable of ``jitted(volume, x, y, occ)``, called as ``(volume, x, y)``
+    (the grid looked up as by :func:`_with_occupancy`); other attributes are the
+    executable's (``memory_analysis``, ...)."""
+
+    def __init__(self, exe, grid):
+        self._exe, self._grid = exe, grid
+
+    def __call__(self, volume, x, y):
+        return self._exe(volume, x, y, self._grid(volume, y))
+
+    def __getattr__(self, name):
+        return getattr(self._exe, name)
+
+
+class _Lowered:
+    """``jitted.lower(volume, x, y, occ)``, compiling to a :class:`_Compiled`."""
+
+    def __init__(self, lowered, grid):
+        self._lowered, self._grid = lowered, grid
+
+    def compile(self):
+        return _Compiled(self._lowered.compile(), self._grid)
+
+    def __getattr__(self, name):
+        return getattr(self._lowered, name)
+
+
 def _with_occupancy(jitted, cfg: RenderConfig, threshold_of):
     """``fn(volume, x, y)`` calling ``jitted(volume, x, y, occ)`` with the cached grid of
-    ``volume`` at ``threshold_of(y)`` (None: built inside); ``fn.lower`` lowers the same
-    call, ``fn.occupancy(volume, y)`` is the grid it passes, ``fn.jitted`` is
-    ``jitted``."""
+    ``volume`` at ``threshold_of(y)`` (None: built inside); ``fn.lower(volume, x, y)``
+    lowers that call (``.compile()`` gives an executable called as ``fn`` is),
+    ``fn.occupancy(volume, y)`` is the grid it passes, ``fn.jitted`` is ``jitted``."""
     occupancy_of = _occupancy_cache(cfg)
 
     def grid(volume, y):
@@ -172,7 +200,8 @@ def _with_occupancy(jitted, cfg: RenderConfig, threshold_of):
     def fn(volume, x, y):
         return jitted(volume, x, y, grid(volume, y))
 
-    fn.lower = lambda volume, x, y: jitted.lower(volume, x, y, grid(volume, y))
+    fn.lower = lambda volume, x, y: _Lowered(jitted.lower(volume, x, y, grid(volume, y)),
+                                             grid)
     fn.occupancy = grid
     fn.jitted = jitted
     return fn

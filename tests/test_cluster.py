@@ -542,3 +542,34 @@ def test_interpolation_ridge_is_the_documented_operator():
     lam = ridge * np.trace(gram) / gram.shape[0]
     want = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xb.T)
     np.testing.assert_allclose(np.asarray(interp.solve), want, rtol=1e-4, atol=1e-6)
+
+
+def test_jax_kmeans_uses_the_settings_it_is_given():
+    """max_iter and seed_batch reach the JAX k-means: cluster_rays' labels are those of
+    kmeans.kmeans with that KMeansConfig, and 0 iterations differ from 100 here."""
+    from pixorjax import kmeans
+
+    x = np.random.default_rng(4).normal(size=(300, 3)).astype(np.float32)
+    uniq, inverse = cluster._unique_rows(x)
+    out = {}
+    for it in (0, 100):
+        got = cluster.cluster_rays(x, 9, method="jax", seed=2, max_iter=it, seed_batch=4)
+        want = kmeans.kmeans(uniq, np.ones(uniq.shape[0]), 9, jax.random.fold_in(
+            jax.random.key(2), 0), kmeans.KMeansConfig(max_iter=it, seed_batch=4))[0]
+        want = np.unique(np.asarray(want)[inverse], return_inverse=True)[1].reshape(-1)
+        np.testing.assert_array_equal(np.asarray(got.labels), want)
+        out[it] = want
+    assert not np.array_equal(out[0], out[100])
+
+
+@pytest.mark.parametrize("bins", [1, 6])
+def test_bin_counts_of_a_batch_of_views(view, bins):
+    """Rays of rank 3 (two views stacked): each view's counts as on its own."""
+    _, pal, _, fg = view
+    v = np.asarray(fg.values)
+    stacked = np.stack([v, v[::-1]])  # [2, F, L]
+    got = np.asarray(cluster.bin_counts(stacked, pal.edges, bins))
+    for b in range(2):
+        np.testing.assert_array_equal(got[b], np.asarray(cluster.bin_counts(stacked[b],
+                                                                            pal.edges, bins)))
+    assert got.shape == (2,) + got.shape[1:] and got.shape[1] == v.shape[0]

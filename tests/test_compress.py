@@ -623,3 +623,14 @@ def test_cluster_ids_refuse_an_index_one_past_the_image():
     C.cluster_ids(rgba, np.array([3]), np.array([0]))  # the last pixel
     with pytest.raises(C.CodecError, match="the index inside the image"):
         C.cluster_ids(rgba, np.array([4]), np.array([0]))
+
+
+def test_huffman_limits_and_cluster_limit_say_what_is_wrong():
+    freq = np.ones(17, np.int64)  # 17 symbols need 5 bits
+    assert C.huffman_lengths(np.ones(16, np.int64), max_bits=4).max() == 4  # 16 fit
+    with pytest.raises(ValueError, match="17 symbols do not fit codes of at most 4 bits"):
+        C.huffman_lengths(freq, max_bits=4)
+    rgba = np.zeros((1, 65536, 4), np.float32)
+    rgba[0, :, 0] = 1.0  # one colour, but 65,536 clusters
+    with pytest.raises(C.CodecError, match=r"65536 clusters: ids are uint16 \(at most"):
+        C.cluster_ids(rgba, np.arange(65536), np.arange(65536), merge=False)
