@@ -117,6 +117,20 @@ def apply_root_options(args) -> None:
     VOLUMES = args.volumes_dir or VOLUMES
 
 
+def run_each(names: str, run, out: dict, path: Path, log) -> dict:
+    """``out["volumes"]`` gains ``run(name)`` for each comma-separated volume of
+    ``names``; a failure is recorded in ``out["errors"]``, not fatal; ``out`` is written
+    to ``path`` after each volume (partial results survive a crash)."""
+    for name in (v for v in names.split(",") if v):
+        try:
+            out["volumes"].append(run(name))
+        except Exception as err:  # recorded, not fatal
+            out["errors"][name] = f"{type(err).__name__}: {err}"
+            log(f"  {name}: failed: {out['errors'][name]}")
+        _write(path, out)
+    return out
+
+
 def _write(path: Path, obj) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")

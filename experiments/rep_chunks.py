@@ -101,14 +101,8 @@ def main(argv=None) -> None:
     log = functools.partial(print, flush=True)
     out = {"machine": machine_info(), "size": args.size, "chunks": list(args.chunks),
            "volumes": [], "errors": {}}
-    path = ce.RESULTS / f"rep_chunks_{args.size}.json"
-    for name in (v for v in args.volumes.split(",") if v):
-        try:
-            out["volumes"].append(run(name, args, log))
-        except Exception as err:  # recorded, not fatal
-            out["errors"][name] = f"{type(err).__name__}: {err}"
-            log(f"  {name}: failed: {out['errors'][name]}")
-        ce._write(path, out)
+    ce.run_each(args.volumes, lambda name: run(name, args, log), out,
+                ce.RESULTS / f"rep_chunks_{args.size}.json", log)
 
 
 if __name__ == "__main__":

@@ -108,14 +108,8 @@ def main(argv=None) -> None:
         ap.error("--tfs and --repeats must be >= 1")
     log = functools.partial(print, flush=True)
     out = {"machine": machine_info(), "size": args.size, "volumes": [], "errors": {}}
-    path = ce.RESULTS / f"rerender_parts_{args.size}.json"
-    for name in (v for v in args.volumes.split(",") if v):
-        try:
-            out["volumes"].append(run(name, args, log))
-        except Exception as err:  # recorded, not fatal
-            out["errors"][name] = f"{type(err).__name__}: {err}"
-            log(f"  {name}: failed: {out['errors'][name]}")
-        ce._write(path, out)
+    ce.run_each(args.volumes, lambda name: run(name, args, log), out,
+                ce.RESULTS / f"rerender_parts_{args.size}.json", log)
 
 
 if __name__ == "__main__":

@@ -101,6 +101,8 @@ def test_resume_equals_an_uninterrupted_run(setup, tmp_path, monkeypatch):
         return real_save(*args, **kwargs)
 
     monkeypatch.setattr(train, "save_checkpoint", save)
+    # as in a terminal (a suite started in the background inherits SIGINT ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     with pytest.raises(KeyboardInterrupt):
         train.train(pool, mcfg, cfg, metadata=meta, out=out2, progress=False,
                     callback=interrupt)
@@ -109,6 +111,7 @@ def test_resume_equals_an_uninterrupted_run(setup, tmp_path, monkeypatch):
     # a second Ctrl-C waits for the save after the first one (not for the others)
     assert seen_handlers[-1] == signal.SIG_IGN and signal.SIG_IGN not in seen_handlers[:-1]
     assert signal.getsignal(signal.SIGINT) is not signal.SIG_IGN  # and was restored
+    signal.signal(signal.SIGINT, previous)
     _, hist3 = train.train(pool, mcfg, cfg, metadata=meta, out=out2, resume=True,
                            progress=False)
     np.testing.assert_array_equal([h["val_loss"] for h in hist3], [h["val_loss"] for h in hist])
