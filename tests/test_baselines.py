@@ -351,3 +351,17 @@ def test_unit_variance_is_float32_of_total_variance_one():
     y = baselines.unit_variance(x)  # float64 in
     assert y.dtype == np.float32
     assert float(y.astype(np.float64).var(axis=0).sum()) == pytest.approx(1.0, rel=1e-5)
+
+
+def test_probe_features_use_the_render_settings_given(view):
+    """The probe features follow the renderer's settings (here the step, whose opacity
+    correction changes every contribution)."""
+    from pixorjax.renderer import contributions_under
+
+    _, pal, _, fg = view
+    tfs = baselines.probe_tfs(jax.random.key(2), pal, 2)
+    half = pj.RenderConfig(step=0.5)
+    got = baselines.probe_features(fg, tfs, half)
+    want = contributions_under(fg.values, tfs, half)
+    np.testing.assert_array_equal(got, want.reshape(want.shape[0], -1))
+    assert not np.allclose(got, baselines.probe_features(fg, tfs), atol=1e-3)

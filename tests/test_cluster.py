@@ -573,3 +573,29 @@ def test_bin_counts_of_a_batch_of_views(view, bins):
         np.testing.assert_array_equal(got[b], np.asarray(cluster.bin_counts(stacked[b],
                                                                             pal.edges, bins)))
     assert got.shape == (2,) + got.shape[1:] and got.shape[1] == v.shape[0]
+
+
+def test_minibatch_follow_up_is_a_few_lloyd_iterations(monkeypatch):
+    """When mini-batches leave clusters empty, the follow-up is KMeans from their centres
+    for at most PROGRESS_ITERATIONS iterations, not a full run."""
+    import sklearn.cluster
+
+    seen = []
+
+    class Recording(sklearn.cluster.KMeans):
+        def fit_predict(self, *a, **kw):
+            seen.append((self.max_iter, isinstance(self.init, np.ndarray)))
+            return super().fit_predict(*a, **kw)
+
+    monkeypatch.setattr(sklearn.cluster, "KMeans", Recording)
+    rng = np.random.default_rng(5)
+    f = np.repeat(rng.normal(size=(300, 4)), rng.integers(1, 20, 300), axis=0)
+    cluster.cluster_rays(f, 240, method="minibatch", seed=0)
+    assert seen == [(cluster.PROGRESS_ITERATIONS, True)]
+
+
+def test_assign_works_in_float32():
+    """Features are compared in float32, as the renderer makes them: 0.5 + 1e-9 is 0.5,
+    a tie between the centres 0 and 1 that the first wins."""
+    x = np.array([[0.5 + 1e-9]], np.float64)
+    np.testing.assert_array_equal(cluster.assign(x, np.array([[0.0], [1.0]])), [0])

@@ -634,3 +634,9 @@ def test_huffman_limits_and_cluster_limit_say_what_is_wrong():
     rgba[0, :, 0] = 1.0  # one colour, but 65,536 clusters
     with pytest.raises(C.CodecError, match=r"65536 clusters: ids are uint16 \(at most"):
         C.cluster_ids(rgba, np.arange(65536), np.arange(65536), merge=False)
+
+
+def test_a_stream_past_the_alphabet_names_both_sizes():
+    data = C.encode_stream(np.arange(300))
+    with pytest.raises(C.CodecError, match="symbols up to 299, at most 255 allowed"):
+        C.decode_stream(data, max_alphabet=256)
