@@ -677,3 +677,32 @@ def test_collect_samples_defaults_are_the_whole_chord(volume):
     inside = k[None, :] < np.asarray(geom.n_valid)[:, None]
     np.testing.assert_allclose(got[inside], want[inside], atol=1e-6)
     assert (got[~inside] == R.PAD).all()
+
+
+def test_range_and_grid_contracts(volume):
+    """A ray that misses the box gets the range [0, 0); a brick whose largest value
+    equals the threshold holds a sample (values >= the first edge are samples)."""
+    cam = pj.Camera.orbit(35.0, 25.0, 6.0, size=(20, 20))  # far: the corners miss
+    geom, n_max = _geometry(volume, cam, 1.0)
+    first, last = (np.asarray(x) for x in R.ray_ranges(volume.data, THRESHOLD, geom, 2, 1.0,
+                                                       n_max, probe=2))
+    miss = np.asarray(geom.n_valid) == 0
+    assert miss.any() and (first[miss] == 0).all() and (last[miss] == 0).all()
+    data = np.zeros((8, 8, 8), np.float32)
+    data[5, 2, 6] = 0.5
+    occ = np.asarray(R.occupancy(jnp.asarray(data), 0.5, 2, 1))
+    assert occ[2, 1, 3] and not occ.all()
+
+
+def test_march_defaults_and_fast_pow_shapes(volume):
+    cam = pj.Camera.orbit(35.0, 25.0, 2.6, size=(8, 8))
+    geom, n_max = _geometry(volume, cam, 1.0)
+    tf = pj.random_tf(jax.random.key(3), pj.default_palette(volume), alpha_max=0.9)
+    sampler = functools.partial(R.trilinear, volume.data)
+    plain = np.asarray(R.march(sampler, tf, geom, n_max))  # step 1, the fast path
+    np.testing.assert_array_equal(plain, np.asarray(R.march(sampler, tf, geom, n_max,
+                                                            step=1.0, differentiable=False)))
+    assert plain[:, 3].max() > 0.1
+    # an exponent of lower rank than the base broadcasts to the base's shape
+    np.testing.assert_array_equal(np.asarray(R.fast_pow(jnp.array([0.5, 0.2]), 0, 4)),
+                                  [1.0, 1.0])
