@@ -51,6 +51,7 @@ def peak_of(fn, *args) -> float:
 def run(name: str, size: int, args, log) -> dict:
     reset_peak_rss()
     vol = pj.load_volume(ce._spec(name))
+    flt = vol.replace(data=vol.values, lut=None, code_scale=1.0, code_offset=0.0)
     pal = pj.default_palette(vol)
     tf = pj.random_tf(jax.random.key(0), pal, alpha_max=0.3)
     cam = pj.Camera.orbit(size=(size, size), **CAMERA)
@@ -63,10 +64,12 @@ def run(name: str, size: int, args, log) -> dict:
     peer.set_tf(tf)
     peer.set_camera(cam)
     # exact_rebuild: the exact DVR building its empty-space grid in every call (as before
-    # the grid was cached per volume and threshold)
+    # the grid was cached per volume and threshold); exact_float32: the same volume as
+    # float32 values instead of its integer codes (as before compact volumes)
     calls = {"exact": (exact, (vol, cam, tf)), "ert": (ert, (vol, cam, tf)),
              "cluster": (viewer.render, (tf,)), "vtk": (peer.render, ()),
-             "exact_rebuild": (exact.jitted, (vol, cam, tf, None))}
+             "exact_rebuild": (exact.jitted, (vol, cam, tf, None)),
+             "exact_float32": (exact, (flt, cam, tf))}
     rounds = [time_round_robin(calls, repeats=args.repeats) for _ in range(args.rounds)]
     peaks = {"run": peak_rss_mb()}  # so far: loading, setups, VTK's copy, compiles, timing
     peaks.update({k: peak_of(fn, *a) for k, (fn, a) in calls.items()})
@@ -74,6 +77,10 @@ def run(name: str, size: int, args, log) -> dict:
     peer.render()
     theirs = peer.image()
     out = {"volume": vol.name, "size": size, "rays_cast_cluster": viewer.current.num_clusters,
+           "volume_dtype": str(vol.data.dtype), "volume_mb": vol.data.nbytes / 2**20,
+           "float32_mb": flt.data.nbytes / 2**20,
+           "psnr_compact_vs_float32": pj.psnr(np.asarray(exact(vol, cam, tf)),
+                                              np.asarray(exact(flt, cam, tf))),
            **{f"{k}_s": float(np.median([r[k] for r in rounds])) for k in calls},
            "rounds": rounds,
            "psnr_vs_vtk": pj.psnr(ours[..., :3], theirs),
@@ -92,16 +99,18 @@ def _cell(d: dict, key: str, fmt: str) -> str:
 
 def report(path: Path) -> str:
     rep = json.loads(Path(path).read_text())
-    lines = ["| volume | size | exact DVR (s) | grid rebuilt per call (s) | with ERT 1e-2 (s) |"
+    lines = ["| volume | size | exact DVR (s) | float32 volume (s) | grid rebuilt per call (s) |"
+             " with ERT 1e-2 (s) |"
              " cluster re-render (s) | VTK (s) | exact / VTK | ERT / VTK | VTK / cluster |"
              " PSNR ours vs VTK (dB) | peak RSS: run, exact, VTK (MiB) |",
-             "|---" * 12 + "|"]
+             "|---" * 13 + "|"]
     for r in rep["runs"]:
         if "error" in r:
             lines.append(f"| {r['volume']} | {r['size']} | {r['error']} |")
             continue
         peak = r.get("peak_rss_mb_by_method", {})
         lines.append(f"| {Path(r['volume']).name} | {r['size']} | {r['exact_s']:.3f} | "
+                     f"{_cell(r, 'exact_float32_s', '.3f')} | "
                      f"{_cell(r, 'exact_rebuild_s', '.3f')} | "
                      f"{r['ert_s']:.3f} | {r['cluster_s']:.4f} | {r['vtk_s']:.3f} | "
                      f"{r['exact_s'] / r['vtk_s']:.2f} | {r['ert_s'] / r['vtk_s']:.2f} | "

@@ -617,7 +617,7 @@ def _cmd_render(args) -> int:
 def _cmd_info(args) -> int:
     v = _load_volume(args.volume, args)
     z, y, x = v.data.shape
-    data = np.asarray(v.data)
+    data = np.asarray(v.values)
     palette = pj.default_palette(v, args.groups)
     edges = np.asarray(palette.edges)
     source = "suggested by the volume" if (

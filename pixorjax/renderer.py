@@ -117,20 +117,30 @@ def map_chunks(fn, trees, chunk: int, fill):
     return jax.tree.map(lambda y: y.reshape((n * c,) + y.shape[2:])[:r], out)
 
 
-def _ranges(data, threshold, geom: R.RayGeometry, n_max: int, cfg: RenderConfig,
+def _ranges(volume: Volume, threshold, geom: R.RayGeometry, n_max: int, cfg: RenderConfig,
             occ=None):
     """Per-ray [first, last) sample range: exact empty-space skipping, or the chord."""
     if cfg.skip_empty:
-        return R.ray_ranges(data, threshold, geom, cfg.brick, cfg.step, n_max, probe=cfg.probe,
-                            occ=occ)
+        return R.ray_ranges(volume.data, threshold, geom, cfg.brick, cfg.step, n_max,
+                            probe=cfg.probe, occ=occ, scale=volume.code_scale,
+                            offset=volume.code_offset)
     return jnp.zeros_like(geom.n_valid), geom.n_valid
+
+
+def _sampler(volume: Volume):
+    """``idx [..., 3] -> float32 [...]``: trilinear samples of the normalized values (a
+    compact volume's codes interpolated, then mapped: the map is affine)."""
+    if volume.lut is None:
+        return functools.partial(R.trilinear, volume.data)
+    scale, offset = volume.code_scale, volume.code_offset
+    return lambda idx: R.trilinear(volume.data, idx) * scale + offset
 
 
 SPACE_CACHE = 4  # occupancy grids kept per render function (volumes x thresholds)
 
 
 def _occupancy_cache(cfg: RenderConfig):
-    """``get(data, threshold) -> bool grid or None``: :func:`pixorjax.dvr.occupancy` of a
+    """``get(volume, threshold) -> bool grid or None``: :func:`pixorjax.dvr.occupancy` of a
     volume at a threshold, memoised for the last ``SPACE_CACHE`` (volume, threshold)
     pairs. The grid depends only on them (and the static brick and dilation), not on
     the camera, yet building it reads the whole volume (about 80 ms of a 256^3 frame
@@ -138,19 +148,21 @@ def _occupancy_cache(cfg: RenderConfig):
     reference so the cache keeps no volume alive); numpy volumes (mutable) and traced
     values get None, and the jitted function builds the grid itself."""
     _, dilation = R.probe_spacing(cfg.brick, cfg.step, cfg.probe)
-    build = jax.jit(functools.partial(R.occupancy, brick=cfg.brick, dilation=dilation))
+    build = jax.jit(R.occupancy, static_argnames=("brick", "dilation", "scale", "offset"))
     entries: collections.OrderedDict = collections.OrderedDict()
 
-    def get(data, threshold):
+    def get(volume: Volume, threshold):
+        data = volume.data
         if not cfg.skip_empty or not isinstance(data, jax.Array) or any(
                 isinstance(x, jax.core.Tracer) for x in (data, threshold)):
             return None
-        key = (id(data), float(threshold))
+        key = (id(data), float(threshold), volume.code_scale, volume.code_offset)
         hit = entries.get(key)
         if hit is not None and hit[0]() is data:  # the same array, still alive
             entries.move_to_end(key)
             return hit[1]
-        grid = build(data, key[1])
+        grid = build(data, key[1], brick=cfg.brick, dilation=dilation,
+                     scale=volume.code_scale, offset=volume.code_offset)
         entries[key] = (weakref.ref(data), grid)
         while len(entries) > SPACE_CACHE:
             entries.popitem(last=False)
@@ -195,7 +207,7 @@ def _with_occupancy(jitted, cfg: RenderConfig, threshold_of):
     occupancy_of = _occupancy_cache(cfg)
 
     def grid(volume, y):
-        return occupancy_of(volume.data, threshold_of(y))
+        return occupancy_of(volume, threshold_of(y))
 
     def fn(volume, x, y):
         return jitted(volume, x, y, grid(volume, y))
@@ -210,9 +222,8 @@ def _with_occupancy(jitted, cfg: RenderConfig, threshold_of):
 def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_max: int,
                  cfg: RenderConfig, occ=None):
     """float32, premultiplied RGBA of every ray, [R, 4]."""
-    data = volume.data
-    first, last = _ranges(data, tf.edges[0], geom, n_max, cfg, occ)
-    sampler = functools.partial(R.trilinear, data)
+    first, last = _ranges(volume, tf.edges[0], geom, n_max, cfg, occ)
+    sampler = _sampler(volume)
     # Chunks of rays with similar lengths (in blocks) finish their loops together.
     n_blocks = -(-n_max // cfg.block)
     pos = R.bucket_positions(-(-(last - first) // cfg.block), n_blocks + 1)
@@ -268,9 +279,8 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
 
     def fn(volume: Volume, camera: Camera, edges, occ):
         rays, geom, n_max = _view_geometry(volume, camera, cfg)
-        data = volume.data
-        first, last = _ranges(data, edges[0], geom, n_max, cfg, occ)
-        sampler = functools.partial(R.trilinear, data)
+        first, last = _ranges(volume, edges[0], geom, n_max, cfg, occ)
+        sampler = _sampler(volume)
 
         def one(xs):
             start, delta, n_valid, f, la = xs

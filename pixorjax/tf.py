@@ -113,7 +113,7 @@ def default_palette(volume, groups: int | None = None) -> Palette:
         edges = validate_edges(suggested, what=f"{volume.name} palette_edges")
     else:
         m = 9 if groups is None else groups
-        edges = quantile_edges(np.asarray(volume.data), volume.background, m)
+        edges = quantile_edges(np.asarray(volume.values), volume.background, m)
     m = len(edges) - 1
     return Palette(edges=jnp.asarray(edges, jnp.float32),
                    colors=jnp.asarray(_ramp_colors(m), jnp.float32))

@@ -90,7 +90,7 @@ def scene_metadata(volume, palette, step: float, align: str = "first", refine: i
     """What a checkpoint must match: groups, samples per ray, step, partition, volume and
     the pattern alignment (:class:`pixorjax.data.PatternConfig`); ``palette`` is the
     model's (a refinement by ``refine`` of the scene's colour groups when refine > 1)."""
-    digest = hashlib.sha256(np.asarray(volume.data).tobytes()).hexdigest()[:16]
+    digest = hashlib.sha256(np.asarray(volume.values).tobytes()).hexdigest()[:16]
     extra = {"refine": int(refine)} if refine != 1 else {}
     return {**extra,
         "volume": volume.name,

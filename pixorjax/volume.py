@@ -29,25 +29,41 @@ class Volume:
     """A scalar volume ready for rendering.
 
     Attributes:
-      data: float32, values normalized to [0, 1], [Z, Y, X].
+      data: the voxels, [Z, Y, X]: float32 values normalized to [0, 1], or (a compact
+        volume, ``lut`` set) uint8 / uint16 codes whose normalized value is
+        ``lut[code]`` = ``code * code_scale + code_offset`` (to float32 rounding), 1 or 2
+        bytes a voxel. Read normalized values through :attr:`values`.
+      lut: float32, the normalized value of each code, [C]; None for float32 data.
       spacing: static, physical voxel spacing (sx, sy, sz).
       value_range: static, (min, max) of the original values, so that
-        ``original = min + data * (max - min)``.
+        ``original = min + values * (max - min)``.
       dtype: static, name of the original dtype (``"uint8"``, ``"float32"``, ...).
       name: static, where it came from (a path or ``scene:NAME``).
       background: static, normalized value below which a sample is "no sample"
         (group id 0); the lower edge of the default palette partition.
       palette_edges: static, a suggested partition of [0, 1] into colour groups
         (m + 1 increasing edges, the first equal to ``background``), or None.
+      code_scale, code_offset: static, the affine map of codes to normalized values (1
+        and 0 for float32 data); the renderer interpolates codes and maps the sample,
+        which is the same as interpolating values (the map is linear).
     """
 
     data: jnp.ndarray
+    lut: jnp.ndarray | None = None
     spacing: tuple[float, float, float] = struct.field(pytree_node=False, default=(1.0, 1.0, 1.0))
     value_range: tuple[float, float] = struct.field(pytree_node=False, default=(0.0, 1.0))
     dtype: str = struct.field(pytree_node=False, default="float32")
     name: str = struct.field(pytree_node=False, default="array")
     background: float = struct.field(pytree_node=False, default=0.0)
     palette_edges: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
+    code_scale: float = struct.field(pytree_node=False, default=1.0)
+    code_offset: float = struct.field(pytree_node=False, default=0.0)
+
+    @property
+    def values(self) -> jnp.ndarray:
+        """float32, the voxels normalized to [0, 1], [Z, Y, X] (a compact volume's codes
+        looked up in ``lut``: bit for bit the values it was made from)."""
+        return self.data if self.lut is None else jnp.take(self.lut, self.data)
 
     @property
     def shape_xyz(self) -> tuple[int, int, int]:
@@ -91,7 +107,7 @@ class Volume:
     def original_values(self) -> jnp.ndarray:
         """float32, the data in the original value range, [Z, Y, X]."""
         lo, hi = self.value_range
-        return lo + self.data * (hi - lo)
+        return lo + self.values * (hi - lo)
 
 
 def volume_from_array(
@@ -103,6 +119,7 @@ def volume_from_array(
     palette_edges=None,
     value_range=None,
     clip_percentile: float | None = None,
+    compact: bool = True,
 ) -> Volume:
     """Build a :class:`Volume` from a numpy array indexed [Z, Y, X].
 
@@ -118,6 +135,10 @@ def volume_from_array(
         default the min and max of the valid values.
       clip_percentile: p in [0, 50): the range is the p-th and (100 - p)-th percentiles
         of the valid values instead (not with ``value_range``).
+      compact: keep an integer array whose values span at most 65,536 codes and that
+        the range does not clip as uint8 / uint16 codes (:class:`Volume`'s ``lut``): a
+        quarter or half of float32's memory, and the renderer's gathers move 1 or 2
+        bytes a sample. False (or any other array): float32 values.
 
     Missing values are "no sample" (normalized 0), with a warning naming their count:
     NaN, +-Inf and fill values of magnitude >= float32's max (``FLT_MAX``). When the
@@ -144,15 +165,29 @@ def volume_from_array(
         background = default_background(norm)
     if palette_edges is not None:
         palette_edges = tuple(float(e) for e in palette_edges)
-    return Volume(
-        data=jnp.asarray(norm),
-        spacing=spacing,
-        value_range=(lo, hi),
-        dtype=str(arr.dtype),
-        name=name,
-        background=float(background),
-        palette_edges=palette_edges,
-    )
+    codes = _compact_codes(arr, lo, hi) if compact else None
+    stored = {"data": jnp.asarray(norm)} if codes is None else dict(
+        zip(("data", "lut", "code_scale", "code_offset"), codes, strict=True))
+    return Volume(**stored, spacing=spacing,
+                  value_range=(lo, hi), dtype=str(arr.dtype), name=name,
+                  background=float(background), palette_edges=palette_edges)
+
+
+def _compact_codes(arr: np.ndarray, lo: float, hi: float):
+    """(codes uint8 / uint16 jax [Z, Y, X], lut float32 jax [C], scale, offset) of an
+    integer array within [lo, hi] spanning at most 65,536 values, else None. The lut is
+    the normalization :func:`volume_from_array` applies, code by code, so that
+    ``lut[codes]`` is its float32 array bit for bit."""
+    if arr.dtype.kind not in "ui" or arr.size == 0:
+        return None
+    vmin, vmax = int(arr.min()), int(arr.max())
+    if vmin < lo or vmax > hi or vmax - vmin > 65535:
+        return None  # clipped by the range (not affine) or too many codes
+    dtype = np.uint8 if vmax - vmin <= 255 else np.uint16
+    codes = (arr.astype(np.int64) - vmin).astype(dtype) if vmin else arr.astype(dtype)
+    lut = (np.arange(vmax - vmin + 1, dtype=np.float64) + vmin - lo) / (hi - lo)
+    lut = np.clip(lut, 0.0, 1.0).astype(np.float32)
+    return (jnp.asarray(codes), jnp.asarray(lut), 1.0 / (hi - lo), (vmin - lo) / (hi - lo))
 
 
 FILL_MAGNITUDE = float(np.finfo(np.float32).max)  # |v| >= FLT_MAX: a fill value

@@ -49,7 +49,7 @@ def _check(vol: Volume, expected_zyx: np.ndarray, path) -> None:
     lo, hi = vol.value_range
     assert lo == pytest.approx(float(expected_zyx.min()))
     assert hi == pytest.approx(float(expected_zyx.max()))
-    np.testing.assert_allclose(np.asarray(vol.data), _normalized(expected_zyx), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(vol.values), _normalized(expected_zyx), atol=1e-6)
 
 
 def _msg(path) -> str:
@@ -83,7 +83,7 @@ def test_raw_round_trip_each_dtype(tmp_path, dtype):
     assert vol.spacing == (1.0, 1.0, 1.0)
     # str paths work too, and the x-fastest layout means data[z, y, x] == a[z, y, x].
     vol2 = load_volume(str(path))
-    assert float(vol2.data[4, 5, 6]) == pytest.approx(_normalized(a)[4, 5, 6], abs=1e-6)
+    assert float(vol2.values[4, 5, 6]) == pytest.approx(_normalized(a)[4, 5, 6], abs=1e-6)
 
 
 def test_raw_big_endian_bytes_are_not_native(tmp_path):

@@ -30,9 +30,36 @@ def test_normalization_keeps_original_range_and_dtype():
     a = np.array([[[-5, 0], [5, 15]], [[10, 15], [-5, 0]]], np.int16)
     vol = volume_from_array(a)
     assert vol.dtype == "int16" and vol.value_range == (-5.0, 15.0)
-    np.testing.assert_allclose(np.asarray(vol.data), (a + 5) / 20.0, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(vol.values), (a + 5) / 20.0, atol=1e-7)
     np.testing.assert_allclose(np.asarray(vol.original_values()), a, atol=1e-5)
-    assert vol.data.dtype == np.float32
+    assert vol.values.dtype == np.float32
+    assert volume_from_array(a, compact=False).data.dtype == np.float32
+
+
+@pytest.mark.parametrize("lo, hi, dtype", [(-5, 15, np.uint8), (0, 255, np.uint8),
+                                           (-300, 2000, np.uint16), (0, 65535, np.uint16)])
+def test_integer_volumes_are_kept_as_codes(lo, hi, dtype):
+    """An integer array spanning at most 65,536 values keeps 1 or 2 bytes a voxel; its
+    values are those of the float32 volume bit for bit, and code * scale + offset."""
+    rng = np.random.default_rng(2)
+    a = rng.integers(lo, hi + 1, (6, 7, 8)).astype(np.int32)
+    a.flat[:2] = lo, hi  # the full range
+    vol, flt = volume_from_array(a), volume_from_array(a, compact=False)
+    assert vol.data.dtype == dtype and vol.data.nbytes == a.size * np.dtype(dtype).itemsize
+    np.testing.assert_array_equal(np.asarray(vol.values), np.asarray(flt.data))
+    affine = np.asarray(vol.data, np.float64) * vol.code_scale + vol.code_offset
+    np.testing.assert_allclose(affine, np.asarray(flt.data), atol=1e-7)
+    assert vol.background == flt.background and vol.value_range == flt.value_range
+
+
+def test_what_stays_float32():
+    a = np.arange(2 * 3 * 11000).reshape(2, 3, -1)  # 66,000 values: more than uint16 holds
+    assert volume_from_array(a, background=0.0).lut is None
+    small = np.arange(24).reshape(2, 3, 4)
+    kw = {"background": 0.0}
+    assert volume_from_array(small, value_range=(2, 20), **kw).lut is None  # clipped
+    assert volume_from_array(small.astype(np.float32), **kw).lut is None
+    assert volume_from_array(small, value_range=(-1, 30), **kw).lut is not None  # wider
 
 
 def test_background_defaults_from_otsu_and_can_be_given():

@@ -1,0 +1,53 @@
+"""A compact volume (integer codes, issue 19) renders what its float32 volume renders:
+the exact DVR, the sampling pass and the empty-space grid, inside and outside jit."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+import pixorjax as pj
+from pixorjax import dvr as R
+from pixorjax.renderer import RenderConfig, make_render_fn, make_sample_fn
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """(compact, float32) volumes of one int16 array mapped from a range wider than its
+    values (so the codes carry an offset); and a TF of its default palette."""
+    rng = np.random.default_rng(0)
+    z, y, x = np.mgrid[:18, :20, :22]
+    blob = np.exp(-((x - 11.0) ** 2 + (y - 9.0) ** 2 + (z - 8.0) ** 2) / 30.0)
+    a = (-300 + 1700 * blob + rng.integers(0, 40, blob.shape)).astype(np.int16)
+    kw = {"value_range": (-400.0, 1500.0)}
+    small, flt = pj.volume_from_array(a, **kw), pj.volume_from_array(a, compact=False, **kw)
+    assert small.data.dtype == np.uint16 and small.code_offset != 0.0
+    pal = pj.default_palette(flt)
+    return small, flt, pal, pj.random_tf(jax.random.key(1), pal, alpha_max=0.8)
+
+
+@pytest.mark.parametrize("az", [20.0, 200.0])
+def test_compact_and_float_volumes_render_alike(pair, az):
+    small, flt, pal, tf = pair
+    cam = pj.Camera.orbit(az, 25.0, 3.0, size=(24, 24))
+    fn = make_render_fn(RenderConfig())
+    want = np.asarray(fn(flt, cam, tf))
+    assert want[..., 3].max() > 0.2  # the blob shows
+    np.testing.assert_allclose(np.asarray(fn(small, cam, tf)), want, atol=2e-5)
+    traced = jax.jit(lambda v: fn(v, cam, tf))(small)  # the grid built inside jit
+    np.testing.assert_allclose(np.asarray(traced), want, atol=2e-5)
+    full = make_render_fn(RenderConfig(skip_empty=False))(small, cam, tf)
+    np.testing.assert_allclose(np.asarray(full), want, atol=2e-5)
+    got = make_sample_fn(RenderConfig())(small, cam, pal.edges).values
+    ref = make_sample_fn(RenderConfig())(flt, cam, pal.edges).values
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), atol=1e-6)
+
+
+def test_compact_grid_is_the_float_grid(pair):
+    small, flt, _, tf = pair
+    for t in (float(tf.edges[0]), 0.5, 0.9):
+        a = R.occupancy(small.data, t, 2, 2, small.code_scale, small.code_offset)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(R.occupancy(flt.data, t, 2, 2)))
+    assert np.asarray(R.occupancy(flt.data, 0.9, 2, 2)).any()  # a threshold that bites
+    assert not np.asarray(R.occupancy(flt.data, 0.9, 2, 2)).all()
