@@ -626,7 +626,9 @@ def _cmd_info(args) -> int:
     print(f"volume:       {v.name}")
     print(f"shape:        {z} x {y} x {x} [z, y, x] (X={x}, Y={y}, Z={z}), "
           f"{data.size} voxels")
-    print(f"dtype:        {v.dtype} (stored normalized as float32)")
+    stored = (f"stored as {v.data.dtype} codes with a lookup table"
+              if v.lut is not None else "stored normalized as float32")
+    print(f"dtype:        {v.dtype} ({stored}, {v.data.nbytes / 2**20:.1f} MiB)")
     print(f"value range:  {v.value_range[0]:.6g} .. {v.value_range[1]:.6g} (original units); "
           f"normalized data {data.min():.4g} .. {data.max():.4g}")
     print(f"spacing:      {_fmt(v.spacing)} (sx, sy, sz)")
