@@ -52,13 +52,12 @@ def trilinear(data, idx):
     def at(o):  # compact codes move 1 or 2 bytes, then become float32
         return flat[base + o].astype(jnp.float32)
 
-    c00 = at(0) * (1 - fx) + at(sx) * fx
-    c10 = at(sy) * (1 - fx) + at(sy + sx) * fx
-    c01 = at(sz) * (1 - fx) + at(sz + sx) * fx
-    c11 = at(sz + sy) * (1 - fx) + at(sz + sy + sx) * fx
-    c0 = c00 * (1 - fy) + c10 * fy
-    c1 = c01 * (1 - fy) + c11 * fy
-    return c0 * (1 - fz) + c1 * fz
+    def lerp(a, b, f):  # a + (b - a) f: exactly a where a == b (a plateau stays its value)
+        return a + (b - a) * f
+
+    c00, c10 = lerp(at(0), at(sx), fx), lerp(at(sy), at(sy + sx), fx)
+    c01, c11 = lerp(at(sz), at(sz + sx), fx), lerp(at(sz + sy), at(sz + sy + sx), fx)
+    return lerp(lerp(c00, c10, fy), lerp(c01, c11, fy), fz)
 
 
 @struct.dataclass

@@ -51,3 +51,29 @@ def test_compact_grid_is_the_float_grid(pair):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(R.occupancy(flt.data, t, 2, 2)))
     assert np.asarray(R.occupancy(flt.data, 0.9, 2, 2)).any()  # a threshold that bites
     assert not np.asarray(R.occupancy(flt.data, 0.9, 2, 2)).all()
+
+
+def test_a_plateau_at_a_group_edge_stays_in_its_group():
+    """8-bit data is full of plateaus, and quantile edges sit exactly on its values: a
+    sample inside a plateau must be exactly the voxel value in both storages, or it
+    falls on either side of the edge (the two images then differ by whole colours)."""
+    a = np.zeros((16, 16, 16), np.uint8)
+    a[3:13, 3:13, 3:13] = 129  # 129 / 251 in float32 is not 129 * float32(1 / 251)
+    a[6:10, 6:10, 6:10] = 251
+    small, flt = pj.volume_from_array(a), pj.volume_from_array(a, compact=False)
+    edge = float(flt.data[8, 4, 4])  # the plateau's value, exactly
+    assert edge == float(small.lut[129])
+    assert np.float32(129) * np.float32(small.code_scale) != np.float32(edge)
+    pal = pj.Palette(edges=np.array([0.1, edge, 0.9], np.float32),
+                     colors=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.float32))
+    cam = pj.Camera.orbit(30.0, 20.0, 3.0, size=(24, 24))
+    sample = make_sample_fn(RenderConfig())
+    got = np.asarray(sample(small, cam, pal.edges).values)
+    ref = np.asarray(sample(flt, cam, pal.edges).values)
+    on = ref == edge
+    assert on.sum() > 100  # many samples inside the plateau
+    np.testing.assert_array_equal(got[on], ref[on])
+    tf = pj.random_tf(jax.random.key(2), pal, alpha_max=0.5)
+    fn = make_render_fn(RenderConfig())
+    np.testing.assert_allclose(np.asarray(fn(small, cam, tf)), np.asarray(fn(flt, cam, tf)),
+                               atol=2e-5)
