@@ -128,24 +128,13 @@ def _ranges(volume: Volume, threshold, geom: R.RayGeometry, n_max: int, cfg: Ren
 
 
 def _sampler(volume: Volume):
-    """``idx [..., 3] -> float32 [...]``: trilinear samples of the normalized values. A
-    compact volume's codes are interpolated, then mapped by the lookup table read
-    linearly between neighbouring codes: the map is affine, so this is the interpolation
-    of the values, and a sample on a plateau of code c is exactly ``lut[c]``, the value
-    the float32 volume holds (a plateau at a group edge stays in its group)."""
+    """``idx [..., 3] -> float32 [...]``: trilinear samples of the normalized values (a
+    compact volume's codes interpolated, then mapped by its affine map, which commutes
+    with the interpolation; a sample on a plateau of code c is exactly ``lut[c]``)."""
     if volume.lut is None:
         return functools.partial(R.trilinear, volume.data)
-    lut = volume.lut
-    top = max(int(lut.shape[0]) - 2, 0)
-
-    def sample(idx):
-        v = R.trilinear(volume.data, idx)
-        i = jnp.clip(jnp.floor(v), 0, top).astype(jnp.int32)
-        a = lut.at[i].get(mode="promise_in_bounds")
-        b = lut.at[jnp.minimum(i + 1, lut.shape[0] - 1)].get(mode="promise_in_bounds")
-        return a + (b - a) * (v - i)
-
-    return sample
+    scale, offset = volume.code_scale, volume.code_offset
+    return lambda idx: R.trilinear(volume.data, idx) * scale + offset
 
 
 SPACE_CACHE = 4  # occupancy grids kept per render function (volumes x thresholds)

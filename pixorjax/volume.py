@@ -31,7 +31,7 @@ class Volume:
     Attributes:
       data: the voxels, [Z, Y, X]: float32 values normalized to [0, 1], or (a compact
         volume, ``lut`` set) uint8 / uint16 codes whose normalized value is
-        ``lut[code]`` = ``code * code_scale + code_offset`` (to float32 rounding), 1 or 2
+        ``lut[code]`` = ``code * code_scale + code_offset`` (float32 arithmetic), 1 or 2
         bytes a voxel. Read normalized values through :attr:`values`.
       lut: float32, the normalized value of each code, [C]; None for float32 data.
       spacing: static, physical voxel spacing (sx, sy, sz).
@@ -62,7 +62,7 @@ class Volume:
     @property
     def values(self) -> jnp.ndarray:
         """float32, the voxels normalized to [0, 1], [Z, Y, X] (a compact volume's codes
-        looked up in ``lut``: bit for bit the values it was made from)."""
+        looked up in ``lut``)."""
         return self.data if self.lut is None else jnp.take(self.lut, self.data)
 
     @property
@@ -135,10 +135,11 @@ def volume_from_array(
         default the min and max of the valid values.
       clip_percentile: p in [0, 50): the range is the p-th and (100 - p)-th percentiles
         of the valid values instead (not with ``value_range``).
-      compact: keep an integer array whose values span at most 65,536 codes and that
-        the range does not clip as uint8 / uint16 codes (:class:`Volume`'s ``lut``): a
-        quarter or half of float32's memory, and the renderer's gathers move 1 or 2
-        bytes a sample. False (or any other array): float32 values.
+      compact: keep an integer array inside an integer range of at most 65,536 values
+        (the default range of integer data) as uint8 / uint16 codes (:class:`Volume`'s
+        ``lut``; normalized values within an ulp of the float32 ones): a quarter or half
+        of float32's memory, and the renderer's gathers move 1 or 2 bytes a sample.
+        False (or any other array or range): float32 values.
 
     Missing values are "no sample" (normalized 0), with a warning naming their count:
     NaN, +-Inf and fill values of magnitude >= float32's max (``FLT_MAX``). When the
@@ -174,20 +175,26 @@ def volume_from_array(
 
 
 def _compact_codes(arr: np.ndarray, lo: float, hi: float):
-    """(codes uint8 / uint16 jax [Z, Y, X], lut float32 jax [C], scale, offset) of an
-    integer array within [lo, hi] spanning at most 65,536 values, else None. The lut is
-    the normalization :func:`volume_from_array` applies, code by code, so that
-    ``lut[codes]`` is its float32 array bit for bit."""
-    if arr.dtype.kind not in "ui" or arr.size == 0:
+    """(codes uint8 / uint16 jax [Z, Y, X], lut float32 jax [C], scale, 0.0) of an
+    integer array inside an integer range [lo, hi] of at most 65,536 values, else None.
+    A code is ``value - lo`` and its normalized value the float32 product ``code *
+    scale`` (scale = float32(1 / (hi - lo)), lowered by an ulp if the top code would pass
+    1): one rounding, the same in numpy and in XLA, so a sample on a plateau of code c is
+    exactly ``lut[c]``. (This differs from the float32 volume's ``(value - lo) / (hi -
+    lo)`` by at most an ulp.)"""
+    if arr.dtype.kind not in "ui" or arr.size == 0 or not (
+            float(lo).is_integer() and float(hi).is_integer()):
         return None
-    vmin, vmax = int(arr.min()), int(arr.max())
-    if vmin < lo or vmax > hi or vmax - vmin > 65535:
-        return None  # clipped by the range (not affine) or too many codes
-    dtype = np.uint8 if vmax - vmin <= 255 else np.uint16
-    codes = (arr.astype(np.int64) - vmin).astype(dtype) if vmin else arr.astype(dtype)
-    lut = (np.arange(vmax - vmin + 1, dtype=np.float64) + vmin - lo) / (hi - lo)
-    lut = np.clip(lut, 0.0, 1.0).astype(np.float32)
-    return (jnp.asarray(codes), jnp.asarray(lut), 1.0 / (hi - lo), (vmin - lo) / (hi - lo))
+    lo, hi = int(lo), int(hi)
+    if int(arr.min()) < lo or int(arr.max()) > hi or hi - lo > 65535:
+        return None  # clipped by the range (not linear) or too many codes
+    dtype = np.uint8 if hi - lo <= 255 else np.uint16
+    codes = (arr.astype(np.int64) - lo).astype(dtype)
+    scale = np.float32(1.0 / (hi - lo))
+    if np.float32(hi - lo) * scale > 1.0:
+        scale = np.nextafter(scale, np.float32(0.0))
+    lut = np.arange(hi - lo + 1, dtype=np.float32) * scale
+    return jnp.asarray(codes), jnp.asarray(lut), float(scale), 0.0
 
 
 FILL_MAGNITUDE = float(np.finfo(np.float32).max)  # |v| >= FLT_MAX: a fill value

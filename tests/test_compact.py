@@ -4,6 +4,7 @@ the exact DVR, the sampling pass and the empty-space grid, inside and outside ji
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -15,14 +16,16 @@ from pixorjax.renderer import RenderConfig, make_render_fn, make_sample_fn
 @pytest.fixture(scope="module")
 def pair():
     """(compact, float32) volumes of one int16 array mapped from a range wider than its
-    values (so the codes carry an offset); and a TF of its default palette."""
+    values (codes = value + 400), the float32 one holding the compact one's values; and
+    a TF of its default palette."""
     rng = np.random.default_rng(0)
     z, y, x = np.mgrid[:18, :20, :22]
     blob = np.exp(-((x - 11.0) ** 2 + (y - 9.0) ** 2 + (z - 8.0) ** 2) / 30.0)
     a = (-300 + 1700 * blob + rng.integers(0, 40, blob.shape)).astype(np.int16)
     kw = {"value_range": (-400.0, 1500.0)}
-    small, flt = pj.volume_from_array(a, **kw), pj.volume_from_array(a, compact=False, **kw)
-    assert small.data.dtype == np.uint16 and small.code_offset != 0.0
+    small = pj.volume_from_array(a, **kw)
+    flt = small.replace(data=small.values, lut=None, code_scale=1.0, code_offset=0.0)
+    assert small.data.dtype == np.uint16 and int(small.data.min()) > 0
     pal = pj.default_palette(flt)
     return small, flt, pal, pj.random_tf(jax.random.key(1), pal, alpha_max=0.8)
 
@@ -58,22 +61,32 @@ def test_a_plateau_at_a_group_edge_stays_in_its_group():
     sample inside a plateau must be exactly the voxel value in both storages, or it
     falls on either side of the edge (the two images then differ by whole colours)."""
     a = np.zeros((16, 16, 16), np.uint8)
-    a[3:13, 3:13, 3:13] = 129  # 129 / 251 in float32 is not 129 * float32(1 / 251)
+    a[3:13, 3:13, 3:13] = 129
     a[6:10, 6:10, 6:10] = 251
-    small, flt = pj.volume_from_array(a), pj.volume_from_array(a, compact=False)
-    edge = float(flt.data[8, 4, 4])  # the plateau's value, exactly
-    assert edge == float(small.lut[129])
-    assert np.float32(129) * np.float32(small.code_scale) != np.float32(edge)
+    small = pj.volume_from_array(a)
+    flt = small.replace(data=small.values, lut=None, code_scale=1.0, code_offset=0.0)
+    edge = float(small.lut[129])  # the plateau's value, exactly
     pal = pj.Palette(edges=np.array([0.1, edge, 0.9], np.float32),
                      colors=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.float32))
     cam = pj.Camera.orbit(30.0, 20.0, 3.0, size=(24, 24))
     sample = make_sample_fn(RenderConfig())
     got = np.asarray(sample(small, cam, pal.edges).values)
     ref = np.asarray(sample(flt, cam, pal.edges).values)
-    on = ref == edge
-    assert on.sum() > 100  # many samples inside the plateau
-    np.testing.assert_array_equal(got[on], ref[on])
+    near = np.abs(ref - edge) < 1e-6  # the samples inside the plateau ...
+    assert near.sum() > 100
+    assert (ref[near] == edge).all() and (got[near] == edge).all()  # ... are its value
     tf = pj.random_tf(jax.random.key(2), pal, alpha_max=0.5)
     fn = make_render_fn(RenderConfig())
     np.testing.assert_allclose(np.asarray(fn(small, cam, tf)), np.asarray(fn(flt, cam, tf)),
                                atol=2e-5)
+
+
+def test_trilinear_keeps_a_plateau_exact():
+    """a (1 - f) + a f is not always a in float32 (for 4% of random f at this a);
+    a + (a - a) f is."""
+    a = np.float32(0.51394422)
+    f = np.random.default_rng(0).random(200).astype(np.float32)
+    assert np.any(a * (1 - f) + a * f != a)  # the form this replaces
+    data = jnp.full((2, 2, 2), a)
+    idx = jnp.stack([f, f[::-1], 0.5 * f], -1)
+    np.testing.assert_array_equal(np.asarray(R.trilinear(data, idx)), np.full(200, a))

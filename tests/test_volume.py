@@ -40,16 +40,19 @@ def test_normalization_keeps_original_range_and_dtype():
                                            (-300, 2000, np.uint16), (0, 65535, np.uint16)])
 def test_integer_volumes_are_kept_as_codes(lo, hi, dtype):
     """An integer array spanning at most 65,536 values keeps 1 or 2 bytes a voxel; its
-    values are those of the float32 volume bit for bit, and code * scale + offset."""
+    values are the float32 products code * scale, within an ulp of the float32 volume's
+    and at most 1."""
     rng = np.random.default_rng(2)
     a = rng.integers(lo, hi + 1, (6, 7, 8)).astype(np.int32)
     a.flat[:2] = lo, hi  # the full range
     vol, flt = volume_from_array(a), volume_from_array(a, compact=False)
     assert vol.data.dtype == dtype and vol.data.nbytes == a.size * np.dtype(dtype).itemsize
-    np.testing.assert_array_equal(np.asarray(vol.values), np.asarray(flt.data))
-    affine = np.asarray(vol.data, np.float64) * vol.code_scale + vol.code_offset
-    np.testing.assert_allclose(affine, np.asarray(flt.data), atol=1e-7)
-    assert vol.background == flt.background and vol.value_range == flt.value_range
+    values = np.asarray(vol.values)
+    np.testing.assert_allclose(values, np.asarray(flt.data), rtol=2e-7, atol=1e-8)
+    product = np.asarray(vol.data).astype(np.float32) * np.float32(vol.code_scale)
+    np.testing.assert_array_equal(values, product + np.float32(vol.code_offset))
+    assert values.max() <= 1.0 and values.min() == 0.0
+    assert vol.value_range == flt.value_range
 
 
 def test_what_stays_float32():
@@ -60,6 +63,7 @@ def test_what_stays_float32():
     assert volume_from_array(small, value_range=(2, 20), **kw).lut is None  # clipped
     assert volume_from_array(small.astype(np.float32), **kw).lut is None
     assert volume_from_array(small, value_range=(-1, 30), **kw).lut is not None  # wider
+    assert volume_from_array(small, value_range=(-0.5, 30), **kw).lut is None  # not integer
 
 
 def test_background_defaults_from_otsu_and_can_be_given():
