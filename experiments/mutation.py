@@ -17,7 +17,7 @@ the changed function against each. A *survivor* is a change no test notices.
   .venv/bin/python experiments/mutation.py run --sample 100 [--seed 0]
   .venv/bin/python experiments/mutation.py report [--diffs]
 
-All of them (4,277 mutants of the four modules) take hours on 2 cores: a survivor runs
+All of them (about 4,500 mutants of the four modules) take hours on 2 cores: a survivor runs
 every test that reaches its function, each compiling its own XLA programs. A random
 sample estimates each module's survival rate (a Wilson 95% interval in the report).
 
