@@ -48,7 +48,7 @@ def dvr_figures(vol, size, repeats, key):
     geom = dvr.ray_geometry(rays, vol.data.shape, vol.box_min, vol.box_max,
                             cfg.step * vol.voxel_size, n_max)
     first, last = dvr.ray_ranges(vol.data, tf.edges[0], geom, cfg.brick, cfg.step, n_max,
-                                 probe=cfg.probe, scale=vol.code_scale, offset=vol.code_offset)
+                                 probe=cfg.probe, scale=vol.code_scale)
     in_chord = int(geom.n_valid.sum())
     marched = int((last - first).sum())
     t_noskip = time_call(pj.make_render_fn(RenderConfig(skip_empty=False)), vol, cam, tf,

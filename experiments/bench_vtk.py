@@ -51,7 +51,7 @@ def peak_of(fn, *args) -> float:
 def run(name: str, size: int, args, log) -> dict:
     reset_peak_rss()
     vol = pj.load_volume(ce._spec(name))
-    flt = vol.replace(data=vol.values, lut=None, code_scale=1.0, code_offset=0.0)
+    flt = vol.replace(data=vol.values, lut=None, code_scale=1.0)
     pal = pj.default_palette(vol)
     tf = pj.random_tf(jax.random.key(0), pal, alpha_max=0.3)
     cam = pj.Camera.orbit(size=(size, size), **CAMERA)

@@ -215,12 +215,11 @@ def eq4_transmittance(counts, group_alpha, max_samples: int):
 
 # --------------------------------------------------------------------------- empty space
 
-def occupancy(data, threshold, brick: int, dilation: int = 1, scale: float = 1.0,
-              offset: float = 0.0):
+def occupancy(data, threshold, brick: int, dilation: int = 1, scale: float = 1.0):
     """Bricks that may hold a sample at or above ``threshold``, dilated by ``dilation``
-    bricks. ``data`` may be a compact volume's codes: a value is ``code * scale +
-    offset``, a map that keeps the order, so the map of the brick's largest code bounds
-    every sample in it.
+    bricks. ``data`` may be a compact volume's codes: a value is ``code * scale``, a
+    map that keeps the order, so the map of the brick's largest code bounds every sample
+    in it.
 
     A trilinear sample inside brick b only reads voxels in [b B, (b + 1) B] per axis, so
     the max over that range bounds it; the grid takes the max over the brick and the
@@ -244,7 +243,7 @@ def occupancy(data, threshold, brick: int, dilation: int = 1, scale: float = 1.0
         for dy in (0, 1):
             for dx in (0, 1):
                 mx = jnp.maximum(mx, nxt[dz:dz + gz, dy:dy + gy, dx:dx + gx])
-    occ = mx.astype(jnp.float32) * scale + offset >= threshold
+    occ = mx.astype(jnp.float32) * scale >= threshold
     # dilate by ``dilation`` bricks in every direction (separably, one axis at a time)
     d = dilation
     for axis, size in enumerate((gz, gy, gx)):
@@ -289,7 +288,7 @@ def probe_spacing(brick: int, step: float, probe: int) -> tuple[int, int]:
 
 
 def ray_ranges(data, threshold, geom: RayGeometry, brick: int, step: float, n_max: int,
-               probe: int = 1, occ=None, scale: float = 1.0, offset: float = 0.0):
+               probe: int = 1, occ=None, scale: float = 1.0):
     """Per-ray sample range [first, last) that holds every sample at or above ``threshold``.
 
     Every sample outside the range is "no sample", so skipping it is exact. Probes of the
@@ -308,14 +307,14 @@ def ray_ranges(data, threshold, geom: RayGeometry, brick: int, step: float, n_ma
       probe: probe spacing in bricks (fewer probes, a more dilated grid).
       occ: optional bool, ``occupancy(data, threshold, brick, dilation)`` (dilation from
         :func:`probe_spacing`) when the caller has it already; computed otherwise.
-      scale, offset: static, a compact volume's map of codes to values (:func:`occupancy`).
+      scale: static, a compact volume's value of code 1 (:func:`occupancy`).
 
     Returns:
       first, last: int32, [R] (first == last == 0 for a ray that meets nothing).
     """
     stride, dilation = probe_spacing(brick, step, probe)
     if occ is None:
-        occ = occupancy(data, threshold, brick, dilation=dilation, scale=scale, offset=offset)
+        occ = occupancy(data, threshold, brick, dilation=dilation, scale=scale)
     fp, lp = _probe(occ, brick, geom, jnp.zeros_like(geom.n_valid), stride,
                     -(-n_max // stride) + 1)
     any_hit = lp >= 0

@@ -122,19 +122,18 @@ def _ranges(volume: Volume, threshold, geom: R.RayGeometry, n_max: int, cfg: Ren
     """Per-ray [first, last) sample range: exact empty-space skipping, or the chord."""
     if cfg.skip_empty:
         return R.ray_ranges(volume.data, threshold, geom, cfg.brick, cfg.step, n_max,
-                            probe=cfg.probe, occ=occ, scale=volume.code_scale,
-                            offset=volume.code_offset)
+                            probe=cfg.probe, occ=occ, scale=volume.code_scale)
     return jnp.zeros_like(geom.n_valid), geom.n_valid
 
 
 def _sampler(volume: Volume):
     """``idx [..., 3] -> float32 [...]``: trilinear samples of the normalized values (a
-    compact volume's codes interpolated, then mapped by its affine map, which commutes
-    with the interpolation; a sample on a plateau of code c is exactly ``lut[c]``)."""
+    compact volume's codes interpolated, then scaled, which commutes with the
+    interpolation; a sample on a plateau of code c is exactly ``lut[c]``)."""
     if volume.lut is None:
         return functools.partial(R.trilinear, volume.data)
-    scale, offset = volume.code_scale, volume.code_offset
-    return lambda idx: R.trilinear(volume.data, idx) * scale + offset
+    scale = volume.code_scale
+    return lambda idx: R.trilinear(volume.data, idx) * scale
 
 
 SPACE_CACHE = 4  # occupancy grids kept per render function (volumes x thresholds)
@@ -149,7 +148,7 @@ def _occupancy_cache(cfg: RenderConfig):
     reference so the cache keeps no volume alive); numpy volumes (mutable) and traced
     values get None, and the jitted function builds the grid itself."""
     _, dilation = R.probe_spacing(cfg.brick, cfg.step, cfg.probe)
-    build = jax.jit(R.occupancy, static_argnames=("brick", "dilation", "scale", "offset"))
+    build = jax.jit(R.occupancy, static_argnames=("brick", "dilation", "scale"))
     entries: collections.OrderedDict = collections.OrderedDict()
 
     def get(volume: Volume, threshold):
@@ -157,13 +156,13 @@ def _occupancy_cache(cfg: RenderConfig):
         if not cfg.skip_empty or not isinstance(data, jax.Array) or any(
                 isinstance(x, jax.core.Tracer) for x in (data, threshold)):
             return None
-        key = (id(data), float(threshold), volume.code_scale, volume.code_offset)
+        key = (id(data), float(threshold), volume.code_scale)
         hit = entries.get(key)
         if hit is not None and hit[0]() is data:  # the same array, still alive
             entries.move_to_end(key)
             return hit[1]
         grid = build(data, key[1], brick=cfg.brick, dilation=dilation,
-                     scale=volume.code_scale, offset=volume.code_offset)
+                     scale=volume.code_scale)
         entries[key] = (weakref.ref(data), grid)
         while len(entries) > SPACE_CACHE:
             entries.popitem(last=False)

@@ -31,8 +31,8 @@ class Volume:
     Attributes:
       data: the voxels, [Z, Y, X]: float32 values normalized to [0, 1], or (a compact
         volume, ``lut`` set) uint8 / uint16 codes whose normalized value is
-        ``lut[code]`` = ``code * code_scale + code_offset`` (float32 arithmetic), 1 or 2
-        bytes a voxel. Read normalized values through :attr:`values`.
+        ``lut[code]`` = ``code * code_scale`` (one float32 product), 1 or 2 bytes a
+        voxel. Read normalized values through :attr:`values`.
       lut: float32, the normalized value of each code, [C]; None for float32 data.
       spacing: static, physical voxel spacing (sx, sy, sz).
       value_range: static, (min, max) of the original values, so that
@@ -43,9 +43,9 @@ class Volume:
         (group id 0); the lower edge of the default palette partition.
       palette_edges: static, a suggested partition of [0, 1] into colour groups
         (m + 1 increasing edges, the first equal to ``background``), or None.
-      code_scale, code_offset: static, the affine map of codes to normalized values (1
-        and 0 for float32 data); the renderer interpolates codes and maps the sample,
-        which is the same as interpolating values (the map is linear).
+      code_scale: static, the normalized value of code 1 (1 for float32 data); the
+        renderer interpolates codes and scales the sample, which is the same as
+        interpolating values (the map is linear).
     """
 
     data: jnp.ndarray
@@ -57,7 +57,6 @@ class Volume:
     background: float = struct.field(pytree_node=False, default=0.0)
     palette_edges: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
     code_scale: float = struct.field(pytree_node=False, default=1.0)
-    code_offset: float = struct.field(pytree_node=False, default=0.0)
 
     @property
     def values(self) -> jnp.ndarray:
@@ -168,20 +167,20 @@ def volume_from_array(
         palette_edges = tuple(float(e) for e in palette_edges)
     codes = _compact_codes(arr, lo, hi) if compact else None
     stored = {"data": jnp.asarray(norm)} if codes is None else dict(
-        zip(("data", "lut", "code_scale", "code_offset"), codes, strict=True))
+        zip(("data", "lut", "code_scale"), codes, strict=True))
     return Volume(**stored, spacing=spacing,
                   value_range=(lo, hi), dtype=str(arr.dtype), name=name,
                   background=float(background), palette_edges=palette_edges)
 
 
 def _compact_codes(arr: np.ndarray, lo: float, hi: float):
-    """(codes uint8 / uint16 jax [Z, Y, X], lut float32 jax [C], scale, 0.0) of an
+    """(codes uint8 / uint16 jax [Z, Y, X], lut float32 jax [C], scale) of an
     integer array inside an integer range [lo, hi] of at most 65,536 values, else None.
     A code is ``value - lo`` and its normalized value the float32 product ``code *
-    scale`` (scale = float32(1 / (hi - lo)), lowered by an ulp if the top code would pass
-    1): one rounding, the same in numpy and in XLA, so a sample on a plateau of code c is
-    exactly ``lut[c]``. (This differs from the float32 volume's ``(value - lo) / (hi -
-    lo)`` by at most an ulp.)"""
+    scale``, scale = float32(1 / (hi - lo)) (the top code's value is at most 1 for every
+    span up to 65,535, checked exhaustively): one rounding, the same in numpy and in
+    XLA, so a sample on a plateau of code c is exactly ``lut[c]``. (This differs from the
+    float32 volume's ``(value - lo) / (hi - lo)`` by at most an ulp.)"""
     if arr.dtype.kind not in "ui" or arr.size == 0 or not (
             float(lo).is_integer() and float(hi).is_integer()):
         return None
@@ -190,11 +189,9 @@ def _compact_codes(arr: np.ndarray, lo: float, hi: float):
         return None  # clipped by the range (not linear) or too many codes
     dtype = np.uint8 if hi - lo <= 255 else np.uint16
     codes = (arr.astype(np.int64) - lo).astype(dtype)
-    scale = np.float32(1.0 / (hi - lo))
-    if np.float32(hi - lo) * scale > 1.0:
-        scale = np.nextafter(scale, np.float32(0.0))
+    scale = np.float32(1.0 / (hi - lo))  # (hi - lo) * scale <= 1 for every span here
     lut = np.arange(hi - lo + 1, dtype=np.float32) * scale
-    return jnp.asarray(codes), jnp.asarray(lut), float(scale), 0.0
+    return jnp.asarray(codes), jnp.asarray(lut), float(scale)
 
 
 FILL_MAGNITUDE = float(np.finfo(np.float32).max)  # |v| >= FLT_MAX: a fill value

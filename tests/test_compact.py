@@ -24,7 +24,7 @@ def pair():
     a = (-300 + 1700 * blob + rng.integers(0, 40, blob.shape)).astype(np.int16)
     kw = {"value_range": (-400.0, 1500.0)}
     small = pj.volume_from_array(a, **kw)
-    flt = small.replace(data=small.values, lut=None, code_scale=1.0, code_offset=0.0)
+    flt = small.replace(data=small.values, lut=None, code_scale=1.0)
     assert small.data.dtype == np.uint16 and int(small.data.min()) > 0
     pal = pj.default_palette(flt)
     return small, flt, pal, pj.random_tf(jax.random.key(1), pal, alpha_max=0.8)
@@ -50,7 +50,7 @@ def test_compact_and_float_volumes_render_alike(pair, az):
 def test_compact_grid_is_the_float_grid(pair):
     small, flt, _, tf = pair
     for t in (float(tf.edges[0]), 0.5, 0.9):
-        a = R.occupancy(small.data, t, 2, 2, small.code_scale, small.code_offset)
+        a = R.occupancy(small.data, t, 2, 2, small.code_scale)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(R.occupancy(flt.data, t, 2, 2)))
     assert np.asarray(R.occupancy(flt.data, 0.9, 2, 2)).any()  # a threshold that bites
     assert not np.asarray(R.occupancy(flt.data, 0.9, 2, 2)).all()
@@ -64,7 +64,7 @@ def test_a_plateau_at_a_group_edge_stays_in_its_group():
     a[3:13, 3:13, 3:13] = 129
     a[6:10, 6:10, 6:10] = 251
     small = pj.volume_from_array(a)
-    flt = small.replace(data=small.values, lut=None, code_scale=1.0, code_offset=0.0)
+    flt = small.replace(data=small.values, lut=None, code_scale=1.0)
     edge = float(small.lut[129])  # the plateau's value, exactly
     pal = pj.Palette(edges=np.array([0.1, edge, 0.9], np.float32),
                      colors=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.float32))

@@ -50,7 +50,7 @@ def test_integer_volumes_are_kept_as_codes(lo, hi, dtype):
     values = np.asarray(vol.values)
     np.testing.assert_allclose(values, np.asarray(flt.data), rtol=2e-7, atol=1e-8)
     product = np.asarray(vol.data).astype(np.float32) * np.float32(vol.code_scale)
-    np.testing.assert_array_equal(values, product + np.float32(vol.code_offset))
+    np.testing.assert_array_equal(values, product)
     assert values.max() <= 1.0 and values.min() == 0.0
     assert vol.value_range == flt.value_range
 
