@@ -38,6 +38,13 @@ from pixorjax.learn import MetricConfig, MetricNet, train_metric
 from pixorjax.models import ModelConfig, PixOrOpNet, create_model
 from pixorjax.pipeline import EvalConfig, evaluate_view
 from pixorjax.readers import load_volume
+from pixorjax.render import (
+    BrickedVolume,
+    device_mesh,
+    make_bricked_render_fn,
+    make_sharded_render_fn,
+    shard_volume,
+)
 from pixorjax.renderer import (
     ForegroundSamples,
     RenderConfig,
@@ -83,7 +90,8 @@ from pixorjax.volume import Volume, VolumeError, volume_from_array
 __version__ = "0.1.0"
 
 __all__ = [
-    "Camera", "ClusterSettings", "ClusteredView", "CodecError", "EvalConfig", "FitFns",
+    "BrickedVolume", "Camera", "ClusterSettings", "ClusteredView", "CodecError", "EvalConfig",
+    "FitFns",
     "ForegroundSamples", "MetricConfig", "MetricNet", "ModelConfig", "Palette",
     "PatternConfig", "PixOrOpNet",
     "Rays", "RenderConfig", "SCENE_NAMES", "SRConfig", "SRNet", "SRTrainConfig", "TrainConfig",
@@ -95,19 +103,21 @@ __all__ = [
     "create_model", "create_sr", "decode_image", "decode_stream", "encode_image",
     "encode_stream",
     "evaluate_view", "explore_tf",
-    "default_palette", "eq4_transmittance", "family_tf", "fast_pow", "fit_tf", "foreground",
+    "default_palette", "device_mesh", "eq4_transmittance", "family_tf", "fast_pow", "fit_tf",
+    "foreground",
     "gaussian_tf",
     "generate_rays", "group_contributions", "group_counts", "group_mean_alpha", "group_tf",
     "intersect_box",
     "load_checkpoint", "load_paraview_colors", "load_run", "load_sr", "load_tf", "load_volume",
-    "make_contributions_fn",
+    "make_bricked_render_fn", "make_contributions_fn",
     "make_cluster_render_fns", "make_fit_fns", "make_network_render_fn",
     "make_partial_cluster_fn",
     "make_partial_exact_fn",
     "make_recomposite_fn", "make_render_fn", "make_render_rays_fn", "make_sample_fn", "make_scene",
+    "make_sharded_render_fn",
     "make_tf", "over_background", "psnr", "random_gaussian_tf", "random_tf", "recolor",
     "render", "rgba_to_ids",
-    "save_png", "save_tf", "slic_view_for",
+    "save_png", "save_tf", "shard_volume", "slic_view_for",
     "sphere_views", "ssim", "to_rgba", "train_metric", "train_sr", "train_volume", "trilinear",
     "volume_from_array",
 ]

@@ -223,7 +223,14 @@ def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_ma
                  cfg: RenderConfig, occ=None):
     """float32, premultiplied RGBA of every ray, [R, 4]."""
     first, last = _ranges(volume, tf.edges[0], geom, n_max, cfg, occ)
-    sampler = _sampler(volume)
+    return march_rays(_sampler(volume), geom, first, last, tf, n_max, cfg)
+
+
+def march_rays(sampler, geom: R.RayGeometry, first, last, tf: TransferFunction, n_max: int,
+               cfg: RenderConfig):
+    """float32, premultiplied RGBA of every ray marched over its samples [first, last)
+    (int32 [R]; ``sampler`` maps index coordinates [..., 3] to values), [R, 4]: the rays
+    sorted by length into chunks of ``cfg.chunk``, each marched by :func:`dvr.march`."""
     # Chunks of rays with similar lengths (in blocks) finish their loops together.
     n_blocks = -(-n_max // cfg.block)
     pos = R.bucket_positions(-(-(last - first) // cfg.block), n_blocks + 1)
