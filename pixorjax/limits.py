@@ -28,7 +28,8 @@ MAX_SEED = 2**32 - 1  # JAX keys take seeds modulo 2**32 (and KMeans' random_sta
 MIN_SSIM_SIDE = 7  # SSIM's 7x7 window
 
 VOLUME_VOXEL_BYTES = 24  # + the file's itemsize: float64 copy, float32 result, device copy
-SCENE_VOXEL_BYTES = 96  # a procedural scene (tooth 95; the others 29 to 84)
+SCENE_VOXEL_BYTES = 8  # a procedural scene: its float32 values and their device copy
+SCENE_SLAB_VOXEL_BYTES = 192  # + per voxel of one generated slab (tooth 183, others 32-85)
 RENDER_RAY_BYTES = 128  # rays, chords, sample ranges, RGBA and the PNG of one pixel
 SAMPLE_BYTES = 24  # one sample of a sampling pass: float32 value, ids, int8 pattern
 ACTIVATION_BYTES = 2  # per sample and layer width of a training case (measured: 0.74)
@@ -137,15 +138,16 @@ def sampling_bytes(rays: int, samples: int) -> int:
 
 
 def check_volume_shape(shape, itemsize: int, what: str, *,
-                       per_voxel: int = VOLUME_VOXEL_BYTES) -> None:
+                       per_voxel: int = VOLUME_VOXEL_BYTES, extra: int = 0) -> None:
     """Refuse a volume grid of more than :data:`MAX_VOXELS` voxels, or one whose loading
-    (:func:`volume_bytes`) cannot fit in memory; ``what`` names it."""
+    (:func:`volume_bytes`, plus ``extra`` bytes) cannot fit in memory; ``what`` names
+    it."""
     dims = " x ".join(str(int(s)) for s in shape)
     voxels = math.prod(int(s) for s in shape)
     if voxels > MAX_VOXELS:
         raise ValueError(f"{what}: a {dims} grid has {voxels} voxels, more than the "
                          f"{MAX_VOXELS} supported (int32 voxel indices)")
-    check_memory(volume_bytes(shape, itemsize, per_voxel), f"{what}: a {dims} volume")
+    check_memory(volume_bytes(shape, itemsize, per_voxel) + extra, f"{what}: a {dims} volume")
 
 
 def image_rays(width: int, height: int, what: str = "size") -> int:

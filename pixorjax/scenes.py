@@ -23,13 +23,17 @@ that every colour group still occurs.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
+from collections.abc import Callable
 
+import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
 from pixorjax import limits
-from pixorjax.volume import Volume, volume_from_array
+from pixorjax.volume import Volume
 
 SCENE_NAMES = ("tooth", "vertebra", "miranda", "richtmyer", "marschner_lobb")
 DEFAULT_SCENE = "tooth"
@@ -103,7 +107,9 @@ def make_scene(name: str, resolution: int | None = None, seed: int = 0) -> Volum
     shape = scene_shape(name, resolution)
     res = max(shape)
     limits.check_volume_shape(shape, 0, f"resolution {res}",
-                              per_voxel=limits.SCENE_VOXEL_BYTES)
+                              per_voxel=limits.SCENE_VOXEL_BYTES,
+                              extra=min(math.prod(shape), SLAB_VOXELS)
+                              * limits.SCENE_SLAB_VOXEL_BYTES)
     rng = np.random.default_rng(limits.check_int(seed, "seed", 0, 2**63 - 1))
     build = {
         "tooth": _tooth,
@@ -112,15 +118,11 @@ def make_scene(name: str, resolution: int | None = None, seed: int = 0) -> Volum
         "richtmyer": _richtmyer,
         "marschner_lobb": _marschner_lobb,
     }[name]
-    raw, value_range = build(shape, rng)
+    spec = build(shape, rng)
     edges = _PALETTES[name]
-    return volume_from_array(
-        raw,
-        name=f"scene:{name}",
-        background=edges[0],
-        palette_edges=edges,
-        value_range=value_range,
-    )
+    return Volume(data=jnp.asarray(_generate(spec, shape)), name=f"scene:{name}",
+                  value_range=spec.value_range, dtype="float32", background=edges[0],
+                  palette_edges=edges)
 
 
 # --------------------------------------------------------------------------- checks
@@ -156,10 +158,12 @@ def _axes(shape: tuple[int, ...]) -> list[np.ndarray]:
             for n in shape]
 
 
-def _grid(shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Broadcastable world coordinates ``x`` [1,1,X], ``y`` [1,Y,1], ``z`` [Z,1,1]."""
+def _grid(shape: tuple[int, int, int], z0: int = 0, z1: int | None = None
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Broadcastable world coordinates ``x`` [1,1,X], ``y`` [1,Y,1], ``z`` [z1-z0,1,1] of
+    the grid rows [z0, z1) (default all)."""
     z, y, x = _axes(shape)
-    return x[None, None, :], y[None, :, None], z[:, None, None]
+    return x[None, None, :], y[None, :, None], z[z0:z1, None, None]
 
 
 def _bspline_matrix(coords: np.ndarray, cells: float) -> np.ndarray:
@@ -176,46 +180,91 @@ def _bspline_matrix(coords: np.ndarray, cells: float) -> np.ndarray:
     return w.astype(np.float32)
 
 
-def fractal_noise(
-    rng: np.random.Generator,
-    shape: tuple[int, ...],
-    base_cells: float = 2.0,
-    octaves: int = 4,
-    gain: float = 0.5,
-) -> np.ndarray:
-    """Band-limited multi-octave (fBm) noise on the world grid of ``shape``.
+class Noise:
+    """Band-limited multi-octave (fBm) noise on the world grid of ``shape``, evaluated a
+    slab of rows (first axis) at a time.
 
     Each octave is a cubic B-spline field with i.i.d. normal coefficients on a lattice of
-    ``base_cells * 2**o`` cells per 2 world units (isotropic), weighted by ``gain**o``.
-    Octaves with cells under 2 voxels are dropped (the first is coarsened instead), so the
-    field stays smooth under trilinear sampling. The call takes one draw from ``rng`` to
-    seed its own stream, so later calls and the resolved octaves do not depend on the
-    resolution: a scene looks the same at 64^3 and 128^3, only sharper.
+    ``base_cells * 2**o`` cells per 2 world units (isotropic), weighted by ``gain**o``
+    over its standard deviation on the grid. Octaves with cells under 2 voxels are
+    dropped (the first is coarsened instead), so the field stays smooth under trilinear
+    sampling. The sum is shifted and scaled to mean 0 and standard deviation 1 over the
+    whole grid: the grid means and inner products of the octaves are computed in closed
+    form from the coefficients and the B-spline matrices (float64, no grid), so every
+    slab uses the same constants and a volume built slab by slab equals one built
+    whole. Construction takes one draw from ``rng`` to seed its own stream, so later
+    draws and the resolved octaves do not depend on the resolution: a scene looks the
+    same at 64^3 and 128^3, only sharper.
 
     Args:
       rng: the generator (advanced by exactly one draw).
       shape: grid shape, any number of axes, in array order.
-
-    Returns:
-      float32 array of ``shape``, mean 0 and standard deviation 1 over the grid.
     """
-    sub = np.random.default_rng(int(rng.integers(2**63)))
-    coords = _axes(shape)
-    max_cells = (max(shape) - 1) / 2.0  # 2 voxels per cell
-    out = np.zeros(shape, np.float32)
-    for o in range(octaves):
-        cells = base_cells * 2.0**o
-        if cells > max_cells:
-            if o > 0:
-                break
-            cells = max_cells
-        mats = [_bspline_matrix(c, cells) for c in coords]
-        field = sub.standard_normal(tuple(m.shape[1] for m in mats), dtype=np.float32)
-        for m in mats:  # contract the leading axis, append the output axis
-            field = np.tensordot(field, m, axes=([0], [1]))
-        out += (gain**o / max(float(field.std()), 1e-12)) * field
-    out -= out.mean()
-    return out / max(float(out.std()), 1e-12)
+
+    def __init__(self, rng: np.random.Generator, shape: tuple[int, ...],
+                 base_cells: float = 2.0, octaves: int = 4, gain: float = 0.5):
+        sub = np.random.default_rng(int(rng.integers(2**63)))
+        self.shape = tuple(int(n) for n in shape)
+        coords = _axes(self.shape)
+        max_cells = (max(self.shape) - 1) / 2.0  # 2 voxels per cell
+        self.terms = []  # (matrices [n_a, c_a] per axis, coefficients [c_0, c_1, ...])
+        for o in range(octaves):
+            cells = base_cells * 2.0**o
+            if cells > max_cells:
+                if o > 0:
+                    break
+                cells = max_cells
+            mats = [_bspline_matrix(c, cells) for c in coords]
+            coef = sub.standard_normal(tuple(m.shape[1] for m in mats), dtype=np.float32)
+            self.terms.append((mats, coef))
+        n = math.prod(self.shape)
+        mean = [_contract(c, [m.sum(0, dtype=np.float64) for m in ms]) / n
+                for ms, c in self.terms]
+        gram = [[_inner(a, b, [m.T.astype(np.float64) @ q for m, q in zip(ma, mb, strict=True)])
+                 / n for mb, b in self.terms] for ma, a in self.terms]
+        w = [gain**o / max(math.sqrt(max(gram[o][o] - mean[o] ** 2, 0.0)), 1e-12)
+             for o in range(len(self.terms))]
+        mu = sum(wo * mo for wo, mo in zip(w, mean, strict=True))
+        ms = sum(w[o] * w[q] * gram[o][q] for o in range(len(w)) for q in range(len(w)))
+        std = max(math.sqrt(max(ms - mu * mu, 0.0)), 1e-12)
+        self.weights = [np.float32(wo / std) for wo in w]
+        self.offset = np.float32(mu / std)
+
+    def rows(self, z0: int = 0, z1: int | None = None) -> np.ndarray:
+        """float32, the noise on the grid rows [z0, z1) of the first axis, [z1 - z0, ...]."""
+        out = np.zeros((len(range(*slice(z0, z1).indices(self.shape[0]))),)
+                       + self.shape[1:], np.float32)
+        for (mats, coef), wo in zip(self.terms, self.weights, strict=True):
+            field = coef
+            for i, m in enumerate(mats):  # contract the leading axis, append the output axis
+                field = np.tensordot(field, m[z0:z1] if i == 0 else m, axes=([0], [1]))
+            out += wo * field
+        out -= self.offset
+        return out
+
+
+def _contract(coef: np.ndarray, vecs) -> float:
+    """sum over the lattice of coef[a, b, ...] vecs[0][a] vecs[1][b] ... (float64)."""
+    t = coef.astype(np.float64)
+    for v in vecs:
+        t = np.tensordot(t, v, axes=([0], [0]))
+    return float(t)
+
+
+def _inner(a: np.ndarray, b: np.ndarray, grams) -> float:
+    """The grid inner product of two B-spline fields from their coefficients and the
+    per-axis Gram matrices M_a^T M_b (float64)."""
+    t = a.astype(np.float64)
+    for g in grams:
+        t = np.tensordot(t, g, axes=([0], [0]))
+    return float(np.sum(t * b))
+
+
+def fractal_noise(rng: np.random.Generator, shape: tuple[int, ...], base_cells: float = 2.0,
+                  octaves: int = 4, gain: float = 0.5) -> np.ndarray:
+    """float32 :class:`Noise` on the whole grid of ``shape`` (mean 0, standard deviation
+    1); ``rng`` advanced by exactly one draw."""
+    return Noise(rng, shape, base_cells, octaves, gain).rows()
 
 
 def _sample(field: np.ndarray, x, y, z) -> np.ndarray:
@@ -262,7 +311,43 @@ def _blur(v: np.ndarray, sigma: float = 0.6) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- scenes
-# Each builder returns (raw float32 [Z, Y, X], value_range used to normalize it).
+# Each builder draws its random fields and returns a _Build: raw float32 values of any
+# slab of rows [z0, z1) (before the blur), and the value_range that normalizes them.
+
+
+@dataclasses.dataclass(frozen=True)
+class _Build:
+    rows: Callable[[int, int], np.ndarray]
+    value_range: tuple[float, float]
+    blur: bool = True
+    after_blur: Callable[[np.ndarray], np.ndarray] | None = None
+
+
+BLUR_HALO = 2  # rows of context the blur reads each side (int(truncate * sigma + 0.5))
+SLAB_VOXELS = 1 << 23  # voxels per generated slab: the builders' temporaries (about 25
+# float32 arrays of a slab) stay under 1 GiB at any resolution
+
+
+def _generate(build: _Build, shape) -> np.ndarray:
+    """float32, the scene normalized by its value_range, [Z, Y, X], built in slabs of
+    about SLAB_VOXELS voxels (each slab's blur reads BLUR_HALO more rows each side, so
+    slabs join seamlessly)."""
+    nz = shape[0]
+    step = max(1, SLAB_VOXELS // (shape[1] * shape[2]))
+    lo, hi = build.value_range
+    out = np.empty(shape, np.float32)
+    halo = BLUR_HALO if build.blur else 0
+    for z0 in range(0, nz, step):
+        z1 = min(nz, z0 + step)
+        a, b = max(0, z0 - halo), min(nz, z1 + halo)
+        raw = build.rows(a, b)
+        if build.blur:
+            raw = _blur(raw)
+        if build.after_blur is not None:
+            raw = build.after_blur(raw).astype(np.float32)
+        work = raw[z0 - a:z1 - a].astype(np.float64)
+        out[z0:z1] = np.clip((work - lo) / (hi - lo), 0.0, 1.0)
+    return out
 
 
 def _tooth(shape, rng):
@@ -274,10 +359,15 @@ def _tooth(shape, rng):
     [0.55, 0.62) dentin, [0.62, 0.72) outer dentin / root surface, [0.72, 0.84)
     dentin-enamel junction, [0.84, 0.93) inner enamel, [0.93, 1] outer enamel.
     """
-    x, y, z = _grid(shape)
+    tex_n = Noise(rng, shape, base_cells=4.0, octaves=3)
+    surf_n = Noise(rng, shape, base_cells=3.0, octaves=2)
+    return _Build(functools.partial(_tooth_rows, shape, tex_n, surf_n), (0.0, 1.0))
+
+
+def _tooth_rows(shape, tex_n, surf_n, z0, z1):
+    x, y, z = _grid(shape, z0, z1)
     vox = 2.0 / (max(shape) - 1)
-    tex = fractal_noise(rng, shape, base_cells=4.0, octaves=3)
-    surf = fractal_noise(rng, shape, base_cells=3.0, octaves=2)
+    tex, surf = tex_n.rows(z0, z1), surf_n.rows(z0, z1)
     # Crown: ellipsoid with four cusps and a central fissure on the occlusal surface.
     crown = _ellipsoid(x, y, z, (0.0, 0.0, 0.36), (0.6, 0.52, 0.5))
     top = np.clip((z - 0.55) / 0.3, 0.0, 1.0)
@@ -310,7 +400,7 @@ def _tooth(shape, rng):
     m_pulp = _soft(pulp, vox)
     inside = dentin + m_enamel * (enamel - dentin) + m_pulp * (pulp_v - dentin)
     raw = _soft(sdf, vox) * inside
-    return _blur(np.clip(raw, 0.0, 1.0).astype(np.float32)), (0.0, 1.0)
+    return np.clip(raw, 0.0, 1.0).astype(np.float32)
 
 
 def _vertebra(shape, rng):
@@ -322,12 +412,17 @@ def _vertebra(shape, rng):
     plates, [0.66, 0.76) dense trabeculae, [0.76, 0.86) cortical transition,
     [0.86, 0.94) cortical bone, [0.94, 1] dense cortical bone.
     """
-    x, y, z = _grid(shape)
-    vox = 2.0 / (max(shape) - 1)
     # Trabecular pores ~0.08 world units across, but at least ~4 voxels per lattice cell.
     pore_cells = min(24.0, (max(shape) - 1) / 4.0)
-    pores = fractal_noise(rng, shape, base_cells=pore_cells, octaves=2, gain=0.5)
-    var = fractal_noise(rng, shape, base_cells=3.0, octaves=3)
+    pores_n = Noise(rng, shape, base_cells=pore_cells, octaves=2, gain=0.5)
+    var_n = Noise(rng, shape, base_cells=3.0, octaves=3)
+    return _Build(functools.partial(_vertebra_rows, shape, pores_n, var_n), (0.0, 1.0))
+
+
+def _vertebra_rows(shape, pores_n, var_n, z0, z1):
+    x, y, z = _grid(shape, z0, z1)
+    vox = 2.0 / (max(shape) - 1)
+    pores, var = pores_n.rows(z0, z1), var_n.rows(z0, z1)
     # Vertebral body: elliptic cylinder with a concave waist and concave end plates.
     cy, a, b = 0.25, 0.52, 0.4
     waist = 1.0 - 0.08 * (1.0 - (z / 0.45) ** 2)
@@ -354,7 +449,7 @@ def _vertebra(shape, rng):
     interior = marrow + plates * (trab - marrow)
     shell = _soft(-(sdf + t_cort), 1.5 * vox)
     raw = _soft(sdf, vox) * (interior + shell * (cortical - interior))
-    return _blur(np.clip(raw, 0.0, 1.0).astype(np.float32)), (0.0, 1.0)
+    return np.clip(raw, 0.0, 1.0).astype(np.float32)
 
 
 def _miranda(shape, rng):
@@ -367,11 +462,17 @@ def _miranda(shape, rng):
     (bubbles and spikes), [0.92, 1] heavy fluid.
     """
     _, y_n, x_n = shape
-    x, y, z = _grid(shape)
     height = fractal_noise(rng, (y_n, x_n), base_cells=2.0, octaves=5, gain=0.55)
     thick = fractal_noise(rng, (y_n, x_n), base_cells=3.0, octaves=3)
-    fine = fractal_noise(rng, shape, base_cells=4.0, octaves=4, gain=0.6)
-    mix = fractal_noise(rng, shape, base_cells=8.0, octaves=4, gain=0.6)
+    fine_n = Noise(rng, shape, base_cells=4.0, octaves=4, gain=0.6)
+    mix_n = Noise(rng, shape, base_cells=8.0, octaves=4, gain=0.6)
+    rows = functools.partial(_miranda_rows, shape, height, thick, fine_n, mix_n)
+    return _Build(rows, (1.0, 3.0), after_blur=lambda c: 1.0 + 2.0 * c)
+
+
+def _miranda_rows(shape, height, thick, fine_n, mix_n, z0, z1):
+    _, _, z = _grid(shape, z0, z1)
+    fine, mix = fine_n.rows(z0, z1), mix_n.rows(z0, z1)
     h = 0.1 * height[None]  # mean interface height z = h(x, y)
     w = 0.3 * np.clip(1.0 + 0.3 * thick[None], 0.4, None)  # mixing half-thickness
     zeta = (z - h) / w
@@ -380,9 +481,7 @@ def _miranda(shape, rng):
     c = np.clip(0.5 * (zeta + 1.0), 0.0, 1.0)
     c = c * c * (3.0 - 2.0 * c)
     # Fine-scale molecular mixing: fluctuations vanishing in the pure fluids.
-    c = np.clip(c + 0.9 * mix * c * (1.0 - c), 0.0, 1.0)
-    raw = 1.0 + 2.0 * _blur(c.astype(np.float32))
-    return raw.astype(np.float32), (1.0, 3.0)
+    return np.clip(c + 0.9 * mix * c * (1.0 - c), 0.0, 1.0).astype(np.float32)
 
 
 def _richtmyer(shape, rng):
@@ -396,12 +495,25 @@ def _richtmyer(shape, rng):
     [0.42, 0.56) mixing zone, [0.56, 0.68) light shell / spikes, [0.68, 0.78),
     [0.78, 0.86), [0.86, 0.93) shell bands, [0.93, 1] densest shell.
     """
-    x, y, z = _grid(shape)
+    # The two fields sampled on the sphere are kept whole, on a grid of at most
+    # FIELD_RESOLUTION per side (band-limited: 4+ voxels per lattice cell there).
+    fs = shape if max(shape) <= FIELD_RESOLUTION else scene_shape("richtmyer",
+                                                                    FIELD_RESOLUTION)
+    big = fractal_noise(rng, fs, base_cells=4.0, octaves=4, gain=0.6)
+    spikes = fractal_noise(rng, fs, base_cells=14.0, octaves=2, gain=0.5)
+    dens_n = Noise(rng, shape, base_cells=5.0, octaves=3)
+    gas_n = Noise(rng, shape, base_cells=6.0, octaves=3)
+    rows = functools.partial(_richtmyer_rows, shape, big, spikes, dens_n, gas_n)
+    return _Build(rows, (0.0, 1.0))
+
+
+FIELD_RESOLUTION = 256
+
+
+def _richtmyer_rows(shape, big, spikes, dens_n, gas_n, z0, z1):
+    x, y, z = _grid(shape, z0, z1)
     vox = 2.0 / (max(shape) - 1)
-    big = fractal_noise(rng, shape, base_cells=4.0, octaves=4, gain=0.6)
-    spikes = fractal_noise(rng, shape, base_cells=14.0, octaves=2, gain=0.5)
-    dens = fractal_noise(rng, shape, base_cells=5.0, octaves=3)
-    gas = fractal_noise(rng, shape, base_cells=6.0, octaves=3)
+    dens, gas = dens_n.rows(z0, z1), gas_n.rows(z0, z1)
     r0, amp, spike_len = 0.55, 0.07, 0.25
     t = max(0.05, 3.0 * vox)  # shell thickness (>= 3 voxels on coarse grids)
     r = np.sqrt(x**2 + y**2 + z**2)
@@ -424,7 +536,7 @@ def _richtmyer(shape, rng):
     shell = np.clip(0.99 + 0.15 * dens, 0.6, 1.0) * dilute
     core = 0.26 + 0.04 * gas
     raw = _soft(outer, vox) * (core + heavy * (shell - core))
-    return _blur(np.clip(raw, 0.0, 1.0).astype(np.float32)), (0.0, 1.0)
+    return np.clip(raw, 0.0, 1.0).astype(np.float32)
 
 
 def _marschner_lobb(shape, rng):
@@ -435,10 +547,14 @@ def _marschner_lobb(shape, rng):
     the near-zero top of the box) to 1.
     """
     del rng
+    return _Build(functools.partial(_marschner_lobb_rows, shape), (0.0, 1.0), blur=False)
+
+
+def _marschner_lobb_rows(shape, z0, z1):
     f_m, alpha = 6.0, 0.25
-    z1, y1, x1 = (np.linspace(-1.0, 1.0, n) for n in shape)
-    x, y, z = x1[None, None, :], y1[None, :, None], z1[:, None, None]
+    zs, y1, x1 = (np.linspace(-1.0, 1.0, n) for n in shape)
+    x, y, z = x1[None, None, :], y1[None, :, None], zs[z0:z1, None, None]
     rr = np.sqrt(x**2 + y**2)
     rho_r = np.cos(2.0 * np.pi * f_m * np.cos(np.pi * rr / 2.0))
     rho = (1.0 - np.sin(np.pi * z / 2.0) + alpha * (1.0 + rho_r)) / (2.0 * (1.0 + alpha))
-    return rho.astype(np.float32), (0.0, 1.0)
+    return rho.astype(np.float32)

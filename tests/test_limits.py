@@ -95,7 +95,7 @@ def test_huge_scene_refused_before_allocating():
 
 def test_scene_too_large_for_memory(little_memory):
     with pytest.raises(ValueError, match=r"resolution 64: a 64 x 48 x 48 volume needs about "
-                                         r"14.2 MB of memory, more than the 1.05 MB"):
+                                         r"29.5 MB of memory, more than the 1.05 MB"):
         pj.make_scene("tooth", 64)
 
 

@@ -267,3 +267,40 @@ def test_default_resolution_is_fast(name):
 def test_default_scene_builds():
     vol = scenes.make_scene(DEFAULT_SCENE, 16)
     assert vol.name == f"scene:{DEFAULT_SCENE}"
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_slab_by_slab_equals_whole(name, monkeypatch):
+    """A scene generated 3 rows at a time (the blur's halo crossing every slab edge)
+    equals the one generated whole, in a fraction of its memory."""
+    import tracemalloc
+
+    from pixorjax import scenes
+
+    def traced():
+        tracemalloc.start()
+        try:
+            data = np.asarray(make_scene(name, 48, seed=2).data)  # not _data's cache
+            return data, tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    whole, peak_whole = traced()
+    monkeypatch.setattr(scenes, "SLAB_VOXELS", 3 * whole.shape[1] * whole.shape[2])
+    slabs, peak_slabs = traced()
+    np.testing.assert_allclose(slabs, whole, rtol=0, atol=2e-7)
+    # the temporaries follow the slab, not the grid (numpy allocations; the device
+    # copy is XLA's)
+    assert peak_slabs < 0.5 * peak_whole, (peak_slabs, peak_whole)
+
+
+def test_noise_rows_join_and_normalize():
+    from pixorjax.scenes import Noise
+
+    shape = (21, 17, 19)
+    noise = Noise(np.random.default_rng(3), shape, base_cells=3.0, octaves=3)
+    full = noise.rows()
+    parts = np.concatenate([noise.rows(z, min(z + 4, 21)) for z in range(0, 21, 4)])
+    np.testing.assert_allclose(parts, full, rtol=0, atol=1e-6)
+    assert abs(float(full.astype(np.float64).mean())) < 1e-5
+    assert abs(float(full.astype(np.float64).std()) - 1.0) < 1e-5
