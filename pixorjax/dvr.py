@@ -232,10 +232,14 @@ def occupancy(data, threshold, brick: int, dilation: int = 1, scale: float = 1.0
     """
     nz, ny, nx = data.shape
     b = brick
-    pads = [(0, (-n) % b + b) for n in (nz, ny, nx)]
-    p = jnp.pad(data, pads, mode="edge")
     gz, gy, gx = (-(-n // b) for n in (nz, ny, nx))
-    blocks = p[: gz * b, : gy * b, : gx * b].reshape(gz, b, gy, b, gx, b).max(axis=(1, 3, 5))
+    # the max over each brick, read in place (a padded copy of a 1024^3 volume would cost
+    # its bytes again); the part of a brick past the edge holds no voxel
+    low = jnp.array(-jnp.inf if jnp.issubdtype(data.dtype, jnp.floating) else 0, data.dtype)
+    blocks = jax.lax.reduce_window(jax.lax.stop_gradient(data), low, jax.lax.max,
+                                   (b, b, b), (b, b, b),
+                                   [(0, g * b - n) for g, n in zip((gz, gy, gx), (nz, ny, nx),
+                                                                   strict=True)])  # no grad
     # include the shared face (voxel (b + 1) B) of the next brick
     nxt = jnp.pad(blocks, ((0, 1), (0, 1), (0, 1)), mode="edge")
     mx = blocks

@@ -84,7 +84,7 @@ def kmeans_plusplus(x, w, k, kmax: int, key):
     return jax.lax.fori_loop(1, k, body, (centers, d2))[0]
 
 
-def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int):
+def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int, axis: str | None = None):
     """k-means++ seeding in rounds: (centres float32 [kmax, D], the first ``k`` rows
     seeded; each row's nearest seed, int32 [N], and its squared distance, float32 [N]).
 
@@ -93,17 +93,21 @@ def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int):
     ``w`` alone) without replacement (Gumbel top-``batch``), then updates d2 with one
     [rows, batch] distance product: ceil(k / batch) sequential steps instead of k, at
     the cost of one Lloyd assignment in all. ``batch`` = 1 is k-means++ itself. ``kmax`` must
-    be a multiple of ``batch``.
+    be a multiple of ``batch``. Inside ``shard_map`` over mesh axis ``axis`` the rows
+    are this device's block of the rows (blocks in device order): the draws are the same
+    as on one device (the noise of every row, the top-``batch`` over all of them).
     """
     n = x.shape[0]
+    total, offset = _global_rows(n, axis)
     centers = jnp.zeros((kmax, x.shape[1]), x.dtype)
 
     def body(r, state):
         centers, lab, d2 = state
         logp = jnp.log(w * d2)  # -inf for padding rows and rows already taken
-        g = jax.random.gumbel(jax.random.fold_in(key, r), (n,))
-        _, j = jax.lax.top_k(jnp.where(jnp.isfinite(logp), logp + g, -jnp.inf), batch)
-        new = x[j]
+        g = jax.lax.dynamic_slice(jax.random.gumbel(jax.random.fold_in(key, r), (total,)),
+                                  (offset,), (n,))
+        score = jnp.where(jnp.isfinite(logp), logp + g, -jnp.inf)
+        new = _top_rows(score, x, batch, axis)[1]
         centers = jax.lax.dynamic_update_slice(centers, new, (r * batch, 0))
         slot = r * batch + jnp.arange(batch)
         near, d_new = _nearest(x, new, slot < k, SEED_BLOCK)  # last round's extras left out
@@ -115,6 +119,33 @@ def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int):
     init = (centers, jnp.zeros((n,), jnp.int32), jnp.ones((n,), x.dtype))
     centers, lab, d2 = jax.lax.fori_loop(0, rounds, body, init)
     return jnp.where((jnp.arange(kmax) < k)[:, None], centers, 0.0), lab, d2
+
+
+def _global_rows(n: int, axis: str | None):
+    """(rows in all, this block's first row) of a row block (``axis``: the mesh axis the
+    rows are split over, equal blocks in device order; None: one device)."""
+    if axis is None:
+        return n, 0
+    return n * jax.lax.axis_size(axis), jax.lax.axis_index(axis) * n
+
+
+def _top_rows(score, x, q: int, axis: str | None):
+    """(scores [q], rows of ``x`` [q, D]) of the q highest ``score`` over every row, ties to
+    the lowest row (over all devices' blocks with ``axis``: each block's top q, gathered
+    in device order, then the top q of those)."""
+    q_local = min(q, score.shape[0])
+    top, j = jax.lax.top_k(score, q_local)
+    rows = x[j]
+    if axis is not None:
+        top = jax.lax.all_gather(top, axis, tiled=True)
+        rows = jax.lax.all_gather(rows, axis, tiled=True)
+        top, j = jax.lax.top_k(top, q)
+        rows = rows[j]
+    return top, rows
+
+
+def _sum(v, axis: str | None):
+    return v if axis is None else jax.lax.psum(v, axis)
 
 
 NEAREST_BLOCK = 128  # rows per block of the assignment (fastest of 128-4096 on CPU)
@@ -153,34 +184,46 @@ def _update(x, w, centers, chunk: int, active=None):
     return _means(x, w, lab, dist, centers, active)
 
 
-def _means(x, w, lab, dist, centers, active):
+def _means(x, w, lab, dist, centers, active, axis: str | None = None):
     """The Lloyd update from a known assignment (``lab``, ``dist``: each row's nearest
-    active centre and squared distance to it): see :func:`_update`."""
+    active centre and squared distance to it): see :func:`_update`; with ``axis``, over
+    every device's rows."""
     k = centers.shape[0]
-    sums = jax.ops.segment_sum(w[:, None] * x, lab, k)
-    counts = jax.ops.segment_sum(w, lab, k)
+    sums = _sum(jax.ops.segment_sum(w[:, None] * x, lab, k), axis)
+    counts = _sum(jax.ops.segment_sum(w, lab, k), axis)
     new = jnp.where(counts[:, None] > 0, sums / jnp.maximum(counts, 1e-30)[:, None], centers)
     empty = (counts <= 0) & active
-    top = min(k, x.shape[0])
-    far = jax.lax.top_k(jnp.where(w > 0, dist, -jnp.inf), top)[1]  # rows from the farthest
+    top = min(k, x.shape[0] * (1 if axis is None else jax.lax.axis_size(axis)))
+    far = _top_rows(jnp.where(w > 0, dist, -jnp.inf), x, top, axis)[1]  # from the farthest
     rank = jnp.clip(jnp.cumsum(empty) - 1, 0, top - 1)
-    return jnp.where(empty[:, None], x[far[rank]], new)
+    return jnp.where(empty[:, None], far[rank], new)
 
 
-def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
+def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig(), mesh=None):
     """``fn(x [N, D], w [N], k, key) -> (labels int32 [N], centers float32 [kmax, D],
     inertia, iterations)``, jitted: k-means++ then Lloyd until the shift criterion or
     ``cfg.max_iter``, with ``k <= kmax`` clusters (a traced value: the first k rows of
     ``centers`` are the clusters, labels lie in 0..k-1). Rows of weight 0 are padding: they
     move no centre and are never seeded, so callers pad N and k to buckets
     (:func:`bucket`) and one compilation serves many views. Requires k <= rows of
-    weight > 0."""
+    weight > 0.
+
+    With ``mesh`` (a 1-D mesh, :func:`pixorjax.render.device_mesh`; N a multiple of
+    its devices) the rows are split over the devices: every device assigns its own rows
+    and the centres are reduced over all of them (``psum``; the seeding's draws and the
+    relocations of empty clusters gathered from each device's best candidates), so the
+    result is the one-device result up to float rounding. The seeding is always the
+    rounds of :func:`kmeans_plusplus_rounds` there (``seed_batch`` 1 draws one centre a
+    round).
+    """
+    axis = None if mesh is None else mesh.axis_names[0]
 
     def fn(x, w, k, key):
         chunk = block(x.shape[0], cfg.chunk)  # Lloyd: cfg.chunk rows (see the README)
         active = jnp.arange(kmax) < k
-        mean = jnp.sum(w[:, None] * x, 0) / jnp.sum(w)
-        var = jnp.sum(w[:, None] * (x - mean) ** 2) / jnp.sum(w) / x.shape[1]
+        wsum = _sum(jnp.sum(w), axis)
+        mean = _sum(jnp.sum(w[:, None] * x, 0), axis) / wsum
+        var = _sum(jnp.sum(w[:, None] * (x - mean) ** 2), axis) / wsum / x.shape[1]
         tol = cfg.tol * var  # the mean per-feature variance, as scikit-learn
 
         def cond(state):
@@ -188,20 +231,26 @@ def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
 
         def body(state):  # assignment -> means -> assignment: one product per iteration
             c, lab, dist, _, it = state
-            new = _means(x, w, lab, dist, c, active)
+            new = _means(x, w, lab, dist, c, active, axis)
             lab, dist = _nearest(x, new, active, chunk)
             return new, lab, dist, jnp.sum((new - c) ** 2), it + 1
 
-        if cfg.seed_batch == 1:
+        if cfg.seed_batch == 1 and axis is None:
             c0 = kmeans_plusplus(x, w, k, kmax, key)
             lab, dist = _nearest(x, c0, active, chunk)
         else:  # the seeding assigns every row as it goes
-            c0, lab, dist = kmeans_plusplus_rounds(x, w, k, kmax, key, cfg.seed_batch)
+            c0, lab, dist = kmeans_plusplus_rounds(x, w, k, kmax, key, cfg.seed_batch, axis)
         centers, lab, dist, _, iters = jax.lax.while_loop(
             cond, body, (c0, lab, dist, jnp.inf, 0))
-        return lab, centers, jnp.sum(w * dist), iters
+        return lab, centers, _sum(jnp.sum(w * dist), axis), iters
 
-    return jax.jit(fn)
+    if mesh is None:
+        return jax.jit(fn)
+    from jax.sharding import PartitionSpec as P
+
+    rows = P(axis)
+    return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=(rows, rows, P(), P()),
+                                 out_specs=(rows, P(), P(), P()), check_vma=False))
 
 
 def make_nearest_k_fn(q: int, chunk: int = 128):
@@ -243,25 +292,28 @@ def nearest_k(x, c, q: int, *, chunk: int = 128):
 
 
 @functools.lru_cache(maxsize=64)
-def cached_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig()):
-    """:func:`make_kmeans_fn`, built once per (kmax, cfg)."""
-    return make_kmeans_fn(kmax, cfg)
+def cached_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig(), mesh=None):
+    """:func:`make_kmeans_fn`, built once per (kmax, cfg, mesh)."""
+    return make_kmeans_fn(kmax, cfg, mesh)
 
 
 K_BUCKET = 256  # clusters per compilation bucket
 
 
-def kmeans(x, w, k: int, key, cfg: KMeansConfig = KMeansConfig()):
+def kmeans(x, w, k: int, key, cfg: KMeansConfig = KMeansConfig(), mesh=None):
     """Weighted k-means of ``x`` [N, D] (float32) with weights ``w`` [N] into ``k``
     clusters, N padded to a geometric bucket (:func:`pixorjax.buckets.geometric`; the
     blocks of the Lloyd loop divide it) and k to a multiple of K_BUCKET, so that views of
     similar sizes share one compilation: (labels int32 [N], centers float32 [k, D],
-    inertia, iterations)."""
+    inertia, iterations). With ``mesh`` the rows are split over its devices
+    (:func:`make_kmeans_fn`; N padded to a multiple of them too)."""
     n = x.shape[0]
+    d = 1 if mesh is None else int(mesh.devices.size)
     rows = geometric(n)
+    rows = rows if rows % d == 0 else geometric(-(-n // d)) * d
     xp = np.pad(np.asarray(x, np.float32), ((0, rows - n), (0, 0)))  # on the host: no
     wp = np.pad(np.asarray(w, np.float32), (0, rows - n))  # eager compile per shape
     kmax = bucket(k, max(K_BUCKET, cfg.seed_batch))  # a multiple of the seeding's rounds
-    lab, centers, inertia, iters = cached_kmeans_fn(kmax, cfg)(
+    lab, centers, inertia, iters = cached_kmeans_fn(kmax, cfg, mesh)(
         xp, wp, jnp.int32(k), key)
     return np.asarray(lab)[:n], np.asarray(centers)[:k], float(inertia), int(iters)

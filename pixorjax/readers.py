@@ -204,7 +204,9 @@ def read_raw(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
             f"({nx}x{ny}x{nz} x {dtype.itemsize} bytes), got {actual} bytes"
         )
     _check_size(path, (nz, ny, nx), dtype)
-    return np.fromfile(path, dtype=dtype).reshape(nz, ny, nx), (1.0, 1.0, 1.0)
+    # memory-mapped: the loader reads it a slab at a time (and keeps 8-/16-bit data
+    # with the range starting at 0 as they are), so no whole float copy is made
+    return np.memmap(path, dtype=dtype, mode="r", shape=(nz, ny, nx)), (1.0, 1.0, 1.0)
 
 
 def save_raw(
@@ -332,7 +334,7 @@ def read_npy(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
     if header is not None:
         _check_size(path, *header)
     try:
-        data = np.load(path, allow_pickle=False)
+        data = np.load(path, allow_pickle=False, mmap_mode="r")  # read a slab at a time
     except Exception as exc:  # ValueError (bad header / pickled), EOFError, OSError...
         raise VolumeError(f"{path}: cannot read .npy file: {exc}") from exc
     if not isinstance(data, np.ndarray):  # e.g. an .npz archive renamed to .npy

@@ -27,7 +27,9 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable
+from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
@@ -103,25 +105,10 @@ def make_scene(name: str, resolution: int | None = None, seed: int = 0) -> Volum
       A Volume whose ``data`` is float32 in [0, 1], shape :func:`scene_shape`, with
       ``name == f"scene:{name}"``, an explicit ``background`` and 10 ``palette_edges``.
     """
-    name = _check_name(name)
-    shape = scene_shape(name, resolution)
-    res = max(shape)
-    limits.check_volume_shape(shape, 0, f"resolution {res}",
-                              per_voxel=limits.SCENE_VOXEL_BYTES,
-                              extra=min(math.prod(shape), SLAB_VOXELS)
-                              * limits.SCENE_SLAB_VOXEL_BYTES)
-    rng = np.random.default_rng(limits.check_int(seed, "seed", 0, 2**63 - 1))
-    build = {
-        "tooth": _tooth,
-        "vertebra": _vertebra,
-        "miranda": _miranda,
-        "richtmyer": _richtmyer,
-        "marschner_lobb": _marschner_lobb,
-    }[name]
-    spec = build(shape, rng)
-    edges = _PALETTES[name]
-    return Volume(data=jnp.asarray(_generate(spec, shape)), name=f"scene:{name}",
-                  value_range=spec.value_range, dtype="float32", background=edges[0],
+    build, shape = _scene(name, resolution, seed, per_voxel=limits.SCENE_VOXEL_BYTES)
+    edges = _PALETTES[_check_name(name)]
+    return Volume(data=_assemble(_slabs(build, shape), shape), name=f"scene:{name}",
+                  value_range=build.value_range, dtype="float32", background=edges[0],
                   palette_edges=edges)
 
 
@@ -328,14 +315,32 @@ SLAB_VOXELS = 1 << 23  # voxels per generated slab: the builders' temporaries (a
 # float32 arrays of a slab) stay under 1 GiB at any resolution
 
 
-def _generate(build: _Build, shape) -> np.ndarray:
-    """float32, the scene normalized by its value_range, [Z, Y, X], built in slabs of
-    about SLAB_VOXELS voxels (each slab's blur reads BLUR_HALO more rows each side, so
-    slabs join seamlessly)."""
+def scene_slabs(name: str, resolution: int | None = None, seed: int = 0):
+    """The procedural scene ``name`` a slab of rows at a time: yields (z0, float32
+    normalized values of rows [z0, z0 + n), [n, Y, X]) in order, each slab about
+    SLAB_VOXELS voxels, so that generating any resolution stays in bounded memory
+    (:func:`make_scene` assembles them; :func:`save_scene_raw` writes them to a file)."""
+    return _slabs(*_scene(name, resolution, seed, per_voxel=0))
+
+
+def _scene(name, resolution, seed, per_voxel: int) -> tuple[_Build, tuple[int, int, int]]:
+    """The scene's builder with its random fields drawn, and its shape; refuses a grid
+    too large for the memory (``per_voxel`` bytes a voxel plus one slab's temporaries)."""
+    name = _check_name(name)
+    shape = scene_shape(name, resolution)
+    limits.check_volume_shape(shape, 0, f"resolution {max(shape)}", per_voxel=per_voxel,
+                              extra=min(math.prod(shape), SLAB_VOXELS)
+                              * limits.SCENE_SLAB_VOXEL_BYTES)
+    rng = np.random.default_rng(limits.check_int(seed, "seed", 0, 2**63 - 1))
+    return _BUILDERS[name](shape, rng), shape
+
+
+def _slabs(build: _Build, shape):
+    """(z0, float32 rows) of the scene normalized by its value_range, slab by slab (each
+    slab's blur reads BLUR_HALO more rows each side, so slabs join seamlessly)."""
     nz = shape[0]
     step = max(1, SLAB_VOXELS // (shape[1] * shape[2]))
     lo, hi = build.value_range
-    out = np.empty(shape, np.float32)
     halo = BLUR_HALO if build.blur else 0
     for z0 in range(0, nz, step):
         z1 = min(nz, z0 + step)
@@ -346,8 +351,50 @@ def _generate(build: _Build, shape) -> np.ndarray:
         if build.after_blur is not None:
             raw = build.after_blur(raw).astype(np.float32)
         work = raw[z0 - a:z1 - a].astype(np.float64)
-        out[z0:z1] = np.clip((work - lo) / (hi - lo), 0.0, 1.0)
-    return out
+        yield z0, np.clip((work - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _put_rows(buf, rows, z0):
+    """``buf`` with ``rows`` written from row ``z0``, in place (the buffer is donated)."""
+    return jax.lax.dynamic_update_slice(buf, rows, (z0, 0, 0))
+
+
+def _assemble(slabs, shape) -> jax.Array:
+    """float32 jax [Z, Y, X] from (z0, rows) slabs: one slab is moved to the device as
+    is; more are written one by one into a device buffer, so the volume is never held
+    twice (a host copy and a device copy)."""
+    first = next(slabs)
+    if first[1].shape[0] == shape[0]:
+        return jnp.asarray(first[1])
+    buf = _put_rows(jnp.zeros(shape, jnp.float32), first[1], 0)
+    for z0, rows in slabs:
+        buf = _put_rows(buf, rows, z0)
+    return buf
+
+
+def save_scene_raw(name: str, directory, *, resolution: int | None = None, seed: int = 0,
+                   dtype: str = "uint16"):
+    """Write the scene as an Open SciVis ``.raw`` file of ``dtype`` ("uint8" or
+    "uint16": its normalized values quantized to the dtype's range, rounded), slab by
+    slab (bounded memory at any resolution), atomically: a large volume for the loaders'
+    tests and the scale benchmark. Returns the path
+    (``DIRECTORY/scene_NAME_XxYxZ_DTYPE.raw``)."""
+    from pixorjax import safe_io
+
+    if dtype not in ("uint8", "uint16"):
+        raise ValueError(f"dtype must be 'uint8' or 'uint16', got {dtype!r}")
+    shape = scene_shape(_check_name(name), resolution)
+    top = float(np.iinfo(dtype).max)
+    nz, ny, nx = shape
+    path = Path(directory) / f"scene_{name}_{nx}x{ny}x{nz}_{dtype}.raw"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            for _, rows in scene_slabs(name, resolution, seed):
+                np.rint(rows.astype(np.float64) * top).astype(dtype).tofile(f)
+
+    return safe_io.write_atomic(path, write, what="raw volume")
 
 
 def _tooth(shape, rng):
@@ -558,3 +605,12 @@ def _marschner_lobb_rows(shape, z0, z1):
     rho_r = np.cos(2.0 * np.pi * f_m * np.cos(np.pi * rr / 2.0))
     rho = (1.0 - np.sin(np.pi * z / 2.0) + alpha * (1.0 + rho_r)) / (2.0 * (1.0 + alpha))
     return rho.astype(np.float32)
+
+
+_BUILDERS = {
+    "tooth": _tooth,
+    "vertebra": _vertebra,
+    "miranda": _miranda,
+    "richtmyer": _richtmyer,
+    "marschner_lobb": _marschner_lobb,
+}

@@ -27,6 +27,7 @@ from pixorjax import checkpoint as ckpt
 from pixorjax import data, limits, safe_io
 from pixorjax.checkpoint import replace_dir, write_checkpoint  # noqa: F401  (the writer)
 from pixorjax.models import ModelConfig, create_model
+from pixorjax.render.mesh import replicate, shard_rows
 from pixorjax.tf import REFERENCE_STEP
 
 CHECKPOINT_FORMAT = "pixorjax-pixornet"
@@ -176,7 +177,7 @@ RUN_BOUNDS = ("epochs", "max_time_s")
 
 def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
           out: str | os.PathLike | None = None, resume: bool = False, progress: bool = True,
-          callback=None, checkpoint_every_s: float = 60.0):
+          callback=None, checkpoint_every_s: float = 60.0, mesh=None):
     """Train a PixOrOpNet on test cases drawn from ``pool``; keep the best model.
 
     Args:
@@ -195,6 +196,10 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
       callback: optional ``callback(record, model) -> dict | None`` after each epoch; a
         returned dict is merged into the epoch's history record. Its time is not counted
         in the record's ``seconds`` (training wall time).
+      mesh: optional 1-D device mesh (:func:`pixorjax.render.device_mesh`): data-parallel
+        training, the parameters, optimizer states and patterns replicated on every
+        device and each batch's cases split over them (the same steps and loss as on one
+        device, up to float rounding; a batch the devices do not divide is replicated).
 
     Returns:
       (model, history): the best model and a list of per-epoch dicts
@@ -224,6 +229,10 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
         run, history = conf["run"], conf["history"]
     step, evaluate = _train_fns(model_cfg)
     pool_j = jnp.asarray(pool)
+    place = (lambda ids: ids) if mesh is None else (lambda ids: shard_rows(ids, mesh))
+    if mesh is not None:  # the step then computes where its inputs lie
+        p_pix, p_op, rest, o_pix, o_op, pool_j = replicate(
+            (p_pix, p_op, rest, o_pix, o_op, pool_j), mesh)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -238,7 +247,7 @@ def train(pool, model_cfg: ModelConfig, cfg: TrainConfig, *, metadata: dict,
             for ids in data.batch_ids(cfg.num_cases, "train", cfg.batch,
                                       shuffle_key=jax.random.fold_in(k_shuffle, epoch)):
                 p_pix, p_op, o_pix, o_op, loss = step(p_pix, p_op, rest, o_pix, o_op, k_data,
-                                                      ids, pool_j)
+                                                      place(ids), pool_j)
                 losses.append(loss)  # no host sync per step
             losses = [float(x) for x in jax.device_get(losses)]
             val = mean_loss(evaluate, (p_pix, p_op, rest), pool_j, k_data, cfg.num_cases,

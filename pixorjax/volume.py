@@ -146,31 +146,54 @@ def volume_from_array(
     squeeze them into a sliver of [0, 1]) are named in a warning that suggests a
     ``value_range``. A complex, constant, non-3-D or empty array is refused.
     """
-    arr = np.asarray(array)
+    arr = array if isinstance(array, np.ndarray) else np.asarray(array)  # a memmap stays
     _check_array(arr, name)
     spacing = tuple(float(s) for s in spacing)
     if len(spacing) != 3 or not all(s > 0 and math.isfinite(s) for s in spacing):
         raise VolumeError(f"{name}: spacing must be three positive numbers, got {spacing}")
-    work = arr.astype(np.float64)
-    valid = _valid_mask(work, name)
-    lo, hi = _normalization_range(work, valid, name, value_range, clip_percentile)
+    valid = _valid_mask(arr, name)
+    lo, hi = _normalization_range(arr, valid, name, value_range, clip_percentile)
+    if background is None:
+        step = tuple(max(1, n // 64) for n in arr.shape)  # Otsu on a subsample
+        sub = tuple(slice(None, None, k) for k in step)
+        background = default_background(_normalized(arr[sub], lo, hi,
+                                                    None if valid is None else valid[sub]))
+    if palette_edges is not None:
+        palette_edges = tuple(float(e) for e in palette_edges)
+    codes = _compact_codes(arr, lo, hi) if compact else None
+    if codes is None:  # float32 values, normalized a slab at a time into the result
+        norm = np.empty(arr.shape, np.float32)
+        for rows in _slabs(arr):
+            norm[rows] = _normalized(arr[rows], lo, hi, None if valid is None else valid[rows])
+        stored = {"data": jnp.asarray(norm)}
+        del norm
+    else:
+        stored = dict(zip(("data", "lut", "code_scale"), codes, strict=True))
+    return Volume(**stored, spacing=spacing,
+                  value_range=(lo, hi), dtype=str(arr.dtype), name=name,
+                  background=float(background), palette_edges=palette_edges)
+
+
+SLAB_VOXELS = 1 << 22  # voxels per slab of the passes over a volume (float64 work: 32 MiB)
+
+
+def _slabs(arr: np.ndarray):
+    """Slices of the first axis of about SLAB_VOXELS voxels each, covering ``arr``."""
+    n = int(arr.shape[0])
+    step = max(1, SLAB_VOXELS // max(1, math.prod(int(k) for k in arr.shape[1:])))
+    return [slice(z, min(n, z + step)) for z in range(0, n, step)]
+
+
+def _normalized(raw: np.ndarray, lo: float, hi: float, valid) -> np.ndarray:
+    """float32 ``(raw - lo) / (hi - lo)`` clipped to [0, 1] (in float64), invalid values
+    (``valid`` False) 0; same shape."""
+    work = raw.astype(np.float64)
     work -= lo
     work /= hi - lo
     np.clip(work, 0.0, 1.0, out=work)
     if valid is not None:
         work[~valid] = 0.0
-    norm = work.astype(np.float32)
-    del work
-    if background is None:
-        background = default_background(norm)
-    if palette_edges is not None:
-        palette_edges = tuple(float(e) for e in palette_edges)
-    codes = _compact_codes(arr, lo, hi) if compact else None
-    stored = {"data": jnp.asarray(norm)} if codes is None else dict(
-        zip(("data", "lut", "code_scale"), codes, strict=True))
-    return Volume(**stored, spacing=spacing,
-                  value_range=(lo, hi), dtype=str(arr.dtype), name=name,
-                  background=float(background), palette_edges=palette_edges)
+    return work.astype(np.float32)
 
 
 def _compact_codes(arr: np.ndarray, lo: float, hi: float):
@@ -180,18 +203,40 @@ def _compact_codes(arr: np.ndarray, lo: float, hi: float):
     scale``, scale = float32(1 / (hi - lo)) (the top code's value is at most 1 for every
     span up to 65,535, checked exhaustively): one rounding, the same in numpy and in
     XLA, so a sample on a plateau of code c is exactly ``lut[c]``. (This differs from the
-    float32 volume's ``(value - lo) / (hi - lo)`` by at most an ulp.)"""
+    float32 volume's ``(value - lo) / (hi - lo)`` by at most an ulp.) The codes are made
+    a slab at a time; data already in the codes' dtype with lo = 0 are the codes."""
     if arr.dtype.kind not in "ui" or arr.size == 0 or not (
             float(lo).is_integer() and float(hi).is_integer()):
         return None
     lo, hi = int(lo), int(hi)
-    if int(arr.min()) < lo or int(arr.max()) > hi or hi - lo > 65535:
+    if _reduce(arr, np.min) < lo or _reduce(arr, np.max) > hi or hi - lo > 65535:
         return None  # clipped by the range (not linear) or too many codes
     dtype = np.uint8 if hi - lo <= 255 else np.uint16
-    codes = (arr.astype(np.int64) - lo).astype(dtype)
+    if lo == 0 and arr.dtype == dtype:
+        codes = arr
+    else:
+        codes = np.empty(arr.shape, dtype)
+        for rows in _slabs(arr):
+            codes[rows] = (arr[rows].astype(np.int64) - lo).astype(dtype)
     scale = np.float32(1.0 / (hi - lo))  # (hi - lo) * scale <= 1 for every span here
     lut = np.arange(hi - lo + 1, dtype=np.float32) * scale
     return jnp.asarray(codes), jnp.asarray(lut), float(scale)
+
+
+def _reduce(arr: np.ndarray, fn, where=None, initial=None) -> float:
+    """``fn`` (np.min or np.max) over ``arr`` as float64, a slab at a time;
+    ``where(slab) -> bool mask`` restricts it to some values (``initial`` where none)."""
+    parts = []
+    for rows in _slabs(arr):
+        x = arr[rows].astype(np.float64)
+        parts.append(fn(x) if where is None else fn(x, where=where(x), initial=initial))
+    return float(fn(np.asarray(parts)))
+
+
+def _count(arr: np.ndarray, where) -> int:
+    """How many values of ``arr`` (as float64) ``where(slab)`` holds, a slab at a time."""
+    return sum(int(np.count_nonzero(where(arr[rows].astype(np.float64))))
+               for rows in _slabs(arr))
 
 
 FILL_MAGNITUDE = float(np.finfo(np.float32).max)  # |v| >= FLT_MAX: a fill value
@@ -213,17 +258,24 @@ def _check_array(arr: np.ndarray, name: str) -> None:
         raise VolumeError(f"{name}: unsupported data type {arr.dtype}")
 
 
-def _valid_mask(work: np.ndarray, name: str) -> np.ndarray | None:
+def _valid_mask(arr: np.ndarray, name: str) -> np.ndarray | None:
     """bool, values that are neither NaN, +-Inf nor a fill value (None: all are), same
     shape; warns with the count of the others, refuses a volume without valid ones."""
-    if work.max() < FILL_MAGNITUDE and work.min() > -FILL_MAGNITUDE:
-        return None  # nothing missing (a NaN fails both tests)
-    valid = np.isfinite(work) & (np.abs(work) < FILL_MAGNITUDE)
+    if arr.dtype.kind in "biu" and np.iinfo(arr.dtype if arr.dtype.kind != "b" else np.uint8
+                                           ).max < FILL_MAGNITUDE:
+        return None  # integers up to 64 bits are finite and below FLT_MAX
+    if all(_finite_slab(arr[rows]) for rows in _slabs(arr)):
+        return None  # nothing missing
+    valid = np.empty(arr.shape, bool)
+    nan = inf = 0
+    for rows in _slabs(arr):
+        work = arr[rows].astype(np.float64)
+        valid[rows] = np.isfinite(work) & (np.abs(work) < FILL_MAGNITUDE)
+        nan, inf = nan + int(np.isnan(work).sum()), inf + int(np.isinf(work).sum())
     if not valid.any():
         raise VolumeError(f"{name}: every value is NaN, infinite or a fill value "
                           f"(|v| >= {FILL_MAGNITUDE:.7g})")
-    nan, inf = int(np.isnan(work).sum()), int(np.isinf(work).sum())
-    fill = int(work.size - valid.sum()) - nan - inf
+    fill = int(arr.size - valid.sum()) - nan - inf
     parts = [f"{c} {k}" for c, k in ((nan, "NaN"), (inf, "infinite"), (
         fill, f"fill value{'s' if fill > 1 else ''} (|v| >= FLT_MAX, {FILL_MAGNITUDE:.7g})"))
         if c]
@@ -232,12 +284,18 @@ def _valid_mask(work: np.ndarray, name: str) -> np.ndarray | None:
     return valid
 
 
-def _normalization_range(work, valid, name, value_range, clip_percentile):
+def _finite_slab(x: np.ndarray) -> bool:
+    work = x.astype(np.float64)
+    return bool(work.max() < FILL_MAGNITUDE and work.min() > -FILL_MAGNITUDE)  # NaN fails
+
+
+def _normalization_range(arr, valid, name, value_range, clip_percentile):
     """(lo, hi) mapped to [0, 1]: given, percentiles, or the valid min and max (then
-    warning about outliers)."""
+    warning about outliers); the data are read a slab at a time (a copy of the valid
+    values only where some are not)."""
     if value_range is not None and clip_percentile is not None:
         raise VolumeError(f"{name}: give value_range or clip_percentile, not both")
-    vals = work if valid is None else work[valid]
+    vals = arr if valid is None else arr[valid]
     if value_range is not None:
         lo, hi = _checked_range(value_range, name)
     elif clip_percentile is not None:
@@ -245,15 +303,36 @@ def _normalization_range(work, valid, name, value_range, clip_percentile):
         if not 0.0 <= p < 50.0:
             raise VolumeError(f"{name}: clip_percentile must be in [0, 50), got "
                               f"{clip_percentile!r}")
-        lo, hi = (float(v) for v in np.percentile(vals, [p, 100.0 - p]))
+        lo, hi = _percentiles(vals, (p, 100.0 - p))
     else:
-        lo, hi = float(vals.min()), float(vals.max())
+        lo, hi = _reduce(vals, np.min), _reduce(vals, np.max)
         _warn_outliers(vals, lo, hi, name)
     if not hi > lo:
         how = "" if value_range is None and clip_percentile is None else " in the range"
         raise VolumeError(f"{name}: the volume is constant{how} (every value is {lo:g}); "
                           "nothing to render")
     return lo, hi
+
+
+def _percentiles(vals: np.ndarray, qs) -> tuple[float, ...]:
+    """``np.percentile(vals, qs)`` (linear), of integers of at most 16 bits from their
+    histogram (counted a slab at a time), of other values from a float64 copy."""
+    if vals.dtype.kind not in "ui" or vals.dtype.itemsize > 2:
+        return tuple(float(v) for v in np.percentile(vals.astype(np.float64), qs))
+    off = int(np.iinfo(vals.dtype).min)
+    counts = np.zeros(1 << (8 * vals.dtype.itemsize), np.int64)
+    for rows in _slabs(vals):
+        counts += np.bincount((vals[rows].astype(np.int64) - off).ravel(),
+                              minlength=counts.size)
+    cum = np.cumsum(counts)
+    out = []
+    for q in qs:
+        pos = q / 100.0 * (int(cum[-1]) - 1)
+        k = int(math.floor(pos))
+        # the k-th and (k+1)-th smallest (at q = 100 the weight of the latter is 0)
+        a, b = (int(np.searchsorted(cum, i, side="right")) + off for i in (k, k + 1))
+        out.append(float(a + (pos - k) * (b - a)))
+    return tuple(out)
 
 
 def _checked_range(value_range, name) -> tuple[float, float]:
@@ -277,13 +356,13 @@ def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8) -> tuple[float
       values: float, finite, any shape.
     """
     v = np.asarray(values)
-    lo, hi = float(v.min()), float(v.max())
+    lo, hi = _reduce(v, np.min), _reduce(v, np.max)
     for _ in range(rounds):
         span = hi - lo
         if not span > 0:
             break
-        top = float(np.max(v, where=v <= lo + span / gap, initial=lo))  # the rest's max?
-        bottom = float(np.min(v, where=v >= hi - span / gap, initial=hi))  # or its min?
+        top = _reduce(v, np.max, lambda x, t=lo + span / gap: x <= t, lo)  # the rest's max?
+        bottom = _reduce(v, np.min, lambda x, t=hi - span / gap: x >= t, hi)  # or its min?
         if top > lo and _apart(v, top, hi, above=True, spread=top - lo, gap=gap):
             hi = top
         elif bottom < hi and _apart(v, bottom, lo, above=False, spread=hi - bottom, gap=gap):
@@ -296,12 +375,13 @@ def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8) -> tuple[float
 def _apart(v, edge: float, end: float, *, above: bool, spread: float, gap: float) -> bool:
     """Do the values beyond ``edge`` (above it, or below) start more than ``gap`` times
     ``spread`` away from it, and are they one value (reaching ``end``) or few?"""
-    far = v > edge if above else v < edge
-    nearest = float(np.min(v, where=far, initial=end) if above else
-                    np.max(v, where=far, initial=end))
+    def far(x):
+        return x > edge if above else x < edge
+
+    nearest = _reduce(v, np.min if above else np.max, far, end)
     if not abs(nearest - edge) > gap * spread:
         return False
-    return nearest == end or np.count_nonzero(far) <= OUTLIER_SHARE * v.size
+    return nearest == end or _count(v, far) <= OUTLIER_SHARE * v.size
 
 
 def _warn_outliers(vals, lo, hi, name) -> None:
@@ -311,6 +391,7 @@ def _warn_outliers(vals, lo, hi, name) -> None:
     clo, chi = core_range(vals)
     if (clo, chi) == (lo, hi):
         return
+    vals = np.asarray(vals, np.float64)  # (a warning: a copy is fine)
     far = (vals < clo) | (vals > chi)
     shown = np.unique(vals[far])
     text = ", ".join(f"{x:.7g}" for x in shown[:3]) + (", ..." if shown.size > 3 else "")

@@ -11,7 +11,7 @@ from PIL import Image
 from pixorjax import cli, limits
 from pixorjax.cli import main
 
-TOOTH = "scene:tooth?resolution=24"
+TOOTH = "scene:tooth?resolution=16"  # its generation fits the fake 1 MB
 BIG_SEED = str(2**64)
 
 

@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 
+import pixorjax as pj
 from pixorjax import scenes
 from pixorjax.scenes import (
     DEFAULT_RESOLUTION,
@@ -304,3 +305,17 @@ def test_noise_rows_join_and_normalize():
     np.testing.assert_allclose(parts, full, rtol=0, atol=1e-6)
     assert abs(float(full.astype(np.float64).mean())) < 1e-5
     assert abs(float(full.astype(np.float64).std()) - 1.0) < 1e-5
+
+
+def test_save_scene_raw_writes_the_quantized_scene(tmp_path):
+    """The raw file a scene is written to slab by slab loads back as the scene's values
+    quantized to 16 bits (half a code at most), with the scene's shape."""
+    from pixorjax.scenes import save_scene_raw
+
+    path = save_scene_raw("vertebra", tmp_path, resolution=20, seed=1)
+    assert path.name == "scene_vertebra_20x20x20_uint16.raw"
+    loaded = pj.load_volume(path, value_range=(0, 65535))
+    want = _data("vertebra", 20, 1)
+    np.testing.assert_allclose(np.asarray(loaded.values), want, rtol=0, atol=0.5 / 65535 + 1e-7)
+    with pytest.raises(ValueError, match="dtype must be 'uint8' or 'uint16'"):
+        save_scene_raw("vertebra", tmp_path, resolution=20, dtype="float32")

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import jax
 import numpy as np
 import pytest
 
+import pixorjax as pj
+from pixorjax import volume as volume_mod
 from pixorjax.volume import VolumeError, volume_from_array
 
 
@@ -97,3 +100,79 @@ def test_bad_arrays(bad, match):
 def test_bad_spacing():
     with pytest.raises(VolumeError, match="spacing"):
         volume_from_array(np.random.default_rng(0).random((3, 3, 3)), spacing=(1, 0, 1))
+
+
+# --------------------------------------------------------------------------- bounded memory
+
+
+def _loaded(arr, **kw):
+    v = volume_from_array(arr, **kw)
+    return (np.asarray(v.data), None if v.lut is None else np.asarray(v.lut), v.value_range,
+            v.background, v.code_scale)
+
+
+@pytest.mark.parametrize("case", ["float_fill", "uint16_clip", "int16_outlier", "uint8"])
+def test_slab_by_slab_equals_whole(case, monkeypatch):
+    """Every pass of the loader (missing values, range, percentiles, outliers, codes,
+    normalization) read 2 rows at a time gives the whole array's volume, warnings too."""
+    rng = np.random.default_rng(4)
+    shape = (9, 7, 6)
+    if case == "float_fill":
+        arr = rng.normal(size=shape).astype(np.float32)
+        arr[3, 2, 1], arr[7, 0, 0] = np.finfo(np.float32).max, np.nan
+        kw = {}
+    elif case == "uint16_clip":
+        arr = rng.integers(0, 60000, size=shape).astype(np.uint16)
+        kw = {"clip_percentile": 2.5}
+    elif case == "int16_outlier":
+        arr = rng.integers(-50, 50, size=shape).astype(np.int16)
+        arr[4, 4, 4] = 30000
+        kw = {}
+    else:
+        arr = rng.integers(0, 256, size=shape).astype(np.uint8)
+        kw = {}
+    with warnings.catch_warnings(record=True) as whole_w:
+        warnings.simplefilter("always")
+        whole = _loaded(arr, **kw)
+    monkeypatch.setattr(volume_mod, "SLAB_VOXELS", 2 * 7 * 6)
+    with warnings.catch_warnings(record=True) as slab_w:
+        warnings.simplefilter("always")
+        slabs = _loaded(arr, **kw)
+    assert [str(w.message) for w in slab_w] == [str(w.message) for w in whole_w]
+    assert (case in ("float_fill", "int16_outlier")) == bool(whole_w)
+    for a, b in zip(slabs, whole, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.int8])
+def test_percentiles_from_the_histogram_are_numpys(dtype):
+    from pixorjax.volume import _percentiles
+
+    info = np.iinfo(dtype)
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 7, 1000):
+        vals = rng.integers(info.min, int(info.max) + 1, size=n).astype(dtype)
+        qs = (0.0, 0.5, 2.5, 37.0, 97.5, 100.0)
+        np.testing.assert_allclose(_percentiles(vals, qs), np.percentile(
+            vals.astype(np.float64), qs), rtol=0, atol=1e-9)
+
+
+def test_a_memory_mapped_byte_volume_is_never_copied_whole_on_the_host(tmp_path, monkeypatch):
+    """8-bit data whose range starts at 0 are the codes themselves: the loader reads the
+    memory map a slab at a time and makes no whole copy (float64, float32 or codes)."""
+    import tracemalloc
+
+    rng = np.random.default_rng(6)
+    arr = rng.integers(0, 256, size=(256, 128, 128)).astype(np.uint8)
+    arr[0, 0, 0] = 0
+    path = tmp_path / "v_128x128x256_uint8.raw"
+    arr.tofile(path)
+    monkeypatch.setattr(volume_mod, "SLAB_VOXELS", 4 * 128 * 128)
+    tracemalloc.start()
+    vol = pj.load_volume(path)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert vol.data.dtype == np.uint8
+    np.testing.assert_array_equal(np.asarray(vol.data), arr)
+    # the Otsu subsample (at most 127 a side) and one slab; a float64 copy: 8x arr.nbytes
+    assert peak < arr.nbytes, peak

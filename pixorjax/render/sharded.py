@@ -22,8 +22,6 @@ work is the single-device renderer's (:func:`pixorjax.renderer.march_rays`).
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,30 +31,14 @@ from jax.sharding import PartitionSpec as P
 
 from pixorjax import dvr as R
 from pixorjax.camera import Camera
+from pixorjax.render.mesh import AXIS, device_mesh
+from pixorjax.render.mesh import mesh_size as _axis_size
 from pixorjax.renderer import RenderConfig, march_rays
 from pixorjax.renderer import _ranges as ray_ranges_of
 from pixorjax.renderer import _sampler as sampler_of
 from pixorjax.renderer import _view_geometry as view_geometry
 from pixorjax.tf import TransferFunction
 from pixorjax.volume import Volume
-
-AXIS = "d"  # the mesh axis every function here shards over
-
-
-def device_mesh(devices=None, axis: str = AXIS) -> Mesh:
-    """A 1-D mesh over ``devices`` (default every device of every process), one axis
-    named ``axis``."""
-    devices = list(jax.devices() if devices is None else devices)
-    if not devices:
-        raise ValueError("devices: give at least one device")
-    return Mesh(np.array(devices), (axis,))
-
-
-def _axis_size(mesh: Mesh) -> int:
-    if mesh.axis_names != (AXIS,):
-        raise ValueError(f"mesh must be 1-D with axis {AXIS!r} (device_mesh()), got axes "
-                         f"{mesh.axis_names}")
-    return int(mesh.devices.size)
 
 
 def _interleave(x, d: int):
@@ -237,10 +219,3 @@ def make_bricked_render_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = 
         return out.reshape(camera.height, camera.width, 4)
 
     return jax.jit(fn)
-
-
-def slab_bytes(shape, dtype, devices: int) -> int:
-    """Bytes of the largest slab (plus its halo slice) one device holds for a volume of
-    ``shape`` (Z, Y, X) and ``dtype`` split over ``devices``."""
-    z, y, x = (int(n) for n in shape)
-    return (math.ceil(z / devices) + 1) * y * x * np.dtype(dtype).itemsize

@@ -2,6 +2,8 @@
 with ``XLA_FLAGS=--xla_force_host_platform_device_count=8`` (set before jax starts);
 skipped in a process with fewer devices."""
 
+from pathlib import Path
+
 import jax
 import pytest
 
@@ -13,6 +15,7 @@ def pytest_collection_modifyitems(config, items):
         return
     skip = pytest.mark.skip(reason=f"needs {DEVICES} devices (tests/test_multidevice.py "
                                    "runs these in a subprocess with simulated devices)")
+    here = Path(__file__).resolve().parent
     for item in items:
-        if "multidevice" in str(item.fspath):
+        if here in Path(str(item.fspath)).resolve().parents:
             item.add_marker(skip)
