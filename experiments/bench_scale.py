@@ -6,7 +6,8 @@ is set before jax starts:
 
 - **volume size**: ``scene:miranda`` (float32) at 128^3 .. 1024^3 on one device, rendered
   at 512x512: load and render time, peak RSS against the volume's bytes (target: peak <=
-  bytes + 2 GiB at 1024^3);
+  bytes + 2 GiB at 1024^3), and the largest as a 16-bit raw file (written once to
+  ``runs/scale/``, memory-mapped on load and kept as uint16 codes);
 - **devices**: the same 256^3 volume at 256x256 over 1, 2, 4 and 8 simulated devices,
   rays sharded and volume bricked, each image against the one-device image. On a 2-core
   CPU more devices share the same cores: this shows the overhead, not a speed-up.
@@ -35,14 +36,20 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
+RUNS = ROOT / "runs" / "scale"  # the large raw files (not committed)
 GIB = 1 << 30
 BUDGET = 2 * GIB  # the target: peak RSS <= the volume's bytes + 2 GiB
 
 
 def plan(quick: bool) -> list[dict]:
     sizes = (64, 128, 256) if quick else (128, 256, 512, 1024)
-    pts = [{"spec": f"scene:miranda?resolution={r}", "size": 256 if quick else 512,
-            "mode": "single", "devices": 1, "kind": "size"} for r in sizes]
+    image = 256 if quick else 512
+    pts = [{"spec": f"scene:miranda?resolution={r}", "size": image, "mode": "single",
+            "devices": 1, "kind": "size"} for r in sizes]
+    # the same scene as a user's file would be: 16-bit raw, memory-mapped, kept as codes
+    pts.append({"spec": str(RUNS / f"scene_miranda_{sizes[-1]}x{sizes[-1]}x{sizes[-1]}"
+                                   "_uint16.raw"), "size": image, "mode": "single",
+                "devices": 1, "kind": "file", "make": ("miranda", sizes[-1])})
     res = 128 if quick else 256
     for d in (1, 2, 4, 8):
         for mode in ("sharded", "bricked"):
@@ -52,6 +59,11 @@ def plan(quick: bool) -> list[dict]:
 
 
 def run_point(p: dict, timeout: int) -> dict:
+    if "make" in p and not Path(p["spec"]).is_file():  # written once, slab by slab
+        from pixorjax.scenes import save_scene_raw
+
+        name, res = p["make"]
+        save_scene_raw(name, RUNS, resolution=res, dtype="uint16")
     flags = os.environ.get("XLA_FLAGS", "")
     env = {**os.environ, "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count="
                                       f"{p['devices']}"}
@@ -78,6 +90,12 @@ def summary(points: list[dict]) -> dict:
                                          "render_s")})
         out["budget_bytes"] = big["volume_bytes"] + BUDGET
         out["peak_within_budget"] = big["peak_rss_bytes"] <= out["budget_bytes"]
+    side = max((max(p["volume_shape"]) for p in ok if p["mode"] == "single"), default=0)
+    out["targets"] = [{"volume": p["volume"], "dtype": p["volume_dtype"],
+                       "volume_bytes": p["volume_bytes"], "peak_rss_bytes": p["peak_rss_bytes"],
+                       "budget_bytes": p["volume_bytes"] + BUDGET, "render_s": p["render_s"],
+                       "met": p["peak_rss_bytes"] <= p["volume_bytes"] + BUDGET}
+                      for p in ok if p["mode"] == "single" and max(p["volume_shape"]) == side]
     return out
 
 
@@ -119,8 +137,8 @@ def report(path: Path) -> None:
             print(f"| {p['spec']} | {p['devices']} | {p['mode']} | {p['size']} | error: "
                   f"{p['error'].splitlines()[-1][:80]} |||||")
             continue
-        diff = p.get("max_abs_diff")
-        print(f"| {p['spec'].split(':')[1]} | {p['devices']} | {p['mode']} | {p['size']} | "
+        diff, name = p.get("max_abs_diff"), Path(p["spec"].split(":", 1)[-1]).name
+        print(f"| {name} | {p['devices']} | {p['mode']} | {p['size']} | "
               f"{p['load_s']:.1f} | {p['render_s']:.3f} | {p['peak_rss_bytes'] / 2**20:.0f} | "
               f"{p['volume_bytes'] / 2**20:.0f} | {'' if diff is None else f'{diff:.1e}'} |")
     print(json.dumps(rep["summary"], indent=1))

@@ -240,14 +240,16 @@ def occupancy(data, threshold, brick: int, dilation: int = 1, scale: float = 1.0
                                    (b, b, b), (b, b, b),
                                    [(0, g * b - n) for g, n in zip((gz, gy, gx), (nz, ny, nx),
                                                                    strict=True)])  # no grad
-    # include the shared face (voxel (b + 1) B) of the next brick
-    nxt = jnp.pad(blocks, ((0, 1), (0, 1), (0, 1)), mode="edge")
-    mx = blocks
+    # include the shared face (voxel (b + 1) B) of the next brick: an OR of the bricks'
+    # tests (x -> x * scale is monotone, so this is the test of their max), on bools, a
+    # quarter of a float32 grid's bytes
+    hit = blocks.astype(jnp.float32) * scale >= threshold
+    nxt = jnp.pad(hit, ((0, 1), (0, 1), (0, 1)), mode="edge")
+    occ = hit
     for dz in (0, 1):
         for dy in (0, 1):
             for dx in (0, 1):
-                mx = jnp.maximum(mx, nxt[dz:dz + gz, dy:dy + gy, dx:dx + gx])
-    occ = mx.astype(jnp.float32) * scale >= threshold
+                occ = occ | nxt[dz:dz + gz, dy:dy + gy, dx:dx + gx]
     # dilate by ``dilation`` bricks in every direction (separably, one axis at a time)
     d = dilation
     for axis, size in enumerate((gz, gy, gx)):

@@ -314,6 +314,6 @@ def kmeans(x, w, k: int, key, cfg: KMeansConfig = KMeansConfig(), mesh=None):
     xp = np.pad(np.asarray(x, np.float32), ((0, rows - n), (0, 0)))  # on the host: no
     wp = np.pad(np.asarray(w, np.float32), (0, rows - n))  # eager compile per shape
     kmax = bucket(k, max(K_BUCKET, cfg.seed_batch))  # a multiple of the seeding's rounds
-    lab, centers, inertia, iters = cached_kmeans_fn(kmax, cfg, mesh)(
-        xp, wp, jnp.int32(k), key)
+    fn = cached_kmeans_fn(kmax, cfg) if mesh is None else cached_kmeans_fn(kmax, cfg, mesh)
+    lab, centers, inertia, iters = fn(xp, wp, jnp.int32(k), key)
     return np.asarray(lab)[:n], np.asarray(centers)[:k], float(inertia), int(iters)

@@ -27,7 +27,9 @@ MAX_GROUPS = 1024  # colour groups of a palette
 MAX_SEED = 2**32 - 1  # JAX keys take seeds modulo 2**32 (and KMeans' random_state range)
 MIN_SSIM_SIDE = 7  # SSIM's 7x7 window
 
-VOLUME_VOXEL_BYTES = 24  # + the file's itemsize: float64 copy, float32 result, device copy
+VOLUME_VOXEL_BYTES = 8  # + the file's itemsize: the float32 result (or codes) and its
+# device copy; the loader reads the file a slab at a time (volume.SLAB_VOXELS voxels,
+# float64 work): one slab's more (check_volume_shape)
 SCENE_VOXEL_BYTES = 8  # a procedural scene: its float32 values and their device copy
 SCENE_SLAB_VOXEL_BYTES = 192  # + per voxel of one generated slab (tooth 183, others 32-85)
 RENDER_RAY_BYTES = 128  # rays, chords, sample ranges, RGBA and the PNG of one pixel
@@ -138,15 +140,16 @@ def sampling_bytes(rays: int, samples: int) -> int:
 
 
 def check_volume_shape(shape, itemsize: int, what: str, *,
-                       per_voxel: int = VOLUME_VOXEL_BYTES, extra: int = 0) -> None:
+                       per_voxel: int = VOLUME_VOXEL_BYTES, extra: int | None = None) -> None:
     """Refuse a volume grid of more than :data:`MAX_VOXELS` voxels, or one whose loading
-    (:func:`volume_bytes`, plus ``extra`` bytes) cannot fit in memory; ``what`` names
-    it."""
+    (:func:`volume_bytes`, plus ``extra`` bytes: default one loader slab's float64 work)
+    cannot fit in memory; ``what`` names it."""
     dims = " x ".join(str(int(s)) for s in shape)
     voxels = math.prod(int(s) for s in shape)
     if voxels > MAX_VOXELS:
         raise ValueError(f"{what}: a {dims} grid has {voxels} voxels, more than the "
                          f"{MAX_VOXELS} supported (int32 voxel indices)")
+    extra = min(voxels, 1 << 22) * 32 if extra is None else extra  # one loader slab
     check_memory(volume_bytes(shape, itemsize, per_voxel) + extra, f"{what}: a {dims} volume")
 
 

@@ -413,7 +413,7 @@ def _drop_extra_singletons(data: np.ndarray, spacing: list[float]):
 
 def _finish(array: np.ndarray, spacing, path: Path, **normalize) -> Volume:
     """Native byte order, then normalize/check via :func:`volume_from_array`."""
-    array = np.asarray(array)
+    array = array if isinstance(array, np.ndarray) else np.asarray(array)  # memmaps stay
     if array.dtype.byteorder not in ("=", "|"):
         array = array.astype(array.dtype.newbyteorder("="))
     return volume_from_array(array, spacing=tuple(spacing), name=str(path), **normalize)

@@ -29,13 +29,11 @@ import math
 from collections.abc import Callable
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
 from pixorjax import limits
-from pixorjax.volume import Volume
+from pixorjax.volume import Volume, device_rows
 
 SCENE_NAMES = ("tooth", "vertebra", "miranda", "richtmyer", "marschner_lobb")
 DEFAULT_SCENE = "tooth"
@@ -107,7 +105,8 @@ def make_scene(name: str, resolution: int | None = None, seed: int = 0) -> Volum
     """
     build, shape = _scene(name, resolution, seed, per_voxel=limits.SCENE_VOXEL_BYTES)
     edges = _PALETTES[_check_name(name)]
-    return Volume(data=_assemble(_slabs(build, shape), shape), name=f"scene:{name}",
+    return Volume(data=device_rows(_slabs(build, shape), shape, np.float32),
+                  name=f"scene:{name}",
                   value_range=build.value_range, dtype="float32", background=edges[0],
                   palette_edges=edges)
 
@@ -352,25 +351,6 @@ def _slabs(build: _Build, shape):
             raw = build.after_blur(raw).astype(np.float32)
         work = raw[z0 - a:z1 - a].astype(np.float64)
         yield z0, np.clip((work - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
-
-
-@functools.partial(jax.jit, donate_argnums=0)
-def _put_rows(buf, rows, z0):
-    """``buf`` with ``rows`` written from row ``z0``, in place (the buffer is donated)."""
-    return jax.lax.dynamic_update_slice(buf, rows, (z0, 0, 0))
-
-
-def _assemble(slabs, shape) -> jax.Array:
-    """float32 jax [Z, Y, X] from (z0, rows) slabs: one slab is moved to the device as
-    is; more are written one by one into a device buffer, so the volume is never held
-    twice (a host copy and a device copy)."""
-    first = next(slabs)
-    if first[1].shape[0] == shape[0]:
-        return jnp.asarray(first[1])
-    buf = _put_rows(jnp.zeros(shape, jnp.float32), first[1], 0)
-    for z0, rows in slabs:
-        buf = _put_rows(buf, rows, z0)
-    return buf
 
 
 def save_scene_raw(name: str, directory, *, resolution: int | None = None, seed: int = 0,

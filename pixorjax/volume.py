@@ -10,9 +10,12 @@ Conventions (used by every module):
 
 from __future__ import annotations
 
+import functools
 import math
+import mmap
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -158,15 +161,14 @@ def volume_from_array(
         sub = tuple(slice(None, None, k) for k in step)
         background = default_background(_normalized(arr[sub], lo, hi,
                                                     None if valid is None else valid[sub]))
+        _release(arr, slice(None))
     if palette_edges is not None:
         palette_edges = tuple(float(e) for e in palette_edges)
     codes = _compact_codes(arr, lo, hi) if compact else None
-    if codes is None:  # float32 values, normalized a slab at a time into the result
-        norm = np.empty(arr.shape, np.float32)
-        for rows in _slabs(arr):
-            norm[rows] = _normalized(arr[rows], lo, hi, None if valid is None else valid[rows])
-        stored = {"data": jnp.asarray(norm)}
-        del norm
+    if codes is None:  # float32 values, normalized a slab at a time on the device
+        stored = {"data": device_rows(
+            ((rows.start, _normalized(arr[rows], lo, hi, None if valid is None else valid[rows]))
+             for rows in _slabs(arr)), arr.shape, np.float32)}
     else:
         stored = dict(zip(("data", "lut", "code_scale"), codes, strict=True))
     return Volume(**stored, spacing=spacing,
@@ -178,10 +180,51 @@ SLAB_VOXELS = 1 << 22  # voxels per slab of the passes over a volume (float64 wo
 
 
 def _slabs(arr: np.ndarray):
-    """Slices of the first axis of about SLAB_VOXELS voxels each, covering ``arr``."""
+    """Slices of the first axis of about SLAB_VOXELS voxels each, covering ``arr``, in
+    order; a memory-mapped file's pages of each slab are released once the loop moves on
+    (:func:`_release`), so a pass over a large file does not keep it resident."""
     n = int(arr.shape[0])
     step = max(1, SLAB_VOXELS // max(1, math.prod(int(k) for k in arr.shape[1:])))
-    return [slice(z, min(n, z + step)) for z in range(0, n, step)]
+    for z in range(0, n, step):
+        rows = slice(z, min(n, z + step))
+        yield rows
+        _release(arr, rows)
+
+
+def _release(arr, rows: slice) -> None:
+    """Drop the resident pages of rows ``rows`` of a C-ordered memory map (they are read
+    again from the page cache when needed); nothing for other arrays."""
+    mm = getattr(arr, "_mmap", None)
+    if mm is None or not arr.flags["C_CONTIGUOUS"] or not hasattr(mmap, "MADV_DONTNEED"):
+        return
+    row = arr.strides[0]
+    start, stop, _ = rows.indices(arr.shape[0])
+    at = arr.ctypes.data - np.frombuffer(mm, np.uint8).ctypes.data  # in the mapping
+    first = at + start * row
+    lo = first - first % mmap.PAGESIZE
+    length = at + stop * row - lo
+    if length > 0:
+        mm.madvise(mmap.MADV_DONTNEED, lo, min(length, len(mm) - lo))
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _put_rows(buf, rows, z0):
+    """``buf`` with ``rows`` written from row ``z0``, in place (the buffer is donated)."""
+    return jax.lax.dynamic_update_slice(buf, rows, (z0, 0, 0))
+
+
+def device_rows(slabs, shape, dtype) -> jax.Array:
+    """A [Z, Y, X] ``dtype`` array on the device from (z0, host rows) slabs in order: one
+    slab covering everything is moved as is; more are written one by one into a device
+    buffer, so the array is never held twice (a host copy and a device copy)."""
+    it = iter(slabs)
+    z0, first = next(it)
+    if first.shape[0] == shape[0]:
+        return jnp.asarray(first)
+    buf = _put_rows(jnp.zeros(shape, dtype), first, z0)
+    for z0, rows in it:
+        buf = _put_rows(buf, rows, z0)
+    return buf
 
 
 def _normalized(raw: np.ndarray, lo: float, hi: float, valid) -> np.ndarray:
@@ -204,7 +247,8 @@ def _compact_codes(arr: np.ndarray, lo: float, hi: float):
     span up to 65,535, checked exhaustively): one rounding, the same in numpy and in
     XLA, so a sample on a plateau of code c is exactly ``lut[c]``. (This differs from the
     float32 volume's ``(value - lo) / (hi - lo)`` by at most an ulp.) The codes are made
-    a slab at a time; data already in the codes' dtype with lo = 0 are the codes."""
+    a slab at a time and written to the device slab by slab (:func:`device_rows`); data
+    already in the codes' dtype with lo = 0 are the codes."""
     if arr.dtype.kind not in "ui" or arr.size == 0 or not (
             float(lo).is_integer() and float(hi).is_integer()):
         return None
@@ -212,15 +256,13 @@ def _compact_codes(arr: np.ndarray, lo: float, hi: float):
     if _reduce(arr, np.min) < lo or _reduce(arr, np.max) > hi or hi - lo > 65535:
         return None  # clipped by the range (not linear) or too many codes
     dtype = np.uint8 if hi - lo <= 255 else np.uint16
-    if lo == 0 and arr.dtype == dtype:
-        codes = arr
-    else:
-        codes = np.empty(arr.shape, dtype)
-        for rows in _slabs(arr):
-            codes[rows] = (arr[rows].astype(np.int64) - lo).astype(dtype)
+    same = lo == 0 and arr.dtype == dtype  # the data are the codes
+    codes = device_rows(((rows.start, np.asarray(arr[rows]) if same else
+                          (arr[rows].astype(np.int64) - lo).astype(dtype))
+                         for rows in _slabs(arr)), arr.shape, dtype)
     scale = np.float32(1.0 / (hi - lo))  # (hi - lo) * scale <= 1 for every span here
     lut = np.arange(hi - lo + 1, dtype=np.float32) * scale
-    return jnp.asarray(codes), jnp.asarray(lut), float(scale)
+    return codes, jnp.asarray(lut), float(scale)
 
 
 def _reduce(arr: np.ndarray, fn, where=None, initial=None) -> float:
@@ -355,7 +397,7 @@ def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8) -> tuple[float
     Args:
       values: float, finite, any shape.
     """
-    v = np.asarray(values)
+    v = values if isinstance(values, np.ndarray) else np.asarray(values)  # a memmap stays
     lo, hi = _reduce(v, np.min), _reduce(v, np.max)
     for _ in range(rounds):
         span = hi - lo

@@ -115,3 +115,30 @@ def test_rerender_parts_writes_every_part_and_its_report(tmp_path, capsys):
     capsys.readouterr()
     rerender_parts.main(["--report", str(tmp_path / "rerender_parts_24.json")])
     assert "| scene:tooth | 24 |" in capsys.readouterr().out
+
+
+def test_bench_scale_writes_the_summary_the_issue_asks_for(tmp_path, monkeypatch, capsys):
+    """Two tiny points, each in its own process (one device; the rays sharded over 2
+    simulated devices): the JSON's summary keys, the sharded image against one device,
+    the chart, and --report."""
+    import json
+
+    import bench_scale
+
+    pts = [{"spec": "scene:tooth?resolution=16", "size": 16, "mode": "single", "devices": 1,
+            "kind": "size"},
+           {"spec": "scene:tooth?resolution=16", "size": 16, "mode": "bricked", "devices": 2,
+            "kind": "devices"}]
+    monkeypatch.setattr(bench_scale, "plan", lambda quick: pts)
+    out = tmp_path / "scale.json"
+    bench_scale.main(["--out", str(out)])
+    rep = json.loads(out.read_text())
+    assert [p.get("error") for p in rep["points"]] == [None, None]
+    s = rep["summary"]
+    assert s["devices"] == [1, 2] and s["volume_shape"] == [16, 12, 12]
+    assert s["sharded_max_abs_diff"] < 1e-5 and s["peak_within_budget"]
+    assert s["peak_rss_bytes"] >= rep["points"][0]["peak_rss_load_bytes"] > 0
+    assert out.with_suffix(".png").is_file()
+    capsys.readouterr()
+    bench_scale.main(["--report", str(out)])
+    assert "| tooth?resolution=16 | 2 | bricked | 16 |" in capsys.readouterr().out

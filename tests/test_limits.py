@@ -123,8 +123,10 @@ def test_file_too_large_refused_before_reading(tmp_path, monkeypatch, kind):
     monkeypatch.setattr(limits, "UNCHECKED_BYTES", 0)
     monkeypatch.setattr(limits, "available_bytes", lambda device=False: 1000)
     monkeypatch.setattr(np, "fromfile", None)  # reading would now fail: it must not start
+    monkeypatch.setattr(np, "memmap", None)
+    # 40^3 x (8 + 4 bytes) + one loader slab of 40^3 x 32 bytes
     with pytest.raises(ValueError, match=rf"{path}: a 40 x 40 x 40 volume needs about "
-                                         r"1.79 MB of memory, more than the 1 kB"):
+                                         r"2.82 MB of memory, more than the 1 kB"):
         load_volume(path)
 
 

@@ -168,6 +168,7 @@ def test_a_memory_mapped_byte_volume_is_never_copied_whole_on_the_host(tmp_path,
     path = tmp_path / "v_128x128x256_uint8.raw"
     arr.tofile(path)
     monkeypatch.setattr(volume_mod, "SLAB_VOXELS", 4 * 128 * 128)
+    pj.load_volume(path)  # compiles the slab writes first (compiling allocates in Python)
     tracemalloc.start()
     vol = pj.load_volume(path)
     peak = tracemalloc.get_traced_memory()[1]
@@ -176,3 +177,24 @@ def test_a_memory_mapped_byte_volume_is_never_copied_whole_on_the_host(tmp_path,
     np.testing.assert_array_equal(np.asarray(vol.data), arr)
     # the Otsu subsample (at most 127 a side) and one slab; a float64 copy: 8x arr.nbytes
     assert peak < arr.nbytes, peak
+
+
+def test_release_drops_pages_of_any_rows_and_the_data_stay(tmp_path):
+    """Releasing the pages of any rows of a memory map with a header offset (an .npy)
+    never fails (page-aligned ranges) and the values read back the same."""
+    from pixorjax.volume import _release
+
+    arr = np.arange(37 * 5 * 7, dtype=np.uint16).reshape(37, 5, 7)
+    np.save(tmp_path / "a.npy", arr)
+    mm = np.load(tmp_path / "a.npy", mmap_mode="r")
+    assert mm.offset > 0
+    for rows in (slice(0, 1), slice(3, 17), slice(36, 37), slice(None)):
+        _release(mm, rows)
+        np.testing.assert_array_equal(mm[rows], arr[rows])
+    _release(arr, slice(None))  # not a memory map: nothing to do
+    big = np.arange(3 * 64 * 1024, dtype=np.uint8).reshape(3, 64, 1024)  # past one page
+    big.tofile(tmp_path / "b.raw")
+    far = np.memmap(tmp_path / "b.raw", np.uint8, "r", offset=70000, shape=(2, 32, 1024))
+    for rows in (slice(0, 1), slice(1, 2)):
+        _release(far, rows)
+    np.testing.assert_array_equal(far, big.reshape(-1)[70000:70000 + far.size].reshape(far.shape))
