@@ -378,37 +378,44 @@ def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
     """
 
     def fn(fg: ForegroundSamples, tf: TransferFunction):
-        width = fg.values.shape[-1]
-        pad = (-width) % cfg.block + cfg.block  # room for a last dynamic slice
-        vals = jnp.pad(fg.values, ((0, 0), (0, pad)), constant_values=R.PAD)
-
-        def one(xs):
-            v, length = xs
-            c = v.shape[0]
-            init = (jnp.int32(0), jnp.zeros((c, 3), jnp.float32), jnp.ones((c,), jnp.float32))
-            end = jnp.max(length)
-
-            def cond(state):
-                j0, _, trans = state
-                go = j0 < end
-                if cfg.early_stop > 0:
-                    go = go & jnp.any((trans >= cfg.early_stop) & (j0 < length))
-                return go
-
-            def body(state):
-                j0, rgb, trans = state
-                vb = jax.lax.dynamic_slice_in_dim(v, j0, cfg.block, axis=1)
-                ids, alpha = classify(vb, tf, cfg.step)
-                rgb, trans = R.composite_block(rgb, trans, ids, alpha, tf.colors, cfg.early_stop)
-                return j0 + cfg.block, rgb, trans
-
-            _, rgb, trans = jax.lax.while_loop(cond, body, init)
-            return jnp.concatenate([rgb, (1.0 - trans)[:, None]], axis=-1)
-
-        rgba = map_chunks(one, (vals, fg.length), cfg.chunk, (R.PAD, 0))
+        rgba = recomposite_rows(fg.values, fg.length, tf, cfg)
         return jnp.zeros((fg.num_rays, 4), jnp.float32).at[fg.index].set(rgba)
 
     return jax.jit(fn)
+
+
+def recomposite_rows(values, length, tf: TransferFunction, cfg: RenderConfig):
+    """float32, premultiplied RGBA of each row of cached samples (``values`` [F, L],
+    ``length`` int32 [F], rows sorted by length), [F, 4]: Eq. 1 in chunks, each chunk
+    stopping at its longest ray (or once every ray terminated with early_stop)."""
+    width = values.shape[-1]
+    pad = (-width) % cfg.block + cfg.block  # room for a last dynamic slice
+    vals = jnp.pad(values, ((0, 0), (0, pad)), constant_values=R.PAD)
+
+    def one(xs):
+        v, length = xs
+        c = v.shape[0]
+        init = (jnp.int32(0), jnp.zeros((c, 3), jnp.float32), jnp.ones((c,), jnp.float32))
+        end = jnp.max(length)
+
+        def cond(state):
+            j0, _, trans = state
+            go = j0 < end
+            if cfg.early_stop > 0:
+                go = go & jnp.any((trans >= cfg.early_stop) & (j0 < length))
+            return go
+
+        def body(state):
+            j0, rgb, trans = state
+            vb = jax.lax.dynamic_slice_in_dim(v, j0, cfg.block, axis=1)
+            ids, alpha = classify(vb, tf, cfg.step)
+            rgb, trans = R.composite_block(rgb, trans, ids, alpha, tf.colors, cfg.early_stop)
+            return j0 + cfg.block, rgb, trans
+
+        _, rgb, trans = jax.lax.while_loop(cond, body, init)
+        return jnp.concatenate([rgb, (1.0 - trans)[:, None]], axis=-1)
+
+    return map_chunks(one, (vals, length), cfg.chunk, (R.PAD, 0))
 
 
 def make_contributions_fn(cfg: RenderConfig = RenderConfig()):

@@ -33,7 +33,14 @@ from pixorjax import dvr as R
 from pixorjax.camera import Camera
 from pixorjax.render.mesh import AXIS, device_mesh
 from pixorjax.render.mesh import mesh_size as _axis_size
-from pixorjax.renderer import RenderConfig, march_rays
+from pixorjax.renderer import (
+    ForegroundSamples,
+    RenderConfig,
+    ViewSamples,
+    map_chunks,
+    march_rays,
+    recomposite_rows,
+)
 from pixorjax.renderer import _ranges as ray_ranges_of
 from pixorjax.renderer import _sampler as sampler_of
 from pixorjax.renderer import _view_geometry as view_geometry
@@ -77,6 +84,74 @@ def make_sharded_render_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = 
         out = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(AXIS), P(AXIS), P(AXIS), P()),
                             out_specs=P(), check_vma=False)(volume, *rows, tf)
         return _deinterleave(out, d)[:r].reshape(camera.height, camera.width, 4)
+
+    return jax.jit(fn)
+
+
+def _pad_rows(x, rows: int, value=0):
+    return jnp.pad(x, ((0, rows - x.shape[0]),) + ((0, 0),) * (x.ndim - 1),
+                   constant_values=value)
+
+
+def make_sharded_sample_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = None):
+    """The sampling pass with the rays sharded over ``mesh`` (the volume replicated):
+    ``fn(volume, camera, edges) -> ViewSamples``, jitted; its ``values`` stay split over
+    the devices by rows (contiguous blocks of the image's rows, no gather), the same
+    values as :func:`pixorjax.renderer.make_sample_fn`'s."""
+    cfg = RenderConfig() if cfg is None else cfg
+    mesh = device_mesh() if mesh is None else mesh
+    d = _axis_size(mesh)
+
+    def local(volume, start, delta, n_valid, edges):
+        geom = R.RayGeometry(start=start, delta=delta, n_valid=n_valid)
+        n_max = volume.max_samples(cfg.step)
+        first, last = ray_ranges_of(volume, edges[0], geom, n_max, cfg)
+        sampler = sampler_of(volume)
+
+        def one(xs):
+            g = R.RayGeometry(start=xs[0], delta=xs[1], n_valid=xs[2])
+            return R.collect_samples(sampler, g, n_max, block=cfg.block, first=xs[3],
+                                     last=xs[4])
+
+        return map_chunks(one, (start, delta, n_valid, first, last), max(1, cfg.chunk // 4),
+                          (0.0, 0.0, 0, 0, 0))
+
+    def fn(volume: Volume, camera: Camera, edges):
+        rays, geom, _ = view_geometry(volume, camera, cfg)
+        r = geom.n_valid.shape[0]
+        rows = [_pad_rows(x, r + (-r) % d) for x in (geom.start, geom.delta, geom.n_valid)]
+        values = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(AXIS), P(AXIS), P(AXIS), P()),
+                               out_specs=P(AXIS), check_vma=False)(volume, *rows, edges)
+        return ViewSamples(values=values[:r], hit=rays.hit, width=camera.width,
+                           height=camera.height)
+
+    return jax.jit(fn)
+
+
+def make_sharded_recomposite_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = None):
+    """The exact re-render from cached samples with the foreground rays split over
+    ``mesh`` (row i on device i mod D, so every device gets short and long rays):
+    ``fn(fg, tf) -> float32 RGBA [R, 4]``, jitted, on every device (each device
+    scatters its rays into the image, then one ``psum``); the same image as
+    :func:`pixorjax.renderer.make_recomposite_fn`'s."""
+    cfg = RenderConfig() if cfg is None else cfg
+    mesh = device_mesh() if mesh is None else mesh
+    d = _axis_size(mesh)
+
+    def fn(fg: ForegroundSamples, tf: TransferFunction):
+        f = fg.values.shape[0]
+        rows = f + (-f) % d  # padding rows: no samples, an index past the image (dropped)
+        parts = (_pad_rows(fg.values, rows, R.PAD), _pad_rows(fg.length, rows),
+                 _pad_rows(fg.index, rows, fg.num_rays))
+
+        def local(values, length, index, tf):
+            rgba = recomposite_rows(values, length, tf, cfg)
+            img = jnp.zeros((fg.num_rays, 4), jnp.float32).at[index].set(rgba, mode="drop")
+            return jax.lax.psum(img, AXIS)
+
+        return jax.shard_map(local, mesh=mesh, in_specs=(P(AXIS), P(AXIS), P(AXIS), P()),
+                             out_specs=P(), check_vma=False)(
+            *(_interleave(x, d) for x in parts), tf)
 
     return jax.jit(fn)
 

@@ -106,3 +106,25 @@ def test_mesh_must_be_the_one_axis():
     mesh = jax.make_mesh((2, 4), ("a", "b"))
     with pytest.raises(ValueError, match="mesh must be 1-D"):
         make_sharded_render_fn(mesh=mesh)
+
+
+@pytest.mark.parametrize("devices", [3, 8])
+def test_sharded_sampling_pass_and_recomposite_equal_one_device(scene, devices):
+    """The sampling pass with its rays split over the devices gives the one-device
+    samples (kept split by rows), and the recomposite from them the one-device image."""
+    from pixorjax.render import make_sharded_recomposite_fn, make_sharded_sample_fn
+    from pixorjax.renderer import foreground, make_recomposite_fn, make_sample_fn
+
+    vol, tf = scene
+    mesh = device_mesh(jax.devices()[:devices])
+    cam = _cam(200.0, -60.0)
+    ref = make_sample_fn()(vol, cam, tf.edges)
+    got = make_sharded_sample_fn(mesh=mesh)(vol, cam, tf.edges)
+    assert len(got.values.sharding.device_set) == devices
+    np.testing.assert_allclose(np.asarray(got.values), np.asarray(ref.values), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(got.hit), np.asarray(ref.hit))
+    fg = foreground(ref, tf.edges)
+    want = np.asarray(make_recomposite_fn()(fg, tf))
+    out = make_sharded_recomposite_fn(mesh=mesh)(fg, tf)
+    assert out.sharding.is_fully_replicated and want[:, 3].max() > 0.3
+    np.testing.assert_allclose(np.asarray(out), want, rtol=0, atol=TOL)
