@@ -309,7 +309,8 @@ def read_nifti(path: Path) -> tuple[np.ndarray, tuple[float, ...]]:
         zooms = [float(z) for z in img.header.get_zooms()]
     except Exception as exc:  # EOFError, OSError, ValueError (short data)...
         raise VolumeError(f"{path}: cannot read NIfTI file: {exc}") from exc
-    data = np.asarray(data)
+    # nibabel memory-maps an uncompressed, unscaled file: keep the map (read by slabs)
+    data = data if isinstance(data, np.ndarray) else np.asarray(data)
     while data.ndim > 3 and data.shape[-1] == 1:
         data = data[..., 0]
     if data.ndim > 3:
