@@ -5,6 +5,7 @@ from pixorjax.render.mesh import device_mesh, replicate, shard_rows
 from pixorjax.render.sharded import (
     BrickedVolume,
     make_bricked_render_fn,
+    make_sharded_contributions_fn,
     make_sharded_recomposite_fn,
     make_sharded_render_fn,
     make_sharded_sample_fn,
@@ -12,5 +13,6 @@ from pixorjax.render.sharded import (
 )
 
 __all__ = ["BrickedVolume", "device_mesh", "make_bricked_render_fn",
-           "make_sharded_recomposite_fn", "make_sharded_render_fn", "make_sharded_sample_fn",
+           "make_sharded_contributions_fn", "make_sharded_recomposite_fn",
+           "make_sharded_render_fn", "make_sharded_sample_fn",
            "replicate", "shard_rows", "shard_volume"]

@@ -37,6 +37,7 @@ from pixorjax.renderer import (
     ForegroundSamples,
     RenderConfig,
     ViewSamples,
+    make_contributions_fn,
     map_chunks,
     march_rays,
     recomposite_rows,
@@ -124,6 +125,24 @@ def make_sharded_sample_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = 
                                out_specs=P(AXIS), check_vma=False)(volume, *rows, edges)
         return ViewSamples(values=values[:r], hit=rays.hit, width=camera.width,
                            height=camera.height)
+
+    return jax.jit(fn)
+
+
+def make_sharded_contributions_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = None):
+    """Eq. 2's terms from cached samples with the rays split over ``mesh``:
+    ``fn(values [R, n], tf) -> (contrib [R, m], trans [R], counts [R, m])``, jitted, each
+    split over the devices by rows like ``values`` (contiguous blocks); the one-device
+    :func:`pixorjax.renderer.make_contributions_fn`'s terms."""
+    mesh = device_mesh() if mesh is None else mesh
+    d = _axis_size(mesh)
+    inner = make_contributions_fn(RenderConfig() if cfg is None else cfg)
+
+    def fn(values, tf: TransferFunction):
+        r = values.shape[0]
+        out = jax.shard_map(inner, mesh=mesh, in_specs=(P(AXIS), P()), out_specs=P(AXIS),
+                            check_vma=False)(_pad_rows(values, r + (-r) % d, R.PAD), tf)
+        return tuple(x[:r] for x in out)
 
     return jax.jit(fn)
 

@@ -111,7 +111,8 @@ def test_mesh_must_be_the_one_axis():
 @pytest.mark.parametrize("devices", [3, 8])
 def test_sharded_sampling_pass_and_recomposite_equal_one_device(scene, devices):
     """The sampling pass with its rays split over the devices gives the one-device
-    samples (kept split by rows), and the recomposite from them the one-device image."""
+    samples (kept split by rows), Eq. 2's terms from them the one-device terms, and the
+    recomposite the one-device image."""
     from pixorjax.render import make_sharded_recomposite_fn, make_sharded_sample_fn
     from pixorjax.renderer import foreground, make_recomposite_fn, make_sample_fn
 
@@ -123,6 +124,13 @@ def test_sharded_sampling_pass_and_recomposite_equal_one_device(scene, devices):
     assert len(got.values.sharding.device_set) == devices
     np.testing.assert_allclose(np.asarray(got.values), np.asarray(ref.values), rtol=0, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(got.hit), np.asarray(ref.hit))
+    from pixorjax.render import make_sharded_contributions_fn
+    from pixorjax.renderer import make_contributions_fn
+
+    terms = make_sharded_contributions_fn(mesh=mesh)(got.values, tf)
+    for a, b in zip(terms, make_contributions_fn()(ref.values, tf), strict=True):
+        assert len(a.sharding.device_set) == devices
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
     fg = foreground(ref, tf.edges)
     want = np.asarray(make_recomposite_fn()(fg, tf))
     out = make_sharded_recomposite_fn(mesh=mesh)(fg, tf)
