@@ -69,19 +69,15 @@ def make_sharded_render_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = 
     d = _axis_size(mesh)
 
     def local(volume, start, delta, n_valid, tf):
-        geom = R.RayGeometry(start=start, delta=delta, n_valid=n_valid)
-        n_max = volume.max_samples(cfg.step)
-        first, last = ray_ranges_of(volume, tf.edges[0], geom, n_max, cfg)
+        geom, n_max, first, last = _local_rays(volume, start, delta, n_valid, tf.edges[0], cfg)
         rgba = march_rays(sampler_of(volume), geom, first, last, tf, n_max, cfg)
         return jax.lax.all_gather(rgba, AXIS, tiled=True)  # every device: every ray
 
     def fn(volume: Volume, camera: Camera, tf: TransferFunction):
         _, geom, _ = view_geometry(volume, camera, cfg)
         r = geom.n_valid.shape[0]
-        pad = (-r) % d  # padding rays have no samples
-        rows = [jnp.pad(x, ((0, pad),) + ((0, 0),) * (x.ndim - 1))
+        rows = [_interleave(_pad_rows(x, r + (-r) % d), d)  # padding rays: no samples
                 for x in (geom.start, geom.delta, geom.n_valid)]
-        rows = [_interleave(x, d) for x in rows]
         out = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(AXIS), P(AXIS), P(AXIS), P()),
                             out_specs=P(), check_vma=False)(volume, *rows, tf)
         return _deinterleave(out, d)[:r].reshape(camera.height, camera.width, 4)
@@ -94,6 +90,15 @@ def _pad_rows(x, rows: int, value=0):
                    constant_values=value)
 
 
+def _local_rays(volume, start, delta, n_valid, threshold, cfg: RenderConfig):
+    """(geometry, n, first, last) of a device's rays: their sample ranges that skip the
+    empty space (the grid built on this device)."""
+    geom = R.RayGeometry(start=start, delta=delta, n_valid=n_valid)
+    n_max = volume.max_samples(cfg.step)
+    first, last = ray_ranges_of(volume, threshold, geom, n_max, cfg)
+    return geom, n_max, first, last
+
+
 def make_sharded_sample_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = None):
     """The sampling pass with the rays sharded over ``mesh`` (the volume replicated):
     ``fn(volume, camera, edges) -> ViewSamples``, jitted; its ``values`` stay split over
@@ -104,9 +109,7 @@ def make_sharded_sample_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = 
     d = _axis_size(mesh)
 
     def local(volume, start, delta, n_valid, edges):
-        geom = R.RayGeometry(start=start, delta=delta, n_valid=n_valid)
-        n_max = volume.max_samples(cfg.step)
-        first, last = ray_ranges_of(volume, edges[0], geom, n_max, cfg)
+        _, n_max, first, last = _local_rays(volume, start, delta, n_valid, edges[0], cfg)
         sampler = sampler_of(volume)
 
         def one(xs):
