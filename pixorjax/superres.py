@@ -45,6 +45,7 @@ from flax import nnx, struct
 
 from pixorjax.camera import Camera, generate_rays
 from pixorjax.cluster import ClusterRenderConfig, ray_alpha
+from pixorjax.learn.sr_pairs import masked_loss, pair_images
 from pixorjax.renderer import (
     ForegroundSamples,
     RenderConfig,
@@ -374,8 +375,13 @@ class SRTrainConfig:
       lr: Adam learning rate.
       loss: "l1" (EnhanceNet's pixel loss family; robust on large empty backgrounds) or
         "l2".
+      background_weight: weight of a pixel whose target is empty in the loss (1: the
+        plain mean; :func:`pixorjax.learn.sr_pairs.masked_loss`).
       views: random views of the training images.
-      tfs_per_view: random TFs per view (images = views * tfs_per_view).
+      tfs_per_view: random TFs per view (images = views * tfs_per_view * colors_per_tf).
+      colors_per_tf: colourings of each TF (1: one exact DVR per image; more: each view
+        sampled once and every image made from its cached samples,
+        :func:`pixorjax.learn.sr_pairs.pair_images`).
       size: image side of the full-res training images.
       distance: camera distance.
       step: sample spacing in voxel units of the exact renders.
@@ -389,8 +395,10 @@ class SRTrainConfig:
     patch: int | None = 32
     lr: float = 1e-3
     loss: str = "l1"
+    background_weight: float = 1.0
     views: int = 16
     tfs_per_view: int = 2
+    colors_per_tf: int = 1
     size: int = 256
     distance: float = 3.5
     step: float = 1.0
@@ -398,7 +406,8 @@ class SRTrainConfig:
     log_every: int = 50
 
     def __post_init__(self):
-        for name in ("steps", "batch", "views", "tfs_per_view", "size", "log_every"):
+        for name in ("steps", "batch", "views", "tfs_per_view", "colors_per_tf", "size",
+                     "log_every"):
             v = getattr(self, name)
             if not _is_int(v) or v < 1:
                 raise ValueError(f"SRTrainConfig.{name} must be a positive integer, got {v!r}")
@@ -406,6 +415,9 @@ class SRTrainConfig:
             raise ValueError(f"SRTrainConfig.patch must be None or >= 1, got {self.patch!r}")
         if not self.lr > 0:
             raise ValueError(f"SRTrainConfig.lr must be > 0, got {self.lr}")
+        if not 0 <= self.background_weight <= 1:
+            raise ValueError("SRTrainConfig.background_weight must be in [0, 1], got "
+                             f"{self.background_weight!r}")
         if self.loss not in LOSSES:
             raise ValueError(f"SRTrainConfig.loss must be one of {LOSSES}, got {self.loss!r}")
         if self.max_time_s is not None and not self.max_time_s > 0:
@@ -440,8 +452,12 @@ def render_training_images(volume, palette: Palette, cfg: SRTrainConfig, *, prog
     ``progress``: optional ``progress(done, total)`` after each image.
     """
     k_views, k_tfs, _, _ = _keys(cfg.seed)
-    render = cached_fn(make_render_fn, RenderConfig(step=cfg.step))
     views = random_views(k_views, cfg.views)
+    if cfg.colors_per_tf > 1:  # cached samples: one sampling pass a view
+        return pair_images(volume, palette, views, cfg.tfs_per_view, k_tfs, size=cfg.size,
+                           colors_per_tf=cfg.colors_per_tf, distance=cfg.distance,
+                           step=cfg.step, progress=progress)
+    render = cached_fn(make_render_fn, RenderConfig(step=cfg.step))
     tf_keys = jax.random.split(k_tfs, cfg.views * cfg.tfs_per_view)
     out, total = [], cfg.views * cfg.tfs_per_view
     for v, (az, el) in enumerate(views):
@@ -458,7 +474,8 @@ def _split(model):
     return nnx.split(model, nnx.Param, ...)
 
 
-def make_sr_train_step(graphdef, tx, scale: int, patch: int | None, batch: int, loss: str):
+def make_sr_train_step(graphdef, tx, scale: int, patch: int | None, batch: int, loss: str,
+                       background_weight: float = 1.0):
     """The jitted step: ``step(params, rest, opt, key, low, full) -> (params, opt, loss)``
     with ``low`` float32 [N, h, w, 4] and ``full`` [N, h s, w s, 4]; the step draws
     ``batch`` aligned random crops (``patch`` low-res pixels a side) from them."""
@@ -481,7 +498,10 @@ def make_sr_train_step(graphdef, tx, scale: int, patch: int | None, batch: int, 
         return jax.vmap(one)(img, oy, ox)
 
     def loss_fn(params, rest, x, y):
-        d = nnx.merge(graphdef, params, rest)(x) - y
+        pred = nnx.merge(graphdef, params, rest)(x)
+        if background_weight != 1.0:
+            return masked_loss(pred, y, loss, background_weight)
+        d = pred - y
         return jnp.mean(jnp.abs(d)) if loss == "l1" else jnp.mean(d * d)
 
     @jax.jit
@@ -495,12 +515,14 @@ def make_sr_train_step(graphdef, tx, scale: int, patch: int | None, batch: int, 
 
 
 @functools.lru_cache(maxsize=16)
-def _train_fns(sr_cfg: SRConfig, patch: int | None, batch: int, loss: str):
+def _train_fns(sr_cfg: SRConfig, patch: int | None, batch: int, loss: str,
+               background_weight: float = 1.0):
     """The jitted step of a configuration, built once (sweeps and tests reuse it); the
     learning rate is read from the optimizer state (``inject_hyperparams``)."""
     graphdef = _split(create_sr(sr_cfg, jax.random.key(0)))[0]
     tx = optax.inject_hyperparams(optax.adam)(learning_rate=1.0)
-    return make_sr_train_step(graphdef, tx, sr_cfg.scale, patch, batch, loss)
+    return make_sr_train_step(graphdef, tx, sr_cfg.scale, patch, batch, loss,
+                              background_weight)
 
 
 def train_sr(images, sr_cfg: SRConfig, cfg: SRTrainConfig, *, metadata: dict | None = None,
@@ -531,7 +553,7 @@ def train_sr(images, sr_cfg: SRConfig, cfg: SRTrainConfig, *, metadata: dict | N
     _, _, k_init, k_crops = _keys(cfg.seed)
     graphdef, params, rest = _split(create_sr(sr_cfg, k_init))
     opt = optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr).init(params)
-    step = _train_fns(sr_cfg, cfg.patch, cfg.batch, cfg.loss)
+    step = _train_fns(sr_cfg, cfg.patch, cfg.batch, cfg.loss, cfg.background_weight)
     low_j, full_j = jnp.asarray(low), jnp.asarray(full)
     bar = None
     if progress:

@@ -1,0 +1,96 @@
+"""Issue 18's training pairs from cached samples and the background-weighted loss."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pixorjax as pj
+from pixorjax import superres
+from pixorjax.learn.sr_pairs import masked_loss, pair_images, view_pair_images
+
+
+@pytest.fixture(scope="module")
+def scene():
+    vol = pj.make_scene("tooth", resolution=20, seed=0)
+    return vol, pj.default_palette(vol)
+
+
+def test_pairs_are_the_exact_renders_of_their_tfs(scene):
+    """Each image from the cached samples is the exact DVR of its TF with the colouring's
+    colours (the first colouring: the TF's own), up to float rounding."""
+    vol, pal = scene
+    cam = pj.Camera.orbit(40.0, 15.0, 3.5, size=(18, 16))
+    keys = jax.random.split(jax.random.key(3), 2)
+    imgs = view_pair_images(vol, pal, cam, keys, colors_per_tf=3)
+    assert imgs.shape == (6, 16, 18, 4) and imgs.dtype == np.float32
+    render = pj.make_render_fn()
+    for t, key in enumerate(keys):
+        tf = pj.random_tf(key, pal)
+        for c in range(3):
+            colors = tf.colors if c == 0 else pj.random_tf(jax.random.fold_in(key, c),
+                                                           pal).colors
+            want = np.asarray(render(vol, cam, tf.with_colors(colors)))
+            assert want[..., 3].max() > 0.2
+            np.testing.assert_allclose(imgs[t * 3 + c], want, rtol=0, atol=2e-4)
+    assert not np.allclose(imgs[0], imgs[1])  # another colouring, another image
+    np.testing.assert_array_equal(imgs[0][..., 3], imgs[1][..., 3])  # the same opacities
+
+
+def test_training_images_from_cached_samples(scene):
+    """SRTrainConfig.colors_per_tf > 1 makes the training images from cached samples:
+    views x TFs x colourings of them, the first the exact image of the first view's TF."""
+    vol, pal = scene
+    cfg = superres.SRTrainConfig(views=2, tfs_per_view=2, colors_per_tf=2, size=16)
+    imgs = superres.render_training_images(vol, pal, cfg)
+    assert imgs.shape == (8, 16, 16, 4)
+    one = superres.render_training_images(vol, pal, superres.SRTrainConfig(
+        views=2, tfs_per_view=2, size=16))
+    np.testing.assert_allclose(imgs[0], one[0], rtol=0, atol=2e-4)  # same view and TF
+    np.testing.assert_allclose(imgs[6], one[3], rtol=0, atol=2e-4)
+    np.testing.assert_allclose(
+        pair_images(vol, pal, [[10.0, 5.0]], 1, jax.random.key(0), size=16)[0],
+        np.asarray(pj.make_render_fn()(vol, pj.Camera.orbit(10.0, 5.0, 3.5, size=(16, 16)),
+                                       pj.random_tf(jax.random.split(jax.random.key(0), 1)[0],
+                                                    pal))), rtol=0, atol=2e-4)
+
+
+@pytest.mark.parametrize("kind", ["l1", "l2"])
+@pytest.mark.parametrize("weight", [0.0, 0.25, 1.0])
+def test_masked_loss_against_numpy(kind, weight):
+    rng = np.random.default_rng(1)
+    target = rng.uniform(size=(2, 5, 6, 4)).astype(np.float32)
+    target[0, :2, :, :] = 0.0  # empty background pixels
+    target[1, 4, 5, :] = 0.0
+    pred = rng.uniform(size=target.shape).astype(np.float32)
+    d = (pred - target).astype(np.float64)
+    err = np.abs(d).mean(-1) if kind == "l1" else (d * d).mean(-1)
+    w = np.where(target[..., 3] > 0, 1.0, weight)
+    want = (w * err).sum() / w.sum()
+    got = float(masked_loss(jnp.asarray(pred), jnp.asarray(target), kind, weight))
+    assert abs(got - want) <= 1e-6 * want
+    if weight == 1.0:
+        plain = np.abs(d).mean() if kind == "l1" else (d * d).mean()
+        assert abs(got - plain) <= 1e-6 * plain
+
+
+def test_bad_background_weight():
+    with pytest.raises(ValueError, match="background_weight must be in"):
+        superres.SRTrainConfig(background_weight=2.0)
+    with pytest.raises(ValueError, match="colors_per_tf must be a positive integer"):
+        superres.SRTrainConfig(colors_per_tf=0)
+
+
+def test_training_with_a_light_background_weight(scene):
+    """The weighted loss trains (a few steps from the same start): its recorded loss is
+    the weighted one, which differs from the plain mean on the same crops."""
+    vol, pal = scene
+    net = superres.SRConfig(scale=2, width=8, blocks=1)
+    base = dict(steps=6, batch=2, patch=4, views=1, tfs_per_view=2, size=16, log_every=3)
+    images = superres.render_training_images(vol, pal, superres.SRTrainConfig(**base))
+    hist = {}
+    for w in (1.0, 0.1):
+        cfg = superres.SRTrainConfig(**base, background_weight=w)
+        _, hist[w] = superres.train_sr(images, net, cfg, progress=False)
+    assert all(np.isfinite(h["loss"]) for h in hist[0.1])
+    assert hist[0.1][0]["loss"] != pytest.approx(hist[1.0][0]["loss"], rel=1e-3)
