@@ -78,7 +78,8 @@ def run_volume(name: str, args, log) -> dict:
     tcfg = S.SRTrainConfig(steps=args.train_steps, max_time_s=args.train_time,
                            batch=args.batch, patch=args.patch or None, lr=args.lr,
                            loss=args.loss, views=args.train_views,
-                           tfs_per_view=args.train_tfs, size=args.size,
+                           tfs_per_view=args.train_tfs, colors_per_tf=args.train_colors,
+                           background_weight=args.background_weight, size=args.size,
                            distance=args.distance, step=step, seed=args.seed)
     net = S.SRConfig(width=args.width, blocks=args.blocks)
 
@@ -177,6 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="wall-time budget of each SR training, seconds (0: none)")
     ap.add_argument("--train-views", type=int, default=tc.views)
     ap.add_argument("--train-tfs", type=int, default=tc.tfs_per_view)
+    ap.add_argument("--train-colors", type=int, default=tc.colors_per_tf,
+                    help="colourings of each training TF (> 1: pairs from cached samples)")
+    ap.add_argument("--background-weight", type=float, default=tc.background_weight,
+                    help="loss weight of empty target pixels (1: the plain mean)")
     ap.add_argument("--batch", type=int, default=tc.batch)
     ap.add_argument("--patch", type=int, default=tc.patch, help="low-res crop side (0: whole)")
     ap.add_argument("--lr", type=float, default=tc.lr)
