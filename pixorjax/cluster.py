@@ -138,7 +138,7 @@ def nearest_members(features, labels, centers) -> np.ndarray:
 
 def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: int = 0,
                  n_init: int = 1, weights=None, progress=None,
-                 max_iter: int | None = None, seed_batch: int = 1) -> Clustering:
+                 max_iter: int | None = None, seed_batch: int = 1, mesh=None) -> Clustering:
     """k-means on per-ray features (scikit-learn), with each cluster's representative.
 
     Args:
@@ -162,6 +162,8 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
         centres).
       seed_batch: "jax" only: centres per round of the k-means++ seeding (1: classic
         k-means++; :class:`pixorjax.kmeans.KMeansConfig`).
+      mesh: "jax" only: a 1-D device mesh (:func:`pixorjax.render.device_mesh`) over
+        which the rows are split (:func:`pixorjax.kmeans.make_kmeans_fn`).
 
     Rays with identical features (common: equal patterns give equal latents) are
     clustered once, weighted by their count, so k-means never splits identical points;
@@ -181,6 +183,8 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
                          f"got {num_clusters}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if mesh is not None and method != "jax":
+        raise ValueError(f"mesh: only the 'jax' k-means runs over devices, got {method!r}")
     w = np.ones(x.shape[0]) if weights is None else np.asarray(weights, np.float64)
     if w.shape != (x.shape[0],) or not np.all(np.isfinite(w)) or w.min() <= 0:
         raise ValueError(f"weights must be positive and finite, one per row ({x.shape[0]})")
@@ -194,7 +198,7 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     elif method == "jax":
         cfg = KMeansConfig(seed_batch=seed_batch, **({} if max_iter is None else
                                                      {"max_iter": int(max_iter)}))
-        labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress, cfg)
+        labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress, cfg, mesh)
     elif method == "kmeans" and progress is not None and n_init == 1:
         labels_u, centers = _lloyd_with_progress(uniq, weight, k, seed, progress)
     else:
@@ -235,13 +239,14 @@ def _unique_rows(x):
     return x[first], inverse.reshape(-1)
 
 
-def _jax_kmeans(x, weight, k, seed, n_init, progress, cfg: KMeansConfig):
+def _jax_kmeans(x, weight, k, seed, n_init, progress, cfg: KMeansConfig, mesh=None):
     """The best of ``n_init`` runs of :func:`pixorjax.kmeans.kmeans` (keys folded from
     ``seed``)."""
     best = None
     for i in range(n_init):
         lab, cen, inertia, iters = kmeans(x, weight, int(k),
-                                          jax.random.fold_in(jax.random.key(seed), i), cfg)
+                                          jax.random.fold_in(jax.random.key(seed), i), cfg,
+                                          mesh=mesh)
         if best is None or float(inertia) < best[2]:
             best = (np.asarray(lab), np.asarray(cen), float(inertia), int(iters))
     if progress is not None:
