@@ -174,8 +174,9 @@ def main(argv=None) -> None:
     rep = {"machine": machine_info(), "quick": args.quick, "points": [], "summary": {},
            "note": "simulated CPU devices share this machine's cores: the device sweep "
                    "shows overhead, not a speed-up"}
-    for i, p in enumerate(plan(args.quick)):
-        print(f"[{i + 1}/{len(plan(args.quick))}] {p['spec']} {p['mode']} x{p['devices']} "
+    points = plan(args.quick)
+    for i, p in enumerate(points):
+        print(f"[{i + 1}/{len(points)}] {p['spec']} {p['mode']} x{p['devices']} "
               f"at {p['size']}", flush=True)
         r = run_point(p, args.timeout)
         rep["points"].append(r)

@@ -218,8 +218,7 @@ class Noise:
 
     def rows(self, z0: int = 0, z1: int | None = None) -> np.ndarray:
         """float32, the noise on the grid rows [z0, z1) of the first axis, [z1 - z0, ...]."""
-        out = np.zeros((len(range(*slice(z0, z1).indices(self.shape[0]))),)
-                       + self.shape[1:], np.float32)
+        out = np.zeros((len(range(self.shape[0])[z0:z1]),) + self.shape[1:], np.float32)
         for (mats, coef), wo in zip(self.terms, self.weights, strict=True):
             field = coef
             for i, m in enumerate(mats):  # contract the leading axis, append the output axis

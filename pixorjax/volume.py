@@ -155,7 +155,8 @@ def volume_from_array(
     if len(spacing) != 3 or not all(s > 0 and math.isfinite(s) for s in spacing):
         raise VolumeError(f"{name}: spacing must be three positive numbers, got {spacing}")
     valid = _valid_mask(arr, name)
-    lo, hi = _normalization_range(arr, valid, name, value_range, clip_percentile)
+    extrema = functools.cache(lambda: _extrema(arr))  # one pass, once, if asked for
+    lo, hi = _normalization_range(arr, valid, name, value_range, clip_percentile, extrema)
     if background is None:
         step = tuple(max(1, n // 64) for n in arr.shape)  # Otsu on a subsample
         sub = tuple(slice(None, None, k) for k in step)
@@ -164,7 +165,7 @@ def volume_from_array(
         _release(arr, slice(None))
     if palette_edges is not None:
         palette_edges = tuple(float(e) for e in palette_edges)
-    codes = _compact_codes(arr, lo, hi) if compact else None
+    codes = _compact_codes(arr, lo, hi, extrema) if compact else None
     if codes is None:  # float32 values, normalized a slab at a time on the device
         stored = {"data": device_rows(
             ((rows.start, _normalized(arr[rows], lo, hi, None if valid is None else valid[rows]))
@@ -239,7 +240,7 @@ def _normalized(raw: np.ndarray, lo: float, hi: float, valid) -> np.ndarray:
     return work.astype(np.float32)
 
 
-def _compact_codes(arr: np.ndarray, lo: float, hi: float):
+def _compact_codes(arr: np.ndarray, lo: float, hi: float, extrema=None):
     """(codes uint8 / uint16 jax [Z, Y, X], lut float32 jax [C], scale) of an
     integer array inside an integer range [lo, hi] of at most 65,536 values, else None.
     A code is ``value - lo`` and its normalized value the float32 product ``code *
@@ -248,12 +249,14 @@ def _compact_codes(arr: np.ndarray, lo: float, hi: float):
     XLA, so a sample on a plateau of code c is exactly ``lut[c]``. (This differs from the
     float32 volume's ``(value - lo) / (hi - lo)`` by at most an ulp.) The codes are made
     a slab at a time and written to the device slab by slab (:func:`device_rows`); data
-    already in the codes' dtype with lo = 0 are the codes."""
+    already in the codes' dtype with lo = 0 are the codes. ``extrema()`` gives the
+    array's (min, max) when the caller has them."""
     if arr.dtype.kind not in "ui" or arr.size == 0 or not (
             float(lo).is_integer() and float(hi).is_integer()):
         return None
     lo, hi = int(lo), int(hi)
-    if _reduce(arr, np.min) < lo or _reduce(arr, np.max) > hi or hi - lo > 65535:
+    vmin, vmax = (extrema or functools.partial(_extrema, arr))()
+    if vmin < lo or vmax > hi or hi - lo > 65535:
         return None  # clipped by the range (not linear) or too many codes
     dtype = np.uint8 if hi - lo <= 255 else np.uint16
     same = lo == 0 and arr.dtype == dtype  # the data are the codes
@@ -265,14 +268,19 @@ def _compact_codes(arr: np.ndarray, lo: float, hi: float):
     return codes, jnp.asarray(lut), float(scale)
 
 
-def _reduce(arr: np.ndarray, fn, where=None, initial=None) -> float:
-    """``fn`` (np.min or np.max) over ``arr`` as float64, a slab at a time;
-    ``where(slab) -> bool mask`` restricts it to some values (``initial`` where none)."""
-    parts = []
-    for rows in _slabs(arr):
-        x = arr[rows].astype(np.float64)
-        parts.append(fn(x) if where is None else fn(x, where=where(x), initial=initial))
+def _reduce(arr: np.ndarray, fn, where, initial) -> float:
+    """``fn`` (np.min or np.max) of the values of ``arr`` (as float64) that
+    ``where(slab) -> bool mask`` keeps, a slab at a time (``initial`` where none)."""
+    parts = [fn(x, where=where(x), initial=initial)
+             for x in (arr[rows].astype(np.float64) for rows in _slabs(arr))]
     return float(fn(np.asarray(parts)))
+
+
+def _extrema(arr: np.ndarray) -> tuple[float, float]:
+    """(min, max) of ``arr`` as float64, in one pass a slab at a time."""
+    parts = [(float(x.min()), float(x.max()))
+             for x in (arr[rows].astype(np.float64) for rows in _slabs(arr))]
+    return min(a for a, _ in parts), max(b for _, b in parts)
 
 
 def _count(arr: np.ndarray, where) -> int:
@@ -331,10 +339,10 @@ def _finite_slab(x: np.ndarray) -> bool:
     return bool(work.max() < FILL_MAGNITUDE and work.min() > -FILL_MAGNITUDE)  # NaN fails
 
 
-def _normalization_range(arr, valid, name, value_range, clip_percentile):
+def _normalization_range(arr, valid, name, value_range, clip_percentile, extrema=None):
     """(lo, hi) mapped to [0, 1]: given, percentiles, or the valid min and max (then
     warning about outliers); the data are read a slab at a time (a copy of the valid
-    values only where some are not)."""
+    values only where some are not; ``extrema()``: the whole array's (min, max))."""
     if value_range is not None and clip_percentile is not None:
         raise VolumeError(f"{name}: give value_range or clip_percentile, not both")
     vals = arr if valid is None else arr[valid]
@@ -347,7 +355,7 @@ def _normalization_range(arr, valid, name, value_range, clip_percentile):
                               f"{clip_percentile!r}")
         lo, hi = _percentiles(vals, (p, 100.0 - p))
     else:
-        lo, hi = _reduce(vals, np.min), _reduce(vals, np.max)
+        lo, hi = extrema() if valid is None and extrema is not None else _extrema(vals)
         _warn_outliers(vals, lo, hi, name)
     if not hi > lo:
         how = "" if value_range is None and clip_percentile is None else " in the range"
@@ -388,7 +396,8 @@ def _checked_range(value_range, name) -> tuple[float, float]:
     return lo, hi
 
 
-def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8) -> tuple[float, float]:
+def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8, *,
+               extrema: tuple[float, float] | None = None) -> tuple[float, float]:
     """(lo, hi) of the values left after peeling, from either end, outliers: values set
     apart from all the others by a gap more than ``gap`` times the others' spread, that
     are one repeated value (a fill value) or at most ``OUTLIER_SHARE`` of the voxels (a
@@ -396,9 +405,10 @@ def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8) -> tuple[float
 
     Args:
       values: float, finite, any shape.
+      extrema: their (min, max), when the caller has them already.
     """
     v = values if isinstance(values, np.ndarray) else np.asarray(values)  # a memmap stays
-    lo, hi = _reduce(v, np.min), _reduce(v, np.max)
+    lo, hi = _extrema(v) if extrema is None else extrema
     for _ in range(rounds):
         span = hi - lo
         if not span > 0:
@@ -430,7 +440,7 @@ def _warn_outliers(vals, lo, hi, name) -> None:
     """Warn when a few values squeeze the others into a sliver of [0, 1]."""
     if vals.dtype == np.bool_ or vals.size < 2:
         return
-    clo, chi = core_range(vals)
+    clo, chi = core_range(vals, extrema=(lo, hi))
     if (clo, chi) == (lo, hi):
         return
     vals = np.asarray(vals, np.float64)  # (a warning: a copy is fine)

@@ -207,9 +207,7 @@ def shard_volume(volume: Volume, mesh: Mesh | None = None) -> BrickedVolume:
     device ever holds the whole volume (a ``np.memmap`` is read slab by slab)."""
     mesh = device_mesh() if mesh is None else mesh
     d = _axis_size(mesh)
-    data = volume.data
-    if volume.lut is not None and not isinstance(data, np.ndarray):
-        data = np.asarray(data)
+    data = volume.data  # numpy, a memory map or a jax array: sliced per device
     nz = int(data.shape[0])
     zs = -(-nz // d)
 
