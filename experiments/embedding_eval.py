@@ -16,7 +16,7 @@ baselines on every volume, under two TF families, with the worst TF shown.
           --train-minutes, beside probe: results/embedding/metric_sweep_<size>.json.
 
   .venv/bin/python experiments/embedding_eval.py run [--volumes A,B] [--train-minutes 3]
-  .venv/bin/python experiments/embedding_eval.py report
+  .venv/bin/python experiments/embedding_eval.py report [--merge TAG]
   .venv/bin/python experiments/embedding_eval.py sweep --volumes scene:tooth --size 128
 
 Logic lives in pixorjax (classifiers, learn.metric, pipeline); this file orchestrates.
@@ -28,6 +28,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import re
 import sys
 import time
 import traceback
@@ -99,7 +100,7 @@ def run_volume(name: str, args, log) -> dict:
     rep = pipeline.evaluate_view(models, volume, palette, cfg, families=FAMILIES,
                                  variants=VARIANTS, keep_worst=True,
                                  ratios=args.ratios if name in FIG4 else (), log=log)
-    out = ce.RESULTS / "embedding" / f"{ce._stem(name)}_{args.size}"
+    out = _path(name, args).with_suffix("")
     worst = {e.get("family", cfg.family): (e.pop("worst_images"), e)
              for e in (rep, *rep["families"])}
     rep.update(volume=volume.name, metric_training=info, seconds=time.perf_counter() - t0,
@@ -117,14 +118,31 @@ def run_volume(name: str, args, log) -> dict:
     return rep
 
 
+def _path(name: str, args, tag: str | None = None) -> Path:
+    """<results>/embedding/<volume>_<size>[_<tag>].json (``tag`` default ``--tag``)."""
+    tag = args.tag if tag is None else tag
+    return ce.RESULTS / "embedding" / f"{ce._stem(name)}_{args.size}{f'_{tag}' if tag else ''}.json"
+
+
+def _has_pixornet(name: str) -> bool:
+    try:
+        ce._run_folder(name)
+    except FileNotFoundError:
+        return False
+    return True
+
+
 def cmd_run(args) -> None:
     log = functools.partial(print, flush=True)
+    for name in args.volumes:  # before any work: a run never drops another run's methods
+        ce.check_overwrite(_path(name, args), (*PIXORNET_METHODS, *args.methods)
+                           if _has_pixornet(name) else args.methods)
     for name in args.volumes:
         try:
             rep = run_volume(name, args, log)
         except Exception as err:  # recorded, not fatal: the other volumes still run
             traceback.print_exc()
-            ce._write(ce.RESULTS / "embedding" / f"{ce._stem(name)}_{args.size}.error.json",
+            ce._write(_path(name, args).with_suffix(".error.json"),
                       {"volume": name, "error": f"{type(err).__name__}: {err}"})
             continue
         for fam, e in rp.family_entries(rep).items():
@@ -133,13 +151,21 @@ def cmd_run(args) -> None:
 
 
 def _reports(args) -> list:
+    """The reports of --volumes at --size; with --merge TAG, each with the methods of its
+    <volume>_<size>_<TAG>.json run in place of its own (pipeline.merge_reports)."""
     out = []
     for name in args.volumes:
-        path = ce.RESULTS / "embedding" / f"{ce._stem(name)}_{args.size}.json"
-        if path.is_file():
-            out.append(json.loads(path.read_text()))
-        else:
+        path = _path(name, args, tag="")
+        if not path.is_file():
             print(f"(no {path.name} yet)", file=sys.stderr)
+            continue
+        report = json.loads(path.read_text())
+        other = _path(name, args, tag=args.merge) if args.merge else None
+        if other is not None and other.is_file():
+            report = pipeline.merge_reports(report, json.loads(other.read_text()))
+        elif other is not None:
+            print(f"(no {other.name}: {ce._stem(name)} as it was)", file=sys.stderr)
+        out.append(report)
     return out
 
 
@@ -286,12 +312,22 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--methods", default=",".join(METHODS),
                     help="run: the methods (default all of METHODS; leaving out the oracle "
                          "saves a k-means per TF on the largest views)")
+    ap.add_argument("--tag", default="",
+                    help="run: write <volume>_<size>_<TAG>.json (a re-run of some methods, "
+                         "e.g. the PixOrNet rows, beside the main report)")
+    ap.add_argument("--merge", default="", metavar="TAG",
+                    help="report: the methods of the runs tagged TAG replace the main "
+                         "reports' ones")
     ce.add_root_options(ap)
     return ap
 
 
 def main(argv=None) -> None:
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    for opt in ("tag", "merge"):
+        if getattr(args, opt) and not re.fullmatch(r"[A-Za-z0-9_.-]+", getattr(args, opt)):
+            ap.error(f"--{opt}: letters, digits, '_', '.', '-' only, got {getattr(args, opt)!r}")
     ce.apply_root_options(args)
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.ratios = tuple(float(r) for r in args.ratios.split(",") if r)

@@ -98,6 +98,44 @@ def test_cluster_eval_model_free_runs_keep_the_main_results(tmp_path, monkeypatc
         cluster_eval.main(["run", "--tag", "a/b", "--methods", "slic"])
 
 
+def test_embedding_eval_tagged_runs_are_kept_apart_and_merged(tmp_path, monkeypatch):
+    """A run that would drop methods of the main report is refused before any work; a
+    --tag writes beside it, and report --merge puts the tagged methods into the tables."""
+    import json
+
+    import cluster_eval
+    import embedding_eval
+
+    monkeypatch.setattr(cluster_eval, "RESULTS", tmp_path)
+    monkeypatch.setattr(cluster_eval, "RUNS", tmp_path / "runs")  # no PixOrNet run here
+    args = embedding_eval.build_parser().parse_args(["run", "--size", "512", "--tag", "pix"])
+    args.methods = ("probe",)
+    assert embedding_eval._path("scene:tooth", args) == \
+        tmp_path / "embedding" / "scene_tooth_512_pix.json"
+    folder = tmp_path / "embedding"
+    folder.mkdir()
+
+    def rep(methods, psnr):
+        return {"volume": "scene:tooth", "config": {"seed": 0}, "sweep": [], "errors": {},
+                "rays": {"ratio": 0.085, "rendered": 10},
+                "methods": {m: {"psnr": [psnr] * 3, "rays_cast": 10} for m in methods},
+                "timing_s": {"dvr": 1.0, **{m: 0.1 for m in methods}}}
+
+    (folder / "scene_tooth_512.json").write_text(json.dumps(rep(["probe", "metric"], 40.0)))
+    with pytest.raises(SystemExit, match="metric"):
+        embedding_eval.main(["run", "--size", "512", "--volumes", "scene:tooth",
+                             "--methods", "probe", "--results", str(tmp_path)])
+    (folder / "scene_tooth_512_pix.json").write_text(json.dumps(rep(["pixornet"], 30.0)))
+    args = embedding_eval.build_parser().parse_args(
+        ["report", "--size", "512", "--volumes", "scene:tooth", "--merge", "pix"])
+    args.volumes = ["scene:tooth"]
+    (merged,) = embedding_eval._reports(args)
+    assert set(merged["methods"]) == {"probe", "metric", "pixornet"}
+    assert merged["methods"]["pixornet"]["psnr"] == [30.0] * 3
+    with pytest.raises(SystemExit):
+        embedding_eval.main(["report", "--merge", "../x"])
+
+
 def test_rerender_parts_writes_every_part_and_its_report(tmp_path, capsys):
     """The re-render's parts on a tiny view: every part timed, the images of a row agree,
     and --report turns the JSON into the README table."""

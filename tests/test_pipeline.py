@@ -295,3 +295,35 @@ def test_sweep_table_gives_each_budget_and_the_share_cast(report):
             assert cell.startswith(f"{np.median(e['psnr']):.2f}")
             under = e["rays_cast"] < 0.99 * entry["rays"]["rendered"]
             assert cell.endswith(f"({100 * e['rays_cast'] / fg:.1f}%)") == under, name
+
+
+def test_merge_reports_takes_families_variants_setup_and_scaled_times():
+    def entry(methods, psnr, dvr, **extra):
+        return {"rays": {"ratio": 0.085, "rendered": 10}, "errors": {},
+                "methods": {m: {"psnr": [psnr], "rays_cast": 10} for m in methods},
+                "timing_s": {"dvr": dvr, **{m: dvr / 10 for m in methods}}, **extra}
+
+    def report(methods, psnr, dvr):
+        fam = {"family": "gaussian", **entry(methods, psnr + 100, dvr)}
+        var = {"settings": {"alpha_bins": 1}, **entry(methods, psnr + 200, dvr)}
+        return {**entry(methods, psnr, dvr), "config": {"seed": 0}, "sweep": [],
+                "families": [fam], "variants": [var],
+                "setup_s": {"sample": 1.0, **{f"{m}_features": 2.0 for m in methods}},
+                "first_image_s": {m: psnr for m in methods},
+                "break_even_tfs": {m: psnr for m in methods}}
+
+    main = report(["probe", "metric"], 40.0, 1.0)
+    later = report(["pixornet", "probe"], 30.0, 2.0)  # its DVR twice as slow
+    merged = pipeline.merge_reports(main, later)
+    for e, shift in ((merged, 0), (merged["families"][0], 100), (merged["variants"][0], 200)):
+        assert e["methods"]["metric"]["psnr"] == [40.0 + shift]
+        assert e["methods"]["probe"]["psnr"] == [30.0 + shift]
+        assert e["methods"]["pixornet"]["psnr"] == [30.0 + shift]
+        # later's re-render is 1/10 of its own DVR: so it stays 1/10 of main's
+        assert e["timing_s"]["pixornet"] == pytest.approx(0.1)
+        assert e["timing_s"]["dvr"] == 1.0
+    assert merged["families"][0]["family"] == "gaussian"
+    assert merged["first_image_s"] == {"probe": 30.0, "metric": 40.0, "pixornet": 30.0}
+    assert merged["break_even_tfs"]["metric"] == 40.0
+    assert merged["setup_s"] == {"sample": 1.0, "probe_features": 2.0,
+                                 "metric_features": 2.0, "pixornet_features": 2.0}

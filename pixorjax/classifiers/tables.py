@@ -227,30 +227,48 @@ def _check_same_view(a: dict, b: dict) -> None:
 
 
 def _merge_entry(main: dict, later: dict) -> dict:
-    """``main`` with ``later``'s methods (scores, timing, errors) in place of its own."""
-    out = {**main, "methods": {**main["methods"], **later["methods"]},
-           "errors": {m: e for m, e in main.get("errors", {}).items()
-                      if m not in later["methods"]}}
+    """``main`` with ``later``'s methods (scores, timing, setup, errors) in place of its
+    own, in each TF family and rendering variant both have. A re-run method's re-render
+    seconds are scaled by main's DVR time over later's, so that its ratio to the exact DVR
+    is the one measured round-robin in its own run."""
+    ms = later["methods"]
+    out = {**main, "methods": {**main["methods"], **ms},
+           "errors": {m: e for m, e in main.get("errors", {}).items() if m not in ms}}
     for m, e in later.get("errors", {}).items():
-        if m not in later["methods"]:
+        if m not in ms:
             out["methods"].pop(m, None)
             out["errors"][m] = e
     if "timing_s" in main:
-        out["timing_s"] = {**main["timing_s"], **{m: t for m, t in later.get(
-            "timing_s", {}).items() if m in later["methods"]}}
+        t0, t1 = main["timing_s"], later.get("timing_s", {})
+        scale = t0["dvr"] / t1["dvr"] if "dvr" in t0 and "dvr" in t1 else 1.0
+        out["timing_s"] = {**t0, **{m: t * scale for m, t in t1.items() if m in ms}}
+    for key in ("setup_total_s", "first_image_s", "break_even_tfs"):
+        if key in main or key in later:
+            out[key] = {**main.get(key, {}), **{m: v for m, v in later.get(key, {}).items()
+                                                if m in ms}}
+    for key, field in (("families", "family"), ("variants", "settings")):
+        by = {json.dumps(e[field], sort_keys=True): e for e in later.get(key, [])}
+        if key in main:
+            out[key] = [_merge_entry(e, by[k]) if (k := json.dumps(e[field], sort_keys=True))
+                        in by else e for e in main[key]]
     return out
 
 
 def merge_reports(main: dict, later: dict) -> dict:
     """The report ``main`` with the methods of ``later``, a report of the same view,
-    budget and TFs (a re-run of some methods), in place of its own: at the main ratio and
-    at each swept ratio both have. ValueError when the two score different views or TFs.
-    ``merged`` lists the methods taken from ``later``."""
+    budget and TFs (a re-run of some methods), in place of its own: at the main ratio, at
+    each swept ratio both have, in each TF family and rendering variant, and in the
+    per-view setup steps (``setup_s``). ValueError when the two score different views or
+    TFs. ``merged`` lists the methods taken from ``later``."""
     _check_same_view(main, later)
     out = _merge_entry(main, later)
     by_ratio = {e["rays"]["ratio"]: e for e in later.get("sweep", [])}
     out["sweep"] = [_merge_entry(e, by_ratio[e["rays"]["ratio"]])
                     if e["rays"]["ratio"] in by_ratio else e for e in main.get("sweep", [])]
+    if "setup_s" in later:
+        own = tuple(f"{m}_" for m in later["methods"])
+        out["setup_s"] = {**main.get("setup_s", {}),
+                          **{k: v for k, v in later["setup_s"].items() if k.startswith(own)}}
     out["merged"] = sorted(later["methods"])
     return out
 
