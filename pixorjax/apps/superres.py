@@ -1,0 +1,255 @@
+"""Super-resolution from partial images, measured (paper Sec. 5.5, Fig. 6-7):
+:func:`evaluate_superres` times the partial images (a) and (b), the network and the
+bicubic upsampling, and scores them against the full-resolution exact DVR;
+:func:`plot_latency` and :func:`plot_comparison` draw Fig. 6 and Fig. 7.
+
+Pipelines layer: the experiment script only orchestrates.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pixorjax.camera import Camera
+from pixorjax.cluster import ClusterRenderConfig
+from pixorjax.learn.sr_net import make_sr_fn, upsample
+from pixorjax.render.partial import (
+    _cached_cluster_fn,
+    cached_partial_exact_fn,
+    check_scale,
+    partial_cluster_view,
+    pattern_foreground,
+)
+from pixorjax.renderer import RenderConfig, cached_fn, make_recomposite_fn, make_render_fn
+from pixorjax.tf import Palette, random_tf
+
+
+def _scores(ref, img) -> dict:
+    from pixorjax.image import psnr, ssim
+
+    return {"psnr": psnr(ref, img), "ssim": ssim(ref, img)}
+
+
+def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *,
+                      tfs_per_view: int = 2, size: int = 256, distance: float = 3.5,
+                      step: float = 1.0, align: str = "first", ratio: float = 0.085,
+                      kmeans: str = "minibatch", seed: int = 0, repeats: int = 3,
+                      features=None, log=None) -> dict:
+    """Latency and quality of super-resolution from inputs (a) and (b) (paper Sec. 5.5).
+
+    For each view, the clustering is fitted once (setup, reported apart); then for each
+    of ``tfs_per_view`` random TFs and each scale of ``sr_models``: the median time of
+    the full-res exact DVR (once per view), of input (a) by DVR of the pattern's rays and
+    by recompositing their cached samples, of input (b), of the SR network and of the
+    bicubic upsampling; and PSNR/SSIM against the full-res exact image of SR(a), SR(b),
+    bicubic(a) and bicubic(b).
+
+    Args:
+      model: a trained PixOrOpNet of ``volume`` (None with ``features``).
+      volume, palette: the scene and its colour groups.
+      sr_models: {scale: trained SRNet}.
+      views: float, (azimuth, elevation) in degrees, [V, 2].
+      features: optional baseline features for the clustering (see
+        :func:`pixorjax.applications.cluster_view_for`).
+      log: optional ``log(str)``.
+
+    Returns:
+      dict with ``pairs`` (one per view and TF: view, per-scale timings ``time_s`` and
+      ``scores``, rays cast), ``summary`` (per scale, medians), ``setup_s`` (per view)
+      and ``images`` (numpy arrays of the first pair, per scale, for Fig. 7; not JSON).
+    """
+    from pixorjax.applications import ClusterSettings, cluster_view_for
+    from pixorjax.bench import time_call
+
+    say = log or (lambda s: None)
+    if model is None and features is None:
+        raise ValueError("the clustering of input (b) needs a trained PixOrNet model "
+                         "(or baseline features); none was given")
+    if not sr_models:
+        raise ValueError("sr_models is empty: no super-resolution model to evaluate")
+    scales = sorted(sr_models)
+    for s in scales:
+        check_scale(size, size, s)
+    rcfg = RenderConfig(step=step)
+    full_fn = cached_fn(make_render_fn, rcfg)
+    exact_fns = {s: cached_partial_exact_fn(s, rcfg) for s in scales}
+    recomposite = cached_fn(make_recomposite_fn, rcfg)
+    cluster_fn = _cached_cluster_fn(ClusterRenderConfig(render=rcfg))
+    sr_fns = {s: make_sr_fn(sr_models[s]) for s in scales}
+
+    def up(x, s):
+        return jnp.clip(upsample(jnp.asarray(x)[None], s)[0], 0.0, 1.0)
+
+    up_fn = jax.jit(up, static_argnums=1)
+    tf_keys = jax.random.split(jax.random.key(seed), len(views) * tfs_per_view)
+    pairs, setups, images = [], [], {}
+    for v, (az, el) in enumerate(np.asarray(views, np.float64)):
+        settings = ClusterSettings(ratio=ratio, size=size, view=(float(az), float(el)),
+                                   distance=distance, step=step, align=align, kmeans=kmeans,
+                                   seed=seed)
+        cam = Camera.orbit(float(az), float(el), distance, size=(size, size))
+        try:
+            cv = cluster_view_for(model, volume, palette, settings, features=features)
+        except ValueError as err:  # an empty view
+            say(f"  view ({az:.1f}, {el:.1f}) skipped: {err}")
+            continue
+        setup = {"view": [float(az), float(el)], **cv.setup_s,
+                 "foreground_rays": int(cv.index.size), "clusters": cv.num_clusters}
+        per_scale = {}
+        for s in scales:
+            t0 = time.perf_counter()
+            pv = partial_cluster_view(cv, s)
+            setup[f"partial_view_x{s}"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            fgp = pattern_foreground(volume, cam, palette.edges, s, rcfg, align=align)
+            setup[f"pattern_samples_x{s}"] = time.perf_counter() - t0
+            per_scale[s] = (pv, fgp)
+        setups.append(setup)
+        t_full = None
+        for t in range(tfs_per_view):
+            tf = random_tf(tf_keys[v * tfs_per_view + t], palette)
+            ref = np.asarray(full_fn(volume, cam, tf))
+            if t_full is None:
+                t_full = time_call(full_fn, volume, cam, tf, repeats=repeats)["median_s"]
+            pair = {"view": [float(az), float(el)], "tf": t, "full_dvr_s": t_full,
+                    "scales": {}}
+            for s in scales:
+                pv, fgp = per_scale[s]
+                h, w = size // s, size // s
+                a = exact_fns[s](volume, cam, tf)
+                a_cached = recomposite(fgp, tf).reshape(h, w, 4)
+                b = cluster_fn(pv, tf)
+                sr_a, sr_b = sr_fns[s](a), sr_fns[s](b)
+                bic_a, bic_b = up_fn(a, s), up_fn(b, s)
+                times = {
+                    "partial_a_dvr": time_call(exact_fns[s], volume, cam, tf,
+                                               repeats=repeats)["median_s"],
+                    "partial_a_cached": time_call(recomposite, fgp, tf,
+                                                  repeats=repeats)["median_s"],
+                    "partial_b_cluster": time_call(cluster_fn, pv, tf,
+                                                   repeats=repeats)["median_s"],
+                    "sr": time_call(sr_fns[s], a, repeats=repeats)["median_s"],
+                    "bicubic": time_call(up_fn, a, s, repeats=repeats)["median_s"],
+                }
+                for k in ("partial_a_dvr", "partial_a_cached", "partial_b_cluster"):
+                    times[f"total_{k.removeprefix('partial_')}"] = times[k] + times["sr"]
+                scores = {"sr_a": _scores(ref, sr_a), "sr_b": _scores(ref, sr_b),
+                          "bicubic_a": _scores(ref, bic_a), "bicubic_b": _scores(ref, bic_b),
+                          "input_b_vs_a": _scores(np.asarray(a), np.asarray(b))}
+                # the same input (a), composited from cached samples: a check, not a score
+                pair_check = float(np.max(np.abs(np.asarray(a) - np.asarray(a_cached))))
+                rays = {"pattern": h * w, "pattern_foreground": int(pv.pixel.shape[0]),
+                        "cast_a": h * w, "cast_a_cached": int(fgp.values.shape[0]),
+                        "cast_b": pv.num_cast}
+                pair["scales"][str(s)] = {"time_s": times, "scores": scores, "rays": rays,
+                                          "input_a_cached_max_abs_diff": pair_check}
+                ms = {k: v * 1e3 for k, v in times.items()}
+                say(f"  view ({az:6.1f}, {el:5.1f}) tf {t} x{s}: (a) "
+                    f"{ms['partial_a_dvr']:7.2f} ms, (b) {ms['partial_b_cluster']:7.2f} ms "
+                    f"({pv.num_cast} rays), SR {ms['sr']:7.2f} ms; PSNR SR(a) "
+                    f"{scores['sr_a']['psnr']:.2f}, SR(b) {scores['sr_b']['psnr']:.2f}, "
+                    f"bicubic(a) {scores['bicubic_a']['psnr']:.2f} dB")
+                if not pairs:  # the first pair's images, for Fig. 7
+                    images[str(s)] = {
+                        "exact": ref, "input_a": np.asarray(a), "input_b": np.asarray(b),
+                        "bicubic_a": np.asarray(bic_a), "sr_a": np.asarray(sr_a),
+                        "sr_b": np.asarray(sr_b), "scores": scores}
+            pairs.append(pair)
+    return {"pairs": pairs, "summary": summarize(pairs), "setup_s": setups,
+            "config": {"tfs_per_view": tfs_per_view, "size": size, "distance": distance,
+                       "step": step, "align": align, "ratio": ratio, "kmeans": kmeans,
+                       "seed": seed, "repeats": repeats, "scales": scales},
+            "images": images}
+
+
+def summarize(pairs) -> dict:
+    """Per scale: median of every timing and score over the pairs (and the count)."""
+    out = {}
+    for s in sorted({s for p in pairs for s in p["scales"]}, key=int):
+        rows = [p["scales"][s] for p in pairs if s in p["scales"]]
+        t = {k: float(np.median([r["time_s"][k] for r in rows])) for k in rows[0]["time_s"]}
+        t["full_dvr"] = float(np.median([p["full_dvr_s"] for p in pairs]))
+        sc = {m: {k: float(np.median([r["scores"][m][k] for r in rows]))
+                  for k in ("psnr", "ssim")} for m in rows[0]["scores"]}
+        rays = {k: float(np.median([r["rays"][k] for r in rows])) for k in rows[0]["rays"]}
+        out[s] = {"pairs": len(rows), "median_time_s": t, "median_scores": sc,
+                  "median_rays": rays}
+    return out
+
+
+def plot_latency(summary: dict, path, title: str = "") -> Path:
+    """Fig. 6: median latency per scale, stacked partial image + SR, next to full DVR."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pixorjax.classifiers.tables import _save
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bars = [("(a) ray-cast", "partial_a_dvr"), ("(a) cached", "partial_a_cached"),
+            ("(b) cluster", "partial_b_cluster")]
+    scales = list(summary)
+    fig, ax = plt.subplots(figsize=(2.2 + 2.4 * len(scales), 3.6))
+    width = 0.2
+    for i, s in enumerate(scales):
+        t = summary[s]["median_time_s"]
+        ax.bar(i - 1.5 * width, t["full_dvr"] * 1e3, width, color="0.6",
+               label="full-res DVR" if i == 0 else None)
+        for j, (name, key) in enumerate(bars):
+            x = i + (j - 0.5) * width
+            ax.bar(x, t[key] * 1e3, width, color=f"C{j}", label=name if i == 0 else None)
+            ax.bar(x, t["sr"] * 1e3, width, bottom=t[key] * 1e3, color=f"C{j}", alpha=0.4,
+                   hatch="//", label="+ SR network" if i == 0 and j == 2 else None)
+    ax.set_xticks(range(len(scales)), [f"x{s}" for s in scales])
+    ax.set_ylabel("median latency (ms)")
+    ax.set_title(title or "partial image + super-resolution")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = _save(fig, path)
+    plt.close("all")
+    return out
+
+
+def plot_comparison(images: dict, path, title: str = "") -> Path:
+    """Fig. 7: per scale, exact | input (a) | bicubic(a) | SR(a) | input (b) | SR(b)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pixorjax.classifiers.tables import _save
+    from pixorjax.image import over_background
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cols = [("exact", "exact DVR", None), ("input_a", "input (a)", None),
+            ("bicubic_a", "bicubic (a)", "bicubic_a"), ("sr_a", "SR (a)", "sr_a"),
+            ("input_b", "input (b)", "input_b_vs_a"), ("sr_b", "SR (b)", "sr_b")]
+    scales = list(images)
+    fig, axes = plt.subplots(len(scales), len(cols), figsize=(2.0 * len(cols),
+                                                               2.5 * len(scales)),
+                             squeeze=False)
+    for r, s in enumerate(scales):
+        im = images[s]
+        for c, (key, name, score) in enumerate(cols):
+            ax = axes[r, c]
+            ax.imshow(np.clip(over_background(im[key]), 0, 1), interpolation="nearest")
+            label = f"{name} x{s}" if key != "exact" else name
+            if score is not None:
+                sc = im["scores"][score]
+                label += f"\n{sc['psnr']:.2f} dB" + (" vs (a)" if key == "input_b" else "")
+            ax.set_title(label, fontsize=7)
+            ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    out = _save(fig, path)
+    plt.close("all")
+    return out

@@ -1,0 +1,142 @@
+"""The super-resolution network (paper Sec. 3.5.3; in the spirit of EnhanceNet, the
+paper's ref. [23]): :class:`SRNet` maps a partial image (:mod:`pixorjax.render.partial`)
+to the full-resolution image, as the bicubic upsampling of its input (:func:`upsample`,
+aligned with the pattern) plus a learned residual. Flax NNX; :func:`make_sr_fn` jits its
+inference once per model.
+
+Arrays are "dtype, meaning, [shape]"; images are premultiplied RGBA float32, [H, W, 4].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from pixorjax.render.partial import _is_int
+
+
+@dataclasses.dataclass(frozen=True)
+class SRConfig:
+    """Hyper-parameters of the super-resolution network.
+
+    EnhanceNet uses 10 residual blocks of 64 channels on photographs; DVR images of one
+    scene are far more regular (smooth shading, large empty background), and this CPU
+    trains in minutes, so the default is 4 blocks of 32 channels (about 0.11M parameters
+    at scale 2, 0.15M at scale 4).
+
+    Attributes:
+      scale: upscaling factor s (integer >= 2); powers of two upsample in factor-2
+        sub-pixel stages, other factors in one stage.
+      channels: image channels in and out (4: premultiplied RGBA).
+      width: feature channels.
+      blocks: residual blocks (conv-ReLU-conv + skip) at the low resolution (>= 0).
+    """
+
+    scale: int = 2
+    channels: int = 4
+    width: int = 32
+    blocks: int = 4
+
+    def __post_init__(self):
+        if not _is_int(self.scale) or self.scale < 2:
+            raise ValueError(f"SRConfig.scale must be an integer >= 2, got {self.scale!r}")
+        for name in ("channels", "width"):
+            v = getattr(self, name)
+            if not _is_int(v) or v < 1:
+                raise ValueError(f"SRConfig.{name} must be a positive integer, got {v!r}")
+        if not _is_int(self.blocks) or self.blocks < 0:
+            raise ValueError(f"SRConfig.blocks must be an integer >= 0, got {self.blocks!r}")
+
+    @property
+    def stages(self) -> tuple[int, ...]:
+        """Factors of the sub-pixel upsampling stages (their product is ``scale``)."""
+        s = self.scale
+        if s & (s - 1) == 0:
+            return (2,) * (s.bit_length() - 1)
+        return (s,)
+
+
+def upsample(x, scale: int):
+    """Bicubic upsampling (Keys) aligned with the sampling pattern: low-res pixel (i, j)
+    lands on full-res pixel (i s + s // 2, j s + s // 2), so the result equals ``x`` there.
+
+    Args:
+      x: float32, images, [B, h, w, C].
+      scale: s.
+
+    Returns:
+      float32, [B, h s, w s, C] (not clipped).
+    """
+    b, h, w, c = x.shape
+    t = scale // 2 + 0.5 - scale / 2  # pattern pixel centre minus the block centre
+    return jax.image.scale_and_translate(
+        x, (b, h * scale, w * scale, c), (1, 2), jnp.full((2,), scale, jnp.float32),
+        jnp.full((2,), t, jnp.float32), method="cubic", antialias=False)
+
+
+def depth_to_space(x, factor: int):
+    """Sub-pixel shuffle: float32 [B, h, w, f f C] -> [B, h f, w f, C]."""
+    b, h, w, c = x.shape
+    c_out = c // (factor * factor)
+    x = x.reshape(b, h, w, factor, factor, c_out).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, h * factor, w * factor, c_out)
+
+
+class SRNet(nnx.Module):
+    """EnhanceNet-style super-resolution network.
+
+    ``head`` conv -> ``blocks`` x (conv-ReLU-conv + skip) -> per stage (conv to
+    width f^2, depth-to-space, ReLU) -> ``tail`` conv, added to the bicubic upsampling of
+    the input (global skip). The tail starts at zero, so an untrained network is the
+    bicubic upsampling.
+    """
+
+    def __init__(self, cfg: SRConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        conv = functools.partial(nnx.Conv, kernel_size=(3, 3), padding="SAME", rngs=rngs)
+        w = cfg.width
+        self.head = conv(cfg.channels, w)
+        self.blocks = nnx.List([nnx.List([conv(w, w), conv(w, w)]) for _ in range(cfg.blocks)])
+        self.ups = nnx.List([conv(w, w * f * f) for f in cfg.stages])
+        self.tail = conv(w, cfg.channels, kernel_init=nnx.initializers.zeros_init())
+
+    def __call__(self, x):
+        """float32, partial images [B, h, w, C] -> float32, full-res images [B, h s, w s, C]."""
+        h = self.head(x)
+        y = h
+        for c1, c2 in self.blocks:
+            y = y + c2(nnx.relu(c1(y)))
+        y = y + h
+        for f, up in zip(self.cfg.stages, self.ups, strict=True):
+            y = nnx.relu(depth_to_space(up(y), f))
+        return upsample(x, self.cfg.scale) + self.tail(y)
+
+
+def create_sr(cfg: SRConfig, key: jax.Array) -> SRNet:
+    """An initialised :class:`SRNet` (``key``: a ``jax.random.key``)."""
+    return SRNet(cfg, rngs=nnx.Rngs(params=key))
+
+
+def param_count(model) -> int:
+    return int(sum(np.size(x) for x in jax.tree.leaves(nnx.state(model, nnx.Param))))
+
+
+def make_sr_fn(model):
+    """SR inference, jitted once per model: ``fn(x) -> float32 [..., h s, w s, C]`` for
+    ``x`` float32 [h, w, C] or [B, h, w, C], clipped to [0, 1]."""
+    graphdef, state = nnx.split(model)
+
+    @jax.jit
+    def fn(state, x):
+        return jnp.clip(nnx.merge(graphdef, state)(x), 0.0, 1.0)
+
+    def call(x):
+        x = jnp.asarray(x, jnp.float32)
+        return fn(state, x[None])[0] if x.ndim == 3 else fn(state, x)
+
+    return call

@@ -1,0 +1,213 @@
+"""The partial images of super-resolution (paper Sec. 3.5.3): the pixels of an evenly
+spaced sampling pattern, one per s x s block,
+
+    low-res pixel (i, j)  =  full-res pixel (i s + s // 2, j s + s // 2)
+
+(:func:`lowres_pixels`), so that the low-resolution image *is* the full-resolution image
+at those pixels (``image[s // 2::s, s // 2::s]``). It is produced two ways:
+
+(a) :func:`make_partial_exact_fn`: exact DVR of the pattern's rays only (the rays of the
+    full-resolution camera through those pixels);
+(b) :func:`make_partial_cluster_fn`: the cluster renderer (Algorithm 1) restricted to the
+    pattern: only the representatives of the clusters that the pattern's foreground
+    pixels belong to are composited (fixed per view and scale, so found once on the host
+    by :func:`partial_cluster_view`); every pattern pixel takes its cluster's RGB, its
+    alpha comes from Eq. 4 with its own group counts, and background pixels stay 0.
+
+Jit boundary: each factory jits once per (scale, settings).
+Arrays are "dtype, meaning, [shape]"; images are premultiplied RGBA float32, [H, W, 4].
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from pixorjax.camera import Camera, generate_rays
+from pixorjax.cluster import ClusterRenderConfig, ray_alpha
+from pixorjax.renderer import (
+    ForegroundSamples,
+    RenderConfig,
+    ViewSamples,
+    cached_fn,
+    foreground,
+    make_recomposite_fn,
+    make_render_rays_fn,
+    make_sample_fn,
+)
+from pixorjax.tf import TransferFunction
+
+DEFAULT_RENDER = RenderConfig()
+DEFAULT_CLUSTER = ClusterRenderConfig()
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int | np.integer) and not isinstance(x, bool)
+
+
+def check_scale(height: int, width: int, scale: int) -> None:
+    """Raise ValueError unless ``scale`` is an integer >= 2 dividing both image sides."""
+    if not _is_int(scale) or scale < 2:
+        raise ValueError(f"scale must be an integer >= 2, got {scale!r}")
+    if height % scale or width % scale:
+        raise ValueError(f"scale {scale} does not divide the image size {width}x{height} "
+                         "(width x height)")
+
+
+def lowres_pixels(height: int, width: int, scale: int) -> np.ndarray:
+    """The sampling pattern: int64, full-res pixel (row-major) of each low-res pixel
+    (i, j), ``(i s + s // 2) W + j s + s // 2``, low-res row-major, [(H / s) (W / s)]."""
+    check_scale(height, width, scale)
+    rows = np.arange(height // scale) * scale + scale // 2
+    cols = np.arange(width // scale) * scale + scale // 2
+    return (rows[:, None] * width + cols[None, :]).reshape(-1)
+
+
+def lowres_image(image, scale: int) -> np.ndarray:
+    """float32, the pattern's pixels of full-res images, [..., H / s, W / s, C]."""
+    x = np.asarray(image, np.float32)
+    check_scale(x.shape[-3], x.shape[-2], scale)
+    o = scale // 2
+    return x[..., o::scale, o::scale, :]
+
+
+def make_partial_exact_fn(scale: int, cfg: RenderConfig = DEFAULT_RENDER):
+    """Input (a): exact DVR of the sampling pattern's rays only (the full-res camera's
+    rays through :func:`lowres_pixels`), jitted once per (scale, config):
+    ``fn(volume, camera, tf) -> float32 RGBA [H / s, W / s, 4]``."""
+    render_rays = make_render_rays_fn(cfg)
+
+    def fn(volume, camera: Camera, tf: TransferFunction):
+        pix = lowres_pixels(camera.height, camera.width, scale)  # static
+        rays = generate_rays(camera, volume.box_min, volume.box_max)
+        rgba = render_rays(volume, jax.tree.map(lambda a: a[pix], rays), tf)
+        return rgba.reshape(camera.height // scale, camera.width // scale, 4)
+
+    jitted = jax.jit(fn)
+
+    def call(volume, camera: Camera, tf: TransferFunction):
+        check_scale(camera.height, camera.width, scale)
+        return jitted(volume, camera, tf)
+
+    return call
+
+
+def partial_exact(volume, camera: Camera, tf: TransferFunction, scale: int, **settings):
+    """Input (a), float32 [H / s, W / s, 4]; ``settings`` are RenderConfig fields."""
+    return cached_partial_exact_fn(scale, RenderConfig(**settings))(volume, camera, tf)
+
+
+@functools.lru_cache(maxsize=16)
+def cached_partial_exact_fn(scale: int, cfg: RenderConfig):
+    return make_partial_exact_fn(scale, cfg)
+
+
+def pattern_foreground(volume, camera: Camera, edges, scale: int,
+                       cfg: RenderConfig = DEFAULT_RENDER, *, align: str = "first"
+                       ) -> ForegroundSamples:
+    """The cached samples of the pattern's foreground rays (``index`` = low-res pixel), so
+    that input (a) can also be recomposited without volume access (the honest time
+    reference of a cached renderer, as :func:`pixorjax.renderer.make_recomposite_fn`)."""
+    check_scale(camera.height, camera.width, scale)
+    samples = cached_fn(make_sample_fn, cfg)(volume, camera, edges)
+    pix = lowres_pixels(camera.height, camera.width, scale)
+    sub = ViewSamples(values=samples.values[pix], hit=samples.hit[pix],
+                      width=camera.width // scale, height=camera.height // scale)
+    return foreground(sub, edges, shift=align == "first")
+
+
+@struct.dataclass
+class PartialClusterView:
+    """What input (b) needs of a clustered view at one scale (fixed under TF changes).
+
+    Attributes:
+      representatives: cached samples of the representatives of the covered clusters
+        only (``index`` = 0..c-1, ``num_rays`` = c), [c, L].
+      labels: int32, covered cluster (0..c-1) of each foreground pattern pixel, [P].
+      counts: int32, Eq. 4's counts of each foreground pattern pixel's ray (its value
+        bins: ``alpha_bins`` per group), [P, m * alpha_bins].
+      pixel: int32, low-res pixel (row-major) of each foreground pattern pixel, [P].
+      height, width: static, low-res image size.
+      max_samples: static, the scene's n (bounds Eq. 4's exponents).
+    """
+
+    representatives: ForegroundSamples
+    labels: jnp.ndarray
+    counts: jnp.ndarray
+    pixel: jnp.ndarray
+    height: int = struct.field(pytree_node=False, default=0)
+    width: int = struct.field(pytree_node=False, default=0)
+    max_samples: int = struct.field(pytree_node=False, default=0)
+    alpha_bins: int = struct.field(pytree_node=False, default=1)
+
+    @property
+    def num_cast(self) -> int:
+        """c, the rays composited per TF (covered clusters)."""
+        return int(self.representatives.values.shape[0])
+
+
+def partial_cluster_view(clustered, scale: int) -> PartialClusterView:
+    """Restrict a :class:`~pixorjax.applications.ClusteredView` of the full-res view to the
+    sampling pattern (host-side setup, once per view and scale): keep the foreground
+    pattern pixels, the clusters they belong to and only those clusters' representatives."""
+    height, width = clustered.height, clustered.width
+    pix = lowres_pixels(height, width, scale)
+    view = clustered.view
+    fg_pixel = np.asarray(view.index, np.int64)
+    row_of = np.full(height * width, -1, np.int64)
+    row_of[fg_pixel] = np.arange(fg_pixel.size)
+    rows = row_of[pix]
+    low = np.flatnonzero(rows >= 0)  # low-res pixels whose ray meets a sample
+    rows = rows[low]
+    covered, local = np.unique(np.asarray(view.labels)[rows], return_inverse=True)
+    reps = view.representatives
+    at = covered if view.order is None else np.asarray(view.order)[covered]  # their rows
+    length = np.asarray(reps.length)[at]
+    keep_w = max(1, int(length.max())) if covered.size else 1
+    sub = ForegroundSamples(values=jnp.asarray(np.asarray(reps.values)[at, :keep_w]),
+                            length=jnp.asarray(length, jnp.int32),
+                            index=jnp.arange(covered.size, dtype=jnp.int32),
+                            num_rays=int(covered.size))
+    return PartialClusterView(
+        representatives=sub, labels=jnp.asarray(local.reshape(-1), jnp.int32),
+        counts=jnp.asarray(np.asarray(view.counts)[rows], jnp.int32),
+        pixel=jnp.asarray(low, jnp.int32), height=height // scale, width=width // scale,
+        max_samples=view.max_samples, alpha_bins=view.alpha_bins)
+
+
+def make_partial_cluster_fn(cfg: ClusterRenderConfig = DEFAULT_CLUSTER):
+    """Input (b), jitted once per configuration:
+    ``fn(pview: PartialClusterView, tf) -> float32 RGBA [H / s, W / s, 4]``.
+
+    Composites only ``pview``'s representatives (the covered clusters), gives each
+    foreground pattern pixel its cluster's RGB and its own Eq. 4 alpha; background 0.
+    """
+    recomposite = make_recomposite_fn(cfg.render)
+
+    def fn(pv: PartialClusterView, tf: TransferFunction):
+        out = jnp.zeros((pv.height * pv.width, 4), jnp.float32)
+        if pv.labels.shape[0] == 0:  # static: no foreground pixel on the pattern
+            return out.reshape(pv.height, pv.width, 4)
+        rgb = recomposite(pv.representatives, tf)[pv.labels, :3]
+        alpha = ray_alpha(pv.counts, tf, pv.max_samples, alpha_bins=pv.alpha_bins,
+                          mode=cfg.alpha_mode, step=cfg.render.step)
+        rgba = jnp.concatenate([rgb, alpha[:, None]], axis=-1)
+        return out.at[pv.pixel].set(rgba).reshape(pv.height, pv.width, 4)
+
+    return jax.jit(fn)
+
+
+def partial_cluster(clustered, tf: TransferFunction, scale: int,
+                    cfg: ClusterRenderConfig = DEFAULT_CLUSTER) -> jnp.ndarray:
+    """Input (b) of one TF, float32 [H / s, W / s, 4] (convenience; for timing build
+    :func:`partial_cluster_view` and :func:`make_partial_cluster_fn` once)."""
+    return _cached_cluster_fn(cfg)(partial_cluster_view(clustered, scale), tf)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_cluster_fn(cfg: ClusterRenderConfig):
+    return make_partial_cluster_fn(cfg)
