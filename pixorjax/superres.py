@@ -13,6 +13,8 @@ from pixorjax.apps.superres import (  # noqa: F401
     evaluate_superres,
     plot_comparison,
     plot_latency,
+    spectrum,
+    spectrum_report,
     summarize,
 )
 from pixorjax.learn.sr_net import (  # noqa: F401

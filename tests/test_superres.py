@@ -204,3 +204,69 @@ def test_evaluation_refuses_missing_models(scene):
         S.evaluate_superres(None, vol, pal, {2: None}, [VIEW])
     with pytest.raises(ValueError, match="no super-resolution model"):
         S.evaluate_superres(None, vol, pal, {}, [VIEW], features=lambda fg, e: None)
+
+
+# --------------------------------------------------------------------------- spectrum
+
+def _dft_lowpass_mse(x, scale):
+    """The MSE of x's band-limited approximation by explicit DFT matrices (no np.fft)."""
+    h, w, _ = x.shape
+
+    def mat(n):
+        k = np.arange(n)
+        return np.exp(-2j * np.pi * np.outer(k, k) / n)
+
+    def keep(n):  # frequency k/n, folded to [-1/2, 1/2), within 1/(2 scale)
+        f = np.arange(n) / n
+        f = np.minimum(f, 1 - f)
+        return f <= 0.5 / scale + 1e-12
+
+    fy, fx = mat(h), mat(w)
+    spec = np.einsum("yk,kxc->yxc", fy, np.einsum("xj,kjc->kxc", fx, x))
+    spec *= (keep(h)[:, None] & keep(w)[None, :])[..., None]
+    low = np.einsum("ky,yxc->kxc", np.conj(fy), np.einsum("jx,kxc->kjc", np.conj(fx), spec))
+    low = low.real / (h * w)
+    return float(np.mean((x - low) ** 2))
+
+
+@pytest.mark.parametrize("scale", [2, 4])
+def test_energy_above_nyquist_against_cosines_and_an_explicit_dft(scale):
+    from pixorjax.image import energy_above_nyquist, psnr_of_mse
+
+    n = 32
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float64)
+    below = np.cos(2 * np.pi * (n // (2 * scale) - 1) * xx / n)  # under the subsampled Nyquist
+    above = np.cos(2 * np.pi * (n // (2 * scale) + 1) * yy / n)  # just over it
+    img = np.stack([0.3 + 0.2 * below, 0.5 * above, 0.2 * below + 0.1 * above], axis=-1)
+    # closed form: a cosine of amplitude A has mean square A^2 / 2; only `above` counts
+    want = (0.0 + 0.5 ** 2 / 2 + 0.1 ** 2 / 2) / 3
+    assert energy_above_nyquist(img, scale) == pytest.approx(want, rel=1e-9)
+    rng = np.random.default_rng(scale)
+    noise = rng.random((12, 20, 4))
+    assert energy_above_nyquist(noise, scale) == pytest.approx(
+        _dft_lowpass_mse(noise, scale), rel=1e-9)
+    assert energy_above_nyquist(np.full((8, 8, 4), 0.7), scale) == pytest.approx(0.0, abs=1e-20)
+    assert psnr_of_mse(0.01) == pytest.approx(20.0) and psnr_of_mse(0.0) == float("inf")
+
+
+def test_spectrum_fractions_and_the_report_against_an_explicit_dft(scene):
+    n = 16
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float64)
+    ref = np.stack([0.5 + 0.2 * np.cos(2 * np.pi * xx / n)] * 4, axis=-1)
+    high = np.cos(2 * np.pi * 7 * yy / n)[..., None] * np.ones(4)  # above x2's Nyquist
+    sp = S.spectrum(ref, 2, hf=ref + 0.1 * high, dc=ref + 0.05, same=ref)
+    assert sp["hf_error_above"] == pytest.approx(1.0)
+    assert sp["dc_error_above"] == pytest.approx(0.0, abs=1e-12)
+    assert np.isnan(sp["same_error_above"]) and sp["band_limited_psnr"] > 200  # rounding
+    volume, palette = scene
+    views = np.array([[30.0, 20.0]])
+    rep = S.spectrum_report(volume, palette, views, scales=(2, 4), tfs_per_view=1, size=16)
+    cam = pj.Camera.orbit(30.0, 20.0, 3.5, size=(16, 16))
+    tf = pj.random_tf(jax.random.split(jax.random.key(0), 1)[0], palette)
+    ref = np.asarray(pj.render(volume, cam, tf), np.float64)
+    for s in (2, 4):
+        e = rep["pairs"][0]["scales"][str(s)]
+        want = 10 * np.log10(1.0 / _dft_lowpass_mse(ref, s))
+        assert e["band_limited_psnr"] == pytest.approx(want, abs=1e-3)
+        assert 0.0 <= e["bicubic_error_above"] <= 1.0
+        assert rep["summary"][str(s)]["pairs"] == 1

@@ -35,6 +35,75 @@ def _scores(ref, img) -> dict:
     return {"psnr": psnr(ref, img), "ssim": ssim(ref, img)}
 
 
+def spectrum(ref, scale: int, **upsampled) -> dict:
+    """What a 1-in-``scale`` subsampling of ``ref`` (float [H, W, 4]) leaves out:
+    ``band_limited_psnr``, the PSNR of ``ref``'s best band-limited approximation (the
+    bound of any linear shift-invariant upsampler; a network can only pass it by
+    predicting the detail above the Nyquist frequency from the image's content), and for
+    each ``upsampled`` image (name=array [H, W, 4]) ``<name>_error_above``, the fraction of
+    its error's energy above that frequency (NaN for no error)."""
+    from pixorjax.image import energy_above_nyquist, psnr_of_mse
+
+    ref = np.asarray(ref, np.float64)
+    out = {"band_limited_psnr": psnr_of_mse(energy_above_nyquist(ref, scale))}
+    for name, img in upsampled.items():
+        err = np.asarray(img, np.float64) - ref
+        mse = float(np.mean(err * err))
+        out[f"{name}_error_above"] = (energy_above_nyquist(err, scale) / mse if mse > 0
+                                      else float("nan"))
+    return out
+
+
+def _bicubic(x, scale: int):
+    return jnp.clip(upsample(jnp.asarray(x)[None], scale)[0], 0.0, 1.0)
+
+
+_bicubic_fn = jax.jit(_bicubic, static_argnums=1)
+
+
+def spectrum_report(volume, palette: Palette, views, *, scales=(2, 4), tfs_per_view: int = 2,
+                    size: int = 256, distance: float = 3.5, step: float = 1.0, seed: int = 0,
+                    log=None) -> dict:
+    """Why super-resolution can or cannot pay on a scene's images, without any network:
+    for each view ((azimuth, elevation) in degrees, [V, 2]) and ``tfs_per_view`` random TFs
+    (keys as :func:`evaluate_superres`'s), the full-res exact image's :func:`spectrum` at
+    each scale beside the PSNR of bicubic from its pattern pixels.
+
+    Returns:
+      dict with ``pairs`` (view, tf, per scale: bicubic PSNR and the spectrum) and
+      ``summary`` (per scale, medians over the pairs).
+    """
+    from pixorjax.image import psnr
+    from pixorjax.render.partial import lowres_image
+
+    say = log or (lambda s: None)
+    render = cached_fn(make_render_fn, RenderConfig(step=step))
+    tf_keys = jax.random.split(jax.random.key(seed), len(views) * tfs_per_view)
+    pairs = []
+    for v, (az, el) in enumerate(np.asarray(views, np.float64)):
+        cam = Camera.orbit(float(az), float(el), distance, size=(size, size))
+        for t in range(tfs_per_view):
+            ref = np.asarray(render(volume, cam, random_tf(tf_keys[v * tfs_per_view + t],
+                                                           palette)))
+            pair = {"view": [float(az), float(el)], "tf": t, "scales": {}}
+            for s in scales:
+                bic = np.asarray(_bicubic_fn(lowres_image(ref, s), s))
+                pair["scales"][str(s)] = {"bicubic_psnr": psnr(ref, bic),
+                                          **spectrum(ref, s, bicubic=bic)}
+            pairs.append(pair)
+            say(f"  view ({az:6.1f}, {el:5.1f}) tf {t}: " + ", ".join(
+                f"x{s} bicubic {e['bicubic_psnr']:.2f} dB, band-limited "
+                f"{e['band_limited_psnr']:.2f} dB" for s, e in pair["scales"].items()))
+    summary = {}
+    for s in map(str, scales):
+        rows = [p["scales"][s] for p in pairs]
+        summary[s] = {k: float(np.nanmedian([r[k] for r in rows])) for k in rows[0]}
+        summary[s]["pairs"] = len(rows)
+    return {"pairs": pairs, "summary": summary,
+            "config": {"scales": list(scales), "tfs_per_view": tfs_per_view, "size": size,
+                       "distance": distance, "step": step, "seed": seed}}
+
+
 def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *,
                       tfs_per_view: int = 2, size: int = 256, distance: float = 3.5,
                       step: float = 1.0, align: str = "first", ratio: float = 0.085,
@@ -82,10 +151,7 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
     cluster_fn = _cached_cluster_fn(ClusterRenderConfig(render=rcfg))
     sr_fns = {s: make_sr_fn(sr_models[s]) for s in scales}
 
-    def up(x, s):
-        return jnp.clip(upsample(jnp.asarray(x)[None], s)[0], 0.0, 1.0)
-
-    up_fn = jax.jit(up, static_argnums=1)
+    up_fn = _bicubic_fn
     tf_keys = jax.random.split(jax.random.key(seed), len(views) * tfs_per_view)
     pairs, setups, images = [], [], {}
     for v, (az, el) in enumerate(np.asarray(views, np.float64)):
@@ -141,12 +207,14 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
                 scores = {"sr_a": _scores(ref, sr_a), "sr_b": _scores(ref, sr_b),
                           "bicubic_a": _scores(ref, bic_a), "bicubic_b": _scores(ref, bic_b),
                           "input_b_vs_a": _scores(np.asarray(a), np.asarray(b))}
+                spec = spectrum(ref, s, bicubic_a=bic_a, sr_a=sr_a, sr_b=sr_b)
                 # the same input (a), composited from cached samples: a check, not a score
                 pair_check = float(np.max(np.abs(np.asarray(a) - np.asarray(a_cached))))
                 rays = {"pattern": h * w, "pattern_foreground": int(pv.pixel.shape[0]),
                         "cast_a": h * w, "cast_a_cached": int(fgp.values.shape[0]),
                         "cast_b": pv.num_cast}
                 pair["scales"][str(s)] = {"time_s": times, "scores": scores, "rays": rays,
+                                          "spectrum": spec,
                                           "input_a_cached_max_abs_diff": pair_check}
                 ms = {k: v * 1e3 for k, v in times.items()}
                 say(f"  view ({az:6.1f}, {el:5.1f}) tf {t} x{s}: (a) "
@@ -179,6 +247,9 @@ def summarize(pairs) -> dict:
         rays = {k: float(np.median([r["rays"][k] for r in rows])) for k in rows[0]["rays"]}
         out[s] = {"pairs": len(rows), "median_time_s": t, "median_scores": sc,
                   "median_rays": rays}
+        if all("spectrum" in r for r in rows):  # (reports before the spectrum have none)
+            out[s]["median_spectrum"] = {k: float(np.nanmedian([r["spectrum"][k] for r in rows]))
+                                         for k in rows[0]["spectrum"]}
     return out
 
 
