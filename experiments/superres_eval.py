@@ -64,7 +64,9 @@ def _sr_model(volume, palette, scale, tcfg, net, folder: Path, images, retrain, 
     cfg = dataclasses.replace(net, scale=scale)
     log(f"  x{scale}: training {cfg} ({tcfg.steps} steps"
         + (f", at most {tcfg.max_time_s:g} s" if tcfg.max_time_s else "") + ")")
-    model, hist = S.train_sr(images(), cfg, tcfg, metadata=meta, out=folder)
+    imgs, maps = images()
+    model, hist = S.train_sr(imgs, cfg, tcfg, metadata=meta, out=folder,
+                             aux=maps if cfg.aux else None, index=S.aux_index(tcfg))
     return model, {"checkpoint": str(folder), "loaded": False,
                    "model": dataclasses.asdict(cfg), "train": dataclasses.asdict(tcfg),
                    "final_loss": hist[-1]["loss"], "train_seconds": hist[-1]["seconds"],
@@ -81,14 +83,16 @@ def run_volume(name: str, args, log) -> dict:
                            tfs_per_view=args.train_tfs, colors_per_tf=args.train_colors,
                            background_weight=args.background_weight, size=args.size,
                            distance=args.distance, step=step, seed=args.seed)
-    net = S.SRConfig(width=args.width, blocks=args.blocks)
+    net = S.SRConfig(width=args.width, blocks=args.blocks, aux=args.aux,
+                     groups=palette.num_groups if args.aux else 0)
 
     @functools.cache
-    def images():  # once per volume, shared by the scales
+    def images():  # once per volume, shared by the scales: (images, aux maps or None)
         t = time.perf_counter()
-        imgs = S.render_training_images(volume, palette, tcfg)
+        got = S.render_training_images(volume, palette, tcfg, aux=bool(args.aux))
+        imgs, maps = got if args.aux else (got, None)
         log(f"  {len(imgs)} training images in {time.perf_counter() - t:.1f} s")
-        return imgs
+        return imgs, maps
 
     sr_models, sr_info = {}, {}
     for s in args.scales:
@@ -127,6 +131,14 @@ def run_volume(name: str, args, log) -> dict:
     return report
 
 
+def _spectrum_cells(sm: dict) -> str:
+    sp = sm.get("median_spectrum")  # (runs before the spectrum have none)
+    if sp is None:
+        return " | |"
+    return (f"{sp['band_limited_psnr']:.2f} | {100 * sp['sr_a_error_above']:.0f}% / "
+            f"{100 * sp['bicubic_a_error_above']:.0f}% |")
+
+
 def report(results: Path, size: int) -> str:
     """The latency and quality table over every results/superres/<run>_<size>.json, as
     markdown (medians over the view/TF pairs)."""
@@ -134,8 +146,9 @@ def report(results: Path, size: int) -> str:
 
     lines = ["| volume | x | pairs | full DVR | (a) ray-cast | (a) cached | (b) cluster | "
              "(b) rays of the pattern's | (a) / (b) | SR | total (a) | total (b) | "
-             "PSNR SR(a) | PSNR SR(b) | PSNR bicubic(a) | SSIM SR(a) / SR(b) |",
-             "|---" * 16 + "|"]
+             "PSNR SR(a) | PSNR SR(b) | PSNR bicubic(a) | SSIM SR(a) / SR(b) | "
+             "band-limited PSNR | SR(a)'s / bicubic's error above Nyquist |",
+             "|---" * 18 + "|"]
     for path in sorted(results.glob(f"*_{size}.json")):
         r = json.loads(path.read_text())
         for s, sm in r["summary"].items():
@@ -149,7 +162,7 @@ def report(results: Path, size: int) -> str:
                 f"{1e3 * t['total_a_dvr']:.1f} | {1e3 * t['total_b_cluster']:.1f} | "
                 f"{sc['sr_a']['psnr']:.2f} | {sc['sr_b']['psnr']:.2f} | "
                 f"{sc['bicubic_a']['psnr']:.2f} | {sc['sr_a']['ssim']:.3f} / "
-                f"{sc['sr_b']['ssim']:.3f} |")
+                f"{sc['sr_b']['ssim']:.3f} | " + _spectrum_cells(sm))
     return "\n".join(lines)
 
 
@@ -188,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--loss", default=tc.loss, choices=S.LOSSES)
     ap.add_argument("--width", type=int, default=nc.width)
     ap.add_argument("--blocks", type=int, default=nc.blocks)
+    ap.add_argument("--aux", default="",
+                    help=f"auxiliary inputs of the SR network, comma-separated of {S.AUX_INPUTS} "
+                         "(default none)")
     ap.add_argument("--retrain", action="store_true",
                     help="train new SR networks even where a checkpoint exists")
     ap.add_argument("--sr-root", type=Path, default=None,
@@ -207,6 +223,10 @@ def main(argv=None) -> None:
         return
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.scales = [int(s) for s in args.scales.split(",") if s]
+    args.aux = tuple(a for a in args.aux.split(",") if a)
+    bad = [a for a in args.aux if a not in S.AUX_INPUTS]
+    if bad or len(set(args.aux)) != len(args.aux):
+        ap.error(f"--aux: distinct names of {S.AUX_INPUTS}, got {','.join(args.aux)!r}")
     args.train_time = args.train_time or None
     if args.views * args.tfs < 20:
         print(f"note: {args.views * args.tfs} view/TF pairs (the issue asks for >= 20)",

@@ -18,12 +18,15 @@ from pixorjax.apps.superres import (  # noqa: F401
     summarize,
 )
 from pixorjax.learn.sr_net import (  # noqa: F401
+    AUX_INPUTS,
     SRConfig,
     SRNet,
     create_sr,
     depth_to_space,
     make_sr_fn,
     param_count,
+    space_to_depth,
+    sr_input,
     upsample,
 )
 from pixorjax.learn.sr_pairs import (  # noqa: F401
@@ -36,6 +39,7 @@ from pixorjax.learn.sr_train import (  # noqa: F401
     CHECKPOINT_VERSION,
     LOSSES,
     SRTrainConfig,
+    aux_index,
     load_sr,
     make_sr_train_step,
     random_views,
@@ -59,4 +63,5 @@ from pixorjax.render.partial import (  # noqa: F401
     partial_cluster_view,
     partial_exact,
     pattern_foreground,
+    view_aux,
 )

@@ -4,6 +4,7 @@ tiny network)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -270,3 +271,85 @@ def test_spectrum_fractions_and_the_report_against_an_explicit_dft(scene):
         assert e["band_limited_psnr"] == pytest.approx(want, abs=1e-3)
         assert 0.0 <= e["bicubic_error_above"] <= 1.0
         assert rep["summary"][str(s)]["pairs"] == 1
+
+
+# --------------------------------------------------------------------------- auxiliary inputs
+
+AUX = ("groups", "depth", "mask")
+
+
+def test_view_aux_against_a_loop_over_each_rays_samples(scene):
+    vol, pal = scene
+    cam = pj.Camera.orbit(*VIEW, DIST, size=(SIZE, SIZE))
+    samples = cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges)
+    maps = S.view_aux(samples, pal.edges)
+    values, edges = np.asarray(samples.values), np.asarray(pal.edges, np.float64)
+    m, n = pal.num_groups, values.shape[1]
+    assert maps["groups"].shape == (SIZE, SIZE, m)
+    for r in range(values.shape[0]):
+        y, x = divmod(r, SIZE)
+        ids = [next((g + 1 for g in range(m) if edges[g] <= v < edges[g + 1]
+                     or (g == m - 1 and v >= edges[g])), 0) for v in values[r]]
+        want = [ids.count(g) / n for g in range(1, m + 1)]
+        np.testing.assert_allclose(maps["groups"][y, x], want, atol=1e-6)
+        first = next((i for i, g in enumerate(ids) if g), None)
+        assert maps["depth"][y, x, 0] == pytest.approx(1.0 if first is None else first / n)
+        assert maps["mask"][y, x, 0] == (first is not None)
+    assert 0 < maps["mask"].mean() < 1  # both kinds of pixel on this view
+
+
+def test_sr_input_layout_and_space_to_depth():
+    cfg = S.SRConfig(scale=2, width=8, blocks=1, aux=AUX, groups=3)
+    assert cfg.in_channels == 4 + 3 + 1 + 4
+    rng = np.random.default_rng(0)
+    low = rng.random((2, 4, 4, 4)).astype(np.float32)
+    aux = {"groups": rng.random((2, 8, 8, 3)), "depth": rng.random((2, 8, 8, 1)),
+           "mask": (rng.random((2, 8, 8, 1)) > 0.5).astype(np.float32)}
+    x = S.sr_input(low, aux, cfg)
+    assert x.shape == (2, 4, 4, 12)
+    np.testing.assert_array_equal(x[..., :4], low)
+    np.testing.assert_allclose(x[..., 4:7], aux["groups"][:, 1::2, 1::2])  # the pattern's
+    np.testing.assert_allclose(x[..., 7:8], aux["depth"][:, 1::2, 1::2])
+    back = np.asarray(S.depth_to_space(jnp.asarray(x[..., 8:12]), 2))
+    np.testing.assert_array_equal(back, aux["mask"])  # the full-res mask, every pixel
+    with pytest.raises(ValueError, match=r"missing: \['depth'\]"):
+        S.sr_input(low, {"groups": aux["groups"], "mask": aux["mask"]}, cfg)
+    with pytest.raises(ValueError, match="'groups' has shape"):
+        S.sr_input(low, {**aux, "groups": aux["groups"][..., :2]}, cfg)
+    with pytest.raises(ValueError, match="trained without auxiliary"):
+        S.sr_input(low, aux, S.SRConfig())
+    for bad in ({"aux": ("alpha",)}, {"aux": ("depth", "depth")}, {"aux": ("groups",)}):
+        with pytest.raises(ValueError, match="SRConfig"):
+            S.SRConfig(**bad)
+
+
+def test_a_network_with_auxiliary_inputs_trains_saves_and_refuses_inputs_without_them(
+        scene, tmp_path):
+    vol, pal = scene
+    tcfg = dataclasses.replace(TCFG, steps=20, colors_per_tf=2)
+    images, maps = S.render_training_images(vol, pal, tcfg, aux=True)
+    index = S.aux_index(tcfg)
+    assert images.shape[0] == index.size == 8 and maps["mask"].shape == (2, SIZE, SIZE, 1)
+    # the exact-DVR path gives the same maps of the same views
+    _, maps1 = S.render_training_images(vol, pal, dataclasses.replace(tcfg, colors_per_tf=1),
+                                        aux=True)
+    for k in AUX:
+        np.testing.assert_array_equal(maps[k], maps1[k])
+    cfg = dataclasses.replace(NET, aux=AUX, groups=pal.num_groups)
+    meta = S.sr_metadata(vol, pal, 2, tcfg)
+    with pytest.raises(ValueError, match="auxiliary"):
+        S.train_sr(images, cfg, tcfg, progress=False)
+    model, _ = S.train_sr(images, cfg, tcfg, aux=maps, index=index, metadata=meta,
+                          out=tmp_path / "aux", progress=False)
+    loaded, conf = S.load_sr(tmp_path / "aux", meta)
+    assert tuple(conf["model"]["aux"]) == AUX and loaded.cfg == cfg
+    fn = S.make_sr_fn(loaded)
+    low = S.lowres_image(images[0], 2)
+    one = {k: v[0] for k, v in maps.items()}
+    out = np.asarray(fn(low, one))
+    np.testing.assert_allclose(out, np.asarray(S.make_sr_fn(model)(low, one)), atol=1e-6)
+    np.testing.assert_array_equal(out[one["mask"][..., 0] == 0], 0.0)  # known background
+    with pytest.raises(ValueError, match="trained with the auxiliary inputs"):
+        fn(low)
+    with pytest.raises(ValueError, match="trained without auxiliary"):
+        S.make_sr_fn(S.create_sr(NET, jax.random.key(0)))(low, one)

@@ -24,8 +24,15 @@ from pixorjax.render.partial import (
     check_scale,
     partial_cluster_view,
     pattern_foreground,
+    view_aux,
 )
-from pixorjax.renderer import RenderConfig, cached_fn, make_recomposite_fn, make_render_fn
+from pixorjax.renderer import (
+    RenderConfig,
+    cached_fn,
+    make_recomposite_fn,
+    make_render_fn,
+    make_sample_fn,
+)
 from pixorjax.tf import Palette, random_tf
 
 
@@ -175,6 +182,12 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
             fgp = pattern_foreground(volume, cam, palette.edges, s, rcfg, align=align)
             setup[f"pattern_samples_x{s}"] = time.perf_counter() - t0
             per_scale[s] = (pv, fgp)
+        aux = None
+        if any(sr_models[s].cfg.aux for s in scales):  # TF-independent: once a view
+            t0 = time.perf_counter()
+            aux = view_aux(cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges),
+                           palette.edges)
+            setup["aux_maps"] = time.perf_counter() - t0
         setups.append(setup)
         t_full = None
         for t in range(tfs_per_view):
@@ -190,7 +203,8 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
                 a = exact_fns[s](volume, cam, tf)
                 a_cached = recomposite(fgp, tf).reshape(h, w, 4)
                 b = cluster_fn(pv, tf)
-                sr_a, sr_b = sr_fns[s](a), sr_fns[s](b)
+                extra = aux if sr_models[s].cfg.aux else None
+                sr_a, sr_b = sr_fns[s](a, extra), sr_fns[s](b, extra)
                 bic_a, bic_b = up_fn(a, s), up_fn(b, s)
                 times = {
                     "partial_a_dvr": time_call(exact_fns[s], volume, cam, tf,
@@ -199,7 +213,7 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
                                                   repeats=repeats)["median_s"],
                     "partial_b_cluster": time_call(cluster_fn, pv, tf,
                                                    repeats=repeats)["median_s"],
-                    "sr": time_call(sr_fns[s], a, repeats=repeats)["median_s"],
+                    "sr": time_call(sr_fns[s], a, extra, repeats=repeats)["median_s"],
                     "bicubic": time_call(up_fn, a, s, repeats=repeats)["median_s"],
                 }
                 for k in ("partial_a_dvr", "partial_a_cached", "partial_b_cluster"):

@@ -19,6 +19,8 @@ from flax import nnx
 
 from pixorjax.render.partial import _is_int
 
+AUX_INPUTS = ("groups", "depth", "mask")
+
 
 @dataclasses.dataclass(frozen=True)
 class SRConfig:
@@ -35,12 +37,21 @@ class SRConfig:
       channels: image channels in and out (4: premultiplied RGBA).
       width: feature channels.
       blocks: residual blocks (conv-ReLU-conv + skip) at the low resolution (>= 0).
+      aux: auxiliary inputs the partial render has for free, in this order (names of
+        :data:`AUX_INPUTS`; :func:`pixorjax.render.partial.view_aux` makes them):
+        "groups", the fraction of each pattern ray's samples in each colour group (Eq. 4's
+        counts over n); "depth", its first sample's index over n; "mask", the full-res
+        foreground mask (space-to-depth into s^2 low-res channels; the output is
+        multiplied by it, so empty pixels are exactly 0).
+      groups: colour groups m of the scene (needed with "groups").
     """
 
     scale: int = 2
     channels: int = 4
     width: int = 32
     blocks: int = 4
+    aux: tuple[str, ...] = ()
+    groups: int = 0
 
     def __post_init__(self):
         if not _is_int(self.scale) or self.scale < 2:
@@ -51,6 +62,23 @@ class SRConfig:
                 raise ValueError(f"SRConfig.{name} must be a positive integer, got {v!r}")
         if not _is_int(self.blocks) or self.blocks < 0:
             raise ValueError(f"SRConfig.blocks must be an integer >= 0, got {self.blocks!r}")
+        object.__setattr__(self, "aux", tuple(self.aux))  # (a list from a config.json)
+        bad = [a for a in self.aux if a not in AUX_INPUTS]
+        if bad or len(set(self.aux)) != len(self.aux):
+            raise ValueError(f"SRConfig.aux must be distinct names of {AUX_INPUTS}, "
+                             f"got {self.aux!r}")
+        if not _is_int(self.groups) or self.groups < ("groups" in self.aux):
+            raise ValueError("SRConfig.groups must be the scene's colour groups (>= 1) with "
+                             f"the 'groups' input, got {self.groups!r}")
+
+    def aux_width(self, name: str) -> int:
+        """Low-res channels of one auxiliary input."""
+        return {"groups": self.groups, "depth": 1, "mask": self.scale ** 2}[name]
+
+    @property
+    def in_channels(self) -> int:
+        """Channels of the network's input: the image's and every auxiliary input's."""
+        return self.channels + sum(self.aux_width(a) for a in self.aux)
 
     @property
     def stages(self) -> tuple[int, ...]:
@@ -79,6 +107,51 @@ def upsample(x, scale: int):
         jnp.full((2,), t, jnp.float32), method="cubic", antialias=False)
 
 
+def space_to_depth(x, factor: int):
+    """The inverse of :func:`depth_to_space`: [..., h f, w f, C] -> [..., h, w, f f C]
+    (numpy or jax arrays)."""
+    *lead, hf, wf, c = x.shape
+    h, w = hf // factor, wf // factor
+    x = x.reshape(*lead, h, factor, w, factor, c)
+    x = x.transpose(*range(len(lead)), len(lead), len(lead) + 2, len(lead) + 1,
+                    len(lead) + 3, len(lead) + 4)
+    return x.reshape(*lead, h, w, factor * factor * c)
+
+
+def sr_input(low, aux, cfg: SRConfig) -> np.ndarray:
+    """float32, the network's input: the partial image and ``cfg.aux``'s channels,
+    [..., h, w, cfg.in_channels].
+
+    Args:
+      low: float32, partial images, [..., h, w, channels].
+      aux: None without auxiliary inputs, else {name: float32 full-res map [..., h s,
+        w s, c]} holding every name of ``cfg.aux`` (:func:`pixorjax.render.partial.view_aux`).
+    """
+    low = np.asarray(low, np.float32)
+    if not cfg.aux:
+        if aux:
+            raise ValueError("this super-resolution network was trained without auxiliary "
+                             f"inputs; got {sorted(aux)}")
+        return low
+    missing = [a for a in cfg.aux if not aux or a not in aux]
+    if missing:
+        raise ValueError(f"this super-resolution network was trained with the auxiliary "
+                         f"inputs {cfg.aux}; missing: {missing} (make them with "
+                         "pixorjax.superres.view_aux)")
+    s, o = cfg.scale, cfg.scale // 2
+    parts = [low]
+    for a in cfg.aux:
+        full = np.asarray(aux[a], np.float32)
+        if full.shape[-3:-1] != (low.shape[-3] * s, low.shape[-2] * s) or \
+                full.shape[-1] != (cfg.aux_width(a) if a != "mask" else 1):
+            raise ValueError(f"auxiliary input {a!r} has shape {full.shape}; expected "
+                             f"[..., {low.shape[-3] * s}, {low.shape[-2] * s}, "
+                             f"{cfg.aux_width(a) if a != 'mask' else 1}]")
+        part = space_to_depth(full, s) if a == "mask" else full[..., o::s, o::s, :]
+        parts.append(np.broadcast_to(part, (*low.shape[:-1], part.shape[-1])))
+    return np.concatenate(parts, axis=-1)
+
+
 def depth_to_space(x, factor: int):
     """Sub-pixel shuffle: float32 [B, h, w, f f C] -> [B, h f, w f, C]."""
     b, h, w, c = x.shape
@@ -100,21 +173,27 @@ class SRNet(nnx.Module):
         self.cfg = cfg
         conv = functools.partial(nnx.Conv, kernel_size=(3, 3), padding="SAME", rngs=rngs)
         w = cfg.width
-        self.head = conv(cfg.channels, w)
+        self.head = conv(cfg.in_channels, w)
         self.blocks = nnx.List([nnx.List([conv(w, w), conv(w, w)]) for _ in range(cfg.blocks)])
         self.ups = nnx.List([conv(w, w * f * f) for f in cfg.stages])
         self.tail = conv(w, cfg.channels, kernel_init=nnx.initializers.zeros_init())
 
     def __call__(self, x):
-        """float32, partial images [B, h, w, C] -> float32, full-res images [B, h s, w s, C]."""
+        """float32, network inputs [B, h, w, in_channels] (:func:`sr_input`) -> float32,
+        full-res images [B, h s, w s, channels]."""
+        cfg = self.cfg
         h = self.head(x)
         y = h
         for c1, c2 in self.blocks:
             y = y + c2(nnx.relu(c1(y)))
         y = y + h
-        for f, up in zip(self.cfg.stages, self.ups, strict=True):
+        for f, up in zip(cfg.stages, self.ups, strict=True):
             y = nnx.relu(depth_to_space(up(y), f))
-        return upsample(x, self.cfg.scale) + self.tail(y)
+        out = upsample(x[..., :cfg.channels], cfg.scale) + self.tail(y)
+        if "mask" in cfg.aux:  # the known background is exactly empty
+            at = cfg.channels + sum(cfg.aux_width(a) for a in cfg.aux[:cfg.aux.index("mask")])
+            out = out * depth_to_space(x[..., at:at + cfg.scale ** 2], cfg.scale)
+        return out
 
 
 def create_sr(cfg: SRConfig, key: jax.Array) -> SRNet:
@@ -127,16 +206,20 @@ def param_count(model) -> int:
 
 
 def make_sr_fn(model):
-    """SR inference, jitted once per model: ``fn(x) -> float32 [..., h s, w s, C]`` for
-    ``x`` float32 [h, w, C] or [B, h, w, C], clipped to [0, 1]."""
+    """SR inference, jitted once per model: ``fn(x, aux=None) -> float32 [..., h s, w s,
+    C]`` for partial images ``x`` float32 [h, w, C] or [B, h, w, C], clipped to [0, 1];
+    ``aux``: the full-res maps of the model's auxiliary inputs (:func:`sr_input`;
+    ValueError when the model needs them and they are missing, or the other way round)."""
     graphdef, state = nnx.split(model)
+    cfg = model.cfg
 
     @jax.jit
     def fn(state, x):
         return jnp.clip(nnx.merge(graphdef, state)(x), 0.0, 1.0)
 
-    def call(x):
-        x = jnp.asarray(x, jnp.float32)
+    def call(x, aux=None):
+        x = jnp.asarray(sr_input(x, aux, cfg)) if cfg.aux or aux else jnp.asarray(
+            x, jnp.float32)
         return fn(state, x[None])[0] if x.ndim == 3 else fn(state, x)
 
     return call

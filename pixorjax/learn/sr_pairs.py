@@ -21,6 +21,7 @@ import numpy as np
 
 from pixorjax.camera import Camera
 from pixorjax.dvr import recolor
+from pixorjax.render.partial import view_aux
 from pixorjax.renderer import (
     RenderConfig,
     cached_fn,
@@ -51,14 +52,15 @@ def _colored(contrib, alpha, colors):
 
 
 def view_pair_images(volume, palette: Palette, camera: Camera, tf_keys, *,
-                     colors_per_tf: int = 1, step: float = 1.0) -> np.ndarray:
+                     colors_per_tf: int = 1, step: float = 1.0, aux: bool = False):
     """Exact images of one view from one sampling pass: for each key a random TF
     (``random_tf(key, palette)``) and ``colors_per_tf`` colourings of it (the first its
     own colours, the others the colours of ``random_tf(fold_in(key, c), palette)``).
     Each TF costs one pass of Eq. 2's terms over the cached samples; each colouring is
     then the exact recolour of Eq. 2 (m multiply-adds a pixel). float32 premultiplied
     RGBA, [len(tf_keys) * colors_per_tf, H, W, 4], TF-major: the exact DVR's images of
-    ``tf.with_colors(...)`` up to float rounding."""
+    ``tf.with_colors(...)`` up to float rounding. With ``aux``: (images, the view's
+    :func:`pixorjax.render.partial.view_aux` maps) from the same sampling pass."""
     cfg = RenderConfig(step=step)
     samples = cached_fn(make_sample_fn, cfg)(volume, camera, palette.edges)
     fg = foreground(samples, palette.edges)  # background rays stay 0 under every TF
@@ -73,25 +75,33 @@ def view_pair_images(volume, palette: Palette, camera: Camera, tf_keys, *,
             colors = tf.colors if c == 0 else random_tf(jax.random.fold_in(key, c),
                                                         palette).colors
             out[t * colors_per_tf + c, index] = np.asarray(_colored(contrib, alpha, colors))
-    return out.reshape(len(out), camera.height, camera.width, 4)
+    images = out.reshape(len(out), camera.height, camera.width, 4)
+    return (images, view_aux(samples, palette.edges)) if aux else images
 
 
 def pair_images(volume, palette: Palette, views, tfs_per_view: int, key: jax.Array, *,
                 size: int, colors_per_tf: int = 1, distance: float = 3.5, step: float = 1.0,
-                progress=None) -> np.ndarray:
+                progress=None, aux: bool = False):
     """Full-resolution exact images of ``views`` ((azimuth, elevation) in degrees, [V, 2])
     under ``tfs_per_view`` random TFs each (keys split from ``key``, view-major) and
     ``colors_per_tf`` colourings of each (:func:`view_pair_images`), one sampling pass
     per view: float32, [V * tfs_per_view * colors_per_tf, size, size, 4].
-    ``progress``: optional ``progress(done, total)`` after each view."""
+    ``progress``: optional ``progress(done, total)`` after each view. With ``aux``:
+    (images, {name: the views' maps stacked, [V, size, size, c]})."""
     views = np.asarray(views, np.float64).reshape(-1, 2)
     keys = jax.random.split(key, views.shape[0] * tfs_per_view)
-    out = []
+    out, maps = [], []
     for v, (az, el) in enumerate(views):
         cam = Camera.orbit(float(az), float(el), distance, size=(size, size))
-        out.append(view_pair_images(volume, palette, cam,
-                                    keys[v * tfs_per_view:(v + 1) * tfs_per_view],
-                                    colors_per_tf=colors_per_tf, step=step))
+        got = view_pair_images(volume, palette, cam,
+                               keys[v * tfs_per_view:(v + 1) * tfs_per_view],
+                               colors_per_tf=colors_per_tf, step=step, aux=aux)
+        out.append(got[0] if aux else got)
+        if aux:
+            maps.append(got[1])
         if progress is not None:
             progress(v + 1, views.shape[0])
-    return np.concatenate(out)
+    images = np.concatenate(out)
+    if not aux:
+        return images
+    return images, {name: np.stack([m[name] for m in maps]) for name in maps[0]}

@@ -25,10 +25,10 @@ import optax
 from flax import nnx
 
 from pixorjax.camera import Camera
-from pixorjax.learn.sr_net import SRConfig, SRNet, create_sr
+from pixorjax.learn.sr_net import SRConfig, SRNet, create_sr, sr_input
 from pixorjax.learn.sr_pairs import masked_loss, pair_images
-from pixorjax.render.partial import _is_int, lowres_image
-from pixorjax.renderer import RenderConfig, cached_fn, make_render_fn
+from pixorjax.render.partial import _is_int, lowres_image, view_aux
+from pixorjax.renderer import RenderConfig, cached_fn, make_render_fn, make_sample_fn
 from pixorjax.tf import Palette, random_tf
 
 CHECKPOINT_FORMAT = "pixorjax-superres"
@@ -117,31 +117,45 @@ def _keys(seed: int):
     return jax.random.split(jax.random.key(seed), 4)
 
 
-def render_training_images(volume, palette: Palette, cfg: SRTrainConfig, *, progress=None
-                           ) -> np.ndarray:
+def render_training_images(volume, palette: Palette, cfg: SRTrainConfig, *, progress=None,
+                           aux: bool = False):
     """Full-res exact DVR images of ``cfg.views`` random views under ``cfg.tfs_per_view``
-    random TFs each (the pattern images follow with :func:`lowres_image`, one set for
-    every scale): float32, [views * tfs_per_view, size, size, 4].
+    random TFs each (``cfg.colors_per_tf`` colourings of each), view-major (the pattern
+    images follow with :func:`lowres_image`, one set for every scale): float32, [views *
+    tfs_per_view * colors_per_tf, size, size, 4].
 
-    ``progress``: optional ``progress(done, total)`` after each image.
+    ``progress``: optional ``progress(done, total)``. With ``aux``: (images, the views'
+    :func:`pixorjax.render.partial.view_aux` maps {name: [views, size, size, c]}), image i
+    of view ``i // (tfs_per_view * colors_per_tf)`` (:func:`aux_index`).
     """
     k_views, k_tfs, _, _ = _keys(cfg.seed)
     views = random_views(k_views, cfg.views)
     if cfg.colors_per_tf > 1:  # cached samples: one sampling pass a view
         return pair_images(volume, palette, views, cfg.tfs_per_view, k_tfs, size=cfg.size,
                            colors_per_tf=cfg.colors_per_tf, distance=cfg.distance,
-                           step=cfg.step, progress=progress)
-    render = cached_fn(make_render_fn, RenderConfig(step=cfg.step))
+                           step=cfg.step, progress=progress, aux=aux)
+    rcfg = RenderConfig(step=cfg.step)
+    render = cached_fn(make_render_fn, rcfg)
     tf_keys = jax.random.split(k_tfs, cfg.views * cfg.tfs_per_view)
-    out, total = [], cfg.views * cfg.tfs_per_view
+    out, maps, total = [], [], cfg.views * cfg.tfs_per_view
     for v, (az, el) in enumerate(views):
         cam = Camera.orbit(float(az), float(el), cfg.distance, size=(cfg.size, cfg.size))
+        if aux:
+            maps.append(view_aux(cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges),
+                                 palette.edges))
         for t in range(cfg.tfs_per_view):
             tf = random_tf(tf_keys[v * cfg.tfs_per_view + t], palette)
             out.append(np.asarray(render(volume, cam, tf)))
             if progress is not None:
                 progress(len(out), total)
-    return np.stack(out)
+    if not aux:
+        return np.stack(out)
+    return np.stack(out), {name: np.stack([m[name] for m in maps]) for name in maps[0]}
+
+
+def aux_index(cfg: SRTrainConfig) -> np.ndarray:
+    """int64, the view (its aux maps) of each image of :func:`render_training_images`, [N]."""
+    return np.repeat(np.arange(cfg.views), cfg.tfs_per_view * cfg.colors_per_tf)
 
 
 def _split(model):
@@ -151,8 +165,9 @@ def _split(model):
 def make_sr_train_step(graphdef, tx, scale: int, patch: int | None, batch: int, loss: str,
                        background_weight: float = 1.0):
     """The jitted step: ``step(params, rest, opt, key, low, full) -> (params, opt, loss)``
-    with ``low`` float32 [N, h, w, 4] and ``full`` [N, h s, w s, 4]; the step draws
-    ``batch`` aligned random crops (``patch`` low-res pixels a side) from them."""
+    with ``low`` float32 [N, h, w, in_channels] (:func:`sr_input`) and ``full`` [N, h s,
+    w s, 4]; the step draws ``batch`` aligned random crops (``patch`` low-res pixels a
+    side) from them."""
 
     def crops(key, low, full):
         n, h, w, _ = low.shape
@@ -200,12 +215,16 @@ def _train_fns(sr_cfg: SRConfig, patch: int | None, batch: int, loss: str,
 
 
 def train_sr(images, sr_cfg: SRConfig, cfg: SRTrainConfig, *, metadata: dict | None = None,
-             out=None, progress: bool = True, log=None):
+             out=None, progress: bool = True, log=None, aux: dict | None = None,
+             index=None):
     """Train an :class:`SRNet` on full-res exact images and their pattern images.
 
     Args:
       images: float32, full-res exact DVR images, [N, H, W, 4] (H, W divisible by s).
       sr_cfg, cfg: network and training settings.
+      aux: the full-res maps of ``sr_cfg.aux`` ({name: float32 [V, H, W, c]},
+        :func:`render_training_images` with ``aux=True``); required with them.
+      index: int, the maps (0..V-1) of each image, [N] (default: image i has map i).
       metadata: :func:`sr_metadata` of the scene (saved with the checkpoint; required
         with ``out``).
       out: optional checkpoint folder, written atomically at the end (and on
@@ -224,6 +243,13 @@ def train_sr(images, sr_cfg: SRConfig, cfg: SRTrainConfig, *, metadata: dict | N
     if out is not None and metadata is None:
         raise ValueError("saving a checkpoint needs the scene metadata (sr_metadata)")
     low = lowres_image(full, sr_cfg.scale)
+    if sr_cfg.aux or aux:
+        index = np.arange(len(full)) if index is None else np.asarray(index)
+        if index.shape != (len(full),):
+            raise ValueError(f"index must give the maps of each of the {len(full)} images, "
+                             f"got shape {index.shape}")
+        low = sr_input(low, None if aux is None else {k: np.asarray(v)[index]
+                                                      for k, v in aux.items()}, sr_cfg)
     _, _, k_init, k_crops = _keys(cfg.seed)
     graphdef, params, rest = _split(create_sr(sr_cfg, k_init))
     opt = optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr).init(params)

@@ -29,6 +29,7 @@ from flax import struct
 
 from pixorjax.camera import Camera, generate_rays
 from pixorjax.cluster import ClusterRenderConfig, ray_alpha
+from pixorjax.dvr import group_counts
 from pixorjax.renderer import (
     ForegroundSamples,
     RenderConfig,
@@ -39,7 +40,7 @@ from pixorjax.renderer import (
     make_render_rays_fn,
     make_sample_fn,
 )
-from pixorjax.tf import TransferFunction
+from pixorjax.tf import TransferFunction, group_ids
 
 DEFAULT_RENDER = RenderConfig()
 DEFAULT_CLUSTER = ClusterRenderConfig()
@@ -118,6 +119,34 @@ def pattern_foreground(volume, camera: Camera, edges, scale: int,
     sub = ViewSamples(values=samples.values[pix], hit=samples.hit[pix],
                       width=camera.width // scale, height=camera.height // scale)
     return foreground(sub, edges, shift=align == "first")
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _aux_maps(values, edges, m: int):
+    ids = group_ids(values, edges)  # 0: no sample
+    n = values.shape[-1]
+    inside = ids > 0
+    anything = jnp.any(inside, axis=-1)
+    depth = jnp.where(anything, jnp.argmax(inside, axis=-1) / n, 1.0)
+    return (group_counts(ids, m) / n, depth[:, None].astype(jnp.float32),
+            anything[:, None].astype(jnp.float32))
+
+
+def view_aux(samples: ViewSamples, edges) -> dict:
+    """The auxiliary inputs of super-resolution (:data:`pixorjax.learn.sr_net.AUX_INPUTS`)
+    at full resolution, from a view's sampling pass: TF-independent, so made once a view.
+
+    Returns:
+      {"groups": float32, fraction of each ray's n samples in each colour group (Eq. 4's
+      counts over n), [H, W, m]; "depth": float32, index of its first sample in a group
+      over n (1 where there is none), [H, W, 1]; "mask": float32, 1 where the ray meets a
+      sample of any group, else 0, [H, W, 1]} (numpy).
+    """
+    edges = jnp.asarray(edges, jnp.float32)
+    maps = _aux_maps(samples.values, edges, int(edges.shape[0]) - 1)
+    shape = (samples.height, samples.width)
+    return {name: np.asarray(a).reshape(*shape, -1)
+            for name, a in zip(("groups", "depth", "mask"), maps, strict=True)}
 
 
 @struct.dataclass
