@@ -101,3 +101,10 @@ def write_bytes(path, data: bytes, **kwargs) -> Path:
 def write_text(path, text: str, **kwargs) -> Path:
     """:func:`write_atomic` of ``text`` (UTF-8)."""
     return write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"), **kwargs)
+
+
+def save_figure(fig, path, dpi: int = 110) -> Path:
+    """A matplotlib figure written as PNG to ``path`` by :func:`write_atomic` (a crash
+    leaves the old file or the new one)."""
+    return write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi), what="",
+                        suffix=".tmp.png")

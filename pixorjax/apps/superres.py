@@ -274,7 +274,7 @@ def plot_latency(summary: dict, path, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pixorjax.classifiers.tables import _save
+    from pixorjax.safe_io import save_figure
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -297,7 +297,7 @@ def plot_latency(summary: dict, path, title: str = "") -> Path:
     ax.set_title(title or "partial image + super-resolution")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    out = _save(fig, path)
+    out = save_figure(fig, path)
     plt.close("all")
     return out
 
@@ -309,8 +309,8 @@ def plot_comparison(images: dict, path, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pixorjax.classifiers.tables import _save
     from pixorjax.image import over_background
+    from pixorjax.safe_io import save_figure
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -335,6 +335,6 @@ def plot_comparison(images: dict, path, title: str = "") -> Path:
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    out = _save(fig, path)
+    out = save_figure(fig, path)
     plt.close("all")
     return out

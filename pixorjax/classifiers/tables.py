@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pixorjax.classifiers import base
+from pixorjax.safe_io import save_figure
 
 
 def _stats(values) -> dict:
@@ -339,7 +340,7 @@ def plot_report(report: dict, folder, *, speed: bool = True) -> list:
            title=f"Fig. 4: {Path(report.get('volume', '')).name}")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    paths.append(_save(fig, folder / "fig4_psnr_vs_rays.png"))
+    paths.append(save_figure(fig, folder / "fig4_psnr_vs_rays.png"))
     if not speed:
         plt.close("all")
         return paths
@@ -355,7 +356,7 @@ def plot_report(report: dict, folder, *, speed: bool = True) -> list:
            title=f"speed against accuracy: {Path(report.get('volume', '')).name}")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    paths.append(_save(fig, folder / "speed_accuracy.png"))
+    paths.append(save_figure(fig, folder / "speed_accuracy.png"))
     plt.close("all")
     return paths
 
@@ -386,7 +387,7 @@ def plot_images(report: dict, path, title: str = "") -> Path:
     fig.tight_layout(rect=(0, 0, 1, 0.92) if title else None)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    out = _save(fig, path)
+    out = save_figure(fig, path)
     plt.close("all")
     return out
 
@@ -420,7 +421,7 @@ def plot_worst(worst: dict, report: dict, path, title: str = "") -> Path:
     fig.tight_layout(rect=(0, 0.02, 1, 0.94) if title else (0, 0.02, 1, 1))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    out = _save(fig, path)
+    out = save_figure(fig, path)
     plt.close("all")
     return out
 
@@ -449,13 +450,6 @@ def plot_stability(reports: dict, path) -> Path:
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    out = _save(fig, path)
+    out = save_figure(fig, path)
     plt.close("all")
     return out
-
-
-def _save(fig, path):
-    from pixorjax.safe_io import write_atomic
-
-    return write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110), what="",
-                        suffix=".tmp.png")
