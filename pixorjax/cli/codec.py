@@ -1,0 +1,96 @@
+"""``pixorjax compress`` and ``decompress``: the lossless codec of cluster-rendered
+images."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import pixorjax as pj
+from pixorjax import limits
+from pixorjax.cli.common import _check_out_file, _check_view, _load_volume
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    from pixorjax.safe_io import write_bytes
+
+    write_bytes(path, data, what="")
+
+
+def _read_rgba(path: Path) -> np.ndarray:
+    """8-bit RGBA of an image to compress (:func:`pixorjax.image.read_rgba8`: size and
+    memory checked first, more than 8 bits per sample refused)."""
+    from pixorjax.image import read_rgba8
+
+    try:
+        return read_rgba8(path, per_pixel=limits.PIXEL_BYTES)
+    except ValueError as exc:
+        if "not a readable image" not in str(exc):
+            raise
+        raise ValueError(f"{exc}; to compress a volume's cluster-rendered view give "
+                         "--model DIR") from None
+
+
+def _cmd_compress(args) -> int:
+    from pixorjax import compress
+
+    out = Path(args.out)
+    _check_out_file(out, "--out")
+    filters = "none" if args.paper else "auto"
+    if args.model:
+        from pixorjax import applications, train
+
+        volume = _load_volume(args.input, args)
+        model, palette, step, align = train.load_run(Path(args.model), volume)
+        _check_view(volume, args.size, step, palette.num_groups, "--size")
+        limits.check_memory(args.size ** 2 * limits.PIXEL_BYTES, f"--size {args.size}")
+        settings = applications.ClusterSettings(
+            ratio=args.ratio, size=args.size, view=tuple(args.view), distance=args.distance,
+            step=step, align=align, kmeans=args.kmeans, seed=args.seed)
+        cv = applications.cluster_view_for(model, volume, palette, settings)
+        tf = pj.random_tf(jax.random.key(args.tf_seed), palette, alpha_max=args.alpha_max)
+        ids, alpha, colors = compress.cluster_ids(cv.image(tf), cv.index, cv.labels)
+        what = f"{cv.num_clusters} clusters"
+    else:
+        src = Path(args.input)
+        try:
+            ids, alpha, colors = compress.rgba_to_ids(_read_rgba(src))
+        except compress.CodecError as exc:
+            raise ValueError(f"{src}: {exc}") from None
+        what = "image"
+    data = compress.encode_image(ids, alpha, colors, filters=filters)
+    _write_atomic(out, data)
+    s = compress.sizes(data)
+    h, w = ids.shape
+    print(out)
+    print(f"{w}x{h} {what}, {colors.shape[0]} colours: {s['total']} bytes = "
+          f"{100 * s['total'] / (4 * h * w):.2f}% of RGBA (ids {s['ids']}, colours "
+          f"{s['colors']}, alpha {s['alpha']}; filters {s['id_filter']}/{s['alpha_filter']})")
+    return 0
+
+
+def _cmd_decompress(args) -> int:
+    from PIL import Image
+
+    from pixorjax import compress
+
+    src, out = Path(args.input), Path(args.out)
+    _check_out_file(out, "--out")
+    if not src.is_file():
+        raise FileNotFoundError(f"{src}: no such file")
+    data = src.read_bytes()
+    try:
+        shape = compress.sizes(data)
+        h, w = shape["height"], shape["width"]
+        limits.image_rays(w, h, f"{src}: an image of")
+        limits.check_memory(w * h * limits.PIXEL_BYTES, f"{src} ({w}x{h} pixels)")
+        rgba = compress.to_rgba(*compress.decode_image(data))
+    except compress.CodecError as exc:
+        raise ValueError(f"{src}: {exc}") from None
+    from pixorjax.safe_io import write_atomic
+
+    write_atomic(out, lambda tmp: Image.fromarray(rgba).save(tmp, format="PNG"), what="")
+    print(out)
+    return 0

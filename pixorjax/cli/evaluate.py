@@ -1,0 +1,95 @@
+"""``pixorjax evaluate``: one view scored for every method (Tables 4-5)."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+
+import pixorjax as pj
+from pixorjax.cli.codec import _write_atomic
+from pixorjax.cli.common import _check_out_file, _check_view, _load_volume
+from pixorjax.cli.training import _load_models
+
+
+def _cmd_evaluate(args) -> int:
+    import json
+
+    from pixorjax import pipeline, train
+    from pixorjax.data import PatternConfig
+
+    if args.json:
+        _check_out_file(Path(args.json), "--json")
+    if args.figures:
+        from pixorjax.safe_io import check_folder
+
+        check_folder(args.figures, "--figures")
+    if args.figures and not args.ratios:
+        raise ValueError("--figures needs --ratios (the ray budgets to plot)")
+    from pixorjax.classifiers import get as method
+
+    methods = args.methods
+    needs = {kind for m in methods for kind in method(m).needs}
+    volume = _load_volume(args.volume, args)
+
+    def check(step, palette):  # the view's sampling pass, before any work
+        _check_view(volume, args.size, step, palette.num_groups, "--size",
+                    alpha_bins=args.alpha_bins)
+
+    if args.model:
+        model, (palette, step, align) = _load_models(args.model, volume)
+        missing = sorted(needs - set(model))
+        if missing:
+            raise ValueError(f"--methods needs a {' and a '.join(missing)} model: give its "
+                             "run folder with --model")
+        check(step, palette)
+    elif needs - {"pixornet"}:
+        raise ValueError("--methods metric needs --model DIR (a run of 'pixorjax train "
+                         "--embedding metric')")
+    elif not needs:  # no method needs a model: nothing to train
+        model, palette, step, align = None, pj.default_palette(volume), 1.0, "first"
+        check(step, palette)
+    else:
+        patterns = PatternConfig()
+        check(patterns.step, pj.default_palette(volume))
+        out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
+        print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")
+        cfg = train.TrainConfig(max_time_s=60.0 * args.max_minutes)
+        model, _, _, palette = train.train_volume(volume, out, patterns=patterns, cfg=cfg,
+                                                  refine=args.refine)
+        step, align = patterns.step, patterns.align
+    ecfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
+                               view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
+                               kmeans_iter=args.kmeans_iter,
+                               kmeans_seed_batch=args.kmeans_seed_batch,
+                               methods=methods, step=step, align=align, spread=args.spread,
+                               fit_views=args.fit_views, alpha_bins=args.alpha_bins)
+    write = None
+    if args.json:  # written as results arrive ("partial": true), so a crash keeps them
+        path = Path(args.json)
+
+        def write(rep):
+            _write_atomic(path, json.dumps({**rep, "volume": volume.name}, indent=1).encode())
+
+    report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
+                                    families=args.families,
+                                    log=functools.partial(print, flush=True), on_result=write)
+    report["volume"] = volume.name
+    print(pipeline.markdown_tables(report))
+    if write is not None:
+        write(report)
+        print(path)
+    if args.figures:
+        for p in pipeline.plot_report(report, args.figures):
+            print(p)
+    return _report_errors(report["errors"], len(methods))
+
+
+def _report_errors(errors: dict, count: int) -> int:
+    """Exit status of an evaluation: 0, or 1 with one ``error:`` line naming each method
+    that failed (the report holds the others' scores and the errors)."""
+    if not errors:
+        return 0
+    print(f"pixorjax: error: {len(errors)} of {count} methods failed (the report holds the "
+          "others): " + "; ".join(f"{m}: {msg}" for m, msg in errors.items()), file=sys.stderr)
+    return 1

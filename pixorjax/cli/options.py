@@ -1,0 +1,207 @@
+"""The command line's option types and shared option groups: each parses one value and
+rejects a bad one with a message naming what is wrong (argparse turns it into one
+``error:`` line, exit 2)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from pixorjax import limits
+
+EXIT_USAGE = 2
+DEFAULT_ALPHA_RANGE = (0.0, 0.1)  # per-group opacity range of the default TF
+RANDOM_ALPHA_MAX = 0.3  # default upper opacity bound of random TFs (--random-tf, demo)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but usage errors are one line: ``PROG: error: MESSAGE (see PROG -h)``."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} -h')\n")
+
+
+def _numbers(text: str, count: int, form: str) -> list[float]:
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = []
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}")
+    return values
+
+
+def _view(text: str) -> tuple[float, float]:
+    az, el = _numbers(text, 2, "AZ,EL in degrees (e.g. 30,20)")
+    if not -90.0 < el < 90.0:
+        raise argparse.ArgumentTypeError(f"elevation must be in (-90, 90) degrees, got {text!r}")
+    return az, el
+
+
+def _size(text: str) -> tuple[int, int]:
+    parts = text.split(",")
+    try:
+        wh = [int(p) for p in parts]
+    except ValueError:
+        wh = []
+    if len(wh) == 1:
+        wh = wh * 2
+    if len(wh) != 2 or min(wh) < 1:
+        raise argparse.ArgumentTypeError(
+            f"expected W,H (or N for N,N) as positive integers, got {text!r}")
+    _check(limits.image_rays, wh[0], wh[1], "")
+    return wh[0], wh[1]
+
+
+def _check(fn, *args):
+    """``fn(*args)`` with its ValueError as an argparse error."""
+    try:
+        return fn(*args)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err).strip()) from None
+
+
+def _int_in(lo: int, hi: int, why: str = ""):
+    """An argparse type: an integer in [lo, hi]."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = None
+        if v is None or not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {hi}]{why}, got "
+                                             f"{text!r}")
+        return v
+
+    return parse
+
+
+_positive_int = _int_in(1, limits.INT32_MAX)
+_seed = _int_in(0, limits.MAX_SEED, " (32-bit seeds)")
+_groups = _int_in(1, limits.MAX_GROUPS)
+
+
+def _seed_batch(text: str) -> int:
+    v = _int_in(1, 4096)(text)
+    if v & (v - 1):
+        raise argparse.ArgumentTypeError(f"must be a power of two, got {text!r}")
+    return v
+
+
+def _side(text: str, least: int = 1) -> int:
+    """An image side N (N x N rays)."""
+    n = _int_in(least, limits.INT32_MAX, "" if least == 1 else " (SSIM's 7x7 window)")(text)
+    _check(limits.image_rays, n, n, "")
+    return n
+
+
+def _eval_side(text: str) -> int:
+    return _side(text, limits.MIN_SSIM_SIDE)
+
+
+def _rgb(text: str) -> tuple[float, float, float]:
+    rgb = _numbers(text, 3, "R,G,B with each value in [0, 1]")
+    if not all(0.0 <= c <= 1.0 for c in rgb):
+        raise argparse.ArgumentTypeError(f"expected R,G,B with each value in [0, 1], got {text!r}")
+    return rgb[0], rgb[1], rgb[2]
+
+
+def _value_range(text: str) -> tuple[float, float]:
+    lo, hi = _numbers(text, 2, "LO,HI as two finite numbers (e.g. 0,255)")
+    if not lo < hi:
+        raise argparse.ArgumentTypeError(f"LO must be below HI, got {text!r}")
+    return lo, hi
+
+
+def _float_in(lo: float, hi: float, *, lo_open: bool, hi_open: bool, unit: str = ""):
+    """An argparse type: a finite float in the interval (lo|[lo, hi)|hi]."""
+    text_range = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}{unit}"
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and (
+            v < hi if hi_open else v <= hi)
+        if not ok:
+            raise argparse.ArgumentTypeError(f"must be in {text_range}, got {text!r}")
+        return v
+
+    return parse
+
+
+_positive_float = _float_in(0.0, math.inf, lo_open=True, hi_open=True)
+_early_stop = _float_in(0.0, 1.0, lo_open=False, hi_open=True)
+_alpha_max = _float_in(0.0, 1.0, lo_open=True, hi_open=False)
+_unit_closed = _float_in(0.0, 1.0, lo_open=False, hi_open=False)
+_fov = _float_in(0.0, 180.0, lo_open=True, hi_open=True, unit=" degrees")
+_percentile = _float_in(0.0, 50.0, lo_open=False, hi_open=True)
+
+
+def _add_value_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--value-range", type=_value_range, default=None, metavar="LO,HI",
+                   help="file values mapped to [0, 1] (outside: clipped), instead of their "
+                        "min and max: for fill values or outliers (not for scenes)")
+    g.add_argument("--clip-percentile", type=_percentile, default=None, metavar="P",
+                   help="map the P-th to the (100 - P)-th percentile to [0, 1] (not for "
+                        "scenes)")
+
+
+def _add_camera_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--distance", type=_positive_float, default=4.0, metavar="D",
+                   help="camera distance from the box centre, world units (default 4; the "
+                        "box's longest side spans [-1, 1])")
+    p.add_argument("--fov", type=_fov, default=35.0, metavar="DEG",
+                   help="vertical field of view in degrees (default 35)")
+    p.add_argument("--ortho", action="store_true", help="orthographic (parallel) projection")
+    p.add_argument("--step", type=_positive_float, default=1.0, metavar="S",
+                   help="sample spacing in voxel units (default 1)")
+    p.add_argument("--early-stop", type=_early_stop, default=0.0, metavar="T",
+                   help="stop a ray once its transmittance drops below T (default 0: exact)")
+    p.add_argument("--groups", type=_groups, default=None, metavar="M",
+                   help="number of colour groups of the default palette (default: the "
+                        "volume's suggested palette, else 9 quantile groups)")
+
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        w = tuple(int(p) for p in text.split(","))
+    except ValueError:
+        w = ()
+    if not w or min(w) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, "
+                                         f"got {text!r}")
+    return w
+
+
+def _ratio(text: str) -> float:
+    return _float_in(0.0, 1.0, lo_open=True, hi_open=False)(text)
+
+
+def _ratios(text: str) -> tuple[float, ...]:
+    return tuple(_ratio(p) for p in text.split(","))
+
+
+def _methods(text: str) -> tuple[str, ...]:
+    from pixorjax.classifiers import check_names
+
+    try:
+        return check_names(m for m in text.split(",") if m)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _families(text: str) -> tuple[str, ...]:
+    from pixorjax.tf import TF_FAMILIES
+
+    fams = tuple(f for f in text.split(",") if f)
+    bad = [f for f in fams if f not in TF_FAMILIES]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown TF families {bad}; known: "
+                                         f"{', '.join(TF_FAMILIES)}")
+    return fams

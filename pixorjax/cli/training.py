@@ -1,0 +1,114 @@
+"""``pixorjax train``: PixOrNet+OpNet or the learned metric embedding, resumable."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import pixorjax as pj
+from pixorjax import limits
+from pixorjax.cli.codec import _write_atomic
+from pixorjax.cli.common import _check_run_folder, _check_view, _load_volume
+
+
+def _cmd_train(args) -> int:
+    import dataclasses
+    import json
+
+    from pixorjax import evaluate, train
+    from pixorjax.data import PatternConfig
+
+    _check_run_folder(Path(args.out), args.resume, args.overwrite)
+    if args.embedding == "metric" and args.resume:
+        raise ValueError("--resume: a metric embedding run cannot be resumed (give "
+                         "--overwrite to train it again)")
+    volume = _load_volume(args.volume, args)
+    if args.embedding == "metric":
+        _check_view(volume, pj.MetricConfig().size, args.step, args.groups or 9, "size",
+                    views=args.views or pj.MetricConfig().views)
+        return _train_metric(args, volume)
+    patterns = PatternConfig(views=args.views or PatternConfig().views, size=args.size,
+                             step=args.step, align=args.align)
+    _check_training(args, volume, patterns.views)
+    cfg = train.TrainConfig(num_cases=args.num_cases, batch=args.batch, epochs=args.epochs,
+                            patience=args.patience, lr_pixornet=args.lr_pixornet,
+                            lr_opnet=args.lr_opnet, seed=args.seed,
+                            max_time_s=None if args.max_minutes is None
+                            else 60.0 * args.max_minutes)
+    model, history, pool, palette = train.train_volume(
+        volume, args.out, groups=args.groups, refine=args.refine, patterns=patterns, cfg=cfg,
+        resume=args.resume,
+        model={"widths": args.widths, "opnet_widths": args.opnet_widths})
+    out = Path(args.out)
+    best = min(history, key=lambda h: h["val_loss"]) if history else None
+    print(f"{len(pool)} unique ray patterns (n = {model.cfg.samples}); "
+          f"{len(history)} epochs in {history[-1]['seconds']:.0f} s; best validation loss "
+          f"{best['val_loss']:.3g} (epoch {best['epoch']})" if history else "no epoch run")
+    print(out / "checkpoint")
+    if args.no_eval:
+        return 0
+    errors = evaluate.contribution_errors(model, pool, train.data_key(cfg.seed), cfg.num_cases)
+    qcfg = dataclasses.replace(evaluate.QualityConfig(), tfs=args.eval_tfs, size=args.eval_size)
+    quality = evaluate.network_quality(model, volume, palette, qcfg, step=args.step,
+                                       align=args.align)
+    report = {"volume": volume.name, "unique_patterns": int(len(pool)), "epochs": len(history),
+              "training_seconds": history[-1]["seconds"] if history else 0.0,
+              "table2": errors, "table3": quality}
+    _write_atomic(out / "report.json", json.dumps(report, indent=1).encode())
+    print(f"Table 2: |error| mean {errors['mean']:.3g}, variance {errors['variance']:.3g}; "
+          f"Table 3: PSNR median {quality['psnr_median']:.2f} dB (min "
+          f"{quality['psnr_min']:.2f}), SSIM median {quality['ssim_median']:.4f}")
+    print(out / "report.json")
+    return 0
+
+
+def _check_training(args, volume, views: int) -> None:
+    """Refuse, before anything is written, a run whose pattern collection, training
+    step or scoring cannot fit in memory."""
+    m = (args.groups or 9) * args.refine
+    n = _check_view(volume, args.size, args.step, m, "--size", views=views)
+    step_bytes = args.batch * n * (sum(args.widths) + m) * limits.ACTIVATION_BYTES
+    limits.check_memory(step_bytes + args.num_cases * 8,
+                        f"--batch {args.batch} ({n} samples per pattern)", device=True)
+    if not args.no_eval:
+        _check_view(volume, args.eval_size, args.step, m, "--eval-size")
+
+
+def _train_metric(args, volume) -> int:
+    from pixorjax import train
+    from pixorjax.learn import MetricConfig
+
+    minutes = 5.0 if args.max_minutes is None else args.max_minutes
+    cfg = MetricConfig(views=args.views or MetricConfig().views, seed=args.seed,
+                       max_time_s=60.0 * minutes)
+    model, info, _ = train.metric_volume(volume, args.out, groups=args.groups, cfg=cfg,
+                                         step=args.step, align=args.align,
+                                         log=functools.partial(print, flush=True))
+    print(f"metric embedding: {info['parameters']} parameters, {info['steps']} steps in "
+          f"{info['train_s']:.0f} s on {info['train_rays']} rays; best validation loss "
+          f"{info['best_val_loss']:.3g}")
+    print(Path(args.out) / "checkpoint")
+    return 0
+
+
+def _load_models(dirs, volume):
+    """The models of run folders (``--model``, repeatable): {kind: model}, with the
+    palette, step and alignment they agree on."""
+    from pixorjax import train
+
+    models, found = {}, None
+    for d in dirs:
+        if train.checkpoint_kind(Path(d)) == "metric":
+            model, palette, step, align = train.load_metric_run(Path(d), volume)
+            kind = "metric"
+        else:
+            model, palette, step, align = train.load_run(Path(d), volume)
+            kind = "pixornet"
+        if kind in models:
+            raise ValueError(f"--model {d}: a second {kind} model")
+        if found is not None and (found[0].num_groups, found[1], found[2]) != (
+                palette.num_groups, step, align):
+            raise ValueError(f"--model {d}: its groups, step or alignment differ from the "
+                             "other model's")
+        models[kind], found = model, (palette, step, align)
+    return models, found
