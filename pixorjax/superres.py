@@ -32,12 +32,14 @@ from pixorjax.learn.sr_net import (  # noqa: F401
 from pixorjax.learn.sr_pairs import (  # noqa: F401
     masked_loss,
     pair_images,
+    ssim,
     view_pair_images,
 )
 from pixorjax.learn.sr_train import (  # noqa: F401
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     LOSSES,
+    SSIM_WEIGHT,
     SRTrainConfig,
     aux_index,
     load_sr,

@@ -94,3 +94,23 @@ def test_training_with_a_light_background_weight(scene):
         _, hist[w] = superres.train_sr(images, net, cfg, progress=False)
     assert all(np.isfinite(h["loss"]) for h in hist[0.1])
     assert hist[0.1][0]["loss"] != pytest.approx(hist[1.0][0]["loss"], rel=1e-3)
+
+
+def test_ssim_in_jax_equals_the_reported_ssim():
+    """The SSIM loss is the SSIM the tables report (scikit-image through image.ssim)."""
+    from pixorjax.image import ssim as reported
+    from pixorjax.learn.sr_pairs import ssim
+
+    rng = np.random.default_rng(0)
+    x = rng.random((20, 24, 4))
+    y = np.clip(x + 0.1 * rng.standard_normal(x.shape), 0, 1)
+    y[:6, :8] = 0.0  # an empty corner, as DVR images have
+    got = float(ssim(jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)))
+    assert got == pytest.approx(reported(x, y), abs=2e-5)
+    both = ssim(jnp.asarray(np.stack([x, y]), jnp.float32),
+                jnp.asarray(np.stack([y, y]), jnp.float32))
+    assert float(both) == pytest.approx((reported(x, y) + 1.0) / 2, abs=2e-5)  # batch mean
+    # low contrast, where the constants and the sample covariance's n / (n - 1) count
+    lo_x, lo_y = 0.5 + 0.01 * x, 0.5 + 0.01 * y
+    assert float(ssim(jnp.asarray(lo_x, jnp.float32), jnp.asarray(lo_y, jnp.float32))) == \
+        pytest.approx(reported(lo_x, lo_y), abs=2e-5)

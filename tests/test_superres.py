@@ -353,3 +353,18 @@ def test_a_network_with_auxiliary_inputs_trains_saves_and_refuses_inputs_without
         fn(low)
     with pytest.raises(ValueError, match="trained without auxiliary"):
         S.make_sr_fn(S.create_sr(NET, jax.random.key(0)))(low, one)
+
+
+def test_the_l1_plus_ssim_loss_is_the_mix_of_the_reported_scores(trained):
+    """The first step's loss (an untrained network is bicubic) against L1 and the SSIM of
+    the tables (scikit-image), mixed by SSIM_WEIGHT."""
+    from pixorjax.image import ssim as reported
+    from pixorjax.learn.sr_train import SSIM_WEIGHT
+
+    images = trained[0][:1]
+    cfg = dataclasses.replace(TCFG, steps=1, batch=1, log_every=1, loss="l1+ssim")
+    _, hist = S.train_sr(images, NET, cfg, progress=False)
+    pred = np.asarray(S.upsample(jnp.asarray(S.lowres_image(images, 2)), 2))[0]
+    want = ((1 - SSIM_WEIGHT) * np.mean(np.abs(pred - images[0]))
+            + SSIM_WEIGHT * (1 - reported(images[0], pred)))
+    assert hist[0]["loss"] == pytest.approx(want, rel=1e-4)

@@ -44,6 +44,32 @@ def masked_loss(pred, target, kind: str = "l1", background_weight: float = 1.0):
     return jnp.sum(w * err) / jnp.maximum(jnp.sum(w), 1e-12)
 
 
+SSIM_WINDOW = 7  # scikit-image's default window (pixorjax.image.ssim, the reported SSIM)
+
+
+def ssim(x, y, data_range: float = 1.0):
+    """float32, mean SSIM of images ``x`` and ``y`` [..., H, W, C] (H, W >= 7), exactly
+    as :func:`pixorjax.image.ssim` scores them (scikit-image's defaults: a uniform 7 x 7
+    window, sample covariances, K1 = 0.01, K2 = 0.03, the borders of half a window left
+    out of the mean, so no padding enters; channels averaged), in jnp so that it can be a
+    training loss."""
+    w = SSIM_WINDOW
+    n = w * w
+    dims = (1,) * (x.ndim - 3) + (w, w, 1)
+
+    def box(a):  # the window's mean at every pixel half a window from the borders
+        return jax.lax.reduce_window(a, 0.0, jax.lax.add, dims, (1,) * a.ndim, "VALID") / n
+
+    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    ux, uy = box(x), box(y)
+    cov = n / (n - 1)  # sample covariances
+    vx = cov * (box(x * x) - ux * ux)
+    vy = cov * (box(y * y) - uy * uy)
+    vxy = cov * (box(x * y) - ux * uy)
+    s = ((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))
+    return jnp.mean(s)
+
+
 @jax.jit
 def _colored(contrib, alpha, colors):
     """float32 premultiplied RGBA [R, 4]: Eq. 2's recolour of ``contrib`` [R, m] with

@@ -26,14 +26,16 @@ from flax import nnx
 
 from pixorjax.camera import Camera
 from pixorjax.learn.sr_net import SRConfig, SRNet, create_sr, sr_input
-from pixorjax.learn.sr_pairs import masked_loss, pair_images
+from pixorjax.learn.sr_pairs import masked_loss, pair_images, ssim
 from pixorjax.render.partial import _is_int, lowres_image, view_aux
 from pixorjax.renderer import RenderConfig, cached_fn, make_render_fn, make_sample_fn
 from pixorjax.tf import Palette, random_tf
 
 CHECKPOINT_FORMAT = "pixorjax-superres"
 CHECKPOINT_VERSION = 1
-LOSSES = ("l1", "l2")
+LOSSES = ("l1", "l2", "l1+ssim")
+SSIM_WEIGHT = 0.84  # of "l1+ssim": the mix of Zhao et al. 2017 (Loss functions for image
+# restoration with neural networks), there with MS-SSIM
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,8 +49,9 @@ class SRTrainConfig:
       patch: side of the low-res crops (full-res crops are ``patch * scale``); None or a
         value >= the low-res size trains on whole images.
       lr: Adam learning rate.
-      loss: "l1" (EnhanceNet's pixel loss family; robust on large empty backgrounds) or
-        "l2".
+      loss: "l1" (EnhanceNet's pixel loss family; robust on large empty backgrounds),
+        "l2", or "l1+ssim": ``(1 - w) L1 + w (1 - SSIM)`` with w = :data:`SSIM_WEIGHT`
+        and the SSIM the tables report (:func:`pixorjax.learn.sr_pairs.ssim`).
       background_weight: weight of a pixel whose target is empty in the loss (1: the
         plain mean; :func:`pixorjax.learn.sr_pairs.masked_loss`).
       views: random views of the training images.
@@ -186,12 +189,18 @@ def make_sr_train_step(graphdef, tx, scale: int, patch: int | None, batch: int, 
 
         return jax.vmap(one)(img, oy, ox)
 
+    pixel = "l2" if loss == "l2" else "l1"
+
     def loss_fn(params, rest, x, y):
         pred = nnx.merge(graphdef, params, rest)(x)
         if background_weight != 1.0:
-            return masked_loss(pred, y, loss, background_weight)
-        d = pred - y
-        return jnp.mean(jnp.abs(d)) if loss == "l1" else jnp.mean(d * d)
+            value = masked_loss(pred, y, pixel, background_weight)
+        else:
+            d = pred - y
+            value = jnp.mean(jnp.abs(d)) if pixel == "l1" else jnp.mean(d * d)
+        if loss == "l1+ssim":
+            value = (1.0 - SSIM_WEIGHT) * value + SSIM_WEIGHT * (1.0 - ssim(pred, y))
+        return value
 
     @jax.jit
     def step(params, rest, opt, key, low, full):
