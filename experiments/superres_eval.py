@@ -106,7 +106,8 @@ def run_volume(name: str, args, log) -> dict:
     report = S.evaluate_superres(
         model, volume, palette, sr_models, views, tfs_per_view=args.tfs, size=args.size,
         distance=args.distance, step=step, align=align, ratio=args.ratio, kmeans=args.kmeans,
-        seed=args.seed, repeats=args.repeats, features=features, log=log)
+        seed=args.seed, repeats=args.repeats, features=features,
+        method="probe" if args.features == "probe" else "pixornet", log=log)
     images_fig = report.pop("images")
     report.update(volume=volume.name, run=run, features=args.features, sr=sr_info,
                   seconds=time.perf_counter() - t0, machine=machine_info(),
@@ -180,9 +181,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--distance", type=float, default=tc.distance)
     ap.add_argument("--ratio", type=float, default=0.085, help="clusters / foreground rays")
     ap.add_argument("--kmeans", default="minibatch", choices=("kmeans", "minibatch"))
-    ap.add_argument("--features", default="pixornet", choices=("pixornet", "histogram"),
-                    help="clustering features: the trained PixOrNet of experiments/runs, or "
-                         "the histogram baseline (no model needed)")
+    ap.add_argument("--features", default="pixornet", choices=("pixornet", "histogram",
+                                                                 "probe"),
+                    help="clustering of input (b): the trained PixOrNet of experiments/runs, "
+                         "the histogram baseline or the probe-TF contributions (no model "
+                         "needed)")
     ap.add_argument("--hist-bins", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=3, help="timed calls per measurement")
     ap.add_argument("--seed", type=int, default=0)

@@ -201,7 +201,7 @@ def test_checkpoint_round_trip_and_refusals(scene, trained, tmp_path):
 
 def test_evaluation_refuses_missing_models(scene):
     vol, pal = scene
-    with pytest.raises(ValueError, match="PixOrNet model"):
+    with pytest.raises(ValueError, match="needs a trained model"):
         S.evaluate_superres(None, vol, pal, {2: None}, [VIEW])
     with pytest.raises(ValueError, match="no super-resolution model"):
         S.evaluate_superres(None, vol, pal, {}, [VIEW], features=lambda fg, e: None)
@@ -368,3 +368,22 @@ def test_the_l1_plus_ssim_loss_is_the_mix_of_the_reported_scores(trained):
     want = ((1 - SSIM_WEIGHT) * np.mean(np.abs(pred - images[0]))
             + SSIM_WEIGHT * (1 - reported(images[0], pred)))
     assert hist[0]["loss"] == pytest.approx(want, rel=1e-4)
+
+
+def test_evaluation_end_to_end_with_probe_clustering_and_auxiliary_inputs(scene):
+    """One tiny view through evaluate_superres: (b) clustered by the model-free probe
+    features; an untrained plain network is bicubic, so SR(a) scores as bicubic(a); a
+    network with auxiliary inputs gets its maps (and their setup is timed)."""
+    vol, pal = scene
+    plain = S.create_sr(NET, jax.random.key(0))
+    aux = S.create_sr(S.SRConfig(scale=4, width=8, blocks=1, aux=AUX,
+                                 groups=pal.num_groups), jax.random.key(1))
+    rep = S.evaluate_superres(None, vol, pal, {2: plain, 4: aux}, [VIEW], tfs_per_view=1,
+                              size=32, distance=DIST, ratio=0.3, repeats=1,
+                              kmeans="kmeans", method="probe")
+    (pair,) = rep["pairs"]
+    sc = pair["scales"]["2"]["scores"]
+    assert sc["sr_a"]["psnr"] == pytest.approx(sc["bicubic_a"]["psnr"], abs=1e-4)
+    assert set(pair["scales"]) == {"2", "4"} and "aux_maps" in rep["setup_s"][0]
+    assert "band_limited_psnr" in pair["scales"]["4"]["spectrum"]
+    assert rep["summary"]["4"]["median_spectrum"]["sr_a_error_above"] >= 0

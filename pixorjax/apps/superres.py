@@ -115,7 +115,7 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
                       tfs_per_view: int = 2, size: int = 256, distance: float = 3.5,
                       step: float = 1.0, align: str = "first", ratio: float = 0.085,
                       kmeans: str = "minibatch", seed: int = 0, repeats: int = 3,
-                      features=None, log=None) -> dict:
+                      features=None, method: str = "pixornet", log=None) -> dict:
     """Latency and quality of super-resolution from inputs (a) and (b) (paper Sec. 5.5).
 
     For each view, the clustering is fitted once (setup, reported apart); then for each
@@ -132,6 +132,8 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
       views: float, (azimuth, elevation) in degrees, [V, 2].
       features: optional baseline features for the clustering (see
         :func:`pixorjax.applications.cluster_view_for`).
+      method: the ray classifier of input (b) without ``features`` (a registered name,
+        ``pixorjax.classifiers.names()``; "probe" needs no model).
       log: optional ``log(str)``.
 
     Returns:
@@ -143,9 +145,11 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
     from pixorjax.bench import time_call
 
     say = log or (lambda s: None)
-    if model is None and features is None:
-        raise ValueError("the clustering of input (b) needs a trained PixOrNet model "
-                         "(or baseline features); none was given")
+    from pixorjax import classifiers
+
+    if model is None and features is None and classifiers.get(method).needs:
+        raise ValueError(f"the clustering of input (b) by {method!r} needs a trained model "
+                         "(or baseline features, or a method that needs none); none was given")
     if not sr_models:
         raise ValueError("sr_models is empty: no super-resolution model to evaluate")
     scales = sorted(sr_models)
@@ -167,7 +171,8 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
                                    seed=seed)
         cam = Camera.orbit(float(az), float(el), distance, size=(size, size))
         try:
-            cv = cluster_view_for(model, volume, palette, settings, features=features)
+            cv = cluster_view_for(model, volume, palette, settings, features=features,
+                                  method=method)
         except ValueError as err:  # an empty view
             say(f"  view ({az:.1f}, {el:.1f}) skipped: {err}")
             continue
