@@ -166,6 +166,46 @@ def test_early_termination_drops_every_sample_behind_the_threshold(threshold):
     assert (blk < threshold).mean() > 0.2  # rays did end inside the block
 
 
+def test_transmittance_defaults_and_the_threshold_itself():
+    """exclusive_transmittance without early_stop is the plain exclusive product (no ray
+    terminated); a transmittance exactly at the threshold still counts (only those below
+    it are dropped, the marcher's rule); group_contributions applies its early_stop."""
+    rng = np.random.default_rng(11)
+    m, stop = 3, 0.1
+    alpha = rng.random((20, 30)) * 0.4
+    ids = rng.integers(0, m + 1, (20, 30))
+    a = 2 * alpha * (ids > 0)
+    # halves are exact in float32: T = 1, 1/2, 1/4, 1/8, ...; at early_stop 1/4 the
+    # sample whose T is exactly 1/4 counts, the next (1/8) does not
+    half = jnp.full((1, 6), 0.5, jnp.float32)
+
+    @jax.jit
+    def run(alpha, ids, a):
+        block = R.composite_block(jnp.zeros((1, 3)), jnp.ones(1), jnp.ones((1, 6), jnp.int32),
+                                  half, jnp.ones((1, 3)), early_stop=0.25)[1]
+        return (R.exclusive_transmittance(alpha), R.exclusive_transmittance(half, 0.25), block,
+                *R.group_contributions(ids, a, m, early_stop=stop))
+
+    plain, at_half, block, contrib, trans = (np.asarray(x) for x in run(
+        jnp.asarray(alpha, jnp.float32), jnp.asarray(ids, jnp.int32), jnp.asarray(a, jnp.float32)))
+    want = np.concatenate([np.ones((20, 1)), np.cumprod(1 - alpha, -1)[:, :-1]], -1)
+    np.testing.assert_allclose(plain, want, rtol=1e-5)
+    np.testing.assert_array_equal(at_half, [[1.0, 0.5, 0.25, 0.0, 0.0, 0.0]])
+    assert block[0] == 0.125  # the marcher takes the same three samples
+    # Eq. 2 with early termination: a loop with the same rule
+    for r in range(20):
+        w, tr = np.zeros(m), 1.0
+        for g, x in zip(ids[r], a[r], strict=True):
+            if tr < stop:
+                break
+            if g > 0:
+                w[g - 1] += x * tr
+            tr *= 1 - x
+        np.testing.assert_allclose(contrib[r], w, atol=1e-5)
+        assert trans[r] == pytest.approx(tr, abs=1e-5)
+    assert (np.prod(1 - a, -1) < 0.5 * stop).mean() > 0.5  # most rays do end early
+
+
 def test_render_of_a_box_filled_to_its_faces_matches_numpy():
     """Every voxel, the border too, holds a sample: a ray's sample count comes from its
     chord through the box, not from empty space around the object."""
@@ -226,6 +266,23 @@ def test_fast_pow_matches_float64_power(n_max):
     # Relative error grows like (number of multiplies) * eps; absolute error stays tiny.
     np.testing.assert_allclose(got, want, rtol=4 * np.log2(n_max + 1) * 1.2e-7 * 8, atol=1e-30)
     assert np.abs(got - want).max() < 1e-5
+
+
+def test_num_bits_is_the_bit_length():
+    """The loop length of fast_pow: the bits of n (1 for 0), e.g. 2 for 3 and 3 for 4."""
+    assert [R.num_bits(n) for n in range(6)] == [1, 1, 2, 2, 3, 3]
+    assert all(R.num_bits(n) == n.bit_length() for n in range(1, 5000))
+
+
+def test_fast_pow_computes_in_float32_whatever_the_base():
+    """A float16 base is read as float32 first: its squares are float32 products, not
+    rounded to float16 at each squaring (which is about 1% off at exponent 1000)."""
+    base = np.array([0.999, 0.9995, 0.99, 0.5, 0.7], np.float16)
+    expo = np.array([1000, 2000, 300, 3, 17])
+    got = np.asarray(jax.jit(R.fast_pow, static_argnums=2)(
+        jnp.asarray(base), jnp.asarray(expo, jnp.int32), 2048))
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, np.power(base.astype(np.float64), expo), rtol=2e-5)
 
 
 def test_eq4_where_its_values_are_of_order_one():
@@ -624,6 +681,26 @@ def test_occupancy_is_the_brute_force_grid(brick, dilation):
     assert 0 < want.sum() < want.size  # the test has something to find and to skip
 
 
+def test_occupancy_of_codes_of_negative_values_and_by_default():
+    """The grid of a compact volume's integer codes (value = code * scale, a brick of
+    zeros holds no sample even at a threshold of one code), of values below zero (an
+    empty brick is -inf, not 0), and with the default dilation of one brick."""
+    data = _blobs()
+    want = _brute_occupancy(data, THRESHOLD, 2, 1)
+    np.testing.assert_array_equal(np.asarray(R.occupancy(jnp.asarray(data), THRESHOLD, 2)),
+                                  want)
+    np.testing.assert_array_equal(  # the same grid shifted down by 1
+        np.asarray(R.occupancy(jnp.asarray(data - 1), THRESHOLD - 1, 2, 1)),
+        _brute_occupancy(data - 1, THRESHOLD - 1, 2, 1))
+    for dtype, top in ((np.uint8, 128), (np.uint16, 4096)):  # scale: a power of 2, exact
+        codes = np.round(data * top).astype(dtype)
+        for threshold in (THRESHOLD, 1 / top):
+            got = R.occupancy(jnp.asarray(codes), threshold, 2, 1, scale=1 / top)
+            want = _brute_occupancy(codes / top, threshold, 2, 1)
+            np.testing.assert_array_equal(np.asarray(got), want)
+            assert 0 < want.sum() < want.size
+
+
 def _geometry(volume, cam, step):
     rays = pj.generate_rays(cam, volume.box_min, volume.box_max)
     n_max = volume.max_samples(step)
@@ -679,6 +756,67 @@ def test_collect_samples_defaults_are_the_whole_chord(volume):
     assert (got[~inside] == R.PAD).all()
 
 
+def test_collect_samples_keeps_only_each_rays_range(volume):
+    """Given ranges [first, last) that start after sample 0 and end before the chord
+    does: the samples inside are the values at their positions, all others PAD."""
+    cam = pj.Camera.orbit(35.0, 25.0, 2.6, size=(8, 8))
+    geom, n_max = _geometry(volume, cam, 1.0)
+    nv = np.asarray(geom.n_valid)
+    rng = np.random.default_rng(5)
+    first = (rng.random(nv.shape) * 0.5 * nv).astype(np.int32)
+    last = first + ((nv - first) * rng.random(nv.shape)).astype(np.int32)
+    got = np.asarray(R.collect_samples(functools.partial(R.trilinear, volume.data), geom,
+                                       n_max, first=jnp.asarray(first), last=jnp.asarray(last)))
+    k = np.arange(n_max)[None, :]
+    idx = (np.asarray(geom.start, np.float64)[:, None, :] + k[..., None] *
+           np.asarray(geom.delta, np.float64)[:, None, :])
+    inside = (k >= first[:, None]) & (k < last[:, None])
+    np.testing.assert_allclose(got[inside], ref.trilinear(volume.data, idx)[inside], atol=1e-5)
+    assert (got[~inside] == R.PAD).all()
+    chord = k < nv[:, None]
+    assert (chord & (k < first[:, None])).any() and (chord & (k >= last[:, None])).any()
+
+
+def test_march_of_given_ranges_with_early_termination(volume):
+    """Given ranges [first, last) that cut one sample off each end of every chord, and
+    ``early_stop``: each pixel is the Eq. 1 loop (numpy) over just those samples, stopped
+    at the first one whose incoming transmittance is below the threshold. The volume's
+    geometry with other values, every one of them a sample (so that each cut shows)."""
+    cam = pj.Camera.orbit(35.0, 25.0, 2.6, size=(8, 8))
+    geom, n_max = _geometry(volume, cam, 1.0)
+    data = 0.4 + 0.5 * np.random.default_rng(6).random(SHAPE).astype(np.float32)
+    tf = pj.TransferFunction(edges=jnp.asarray([0.3, 0.6, 1.0]), colors=jnp.asarray(
+        [[1.0, 0.2, 0.0], [0.1, 0.4, 1.0]]), alpha_range=jnp.asarray([[0.1, 0.3], [0.4, 0.2]]),
+        control=jnp.asarray([[0.0, 1.0], [1.0, 0.0]]))
+    nv, start, delta = (np.asarray(x) for x in (geom.n_valid, geom.start, geom.delta))
+    first, last, stop = np.minimum(1, nv), np.maximum(nv - 1, 0), 0.1
+    got = np.asarray(R.march(functools.partial(R.trilinear, jnp.asarray(data)), tf, geom, n_max,
+                             early_stop=stop, first=jnp.asarray(first), last=jnp.asarray(last)))
+    edges, ar, ctl = (np.asarray(x) for x in (tf.edges, tf.alpha_range, tf.control))
+    table = np.concatenate([np.zeros((1, 3)), np.asarray(tf.colors, np.float64)])
+    vals = [ref.trilinear(data, start[r] + np.arange(nv[r])[:, None] * delta[r])
+            for r in range(nv.size)]
+
+    def loop(lo, hi, stop):
+        out = []
+        for r, v in enumerate(vals):
+            ids, a = ref.classify(v[lo[r]:hi[r]], edges, ar, ctl)
+            c, t = np.zeros(3), 1.0
+            for g, x in zip(ids, a, strict=True):
+                if t < stop:
+                    break
+                c, t = c + t * x * table[g], t * (1 - x)
+            out.append([*c, 1 - t])
+        return np.asarray(out)
+
+    want = loop(first, last, stop)
+    ok = ~_near_edge(vals, edges)
+    np.testing.assert_allclose(got[ok], want[ok], atol=1e-5)
+    # each part shows: the early stop, the cut start and the cut end
+    for other in (loop(first, last, 0.0), loop(0 * nv, last, stop), loop(first, nv, stop)):
+        assert np.abs(other[ok] - want[ok]).max() > 0.02
+
+
 def test_range_and_grid_contracts(volume):
     """A ray that misses the box gets the range [0, 0); a brick whose largest value
     equals the threshold holds a sample (values >= the first edge are samples)."""
@@ -695,6 +833,7 @@ def test_range_and_grid_contracts(volume):
 
 
 def test_march_defaults_and_fast_pow_shapes(volume):
+    """march with its defaults: the whole chord, step 1, the while loop, no early stop."""
     cam = pj.Camera.orbit(35.0, 25.0, 2.6, size=(8, 8))
     geom, n_max = _geometry(volume, cam, 1.0)
     tf = pj.random_tf(jax.random.key(3), pj.default_palette(volume), alpha_max=0.9)
@@ -703,6 +842,20 @@ def test_march_defaults_and_fast_pow_shapes(volume):
     np.testing.assert_array_equal(plain, np.asarray(R.march(sampler, tf, geom, n_max,
                                                             step=1.0, differentiable=False)))
     assert plain[:, 3].max() > 0.1
+    # and no early termination: each pixel is the plain Eq. 1 loop (numpy) over every
+    # sample of its chord
+    nv, start, delta = (np.asarray(x) for x in (geom.n_valid, geom.start, geom.delta))
+    edges, ar, ctl = (np.asarray(x) for x in (tf.edges, tf.alpha_range, tf.control))
+    table = np.concatenate([np.zeros((1, 3)), np.asarray(tf.colors, np.float64)])
+    want, vals = np.zeros((nv.size, 4)), []
+    for r in range(nv.size):
+        v = ref.trilinear(volume.data, start[r] + np.arange(nv[r])[:, None] * delta[r])
+        ids, a = ref.classify(v, edges, ar, ctl)
+        rgb, acc = ref.composite_ray(table[ids], a)
+        want[r] = [*rgb, acc]
+        vals.append(v)
+    ok = ~_near_edge(vals, edges)
+    np.testing.assert_allclose(plain[ok], want[ok], atol=1e-5)
     # an exponent of lower rank than the base broadcasts to the base's shape
     np.testing.assert_array_equal(np.asarray(R.fast_pow(jnp.array([0.5, 0.2]), 0, 4)),
                                   [1.0, 1.0])
