@@ -172,8 +172,9 @@ def group_counts(ids, m: int):
 # --------------------------------------------------------------------------- Eq. 4
 
 def num_bits(n: int) -> int:
-    """Bits needed to write the integer n >= 0 (at least 1)."""
-    return max(1, math.ceil(math.log2(n + 1)))
+    """Bits needed to write the integer n >= 0 (at least 1; exact for any n, where a
+    float log2 is one short from 2^49 on)."""
+    return max(1, int(n).bit_length())
 
 
 def fast_pow(base, exponent, max_exponent: int):

@@ -272,6 +272,7 @@ def test_num_bits_is_the_bit_length():
     """The loop length of fast_pow: the bits of n (1 for 0), e.g. 2 for 3 and 3 for 4."""
     assert [R.num_bits(n) for n in range(6)] == [1, 1, 2, 2, 3, 3]
     assert all(R.num_bits(n) == n.bit_length() for n in range(1, 5000))
+    assert R.num_bits(2 ** 50) == 51 and R.num_bits(2 ** 53 - 1) == 53  # no float log2
 
 
 def test_fast_pow_computes_in_float32_whatever_the_base():
