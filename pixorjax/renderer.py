@@ -91,7 +91,9 @@ class ViewSamples:
 
 # --------------------------------------------------------------------------- helpers
 
-def _view_geometry(volume: Volume, camera: Camera, cfg: RenderConfig):
+def view_geometry(volume: Volume, camera: Camera, cfg: RenderConfig):
+    """(rays, their :class:`~pixorjax.dvr.RayGeometry`, n_max) of a view: the camera's
+    rays through the volume's box and the samples per ray at ``cfg.step``."""
     n_max = volume.max_samples(cfg.step)
     rays = generate_rays(camera, volume.box_min, volume.box_max)
     geom = R.ray_geometry(rays, volume.data.shape, volume.box_min, volume.box_max,
@@ -117,8 +119,8 @@ def map_chunks(fn, trees, chunk: int, fill):
     return jax.tree.map(lambda y: y.reshape((n * c,) + y.shape[2:])[:r], out)
 
 
-def _ranges(volume: Volume, threshold, geom: R.RayGeometry, n_max: int, cfg: RenderConfig,
-            occ=None):
+def ranges_of(volume: Volume, threshold, geom: R.RayGeometry, n_max: int, cfg: RenderConfig,
+              occ=None):
     """Per-ray [first, last) sample range: exact empty-space skipping, or the chord."""
     if cfg.skip_empty:
         return R.ray_ranges(volume.data, threshold, geom, cfg.brick, cfg.step, n_max,
@@ -126,7 +128,7 @@ def _ranges(volume: Volume, threshold, geom: R.RayGeometry, n_max: int, cfg: Ren
     return jnp.zeros_like(geom.n_valid), geom.n_valid
 
 
-def _sampler(volume: Volume):
+def sampler_of(volume: Volume):
     """``idx [..., 3] -> float32 [...]``: trilinear samples of the normalized values (a
     compact volume's codes interpolated, then scaled, which commutes with the
     interpolation; a sample on a plateau of code c is exactly ``lut[c]``)."""
@@ -222,8 +224,8 @@ def _with_occupancy(jitted, cfg: RenderConfig, threshold_of):
 def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_max: int,
                  cfg: RenderConfig, occ=None):
     """float32, premultiplied RGBA of every ray, [R, 4]."""
-    first, last = _ranges(volume, tf.edges[0], geom, n_max, cfg, occ)
-    return march_rays(_sampler(volume), geom, first, last, tf, n_max, cfg)
+    first, last = ranges_of(volume, tf.edges[0], geom, n_max, cfg, occ)
+    return march_rays(sampler_of(volume), geom, first, last, tf, n_max, cfg)
 
 
 def march_rays(sampler, geom: R.RayGeometry, first, last, tf: TransferFunction, n_max: int,
@@ -258,7 +260,7 @@ def make_render_fn(cfg: RenderConfig = RenderConfig()):
     (the empty-space grid of a volume and TF threshold cached between calls)."""
 
     def fn(volume: Volume, camera: Camera, tf: TransferFunction, occ):
-        _, geom, n_max = _view_geometry(volume, camera, cfg)
+        _, geom, n_max = view_geometry(volume, camera, cfg)
         rgba = _render_rays(volume, geom, tf, n_max, cfg, occ)
         return rgba.reshape(camera.height, camera.width, 4)
 
@@ -285,9 +287,9 @@ def make_sample_fn(cfg: RenderConfig = RenderConfig()):
     """
 
     def fn(volume: Volume, camera: Camera, edges, occ):
-        rays, geom, n_max = _view_geometry(volume, camera, cfg)
-        first, last = _ranges(volume, edges[0], geom, n_max, cfg, occ)
-        sampler = _sampler(volume)
+        rays, geom, n_max = view_geometry(volume, camera, cfg)
+        first, last = ranges_of(volume, edges[0], geom, n_max, cfg, occ)
+        sampler = sampler_of(volume)
 
         def one(xs):
             start, delta, n_valid, f, la = xs

@@ -40,11 +40,11 @@ from pixorjax.renderer import (
     make_contributions_fn,
     map_chunks,
     march_rays,
+    ranges_of,
     recomposite_rows,
+    sampler_of,
+    view_geometry,
 )
-from pixorjax.renderer import _ranges as ray_ranges_of
-from pixorjax.renderer import _sampler as sampler_of
-from pixorjax.renderer import _view_geometry as view_geometry
 from pixorjax.tf import TransferFunction
 from pixorjax.volume import Volume
 
@@ -95,7 +95,7 @@ def _local_rays(volume, start, delta, n_valid, threshold, cfg: RenderConfig):
     empty space (the grid built on this device)."""
     geom = R.RayGeometry(start=start, delta=delta, n_valid=n_valid)
     n_max = volume.max_samples(cfg.step)
-    first, last = ray_ranges_of(volume, threshold, geom, n_max, cfg)
+    first, last = ranges_of(volume, threshold, geom, n_max, cfg)
     return geom, n_max, first, last
 
 
