@@ -167,6 +167,45 @@ def report(results: Path, size: int) -> str:
     return "\n".join(lines)
 
 
+GAIN_TARGET = {"2": 1.5, "4": 1.0}  # issue 18: SR(a) over bicubic(a), dB, on 5 of 7 volumes
+B_TARGET = 0.5  # SR(b) within this of SR(a), dB
+TRAIN_TARGET_S = 20 * 60  # CPU seconds of training per network
+
+
+def targets(results: Path, size: int) -> str:
+    """Issue 18's targets over every results/superres/<run>_<size>.json, as markdown: per
+    volume and scale the gain of SR(a) over bicubic(a), SR(b) - SR(a), the training
+    seconds and whether the total latency of (b) is below the full-res DVR; then the
+    count of volumes meeting each target."""
+    import json
+
+    lines = ["| volume | x | SR(a) - bicubic(a) (dB) | SR(b) - SR(a) (dB) | training (s) | "
+             "total (b) / full DVR |", "|---|---|---|---|---|---|"]
+    met: dict = {}
+    for path in sorted(results.glob(f"*_{size}.json")):
+        r = json.loads(path.read_text())
+        for s, sm in r["summary"].items():
+            sc, t = sm["median_scores"], sm["median_time_s"]
+            gain = sc["sr_a"]["psnr"] - sc["bicubic_a"]["psnr"]
+            gap = sc["sr_b"]["psnr"] - sc["sr_a"]["psnr"]
+            train = r.get("sr", {}).get(s, {}).get("train_seconds") or float("nan")
+            ratio = t["total_b_cluster"] / t["full_dvr"]
+            for key, ok in ((("gain", s), gain >= GAIN_TARGET.get(s, 1.0)),
+                            (("b", s), gap >= -B_TARGET), (("train", s), train <= TRAIN_TARGET_S),
+                            (("latency", s), ratio < 1.0)):
+                met.setdefault(key, []).append(ok)
+            lines.append(f"| {Path(r['volume']).name} | {s} | {gain:+.2f} | {gap:+.2f} | "
+                         f"{train:.0f} | {ratio:.2f} |")
+    lines.append("")
+    for (what, s), oks in sorted(met.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        goal = {"gain": f"SR(a) >= bicubic(a) + {GAIN_TARGET.get(s, 1.0):g} dB",
+                "b": f"SR(b) within {B_TARGET:g} dB of SR(a)",
+                "train": f"training <= {TRAIN_TARGET_S // 60} minutes",
+                "latency": "total latency (b) below the full-res DVR"}[what]
+        lines.append(f"- x{s}: {goal}: {sum(oks)} of {len(oks)} volumes")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     tc, nc = S.SRTrainConfig(), S.SRConfig()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -223,6 +262,8 @@ def main(argv=None) -> None:
     args.results = ce.RESULTS / "superres"
     if args.report:
         print(report(args.results, args.size))
+        print("\nIssue 18's targets:\n")
+        print(targets(args.results, args.size))
         return
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.scales = [int(s) for s in args.scales.split(",") if s]

@@ -180,3 +180,25 @@ def test_bench_scale_writes_the_summary_the_issue_asks_for(tmp_path, monkeypatch
     capsys.readouterr()
     bench_scale.main(["--report", str(out)])
     assert "| tooth?resolution=16 | 2 | bricked | 16 |" in capsys.readouterr().out
+
+
+def test_superres_eval_targets_count_each_volume(tmp_path):
+    import json
+
+    import superres_eval
+
+    def rep(gain, gap, total):
+        t = {"total_b_cluster": total, "full_dvr": 0.1}
+        sc = {"sr_a": {"psnr": 30.0 + gain}, "bicubic_a": {"psnr": 30.0},
+              "sr_b": {"psnr": 30.0 + gain + gap}}
+        return {"volume": "v", "sr": {"2": {"train_seconds": 100.0}},
+                "summary": {"2": {"median_scores": sc, "median_time_s": t}}}
+
+    for name, r in (("a", rep(1.6, -0.1, 0.05)), ("b", rep(1.4, -0.6, 0.2))):
+        (tmp_path / f"{name}_256.json").write_text(json.dumps(r))
+    md = superres_eval.targets(tmp_path, 256)
+    assert "| v | 2 | +1.60 | -0.10 | 100 | 0.50 |" in md
+    assert "x2: SR(a) >= bicubic(a) + 1.5 dB: 1 of 2 volumes" in md
+    assert "x2: SR(b) within 0.5 dB of SR(a): 1 of 2 volumes" in md
+    assert "x2: total latency (b) below the full-res DVR: 1 of 2 volumes" in md
+    assert "x2: training <= 20 minutes: 2 of 2 volumes" in md
