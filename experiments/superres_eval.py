@@ -82,7 +82,8 @@ def run_volume(name: str, args, log) -> dict:
                            loss=args.loss, views=args.train_views,
                            tfs_per_view=args.train_tfs, colors_per_tf=args.train_colors,
                            background_weight=args.background_weight, size=args.size,
-                           distance=args.distance, step=step, seed=args.seed)
+                           distance=args.distance, step=step, seed=args.seed,
+                           alpha_max=args.alpha_max)
     net = S.SRConfig(width=args.width, blocks=args.blocks, aux=args.aux,
                      groups=palette.num_groups if args.aux else 0)
 
@@ -107,7 +108,8 @@ def run_volume(name: str, args, log) -> dict:
         model, volume, palette, sr_models, views, tfs_per_view=args.tfs, size=args.size,
         distance=args.distance, step=step, align=align, ratio=args.ratio, kmeans=args.kmeans,
         seed=args.seed, repeats=args.repeats, features=features,
-        method="probe" if args.features == "probe" else "pixornet", log=log)
+        method="probe" if args.features == "probe" else "pixornet",
+        alpha_max=args.alpha_max, log=log)
     images_fig = report.pop("images")
     report.update(volume=volume.name, run=run, features=args.features, sr=sr_info,
                   seconds=time.perf_counter() - t0, machine=machine_info(),
@@ -217,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--size", type=int, default=256, help="full-res image side")
     ap.add_argument("--views", type=int, default=10, help="evaluation views")
     ap.add_argument("--tfs", type=int, default=2, help="random TFs per evaluation view")
+    ap.add_argument("--alpha-max", type=float, default=tc.alpha_max,
+                    help="opacities of the training and test TFs drawn in [0, ALPHA_MAX]")
     ap.add_argument("--distance", type=float, default=tc.distance)
     ap.add_argument("--ratio", type=float, default=0.085, help="clusters / foreground rays")
     ap.add_argument("--kmeans", default="minibatch", choices=("kmeans", "minibatch"))

@@ -114,3 +114,21 @@ def test_ssim_in_jax_equals_the_reported_ssim():
     lo_x, lo_y = 0.5 + 0.01 * x, 0.5 + 0.01 * y
     assert float(ssim(jnp.asarray(lo_x, jnp.float32), jnp.asarray(lo_y, jnp.float32))) == \
         pytest.approx(reported(lo_x, lo_y), abs=2e-5)
+
+
+def test_training_tfs_follow_alpha_max(scene):
+    """SRTrainConfig.alpha_max reaches the training TFs on both paths (exact DVR and
+    cached samples): the images are the exact renders of random_tf(..., alpha_max)."""
+    vol, pal = scene
+    cfg = superres.SRTrainConfig(views=1, tfs_per_view=1, size=16, alpha_max=0.3)
+    k_views, k_tfs = jax.random.split(jax.random.key(cfg.seed), 4)[:2]
+    az, el = superres.random_views(k_views, 1)[0]
+    cam = pj.Camera.orbit(float(az), float(el), cfg.distance, size=(16, 16))
+    tf = pj.random_tf(jax.random.split(k_tfs, 1)[0], pal, alpha_max=0.3)
+    want = np.asarray(pj.make_render_fn()(vol, cam, tf))
+    for c in (1, 2):
+        imgs = superres.render_training_images(
+            vol, pal, superres.SRTrainConfig(**{**cfg.__dict__, "colors_per_tf": c}))
+        np.testing.assert_allclose(imgs[0], want, rtol=0, atol=2e-4)
+    with pytest.raises(ValueError, match="alpha_max"):
+        superres.SRTrainConfig(alpha_max=0.0)

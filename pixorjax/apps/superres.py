@@ -115,7 +115,8 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
                       tfs_per_view: int = 2, size: int = 256, distance: float = 3.5,
                       step: float = 1.0, align: str = "first", ratio: float = 0.085,
                       kmeans: str = "minibatch", seed: int = 0, repeats: int = 3,
-                      features=None, method: str = "pixornet", log=None) -> dict:
+                      features=None, method: str = "pixornet", alpha_max: float = 1.0,
+                      log=None) -> dict:
     """Latency and quality of super-resolution from inputs (a) and (b) (paper Sec. 5.5).
 
     For each view, the clustering is fitted once (setup, reported apart); then for each
@@ -134,6 +135,7 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
         :func:`pixorjax.applications.cluster_view_for`).
       method: the ray classifier of input (b) without ``features`` (a registered name,
         ``pixorjax.classifiers.names()``; "probe" needs no model).
+      alpha_max: the test TFs' opacities are drawn in [0, alpha_max].
       log: optional ``log(str)``.
 
     Returns:
@@ -196,7 +198,7 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
         setups.append(setup)
         t_full = None
         for t in range(tfs_per_view):
-            tf = random_tf(tf_keys[v * tfs_per_view + t], palette)
+            tf = random_tf(tf_keys[v * tfs_per_view + t], palette, alpha_max=alpha_max)
             ref = np.asarray(full_fn(volume, cam, tf))
             if t_full is None:
                 t_full = time_call(full_fn, volume, cam, tf, repeats=repeats)["median_s"]
@@ -250,7 +252,8 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
     return {"pairs": pairs, "summary": summarize(pairs), "setup_s": setups,
             "config": {"tfs_per_view": tfs_per_view, "size": size, "distance": distance,
                        "step": step, "align": align, "ratio": ratio, "kmeans": kmeans,
-                       "seed": seed, "repeats": repeats, "scales": scales},
+                       "seed": seed, "repeats": repeats, "scales": scales,
+                       "alpha_max": alpha_max},
             "images": images}
 
 

@@ -78,9 +78,11 @@ def _colored(contrib, alpha, colors):
 
 
 def view_pair_images(volume, palette: Palette, camera: Camera, tf_keys, *,
-                     colors_per_tf: int = 1, step: float = 1.0, aux: bool = False):
+                     colors_per_tf: int = 1, step: float = 1.0, aux: bool = False,
+                     alpha_max: float = 1.0):
     """Exact images of one view from one sampling pass: for each key a random TF
-    (``random_tf(key, palette)``) and ``colors_per_tf`` colourings of it (the first its
+    (``random_tf(key, palette, alpha_max=alpha_max)``) and ``colors_per_tf`` colourings of
+    it (the first its
     own colours, the others the colours of ``random_tf(fold_in(key, c), palette)``).
     Each TF costs one pass of Eq. 2's terms over the cached samples; each colouring is
     then the exact recolour of Eq. 2 (m multiply-adds a pixel). float32 premultiplied
@@ -94,7 +96,7 @@ def view_pair_images(volume, palette: Palette, camera: Camera, tf_keys, *,
     terms = cached_fn(make_contributions_fn, cfg)
     out = np.zeros((len(tf_keys) * colors_per_tf, fg.num_rays, 4), np.float32)
     for t, key in enumerate(tf_keys):
-        tf = random_tf(key, palette)
+        tf = random_tf(key, palette, alpha_max=alpha_max)
         contrib, trans, _ = terms(fg.values, tf)
         alpha = (1.0 - trans)[:, None]
         for c in range(colors_per_tf):
@@ -107,7 +109,7 @@ def view_pair_images(volume, palette: Palette, camera: Camera, tf_keys, *,
 
 def pair_images(volume, palette: Palette, views, tfs_per_view: int, key: jax.Array, *,
                 size: int, colors_per_tf: int = 1, distance: float = 3.5, step: float = 1.0,
-                progress=None, aux: bool = False):
+                progress=None, aux: bool = False, alpha_max: float = 1.0):
     """Full-resolution exact images of ``views`` ((azimuth, elevation) in degrees, [V, 2])
     under ``tfs_per_view`` random TFs each (keys split from ``key``, view-major) and
     ``colors_per_tf`` colourings of each (:func:`view_pair_images`), one sampling pass
@@ -121,7 +123,8 @@ def pair_images(volume, palette: Palette, views, tfs_per_view: int, key: jax.Arr
         cam = Camera.orbit(float(az), float(el), distance, size=(size, size))
         got = view_pair_images(volume, palette, cam,
                                keys[v * tfs_per_view:(v + 1) * tfs_per_view],
-                               colors_per_tf=colors_per_tf, step=step, aux=aux)
+                               colors_per_tf=colors_per_tf, step=step, aux=aux,
+                               alpha_max=alpha_max)
         out.append(got[0] if aux else got)
         if aux:
             maps.append(got[1])

@@ -64,6 +64,8 @@ class SRTrainConfig:
       step: sample spacing in voxel units of the exact renders.
       seed: fixes the views, the TFs, the initialisation and the crops.
       log_every: steps between history records (and progress updates).
+      alpha_max: the training TFs' opacities are drawn in [0, alpha_max]
+        (:func:`pixorjax.tf.random_tf`): train for the TFs the network will see.
     """
 
     steps: int = 2000
@@ -81,6 +83,7 @@ class SRTrainConfig:
     step: float = 1.0
     seed: int = 0
     log_every: int = 50
+    alpha_max: float = 1.0
 
     def __post_init__(self):
         for name in ("steps", "batch", "views", "tfs_per_view", "colors_per_tf", "size",
@@ -99,6 +102,8 @@ class SRTrainConfig:
             raise ValueError(f"SRTrainConfig.loss must be one of {LOSSES}, got {self.loss!r}")
         if self.max_time_s is not None and not self.max_time_s > 0:
             raise ValueError(f"SRTrainConfig.max_time_s must be > 0, got {self.max_time_s}")
+        if not 0 < self.alpha_max <= 1:
+            raise ValueError(f"SRTrainConfig.alpha_max must be in (0, 1], got {self.alpha_max!r}")
         if not self.distance > 0 or not self.step > 0:
             raise ValueError("SRTrainConfig.distance and step must be > 0")
 
@@ -136,7 +141,8 @@ def render_training_images(volume, palette: Palette, cfg: SRTrainConfig, *, prog
     if cfg.colors_per_tf > 1:  # cached samples: one sampling pass a view
         return pair_images(volume, palette, views, cfg.tfs_per_view, k_tfs, size=cfg.size,
                            colors_per_tf=cfg.colors_per_tf, distance=cfg.distance,
-                           step=cfg.step, progress=progress, aux=aux)
+                           step=cfg.step, progress=progress, aux=aux,
+                           alpha_max=cfg.alpha_max)
     rcfg = RenderConfig(step=cfg.step)
     render = cached_fn(make_render_fn, rcfg)
     tf_keys = jax.random.split(k_tfs, cfg.views * cfg.tfs_per_view)
@@ -147,7 +153,8 @@ def render_training_images(volume, palette: Palette, cfg: SRTrainConfig, *, prog
             maps.append(view_aux(cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges),
                                  palette.edges))
         for t in range(cfg.tfs_per_view):
-            tf = random_tf(tf_keys[v * cfg.tfs_per_view + t], palette)
+            tf = random_tf(tf_keys[v * cfg.tfs_per_view + t], palette,
+                           alpha_max=cfg.alpha_max)
             out.append(np.asarray(render(volume, cam, tf)))
             if progress is not None:
                 progress(len(out), total)
