@@ -89,8 +89,10 @@ def run_volume(name: str, args, log) -> dict:
     t0 = time.perf_counter()
     fields = {**METRIC_PRESETS[args.metric],
               **({"widths": args.metric_widths} if args.metric_widths else {})}
-    metric, info = _metric_model(name, volume, palette, args.train_minutes, fields, log)
-    models, methods = {"metric": metric}, args.methods
+    models, methods, info = {}, args.methods, {}
+    if "metric" in methods:  # (a re-run of other methods needs no metric model)
+        models["metric"], info = _metric_model(name, volume, palette, args.train_minutes,
+                                               fields, log)
     pix = _pixornet(name, volume)
     if pix is not None:
         models["pixornet"], methods = pix, PIXORNET_METHODS + methods
