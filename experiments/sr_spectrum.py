@@ -94,6 +94,8 @@ def main(argv=None) -> None:
         args.scales = tuple(int(s) for s in args.scales.split(",") if s)
     except ValueError:
         ap.error(f"--scales: comma-separated integers, got {args.scales!r}")
+    if args.views < 1 or args.tfs < 1:
+        ap.error(f"--views and --tfs must be >= 1, got {args.views} and {args.tfs}")
     for s in args.scales:
         if s < 2 or args.size % s:
             ap.error(f"--scales: each must be >= 2 and divide --size {args.size}, got {s}")

@@ -271,6 +271,8 @@ def main(argv=None) -> None:
         return
     args.volumes = [v for v in args.volumes.split(",") if v]
     args.scales = [int(s) for s in args.scales.split(",") if s]
+    if not 0 < args.alpha_max <= 1:
+        ap.error(f"--alpha-max must be in (0, 1], got {args.alpha_max}")
     args.aux = tuple(a for a in args.aux.split(",") if a)
     bad = [a for a in args.aux if a not in S.AUX_INPUTS]
     if bad or len(set(args.aux)) != len(args.aux):

@@ -142,11 +142,10 @@ def sr_input(low, aux, cfg: SRConfig) -> np.ndarray:
     parts = [low]
     for a in cfg.aux:
         full = np.asarray(aux[a], np.float32)
-        if full.shape[-3:-1] != (low.shape[-3] * s, low.shape[-2] * s) or \
-                full.shape[-1] != (cfg.aux_width(a) if a != "mask" else 1):
+        want = (low.shape[-3] * s, low.shape[-2] * s, 1 if a == "mask" else cfg.aux_width(a))
+        if full.shape[-3:] != want:
             raise ValueError(f"auxiliary input {a!r} has shape {full.shape}; expected "
-                             f"[..., {low.shape[-3] * s}, {low.shape[-2] * s}, "
-                             f"{cfg.aux_width(a) if a != 'mask' else 1}]")
+                             f"[..., {want[0]}, {want[1]}, {want[2]}]")
         part = space_to_depth(full, s) if a == "mask" else full[..., o::s, o::s, :]
         parts.append(np.broadcast_to(part, (*low.shape[:-1], part.shape[-1])))
     return np.concatenate(parts, axis=-1)
