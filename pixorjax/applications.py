@@ -68,6 +68,9 @@ class ClusterSettings:
       kmeans: "kmeans" or "minibatch" (scikit-learn), or "jax" (:mod:`pixorjax.kmeans`).
       kmeans_iter, kmeans_seed_batch: "jax" only: Lloyd iterations at most (0: the
         seeds are the centres) and k-means++ centres per seeding round.
+      candidates: the nearest-centre searches after the seeding look only at this many
+        centres near each ray's own cluster (0: all; :class:`~pixorjax.pipeline.EvalConfig`).
+      seed_dims: "jax" only: principal components the seeding runs on (0: all).
       seed: the k-means seed.
       alpha_bins: Algorithm 1's alpha, Eq. 4 over this many value bins per colour group
         (1: the paper's; :func:`pixorjax.cluster.ray_alpha`).
@@ -85,6 +88,8 @@ class ClusterSettings:
     kmeans: str = "minibatch"
     kmeans_iter: int = KMeansConfig.max_iter
     kmeans_seed_batch: int = 1
+    candidates: int = 0
+    seed_dims: int = 0
     seed: int = 0
     alpha_bins: int = 1
     rgb_neighbours: int = 1
@@ -103,7 +108,8 @@ class ClusterSettings:
             raise ValueError(f"align must be 'first' or 'entry', got {self.align!r}")
         if self.kmeans not in cluster.METHODS:
             raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
-        check_settings(self.kmeans_iter, self.kmeans_seed_batch)
+        check_settings(self.kmeans_iter, self.kmeans_seed_batch, self.candidates,
+                       self.seed_dims)
 
     @classmethod
     def interactive(cls, **overrides) -> ClusterSettings:
@@ -237,7 +243,9 @@ def _clustered(method, models: dict, volume, palette: Palette, settings: Cluster
     ecfg = EvalConfig(ratio=settings.ratio, size=cam.width, view=settings.view,
                       distance=settings.distance, step=settings.step, align=settings.align,
                       kmeans=settings.kmeans, kmeans_iter=settings.kmeans_iter,
-                      kmeans_seed_batch=settings.kmeans_seed_batch, seed=settings.seed,
+                      kmeans_seed_batch=settings.kmeans_seed_batch,
+                      candidates=settings.candidates, seed_dims=settings.seed_dims,
+                      seed=settings.seed,
                       methods=("probe",),
                       alpha_bins=settings.alpha_bins, rgb_neighbours=settings.rgb_neighbours,
                       rgb_regression=settings.rgb_regression)

@@ -23,7 +23,14 @@ from flax import nnx, struct
 
 from pixorjax.buckets import bucket, geometric
 from pixorjax.dvr import PAD, eq4_transmittance, group_counts, num_bits
-from pixorjax.kmeans import K_BUCKET, KMeansConfig, kmeans, make_nearest_k_fn
+from pixorjax.kmeans import (
+    K_BUCKET,
+    KMeansConfig,
+    centre_graph,
+    kmeans,
+    make_nearest_k_fn,
+    nearest_k_candidates,
+)
 from pixorjax.renderer import (
     ForegroundSamples,
     RenderConfig,
@@ -39,6 +46,7 @@ from pixorjax.tf import (
     group_mean_alpha,
     opacity_correction,
     refine_edges,
+    refined_ids,
 )
 
 METHODS = ("kmeans", "minibatch", "jax")
@@ -138,7 +146,8 @@ def nearest_members(features, labels, centers) -> np.ndarray:
 
 def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: int = 0,
                  n_init: int = 1, weights=None, progress=None,
-                 max_iter: int | None = None, seed_batch: int = 1, mesh=None) -> Clustering:
+                 max_iter: int | None = None, seed_batch: int = 1, candidates: int = 0,
+                 seed_dims: int = 0, mesh=None) -> Clustering:
     """k-means on per-ray features (scikit-learn), with each cluster's representative.
 
     Args:
@@ -162,6 +171,10 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
         centres).
       seed_batch: "jax" only: centres per round of the k-means++ seeding (1: classic
         k-means++; :class:`pixorjax.kmeans.KMeansConfig`).
+      candidates: "jax" only: Lloyd assignments look at the m centres nearest each
+        row's own (0: all; :class:`pixorjax.kmeans.KMeansConfig`).
+      seed_dims: "jax" only: the seeding runs on this many principal components (0: all
+        of the features; :class:`pixorjax.kmeans.KMeansConfig`).
       mesh: "jax" only: a 1-D device mesh (:func:`pixorjax.render.device_mesh`) over
         which the rows are split (:func:`pixorjax.kmeans.make_kmeans_fn`).
 
@@ -196,8 +209,9 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     if k == uniq.shape[0]:  # every distinct feature vector is its own cluster
         labels_u, centers = np.arange(k), uniq
     elif method == "jax":
-        cfg = KMeansConfig(seed_batch=seed_batch, **({} if max_iter is None else
-                                                     {"max_iter": int(max_iter)}))
+        cfg = KMeansConfig(seed_batch=seed_batch, candidates=int(candidates),
+                           seed_dims=int(seed_dims),
+                           **({} if max_iter is None else {"max_iter": int(max_iter)}))
         labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress, cfg, mesh)
     elif method == "kmeans" and progress is not None and n_init == 1:
         labels_u, centers = _lloyd_with_progress(uniq, weight, k, seed, progress)
@@ -343,7 +357,7 @@ class Interpolation:
 
 
 def interpolation(features, clustering: Clustering, *, neighbours: int = 4,
-                  ridge: float | None = RIDGE) -> Interpolation:
+                  ridge: float | None = RIDGE, candidates: int = 0) -> Interpolation:
     """The interpolation of a clustering's representatives for every ray (jitted JAX on
     rows padded to buckets; the small ridge solve on the host, in float64).
 
@@ -353,6 +367,9 @@ def interpolation(features, clustering: Clustering, *, neighbours: int = 4,
       neighbours: q, representatives averaged per ray (1: the nearest one only).
       ridge: relative ridge of the linear correction (lambda = ridge x the mean diagonal
         of X_r^T X_r); None: no correction, the weighted mean only.
+      candidates: m > 0: a ray's neighbours are searched among the m representatives
+        nearest its own cluster's (:func:`pixorjax.kmeans.centre_graph`): [F, m]
+        distances instead of [F, k]; 0 (or m >= k): among all of them.
     """
     x = np.asarray(features, np.float64)
     rep = np.asarray(clustering.representative)
@@ -360,13 +377,17 @@ def interpolation(features, clustering: Clustering, *, neighbours: int = 4,
         raise ValueError(f"features must have one row per clustered ray, got {x.shape}")
     if neighbours < 1:
         raise ValueError(f"neighbours must be >= 1, got {neighbours}")
+    if candidates < 0:
+        raise ValueError(f"candidates must be >= 0, got {candidates}")
     q = min(neighbours, rep.size)
     f, k = x.shape[0], rep.size
+    m = 0 if not 0 < candidates < k else max(int(candidates), q)
     fp, kp = geometric(f), bucket(k, K_BUCKET)  # buckets: one compilation for many views
     xp = np.pad(x.astype(np.float32), ((0, fp - f), (0, 0)))
     xr = np.pad(x[rep].astype(np.float32), ((0, kp - k), (0, 0)))
-    nb, w, delta = (np.asarray(a)[:f] for a in _interp_fn(q, ridge is not None)(
-        xp, xr, np.arange(kp) < k, np.arange(fp) < f))
+    lab = np.pad(np.asarray(clustering.labels, np.int32), (0, fp - f))
+    nb, w, delta = (np.asarray(a)[:f] for a in _interp_fn(q, ridge is not None, m)(
+        xp, xr, np.arange(kp) < k, np.arange(fp) < f, lab))
     out = Interpolation(neighbours=nb, weights=w)
     if ridge is None:
         return out
@@ -378,13 +399,18 @@ def interpolation(features, clustering: Clustering, *, neighbours: int = 4,
 
 
 @functools.lru_cache(maxsize=8)
-def _interp_fn(q: int, regression: bool):
+def _interp_fn(q: int, regression: bool, m: int = 0):
     """Jitted: (neighbours int32 [F, q], weights float32 [F, q], delta float32 [F, D + 1]
     or None) of :func:`interpolation` from padded rows ``x`` [F, D], representatives
-    ``xr`` [K, D] and their masks (``active`` [K], ``valid`` [F])."""
+    ``xr`` [K, D], their masks (``active`` [K], ``valid`` [F]) and the rows' clusters
+    ``lab`` [F] (m > 0: the neighbours among the m representatives nearest the row's
+    own)."""
 
-    def fn(x, xr, active, valid):
-        nb = make_nearest_k_fn(q)(x, xr, active)
+    def fn(x, xr, active, valid, lab):
+        if m:
+            nb = nearest_k_candidates(x, xr, lab, centre_graph(xr, active, m), active, q)
+        else:
+            nb = make_nearest_k_fn(q)(x, xr, active)
         d2 = jnp.sum((x[:, None, :] - xr[nb]) ** 2, axis=-1)  # exact, no cancellation
         order = jnp.argsort(d2, axis=1, stable=True)
         nb, d2 = jnp.take_along_axis(nb, order, 1), jnp.take_along_axis(d2, order, 1)
@@ -453,11 +479,14 @@ def bin_counts(values, edges, alpha_bins: int = 1):
     bins = int(e.shape[0]) - 1
     if bins <= 16:
         return group_counts(group_ids(values, e), bins)
-    # many bins: a binary search and a histogram per ray instead of one pass per bin
-    ids = jnp.searchsorted(e[:-1], values, side="right")  # == group_ids(values, e)
+    # many bins: each value's bin from its group and its place in it, then one
+    # histogram of (ray, bin) pairs, instead of one pass per bin
+    ids = refined_ids(values, edges, alpha_bins)  # == group_ids(values, e)
     flat = ids.reshape(-1, ids.shape[-1])
-    counts = jax.vmap(lambda r: jnp.bincount(r, length=bins + 1))(flat)[:, 1:]
-    return counts.astype(jnp.int32).reshape(*ids.shape[:-1], bins)
+    rays = flat.shape[0]
+    pair = (jnp.arange(rays, dtype=jnp.int32)[:, None] * (bins + 1) + flat).reshape(-1)
+    counts = jax.ops.segment_sum(jnp.ones_like(pair), pair, rays * (bins + 1))
+    return counts.reshape(rays, bins + 1)[:, 1:].reshape(*ids.shape[:-1], bins)
 
 
 @functools.lru_cache(maxsize=8)

@@ -34,26 +34,48 @@ class KMeansConfig:
       seed_batch: centres drawn per round of the k-means++ seeding (1: the classic
         one-at-a-time k-means++; b > 1: ceil(k / b) rounds, each drawing b centres by D^2
         sampling without replacement, :func:`kmeans_plusplus_rounds`).
+      candidates: m, the Lloyd assignment after the seeding looks only at the m centres
+        nearest each row's current centre (itself among them; :func:`centre_graph`,
+        rebuilt every iteration), so an iteration costs [rows, m] distances instead of
+        [rows, k]; the inertia still never rises (the current centre is a candidate).
+        0: every centre (exact Lloyd). One device only.
+      seed_dims: d > 0: the seeding (and the rows' first assignment) runs on the rows'
+        first d weighted principal components (:func:`principal_components`), d / D of
+        its products; the centres then start as the means of their members in the full
+        space, every row reassigned to them there (among its candidates with
+        ``candidates``). 0: the full space. One device only.
     """
 
     max_iter: int = 100
     tol: float = 1e-4
     chunk: int = 8192
     seed_batch: int = 1
+    candidates: int = 0
+    seed_dims: int = 0
 
     def __post_init__(self):
         if self.max_iter < 0 or self.chunk < 1 or not self.tol >= 0:
             raise ValueError(f"max_iter must be >= 0, chunk >= 1 and tol >= 0, got {self}")
+        if self.candidates < 0:
+            raise ValueError(f"candidates must be >= 0, got {self.candidates}")
+        if self.seed_dims < 0:
+            raise ValueError(f"seed_dims must be >= 0, got {self.seed_dims}")
         if self.seed_batch < 1 or self.seed_batch & (self.seed_batch - 1):
             raise ValueError(f"seed_batch must be a power of two >= 1, got {self.seed_batch}")
 
 
-def check_settings(kmeans_iter: int, kmeans_seed_batch: int) -> None:
-    """ValueError naming the setting unless ``kmeans_iter`` >= 0 and ``kmeans_seed_batch``
-    is a power of two >= 1 (the evaluation's and the viewer's names of
-    :class:`KMeansConfig`'s ``max_iter`` and ``seed_batch``)."""
+def check_settings(kmeans_iter: int, kmeans_seed_batch: int, candidates: int = 0,
+                   seed_dims: int = 0) -> None:
+    """ValueError naming the setting unless ``kmeans_iter`` >= 0, ``kmeans_seed_batch``
+    is a power of two >= 1 and ``candidates`` and ``seed_dims`` are >= 0 (the
+    evaluation's and the viewer's names of :class:`KMeansConfig`'s ``max_iter``,
+    ``seed_batch``, ``candidates`` and ``seed_dims``)."""
+    if not isinstance(seed_dims, int) or seed_dims < 0:
+        raise ValueError(f"seed_dims must be an integer >= 0, got {seed_dims!r}")
     if not isinstance(kmeans_iter, int) or kmeans_iter < 0:
         raise ValueError(f"kmeans_iter must be an integer >= 0, got {kmeans_iter!r}")
+    if not isinstance(candidates, int) or candidates < 0:
+        raise ValueError(f"candidates must be an integer >= 0, got {candidates!r}")
     b = kmeans_seed_batch
     if not isinstance(b, int) or b < 1 or b & (b - 1):
         raise ValueError(f"kmeans_seed_batch must be a power of two >= 1, got {b!r}")
@@ -130,9 +152,10 @@ def _global_rows(n: int, axis: str | None):
 
 
 def _top_rows(score, x, q: int, axis: str | None):
-    """(scores [q], rows of ``x`` [q, D]) of the q highest ``score`` over every row, ties to
-    the lowest row (over all devices' blocks with ``axis``: each block's top q, gathered
-    in device order, then the top q of those)."""
+    """(scores [q], rows of ``x`` [q, D], their indices [q]) of the q highest ``score``
+    over every row, ties to the lowest row (over all devices' blocks with ``axis``: each
+    block's top q, gathered in device order, then the top q of those; the indices are
+    then positions in that gathered list, not rows)."""
     q_local = min(q, score.shape[0])
     top, j = jax.lax.top_k(score, q_local)
     rows = x[j]
@@ -141,7 +164,7 @@ def _top_rows(score, x, q: int, axis: str | None):
         rows = jax.lax.all_gather(rows, axis, tiled=True)
         top, j = jax.lax.top_k(top, q)
         rows = rows[j]
-    return top, rows
+    return top, rows, j
 
 
 def _sum(v, axis: str | None):
@@ -184,26 +207,104 @@ def _update(x, w, centers, chunk: int, active=None):
     return _means(x, w, lab, dist, centers, active)
 
 
-def _means(x, w, lab, dist, centers, active, axis: str | None = None):
+def _means(x, w, lab, dist, centers, active, axis: str | None = None,
+           relabel: bool = False):
     """The Lloyd update from a known assignment (``lab``, ``dist``: each row's nearest
     active centre and squared distance to it): see :func:`_update`; with ``axis``, over
-    every device's rows."""
+    every device's rows. ``relabel`` (one device): also return the labels with each row
+    that a relocated (empty) centre took moved to it, (centres, labels int32 [N])."""
     k = centers.shape[0]
     sums = _sum(jax.ops.segment_sum(w[:, None] * x, lab, k), axis)
     counts = _sum(jax.ops.segment_sum(w, lab, k), axis)
     new = jnp.where(counts[:, None] > 0, sums / jnp.maximum(counts, 1e-30)[:, None], centers)
     empty = (counts <= 0) & active
     top = min(k, x.shape[0] * (1 if axis is None else jax.lax.axis_size(axis)))
-    far = _top_rows(jnp.where(w > 0, dist, -jnp.inf), x, top, axis)[1]  # from the farthest
+    _, far, j = _top_rows(jnp.where(w > 0, dist, -jnp.inf), x, top, axis)  # farthest first
     rank = jnp.clip(jnp.cumsum(empty) - 1, 0, top - 1)
-    return jnp.where(empty[:, None], far[rank], new)
+    out = jnp.where(empty[:, None], far[rank], new)
+    if not relabel:
+        return out
+    taken = jnp.where(empty, j[rank], x.shape[0])  # out of range: dropped
+    return out, lab.at[taken].set(jnp.arange(k, dtype=lab.dtype), mode="drop")
+
+
+GRAPH_BLOCK = 128  # centres per block of the centre graph's [centres, k] product
+
+
+def centre_graph(c, active, m: int):
+    """int32, the ``m`` active centres nearest each centre of ``c`` [k, D] (squared
+    Euclidean; an active centre comes first in its own list, ties to the lowest index),
+    [k, m]; m <= k and at most the active centres (the rest are padding)."""
+    k = c.shape[0]
+    cn = jnp.where(active, jnp.sum(c * c, -1), jnp.inf)
+
+    def nearest(cs):  # |cs|^2 left out: the same for a whole row
+        return jax.lax.top_k(2.0 * (cs @ c.T) - cn[None, :], m)[1].astype(jnp.int32)
+
+    b = block(k, GRAPH_BLOCK)
+    return jax.lax.map(nearest, c.reshape(-1, b, c.shape[1])).reshape(k, m)
+
+
+CANDIDATE_BLOCK = 1024  # rows per block of the candidate searches' [rows, m, D] gather
+
+
+def _candidate_sq(xs, c, cand, active):
+    """float32, squared distances of rows ``xs`` [b, D] to their candidate centres
+    ``c[cand]`` (``cand`` [b, m]; inactive ones inf), summed differences, [b, m]."""
+    return jnp.where(active[cand], jnp.sum((xs[:, None, :] - c[cand]) ** 2, -1), jnp.inf)
+
+
+def nearest_candidates(x, c, lab, graph, active, chunk: int = CANDIDATE_BLOCK):
+    """(int32 label [N], float32 squared distance [N]) of each row's nearest active centre
+    among the candidates ``graph[lab]`` (``graph`` [k, m] from :func:`centre_graph`,
+    ``lab`` the rows' current centres, ``active`` bool [k]; ties to the earlier candidate),
+    in blocks of at most ``chunk`` rows."""
+    n = x.shape[0]
+    b = block(n, chunk)
+
+    def nearest(args):
+        xs, ls = args
+        cand = graph[ls]  # [b, m]
+        d = _candidate_sq(xs, c, cand, active)
+        j = jnp.argmin(d, axis=1)[:, None]
+        return (jnp.take_along_axis(cand, j, 1)[:, 0],
+                jnp.take_along_axis(d, j, 1)[:, 0])
+
+    lab, dist = jax.lax.map(nearest, (x.reshape(-1, b, x.shape[1]), lab.reshape(-1, b)))
+    return lab.reshape(n), dist.reshape(n)
+
+
+def nearest_k_candidates(x, c, lab, graph, active, q: int, chunk: int = CANDIDATE_BLOCK):
+    """int32, the ``q`` active centres nearest each row among its candidates
+    ``graph[lab]`` (see :func:`nearest_candidates`; q <= m), nearest first, [N, q]."""
+    n = x.shape[0]
+    b = block(n, chunk)
+
+    def nearest(args):
+        xs, ls = args
+        cand = graph[ls]
+        return jnp.take_along_axis(cand, jax.lax.top_k(-_candidate_sq(xs, c, cand, active),
+                                                       q)[1], 1)
+
+    return jax.lax.map(nearest, (x.reshape(-1, b, x.shape[1]),
+                                 lab.reshape(-1, b))).reshape(n, q)
+
+
+def principal_components(x, w, d: int):
+    """float32, the rows of ``x`` [N, D] centred (weights ``w`` [N]; weight 0: padding)
+    and projected on their first ``d`` weighted principal axes, [N, d]."""
+    mean = jnp.sum(w[:, None] * x, 0) / jnp.sum(w)
+    xc = x - mean
+    _, vec = jnp.linalg.eigh((w[:, None] * xc).T @ xc)  # ascending eigenvalues
+    return xc @ vec[:, ::-1][:, :d]
 
 
 def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig(), mesh=None):
     """``fn(x [N, D], w [N], k, key) -> (labels int32 [N], centers float32 [kmax, D],
     inertia, iterations)``, jitted: k-means++ then Lloyd until the shift criterion or
     ``cfg.max_iter``, with ``k <= kmax`` clusters (a traced value: the first k rows of
-    ``centers`` are the clusters, labels lie in 0..k-1). Rows of weight 0 are padding: they
+    ``centers`` are the clusters, labels lie in 0..k-1; with ``cfg.candidates`` each Lloyd
+    assignment looks only at :func:`nearest_candidates`). Rows of weight 0 are padding: they
     move no centre and are never seeded, so callers pad N and k to buckets
     (:func:`bucket`) and one compilation serves many views. Requires k <= rows of
     weight > 0.
@@ -217,6 +318,9 @@ def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig(), mesh=None):
     round).
     """
     axis = None if mesh is None else mesh.axis_names[0]
+    if (cfg.candidates or cfg.seed_dims) and mesh is not None:
+        raise ValueError("candidates, seed_dims: one device only")
+    m = min(cfg.candidates, kmax)
 
     def fn(x, w, k, key):
         chunk = block(x.shape[0], cfg.chunk)  # Lloyd: cfg.chunk rows (see the README)
@@ -231,15 +335,29 @@ def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig(), mesh=None):
 
         def body(state):  # assignment -> means -> assignment: one product per iteration
             c, lab, dist, _, it = state
-            new = _means(x, w, lab, dist, c, active, axis)
-            lab, dist = _nearest(x, new, active, chunk)
+            if m:  # restricted to the centres near each row's own (cfg.candidates)
+                new, lab = _means(x, w, lab, dist, c, active, relabel=True)
+                graph = centre_graph(new, active, m)
+                lab, dist = nearest_candidates(x, new, lab, graph, active)
+            else:
+                new = _means(x, w, lab, dist, c, active, axis)
+                lab, dist = _nearest(x, new, active, chunk)
             return new, lab, dist, jnp.sum((new - c) ** 2), it + 1
 
+        xs = x if not 0 < cfg.seed_dims < x.shape[1] else principal_components(
+            x, w, cfg.seed_dims)
         if cfg.seed_batch == 1 and axis is None:
-            c0 = kmeans_plusplus(x, w, k, kmax, key)
-            lab, dist = _nearest(x, c0, active, chunk)
+            c0 = kmeans_plusplus(xs, w, k, kmax, key)
+            lab, dist = _nearest(xs, c0, active, chunk)
         else:  # the seeding assigns every row as it goes
-            c0, lab, dist = kmeans_plusplus_rounds(x, w, k, kmax, key, cfg.seed_batch, axis)
+            c0, lab, dist = kmeans_plusplus_rounds(xs, w, k, kmax, key, cfg.seed_batch, axis)
+        if xs is not x:  # back to the full space: the members' means, then reassigned
+            c0 = _means(x, w, lab, dist, jnp.zeros((kmax, x.shape[1]), x.dtype), active)
+            if m:
+                lab, dist = nearest_candidates(x, c0, lab, centre_graph(c0, active, m),
+                                               active)
+            else:
+                lab, dist = _nearest(x, c0, active, chunk)
         centers, lab, dist, _, iters = jax.lax.while_loop(
             cond, body, (c0, lab, dist, jnp.inf, 0))
         return lab, centers, _sum(jnp.sum(w * dist), axis), iters

@@ -374,6 +374,25 @@ def group_ids(values, edges):
     return jnp.sum(values[..., None] >= edges[:-1], axis=-1).astype(jnp.int32)
 
 
+def refined_ids(values, edges, factor: int):
+    """Refined-group id of each value over :func:`refine_edges` ``(edges, factor)``, int32
+    in 0..m * factor (0 below ``edges[0]``), [...]: ``searchsorted(refined[:-1], values,
+    side="right")`` found from the colour group (m compares) and the position inside it
+    (one division, then one check against each neighbouring refined edge, so that a
+    value on an edge lands where the search puts it), instead of a search over
+    m * factor edges."""
+    e = jnp.asarray(edges, jnp.float32)
+    fine = refine_edges(e, factor)
+    g = group_ids(values, e)  # 0..m
+    lo, hi = e[jnp.maximum(g - 1, 0)], e[jnp.maximum(g, 1)]
+    t = (values - lo) / jnp.maximum(hi - lo, jnp.finfo(jnp.float32).tiny) * factor
+    j = jnp.clip(jnp.floor(jnp.where(g > 0, t, 0.0)), 0, factor - 1).astype(jnp.int32)
+    base = jnp.maximum(g - 1, 0) * factor
+    j = j - ((j > 0) & (values < fine[base + j])).astype(jnp.int32)
+    j = j + ((j < factor - 1) & (values >= fine[base + j + 1])).astype(jnp.int32)
+    return jnp.where(g > 0, base + j + 1, 0).astype(jnp.int32)
+
+
 REFERENCE_STEP = 1.0  # voxels: the step at which a TF's opacities are per sample
 
 

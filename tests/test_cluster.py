@@ -405,6 +405,29 @@ def test_interpolation_without_regression_is_the_inverse_distance_mean():
     np.testing.assert_allclose(one, y[np.argmin(d, axis=1)], atol=1e-6)
 
 
+def test_interpolation_with_candidates_searches_the_own_clusters_neighbours():
+    """candidates=m: each ray's q neighbours are the nearest among the m representatives
+    nearest its own cluster's representative (numpy reference); m >= k: the exact search."""
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(500, 3)).astype(np.float32)
+    c = _synthetic_clustering(x, 60)
+    rep, lab = np.asarray(c.representative), np.asarray(c.labels)
+    xr = x[rep]
+    dr = ((xr[:, None] - xr[None]) ** 2).sum(-1)
+    graph = np.argsort(dr, axis=1, kind="stable")[:, :8]
+    cand = graph[lab]
+    d = ((x[:, None] - xr[cand]) ** 2).sum(-1)
+    want = np.take_along_axis(cand, np.argsort(d, axis=1, kind="stable")[:, :3], 1)
+    got = cluster.interpolation(x, c, neighbours=3, ridge=None, candidates=8)
+    np.testing.assert_array_equal(np.sort(np.asarray(got.neighbours), 1), np.sort(want, 1))
+    exact = cluster.interpolation(x, c, neighbours=3, ridge=None)
+    every = cluster.interpolation(x, c, neighbours=3, ridge=None, candidates=60)
+    np.testing.assert_array_equal(np.asarray(every.neighbours), np.asarray(exact.neighbours))
+    assert not np.array_equal(np.asarray(got.neighbours), np.asarray(exact.neighbours))
+    with pytest.raises(ValueError, match="candidates"):
+        cluster.interpolation(x, c, candidates=-1)
+
+
 def _f32(x):
     return jax.numpy.asarray(x, jax.numpy.float32)
 
@@ -528,6 +551,22 @@ def test_assign_and_bin_counts_at_the_edges(view):
     got = np.asarray(cluster.bin_counts(values, pal.edges, 2))[0]
     # a value on an edge belongs to the bin above it (searchsorted side="right")
     np.testing.assert_array_equal(got, np.full(e.size - 1, 2))
+
+
+@pytest.mark.parametrize("factor", [3, 8])
+def test_refined_ids_are_the_binary_search_on_every_edge(factor):
+    """Values on every refined edge, one ulp either side of it, PAD, and beyond the top:
+    the group-then-offset ids equal the search over all refined edges."""
+    rng = np.random.default_rng(1)
+    for edges in (np.array([0.05, 0.1, 0.3, 0.3001, 0.7, 1.0]),
+                  *(np.sort(rng.uniform(-3, 3, 7)) for _ in range(20))):
+        edges = edges.astype(np.float32)
+        e = np.asarray(pj.tf.refine_edges(edges, factor))
+        v = np.concatenate([e, np.nextafter(e, -np.inf), np.nextafter(e, np.inf),
+                            [-4.0, e[0] - 1, e[-1] + 1], rng.uniform(-3, 3, 300)])
+        v = v.astype(np.float32)
+        got = np.asarray(pj.tf.refined_ids(v, edges, factor))
+        np.testing.assert_array_equal(got, np.searchsorted(e[:-1], v, side="right"))
 
 
 def test_interpolation_ridge_is_the_documented_operator():

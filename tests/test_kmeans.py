@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -173,3 +175,113 @@ def test_nearest_k_against_brute_force():
     np.testing.assert_array_equal(got, want)
     with pytest.raises(ValueError, match="q must be"):
         K.nearest_k(x, c, 41)
+
+
+# ----------------------------------------------------------- restricted (candidate) search
+
+def _active_mask(k, inactive):
+    return np.array([i not in inactive for i in range(k)])
+
+
+def test_centre_graph_lists_the_nearest_active_centres_self_first():
+    rng = np.random.default_rng(4)
+    c = rng.normal(size=(256, 5)).astype(np.float32)
+    active = _active_mask(256, {3, 70, 200})
+    got = np.asarray(K.centre_graph(jnp.asarray(c), jnp.asarray(active), 6))
+    d = ((c[:, None] - c[None]) ** 2).sum(-1)
+    d[:, ~active] = np.inf
+    want = np.argsort(d, axis=1, kind="stable")[:, :6]
+    np.testing.assert_array_equal(got[active], want[active])
+    assert np.all(got[active][:, 0] == np.flatnonzero(active))  # itself first
+    assert not np.isin(got[active], [3, 70, 200]).any()
+
+
+def test_nearest_candidates_is_the_argmin_over_the_candidate_list():
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(512, 4)).astype(np.float32)
+    c = rng.normal(size=(128, 4)).astype(np.float32)
+    active = _active_mask(128, {9, 17})
+    lab = rng.choice(np.flatnonzero(active), 512).astype(np.int32)
+    graph = np.asarray(K.centre_graph(jnp.asarray(c), jnp.asarray(active), 8))
+    got_l, got_d = (np.asarray(a) for a in K.nearest_candidates(
+        jnp.asarray(x), jnp.asarray(c), jnp.asarray(lab), jnp.asarray(graph),
+        jnp.asarray(active), chunk=64))
+    cand = graph[lab]
+    d = ((x[:, None] - c[cand]) ** 2).sum(-1)
+    np.testing.assert_array_equal(got_l, cand[np.arange(512), d.argmin(1)])
+    np.testing.assert_allclose(got_d, d.min(1), rtol=1e-5)
+    # every centre a candidate: the exact nearest active centre
+    full = np.asarray(K.centre_graph(jnp.asarray(c), jnp.asarray(active), 126))
+    got_l = np.asarray(K.nearest_candidates(jnp.asarray(x), jnp.asarray(c), jnp.asarray(lab),
+                                            jnp.asarray(full), jnp.asarray(active))[0])
+    d = ((x[:, None] - c[None]) ** 2).sum(-1)
+    d[:, ~active] = np.inf
+    np.testing.assert_array_equal(got_l, d.argmin(1))
+    q3 = np.asarray(K.nearest_k_candidates(jnp.asarray(x), jnp.asarray(c), jnp.asarray(lab),
+                                           jnp.asarray(full), jnp.asarray(active), 3))
+    np.testing.assert_array_equal(q3, np.argsort(d, axis=1)[:, :3])
+
+
+def test_a_relocated_centre_takes_its_row():
+    x = np.array([[0.0], [0.1], [0.2], [5.0], [0.05], [0.15]], np.float32)
+    w = np.ones(6, np.float32)
+    c = np.array([[0.1], [9.0], [-9.0]], np.float32)  # 1 and 2 empty
+    lab = np.zeros(6, np.int32)
+    dist = ((x[:, 0] - 0.1) ** 2).astype(np.float32)
+    new, lab2 = (np.asarray(a) for a in K._means(
+        jnp.asarray(x), jnp.asarray(w), jnp.asarray(lab), jnp.asarray(dist),
+        jnp.asarray(c), jnp.ones(3, bool), relabel=True))
+    assert new[1, 0] == 5.0 and lab2[3] == 1  # the farthest row, and it moved there
+    assert new[2, 0] in (0.2, 0.0) and lab2[int(np.flatnonzero(x[:, 0] == new[2, 0])[0])] == 2
+    assert (lab2 == 0).sum() == 4
+
+
+def _inertia(x, c):
+    return float(np.sum((x - np.asarray(c.centers)[np.asarray(c.labels)]) ** 2))
+
+
+def test_candidate_lloyd_never_raises_the_inertia_and_is_exact_with_every_centre():
+    rng = np.random.default_rng(0)
+    x = (rng.normal(size=(3000, 6)) * np.linspace(1, 0.3, 6)).astype(np.float32)
+    fit = functools.partial(cluster.cluster_rays, x, 100, method="jax", seed=0, seed_batch=16)
+    exact, every = fit(max_iter=4), fit(max_iter=4, candidates=256)
+    np.testing.assert_array_equal(np.asarray(exact.labels), np.asarray(every.labels))
+    seq = [_inertia(x, fit(max_iter=i, candidates=8)) for i in range(5)]
+    assert all(b <= a * (1 + 1e-6) for a, b in zip(seq, seq[1:], strict=False)), seq
+    assert seq[-1] < 0.9 * seq[0]  # the iterations do work
+    assert seq[-1] < 1.1 * _inertia(x, exact)  # and end near the exact Lloyd's
+
+
+def test_candidates_below_zero_are_refused():
+    with pytest.raises(ValueError, match="candidates"):
+        K.KMeansConfig(candidates=-1)
+    with pytest.raises(ValueError, match="candidates"):
+        K.check_settings(1, 16, -2)
+
+
+def test_principal_components_against_numpy():
+    rng = np.random.default_rng(6)
+    x = (rng.normal(size=(300, 5)) * [3.0, 2.0, 1.0, 0.5, 0.1]) @ np.linalg.qr(
+        rng.normal(size=(5, 5)))[0] + 4.0
+    w = rng.uniform(0.2, 2.0, 300)
+    got = np.asarray(K.principal_components(jnp.asarray(x, jnp.float32),
+                                            jnp.asarray(w, jnp.float32), 2))
+    xc = x - np.average(x, axis=0, weights=w)
+    val, vec = np.linalg.eigh((w[:, None] * xc).T @ xc)
+    want = xc @ vec[:, ::-1][:, :2]
+    np.testing.assert_allclose(np.abs(got), np.abs(want), rtol=1e-3, atol=1e-3)  # signs free
+    assert np.var(got[:, 0]) > np.var(got[:, 1])
+
+
+def test_seeding_on_principal_components_finds_the_same_blobs():
+    """Blobs in a 3-d subspace of 12 dims: seeding on 3 principal components loses no
+    distance, so the converged partition is the blobs'."""
+    x3, truth = make_blobs(1200, centers=6, n_features=3, cluster_std=0.3, random_state=2)
+    basis = np.linalg.qr(np.random.default_rng(2).normal(size=(12, 3)))[0]
+    x = (x3 @ basis.T).astype(np.float32)
+    c = cluster.cluster_rays(x, 6, method="jax", seed=0, n_init=3, seed_dims=3)
+    assert adjusted_rand_score(truth, np.asarray(c.labels)) == 1.0
+    with pytest.raises(ValueError, match="seed_dims"):
+        K.KMeansConfig(seed_dims=-1)
+    with pytest.raises(ValueError, match="seed_dims"):
+        K.check_settings(1, 16, 0, -1)

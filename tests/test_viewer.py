@@ -120,10 +120,11 @@ def test_the_interactive_settings_reach_the_jax_kmeans(scene, monkeypatch):
     pj.Viewer(vol, palette=pal, method="probe").view(_cam(40.0))  # default: interactive
     assert seen and seen[0]["max_iter"] == s.kmeans_iter
     assert seen[0]["seed_batch"] == s.kmeans_seed_batch
+    assert seen[0]["candidates"] == s.candidates
 
 
 @pytest.mark.parametrize("field,value", [("kmeans_iter", -1), ("kmeans_seed_batch", 3),
-                                         ("kmeans_seed_batch", 0)])
+                                         ("kmeans_seed_batch", 0), ("candidates", -1)])
 def test_bad_kmeans_settings_are_refused_by_name(field, value):
     with pytest.raises(ValueError, match=field):
         ClusterSettings(**{field: value})

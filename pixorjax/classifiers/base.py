@@ -88,22 +88,25 @@ class View:
         s = self.settings
         ridge = getattr(s, "rgb_ridge", cluster.RIDGE)
         reg = f"_r{ridge:g}" if getattr(s, "rgb_regression", False) else ""
+        cand = f"_c{m}" if (m := getattr(s, "candidates", 0)) else ""
         return (f"{name}_pack_k{k}_a{getattr(s, 'alpha_bins', 1)}"
-                f"_q{getattr(s, 'rgb_neighbours', 1)}{reg}")
+                f"_q{getattr(s, 'rgb_neighbours', 1)}{reg}{cand}")
 
     def pack(self, clustering: cluster.Clustering, features=None) -> cluster.ClusterView:
         """Algorithm 1's view of a clustering: Eq. 4 over ``settings.alpha_bins`` value
         bins per group; members' RGB copied from their representative (the paper), or,
         given the rays' ``features`` [F, D] and ``settings.rgb_neighbours`` > 1 or
         ``settings.rgb_regression``, interpolated from the representatives nearest in
-        feature space (:func:`pixorjax.cluster.interpolation`)."""
+        feature space (:func:`pixorjax.cluster.interpolation`; searched among
+        ``settings.candidates`` of them when it is > 0)."""
         s = self.settings
         q, reg = getattr(s, "rgb_neighbours", 1), getattr(s, "rgb_regression", False)
         interp = None
         if features is not None and (q > 1 or reg):
             ridge = getattr(s, "rgb_ridge", cluster.RIDGE)
             interp = cluster.interpolation(features, clustering, neighbours=q,
-                                           ridge=ridge if reg else None)
+                                           ridge=ridge if reg else None,
+                                           candidates=getattr(s, "candidates", 0))
         return cluster.cluster_view(self.fg, clustering, self.palette.edges, self.max_samples,
                                     alpha_bins=getattr(s, "alpha_bins", 1), interp=interp)
 
@@ -158,6 +161,8 @@ class View:
         if s.kmeans == "jax":
             kwargs.setdefault("max_iter", getattr(s, "kmeans_iter", None))
             kwargs.setdefault("seed_batch", getattr(s, "kmeans_seed_batch", 1))
+            kwargs.setdefault("candidates", getattr(s, "candidates", 0))
+            kwargs.setdefault("seed_dims", getattr(s, "seed_dims", 0))
         return cluster.cluster_rays(features, k, method=s.kmeans, seed=s.seed,
                                     progress=report, **kwargs)
 

@@ -184,6 +184,15 @@ def _add_evaluate_parser(sub) -> None:
                    metavar="B", help="--kmeans jax: k-means++ centres drawn per seeding round, "
                    f"a power of two (default {ec.kmeans_seed_batch}: classic k-means++; the "
                    f"Viewer uses {INTERACTIVE_KMEANS['kmeans_seed_batch']})")
+    e.add_argument("--candidates", type=_int_in(0, 1_000_000), default=ec.candidates,
+                   metavar="M", help="nearest-centre searches after the seeding (--kmeans "
+                   "jax's Lloyd steps, the RGB interpolation) look only at the M centres "
+                   f"nearest each ray's own (default {ec.candidates}: all; the Viewer uses "
+                   f"{INTERACTIVE_KMEANS.get('candidates', 0)})")
+    e.add_argument("--seed-dims", type=_int_in(0, 1_000_000), default=ec.seed_dims,
+                   metavar="D", help="--kmeans jax: the k-means++ seeding runs on the "
+                   f"features' first D principal components (default {ec.seed_dims}: all; "
+                   f"the Viewer uses {INTERACTIVE_KMEANS.get('seed_dims', 0)})")
     e.add_argument("--methods", type=_methods, default=ec.methods, metavar="A,B,...",
                    help=f"methods to run (default {','.join(ec.methods)}; registered: "
                         f"{','.join(method_names())})")
