@@ -9,7 +9,7 @@ each row arrives).
 
   .venv/bin/python experiments/kmeans_iters.py [--volumes scene:tooth,...] [--size 256]
       [--iters 0,1,2,5,100] [--seed-batches 1,16,32,64] [--candidates 0,16,32]
-      [--seed-dims 0,16,32] [--no-sklearn] [--add]
+      [--no-sklearn] [--add]
   .venv/bin/python experiments/kmeans_iters.py --report [results/kmeans_iters_*.json]
 
 Logic lives in pixorjax (baselines, cluster, kmeans); this file orchestrates.
@@ -61,10 +61,9 @@ def run(name, args, log) -> dict:
     k = cluster.num_clusters_for(int(fg.values.shape[0]), 0.085)
     tfs = [pj.random_tf(kk, pal) for kk in jax.random.split(jax.random.key(7), args.tfs)]
     refs = [np.asarray(pj.render(vol, cam, tf)) for tf in tfs]
-    runs = ([("jax", it, b, m, d) for d in args.seed_dims for m in args.candidates
-             for b in args.seed_batches for it in args.iters]
-            + [("kmeans", None, 1, 0, 0), ("minibatch", None, 1, 0, 0)][
-                :None if args.sklearn else 0])
+    runs = ([("jax", it, b, m) for m in args.candidates for b in args.seed_batches
+             for it in args.iters]
+            + [("kmeans", None, 1, 0), ("minibatch", None, 1, 0)][:None if args.sklearn else 0])
     out = {"volume": vol.name, "size": args.size, "rays": int(fg.values.shape[0]), "k": k,
            "machine": machine_info(), "rows": {}}
     path = ce.RESULTS / f"kmeans_iters_{ce._stem(name)}_{args.size}.json"
@@ -73,10 +72,10 @@ def run(name, args, log) -> dict:
         if (old["rays"], old["k"]) != (out["rays"], out["k"]):
             raise SystemExit(f"error: --add: {path} holds another view ({old['rays']} rays)")
         out["rows"] = old["rows"]
-    for method, it, b, m, d in runs:
+    for method, it, b, m in runs:
         fit = functools.partial(cluster.cluster_rays, feats, k, method=method, seed=0,
-                                **({"max_iter": it, "seed_batch": b, "candidates": m,
-                                    "seed_dims": d} if method == "jax" else {}))
+                                **({"max_iter": it, "seed_batch": b, "candidates": m}
+                                   if method == "jax" else {}))
         if method == "jax":
             fit()  # compiled (scikit-learn's compile nothing: one call)
         t0 = time.perf_counter()
@@ -89,11 +88,10 @@ def run(name, args, log) -> dict:
         dp = time.perf_counter() - t0
         p = score(view, tfs, refs)
         label = (f"jax, <= {it} iterations" + (f", seeding {b} per round" if b > 1 else "")
-                 + (f", {m} candidates" if m else "") + (f", seeding in {d} dims" if d else "")
-                 if method == "jax" else method)
+                 + (f", {m} candidates" if m else "") if method == "jax" else method)
         out["rows"][label] = {"seconds": dt, "pack_seconds": dp, "psnr": p,
                               "clusters": c.num_clusters, "max_iter": it, "seed_batch": b,
-                              "candidates": m, "seed_dims": d}
+                              "candidates": m}
         log(f"  {label:40s} {dt:6.2f} s + pack {dp:5.2f} s, PSNR median "
             f"{np.median(p):.2f} dB")
         ce._write(path, out)
@@ -133,8 +131,6 @@ def main(argv=None) -> None:
                     help="k-means++ centres per seeding round, comma-separated powers of 2")
     ap.add_argument("--candidates", default="0",
                     help="centres searched per row after the seeding, comma-separated (0: all)")
-    ap.add_argument("--seed-dims", default="0",
-                    help="principal components the seeding runs on, comma-separated (0: all)")
     ap.add_argument("--add", action="store_true",
                     help="add the rows to the volume's results JSON instead of replacing it")
     ap.add_argument("--no-sklearn", dest="sklearn", action="store_false",
@@ -148,7 +144,6 @@ def main(argv=None) -> None:
     args.iters = ce.int_list(ap, "--iters", args.iters, 0)
     args.seed_batches = ce.int_list(ap, "--seed-batches", args.seed_batches, 1)
     args.candidates = ce.int_list(ap, "--candidates", args.candidates, 0)
-    args.seed_dims = ce.int_list(ap, "--seed-dims", args.seed_dims, 0)
     if any(b & (b - 1) for b in args.seed_batches):
         ap.error(f"--seed-batches: powers of 2, got {args.seed_batches}")
     log = functools.partial(print, flush=True)

@@ -36,9 +36,10 @@ from pixorjax.renderer import (
 )
 from pixorjax.tf import Palette, TransferFunction, check_tf, group_tf
 
-# experiments/kmeans_iters.py (README, "The interactive loop"): one Lloyd iteration after
-# a seeding of 16 centres per round
-INTERACTIVE_KMEANS = {"kmeans_iter": 1, "kmeans_seed_batch": 16}
+# experiments/kmeans_iters.py (README, "The interactive loop"): at most 5 Lloyd
+# iterations, each row's assignment among the 16 centres nearest its own, after a seeding
+# of 64 centres per round (results/candidates)
+INTERACTIVE_KMEANS = {"kmeans_iter": 5, "kmeans_seed_batch": 64, "candidates": 16}
 KMEANS_CHOICES = (*cluster.METHODS, "interactive")
 
 
@@ -70,7 +71,6 @@ class ClusterSettings:
         seeds are the centres) and k-means++ centres per seeding round.
       candidates: the nearest-centre searches after the seeding look only at this many
         centres near each ray's own cluster (0: all; :class:`~pixorjax.pipeline.EvalConfig`).
-      seed_dims: "jax" only: principal components the seeding runs on (0: all).
       seed: the k-means seed.
       alpha_bins: Algorithm 1's alpha, Eq. 4 over this many value bins per colour group
         (1: the paper's; :func:`pixorjax.cluster.ray_alpha`).
@@ -89,7 +89,6 @@ class ClusterSettings:
     kmeans_iter: int = KMeansConfig.max_iter
     kmeans_seed_batch: int = 1
     candidates: int = 0
-    seed_dims: int = 0
     seed: int = 0
     alpha_bins: int = 1
     rgb_neighbours: int = 1
@@ -108,17 +107,16 @@ class ClusterSettings:
             raise ValueError(f"align must be 'first' or 'entry', got {self.align!r}")
         if self.kmeans not in cluster.METHODS:
             raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
-        check_settings(self.kmeans_iter, self.kmeans_seed_batch, self.candidates,
-                       self.seed_dims)
+        check_settings(self.kmeans_iter, self.kmeans_seed_batch, self.candidates)
 
     @classmethod
     def interactive(cls, **overrides) -> ClusterSettings:
         """The settings of the interactive loop (:class:`~pixorjax.apps.viewer.Viewer`):
-        the JAX k-means with ``INTERACTIVE_KMEANS`` (Lloyd iterations and seeding rounds
-        from ``experiments/kmeans_iters.py``: within 0.3 dB of scikit-learn's ``KMeans``
-        at a fraction of its time) and the main rendering settings (value-binned Eq. 4,
-        4 interpolating representatives with the ridge correction); ``overrides`` are
-        fields."""
+        the JAX k-means with ``INTERACTIVE_KMEANS`` (Lloyd iterations, seeding rounds and
+        candidate centres from ``experiments/kmeans_iters.py``: within 0.3 dB of
+        scikit-learn's ``KMeans`` at a fraction of its time) and the main rendering
+        settings (value-binned Eq. 4, 4 interpolating representatives with the ridge
+        correction); ``overrides`` are fields."""
         return cls(**{**kmeans_fields("interactive"), "alpha_bins": 8,
                       "rgb_neighbours": 4, "rgb_regression": True, **overrides})
 
@@ -244,8 +242,7 @@ def _clustered(method, models: dict, volume, palette: Palette, settings: Cluster
                       distance=settings.distance, step=settings.step, align=settings.align,
                       kmeans=settings.kmeans, kmeans_iter=settings.kmeans_iter,
                       kmeans_seed_batch=settings.kmeans_seed_batch,
-                      candidates=settings.candidates, seed_dims=settings.seed_dims,
-                      seed=settings.seed,
+                      candidates=settings.candidates, seed=settings.seed,
                       methods=("probe",),
                       alpha_bins=settings.alpha_bins, rgb_neighbours=settings.rgb_neighbours,
                       rgb_regression=settings.rgb_regression)

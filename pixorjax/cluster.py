@@ -147,7 +147,7 @@ def nearest_members(features, labels, centers) -> np.ndarray:
 def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: int = 0,
                  n_init: int = 1, weights=None, progress=None,
                  max_iter: int | None = None, seed_batch: int = 1, candidates: int = 0,
-                 seed_dims: int = 0, mesh=None) -> Clustering:
+                 mesh=None) -> Clustering:
     """k-means on per-ray features (scikit-learn), with each cluster's representative.
 
     Args:
@@ -173,8 +173,6 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
         k-means++; :class:`pixorjax.kmeans.KMeansConfig`).
       candidates: "jax" only: Lloyd assignments look at the m centres nearest each
         row's own (0: all; :class:`pixorjax.kmeans.KMeansConfig`).
-      seed_dims: "jax" only: the seeding runs on this many principal components (0: all
-        of the features; :class:`pixorjax.kmeans.KMeansConfig`).
       mesh: "jax" only: a 1-D device mesh (:func:`pixorjax.render.device_mesh`) over
         which the rows are split (:func:`pixorjax.kmeans.make_kmeans_fn`).
 
@@ -210,7 +208,6 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
         labels_u, centers = np.arange(k), uniq
     elif method == "jax":
         cfg = KMeansConfig(seed_batch=seed_batch, candidates=int(candidates),
-                           seed_dims=int(seed_dims),
                            **({} if max_iter is None else {"max_iter": int(max_iter)}))
         labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress, cfg, mesh)
     elif method == "kmeans" and progress is not None and n_init == 1:

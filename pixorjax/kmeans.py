@@ -39,11 +39,6 @@ class KMeansConfig:
         rebuilt every iteration), so an iteration costs [rows, m] distances instead of
         [rows, k]; the inertia still never rises (the current centre is a candidate).
         0: every centre (exact Lloyd). One device only.
-      seed_dims: d > 0: the seeding (and the rows' first assignment) runs on the rows'
-        first d weighted principal components (:func:`principal_components`), d / D of
-        its products; the centres then start as the means of their members in the full
-        space, every row reassigned to them there (among its candidates with
-        ``candidates``). 0: the full space. One device only.
     """
 
     max_iter: int = 100
@@ -51,27 +46,20 @@ class KMeansConfig:
     chunk: int = 8192
     seed_batch: int = 1
     candidates: int = 0
-    seed_dims: int = 0
 
     def __post_init__(self):
         if self.max_iter < 0 or self.chunk < 1 or not self.tol >= 0:
             raise ValueError(f"max_iter must be >= 0, chunk >= 1 and tol >= 0, got {self}")
         if self.candidates < 0:
             raise ValueError(f"candidates must be >= 0, got {self.candidates}")
-        if self.seed_dims < 0:
-            raise ValueError(f"seed_dims must be >= 0, got {self.seed_dims}")
         if self.seed_batch < 1 or self.seed_batch & (self.seed_batch - 1):
             raise ValueError(f"seed_batch must be a power of two >= 1, got {self.seed_batch}")
 
 
-def check_settings(kmeans_iter: int, kmeans_seed_batch: int, candidates: int = 0,
-                   seed_dims: int = 0) -> None:
+def check_settings(kmeans_iter: int, kmeans_seed_batch: int, candidates: int = 0) -> None:
     """ValueError naming the setting unless ``kmeans_iter`` >= 0, ``kmeans_seed_batch``
-    is a power of two >= 1 and ``candidates`` and ``seed_dims`` are >= 0 (the
-    evaluation's and the viewer's names of :class:`KMeansConfig`'s ``max_iter``,
-    ``seed_batch``, ``candidates`` and ``seed_dims``)."""
-    if not isinstance(seed_dims, int) or seed_dims < 0:
-        raise ValueError(f"seed_dims must be an integer >= 0, got {seed_dims!r}")
+    is a power of two >= 1 and ``candidates`` >= 0 (the evaluation's and the viewer's
+    names of :class:`KMeansConfig`'s ``max_iter``, ``seed_batch`` and ``candidates``)."""
     if not isinstance(kmeans_iter, int) or kmeans_iter < 0:
         raise ValueError(f"kmeans_iter must be an integer >= 0, got {kmeans_iter!r}")
     if not isinstance(candidates, int) or candidates < 0:
@@ -290,15 +278,6 @@ def nearest_k_candidates(x, c, lab, graph, active, q: int, chunk: int = CANDIDAT
                                  lab.reshape(-1, b))).reshape(n, q)
 
 
-def principal_components(x, w, d: int):
-    """float32, the rows of ``x`` [N, D] centred (weights ``w`` [N]; weight 0: padding)
-    and projected on their first ``d`` weighted principal axes, [N, d]."""
-    mean = jnp.sum(w[:, None] * x, 0) / jnp.sum(w)
-    xc = x - mean
-    _, vec = jnp.linalg.eigh((w[:, None] * xc).T @ xc)  # ascending eigenvalues
-    return xc @ vec[:, ::-1][:, :d]
-
-
 def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig(), mesh=None):
     """``fn(x [N, D], w [N], k, key) -> (labels int32 [N], centers float32 [kmax, D],
     inertia, iterations)``, jitted: k-means++ then Lloyd until the shift criterion or
@@ -318,8 +297,8 @@ def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig(), mesh=None):
     round).
     """
     axis = None if mesh is None else mesh.axis_names[0]
-    if (cfg.candidates or cfg.seed_dims) and mesh is not None:
-        raise ValueError("candidates, seed_dims: one device only")
+    if cfg.candidates and mesh is not None:
+        raise ValueError("candidates: the restricted assignment runs on one device only")
     m = min(cfg.candidates, kmax)
 
     def fn(x, w, k, key):
@@ -344,20 +323,11 @@ def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig(), mesh=None):
                 lab, dist = _nearest(x, new, active, chunk)
             return new, lab, dist, jnp.sum((new - c) ** 2), it + 1
 
-        xs = x if not 0 < cfg.seed_dims < x.shape[1] else principal_components(
-            x, w, cfg.seed_dims)
         if cfg.seed_batch == 1 and axis is None:
-            c0 = kmeans_plusplus(xs, w, k, kmax, key)
-            lab, dist = _nearest(xs, c0, active, chunk)
+            c0 = kmeans_plusplus(x, w, k, kmax, key)
+            lab, dist = _nearest(x, c0, active, chunk)
         else:  # the seeding assigns every row as it goes
-            c0, lab, dist = kmeans_plusplus_rounds(xs, w, k, kmax, key, cfg.seed_batch, axis)
-        if xs is not x:  # back to the full space: the members' means, then reassigned
-            c0 = _means(x, w, lab, dist, jnp.zeros((kmax, x.shape[1]), x.dtype), active)
-            if m:
-                lab, dist = nearest_candidates(x, c0, lab, centre_graph(c0, active, m),
-                                               active)
-            else:
-                lab, dist = _nearest(x, c0, active, chunk)
+            c0, lab, dist = kmeans_plusplus_rounds(x, w, k, kmax, key, cfg.seed_batch, axis)
         centers, lab, dist, _, iters = jax.lax.while_loop(
             cond, body, (c0, lab, dist, jnp.inf, 0))
         return lab, centers, _sum(jnp.sum(w * dist), axis), iters

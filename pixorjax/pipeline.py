@@ -60,8 +60,6 @@ class EvalConfig:
       candidates: m > 0: the nearest-centre searches after the seeding (the "jax"
         k-means' Lloyd assignments, the RGB interpolation's neighbours) look only at the
         m centres or representatives nearest each ray's own cluster's (0: at all of them).
-      seed_dims: "jax" only: the k-means++ seeding runs on this many principal components
-        of the features (0: on all of them; :class:`pixorjax.kmeans.KMeansConfig`).
       probe_tfs: K, TFs of the probe-TF features.
       hist_bins: depth bins of the histogram features.
       repeats: timing repeats (median).
@@ -98,7 +96,6 @@ class EvalConfig:
     kmeans_iter: int = KMeansConfig.max_iter
     kmeans_seed_batch: int = 1
     candidates: int = 0
-    seed_dims: int = 0
     probe_tfs: int = 8
     hist_bins: int = 8
     repeats: int = 5
@@ -127,8 +124,7 @@ class EvalConfig:
             raise ValueError(f"rgb_ridge must be > 0, got {self.rgb_ridge}")
         if self.kmeans not in cluster.METHODS:
             raise ValueError(f"kmeans must be one of {cluster.METHODS}, got {self.kmeans!r}")
-        check_settings(self.kmeans_iter, self.kmeans_seed_batch, self.candidates,
-                       self.seed_dims)
+        check_settings(self.kmeans_iter, self.kmeans_seed_batch, self.candidates)
         for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats", "fit_views",
                      "fit_size", "alpha_bins", "rgb_neighbours"):
             if getattr(self, name) < 1:

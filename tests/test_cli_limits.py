@@ -74,7 +74,6 @@ def test_train_refusals_leave_nothing_behind(tmp_path, capsys, little_memory):
     (["--kmeans-seed-batch", "3"], "--kmeans-seed-batch"),
     (["--kmeans-iter", "-1"], "--kmeans-iter"),
     (["--candidates", "-1"], "--candidates"),
-    (["--seed-dims", "-2"], "--seed-dims"),
 ])
 def test_evaluate_out_of_range(tmp_path, capsys, args, named):
     assert main(["evaluate", TOOTH, "--json", str(tmp_path / "r.json"), *args]) == 2

@@ -258,30 +258,3 @@ def test_candidates_below_zero_are_refused():
     with pytest.raises(ValueError, match="candidates"):
         K.check_settings(1, 16, -2)
 
-
-def test_principal_components_against_numpy():
-    rng = np.random.default_rng(6)
-    x = (rng.normal(size=(300, 5)) * [3.0, 2.0, 1.0, 0.5, 0.1]) @ np.linalg.qr(
-        rng.normal(size=(5, 5)))[0] + 4.0
-    w = rng.uniform(0.2, 2.0, 300)
-    got = np.asarray(K.principal_components(jnp.asarray(x, jnp.float32),
-                                            jnp.asarray(w, jnp.float32), 2))
-    xc = x - np.average(x, axis=0, weights=w)
-    val, vec = np.linalg.eigh((w[:, None] * xc).T @ xc)
-    want = xc @ vec[:, ::-1][:, :2]
-    np.testing.assert_allclose(np.abs(got), np.abs(want), rtol=1e-3, atol=1e-3)  # signs free
-    assert np.var(got[:, 0]) > np.var(got[:, 1])
-
-
-def test_seeding_on_principal_components_finds_the_same_blobs():
-    """Blobs in a 3-d subspace of 12 dims: seeding on 3 principal components loses no
-    distance, so the converged partition is the blobs'."""
-    x3, truth = make_blobs(1200, centers=6, n_features=3, cluster_std=0.3, random_state=2)
-    basis = np.linalg.qr(np.random.default_rng(2).normal(size=(12, 3)))[0]
-    x = (x3 @ basis.T).astype(np.float32)
-    c = cluster.cluster_rays(x, 6, method="jax", seed=0, n_init=3, seed_dims=3)
-    assert adjusted_rand_score(truth, np.asarray(c.labels)) == 1.0
-    with pytest.raises(ValueError, match="seed_dims"):
-        K.KMeansConfig(seed_dims=-1)
-    with pytest.raises(ValueError, match="seed_dims"):
-        K.check_settings(1, 16, 0, -1)

@@ -162,7 +162,6 @@ class View:
             kwargs.setdefault("max_iter", getattr(s, "kmeans_iter", None))
             kwargs.setdefault("seed_batch", getattr(s, "kmeans_seed_batch", 1))
             kwargs.setdefault("candidates", getattr(s, "candidates", 0))
-            kwargs.setdefault("seed_dims", getattr(s, "seed_dims", 0))
         return cluster.cluster_rays(features, k, method=s.kmeans, seed=s.seed,
                                     progress=report, **kwargs)
 

@@ -62,7 +62,7 @@ def _cmd_evaluate(args) -> int:
                                view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
                                kmeans_iter=args.kmeans_iter,
                                kmeans_seed_batch=args.kmeans_seed_batch,
-                               candidates=args.candidates, seed_dims=args.seed_dims,
+                               candidates=args.candidates,
                                methods=methods, step=step, align=align, spread=args.spread,
                                fit_views=args.fit_views, alpha_bins=args.alpha_bins)
     write = None

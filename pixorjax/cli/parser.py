@@ -189,10 +189,6 @@ def _add_evaluate_parser(sub) -> None:
                    "jax's Lloyd steps, the RGB interpolation) look only at the M centres "
                    f"nearest each ray's own (default {ec.candidates}: all; the Viewer uses "
                    f"{INTERACTIVE_KMEANS.get('candidates', 0)})")
-    e.add_argument("--seed-dims", type=_int_in(0, 1_000_000), default=ec.seed_dims,
-                   metavar="D", help="--kmeans jax: the k-means++ seeding runs on the "
-                   f"features' first D principal components (default {ec.seed_dims}: all; "
-                   f"the Viewer uses {INTERACTIVE_KMEANS.get('seed_dims', 0)})")
     e.add_argument("--methods", type=_methods, default=ec.methods, metavar="A,B,...",
                    help=f"methods to run (default {','.join(ec.methods)}; registered: "
                         f"{','.join(method_names())})")
