@@ -1,4 +1,5 @@
-"""Issue 15: a camera path timed end to end. Along VIEWS views of an orbit, the user
+"""Issue 15: a camera path timed end to end. Along --views views of an orbit (45 degrees
+apart, default VIEWS), the user
 changes the TF n times per view (n in --changes); each method pays its per-view setup
 (sampling, features, k-means, cluster view) and then re-renders, against the exact DVR of
 every frame, round-robin per view (pixorjax.apps.path.camera_path). Writes
@@ -7,7 +8,8 @@ chart of total time against TF changes per view, one line per method.
 
   .venv/bin/python experiments/viewer_bench.py [--volumes scene:tooth,...] [--size 256]
       [--methods probe:minibatch,probe:interactive,metric:interactive]
-      [--metric-runs experiments/runs/stress]   (KMEANS: a k-means method or "interactive")
+      [--metric-runs experiments/runs/stress] [--views 8]
+      (KMEANS: a k-means method or "interactive")
 
 Logic lives in pixorjax (apps.viewer, apps.path); this file orchestrates.
 """
@@ -56,7 +58,7 @@ def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
     warm.view(cam(WARMUP_AZIMUTH))
     np.asarray(warm.render(tfs[0]))
     np.asarray(warm.exact(tfs[0]))
-    path = [cam(30.0 + 45.0 * i) for i in range(VIEWS)]
+    path = [cam(30.0 + 45.0 * i) for i in range(args.views)]
     runs = []
     for i in range(args.passes):  # pass 1: every new shape bucket compiles on first use
         if i:
@@ -90,7 +92,7 @@ def plot(rep: dict, out: Path) -> None:
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("TF changes per view")
-    ax.set_ylabel(f"total time of the {VIEWS}-view path (s)")
+    ax.set_ylabel(f"total time of the {rep['views']}-view path (s)")
     ax.set_title(f"{Path(rep['volume']).name}, {rep['size']}x{rep['size']}")
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -123,7 +125,7 @@ def main(argv=None) -> None:
         volume = pj.load_volume(ce._spec(name))
         palette = pj.default_palette(volume)
         out = ce.RESULTS / "viewer" / f"{ce._stem(name)}_{args.size}"
-        rep = {"volume": volume.name, "size": args.size, "ratio": args.ratio, "views": VIEWS,
+        rep = {"volume": volume.name, "size": args.size, "ratio": args.ratio, "views": args.views,
                "changes": list(args.changes), "settings": MAIN, "machine": machine_info(),
                "methods": {}}
         if args.merge and out.with_suffix(".json").is_file():  # rerun some methods only
@@ -185,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--volumes", default="scene:tooth,volpack_brainsmall_128x128x84_uint8.raw")
     ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--views", type=int, default=VIEWS, choices=range(1, VIEWS + 1),
+                    metavar="N", help=f"views of the path, 1 to {VIEWS} (default {VIEWS})")
     ap.add_argument("--ratio", type=float, default=0.085)
     ap.add_argument("--changes", default="1,10,50")
     ap.add_argument("--methods", default="probe:minibatch,probe:interactive,metric:interactive",
