@@ -183,6 +183,38 @@ def report(paths) -> str:
     return "\n".join(lines)
 
 
+def setup_table(paths) -> str:
+    """The README table of the per-view setup of each method's compiled pass (the first
+    where there is one pass): median seconds and exact frames of the setup and of each
+    step (sampling, features, k-means, packing)."""
+    lines = ["| volume | size | method:k-means | clusters (median) | exact frame (ms) | setup: s "
+             "(exact frames) | sampling | features | k-means | packing |", "|---" * 10 + "|"]
+    for p in paths:
+        rep = json.loads(Path(p).read_text())
+        for label, r in rep["methods"].items():
+            r = r.get("compiled", r)
+            if "views" not in r:
+                lines.append(f"| {Path(rep['volume']).name} | {rep['size']} | {label} | "
+                             f"{r.get('error')} |")
+                continue
+            ex = float(np.median([x for v in r["views"] for x in v["exact_s"]]))
+            steps = {}
+            for v in r["views"]:
+                for name, sec in v["setup_steps_s"].items():
+                    kind = ("sample" if name == "sample" else "features" if name.endswith(
+                        "_features") else "kmeans" if "_clustering_" in name else "pack")
+                    steps.setdefault(kind, []).append(sec)
+            k = [int(n.split("_clustering_k")[1]) for v in r["views"]
+                 for n in v["setup_steps_s"] if "_clustering_k" in n]
+            setup = float(np.median([v["setup_s"] for v in r["views"]]))
+            cells = [f"{np.median(steps[s]) / ex:.1f}" if s in steps else ""
+                     for s in ("sample", "features", "kmeans", "pack")]
+            lines.append(f"| {Path(rep['volume']).name} | {rep['size']} | {label} | "
+                         f"{int(np.median(k)) if k else ''} | {1e3 * ex:.1f} | {setup:.2f} "
+                         f"({setup / ex:.1f}) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--volumes", default="scene:tooth,volpack_brainsmall_128x128x84_uint8.raw")
@@ -203,12 +235,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="2: the path again with a fresh viewer once everything compiled")
     ap.add_argument("--report", nargs="*", default=None,
                     help="print the table of these JSON files and exit")
+    ap.add_argument("--setup-table", action="store_true",
+                    help="with --report: the per-view setup of the compiled pass only, with "
+                         "its steps, in exact frames")
     ce.add_root_options(ap)
     return ap
 
 
 if __name__ == "__main__":
     if "--report" in sys.argv:
-        print(report(build_parser().parse_args().report))
+        a = build_parser().parse_args()
+        print(setup_table(a.report) if a.setup_table else report(a.report))
     else:
         main()
