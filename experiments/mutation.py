@@ -12,10 +12,16 @@ the changed function against each. A *survivor* is a change no test notices.
           each module drawn at random (``--seed``), the same N for the same seed
   report  the summary of what mutmut has checked so far, as markdown; ``--diffs``
           also writes every survivor's diff (``mutmut show``)
+  recheck every survivor not judged equivalent, its change applied to a copy of
+          ``--against``'s tree (a newer checkout than the run's) and run against that
+          tree's tests of the module (``RECHECK_TESTS``, or ``--tests``):
+          results/mutation_recheck.json, written after each; ``report`` then counts a
+          survivor those tests kill as killed
 
   .venv/bin/python experiments/mutation.py run [--modules dvr,cluster] [--children 1]
   .venv/bin/python experiments/mutation.py run --sample 100 [--seed 0]
   .venv/bin/python experiments/mutation.py report [--diffs]
+  .venv/bin/python experiments/mutation.py recheck --against ../main [--tests A,B]
 
 All of them (about 4,500 mutants of the four modules) take hours on 2 cores: a survivor runs
 every test that reaches its function, each compiling its own XLA programs. A random
@@ -36,8 +42,10 @@ import argparse
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from collections import Counter
 from pathlib import Path
@@ -54,6 +62,15 @@ MODULES = ("dvr", "cluster", "baselines", "compress")
 MUTMUT = Path(sys.executable).with_name("mutmut")
 TRIAGE = ROOT / "mutation_triage.json"
 SAMPLE = RESULTS / "mutation_sample.json"  # seed 0's; another seed's: mutation_sample_seedS
+
+
+RECHECK = RESULTS / "mutation_recheck.json"
+RECHECK_TESTS = {"dvr": ("tests/test_render.py", "tests/test_compact.py",
+                         "tests/test_space_cache.py"),
+                 "cluster": ("tests/test_cluster.py", "tests/test_kmeans.py",
+                             "tests/test_viewer.py"),
+                 "baselines": ("tests/test_baselines.py", "tests/test_scoring.py"),
+                 "compress": ("tests/test_compress.py",)}
 
 
 def _named(stem: str, seed: int, ext: str) -> Path:
@@ -112,10 +129,11 @@ def wilson(hits: int, n: int, z: float = 1.96) -> list[float]:
     return [max(0.0, mid - half), min(1.0, mid + half)]
 
 
-def module_results(mod: str, keys=None, triage=()) -> dict | None:
+def module_results(mod: str, keys=None, triage=(), rechecked=None) -> dict | None:
     """mutmut's results for pixorjax/MOD.py (only ``keys`` if given): counts by status and
     the survivors (key, function, line, the changed line before and after, the verdict
-    of ``triage``), or None before mutmut has made its mutants."""
+    of ``triage``, else "killed" where ``rechecked`` {key: result} says newer tests kill
+    it), or None before mutmut has made its mutants."""
     meta = REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
     if not meta.is_file():
         return None
@@ -131,11 +149,16 @@ def module_results(mod: str, keys=None, triage=()) -> dict | None:
             continue
         function = key.split(".x_")[-1].split("__mutmut_")[0]
         before, after = _diff(key)
+        verdict = _verdict(mod, function, before, after, triage)
+        again = (rechecked or {}).get(key, {})
+        if verdict is None and again.get("result") == "killed":
+            verdict = {"verdict": "killed", "why": f"killed by {', '.join(again['tests'])} "
+                                                   f"at {again['against'][:12]}"}
         survivors.append({"key": key, "function": function, "status": STATUS[code],
                           "line": spans.get(key, [0])[0], "before": before, "after": after,
-                          **(_verdict(mod, function, before, after, triage) or {})})
+                          **(verdict or {})})
     checked = sum(v for k, v in counts.items() if k != "not checked")
-    bad = sum(1 for s in survivors if s.get("verdict") != "equivalent")
+    bad = sum(1 for s in survivors if s.get("verdict") not in ("equivalent", "killed"))
     return {"mutants": len(codes), "module_mutants": total, "counts": dict(counts),
             "checked": checked,
             "survivors_not_equivalent": bad,  # survived or no test, not judged equivalent
@@ -148,12 +171,13 @@ def summary(modules, seed: int = 0) -> dict:
     path = _named("mutation_sample", seed, "json")
     sample = json.loads(path.read_text()) if path.is_file() else None
     triage = json.loads(TRIAGE.read_text()) if TRIAGE.is_file() else []
+    rechecked = json.loads(RECHECK.read_text()) if RECHECK.is_file() else {}
     out = {"machine": machine_info(), "sample": sample and {k: v for k, v in sample.items()
                                                               if k != "keys"},
            "modules": {}}
     for mod in modules:
         keys = sample["keys"].get(mod) if sample else None
-        res = module_results(mod, keys, triage)
+        res = module_results(mod, keys, triage, rechecked)
         if res is not None:
             out["modules"][mod] = res
     return out
@@ -246,9 +270,67 @@ def cmd_report(args) -> None:
         print(f"{len(parts)} survivors: {out}")
 
 
+def mutated(source: str, function: str, key: str) -> str | None:
+    """``source`` with mutant ``key``'s changed lines (``mutmut show``) put in, searched
+    from ``def FUNCTION(`` on; None when a line is no longer there (its code changed)."""
+    out = subprocess.run([str(MUTMUT), "show", key], cwd=REPO, capture_output=True,
+                         text=True).stdout.splitlines()
+    old = [x[1:] for x in out if x.startswith("-") and not x.startswith("---")]
+    new = [x[1:] for x in out if x.startswith("+") and not x.startswith("+++")]
+    pos = source.find(f"def {function}(")
+    if pos < 0 or not old or len(old) != len(new):
+        return None
+    for a, b in zip(old, new, strict=True):
+        j = source.find(a, pos)
+        if j < 0:
+            return None
+        source, pos = source[:j] + b + source[j + len(a):], j
+    return source
+
+
+def _retest(against: Path, mod: str, text: str, tests) -> str:
+    """"killed", "survived" or "error N": ``tests`` of a copy of ``against``'s tree whose
+    pixorjax/MOD.py is ``text``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        skip = shutil.ignore_patterns("__pycache__")
+        for part in ("pixorjax", "tests"):
+            shutil.copytree(against / part, Path(tmp) / part, ignore=skip)
+        shutil.copy(against / "pyproject.toml", tmp)
+        (Path(tmp) / "pixorjax" / f"{mod}.py").write_text(text)
+        rc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p",
+                             "no:cacheprovider", *tests], cwd=tmp, capture_output=True).returncode
+    return {0: "survived", 1: "killed"}.get(rc, f"error {rc}")
+
+
+def cmd_recheck(args) -> None:
+    against = Path(args.against).resolve()
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=against, capture_output=True,
+                            text=True).stdout.strip() or "unknown"
+    done = json.loads(RECHECK.read_text()) if RECHECK.is_file() else {}
+    for mod, res in summary(args.modules, args.seed)["modules"].items():
+        tests = args.tests or RECHECK_TESTS[mod]
+        source = (against / "pixorjax" / f"{mod}.py").read_text()
+        for s in res["survivors"]:
+            if s.get("verdict") == "equivalent" or done.get(s["key"], {}).get(
+                    "against") == commit:
+                continue
+            t0 = time.perf_counter()
+            text = mutated(source, s["function"], s["key"])
+            result = "code changed" if text is None else _retest(against, mod, text, tests)
+            done[s["key"]] = {"result": result, "against": commit, "tests": list(tests)}
+            safe_io.write_text(RECHECK, json.dumps(done, indent=1))
+            print(f"  {s['key']}: {result} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    print(f"{RECHECK}; now 'report' counts the killed ones as killed")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("part", choices=("run", "report"))
+    ap.add_argument("part", choices=("run", "report", "recheck"))
+    ap.add_argument("--against", default=str(REPO),
+                    help="recheck: the checkout whose pixorjax/ and tests/ re-test the "
+                         "survivors (default this one)")
+    ap.add_argument("--tests", default="",
+                    help="recheck: test files, comma-separated (default RECHECK_TESTS)")
     ap.add_argument("--modules", default=",".join(MODULES))
     ap.add_argument("--children", type=int, default=1,
                     help="mutants run at once (one core each)")
@@ -265,7 +347,10 @@ def main(argv=None) -> None:
         ap.error(f"--sample must be >= 0, got {args.sample}")
     if args.children < 1:
         ap.error(f"--children must be >= 1, got {args.children}")
-    {"run": cmd_run, "report": cmd_report}[args.part](args)
+    args.tests = tuple(t for t in args.tests.split(",") if t)
+    if args.part == "recheck" and not (Path(args.against) / "pixorjax").is_dir():
+        ap.error(f"--against: no pixorjax/ in {args.against}")
+    {"run": cmd_run, "report": cmd_report, "recheck": cmd_recheck}[args.part](args)
 
 
 if __name__ == "__main__":
