@@ -59,12 +59,20 @@ def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
     np.asarray(warm.render(tfs[0]))
     np.asarray(warm.exact(tfs[0]))
     path = [cam(30.0 + 45.0 * i) for i in range(args.views)]
+    peer = None
+    if args.vtk:  # VTK's fixed-point ray caster on the same frames (issue 19's peer)
+        from pixorjax.apps import vtk_peer
+
+        peer = vtk_peer.VTKRayCaster(volume, (args.size, args.size))
+        peer.set_camera(cam(WARMUP_AZIMUTH))
+        peer.set_tf(tfs[0])
+        peer.render()
     runs = []
     for i in range(args.passes):  # pass 1: every new shape bucket compiles on first use
         if i:
             log(f"  pass {i + 1}: the same path, a fresh viewer, everything compiled")
         viewer = pj.Viewer(volume, models, palette=palette, method=method, settings=settings)
-        runs.append(camera_path(viewer, path, tfs, args.changes, log=log))
+        runs.append(camera_path(viewer, path, tfs, args.changes, log=log, peer=peer))
     out = runs[0]
     if len(runs) > 1:
         out["compiled"] = runs[-1]
@@ -146,8 +154,10 @@ def main(argv=None) -> None:
             rep["methods"][spec] = r
             ce._write(out.with_suffix(".json"), rep)
             for n, p in r.get("paths", {}).items():
+                vs = (f", VTK {p['peer_s']:.1f} s ({p['speedup_vs_peer']:.2f}x)"
+                      if "peer_s" in p else "")
                 log(f"  {n} changes/view: {p['viewer_s']:.1f} s against {p['exact_s']:.1f} s "
-                    f"exact ({p['speedup']:.2f}x), {p['mean_psnr']:.2f} dB mean")
+                    f"exact ({p['speedup']:.2f}x){vs}, {p['mean_psnr']:.2f} dB mean")
         plot(rep, out.with_suffix(".png"))
 
 
@@ -229,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--metric-runs", type=Path, default=ROOT / "runs" / "stress",
                     help="run folders <volume>_metric of the learned embedding")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--vtk", action="store_true",
+                    help="also time VTK's fixed-point ray caster on every frame (pip install "
+                         "-e '.[bench]')")
     ap.add_argument("--merge", action="store_true",
                     help="keep the other methods of an existing JSON (rerun these only)")
     ap.add_argument("--passes", type=int, default=2, choices=(1, 2),

@@ -87,6 +87,43 @@ def test_camera_path_totals_are_prefix_sums_of_measured_frames(scene):
         camera_path(viewer, [], tfs)
 
 
+def test_camera_path_times_a_peer_on_every_frame(scene):
+    """A peer renderer gets each view's camera and each frame's TF before its timed render;
+    its totals are prefix sums like the exact DVR's."""
+    from pixorjax.apps.path import camera_path
+
+    class Peer:
+        def __init__(self):
+            self.calls = []
+
+        def set_camera(self, cam):
+            self.calls.append(("camera", cam.eye.tolist()))
+
+        def set_tf(self, tf):
+            self.calls.append(("tf", float(np.asarray(tf.colors).sum())))
+
+        def render(self):
+            self.calls.append(("render",))
+
+    vol, pal = scene
+    viewer = pj.Viewer(vol, palette=pal, settings=SETTINGS)
+    tfs = [pj.random_tf(jax.random.key(s), pal) for s in range(2)]
+    peer = Peer()
+    cams = [_cam(a) for a in (10.0, 100.0)]
+    out = camera_path(viewer, cams, tfs, changes=(1, 3), peer=peer)
+    want = []
+    for cam in cams:
+        want.append(("camera", cam.eye.tolist()))
+        for j in range(3):
+            want += [("tf", float(np.asarray(tfs[j % 2].colors).sum())), ("render",)]
+    assert peer.calls == want
+    v, p3 = out["views"], out["paths"][3]
+    assert all(len(x["peer_s"]) == 3 for x in v)
+    assert p3["peer_s"] == pytest.approx(sum(sum(x["peer_s"]) for x in v))
+    assert p3["speedup_vs_peer"] == pytest.approx(p3["peer_s"] / p3["viewer_s"])
+    assert "peer_s" not in camera_path(viewer, cams[:1], tfs, changes=(1,))["paths"][1]
+
+
 def test_padded_view_renders_the_same_image(scene):
     vol, pal = scene
     cv = cluster_view_for(None, vol, pal, SETTINGS, method="probe", camera=_cam(60.0))

@@ -27,7 +27,8 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
-def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None) -> dict:
+def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None,
+                peer=None) -> dict:
     """Time ``viewer`` along ``cameras`` with ``max(changes)`` TF changes per view.
 
     Args:
@@ -37,13 +38,18 @@ def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None) 
       tfs: the TFs, used in turn (frame j of every view takes ``tfs[j % len(tfs)]``).
       changes: the numbers of TF changes per view to report.
       log: optional ``log(line)`` after each view.
+      peer: optional established renderer of the same frames, timed in the same round
+        (:class:`~pixorjax.apps.vtk_peer.VTKRayCaster`: ``set_camera``, ``set_tf``, then
+        ``render`` is timed).
 
     Returns:
       dict: ``views`` (per view: setup_s, its steps setup_steps_s (sampling, features,
-      clustering, packing), render_s and exact_s lists, psnr list) and
+      clustering, packing), render_s and exact_s lists (and peer_s with ``peer``), psnr
+      list) and
       ``paths`` {n: viewer_s, exact_s, speedup, mean_psnr, min_psnr, setup_s,
       first_image_s (the mean over the views of setup + first re-render: what a camera
-      move costs before the first fast frame)}.
+      move costs before the first fast frame); with ``peer`` also peer_s and
+      speedup_vs_peer}.
     """
     changes = tuple(sorted({int(n) for n in changes}))
     if not cameras or not tfs or changes[0] < 1:
@@ -54,6 +60,9 @@ def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None) 
         viewer.view(cam)
         rec = {"setup_s": time.perf_counter() - t0, "render_s": [], "exact_s": [], "psnr": [],
                "setup_steps_s": dict(viewer.current.setup_s)}
+        if peer is not None:
+            peer.set_camera(cam)
+            rec["peer_s"] = []
         for j in range(n_max):
             tf = tfs[j % len(tfs)]
             img, dt = _timed(viewer.render, tf)
@@ -61,6 +70,11 @@ def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None) 
             rec["render_s"].append(dt)
             rec["exact_s"].append(de)
             rec["psnr"].append(psnr(ref, img))
+            if peer is not None:
+                peer.set_tf(tf)
+                t0 = time.perf_counter()
+                peer.render()
+                rec["peer_s"].append(time.perf_counter() - t0)
         views.append(rec)
         if log is not None:
             log(f"  view {i + 1}/{len(cameras)}: setup {rec['setup_s']:.2f} s, render "
@@ -76,6 +90,10 @@ def path_totals(views: list, n: int) -> dict:
     exact = sum(sum(v["exact_s"][:n]) for v in views)
     p = [x for v in views for x in v["psnr"][:n]]
     first = [v["setup_s"] + v["render_s"][0] for v in views]
-    return {"viewer_s": ours, "exact_s": exact, "speedup": exact / ours, "setup_s": setup,
-            "first_image_s": float(np.mean(first)), "mean_psnr": float(np.mean(p)),
-            "min_psnr": float(np.min(p))}
+    out = {"viewer_s": ours, "exact_s": exact, "speedup": exact / ours, "setup_s": setup,
+           "first_image_s": float(np.mean(first)), "mean_psnr": float(np.mean(p)),
+           "min_psnr": float(np.min(p))}
+    if all("peer_s" in v for v in views):
+        out["peer_s"] = sum(sum(v["peer_s"][:n]) for v in views)
+        out["speedup_vs_peer"] = out["peer_s"] / ours
+    return out
