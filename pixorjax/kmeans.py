@@ -242,40 +242,36 @@ def _candidate_sq(xs, c, cand, active):
     return jnp.where(active[cand], jnp.sum((xs[:, None, :] - c[cand]) ** 2, -1), jnp.inf)
 
 
-def nearest_candidates(x, c, lab, graph, active, chunk: int = CANDIDATE_BLOCK):
-    """(int32 label [N], float32 squared distance [N]) of each row's nearest active centre
-    among the candidates ``graph[lab]`` (``graph`` [k, m] from :func:`centre_graph`,
-    ``lab`` the rows' current centres, ``active`` bool [k]; ties to the earlier candidate),
-    in blocks of at most ``chunk`` rows."""
+def _candidate_top(x, c, lab, graph, active, q: int, chunk: int):
+    """(int32 [N, q], float32 [N, q]): each row's q nearest active centres among its
+    candidates ``graph[lab]`` and their squared distances, nearest first (ties to the
+    earlier candidate), in blocks of at most ``chunk`` rows."""
     n = x.shape[0]
     b = block(n, chunk)
 
     def nearest(args):
         xs, ls = args
         cand = graph[ls]  # [b, m]
-        d = _candidate_sq(xs, c, cand, active)
-        j = jnp.argmin(d, axis=1)[:, None]
-        return (jnp.take_along_axis(cand, j, 1)[:, 0],
-                jnp.take_along_axis(d, j, 1)[:, 0])
+        neg, j = jax.lax.top_k(-_candidate_sq(xs, c, cand, active), q)
+        return jnp.take_along_axis(cand, j, 1), -neg
 
-    lab, dist = jax.lax.map(nearest, (x.reshape(-1, b, x.shape[1]), lab.reshape(-1, b)))
-    return lab.reshape(n), dist.reshape(n)
+    ids, dist = jax.lax.map(nearest, (x.reshape(-1, b, x.shape[1]), lab.reshape(-1, b)))
+    return ids.reshape(n, q), dist.reshape(n, q)
+
+
+def nearest_candidates(x, c, lab, graph, active, chunk: int = CANDIDATE_BLOCK):
+    """(int32 label [N], float32 squared distance [N]) of each row's nearest active centre
+    among the candidates ``graph[lab]`` (``graph`` [k, m] from :func:`centre_graph`,
+    ``lab`` the rows' current centres, ``active`` bool [k]; ties to the earlier candidate),
+    in blocks of at most ``chunk`` rows."""
+    ids, dist = _candidate_top(x, c, lab, graph, active, 1, chunk)
+    return ids[:, 0], dist[:, 0]
 
 
 def nearest_k_candidates(x, c, lab, graph, active, q: int, chunk: int = CANDIDATE_BLOCK):
     """int32, the ``q`` active centres nearest each row among its candidates
     ``graph[lab]`` (see :func:`nearest_candidates`; q <= m), nearest first, [N, q]."""
-    n = x.shape[0]
-    b = block(n, chunk)
-
-    def nearest(args):
-        xs, ls = args
-        cand = graph[ls]
-        return jnp.take_along_axis(cand, jax.lax.top_k(-_candidate_sq(xs, c, cand, active),
-                                                       q)[1], 1)
-
-    return jax.lax.map(nearest, (x.reshape(-1, b, x.shape[1]),
-                                 lab.reshape(-1, b))).reshape(n, q)
+    return _candidate_top(x, c, lab, graph, active, q, chunk)[0]
 
 
 def make_kmeans_fn(kmax: int, cfg: KMeansConfig = KMeansConfig(), mesh=None):
