@@ -20,7 +20,7 @@ import numpy as np
 import pixorjax as pj
 from pixorjax import dvr
 from pixorjax.bench import machine_info, peak_rss_mb, time_call
-from pixorjax.renderer import RenderConfig
+from pixorjax.renderer import RenderConfig, space_ranges
 
 REAL = "vispy_mri_head_256x256x256_uint8.raw"
 
@@ -47,18 +47,18 @@ def dvr_figures(vol, size, repeats, key):
     rays = pj.generate_rays(cam, vol.box_min, vol.box_max)
     geom = dvr.ray_geometry(rays, vol.data.shape, vol.box_min, vol.box_max,
                             cfg.step * vol.voxel_size, n_max)
-    first, last = dvr.ray_ranges(vol.data, tf.edges[0], geom, cfg.brick, cfg.step, n_max,
-                                 probe=cfg.probe, scale=vol.code_scale)
+    first, last = space_ranges(vol.data, tf.edges[0], geom, n_max, cfg,
+                               scale=vol.code_scale)
     in_chord = int(geom.n_valid.sum())
     marched = int((last - first).sum())
     t_noskip = time_call(pj.make_render_fn(RenderConfig(skip_empty=False)), vol, cam, tf,
                          repeats=repeats)
     t_ert = time_call(pj.make_render_fn(RenderConfig(early_stop=1e-2)), vol, cam, tf,
                       repeats=repeats)
-    # The empty-space settings, swept: (brick voxels, probe spacing in bricks) -> seconds.
-    sweep = {f"brick{b}_probe{q}": time_call(pj.make_render_fn(RenderConfig(brick=b, probe=q)),
-                                             vol, cam, tf, repeats=repeats)["median_s"]
-             for b, q in ((2, 1), (2, 2), (4, 1), (4, 2), (8, 1))}
+    # The empty-space settings (the full sweep of every setting: render_sweep.py).
+    sweep = {f"{s}_brick{b}": time_call(pj.make_render_fn(RenderConfig(space=s, brick=b)),
+                                        vol, cam, tf, repeats=repeats)["median_s"]
+             for s in ("leap", "probe") for b in (2, 4)}
     img = render(vol, cam, tf)
     ert_err = float(jnp.abs(pj.make_render_fn(RenderConfig(early_stop=1e-2))(vol, cam, tf)
                             - img).max())

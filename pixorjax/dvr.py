@@ -13,9 +13,6 @@ value ``PAD`` (below every group, so "no sample", alpha 0).
 
 from __future__ import annotations
 
-import functools
-import math
-
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -214,121 +211,7 @@ def eq4_transmittance(counts, group_alpha, max_samples: int):
     return jnp.prod(fast_pow(1.0 - group_alpha, counts, max_samples), axis=-1)
 
 
-# --------------------------------------------------------------------------- empty space
-
-def occupancy(data, threshold, brick: int, dilation: int = 1, scale: float = 1.0):
-    """Bricks that may hold a sample at or above ``threshold``, dilated by ``dilation``
-    bricks. ``data`` may be a compact volume's codes: a value is ``code * scale``, a
-    map that keeps the order, so the map of the brick's largest code bounds every sample
-    in it.
-
-    A trilinear sample inside brick b only reads voxels in [b B, (b + 1) B] per axis, so
-    the max over that range bounds it; the grid takes the max over the brick and the
-    next one ([b B, (b + 2) B), which holds the shared face (b + 1) B, clipped at the
-    edge): looser, one reduction. The dilation covers samples between two probes of
-    :func:`ray_ranges`.
-
-    Returns:
-      bool, [ceil(Z / B), ceil(Y / B), ceil(X / B)].
-    """
-    nz, ny, nx = data.shape
-    b = brick
-    gz, gy, gx = (-(-n // b) for n in (nz, ny, nx))
-    # the max over each brick, read in place (a padded copy of a 1024^3 volume would cost
-    # its bytes again); the part of a brick past the edge holds no voxel
-    low = jnp.array(-jnp.inf if jnp.issubdtype(data.dtype, jnp.floating) else 0, data.dtype)
-    blocks = jax.lax.reduce_window(jax.lax.stop_gradient(data), low, jax.lax.max,
-                                   (b, b, b), (b, b, b),
-                                   [(0, g * b - n) for g, n in zip((gz, gy, gx), (nz, ny, nx),
-                                                                   strict=True)])  # no grad
-    # include the shared face (voxel (b + 1) B) of the next brick: an OR of the bricks'
-    # tests (x -> x * scale is monotone, so this is the test of their max), on bools, a
-    # quarter of a float32 grid's bytes
-    hit = blocks.astype(jnp.float32) * scale >= threshold
-    nxt = jnp.pad(hit, ((0, 1), (0, 1), (0, 1)), mode="edge")
-    occ = hit
-    for dz in (0, 1):
-        for dy in (0, 1):
-            for dx in (0, 1):
-                occ = occ | nxt[dz:dz + gz, dy:dy + gy, dx:dx + gx]
-    # dilate by ``dilation`` bricks in every direction (separably, one axis at a time)
-    d = dilation
-    for axis, size in enumerate((gz, gy, gx)):
-        pad = [(0, 0)] * 3
-        pad[axis] = (d, d)
-        o = jnp.pad(occ, pad)
-        occ = functools.reduce(jnp.logical_or, [jax.lax.slice_in_dim(o, i, i + size, axis=axis)
-                                                for i in range(2 * d + 1)])
-    return occ
-
-
-def _probe(occ, brick: int, geom: RayGeometry, base, stride: int, count: int):
-    """Probe the dilated occupancy grid at samples ``base + i * stride``, i < count.
-
-    Returns the first and last occupied probe number (count / -1 where none), int32 [R].
-    One fori_loop step per probe, vectorized over the rays (contiguous, cheap)."""
-    gz, gy, gx = occ.shape
-    flat = occ.reshape(-1)
-    r = geom.n_valid.shape[0]
-
-    def step(i, state):
-        first, last = state
-        k = base + i * stride
-        idx = geom.start + k[:, None].astype(jnp.float32) * geom.delta
-        cell = jnp.floor(idx * (1.0 / brick)).astype(jnp.int32)
-        cx = jnp.clip(cell[:, 0], 0, gx - 1)
-        cy = jnp.clip(cell[:, 1], 0, gy - 1)
-        cz = jnp.clip(cell[:, 2], 0, gz - 1)
-        hit = flat.at[(cz * gy + cy) * gx + cx].get(mode="promise_in_bounds")
-        hit = hit & (k < geom.n_valid)
-        return jnp.where(hit, jnp.minimum(first, i), first), jnp.where(hit, i, last)
-
-    init = (jnp.full((r,), count, jnp.int32), jnp.full((r,), -1, jnp.int32))
-    return jax.lax.fori_loop(0, count, step, init)
-
-
-def probe_spacing(brick: int, step: float, probe: int) -> tuple[int, int]:
-    """(stride, dilation) of :func:`ray_ranges`: samples between two probes, and the
-    bricks the :func:`occupancy` grid must be dilated by to cover them."""
-    stride = max(1, int(math.floor(probe * brick / step)))
-    return stride, max(1, math.ceil(stride * step / brick))
-
-
-def ray_ranges(data, threshold, geom: RayGeometry, brick: int, step: float, n_max: int,
-               probe: int = 1, occ=None, scale: float = 1.0):
-    """Per-ray sample range [first, last) that holds every sample at or above ``threshold``.
-
-    Every sample outside the range is "no sample", so skipping it is exact. Probes of the
-    :func:`occupancy` grid spaced ``stride = floor(probe * brick / step)`` samples apart
-    bound the samples: index-space moves per sample are <= step per axis, so a sample
-    between two probes lies within ``ceil(stride * step / brick)`` bricks of the earlier
-    probe's, which is the grid's dilation. (A two-level variant
-    with coarse bricks first probed less but bounded the ranges more loosely, and was
-    slower overall.)
-
-    Args:
-      data: float32, volume, [Z, Y, X].
-      threshold: float, the palette's first edge (values below it are no sample).
-      geom: R rays.
-      brick, step, n_max: brick size (voxels), sample step (voxel units), n.
-      probe: probe spacing in bricks (fewer probes, a more dilated grid).
-      occ: optional bool, ``occupancy(data, threshold, brick, dilation)`` (dilation from
-        :func:`probe_spacing`) when the caller has it already; computed otherwise.
-      scale: static, a compact volume's value of code 1 (:func:`occupancy`).
-
-    Returns:
-      first, last: int32, [R] (first == last == 0 for a ray that meets nothing).
-    """
-    stride, dilation = probe_spacing(brick, step, probe)
-    if occ is None:
-        occ = occupancy(data, threshold, brick, dilation=dilation, scale=scale)
-    fp, lp = _probe(occ, brick, geom, jnp.zeros_like(geom.n_valid), stride,
-                    -(-n_max // stride) + 1)
-    any_hit = lp >= 0
-    first = jnp.where(any_hit, fp * stride, 0)
-    last = jnp.where(any_hit, jnp.minimum((lp + 1) * stride + 1, geom.n_valid), 0)
-    return first.astype(jnp.int32), last.astype(jnp.int32)
-
+# --------------------------------------------------------------------------- ray order
 
 def bucket_positions(keys, num_buckets: int):
     """Stable counting sort: the position of each item when sorted by an integer key.

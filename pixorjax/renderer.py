@@ -18,6 +18,7 @@ import numpy as np
 from flax import struct
 
 from pixorjax import dvr as R
+from pixorjax import space as S
 from pixorjax.buckets import geometric
 from pixorjax.camera import Camera, Rays, generate_rays
 from pixorjax.tf import TransferFunction, check_tf, classify, group_ids
@@ -35,21 +36,34 @@ class RenderConfig:
         the render exact. The error it adds to any channel is below this value.
       chunk: rays per chunk; peak memory scales with it, not with the image.
       block: samples per ray per loop iteration of the marcher.
+      tile: image rays are ordered in tiles of ``tile`` x ``tile`` pixels, and tiles
+        (not single rays) are sorted by length into chunks: a cheaper sort, and
+        neighbouring rays march together (1: every ray sorted on its own).
       skip_empty: skip leading and trailing empty space (exact: only "no sample" is skipped).
+      space: how (:data:`SPACE_SKIPPING`): ``"leap"`` (Chebyshev leaps,
+        :func:`pixorjax.space.leap_ranges`) or ``"probe"`` (fixed-stride probes,
+        :func:`pixorjax.space.probe_ranges`).
       brick: voxels per side of the empty-space bricks.
-      probe: spacing of the empty-space probes along a ray, in bricks. The defaults
-        (2, 2) were the fastest on the default scene in the sweep that
-        experiments/bench_render.py prints (``dvr_s_by_empty_space_setting``).
+      probe: ``"probe"``: spacing of the probes along a ray, in bricks.
+      leap_cap: ``"leap"``: the largest distance the grid stores, in bricks.
+      leap_iters: ``"leap"``: leaps per ray end at most.
       differentiable: fixed-length scan (reverse-mode AD) instead of the early-exit loop.
+
+    The defaults come from the sweep of ``experiments/render_sweep.py`` (two real
+    volumes at 256x256 and 512x512, results/render_sweep.json).
     """
 
     step: float = 1.0
     early_stop: float = 0.0
-    chunk: int = 8192
+    chunk: int = 2048
     block: int = 16
+    tile: int = 4
     skip_empty: bool = True
+    space: str = "leap"
     brick: int = 2
     probe: int = 2
+    leap_cap: int = 8
+    leap_iters: int = 12
     differentiable: bool = False
 
     def __post_init__(self):
@@ -57,10 +71,41 @@ class RenderConfig:
             raise ValueError(f"step must be > 0 voxel units, got {self.step}")
         if not 0 <= self.early_stop < 1:
             raise ValueError(f"early_stop must be in [0, 1), got {self.early_stop}")
-        for name in ("chunk", "block", "brick", "probe"):
+        for name in ("chunk", "block", "tile", "brick", "probe", "leap_cap", "leap_iters"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.leap_cap > 255:
+            raise ValueError(f"leap_cap must be at most 255 bricks, got {self.leap_cap}")
+        if self.space not in SPACE_SKIPPING:
+            raise ValueError(f"space must be one of {sorted(SPACE_SKIPPING)}, got {self.space!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SpaceSkipping:
+    """One way to find each ray's range of samples that may matter (:mod:`pixorjax.space`).
+
+    Attributes:
+      grid: ``(data, threshold, cfg, scale) -> grid``, built once per volume and
+        threshold (cached by the factories).
+      ranges: ``(grid, geom, n_max, cfg) -> (first, last)``, int32 [R] each.
+    """
+
+    grid: object
+    ranges: object
+
+
+SPACE_SKIPPING = {
+    "leap": SpaceSkipping(
+        grid=lambda data, t, cfg, scale: S.leap_grid(data, t, cfg.brick, cfg.leap_cap, scale),
+        ranges=lambda grid, geom, n_max, cfg: S.leap_ranges(grid, geom, cfg.brick,
+                                                            cfg.leap_iters)),
+    "probe": SpaceSkipping(
+        grid=lambda data, t, cfg, scale: S.probe_grid(data, t, cfg.brick, cfg.step, cfg.probe,
+                                                      scale),
+        ranges=lambda grid, geom, n_max, cfg: S.probe_ranges(grid, geom, cfg.brick, cfg.step,
+                                                             n_max, cfg.probe)),
+}
 
 
 @struct.dataclass
@@ -119,13 +164,26 @@ def map_chunks(fn, trees, chunk: int, fill):
     return jax.tree.map(lambda y: y.reshape((n * c,) + y.shape[2:])[:r], out)
 
 
+def space_grid(data, threshold, cfg: RenderConfig, scale: float = 1.0):
+    """The empty-space grid of ``data`` (a volume's values, or a compact volume's codes
+    with ``scale`` the value of code 1) at ``threshold``, for ``cfg.space``."""
+    return SPACE_SKIPPING[cfg.space].grid(data, threshold, cfg, scale)
+
+
+def space_ranges(data, threshold, geom: R.RayGeometry, n_max: int, cfg: RenderConfig,
+                 grid=None, scale: float = 1.0):
+    """Per-ray [first, last) sample range, int32 [R] each: exact empty-space skipping
+    (``grid``: :func:`space_grid`, built here when None), or the chord."""
+    if not cfg.skip_empty:
+        return jnp.zeros_like(geom.n_valid), geom.n_valid
+    grid = space_grid(data, threshold, cfg, scale) if grid is None else grid
+    return SPACE_SKIPPING[cfg.space].ranges(grid, geom, n_max, cfg)
+
+
 def ranges_of(volume: Volume, threshold, geom: R.RayGeometry, n_max: int, cfg: RenderConfig,
               occ=None):
-    """Per-ray [first, last) sample range: exact empty-space skipping, or the chord."""
-    if cfg.skip_empty:
-        return R.ray_ranges(volume.data, threshold, geom, cfg.brick, cfg.step, n_max,
-                            probe=cfg.probe, occ=occ, scale=volume.code_scale)
-    return jnp.zeros_like(geom.n_valid), geom.n_valid
+    """:func:`space_ranges` of a volume's rays (``occ``: its cached grid, or None)."""
+    return space_ranges(volume.data, threshold, geom, n_max, cfg, occ, volume.code_scale)
 
 
 def sampler_of(volume: Volume):
@@ -142,15 +200,14 @@ SPACE_CACHE = 4  # occupancy grids kept per render function (volumes x threshold
 
 
 def _occupancy_cache(cfg: RenderConfig):
-    """``get(volume, threshold) -> bool grid or None``: :func:`pixorjax.dvr.occupancy` of a
-    volume at a threshold, memoised for the last ``SPACE_CACHE`` (volume, threshold)
+    """``get(volume, threshold) -> grid or None``: :func:`space_grid` of a volume at a
+    threshold, memoised for the last ``SPACE_CACHE`` (volume, threshold)
     pairs. The grid depends only on them (and the static brick and dilation), not on
     the camera, yet building it reads the whole volume (about 80 ms of a 256^3 frame
     here). Only immutable concrete inputs are cached (a jax.Array volume, held by weak
     reference so the cache keeps no volume alive); numpy volumes (mutable) and traced
     values get None, and the jitted function builds the grid itself."""
-    _, dilation = R.probe_spacing(cfg.brick, cfg.step, cfg.probe)
-    build = jax.jit(R.occupancy, static_argnames=("brick", "dilation", "scale"))
+    build = jax.jit(space_grid, static_argnames=("cfg", "scale"))
     entries: collections.OrderedDict = collections.OrderedDict()
 
     def get(volume: Volume, threshold):
@@ -163,8 +220,7 @@ def _occupancy_cache(cfg: RenderConfig):
         if hit is not None and hit[0]() is data:  # the same array, still alive
             entries.move_to_end(key)
             return hit[1]
-        grid = build(data, key[1], brick=cfg.brick, dilation=dilation,
-                     scale=volume.code_scale)
+        grid = build(data, key[1], cfg=cfg, scale=volume.code_scale)
         entries[key] = (weakref.ref(data), grid)
         while len(entries) > SPACE_CACHE:
             entries.popitem(last=False)
@@ -222,25 +278,34 @@ def _with_occupancy(jitted, cfg: RenderConfig, threshold_of):
 
 
 def _render_rays(volume: Volume, geom: R.RayGeometry, tf: TransferFunction, n_max: int,
-                 cfg: RenderConfig, occ=None):
-    """float32, premultiplied RGBA of every ray, [R, 4]."""
+                 cfg: RenderConfig, occ=None, group: int = 1):
+    """float32, premultiplied RGBA of every ray, [R, 4] (``group``: :func:`march_rays`)."""
     first, last = ranges_of(volume, tf.edges[0], geom, n_max, cfg, occ)
-    return march_rays(sampler_of(volume), geom, first, last, tf, n_max, cfg)
+    return march_rays(sampler_of(volume), geom, first, last, tf, n_max, cfg, group)
 
 
 def march_rays(sampler, geom: R.RayGeometry, first, last, tf: TransferFunction, n_max: int,
-               cfg: RenderConfig):
+               cfg: RenderConfig, group: int = 1):
     """float32, premultiplied RGBA of every ray marched over its samples [first, last)
     (int32 [R]; ``sampler`` maps index coordinates [..., 3] to values), [R, 4]: the rays
-    sorted by length into chunks of ``cfg.chunk``, each marched by :func:`dvr.march`."""
+    sorted by length into chunks of ``cfg.chunk``, each marched by :func:`dvr.march`.
+
+    ``group`` (static, dividing R): consecutive runs of that many rays (an image's tiles,
+    :func:`to_tiles`) are sorted as one, by their longest ray."""
+    r = geom.n_valid.shape[0]
+    if r % group:
+        raise ValueError(f"group must divide the {r} rays, got {group}")
     # Chunks of rays with similar lengths (in blocks) finish their loops together.
     n_blocks = -(-n_max // cfg.block)
-    pos = R.bucket_positions(-(-(last - first) // cfg.block), n_blocks + 1)
+    blocks = (-(-(last - first) // cfg.block)).reshape(-1, group).max(axis=1)
+    pos = R.bucket_positions(blocks, n_blocks + 1)  # of each group
 
     # One int32 scatter for the inverse permutation, then cheap gathers (XLA's CPU scatter
     # is slow; gathers are not).
     order = jnp.zeros_like(pos).at[pos].set(jnp.arange(pos.shape[0], dtype=pos.dtype),
                                             unique_indices=True)
+    within = jnp.arange(group, dtype=pos.dtype)
+    order = (order[:, None] * group + within).reshape(-1)
     per_ray = tuple(x[order] for x in (geom.start, geom.delta, geom.n_valid, first, last))
 
     def one(xs):
@@ -250,7 +315,40 @@ def march_rays(sampler, geom: R.RayGeometry, first, last, tf: TransferFunction, 
                        differentiable=cfg.differentiable, first=f, last=la, step=cfg.step)
 
     rgba = map_chunks(one, per_ray, cfg.chunk, (0.0, 0.0, 0, 0, 0))
-    return rgba[pos]
+    return rgba[(pos[:, None] * group + within).reshape(-1)]
+
+
+def to_tiles(x, height: int, width: int, tile: int, fill):
+    """Per-pixel rows (row-major, leading axis H * W) reordered into ``tile`` x ``tile``
+    tiles (row-major tiles, each row-major), the image padded with ``fill`` to whole
+    tiles: leading axis ceil(H / t) t * ceil(W / t) t. A reshape and a transpose."""
+    t = tile
+    hp, wp = -(-height // t) * t, -(-width // t) * t
+    x = x.reshape((height, width) + x.shape[1:])
+    x = jnp.pad(x, [(0, hp - height), (0, wp - width)] + [(0, 0)] * (x.ndim - 2),
+                constant_values=fill)
+    x = x.reshape((hp // t, t, wp // t, t) + x.shape[2:]).swapaxes(1, 2)
+    return x.reshape((hp * wp,) + x.shape[4:])
+
+
+def from_tiles(x, height: int, width: int, tile: int):
+    """The inverse of :func:`to_tiles`: [H, W, ...] (the padding dropped)."""
+    t = tile
+    hp, wp = -(-height // t) * t, -(-width // t) * t
+    x = x.reshape((hp // t, wp // t, t, t) + x.shape[1:]).swapaxes(1, 2)
+    return x.reshape((hp, wp) + x.shape[4:])[:height, :width]
+
+
+def _render_image(volume: Volume, camera: Camera, tf: TransferFunction, cfg: RenderConfig,
+                  occ=None):
+    """float32, premultiplied RGBA of a view, [H, W, 4]: its rays marched in tiles."""
+    _, geom, n_max = view_geometry(volume, camera, cfg)
+    h, w, t = camera.height, camera.width, cfg.tile
+    tiled = R.RayGeometry(start=to_tiles(geom.start, h, w, t, 0.0),
+                          delta=to_tiles(geom.delta, h, w, t, 0.0),
+                          n_valid=to_tiles(geom.n_valid, h, w, t, 0))  # padding: no samples
+    rgba = _render_rays(volume, tiled, tf, n_max, cfg, occ, group=t * t)
+    return from_tiles(rgba, h, w, t)
 
 
 # --------------------------------------------------------------------------- factories
@@ -260,9 +358,7 @@ def make_render_fn(cfg: RenderConfig = RenderConfig()):
     (the empty-space grid of a volume and TF threshold cached between calls)."""
 
     def fn(volume: Volume, camera: Camera, tf: TransferFunction, occ):
-        _, geom, n_max = view_geometry(volume, camera, cfg)
-        rgba = _render_rays(volume, geom, tf, n_max, cfg, occ)
-        return rgba.reshape(camera.height, camera.width, 4)
+        return _render_image(volume, camera, tf, cfg, occ)
 
     return _with_occupancy(jax.jit(fn), cfg, lambda tf: tf.edges[0])
 

@@ -10,6 +10,7 @@ import pytest
 
 import pixorjax as pj
 from pixorjax import dvr as R
+from pixorjax import space as S
 from pixorjax.renderer import RenderConfig, make_render_fn, make_sample_fn
 
 
@@ -50,10 +51,10 @@ def test_compact_and_float_volumes_render_alike(pair, az):
 def test_compact_grid_is_the_float_grid(pair):
     small, flt, _, tf = pair
     for t in (float(tf.edges[0]), 0.5, 0.9):
-        a = R.occupancy(small.data, t, 2, 2, small.code_scale)
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(R.occupancy(flt.data, t, 2, 2)))
-    assert np.asarray(R.occupancy(flt.data, 0.9, 2, 2)).any()  # a threshold that bites
-    assert not np.asarray(R.occupancy(flt.data, 0.9, 2, 2)).all()
+        a = S.occupancy(small.data, t, 2, 2, small.code_scale)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(S.occupancy(flt.data, t, 2, 2)))
+    assert np.asarray(S.occupancy(flt.data, 0.9, 2, 2)).any()  # a threshold that bites
+    assert not np.asarray(S.occupancy(flt.data, 0.9, 2, 2)).all()
 
 
 def test_a_plateau_at_a_group_edge_stays_in_its_group():

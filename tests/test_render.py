@@ -12,7 +12,8 @@ import pytest
 import pixorjax as pj
 from pixorjax import cluster
 from pixorjax import dvr as R
-from pixorjax.renderer import RenderConfig, make_render_fn
+from pixorjax import space as S
+from pixorjax.renderer import RenderConfig, make_render_fn, space_ranges
 from tests import reference as ref
 
 jax.config.update("jax_enable_x64", False)
@@ -675,7 +676,7 @@ def _brute_occupancy(data, threshold, brick, dilation):
 @pytest.mark.parametrize("brick,dilation", [(1, 1), (2, 1), (2, 2), (4, 1), (3, 0)])
 def test_occupancy_is_the_brute_force_grid(brick, dilation):
     data = _blobs()
-    got = np.asarray(R.occupancy(jnp.asarray(data), THRESHOLD, brick, dilation))
+    got = np.asarray(S.occupancy(jnp.asarray(data), THRESHOLD, brick, dilation))
     want = _brute_occupancy(data, THRESHOLD, brick, dilation)
     assert got.shape == want.shape
     np.testing.assert_array_equal(got, want)
@@ -688,15 +689,15 @@ def test_occupancy_of_codes_of_negative_values_and_by_default():
     empty brick is -inf, not 0), and with the default dilation of one brick."""
     data = _blobs()
     want = _brute_occupancy(data, THRESHOLD, 2, 1)
-    np.testing.assert_array_equal(np.asarray(R.occupancy(jnp.asarray(data), THRESHOLD, 2)),
+    np.testing.assert_array_equal(np.asarray(S.occupancy(jnp.asarray(data), THRESHOLD, 2)),
                                   want)
     np.testing.assert_array_equal(  # the same grid shifted down by 1
-        np.asarray(R.occupancy(jnp.asarray(data - 1), THRESHOLD - 1, 2, 1)),
+        np.asarray(S.occupancy(jnp.asarray(data - 1), THRESHOLD - 1, 2, 1)),
         _brute_occupancy(data - 1, THRESHOLD - 1, 2, 1))
     for dtype, top in ((np.uint8, 128), (np.uint16, 4096)):  # scale: a power of 2, exact
         codes = np.round(data * top).astype(dtype)
         for threshold in (THRESHOLD, 1 / top):
-            got = R.occupancy(jnp.asarray(codes), threshold, 2, 1, scale=1 / top)
+            got = S.occupancy(jnp.asarray(codes), threshold, 2, 1, scale=1 / top)
             want = _brute_occupancy(codes / top, threshold, 2, 1)
             np.testing.assert_array_equal(np.asarray(got), want)
             assert 0 < want.sum() < want.size
@@ -713,34 +714,113 @@ def _geometry(volume, cam, step):
 CAMERAS = [(35.0, 25.0), (-120.0, -40.0), (80.0, 10.0), (200.0, 60.0)]
 
 
+RANGE_CONFIGS = [RenderConfig(space="probe", brick=2, probe=2, step=1.0),
+                 RenderConfig(space="probe", brick=1, probe=1, step=0.5),
+                 RenderConfig(space="probe", brick=4, probe=1, step=1.0),
+                 RenderConfig(space="probe", brick=2, probe=3, step=0.7),
+                 RenderConfig(space="leap", brick=2, leap_cap=8, leap_iters=12, step=1.0),
+                 RenderConfig(space="leap", brick=1, leap_cap=3, leap_iters=4, step=0.5),
+                 RenderConfig(space="leap", brick=4, leap_cap=2, leap_iters=50, step=1.0),
+                 RenderConfig(space="leap", brick=2, leap_cap=16, leap_iters=2, step=0.7)]
+
+
+def _all_samples(volume, geom, n_max):
+    return np.asarray(R.collect_samples(functools.partial(R.trilinear, volume.data), geom,
+                                        n_max, first=jnp.zeros_like(geom.n_valid),
+                                        last=geom.n_valid))
+
+
 @pytest.mark.parametrize("az,el", CAMERAS)
-@pytest.mark.parametrize("brick,probe,step", [(2, 2, 1.0), (1, 1, 0.5), (4, 1, 1.0),
-                                              (2, 3, 0.7)])
-def test_every_sample_above_the_threshold_lies_in_its_range(volume, az, el, brick, probe,
-                                                            step):
+@pytest.mark.parametrize("cfg", RANGE_CONFIGS, ids=lambda c: f"{c.space}-b{c.brick}-s{c.step}")
+def test_every_sample_above_the_threshold_lies_in_its_range(volume, az, el, cfg):
     cam = pj.Camera.orbit(az, el, 2.6, size=(20, 20))
-    geom, n_max = _geometry(volume, cam, step)
-    first, last = R.ray_ranges(volume.data, THRESHOLD, geom, brick, step, n_max,
-                                 probe=probe)
-    every = R.collect_samples(functools.partial(R.trilinear, volume.data), geom, n_max,
-                                first=jnp.zeros_like(geom.n_valid), last=geom.n_valid)
-    values, first, last = np.asarray(every), np.asarray(first), np.asarray(last)
+    geom, n_max = _geometry(volume, cam, cfg.step)
+    first, last = space_ranges(volume.data, THRESHOLD, geom, n_max, cfg)
+    values, first, last = _all_samples(volume, geom, n_max), np.asarray(first), np.asarray(last)
     above = values >= THRESHOLD
     k = np.arange(values.shape[1])[None, :]
     outside = above & ((k < first[:, None]) | (k >= last[:, None]))
     assert not outside.any(), f"{outside.sum()} samples above the threshold skipped"
     assert above.any()
     assert (last - first).sum() < np.asarray(geom.n_valid).sum()  # and it skips some
+    assert (first <= last).all() and (last <= np.asarray(geom.n_valid)).all()
 
 
-@pytest.mark.parametrize("az,el", CAMERAS)
-def test_render_with_and_without_skipping_agree(volume, az, el):
+def _brute_distance(occ, cap):
+    """Chebyshev distance in bricks to the nearest occupied brick, capped: a loop."""
+    where = np.argwhere(occ)
+    out = np.full(occ.shape, cap, np.int64)
+    for i in np.ndindex(occ.shape):
+        if len(where):
+            out[i] = min(cap, np.abs(where - np.asarray(i)).max(axis=1).min())
+    return out
+
+
+@pytest.mark.parametrize("cap", [1, 2, 5, 255])
+def test_chebyshev_distance_is_the_brute_force_one(cap):
+    occ = _brute_occupancy(_blobs(), THRESHOLD, 2, 0)
+    got = np.asarray(S.chebyshev_distance(jnp.asarray(occ), cap))
+    assert got.dtype == np.uint8
+    np.testing.assert_array_equal(got, _brute_distance(occ, cap))
+    empty = np.asarray(S.chebyshev_distance(jnp.zeros((3, 4, 5), bool), 7))
+    assert (empty == 7).all()
+    with pytest.raises(ValueError, match="cap"):
+        S.chebyshev_distance(jnp.asarray(occ), 256)
+    grid = np.asarray(S.leap_grid(jnp.asarray(_blobs()), THRESHOLD, 2, cap))
+    np.testing.assert_array_equal(grid, _brute_distance(
+        _brute_occupancy(_blobs(), THRESHOLD, 2, 1), cap))
+
+
+def _first_occupied(volume, geom, n_max, brick, reverse=False):
+    """Per ray, the first (or last) sample whose brick is occupied (the grid dilated by
+    one brick), from float32 positions as the marcher computes them; n_valid (or -1)
+    where none."""
+    occ = _brute_occupancy(np.asarray(volume.data), THRESHOLD, brick, 1)
+    start, delta, nv = (np.asarray(x) for x in (geom.start, geom.delta, geom.n_valid))
+    out = []
+    for r in range(nv.size):
+        k = np.arange(nv[r], dtype=np.int32)
+        p = start[r] + k[:, None].astype(np.float32) * delta[r]
+        c = np.clip(np.floor(p / np.float32(brick)).astype(int), 0,
+                    np.asarray(occ.shape[::-1]) - 1)
+        hit = np.nonzero(occ[c[:, 2], c[:, 1], c[:, 0]])[0]
+        out.append((hit[-1] if reverse else hit[0]) if hit.size else (-1 if reverse else nv[r]))
+    return np.asarray(out)
+
+
+@pytest.mark.parametrize("az,el", CAMERAS[:2])
+def test_leaps_stop_at_the_first_occupied_brick_and_take_few_steps(volume, az, el):
+    """With leaps enough, each end of a range is the first (last) sample in an occupied
+    brick: a leap never stops early in an empty brick, nor passes an occupied one. With
+    few, a bound between the ray's end and that sample. And a ray through empty space
+    gets across in about chord / ((cap - 1) brick) leaps, not one per sample."""
     cam = pj.Camera.orbit(az, el, 2.6, size=(20, 20))
-    tf = pj.random_tf(jax.random.key(3), pj.default_palette(volume), alpha_max=0.9)
-    skip = np.asarray(make_render_fn(RenderConfig(brick=2, probe=2))(volume, cam, tf))
-    full = np.asarray(make_render_fn(RenderConfig(skip_empty=False))(volume, cam, tf))
-    assert full[..., 3].max() > 0.1  # the view shows a blob
-    np.testing.assert_allclose(skip, full, atol=1e-6)
+    geom, n_max = _geometry(volume, cam, 1.0)
+    grid = S.leap_grid(volume.data, THRESHOLD, 2, 8)
+    first, last = (np.asarray(x) for x in S.leap_ranges(grid, geom, 2, 1000))
+    want_first = _first_occupied(volume, geom, n_max, 2)
+    want_last = _first_occupied(volume, geom, n_max, 2, reverse=True) + 1
+    meets = want_first < want_last
+    assert meets.any() and (~meets & (np.asarray(geom.n_valid) > 0)).any()
+    np.testing.assert_array_equal(first[meets], want_first[meets])
+    np.testing.assert_array_equal(last[meets], want_last[meets])
+    assert (first[~meets] == 0).all() and (last[~meets] == 0).all()
+    f2, l2 = (np.asarray(x) for x in S.leap_ranges(grid, geom, 2, 2))
+    assert (f2[meets] <= first[meets]).all() and (l2[meets] >= last[meets]).all()
+    assert (f2[meets] < first[meets]).any()  # two leaps are not enough for every ray
+    space = pj.volume_from_array(np.zeros((40, 50, 60), np.float32), name="empty",
+                                 value_range=(0.0, 1.0))
+    geom, _ = _geometry(space, cam, 1.0)
+    empty = S.leap_grid(space.data, THRESHOLD, 2, 3)  # every brick at the cap
+    nv, m = np.asarray(geom.n_valid), np.abs(np.asarray(geom.delta)).max(axis=1)
+    per_leap = np.floor(((3 - 1) * 2 - S.LEAP_EPS) / m) + 1  # samples: (cap - 1) B - eps voxels
+    leaps = int(np.ceil(nv / per_leap).max())
+    assert leaps >= 8  # long chords: a leap too short or too long shows
+    f3, l3 = (np.asarray(x) for x in S.leap_ranges(empty, geom, 2, leaps))
+    assert (f3 == 0).all() and (l3 == 0).all()
+    for iters, short in ((leaps, False), (leaps - 1, True)):  # one end alone: one leap
+        end = np.asarray(S._leap(empty, 2, geom, jnp.zeros_like(geom.n_valid), 1, iters))
+        assert (end < nv).any() == short  # fewer leaves the longest chords short of the end
 
 
 def test_collect_samples_defaults_are_the_whole_chord(volume):
@@ -823,13 +903,15 @@ def test_range_and_grid_contracts(volume):
     equals the threshold holds a sample (values >= the first edge are samples)."""
     cam = pj.Camera.orbit(35.0, 25.0, 6.0, size=(20, 20))  # far: the corners miss
     geom, n_max = _geometry(volume, cam, 1.0)
-    first, last = (np.asarray(x) for x in R.ray_ranges(volume.data, THRESHOLD, geom, 2, 1.0,
-                                                       n_max, probe=2))
     miss = np.asarray(geom.n_valid) == 0
-    assert miss.any() and (first[miss] == 0).all() and (last[miss] == 0).all()
+    assert miss.any()
+    for cfg in (RenderConfig(space="probe"), RenderConfig(space="leap")):
+        first, last = (np.asarray(x) for x in space_ranges(volume.data, THRESHOLD, geom,
+                                                           n_max, cfg))
+        assert (first[miss] == 0).all() and (last[miss] == 0).all()
     data = np.zeros((8, 8, 8), np.float32)
     data[5, 2, 6] = 0.5
-    occ = np.asarray(R.occupancy(jnp.asarray(data), 0.5, 2, 1))
+    occ = np.asarray(S.occupancy(jnp.asarray(data), 0.5, 2, 1))
     assert occ[2, 1, 3] and not occ.all()
 
 

@@ -6,13 +6,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import pixorjax as pj
-from pixorjax import dvr as R
+from pixorjax import space as S
 from pixorjax.renderer import RenderConfig, make_render_fn, make_sample_fn
-from tests.test_render import _brute_occupancy
+from tests.test_render import _brute_distance, _brute_occupancy
 
-CFG = RenderConfig(brick=2, probe=2)
+CONFIGS = [RenderConfig(space="probe", brick=2, probe=2), RenderConfig(space="leap", leap_cap=5)]
 
 
 def _setup():
@@ -23,33 +24,40 @@ def _setup():
     return vol, flipped, pal, tf
 
 
-def _brute(vol, threshold):
-    _, dilation = R.probe_spacing(CFG.brick, CFG.step, CFG.probe)
-    return _brute_occupancy(np.asarray(vol.data), threshold, CFG.brick, dilation)
+def _brute(vol, threshold, cfg):
+    """The grid of ``cfg.space`` by brute force: the dilated occupancy (probes) or its
+    capped Chebyshev distance (leaps)."""
+    if cfg.space == "probe":
+        _, dilation = S.probe_spacing(cfg.brick, cfg.step, cfg.probe)
+        return _brute_occupancy(np.asarray(vol.data), threshold, cfg.brick, dilation)
+    occ = _brute_occupancy(np.asarray(vol.data), threshold, cfg.brick, 1)
+    return _brute_distance(occ, cfg.leap_cap)
 
 
-def test_the_cached_grid_is_that_volumes_at_that_threshold():
+@pytest.mark.parametrize("cfg", CONFIGS, ids=lambda c: c.space)
+def test_the_cached_grid_is_that_volumes_at_that_threshold(cfg):
     vol, flipped, pal, tf = _setup()
-    fn = make_render_fn(CFG)
+    fn = make_render_fn(cfg)
     grid = fn.occupancy(vol, tf)
-    np.testing.assert_array_equal(np.asarray(grid), _brute(vol, float(tf.edges[0])))
+    np.testing.assert_array_equal(np.asarray(grid), _brute(vol, float(tf.edges[0]), cfg))
     assert fn.occupancy(vol, pj.random_tf(jax.random.key(4), pal)) is grid  # cached
     q = float(np.quantile(np.asarray(vol.data), 0.99))  # (only the grid reads this TF)
     higher = tf.replace(edges=tf.edges.at[0].set(q))
     other = np.asarray(fn.occupancy(vol, higher))
-    np.testing.assert_array_equal(other, _brute(vol, float(higher.edges[0])))
-    assert other.sum() < np.asarray(grid).sum()  # a real change of threshold
+    np.testing.assert_array_equal(other, _brute(vol, float(higher.edges[0]), cfg))
+    assert not np.array_equal(other, np.asarray(grid))  # a real change of threshold
     flip = np.asarray(fn.occupancy(flipped, tf))
-    np.testing.assert_array_equal(flip, _brute(flipped, float(tf.edges[0])))
+    np.testing.assert_array_equal(flip, _brute(flipped, float(tf.edges[0]), cfg))
     assert not np.array_equal(flip, np.asarray(grid))  # another volume, another grid
     as_numpy = vol.replace(data=np.asarray(vol.data))  # mutable: never cached
     assert fn.occupancy(as_numpy, tf) is None
 
 
-def test_cached_renders_match_uncached_ones_in_any_order():
+@pytest.mark.parametrize("cfg", CONFIGS, ids=lambda c: c.space)
+def test_cached_renders_match_uncached_ones_in_any_order(cfg):
     vol, flipped, pal, tf = _setup()
     cam = pj.Camera.orbit(35.0, 25.0, 3.2, size=(20, 20))
-    fn = make_render_fn(CFG)
+    fn = make_render_fn(cfg)
     full = make_render_fn(RenderConfig(skip_empty=False))
     want = {id(v): np.asarray(full(v, cam, tf)) for v in (vol, flipped)}
     for v in (vol, flipped, vol, flipped):  # each call after the other volume's
@@ -57,7 +65,7 @@ def test_cached_renders_match_uncached_ones_in_any_order():
     traced = jax.jit(lambda v: fn(v, cam, tf))(vol)  # a tracer: the grid built inside
     np.testing.assert_allclose(np.asarray(traced), want[id(vol)], atol=1e-6)
     assert want[id(vol)][..., 3].max() > 0.1
-    samples = make_sample_fn(CFG)
+    samples = make_sample_fn(cfg)
     exact = make_sample_fn(RenderConfig(skip_empty=False))
     for v in (vol, flipped):
         got, ref = samples(v, cam, pal.edges).values, exact(v, cam, pal.edges).values
@@ -72,7 +80,7 @@ def test_a_reused_id_never_returns_another_volumes_grid(monkeypatch):
 
     vol, flipped, _, tf = _setup()
     monkeypatch.setattr(renderer, "id", lambda x: 0, raising=False)
-    fn = make_render_fn(CFG)
+    fn = make_render_fn(CONFIGS[1])
     for v in (vol, flipped, vol):
         np.testing.assert_array_equal(np.asarray(fn.occupancy(v, tf)),
-                                      _brute(v, float(tf.edges[0])))
+                                      _brute(v, float(tf.edges[0]), CONFIGS[1]))

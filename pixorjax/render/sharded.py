@@ -43,6 +43,7 @@ from pixorjax.renderer import (
     ranges_of,
     recomposite_rows,
     sampler_of,
+    space_ranges,
     view_geometry,
 )
 from pixorjax.tf import TransferFunction
@@ -293,8 +294,8 @@ def make_bricked_render_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = 
         k0, k1 = _slab_range(geom, lo, hi)
         if cfg.skip_empty:  # the slab's own grid, in its own index space
             shifted = geom.replace(start=start - jnp.stack([0.0, 0.0, z0]))
-            first, last = R.ray_ranges(block, tf.edges[0], shifted, cfg.brick, cfg.step,
-                                       n_max, probe=cfg.probe, scale=scale)
+            first, last = space_ranges(block, tf.edges[0], shifted, n_max, cfg,
+                                       scale=scale)
             k0, k1 = jnp.maximum(k0, first), jnp.minimum(k1, last)
         k1 = jnp.maximum(k1, k0)
         rgba = march_rays(sampler, geom, k0, k1, tf, n_max, cfg)
