@@ -1,7 +1,7 @@
 """Issue 19: our renderer against the CPU ray caster a Python user already has, on the
 same image. For each volume and size, in one run, round-robin: our exact DVR, our DVR with
-early ray termination at 1e-2, our cluster re-render (Algorithm 1 at 8.5%, the Viewer's
-settings, `probe` features), and VTK's vtkFixedPointVolumeRayCastMapper with the same TF
+early ray termination at 1e-2, the exact DVR before Chebyshev leaps and tiles, our
+cluster re-render (Algorithm 1 at 8.5%, the Viewer's settings, `probe` features), and VTK's vtkFixedPointVolumeRayCastMapper with the same TF
 (tabulated at 4096 values), camera and sample distance (pixorjax.apps.vtk_peer). The
 PSNR between our exact image and VTK's is the check that both render the same thing.
 Writes results/bench_vtk.json (a list `runs`, one entry per volume and size).
@@ -33,7 +33,7 @@ import cluster_eval as ce  # noqa: E402
 import pixorjax as pj  # noqa: E402
 from pixorjax.apps import vtk_peer  # noqa: E402
 from pixorjax.bench import machine_info, peak_rss_mb, reset_peak_rss, time_round_robin  # noqa: E402,E501
-from pixorjax.renderer import cached_fn  # noqa: E402
+from pixorjax.renderer import cached_fn, view_geometry  # noqa: E402
 
 VOLUMES = "vispy_mri_head_256x256x256_uint8.raw,volpack_brainsmall_128x128x84_uint8.raw"
 CAMERA = {"azimuth": 30.0, "elevation": 20.0, "distance": 4.0, "fov": 35.0}  # the issue's
@@ -51,7 +51,6 @@ def peak_of(fn, *args) -> float:
 def run(name: str, size: int, args, log) -> dict:
     reset_peak_rss()
     vol = pj.load_volume(ce._spec(name))
-    flt = vol.replace(data=vol.values, lut=None, code_scale=1.0)
     pal = pj.default_palette(vol)
     tf = pj.random_tf(jax.random.key(0), pal, alpha_max=0.3)
     cam = pj.Camera.orbit(size=(size, size), **CAMERA)
@@ -63,28 +62,28 @@ def run(name: str, size: int, args, log) -> dict:
     peer = vtk_peer.VTKRayCaster(vol, (size, size), threads=args.vtk_threads)
     peer.set_tf(tf)
     peer.set_camera(cam)
-    # exact_rebuild: the exact DVR building its empty-space grid in every call (as before
-    # the grid was cached per volume and threshold); exact_float32: the same volume as
-    # float32 values instead of its integer codes (as before compact volumes)
+    # exact_before: the exact DVR as it was before Chebyshev leaps and tiles (fixed-stride
+    # probes of the occupancy grid, every ray sorted on its own, chunks of 8192 rays)
+    before = cached_fn(pj.make_render_fn, pj.RenderConfig(space="probe", tile=1, chunk=8192))
     calls = {"exact": (exact, (vol, cam, tf)), "ert": (ert, (vol, cam, tf)),
              "cluster": (viewer.render, (tf,)), "vtk": (peer.render, ()),
-             "exact_rebuild": (exact.jitted, (vol, cam, tf, None)),
-             "exact_float32": (exact, (flt, cam, tf))}
+             "exact_before": (before, (vol, cam, tf))}
     rounds = [time_round_robin(calls, repeats=args.repeats) for _ in range(args.rounds)]
     peaks = {"run": peak_rss_mb()}  # so far: loading, setups, VTK's copy, compiles, timing
     peaks.update({k: peak_of(fn, *a) for k, (fn, a) in calls.items()})
     ours = np.asarray(exact(vol, cam, tf))
+    in_chord = view_geometry(vol, cam, pj.RenderConfig())[1].n_valid.sum()
     peer.render()
     theirs = peer.image()
     out = {"volume": vol.name, "size": size, "rays_cast_cluster": viewer.current.num_clusters,
            "volume_dtype": str(vol.data.dtype), "volume_mb": vol.data.nbytes / 2**20,
-           "float32_mb": flt.data.nbytes / 2**20,
-           "psnr_compact_vs_float32": pj.psnr(np.asarray(exact(vol, cam, tf)),
-                                              np.asarray(exact(flt, cam, tf))),
+           "in_chord_samples": int(in_chord),
            **{f"{k}_s": float(np.median([r[k] for r in rounds])) for k in calls},
            "rounds": rounds,
            "psnr_vs_vtk": pj.psnr(ours[..., :3], theirs),
            "psnr_ert_vs_exact": pj.psnr(ours, np.asarray(ert(vol, cam, tf))),
+           "msamples_per_s_in_chord": float(in_chord) / float(np.median(
+               [r["exact"] for r in rounds])) / 1e6,
            "mean_alpha": float(ours[..., 3].mean()), "peak_rss_mb": peaks["run"],
            "peak_rss_mb_by_method": peaks}
     log(f"  {Path(vol.name).name} {size}: exact {out['exact_s']:.3f} s, ERT {out['ert_s']:.3f}"
@@ -99,10 +98,9 @@ def _cell(d: dict, key: str, fmt: str) -> str:
 
 def report(path: Path) -> str:
     rep = json.loads(Path(path).read_text())
-    lines = ["| volume | size | exact DVR (s) | float32 volume (s) | grid rebuilt per call (s) |"
-             " with ERT 1e-2 (s) |"
+    lines = ["| volume | size | exact DVR (s) | exact DVR before leaps (s) | with ERT 1e-2 (s) |"
              " cluster re-render (s) | VTK (s) | exact / VTK | ERT / VTK | VTK / cluster |"
-             " PSNR ours vs VTK (dB) | peak RSS: run, exact, VTK (MiB) |",
+             " in-chord Msamples/s | PSNR ours vs VTK (dB) | peak RSS: run, exact, VTK (MiB) |",
              "|---" * 13 + "|"]
     for r in rep["runs"]:
         if "error" in r:
@@ -110,11 +108,11 @@ def report(path: Path) -> str:
             continue
         peak = r.get("peak_rss_mb_by_method", {})
         lines.append(f"| {Path(r['volume']).name} | {r['size']} | {r['exact_s']:.3f} | "
-                     f"{_cell(r, 'exact_float32_s', '.3f')} | "
-                     f"{_cell(r, 'exact_rebuild_s', '.3f')} | "
+                     f"{_cell(r, 'exact_before_s', '.3f')} | "
                      f"{r['ert_s']:.3f} | {r['cluster_s']:.4f} | {r['vtk_s']:.3f} | "
                      f"{r['exact_s'] / r['vtk_s']:.2f} | {r['ert_s'] / r['vtk_s']:.2f} | "
-                     f"{r['vtk_s'] / r['cluster_s']:.1f} | {r['psnr_vs_vtk']:.1f} | "
+                     f"{r['vtk_s'] / r['cluster_s']:.1f} | "
+                     f"{_cell(r, 'msamples_per_s_in_chord', '.0f')} | {r['psnr_vs_vtk']:.1f} | "
                      + ", ".join(_cell(peak, k, ".0f") for k in ("run", "exact", "vtk")) + " |")
     return "\n".join(lines)
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import jax
 import numpy as np
 
 from pixorjax import classifiers, cluster
@@ -155,8 +156,10 @@ class ClusteredView:
     def bucketed(self) -> ClusteredView:
         """The same view, re-rendered from arrays padded to buckets
         (:func:`pixorjax.cluster.pad_view`): views of similar sizes then share one
-        compilation of the re-render, so a camera move costs no compile."""
-        return dataclasses.replace(self, render_view=cluster.pad_view(self.view))
+        compilation of the re-render, so a camera move costs no compile. Padded on the
+        host, then put on the device once: a view of numpy arrays would be copied in at
+        every re-render (19 of 70 ms at 512x512 on the CPU, measured)."""
+        return dataclasses.replace(self, render_view=jax.device_put(cluster.pad_view(self.view)))
 
     @property
     def index(self) -> np.ndarray:

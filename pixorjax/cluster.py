@@ -615,10 +615,17 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
         return ray_alpha(view.counts, tf, view.max_samples, alpha_bins=view.alpha_bins,
                          mode=cfg.alpha_mode, step=cfg.render.step)
 
-    def render(view: ClusterView, tf: TransferFunction):
-        rgba = jnp.concatenate([rgb(view, tf), alpha(view, tf)[:, None]], axis=-1)
+    def place(view: ClusterView, rgb, alpha):
+        rgba = jnp.concatenate([rgb, alpha[:, None]], axis=-1)
         # mode="drop": the rows of pad_view write no pixel
         return jnp.zeros((view.num_rays, 4), jnp.float32).at[view.index].set(rgba,
                                                                               mode="drop")
 
-    return jax.jit(render), jax.jit(rgb), jax.jit(alpha)
+    rgb, alpha, place = jax.jit(rgb), jax.jit(alpha), jax.jit(place)
+
+    def render(view: ClusterView, tf: TransferFunction):
+        # three programs, not one: XLA's CPU backend fuses the two halves into one
+        # program about 1.5x slower than the two apart (48 against 31 ms at 512x512)
+        return place(view, rgb(view, tf), alpha(view, tf))
+
+    return render, rgb, alpha
