@@ -2,7 +2,8 @@
 
 mutmut (the test extra; its settings are ``[tool.mutmut]`` in pyproject.toml) copies
 ``pixorjax/`` to ``mutants/``, makes every small change it knows to the functions of
-``pixorjax/dvr.py``, ``cluster.py``, ``baselines.py`` and ``compress.py`` (an operator
+``pixorjax/dvr.py``, ``cluster.py``, ``baselines.py``, ``compress.py`` and ``space.py`` (the
+empty-space code that was in ``dvr.py`` until issue 19's leaps; an operator
 swapped, a number moved by one, an argument dropped, ...) and runs the tests that reach
 the changed function against each. A *survivor* is a change no test notices.
 
@@ -58,7 +59,7 @@ from pixorjax.bench import machine_info
 ROOT = Path(__file__).resolve().parent
 REPO = ROOT.parent
 RESULTS = ROOT / "results"
-MODULES = ("dvr", "cluster", "baselines", "compress")
+MODULES = ("dvr", "cluster", "baselines", "compress", "space")
 MUTMUT = Path(sys.executable).with_name("mutmut")
 TRIAGE = ROOT / "mutation_triage.json"
 SAMPLE = RESULTS / "mutation_sample.json"  # seed 0's; another seed's: mutation_sample_seedS
@@ -70,7 +71,9 @@ RECHECK_TESTS = {"dvr": ("tests/test_render.py", "tests/test_compact.py",
                  "cluster": ("tests/test_cluster.py", "tests/test_kmeans.py",
                              "tests/test_viewer.py"),
                  "baselines": ("tests/test_baselines.py", "tests/test_scoring.py"),
-                 "compress": ("tests/test_compress.py",)}
+                 "compress": ("tests/test_compress.py",),
+                 "space": ("tests/test_render.py", "tests/test_space_cache.py",
+                           "tests/test_compact.py")}
 
 
 def _named(stem: str, seed: int, ext: str) -> Path:
