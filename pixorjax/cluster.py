@@ -539,10 +539,11 @@ def _pad_rows(x, rows: int, value=0):
                   constant_values=value)
 
 
-def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 256,
+def pad_view(view: ClusterView, *, rays_step: int | None = None, clusters_step: int = 256,
              samples_step: int = 64) -> ClusterView:
     """The same view with its arrays padded to buckets (foreground rays to a multiple of
-    ``rays_step``, clusters of ``clusters_step``, samples per ray of ``samples_step``), so
+    ``rays_step``, or by default to :func:`~pixorjax.buckets.geometric` sizes, at most 25%
+    more rows; clusters of ``clusters_step``, samples per ray of ``samples_step``), so
     that the jitted re-render of views of similar sizes compiles once (what a camera move
     costs before its first frame). The image is unchanged: padded rays write no pixel
     (their index lies past the view), padded representatives are empty and referenced
@@ -555,7 +556,7 @@ def pad_view(view: ClusterView, *, rays_step: int = 8192, clusters_step: int = 2
     reps = ForegroundSamples(values=vals, length=_pad_rows(reps.length, kp),
                              index=np.arange(kp, dtype=np.int32), num_rays=kp)
     f = int(view.labels.shape[0])
-    fp = bucket(f, rays_step)
+    fp = geometric(f) if rays_step is None else bucket(f, rays_step)
     interp = view.interp
     if interp is not None:
         interp = Interpolation(
