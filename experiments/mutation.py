@@ -7,8 +7,9 @@ empty-space code that was in ``dvr.py`` until issue 19's leaps; an operator
 swapped, a number moved by one, an argument dropped, ...) and runs the tests that reach
 the changed function against each. A *survivor* is a change no test notices.
 
-  run     ``mutmut run`` module by module (``--modules``, in that order; results are
-          kept by mutmut between runs, so a run that is stopped goes on where it was),
+  run     ``mutmut run`` module by module (``--modules``, in that order) on the mutants
+          without a verdict (mutmut keeps its verdicts, so a run that is stopped goes
+          on where it was),
           the summary rewritten after each module. ``--sample N``: only N mutants of
           each module drawn at random (``--seed``), the same N for the same seed
   report  the summary of what mutmut has checked so far, as markdown; ``--diffs``
@@ -228,6 +229,18 @@ def draw_sample(mod: str, n: int, seed: int) -> list[str]:
     return keys
 
 
+def unchecked(mod: str) -> list[str]:
+    """The mutants of pixorjax/MOD.py that mutmut has no verdict for yet (all of them, as
+    a pattern, before its first run). mutmut re-runs every mutant it is given by name,
+    checked or not, so a full run that was stopped must name only these to go on where
+    it stopped (a pattern such as ``pixorjax.dvr.*`` would start it over)."""
+    meta = REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
+    if not meta.is_file():
+        return [f"pixorjax.{mod}.*"]
+    codes = json.loads(meta.read_text())["exit_code_by_key"]
+    return sorted(k for k, v in codes.items() if v is None)
+
+
 def cmd_run(args) -> None:
     if not args.sample and SAMPLE.is_file():
         SAMPLE.unlink()  # a full run (named as seed 0): the summary counts every mutant
@@ -235,7 +248,10 @@ def cmd_run(args) -> None:
         t0 = time.perf_counter()
         print(f"== mutmut on pixorjax/{mod}.py", flush=True)
         names = (draw_sample(mod, args.sample, args.seed) if args.sample
-                 else [f"pixorjax.{mod}.*"])
+                 else unchecked(mod))
+        if not names:
+            print(f"== {mod}: every mutant checked already", flush=True)
+            continue
         rc = _mutmut(names, args.children)
         path = write_summary(MODULES, args.seed)
         print(f"== {mod}: exit {rc} after {time.perf_counter() - t0:.0f} s; {path}", flush=True)
