@@ -321,22 +321,31 @@ def _retest(against: Path, mod: str, text: str, tests) -> str:
     return {0: "survived", 1: "killed"}.get(rc, f"error {rc}")
 
 
+# functions that moved to another module (or name) since a run's snapshot: a survivor of
+# the old place is rechecked in the new one (issue 19 moved the empty space to space.py)
+MOVED = {("dvr", "occupancy"): ("space", "occupancy"), ("dvr", "_probe"): ("space", "_probe"),
+         ("dvr", "probe_spacing"): ("space", "probe_spacing"),
+         ("dvr", "ray_ranges"): ("space", "probe_ranges")}
+
+
 def cmd_recheck(args) -> None:
     against = Path(args.against).resolve()
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=against, capture_output=True,
                             text=True).stdout.strip() or "unknown"
     done = json.loads(RECHECK.read_text()) if RECHECK.is_file() else {}
     for mod, res in summary(args.modules, args.seed)["modules"].items():
-        tests = args.tests or RECHECK_TESTS[mod]
-        source = (against / "pixorjax" / f"{mod}.py").read_text()
         for s in res["survivors"]:
             if s.get("verdict") == "equivalent" or done.get(s["key"], {}).get(
                     "against") == commit:
                 continue
             t0 = time.perf_counter()
-            text = mutated(source, s["function"], s["key"])
-            result = "code changed" if text is None else _retest(against, mod, text, tests)
-            done[s["key"]] = {"result": result, "against": commit, "tests": list(tests)}
+            where, function = MOVED.get((mod, s["function"]), (mod, s["function"]))
+            tests = args.tests or RECHECK_TESTS[where]
+            path = against / "pixorjax" / f"{where}.py"
+            text = mutated(path.read_text(), function, s["key"]) if path.is_file() else None
+            result = "code changed" if text is None else _retest(against, where, text, tests)
+            done[s["key"]] = {"result": result, "against": commit, "tests": list(tests),
+                              "module": where, "function": function}
             safe_io.write_text(RECHECK, json.dumps(done, indent=1))
             print(f"  {s['key']}: {result} ({time.perf_counter() - t0:.0f} s)", flush=True)
     print(f"{RECHECK}; now 'report' counts the killed ones as killed")
