@@ -942,3 +942,30 @@ def test_march_defaults_and_fast_pow_shapes(volume):
     # an exponent of lower rank than the base broadcasts to the base's shape
     np.testing.assert_array_equal(np.asarray(R.fast_pow(jnp.array([0.5, 0.2]), 0, 4)),
                                   [1.0, 1.0])
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("side", ["low", "high"])
+def test_probes_and_leaps_read_the_edge_brick_just_outside_the_grid(axis, side):
+    """A sample position that rounds to just outside the grid (a ray entering on a face)
+    reads the edge brick, as the sampler clamps it: one occupied brick at that face and
+    a ray along ``axis`` starting 1e-4 voxels outside it must find it at sample 0 (an
+    unclamped index would read a brick of another row)."""
+    g = (3, 4, 5)  # bricks (z, y, x) of 2 voxels
+    top = [2 * n for n in g[::-1]]  # voxels per axis (x, y, z)
+    cell = [1, 1, 1]  # (x, y, z) of the ray's brick off its axis
+    start = [2.5, 2.5, 2.5]
+    cell[axis] = 0 if side == "low" else g[::-1][axis] - 1
+    start[axis] = -1e-4 if side == "low" else top[axis] + 1e-4
+    delta = [0.0, 0.0, 0.0]
+    delta[axis] = 1.0 if side == "low" else -1.0
+    occ = np.zeros(g, bool)
+    occ[cell[2], cell[1], cell[0]] = True
+    geom = R.RayGeometry(start=jnp.asarray([start], jnp.float32),
+                         delta=jnp.asarray([delta], jnp.float32),
+                         n_valid=jnp.asarray([6], jnp.int32))
+    first, last = (np.asarray(x) for x in S._probe(jnp.asarray(occ), 2, geom,
+                                                    jnp.zeros(1, jnp.int32), 1, 6))
+    assert first[0] == 0 and last[0] <= 2
+    dist = S.chebyshev_distance(jnp.asarray(occ), 4)
+    assert int(S._leap(dist, 2, geom, jnp.zeros(1, jnp.int32), 1, 10)[0]) == 0
