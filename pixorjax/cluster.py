@@ -539,11 +539,15 @@ def _pad_rows(x, rows: int, value=0):
                   constant_values=value)
 
 
+RAYS_STEP = 8192  # pad_view's bucket for many rays
+
+
 def pad_view(view: ClusterView, *, rays_step: int | None = None, clusters_step: int = 256,
              samples_step: int = 64) -> ClusterView:
     """The same view with its arrays padded to buckets (foreground rays to a multiple of
-    ``rays_step``, or by default to :func:`~pixorjax.buckets.geometric` sizes, at most 25%
-    more rows; clusters of ``clusters_step``, samples per ray of ``samples_step``), so
+    ``rays_step``, or by default the smaller of a :func:`~pixorjax.buckets.geometric` size
+    and a multiple of ``RAYS_STEP``: at most 25% more rows, and fewer for large views;
+    clusters of ``clusters_step``, samples per ray of ``samples_step``), so
     that the jitted re-render of views of similar sizes compiles once (what a camera move
     costs before its first frame). The image is unchanged: padded rays write no pixel
     (their index lies past the view), padded representatives are empty and referenced
@@ -556,7 +560,8 @@ def pad_view(view: ClusterView, *, rays_step: int | None = None, clusters_step: 
     reps = ForegroundSamples(values=vals, length=_pad_rows(reps.length, kp),
                              index=np.arange(kp, dtype=np.int32), num_rays=kp)
     f = int(view.labels.shape[0])
-    fp = geometric(f) if rays_step is None else bucket(f, rays_step)
+    fp = (min(geometric(f), bucket(f, RAYS_STEP)) if rays_step is None
+          else bucket(f, rays_step))
     interp = view.interp
     if interp is not None:
         interp = Interpolation(
