@@ -1,9 +1,10 @@
 """Issue 19: our renderer against the CPU ray caster a Python user already has, on the
 same image. For each volume and size, in one run, round-robin: our exact DVR, our DVR with
 early ray termination at 1e-2, the exact DVR before Chebyshev leaps and tiles, our
-cluster re-render (Algorithm 1 at 8.5%, the Viewer's settings, `probe` features), and VTK's vtkFixedPointVolumeRayCastMapper with the same TF
-(tabulated at 4096 values), camera and sample distance (pixorjax.apps.vtk_peer). The
-PSNR between our exact image and VTK's is the check that both render the same thing.
+cluster re-render (Algorithm 1 at 8.5%, the Viewer's settings, `probe` features), and
+VTK's vtkFixedPointVolumeRayCastMapper with the same TF (tabulated at 4096 values),
+camera and sample distance (pixorjax.apps.vtk_peer). The PSNR between our exact image
+and VTK's is the check that both render the same thing.
 Writes results/bench_vtk.json (a list `runs`, one entry per volume and size).
 
   pip install -e '.[bench]'     # VTK
