@@ -85,15 +85,18 @@ def chebyshev_distance(occ, cap: int):
     """uint8, Chebyshev distance in bricks from each brick to the nearest occupied one
     (0 on occupied bricks), capped at ``cap`` (static, 1..255; also where none is
     occupied), [gz, gy, gx]: every brick closer than d to a brick of distance d is empty.
-    ``cap - 1`` one-brick dilations."""
+    ``cap - 1`` one-brick dilations, in a loop that holds two grids at a time (unrolled,
+    XLA kept every step's grids: 1.9 GiB more for a 512^3 grid of bricks)."""
     if not 1 <= cap <= 255:
         raise ValueError(f"cap must be in 1..255 bricks, got {cap}")
-    dist = jnp.where(occ, 0, cap).astype(jnp.uint8)
-    cur = occ
-    for k in range(1, cap):
+
+    def step(k, state):
+        dist, cur = state
         cur = _dilate(cur, 1)
-        dist = jnp.where(cur & (dist == cap), jnp.uint8(k), dist)
-    return dist
+        return jnp.where(cur & (dist == cap), k.astype(jnp.uint8), dist), cur
+
+    dist = jnp.where(occ, 0, cap).astype(jnp.uint8)
+    return jax.lax.fori_loop(1, cap, step, (dist, occ))[0]
 
 
 # --------------------------------------------------------------------------- leaping

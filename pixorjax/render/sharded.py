@@ -49,14 +49,6 @@ from pixorjax.renderer import (
 from pixorjax.tf import TransferFunction
 from pixorjax.volume import Volume
 
-# The default settings of the two sharded renders: they build their empty-space grid in
-# every call (no cache across calls yet), and the probes' grid is cheaper to build than
-# the leaps' Chebyshev distances (a 256^3 frame at 256x256 on one device: 217 against
-# 351 ms; the renderer's cached leaps are faster once built). The image is the same
-# either way; the sampling pass keeps the renderer's defaults, so that its values (PAD
-# in skipped space) equal make_sample_fn's.
-UNCACHED = RenderConfig(space="probe")
-
 
 def _interleave(x, d: int):
     """Rows [R', ...] (R' a multiple of d) reordered so that the i-th of d equal blocks
@@ -73,7 +65,7 @@ def make_sharded_render_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = 
     volume replicated: ``fn(volume, camera, tf) -> float32 premultiplied RGBA
     [H, W, 4]``, jitted, the image on every device. The empty-space grid is built on
     every device in every call (no cache across calls here)."""
-    cfg = UNCACHED if cfg is None else cfg
+    cfg = RenderConfig() if cfg is None else cfg
     mesh = device_mesh() if mesh is None else mesh
     d = _axis_size(mesh)
 
@@ -272,7 +264,7 @@ def make_bricked_render_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = 
     image on every device. Each sample is taken by exactly one device (the one whose
     slab holds its z index), so the result is the one-device image up to rounding.
     The slab boundary costs one slice of halo per device (``ppermute``)."""
-    cfg = UNCACHED if cfg is None else cfg
+    cfg = RenderConfig() if cfg is None else cfg
     if cfg.early_stop > 0:
         raise ValueError("early_stop must be 0 for the bricked render (each slab would "
                          "stop on its own transmittance, not the ray's)")
