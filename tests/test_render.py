@@ -969,3 +969,12 @@ def test_probes_and_leaps_read_the_edge_brick_just_outside_the_grid(axis, side):
     assert first[0] == 0 and last[0] <= 2
     dist = S.chebyshev_distance(jnp.asarray(occ), 4)
     assert int(S._leap(dist, 2, geom, jnp.zeros(1, jnp.int32), 1, 10)[0]) == 0
+
+
+def test_the_distance_grid_is_built_in_a_few_grids_of_memory():
+    """The Chebyshev distances of a 1024^3 volume's 512^3 bricks must not cost a grid per
+    dilation step: XLA's temporary buffers stay within 6 bytes per brick (an unrolled
+    loop of the 7 steps took about 21, 1.9 GiB more at 512^3)."""
+    occ = jax.ShapeDtypeStruct((64, 64, 64), jnp.bool_)
+    mem = jax.jit(S.chebyshev_distance, static_argnums=1).lower(occ, 8).compile()
+    assert mem.memory_analysis().temp_size_in_bytes <= 6 * 64 ** 3
