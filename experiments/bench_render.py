@@ -1,7 +1,7 @@
 """Benchmark of the exact renderer, Eq. 2 recolouring, the exact recomposite and Eq. 4.
 
-Prints one JSON object. Every time is measured in this one run, side by side; compare
-ratios, not lone absolute times.
+Prints one JSON object and writes it to results/bench_render.json. Every time is measured
+in this one run, side by side; compare ratios, not lone absolute times.
 
     python experiments/bench_render.py [--size 512] [--repeats 5] [--volumes ../shared/volumes]
 """
@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import pixorjax as pj
-from pixorjax import dvr
+from pixorjax import dvr, safe_io
 from pixorjax.bench import machine_info, peak_rss_mb, time_call
 from pixorjax.renderer import RenderConfig, space_ranges
 
@@ -187,6 +187,8 @@ def main(argv=None):
     out["machine"] = machine_info()
     json.dump(out, sys.stdout, indent=1)
     print()
+    safe_io.write_text(Path(__file__).resolve().parent / "results" / "bench_render.json",
+                       json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":
