@@ -196,13 +196,13 @@ def sampler_of(volume: Volume):
     return lambda idx: R.trilinear(volume.data, idx) * scale
 
 
-SPACE_CACHE = 4  # occupancy grids kept per render function (volumes x thresholds)
+SPACE_CACHE = 4  # empty-space grids kept per render function (volumes x thresholds)
 
 
 def _occupancy_cache(cfg: RenderConfig):
     """``get(volume, threshold) -> grid or None``: :func:`space_grid` of a volume at a
     threshold, memoised for the last ``SPACE_CACHE`` (volume, threshold)
-    pairs. The grid depends only on them (and the static brick and dilation), not on
+    pairs. The grid depends only on them (and the static settings of ``cfg``), not on
     the camera, yet building it reads the whole volume (about 80 ms of a 256^3 frame
     here). Only immutable concrete inputs are cached (a jax.Array volume, held by weak
     reference so the cache keeps no volume alive); numpy volumes (mutable) and traced

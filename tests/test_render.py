@@ -823,6 +823,20 @@ def test_leaps_stop_at_the_first_occupied_brick_and_take_few_steps(volume, az, e
         assert (end < nv).any() == short  # fewer leaves the longest chords short of the end
 
 
+@pytest.mark.parametrize("az,el", CAMERAS)
+def test_render_with_and_without_skipping_agree(volume, az, el):
+    """Exact skipping: probes, leaps, tiles that pad the image (3 on 20 pixels), single
+    rays in small chunks: each image equals the render without skipping."""
+    cam = pj.Camera.orbit(az, el, 2.6, size=(20, 20))
+    tf = pj.random_tf(jax.random.key(3), pj.default_palette(volume), alpha_max=0.9)
+    full = np.asarray(make_render_fn(RenderConfig(skip_empty=False, tile=1))(volume, cam, tf))
+    assert full[..., 3].max() > 0.1  # the view shows a blob
+    for cfg in (RenderConfig(space="probe", brick=2, probe=2), RenderConfig(),
+                RenderConfig(tile=3), RenderConfig(space="leap", tile=1, chunk=64)):
+        skip = np.asarray(make_render_fn(cfg)(volume, cam, tf))
+        np.testing.assert_allclose(skip, full, atol=1e-6)
+
+
 def test_collect_samples_defaults_are_the_whole_chord(volume):
     cam = pj.Camera.orbit(35.0, 25.0, 2.6, size=(8, 8))
     geom, n_max = _geometry(volume, cam, 1.0)

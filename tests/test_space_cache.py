@@ -45,7 +45,11 @@ def test_the_cached_grid_is_that_volumes_at_that_threshold(cfg):
     higher = tf.replace(edges=tf.edges.at[0].set(q))
     other = np.asarray(fn.occupancy(vol, higher))
     np.testing.assert_array_equal(other, _brute(vol, float(higher.edges[0]), cfg))
-    assert not np.array_equal(other, np.asarray(grid))  # a real change of threshold
+    def occupied(g):  # the probes' bools, or the bricks at distance 0 of the leaps'
+        g = np.asarray(g)
+        return g if g.dtype == bool else g == 0
+
+    assert occupied(other).sum() < occupied(grid).sum()  # a real change of threshold
     flip = np.asarray(fn.occupancy(flipped, tf))
     np.testing.assert_array_equal(flip, _brute(flipped, float(tf.edges[0]), cfg))
     assert not np.array_equal(flip, np.asarray(grid))  # another volume, another grid
