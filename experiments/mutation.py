@@ -19,6 +19,10 @@ the changed function against each. A *survivor* is a change no test notices.
           tree's tests of the module (``RECHECK_TESTS``, or ``--tests``):
           results/mutation_recheck.json, written after each; ``report`` then counts a
           survivor those tests kill as killed
+  save    copy mutmut's verdicts (``mutants/pixorjax/*.py.meta``) into
+          results/mutation_state/ (``run`` does it after each call of mutmut and
+          restores them on a machine without ``mutants/``): commit them to carry a
+          full run over sessions
 
   .venv/bin/python experiments/mutation.py run [--modules dvr,cluster] [--children 1]
   .venv/bin/python experiments/mutation.py run --sample 100 [--seed 0]
@@ -67,6 +71,7 @@ SAMPLE = RESULTS / "mutation_sample.json"  # seed 0's; another seed's: mutation_
 
 
 RECHECK = RESULTS / "mutation_recheck.json"
+STATE = RESULTS / "mutation_state"  # mutmut's verdicts per module, kept between machines
 RECHECK_TESTS = {"dvr": ("tests/test_render.py", "tests/test_compact.py",
                          "tests/test_space_cache.py"),
                  "cluster": ("tests/test_cluster.py", "tests/test_kmeans.py",
@@ -234,11 +239,39 @@ def unchecked(mod: str) -> list[str]:
     a pattern, before its first run). mutmut re-runs every mutant it is given by name,
     checked or not, so a full run that was stopped must name only these to go on where
     it stopped (a pattern such as ``pixorjax.dvr.*`` would start it over)."""
-    meta = REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
+    meta = _meta(mod)
     if not meta.is_file():
         return [f"pixorjax.{mod}.*"]
     codes = json.loads(meta.read_text())["exit_code_by_key"]
     return sorted(k for k, v in codes.items() if v is None)
+
+
+def _meta(mod: str) -> Path:
+    return REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
+
+
+def save_state(mod: str) -> bool:
+    """Copy mutmut's verdicts of MOD (``mutants/pixorjax/MOD.py.meta``) into the repo
+    (``results/mutation_state/``), so that a full run spread over sessions, and over
+    machines whose ``mutants/`` is gone, goes on where it stopped. False when there is
+    nothing to save."""
+    if not _meta(mod).is_file():
+        return False
+    safe_io.write_text(STATE / f"{mod}.py.meta", _meta(mod).read_text())
+    return True
+
+
+def restore_state(mod: str) -> bool:
+    """Put the saved verdicts of MOD back where mutmut reads them when ``mutants/`` has
+    none. mutmut keeps a saved verdict only for functions whose code hash is unchanged
+    (it remakes the mutants of a changed function without a verdict), so a state saved
+    from older code is safe to restore. True when one was restored."""
+    saved = STATE / f"{mod}.py.meta"
+    if _meta(mod).is_file() or not saved.is_file():
+        return False
+    _meta(mod).parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(saved, _meta(mod))
+    return True
 
 
 def cmd_run(args) -> None:
@@ -247,14 +280,33 @@ def cmd_run(args) -> None:
     for mod in args.modules:
         t0 = time.perf_counter()
         print(f"== mutmut on pixorjax/{mod}.py", flush=True)
-        names = (draw_sample(mod, args.sample, args.seed) if args.sample
-                 else unchecked(mod))
-        if not names:
+        restored = not args.sample and restore_state(mod)
+        if restored:
+            print(f"   verdicts restored from {STATE / (mod + '.py.meta')}", flush=True)
+        names, rc = None, 0
+        # a full run names the unchecked mutants of the meta it has; once mutmut has
+        # remade the mutants of changed functions (the first call; after a restore with
+        # nothing unchecked, a call on one mutant), a second call names those too
+        for attempt in range(1 if args.sample else 3):
+            now = draw_sample(mod, args.sample, args.seed) if args.sample else unchecked(mod)
+            if restored and attempt == 0 and not now:
+                now = sorted(json.loads(_meta(mod).read_text())["exit_code_by_key"])[:1]
+            if not now or now == names:
+                break
+            names = now
+            rc = _mutmut(names, args.children)
+            if not args.sample:
+                save_state(mod)
+        if names is None:
             print(f"== {mod}: every mutant checked already", flush=True)
             continue
-        rc = _mutmut(names, args.children)
         path = write_summary(MODULES, args.seed)
         print(f"== {mod}: exit {rc} after {time.perf_counter() - t0:.0f} s; {path}", flush=True)
+
+
+def cmd_save(args) -> None:
+    for mod in args.modules:
+        print(f"{mod}: {'saved' if save_state(mod) else 'no verdicts to save'}")
 
 
 def markdown(summ: dict) -> str:
@@ -353,7 +405,7 @@ def cmd_recheck(args) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("part", choices=("run", "report", "recheck"))
+    ap.add_argument("part", choices=("run", "report", "recheck", "save"))
     ap.add_argument("--against", default=str(REPO),
                     help="recheck: the checkout whose pixorjax/ and tests/ re-test the "
                          "survivors (default this one)")
@@ -378,7 +430,8 @@ def main(argv=None) -> None:
     args.tests = tuple(t for t in args.tests.split(",") if t)
     if args.part == "recheck" and not (Path(args.against) / "pixorjax").is_dir():
         ap.error(f"--against: no pixorjax/ in {args.against}")
-    {"run": cmd_run, "report": cmd_report, "recheck": cmd_recheck}[args.part](args)
+    {"run": cmd_run, "report": cmd_report, "recheck": cmd_recheck,
+     "save": cmd_save}[args.part](args)
 
 
 if __name__ == "__main__":

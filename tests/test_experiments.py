@@ -202,3 +202,25 @@ def test_superres_eval_targets_count_each_volume(tmp_path):
     assert "x2: SR(b) within 0.5 dB of SR(a): 1 of 2 volumes" in md
     assert "x2: total latency (b) below the full-res DVR: 1 of 2 volumes" in md
     assert "x2: training <= 20 minutes: 2 of 2 volumes" in md
+
+
+def test_mutation_state_is_saved_and_restored_only_where_mutmut_has_none(tmp_path,
+                                                                          monkeypatch):
+    # a full mutmut run spans sessions and machines: its verdicts go into the repo
+    # and come back only where mutants/ has none (never over newer verdicts)
+    import mutation
+
+    monkeypatch.setattr(mutation, "REPO", tmp_path)
+    monkeypatch.setattr(mutation, "STATE", tmp_path / "state")
+    assert not mutation.save_state("dvr") and not mutation.restore_state("dvr")
+    meta = tmp_path / "mutants" / "pixorjax" / "dvr.py.meta"
+    meta.parent.mkdir(parents=True)
+    meta.write_text('{"exit_code_by_key": {"a": 1, "b": null}}')
+    assert mutation.save_state("dvr")
+    assert not mutation.restore_state("dvr")  # mutants/ has its own: kept
+    meta.write_text('{"exit_code_by_key": {"a": 1, "b": 0}}')
+    assert mutation.unchecked("dvr") == []
+    meta.unlink()
+    assert mutation.unchecked("dvr") == ["pixorjax.dvr.*"]
+    assert mutation.restore_state("dvr")
+    assert mutation.unchecked("dvr") == ["b"]  # the saved state, not the later edit
