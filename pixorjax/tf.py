@@ -484,10 +484,17 @@ def bin_mean_alpha(tf: TransferFunction, bins: int, points: int = 16):
     return jnp.mean(_opacity(v, jnp.broadcast_to(g, v.shape), tf), axis=-1)
 
 
+RAMP_MAX_CONTROL = 16  # K up to which _opacity sums ramps (experiments/classify_sweep.py)
+
+
 def _opacity(values, ids, tf: TransferFunction):
-    """The opacity of ``values`` taken as samples of the groups ``ids`` (1..m)."""
+    """The opacity of ``values`` taken as samples of the groups ``ids`` (1..m): ``a + (b -
+    a) * c(pos)`` with ``c`` the group's control points linearly interpolated at ``pos`` =
+    the value's place in its group, in [0, K - 1]."""
     m, k = tf.colors.shape[-2], tf.control.shape[-1]
     g = jnp.clip(ids - 1, 0, m - 1)
+    if k <= RAMP_MAX_CONTROL:
+        return _opacity_ramps(values, g, tf)
     lo, hi = tf.edges[g], tf.edges[g + 1]
     pos = jnp.clip((values - lo) / (hi - lo), 0.0, 1.0) * (k - 1)
     j = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, k - 2)
@@ -495,6 +502,27 @@ def _opacity(values, ids, tf: TransferFunction):
     c0, c1 = flat[g * k + j], flat[g * k + j + 1]
     a, b = tf.alpha_range[g, 0], tf.alpha_range[g, 1]
     return a + (b - a) * (c0 + (c1 - c0) * (pos - j))
+
+
+def _opacity_ramps(values, g, tf: TransferFunction):
+    """:func:`_opacity` as a sum of K - 1 clipped ramps, ``c(pos) = c_0 + sum_i (c_(i+1) -
+    c_i) clip(pos - i, 0, 1)``, over one gather of a [m, K + 2] per-group row (offset,
+    scale, base, K - 1 slopes) per value. The same function as the segment lookup (to
+    float rounding), about 3x faster on XLA CPU: a gather at an index computed from
+    the value's position (the segment) costs far more than one at its group's index.
+    Slower than the lookup for many control points (the sweep's crossover)."""
+    k = tf.control.shape[-1]
+    lo, hi = tf.edges[:-1], tf.edges[1:]
+    a, b = tf.alpha_range[:, 0:1], tf.alpha_range[:, 1:2]
+    c = tf.control
+    rows = jnp.concatenate([lo[:, None], ((k - 1) / (hi - lo))[:, None],
+                            a + (b - a) * c[:, :1], (b - a) * (c[:, 1:] - c[:, :-1])], axis=-1)
+    row = rows[g]  # [..., K + 2]
+    pos = (values - row[..., 0]) * row[..., 1]
+    alpha = row[..., 2]
+    for i in range(k - 1):
+        alpha = alpha + row[..., 3 + i] * jnp.clip(pos - i, 0.0, 1.0)
+    return alpha
 
 
 # --------------------------------------------------------------------------- JSON I/O
@@ -584,4 +612,3 @@ def load_paraview_colors(path, palette: Palette) -> Palette:
     x = x0 + t * (x1 - x0) if x1 > x0 else np.full_like(t, x0)
     rgb = np.stack([np.interp(x, pts[:, 0], pts[:, c]) for c in (1, 2, 3)], -1)
     return Palette(edges=palette.edges, colors=jnp.asarray(np.clip(rgb, 0, 1), jnp.float32))
-

@@ -91,11 +91,13 @@ def scene_metadata(volume, palette, step: float, align: str = "first", refine: i
     """What a checkpoint must match: groups, samples per ray, step, partition, volume and
     the pattern alignment (:class:`pixorjax.data.PatternConfig`); ``palette`` is the
     model's (a refinement by ``refine`` of the scene's colour groups when refine > 1)."""
-    digest = hashlib.sha256(np.asarray(volume.values).tobytes()).hexdigest()[:16]
+    values = np.asarray(volume.values)
+    digest = hashlib.sha256(values.tobytes()).hexdigest()[:16]
     extra = {"refine": int(refine)} if refine != 1 else {}
     return {**extra,
         "volume": volume.name,
         "volume_sha256_16": digest,
+        "volume_sketch": volume_sketch(values),
         "shape_xyz": list(volume.shape_xyz),
         "groups": palette.num_groups,
         "samples": volume.max_samples(step),
@@ -104,6 +106,27 @@ def scene_metadata(volume, palette, step: float, align: str = "first", refine: i
         "align": align,
         "reference_step": REFERENCE_STEP,  # the TFs' opacities are per this step
     }
+
+
+SKETCH_BLOCKS = 4  # per axis: the sketch is the mean of each of 4^3 blocks
+SKETCH_ATOL = 1e-6  # block means of the same scene built on two CPUs (see _check_scene)
+
+
+def volume_sketch(values, blocks: int = SKETCH_BLOCKS) -> list[float]:
+    """float, the mean value of each of ``blocks``^3 blocks of ``values`` [Z, Y, X] (the
+    blocks of ``np.array_split``), in float64, z-major, rounded to 1e-9: a fingerprint
+    that float rounding cannot move (a procedural scene built on another CPU, whose
+    numpy vector maths rounds differently, changes voxels by a few ulps and its
+    digest completely) but any other volume does."""
+    v = np.asarray(values)
+    sizes = []
+    for axis, n in enumerate(np.shape(values)):
+        b = min(blocks, n)  # (an axis shorter than the blocks: one voxel each)
+        size = np.full(b, n // b) + (np.arange(b) < n % b)  # np.array_split's
+        v = np.add.reduceat(v, np.cumsum(size) - size, axis=axis, dtype=np.float64)
+        sizes.append(size)
+    means = v / np.multiply.outer(np.multiply.outer(sizes[0], sizes[1]), sizes[2])
+    return [round(float(x), 9) for x in means.reshape(-1)]
 
 
 def _split(model):
@@ -473,10 +496,24 @@ def _check_scene(path, conf: dict, metadata: dict | None) -> None:
         return
     saved = {**SCENE_DEFAULTS, **conf["scene"]}  # fields older checkpoints lack
     diff = {k: (saved.get(k), v) for k, v in metadata.items()
-            if k != "volume" and saved.get(k) != v}
+            if k not in ("volume", "volume_sketch") and saved.get(k) != v}
+    if "volume_sha256_16" in diff and _same_sketch(saved.get("volume_sketch"),
+                                                   metadata.get("volume_sketch")):
+        del diff["volume_sha256_16"]  # the same volume to float rounding (another CPU)
     if diff:
         lines = ", ".join(f"{k}: checkpoint {a!r} vs scene {b!r}" for k, (a, b) in diff.items())
         raise ValueError(f"{path}: checkpoint does not match the scene ({lines})")
+
+
+def _same_sketch(a, b) -> bool:
+    """Whether two :func:`volume_sketch` lists (None for a checkpoint older than
+    sketches) agree to ``SKETCH_ATOL``."""
+    if not isinstance(a, list) or not isinstance(b, list) or len(a) != len(b):
+        return False
+    try:
+        return bool(np.all(np.abs(np.asarray(a, float) - np.asarray(b, float)) <= SKETCH_ATOL))
+    except (TypeError, ValueError):
+        return False
 
 
 def load_checkpoint(path, metadata: dict | None = None):

@@ -289,7 +289,9 @@ def test_slab_by_slab_equals_whole(name, monkeypatch):
     whole, peak_whole = traced()
     monkeypatch.setattr(scenes, "SLAB_VOXELS", 3 * whole.shape[1] * whole.shape[2])
     slabs, peak_slabs = traced()
-    np.testing.assert_allclose(slabs, whole, rtol=0, atol=2e-7)
+    # a few float32 ulps (4 on an AMD EPYC, whose numpy rounds its vector maths
+    # differently): a halo a row short moves values by 1e-3 or more
+    np.testing.assert_allclose(slabs, whole, rtol=0, atol=1e-6)
     # the temporaries follow the slab, not the grid (numpy allocations; the device
     # copy is XLA's)
     assert peak_slabs < 0.5 * peak_whole, (peak_slabs, peak_whole)

@@ -62,6 +62,40 @@ def test_checkpoint_round_trip_and_refusal(setup, trained):
         train.load_checkpoint(out.parent / "missing", meta)
 
 
+def test_the_same_scene_rounded_elsewhere_still_fits_and_another_volume_does_not(setup,
+                                                                                  trained):
+    # a procedural scene built on another CPU differs by a few ulps (numpy's vector
+    # maths rounds differently), so its digest differs: the block-mean sketch decides
+    vol, pal, _, _, meta = setup
+    _, _, out = trained
+    v = np.asarray(vol.values)
+    ulps = np.where(np.arange(v.size).reshape(v.shape) % 7 == 0,
+                    np.nextafter(np.nextafter(v, 2), 2), v)  # 1 voxel in 7, 2 ulps up
+    moved = train.scene_metadata(vol.replace(data=ulps), pal, 1.0)
+    assert moved["volume_sha256_16"] != meta["volume_sha256_16"]
+    train.load_checkpoint(out, moved)
+    edited = v.copy()
+    edited[:4, :4, :4] += 0.01  # one small edit in one block: another volume
+    other = train.scene_metadata(vol.replace(data=edited), pal, 1.0)
+    with pytest.raises(ValueError, match="volume_sha256_16"):
+        train.load_checkpoint(out, other)
+    conf = json.loads((out / "config.json").read_text())
+    assert "volume_sketch" in conf["scene"]
+    old = train._same_sketch(None, moved["volume_sketch"])  # a checkpoint without one
+    assert not old and not train._same_sketch(moved["volume_sketch"][:-1],
+                                              moved["volume_sketch"])
+
+
+def test_volume_sketch_is_the_mean_of_each_array_split_block():
+    rng = np.random.default_rng(0)
+    for shape in ((10, 7, 13), (3, 5, 4)):
+        v = rng.random(shape).astype(np.float32)
+        parts = [np.array_split(np.arange(n), min(4, n)) for n in shape]
+        ref = [v[np.ix_(a, b, c)].astype(np.float64).mean()
+               for a in parts[0] for b in parts[1] for c in parts[2]]
+        np.testing.assert_allclose(train.volume_sketch(v), ref, rtol=0, atol=1e-9)
+
+
 def test_same_seed_same_weights(setup, trained):
     _, _, pool, mcfg, meta = setup
     model, _, _ = trained
