@@ -1,6 +1,8 @@
 """Issue 19: our renderer against the CPU ray caster a Python user already has, on the
 same image. For each volume and size, in one run, round-robin: our exact DVR, our DVR with
-early ray termination at 1e-2, the exact DVR before Chebyshev leaps and tiles, our
+early ray termination at 1e-2, the exact DVR before Chebyshev leaps and tiles, the exact
+DVR and the cluster re-render classifying by the TF's segment lookup (before the ramps
+of ``pixorjax.tf._opacity_ramps``: ``exact_lookup``, ``cluster_lookup``), our
 cluster re-render (Algorithm 1 at 8.5%, the Viewer's settings, `probe` features), and
 VTK's vtkFixedPointVolumeRayCastMapper with the same TF (tabulated at 4096 values),
 camera and sample distance (pixorjax.apps.vtk_peer). The PSNR between our exact image
@@ -18,6 +20,7 @@ orchestrates.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -32,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
+from pixorjax import bench, cluster  # noqa: E402
 from pixorjax.apps import vtk_peer  # noqa: E402
 from pixorjax.bench import machine_info, peak_rss_mb, reset_peak_rss, time_round_robin  # noqa: E402,E501
 from pixorjax.renderer import cached_fn, view_geometry  # noqa: E402
@@ -66,9 +70,19 @@ def run(name: str, size: int, args, log) -> dict:
     # exact_before: the exact DVR as it was before Chebyshev leaps and tiles (fixed-stride
     # probes of the occupancy grid, every ray sorted on its own, chunks of 8192 rays)
     before = cached_fn(pj.make_render_fn, pj.RenderConfig(space="probe", tile=1, chunk=8192))
+    # *_lookup: the same, classifying by the segment lookup of the TF (before the ramps)
+    with bench.opacity_form("lookup"):
+        exact_lookup = pj.make_render_fn(pj.RenderConfig())
+        exact_lookup(vol, cam, tf)
+        render_lookup = cluster.make_cluster_render_fns(
+            cluster.ClusterRenderConfig(render=viewer.current.render_config))[0]
+        lookup_view = dataclasses.replace(viewer.current, _render=render_lookup)
+        lookup_view.image(tf)
     calls = {"exact": (exact, (vol, cam, tf)), "ert": (ert, (vol, cam, tf)),
              "cluster": (viewer.render, (tf,)), "vtk": (peer.render, ()),
-             "exact_before": (before, (vol, cam, tf))}
+             "exact_before": (before, (vol, cam, tf)),
+             "exact_lookup": (exact_lookup, (vol, cam, tf)),
+             "cluster_lookup": (lookup_view.image, (tf,))}
     rounds = [time_round_robin(calls, repeats=args.repeats) for _ in range(args.rounds)]
     peaks = {"run": peak_rss_mb()}  # so far: loading, setups, VTK's copy, compiles, timing
     peaks.update({k: peak_of(fn, *a) for k, (fn, a) in calls.items()})
@@ -99,10 +113,11 @@ def _cell(d: dict, key: str, fmt: str) -> str:
 
 def report(path: Path) -> str:
     rep = json.loads(Path(path).read_text())
-    lines = ["| volume | size | exact DVR (s) | exact DVR before leaps (s) | with ERT 1e-2 (s) |"
-             " cluster re-render (s) | VTK (s) | exact / VTK | ERT / VTK | VTK / cluster |"
+    lines = ["| volume | size | exact DVR (s) | exact DVR before leaps (s) | exact DVR, segment"
+             " lookup (s) | with ERT 1e-2 (s) | cluster re-render (s) | cluster, segment lookup"
+             " (s) | VTK (s) | exact / VTK | ERT / VTK | VTK / cluster |"
              " in-chord Msamples/s | PSNR ours vs VTK (dB) | peak RSS: run, exact, VTK (MiB) |",
-             "|---" * 13 + "|"]
+             "|---" * 15 + "|"]
     for r in rep["runs"]:
         if "error" in r:
             lines.append(f"| {r['volume']} | {r['size']} | {r['error']} |")
@@ -110,7 +125,9 @@ def report(path: Path) -> str:
         peak = r.get("peak_rss_mb_by_method", {})
         lines.append(f"| {Path(r['volume']).name} | {r['size']} | {r['exact_s']:.3f} | "
                      f"{_cell(r, 'exact_before_s', '.3f')} | "
-                     f"{r['ert_s']:.3f} | {r['cluster_s']:.4f} | {r['vtk_s']:.3f} | "
+                     f"{_cell(r, 'exact_lookup_s', '.3f')} | "
+                     f"{r['ert_s']:.3f} | {r['cluster_s']:.4f} | "
+                     f"{_cell(r, 'cluster_lookup_s', '.4f')} | {r['vtk_s']:.3f} | "
                      f"{r['exact_s'] / r['vtk_s']:.2f} | {r['ert_s'] / r['vtk_s']:.2f} | "
                      f"{r['vtk_s'] / r['cluster_s']:.1f} | "
                      f"{_cell(r, 'msamples_per_s_in_chord', '.0f')} | {r['psnr_vs_vtk']:.1f} | "

@@ -32,22 +32,18 @@ import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
 from pixorjax import tf as tfmod  # noqa: E402
-from pixorjax.bench import machine_info, time_round_robin  # noqa: E402
+from pixorjax.bench import OPACITY_FORMS as FORMS  # noqa: E402
+from pixorjax.bench import machine_info, opacity_form, time_round_robin  # noqa: E402
 from pixorjax.renderer import foreground  # noqa: E402
 
 OUT = ROOT / "results" / "classify_sweep.json"
-FORMS = {"lookup": 0, "ramps": 10**9}  # RAMP_MAX_CONTROL while a function is traced
 
 
 def traced_as(form: str, fn, *args):
-    """``fn`` (jitted) called once with RAMP_MAX_CONTROL set for ``form``, so that its
-    compiled program keeps that form; the image."""
-    keep = tfmod.RAMP_MAX_CONTROL
-    tfmod.RAMP_MAX_CONTROL = FORMS[form]
-    try:
+    """``fn`` (jitted) called once under :func:`pixorjax.bench.opacity_form`, so that its
+    compiled program keeps that form; its output as numpy."""
+    with opacity_form(form):
         return np.asarray(fn(*args))
-    finally:
-        tfmod.RAMP_MAX_CONTROL = keep
 
 
 def run(name: str, args) -> dict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import resource
@@ -9,6 +10,8 @@ import statistics
 import time
 
 import jax
+
+from pixorjax import tf as _tf
 
 
 def machine_info() -> dict:
@@ -100,3 +103,22 @@ def time_call(fn, *args, repeats: int = 5, warmup: int = 1) -> dict:
         timed(fn, *args)
     times = [timed(fn, *args)[1] for _ in range(repeats)]
     return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
+
+
+OPACITY_FORMS = {"lookup": 0, "ramps": 1 << 30}  # RAMP_MAX_CONTROL for each form
+
+
+@contextlib.contextmanager
+def opacity_form(form: str):
+    """While tracing inside this block, every classification uses ``form`` ("lookup":
+    the control points of the value's segment; "ramps": the sum of clipped ramps;
+    :func:`pixorjax.tf._opacity`), whatever K: for benchmarks that time both. A jitted
+    function keeps the form it was first traced with, so call it once inside."""
+    if form not in OPACITY_FORMS:
+        raise ValueError(f"form must be one of {sorted(OPACITY_FORMS)}, got {form!r}")
+    keep = _tf.RAMP_MAX_CONTROL
+    _tf.RAMP_MAX_CONTROL = OPACITY_FORMS[form]
+    try:
+        yield
+    finally:
+        _tf.RAMP_MAX_CONTROL = keep

@@ -45,3 +45,47 @@ def test_peak_rss_resets_to_the_current_memory():
     if not reset_peak_rss():
         pytest.skip("no peak reset on this system")
     assert peak_rss_mb() < high - 32  # the freed 64 MiB no longer counts
+
+
+@pytest.mark.parametrize("form", ["lookup", "ramps"])
+def test_opacity_form_switches_the_classification_while_tracing(form):
+    # both forms are the same function: each against the numpy reference, at a K that
+    # would take the other form by default, and the default is back afterwards
+    import jax
+    import jax.numpy as jnp
+
+    from pixorjax import bench
+    from pixorjax import tf as tfm
+    from tests.reference import classify as ref_classify
+
+    keep = tfm.RAMP_MAX_CONTROL
+    k = 4 if form == "lookup" else keep + 8
+    edges = jnp.asarray([0.1, 0.4, 0.7, 1.0], jnp.float32)
+    tf = tfm.random_tf(jax.random.key(1), tfm.Palette(edges=edges,
+                                                      colors=jnp.ones((3, 3), jnp.float32)),
+                       control_points=k)
+    values = np.random.default_rng(0).uniform(0.0, 1.0, 4096).astype(np.float32)
+    seen = []
+    real = tfm._opacity_ramps
+
+    def spy(*a):
+        seen.append(1)
+        return real(*a)
+
+    tfm._opacity_ramps = spy
+    try:
+        with bench.opacity_form(form):
+            assert tfm.RAMP_MAX_CONTROL == bench.OPACITY_FORMS[form]
+            ids, alpha = jax.jit(tfm.classify)(values, tf)
+    finally:
+        tfm._opacity_ramps = real
+    assert tfm.RAMP_MAX_CONTROL == keep
+    assert bool(seen) == (form == "ramps")
+    ref_ids, ref_alpha = ref_classify(values, np.asarray(tf.edges), np.asarray(tf.alpha_range),
+                                      np.asarray(tf.control))
+    np.testing.assert_array_equal(np.asarray(ids), ref_ids)
+    np.testing.assert_allclose(np.asarray(alpha), ref_alpha, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="form"):
+        with bench.opacity_form("table"):
+            pass
+

@@ -138,7 +138,8 @@ def sample_values(tf: TransferFunction, rng: np.random.Generator, n: int = 300) 
 
 # --------------------------------------------------------------------------- classify
 
-MK = [(m, k) for m in (1, 3, 9) for k in (2, 4, 7)]
+# K <= RAMP_MAX_CONTROL sums ramps, above it looks its segment up: both forms here
+MK = [(m, k) for m in (1, 3, 9) for k in (2, 4, 7)] + [(3, 16), (3, 17), (9, 32)]
 CLASSIFY_CASES = [(m, k, True) for m, k in MK] + [(3, 4, False)]
 
 
