@@ -246,6 +246,9 @@ def unchecked(mod: str) -> list[str]:
     return sorted(k for k, v in codes.items() if v is None)
 
 
+STATS = REPO / "mutants" / "mutmut-stats.json"
+
+
 def _meta(mod: str) -> Path:
     return REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
 
@@ -258,6 +261,8 @@ def save_state(mod: str) -> bool:
     if not _meta(mod).is_file():
         return False
     safe_io.write_text(STATE / f"{mod}.py.meta", _meta(mod).read_text())
+    if STATS.is_file():  # which tests reach which function (an hour to collect here)
+        safe_io.write_text(STATE / STATS.name, STATS.read_text())
     return True
 
 
@@ -271,6 +276,8 @@ def restore_state(mod: str) -> bool:
         return False
     _meta(mod).parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(saved, _meta(mod))
+    if not STATS.is_file() and (STATE / STATS.name).is_file():
+        shutil.copyfile(STATE / STATS.name, STATS)  # mutmut re-collects what changed
     return True
 
 

@@ -212,15 +212,20 @@ def test_mutation_state_is_saved_and_restored_only_where_mutmut_has_none(tmp_pat
 
     monkeypatch.setattr(mutation, "REPO", tmp_path)
     monkeypatch.setattr(mutation, "STATE", tmp_path / "state")
+    monkeypatch.setattr(mutation, "STATS", tmp_path / "mutants" / "mutmut-stats.json")
     assert not mutation.save_state("dvr") and not mutation.restore_state("dvr")
     meta = tmp_path / "mutants" / "pixorjax" / "dvr.py.meta"
     meta.parent.mkdir(parents=True)
     meta.write_text('{"exit_code_by_key": {"a": 1, "b": null}}')
+    (tmp_path / "mutants" / "mutmut-stats.json").write_text('{"tests": 1}')
     assert mutation.save_state("dvr")
+    assert (tmp_path / "state" / "mutmut-stats.json").read_text() == '{"tests": 1}'
     assert not mutation.restore_state("dvr")  # mutants/ has its own: kept
     meta.write_text('{"exit_code_by_key": {"a": 1, "b": 0}}')
     assert mutation.unchecked("dvr") == []
     meta.unlink()
+    (tmp_path / "mutants" / "mutmut-stats.json").unlink()
     assert mutation.unchecked("dvr") == ["pixorjax.dvr.*"]
     assert mutation.restore_state("dvr")
     assert mutation.unchecked("dvr") == ["b"]  # the saved state, not the later edit
+    assert (tmp_path / "mutants" / "mutmut-stats.json").read_text() == '{"tests": 1}'
