@@ -429,7 +429,10 @@ def interpolate_rgb(interp: Interpolation, rep_rgb):
     :class:`Interpolation`), clipped to [0, 1], [F, 3]."""
     rgb = jnp.einsum("fq,fqc->fc", interp.weights, rep_rgb[interp.neighbours])
     if interp.solve is not None:
-        rgb = rgb + interp.delta @ (interp.solve @ rep_rgb)
+        coef = interp.solve @ rep_rgb  # [D + 1, 3]
+        # a product and a sum, not ``delta @ coef``: XLA's CPU dot with 3 output columns
+        # took 1.6x as long (the same sums; throwaway timing at 512x512, issue 19)
+        rgb = rgb + jnp.sum(interp.delta[:, :, None] * coef[None], axis=1)
     return jnp.clip(rgb, 0.0, 1.0)
 
 
