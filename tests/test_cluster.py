@@ -265,6 +265,22 @@ def test_clustering_from_centers_brute_force():
         cluster.clustering_from_centers(f[:0], centers)
 
 
+def test_clustering_from_centers_in_float32_at_the_smallest_sizes():
+    # float64 input is taken as its float32 rounding (as the assignment is): members
+    # that tie in float32 keep the first, whichever is nearer in float64
+    f64 = np.array([[0.0, 1.0], [1.0 - 1e-9, 0.0]])
+    c64 = np.array([[0.5 + 1e-9, 0.5]])
+    for f, c in ((f64, [[0.5, 0.5]]), (f64.astype(np.float32), c64)):
+        got = cluster.clustering_from_centers(f, c)
+        assert np.asarray(got.representative).tolist() == [0]
+        assert np.asarray(got.centers).dtype == np.float32
+    one = cluster.clustering_from_centers([[1.0, 2.0]], [[0.0, 0.0]])  # F = 1, K = 1
+    assert np.asarray(one.labels).tolist() == [0] and one.num_clusters == 1
+    for bad in ([0.0, 0.0], np.zeros((0, 2)), np.zeros((1, 2, 1))):
+        with pytest.raises(ValueError, match="centers must have shape"):
+            cluster.clustering_from_centers([[1.0, 2.0]], bad)
+
+
 def test_minibatch_uses_the_budget_when_k_nears_the_distinct_points():
     rng = np.random.default_rng(5)
     f = np.repeat(rng.normal(size=(300, 4)), rng.integers(1, 20, 300), axis=0)
