@@ -43,11 +43,13 @@ def trilinear(data, idx):
     x0, y0, z0 = i0[..., 0], i0[..., 1], i0[..., 2]
     fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
     flat = data.reshape(-1)
-    base = (z0 * ny + y0) * nx + x0
+    # unsigned: JAX wraps no negative index, one select less per gather (the exact DVR
+    # 8 to 12% faster, a throwaway timing, issue 19); limits.MAX_VOXELS keeps it in range
+    base = ((z0 * ny + y0) * nx + x0).astype(jnp.uint32)
     sx, sy, sz = (1 if nx > 1 else 0), (nx if ny > 1 else 0), (nx * ny if nz > 1 else 0)
 
     def at(o):  # compact codes move 1 or 2 bytes, then become float32
-        return flat[base + o].astype(jnp.float32)
+        return flat[base + jnp.uint32(o)].astype(jnp.float32)
 
     def lerp(a, b, f):  # a + (b - a) f: exactly a where a == b (a plateau stays its value)
         return a + (b - a) * f
