@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import multiprocessing
 import sys
 from pathlib import Path
 
@@ -161,15 +162,24 @@ def main(argv=None) -> None:
     log = functools.partial(print, flush=True)
     out = {"machine": machine_info(), "camera": CAMERA, "early_stop": EARLY_STOP,
            "tf": "random_tf(key(0), default_palette, alpha_max=0.3)", "runs": []}
+    # each case in a fresh process: in one process the MRI head's re-render at 512x512
+    # took 82 ms after the 256x256 case against 33 to 40 ms on its own (runs 2 and 3)
+    spawn = multiprocessing.get_context("spawn")
     for name in (v for v in args.volumes.split(",") if v):
         for size in sizes:
             try:
-                out["runs"].append(run(name, size, args, log))
+                with spawn.Pool(1) as pool:
+                    out["runs"].append(pool.apply(_case, (name, size, args)))
             except Exception as err:  # recorded, not fatal
                 out["runs"].append({"volume": name, "size": size,
                                     "error": f"{type(err).__name__}: {err}"})
                 log(f"  {name} {size}: failed: {out['runs'][-1]['error']}")
             ce._write(path, out)
+
+
+def _case(name: str, size: int, args) -> dict:
+    ce.apply_root_options(args)  # (the child's module state)
+    return run(name, size, args, functools.partial(print, flush=True))
 
 
 if __name__ == "__main__":
