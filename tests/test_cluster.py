@@ -57,6 +57,7 @@ def test_cluster_rays_bad_input():
     with pytest.raises(ValueError, match="ratio"):
         cluster.num_clusters_for(10, 1.5)
     assert cluster.num_clusters_for(1000, 0.085) == 85
+    assert cluster.num_clusters_for(10, 1.0) == 10  # every ray its own cluster
 
 
 def _one_cluster_per_ray(fg):
