@@ -164,7 +164,8 @@ def test_pattern_encode_matches_the_ray_encode(view):
         enc(np.zeros((2, vol.max_samples(1.0) + 1), np.int8))
 
 
-@pytest.mark.parametrize("seed", [0, 3])
+# seed 2: a second k-means++ start would end elsewhere (mutation testing, issue 16)
+@pytest.mark.parametrize("seed", [0, 2, 3])
 def test_lloyd_with_progress_is_one_uninterrupted_run(seed, monkeypatch):
     from sklearn.cluster import KMeans
 
