@@ -508,9 +508,9 @@ def _opacity_ramps(values, g, tf: TransferFunction):
     """:func:`_opacity` as a sum of K - 1 clipped ramps, ``c(pos) = c_0 + sum_i (c_(i+1) -
     c_i) clip(pos - i, 0, 1)``, over one gather of a [m, K + 2] per-group row (offset,
     scale, base, K - 1 slopes) per value. The same function as the segment lookup (to
-    float rounding), about 3x faster on XLA CPU: a gather at an index computed from
-    the value's position (the segment) costs far more than one at its group's index.
-    Slower than the lookup for many control points (the sweep's crossover)."""
+    float rounding), 1.2 to 2.7x faster on XLA CPU up to K = 16 and slower from 24
+    (experiments/classify_sweep.py): a gather at an index computed from the value's
+    position (the segment) costs far more than one at its group's index."""
     k = tf.control.shape[-1]
     lo, hi = tf.edges[:-1], tf.edges[1:]
     a, b = tf.alpha_range[:, 0:1], tf.alpha_range[:, 1:2]
