@@ -159,7 +159,8 @@ def test_pattern_encode_matches_the_ray_encode(view):
     np.testing.assert_allclose(enc(ids.astype(np.int8)), want, atol=1e-6)
     cut = ids[:, :ids.shape[1] - 2]  # shorter patterns: the tail is "no sample"
     np.testing.assert_allclose(enc(cut), np.asarray(model.encode(cut)), atol=1e-6)
-    assert enc(ids[:0]).shape == (0, 6)
+    empty = enc(ids[:0])
+    assert empty.shape == (0, 6) and empty.dtype == np.float32
     with pytest.raises(ValueError, match="samples"):
         enc(np.zeros((2, vol.max_samples(1.0) + 1), np.int8))
 
@@ -228,7 +229,8 @@ def test_small_counts_and_empty_inputs():
     assert cluster.num_clusters_for(1, 0.085) == 1  # one foreground ray: one cluster
     with pytest.raises(ValueError, match="no foreground ray"):
         cluster.num_clusters_for(0, 0.5)
-    assert cluster.assign(np.zeros((0, 3)), np.ones((2, 3))).shape == (0,)
+    none = cluster.assign(np.zeros((0, 3)), np.ones((2, 3)))
+    assert none.shape == (0,) and none.dtype == np.int64
     with pytest.raises(ValueError, match="patterns must have shape"):
         cluster.make_pattern_encode_fn(create_model(ModelConfig(
             groups=2, samples=4, widths=(4, 4, 6), opnet_widths=(8,)),
@@ -649,6 +651,48 @@ def test_minibatch_follow_up_is_a_few_lloyd_iterations(monkeypatch):
     f = np.repeat(rng.normal(size=(300, 4)), rng.integers(1, 20, 300), axis=0)
     cluster.cluster_rays(f, 240, method="minibatch", seed=0)
     assert seen == [(cluster.PROGRESS_ITERATIONS, True)]
+
+
+def test_assign_in_chunks_is_the_brute_force_argmin():
+    """More rows than a chunk: every row gets its nearest centre (numpy reference)."""
+    rng = np.random.default_rng(3)
+    f, c = rng.normal(size=(10, 2)), rng.normal(size=(4, 2))
+    want = np.argmin(((f[:, None] - c[None]) ** 2).sum(-1), axis=1)
+    for chunk in (1, 3, 64):
+        np.testing.assert_array_equal(cluster.assign(f, c, chunk=chunk), want)
+
+
+def test_padded_view_keeps_its_arrays_and_pads_with_nothing(view):
+    """pad_view's contract, array by array: the view's rows and columns unchanged in
+    front, padded representatives empty (PAD values, length 0), padded rays past the
+    image, and the default ray bucket the smaller of the geometric and RAYS_STEP ones."""
+    vol, pal, _, fg = view
+    f = fg.values.shape[0]
+    k = max(2, f // 3)
+    labels = np.concatenate([np.arange(k), np.arange(f - k) % k]).astype(np.int32)
+    rep = np.array([np.flatnonzero(labels == j)[0] for j in range(k)], np.int32)
+    c = cluster.Clustering(labels=labels, representative=rep,
+                           centers=np.zeros((k, 1), np.float32))
+    cv = cluster.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
+    reps = cv.representatives
+    kk, w = reps.values.shape
+    p = cluster.pad_view(cv, rays_step=7, clusters_step=16, samples_step=8)
+    pv = np.asarray(p.representatives.values)
+    kp, wp = -(-kk // 16) * 16, -(-w // 8) * 8
+    assert pv.shape == (kp, wp) and (kp, wp) != (kk, w)
+    np.testing.assert_array_equal(pv[:kk, :w], np.asarray(reps.values))
+    assert (pv[kk:] == pj.dvr.PAD).all() and (pv[:, w:] == pj.dvr.PAD).all()
+    np.testing.assert_array_equal(np.asarray(p.representatives.length)[kk:], 0)
+    idx = np.asarray(p.representatives.index)
+    assert idx.dtype == np.int32
+    np.testing.assert_array_equal(idx, np.arange(kp))
+    fp = -(-f // 7) * 7
+    np.testing.assert_array_equal(np.asarray(p.index)[:f], np.asarray(cv.index))
+    assert (np.asarray(p.index)[f:] == cv.num_rays).all() and p.labels.shape == (fp,)
+    np.testing.assert_array_equal(np.asarray(p.counts)[:f], np.asarray(cv.counts))
+    big = cluster.pad_view(cv)
+    want = min(pj.buckets.geometric(f), pj.buckets.bucket(f, cluster.RAYS_STEP))
+    assert big.labels.shape == (want,) and want != fp
 
 
 def test_assign_works_in_float32():
