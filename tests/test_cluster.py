@@ -601,6 +601,34 @@ def test_interpolation_ridge_is_the_documented_operator():
     lam = ridge * np.trace(gram) / gram.shape[0]
     want = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xb.T)
     np.testing.assert_allclose(np.asarray(interp.solve), want, rtol=1e-4, atol=1e-6)
+    # float32 features far from the origin: the solve is still made in float64
+    x32 = (x + 30.0).astype(np.float32)
+    xb = np.concatenate([x32[rep].astype(np.float64), np.ones((rep.size, 1))], axis=1)
+    gram = xb.T @ xb
+    lam = 1e-7 * np.trace(gram) / gram.shape[0]
+    want = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xb.T)
+    got = np.asarray(cluster.interpolation(x32, c, neighbours=2, ridge=1e-7).solve)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
+
+
+def test_interpolation_defaults_and_bad_input():
+    """Four neighbours by default; candidates=1 searches the q nearest representatives of
+    the ray's own (m = max(candidates, q)); bad arguments are named."""
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(200, 3)).astype(np.float32)
+    c = _synthetic_clustering(x, 20)
+    assert cluster.interpolation(x, c).neighbours.shape == (200, 4)
+    one = cluster.interpolation(x, c, neighbours=3, ridge=None, candidates=1)
+    three = cluster.interpolation(x, c, neighbours=3, ridge=None, candidates=3)
+    exact = cluster.interpolation(x, c, neighbours=3, ridge=None)
+    np.testing.assert_array_equal(np.asarray(one.neighbours), np.asarray(three.neighbours))
+    assert not np.array_equal(np.asarray(one.neighbours), np.asarray(exact.neighbours))
+    with pytest.raises(ValueError, match="one row per clustered ray"):
+        cluster.interpolation(x[:-1], c)
+    with pytest.raises(ValueError, match="one row per clustered ray"):
+        cluster.interpolation(x[:, 0], c)
+    with pytest.raises(ValueError, match="neighbours must be >= 1"):
+        cluster.interpolation(x, c, neighbours=0)
 
 
 def test_jax_kmeans_uses_the_settings_it_is_given():
@@ -690,6 +718,12 @@ def test_padded_view_keeps_its_arrays_and_pads_with_nothing(view):
     np.testing.assert_array_equal(np.asarray(p.index)[:f], np.asarray(cv.index))
     assert (np.asarray(p.index)[f:] == cv.num_rays).all() and p.labels.shape == (fp,)
     np.testing.assert_array_equal(np.asarray(p.counts)[:f], np.asarray(cv.counts))
+    order = np.asarray(cv.order)
+    np.testing.assert_array_equal(p.order, np.r_[order, np.arange(kk, kp)])
+    assert p.order.dtype == np.int32
+    wide = cluster.pad_view(cv.replace(order=order.astype(np.int64)), clusters_step=16)
+    assert wide.order.dtype == np.int32
+    assert cluster.pad_view(cv.replace(order=None), clusters_step=16).order is None
     big = cluster.pad_view(cv)
     want = min(pj.buckets.geometric(f), pj.buckets.bucket(f, cluster.RAYS_STEP))
     assert big.labels.shape == (want,) and want != fp
