@@ -163,6 +163,7 @@ def test_pattern_encode_matches_the_ray_encode(view):
     assert empty.shape == (0, 6) and empty.dtype == np.float32
     with pytest.raises(ValueError, match="samples"):
         enc(np.zeros((2, vol.max_samples(1.0) + 1), np.int8))
+    assert enc(np.zeros((2, vol.max_samples(1.0)), np.int8)).shape == (2, 6)  # n: fits
 
 
 # seed 2: a second k-means++ start would end elsewhere (mutation testing, issue 16)
@@ -307,6 +308,8 @@ def test_bin_counts_brute_force(view, bins):
                 want[r, j - 1] += 1
     np.testing.assert_array_equal(got, want)
     assert got.dtype == np.int32
+    if bins == 1:  # the default: one bin per colour group (the paper's Eq. 4)
+        np.testing.assert_array_equal(cluster.bin_counts(fg.values, pal.edges), want)
 
 
 def test_unique_rows_equals_numpy_up_to_order():
@@ -601,6 +604,7 @@ def test_interpolation_ridge_is_the_documented_operator():
     lam = ridge * np.trace(gram) / gram.shape[0]
     want = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xb.T)
     np.testing.assert_allclose(np.asarray(interp.solve), want, rtol=1e-4, atol=1e-6)
+    assert interp.solve.dtype == np.float32
     # float32 features far from the origin: the solve is still made in float64
     x32 = (x + 30.0).astype(np.float32)
     xb = np.concatenate([x32[rep].astype(np.float64), np.ones((rep.size, 1))], axis=1)
