@@ -16,13 +16,18 @@ the changed function against each. A *survivor* is a change no test notices.
           also writes every survivor's diff (``mutmut show``)
   recheck every survivor not judged equivalent, its change applied to a copy of
           ``--against``'s tree (a newer checkout than the run's) and run against that
-          tree's tests of the module (``RECHECK_TESTS``, or ``--tests``):
+          tree's tests of the module (``RECHECK_TESTS``, or ``--tests``; one killed
+          before is not run again):
           results/mutation_recheck.json, written after each; ``report`` then counts a
           survivor those tests kill as killed
   save    copy mutmut's verdicts (``mutants/pixorjax/*.py.meta``) into
           results/mutation_state/ (``run`` does it after each call of mutmut and
           restores them on a machine without ``mutants/``): commit them to carry a
           full run over sessions
+
+Keep a long run's checkout at one commit: mutmut reruns every mutant that a changed test
+file reaches (an update of tests/test_cluster.py took back all 404 cluster verdicts), so
+newer tests reach old survivors through ``recheck`` instead.
 
   .venv/bin/python experiments/mutation.py run [--modules dvr,cluster] [--children 1]
   .venv/bin/python experiments/mutation.py run --sample 100 [--seed 0]
@@ -394,8 +399,9 @@ def cmd_recheck(args) -> None:
     done = json.loads(RECHECK.read_text()) if RECHECK.is_file() else {}
     for mod, res in summary(args.modules, args.seed)["modules"].items():
         for s in res["survivors"]:
-            if s.get("verdict") == "equivalent" or done.get(s["key"], {}).get(
-                    "against") == commit:
+            seen = done.get(s["key"], {})  # killed once: tests are only added, not removed
+            if s.get("verdict") == "equivalent" or seen.get("against") == commit or \
+                    seen.get("result") == "killed":
                 continue
             t0 = time.perf_counter()
             where, function = MOVED.get((mod, s["function"]), (mod, s["function"]))
