@@ -480,6 +480,23 @@ def test_the_cluster_render_takes_the_interpolated_rgb(view, ridge):
     np.testing.assert_allclose(np.asarray(padded), np.asarray(render(cv, tf)), atol=1e-6)
 
 
+def test_the_cluster_alpha_takes_its_configs_mode_and_step(view):
+    """make_cluster_render_fns' alpha is Eq. 4 with ClusterRenderConfig's alpha_mode and
+    its render step (each away from the defaults, which give another alpha)."""
+    vol, pal, _, fg = view
+    cv = cluster.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, vol.max_samples(1.0))
+    tf = pj.random_tf(jax.random.key(3), pal, alpha_max=0.3)
+    plain = np.asarray(cluster.ray_alpha(cv.counts, tf, cv.max_samples))
+    for mode, step in (("mean", 1.0), ("midrange", 0.5)):
+        cfg = cluster.ClusterRenderConfig(render=pj.RenderConfig(step=step), alpha_mode=mode)
+        got = np.asarray(cluster.make_cluster_render_fns(cfg)[2](cv, tf))
+        want = cluster.ray_alpha(cv.counts, tf, cv.max_samples, mode=mode, step=step)
+        np.testing.assert_allclose(got, np.asarray(want), atol=1e-6)
+        assert np.abs(got - plain).max() > 1e-3
+    with pytest.raises(ValueError, match="alpha_bins must be >= 1"):
+        cluster.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, 8, alpha_bins=0)
+
+
 @pytest.mark.parametrize("mode,bins", [("midrange", 1), ("mean", 1), ("midrange", 4)])
 def test_ray_alpha_takes_its_mode_and_bins(view, mode, bins):
     """Eq. 4 with the per-group alpha of ``mode`` (one bin) or the bins' mean opacities,
