@@ -711,6 +711,18 @@ def test_assign_in_chunks_is_the_brute_force_argmin():
         np.testing.assert_array_equal(cluster.assign(f, c, chunk=chunk), want)
 
 
+def test_a_view_without_foreground_rays_packs():
+    """No foreground ray (a camera that misses the volume): an empty view, no error."""
+    from pixorjax.renderer import ForegroundSamples
+    fg = ForegroundSamples(values=np.zeros((0, 8), np.float32), length=np.zeros(0, np.int32),
+                           index=np.zeros(0, np.int32), num_rays=16)
+    none = np.zeros(0, np.int32)
+    c = cluster.Clustering(labels=none, representative=none,
+                           centers=np.zeros((0, 1), np.float32))
+    cv = cluster.cluster_view(fg, c, np.array([0.1, 0.5, 1.0], np.float32), 15)
+    assert cv.counts.shape == (0, 2) and cv.max_samples <= 1
+
+
 def test_padded_view_keeps_its_arrays_and_pads_with_nothing(view):
     """pad_view's contract, array by array: the view's rows and columns unchanged in
     front, padded representatives empty (PAD values, length 0), padded rays past the
@@ -725,6 +737,8 @@ def test_padded_view_keeps_its_arrays_and_pads_with_nothing(view):
     cv = cluster.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
     reps = cv.representatives
     kk, w = reps.values.shape
+    assert reps.index.dtype == np.int32
+    np.testing.assert_array_equal(reps.index, np.arange(kk))  # rows of their own
     p = cluster.pad_view(cv, rays_step=7, clusters_step=16, samples_step=8)
     pv = np.asarray(p.representatives.values)
     kp, wp = -(-kk // 16) * 16, -(-w // 8) * 8
