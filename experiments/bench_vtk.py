@@ -100,7 +100,10 @@ def run(name: str, size: int, args, log) -> dict:
            "psnr_ert_vs_exact": pj.psnr(ours, np.asarray(ert(vol, cam, tf))),
            "msamples_per_s_in_chord": float(in_chord) / float(np.median(
                [r["exact"] for r in rounds])) / 1e6,
-           "mean_alpha": float(ours[..., 3].mean()), "peak_rss_mb": peaks["run"],
+           "mean_alpha": float(ours[..., 3].mean()),
+           # the rays early termination can shorten: transmittance below EARLY_STOP
+           "share_of_rays_reaching_ert": float((ours[..., 3] > 1.0 - EARLY_STOP).mean()),
+           "peak_rss_mb": peaks["run"],
            "peak_rss_mb_by_method": peaks}
     log(f"  {Path(vol.name).name} {size}: exact {out['exact_s']:.3f} s, ERT {out['ert_s']:.3f}"
         f" s, cluster {out['cluster_s']:.4f} s, VTK {out['vtk_s']:.3f} s; "
