@@ -31,6 +31,13 @@ def test_cluster_rays_is_seeded_and_has_no_empty_cluster(method):
     a = cluster.cluster_rays(f, 3, method=method, seed=4)
     b = cluster.cluster_rays(f, 3, method=method, seed=4)
     np.testing.assert_array_equal(np.asarray(a.labels), np.asarray(b.labels))
+    # the default seed is 0 (uniform points: another seed ends elsewhere)
+    u = rng.uniform(size=(200, 2))
+    c0 = np.asarray(cluster.cluster_rays(u, 9, method=method, seed=0).centers)
+    np.testing.assert_array_equal(np.asarray(cluster.cluster_rays(u, 9, method=method).centers),
+                                  c0)
+    assert not np.array_equal(np.asarray(cluster.cluster_rays(u, 9, method=method,
+                                                              seed=1).centers), c0)
     labels = np.asarray(a.labels)
     assert a.num_clusters == 3 and set(labels) == {0, 1, 2}
     # three well separated blobs: each cluster is one blob, its representative inside it
