@@ -51,8 +51,16 @@ def test_cluster_rays_is_seeded_and_has_no_empty_cluster(method):
 
 def test_cluster_rays_bad_input():
     f = np.zeros((5, 2))
-    with pytest.raises(ValueError, match="num_clusters"):
+    with pytest.raises(ValueError, match=r"num_clusters must be in \[1, 5\]"):
         cluster.cluster_rays(f, 6)
+    with pytest.raises(ValueError, match=r"weights must be positive and finite, one per row \(5\)"):
+        cluster.cluster_rays(f, 2, weights=np.ones(4))
+    from pixorjax.render import device_mesh
+    mesh = device_mesh()
+    with pytest.raises(ValueError, match="mesh: only the 'jax' k-means"):
+        cluster.cluster_rays(f, 2, method="kmeans", mesh=mesh)
+    g = np.random.default_rng(0).normal(size=(20, 2))
+    assert cluster.cluster_rays(g, 3, method="jax", mesh=mesh).num_clusters == 3
     with pytest.raises(ValueError, match="num_clusters"):
         cluster.cluster_rays(f, 0)
     with pytest.raises(ValueError, match="method"):
