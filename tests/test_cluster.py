@@ -668,21 +668,25 @@ def test_interpolation_defaults_and_bad_input():
 
 
 def test_jax_kmeans_uses_the_settings_it_is_given():
-    """max_iter and seed_batch reach the JAX k-means: cluster_rays' labels are those of
-    kmeans.kmeans with that KMeansConfig, and 0 iterations differ from 100 here."""
+    """max_iter, seed_batch and candidates reach the JAX k-means: cluster_rays' labels
+    are those of kmeans.kmeans with that KMeansConfig, and 0 iterations differ from 100,
+    1 candidate from all of them, here."""
     from pixorjax import kmeans
 
     x = np.random.default_rng(4).normal(size=(300, 3)).astype(np.float32)
     uniq, inverse = cluster._unique_rows(x)
     out = {}
-    for it in (0, 100):
-        got = cluster.cluster_rays(x, 9, method="jax", seed=2, max_iter=it, seed_batch=4)
+    for it, cand in ((0, 0), (100, 0), (100, 1)):
+        got = cluster.cluster_rays(x, 9, method="jax", seed=2, max_iter=it, seed_batch=4,
+                                   candidates=cand)
         want = kmeans.kmeans(uniq, np.ones(uniq.shape[0]), 9, jax.random.fold_in(
-            jax.random.key(2), 0), kmeans.KMeansConfig(max_iter=it, seed_batch=4))[0]
+            jax.random.key(2), 0), kmeans.KMeansConfig(max_iter=it, seed_batch=4,
+                                                       candidates=cand))[0]
         want = np.unique(np.asarray(want)[inverse], return_inverse=True)[1].reshape(-1)
         np.testing.assert_array_equal(np.asarray(got.labels), want)
-        out[it] = want
-    assert not np.array_equal(out[0], out[100])
+        out[it, cand] = want
+    assert not np.array_equal(out[0, 0], out[100, 0])
+    assert not np.array_equal(out[100, 1], out[100, 0])
 
 
 @pytest.mark.parametrize("bins", [1, 6])
