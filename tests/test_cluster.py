@@ -228,17 +228,30 @@ def test_float64_features_are_clustered_as_float32():
         np.testing.assert_array_equal(labels[:4], labels[4:])
 
 
-def test_minibatch_without_an_empty_cluster_is_scikit_learns():
-    from sklearn.cluster import MiniBatchKMeans
+@pytest.mark.parametrize("method,rows,n_init", [("minibatch", 500, 1), ("minibatch", 6000, 3),
+                                               ("kmeans", 400, 4)])
+def test_scikit_learn_methods_are_scikit_learns_with_their_settings(method, rows, n_init):
+    """"kmeans" and "minibatch" (without an empty cluster) are scikit-learn's with the
+    restarts given and mini-batches of 4096 rows; each setting changes the result here."""
+    from sklearn.cluster import KMeans, MiniBatchKMeans
+
+    def sk(n, batch=4096):
+        if method == "kmeans":
+            return KMeans(n_clusters=8, n_init=n, random_state=2)
+        return MiniBatchKMeans(n_clusters=8, n_init=n, random_state=2, batch_size=batch)
 
     rng = np.random.default_rng(6)
-    f = np.unique(rng.normal(size=(500, 3)).astype(np.float32), axis=0)
-    got = cluster.cluster_rays(f, 8, method="minibatch", seed=2)
-    km = MiniBatchKMeans(n_clusters=8, n_init=1, random_state=2, batch_size=4096)
+    f = np.unique(rng.normal(size=(rows, 3)).astype(np.float32), axis=0)
+    got = cluster.cluster_rays(f, 8, method=method, seed=2, n_init=n_init)
+    km = sk(n_init)
     want = km.fit_predict(f, sample_weight=np.ones(f.shape[0]))
     assert np.unique(want).size == 8  # no empty cluster: no Lloyd follow-up
     np.testing.assert_array_equal(np.asarray(got.labels), want)
     np.testing.assert_allclose(np.asarray(got.centers), km.cluster_centers_, atol=1e-6)
+    if n_init > 1:
+        assert not np.array_equal(sk(1).fit_predict(f), want)
+    if rows > 4096:
+        assert not np.array_equal(sk(n_init, batch=1024).fit_predict(f), want)
 
 
 def test_small_counts_and_empty_inputs():
