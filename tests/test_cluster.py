@@ -202,8 +202,10 @@ def test_lloyd_with_progress_is_one_uninterrupted_run(seed, monkeypatch):
     assert all(a >= b - 1e-3 for a, b in zip(inertia, inertia[1:], strict=False))
     np.testing.assert_allclose(inertia[-1], plain.inertia_, rtol=1e-5)
     seen = []
-    cluster.cluster_rays(f, 12, method="minibatch", progress=lambda i, e: seen.append(i))
-    assert len(seen) == 1 and seen[0] >= 1
+    mb = cluster.cluster_rays(f, 12, method="minibatch", progress=lambda i, e: seen.append((i, e)))
+    assert len(seen) == 1 and seen[0][0] >= 1
+    c = np.asarray(mb.centers, np.float64)[np.asarray(mb.labels)]  # the end's inertia
+    np.testing.assert_allclose(seen[0][1], ((f - c) ** 2).sum(), rtol=1e-4)
 
 
 def test_lloyd_with_progress_stops_at_max_iter(monkeypatch):
