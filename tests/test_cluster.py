@@ -22,6 +22,10 @@ def test_nearest_members_brute_force():
         members = np.flatnonzero(labels == c)
         d = ((f[members] - centers[c]) ** 2).sum(1)
         assert got[c] == members[np.argmin(d)]
+    # distances in float64: |3 - 1e-8| < |-3 - 1e-8|, equal in float32
+    near = cluster.nearest_members(np.array([[-3.0], [3.0]], np.float32), np.array([0, 0]),
+                                   np.array([[1e-8]], np.float32))
+    assert near.tolist() == [1]
 
 
 @pytest.mark.parametrize("method", cluster.METHODS)
