@@ -22,6 +22,7 @@ def test_histogram_features_brute_force(view, bins):
             if ids[r, i] > 0:
                 want[r, (ids[r, i] - 1) * bins + (i * bins) // length] += 1
     np.testing.assert_array_equal(got, want)
+    assert got.dtype == np.float32
     with pytest.raises(ValueError, match="bins"):
         baselines.histogram_features(fg, pal.edges, 0)
 
@@ -53,6 +54,7 @@ def test_lowres_size_and_upsample():
     for w, h, r in [(512, 512, 1000), (320, 200, 777), (10, 10, 1), (8, 8, 500)]:
         lw, lh = baselines.lowres_size(w, h, r)
         assert 1 <= lw <= w and 1 <= lh <= h and lw * lh <= max(r, 1)
+        assert type(lw) is int and type(lh) is int  # a grid shape
     assert baselines.lowres_size(512, 512, 1024) == (32, 32)
     flat = np.full((4, 5, 4), 0.25, np.float32)
     np.testing.assert_allclose(baselines.upsample(flat, 9, 11), 0.25, atol=1e-6)
@@ -265,6 +267,16 @@ def test_two_means_refines_the_axis_split_and_keeps_both_parts():
     for n in (2, 3):  # identical points: halves in order, both non-empty
         side = baselines._two_means(np.ones((n, 2)))
         assert 0 < side.sum() < n
+        np.testing.assert_array_equal(side, np.arange(n) >= n // 2)
+    # two overlapping blobs: the split ends where Lloyd's rule holds, each point in the
+    # second part strictly nearer its centroid, every other point not
+    rng = np.random.default_rng(3)
+    for p in (np.r_[rng.normal(0, 1, (40, 2)), rng.normal(2.5, 1, (40, 2))],
+              np.r_[rng.normal(0, 1, (60, 2)), rng.normal(0, 1, (6, 2)) * 0.3 + [9.0, 1.0]]):
+        side = baselines._two_means(p)
+        c0, c1 = p[~side].mean(0), p[side].mean(0)
+        d0, d1 = ((p - c0) ** 2).sum(1), ((p - c1) ** 2).sum(1)
+        assert (d1[side] < d0[side]).all() and (d1[~side] >= d0[~side]).all()
 
 
 def test_pca_reduce_keeps_distances_within_the_rank():
@@ -279,6 +291,8 @@ def test_pca_reduce_keeps_distances_within_the_rank():
     assert baselines.pca_reduce(x[:5], 8).shape == (5, 5)  # at most one per row
     with pytest.raises(ValueError, match="dims"):
         baselines.pca_reduce(x, 0)
+    assert baselines.pca_reduce(x, 1).shape == (200, 1)
+    np.testing.assert_array_equal(baselines.pca_reduce(x, 10), x)  # as many: unchanged
 
 
 def test_probe_features_are_each_tfs_contributions_in_order(view):
@@ -351,6 +365,9 @@ def test_unit_variance_is_float32_of_total_variance_one():
     y = baselines.unit_variance(x)  # float64 in
     assert y.dtype == np.float32
     assert float(y.astype(np.float64).var(axis=0).sum()) == pytest.approx(1.0, rel=1e-5)
+    small = baselines.unit_variance(x * 0.1)  # total variance below 1: scaled up
+    assert float(small.astype(np.float64).var(axis=0).sum()) == pytest.approx(1.0, rel=1e-5)
+    np.testing.assert_array_equal(baselines.unit_variance(np.ones((3, 2))), 1.0)  # 0: kept
 
 
 def test_probe_features_use_the_render_settings_given(view):
