@@ -270,9 +270,18 @@ def test_two_means_refines_the_axis_split_and_keeps_both_parts():
         np.testing.assert_array_equal(side, np.arange(n) >= n // 2)
     # two overlapping blobs: the split ends where Lloyd's rule holds, each point in the
     # second part strictly nearer its centroid, every other point not
-    rng = np.random.default_rng(3)
+    # ties, laid out along the sign LAPACK gives the principal axis: a point at the mean
+    # stays in the first part; in Lloyd's step a point as near both centroids stays too
+    for xs, parts in (([-1.0, 0.0, 1.0], 1), ([0.0, 3.0, 4.0, 5.0], 2)):
+        line = np.stack([np.asarray(xs), np.zeros(len(xs))], 1)
+        q = line - line.mean(0)
+        sign = np.sign(np.linalg.eigh(q.T @ q)[1][0, -1])
+        side = baselines._two_means(line * sign)
+        assert side.sum() == parts and (q[side, 0] > 0).all()
+    rng, far = np.random.default_rng(3), np.random.default_rng(0)  # far: 3 points apart
     for p in (np.r_[rng.normal(0, 1, (40, 2)), rng.normal(2.5, 1, (40, 2))],
-              np.r_[rng.normal(0, 1, (60, 2)), rng.normal(0, 1, (6, 2)) * 0.3 + [9.0, 1.0]]):
+              np.r_[far.normal(0, 1, (20, 2)), far.normal(0, 1, (3, 2)) * 0.3
+                    + far.uniform(3, 8, 2)]):
         side = baselines._two_means(p)
         c0, c1 = p[~side].mean(0), p[side].mean(0)
         d0, d1 = ((p - c0) ** 2).sum(1), ((p - c1) ** 2).sum(1)
@@ -292,6 +301,10 @@ def test_pca_reduce_keeps_distances_within_the_rank():
     with pytest.raises(ValueError, match="dims"):
         baselines.pca_reduce(x, 0)
     assert baselines.pca_reduce(x, 1).shape == (200, 1)
+    # wide enough for scikit-learn's randomized solver: the seed (default 0) is used
+    w = np.random.default_rng(1).normal(size=(600, 520)).astype(np.float32)
+    np.testing.assert_array_equal(baselines.pca_reduce(w, 8), baselines.pca_reduce(w, 8, seed=0))
+    assert not np.array_equal(baselines.pca_reduce(w, 8, seed=1), baselines.pca_reduce(w, 8))
     np.testing.assert_array_equal(baselines.pca_reduce(x, 10), x)  # as many: unchanged
 
 
