@@ -41,7 +41,8 @@ sample estimates each module's survival rate (a Wilson 95% interval in the repor
 Survivors are judged by hand in ``mutation_triage.json`` (beside this file): each entry
 matches a survivor by module, function and the changed line before and after, and says
 ``equivalent`` (no result can change: a performance setting, an axis written two ways,
-a path no caller takes) with why. The report counts survivors as equivalent or not.
+a path no caller takes) with why, or ``killed`` for a mutant that ``recheck`` cannot
+put in (lines mutmut joined), planted by hand. The report counts survivors as equivalent or not.
 
 Writes results/mutation.json (counts per module and status, every survivor with its
 line, diff and verdict) and, with --diffs, results/mutation_survivors.md. Not in CI.
