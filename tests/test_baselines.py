@@ -371,6 +371,9 @@ def test_probe_tfs_keep_alpha_max_and_dims_are_checked(view):
         jax.random.key(0), pal, 4)) > 0.3
     with pytest.raises(ValueError, match="dims must be >= 1"):
         baselines.pca_reduce(np.ones((5, 3)), 0)
+    assert len(baselines.probe_tfs(jax.random.key(0), pal, 1)) == 1  # one probe TF
+    with pytest.raises(ValueError, match="count must be >= 1, got 0"):
+        baselines.probe_tfs(jax.random.key(0), pal, 0)
 
 
 def test_unit_variance_is_float32_of_total_variance_one():
