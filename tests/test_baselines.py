@@ -268,8 +268,6 @@ def test_two_means_refines_the_axis_split_and_keeps_both_parts():
         side = baselines._two_means(np.ones((n, 2)))
         assert 0 < side.sum() < n
         np.testing.assert_array_equal(side, np.arange(n) >= n // 2)
-    # two overlapping blobs: the split ends where Lloyd's rule holds, each point in the
-    # second part strictly nearer its centroid, every other point not
     # ties, laid out along the sign LAPACK gives the principal axis: a point at the mean
     # stays in the first part; in Lloyd's step a point as near both centroids stays too
     for xs, parts in (([-1.0, 0.0, 1.0], 1), ([0.0, 3.0, 4.0, 5.0], 2)):
@@ -278,6 +276,9 @@ def test_two_means_refines_the_axis_split_and_keeps_both_parts():
         sign = np.sign(np.linalg.eigh(q.T @ q)[1][0, -1])
         side = baselines._two_means(line * sign)
         assert side.sum() == parts and (q[side, 0] > 0).all()
+    # two overlapping blobs, and a set the axis split does not settle: the split ends
+    # where Lloyd's rule holds, each point in the second part strictly nearer its
+    # centroid, every other point not
     rng, far = np.random.default_rng(3), np.random.default_rng(0)  # far: 3 points apart
     for p in (np.r_[rng.normal(0, 1, (40, 2)), rng.normal(2.5, 1, (40, 2))],
               np.r_[far.normal(0, 1, (20, 2)), far.normal(0, 1, (3, 2)) * 0.3
