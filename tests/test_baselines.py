@@ -96,8 +96,9 @@ def test_fill_unlabelled_takes_the_nearest_labelled_pixel():
         # the label is one of the labelled pixels at the smallest distance (ties allowed)
         assert got[y, x] in seg[tuple(lab[d == d.min()].T)]
     np.testing.assert_array_equal(got[mask & (seg > 0)], seg[mask & (seg > 0)])
-    np.testing.assert_array_equal(baselines.fill_unlabelled(np.zeros((64, 64), int), mask),
-                                  mask.astype(int))
+    none = baselines.fill_unlabelled(np.zeros((64, 64), np.int32), mask)  # none labelled
+    np.testing.assert_array_equal(none, mask.astype(int))
+    assert none.dtype == np.int32  # the labels' integer type, not a float mask
 
 
 def _ring_image(shape=(64, 64)):
@@ -199,6 +200,10 @@ def test_split_largest_halves_the_largest_along_its_long_axis():
     np.testing.assert_array_equal(baselines.split_largest(four, yx, 3), four)  # enough
     every = baselines.split_largest(one, yx, 100)  # more than the points: one each
     assert np.unique(every).size == len(yx)
+    # int64 whatever the labels' integer type; no points, no clusters
+    assert baselines.split_largest(one.astype(np.int32), yx, 2).dtype == np.int64
+    empty = baselines.split_largest(np.zeros(0, np.int32), np.zeros((0, 2)), 3)
+    assert empty.shape == (0,) and empty.dtype == np.int64
 
 
 def _scripted_slic(monkeypatch, count):
@@ -241,6 +246,20 @@ def test_slic_search_bisects_the_request_in_log_space(monkeypatch, count, want, 
     assert info["requests"] == requests
     assert info["counts"] == [min(int(count(r, 0)), int(mask.sum())) for r in requests]
     assert np.unique(np.asarray(c.labels)).size == want
+
+
+def test_slic_search_stops_after_tries_runs(monkeypatch):
+    # counts that jump over the budget (200 above a request of 50, else 10) never settle
+    mask = np.ones((20, 20), bool)
+    _scripted_slic(monkeypatch, lambda n, _: 200 if n > 50 else 10)
+    # (one run asks for 100, gets 200: over the budget, so the search result is one)
+    for tries, runs, found in ((None, 10, 10), (3, 3, 10), (1, 1, 1)):
+        info = {}
+        kw = {} if tries is None else {"tries": tries}
+        c = baselines.slic_clustering(np.zeros((20, 20, 3)), _mask_fg(mask), 100, info=info,
+                                      **kw)
+        assert len(info["requests"]) == runs and info["slic_superpixels"] == found
+        assert np.unique(np.asarray(c.labels)).size == 100  # the top-up splits to the budget
 
 
 def test_slic_search_keeps_the_first_of_equal_counts_and_checks_memory(monkeypatch):
@@ -287,6 +306,28 @@ def test_two_means_refines_the_axis_split_and_keeps_both_parts():
         c0, c1 = p[~side].mean(0), p[side].mean(0)
         d0, d1 = ((p - c0) ** 2).sum(1), ((p - c1) ** 2).sum(1)
         assert (d1[side] < d0[side]).all() and (d1[~side] >= d0[~side]).all()
+
+
+def test_two_means_stops_after_iters_lloyd_steps():
+    # 45 points on a line whose Lloyd iteration takes 12 steps to settle (found by a
+    # search): the split after k steps, in 1-D, is a threshold at the midpoint of the two
+    # parts' means, starting at the mean; a point on the threshold stays in the first part
+    x = np.asarray([30, 33, 45, 198, 203, 249, 255, 493, 516, 520, 541, 552, 568, 572,
+                    589, 598, 612, 614, 622, 636, 647, 675, 685, 724, 749, 751, 778, 785,
+                    787, 791, 812, 817, 867, 889, 903, 914, 919, 920, 922, 924, 927, 933,
+                    939, 955, 967], np.float64)
+    t, splits = x.mean(), []
+    for _ in range(20):
+        splits.append(x > t)
+        t = (x[x <= t].mean() + x[x > t].mean()) / 2
+    settled = next(k for k in range(19) if np.array_equal(splits[k], splits[k + 1]))
+    assert settled == 12  # so the default 10 steps stop before it
+    line = np.stack([x, np.zeros_like(x)], 1)
+    for iters, want in ((None, splits[10]), (0, splits[0]), (3, splits[3]), (11, splits[11]),
+                        (50, splits[12])):
+        got = baselines._two_means(line) if iters is None else baselines._two_means(line,
+                                                                                     iters)
+        assert np.array_equal(got, want) or np.array_equal(got, ~want), iters  # axis sign
 
 
 def test_pca_reduce_keeps_distances_within_the_rank():

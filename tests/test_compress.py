@@ -573,6 +573,24 @@ def test_cluster_ids_and_varints_refuse_with_a_reason():
         C._put_varint(bytearray(), -1)
 
 
+def test_cluster_ids_refuse_other_shapes_and_a_pixel_named_twice():
+    for shape in ((2, 2), (2, 2, 3), (2, 2, 4, 1)):  # not [H, W, 4]
+        with pytest.raises(C.CodecError, match=r"expected an RGBA image \[H, W, 4\], got"):
+            C.cluster_ids(np.zeros(shape, np.float32), np.array([0]), np.array([0]))
+    rgba = np.zeros((2, 2, 4), np.float32)
+    with pytest.raises(C.CodecError, match="index names a pixel twice"):
+        C.cluster_ids(rgba, np.array([1, 1]), np.array([0, 0]))  # exactly twice
+    with pytest.raises(C.CodecError, match="index names a pixel twice"):
+        C.cluster_ids(rgba, np.array([1, 3, 1, 1]), np.array([0, 0, 0, 0]))
+    for merge in (True, False):  # a view with no foreground ray: all id 0, no colour
+        ids, alpha, colors = C.cluster_ids(rgba, np.zeros(0, int), np.zeros(0, int),
+                                           merge=merge)
+        assert not ids.any() and not alpha.any() and colors.shape[1] == 3
+        assert not colors.any()
+    assert C.entropy_bits(np.zeros(0, np.uint16)) == 0.0  # nothing to code
+    assert C.entropy_bits(np.array([[3, 3], [5, 5]])) == 4.0  # 2-D: all symbols together
+
+
 def test_header_fields_are_checked_at_their_boundaries(small_file):
     """Each header field one past its range (its own, the others valid) is refused."""
     data, (ids, alpha, colors) = small_file
