@@ -403,6 +403,8 @@ def test_slic_settings_that_change_the_segmentation():
     assert not np.array_equal(np.asarray(other.labels), base)
     with pytest.raises(ValueError, match="no foreground pixel"):
         baselines.slic_clustering(img, _mask_fg(np.zeros((64, 64), bool)), 5)
+    with pytest.raises(ValueError, match="num_segments must be >= 1, got 0"):
+        baselines.slic_clustering(img, fg, 0)
 
 
 def test_probe_tfs_keep_alpha_max_and_dims_are_checked(view):
