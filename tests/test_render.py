@@ -193,6 +193,9 @@ def test_transmittance_defaults_and_the_threshold_itself():
     np.testing.assert_allclose(plain, want, rtol=1e-5)
     np.testing.assert_array_equal(at_half, [[1.0, 0.5, 0.25, 0.0, 0.0, 0.0]])
     assert block[0] == 0.125  # the marcher takes the same three samples
+    _, whole = R.composite_block(jnp.zeros((1, 3)), jnp.ones(1), jnp.ones((1, 6), jnp.int32),
+                                 half, jnp.ones((1, 3)))  # by default every sample counts
+    assert float(whole[0]) == 0.5 ** 6
     # Eq. 2 with early termination: a loop with the same rule
     for r in range(20):
         w, tr = np.zeros(m), 1.0
