@@ -343,10 +343,20 @@ def test_rgba_to_ids_round_trip_and_limit():
     for count, fits in ((65535, True), (65536, False)):
         img = many.reshape(-1, 4)[:count].reshape(1, count, 4)
         if fits:
-            assert int(C.rgba_to_ids(img)[0].max()) == 65535
+            ids, alpha, colors = C.rgba_to_ids(img)  # no black pixel: ids from 1
+            assert int(ids.min()) == 1 and int(ids.max()) == 65535
+            np.testing.assert_array_equal(C.to_rgba(ids, alpha, colors), img)
         else:
             with pytest.raises(C.CodecError, match="65536 distinct non-black"):
                 C.rgba_to_ids(img)
+
+
+def test_rgba_to_ids_refuses_what_is_not_uint8_rgba():
+    for bad in (np.zeros((2, 2, 4), np.uint16), np.zeros((2, 2, 4), np.float32),
+                np.zeros((2, 2), np.uint8), np.zeros((2, 2, 3), np.uint8)):
+        with pytest.raises(C.CodecError, match=r"expected a uint8 RGBA image \[H, W, 4\], "
+                                               f"got {bad.dtype}"):
+            C.rgba_to_ids(bad)
 
 
 # --------------------------------------------------------------------------- cluster images
@@ -541,6 +551,15 @@ def test_cluster_ids_merge_equal_colours_by_default():
     assert colors.shape[0] == 3 and ids.reshape(-1)[0] == ids.reshape(-1)[1]
     ids, _, colors = C.cluster_ids(rgba, index, labels, merge=False)
     assert colors.shape[0] == 4 and ids.reshape(-1)[0] != ids.reshape(-1)[1]
+    # a label no ray has (1 of 0..2) takes no id and no colour row
+    ids, _, colors = C.cluster_ids(rgba, index, np.array([0, 0, 2, 2]), merge=False)
+    ids2, _, colors2 = C.cluster_ids(rgba, index, np.array([0, 0, 1, 1]), merge=False)
+    np.testing.assert_array_equal(ids, ids2)
+    np.testing.assert_array_equal(colors, colors2)
+    assert colors.shape[0] == 3 and sorted(np.unique(ids).tolist()) == [0, 1, 2]
+    # a lit pixel that no foreground ray names
+    with pytest.raises(C.CodecError, match="pixels of no foreground ray are not transparent"):
+        C.cluster_ids(rgba, index[:3], labels[:3])
 
 
 @pytest.mark.parametrize("kind", ["ramp", "noise"])
@@ -652,6 +671,9 @@ def test_huffman_limits_and_cluster_limit_say_what_is_wrong():
     rgba[0, :, 0] = 1.0  # one colour, but 65,536 clusters
     with pytest.raises(C.CodecError, match=r"65536 clusters: ids are uint16 \(at most"):
         C.cluster_ids(rgba, np.arange(65536), np.arange(65536), merge=False)
+    ids, _, colors = C.cluster_ids(rgba[:, :65535], np.arange(65535), np.arange(65535),
+                                   merge=False)  # 65535 clusters: the most that fit
+    assert int(ids.max()) == 65535 and colors.shape[0] == 65536
 
 
 def test_a_stream_past_the_alphabet_names_both_sizes():
