@@ -115,19 +115,16 @@ def test_ray_geometry_counts_a_sample_on_the_exit_face():
     is 2.9999995 steps of 0.2); a miss takes none and n_max caps the count."""
     box_min, box_max, shape = (0.0, 0.0, 0.0), (1.0, 2.0, 4.0), (5, 9, 3)  # (Z, Y, X)
     f32 = lambda *x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    rays = pj.Rays(origins=f32([0.5, 0.5, -1.0], [0.5, 0.5, -1.0], [0.5, 0.5, -1.0],
-                               [0.5, 0.5, -1.0], [0.5, 0.5, -1.0]),
-                   directions=f32(*[[0.0, 0.0, 1.0]] * 5),
+    rays = pj.Rays(origins=f32(*[[0.5, 0.5, -1.0]] * 5), directions=f32(*[[0.0, 0.0, 1.0]] * 5),
                    t_near=f32(1.0, 1.0, 1.2, 1.0, 1.0), t_far=f32(2.0, 1.999, 1.8, 2.0, 2.0),
                    hit=jnp.asarray([True, True, True, False, True]))
     assert float(rays.t_far[2] - rays.t_near[2]) / 0.2 < 3  # short of 3 steps in float32
     g = R.ray_geometry(rays, shape, box_min, box_max, 0.25, 64)
     np.testing.assert_array_equal(np.asarray(g.n_valid), [5, 4, 3, 0, 5])
-    g = R.ray_geometry(rays, shape, box_min, box_max, 0.2, 64)
-    assert int(g.n_valid[2]) == 4  # 3 steps of 0.2: four samples, the last on the exit face
+    fifth = R.ray_geometry(rays, shape, box_min, box_max, 0.2, 64)
+    assert int(fifth.n_valid[2]) == 4  # 3 steps of 0.2: four samples, the last on the exit
     assert int(R.ray_geometry(rays, shape, box_min, box_max, 0.25, 3).n_valid[0]) == 3
     # index space: x, y, z scale by (X - 1, Y - 1, Z - 1) / box size = (2, 4, 1)
-    g = R.ray_geometry(rays, shape, box_min, box_max, 0.25, 64)
     np.testing.assert_allclose(np.asarray(g.start[0]), [1.0, 2.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(np.asarray(g.delta[0]), [0.0, 0.0, 0.25], atol=1e-7)
     assert g.start.dtype == g.delta.dtype == jnp.float32 and g.n_valid.dtype == jnp.int32
