@@ -41,8 +41,10 @@ sample estimates each module's survival rate (a Wilson 95% interval in the repor
 Survivors are judged by hand in ``mutation_triage.json`` (beside this file): each entry
 matches a survivor by module, function and the changed line before and after, and says
 ``equivalent`` (no result can change: a performance setting, an axis written two ways,
-a path no caller takes) with why, or ``killed`` for a mutant that ``recheck`` cannot
-put in (lines mutmut joined), planted by hand. The report counts survivors as equivalent or not.
+a path no caller takes) with why, ``killed`` for a mutant that ``recheck`` cannot
+put in (lines mutmut joined), planted by hand, or ``removed`` for a line that a later
+commit took out of the code (the why says what replaced it and which test guards that).
+The report counts survivors as judged (one of the three) or not.
 
 Writes results/mutation.json (counts per module and status, every survivor with its
 line, diff and verdict) and, with --diffs, results/mutation_survivors.md. Not in CI.
@@ -83,7 +85,7 @@ RECHECK_TESTS = {"dvr": ("tests/test_render.py", "tests/test_compact.py",
                  "cluster": ("tests/test_cluster.py", "tests/test_kmeans.py",
                              "tests/test_viewer.py"),
                  "baselines": ("tests/test_baselines.py", "tests/test_scoring.py"),
-                 "compress": ("tests/test_compress.py",),
+                 "compress": ("tests/test_compress.py", "tests/test_compress_errors.py"),
                  "space": ("tests/test_render.py", "tests/test_space_cache.py",
                            "tests/test_compact.py")}
 
@@ -109,6 +111,7 @@ def _diff(key: str) -> tuple[str, str]:
     return " / ".join(old), " / ".join(new)
 
 
+VERDICTS = ("equivalent", "killed", "removed")  # of mutation_triage.json's entries
 MESSAGE = ("raise ", "Error(", "warnings.warn(", ".say(", "print(", "log(")
 
 
@@ -173,7 +176,7 @@ def module_results(mod: str, keys=None, triage=(), rechecked=None) -> dict | Non
                           "line": spans.get(key, [0])[0], "before": before, "after": after,
                           **(verdict or {})})
     checked = sum(v for k, v in counts.items() if k != "not checked")
-    bad = sum(1 for s in survivors if s.get("verdict") not in ("equivalent", "killed"))
+    bad = sum(1 for s in survivors if s.get("verdict") not in VERDICTS)
     return {"mutants": len(codes), "module_mutants": total, "counts": dict(counts),
             "checked": checked,
             "survivors_not_equivalent": bad,  # survived or no test, not judged equivalent
@@ -401,7 +404,7 @@ def cmd_recheck(args) -> None:
     for mod, res in summary(args.modules, args.seed)["modules"].items():
         for s in res["survivors"]:
             seen = done.get(s["key"], {})  # killed once: tests are only added, not removed
-            if s.get("verdict") == "equivalent" or seen.get("against") == commit or \
+            if s.get("verdict") in ("equivalent", "removed") or seen.get("against") == commit or \
                     seen.get("result") == "killed":
                 continue
             t0 = time.perf_counter()

@@ -425,13 +425,12 @@ def _decode_tokens(payload, ntok: int, lengths, alphabet: int, what: str):
     for _ in range(levels):
         far = far[far]
     block = 1 << levels
-    coarse = np.empty(-(-ntok // block), np.int64)
+    coarse = np.full(-(-ntok // block), bad, np.int64)  # bad once the chain runs out
     q = 0
     for i in range(coarse.size):
         coarse[i] = q
         q = int(far[q])
         if q == bad:
-            coarse[i + 1:] = bad
             break
     chain = np.empty((coarse.size, block), np.int64)
     chain[:, 0] = coarse
