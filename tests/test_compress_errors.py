@@ -328,3 +328,38 @@ def test_the_colour_table_delta_is_the_row_difference():
     data = C.encode_image(ids, np.zeros(ids.shape, np.uint8), ramp)
     assert C.sizes(data)["color_filter"] == "delta"
     np.testing.assert_array_equal(C.decode_image(data)[2], ramp)
+
+
+# --------------------------------------------------------------------------- the code
+
+def test_canonical_codes_follow_their_definition():
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        freq = rng.integers(0, 5, rng.integers(2, 40)) * rng.integers(1, 50)
+        freq[:2] = [1, 3]  # at least two symbols present
+        lengths = C.huffman_lengths(freq)
+        assert lengths.dtype == np.int64
+        want = _codes(lengths.tolist())
+        got = C.canonical_codes(lengths)
+        assert got.dtype == np.int64
+        assert got.tolist() == [want[s][0] if s in want else 0 for s in range(freq.size)]
+
+
+def test_the_length_limit_by_hand():
+    """freq (24, 2, 1, 8, 1): Huffman depths (1, 3, 4, 2, 4); at most 3 bits, ITU T.81
+    K.3 moves the two 4-bit leaves up and the 2-bit one down (one at 1, four at 3 bits),
+    which is also the cheapest code of at most 3 bits (cost 60)."""
+    np.testing.assert_array_equal(C.huffman_lengths([24, 2, 1, 8, 1]), [1, 3, 4, 2, 4])
+    np.testing.assert_array_equal(C.huffman_lengths([24, 2, 1, 8, 1], max_bits=3),
+                                  [1, 3, 3, 3, 3])
+
+
+def test_the_stream_header_says_what_it_holds():
+    # (length, alphabet size, run-length buckets): a run of two needs bucket 0 only
+    assert C.encode_stream(np.array([0, 0], np.uint8))[:3] == bytes([2, 1, 1])
+    assert C.encode_stream(np.array([0, 1], np.uint8))[:3] == bytes([2, 2, 0])
+    assert C.encode_stream(np.array([3] * 5, np.uint8))[:3] == bytes([5, 4, 3])  # r = 4
+    top = C.MAX_ALPHABET - 1
+    np.testing.assert_array_equal(C.decode_stream(C.encode_stream([0, top])), [0, top])
+    _refused(f"symbols must be below {1 << 24}, got {1 << 24}", C.encode_stream,
+             np.array([1 << 24]))
