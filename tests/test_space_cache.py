@@ -3,6 +3,8 @@ of each (volume, threshold), never another's, and the images of an uncached rend
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +12,7 @@ import pytest
 
 import pixorjax as pj
 from pixorjax import space as S
-from pixorjax.renderer import RenderConfig, make_render_fn, make_sample_fn
+from pixorjax.renderer import SPACE_SKIPPING, RenderConfig, make_render_fn, make_sample_fn
 from tests.test_render import _brute_distance, _brute_occupancy
 
 CONFIGS = [RenderConfig(space="probe", brick=2, probe=2), RenderConfig(space="leap", leap_cap=5)]
@@ -88,3 +90,19 @@ def test_a_reused_id_never_returns_another_volumes_grid(monkeypatch):
     for v in (vol, flipped, vol):
         np.testing.assert_array_equal(np.asarray(fn.occupancy(v, tf)),
                                       _brute(v, float(tf.edges[0]), CONFIGS[1]))
+
+
+def test_the_grids_of_codes_use_their_scale():
+    """A compact volume's codes (value = code * scale): both grids equal those of the
+    values themselves, at a threshold that the codes alone would pass everywhere."""
+    codes = np.random.default_rng(4).integers(0, 256, (9, 10, 11)).astype(np.uint8)
+    codes[codes > 120] = 0  # values up to 120 / 255 < 0.5, but one
+    codes[4, 5, 6] = 200
+    scale, t = 1.0 / 255.0, 0.5
+    values = jnp.asarray(codes.astype(np.float32) * scale)
+    for cfg in (RenderConfig(space="leap", brick=2, leap_cap=4),
+                RenderConfig(space="probe", brick=2, probe=1)):
+        sk = SPACE_SKIPPING[cfg.space]
+        got = np.asarray(sk.grid(jnp.asarray(codes), t, cfg, scale))
+        assert len(np.unique(got)) > 1, cfg.space
+        np.testing.assert_array_equal(got, _brute(SimpleNamespace(data=values), t, cfg))
