@@ -770,6 +770,24 @@ def test_every_sample_above_the_threshold_lies_in_its_range(volume, az, el, cfg)
     assert (first <= last).all() and (last <= np.asarray(geom.n_valid)).all()
 
 
+def test_the_grids_and_ranges_called_with_their_defaults(volume):
+    """Without ``scale`` or ``probe`` (as a user calls them): the grids of the values
+    themselves, and probes one brick apart, the spacing the default grid is dilated for."""
+    data, raw = volume.data, np.asarray(volume.data)
+    _, dilation = S.probe_spacing(2, 1.0, 1)
+    occ = S.probe_grid(data, THRESHOLD, 2, 1.0, 1)
+    np.testing.assert_array_equal(np.asarray(occ), _brute_occupancy(raw, THRESHOLD, 2, dilation))
+    np.testing.assert_array_equal(np.asarray(S.occupancy(data, THRESHOLD, 2)),
+                                  _brute_occupancy(raw, THRESHOLD, 2, 1))
+    np.testing.assert_array_equal(np.asarray(S.leap_grid(data, THRESHOLD, 2, 4)),
+                                  _brute_distance(_brute_occupancy(raw, THRESHOLD, 2, 1), 4))
+    geom, n_max = _geometry(volume, pj.Camera.orbit(35.0, 25.0, 2.6, size=(12, 12)), 1.0)
+    got = [np.asarray(x) for x in S.probe_ranges(occ, geom, 2, 1.0, n_max)]
+    want = [np.asarray(x) for x in S.probe_ranges(occ, geom, 2, 1.0, n_max, probe=1)]
+    np.testing.assert_array_equal(got, want)
+    assert 0 < (got[1] - got[0]).sum() < np.asarray(geom.n_valid).sum()
+
+
 def _brute_distance(occ, cap):
     """Chebyshev distance in bricks to the nearest occupied brick, capped: a loop."""
     where = np.argwhere(occ)
