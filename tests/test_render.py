@@ -788,6 +788,70 @@ def test_the_grids_and_ranges_called_with_their_defaults(volume):
     assert 0 < (got[1] - got[0]).sum() < np.asarray(geom.n_valid).sum()
 
 
+def _brute_probe_ranges(occ, geom, brick, stride):
+    """probe_ranges by a loop: probe every stride-th sample (index space, float64), first
+    = the first hit probe's sample, last = one past the sample before the probe after
+    the last hit one, capped at n; (0, 0) without a hit. Also, per ray, whether a probe
+    after the first (which is geom.start itself) lies within 1e-4 brick of an inner brick
+    face (float32 may round it either way)."""
+    start, delta = np.asarray(geom.start, np.float64), np.asarray(geom.delta, np.float64)
+    n = np.asarray(geom.n_valid)
+    first, last, near = np.zeros(n.size, int), np.zeros(n.size, int), np.zeros(n.size, bool)
+    top = np.array(occ.shape[::-1]) - 1
+    for r in range(n.size):
+        hits = []
+        for k in range(0, n[r], stride):
+            p = (start[r] + k * delta[r]) / brick
+            face = np.round(p)  # an inner face of the grid: rounding there moves the cell
+            near[r] |= k > 0 and np.any((np.abs(p - face) < 1e-4) & (face >= 1) & (face <= top))
+            x, y, z = np.clip(np.floor(p).astype(int), 0, top)
+            if occ[z, y, x]:
+                hits.append(k)
+        if hits:
+            first[r], last[r] = hits[0], min(hits[-1] + stride + 1, n[r])
+    return first, last, near
+
+
+@pytest.mark.parametrize("stride_probe,step", [(1, 1.0), (2, 1.0), (1, 0.5), (3, 0.7)])
+def test_probe_ranges_are_the_loop_over_probes(volume, stride_probe, step):
+    """The probes' ranges exactly (not only a cover): a looser first or last, or
+    probes that stop before the end of the longest chords, fail."""
+    occ = S.probe_grid(volume.data, THRESHOLD, 2, step, stride_probe)
+    stride, _ = S.probe_spacing(2, step, stride_probe)
+    for az, el in ((35.0, 25.0), (225.0, -35.0)):  # diagonal views: chords near n_max
+        geom, n_max = _geometry(volume, pj.Camera.orbit(az, el, 2.6, size=(14, 14)), step)
+        first, last = (np.asarray(x) for x in S.probe_ranges(occ, geom, 2, step, n_max,
+                                                             stride_probe))
+        bf, bl, near = _brute_probe_ranges(np.asarray(occ), geom, 2, stride)
+        assert near.mean() < 0.2 and (bl > bf).sum() > 20
+        np.testing.assert_array_equal(first[~near], bf[~near])
+        np.testing.assert_array_equal(last[~near], bl[~near])
+
+
+@pytest.mark.parametrize("stride_probe,step", [(1, 1.0), (2, 1.0), (3, 0.7)])
+def test_probe_ranges_reach_the_end_of_the_longest_chord(stride_probe, step):
+    """A blob in the far corner, seen along the box diagonal: the central rays' chords
+    hold n_max samples, and the probes must go on to their last one."""
+    data = np.zeros((16, 16, 16), np.float32)
+    data[:3, 13:, 13:] = 1.0  # z low, y and x high: the corner opposite the camera
+    vol = pj.volume_from_array(data, name="corner", background=0.0,
+                               palette_edges=[THRESHOLD, 0.75, 1.0])
+    cam = pj.Camera.orbit(225.0, 35.26439, 4.0, size=(15, 15), orthographic=True,
+                          ortho_height=0.6)
+    geom, n_max = _geometry(vol, cam, step)
+    occ = S.probe_grid(vol.data, THRESHOLD, 2, step, stride_probe)
+    stride, _ = S.probe_spacing(2, step, stride_probe)
+    first, last = (np.asarray(x) for x in S.probe_ranges(occ, geom, 2, step, n_max,
+                                                         stride_probe))
+    bf, bl, near = _brute_probe_ranges(np.asarray(occ), geom, 2, stride)
+    assert np.asarray(geom.n_valid).max() >= n_max - 1 and (bl > bf).sum() > 20
+    np.testing.assert_array_equal(first[~near], bf[~near])
+    np.testing.assert_array_equal(last[~near], bl[~near])
+    values = _all_samples(vol, geom, n_max)
+    k = np.arange(values.shape[1])[None, :]
+    assert not ((values >= THRESHOLD) & ((k < first[:, None]) | (k >= last[:, None]))).any()
+
+
 def _brute_distance(occ, cap):
     """Chebyshev distance in bricks to the nearest occupied brick, capped: a loop."""
     where = np.argwhere(occ)
