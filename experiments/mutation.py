@@ -34,7 +34,7 @@ newer tests reach old survivors through ``recheck`` instead.
   .venv/bin/python experiments/mutation.py report [--diffs]
   .venv/bin/python experiments/mutation.py recheck --against ../main [--tests A,B]
 
-All of them (about 4,500 mutants of the four modules) take hours on 2 cores: a survivor runs
+All of them (4,788 mutants of the five modules) take hours on 2 cores: a survivor runs
 every test that reaches its function, each compiling its own XLA programs. A random
 sample estimates each module's survival rate (a Wilson 95% interval in the report).
 
