@@ -56,16 +56,18 @@ def _codes(lengths) -> dict:
 def _raw_stream(values, lengths, alphabet, buckets=0) -> bytes:
     """A stream with a raw table (5-bit lengths): how a code table itself is stored."""
     codes = _codes(lengths)
+    payload = _bits(codes[v] for v in values)
     return (_varint(len(values)) + _varint(alphabet) + bytes([buckets])
-            + _bits((ln, 5) for ln in lengths) + _varint(len(values))
-            + _varint(len(_bits(codes[v] for v in values))) + _bits(codes[v] for v in values))
+            + _bits((ln, 5) for ln in lengths) + _varint(len(values)) + _varint(len(payload))
+            + payload)
 
 
 def _stream(tokens, alphabet, buckets=0, *, lengths=None, n=None, ntok=None, pad=b"",
             table=None) -> bytes:
     """A stream of the given tokens: values (< alphabet) and repeats (alphabet + b, each
     followed by b extra bits, here 0, so that it repeats 2**b times), with the code
-    ``lengths`` (default: 1-bit and 2-bit codes that fit) and the given header fields."""
+    ``lengths`` (default: a complete code of lengths 1, 2, ..., u - 1, u - 1 over the u
+    tokens used) and the given header fields."""
     size = alphabet + buckets
     if lengths is None:
         used = sorted(set(tokens))

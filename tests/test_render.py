@@ -790,8 +790,8 @@ def test_the_grids_and_ranges_called_with_their_defaults(volume):
 
 def _brute_probe_ranges(occ, geom, brick, stride):
     """probe_ranges by a loop: probe every stride-th sample (index space, float64), first
-    = the first hit probe's sample, last = one past the sample before the probe after
-    the last hit one, capped at n; (0, 0) without a hit. Also, per ray, whether a probe
+    = the first hit probe's sample, last = one past the probe after the last hit one,
+    capped at n; (0, 0) without a hit. Also, per ray, whether a probe
     after the first (which is geom.start itself) lies within 1e-4 brick of an inner brick
     face (float32 may round it either way)."""
     start, delta = np.asarray(geom.start, np.float64), np.asarray(geom.delta, np.float64)
@@ -812,20 +812,26 @@ def _brute_probe_ranges(occ, geom, brick, stride):
     return first, last, near
 
 
+def _probe_ranges_as_the_loop(vol, cam, step, probe):
+    """probe_ranges of a view (bricks of 2) checked against :func:`_brute_probe_ranges`
+    on every ray without a probe at a brick face; returns (first, last, geom, n_max)."""
+    geom, n_max = _geometry(vol, cam, step)
+    occ = S.probe_grid(vol.data, THRESHOLD, 2, step, probe)
+    stride, _ = S.probe_spacing(2, step, probe)
+    first, last = (np.asarray(x) for x in S.probe_ranges(occ, geom, 2, step, n_max, probe))
+    bf, bl, near = _brute_probe_ranges(np.asarray(occ), geom, 2, stride)
+    assert near.mean() < 0.2 and (bl > bf).sum() > 20
+    np.testing.assert_array_equal(first[~near], bf[~near])
+    np.testing.assert_array_equal(last[~near], bl[~near])
+    return first, last, geom, n_max
+
+
 @pytest.mark.parametrize("stride_probe,step", [(1, 1.0), (2, 1.0), (1, 0.5), (3, 0.7)])
 def test_probe_ranges_are_the_loop_over_probes(volume, stride_probe, step):
-    """The probes' ranges exactly (not only a cover): a looser first or last, or
-    probes that stop before the end of the longest chords, fail."""
-    occ = S.probe_grid(volume.data, THRESHOLD, 2, step, stride_probe)
-    stride, _ = S.probe_spacing(2, step, stride_probe)
-    for az, el in ((35.0, 25.0), (225.0, -35.0)):  # diagonal views: chords near n_max
-        geom, n_max = _geometry(volume, pj.Camera.orbit(az, el, 2.6, size=(14, 14)), step)
-        first, last = (np.asarray(x) for x in S.probe_ranges(occ, geom, 2, step, n_max,
-                                                             stride_probe))
-        bf, bl, near = _brute_probe_ranges(np.asarray(occ), geom, 2, stride)
-        assert near.mean() < 0.2 and (bl > bf).sum() > 20
-        np.testing.assert_array_equal(first[~near], bf[~near])
-        np.testing.assert_array_equal(last[~near], bl[~near])
+    """The probes' ranges exactly (not only a cover): a looser first or last fails."""
+    for az, el in ((35.0, 25.0), (225.0, -35.0)):
+        _probe_ranges_as_the_loop(volume, pj.Camera.orbit(az, el, 2.6, size=(14, 14)), step,
+                                  stride_probe)
 
 
 @pytest.mark.parametrize("stride_probe,step", [(1, 1.0), (2, 1.0), (3, 0.7)])
@@ -838,15 +844,8 @@ def test_probe_ranges_reach_the_end_of_the_longest_chord(stride_probe, step):
                                palette_edges=[THRESHOLD, 0.75, 1.0])
     cam = pj.Camera.orbit(225.0, 35.26439, 4.0, size=(15, 15), orthographic=True,
                           ortho_height=0.6)
-    geom, n_max = _geometry(vol, cam, step)
-    occ = S.probe_grid(vol.data, THRESHOLD, 2, step, stride_probe)
-    stride, _ = S.probe_spacing(2, step, stride_probe)
-    first, last = (np.asarray(x) for x in S.probe_ranges(occ, geom, 2, step, n_max,
-                                                         stride_probe))
-    bf, bl, near = _brute_probe_ranges(np.asarray(occ), geom, 2, stride)
-    assert np.asarray(geom.n_valid).max() >= n_max - 1 and (bl > bf).sum() > 20
-    np.testing.assert_array_equal(first[~near], bf[~near])
-    np.testing.assert_array_equal(last[~near], bl[~near])
+    first, last, geom, n_max = _probe_ranges_as_the_loop(vol, cam, step, stride_probe)
+    assert np.asarray(geom.n_valid).max() >= n_max - 1
     values = _all_samples(vol, geom, n_max)
     k = np.arange(values.shape[1])[None, :]
     assert not ((values >= THRESHOLD) & ((k < first[:, None]) | (k >= last[:, None]))).any()
