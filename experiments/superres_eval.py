@@ -60,6 +60,7 @@ def _sr_model(volume, palette, scale, tcfg, net, folder: Path, images, retrain, 
         return model, {"checkpoint": str(folder), "loaded": True, "model": conf["model"],
                        "train": conf["train"], "final_loss": hist[-1]["loss"] if hist else None,
                        "train_seconds": hist[-1]["seconds"] if hist else None,
+                       "steps": hist[-1]["step"] if hist else None,
                        "params": S.param_count(model)}
     cfg = dataclasses.replace(net, scale=scale)
     log(f"  x{scale}: training {cfg} ({tcfg.steps} steps"
@@ -181,8 +182,9 @@ def targets(results: Path, size: int) -> str:
     count of volumes meeting each target."""
     import json
 
-    lines = ["| volume | x | SR(a) - bicubic(a) (dB) | SR(b) - SR(a) (dB) | training (s) | "
-             "total (b) / full DVR |", "|---|---|---|---|---|---|"]
+    lines = ["| volume | x | SR(a) - bicubic(a) (dB) | SR(a) - bicubic(a) x mask (dB) | "
+             "SR(b) - SR(a) (dB) | training (s) | total (b) / full DVR |",
+             "|---|---|---|---|---|---|---|"]
     met: dict = {}
     for path in sorted(results.glob(f"*_{size}.json")):
         r = json.loads(path.read_text())
@@ -191,12 +193,17 @@ def targets(results: Path, size: int) -> str:
             gain = sc["sr_a"]["psnr"] - sc["bicubic_a"]["psnr"]
             gap = sc["sr_b"]["psnr"] - sc["sr_a"]["psnr"]
             train = r.get("sr", {}).get(s, {}).get("train_seconds") or float("nan")
-            ratio = t["total_b_cluster"] / t["full_dvr"]
+            masked = sc.get("bicubic_masked_a")  # (runs with the mask only)
+            over_mask = f"{sc['sr_a']['psnr'] - masked['psnr']:+.2f}" if masked else ""
+            # the median of the pairs' ratios where the full DVR was timed round-robin
+            ratio = sm.get("median_ratio", {}).get("total_b_cluster_over_full_dvr",
+                                                   t["total_b_cluster"] / t["full_dvr"])
             for key, ok in ((("gain", s), gain >= GAIN_TARGET.get(s, 1.0)),
                             (("b", s), gap >= -B_TARGET), (("train", s), train <= TRAIN_TARGET_S),
                             (("latency", s), ratio < 1.0)):
                 met.setdefault(key, []).append(ok)
-            lines.append(f"| {Path(r['volume']).name} | {s} | {gain:+.2f} | {gap:+.2f} | "
+            lines.append(f"| {Path(r['volume']).name} | {s} | {gain:+.2f} | {over_mask} | "
+                         f"{gap:+.2f} | "
                          f"{train:.0f} | {ratio:.2f} |")
     lines.append("")
     for (what, s), oks in sorted(met.items(), key=lambda kv: (kv[0][1], kv[0][0])):

@@ -6,9 +6,16 @@ one namespace for its layers.
 - :mod:`pixorjax.learn.sr_net`: the network (:class:`SRNet`, bicubic plus a residual);
 - :mod:`pixorjax.learn.sr_pairs`: training pairs from one sampling pass a view, the loss;
 - :mod:`pixorjax.learn.sr_train`: training and orbax checkpoints;
-- :mod:`pixorjax.apps.superres`: latency and quality against the exact DVR, Fig. 6-7.
+- :mod:`pixorjax.apps.superres`: latency and quality against the exact DVR, Fig. 6-7;
+- :mod:`pixorjax.apps.sr_size`: the network size a scene needs (quality and latency of
+  several networks in one run).
 """
 
+from pixorjax.apps.sr_size import (  # noqa: F401
+    plot_size_sweep,
+    score_sr_models,
+    smallest_at_plateau,
+)
 from pixorjax.apps.superres import (  # noqa: F401
     evaluate_superres,
     plot_comparison,
@@ -21,6 +28,7 @@ from pixorjax.learn.sr_net import (  # noqa: F401
     AUX_INPUTS,
     SRConfig,
     SRNet,
+    conv_flops,
     create_sr,
     depth_to_space,
     make_sr_fn,

@@ -187,20 +187,30 @@ def test_superres_eval_targets_count_each_volume(tmp_path):
 
     import superres_eval
 
-    def rep(gain, gap, total):
+    def rep(gain, gap, total, **extra):
         t = {"total_b_cluster": total, "full_dvr": 0.1}
         sc = {"sr_a": {"psnr": 30.0 + gain}, "bicubic_a": {"psnr": 30.0},
-              "sr_b": {"psnr": 30.0 + gain + gap}}
+              "sr_b": {"psnr": 30.0 + gain + gap}, **extra.pop("scores", {})}
         return {"volume": "v", "sr": {"2": {"train_seconds": 100.0}},
-                "summary": {"2": {"median_scores": sc, "median_time_s": t}}}
+                "summary": {"2": {"median_scores": sc, "median_time_s": t, **extra}}}
 
-    for name, r in (("a", rep(1.6, -0.1, 0.05)), ("b", rep(1.4, -0.6, 0.2))):
-        (tmp_path / f"{name}_256.json").write_text(json.dumps(r))
-    md = superres_eval.targets(tmp_path, 256)
-    assert "| v | 2 | +1.60 | -0.10 | 100 | 0.50 |" in md
+    def write(*reps):
+        for name, r in zip("abc", reps, strict=False):
+            (tmp_path / f"{name}_256.json").write_text(json.dumps(r))
+        return superres_eval.targets(tmp_path, 256)
+
+    md = write(rep(1.6, -0.1, 0.05), rep(1.4, -0.6, 0.2))
+    assert "| v | 2 | +1.60 |  | -0.10 | 100 | 0.50 |" in md
     assert "x2: SR(a) >= bicubic(a) + 1.5 dB: 1 of 2 volumes" in md
     assert "x2: SR(b) within 0.5 dB of SR(a): 1 of 2 volumes" in md
     assert "x2: total latency (b) below the full-res DVR: 1 of 2 volumes" in md
+    # round-robin runs: the median of the pairs' ratios wins over the medians' ratio;
+    # runs with the mask also give the gain over bicubic times the mask
+    md = write(rep(1.6, -0.1, 0.05, scores={"bicubic_masked_a": {"psnr": 30.5}}),
+               rep(1.4, -0.6, 0.2, median_ratio={"total_b_cluster_over_full_dvr": 0.9}))
+    assert "| v | 2 | +1.60 | +1.10 | -0.10 | 100 | 0.50 |" in md
+    assert "| v | 2 | +1.40 |  | -0.60 | 100 | 0.90 |" in md
+    assert "x2: total latency (b) below the full-res DVR: 2 of 2 volumes" in md
     assert "x2: training <= 20 minutes: 2 of 2 volumes" in md
 
 

@@ -387,3 +387,10 @@ def test_evaluation_end_to_end_with_probe_clustering_and_auxiliary_inputs(scene)
     assert set(pair["scales"]) == {"2", "4"} and "aux_maps" in rep["setup_s"][0]
     assert "band_limited_psnr" in pair["scales"]["4"]["spectrum"]
     assert rep["summary"]["4"]["median_spectrum"]["sr_a_error_above"] >= 0
+    # the untrained network with the mask is bicubic times the mask
+    sc4 = pair["scales"]["4"]["scores"]
+    assert sc4["sr_a"]["psnr"] == pytest.approx(sc4["bicubic_masked_a"]["psnr"], abs=1e-4)
+    assert "bicubic_masked_a" not in sc
+    t = pair["scales"]["4"]["time_s"]  # timed round-robin with the full DVR
+    assert rep["summary"]["4"]["median_ratio"]["sr_over_full_dvr"] == pytest.approx(
+        t["sr"] / t["full_dvr"])

@@ -120,11 +120,13 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
     """Latency and quality of super-resolution from inputs (a) and (b) (paper Sec. 5.5).
 
     For each view, the clustering is fitted once (setup, reported apart); then for each
-    of ``tfs_per_view`` random TFs and each scale of ``sr_models``: the median time of
-    the full-res exact DVR (once per view), of input (a) by DVR of the pattern's rays and
-    by recompositing their cached samples, of input (b), of the SR network and of the
-    bicubic upsampling; and PSNR/SSIM against the full-res exact image of SR(a), SR(b),
-    bicubic(a) and bicubic(b).
+    of ``tfs_per_view`` random TFs and each scale of ``sr_models``: the median time,
+    round-robin in ``repeats`` rounds (:func:`pixorjax.bench.time_round_robin`), of the
+    full-res exact DVR, of input (a) by DVR of the pattern's rays and by recompositing
+    their cached samples, of input (b), of the SR network and of the bicubic
+    upsampling; and PSNR/SSIM against the full-res exact image of SR(a), SR(b),
+    bicubic(a), bicubic(b) and, for a network that takes the full-res mask,
+    bicubic(a) times that mask (``bicubic_masked_a``: what the mask gives unlearned).
 
     Args:
       model: a trained PixOrOpNet of ``volume`` (None with ``features``).
@@ -144,7 +146,7 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
       and ``images`` (numpy arrays of the first pair, per scale, for Fig. 7; not JSON).
     """
     from pixorjax.applications import ClusterSettings, cluster_view_for
-    from pixorjax.bench import time_call
+    from pixorjax.bench import time_round_robin
 
     say = log or (lambda s: None)
     from pixorjax import classifiers
@@ -196,14 +198,10 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
                            palette.edges)
             setup["aux_maps"] = time.perf_counter() - t0
         setups.append(setup)
-        t_full = None
         for t in range(tfs_per_view):
             tf = random_tf(tf_keys[v * tfs_per_view + t], palette, alpha_max=alpha_max)
             ref = np.asarray(full_fn(volume, cam, tf))
-            if t_full is None:
-                t_full = time_call(full_fn, volume, cam, tf, repeats=repeats)["median_s"]
-            pair = {"view": [float(az), float(el)], "tf": t, "full_dvr_s": t_full,
-                    "scales": {}}
+            pair = {"view": [float(az), float(el)], "tf": t, "scales": {}}
             for s in scales:
                 pv, fgp = per_scale[s]
                 h, w = size // s, size // s
@@ -213,21 +211,22 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
                 extra = aux if sr_models[s].cfg.aux else None
                 sr_a, sr_b = sr_fns[s](a, extra), sr_fns[s](b, extra)
                 bic_a, bic_b = up_fn(a, s), up_fn(b, s)
-                times = {
-                    "partial_a_dvr": time_call(exact_fns[s], volume, cam, tf,
-                                               repeats=repeats)["median_s"],
-                    "partial_a_cached": time_call(recomposite, fgp, tf,
-                                                  repeats=repeats)["median_s"],
-                    "partial_b_cluster": time_call(cluster_fn, pv, tf,
-                                                   repeats=repeats)["median_s"],
-                    "sr": time_call(sr_fns[s], a, extra, repeats=repeats)["median_s"],
-                    "bicubic": time_call(up_fn, a, s, repeats=repeats)["median_s"],
-                }
+                # round-robin with the full DVR, so that every ratio is of one moment
+                times = time_round_robin({
+                    "full_dvr": (full_fn, (volume, cam, tf)),
+                    "partial_a_dvr": (exact_fns[s], (volume, cam, tf)),
+                    "partial_a_cached": (recomposite, (fgp, tf)),
+                    "partial_b_cluster": (cluster_fn, (pv, tf)),
+                    "sr": (sr_fns[s], (a, extra)), "bicubic": (up_fn, (a, s))},
+                    repeats=repeats)
                 for k in ("partial_a_dvr", "partial_a_cached", "partial_b_cluster"):
                     times[f"total_{k.removeprefix('partial_')}"] = times[k] + times["sr"]
                 scores = {"sr_a": _scores(ref, sr_a), "sr_b": _scores(ref, sr_b),
                           "bicubic_a": _scores(ref, bic_a), "bicubic_b": _scores(ref, bic_b),
                           "input_b_vs_a": _scores(np.asarray(a), np.asarray(b))}
+                if extra is not None and "mask" in sr_models[s].cfg.aux:
+                    # what the full-res mask alone gives, with nothing learned
+                    scores["bicubic_masked_a"] = _scores(ref, np.asarray(bic_a) * aux["mask"])
                 spec = spectrum(ref, s, bicubic_a=bic_a, sr_a=sr_a, sr_b=sr_b)
                 # the same input (a), composited from cached samples: a check, not a score
                 pair_check = float(np.max(np.abs(np.asarray(a) - np.asarray(a_cached))))
@@ -258,17 +257,23 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
 
 
 def summarize(pairs) -> dict:
-    """Per scale: median of every timing and score over the pairs (and the count)."""
+    """Per scale: median of every timing and score over the pairs (and the count), and
+    ``median_ratio``: the medians of the pairs' total (b) and SR times over their full
+    DVR's."""
     out = {}
     for s in sorted({s for p in pairs for s in p["scales"]}, key=int):
         rows = [p["scales"][s] for p in pairs if s in p["scales"]]
         t = {k: float(np.median([r["time_s"][k] for r in rows])) for k in rows[0]["time_s"]}
-        t["full_dvr"] = float(np.median([p["full_dvr_s"] for p in pairs]))
+        if "full_dvr" not in t:  # reports before the round-robin: once a view
+            t["full_dvr"] = float(np.median([p["full_dvr_s"] for p in pairs]))
+        ratio = {f"{k}_over_full_dvr": float(np.median([r["time_s"][k] / r["time_s"]["full_dvr"]
+                                                        for r in rows]))
+                 for k in ("total_b_cluster", "sr") if "full_dvr" in rows[0]["time_s"]}
         sc = {m: {k: float(np.median([r["scores"][m][k] for r in rows]))
                   for k in ("psnr", "ssim")} for m in rows[0]["scores"]}
         rays = {k: float(np.median([r["rays"][k] for r in rows])) for k in rows[0]["rays"]}
         out[s] = {"pairs": len(rows), "median_time_s": t, "median_scores": sc,
-                  "median_rays": rays}
+                  "median_rays": rays, "median_ratio": ratio}
         if all("spectrum" in r for r in rows):  # (reports before the spectrum have none)
             out[s]["median_spectrum"] = {k: float(np.nanmedian([r["spectrum"][k] for r in rows]))
                                          for k in rows[0]["spectrum"]}

@@ -204,6 +204,19 @@ def param_count(model) -> int:
     return int(sum(np.size(x) for x in jax.tree.leaves(nnx.state(model, nnx.Param))))
 
 
+def conv_flops(cfg: SRConfig, h: int, w: int) -> int:
+    """Floating-point operations of the convolutions of one :class:`SRNet` call on an
+    ``h`` x ``w`` partial image (2 per multiply-add of each 3x3 kernel tap, biases
+    left out): what sets its inference time on a CPU, where they are nearly all of it."""
+    taps = 2 * 9
+    c, wd, px = cfg.in_channels, cfg.width, h * w
+    flops = taps * c * wd * px + cfg.blocks * 2 * taps * wd * wd * px  # head, blocks
+    for f in cfg.stages:  # each stage's conv runs at the resolution before its shuffle
+        flops += taps * wd * wd * f * f * px
+        px *= f * f
+    return int(flops + taps * wd * cfg.channels * px)  # the tail, at full resolution
+
+
 def make_sr_fn(model):
     """SR inference, jitted once per model: ``fn(x, aux=None) -> float32 [..., h s, w s,
     C]`` for partial images ``x`` float32 [h, w, C] or [B, h, w, C], clipped to [0, 1];

@@ -1,0 +1,165 @@
+"""How large a super-resolution network a scene needs (issue 18's size sweep):
+:func:`score_sr_models` scores several trained networks on the held-out views and TFs
+of :func:`pixorjax.apps.superres.evaluate_superres` and times their inference
+round-robin against the full-res exact DVR, so that quality and latency come from one
+run; :func:`smallest_at_plateau` picks the network to keep and :func:`plot_size_sweep`
+charts gain over bicubic against inference time.
+
+Pipelines layer: the experiment script only orchestrates.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from pixorjax.apps.superres import _bicubic_fn, _scores
+from pixorjax.bench import time_round_robin
+from pixorjax.camera import Camera
+from pixorjax.learn.sr_net import conv_flops, make_sr_fn, param_count
+from pixorjax.render.partial import cached_partial_exact_fn, check_scale, view_aux
+from pixorjax.renderer import RenderConfig, cached_fn, make_render_fn, make_sample_fn
+from pixorjax.tf import Palette, random_tf
+
+
+def score_sr_models(volume, palette: Palette, models: dict, views, *, tfs_per_view: int = 2,
+                    size: int = 256, distance: float = 3.5, step: float = 1.0, seed: int = 0,
+                    alpha_max: float = 1.0, repeats: int = 5, log=None) -> dict:
+    """SR(a) of each network of ``models`` against the full-res exact image, and its
+    inference time beside the full-res exact DVR's.
+
+    The views and TFs are :func:`evaluate_superres`'s for the same ``views`` and
+    ``seed`` (so the scores compare with its tables). For each view/TF pair the full DVR
+    and every network's SR call (input (a), the pattern's exact render, with the view's
+    auxiliary maps where the network takes them) are timed in ``repeats`` round-robin
+    rounds (:func:`pixorjax.bench.time_round_robin`).
+
+    Args:
+      models: {name: trained SRNet}; scales may differ.
+      views: float, (azimuth, elevation) in degrees, [V, 2].
+      log: optional ``log(str)``, a line per pair.
+
+    Returns:
+      dict: ``pairs`` (view, tf, ``time_s`` per call, ``scores``: per scale the
+      bicubic(a) PSNR/SSIM (and, with auxiliary maps, bicubic(a) times the full-res
+      foreground mask's: what the mask alone gives, without learning), per network its
+      SR(a)'s) and ``summary`` (per network: its settings, parameters, convolution
+      FLOPs, median PSNR, SSIM, gain over bicubic(a) in dB, masked bicubic's PSNR, SR ms
+      and SR time over the full DVR's, all medians over the pairs).
+    """
+    if not models:
+        raise ValueError("models is empty: no super-resolution network to score")
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    say = log or (lambda s: None)
+    scales = sorted({m.cfg.scale for m in models.values()})
+    for s in scales:
+        check_scale(size, size, s)
+    rcfg = RenderConfig(step=step)
+    full_fn = cached_fn(make_render_fn, rcfg)
+    exact_fns = {s: cached_partial_exact_fn(s, rcfg) for s in scales}
+    sr_fns = {k: make_sr_fn(m) for k, m in models.items()}
+    tf_keys = jax.random.split(jax.random.key(seed), len(views) * tfs_per_view)
+    pairs = []
+    for v, (az, el) in enumerate(np.asarray(views, np.float64)):
+        cam = Camera.orbit(float(az), float(el), distance, size=(size, size))
+        aux = None
+        if any(m.cfg.aux for m in models.values()):  # TF-independent: once a view
+            aux = view_aux(cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges),
+                           palette.edges)
+        for t in range(tfs_per_view):
+            tf = random_tf(tf_keys[v * tfs_per_view + t], palette, alpha_max=alpha_max)
+            ref = np.asarray(full_fn(volume, cam, tf))
+            low = {s: exact_fns[s](volume, cam, tf) for s in scales}
+            args = {k: (low[m.cfg.scale], aux if m.cfg.aux else None)
+                    for k, m in models.items()}
+            scores = {}
+            for s in scales:
+                bic = np.asarray(_bicubic_fn(low[s], s))
+                scores[f"bicubic_x{s}"] = _scores(ref, bic)
+                if aux is not None:  # the mask alone: no learning, the known background
+                    scores[f"bicubic_masked_x{s}"] = _scores(ref, bic * aux["mask"])
+            scores.update({k: _scores(ref, sr_fns[k](*a)) for k, a in args.items()})
+            times = time_round_robin({"full_dvr": (full_fn, (volume, cam, tf)),
+                                      **{k: (sr_fns[k], a) for k, a in args.items()}},
+                                     repeats=repeats)
+            pairs.append({"view": [float(az), float(el)], "tf": t, "time_s": times,
+                          "scores": scores})
+            say(f"  view ({az:6.1f}, {el:5.1f}) tf {t}: full DVR "
+                f"{1e3 * times['full_dvr']:.1f} ms; " + ", ".join(
+                    f"{k} {scores[k]['psnr']:.2f} dB {1e3 * times[k]:.1f} ms" for k in models))
+    return {"pairs": pairs, "summary": _summary(models, pairs, size),
+            "config": {"tfs_per_view": tfs_per_view, "size": size, "distance": distance,
+                       "step": step, "seed": seed, "alpha_max": alpha_max,
+                       "repeats": repeats}}
+
+
+def _summary(models: dict, pairs: list, size: int) -> dict:
+    import dataclasses
+
+    def med(values):
+        return float(np.median(list(values)))
+
+    out = {"full_dvr_ms": 1e3 * med(p["time_s"]["full_dvr"] for p in pairs),
+           "pairs": len(pairs), "networks": {}}
+    for k, m in models.items():
+        s = m.cfg.scale
+        psnr = np.array([p["scores"][k]["psnr"] for p in pairs])
+        bic = np.array([p["scores"][f"bicubic_x{s}"]["psnr"] for p in pairs])
+        masked = None
+        if "mask" in m.cfg.aux:
+            masked = med(p["scores"][f"bicubic_masked_x{s}"]["psnr"] for p in pairs)
+        out["networks"][k] = {
+            "model": dataclasses.asdict(m.cfg), "params": param_count(m),
+            "conv_gflops": conv_flops(m.cfg, size // s, size // s) / 1e9,
+            "psnr": med(psnr), "ssim": med(p["scores"][k]["ssim"] for p in pairs),
+            "bicubic_psnr": med(bic), "gain_db": med(psnr - bic),
+            "bicubic_masked_psnr": masked,
+            "sr_ms": 1e3 * med(p["time_s"][k] for p in pairs),
+            "sr_over_full_dvr": med(p["time_s"][k] / p["time_s"]["full_dvr"] for p in pairs)}
+    return out
+
+
+def smallest_at_plateau(networks: dict, tolerance_db: float) -> str:
+    """The network to keep: among those whose gain over bicubic is within
+    ``tolerance_db`` of the best (the plateau), the one with the fewest convolution
+    FLOPs (ties: the fewer parameters). ``networks``: a :func:`score_sr_models`
+    summary's ``networks``."""
+    if not networks:
+        raise ValueError("networks is empty")
+    if not tolerance_db >= 0:
+        raise ValueError(f"tolerance_db must be >= 0, got {tolerance_db!r}")
+    best = max(n["gain_db"] for n in networks.values())
+    near = [k for k, n in networks.items() if n["gain_db"] >= best - tolerance_db]
+    return min(near, key=lambda k: (networks[k]["conv_gflops"], networks[k]["params"]))
+
+
+def plot_size_sweep(summary: dict, path, title: str = "", keep: str | None = None) -> Path:
+    """Gain of SR(a) over bicubic(a) (dB) against SR inference time (ms), a point per
+    network labelled width x blocks, the full-res DVR's time as a vertical line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pixorjax.safe_io import save_figure
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    for k, n in summary["networks"].items():
+        ax.scatter(n["sr_ms"], n["gain_db"], color="C3" if k == keep else "C0", zorder=3)
+        ax.annotate(f"{n['model']['width']}x{n['model']['blocks']}", (n["sr_ms"], n["gain_db"]),
+                    textcoords="offset points", xytext=(4, 3), fontsize=7)
+    ax.axvline(summary["full_dvr_ms"], color="0.5", ls="--", label="full-res exact DVR")
+    ax.set_xlabel("SR inference, median ms")
+    ax.set_ylabel("SR(a) - bicubic(a), median dB")
+    ax.set_title(title or "super-resolution network size", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out = save_figure(fig, path)
+    plt.close("all")
+    return out

@@ -1,0 +1,120 @@
+"""The super-resolution size sweep (issue 18): the FLOP count of a network against its
+traced graph, the scoring of several networks in one run, the choice of the network to
+keep, and the sweep script end to end (tiny scene, tiny networks)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import pixorjax as pj
+from pixorjax import superres as S
+
+AUX = ("groups", "depth", "mask")
+VIEW = (25.0, 15.0)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    return vol, pj.default_palette(vol)
+
+
+def _traced_conv_flops(model, x) -> int:
+    """2 x multiply-adds of every convolution in the traced call, from the jaxpr's
+    shapes alone: output elements x kernel taps x input channels."""
+    total = 0
+    for eqn in jax.make_jaxpr(model)(x).jaxpr.eqns:
+        if eqn.primitive.name == "conv_general_dilated":
+            out = eqn.outvars[0].aval.shape
+            kernel = eqn.invars[1].aval.shape  # HWIO
+            total += 2 * int(np.prod(out)) * kernel[0] * kernel[1] * kernel[2]
+    return total
+
+
+@pytest.mark.parametrize("cfg", [S.SRConfig(scale=2, width=8, blocks=2, aux=AUX, groups=3),
+                                 S.SRConfig(scale=4, width=4, blocks=0),
+                                 S.SRConfig(scale=3, width=5, blocks=1, aux=("depth",))])
+def test_conv_flops_equal_the_traced_convolutions(cfg):
+    model = S.create_sr(cfg, jax.random.key(0))
+    h, w = 6, 5
+    x = np.zeros((1, h, w, cfg.in_channels), np.float32)
+    assert S.conv_flops(cfg, h, w) == _traced_conv_flops(model, x)
+
+
+def _net(w, params, gain, flops):
+    return {"model": {"width": w}, "params": params, "gain_db": gain, "conv_gflops": flops}
+
+
+def test_the_kept_network_is_the_cheapest_on_the_plateau():
+    nets = {"big": _net(32, 100, 2.00, 4.0), "mid": _net(16, 50, 1.95, 1.0),
+            "small": _net(8, 10, 1.50, 0.3), "tie": _net(16, 40, 1.91, 1.0)}
+    assert S.smallest_at_plateau(nets, 0.1) == "tie"  # 1 GFLOP, fewer parameters
+    assert S.smallest_at_plateau(nets, 0.0) == "big"
+    assert S.smallest_at_plateau(nets, 0.5) == "small"
+    with pytest.raises(ValueError, match="tolerance_db"):
+        S.smallest_at_plateau(nets, -0.1)
+    with pytest.raises(ValueError, match="networks is empty"):
+        S.smallest_at_plateau({}, 0.1)
+
+
+def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
+    """An untrained network is the bicubic upsampling, times the mask when it takes one:
+    their scores must equal the baselines' from the same run; the summary's ratio is
+    the median of the pairs' ratios."""
+    vol, pal = scene
+    models = {"plain": S.create_sr(S.SRConfig(scale=2, width=4, blocks=0), jax.random.key(0)),
+              "aux": S.create_sr(S.SRConfig(scale=4, width=4, blocks=1, aux=AUX,
+                                            groups=pal.num_groups), jax.random.key(1))}
+    rep = S.score_sr_models(vol, pal, models, [VIEW, (200.0, -30.0)], tfs_per_view=1,
+                            size=16, distance=3.0, repeats=1)
+    assert len(rep["pairs"]) == 2
+    for p in rep["pairs"]:
+        sc = p["scores"]
+        assert sc["plain"]["psnr"] == pytest.approx(sc["bicubic_x2"]["psnr"], abs=1e-4)
+        assert sc["aux"]["psnr"] == pytest.approx(sc["bicubic_masked_x4"]["psnr"], abs=1e-4)
+        assert set(p["time_s"]) == {"full_dvr", "plain", "aux"}
+        assert min(p["time_s"].values()) > 0
+    nets = rep["summary"]["networks"]
+    assert nets["plain"]["gain_db"] == pytest.approx(0.0, abs=1e-4)
+    assert nets["plain"]["bicubic_masked_psnr"] is None
+    ratios = [p["time_s"]["aux"] / p["time_s"]["full_dvr"] for p in rep["pairs"]]
+    assert nets["aux"]["sr_over_full_dvr"] == pytest.approx(float(np.median(ratios)))
+    assert nets["aux"]["conv_gflops"] == pytest.approx(
+        S.conv_flops(models["aux"].cfg, 4, 4) / 1e9)
+    with pytest.raises(ValueError, match="models is empty"):
+        S.score_sr_models(vol, pal, {}, [VIEW])
+    with pytest.raises(ValueError, match="repeats"):
+        S.score_sr_models(vol, pal, models, [VIEW], repeats=0)
+
+
+def test_the_sweep_script_trains_scores_resumes_and_reports(tmp_path, capsys):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+    import sr_size_sweep
+
+    argv = ["--volume", "scene:tooth?resolution=16", "--widths", "2", "--blocks", "0",
+            "--train-steps", "2", "--size", "16", "--views", "1", "--tfs", "1",
+            "--repeats", "1", "--train-colors", "2", "--runs", str(tmp_path / "runs"),
+            "--results", str(tmp_path / "r")]
+    sr_size_sweep.main([*argv, "--stage", "train"])
+    assert not (tmp_path / "r" / "sr_size").exists()  # training only: nothing scored
+    ckpts = sorted(p.name for p in (tmp_path / "runs" / "sr_size").glob("*/x2/*"))
+    assert ckpts == ["w2_b0"]
+    sr_size_sweep.main(argv)  # loads it, scores it
+    assert "x2: loaded" in capsys.readouterr().out
+    (path,) = (tmp_path / "r" / "sr_size").glob("*_x2.json")
+    rep = json.loads(path.read_text())
+    assert rep["keep"] == "w2_b0" and rep["scale"] == 2
+    assert rep["summary"]["networks"]["w2_b0"]["training"]["steps"] == 2  # from its history
+    assert path.with_name(path.stem + "_size.png").is_file()
+    sr_size_sweep.main(["--report", "--results", str(tmp_path / "r")])
+    assert "| 2 x 0 (kept) |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--widths"):
+        sr_size_sweep.main([*argv, "--widths", "0"])
+    with pytest.raises(SystemExit, match="--aux"):
+        sr_size_sweep.main([*argv, "--aux", "depth,nope"])
