@@ -112,8 +112,21 @@ def table(reports) -> str:
 
 
 def _over(n: dict) -> str:
-    m = n.get("bicubic_masked_psnr")
-    return "" if m is None else f"{n['psnr'] - m:+.2f}"
+    m = n.get("gain_over_masked_db")
+    return "" if m is None else f"{m:+.2f}"
+
+
+def kept(reports, tolerance: float) -> str:
+    """Markdown: the network kept for every sweep of one scale, and each network's
+    largest shortfall from a sweep's best gain."""
+    lines = []
+    for scale in sorted({r["scale"] for r in reports}):
+        rs = [r for r in reports if r["scale"] == scale]
+        name, short = S.kept_across([r["summary"]["networks"] for r in rs], tolerance)
+        lines.append(f"- x{scale}, over {len(rs)} sweeps: keep {name} (the fewest FLOPs within "
+                     f"{tolerance:g} dB of the best gain on every sweep); largest shortfalls: "
+                     + ", ".join(f"{k} {d:.2f}" for k, d in short.items()))
+    return "\n".join(lines)
 
 
 def _ints(text: str, flag: str, low: int) -> list[int]:
@@ -140,8 +153,9 @@ def main(argv=None) -> None:
     ap.add_argument("--views", type=int, default=10)
     ap.add_argument("--tfs", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5, help="round-robin timing rounds")
-    ap.add_argument("--tolerance", type=float, default=0.1,
-                    help="dB below the best gain that still counts as the plateau")
+    ap.add_argument("--tolerance", type=float, default=0.2,
+                    help="dB below the best gain that still counts as the plateau (each "
+                         "network is one seed)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train-steps", type=int, default=3000)
     ap.add_argument("--train-time", type=float, default=1200.0,
@@ -158,8 +172,11 @@ def main(argv=None) -> None:
     ce.apply_root_options(args)
     args.results = ce.RESULTS / "sr_size"
     if args.report:
-        paths = sorted(args.results.glob("*_x*.json"))
-        print(table([json.loads(p.read_text()) for p in paths]))
+        reports = [json.loads(p.read_text()) for p in sorted(args.results.glob("*_x*.json"))]
+        if not reports:
+            raise SystemExit(f"no sweep results in {args.results}")
+        print(table(reports))
+        print("\n" + kept(reports, args.tolerance))
         return
     args.sr_root = args.sr_root or ce.RUNS / "sr_size"
     args.widths = _ints(args.widths, "--widths", 1)

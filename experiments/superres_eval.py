@@ -11,6 +11,7 @@ is fitted per view (setup, reported apart in ``setup_s``).
 
   .venv/bin/python experiments/superres_eval.py [--volumes A,B] [--scales 2,4] [--size 256]
       [--views 10 --tfs 2] [--train-steps 2000 --train-time 600] [--features histogram]
+      [--width 32 --blocks 4] [--train-only]
   .venv/bin/python experiments/superres_eval.py --report [--size 256]   # the table
 
 Writes results/superres/<run>_<size>.json, <run>_<size>_fig6_latency.png and
@@ -101,6 +102,8 @@ def run_volume(name: str, args, log) -> dict:
         folder = args.sr_root / run / f"sr_x{s}"
         sr_models[s], sr_info[str(s)] = _sr_model(volume, palette, s, tcfg, net, folder,
                                                   images, args.retrain, log)
+    if args.train_only:  # (trainings on separate cores; evaluate alone later)
+        return sr_info
     features = None
     if args.features == "histogram":
         features = lambda fg, e: baselines.histogram_features(fg, e, args.hist_bins)
@@ -259,6 +262,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default none)")
     ap.add_argument("--retrain", action="store_true",
                     help="train new SR networks even where a checkpoint exists")
+    ap.add_argument("--train-only", action="store_true",
+                    help="train (or load) the SR networks and stop: the training of several "
+                         "volumes can run at once, each on its own core, and the timed "
+                         "evaluation alone afterwards")
     ap.add_argument("--sr-root", type=Path, default=None,
                     help="SR checkpoints go to SR_ROOT/<run>/sr_x<scale>/ (default: --runs)")
     ce.add_root_options(ap)

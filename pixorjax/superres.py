@@ -12,6 +12,7 @@ one namespace for its layers.
 """
 
 from pixorjax.apps.sr_size import (  # noqa: F401
+    kept_across,
     plot_size_sweep,
     score_sr_models,
     smallest_at_plateau,

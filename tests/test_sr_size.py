@@ -63,6 +63,26 @@ def test_the_kept_network_is_the_cheapest_on_the_plateau():
         S.smallest_at_plateau({}, 0.1)
 
 
+def test_the_network_kept_across_sweeps_is_near_the_best_on_every_one():
+    a = {"big": _net(32, 100, 1.59, 4.0), "mid": _net(16, 50, 1.43, 1.0),
+         "small": _net(8, 10, 1.32, 0.3), "only_a": _net(4, 5, 1.6, 0.1)}
+    b = {"big": _net(32, 100, 1.59, 4.0), "mid": _net(16, 50, 1.58, 1.0),
+         "small": _net(8, 10, 1.51, 0.3)}
+    name, short = S.kept_across([a, b], 0.2)
+    assert name == "mid"  # small is 0.27 dB short on a; only_a is not in b
+    assert short == pytest.approx({"big": 0.01, "mid": 0.17, "small": 0.28})
+    with pytest.raises(ValueError, match="within 0 dB of the best gain on every one"):
+        S.kept_across([a, b], 0.0)  # big is 0.01 short on a
+    with pytest.raises(ValueError, match="tolerance_db"):
+        S.kept_across([a, b], -1.0)
+    assert S.kept_across([b], 0.1)[0] == "small"
+    assert S.kept_across([a, b], 0.3)[0] == "small"
+    with pytest.raises(ValueError, match="in common"):
+        S.kept_across([{"x": a["big"]}, {"y": b["big"]}], 0.1)
+    with pytest.raises(ValueError, match="sweeps is empty"):
+        S.kept_across([], 0.1)
+
+
 def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
     """An untrained network is the bicubic upsampling, times the mask when it takes one:
     their scores must equal the baselines' from the same run; the summary's ratio is
@@ -83,6 +103,8 @@ def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
     nets = rep["summary"]["networks"]
     assert nets["plain"]["gain_db"] == pytest.approx(0.0, abs=1e-4)
     assert nets["plain"]["bicubic_masked_psnr"] is None
+    assert nets["aux"]["gain_over_masked_db"] == pytest.approx(0.0, abs=1e-4)
+    assert nets["aux"]["gain_db"] > 0  # the mask alone beats bicubic here
     ratios = [p["time_s"]["aux"] / p["time_s"]["full_dvr"] for p in rep["pairs"]]
     assert nets["aux"]["sr_over_full_dvr"] == pytest.approx(float(np.median(ratios)))
     assert nets["aux"]["conv_gflops"] == pytest.approx(
@@ -113,7 +135,8 @@ def test_the_sweep_script_trains_scores_resumes_and_reports(tmp_path, capsys):
     assert rep["summary"]["networks"]["w2_b0"]["training"]["steps"] == 2  # from its history
     assert path.with_name(path.stem + "_size.png").is_file()
     sr_size_sweep.main(["--report", "--results", str(tmp_path / "r")])
-    assert "| 2 x 0 (kept) |" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "| 2 x 0 (kept) |" in out and "x2, over 1 sweeps: keep w2_b0" in out
     with pytest.raises(SystemExit, match="--widths"):
         sr_size_sweep.main([*argv, "--widths", "0"])
     with pytest.raises(SystemExit, match="--aux"):

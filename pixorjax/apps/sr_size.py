@@ -46,8 +46,9 @@ def score_sr_models(volume, palette: Palette, models: dict, views, *, tfs_per_vi
       bicubic(a) PSNR/SSIM (and, with auxiliary maps, bicubic(a) times the full-res
       foreground mask's: what the mask alone gives, without learning), per network its
       SR(a)'s) and ``summary`` (per network: its settings, parameters, convolution
-      FLOPs, median PSNR, SSIM, gain over bicubic(a) in dB, masked bicubic's PSNR, SR ms
-      and SR time over the full DVR's, all medians over the pairs).
+      FLOPs, median PSNR, SSIM, gain over bicubic(a) in dB, masked bicubic's PSNR and
+      the gain over it, SR ms and SR time over the full DVR's, all medians over the
+      pairs; gains are medians of the pairs' differences).
     """
     if not models:
         raise ValueError("models is empty: no super-resolution network to score")
@@ -108,15 +109,16 @@ def _summary(models: dict, pairs: list, size: int) -> dict:
         s = m.cfg.scale
         psnr = np.array([p["scores"][k]["psnr"] for p in pairs])
         bic = np.array([p["scores"][f"bicubic_x{s}"]["psnr"] for p in pairs])
-        masked = None
+        masked = over_masked = None
         if "mask" in m.cfg.aux:
-            masked = med(p["scores"][f"bicubic_masked_x{s}"]["psnr"] for p in pairs)
+            mp = np.array([p["scores"][f"bicubic_masked_x{s}"]["psnr"] for p in pairs])
+            masked, over_masked = med(mp), med(psnr - mp)
         out["networks"][k] = {
             "model": dataclasses.asdict(m.cfg), "params": param_count(m),
             "conv_gflops": conv_flops(m.cfg, size // s, size // s) / 1e9,
             "psnr": med(psnr), "ssim": med(p["scores"][k]["ssim"] for p in pairs),
             "bicubic_psnr": med(bic), "gain_db": med(psnr - bic),
-            "bicubic_masked_psnr": masked,
+            "bicubic_masked_psnr": masked, "gain_over_masked_db": over_masked,
             "sr_ms": 1e3 * med(p["time_s"][k] for p in pairs),
             "sr_over_full_dvr": med(p["time_s"][k] / p["time_s"]["full_dvr"] for p in pairs)}
     return out
@@ -134,6 +136,28 @@ def smallest_at_plateau(networks: dict, tolerance_db: float) -> str:
     best = max(n["gain_db"] for n in networks.values())
     near = [k for k, n in networks.items() if n["gain_db"] >= best - tolerance_db]
     return min(near, key=lambda k: (networks[k]["conv_gflops"], networks[k]["params"]))
+
+
+def kept_across(sweeps: list[dict], tolerance_db: float) -> tuple[str, dict]:
+    """The network to keep for every scene of several sweeps (the ``networks`` of
+    :func:`score_sr_models` summaries over the same names): the one with the fewest
+    convolution FLOPs whose gain over bicubic is within ``tolerance_db`` of the best
+    on every sweep. Returns (name, {name: its largest shortfall from a sweep's best,
+    dB}) over the networks that all sweeps hold."""
+    if not sweeps:
+        raise ValueError("sweeps is empty")
+    if not tolerance_db >= 0:
+        raise ValueError(f"tolerance_db must be >= 0, got {tolerance_db!r}")
+    names = set.intersection(*(set(n) for n in sweeps))
+    if not names:
+        raise ValueError("the sweeps have no network in common")
+    short = {k: max(max(n["gain_db"] for n in sw.values()) - sw[k]["gain_db"] for sw in sweeps)
+             for k in sorted(names)}
+    near = {k: sweeps[0][k] for k, d in short.items() if d <= tolerance_db}
+    if not near:
+        raise ValueError(f"no network common to the sweeps is within {tolerance_db:g} dB of "
+                         "the best gain on every one")
+    return smallest_at_plateau(near, float("inf")), short
 
 
 def plot_size_sweep(summary: dict, path, title: str = "", keep: str | None = None) -> Path:
