@@ -72,8 +72,9 @@ class RunAllConfig:
         ('' = the script's).
       compress_size, compress_tfs: Table 6's image side and TFs per volume.
       sr_volumes: volumes of the super-resolution step ('' = ``volumes``).
-      sr_size, sr_views, sr_tfs, sr_scales, sr_train_time, sr_train_steps: its image
-        side, evaluation views x TFs, upscale factors and training budget per network.
+      sr_size, sr_views, sr_tfs, sr_scales, sr_train_time, sr_train_steps, sr_width,
+        sr_blocks: its image side, evaluation views x TFs, upscale factors, training
+        budget per network and network size.
     """
 
     volumes: str = ",".join(cluster_eval.DEFAULT)
@@ -100,6 +101,8 @@ class RunAllConfig:
     sr_scales: str = "2,4"
     sr_train_time: float = 180.0
     sr_train_steps: int = 2000
+    sr_width: int = 32  # the network of the README's Fig. 6-7 table (before the size sweep)
+    sr_blocks: int = 4
 
 
 # The smoke run: one small procedural scene, tiny images and budgets, its own folders.
@@ -208,7 +211,8 @@ def step_calls(step: str, cfg: RunAllConfig) -> list[tuple[str, object, list[str
                  ["--volumes", cfg.sr_volumes or vols, "--size", str(cfg.sr_size),
                   "--views", str(cfg.sr_views), "--tfs", str(cfg.sr_tfs),
                   "--scales", cfg.sr_scales, "--train-time", str(cfg.sr_train_time),
-                  "--train-steps", str(cfg.sr_train_steps), *roots])]
+                  "--train-steps", str(cfg.sr_train_steps), "--width", str(cfg.sr_width),
+                  "--blocks", str(cfg.sr_blocks), *roots])]
     if step == "report":
         return [("train_sweep report", train_sweep.main, ["report", "--results", cfg.results]),
                 ("cluster_eval report", cluster_eval.main,

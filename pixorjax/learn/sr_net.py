@@ -27,9 +27,11 @@ class SRConfig:
     """Hyper-parameters of the super-resolution network.
 
     EnhanceNet uses 10 residual blocks of 64 channels on photographs; DVR images of one
-    scene are far more regular (smooth shading, large empty background), and this CPU
-    trains in minutes, so the default is 4 blocks of 32 channels (about 0.11M parameters
-    at scale 2, 0.15M at scale 4).
+    scene are far more regular (smooth shading, large empty background). The default,
+    2 blocks of 16 channels (22k parameters at scale 2 with the auxiliary inputs), is
+    the size sweep's choice (``experiments/sr_size_sweep.py``, README): the fewest FLOPs
+    within 0.2 dB of the best of 9 widths x depths on two scenes, at a fifth of the
+    FLOPs of 4 blocks of 32 channels, which on the CPU took longer than the full-res DVR.
 
     Attributes:
       scale: upscaling factor s (integer >= 2); powers of two upsample in factor-2
@@ -48,8 +50,8 @@ class SRConfig:
 
     scale: int = 2
     channels: int = 4
-    width: int = 32
-    blocks: int = 4
+    width: int = 16
+    blocks: int = 2
     aux: tuple[str, ...] = ()
     groups: int = 0
 
