@@ -113,6 +113,10 @@ def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
         S.score_sr_models(vol, pal, {}, [VIEW])
     with pytest.raises(ValueError, match="repeats"):
         S.score_sr_models(vol, pal, models, [VIEW], repeats=0)
+    with pytest.raises(ValueError, match="taken by the baselines"):
+        S.score_sr_models(vol, pal, {"bicubic_x2": models["plain"]}, [VIEW])
+    with pytest.raises(ValueError, match="at least one pair"):
+        S.score_sr_models(vol, pal, models, [], tfs_per_view=1)
 
 
 def test_the_sweep_script_trains_scores_resumes_and_reports(tmp_path, capsys):

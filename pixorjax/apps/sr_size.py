@@ -54,6 +54,12 @@ def score_sr_models(volume, palette: Palette, models: dict, views, *, tfs_per_vi
         raise ValueError("models is empty: no super-resolution network to score")
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
+    clash = [k for k in models if k == "full_dvr" or str(k).startswith("bicubic_")]
+    if clash:
+        raise ValueError(f"models: the names {clash} are taken by the baselines' scores")
+    if len(views) < 1 or tfs_per_view < 1:
+        raise ValueError(f"views and tfs_per_view must give at least one pair, got "
+                         f"{len(views)} views x {tfs_per_view}")
     say = log or (lambda s: None)
     scales = sorted({m.cfg.scale for m in models.values()})
     for s in scales:
