@@ -22,6 +22,7 @@ pixorjax.superres; this file only orchestrates.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -41,10 +42,7 @@ def _models(args, log) -> dict:
     """Train (or load) every width x blocks network of the sweep: {name: SRNet}, and
     their training records."""
     volume, _, palette, step, _, run = _scene(args.volume, "histogram")
-    tcfg = S.SRTrainConfig(steps=args.train_steps, max_time_s=args.train_time,
-                           background_weight=args.background_weight,
-                           colors_per_tf=args.train_colors, loss=args.loss, step=step,
-                           size=args.size, seed=args.seed)
+    tcfg = dataclasses.replace(args.tcfg, step=step)
 
     @functools.cache
     def images():
@@ -186,8 +184,20 @@ def main(argv=None) -> None:
         S.SRConfig(aux=args.aux, groups=1)
     except ValueError as err:
         raise SystemExit(f"--aux: {err}") from None
-    S.check_scale(args.size, args.size, args.scale)
-    args.train_time = args.train_time or None
+    # every setting checked before the first training starts
+    try:
+        S.check_scale(args.size, args.size, args.scale)
+        args.tcfg = S.SRTrainConfig(steps=args.train_steps, max_time_s=args.train_time or None,
+                                    background_weight=args.background_weight,
+                                    colors_per_tf=args.train_colors, loss=args.loss,
+                                    size=args.size, seed=args.seed)
+    except ValueError as err:
+        raise SystemExit(f"sr_size_sweep: {err}") from None
+    for flag, v in (("--views", args.views), ("--tfs", args.tfs), ("--repeats", args.repeats)):
+        if v < 1:
+            raise SystemExit(f"{flag} must be >= 1, got {v}")
+    if not args.tolerance >= 0:
+        raise SystemExit(f"--tolerance must be >= 0 dB, got {args.tolerance}")
     log = functools.partial(print, flush=True)
     log(f"== {args.volume}, x{args.scale}: widths {args.widths} x blocks {args.blocks}, "
         f"{args.train_steps} steps each")

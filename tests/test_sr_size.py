@@ -83,6 +83,22 @@ def test_the_network_kept_across_sweeps_is_near_the_best_on_every_one():
         S.kept_across([], 0.1)
 
 
+def test_every_table_draws_the_same_held_out_tfs(scene):
+    """TF t of view v comes from key v * tfs_per_view + t of the seed, in every table."""
+    from pixorjax.apps.superres import held_out_tfs
+
+    _, pal = scene
+    views = [VIEW, (200.0, -30.0)]
+    got = list(held_out_tfs(views, 3, pal, seed=5, alpha_max=0.5))
+    keys = jax.random.split(jax.random.key(5), 6)
+    assert [(az, el) for az, el, _ in got] == views
+    for v, (_, _, tfs) in enumerate(got):
+        for t, tf in enumerate(tfs):
+            want = pj.random_tf(keys[v * 3 + t], pal, alpha_max=0.5)
+            for a, b in zip(jax.tree.leaves(tf), jax.tree.leaves(want), strict=True):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
     """An untrained network is the bicubic upsampling, times the mask when it takes one:
     their scores must equal the baselines' from the same run; the summary's ratio is
@@ -145,3 +161,8 @@ def test_the_sweep_script_trains_scores_resumes_and_reports(tmp_path, capsys):
         sr_size_sweep.main([*argv, "--widths", "0"])
     with pytest.raises(SystemExit, match="--aux"):
         sr_size_sweep.main([*argv, "--aux", "depth,nope"])
+    for bad, match in ((["--train-steps", "0"], "SRTrainConfig.steps"),
+                       (["--scale", "3"], "sr_size_sweep: "), (["--repeats", "0"], "--repeats"),
+                       (["--tolerance", "-1"], "--tolerance")):
+        with pytest.raises(SystemExit, match=match):
+            sr_size_sweep.main([*argv, *bad])

@@ -10,18 +10,18 @@ Pipelines layer: the experiment script only orchestrates.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
-import jax
 import numpy as np
 
-from pixorjax.apps.superres import _bicubic_fn, _scores
+from pixorjax.apps.superres import _bicubic_fn, _scores, held_out_tfs
 from pixorjax.bench import time_round_robin
 from pixorjax.camera import Camera
 from pixorjax.learn.sr_net import conv_flops, make_sr_fn, param_count
 from pixorjax.render.partial import cached_partial_exact_fn, check_scale, view_aux
 from pixorjax.renderer import RenderConfig, cached_fn, make_render_fn, make_sample_fn
-from pixorjax.tf import Palette, random_tf
+from pixorjax.tf import Palette
 
 
 def score_sr_models(volume, palette: Palette, models: dict, views, *, tfs_per_view: int = 2,
@@ -68,16 +68,14 @@ def score_sr_models(volume, palette: Palette, models: dict, views, *, tfs_per_vi
     full_fn = cached_fn(make_render_fn, rcfg)
     exact_fns = {s: cached_partial_exact_fn(s, rcfg) for s in scales}
     sr_fns = {k: make_sr_fn(m) for k, m in models.items()}
-    tf_keys = jax.random.split(jax.random.key(seed), len(views) * tfs_per_view)
     pairs = []
-    for v, (az, el) in enumerate(np.asarray(views, np.float64)):
-        cam = Camera.orbit(float(az), float(el), distance, size=(size, size))
+    for az, el, tfs in held_out_tfs(views, tfs_per_view, palette, seed, alpha_max):
+        cam = Camera.orbit(az, el, distance, size=(size, size))
         aux = None
         if any(m.cfg.aux for m in models.values()):  # TF-independent: once a view
             aux = view_aux(cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges),
                            palette.edges)
-        for t in range(tfs_per_view):
-            tf = random_tf(tf_keys[v * tfs_per_view + t], palette, alpha_max=alpha_max)
+        for t, tf in enumerate(tfs):
             ref = np.asarray(full_fn(volume, cam, tf))
             low = {s: exact_fns[s](volume, cam, tf) for s in scales}
             args = {k: (low[m.cfg.scale], aux if m.cfg.aux else None)
@@ -92,7 +90,7 @@ def score_sr_models(volume, palette: Palette, models: dict, views, *, tfs_per_vi
             times = time_round_robin({"full_dvr": (full_fn, (volume, cam, tf)),
                                       **{k: (sr_fns[k], a) for k, a in args.items()}},
                                      repeats=repeats)
-            pairs.append({"view": [float(az), float(el)], "tf": t, "time_s": times,
+            pairs.append({"view": [az, el], "tf": t, "time_s": times,
                           "scores": scores})
             say(f"  view ({az:6.1f}, {el:5.1f}) tf {t}: full DVR "
                 f"{1e3 * times['full_dvr']:.1f} ms; " + ", ".join(
@@ -104,8 +102,6 @@ def score_sr_models(volume, palette: Palette, models: dict, views, *, tfs_per_vi
 
 
 def _summary(models: dict, pairs: list, size: int) -> dict:
-    import dataclasses
-
     def med(values):
         return float(np.median(list(values)))
 
@@ -137,11 +133,7 @@ def smallest_at_plateau(networks: dict, tolerance_db: float) -> str:
     summary's ``networks``."""
     if not networks:
         raise ValueError("networks is empty")
-    if not tolerance_db >= 0:
-        raise ValueError(f"tolerance_db must be >= 0, got {tolerance_db!r}")
-    best = max(n["gain_db"] for n in networks.values())
-    near = [k for k, n in networks.items() if n["gain_db"] >= best - tolerance_db]
-    return min(near, key=lambda k: (networks[k]["conv_gflops"], networks[k]["params"]))
+    return kept_across([networks], tolerance_db)[0]
 
 
 def kept_across(sweeps: list[dict], tolerance_db: float) -> tuple[str, dict]:
@@ -159,11 +151,12 @@ def kept_across(sweeps: list[dict], tolerance_db: float) -> tuple[str, dict]:
         raise ValueError("the sweeps have no network in common")
     short = {k: max(max(n["gain_db"] for n in sw.values()) - sw[k]["gain_db"] for sw in sweeps)
              for k in sorted(names)}
-    near = {k: sweeps[0][k] for k, d in short.items() if d <= tolerance_db}
+    near = [k for k, d in short.items() if d <= tolerance_db]
     if not near:
         raise ValueError(f"no network common to the sweeps is within {tolerance_db:g} dB of "
                          "the best gain on every one")
-    return smallest_at_plateau(near, float("inf")), short
+    net = sweeps[0]
+    return min(near, key=lambda k: (net[k]["conv_gflops"], net[k]["params"])), short
 
 
 def plot_size_sweep(summary: dict, path, title: str = "", keep: str | None = None) -> Path:

@@ -61,6 +61,19 @@ def spectrum(ref, scale: int, **upsampled) -> dict:
     return out
 
 
+def held_out_tfs(views, tfs_per_view: int, palette: Palette, seed: int = 0,
+                 alpha_max: float = 1.0):
+    """The evaluation pairs every super-resolution table shares: for each view
+    ((azimuth, elevation) in degrees, [V, 2]) yields (azimuth, elevation, [its
+    ``tfs_per_view`` random TFs]), TF ``t`` of view ``v`` drawn from key ``v *
+    tfs_per_view + t`` of ``seed``."""
+    keys = jax.random.split(jax.random.key(seed), len(views) * tfs_per_view)
+    for v, (az, el) in enumerate(np.asarray(views, np.float64)):
+        yield float(az), float(el), [
+            random_tf(keys[v * tfs_per_view + t], palette, alpha_max=alpha_max)
+            for t in range(tfs_per_view)]
+
+
 def _bicubic(x, scale: int):
     return jnp.clip(upsample(jnp.asarray(x)[None], scale)[0], 0.0, 1.0)
 
@@ -85,13 +98,11 @@ def spectrum_report(volume, palette: Palette, views, *, scales=(2, 4), tfs_per_v
 
     say = log or (lambda s: None)
     render = cached_fn(make_render_fn, RenderConfig(step=step))
-    tf_keys = jax.random.split(jax.random.key(seed), len(views) * tfs_per_view)
     pairs = []
-    for v, (az, el) in enumerate(np.asarray(views, np.float64)):
-        cam = Camera.orbit(float(az), float(el), distance, size=(size, size))
-        for t in range(tfs_per_view):
-            ref = np.asarray(render(volume, cam, random_tf(tf_keys[v * tfs_per_view + t],
-                                                           palette)))
+    for az, el, tfs in held_out_tfs(views, tfs_per_view, palette, seed):
+        cam = Camera.orbit(az, el, distance, size=(size, size))
+        for t, tf in enumerate(tfs):
+            ref = np.asarray(render(volume, cam, tf))
             pair = {"view": [float(az), float(el)], "tf": t, "scales": {}}
             for s in scales:
                 bic = np.asarray(_bicubic_fn(lowres_image(ref, s), s))
@@ -167,13 +178,11 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
     sr_fns = {s: make_sr_fn(sr_models[s]) for s in scales}
 
     up_fn = _bicubic_fn
-    tf_keys = jax.random.split(jax.random.key(seed), len(views) * tfs_per_view)
     pairs, setups, images = [], [], {}
-    for v, (az, el) in enumerate(np.asarray(views, np.float64)):
-        settings = ClusterSettings(ratio=ratio, size=size, view=(float(az), float(el)),
-                                   distance=distance, step=step, align=align, kmeans=kmeans,
-                                   seed=seed)
-        cam = Camera.orbit(float(az), float(el), distance, size=(size, size))
+    for az, el, tfs in held_out_tfs(views, tfs_per_view, palette, seed, alpha_max):
+        settings = ClusterSettings(ratio=ratio, size=size, view=(az, el), distance=distance,
+                                   step=step, align=align, kmeans=kmeans, seed=seed)
+        cam = Camera.orbit(az, el, distance, size=(size, size))
         try:
             cv = cluster_view_for(model, volume, palette, settings, features=features,
                                   method=method)
@@ -198,10 +207,9 @@ def evaluate_superres(model, volume, palette: Palette, sr_models: dict, views, *
                            palette.edges)
             setup["aux_maps"] = time.perf_counter() - t0
         setups.append(setup)
-        for t in range(tfs_per_view):
-            tf = random_tf(tf_keys[v * tfs_per_view + t], palette, alpha_max=alpha_max)
+        for t, tf in enumerate(tfs):
             ref = np.asarray(full_fn(volume, cam, tf))
-            pair = {"view": [float(az), float(el)], "tf": t, "scales": {}}
+            pair = {"view": [az, el], "tf": t, "scales": {}}
             for s in scales:
                 pv, fgp = per_scale[s]
                 h, w = size // s, size // s
