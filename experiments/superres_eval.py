@@ -284,7 +284,10 @@ def main(argv=None) -> None:
         print(targets(args.results, args.size))
         return
     args.volumes = [v for v in args.volumes.split(",") if v]
-    args.scales = [int(s) for s in args.scales.split(",") if s]
+    try:
+        args.scales = [int(s) for s in args.scales.split(",") if s]
+    except ValueError:
+        ap.error(f"--scales: comma-separated integers, got {args.scales!r}")
     if not 0 < args.alpha_max <= 1:
         ap.error(f"--alpha-max must be in (0, 1], got {args.alpha_max}")
     args.aux = tuple(a for a in args.aux.split(",") if a)
@@ -296,7 +299,10 @@ def main(argv=None) -> None:
         print(f"note: {args.views * args.tfs} view/TF pairs (the issue asks for >= 20)",
               file=sys.stderr)
     for s in args.scales:
-        S.check_scale(args.size, args.size, s)
+        try:
+            S.check_scale(args.size, args.size, s)
+        except ValueError as err:
+            ap.error(f"--scales: {err}")
     log = functools.partial(print, flush=True)
     for name in args.volumes:
         run_volume(name, args, log)

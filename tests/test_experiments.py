@@ -214,6 +214,15 @@ def test_superres_eval_targets_count_each_volume(tmp_path):
     assert "x2: training <= 20 minutes: 2 of 2 volumes" in md
 
 
+@pytest.mark.parametrize("scales", ["3", "2,x"])
+def test_superres_eval_refuses_bad_scales_before_any_work(scales, capsys):
+    import superres_eval
+
+    with pytest.raises(SystemExit):
+        superres_eval.main(["--scales", scales, "--size", "256"])
+    assert "--scales: " in capsys.readouterr().err
+
+
 def test_mutation_state_is_saved_and_restored_only_where_mutmut_has_none(tmp_path,
                                                                           monkeypatch):
     # a full mutmut run spans sessions and machines: its verdicts go into the repo
