@@ -18,9 +18,19 @@ import jax.numpy as jnp
 import numpy as np
 
 import pixorjax as pj
-from pixorjax import dvr, safe_io
-from pixorjax.bench import machine_info, peak_rss_mb, time_call
-from pixorjax.renderer import RenderConfig, space_ranges
+from pixorjax.core import dvr
+from pixorjax.core.camera import generate_rays
+from pixorjax.core.tf import classify, group_mean_alpha
+from pixorjax.eval.timing import machine_info, peak_rss_mb, time_call
+from pixorjax.io import safe_io
+from pixorjax.renderer.exact import (
+    RenderConfig,
+    foreground,
+    make_contributions_fn,
+    make_recomposite_fn,
+    make_sample_fn,
+    space_ranges,
+)
 
 REAL = "vispy_mri_head_256x256x256_uint8.raw"
 
@@ -44,7 +54,7 @@ def dvr_figures(vol, size, repeats, key):
     # Sample counts: in-chord samples (what a ray caster without skipping must take),
     # samples actually marched after exact empty-space skipping, and rays x n_max.
     n_max = vol.max_samples(cfg.step)
-    rays = pj.generate_rays(cam, vol.box_min, vol.box_max)
+    rays = generate_rays(cam, vol.box_min, vol.box_max)
     geom = dvr.ray_geometry(rays, vol.data.shape, vol.box_min, vol.box_max,
                             cfg.step * vol.voxel_size, n_max)
     first, last = space_ranges(vol.data, tf.edges[0], geom, n_max, cfg,
@@ -63,11 +73,11 @@ def dvr_figures(vol, size, repeats, key):
     ert_err = float(jnp.abs(pj.make_render_fn(RenderConfig(early_stop=1e-2))(vol, cam, tf)
                             - img).max())
     # One sampling pass, then the exact recomposite and Eq. 2 from the cache.
-    samples = pj.make_sample_fn(cfg)(vol, cam, tf.edges)
-    recomp = pj.make_recomposite_fn(cfg)
-    fg = pj.foreground(samples, tf.edges)
+    samples = make_sample_fn(cfg)(vol, cam, tf.edges)
+    recomp = make_recomposite_fn(cfg)
+    fg = foreground(samples, tf.edges)
     t_recomp = time_call(recomp, fg, tf, repeats=repeats)
-    contrib, trans, counts = pj.make_contributions_fn(cfg)(samples.values, tf)
+    contrib, trans, counts = make_contributions_fn(cfg)(samples.values, tf)
     recolor = jax.jit(dvr.recolor)
     new_colors = jax.random.uniform(jax.random.fold_in(key, 1), tf.colors.shape)
     t_recolor = time_call(recolor, contrib, new_colors, repeats=max(repeats, 20))
@@ -133,9 +143,9 @@ def eq4_figures(samples, counts, pal, key, n_tfs=10):
         errs = []
         for i in range(n_tfs):
             tf = pj.random_tf(jax.random.fold_in(key, 100 + i), pal, alpha_max=0.3)
-            _, alpha = pj.classify(vals, tf)
+            _, alpha = classify(vals, tf)
             exact = jnp.prod(1.0 - alpha, axis=-1)  # Eq. 3
-            approx = dvr.eq4_transmittance(cnt, pj.group_mean_alpha(tf, mode), n)
+            approx = dvr.eq4_transmittance(cnt, group_mean_alpha(tf, mode), n)
             errs.append(np.abs(np.asarray(approx) - np.asarray(exact)))
         e = np.concatenate(errs)
         out[f"eq4_approx_{mode}"] = {"mean_abs_error": float(e.mean()),

@@ -60,7 +60,7 @@ def plan(quick: bool) -> list[dict]:
 
 def run_point(p: dict, timeout: int) -> dict:
     if "make" in p and not Path(p["spec"]).is_file():  # written once, slab by slab
-        from pixorjax.scenes import save_scene_raw
+        from pixorjax.io.scenes import save_scene_raw
 
         name, res = p["make"]
         save_scene_raw(name, RUNS, resolution=res, dtype="uint16")
@@ -160,15 +160,15 @@ def main(argv=None) -> None:
     if args.report:
         return report(args.report)
     if args.command == "point":
-        from pixorjax.apps.scale import measure_render
+        from pixorjax.bench.scale import measure_render
 
         r = measure_render(args.spec, args.size, mode=args.mode, devices=args.devices,
                            reference=args.mode != "single")
         print(json.dumps(r))
         return None
     import pixorjax  # noqa: F401  (fails early when the package is missing)
-    from pixorjax import safe_io
-    from pixorjax.bench import machine_info
+    from pixorjax.eval.timing import machine_info
+    from pixorjax.io import safe_io
 
     out = args.out or RESULTS / ("bench_scale_quick.json" if args.quick else "bench_scale.json")
     rep = {"machine": machine_info(), "quick": args.quick, "points": [], "summary": {},

@@ -2,10 +2,10 @@
 same image. For each volume and size, in one run, round-robin: our exact DVR, our DVR with
 early ray termination at 1e-2, the exact DVR before Chebyshev leaps and tiles, the exact
 DVR and the cluster re-render classifying by the TF's segment lookup (before the ramps
-of ``pixorjax.tf._opacity_ramps``: ``exact_lookup``, ``cluster_lookup``), our
+of ``pixorjax.core.tf._opacity_ramps``: ``exact_lookup``, ``cluster_lookup``), our
 cluster re-render (Algorithm 1 at 8.5%, the Viewer's settings, `probe` features), and
 VTK's vtkFixedPointVolumeRayCastMapper with the same TF (tabulated at 4096 values),
-camera and sample distance (pixorjax.apps.vtk_peer). The PSNR between our exact image
+camera and sample distance (pixorjax.bench.vtk_peer). The PSNR between our exact image
 and VTK's is the check that both render the same thing.
 Writes results/bench_vtk.json (a list `runs`, one entry per volume and size).
 
@@ -30,16 +30,18 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from pixorjax.cluster import algorithm1 as cluster
+
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import bench, cluster  # noqa: E402
-from pixorjax.apps import vtk_peer  # noqa: E402
-from pixorjax.bench import machine_info, peak_rss_mb, reset_peak_rss, time_round_robin  # noqa: E402,E501
-from pixorjax.renderer import cached_fn, view_geometry  # noqa: E402
+from pixorjax.bench import vtk_peer  # noqa: E402
+from pixorjax.eval import timing as bench  # noqa: E402
+from pixorjax.eval.timing import machine_info, peak_rss_mb, reset_peak_rss, time_round_robin  # noqa: E402,E501
+from pixorjax.renderer.exact import cached_fn, view_geometry  # noqa: E402
 
 VOLUMES = "vispy_mri_head_256x256x256_uint8.raw,volpack_brainsmall_128x128x84_uint8.raw"
 CAMERA = {"azimuth": 30.0, "elevation": 20.0, "distance": 4.0, "fov": 35.0}  # the issue's

@@ -1,10 +1,10 @@
 """Issue 19: the TF lookup inside every sample's classification, two ways, against the
-number of control points per group K (what ``pixorjax.tf.RAMP_MAX_CONTROL`` is set from).
+number of control points per group K (what ``pixorjax.core.tf.RAMP_MAX_CONTROL`` is set from).
 
 ``lookup``: the opacity from the control points of the sample's segment (two gathers at
 an index computed from the value's place in its group, plus the group's bounds);
 ``ramps``: the same piecewise-linear function as a sum of K - 1 clipped ramps over one
-gather of the group's row (``pixorjax.tf._opacity_ramps``). For each volume, in one run,
+gather of the group's row (``pixorjax.core.tf._opacity_ramps``). For each volume, in one run,
 round-robin: the exact re-render from cached samples (``make_recomposite_fn``, the
 classify-and-composite loop with no volume access: the cluster re-render's main part)
 of the bench camera's foreground at ``--size``, for K in ``--ks``, and the exact DVR at
@@ -24,6 +24,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from pixorjax.core import tf as tfmod
+from pixorjax.renderer.exact import make_recomposite_fn, make_sample_fn
+
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
@@ -31,16 +34,17 @@ import bench_vtk  # noqa: E402
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import tf as tfmod  # noqa: E402
-from pixorjax.bench import OPACITY_FORMS as FORMS  # noqa: E402
-from pixorjax.bench import machine_info, opacity_form, time_round_robin  # noqa: E402
-from pixorjax.renderer import foreground  # noqa: E402
+
+# noqa: E402
+from pixorjax.eval.timing import OPACITY_FORMS as FORMS  # noqa: E402
+from pixorjax.eval.timing import machine_info, opacity_form, time_round_robin  # noqa: E402
+from pixorjax.renderer.exact import foreground  # noqa: E402
 
 OUT = ROOT / "results" / "classify_sweep.json"
 
 
 def traced_as(form: str, fn, *args):
-    """``fn`` (jitted) called once under :func:`pixorjax.bench.opacity_form`, so that its
+    """``fn`` (jitted) called once under :func:`pixorjax.eval.timing.opacity_form`, so that its
     compiled program keeps that form; its output as numpy."""
     with opacity_form(form):
         return np.asarray(fn(*args))
@@ -51,7 +55,7 @@ def run(name: str, args) -> dict:
     pal = pj.default_palette(vol)
     cam = pj.Camera.orbit(size=(args.size, args.size), **bench_vtk.CAMERA)
     cfg = pj.RenderConfig()
-    fg = foreground(pj.make_sample_fn(cfg)(vol, cam, pal.edges), pal.edges)
+    fg = foreground(make_sample_fn(cfg)(vol, cam, pal.edges), pal.edges)
     out = {"volume": vol.name, "size": args.size, "rays": int(fg.values.shape[0]),
            "samples": int(np.asarray(fg.length).sum()), "recomposite": {}, "exact": {}}
     cases = [(k, "recomposite") for k in args.ks] + [(4, "exact")]
@@ -62,7 +66,7 @@ def run(name: str, args) -> dict:
             if what == "exact":
                 fn, a = pj.make_render_fn(cfg), (vol, cam, tf)
             else:
-                fn, a = pj.make_recomposite_fn(cfg), (fg, tf)
+                fn, a = make_recomposite_fn(cfg), (fg, tf)
             imgs[form] = traced_as(form, fn, *a)
             calls[form] = (fn, a)
         rounds = [time_round_robin(calls, repeats=args.repeats) for _ in range(args.rounds)]

@@ -44,8 +44,10 @@ from pathlib import Path
 import numpy as np
 
 import pixorjax as pj
-from pixorjax import classifiers, pipeline, train
-from pixorjax.bench import machine_info, peak_rss_mb
+from pixorjax import methods as classifiers
+from pixorjax.eval import scoring as pipeline
+from pixorjax.eval.timing import machine_info, peak_rss_mb
+from pixorjax.train import pixornet as train
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"

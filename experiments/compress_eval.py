@@ -3,8 +3,8 @@
 For each volume with a trained model in experiments/runs/ (see cluster_eval.py), one
 view is clustered once (PixOrNet latents, mini-batch k-means at --ratio) and rendered by
 Algorithm 1 under --tfs random TFs; every image is compressed by our lossless codec
-(:mod:`pixorjax.compress`, with and without its 2-D prediction) and by JPEG, PNG, WebP
-lossless, zlib, lzma and zstd (:mod:`pixorjax.compare_codecs`). Our decode is checked bit
+(:mod:`pixorjax.codec.compress`, with and without its 2-D prediction) and by JPEG, PNG, WebP
+lossless, zlib, lzma and zstd (:mod:`pixorjax.eval.codecs`). Our decode is checked bit
 for bit against the 8-bit cluster-rendered image. Writes results/compress/table6_<size>
 .json (per-TF sizes, medians, targets, machine, command) and prints Table 6 as markdown
 (the median over the TFs of every number).
@@ -39,9 +39,13 @@ import jax
 import numpy as np
 
 import pixorjax as pj
-from pixorjax import applications, classifiers, cluster, compare_codecs, compress
-from pixorjax.bench import machine_info, peak_rss_mb
-from pixorjax.image import to_uint8
+from pixorjax import methods as classifiers
+from pixorjax.apps import clustered as applications
+from pixorjax.cluster import clustering as cluster
+from pixorjax.codec import compress
+from pixorjax.core.image import to_uint8
+from pixorjax.eval import codecs as compare_codecs
+from pixorjax.eval.timing import machine_info, peak_rss_mb
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cluster_eval as ce  # noqa: E402

@@ -34,16 +34,20 @@ import time
 import traceback
 from pathlib import Path
 
+from pixorjax.apps import clustered
+from pixorjax.train import metric
+
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import pipeline, train  # noqa: E402
-from pixorjax.bench import machine_info, peak_rss_mb  # noqa: E402
-from pixorjax.classifiers import report as rp  # noqa: E402
-from pixorjax.learn import MetricConfig  # noqa: E402
+from pixorjax.eval import report as rp  # noqa: E402
+from pixorjax.eval import scoring as pipeline  # noqa: E402
+from pixorjax.eval.timing import machine_info, peak_rss_mb  # noqa: E402
+from pixorjax.train import pixornet as train  # noqa: E402
+from pixorjax.train.metric import MetricConfig  # noqa: E402
 
 METHODS = ("probe", "probe16", "probe32", "probe64", "probe_histogram", "histogram", "metric",
            "slic", "lowres", "oracle")
@@ -98,7 +102,7 @@ def run_volume(name: str, args, log) -> dict:
         models["pixornet"], methods = pix, PIXORNET_METHODS + methods
     cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
                               seed=args.seed, methods=methods,
-                              **pj.applications.kmeans_fields(args.kmeans), **MAIN)
+                              **clustered.kmeans_fields(args.kmeans), **MAIN)
     rep = pipeline.evaluate_view(models, volume, palette, cfg, families=FAMILIES,
                                  variants=VARIANTS, keep_worst=True,
                                  ratios=args.ratios if name in FIG4 else (), log=log)
@@ -202,7 +206,7 @@ def cmd_report(args) -> None:
 # field that differs from the defaults of the time spelled out, so that the labels stay true.
 # "size": widths and objective of the distilled net (results/embedding/metric_sweep_128.json,
 # run with the DISTILL defaults of the time).
-# "objective": the objectives of pixorjax.learn.objectives on the recipe of STRESS
+# "objective": the objectives of pixorjax.train.objectives on the recipe of STRESS
 # (results/embedding/metric_sweep_objective_128.json); its best, "stress, random pairs",
 # became MetricConfig's defaults, whose size "stress_size" then sweeps.
 DISTILL = {"objective": "distill", "probe_tfs": 8, "widths": (64,), "activation": "relu",
@@ -265,7 +269,7 @@ def cmd_sweep(args) -> None:
                     f: rp.stats(e["methods"][ref]["psnr"]) for f, e in fams.items()}
             rows[label] = {f: rp.stats(e["methods"]["metric"]["psnr"]) for f, e in fams.items()}
             rows[label]["training"] = {
-                "parameters": pj.learn.metric.param_count(model), "steps": info["steps"],
+                "parameters": metric.param_count(model), "steps": info["steps"],
                 "train_s": info["train_s"], "data_s": info["data_s"],
                 "best_val_loss": info["best_val_loss"], "config": fields}
             out["volumes"][volume.name] = rows
@@ -300,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-minutes", type=float, default=3.0,
                     help="training budget of each learned metric embedding")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--kmeans", choices=pj.applications.KMEANS_CHOICES, default="minibatch",
+    ap.add_argument("--kmeans", choices=clustered.KMEANS_CHOICES, default="minibatch",
                     help="the k-means of every clustering (default minibatch, as the 256x256 "
                          "tables; interactive: the Viewer's JAX k-means)")
     ap.add_argument("--sweep", choices=tuple(SWEEP), default="size",

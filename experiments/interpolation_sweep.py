@@ -25,8 +25,8 @@ import cluster_eval as ce  # noqa: E402
 import numpy as np  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import pipeline  # noqa: E402
-from pixorjax.bench import machine_info  # noqa: E402
+from pixorjax.eval import scoring as pipeline  # noqa: E402
+from pixorjax.eval.timing import machine_info  # noqa: E402
 
 METHODS = ("probe", "probe64", "exact_rgb")
 BASE = {"alpha_bins": 1, "rgb_neighbours": 1, "rgb_regression": False, "rgb_ridge": 1e-3}

@@ -27,26 +27,30 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from pixorjax.cluster import algorithm1, interpolation
+from pixorjax.cluster import clustering as cluster_clustering
+from pixorjax.renderer.exact import foreground, make_sample_fn
+
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import baselines, cluster  # noqa: E402
-from pixorjax.bench import machine_info  # noqa: E402
-from pixorjax.renderer import cached_fn  # noqa: E402
+from pixorjax.eval.timing import machine_info  # noqa: E402
+from pixorjax.methods import baselines  # noqa: E402
+from pixorjax.renderer.exact import cached_fn  # noqa: E402
 
 
 def pack(fg, feats, clustering, edges, max_samples, candidates):
-    interp = cluster.interpolation(feats, clustering, neighbours=4, ridge=cluster.RIDGE,
+    interp = interpolation.interpolation(feats, clustering, neighbours=4, ridge=interpolation.RIDGE,
                                    candidates=candidates)
-    return cluster.cluster_view(fg, clustering, edges, max_samples, alpha_bins=8,
+    return algorithm1.cluster_view(fg, clustering, edges, max_samples, alpha_bins=8,
                                 interp=interp)
 
 
 def score(view, tfs, refs):
-    render = cached_fn(cluster.make_cluster_render_fns, cluster.ClusterRenderConfig())[0]
+    render = cached_fn(algorithm1.make_cluster_render_fns, algorithm1.ClusterRenderConfig())[0]
     h, w = refs[0].shape[:2]
     return [pj.psnr(r, np.asarray(render(view, tf)).reshape(h, w, 4))
             for tf, r in zip(tfs, refs, strict=True)]
@@ -56,9 +60,9 @@ def run(name, args, log) -> dict:
     vol = pj.load_volume(ce._spec(name))
     pal = pj.default_palette(vol)
     cam = pj.Camera.orbit(30.0, 20.0, 3.5, size=(args.size, args.size))
-    fg = pj.foreground(pj.make_sample_fn(pj.RenderConfig())(vol, cam, pal.edges), pal.edges)
+    fg = foreground(make_sample_fn(pj.RenderConfig())(vol, cam, pal.edges), pal.edges)
     feats = baselines.probe_features(fg, baselines.probe_tfs(jax.random.key(1), pal, 8))
-    k = cluster.num_clusters_for(int(fg.values.shape[0]), 0.085)
+    k = cluster_clustering.num_clusters_for(int(fg.values.shape[0]), 0.085)
     tfs = [pj.random_tf(kk, pal) for kk in jax.random.split(jax.random.key(7), args.tfs)]
     refs = [np.asarray(pj.render(vol, cam, tf)) for tf in tfs]
     runs = ([("jax", it, b, m) for m in args.candidates for b in args.seed_batches
@@ -73,7 +77,7 @@ def run(name, args, log) -> dict:
             raise SystemExit(f"error: --add: {path} holds another view ({old['rays']} rays)")
         out["rows"] = old["rows"]
     for method, it, b, m in runs:
-        fit = functools.partial(cluster.cluster_rays, feats, k, method=method, seed=0,
+        fit = functools.partial(cluster_clustering.cluster_rays, feats, k, method=method, seed=0,
                                 **({"max_iter": it, "seed_batch": b, "candidates": m}
                                    if method == "jax" else {}))
         if method == "jax":

@@ -18,8 +18,10 @@ import dataclasses
 from pathlib import Path
 
 import pixorjax as pj
-from pixorjax import train
-from pixorjax.demo import DEMO_MODEL, DemoConfig
+from pixorjax.cli.demo import DEMO_MODEL, DemoConfig
+from pixorjax.nets import pixornet
+from pixorjax.train import pixornet as train
+from pixorjax.train.pixornet import TrainConfig
 
 ROOT = Path(__file__).resolve().parent
 
@@ -37,14 +39,14 @@ def main(argv=None) -> None:
     palette = pj.default_palette(volume, cfg.groups)
     if args.train_minutes is not None:
         train.train_volume(volume, args.run, palette=palette,
-                           cfg=pj.TrainConfig(max_time_s=60 * args.train_minutes))
+                           cfg=TrainConfig(max_time_s=60 * args.train_minutes))
     meta = train.scene_metadata(volume, palette, cfg.step)
     model, conf = train.load_checkpoint(args.run / "checkpoint", meta)  # refuses a mismatch
     mcfg = dataclasses.replace(model.cfg)
-    tcfg = pj.TrainConfig(**conf["train"])
+    tcfg = TrainConfig(**conf["train"])
     out = train.save_checkpoint(args.out, model, mcfg, tcfg, conf["scene"], conf["history"])
     hist = conf["history"]
-    print(f"{out}: {pj.models.param_count(model):,} parameters, {len(hist)} epochs, "
+    print(f"{out}: {pixornet.param_count(model):,} parameters, {len(hist)} epochs, "
           f"{hist[-1]['seconds']:.0f} s of training, best validation MSE "
           f"{min(h['val_loss'] for h in hist):.3e}")
 

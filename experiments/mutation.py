@@ -66,8 +66,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pixorjax import safe_io
-from pixorjax.bench import machine_info
+from pixorjax.eval.timing import machine_info
+from pixorjax.io import safe_io
 
 ROOT = Path(__file__).resolve().parent
 REPO = ROOT.parent
@@ -247,7 +247,7 @@ def unchecked(mod: str) -> list[str]:
     """The mutants of pixorjax/MOD.py that mutmut has no verdict for yet (all of them, as
     a pattern, before its first run). mutmut re-runs every mutant it is given by name,
     checked or not, so a full run that was stopped must name only these to go on where
-    it stopped (a pattern such as ``pixorjax.dvr.*`` would start it over)."""
+    it stopped (a pattern such as ``pixorjax.core.dvr.*`` would start it over)."""
     meta = _meta(mod)
     if not meta.is_file():
         return [f"pixorjax.{mod}.*"]

@@ -19,7 +19,7 @@ import tempfile
 import jax
 
 import pixorjax as pj
-from pixorjax.bench import machine_info
+from pixorjax.eval.timing import machine_info
 
 
 def main(argv=None):

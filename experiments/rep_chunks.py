@@ -1,5 +1,5 @@
 """Issue 15: how many representatives the cluster re-render composites per chunk. The
-representatives are sorted by length (pixorjax.cluster.cluster_view), so a chunk stops at
+representatives are sorted by length (pixorjax.cluster.algorithm1.cluster_view), so a chunk stops at
 its own longest ray; smaller chunks stop earlier but loop more. For each volume and size:
 one view, `probe` features, the Viewer's k-means (ClusterSettings.interactive), 8.5% of
 the rays; the re-render timed for each --chunks value round-robin with the exact DVR
@@ -23,15 +23,18 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from pixorjax.cluster import algorithm1 as cluster
+
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import cluster  # noqa: E402
-from pixorjax.bench import machine_info, time_round_robin  # noqa: E402
-from pixorjax.renderer import cached_fn  # noqa: E402
+
+# noqa: E402
+from pixorjax.eval.timing import machine_info, time_round_robin  # noqa: E402
+from pixorjax.renderer.exact import cached_fn  # noqa: E402
 
 
 def run(name: str, args, log) -> dict:

@@ -28,15 +28,18 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from pixorjax.cluster import algorithm1 as cluster
+
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import cluster  # noqa: E402
-from pixorjax.bench import machine_info, time_round_robin  # noqa: E402
-from pixorjax.renderer import cached_fn  # noqa: E402
+
+# noqa: E402
+from pixorjax.eval.timing import machine_info, time_round_robin  # noqa: E402
+from pixorjax.renderer.exact import cached_fn  # noqa: E402
 
 PARTS = ("whole", "eq4_scene_n", "rgb", "alpha")
 

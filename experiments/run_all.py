@@ -47,8 +47,8 @@ import compress_eval  # noqa: E402
 import superres_eval  # noqa: E402
 import train_sweep  # noqa: E402
 
-from pixorjax.bench import machine_info  # noqa: E402
 from pixorjax.cli import main as pixorjax_main  # noqa: E402
+from pixorjax.eval.timing import machine_info  # noqa: E402
 
 STEPS = ("train", "tables23", "fig5", "models", "cluster", "compress", "superres", "report")
 

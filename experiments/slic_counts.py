@@ -20,14 +20,18 @@ from pathlib import Path
 
 import numpy as np
 
+from pixorjax.cluster import clustering as cluster
+from pixorjax.renderer.exact import foreground, make_sample_fn
+
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import baselines, classifiers, cluster  # noqa: E402
-from pixorjax.bench import machine_info  # noqa: E402
+from pixorjax import methods as classifiers  # noqa: E402
+from pixorjax.eval.timing import machine_info  # noqa: E402
+from pixorjax.methods import baselines  # noqa: E402
 
 
 def slic_view(name: str, size: int, seed: int = 0):
@@ -37,7 +41,7 @@ def slic_view(name: str, size: int, seed: int = 0):
     vol = pj.load_volume(ce._spec(name))
     pal = pj.default_palette(vol)
     cam = pj.Camera.orbit(30.0, 20.0, 3.5, size=(size, size))
-    fg = pj.foreground(pj.make_sample_fn(pj.RenderConfig())(vol, cam, pal.edges), pal.edges)
+    fg = foreground(make_sample_fn(pj.RenderConfig())(vol, cam, pal.edges), pal.edges)
     tf = pj.random_tf(classifiers.view_keys(seed)[1]["init"], pal, alpha_max=1.0)
     return vol.name, np.asarray(pj.render(vol, cam, tf))[..., :3], fg
 

@@ -34,8 +34,11 @@ import jax
 from cluster_eval import _write
 from superres_eval import _scene, _sr_model
 
-from pixorjax import superres as S
-from pixorjax.bench import machine_info, peak_rss_mb
+from pixorjax.bench import sr_size
+from pixorjax.eval.timing import machine_info, peak_rss_mb
+from pixorjax.nets import sr as nets_sr
+from pixorjax.renderer import partial
+from pixorjax.train import sr
 
 
 def _models(args, log) -> dict:
@@ -47,7 +50,7 @@ def _models(args, log) -> dict:
     @functools.cache
     def images():
         t = time.perf_counter()
-        imgs, maps = S.render_training_images(volume, palette, tcfg, aux=True)
+        imgs, maps = sr.render_training_images(volume, palette, tcfg, aux=True)
         log(f"  {len(imgs)} training images in {time.perf_counter() - t:.1f} s")
         return imgs, maps
 
@@ -55,7 +58,7 @@ def _models(args, log) -> dict:
     for w in args.widths:
         for b in args.blocks:
             name = f"w{w}_b{b}"
-            net = S.SRConfig(width=w, blocks=b, aux=args.aux,
+            net = nets_sr.SRConfig(width=w, blocks=b, aux=args.aux,
                              groups=palette.num_groups if "groups" in args.aux else 0)
             folder = args.sr_root / run / f"x{args.scale}" / name
             models[name], info[name] = _sr_model(volume, palette, args.scale, tcfg, net,
@@ -68,11 +71,11 @@ def run(args, log) -> dict | None:
     (volume, palette, step, run_name), models, info = _models(args, log)
     if args.stage == "train":
         return None
-    views = S.random_views(jax.random.fold_in(jax.random.key(args.seed), 1000), args.views)
-    report = S.score_sr_models(volume, palette, models, views, tfs_per_view=args.tfs,
+    views = sr.random_views(jax.random.fold_in(jax.random.key(args.seed), 1000), args.views)
+    report = sr_size.score_sr_models(volume, palette, models, views, tfs_per_view=args.tfs,
                                size=args.size, step=step, seed=args.seed,
                                repeats=args.repeats, log=log)
-    keep = S.smallest_at_plateau(report["summary"]["networks"], args.tolerance)
+    keep = sr_size.smallest_at_plateau(report["summary"]["networks"], args.tolerance)
     for k, n in report["summary"]["networks"].items():
         n["training"] = {x: info[k].get(x) for x in ("train_seconds", "steps", "final_loss",
                                                       "checkpoint")}
@@ -83,7 +86,7 @@ def run(args, log) -> dict | None:
                   peak_rss_mb=peak_rss_mb())
     out = args.results / f"{run_name}_x{args.scale}"
     _write(Path(f"{out}.json"), report)
-    print(S.plot_size_sweep(report["summary"], Path(f"{out}_size.png"),
+    print(sr_size.plot_size_sweep(report["summary"], Path(f"{out}_size.png"),
                             f"{volume.name}, x{args.scale}, {report['summary']['pairs']} "
                             f"view/TF pairs", keep=keep), file=sys.stderr)
     log(table([report]))
@@ -120,7 +123,7 @@ def kept(reports, tolerance: float) -> str:
     lines = []
     for scale in sorted({r["scale"] for r in reports}):
         rs = [r for r in reports if r["scale"] == scale]
-        name, short = S.kept_across([r["summary"]["networks"] for r in rs], tolerance)
+        name, short = sr_size.kept_across([r["summary"]["networks"] for r in rs], tolerance)
         lines.append(f"- x{scale}, over {len(rs)} sweeps: keep {name} (the fewest FLOPs within "
                      f"{tolerance:g} dB of the best gain on every sweep); largest shortfalls: "
                      + ", ".join(f"{k} {d:.2f}" for k, d in short.items()))
@@ -138,7 +141,7 @@ def _ints(text: str, flag: str, low: int) -> list[int]:
 
 
 def main(argv=None) -> None:
-    tc = S.SRTrainConfig()
+    tc = sr.SRTrainConfig()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--report", action="store_true", help="print every sweep's table")
     ap.add_argument("--volume", default="scene:vertebra")
@@ -160,7 +163,7 @@ def main(argv=None) -> None:
                     help="wall-time cap of each training, seconds (issue 18's 20 minutes)")
     ap.add_argument("--train-colors", type=int, default=8)
     ap.add_argument("--background-weight", type=float, default=0.1)
-    ap.add_argument("--loss", default=tc.loss, choices=S.LOSSES)
+    ap.add_argument("--loss", default=tc.loss, choices=sr.LOSSES)
     ap.add_argument("--aux", default="groups,depth,mask")
     ap.add_argument("--retrain", action="store_true")
     ap.add_argument("--sr-root", type=Path, default=None,
@@ -181,13 +184,13 @@ def main(argv=None) -> None:
     args.blocks = _ints(args.blocks, "--blocks", 0)
     args.aux = tuple(a for a in args.aux.split(",") if a)
     try:
-        S.SRConfig(aux=args.aux, groups=1)
+        nets_sr.SRConfig(aux=args.aux, groups=1)
     except ValueError as err:
         raise SystemExit(f"--aux: {err}") from None
     # every setting checked before the first training starts
     try:
-        S.check_scale(args.size, args.size, args.scale)
-        args.tcfg = S.SRTrainConfig(steps=args.train_steps, max_time_s=args.train_time or None,
+        partial.check_scale(args.size, args.size, args.scale)
+        args.tcfg = sr.SRTrainConfig(steps=args.train_steps, max_time_s=args.train_time or None,
                                     background_weight=args.background_weight,
                                     colors_per_tf=args.train_colors, loss=args.loss,
                                     size=args.size, seed=args.seed)

@@ -5,7 +5,7 @@ For each volume, the evaluation views and TFs of superres_eval.py (same --seed, 
 --tfs): the full-res exact image, bicubic from its pattern pixels at each scale, the PSNR
 of the image's best band-limited approximation (what a perfect linear upsampler would
 reach) and the fraction of bicubic's error that lies above the Nyquist frequency
-(pixorjax.superres.spectrum_report). Writes results/superres/spectrum_<size>.json after
+(pixorjax.bench.superres.spectrum_report). Writes results/superres/spectrum_<size>.json after
 each volume (a failing volume is recorded, the others still run).
 
   .venv/bin/python experiments/sr_spectrum.py [--volumes A,B] [--scales 2,4] [--size 256]
@@ -23,6 +23,9 @@ import sys
 import traceback
 from pathlib import Path
 
+from pixorjax.bench import superres
+from pixorjax.train import sr
+
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
@@ -30,8 +33,9 @@ import cluster_eval as ce  # noqa: E402
 import jax  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import superres as S  # noqa: E402
-from pixorjax.bench import machine_info  # noqa: E402
+
+# noqa: E402
+from pixorjax.eval.timing import machine_info  # noqa: E402
 
 
 def _path(args) -> Path:
@@ -42,12 +46,12 @@ def run(args) -> dict:
     log = functools.partial(print, flush=True)
     out = {"machine": machine_info(), "volumes": {}, "errors": {},
            "config": {"views": args.views, "tfs": args.tfs, "seed": args.seed}}
-    views = S.random_views(jax.random.fold_in(jax.random.key(args.seed), 1000), args.views)
+    views = sr.random_views(jax.random.fold_in(jax.random.key(args.seed), 1000), args.views)
     for name in args.volumes:
         log(f"== {name}")
         try:
             volume = pj.load_volume(ce._spec(name))
-            rep = S.spectrum_report(volume, pj.default_palette(volume), views,
+            rep = superres.spectrum_report(volume, pj.default_palette(volume), views,
                                     scales=args.scales, tfs_per_view=args.tfs,
                                     size=args.size, seed=args.seed, log=log)
             out["volumes"][volume.name] = rep

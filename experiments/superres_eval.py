@@ -33,9 +33,12 @@ import jax
 from cluster_eval import DEFAULT, _load, _run_folder, _spec, _stem, _write
 
 import pixorjax as pj
-from pixorjax import baselines
-from pixorjax import superres as S
-from pixorjax.bench import machine_info, peak_rss_mb
+from pixorjax.bench import superres
+from pixorjax.eval.timing import machine_info, peak_rss_mb
+from pixorjax.methods import baselines
+from pixorjax.nets import sr as nets_sr
+from pixorjax.renderer import partial
+from pixorjax.train import sr
 
 
 def _scene(name: str, features: str):
@@ -50,10 +53,10 @@ def _scene(name: str, features: str):
 def _sr_model(volume, palette, scale, tcfg, net, folder: Path, images, retrain, log):
     """Load the SR network of ``folder`` (refusing another scene, scale or image size) or
     train it on ``images()`` and save it there: (model, info dict)."""
-    meta = S.sr_metadata(volume, palette, scale, tcfg)
+    meta = sr.sr_metadata(volume, palette, scale, tcfg)
     if (folder / "config.json").is_file() and not retrain:
         try:
-            model, conf = S.load_sr(folder, meta)
+            model, conf = sr.load_sr(folder, meta)
         except ValueError as err:
             raise SystemExit(f"{err}\n(pass --retrain to train a new one there)") from None
         log(f"  x{scale}: loaded {folder}")
@@ -62,37 +65,37 @@ def _sr_model(volume, palette, scale, tcfg, net, folder: Path, images, retrain, 
                        "train": conf["train"], "final_loss": hist[-1]["loss"] if hist else None,
                        "train_seconds": hist[-1]["seconds"] if hist else None,
                        "steps": hist[-1]["step"] if hist else None,
-                       "params": S.param_count(model)}
+                       "params": nets_sr.param_count(model)}
     cfg = dataclasses.replace(net, scale=scale)
     log(f"  x{scale}: training {cfg} ({tcfg.steps} steps"
         + (f", at most {tcfg.max_time_s:g} s" if tcfg.max_time_s else "") + ")")
     imgs, maps = images()
-    model, hist = S.train_sr(imgs, cfg, tcfg, metadata=meta, out=folder,
-                             aux=maps if cfg.aux else None, index=S.aux_index(tcfg))
+    model, hist = sr.train_sr(imgs, cfg, tcfg, metadata=meta, out=folder,
+                             aux=maps if cfg.aux else None, index=sr.aux_index(tcfg))
     return model, {"checkpoint": str(folder), "loaded": False,
                    "model": dataclasses.asdict(cfg), "train": dataclasses.asdict(tcfg),
                    "final_loss": hist[-1]["loss"], "train_seconds": hist[-1]["seconds"],
-                   "steps": hist[-1]["step"], "params": S.param_count(model)}
+                   "steps": hist[-1]["step"], "params": nets_sr.param_count(model)}
 
 
 def run_volume(name: str, args, log) -> dict:
     t0 = time.perf_counter()
     volume, model, palette, step, align, run = _scene(name, args.features)
     log(f"== {name} ({volume.name}), SR x{args.scales} at {args.size}x{args.size}")
-    tcfg = S.SRTrainConfig(steps=args.train_steps, max_time_s=args.train_time,
+    tcfg = sr.SRTrainConfig(steps=args.train_steps, max_time_s=args.train_time,
                            batch=args.batch, patch=args.patch or None, lr=args.lr,
                            loss=args.loss, views=args.train_views,
                            tfs_per_view=args.train_tfs, colors_per_tf=args.train_colors,
                            background_weight=args.background_weight, size=args.size,
                            distance=args.distance, step=step, seed=args.seed,
                            alpha_max=args.alpha_max)
-    net = S.SRConfig(width=args.width, blocks=args.blocks, aux=args.aux,
+    net = nets_sr.SRConfig(width=args.width, blocks=args.blocks, aux=args.aux,
                      groups=palette.num_groups if args.aux else 0)
 
     @functools.cache
     def images():  # once per volume, shared by the scales: (images, aux maps or None)
         t = time.perf_counter()
-        got = S.render_training_images(volume, palette, tcfg, aux=bool(args.aux))
+        got = sr.render_training_images(volume, palette, tcfg, aux=bool(args.aux))
         imgs, maps = got if args.aux else (got, None)
         log(f"  {len(imgs)} training images in {time.perf_counter() - t:.1f} s")
         return imgs, maps
@@ -107,8 +110,8 @@ def run_volume(name: str, args, log) -> dict:
     features = None
     if args.features == "histogram":
         features = lambda fg, e: baselines.histogram_features(fg, e, args.hist_bins)
-    views = S.random_views(jax.random.fold_in(jax.random.key(args.seed), 1000), args.views)
-    report = S.evaluate_superres(
+    views = sr.random_views(jax.random.fold_in(jax.random.key(args.seed), 1000), args.views)
+    report = superres.evaluate_superres(
         model, volume, palette, sr_models, views, tfs_per_view=args.tfs, size=args.size,
         distance=args.distance, step=step, align=align, ratio=args.ratio, kmeans=args.kmeans,
         seed=args.seed, repeats=args.repeats, features=features,
@@ -122,8 +125,8 @@ def run_volume(name: str, args, log) -> dict:
     _write(Path(f"{out}.json"), report)
     if report["pairs"]:
         title = f"{volume.name}, {args.size}x{args.size}, {len(report['pairs'])} view/TF pairs"
-        for p in (S.plot_latency(report["summary"], Path(f"{out}_fig6_latency.png"), title),
-                  S.plot_comparison(images_fig, Path(f"{out}_fig7_comparison.png"),
+        for p in (superres.plot_latency(report["summary"], Path(f"{out}_fig6_latency.png"), title),
+                  superres.plot_comparison(images_fig, Path(f"{out}_fig7_comparison.png"),
                                     f"{volume.name}, first view/TF pair")):
             print(p, file=sys.stderr)
     for s, sm in report["summary"].items():
@@ -219,7 +222,7 @@ def targets(results: Path, size: int) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    tc, nc = S.SRTrainConfig(), S.SRConfig()
+    tc, nc = sr.SRTrainConfig(), nets_sr.SRConfig()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--report", action="store_true",
                     help="print the table of the results of --size and stop")
@@ -254,11 +257,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--batch", type=int, default=tc.batch)
     ap.add_argument("--patch", type=int, default=tc.patch, help="low-res crop side (0: whole)")
     ap.add_argument("--lr", type=float, default=tc.lr)
-    ap.add_argument("--loss", default=tc.loss, choices=S.LOSSES)
+    ap.add_argument("--loss", default=tc.loss, choices=sr.LOSSES)
     ap.add_argument("--width", type=int, default=nc.width)
     ap.add_argument("--blocks", type=int, default=nc.blocks)
     ap.add_argument("--aux", default="",
-                    help=f"auxiliary inputs of the SR network, comma-separated of {S.AUX_INPUTS} "
+                    help="auxiliary inputs of the SR network, comma-separated of "
+                    f"{nets_sr.AUX_INPUTS} "
                          "(default none)")
     ap.add_argument("--retrain", action="store_true",
                     help="train new SR networks even where a checkpoint exists")
@@ -291,16 +295,16 @@ def main(argv=None) -> None:
     if not 0 < args.alpha_max <= 1:
         ap.error(f"--alpha-max must be in (0, 1], got {args.alpha_max}")
     args.aux = tuple(a for a in args.aux.split(",") if a)
-    bad = [a for a in args.aux if a not in S.AUX_INPUTS]
+    bad = [a for a in args.aux if a not in nets_sr.AUX_INPUTS]
     if bad or len(set(args.aux)) != len(args.aux):
-        ap.error(f"--aux: distinct names of {S.AUX_INPUTS}, got {','.join(args.aux)!r}")
+        ap.error(f"--aux: distinct names of {nets_sr.AUX_INPUTS}, got {','.join(args.aux)!r}")
     args.train_time = args.train_time or None
     if args.views * args.tfs < 20:
         print(f"note: {args.views * args.tfs} view/TF pairs (the issue asks for >= 20)",
               file=sys.stderr)
     for s in args.scales:
         try:
-            S.check_scale(args.size, args.size, s)
+            partial.check_scale(args.size, args.size, s)
         except ValueError as err:
             ap.error(f"--scales: {err}")
     log = functools.partial(print, flush=True)

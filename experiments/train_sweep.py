@@ -58,9 +58,12 @@ from pathlib import Path
 import jax
 
 import pixorjax as pj
-from pixorjax import data, evaluate, pipeline, train
-from pixorjax.bench import machine_info, peak_rss_mb
-from pixorjax.models import ModelConfig, param_count
+from pixorjax.eval import networks as evaluate
+from pixorjax.eval import scoring as pipeline
+from pixorjax.eval.timing import machine_info, peak_rss_mb
+from pixorjax.nets.pixornet import ModelConfig, param_count
+from pixorjax.train import patterns as data
+from pixorjax.train import pixornet as train
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
@@ -319,7 +322,7 @@ def _progress(every_s: float):
 def _untrained(vol, pal, mcfg, ecfg, seed) -> dict:
     """The reference of zero training: PSNR after ray classification with the latents of
     the freshly initialised model (what training adds is measured against this)."""
-    from pixorjax.models import create_model
+    from pixorjax.nets.pixornet import create_model
 
     print("untrained model (initialisation only)", flush=True)
     model = create_model(mcfg, train._keys(seed)[0])  # the init of every trained point

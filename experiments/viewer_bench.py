@@ -2,7 +2,7 @@
 apart, default VIEWS), the user
 changes the TF n times per view (n in --changes); each method pays its per-view setup
 (sampling, features, k-means, cluster view) and then re-renders, against the exact DVR of
-every frame, round-robin per view (pixorjax.apps.path.camera_path). Writes
+every frame, round-robin per view (pixorjax.bench.path.camera_path). Writes
 results/viewer/<volume>_<size>.json after each method (a failing method is recorded) and a
 chart of total time against TF changes per view, one line per method.
 
@@ -26,15 +26,18 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from pixorjax.apps import clustered
+from pixorjax.methods import base
+
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax import train  # noqa: E402
-from pixorjax.apps.path import camera_path  # noqa: E402
-from pixorjax.bench import machine_info  # noqa: E402
+from pixorjax.bench.path import camera_path  # noqa: E402
+from pixorjax.eval.timing import machine_info  # noqa: E402
+from pixorjax.train import pixornet as train  # noqa: E402
 
 MAIN = {"alpha_bins": 8, "rgb_neighbours": 4, "rgb_regression": True}  # embedding_eval's
 VIEWS = 8  # views along the orbit, 45 degrees apart, elevation 20
@@ -49,7 +52,7 @@ def _models(name: str, volume, method: str, runs: Path) -> dict | None:
 
 
 def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
-    settings = pj.ClusterSettings(ratio=args.ratio, **pj.applications.kmeans_fields(kmeans), **MAIN)
+    settings = pj.ClusterSettings(ratio=args.ratio, **clustered.kmeans_fields(kmeans), **MAIN)
     models = _models(name, volume, method, args.metric_runs)
     tfs = [pj.random_tf(k, palette) for k in jax.random.split(jax.random.key(args.seed), 20)]
     cam = functools.partial(pj.Camera.orbit, elevation=20.0, distance=3.5,
@@ -61,7 +64,7 @@ def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
     path = [cam(30.0 + 45.0 * i) for i in range(args.views)]
     peer = None
     if args.vtk:  # VTK's fixed-point ray caster on the same frames (issue 19's peer)
-        from pixorjax.apps import vtk_peer
+        from pixorjax.bench import vtk_peer
 
         peer = vtk_peer.VTKRayCaster(volume, (args.size, args.size))
         peer.set_camera(cam(WARMUP_AZIMUTH))
@@ -117,10 +120,10 @@ def parse(argv=None):
     args.methods = [m for m in args.methods.split(",") if m]
     for spec in args.methods:  # refused before any work
         method, _, kmeans = spec.partition(":")
-        choices = pj.applications.KMEANS_CHOICES
-        if method not in pj.classifiers.names() or kmeans not in choices:
+        choices = clustered.KMEANS_CHOICES
+        if method not in base.names() or kmeans not in choices:
             ap.error(f"--methods: {spec!r} is not METHOD:KMEANS (methods: "
-                     f"{', '.join(pj.classifiers.names())}; k-means: {', '.join(choices)})")
+                     f"{', '.join(base.names())}; k-means: {', '.join(choices)})")
     if not args.changes or min(args.changes) < 1:
         ap.error("--changes: positive integers, comma-separated")
     return args
@@ -150,7 +153,7 @@ def main(argv=None) -> None:
             except Exception as err:  # recorded, not fatal
                 traceback.print_exc()
                 r = {"error": f"{type(err).__name__}: {err}"}
-            r["kmeans"] = pj.applications.kmeans_fields(kmeans)
+            r["kmeans"] = clustered.kmeans_fields(kmeans)
             rep["methods"][spec] = r
             ce._write(out.with_suffix(".json"), rep)
             for n, p in r.get("paths", {}).items():

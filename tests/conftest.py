@@ -16,12 +16,7 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax.renderer import (  # noqa: E402
-    RenderConfig,
-    cached_fn,
-    foreground,
-    make_sample_fn,
-)
+from pixorjax.renderer.exact import RenderConfig, cached_fn, foreground, make_sample_fn
 
 
 def pytest_configure(config):

@@ -7,14 +7,17 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import baselines
+from pixorjax.core import tf as core_tf
+from pixorjax.methods import baselines
+from pixorjax.renderer import exact
+from pixorjax.renderer.exact import make_contributions_fn
 
 
 @pytest.mark.parametrize("bins", [1, 3])
 def test_histogram_features_brute_force(view, bins):
     _, pal, _, fg = view
     got = baselines.histogram_features(fg, pal.edges, bins)
-    ids = np.asarray(pj.tf.group_ids(fg.values, pal.edges))
+    ids = np.asarray(core_tf.group_ids(fg.values, pal.edges))
     m, length = pal.num_groups, ids.shape[1]
     want = np.zeros((ids.shape[0], m * bins))
     for r in range(ids.shape[0]):
@@ -110,7 +113,7 @@ def _ring_image(shape=(64, 64)):
 
 
 def _mask_fg(mask):
-    from pixorjax.renderer import ForegroundSamples
+    from pixorjax.renderer.exact import ForegroundSamples
 
     index = np.flatnonzero(mask)
     return ForegroundSamples(values=np.zeros((index.size, 1), np.float32),
@@ -263,7 +266,7 @@ def test_slic_search_stops_after_tries_runs(monkeypatch):
 
 
 def test_slic_search_keeps_the_first_of_equal_counts_and_checks_memory(monkeypatch):
-    from pixorjax import limits
+    from pixorjax.core import limits
 
     mask = np.ones((10, 10), bool)
     made = _scripted_slic(monkeypatch, lambda n, call: [200, 50, 50][call] if call < 3
@@ -354,7 +357,7 @@ def test_probe_features_are_each_tfs_contributions_in_order(view):
     _, pal, _, fg = view
     tfs = baselines.probe_tfs(jax.random.key(2), pal, 3)
     f = baselines.probe_features(fg, tfs)  # one call on rows padded to a bucket
-    fn = pj.make_contributions_fn(pj.RenderConfig())
+    fn = make_contributions_fn(pj.RenderConfig())
     m = pal.num_groups
     for t, tf in enumerate(tfs):  # TF-major blocks: contributions then transmittance
         contrib, trans, _ = fn(fg.values, tf)
@@ -365,7 +368,7 @@ def test_probe_features_are_each_tfs_contributions_in_order(view):
 
 def test_padded_foreground_adds_only_empty_rows(view):
     _, pal, _, fg = view
-    padded = pj.renderer.pad_foreground(fg)
+    padded = exact.pad_foreground(fg)
     f, w = fg.values.shape
     assert padded.values.shape[0] >= f and padded.values.shape[1] >= w
     np.testing.assert_array_equal(np.asarray(padded.values)[:f, :w], np.asarray(fg.values))
@@ -378,7 +381,7 @@ def test_padded_foreground_adds_only_empty_rows(view):
 def test_slic_that_cannot_fit_is_refused_before_it_starts(view, monkeypatch):
     """scikit-image's masked SLIC needs float64 pixels x segments: refused with a clear
     ValueError (recorded as that method's error) instead of the OOM killer ending the run."""
-    from pixorjax import limits
+    from pixorjax.core import limits
 
     vol, pal, cam, fg = view
     img = np.asarray(pj.render(vol, cam, pj.random_tf(jax.random.key(0), pal)))[..., :3]
@@ -433,7 +436,7 @@ def test_unit_variance_is_float32_of_total_variance_one():
 def test_probe_features_use_the_render_settings_given(view):
     """The probe features follow the renderer's settings (here the step, whose opacity
     correction changes every contribution)."""
-    from pixorjax.renderer import contributions_under
+    from pixorjax.renderer.exact import contributions_under
 
     _, pal, _, fg = view
     tfs = baselines.probe_tfs(jax.random.key(2), pal, 2)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pixorjax import bench
+from pixorjax.core import tf as tfm
+from pixorjax.eval import timing as bench
 
 
 def test_round_robin_interleaves_and_takes_medians(monkeypatch):
@@ -37,7 +38,7 @@ def test_round_robin_bad_repeats():
 
 
 def test_peak_rss_resets_to_the_current_memory():
-    from pixorjax.bench import peak_rss_mb, reset_peak_rss
+    from pixorjax.eval.timing import peak_rss_mb, reset_peak_rss
 
     big = np.ones(64 * 2**20 // 8)  # 64 MiB, touched
     high = peak_rss_mb()
@@ -54,8 +55,8 @@ def test_opacity_form_switches_the_classification_while_tracing(form):
     import jax
     import jax.numpy as jnp
 
-    from pixorjax import bench
-    from pixorjax import tf as tfm
+    from pixorjax.eval import timing as bench
+    pass
     from tests.reference import classify as ref_classify
 
     keep = tfm.RAMP_MAX_CONTROL

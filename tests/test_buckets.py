@@ -1,10 +1,10 @@
-"""Shape buckets (pixorjax.buckets): padding bounded, blocks that divide."""
+"""Shape buckets (pixorjax.core.buckets): padding bounded, blocks that divide."""
 
 from __future__ import annotations
 
 import pytest
 
-from pixorjax import buckets
+from pixorjax.core import buckets
 
 
 @pytest.mark.parametrize("n", [1, 5, 16, 17, 31, 75, 100, 1000, 19195, 20861, 65536, 77001])

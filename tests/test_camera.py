@@ -1,4 +1,4 @@
-"""Tests for pixorjax.camera: orbit cameras, ray generation, ray/box slabs, view sampling.
+"""Tests for pixorjax.core.camera: orbit cameras, ray generation, ray/box slabs, view sampling.
 
 Expected values come from an independent float64 numpy slab implementation and closed
 forms of the pinhole / orthographic projections, never from pixorjax itself.
@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from pixorjax.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
+from pixorjax.core.camera import Camera, Rays, generate_rays, intersect_box, sphere_views
 
 UNIT_BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 FLAT_BOX = ((-1.0, -0.5, -0.8), (1.0, 0.5, 0.8))

@@ -1,4 +1,4 @@
-"""Checkpoint folders (pixorjax.checkpoint): a crash at any step of a save, checksums,
+"""Checkpoint folders (pixorjax.io.checkpoint): a crash at any step of a save, checksums,
 damaged files and the refusal to resume from nothing."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import jax
 import numpy as np
 import pytest
 
-from pixorjax import checkpoint as ckpt
-from pixorjax import train
-from pixorjax.models import ModelConfig, create_model
+from pixorjax.io import checkpoint as ckpt
+from pixorjax.nets.pixornet import ModelConfig, create_model
+from pixorjax.train import pixornet as train
 
 MCFG = ModelConfig(groups=3, samples=8, widths=(4, 4), opnet_widths=(4,))
 META = {"volume": "test", "groups": 3, "samples": 8, "step": 1.0, "align": "first"}
@@ -236,7 +236,7 @@ def test_a_legacy_checkpoint_loads_with_a_warning(saved):
 
 
 def test_the_shipped_demo_model_is_verified():
-    from pixorjax.demo import DEMO_MODEL
+    from pixorjax.cli.demo import DEMO_MODEL
 
     assert ckpt.verify(DEMO_MODEL)  # its manifest is shipped with it: no legacy warning
 

@@ -11,8 +11,13 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import baselines, classifiers, pipeline
-from pixorjax.models import ModelConfig, create_model
+from pixorjax import methods as classifiers
+from pixorjax.cluster import algorithm1 as cluster
+from pixorjax.core import tf as core_tf
+from pixorjax.core.tf import classify, group_mean_alpha
+from pixorjax.eval import scoring as pipeline
+from pixorjax.methods import baselines
+from pixorjax.nets.pixornet import ModelConfig, create_model
 
 
 @pytest.fixture(scope="module")
@@ -138,19 +143,19 @@ def test_probe_variants_use_their_own_number_of_tfs(scene):
 
 def test_random_gaussian_tf_has_narrow_peaks(scene):
     _, pal = scene
-    a = pj.tf.random_gaussian_tf(jax.random.key(1), pal)
-    b = pj.tf.random_gaussian_tf(jax.random.key(1), pal)
+    a = core_tf.random_gaussian_tf(jax.random.key(1), pal)
+    b = core_tf.random_gaussian_tf(jax.random.key(1), pal)
     np.testing.assert_array_equal(np.asarray(a.alpha_range), np.asarray(b.alpha_range))
     # opacity over the value range: mostly zero, peaks at most 1
     v = np.linspace(float(pal.edges[0]), 1.0, 4001).astype(np.float32)
-    _, alpha = pj.classify(v, a)
+    _, alpha = classify(v, a)
     alpha = np.asarray(alpha)
     assert 0.2 * 0.99 <= alpha.max() <= 1.0
     assert np.mean(alpha > 0.05 * alpha.max()) < 0.5  # narrow: most of the range is clear
     with pytest.raises(ValueError, match="peaks"):
-        pj.tf.random_gaussian_tf(jax.random.key(1), pal, peaks=(0, 2))
+        core_tf.random_gaussian_tf(jax.random.key(1), pal, peaks=(0, 2))
     with pytest.raises(ValueError, match="unknown TF family"):
-        pj.tf.family_tf("flat", jax.random.key(0), pal)
+        core_tf.family_tf("flat", jax.random.key(0), pal)
 
 
 def test_cluster_view_for_takes_any_registered_classifier(scene):
@@ -191,7 +196,7 @@ def _numpy_binned_transmittance(values, tf, bins, points=16):
 
 
 def _exact_transmittance(values, tf):
-    _, a = pj.classify(jnp_f32(values), tf)
+    _, a = classify(jnp_f32(values), tf)
     return np.prod(1.0 - np.asarray(a, np.float64), axis=-1)
 
 
@@ -203,12 +208,12 @@ def jnp_f32(x):
 
 @pytest.mark.parametrize("bins", [1, 3, 8])
 def test_value_binned_eq4_matches_numpy(scene, bins):
-    from pixorjax import cluster
+    pass
 
     vol, pal = scene
     cfg = _tiny_cfg()
     view, _ = pipeline._sample_view(vol, pal, cfg, {}, None)
-    tf = pj.tf.random_gaussian_tf(jax.random.key(4), pal)
+    tf = core_tf.random_gaussian_tf(jax.random.key(4), pal)
     counts = cluster.bin_counts(view.fg.values, pal.edges, bins)
     assert counts.shape == (view.num_fg, pal.num_groups * bins)
     ref_counts_total = np.sum(np.asarray(view.fg.values) >= float(pal.edges[0]), axis=-1)
@@ -216,7 +221,7 @@ def test_value_binned_eq4_matches_numpy(scene, bins):
     got = 1.0 - np.asarray(cluster.ray_alpha(counts, tf, view.max_samples, alpha_bins=bins,
                                              mode="mean"))
     if bins == 1:  # one bin per group: the paper's per-group alpha ("mean" mode)
-        ga = np.asarray(pj.group_mean_alpha(tf, "mean"), np.float64)
+        ga = np.asarray(group_mean_alpha(tf, "mean"), np.float64)
         ref = np.prod((1.0 - ga) ** np.asarray(counts), axis=-1)
         np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-6)
     else:
@@ -227,7 +232,7 @@ def test_value_binned_eq4_matches_numpy(scene, bins):
 def test_value_binned_eq4_tends_to_the_exact_alpha(scene):
     """Narrow opacity peaks: more bins, closer to Eq. 3's exact product; the paper's one
     alpha per group is far off there."""
-    from pixorjax import cluster
+    pass
 
     vol, pal = scene
     view, _ = pipeline._sample_view(vol, pal, _tiny_cfg(), {}, None)
@@ -236,7 +241,7 @@ def test_value_binned_eq4_tends_to_the_exact_alpha(scene):
         counts = cluster.bin_counts(view.fg.values, pal.edges, bins)
         e = []
         for seed in range(4):
-            tf = pj.tf.random_gaussian_tf(jax.random.key(seed), pal)
+            tf = core_tf.random_gaussian_tf(jax.random.key(seed), pal)
             exact = _exact_transmittance(view.fg.values, tf)
             got = 1.0 - np.asarray(cluster.ray_alpha(counts, tf, view.max_samples,
                                                      alpha_bins=bins))
@@ -250,7 +255,7 @@ def test_alpha_bins_reach_the_cluster_render(scene):
     """Every ray its own cluster: RGB exact whatever the bins; alpha nearer the exact one
     with bins than with the paper's one alpha per group."""
     vol, pal = scene
-    tf = pj.tf.random_gaussian_tf(jax.random.key(7), pal)
+    tf = core_tf.random_gaussian_tf(jax.random.key(7), pal)
     err = {}
     for bins in (1, 8):
         settings = pj.ClusterSettings(ratio=1.0, size=16, distance=3.0, alpha_bins=bins)
@@ -298,7 +303,7 @@ def test_a_sweep_without_the_oracle_still_plots(scene, tmp_path):
 
 def test_a_new_classifier_is_an_entry_not_a_branch(scene):
     """The README's example: a subclass registered by name runs everywhere."""
-    from pixorjax.classifiers import base
+    from pixorjax.methods import base
 
     class Depth(classifiers.Classifier):
         name = "depth_test"
@@ -319,12 +324,12 @@ def test_a_new_classifier_is_an_entry_not_a_branch(scene):
 
 
 def test_exact_rgb_has_the_exact_rgb_and_algorithm_1s_alpha(scene):
-    from pixorjax import cluster
+    pass
 
     vol, pal = scene
     cfg = _tiny_cfg(methods=("exact_rgb",), alpha_bins=4)
     view, _ = pipeline._sample_view(vol, pal, cfg, {}, None)
-    tf = pj.tf.random_gaussian_tf(jax.random.key(5), pal)
+    tf = core_tf.random_gaussian_tf(jax.random.key(5), pal)
     img = classifiers.get("exact_rgb").prepare(view, 3).image(tf)
     exact = np.asarray(pj.render(vol, view.camera, tf))
     np.testing.assert_allclose(img[..., :3], exact[..., :3], atol=2e-5)

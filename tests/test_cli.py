@@ -319,8 +319,8 @@ def test_demo_model_mismatch(demo_run, tmp_path, capsys):
 def test_shipped_demo_model_fits_the_default_scene():
     """``make demo`` on a fresh clone loads the shipped checkpoint instead of training."""
     import pixorjax as pj
-    from pixorjax import train
-    from pixorjax.demo import DEMO_MODEL, DemoConfig
+    from pixorjax.cli.demo import DEMO_MODEL, DemoConfig
+    from pixorjax.train import pixornet as train
 
     cfg = DemoConfig()
     vol = pj.load_volume(cfg.scene)
@@ -490,8 +490,8 @@ def failing_methods():
     Ctrl-C (what a crash late in a long run looks like from the report's side)."""
     import numpy as np
 
-    from pixorjax import classifiers
-    from pixorjax.classifiers import base
+    from pixorjax import methods as classifiers
+    from pixorjax.methods import base
 
     class Broken(classifiers.Classifier):
         name = "broken_cli"

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pixorjax import cli, limits
+from pixorjax import cli
 from pixorjax.cli import main
+from pixorjax.core import limits
 
 TOOTH = "scene:tooth?resolution=16"  # its generation fits the fake 1 MB
 BIG_SEED = str(2**64)
@@ -119,7 +120,7 @@ def test_compress_refusals(tmp_path, capsys, monkeypatch):
 
 
 def test_decompress_too_large_for_memory(tmp_path, capsys, monkeypatch):
-    from pixorjax import compress
+    from pixorjax.codec import compress
 
     src, out = tmp_path / "a.pxjc", tmp_path / "a.png"
     ids = np.zeros((8, 10), np.uint16)

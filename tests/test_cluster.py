@@ -7,8 +7,11 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import cluster
-from pixorjax.models import ModelConfig, create_model
+from pixorjax.cluster import algorithm1, clustering, interpolation
+from pixorjax.core import buckets, dvr
+from pixorjax.core import tf as core_tf
+from pixorjax.nets.pixornet import ModelConfig, create_model
+from pixorjax.renderer.exact import make_recomposite_fn
 
 
 def test_nearest_members_brute_force():
@@ -17,30 +20,30 @@ def test_nearest_members_brute_force():
     labels = rng.integers(0, 6, 50)
     labels[:6] = np.arange(6)
     centers = rng.normal(size=(6, 3))
-    got = cluster.nearest_members(f, labels, centers)
+    got = clustering.nearest_members(f, labels, centers)
     for c in range(6):
         members = np.flatnonzero(labels == c)
         d = ((f[members] - centers[c]) ** 2).sum(1)
         assert got[c] == members[np.argmin(d)]
     # distances in float64: |3 - 1e-8| < |-3 - 1e-8|, equal in float32
-    near = cluster.nearest_members(np.array([[-3.0], [3.0]], np.float32), np.array([0, 0]),
+    near = clustering.nearest_members(np.array([[-3.0], [3.0]], np.float32), np.array([0, 0]),
                                    np.array([[1e-8]], np.float32))
     assert near.tolist() == [1]
 
 
-@pytest.mark.parametrize("method", cluster.METHODS)
+@pytest.mark.parametrize("method", clustering.METHODS)
 def test_cluster_rays_is_seeded_and_has_no_empty_cluster(method):
     rng = np.random.default_rng(1)
     f = np.concatenate([rng.normal(c, 0.05, size=(40, 2)) for c in (0.0, 1.0, 2.0)])
-    a = cluster.cluster_rays(f, 3, method=method, seed=4)
-    b = cluster.cluster_rays(f, 3, method=method, seed=4)
+    a = clustering.cluster_rays(f, 3, method=method, seed=4)
+    b = clustering.cluster_rays(f, 3, method=method, seed=4)
     np.testing.assert_array_equal(np.asarray(a.labels), np.asarray(b.labels))
     # the default seed is 0 (uniform points: another seed ends elsewhere)
     u = rng.uniform(size=(200, 2))
-    c0 = np.asarray(cluster.cluster_rays(u, 9, method=method, seed=0).centers)
-    np.testing.assert_array_equal(np.asarray(cluster.cluster_rays(u, 9, method=method).centers),
+    c0 = np.asarray(clustering.cluster_rays(u, 9, method=method, seed=0).centers)
+    np.testing.assert_array_equal(np.asarray(clustering.cluster_rays(u, 9, method=method).centers),
                                   c0)
-    assert not np.array_equal(np.asarray(cluster.cluster_rays(u, 9, method=method,
+    assert not np.array_equal(np.asarray(clustering.cluster_rays(u, 9, method=method,
                                                               seed=1).centers), c0)
     labels = np.asarray(a.labels)
     assert a.num_clusters == 3 and set(labels) == {0, 1, 2}
@@ -50,38 +53,38 @@ def test_cluster_rays_is_seeded_and_has_no_empty_cluster(method):
         assert len(blob) == 1
     rep = np.asarray(a.representative)
     np.testing.assert_array_equal(labels[rep], np.arange(3))
-    np.testing.assert_array_equal(cluster.assign(f, a.centers), labels)
+    np.testing.assert_array_equal(clustering.assign(f, a.centers), labels)
 
 
 def test_cluster_rays_bad_input():
     f = np.zeros((5, 2))
     with pytest.raises(ValueError, match=r"num_clusters must be in \[1, 5\]"):
-        cluster.cluster_rays(f, 6)
+        clustering.cluster_rays(f, 6)
     with pytest.raises(ValueError, match=r"weights must be positive and finite, one per row \(5\)"):
-        cluster.cluster_rays(f, 2, weights=np.ones(4))
-    from pixorjax.render import device_mesh
+        clustering.cluster_rays(f, 2, weights=np.ones(4))
+    from pixorjax.renderer.mesh import device_mesh
     mesh = device_mesh()
     with pytest.raises(ValueError, match="mesh: only the 'jax' k-means"):
-        cluster.cluster_rays(f, 2, method="kmeans", mesh=mesh)
+        clustering.cluster_rays(f, 2, method="kmeans", mesh=mesh)
     g = np.random.default_rng(0).normal(size=(20, 2))
-    assert cluster.cluster_rays(g, 3, method="jax", mesh=mesh).num_clusters == 3
+    assert clustering.cluster_rays(g, 3, method="jax", mesh=mesh).num_clusters == 3
     with pytest.raises(ValueError, match="num_clusters"):
-        cluster.cluster_rays(f, 0)
+        clustering.cluster_rays(f, 0)
     with pytest.raises(ValueError, match="method"):
-        cluster.cluster_rays(f, 2, method="dbscan")
+        clustering.cluster_rays(f, 2, method="dbscan")
     with pytest.raises(ValueError, match="NaN"):
-        cluster.cluster_rays(np.full((5, 2), np.nan), 2)
+        clustering.cluster_rays(np.full((5, 2), np.nan), 2)
     with pytest.raises(ValueError, match="ratio"):
-        cluster.num_clusters_for(10, 0.0)
+        clustering.num_clusters_for(10, 0.0)
     with pytest.raises(ValueError, match="ratio"):
-        cluster.num_clusters_for(10, 1.5)
-    assert cluster.num_clusters_for(1000, 0.085) == 85
-    assert cluster.num_clusters_for(10, 1.0) == 10  # every ray its own cluster
+        clustering.num_clusters_for(10, 1.5)
+    assert clustering.num_clusters_for(1000, 0.085) == 85
+    assert clustering.num_clusters_for(10, 1.0) == 10  # every ray its own cluster
 
 
 def _one_cluster_per_ray(fg):
     f = fg.values.shape[0]
-    return cluster.Clustering(labels=np.arange(f, dtype=np.int32),
+    return clustering.Clustering(labels=np.arange(f, dtype=np.int32),
                               representative=np.arange(f, dtype=np.int32),
                               centers=np.zeros((f, 1), np.float32))
 
@@ -89,15 +92,15 @@ def _one_cluster_per_ray(fg):
 def test_one_cluster_per_ray_reproduces_the_exact_rgb(view):
     vol, pal, cam, fg = view
     tf = pj.random_tf(jax.random.key(2), pal)
-    cv = cluster.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, vol.max_samples(1.0))
-    render, rgb, alpha = cluster.make_cluster_render_fns()
+    cv = algorithm1.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, vol.max_samples(1.0))
+    render, rgb, alpha = algorithm1.make_cluster_render_fns()
     got = np.asarray(render(cv, tf))
     exact = np.asarray(pj.render(vol, cam, tf)).reshape(-1, 4)
     np.testing.assert_allclose(got[:, :3], exact[:, :3], atol=2e-5)
     # alpha: Eq. 4 with each ray's own counts and the midrange group alpha
-    ids = np.asarray(pj.tf.group_ids(fg.values, pal.edges))
+    ids = np.asarray(core_tf.group_ids(fg.values, pal.edges))
     counts = np.stack([(ids == g).sum(1) for g in range(1, pal.num_groups + 1)], 1)
-    lo, hi = (np.asarray(x, np.float64) for x in pj.tf.opacity_bounds(tf))
+    lo, hi = (np.asarray(x, np.float64) for x in core_tf.opacity_bounds(tf))
     want = 1.0 - np.prod((1.0 - 0.5 * (lo + hi)) ** counts, axis=1)
     np.testing.assert_allclose(got[np.asarray(fg.index), 3], want, atol=1e-5)
     background = np.setdiff1d(np.arange(got.shape[0]), np.asarray(fg.index))
@@ -111,10 +114,10 @@ def test_equal_patterns_share_rgb_when_opacity_is_constant_in_each_group(view):
     pattern, the shared RGB is exact under a TF whose opacity is constant inside each
     group (spread 0), and not under the full random TFs (values differ inside groups)."""
     vol, pal, cam, fg = view
-    ids = np.asarray(pj.tf.group_ids(fg.values, pal.edges)).astype(np.float32)
-    by_pattern = cluster.cluster_rays(ids, np.unique(ids, axis=0).shape[0])
-    cv = cluster.cluster_view(fg, by_pattern, pal.edges, vol.max_samples(1.0))
-    render, _, _ = cluster.make_cluster_render_fns()
+    ids = np.asarray(core_tf.group_ids(fg.values, pal.edges)).astype(np.float32)
+    by_pattern = clustering.cluster_rays(ids, np.unique(ids, axis=0).shape[0])
+    cv = algorithm1.cluster_view(fg, by_pattern, pal.edges, vol.max_samples(1.0))
+    render, _, _ = algorithm1.make_cluster_render_fns()
     errors = {}
     for spread in (0.0, 1.0):
         tf = pj.random_tf(jax.random.key(4), pal, spread=spread)
@@ -127,19 +130,20 @@ def test_equal_patterns_share_rgb_when_opacity_is_constant_in_each_group(view):
 def test_one_cluster_gives_one_colour(view):
     vol, pal, _, fg = view
     f = fg.values.shape[0]
-    one = cluster.Clustering(labels=np.zeros(f, np.int32), representative=np.array([3], np.int32),
+    one = clustering.Clustering(labels=np.zeros(f, np.int32),
+                               representative=np.array([3], np.int32),
                              centers=np.zeros((1, 1), np.float32))
-    cv = cluster.cluster_view(fg, one, pal.edges, vol.max_samples(1.0))
-    render, _, _ = cluster.make_cluster_render_fns()
+    cv = algorithm1.cluster_view(fg, one, pal.edges, vol.max_samples(1.0))
+    render, _, _ = algorithm1.make_cluster_render_fns()
     tf = pj.random_tf(jax.random.key(5), pal)
     got = np.asarray(render(cv, tf))[np.asarray(fg.index)]
     assert np.unique(got[:, :3], axis=0).shape[0] == 1
     # ... and every member keeps its own alpha: Eq. 4 with its own counts (numpy), which
     # differ from the representative's (a member given the representative's counts fails)
-    ids = np.asarray(pj.tf.group_ids(fg.values, pal.edges))
+    ids = np.asarray(core_tf.group_ids(fg.values, pal.edges))
     counts = np.stack([(ids == g).sum(1) for g in range(1, pal.num_groups + 1)], 1)
     assert (counts != counts[3]).any(axis=1).mean() > 0.5
-    lo, hi = (np.asarray(x, np.float64) for x in pj.tf.opacity_bounds(tf))
+    lo, hi = (np.asarray(x, np.float64) for x in core_tf.opacity_bounds(tf))
     want = 1.0 - np.prod((1.0 - 0.5 * (lo + hi)) ** counts, axis=1)
     np.testing.assert_allclose(got[:, 3], want, atol=1e-5)
     assert np.unique(np.round(want, 4)).size > 3
@@ -149,8 +153,8 @@ def test_encode_matches_the_model(view):
     vol, pal, _, fg = view
     model = create_model(ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0),
                                      widths=(4, 4, 6), opnet_widths=(4,)), jax.random.key(0))
-    lat = np.asarray(cluster.make_encode_fn(model, chunk=13)(fg, pal.edges))
-    ids = pj.tf.group_ids(fg.values, pal.edges)
+    lat = np.asarray(clustering.make_encode_fn(model, chunk=13)(fg, pal.edges))
+    ids = core_tf.group_ids(fg.values, pal.edges)
     np.testing.assert_allclose(lat, np.asarray(model.encode(ids)), atol=1e-6)
     assert lat.shape == (fg.values.shape[0], 6)
 
@@ -158,12 +162,12 @@ def test_encode_matches_the_model(view):
 def test_duplicate_features_are_never_split():
     f = np.repeat(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [5.0, 5.0]]), [10, 3, 3, 1],
                   axis=0)
-    c = cluster.cluster_rays(f, 8)  # more clusters than distinct vectors
+    c = clustering.cluster_rays(f, 8)  # more clusters than distinct vectors
     labels = np.asarray(c.labels)
     assert c.num_clusters == 4
     for v in np.unique(f, axis=0):
         assert len(set(labels[(f == v).all(1)])) == 1
-    c2 = cluster.cluster_rays(f, 2, seed=1)
+    c2 = clustering.cluster_rays(f, 2, seed=1)
     labels = np.asarray(c2.labels)
     assert c2.num_clusters == 2 and len(set(labels[:10])) == 1
 
@@ -172,9 +176,9 @@ def test_pattern_encode_matches_the_ray_encode(view):
     vol, pal, _, fg = view
     model = create_model(ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0),
                                      widths=(4, 4, 6), opnet_widths=(4,)), jax.random.key(1))
-    ids = np.asarray(pj.tf.group_ids(fg.values, pal.edges))
-    want = np.asarray(cluster.make_encode_fn(model)(fg, pal.edges))
-    enc = cluster.make_pattern_encode_fn(model, chunk=7)
+    ids = np.asarray(core_tf.group_ids(fg.values, pal.edges))
+    want = np.asarray(clustering.make_encode_fn(model)(fg, pal.edges))
+    enc = clustering.make_pattern_encode_fn(model, chunk=7)
     np.testing.assert_allclose(enc(ids.astype(np.int8)), want, atol=1e-6)
     cut = ids[:, :ids.shape[1] - 2]  # shorter patterns: the tail is "no sample"
     np.testing.assert_allclose(enc(cut), np.asarray(model.encode(cut)), atol=1e-6)
@@ -193,9 +197,9 @@ def test_lloyd_with_progress_is_one_uninterrupted_run(seed, monkeypatch):
     rng = np.random.default_rng(seed)
     f = np.unique(rng.normal(size=(400, 3)).astype(np.float32), axis=0)  # rows as clustered
     w = rng.integers(1, 5, f.shape[0]).astype(np.float64)  # rays per row: weighted Lloyd
-    monkeypatch.setattr(cluster, "PROGRESS_ITERATIONS", 2)
+    monkeypatch.setattr(clustering, "PROGRESS_ITERATIONS", 2)
     calls = []
-    got = cluster.cluster_rays(f, 12, seed=seed, weights=w,
+    got = clustering.cluster_rays(f, 12, seed=seed, weights=w,
                                progress=lambda i, e: calls.append((i, e)))
     plain = KMeans(n_clusters=12, n_init=1, random_state=seed).fit(f, sample_weight=w)
     np.testing.assert_array_equal(np.asarray(got.labels), plain.labels_)
@@ -206,18 +210,19 @@ def test_lloyd_with_progress_is_one_uninterrupted_run(seed, monkeypatch):
     assert all(a >= b - 1e-3 for a, b in zip(inertia, inertia[1:], strict=False))
     np.testing.assert_allclose(inertia[-1], plain.inertia_, rtol=1e-5)
     seen = []
-    mb = cluster.cluster_rays(f, 12, method="minibatch", progress=lambda i, e: seen.append((i, e)))
+    mb = clustering.cluster_rays(f, 12, method="minibatch",
+                                 progress=lambda i, e: seen.append((i, e)))
     assert len(seen) == 1 and seen[0][0] >= 1
     c = np.asarray(mb.centers, np.float64)[np.asarray(mb.labels)]  # the end's inertia
     np.testing.assert_allclose(seen[0][1], ((f - c) ** 2).sum(), rtol=1e-4)
 
 
 def test_lloyd_with_progress_stops_at_max_iter(monkeypatch):
-    monkeypatch.setattr(cluster, "PROGRESS_ITERATIONS", 4)  # 4 + 2 iterations
+    monkeypatch.setattr(clustering, "PROGRESS_ITERATIONS", 4)  # 4 + 2 iterations
     rng = np.random.default_rng(4)
     f = rng.normal(size=(600, 6)).astype(np.float32)  # far from converged in 6 iterations
     calls = []
-    labels, centers = cluster._lloyd_with_progress(
+    labels, centers = clustering._lloyd_with_progress(
         f, np.ones(f.shape[0]), 40, 0, lambda i, e: calls.append(i), max_iter=6)
     assert calls == [4, 6] and labels.shape == (600,) and centers.shape == (40, 6)
 
@@ -227,8 +232,8 @@ def test_float64_features_are_clustered_as_float32():
     dtype: 4 points each given twice, 1e-12 apart in float64."""
     base = np.random.default_rng(3).normal(size=(4, 3))
     x = np.concatenate([base, base + 1e-12])
-    for method in cluster.METHODS:
-        c = cluster.cluster_rays(x, 6, method=method, seed=0)
+    for method in clustering.METHODS:
+        c = clustering.cluster_rays(x, 6, method=method, seed=0)
         assert c.num_clusters == 4, method
         labels = np.asarray(c.labels)
         np.testing.assert_array_equal(labels[:4], labels[4:])
@@ -248,7 +253,7 @@ def test_scikit_learn_methods_are_scikit_learns_with_their_settings(method, rows
 
     rng = np.random.default_rng(6)
     f = np.unique(rng.normal(size=(rows, 3)).astype(np.float32), axis=0)
-    got = cluster.cluster_rays(f, 8, method=method, seed=2, n_init=n_init)
+    got = clustering.cluster_rays(f, 8, method=method, seed=2, n_init=n_init)
     km = sk(n_init)
     want = km.fit_predict(f, sample_weight=np.ones(f.shape[0]))
     assert np.unique(want).size == 8  # no empty cluster: no Lloyd follow-up
@@ -261,33 +266,33 @@ def test_scikit_learn_methods_are_scikit_learns_with_their_settings(method, rows
 
 
 def test_small_counts_and_empty_inputs():
-    assert cluster.num_clusters_for(1, 0.085) == 1  # one foreground ray: one cluster
+    assert clustering.num_clusters_for(1, 0.085) == 1  # one foreground ray: one cluster
     with pytest.raises(ValueError, match="no foreground ray"):
-        cluster.num_clusters_for(0, 0.5)
-    none = cluster.assign(np.zeros((0, 3)), np.ones((2, 3)))
+        clustering.num_clusters_for(0, 0.5)
+    none = clustering.assign(np.zeros((0, 3)), np.ones((2, 3)))
     assert none.shape == (0,) and none.dtype == np.int64
     with pytest.raises(ValueError, match="patterns must have shape"):
-        cluster.make_pattern_encode_fn(create_model(ModelConfig(
+        clustering.make_pattern_encode_fn(create_model(ModelConfig(
             groups=2, samples=4, widths=(4, 4, 6), opnet_widths=(8,)),
             jax.random.key(0)))(np.zeros(3, np.int8))
 
 
 def test_weights_count_rays():
     f = np.array([[0.0, 0.0], [1.0, 0.0]])
-    c = cluster.cluster_rays(f, 1, weights=[3.0, 1.0])
+    c = clustering.cluster_rays(f, 1, weights=[3.0, 1.0])
     np.testing.assert_allclose(np.asarray(c.centers), [[0.25, 0.0]], atol=1e-6)
-    same = cluster.cluster_rays(np.array([[0.0, 0.0]] * 3 + [[1.0, 0.0]]), 1)
+    same = clustering.cluster_rays(np.array([[0.0, 0.0]] * 3 + [[1.0, 0.0]]), 1)
     np.testing.assert_allclose(np.asarray(same.centers), np.asarray(c.centers), atol=1e-6)
     for bad in ([1.0], [1.0, 0.0], [1.0, np.nan]):
         with pytest.raises(ValueError, match="weights"):
-            cluster.cluster_rays(f, 1, weights=bad)
+            clustering.cluster_rays(f, 1, weights=bad)
 
 
 def test_clustering_from_centers_brute_force():
     rng = np.random.default_rng(2)
     f = rng.normal(size=(60, 4))
     centers = rng.normal(size=(9, 4)) * 3  # far apart: some get no member
-    got = cluster.clustering_from_centers(f, centers)
+    got = clustering.clustering_from_centers(f, centers)
     nearest = ((f[:, None] - centers[None]) ** 2).sum(-1).argmin(1)
     used = np.unique(nearest)
     assert got.num_clusters == used.size
@@ -299,9 +304,9 @@ def test_clustering_from_centers_brute_force():
         d = ((f[members] - centers[used[c]]) ** 2).sum(1)
         assert row == members[np.argmin(d)]
     with pytest.raises(ValueError, match="centers"):
-        cluster.clustering_from_centers(f, centers[:, :3])
+        clustering.clustering_from_centers(f, centers[:, :3])
     with pytest.raises(ValueError, match="features"):
-        cluster.clustering_from_centers(f[:0], centers)
+        clustering.clustering_from_centers(f[:0], centers)
 
 
 def test_clustering_from_centers_in_float32_at_the_smallest_sizes():
@@ -310,29 +315,29 @@ def test_clustering_from_centers_in_float32_at_the_smallest_sizes():
     f64 = np.array([[0.0, 1.0], [1.0 - 1e-9, 0.0]])
     c64 = np.array([[0.5 + 1e-9, 0.5]])
     for f, c in ((f64, [[0.5, 0.5]]), (f64.astype(np.float32), c64)):
-        got = cluster.clustering_from_centers(f, c)
+        got = clustering.clustering_from_centers(f, c)
         assert np.asarray(got.representative).tolist() == [0]
         assert np.asarray(got.centers).dtype == np.float32
-    one = cluster.clustering_from_centers([[1.0, 2.0]], [[0.0, 0.0]])  # F = 1, K = 1
+    one = clustering.clustering_from_centers([[1.0, 2.0]], [[0.0, 0.0]])  # F = 1, K = 1
     assert np.asarray(one.labels).tolist() == [0] and one.num_clusters == 1
     for bad in ([0.0, 0.0], np.zeros((0, 2)), np.zeros((1, 2, 1))):
         with pytest.raises(ValueError, match="centers must have shape"):
-            cluster.clustering_from_centers([[1.0, 2.0]], bad)
+            clustering.clustering_from_centers([[1.0, 2.0]], bad)
 
 
 def test_minibatch_uses_the_budget_when_k_nears_the_distinct_points():
     rng = np.random.default_rng(5)
     f = np.repeat(rng.normal(size=(300, 4)), rng.integers(1, 20, 300), axis=0)
-    for method in cluster.METHODS:
-        c = cluster.cluster_rays(f, 240, method=method, seed=0)
+    for method in clustering.METHODS:
+        c = clustering.cluster_rays(f, 240, method=method, seed=0)
         assert c.num_clusters >= 235, method  # (sklearn may still leave a rare one empty)
 
 
 @pytest.mark.parametrize("bins", [1, 2, 8])  # 8: 72 bins, the histogram path
 def test_bin_counts_brute_force(view, bins):
     _, pal, _, fg = view
-    got = np.asarray(cluster.bin_counts(fg.values, pal.edges, bins))
-    e = np.asarray(pj.tf.refine_edges(pal.edges, bins))
+    got = np.asarray(algorithm1.bin_counts(fg.values, pal.edges, bins))
+    e = np.asarray(core_tf.refine_edges(pal.edges, bins))
     v = np.asarray(fg.values)
     want = np.zeros((v.shape[0], e.size - 1), np.int64)
     for r in range(v.shape[0]):
@@ -343,7 +348,7 @@ def test_bin_counts_brute_force(view, bins):
     np.testing.assert_array_equal(got, want)
     assert got.dtype == np.int32
     if bins == 1:  # the default: one bin per colour group (the paper's Eq. 4)
-        np.testing.assert_array_equal(cluster.bin_counts(fg.values, pal.edges), want)
+        np.testing.assert_array_equal(algorithm1.bin_counts(fg.values, pal.edges), want)
 
 
 def test_unique_rows_equals_numpy_up_to_order():
@@ -351,7 +356,7 @@ def test_unique_rows_equals_numpy_up_to_order():
     x = rng.integers(0, 3, size=(500, 4)).astype(np.float32)
     x[0] = -0.0 * x[1]  # -0.0 and 0.0 are the same value
     x[1] = 0.0 * x[1]
-    uniq, inverse = cluster._unique_rows(x)
+    uniq, inverse = clustering._unique_rows(x)
     want = np.unique(x, axis=0)
     assert uniq.shape == want.shape
     assert {tuple(r) for r in uniq} == {tuple(r) for r in want}
@@ -370,19 +375,19 @@ def test_each_member_takes_its_own_representatives_rgb_in_any_chunking(view, rep
     labels = np.concatenate([np.arange(k), rng.integers(0, k, f - k)])
     rng.shuffle(labels)
     rep = np.array([rng.choice(np.flatnonzero(labels == j)) for j in range(k)])
-    c = cluster.Clustering(labels=labels.astype(np.int32), representative=rep.astype(np.int32),
+    c = clustering.Clustering(labels=labels.astype(np.int32), representative=rep.astype(np.int32),
                            centers=np.zeros((k, 1), np.float32))
-    cv = cluster.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
+    cv = algorithm1.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
     lengths = np.asarray(cv.representatives.length)
     assert np.all(np.diff(lengths) >= 0)  # sorted, shortest first
     assert not np.array_equal(np.asarray(cv.order), np.arange(k))  # really permuted
     tf = pj.random_tf(jax.random.key(4), pal)
-    fns = cluster.make_cluster_render_fns(cluster.ClusterRenderConfig(rep_chunk=rep_chunk))
+    fns = algorithm1.make_cluster_render_fns(algorithm1.ClusterRenderConfig(rep_chunk=rep_chunk))
     got = np.asarray(fns[1](cv, tf))  # rgb [F, 3]
-    exact = np.asarray(pj.make_recomposite_fn()(fg, tf))[np.asarray(fg.index), :3]
+    exact = np.asarray(make_recomposite_fn()(fg, tf))[np.asarray(fg.index), :3]
     want = exact[np.asarray(c.representative)[np.asarray(c.labels)]]
     np.testing.assert_allclose(got, want, atol=2e-5)
-    padded = fns[0](cluster.pad_view(cv, rays_step=16, clusters_step=16), tf)
+    padded = fns[0](algorithm1.pad_view(cv, rays_step=16, clusters_step=16), tf)
     np.testing.assert_allclose(np.asarray(padded), np.asarray(fns[0](cv, tf)), atol=1e-6)
     # the image: each ray's RGBA at its pixel, 0 elsewhere
     img = np.zeros((fg.num_rays, 4), np.float32)
@@ -397,16 +402,16 @@ def test_eq4_bound_is_the_views_largest_count(view, alpha_bins):
     scene's n: the same alpha as with n, and a bound that is the count's 2^b - 1."""
     vol, pal, _, fg = view
     n = vol.max_samples(1.0)
-    cv = cluster.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, n,
+    cv = algorithm1.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, n,
                               alpha_bins=alpha_bins)
     top = int(np.asarray(cv.counts).max())
     assert cv.max_samples < n and top <= cv.max_samples < 2 * top + 1
     assert cv.max_samples & (cv.max_samples + 1) == 0  # 2^b - 1
     tf = pj.random_tf(jax.random.key(7), pal)
-    want = cluster.ray_alpha(cv.counts, tf, n, alpha_bins=alpha_bins)
-    got = cluster.make_cluster_render_fns()[2](cv, tf)
+    want = algorithm1.ray_alpha(cv.counts, tf, n, alpha_bins=alpha_bins)
+    got = algorithm1.make_cluster_render_fns()[2](cv, tf)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
-    tiny = cluster.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, 3,
+    tiny = algorithm1.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, 3,
                                 alpha_bins=alpha_bins)
     assert tiny.max_samples == 3  # never above the scene's n
 
@@ -414,7 +419,7 @@ def test_eq4_bound_is_the_views_largest_count(view, alpha_bins):
 # --------------------------------------------------------------------------- interpolation
 
 def _synthetic_clustering(x, k, seed=0):
-    return cluster.cluster_rays(x, k, method="kmeans", seed=seed)
+    return clustering.cluster_rays(x, k, method="kmeans", seed=seed)
 
 
 def test_interpolation_is_exact_for_rgb_linear_in_the_features():
@@ -427,8 +432,8 @@ def test_interpolation_is_exact_for_rgb_linear_in_the_features():
     assert 0 < y.min() and y.max() < 1
     c = _synthetic_clustering(x, 40)
     rep = np.asarray(c.representative)
-    interp = cluster.interpolation(x, c, neighbours=4, ridge=1e-6)
-    got = np.asarray(cluster.interpolate_rgb(interp, _f32(y[rep])))
+    interp = interpolation.interpolation(x, c, neighbours=4, ridge=1e-6)
+    got = np.asarray(interpolation.interpolate_rgb(interp, _f32(y[rep])))
     np.testing.assert_allclose(got, y, atol=2e-4)
     copy = y[rep][np.asarray(c.labels)]
     assert np.abs(copy - y).max() > 50 * np.abs(got - y).max()
@@ -437,7 +442,7 @@ def test_interpolation_is_exact_for_rgb_linear_in_the_features():
     raw = (np.einsum("fq,fqc->fc", np.asarray(interp.weights), steep[rep][interp.neighbours])
            + np.asarray(interp.delta) @ (np.asarray(interp.solve) @ steep[rep]))
     assert raw.max() > 1.05 and raw.min() < -0.05
-    got = np.asarray(cluster.interpolate_rgb(interp, _f32(steep[rep])))
+    got = np.asarray(interpolation.interpolate_rgb(interp, _f32(steep[rep])))
     np.testing.assert_allclose(got, np.clip(raw, 0, 1), atol=2e-4)
 
 
@@ -447,8 +452,8 @@ def test_interpolation_without_regression_is_the_inverse_distance_mean():
     c = _synthetic_clustering(x, 30)
     rep = np.asarray(c.representative)
     y = rng.uniform(size=(30, 3))
-    got = np.asarray(cluster.interpolate_rgb(
-        cluster.interpolation(x, c, neighbours=3, ridge=None), _f32(y)))
+    got = np.asarray(interpolation.interpolate_rgb(
+        interpolation.interpolation(x, c, neighbours=3, ridge=None), _f32(y)))
     d = np.sum((x[:, None] - x[rep][None]) ** 2, -1)  # numpy reference
     nb = np.argsort(d, axis=1)[:, :3]
     w = 1.0 / (np.take_along_axis(d, nb, 1) + 1e-9 * np.mean(np.take_along_axis(d, nb, 1)))
@@ -457,8 +462,8 @@ def test_interpolation_without_regression_is_the_inverse_distance_mean():
     np.testing.assert_allclose(got, ref, atol=1e-5)
     # a representative keeps its own RGB
     np.testing.assert_allclose(got[rep], y, atol=1e-5)
-    one = np.asarray(cluster.interpolate_rgb(
-        cluster.interpolation(x, c, neighbours=1, ridge=None), _f32(y)))
+    one = np.asarray(interpolation.interpolate_rgb(
+        interpolation.interpolation(x, c, neighbours=1, ridge=None), _f32(y)))
     np.testing.assert_allclose(one, y[np.argmin(d, axis=1)], atol=1e-6)
 
 
@@ -475,14 +480,14 @@ def test_interpolation_with_candidates_searches_the_own_clusters_neighbours():
     cand = graph[lab]
     d = ((x[:, None] - xr[cand]) ** 2).sum(-1)
     want = np.take_along_axis(cand, np.argsort(d, axis=1, kind="stable")[:, :3], 1)
-    got = cluster.interpolation(x, c, neighbours=3, ridge=None, candidates=8)
+    got = interpolation.interpolation(x, c, neighbours=3, ridge=None, candidates=8)
     np.testing.assert_array_equal(np.sort(np.asarray(got.neighbours), 1), np.sort(want, 1))
-    exact = cluster.interpolation(x, c, neighbours=3, ridge=None)
-    every = cluster.interpolation(x, c, neighbours=3, ridge=None, candidates=60)
+    exact = interpolation.interpolation(x, c, neighbours=3, ridge=None)
+    every = interpolation.interpolation(x, c, neighbours=3, ridge=None, candidates=60)
     np.testing.assert_array_equal(np.asarray(every.neighbours), np.asarray(exact.neighbours))
     assert not np.array_equal(np.asarray(got.neighbours), np.asarray(exact.neighbours))
     with pytest.raises(ValueError, match="candidates"):
-        cluster.interpolation(x, c, candidates=-1)
+        interpolation.interpolation(x, c, candidates=-1)
 
 
 def _f32(x):
@@ -498,19 +503,19 @@ def test_the_cluster_render_takes_the_interpolated_rgb(view, ridge):
     rng = np.random.default_rng(9)
     x = rng.normal(size=(f, 3)).astype(np.float32)
     c = _synthetic_clustering(x, max(3, f // 4))
-    interp = cluster.interpolation(x, c, neighbours=3, ridge=ridge)
-    cv = cluster.cluster_view(fg, c, pal.edges, vol.max_samples(1.0), interp=interp)
-    plain = cluster.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
+    interp = interpolation.interpolation(x, c, neighbours=3, ridge=ridge)
+    cv = algorithm1.cluster_view(fg, c, pal.edges, vol.max_samples(1.0), interp=interp)
+    plain = algorithm1.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
     tf = pj.random_tf(jax.random.key(6), pal)
-    render, rgb, alpha = cluster.make_cluster_render_fns(cluster.ClusterRenderConfig())
-    exact = np.asarray(pj.make_recomposite_fn()(fg, tf))[np.asarray(fg.index), :3]
+    render, rgb, alpha = algorithm1.make_cluster_render_fns(algorithm1.ClusterRenderConfig())
+    exact = np.asarray(make_recomposite_fn()(fg, tf))[np.asarray(fg.index), :3]
     rep_rgb = exact[np.asarray(c.representative)]
-    want = np.asarray(cluster.interpolate_rgb(interp, _f32(rep_rgb)))
+    want = np.asarray(interpolation.interpolate_rgb(interp, _f32(rep_rgb)))
     got = np.asarray(render(cv, tf)).reshape(-1, 4)[np.asarray(fg.index)]
     np.testing.assert_allclose(got[:, :3], want, atol=2e-5)
     np.testing.assert_allclose(got[:, 3], np.asarray(alpha(plain, tf)), atol=1e-6)
     assert np.abs(np.asarray(rgb(plain, tf)) - want).max() > 1e-3  # not the plain copy
-    padded = render(cluster.pad_view(cv, rays_step=16, clusters_step=16, samples_step=8), tf)
+    padded = render(algorithm1.pad_view(cv, rays_step=16, clusters_step=16, samples_step=8), tf)
     np.testing.assert_allclose(np.asarray(padded), np.asarray(render(cv, tf)), atol=1e-6)
 
 
@@ -518,17 +523,17 @@ def test_the_cluster_alpha_takes_its_configs_mode_and_step(view):
     """make_cluster_render_fns' alpha is Eq. 4 with ClusterRenderConfig's alpha_mode and
     its render step (each away from the defaults, which give another alpha)."""
     vol, pal, _, fg = view
-    cv = cluster.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, vol.max_samples(1.0))
+    cv = algorithm1.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, vol.max_samples(1.0))
     tf = pj.random_tf(jax.random.key(3), pal, alpha_max=0.3)
-    plain = np.asarray(cluster.ray_alpha(cv.counts, tf, cv.max_samples))
+    plain = np.asarray(algorithm1.ray_alpha(cv.counts, tf, cv.max_samples))
     for mode, step in (("mean", 1.0), ("midrange", 0.5)):
-        cfg = cluster.ClusterRenderConfig(render=pj.RenderConfig(step=step), alpha_mode=mode)
-        got = np.asarray(cluster.make_cluster_render_fns(cfg)[2](cv, tf))
-        want = cluster.ray_alpha(cv.counts, tf, cv.max_samples, mode=mode, step=step)
+        cfg = algorithm1.ClusterRenderConfig(render=pj.RenderConfig(step=step), alpha_mode=mode)
+        got = np.asarray(algorithm1.make_cluster_render_fns(cfg)[2](cv, tf))
+        want = algorithm1.ray_alpha(cv.counts, tf, cv.max_samples, mode=mode, step=step)
         np.testing.assert_allclose(got, np.asarray(want), atol=1e-6)
         assert np.abs(got - plain).max() > 1e-3
     with pytest.raises(ValueError, match="alpha_bins must be >= 1"):
-        cluster.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, 8, alpha_bins=0)
+        algorithm1.cluster_view(fg, _one_cluster_per_ray(fg), pal.edges, 8, alpha_bins=0)
 
 
 @pytest.mark.parametrize("mode,bins", [("midrange", 1), ("mean", 1), ("midrange", 4)])
@@ -540,7 +545,7 @@ def test_ray_alpha_takes_its_mode_and_bins(view, mode, bins):
     m = tf.num_groups
     counts = np.random.default_rng(1).integers(0, 3, (12, m * bins)) * (
         np.random.default_rng(2).random((12, m * bins)) < 0.5 / bins)
-    got = np.asarray(cluster.ray_alpha(jnp_i32(counts), tf, 64, alpha_bins=bins, mode=mode))
+    got = np.asarray(algorithm1.ray_alpha(jnp_i32(counts), tf, 64, alpha_bins=bins, mode=mode))
     a, b = np.asarray(tf.alpha_range, np.float64).T
     c = np.asarray(tf.control, np.float64)
     if bins == 1 and mode == "midrange":
@@ -556,7 +561,7 @@ def test_ray_alpha_takes_its_mode_and_bins(view, mode, bins):
     np.testing.assert_allclose(got, want, atol=2e-4 if bins > 1 else 2e-6)
     assert 0.05 < np.median(want) < 0.95  # of order one, where mistakes show
     if bins == 1:
-        other = cluster.ray_alpha(jnp_i32(counts), tf, 64,
+        other = algorithm1.ray_alpha(jnp_i32(counts), tf, 64,
                                   mode="mean" if mode == "midrange" else "midrange")
         assert np.abs(np.asarray(other) - got).max() > 1e-3  # the choice matters here
 
@@ -568,13 +573,13 @@ def jnp_i32(x):
 def test_jax_kmeans_keeps_the_best_restart_and_reports_progress():
     """method "jax": rows as _unique_rows orders them, restart i seeded by
     fold_in(key(seed), i), the lowest inertia kept, and progress(iterations, inertia)."""
-    from pixorjax import kmeans
+    from pixorjax.cluster import kmeans
 
     x = np.random.default_rng(3).normal(size=(300, 3)).astype(np.float32)
     calls = []
-    got = cluster.cluster_rays(x, 9, method="jax", seed=2, n_init=3,
+    got = clustering.cluster_rays(x, 9, method="jax", seed=2, n_init=3,
                                progress=lambda i, e: calls.append((i, e)))
-    uniq, inverse = cluster._unique_rows(x)
+    uniq, inverse = clustering._unique_rows(x)
     runs = [kmeans.kmeans(uniq, np.ones(uniq.shape[0]), 9,
                           jax.random.fold_in(jax.random.key(2), i)) for i in range(3)]
     inertia = [float(r[2]) for r in runs]
@@ -589,13 +594,13 @@ def test_jax_kmeans_keeps_the_best_restart_and_reports_progress():
 
 
 def test_cluster_rays_edges_of_its_ranges():
-    one = cluster.cluster_rays(np.ones((1, 3)), 1)  # a single ray
+    one = clustering.cluster_rays(np.ones((1, 3)), 1)  # a single ray
     assert one.num_clusters == 1
     x = np.random.default_rng(0).normal(size=(7, 2))
-    every = cluster.cluster_rays(x, 7)  # k = F: every ray its own cluster
+    every = clustering.cluster_rays(x, 7)  # k = F: every ray its own cluster
     assert every.num_clusters == 7
     with pytest.raises(ValueError, match=r"features must have shape \[F, D\]"):
-        cluster.cluster_rays(np.zeros((0, 3)), 1)
+        clustering.cluster_rays(np.zeros((0, 3)), 1)
 
 
 def test_minibatch_follow_up_starts_from_its_centres():
@@ -610,19 +615,19 @@ def test_minibatch_follow_up_starts_from_its_centres():
     first = mb.fit_predict(uniq, sample_weight=w)
     assert np.unique(first).size < 240  # the follow-up runs
     km = KMeans(n_clusters=240, init=mb.cluster_centers_, n_init=1,
-                max_iter=cluster.PROGRESS_ITERATIONS)
+                max_iter=clustering.PROGRESS_ITERATIONS)
     want = km.fit_predict(uniq, sample_weight=w)[inverse.reshape(-1)]
-    got = np.asarray(cluster.cluster_rays(f, 240, method="minibatch", seed=0).labels)
+    got = np.asarray(clustering.cluster_rays(f, 240, method="minibatch", seed=0).labels)
     np.testing.assert_array_equal(got, np.unique(want, return_inverse=True)[1].reshape(-1))
 
 
 def test_assign_and_bin_counts_at_the_edges(view):
     # centres are float32 like the features: 1 - 1e-9 is 1.0, a tie that the first wins
-    assert cluster.assign(np.array([[0.5]]), np.array([[0.0], [1.0 - 1e-9]])).tolist() == [0]
+    assert clustering.assign(np.array([[0.5]]), np.array([[0.0], [1.0 - 1e-9]])).tolist() == [0]
     _, pal, _, _ = view
-    e = np.asarray(pj.tf.refine_edges(pal.edges, 2))
+    e = np.asarray(core_tf.refine_edges(pal.edges, 2))
     values = np.concatenate([e[:-1], (e[:-1] + e[1:]) / 2])[None, :].astype(np.float32)
-    got = np.asarray(cluster.bin_counts(values, pal.edges, 2))[0]
+    got = np.asarray(algorithm1.bin_counts(values, pal.edges, 2))[0]
     # a value on an edge belongs to the bin above it (searchsorted side="right")
     np.testing.assert_array_equal(got, np.full(e.size - 1, 2))
 
@@ -635,11 +640,11 @@ def test_refined_ids_are_the_binary_search_on_every_edge(factor):
     for edges in (np.array([0.05, 0.1, 0.3, 0.3001, 0.7, 1.0]),
                   *(np.sort(rng.uniform(-3, 3, 7)) for _ in range(20))):
         edges = edges.astype(np.float32)
-        e = np.asarray(pj.tf.refine_edges(edges, factor))
+        e = np.asarray(core_tf.refine_edges(edges, factor))
         v = np.concatenate([e, np.nextafter(e, -np.inf), np.nextafter(e, np.inf),
                             [-4.0, e[0] - 1, e[-1] + 1], rng.uniform(-3, 3, 300)])
         v = v.astype(np.float32)
-        got = np.asarray(pj.tf.refined_ids(v, edges, factor))
+        got = np.asarray(core_tf.refined_ids(v, edges, factor))
         np.testing.assert_array_equal(got, np.searchsorted(e[:-1], v, side="right"))
 
 
@@ -649,7 +654,7 @@ def test_interpolation_ridge_is_the_documented_operator():
     c = _synthetic_clustering(x, 15)
     rep = np.asarray(c.representative)
     ridge = 0.3
-    interp = cluster.interpolation(x, c, neighbours=2, ridge=ridge)
+    interp = interpolation.interpolation(x, c, neighbours=2, ridge=ridge)
     xb = np.concatenate([x[rep], np.ones((rep.size, 1))], axis=1)
     gram = xb.T @ xb
     lam = ridge * np.trace(gram) / gram.shape[0]
@@ -662,7 +667,7 @@ def test_interpolation_ridge_is_the_documented_operator():
     gram = xb.T @ xb
     lam = 1e-7 * np.trace(gram) / gram.shape[0]
     want = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xb.T)
-    got = np.asarray(cluster.interpolation(x32, c, neighbours=2, ridge=1e-7).solve)
+    got = np.asarray(interpolation.interpolation(x32, c, neighbours=2, ridge=1e-7).solve)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
 
 
@@ -672,31 +677,31 @@ def test_interpolation_defaults_and_bad_input():
     rng = np.random.default_rng(5)
     x = rng.normal(size=(200, 3)).astype(np.float32)
     c = _synthetic_clustering(x, 20)
-    assert cluster.interpolation(x, c).neighbours.shape == (200, 4)
-    one = cluster.interpolation(x, c, neighbours=3, ridge=None, candidates=1)
-    three = cluster.interpolation(x, c, neighbours=3, ridge=None, candidates=3)
-    exact = cluster.interpolation(x, c, neighbours=3, ridge=None)
+    assert interpolation.interpolation(x, c).neighbours.shape == (200, 4)
+    one = interpolation.interpolation(x, c, neighbours=3, ridge=None, candidates=1)
+    three = interpolation.interpolation(x, c, neighbours=3, ridge=None, candidates=3)
+    exact = interpolation.interpolation(x, c, neighbours=3, ridge=None)
     np.testing.assert_array_equal(np.asarray(one.neighbours), np.asarray(three.neighbours))
     assert not np.array_equal(np.asarray(one.neighbours), np.asarray(exact.neighbours))
     with pytest.raises(ValueError, match="one row per clustered ray"):
-        cluster.interpolation(x[:-1], c)
+        interpolation.interpolation(x[:-1], c)
     with pytest.raises(ValueError, match="one row per clustered ray"):
-        cluster.interpolation(x[:, 0], c)
+        interpolation.interpolation(x[:, 0], c)
     with pytest.raises(ValueError, match="neighbours must be >= 1"):
-        cluster.interpolation(x, c, neighbours=0)
+        interpolation.interpolation(x, c, neighbours=0)
 
 
 def test_jax_kmeans_uses_the_settings_it_is_given():
     """max_iter, seed_batch and candidates reach the JAX k-means: cluster_rays' labels
     are those of kmeans.kmeans with that KMeansConfig, and 0 iterations differ from 100,
     1 candidate from all of them, here."""
-    from pixorjax import kmeans
+    from pixorjax.cluster import kmeans
 
     x = np.random.default_rng(4).normal(size=(300, 3)).astype(np.float32)
-    uniq, inverse = cluster._unique_rows(x)
+    uniq, inverse = clustering._unique_rows(x)
     out = {}
     for it, cand in ((0, 0), (100, 0), (100, 1)):
-        got = cluster.cluster_rays(x, 9, method="jax", seed=2, max_iter=it, seed_batch=4,
+        got = clustering.cluster_rays(x, 9, method="jax", seed=2, max_iter=it, seed_batch=4,
                                    candidates=cand)
         want = kmeans.kmeans(uniq, np.ones(uniq.shape[0]), 9, jax.random.fold_in(
             jax.random.key(2), 0), kmeans.KMeansConfig(max_iter=it, seed_batch=4,
@@ -714,9 +719,9 @@ def test_bin_counts_of_a_batch_of_views(view, bins):
     _, pal, _, fg = view
     v = np.asarray(fg.values)
     stacked = np.stack([v, v[::-1]])  # [2, F, L]
-    got = np.asarray(cluster.bin_counts(stacked, pal.edges, bins))
+    got = np.asarray(algorithm1.bin_counts(stacked, pal.edges, bins))
     for b in range(2):
-        np.testing.assert_array_equal(got[b], np.asarray(cluster.bin_counts(stacked[b],
+        np.testing.assert_array_equal(got[b], np.asarray(algorithm1.bin_counts(stacked[b],
                                                                             pal.edges, bins)))
     assert got.shape == (2,) + got.shape[1:] and got.shape[1] == v.shape[0]
 
@@ -736,8 +741,8 @@ def test_minibatch_follow_up_is_a_few_lloyd_iterations(monkeypatch):
     monkeypatch.setattr(sklearn.cluster, "KMeans", Recording)
     rng = np.random.default_rng(5)
     f = np.repeat(rng.normal(size=(300, 4)), rng.integers(1, 20, 300), axis=0)
-    cluster.cluster_rays(f, 240, method="minibatch", seed=0)
-    assert seen == [(cluster.PROGRESS_ITERATIONS, True)]
+    clustering.cluster_rays(f, 240, method="minibatch", seed=0)
+    assert seen == [(clustering.PROGRESS_ITERATIONS, True)]
 
 
 def test_assign_in_chunks_is_the_brute_force_argmin():
@@ -746,18 +751,18 @@ def test_assign_in_chunks_is_the_brute_force_argmin():
     f, c = rng.normal(size=(10, 2)), rng.normal(size=(4, 2))
     want = np.argmin(((f[:, None] - c[None]) ** 2).sum(-1), axis=1)
     for chunk in (1, 3, 64):
-        np.testing.assert_array_equal(cluster.assign(f, c, chunk=chunk), want)
+        np.testing.assert_array_equal(clustering.assign(f, c, chunk=chunk), want)
 
 
 def test_a_view_without_foreground_rays_packs():
     """No foreground ray (a camera that misses the volume): an empty view, no error."""
-    from pixorjax.renderer import ForegroundSamples
+    from pixorjax.renderer.exact import ForegroundSamples
     fg = ForegroundSamples(values=np.zeros((0, 8), np.float32), length=np.zeros(0, np.int32),
                            index=np.zeros(0, np.int32), num_rays=16)
     none = np.zeros(0, np.int32)
-    c = cluster.Clustering(labels=none, representative=none,
+    c = clustering.Clustering(labels=none, representative=none,
                            centers=np.zeros((0, 1), np.float32))
-    cv = cluster.cluster_view(fg, c, np.array([0.1, 0.5, 1.0], np.float32), 15)
+    cv = algorithm1.cluster_view(fg, c, np.array([0.1, 0.5, 1.0], np.float32), 15)
     assert cv.counts.shape == (0, 2) and cv.max_samples <= 1
 
 
@@ -770,19 +775,19 @@ def test_padded_view_keeps_its_arrays_and_pads_with_nothing(view):
     k = max(2, f // 3)
     labels = np.concatenate([np.arange(k), np.arange(f - k) % k]).astype(np.int32)
     rep = np.array([np.flatnonzero(labels == j)[0] for j in range(k)], np.int32)
-    c = cluster.Clustering(labels=labels, representative=rep,
+    c = clustering.Clustering(labels=labels, representative=rep,
                            centers=np.zeros((k, 1), np.float32))
-    cv = cluster.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
+    cv = algorithm1.cluster_view(fg, c, pal.edges, vol.max_samples(1.0))
     reps = cv.representatives
     kk, w = reps.values.shape
     assert reps.index.dtype == np.int32
     np.testing.assert_array_equal(reps.index, np.arange(kk))  # rows of their own
-    p = cluster.pad_view(cv, rays_step=7, clusters_step=16, samples_step=8)
+    p = algorithm1.pad_view(cv, rays_step=7, clusters_step=16, samples_step=8)
     pv = np.asarray(p.representatives.values)
     kp, wp = -(-kk // 16) * 16, -(-w // 8) * 8
     assert pv.shape == (kp, wp) and (kp, wp) != (kk, w)
     np.testing.assert_array_equal(pv[:kk, :w], np.asarray(reps.values))
-    assert (pv[kk:] == pj.dvr.PAD).all() and (pv[:, w:] == pj.dvr.PAD).all()
+    assert (pv[kk:] == dvr.PAD).all() and (pv[:, w:] == dvr.PAD).all()
     np.testing.assert_array_equal(np.asarray(p.representatives.length)[kk:], 0)
     idx = np.asarray(p.representatives.index)
     assert idx.dtype == np.int32
@@ -794,11 +799,11 @@ def test_padded_view_keeps_its_arrays_and_pads_with_nothing(view):
     order = np.asarray(cv.order)
     np.testing.assert_array_equal(p.order, np.r_[order, np.arange(kk, kp)])
     assert p.order.dtype == np.int32
-    wide = cluster.pad_view(cv.replace(order=order.astype(np.int64)), clusters_step=16)
+    wide = algorithm1.pad_view(cv.replace(order=order.astype(np.int64)), clusters_step=16)
     assert wide.order.dtype == np.int32
-    assert cluster.pad_view(cv.replace(order=None), clusters_step=16).order is None
-    big = cluster.pad_view(cv)
-    want = min(pj.buckets.geometric(f), pj.buckets.bucket(f, cluster.RAYS_STEP))
+    assert algorithm1.pad_view(cv.replace(order=None), clusters_step=16).order is None
+    big = algorithm1.pad_view(cv)
+    want = min(buckets.geometric(f), buckets.bucket(f, algorithm1.RAYS_STEP))
     assert big.labels.shape == (want,) and want != fp
 
 
@@ -806,4 +811,4 @@ def test_assign_works_in_float32():
     """Features are compared in float32, as the renderer makes them: 0.5 + 1e-9 is 0.5,
     a tie between the centres 0 and 1 that the first wins."""
     x = np.array([[0.5 + 1e-9]], np.float64)
-    np.testing.assert_array_equal(cluster.assign(x, np.array([[0.0], [1.0]])), [0])
+    np.testing.assert_array_equal(clustering.assign(x, np.array([[0.0], [1.0]])), [0])

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import dvr as R
-from pixorjax import space as S
-from pixorjax.renderer import RenderConfig, make_render_fn, make_sample_fn
+from pixorjax.core import dvr as R
+from pixorjax.core import space as S
+from pixorjax.renderer.exact import RenderConfig, make_render_fn, make_sample_fn
 
 
 @pytest.fixture(scope="module")

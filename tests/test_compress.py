@@ -20,10 +20,12 @@ from hypothesis.extra import numpy as hnp
 from PIL import Image
 
 import pixorjax as pj
-from pixorjax import applications, baselines, compare_codecs
-from pixorjax import compress as C
+from pixorjax.apps import clustered as applications
 from pixorjax.cli import main
-from pixorjax.image import to_uint8
+from pixorjax.codec import compress as C
+from pixorjax.core.image import to_uint8
+from pixorjax.eval import codecs as compare_codecs
+from pixorjax.methods import baselines
 
 FAST = settings(max_examples=60, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -369,7 +371,7 @@ SPEC = "scene:tooth?resolution=16"
 def cluster_image():
     """A tiny cluster-rendered view: 16-voxel tooth, 16x16 pixels, an untrained PixOrNet
     (one model and one set of shapes for every test here: compilation dominates)."""
-    from pixorjax.models import ModelConfig, create_model
+    from pixorjax.nets.pixornet import ModelConfig, create_model
 
     vol = pj.load_volume(SPEC)
     pal = pj.default_palette(vol)
@@ -497,7 +499,7 @@ def test_cli_png_round_trip_and_errors(tmp_path, capsys, cluster_image):
 
 
 def test_cli_compress_volume_with_model(tmp_path, capsys, cluster_image):
-    from pixorjax import train
+    from pixorjax.train import pixornet as train
 
     (vol, pal, model, mcfg), cv, _ = cluster_image
     run = tmp_path / "run"

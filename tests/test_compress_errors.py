@@ -13,7 +13,7 @@ import re
 import numpy as np
 import pytest
 
-from pixorjax import compress as C
+from pixorjax.codec import compress as C
 from tests.test_compress import _with_crc
 
 HEADER_BYTES = 37  # "PXJC", version, flags, 3 filters (u8 each), 7 u32 fields

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import data
+from pixorjax.core.camera import sphere_views
+from pixorjax.renderer.exact import make_sample_fn
+from pixorjax.train import patterns as data
 from tests import reference as ref
 
 
@@ -45,9 +47,9 @@ def test_collect_pattern_counts(scene, pool):
     got, counts = data.collect_patterns(vol, pal, cfg, return_counts=True)
     np.testing.assert_array_equal(got, pool)
     # Brute force: every foreground ray of every view, counted in a dict.
-    sample = pj.make_sample_fn(pj.RenderConfig())
+    sample = make_sample_fn(pj.RenderConfig())
     seen = {}
-    for az, el in pj.sphere_views(cfg.views):
+    for az, el in sphere_views(cfg.views):
         cam = pj.Camera.orbit(float(az), float(el), cfg.distance, size=(cfg.size, cfg.size))
         pat = np.asarray(sample(vol, cam, pal.edges).pattern(pal.edges), np.int8)
         for row in data.align_first(pat[(pat != 0).any(1)]):
@@ -131,13 +133,13 @@ def test_subsample_patterns_is_seeded_nested_and_within_the_pool(pool):
 
 def test_angle_to_views():
     cfg = data.PatternConfig(views=24)
-    for az, el in pj.sphere_views(24)[[0, 7, 23]]:
+    for az, el in sphere_views(24)[[0, 7, 23]]:
         assert data.angle_to_views((az, el), cfg) < 1e-5
         # A view 360 degrees round is the same direction.
         assert data.angle_to_views((az + 360.0, el), cfg) < 1e-5
     # One view at the north pole: the angle is 90 - elevation.
     one = data.PatternConfig(views=1)
-    el0 = float(pj.sphere_views(1)[0, 1])
+    el0 = float(sphere_views(1)[0, 1])
     np.testing.assert_allclose(data.angle_to_views((123.0, 89.999), one), 89.999 - el0,
                                atol=1e-3)
     assert data.angle_to_views((30.0, 20.0), cfg) > 5  # the evaluation view of the sweeps

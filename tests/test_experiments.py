@@ -15,7 +15,7 @@ sys.path.insert(0, str(EXPERIMENTS))
 
 import run_all  # noqa: E402
 
-from pixorjax.cli import build_parser as cli_parser  # noqa: E402
+from pixorjax.cli.parser import build_parser as cli_parser  # noqa: E402
 
 
 def _parser_of(fn):
@@ -244,7 +244,7 @@ def test_mutation_state_is_saved_and_restored_only_where_mutmut_has_none(tmp_pat
     assert mutation.unchecked("dvr") == []
     meta.unlink()
     (tmp_path / "mutants" / "mutmut-stats.json").unlink()
-    assert mutation.unchecked("dvr") == ["pixorjax.dvr.*"]
+    assert mutation.unchecked("dvr") == ["pixorjax.core.dvr.*"]
     assert mutation.restore_state("dvr")
     assert mutation.unchecked("dvr") == ["b"]  # the saved state, not the later edit
     assert (tmp_path / "mutants" / "mutmut-stats.json").read_text() == '{"tests": 1}'

@@ -1,4 +1,4 @@
-"""Tests for the TF explorer's library side: :func:`pixorjax.tf.group_tf`,
+"""Tests for the TF explorer's library side: :func:`pixorjax.core.tf.group_tf`,
 :meth:`ClusteredView.compare`, :func:`explore_tf` and :func:`slic_view_for`.
 
 Clusterings use the histogram baseline's features (no trained model); the view is a
@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import applications, baselines
-from pixorjax.tf import group_tf
+from pixorjax.apps import clustered as applications
+from pixorjax.apps.clustered import slic_view_for
+from pixorjax.core.tf import classify, group_tf
+from pixorjax.methods import baselines
 
 SETTINGS = applications.ClusterSettings(size=16, ratio=0.3, distance=3.0, kmeans="kmeans")
 
@@ -47,7 +49,7 @@ def test_group_tf_from_a_palette(scene):
     # constant opacity inside each group: every sample of group g has ops[g]
     e = np.asarray(pal.edges)
     v = (e[:-1] + 0.3 * (e[1:] - e[:-1])).astype(np.float32)
-    ids, alpha = pj.classify(v, tf)
+    ids, alpha = classify(v, tf)
     np.testing.assert_array_equal(np.asarray(ids), np.arange(1, m + 1))
     np.testing.assert_allclose(np.asarray(alpha), ops, atol=1e-6)
 
@@ -144,7 +146,7 @@ def test_cluster_view_for_needs_a_model_or_features(scene):
 def test_slic_view_for(scene, clustered):
     vol, pal = scene
     initial = pj.random_tf(jax.random.key(2), pal, alpha_max=0.5)
-    sv = pj.slic_view_for(vol, pal, initial, SETTINGS)
+    sv = slic_view_for(vol, pal, initial, SETTINGS)
     assert 1 <= sv.num_clusters <= clustered.num_clusters
     np.testing.assert_array_equal(sv.index, clustered.index)  # the same foreground rays
     tf = pj.random_tf(jax.random.key(3), pal, alpha_max=0.5)
@@ -154,7 +156,7 @@ def test_slic_view_for(scene, clustered):
     rgb = approx.reshape(-1, 4)[sv.index, :3]
     assert np.unique(rgb.round(6), axis=0).shape[0] <= sv.num_clusters
     with pytest.raises(ValueError, match="initial_tf"):
-        pj.slic_view_for(vol, pal, initial.replace(colors=initial.colors + 2.0), SETTINGS)
+        slic_view_for(vol, pal, initial.replace(colors=initial.colors + 2.0), SETTINGS)
 
 
 def test_settings_camera_is_the_views():

@@ -1,4 +1,4 @@
-"""Tests for pixorjax.fit: fitting a TF to a target image through the exact DVR.
+"""Tests for pixorjax.apps.fit: fitting a TF to a target image through the exact DVR.
 
 A 16-voxel tooth seen at 12x12 pixels keeps every compiled program small. The target is
 the exact image of a known TF; the fit starts from :func:`make_tf`'s ramp.
@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import fit
-from pixorjax.renderer import RenderConfig
+from pixorjax.apps import fit
+from pixorjax.core import tf as core_tf
+from pixorjax.core.camera import generate_rays
+from pixorjax.renderer.exact import RenderConfig
 
 SIZE = 12
 STEPS = 30
@@ -65,7 +67,7 @@ def test_gradients_are_finite_and_non_zero(problem, a):
     base = init.replace(alpha_range=jnp.full_like(init.alpha_range, a))
     fields = ("colors", "alpha_range", "control")
     fns = fit.make_fit_fns(fields, RenderConfig(differentiable=True))
-    rays = pj.generate_rays(cam, vol.box_min, vol.box_max)
+    rays = generate_rays(cam, vol.box_min, vol.box_max)
     loss, grads = fns.value_and_grad(fit.to_logits(base, fields), base, vol, rays,
                                      jnp.asarray(target.reshape(-1, 4)))
     assert np.isfinite(float(loss))
@@ -97,7 +99,7 @@ def test_random_pixel_subsets_are_reproducible_and_keep_unfitted_fields(problem)
     np.testing.assert_array_equal(np.asarray(a.colors), np.asarray(b.colors))
     assert ha["loss"][1:] != hc["loss"][1:]
     assert hc["final_loss"] < hc["loss"][0]
-    pj.tf.check_tf(c)
+    core_tf.check_tf(c)
     for name in ("edges", "alpha_range", "control"):
         np.testing.assert_array_equal(np.asarray(getattr(c, name)), np.asarray(getattr(init, name)))
     assert not np.allclose(np.asarray(c.colors), np.asarray(init.colors))

@@ -12,8 +12,8 @@ from sklearn.cluster import KMeans
 from sklearn.datasets import make_blobs
 from sklearn.metrics import adjusted_rand_score
 
-from pixorjax import cluster
-from pixorjax import kmeans as K
+from pixorjax.cluster import clustering as cluster
+from pixorjax.cluster import kmeans as K
 
 
 @pytest.mark.parametrize("seed", [0, 1])

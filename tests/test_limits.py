@@ -1,4 +1,4 @@
-"""Tests for pixorjax.limits and the bounds the API entry points check before any work
+"""Tests for pixorjax.core.limits and the bounds the API entry points check before any work
 (issue 16, sections 3 and 5): scene and file sizes, image sizes, steps, seeds, fill
 values and outliers, complex volumes, non-finite cameras. Tiny inputs only; large
 requests are refused from their arguments, and "little memory" is simulated."""
@@ -14,10 +14,10 @@ import pytest
 from PIL import Image
 
 import pixorjax as pj
-from pixorjax import limits
-from pixorjax.image import read_rgba8
-from pixorjax.readers import load_volume, save_raw
-from pixorjax.volume import VolumeError, core_range, volume_from_array
+from pixorjax.core import limits
+from pixorjax.core.volume import VolumeError, core_range, volume_from_array
+from pixorjax.io.png import read_rgba8
+from pixorjax.io.readers import load_volume, save_raw
 
 FLT_MAX = float(np.finfo(np.float32).max)
 
@@ -69,7 +69,7 @@ def test_seed_range_is_where_jax_keys_differ():
 
 @pytest.mark.parametrize("seed", [-1, 2**70, 1.5])
 def test_train_config_seed_checked_up_front(seed):
-    from pixorjax.train import TrainConfig
+    from pixorjax.train.pixornet import TrainConfig
 
     with pytest.raises(ValueError, match="seed must be an integer"):
         TrainConfig(seed=seed)

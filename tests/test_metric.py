@@ -12,11 +12,14 @@ import pytest
 from flax import nnx
 
 import pixorjax as pj
-from pixorjax import pipeline, train
-from pixorjax.classifiers import report as rp
-from pixorjax.learn import MetricConfig, metric, objectives
-from pixorjax.learn.objectives import OBJECTIVES
-from pixorjax.renderer import RenderConfig
+from pixorjax.core import tf as core_tf
+from pixorjax.eval import report as rp
+from pixorjax.eval import scoring as pipeline
+from pixorjax.renderer.exact import RenderConfig, make_contributions_fn
+from pixorjax.train import metric, objectives
+from pixorjax.train import pixornet as train
+from pixorjax.train.metric import MetricConfig
+from pixorjax.train.objectives import OBJECTIVES
 
 TINY = MetricConfig(views=3, size=12, max_steps=60, val_every=20, teacher_tfs=6, probe_tfs=3,
                     widths=(16,), latent=4, batch=64, bank_tfs=8, step_tfs=4)
@@ -42,7 +45,7 @@ def test_rgb_features_distance_is_the_expected_rgb_error_under_random_colours(sc
     values = metric.training_rays(vol, pal, TINY, RenderConfig())[:40]
     tfs = [pj.random_tf(jax.random.key(s), pal) for s in range(2)]
     f = metric.rgb_features(values, tfs)
-    fn = pj.make_contributions_fn(RenderConfig())
+    fn = make_contributions_fn(RenderConfig())
     rng = np.random.default_rng(0)
     i, j = 3, 17
     want = []
@@ -189,7 +192,7 @@ def test_descriptor_is_value_aware(trained, scene):
     hi = e[1:3] + 0.9 * (e[2:4] - e[1:3])  # the same groups, high in each
     ray_a = np.array([lo[0]] * 5 + [lo[1]] * 5, np.float32)
     ray_b = np.array([hi[0]] * 5 + [hi[1]] * 5, np.float32)
-    ids = pj.tf.group_ids(jnp.asarray(np.stack([ray_a, ray_b])), pal.edges)
+    ids = core_tf.group_ids(jnp.asarray(np.stack([ray_a, ray_b])), pal.edges)
     assert np.array_equal(np.asarray(ids[0]), np.asarray(ids[1]))  # equal patterns
     d = model.descriptor(np.stack([ray_a, ray_b]))
     z = np.asarray(model(jnp.asarray(d)))

@@ -1,4 +1,4 @@
-"""Tests for pixorjax.models (PixOrNet + OpNet in flax NNX)."""
+"""Tests for pixorjax.nets.pixornet (PixOrNet + OpNet in flax NNX)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import optax
 import pytest
 from flax import nnx
 
-from pixorjax.models import (
+from pixorjax.nets.pixornet import (
     ModelConfig,
     OpNet,
     PixOrNet,

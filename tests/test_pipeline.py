@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import pipeline
-from pixorjax.models import ModelConfig, create_model
+from pixorjax.eval import scoring as pipeline
+from pixorjax.nets.pixornet import ModelConfig, create_model
 
 
 @pytest.fixture(scope="module")
@@ -199,7 +199,7 @@ class _Broken:
     only above a budget (so it fails in the sweep, not in the main entry)."""
 
     def __init__(self):
-        from pixorjax import classifiers
+        from pixorjax import methods as classifiers
 
         calls = self.calls = []
 
@@ -224,14 +224,14 @@ class _Broken:
         self.classes = (Broken, Greedy)
 
     def __enter__(self):
-        from pixorjax import classifiers
+        from pixorjax import methods as classifiers
 
         for c in self.classes:
             classifiers.register(c())
         return self
 
     def __exit__(self, *exc):
-        from pixorjax.classifiers import base
+        from pixorjax.methods import base
 
         for c in self.classes:
             base._REGISTRY.pop(c.name, None)

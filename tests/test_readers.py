@@ -1,4 +1,4 @@
-"""Tests for pixorjax.readers: round trips, spacing, error messages and scene sources.
+"""Tests for pixorjax.io.readers: round trips, spacing, error messages and scene sources.
 
 All inputs are small procedural arrays written under ``tmp_path``; shape (Z, Y, X) =
 (5, 6, 7) is asymmetric so that axis-order mistakes are caught.
@@ -16,9 +16,9 @@ import nrrd
 import numpy as np
 import pytest
 
-from pixorjax import readers
-from pixorjax.readers import load_volume, parse_raw_name, parse_scene_source, save_raw
-from pixorjax.volume import Volume, VolumeError
+from pixorjax.core.volume import Volume, VolumeError
+from pixorjax.io import readers
+from pixorjax.io.readers import load_volume, parse_raw_name, parse_scene_source, save_raw
 
 SHAPE_ZYX = (5, 6, 7)
 SHAPE_XYZ = (7, 6, 5)
@@ -447,7 +447,7 @@ def test_parse_scene_source_errors(source, problem):
 
 @pytest.fixture
 def fake_scenes(monkeypatch):
-    """Replace pixorjax.scenes by a module whose make_scene records its arguments."""
+    """Replace pixorjax.io.scenes by a module whose make_scene records its arguments."""
     calls = []
 
     def make_scene(name, resolution=None, seed=0):
@@ -455,10 +455,10 @@ def fake_scenes(monkeypatch):
         rng = np.random.default_rng(seed)
         return readers.volume_from_array(rng.random(SHAPE_ZYX), name=f"scene:{name}")
 
-    module = types.ModuleType("pixorjax.scenes")
+    module = types.ModuleType("pixorjax.io.scenes")
     module.make_scene = make_scene
     module.SCENE_NAMES = ("tooth",)
-    monkeypatch.setitem(sys.modules, "pixorjax.scenes", module)
+    monkeypatch.setitem(sys.modules, "pixorjax.io.scenes", module)
     return calls
 
 
@@ -486,7 +486,7 @@ def test_load_scene_bad_option_names_source(fake_scenes):
 
 
 def test_load_real_scene_if_available():
-    scenes = pytest.importorskip("pixorjax.scenes")
+    scenes = pytest.importorskip("pixorjax.io.scenes")
     name = scenes.SCENE_NAMES[0]
     vol = load_volume(f"scene:{name}?resolution=32&seed=1")
     assert isinstance(vol, Volume)

@@ -10,10 +10,20 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import cluster
-from pixorjax import dvr as R
-from pixorjax import space as S
-from pixorjax.renderer import RenderConfig, make_render_fn, space_ranges
+from pixorjax.cluster import algorithm1 as cluster
+from pixorjax.core import dvr as R
+from pixorjax.core import space as S
+from pixorjax.core import tf as core_tf
+from pixorjax.core.camera import Rays, generate_rays, intersect_box
+from pixorjax.renderer.exact import (
+    RenderConfig,
+    foreground,
+    make_contributions_fn,
+    make_recomposite_fn,
+    make_render_fn,
+    make_sample_fn,
+    space_ranges,
+)
 from tests import reference as ref
 
 jax.config.update("jax_enable_x64", False)
@@ -44,7 +54,7 @@ def _near_edge(values, edges, tol=2e-4):
 
 
 def _reference_image(vol, cam, tf, step=1.0):
-    rays = pj.generate_rays(cam, vol.box_min, vol.box_max)
+    rays = generate_rays(cam, vol.box_min, vol.box_max)
     o, d = np.asarray(rays.origins, np.float64), np.asarray(rays.directions, np.float64)
     dt = step * vol.voxel_size
     n_max = vol.max_samples(step)
@@ -90,9 +100,9 @@ def test_max_samples_follow_the_scene(scene):
         o = np.asarray(vol.box_min) - 0.5 * np.asarray(vol.box_max)
         d = np.asarray(vol.box_max) - np.asarray(vol.box_min)
         d = d / np.linalg.norm(d)
-        rays = pj.Rays(origins=jnp.asarray([o], jnp.float32), directions=jnp.asarray([d]),
+        rays = Rays(origins=jnp.asarray([o], jnp.float32), directions=jnp.asarray([d]),
                        t_near=None, t_far=None, hit=None)
-        tn, tf_, hit = pj.intersect_box(rays.origins, rays.directions, vol.box_min, vol.box_max)
+        tn, tf_, hit = intersect_box(rays.origins, rays.directions, vol.box_min, vol.box_max)
         rays = rays.replace(t_near=tn, t_far=tf_, hit=hit)
         g = R.ray_geometry(rays, vol.data.shape, vol.box_min, vol.box_max, dt, n)
         assert abs(int(g.n_valid[0]) - n) <= 1
@@ -115,7 +125,7 @@ def test_ray_geometry_counts_a_sample_on_the_exit_face():
     is 2.9999995 steps of 0.2); a miss takes none and n_max caps the count."""
     box_min, box_max, shape = (0.0, 0.0, 0.0), (1.0, 2.0, 4.0), (5, 9, 3)  # (Z, Y, X)
     f32 = lambda *x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    rays = pj.Rays(origins=f32(*[[0.5, 0.5, -1.0]] * 5), directions=f32(*[[0.0, 0.0, 1.0]] * 5),
+    rays = Rays(origins=f32(*[[0.5, 0.5, -1.0]] * 5), directions=f32(*[[0.0, 0.0, 1.0]] * 5),
                    t_near=f32(1.0, 1.0, 1.2, 1.0, 1.0), t_far=f32(2.0, 1.999, 1.8, 2.0, 2.0),
                    hit=jnp.asarray([True, True, True, False, True]))
     assert float(rays.t_far[2] - rays.t_near[2]) / 0.2 < 3  # short of 3 steps in float32
@@ -408,9 +418,9 @@ def test_samples_recomposite_and_recolor_equal_render(scene):
     cam = _cam(24)
     cfg = RenderConfig()
     img = np.asarray(pj.render(vol, cam, tf)).reshape(-1, 4)
-    vs = pj.make_sample_fn(cfg)(vol, cam, tf.edges)
+    vs = make_sample_fn(cfg)(vol, cam, tf.edges)
     assert vs.values.shape == (cam.num_rays, vol.max_samples(1.0))
-    fg = pj.foreground(vs, tf.edges)
+    fg = foreground(vs, tf.edges)
     assert 0 < fg.values.shape[0] < cam.num_rays
     # Packing: each row holds the ray's samples from its first to its last group sample.
     vals, e0 = np.asarray(vs.values), float(tf.edges[0])
@@ -421,13 +431,13 @@ def test_samples_recomposite_and_recolor_equal_render(scene):
         assert int(fg.length[row]) == seg.size
         np.testing.assert_array_equal(np.asarray(fg.values[row, :seg.size]), seg)
         assert np.all(np.asarray(fg.values[row, seg.size:]) == R.PAD)
-    rec = np.asarray(pj.make_recomposite_fn(cfg)(fg, tf))
+    rec = np.asarray(make_recomposite_fn(cfg)(fg, tf))
     diff = np.abs(rec - img).max(-1)
     assert np.mean(diff > 1e-5) <= 0.01 and np.quantile(diff, 0.99) < 1e-5
-    contrib, trans, counts = pj.make_contributions_fn(cfg)(vs.values, tf)
+    contrib, trans, counts = make_contributions_fn(cfg)(vs.values, tf)
     np.testing.assert_allclose(1 - np.asarray(trans), rec[:, 3], atol=1e-5)
     np.testing.assert_allclose(np.asarray(R.recolor(contrib, tf.colors)), rec[:, :3], atol=1e-5)
-    ert = np.asarray(pj.make_recomposite_fn(RenderConfig(early_stop=1e-2))(fg, tf))
+    ert = np.asarray(make_recomposite_fn(RenderConfig(early_stop=1e-2))(fg, tf))
     assert np.abs(ert - rec).max() <= 1e-2 + 1e-6
     # Any new palette: recolour from cached contributions == full render with it.
     new = tf.with_colors(jax.random.uniform(jax.random.key(9), tf.colors.shape))
@@ -444,7 +454,7 @@ def test_background_rays(scene):
     vol, pal = scene
     tf = _tf(pal, 5)
     cam = _cam(24)
-    vs = pj.make_sample_fn(RenderConfig())(vol, cam, tf.edges)
+    vs = make_sample_fn(RenderConfig())(vol, cam, tf.edges)
     bg = np.asarray(vs.background(tf))
     hit = np.asarray(vs.hit)
     img = np.asarray(pj.render(vol, cam, tf)).reshape(-1, 4)
@@ -458,15 +468,15 @@ def test_background_rays(scene):
     away = pj.Camera(eye=jnp.array([0.0, 0.0, 3.0]), forward=jnp.array([0.0, 0.0, 1.0]),
                      right=jnp.array([1.0, 0.0, 0.0]), up=jnp.array([0.0, 1.0, 0.0]),
                      width=8, height=8)
-    vs2 = pj.make_sample_fn(RenderConfig())(vol, away, tf.edges)
+    vs2 = make_sample_fn(RenderConfig())(vol, away, tf.edges)
     assert np.asarray(vs2.background(tf)).all()
 
 
 def test_empty_space_skipping_is_exact_on_samples(scene):
     vol, pal = scene
     cam = _cam(24)
-    a = pj.make_sample_fn(RenderConfig(skip_empty=True))(vol, cam, pal.edges)
-    b = pj.make_sample_fn(RenderConfig(skip_empty=False))(vol, cam, pal.edges)
+    a = make_sample_fn(RenderConfig(skip_empty=True))(vol, cam, pal.edges)
+    b = make_sample_fn(RenderConfig(skip_empty=False))(vol, cam, pal.edges)
     e0 = float(pal.edges[0])
     # Every sample that is a sample (>= e0) without skipping is kept, bit for bit.
     keep = np.asarray(b.values) >= e0
@@ -579,9 +589,9 @@ def test_a_constant_slab_has_the_closed_form_opacity_at_every_step(step):
     correction: 0.9987 at step 0.5, 0.999998 at 0.25)."""
     n = int(32 / step)
     values = jnp.full((1, n), 0.3, jnp.float32)  # group 1 all along
-    _, trans, _ = pj.make_contributions_fn(RenderConfig(step=step))(values, _slab_tf())
+    _, trans, _ = make_contributions_fn(RenderConfig(step=step))(values, _slab_tf())
     assert float(1 - trans[0]) == pytest.approx(1 - 0.9 ** 32, rel=1e-4)  # float32, 256 steps
-    ids, alpha = pj.tf.classify(values, _slab_tf(), step)
+    ids, alpha = core_tf.classify(values, _slab_tf(), step)
     np.testing.assert_allclose(np.asarray(alpha), 1 - 0.9 ** step, rtol=1e-6)
     # Eq. 4 with the same counts: the same closed form
     got = cluster.ray_alpha(jnp.asarray([[n, 0]], jnp.int32), _slab_tf(), n, step=step)
@@ -590,10 +600,10 @@ def test_a_constant_slab_has_the_closed_form_opacity_at_every_step(step):
 
 def test_opacity_correction_is_the_identity_at_the_reference_step():
     a = jnp.linspace(0.0, 1.0, 11)
-    assert pj.tf.opacity_correction(a, 1.0) is a  # no arithmetic: step-1 images unchanged
-    half = np.asarray(pj.tf.opacity_correction(a, 0.5))
+    assert core_tf.opacity_correction(a, 1.0) is a  # no arithmetic: step-1 images unchanged
+    half = np.asarray(core_tf.opacity_correction(a, 0.5))
     np.testing.assert_allclose(half, 1 - np.sqrt(1 - np.asarray(a)), atol=1e-6)
-    g = jax.grad(lambda x: pj.tf.opacity_correction(x, 0.5).sum())(a)
+    g = jax.grad(lambda x: core_tf.opacity_correction(x, 0.5).sum())(a)
     assert np.all(np.isfinite(np.asarray(g)))  # finite at alpha 1 too
 
 
@@ -621,8 +631,8 @@ def test_recolour_and_eq4_exact_at_half_a_voxel(scene):
     vol, pal = scene
     tf, cam = _tf(pal, 8), _cam(20)
     cfg = RenderConfig(step=0.5)
-    vs = pj.make_sample_fn(cfg)(vol, cam, tf.edges)
-    contrib, trans, counts = pj.make_contributions_fn(cfg)(vs.values, tf)
+    vs = make_sample_fn(cfg)(vol, cam, tf.edges)
+    contrib, trans, counts = make_contributions_fn(cfg)(vs.values, tf)
     new = tf.with_colors(jax.random.uniform(jax.random.key(3), tf.colors.shape))
     full = np.asarray(pj.render(vol, cam, new, step=0.5)).reshape(-1, 4)
     d = np.abs(np.asarray(R.recolor(contrib, new.colors)) - full[:, :3]).max(-1)
@@ -728,7 +738,7 @@ def test_occupancy_of_codes_of_negative_values_and_by_default():
 
 
 def _geometry(volume, cam, step):
-    rays = pj.generate_rays(cam, volume.box_min, volume.box_max)
+    rays = generate_rays(cam, volume.box_min, volume.box_max)
     n_max = volume.max_samples(step)
     geom = R.ray_geometry(rays, volume.data.shape, volume.box_min, volume.box_max,
                             step * volume.voxel_size, n_max)

@@ -1,4 +1,4 @@
-"""Output files (pixorjax.safe_io): written atomically, through symlinks, never in place
+"""Output files (pixorjax.io.safe_io): written atomically, through symlinks, never in place
 of a directory, device or FIFO; bad paths refused before any work."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import stat
 
 import pytest
 
-from pixorjax import safe_io
+from pixorjax.io import safe_io
 
 
 def test_a_symlink_is_written_through_beside_its_target(tmp_path):

@@ -1,4 +1,4 @@
-"""Tests for pixorjax.scenes: procedural stand-ins for Tooth, Vertebra, Miranda, Richtmyer
+"""Tests for pixorjax.io.scenes: procedural stand-ins for Tooth, Vertebra, Miranda, Richtmyer
 and the Marschner-Lobb signal (shape, determinism, palettes, structure, speed)."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import scenes
-from pixorjax.scenes import (
+from pixorjax.io import scenes
+from pixorjax.io.scenes import (
     DEFAULT_RESOLUTION,
     DEFAULT_SCENE,
     SCENE_NAMES,
@@ -276,7 +276,7 @@ def test_slab_by_slab_equals_whole(name, monkeypatch):
     equals the one generated whole, in a fraction of its memory."""
     import tracemalloc
 
-    from pixorjax import scenes
+    from pixorjax.io import scenes
 
     def traced():
         tracemalloc.start()
@@ -298,7 +298,7 @@ def test_slab_by_slab_equals_whole(name, monkeypatch):
 
 
 def test_noise_rows_join_and_normalize():
-    from pixorjax.scenes import Noise
+    from pixorjax.io.scenes import Noise
 
     shape = (21, 17, 19)
     noise = Noise(np.random.default_rng(3), shape, base_cells=3.0, octaves=3)
@@ -312,7 +312,7 @@ def test_noise_rows_join_and_normalize():
 def test_save_scene_raw_writes_the_quantized_scene(tmp_path):
     """The raw file a scene is written to slab by slab loads back as the scene's values
     quantized to 16 bits (half a code at most), with the scene's shape."""
-    from pixorjax.scenes import save_scene_raw
+    from pixorjax.io.scenes import save_scene_raw
 
     path = save_scene_raw("vertebra", tmp_path, resolution=20, seed=1)
     assert path.name == "scene_vertebra_20x20x20_uint16.raw"

@@ -19,10 +19,12 @@ import pytest
 from skimage.metrics import structural_similarity
 
 import pixorjax as pj
-from pixorjax import classifiers, pipeline
-from pixorjax.models import ModelConfig, create_model
-from pixorjax.renderer import RenderConfig, cached_fn, foreground, make_sample_fn
-from pixorjax.tf import family_tf, random_tf
+from pixorjax import methods as classifiers
+from pixorjax.core.camera import generate_rays
+from pixorjax.core.tf import family_tf, random_tf
+from pixorjax.eval import scoring as pipeline
+from pixorjax.nets.pixornet import ModelConfig, create_model
+from pixorjax.renderer.exact import RenderConfig, cached_fn, foreground, make_sample_fn
 from tests import reference as ref
 
 pytestmark = pytest.mark.xdist_group("scoring")
@@ -79,7 +81,7 @@ def view(case, plain):
 
 
 def _ray_values(vol, cam):
-    rays = pj.generate_rays(cam, vol.box_min, vol.box_max)
+    rays = generate_rays(cam, vol.box_min, vol.box_max)
     o, d = np.asarray(rays.origins, np.float64), np.asarray(rays.directions, np.float64)
     data = np.asarray(vol.data)
     return [ref.ray_values(data, vol.box_min, vol.box_max, o[r], d[r], vol.voxel_size,

@@ -11,8 +11,13 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import space as S
-from pixorjax.renderer import SPACE_SKIPPING, RenderConfig, make_render_fn, make_sample_fn
+from pixorjax.core import space as S
+from pixorjax.renderer.exact import (
+    SPACE_SKIPPING,
+    RenderConfig,
+    make_render_fn,
+    make_sample_fn,
+)
 from tests.test_render import _brute_distance, _brute_occupancy
 
 CONFIGS = [RenderConfig(space="probe", brick=2, probe=2), RenderConfig(space="leap", leap_cap=5)]
@@ -82,7 +87,7 @@ def test_cached_renders_match_uncached_ones_in_any_order(cfg):
 def test_a_reused_id_never_returns_another_volumes_grid(monkeypatch):
     """The cache is keyed by id(); an id can be reused once an array is freed, so a hit
     must also be the same array (here every id collides)."""
-    from pixorjax import renderer
+    from pixorjax.renderer import exact as renderer
 
     vol, flipped, _, tf = _setup()
     monkeypatch.setattr(renderer, "id", lambda x: 0, raising=False)

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import superres
-from pixorjax.learn.sr_pairs import masked_loss, pair_images, view_pair_images
+from pixorjax.nets import sr as nets_sr
+from pixorjax.train import sr
+from pixorjax.train.sr_pairs import masked_loss, pair_images, view_pair_images
 
 
 @pytest.fixture(scope="module")
@@ -41,10 +42,10 @@ def test_training_images_from_cached_samples(scene):
     """SRTrainConfig.colors_per_tf > 1 makes the training images from cached samples:
     views x TFs x colourings of them, the first the exact image of the first view's TF."""
     vol, pal = scene
-    cfg = superres.SRTrainConfig(views=2, tfs_per_view=2, colors_per_tf=2, size=16)
-    imgs = superres.render_training_images(vol, pal, cfg)
+    cfg = sr.SRTrainConfig(views=2, tfs_per_view=2, colors_per_tf=2, size=16)
+    imgs = sr.render_training_images(vol, pal, cfg)
     assert imgs.shape == (8, 16, 16, 4)
-    one = superres.render_training_images(vol, pal, superres.SRTrainConfig(
+    one = sr.render_training_images(vol, pal, sr.SRTrainConfig(
         views=2, tfs_per_view=2, size=16))
     np.testing.assert_allclose(imgs[0], one[0], rtol=0, atol=2e-4)  # same view and TF
     np.testing.assert_allclose(imgs[6], one[3], rtol=0, atol=2e-4)
@@ -76,30 +77,30 @@ def test_masked_loss_against_numpy(kind, weight):
 
 def test_bad_background_weight():
     with pytest.raises(ValueError, match="background_weight must be in"):
-        superres.SRTrainConfig(background_weight=2.0)
+        sr.SRTrainConfig(background_weight=2.0)
     with pytest.raises(ValueError, match="colors_per_tf must be a positive integer"):
-        superres.SRTrainConfig(colors_per_tf=0)
+        sr.SRTrainConfig(colors_per_tf=0)
 
 
 def test_training_with_a_light_background_weight(scene):
     """The weighted loss trains (a few steps from the same start): its recorded loss is
     the weighted one, which differs from the plain mean on the same crops."""
     vol, pal = scene
-    net = superres.SRConfig(scale=2, width=8, blocks=1)
+    net = nets_sr.SRConfig(scale=2, width=8, blocks=1)
     base = dict(steps=6, batch=2, patch=4, views=1, tfs_per_view=2, size=16, log_every=3)
-    images = superres.render_training_images(vol, pal, superres.SRTrainConfig(**base))
+    images = sr.render_training_images(vol, pal, sr.SRTrainConfig(**base))
     hist = {}
     for w in (1.0, 0.1):
-        cfg = superres.SRTrainConfig(**base, background_weight=w)
-        _, hist[w] = superres.train_sr(images, net, cfg, progress=False)
+        cfg = sr.SRTrainConfig(**base, background_weight=w)
+        _, hist[w] = sr.train_sr(images, net, cfg, progress=False)
     assert all(np.isfinite(h["loss"]) for h in hist[0.1])
     assert hist[0.1][0]["loss"] != pytest.approx(hist[1.0][0]["loss"], rel=1e-3)
 
 
 def test_ssim_in_jax_equals_the_reported_ssim():
     """The SSIM loss is the SSIM the tables report (scikit-image through image.ssim)."""
-    from pixorjax.image import ssim as reported
-    from pixorjax.learn.sr_pairs import ssim
+    from pixorjax.core.image import ssim as reported
+    from pixorjax.train.sr_pairs import ssim
 
     rng = np.random.default_rng(0)
     x = rng.random((20, 24, 4))
@@ -120,15 +121,15 @@ def test_training_tfs_follow_alpha_max(scene):
     """SRTrainConfig.alpha_max reaches the training TFs on both paths (exact DVR and
     cached samples): the images are the exact renders of random_tf(..., alpha_max)."""
     vol, pal = scene
-    cfg = superres.SRTrainConfig(views=1, tfs_per_view=1, size=16, alpha_max=0.3)
+    cfg = sr.SRTrainConfig(views=1, tfs_per_view=1, size=16, alpha_max=0.3)
     k_views, k_tfs = jax.random.split(jax.random.key(cfg.seed), 4)[:2]
-    az, el = superres.random_views(k_views, 1)[0]
+    az, el = sr.random_views(k_views, 1)[0]
     cam = pj.Camera.orbit(float(az), float(el), cfg.distance, size=(16, 16))
     tf = pj.random_tf(jax.random.split(k_tfs, 1)[0], pal, alpha_max=0.3)
     want = np.asarray(pj.make_render_fn()(vol, cam, tf))
     for c in (1, 2):
-        imgs = superres.render_training_images(
-            vol, pal, superres.SRTrainConfig(**{**cfg.__dict__, "colors_per_tf": c}))
+        imgs = sr.render_training_images(
+            vol, pal, sr.SRTrainConfig(**{**cfg.__dict__, "colors_per_tf": c}))
         np.testing.assert_allclose(imgs[0], want, rtol=0, atol=2e-4)
     with pytest.raises(ValueError, match="alpha_max"):
-        superres.SRTrainConfig(alpha_max=0.0)
+        sr.SRTrainConfig(alpha_max=0.0)

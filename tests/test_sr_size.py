@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import superres as S
+from pixorjax.bench import sr_size
+from pixorjax.nets import sr
 
 AUX = ("groups", "depth", "mask")
 VIEW = (25.0, 15.0)
@@ -37,14 +38,14 @@ def _traced_conv_flops(model, x) -> int:
     return total
 
 
-@pytest.mark.parametrize("cfg", [S.SRConfig(scale=2, width=8, blocks=2, aux=AUX, groups=3),
-                                 S.SRConfig(scale=4, width=4, blocks=0),
-                                 S.SRConfig(scale=3, width=5, blocks=1, aux=("depth",))])
+@pytest.mark.parametrize("cfg", [sr.SRConfig(scale=2, width=8, blocks=2, aux=AUX, groups=3),
+                                 sr.SRConfig(scale=4, width=4, blocks=0),
+                                 sr.SRConfig(scale=3, width=5, blocks=1, aux=("depth",))])
 def test_conv_flops_equal_the_traced_convolutions(cfg):
-    model = S.create_sr(cfg, jax.random.key(0))
+    model = sr.create_sr(cfg, jax.random.key(0))
     h, w = 6, 5
     x = np.zeros((1, h, w, cfg.in_channels), np.float32)
-    assert S.conv_flops(cfg, h, w) == _traced_conv_flops(model, x)
+    assert sr.conv_flops(cfg, h, w) == _traced_conv_flops(model, x)
 
 
 def _net(w, params, gain, flops):
@@ -54,13 +55,13 @@ def _net(w, params, gain, flops):
 def test_the_kept_network_is_the_cheapest_on_the_plateau():
     nets = {"big": _net(32, 100, 2.00, 4.0), "mid": _net(16, 50, 1.95, 1.0),
             "small": _net(8, 10, 1.50, 0.3), "tie": _net(16, 40, 1.91, 1.0)}
-    assert S.smallest_at_plateau(nets, 0.1) == "tie"  # 1 GFLOP, fewer parameters
-    assert S.smallest_at_plateau(nets, 0.0) == "big"
-    assert S.smallest_at_plateau(nets, 0.5) == "small"
+    assert sr_size.smallest_at_plateau(nets, 0.1) == "tie"  # 1 GFLOP, fewer parameters
+    assert sr_size.smallest_at_plateau(nets, 0.0) == "big"
+    assert sr_size.smallest_at_plateau(nets, 0.5) == "small"
     with pytest.raises(ValueError, match="tolerance_db"):
-        S.smallest_at_plateau(nets, -0.1)
+        sr_size.smallest_at_plateau(nets, -0.1)
     with pytest.raises(ValueError, match="networks is empty"):
-        S.smallest_at_plateau({}, 0.1)
+        sr_size.smallest_at_plateau({}, 0.1)
 
 
 def test_the_network_kept_across_sweeps_is_near_the_best_on_every_one():
@@ -68,24 +69,24 @@ def test_the_network_kept_across_sweeps_is_near_the_best_on_every_one():
          "small": _net(8, 10, 1.32, 0.3), "only_a": _net(4, 5, 1.6, 0.1)}
     b = {"big": _net(32, 100, 1.59, 4.0), "mid": _net(16, 50, 1.58, 1.0),
          "small": _net(8, 10, 1.51, 0.3)}
-    name, short = S.kept_across([a, b], 0.2)
+    name, short = sr_size.kept_across([a, b], 0.2)
     assert name == "mid"  # small is 0.27 dB short on a; only_a is not in b
     assert short == pytest.approx({"big": 0.01, "mid": 0.17, "small": 0.28})
     with pytest.raises(ValueError, match="within 0 dB of the best gain on every one"):
-        S.kept_across([a, b], 0.0)  # big is 0.01 short on a
+        sr_size.kept_across([a, b], 0.0)  # big is 0.01 short on a
     with pytest.raises(ValueError, match="tolerance_db"):
-        S.kept_across([a, b], -1.0)
-    assert S.kept_across([b], 0.1)[0] == "small"
-    assert S.kept_across([a, b], 0.3)[0] == "small"
+        sr_size.kept_across([a, b], -1.0)
+    assert sr_size.kept_across([b], 0.1)[0] == "small"
+    assert sr_size.kept_across([a, b], 0.3)[0] == "small"
     with pytest.raises(ValueError, match="in common"):
-        S.kept_across([{"x": a["big"]}, {"y": b["big"]}], 0.1)
+        sr_size.kept_across([{"x": a["big"]}, {"y": b["big"]}], 0.1)
     with pytest.raises(ValueError, match="sweeps is empty"):
-        S.kept_across([], 0.1)
+        sr_size.kept_across([], 0.1)
 
 
 def test_every_table_draws_the_same_held_out_tfs(scene):
     """TF t of view v comes from key v * tfs_per_view + t of the seed, in every table."""
-    from pixorjax.apps.superres import held_out_tfs
+    from pixorjax.bench.superres import held_out_tfs
 
     _, pal = scene
     views = [VIEW, (200.0, -30.0)]
@@ -104,10 +105,10 @@ def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
     their scores must equal the baselines' from the same run; the summary's ratio is
     the median of the pairs' ratios."""
     vol, pal = scene
-    models = {"plain": S.create_sr(S.SRConfig(scale=2, width=4, blocks=0), jax.random.key(0)),
-              "aux": S.create_sr(S.SRConfig(scale=4, width=4, blocks=1, aux=AUX,
+    models = {"plain": sr.create_sr(sr.SRConfig(scale=2, width=4, blocks=0), jax.random.key(0)),
+              "aux": sr.create_sr(sr.SRConfig(scale=4, width=4, blocks=1, aux=AUX,
                                             groups=pal.num_groups), jax.random.key(1))}
-    rep = S.score_sr_models(vol, pal, models, [VIEW, (200.0, -30.0)], tfs_per_view=1,
+    rep = sr_size.score_sr_models(vol, pal, models, [VIEW, (200.0, -30.0)], tfs_per_view=1,
                             size=16, distance=3.0, repeats=1)
     assert len(rep["pairs"]) == 2
     for p in rep["pairs"]:
@@ -124,15 +125,15 @@ def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
     ratios = [p["time_s"]["aux"] / p["time_s"]["full_dvr"] for p in rep["pairs"]]
     assert nets["aux"]["sr_over_full_dvr"] == pytest.approx(float(np.median(ratios)))
     assert nets["aux"]["conv_gflops"] == pytest.approx(
-        S.conv_flops(models["aux"].cfg, 4, 4) / 1e9)
+        sr.conv_flops(models["aux"].cfg, 4, 4) / 1e9)
     with pytest.raises(ValueError, match="models is empty"):
-        S.score_sr_models(vol, pal, {}, [VIEW])
+        sr_size.score_sr_models(vol, pal, {}, [VIEW])
     with pytest.raises(ValueError, match="repeats"):
-        S.score_sr_models(vol, pal, models, [VIEW], repeats=0)
+        sr_size.score_sr_models(vol, pal, models, [VIEW], repeats=0)
     with pytest.raises(ValueError, match="taken by the baselines"):
-        S.score_sr_models(vol, pal, {"bicubic_x2": models["plain"]}, [VIEW])
+        sr_size.score_sr_models(vol, pal, {"bicubic_x2": models["plain"]}, [VIEW])
     with pytest.raises(ValueError, match="at least one pair"):
-        S.score_sr_models(vol, pal, models, [], tfs_per_view=1)
+        sr_size.score_sr_models(vol, pal, models, [], tfs_per_view=1)
 
 
 def test_the_sweep_script_trains_scores_resumes_and_reports(tmp_path, capsys):

@@ -14,16 +14,28 @@ import pytest
 from flax import nnx
 
 import pixorjax as pj
-from pixorjax import applications, baselines, cluster
-from pixorjax import superres as S
-from pixorjax.renderer import RenderConfig, cached_fn, foreground, make_sample_fn
+from pixorjax.apps import clustered as applications
+from pixorjax.bench import superres
+from pixorjax.cluster import algorithm1, partial
+from pixorjax.cluster import clustering as cluster_clustering
+from pixorjax.methods import baselines
+from pixorjax.nets import sr as nets_sr
+from pixorjax.renderer import partial as renderer_partial
+from pixorjax.renderer.exact import (
+    RenderConfig,
+    cached_fn,
+    foreground,
+    make_recomposite_fn,
+    make_sample_fn,
+)
+from pixorjax.train import sr
 
 SIZE = 16
 VIEW = (25.0, 15.0)
 DIST = 3.0
-TCFG = S.SRTrainConfig(steps=60, batch=4, patch=None, lr=3e-3, loss="l2", views=2,
+TCFG = sr.SRTrainConfig(steps=60, batch=4, patch=None, lr=3e-3, loss="l2", views=2,
                        tfs_per_view=2, size=SIZE, distance=DIST, seed=1, log_every=10)
-NET = S.SRConfig(scale=2, width=8, blocks=1)
+NET = nets_sr.SRConfig(scale=2, width=8, blocks=1)
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +52,9 @@ def clustered(scene):
     cam = pj.Camera.orbit(*VIEW, DIST, size=(SIZE, SIZE))
     fg = foreground(cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges), pal.edges)
     feats = baselines.histogram_features(fg, pal.edges, 2)
-    k = cluster.num_clusters_for(int(fg.values.shape[0]), 0.3)
-    clustering = cluster.cluster_rays(feats, k, method="kmeans", seed=0)
-    view = cluster.cluster_view(fg, clustering, pal.edges, vol.max_samples(1.0))
+    k = cluster_clustering.num_clusters_for(int(fg.values.shape[0]), 0.3)
+    clustering = cluster_clustering.cluster_rays(feats, k, method="kmeans", seed=0)
+    view = algorithm1.cluster_view(fg, clustering, pal.edges, vol.max_samples(1.0))
     cv = applications.ClusteredView(view=view, height=SIZE, width=SIZE,
                                     num_clusters=clustering.num_clusters, setup_s={})
     rep_pixels = np.asarray(fg.index)[np.asarray(clustering.representative)]
@@ -52,39 +64,39 @@ def clustered(scene):
 @pytest.fixture(scope="module")
 def trained(scene, tmp_path_factory):
     vol, pal = scene
-    images = S.render_training_images(vol, pal, TCFG)
-    meta = S.sr_metadata(vol, pal, NET.scale, TCFG)
+    images = sr.render_training_images(vol, pal, TCFG)
+    meta = sr.sr_metadata(vol, pal, NET.scale, TCFG)
     out = tmp_path_factory.mktemp("sr") / "sr_x2"
-    model, hist = S.train_sr(images, NET, TCFG, metadata=meta, out=out, progress=False)
+    model, hist = sr.train_sr(images, NET, TCFG, metadata=meta, out=out, progress=False)
     return images, model, hist, meta, out
 
 
 def test_config_validation():
-    assert S.SRConfig(scale=4).stages == (2, 2) and S.SRConfig(scale=3).stages == (3,)
+    assert nets_sr.SRConfig(scale=4).stages == (2, 2) and nets_sr.SRConfig(scale=3).stages == (3,)
     for bad in ({"scale": 1}, {"scale": 2.0}, {"width": 0}, {"blocks": -1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
-            S.SRConfig(**bad)
+            nets_sr.SRConfig(**bad)
     with pytest.raises(ValueError, match="loss"):
-        S.SRTrainConfig(loss="l3")
+        sr.SRTrainConfig(loss="l3")
     with pytest.raises(ValueError, match="patch"):
-        S.SRTrainConfig(patch=0)
+        sr.SRTrainConfig(patch=0)
 
 
 @pytest.mark.parametrize("scale", [2, 4])
 def test_shapes_and_the_untrained_net_is_bicubic(scale):
-    model = S.create_sr(S.SRConfig(scale=scale, width=8, blocks=1), jax.random.key(0))
+    model = nets_sr.create_sr(nets_sr.SRConfig(scale=scale, width=8, blocks=1), jax.random.key(0))
     x = jax.random.uniform(jax.random.key(1), (2, 4, 3, 4))
-    y, up = jax.jit(lambda x: (model(x), S.upsample(x, scale)))(x)  # one compilation
+    y, up = jax.jit(lambda x: (model(x), nets_sr.upsample(x, scale)))(x)  # one compilation
     assert y.shape == (2, 4 * scale, 3 * scale, 4) and y.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(y), np.asarray(up), atol=1e-6)  # zero tail
     o = scale // 2  # the bicubic upsampling interpolates the pattern pixels
     np.testing.assert_allclose(np.asarray(up[:, o::scale, o::scale]), np.asarray(x),
                                atol=1e-5)
-    assert S.make_sr_fn(model)(x[0]).shape == (4 * scale, 3 * scale, 4)
+    assert nets_sr.make_sr_fn(model)(x[0]).shape == (4 * scale, 3 * scale, 4)
 
 
 def test_outputs_and_gradients_are_finite():
-    model = S.create_sr(S.SRConfig(scale=2, width=8, blocks=2), jax.random.key(0))
+    model = nets_sr.create_sr(nets_sr.SRConfig(scale=2, width=8, blocks=2), jax.random.key(0))
     x = jax.random.uniform(jax.random.key(2), (1, 4, 4, 4))
     target = jax.random.uniform(jax.random.key(3), (1, 8, 8, 4))
     graphdef, params = nnx.split(model, nnx.Param)
@@ -99,16 +111,16 @@ def test_outputs_and_gradients_are_finite():
 
 
 def test_sampling_pattern_and_bad_scales(scene):
-    np.testing.assert_array_equal(S.lowres_pixels(4, 4, 2), [5, 7, 13, 15])
-    np.testing.assert_array_equal(S.lowres_pixels(4, 8, 4), [18, 22])
+    np.testing.assert_array_equal(renderer_partial.lowres_pixels(4, 4, 2), [5, 7, 13, 15])
+    np.testing.assert_array_equal(renderer_partial.lowres_pixels(4, 8, 4), [18, 22])
     vol, pal = scene
     cam = pj.Camera.orbit(*VIEW, DIST, size=(SIZE, SIZE))
     tf = pj.random_tf(jax.random.key(0), pal)
     for bad in (3, 5, 32):
         with pytest.raises(ValueError, match=f"scale {bad} does not divide"):
-            S.partial_exact(vol, cam, tf, bad)
+            renderer_partial.partial_exact(vol, cam, tf, bad)
     with pytest.raises(ValueError, match="scale must be an integer >= 2"):
-        S.lowres_pixels(16, 16, 1)
+        renderer_partial.lowres_pixels(16, 16, 1)
 
 
 def test_input_a_is_the_full_image_at_the_pattern(scene):
@@ -117,11 +129,11 @@ def test_input_a_is_the_full_image_at_the_pattern(scene):
     tf = pj.random_tf(jax.random.key(4), pal)
     full = np.asarray(pj.render(vol, cam, tf))
     for s in (2, 4):
-        a = np.asarray(S.partial_exact(vol, cam, tf, s))
+        a = np.asarray(renderer_partial.partial_exact(vol, cam, tf, s))
         assert a.shape == (SIZE // s, SIZE // s, 4)
-        np.testing.assert_allclose(a, S.lowres_image(full, s), atol=1e-5)
-        fgp = S.pattern_foreground(vol, cam, pal.edges, s)  # the cached reference
-        cached = pj.make_recomposite_fn()(fgp, tf)
+        np.testing.assert_allclose(a, renderer_partial.lowres_image(full, s), atol=1e-5)
+        fgp = renderer_partial.pattern_foreground(vol, cam, pal.edges, s)  # the cached reference
+        cached = make_recomposite_fn()(fgp, tf)
         np.testing.assert_allclose(np.asarray(cached).reshape(a.shape), a, atol=1e-5)
 
 
@@ -129,8 +141,8 @@ def test_input_b_equals_input_a_where_the_ray_is_a_representative(scene, cluster
     vol, pal = scene
     cam, cv, rep_pixels = clustered
     s = 2
-    pv = S.partial_cluster_view(cv, s)
-    pix = S.lowres_pixels(SIZE, SIZE, s)
+    pv = partial.partial_cluster_view(cv, s)
+    pix = renderer_partial.lowres_pixels(SIZE, SIZE, s)
     fg_low = np.isin(pix, cv.index)
     on_rep = np.flatnonzero(np.isin(pix, rep_pixels))
     assert on_rep.size >= 1 and pv.pixel.shape[0] == fg_low.sum()
@@ -138,12 +150,12 @@ def test_input_b_equals_input_a_where_the_ray_is_a_representative(scene, cluster
     row = {int(p): r for r, p in enumerate(cv.index)}
     covered = np.unique([cv.labels[row[int(p)]] for p in pix[fg_low]])
     assert pv.num_cast == covered.size < cv.num_clusters
-    fn = S.make_partial_cluster_fn()
+    fn = partial.make_partial_cluster_fn()
     for key, spread in ((5, 0.0), (6, 1.0)):
         tf = pj.random_tf(jax.random.key(key), pal, spread=spread)
-        a = np.asarray(S.partial_exact(vol, cam, tf, s)).reshape(-1, 4)
+        a = np.asarray(renderer_partial.partial_exact(vol, cam, tf, s)).reshape(-1, 4)
         b = np.asarray(fn(pv, tf)).reshape(-1, 4)
-        np.testing.assert_allclose(b, np.asarray(S.partial_cluster(cv, tf, s)).reshape(-1, 4))
+        np.testing.assert_allclose(b, np.asarray(partial.partial_cluster(cv, tf, s)).reshape(-1, 4))
         # RGB is the representative's exact RGB; with constant opacity per group
         # (spread 0) Eq. 4 is exact, so the whole RGBA matches
         chans = slice(None) if spread == 0 else slice(0, 3)
@@ -157,8 +169,8 @@ def test_training_lowers_the_loss(trained):
     assert images.shape == (4, SIZE, SIZE, 4)
     assert [h["step"] for h in hist] == list(range(10, 61, 10))
     assert hist[-1]["loss"] < 0.7 * hist[0]["loss"]
-    low = jnp.asarray(S.lowres_image(images, 2))  # the whole set, against the start
-    start = float(jnp.mean((S.upsample(low, 2) - images) ** 2))  # the untrained net
+    low = jnp.asarray(renderer_partial.lowres_image(images, 2))  # the whole set, against the start
+    start = float(jnp.mean((nets_sr.upsample(low, 2) - images) ** 2))  # the untrained net
     assert float(jnp.mean((model(low) - images) ** 2)) < 0.7 * start
     assert not out.with_name(out.name + ".tmp").exists()
 
@@ -168,24 +180,24 @@ def test_checkpoint_round_trip_and_refusals(scene, trained, tmp_path):
     images, model, _, meta, out = trained
     conf = json.loads((out / "config.json").read_text())
     assert conf["scene"]["scale"] == 2 and conf["model"]["width"] == NET.width
-    loaded, _ = S.load_sr(out, meta)
-    x = jnp.asarray(S.lowres_image(images[:1], 2))
+    loaded, _ = sr.load_sr(out, meta)
+    x = jnp.asarray(renderer_partial.lowres_image(images[:1], 2))
     np.testing.assert_array_equal(np.asarray(model(x)), np.asarray(loaded(x)))
     with pytest.raises(ValueError, match="scale: checkpoint 2 vs scene 4"):
-        S.load_sr(out, dict(meta, scale=4))
+        sr.load_sr(out, dict(meta, scale=4))
     other = pj.make_scene("vertebra", resolution=16, seed=0)
     with pytest.raises(ValueError, match="volume_sha256_16"):
-        S.load_sr(out, S.sr_metadata(other, pj.default_palette(other), 2, TCFG))
+        sr.load_sr(out, sr.sr_metadata(other, pj.default_palette(other), 2, TCFG))
     with pytest.raises(FileNotFoundError, match="no config.json"):
-        S.load_sr(tmp_path / "missing", meta)
+        sr.load_sr(tmp_path / "missing", meta)
     with pytest.raises(ValueError, match="metadata"):
-        S.train_sr(images, NET, TCFG, out=tmp_path / "x", progress=False)
+        sr.train_sr(images, NET, TCFG, out=tmp_path / "x", progress=False)
     with pytest.raises(ValueError, match="scale 2 does not divide"):
-        S.train_sr(images[:, :15], NET, TCFG, progress=False)
+        sr.train_sr(images[:, :15], NET, TCFG, progress=False)
     # a flipped byte in the parameters is refused, naming the file (checksum manifest)
     import shutil
 
-    from pixorjax import checkpoint as ckpt
+    from pixorjax.io import checkpoint as ckpt
 
     bad = tmp_path / "bad"
     shutil.copytree(out, bad)
@@ -196,15 +208,15 @@ def test_checkpoint_round_trip_and_refusals(scene, trained, tmp_path):
     data[len(data) // 2] ^= 4
     f.write_bytes(bytes(data))
     with pytest.raises(ValueError, match=f"{f.name}: damaged, its sha256"):
-        S.load_sr(bad, meta)
+        sr.load_sr(bad, meta)
 
 
 def test_evaluation_refuses_missing_models(scene):
     vol, pal = scene
     with pytest.raises(ValueError, match="needs a trained model"):
-        S.evaluate_superres(None, vol, pal, {2: None}, [VIEW])
+        superres.evaluate_superres(None, vol, pal, {2: None}, [VIEW])
     with pytest.raises(ValueError, match="no super-resolution model"):
-        S.evaluate_superres(None, vol, pal, {}, [VIEW], features=lambda fg, e: None)
+        superres.evaluate_superres(None, vol, pal, {}, [VIEW], features=lambda fg, e: None)
 
 
 # --------------------------------------------------------------------------- spectrum
@@ -232,7 +244,7 @@ def _dft_lowpass_mse(x, scale):
 
 @pytest.mark.parametrize("scale", [2, 4])
 def test_energy_above_nyquist_against_cosines_and_an_explicit_dft(scale):
-    from pixorjax.image import energy_above_nyquist, psnr_of_mse
+    from pixorjax.core.image import energy_above_nyquist, psnr_of_mse
 
     n = 32
     yy, xx = np.mgrid[0:n, 0:n].astype(np.float64)
@@ -255,13 +267,13 @@ def test_spectrum_fractions_and_the_report_against_an_explicit_dft(scene):
     yy, xx = np.mgrid[0:n, 0:n].astype(np.float64)
     ref = np.stack([0.5 + 0.2 * np.cos(2 * np.pi * xx / n)] * 4, axis=-1)
     high = np.cos(2 * np.pi * 7 * yy / n)[..., None] * np.ones(4)  # above x2's Nyquist
-    sp = S.spectrum(ref, 2, hf=ref + 0.1 * high, dc=ref + 0.05, same=ref)
+    sp = superres.spectrum(ref, 2, hf=ref + 0.1 * high, dc=ref + 0.05, same=ref)
     assert sp["hf_error_above"] == pytest.approx(1.0)
     assert sp["dc_error_above"] == pytest.approx(0.0, abs=1e-12)
     assert np.isnan(sp["same_error_above"]) and sp["band_limited_psnr"] > 200  # rounding
     volume, palette = scene
     views = np.array([[30.0, 20.0]])
-    rep = S.spectrum_report(volume, palette, views, scales=(2, 4), tfs_per_view=1, size=16)
+    rep = superres.spectrum_report(volume, palette, views, scales=(2, 4), tfs_per_view=1, size=16)
     cam = pj.Camera.orbit(30.0, 20.0, 3.5, size=(16, 16))
     tf = pj.random_tf(jax.random.split(jax.random.key(0), 1)[0], palette)
     ref = np.asarray(pj.render(volume, cam, tf), np.float64)
@@ -282,7 +294,7 @@ def test_view_aux_against_a_loop_over_each_rays_samples(scene):
     vol, pal = scene
     cam = pj.Camera.orbit(*VIEW, DIST, size=(SIZE, SIZE))
     samples = cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges)
-    maps = S.view_aux(samples, pal.edges)
+    maps = renderer_partial.view_aux(samples, pal.edges)
     values, edges = np.asarray(samples.values), np.asarray(pal.edges, np.float64)
     m, n = pal.num_groups, values.shape[1]
     assert maps["groups"].shape == (SIZE, SIZE, m)
@@ -299,72 +311,72 @@ def test_view_aux_against_a_loop_over_each_rays_samples(scene):
 
 
 def test_sr_input_layout_and_space_to_depth():
-    cfg = S.SRConfig(scale=2, width=8, blocks=1, aux=AUX, groups=3)
+    cfg = nets_sr.SRConfig(scale=2, width=8, blocks=1, aux=AUX, groups=3)
     assert cfg.in_channels == 4 + 3 + 1 + 4
     rng = np.random.default_rng(0)
     low = rng.random((2, 4, 4, 4)).astype(np.float32)
     aux = {"groups": rng.random((2, 8, 8, 3)), "depth": rng.random((2, 8, 8, 1)),
            "mask": (rng.random((2, 8, 8, 1)) > 0.5).astype(np.float32)}
-    x = S.sr_input(low, aux, cfg)
+    x = nets_sr.sr_input(low, aux, cfg)
     assert x.shape == (2, 4, 4, 12)
     np.testing.assert_array_equal(x[..., :4], low)
     np.testing.assert_allclose(x[..., 4:7], aux["groups"][:, 1::2, 1::2])  # the pattern's
     np.testing.assert_allclose(x[..., 7:8], aux["depth"][:, 1::2, 1::2])
-    back = np.asarray(S.depth_to_space(jnp.asarray(x[..., 8:12]), 2))
+    back = np.asarray(nets_sr.depth_to_space(jnp.asarray(x[..., 8:12]), 2))
     np.testing.assert_array_equal(back, aux["mask"])  # the full-res mask, every pixel
     with pytest.raises(ValueError, match=r"missing: \['depth'\]"):
-        S.sr_input(low, {"groups": aux["groups"], "mask": aux["mask"]}, cfg)
+        nets_sr.sr_input(low, {"groups": aux["groups"], "mask": aux["mask"]}, cfg)
     with pytest.raises(ValueError, match="'groups' has shape"):
-        S.sr_input(low, {**aux, "groups": aux["groups"][..., :2]}, cfg)
+        nets_sr.sr_input(low, {**aux, "groups": aux["groups"][..., :2]}, cfg)
     with pytest.raises(ValueError, match="trained without auxiliary"):
-        S.sr_input(low, aux, S.SRConfig())
+        nets_sr.sr_input(low, aux, nets_sr.SRConfig())
     for bad in ({"aux": ("alpha",)}, {"aux": ("depth", "depth")}, {"aux": ("groups",)}):
         with pytest.raises(ValueError, match="SRConfig"):
-            S.SRConfig(**bad)
+            nets_sr.SRConfig(**bad)
 
 
 def test_a_network_with_auxiliary_inputs_trains_saves_and_refuses_inputs_without_them(
         scene, tmp_path):
     vol, pal = scene
     tcfg = dataclasses.replace(TCFG, steps=20, colors_per_tf=2)
-    images, maps = S.render_training_images(vol, pal, tcfg, aux=True)
-    index = S.aux_index(tcfg)
+    images, maps = sr.render_training_images(vol, pal, tcfg, aux=True)
+    index = sr.aux_index(tcfg)
     assert images.shape[0] == index.size == 8 and maps["mask"].shape == (2, SIZE, SIZE, 1)
     # the exact-DVR path gives the same maps of the same views
-    _, maps1 = S.render_training_images(vol, pal, dataclasses.replace(tcfg, colors_per_tf=1),
+    _, maps1 = sr.render_training_images(vol, pal, dataclasses.replace(tcfg, colors_per_tf=1),
                                         aux=True)
     for k in AUX:
         np.testing.assert_array_equal(maps[k], maps1[k])
     cfg = dataclasses.replace(NET, aux=AUX, groups=pal.num_groups)
-    meta = S.sr_metadata(vol, pal, 2, tcfg)
+    meta = sr.sr_metadata(vol, pal, 2, tcfg)
     with pytest.raises(ValueError, match="auxiliary"):
-        S.train_sr(images, cfg, tcfg, progress=False)
-    model, _ = S.train_sr(images, cfg, tcfg, aux=maps, index=index, metadata=meta,
+        sr.train_sr(images, cfg, tcfg, progress=False)
+    model, _ = sr.train_sr(images, cfg, tcfg, aux=maps, index=index, metadata=meta,
                           out=tmp_path / "aux", progress=False)
-    loaded, conf = S.load_sr(tmp_path / "aux", meta)
+    loaded, conf = sr.load_sr(tmp_path / "aux", meta)
     assert tuple(conf["model"]["aux"]) == AUX and loaded.cfg == cfg
-    fn = S.make_sr_fn(loaded)
-    low = S.lowres_image(images[0], 2)
+    fn = nets_sr.make_sr_fn(loaded)
+    low = renderer_partial.lowres_image(images[0], 2)
     one = {k: v[0] for k, v in maps.items()}
     out = np.asarray(fn(low, one))
-    np.testing.assert_allclose(out, np.asarray(S.make_sr_fn(model)(low, one)), atol=1e-6)
+    np.testing.assert_allclose(out, np.asarray(nets_sr.make_sr_fn(model)(low, one)), atol=1e-6)
     np.testing.assert_array_equal(out[one["mask"][..., 0] == 0], 0.0)  # known background
     with pytest.raises(ValueError, match="trained with the auxiliary inputs"):
         fn(low)
     with pytest.raises(ValueError, match="trained without auxiliary"):
-        S.make_sr_fn(S.create_sr(NET, jax.random.key(0)))(low, one)
+        nets_sr.make_sr_fn(nets_sr.create_sr(NET, jax.random.key(0)))(low, one)
 
 
 def test_the_l1_plus_ssim_loss_is_the_mix_of_the_reported_scores(trained):
     """The first step's loss (an untrained network is bicubic) against L1 and the SSIM of
     the tables (scikit-image), mixed by SSIM_WEIGHT."""
-    from pixorjax.image import ssim as reported
-    from pixorjax.learn.sr_train import SSIM_WEIGHT
+    from pixorjax.core.image import ssim as reported
+    from pixorjax.train.sr import SSIM_WEIGHT
 
     images = trained[0][:1]
     cfg = dataclasses.replace(TCFG, steps=1, batch=1, log_every=1, loss="l1+ssim")
-    _, hist = S.train_sr(images, NET, cfg, progress=False)
-    pred = np.asarray(S.upsample(jnp.asarray(S.lowres_image(images, 2)), 2))[0]
+    _, hist = sr.train_sr(images, NET, cfg, progress=False)
+    pred = np.asarray(nets_sr.upsample(jnp.asarray(renderer_partial.lowres_image(images, 2)), 2))[0]
     want = ((1 - SSIM_WEIGHT) * np.mean(np.abs(pred - images[0]))
             + SSIM_WEIGHT * (1 - reported(images[0], pred)))
     assert hist[0]["loss"] == pytest.approx(want, rel=1e-4)
@@ -375,10 +387,10 @@ def test_evaluation_end_to_end_with_probe_clustering_and_auxiliary_inputs(scene)
     features; an untrained plain network is bicubic, so SR(a) scores as bicubic(a); a
     network with auxiliary inputs gets its maps (and their setup is timed)."""
     vol, pal = scene
-    plain = S.create_sr(NET, jax.random.key(0))
-    aux = S.create_sr(S.SRConfig(scale=4, width=8, blocks=1, aux=AUX,
+    plain = nets_sr.create_sr(NET, jax.random.key(0))
+    aux = nets_sr.create_sr(nets_sr.SRConfig(scale=4, width=8, blocks=1, aux=AUX,
                                  groups=pal.num_groups), jax.random.key(1))
-    rep = S.evaluate_superres(None, vol, pal, {2: plain, 4: aux}, [VIEW], tfs_per_view=1,
+    rep = superres.evaluate_superres(None, vol, pal, {2: plain, 4: aux}, [VIEW], tfs_per_view=1,
                               size=32, distance=DIST, ratio=0.3, repeats=1,
                               kmeans="kmeans", method="probe")
     (pair,) = rep["pairs"]

@@ -1,4 +1,4 @@
-"""Tests for pixorjax.tf: colour-group transfer functions (paper Sec. 3.1, 4.1).
+"""Tests for pixorjax.core.tf: colour-group transfer functions (paper Sec. 3.1, 4.1).
 
 Every expected value comes from an independent plain-numpy (float64) computation or a
 closed form, never from pixorjax itself.
@@ -14,10 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pixorjax import tf as tfm
-from pixorjax.tf import (
-    TF_FORMAT,
-    TF_VERSION,
+from pixorjax.core import tf as core_tf
+from pixorjax.core.tf import (
     Palette,
     TransferFunction,
     check_tf,
@@ -25,15 +23,14 @@ from pixorjax.tf import (
     default_palette,
     gaussian_tf,
     group_mean_alpha,
-    load_paraview_colors,
-    load_tf,
     make_tf,
     opacity_bounds,
     random_tf,
-    save_tf,
     validate_edges,
 )
-from pixorjax.volume import volume_from_array
+from pixorjax.core.volume import volume_from_array
+from pixorjax.io import tf_files
+from pixorjax.io.tf_files import TF_FORMAT, TF_VERSION, load_paraview_colors, load_tf, save_tf
 
 PAD = -1.0  # padding sentinel of ray patterns: always "no sample"
 
@@ -316,7 +313,7 @@ def test_random_tf_spread_shrinks_ranges_about_their_midpoints(spread):
     if spread == 0:  # constant opacity inside every group, whatever the value
         lo, hi = np.asarray(pal.edges[:-1]), np.asarray(pal.edges[1:])
         x = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.01, 0.99, 7)
-        _, a = tfm.classify(jnp.asarray(x, jnp.float32), tf)
+        _, a = core_tf.classify(jnp.asarray(x, jnp.float32), tf)
         np.testing.assert_allclose(np.asarray(a), np.repeat(ar1[:, :1], 7, axis=1), atol=1e-6)
 
 
@@ -672,10 +669,10 @@ def test_valid_doc_loads_and_matches_tf_to_dict(tmp_path):
     tf = load_tf(path)
     for k in ("edges", "colors", "alpha_range", "control"):
         np.testing.assert_array_equal(np.asarray(getattr(tf, k)), np.float32(doc[k]))
-    again = tfm.tf_to_dict(tf)
+    again = tf_files.tf_to_dict(tf)
     assert again["format"] == doc["format"] and again["version"] == doc["version"]
     assert set(again) == set(doc) | {"reference_step"}  # older files have none: 1 voxel
-    assert again["reference_step"] == tfm.REFERENCE_STEP == 1.0
+    assert again["reference_step"] == core_tf.REFERENCE_STEP == 1.0
     path.write_text(json.dumps(again))
     np.testing.assert_array_equal(np.asarray(load_tf(path).control), np.asarray(tf.control))
     path.write_text(json.dumps({**again, "reference_step": 0.5}))
@@ -907,7 +904,7 @@ def test_grad_wrt_values(m, k):
 @pytest.mark.parametrize("factor", [1, 2, 5])
 def test_refine_palette_splits_every_group_equally(factor):
     pal = random_palette(3, 4)
-    fine = tfm.refine_palette(pal, factor)
+    fine = core_tf.refine_palette(pal, factor)
     e, fe = np.asarray(pal.edges, np.float64), np.asarray(fine.edges, np.float64)
     assert fine.num_groups == 4 * factor and fe.shape == (4 * factor + 1,)
     np.testing.assert_allclose(fe[::factor], e, atol=1e-7)  # every edge is kept
@@ -918,8 +915,8 @@ def test_refine_palette_splits_every_group_equally(factor):
                                   np.repeat(np.asarray(pal.colors), factor, axis=0))
     # a value's refined group lies inside its colour group
     x = np.random.default_rng(0).uniform(e[0], 1.0, 500).astype(np.float32)
-    g = np.asarray(tfm.group_ids(x, pal.edges))
-    gf = np.asarray(tfm.group_ids(x, fine.edges))
+    g = np.asarray(core_tf.group_ids(x, pal.edges))
+    gf = np.asarray(core_tf.group_ids(x, fine.edges))
     np.testing.assert_array_equal((gf - 1) // factor + 1, g)
     with pytest.raises(ValueError, match="refine"):
-        tfm.refine_palette(pal, 0)
+        core_tf.refine_palette(pal, 0)

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import data, train
-from pixorjax.models import ModelConfig
+from pixorjax.nets.pixornet import ModelConfig
+from pixorjax.train import patterns as data
+from pixorjax.train import pixornet as train
 
 
 @pytest.fixture(scope="module")
@@ -293,7 +294,7 @@ def test_resume_after_a_crash_between_the_two_renames(setup, tmp_path, monkeypat
     """kill -9 between the renames of a save (no checkpoint/, only checkpoint.old and a
     complete checkpoint.tmp): loading gets the new state, resuming continues from it and
     ends as an uninterrupted run."""
-    from pixorjax import checkpoint as ckpt
+    from pixorjax.io import checkpoint as ckpt
 
     _, _, pool, mcfg, meta = setup
     cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": 4})

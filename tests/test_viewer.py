@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax.applications import ClusterSettings, cluster_view_for
+from pixorjax.apps import clustered
+from pixorjax.apps.clustered import ClusterSettings, cluster_view_for
+from pixorjax.cluster import algorithm1, clustering
+from pixorjax.eval.scoring import EvalConfig
 
 SETTINGS = ClusterSettings(ratio=0.2, kmeans="jax", alpha_bins=4, rgb_neighbours=2,
                            rgb_regression=True)
@@ -67,7 +70,7 @@ def test_viewer_errors(scene):
 
 
 def test_camera_path_totals_are_prefix_sums_of_measured_frames(scene):
-    from pixorjax.apps.path import camera_path, path_totals
+    from pixorjax.bench.path import camera_path, path_totals
 
     vol, pal = scene
     viewer = pj.Viewer(vol, palette=pal, settings=SETTINGS)
@@ -90,7 +93,7 @@ def test_camera_path_totals_are_prefix_sums_of_measured_frames(scene):
 def test_camera_path_times_a_peer_on_every_frame(scene):
     """A peer renderer gets each view's camera and each frame's TF before its timed render;
     its totals are prefix sums like the exact DVR's."""
-    from pixorjax.apps.path import camera_path
+    from pixorjax.bench.path import camera_path
 
     class Peer:
         def __init__(self):
@@ -127,7 +130,7 @@ def test_camera_path_times_a_peer_on_every_frame(scene):
 def test_padded_view_renders_the_same_image(scene):
     vol, pal = scene
     cv = cluster_view_for(None, vol, pal, SETTINGS, method="probe", camera=_cam(60.0))
-    padded = pj.cluster.pad_view(cv.view, rays_step=64, clusters_step=16, samples_step=8)
+    padded = algorithm1.pad_view(cv.view, rays_step=64, clusters_step=16, samples_step=8)
     assert padded.labels.shape[0] % 64 == 0 and padded.labels.shape[0] > cv.labels.size
     assert padded.representatives.values.shape[0] % 16 == 0
     assert (np.asarray(padded.index)[cv.labels.size:] >= 16 * 16).all()  # write no pixel
@@ -144,16 +147,16 @@ def test_the_interactive_settings_reach_the_jax_kmeans(scene, monkeypatch):
     s = ClusterSettings.interactive(ratio=0.2)
     assert s.kmeans == "jax" and s.ratio == 0.2
     assert (s.kmeans_iter, s.kmeans_seed_batch) == (
-        pj.applications.INTERACTIVE_KMEANS["kmeans_iter"],
-        pj.applications.INTERACTIVE_KMEANS["kmeans_seed_batch"])
+        clustered.INTERACTIVE_KMEANS["kmeans_iter"],
+        clustered.INTERACTIVE_KMEANS["kmeans_seed_batch"])
     seen = []
-    real = pj.cluster.cluster_rays
+    real = clustering.cluster_rays
 
     def spy(*args, **kwargs):
         seen.append(kwargs)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(pj.cluster, "cluster_rays", spy)
+    monkeypatch.setattr(clustering, "cluster_rays", spy)
     pj.Viewer(vol, palette=pal, method="probe").view(_cam(40.0))  # default: interactive
     assert seen and seen[0]["max_iter"] == s.kmeans_iter
     assert seen[0]["seed_batch"] == s.kmeans_seed_batch
@@ -166,4 +169,4 @@ def test_bad_kmeans_settings_are_refused_by_name(field, value):
     with pytest.raises(ValueError, match=field):
         ClusterSettings(**{field: value})
     with pytest.raises(ValueError, match=field):
-        pj.EvalConfig(**{field: value})
+        EvalConfig(**{field: value})

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax import volume as volume_mod
-from pixorjax.volume import VolumeError, volume_from_array
+from pixorjax.core import volume as volume_mod
+from pixorjax.core.volume import VolumeError, volume_from_array
 
 
 @pytest.mark.parametrize("shape,spacing", [((10, 20, 40), (1, 1, 1)), ((8, 8, 8), (0.5, 1, 2)),
@@ -146,7 +146,7 @@ def test_slab_by_slab_equals_whole(case, monkeypatch):
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.int8])
 def test_percentiles_from_the_histogram_are_numpys(dtype):
-    from pixorjax.volume import _percentiles
+    from pixorjax.core.volume import _percentiles
 
     info = np.iinfo(dtype)
     rng = np.random.default_rng(5)
@@ -182,7 +182,7 @@ def test_a_memory_mapped_byte_volume_is_never_copied_whole_on_the_host(tmp_path,
 def test_release_drops_pages_of_any_rows_and_the_data_stay(tmp_path):
     """Releasing the pages of any rows of a memory map with a header offset (an .npy)
     never fails (page-aligned ranges) and the values read back the same."""
-    from pixorjax.volume import _release
+    from pixorjax.core.volume import _release
 
     arr = np.arange(37 * 5 * 7, dtype=np.uint16).reshape(37, 5, 7)
     np.save(tmp_path / "a.npy", arr)

@@ -1,5 +1,2 @@
-"""Applications for people using the renderer: the interactive viewer (:mod:`.viewer`)."""
-
-from pixorjax.apps.viewer import Viewer
-
-__all__ = ["Viewer"]
+"""Applications for people using the renderer: the interactive :class:`~.viewer.Viewer`,
+clustered views and the TF explorer (:mod:`.clustered`), TF fitting (:mod:`.fit`)."""

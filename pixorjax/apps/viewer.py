@@ -4,7 +4,7 @@ features, clustering, Algorithm 1's cluster view; cached for the last few camera
 re-renders every TF change of the current view from its representatives, from arrays
 padded to buckets so that a new view does not recompile the re-render.
 
-Applications layer: built on :func:`pixorjax.applications.cluster_view_for`.
+Applications layer: built on :func:`pixorjax.apps.clustered.cluster_view_for`.
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ import time
 
 import numpy as np
 
-from pixorjax import classifiers
-from pixorjax.applications import ClusteredView, ClusterSettings, cluster_view_for
-from pixorjax.camera import Camera
-from pixorjax.tf import Palette, TransferFunction, check_tf, default_palette
+from pixorjax import methods as classifiers
+from pixorjax.apps.clustered import ClusteredView, ClusterSettings, cluster_view_for
+from pixorjax.core.camera import Camera
+from pixorjax.core.tf import Palette, TransferFunction, check_tf, default_palette
 
 
 def camera_key(camera: Camera) -> tuple:
@@ -36,7 +36,7 @@ class Viewer:
       models: None, a trained model (the "pixornet" kind) or a dict of models by kind,
         as ``cluster_view_for`` takes them.
       palette: the colour groups (default the volume's default palette).
-      method: a registered ray classifier (``pixorjax.classifiers.names()``).
+      method: a registered ray classifier (``pixorjax.methods.base.names()``).
       settings: ray budget, k-means and Algorithm 1's rendering settings (default
         ``ClusterSettings.interactive()``: the fast JAX k-means and the main rendering
         settings; its ``view`` and ``size`` are not used: the camera gives them).

@@ -3,7 +3,7 @@ compress | decompress`` and ``pixorjax --version``.
 
 A thin layer: it parses arguments, calls the library and prints. All maths lives in the
 library modules. Bad input (malformed options, missing or unreadable files, unknown
-scenes, out-of-range values, requests whose memory estimate (:mod:`pixorjax.limits`)
+scenes, out-of-range values, requests whose memory estimate (:mod:`pixorjax.core.limits`)
 exceeds what is free) ends with a one-line ``error:`` message on stderr and exit
 status 2, before any work or output, never a traceback; warnings print as one
 ``warning:`` line. ``evaluate`` exits 1, with one ``error:`` line, when some

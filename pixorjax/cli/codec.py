@@ -9,20 +9,20 @@ import jax
 import numpy as np
 
 import pixorjax as pj
-from pixorjax import limits
-from pixorjax.cli.common import _check_out_file, _check_view, _load_volume
+from pixorjax.cli.common import check_out_file, check_view, volume_arg
+from pixorjax.core import limits
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    from pixorjax.safe_io import write_bytes
+def write_output(path: Path, data: bytes) -> None:
+    from pixorjax.io.safe_io import write_bytes
 
     write_bytes(path, data, what="")
 
 
 def _read_rgba(path: Path) -> np.ndarray:
-    """8-bit RGBA of an image to compress (:func:`pixorjax.image.read_rgba8`: size and
+    """8-bit RGBA of an image to compress (:func:`pixorjax.io.png.read_rgba8`: size and
     memory checked first, more than 8 bits per sample refused)."""
-    from pixorjax.image import read_rgba8
+    from pixorjax.io.png import read_rgba8
 
     try:
         return read_rgba8(path, per_pixel=limits.PIXEL_BYTES)
@@ -33,18 +33,19 @@ def _read_rgba(path: Path) -> np.ndarray:
                          "--model DIR") from None
 
 
-def _cmd_compress(args) -> int:
-    from pixorjax import compress
+def cmd_compress(args) -> int:
+    from pixorjax.codec import compress
 
     out = Path(args.out)
-    _check_out_file(out, "--out")
+    check_out_file(out, "--out")
     filters = "none" if args.paper else "auto"
     if args.model:
-        from pixorjax import applications, train
+        from pixorjax.apps import clustered as applications
+        from pixorjax.train import pixornet as train
 
-        volume = _load_volume(args.input, args)
+        volume = volume_arg(args.input, args)
         model, palette, step, align = train.load_run(Path(args.model), volume)
-        _check_view(volume, args.size, step, palette.num_groups, "--size")
+        check_view(volume, args.size, step, palette.num_groups, "--size")
         limits.check_memory(args.size ** 2 * limits.PIXEL_BYTES, f"--size {args.size}")
         settings = applications.ClusterSettings(
             ratio=args.ratio, size=args.size, view=tuple(args.view), distance=args.distance,
@@ -61,7 +62,7 @@ def _cmd_compress(args) -> int:
             raise ValueError(f"{src}: {exc}") from None
         what = "image"
     data = compress.encode_image(ids, alpha, colors, filters=filters)
-    _write_atomic(out, data)
+    write_output(out, data)
     s = compress.sizes(data)
     h, w = ids.shape
     print(out)
@@ -71,13 +72,13 @@ def _cmd_compress(args) -> int:
     return 0
 
 
-def _cmd_decompress(args) -> int:
+def cmd_decompress(args) -> int:
     from PIL import Image
 
-    from pixorjax import compress
+    from pixorjax.codec import compress
 
     src, out = Path(args.input), Path(args.out)
-    _check_out_file(out, "--out")
+    check_out_file(out, "--out")
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such file")
     data = src.read_bytes()
@@ -89,7 +90,7 @@ def _cmd_decompress(args) -> int:
         rgba = compress.to_rgba(*compress.decode_image(data))
     except compress.CodecError as exc:
         raise ValueError(f"{src}: {exc}") from None
-    from pixorjax.safe_io import write_atomic
+    from pixorjax.io.safe_io import write_atomic
 
     write_atomic(out, lambda tmp: Image.fromarray(rgba).save(tmp, format="PNG"), what="")
     print(out)

@@ -6,11 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pixorjax as pj
-from pixorjax import limits
 from pixorjax.cli.options import DEFAULT_ALPHA_RANGE
+from pixorjax.core import limits
 
 
-def _load_volume(source: str, args=None):
+def volume_arg(source: str, args=None):
     """``load_volume`` with ``--value-range`` / ``--clip-percentile`` from ``args``; errors
     that do not name the source get it as a prefix."""
     kwargs = {k: getattr(args, k) for k in ("value_range", "clip_percentile")
@@ -25,7 +25,7 @@ def _load_volume(source: str, args=None):
         raise ValueError(f"{source}: {exc}") from exc
 
 
-def _check_view(volume, side: int, step: float, groups: int, option: str, *,
+def check_view(volume, side: int, step: float, groups: int, option: str, *,
                 alpha_bins: int = 1, views: int = 1) -> int:
     """Samples per ray at ``step``; refuses (ValueError) a sampling pass of ``side`` x
     ``side`` rays (``views`` of them, pooled as int8 patterns) that cannot fit."""
@@ -39,23 +39,23 @@ def _check_view(volume, side: int, step: float, groups: int, option: str, *,
     return n
 
 
-def _default_tf(volume, groups):
+def default_tf(volume, groups):
     palette = pj.default_palette(volume, groups)
     return pj.make_tf(palette, alpha_range=[list(DEFAULT_ALPHA_RANGE)] * palette.num_groups)
 
 
-def _check_out_file(path: Path, option: str) -> None:
+def check_out_file(path: Path, option: str) -> None:
     """Refuse, before any work, an output that cannot be written as a file: a directory,
-    a device node or FIFO, a path under a file (:func:`pixorjax.safe_io.check_output`)."""
-    from pixorjax.safe_io import check_output
+    a device node or FIFO, a path under a file (:func:`pixorjax.io.safe_io.check_output`)."""
+    from pixorjax.io.safe_io import check_output
 
     check_output(path, option)
 
 
-def _check_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
+def check_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
     """``train --out``: a folder (or one to make), and not a run with a checkpoint to
     replace unless ``--overwrite`` (``--resume`` continues it)."""
-    from pixorjax.safe_io import check_folder
+    from pixorjax.io.safe_io import check_folder
 
     check_folder(out, "--out")
     if resume or overwrite:
@@ -66,5 +66,5 @@ def _check_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
                          "continue it or --overwrite to replace it")
 
 
-def _fmt(values, digits: int = 4) -> str:
+def fmt(values, digits: int = 4) -> str:
     return "(" + ", ".join(f"{float(v):.{digits}g}" for v in values) + ")"

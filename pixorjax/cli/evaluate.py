@@ -7,37 +7,38 @@ import sys
 from pathlib import Path
 
 import pixorjax as pj
-from pixorjax.cli.codec import _write_atomic
-from pixorjax.cli.common import _check_out_file, _check_view, _load_volume
-from pixorjax.cli.training import _load_models
+from pixorjax.cli.codec import write_output
+from pixorjax.cli.common import check_out_file, check_view, volume_arg
+from pixorjax.cli.training import load_models
 
 
-def _cmd_evaluate(args) -> int:
+def cmd_evaluate(args) -> int:
     import json
 
-    from pixorjax import pipeline, train
-    from pixorjax.data import PatternConfig
+    from pixorjax.eval import scoring as pipeline
+    from pixorjax.train import pixornet as train
+    from pixorjax.train.patterns import PatternConfig
 
     if args.json:
-        _check_out_file(Path(args.json), "--json")
+        check_out_file(Path(args.json), "--json")
     if args.figures:
-        from pixorjax.safe_io import check_folder
+        from pixorjax.io.safe_io import check_folder
 
         check_folder(args.figures, "--figures")
     if args.figures and not args.ratios:
         raise ValueError("--figures needs --ratios (the ray budgets to plot)")
-    from pixorjax.classifiers import get as method
+    from pixorjax.methods.base import get as method
 
     methods = args.methods
     needs = {kind for m in methods for kind in method(m).needs}
-    volume = _load_volume(args.volume, args)
+    volume = volume_arg(args.volume, args)
 
     def check(step, palette):  # the view's sampling pass, before any work
-        _check_view(volume, args.size, step, palette.num_groups, "--size",
+        check_view(volume, args.size, step, palette.num_groups, "--size",
                     alpha_bins=args.alpha_bins)
 
     if args.model:
-        model, (palette, step, align) = _load_models(args.model, volume)
+        model, (palette, step, align) = load_models(args.model, volume)
         missing = sorted(needs - set(model))
         if missing:
             raise ValueError(f"--methods needs a {' and a '.join(missing)} model: give its "
@@ -70,7 +71,7 @@ def _cmd_evaluate(args) -> int:
         path = Path(args.json)
 
         def write(rep):
-            _write_atomic(path, json.dumps({**rep, "volume": volume.name}, indent=1).encode())
+            write_output(path, json.dumps({**rep, "volume": volume.name}, indent=1).encode())
 
     report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
                                     families=args.families,

@@ -7,14 +7,14 @@ from __future__ import annotations
 import argparse
 import math
 
-from pixorjax import limits
+from pixorjax.core import limits
 
 EXIT_USAGE = 2
 DEFAULT_ALPHA_RANGE = (0.0, 0.1)  # per-group opacity range of the default TF
 RANDOM_ALPHA_MAX = 0.3  # default upper opacity bound of random TFs (--random-tf, demo)
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     """argparse, but usage errors are one line: ``PROG: error: MESSAGE (see PROG -h)``."""
 
     def error(self, message):
@@ -32,14 +32,14 @@ def _numbers(text: str, count: int, form: str) -> list[float]:
     return values
 
 
-def _view(text: str) -> tuple[float, float]:
+def view_arg(text: str) -> tuple[float, float]:
     az, el = _numbers(text, 2, "AZ,EL in degrees (e.g. 30,20)")
     if not -90.0 < el < 90.0:
         raise argparse.ArgumentTypeError(f"elevation must be in (-90, 90) degrees, got {text!r}")
     return az, el
 
 
-def _size(text: str) -> tuple[int, int]:
+def size_arg(text: str) -> tuple[int, int]:
     parts = text.split(",")
     try:
         wh = [int(p) for p in parts]
@@ -62,7 +62,7 @@ def _check(fn, *args):
         raise argparse.ArgumentTypeError(str(err).strip()) from None
 
 
-def _int_in(lo: int, hi: int, why: str = ""):
+def int_in(lo: int, hi: int, why: str = ""):
     """An argparse type: an integer in [lo, hi]."""
 
     def parse(text: str) -> int:
@@ -78,30 +78,30 @@ def _int_in(lo: int, hi: int, why: str = ""):
     return parse
 
 
-_positive_int = _int_in(1, limits.INT32_MAX)
-_seed = _int_in(0, limits.MAX_SEED, " (32-bit seeds)")
-_groups = _int_in(1, limits.MAX_GROUPS)
+positive_int = int_in(1, limits.INT32_MAX)
+seed_arg = int_in(0, limits.MAX_SEED, " (32-bit seeds)")
+groups_arg = int_in(1, limits.MAX_GROUPS)
 
 
-def _seed_batch(text: str) -> int:
-    v = _int_in(1, 4096)(text)
+def seed_batch(text: str) -> int:
+    v = int_in(1, 4096)(text)
     if v & (v - 1):
         raise argparse.ArgumentTypeError(f"must be a power of two, got {text!r}")
     return v
 
 
-def _side(text: str, least: int = 1) -> int:
+def side_arg(text: str, least: int = 1) -> int:
     """An image side N (N x N rays)."""
-    n = _int_in(least, limits.INT32_MAX, "" if least == 1 else " (SSIM's 7x7 window)")(text)
+    n = int_in(least, limits.INT32_MAX, "" if least == 1 else " (SSIM's 7x7 window)")(text)
     _check(limits.image_rays, n, n, "")
     return n
 
 
-def _eval_side(text: str) -> int:
-    return _side(text, limits.MIN_SSIM_SIDE)
+def eval_side(text: str) -> int:
+    return side_arg(text, limits.MIN_SSIM_SIDE)
 
 
-def _rgb(text: str) -> tuple[float, float, float]:
+def rgb_arg(text: str) -> tuple[float, float, float]:
     rgb = _numbers(text, 3, "R,G,B with each value in [0, 1]")
     if not all(0.0 <= c <= 1.0 for c in rgb):
         raise argparse.ArgumentTypeError(f"expected R,G,B with each value in [0, 1], got {text!r}")
@@ -115,7 +115,7 @@ def _value_range(text: str) -> tuple[float, float]:
     return lo, hi
 
 
-def _float_in(lo: float, hi: float, *, lo_open: bool, hi_open: bool, unit: str = ""):
+def float_in(lo: float, hi: float, *, lo_open: bool, hi_open: bool, unit: str = ""):
     """An argparse type: a finite float in the interval (lo|[lo, hi)|hi]."""
     text_range = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}{unit}"
 
@@ -133,15 +133,15 @@ def _float_in(lo: float, hi: float, *, lo_open: bool, hi_open: bool, unit: str =
     return parse
 
 
-_positive_float = _float_in(0.0, math.inf, lo_open=True, hi_open=True)
-_early_stop = _float_in(0.0, 1.0, lo_open=False, hi_open=True)
-_alpha_max = _float_in(0.0, 1.0, lo_open=True, hi_open=False)
-_unit_closed = _float_in(0.0, 1.0, lo_open=False, hi_open=False)
-_fov = _float_in(0.0, 180.0, lo_open=True, hi_open=True, unit=" degrees")
-_percentile = _float_in(0.0, 50.0, lo_open=False, hi_open=True)
+positive_float = float_in(0.0, math.inf, lo_open=True, hi_open=True)
+_early_stop = float_in(0.0, 1.0, lo_open=False, hi_open=True)
+alpha_max = float_in(0.0, 1.0, lo_open=True, hi_open=False)
+unit_closed = float_in(0.0, 1.0, lo_open=False, hi_open=False)
+_fov = float_in(0.0, 180.0, lo_open=True, hi_open=True, unit=" degrees")
+_percentile = float_in(0.0, 50.0, lo_open=False, hi_open=True)
 
 
-def _add_value_options(p: argparse.ArgumentParser) -> None:
+def add_value_options(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--value-range", type=_value_range, default=None, metavar="LO,HI",
                    help="file values mapped to [0, 1] (outside: clipped), instead of their "
@@ -151,24 +151,24 @@ def _add_value_options(p: argparse.ArgumentParser) -> None:
                         "scenes)")
 
 
-def _add_camera_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--distance", type=_positive_float, default=4.0, metavar="D",
+def add_camera_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--distance", type=positive_float, default=4.0, metavar="D",
                    help="camera distance from the box centre, world units (default 4; the "
                         "box's longest side spans [-1, 1])")
     p.add_argument("--fov", type=_fov, default=35.0, metavar="DEG",
                    help="vertical field of view in degrees (default 35)")
     p.add_argument("--ortho", action="store_true", help="orthographic (parallel) projection")
-    p.add_argument("--step", type=_positive_float, default=1.0, metavar="S",
+    p.add_argument("--step", type=positive_float, default=1.0, metavar="S",
                    help="sample spacing in voxel units (default 1)")
     p.add_argument("--early-stop", type=_early_stop, default=0.0, metavar="T",
                    help="stop a ray once its transmittance drops below T (default 0: exact)")
-    p.add_argument("--groups", type=_groups, default=None, metavar="M",
+    p.add_argument("--groups", type=groups_arg, default=None, metavar="M",
                    help="number of colour groups of the default palette (default: the "
                         "volume's suggested palette, else 9 quantile groups)")
 
 
 
-def _widths(text: str) -> tuple[int, ...]:
+def widths_arg(text: str) -> tuple[int, ...]:
     try:
         w = tuple(int(p) for p in text.split(","))
     except ValueError:
@@ -179,16 +179,16 @@ def _widths(text: str) -> tuple[int, ...]:
     return w
 
 
-def _ratio(text: str) -> float:
-    return _float_in(0.0, 1.0, lo_open=True, hi_open=False)(text)
+def ratio_arg(text: str) -> float:
+    return float_in(0.0, 1.0, lo_open=True, hi_open=False)(text)
 
 
-def _ratios(text: str) -> tuple[float, ...]:
-    return tuple(_ratio(p) for p in text.split(","))
+def ratios_arg(text: str) -> tuple[float, ...]:
+    return tuple(ratio_arg(p) for p in text.split(","))
 
 
-def _methods(text: str) -> tuple[str, ...]:
-    from pixorjax.classifiers import check_names
+def methods_arg(text: str) -> tuple[str, ...]:
+    from pixorjax.methods.base import check_names
 
     try:
         return check_names(m for m in text.split(",") if m)
@@ -196,8 +196,8 @@ def _methods(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
-def _families(text: str) -> tuple[str, ...]:
-    from pixorjax.tf import TF_FAMILIES
+def families_arg(text: str) -> tuple[str, ...]:
+    from pixorjax.core.tf import TF_FAMILIES
 
     fams = tuple(f for f in text.split(",") if f)
     bad = [f for f in fams if f not in TF_FAMILIES]

@@ -10,20 +10,20 @@ import jax
 import numpy as np
 
 import pixorjax as pj
-from pixorjax import limits
-from pixorjax.bench import compile_timed, timed
-from pixorjax.cli.common import _check_out_file, _check_view, _default_tf, _fmt, _load_volume
-from pixorjax.renderer import cached_fn
+from pixorjax.cli.common import check_out_file, check_view, default_tf, fmt, volume_arg
+from pixorjax.core import limits
+from pixorjax.eval.timing import compile_timed, timed
+from pixorjax.renderer.exact import cached_fn
 
 
-def _cmd_render(args) -> int:
+def cmd_render(args) -> int:
     out = Path(args.out)
-    _check_out_file(out, "--out")
+    check_out_file(out, "--out")
     if args.save_tf:
-        _check_out_file(Path(args.save_tf), "--save-tf")
+        check_out_file(Path(args.save_tf), "--save-tf")
     w, h = args.size
     limits.check_memory(limits.render_bytes(w * h), f"--size {w},{h}", device=True)
-    volume = _load_volume(args.volume, args)
+    volume = volume_arg(args.volume, args)
     n = limits.samples_per_ray(volume, args.step, "--step")
     if args.tf:
         tf = pj.load_tf(args.tf)
@@ -34,7 +34,7 @@ def _cmd_render(args) -> int:
         tf = pj.random_tf(jax.random.key(args.random_tf), pj.default_palette(volume, args.groups),
                           alpha_max=args.alpha_max)
     else:
-        tf = _default_tf(volume, args.groups)
+        tf = default_tf(volume, args.groups)
     limits.check_memory(limits.render_bytes(w * h, tf.num_groups),
                         f"--size {w},{h} with {tf.num_groups} groups", device=True)
     camera = pj.Camera.orbit(args.view[0], args.view[1], args.distance, fov=args.fov,
@@ -52,8 +52,8 @@ def _cmd_render(args) -> int:
     return 0
 
 
-def _cmd_info(args) -> int:
-    v = _load_volume(args.volume, args)
+def cmd_info(args) -> int:
+    v = volume_arg(args.volume, args)
     z, y, x = v.data.shape
     data = np.asarray(v.values)
     palette = pj.default_palette(v, args.groups)
@@ -69,11 +69,11 @@ def _cmd_info(args) -> int:
     print(f"dtype:        {v.dtype} ({stored}, {v.data.nbytes / 2**20:.1f} MiB)")
     print(f"value range:  {v.value_range[0]:.6g} .. {v.value_range[1]:.6g} (original units); "
           f"normalized data {data.min():.4g} .. {data.max():.4g}")
-    print(f"spacing:      {_fmt(v.spacing)} (sx, sy, sz)")
-    print(f"box:          {_fmt(v.box_min)} .. {_fmt(v.box_max)} (x, y, z world units)")
+    print(f"spacing:      {fmt(v.spacing)} (sx, sy, sz)")
+    print(f"box:          {fmt(v.box_min)} .. {fmt(v.box_max)} (x, y, z world units)")
     print(f"background:   {v.background:.4g} (normalized; below it = no sample)")
     print(f"palette:      {palette.num_groups} groups ({source}), edges "
-          f"{_fmt(edges)}")
+          f"{fmt(edges)}")
     try:
         n = str(v.max_samples(1.0))
     except ValueError:  # extreme spacing: say so instead of failing
@@ -82,8 +82,8 @@ def _cmd_info(args) -> int:
     return 0
 
 
-def _cmd_demo(args) -> int:
-    from pixorjax.demo import DemoConfig, run_demo
+def cmd_demo(args) -> int:
+    from pixorjax.cli.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(scene=args.scene, views=args.views, tfs=args.tfs, size=tuple(args.size),
                      seed=args.seed, alpha_max=args.alpha_max, groups=args.groups,
@@ -92,13 +92,13 @@ def _cmd_demo(args) -> int:
                      train_seconds=args.train_seconds, train_cases=args.train_cases,
                      eval_size=args.eval_size, eval_tfs=args.eval_tfs, ratio=args.ratio,
                      ratios=tuple(args.ratios), kmeans=args.kmeans)
-    from pixorjax.safe_io import check_folder
+    from pixorjax.io.safe_io import check_folder
 
     check_folder(args.out, "--out")
     w, h = args.size
     limits.check_memory(limits.render_bytes(w * h), f"--size {w},{h}", device=True)
-    volume = _load_volume(args.scene, args)
+    volume = volume_arg(args.scene, args)
     limits.samples_per_ray(volume, args.step, "--step")
-    _check_view(volume, args.eval_size, args.step, args.groups or 9, "--eval-size")
+    check_view(volume, args.eval_size, args.step, args.groups or 9, "--eval-size")
     run_demo(cfg, args.out, volume=volume, log=functools.partial(print, flush=True))
     return 0

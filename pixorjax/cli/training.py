@@ -5,27 +5,28 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-import pixorjax as pj
-from pixorjax import limits
-from pixorjax.cli.codec import _write_atomic
-from pixorjax.cli.common import _check_run_folder, _check_view, _load_volume
+from pixorjax.cli.codec import write_output
+from pixorjax.cli.common import check_run_folder, check_view, volume_arg
+from pixorjax.core import limits
+from pixorjax.eval import networks as evaluate
+from pixorjax.train import metric
 
 
-def _cmd_train(args) -> int:
+def cmd_train(args) -> int:
     import dataclasses
     import json
 
-    from pixorjax import evaluate, train
-    from pixorjax.data import PatternConfig
+    from pixorjax.train import pixornet as train
+    from pixorjax.train.patterns import PatternConfig
 
-    _check_run_folder(Path(args.out), args.resume, args.overwrite)
+    check_run_folder(Path(args.out), args.resume, args.overwrite)
     if args.embedding == "metric" and args.resume:
         raise ValueError("--resume: a metric embedding run cannot be resumed (give "
                          "--overwrite to train it again)")
-    volume = _load_volume(args.volume, args)
+    volume = volume_arg(args.volume, args)
     if args.embedding == "metric":
-        _check_view(volume, pj.MetricConfig().size, args.step, args.groups or 9, "size",
-                    views=args.views or pj.MetricConfig().views)
+        check_view(volume, metric.MetricConfig().size, args.step, args.groups or 9, "size",
+                    views=args.views or metric.MetricConfig().views)
         return _train_metric(args, volume)
     patterns = PatternConfig(views=args.views or PatternConfig().views, size=args.size,
                              step=args.step, align=args.align)
@@ -54,7 +55,7 @@ def _cmd_train(args) -> int:
     report = {"volume": volume.name, "unique_patterns": int(len(pool)), "epochs": len(history),
               "training_seconds": history[-1]["seconds"] if history else 0.0,
               "table2": errors, "table3": quality}
-    _write_atomic(out / "report.json", json.dumps(report, indent=1).encode())
+    write_output(out / "report.json", json.dumps(report, indent=1).encode())
     print(f"Table 2: |error| mean {errors['mean']:.3g}, variance {errors['variance']:.3g}; "
           f"Table 3: PSNR median {quality['psnr_median']:.2f} dB (min "
           f"{quality['psnr_min']:.2f}), SSIM median {quality['ssim_median']:.4f}")
@@ -66,17 +67,17 @@ def _check_training(args, volume, views: int) -> None:
     """Refuse, before anything is written, a run whose pattern collection, training
     step or scoring cannot fit in memory."""
     m = (args.groups or 9) * args.refine
-    n = _check_view(volume, args.size, args.step, m, "--size", views=views)
+    n = check_view(volume, args.size, args.step, m, "--size", views=views)
     step_bytes = args.batch * n * (sum(args.widths) + m) * limits.ACTIVATION_BYTES
     limits.check_memory(step_bytes + args.num_cases * 8,
                         f"--batch {args.batch} ({n} samples per pattern)", device=True)
     if not args.no_eval:
-        _check_view(volume, args.eval_size, args.step, m, "--eval-size")
+        check_view(volume, args.eval_size, args.step, m, "--eval-size")
 
 
 def _train_metric(args, volume) -> int:
-    from pixorjax import train
-    from pixorjax.learn import MetricConfig
+    from pixorjax.train import pixornet as train
+    from pixorjax.train.metric import MetricConfig
 
     minutes = 5.0 if args.max_minutes is None else args.max_minutes
     cfg = MetricConfig(views=args.views or MetricConfig().views, seed=args.seed,
@@ -91,10 +92,10 @@ def _train_metric(args, volume) -> int:
     return 0
 
 
-def _load_models(dirs, volume):
+def load_models(dirs, volume):
     """The models of run folders (``--model``, repeatable): {kind: model}, with the
     palette, step and alignment they agree on."""
-    from pixorjax import train
+    from pixorjax.train import pixornet as train
 
     models, found = {}, None
     for d in dirs:

@@ -14,8 +14,8 @@ jax.distributed.initialize(coordinator_address=f"localhost:{port}", num_processe
 import numpy as np  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax.render import (  # noqa: E402
-    device_mesh,
+from pixorjax.renderer.mesh import device_mesh  # noqa: E402
+from pixorjax.renderer.sharded import (  # noqa: E402
     make_bricked_render_fn,
     make_sharded_render_fn,
     shard_volume,

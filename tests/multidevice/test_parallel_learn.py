@@ -6,9 +6,11 @@ import pytest
 from flax import nnx
 
 import pixorjax as pj
-from pixorjax import data, train
-from pixorjax.models import ModelConfig
-from pixorjax.render import device_mesh
+from pixorjax.cluster import clustering as cluster
+from pixorjax.nets.pixornet import ModelConfig
+from pixorjax.renderer.mesh import device_mesh
+from pixorjax.train import patterns as data
+from pixorjax.train import pixornet as train
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +55,7 @@ def _blobs(n_per=128, k=8, dim=5, seed=0):
 def test_sharded_kmeans_equals_one_device(batch):
     """Rows split over 8 devices: the same seeding draws, labels and centres as one
     device on blobs, and the same inertia within 1% on continuous data."""
-    from pixorjax.kmeans import KMeansConfig, make_kmeans_fn
+    from pixorjax.cluster.kmeans import KMeansConfig, make_kmeans_fn
 
     cfg = KMeansConfig(seed_batch=batch, max_iter=20)
     one, many = make_kmeans_fn(16, cfg), make_kmeans_fn(16, cfg, mesh=device_mesh())
@@ -75,7 +77,7 @@ def test_sharded_kmeans_equals_one_device(batch):
 def test_sharded_kmeans_one_seed_a_round_finds_the_blobs():
     """seed_batch 1 on a mesh seeds in rounds of one (D^2 sampling by Gumbel top-1): the
     partition of the 8 blobs that classic k-means++ on one device finds."""
-    from pixorjax.kmeans import KMeansConfig, make_kmeans_fn
+    from pixorjax.cluster.kmeans import KMeansConfig, make_kmeans_fn
 
     cfg = KMeansConfig(seed_batch=1, max_iter=20)
     x, w = _blobs(seed=3)
@@ -90,7 +92,7 @@ def test_sharded_lloyd_relocates_empty_clusters_as_one_device():
     rows (gathered from every device) as the one-device update."""
     from jax.sharding import PartitionSpec as P
 
-    from pixorjax.kmeans import _means
+    from pixorjax.cluster.kmeans import _means
 
     rng = np.random.default_rng(2)
     x = rng.normal(size=(64, 3)).astype(np.float32)
@@ -114,7 +116,7 @@ def test_sharded_lloyd_relocates_empty_clusters_as_one_device():
 def test_kmeans_wrapper_pads_rows_for_the_mesh():
     """1001 rows (no multiple of 8) through kmeans(): padded for the mesh, the same labels
     as one device."""
-    from pixorjax.kmeans import KMeansConfig, kmeans
+    from pixorjax.cluster.kmeans import KMeansConfig, kmeans
 
     x, w = _blobs(n_per=143, k=7, seed=4)
     cfg = KMeansConfig(seed_batch=4, max_iter=10)
@@ -128,7 +130,7 @@ def test_kmeans_wrapper_pads_rows_for_the_mesh():
 def test_cluster_rays_over_the_mesh_is_the_one_device_clustering():
     """cluster_rays(method="jax", mesh=...): the same clusters and representatives as
     on one device (deduplicated, weighted rows split over 8 devices)."""
-    from pixorjax import cluster
+    pass
 
     x, _ = _blobs(n_per=90, k=6, seed=7)
     x = np.concatenate([x, x[:50]])  # duplicates: weighted rows

@@ -1,0 +1,1 @@
+"""Benchmarks and paper experiments: camera paths, scale, the VTK peer, super-resolution."""

@@ -1,0 +1,1 @@
+"""Files: volume readers, procedural scenes, TF files, PNG, atomic writes, checkpoints."""
