@@ -1,4 +1,4 @@
-"""Issue 17: how the exact renderer scales with the volume and the devices.
+"""How the exact renderer scales with the volume and the devices.
 
 Each point runs in a fresh process (``point``), so that its peak RSS is its own and the
 number of simulated CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=N``)

@@ -1,4 +1,4 @@
-"""Issue 19: our renderer against the CPU ray caster a Python user already has, on the
+"""Our renderer against the CPU ray caster a Python user already has, on the
 same image. For each volume and size, in one run, round-robin: our exact DVR, our DVR with
 early ray termination at 1e-2, the exact DVR before Chebyshev leaps and tiles, the exact
 DVR and the cluster re-render classifying by the TF's segment lookup (before the ramps
@@ -44,7 +44,7 @@ from pixorjax.eval.timing import machine_info, peak_rss_mb, reset_peak_rss, time
 from pixorjax.renderer.exact import cached_fn, view_geometry  # noqa: E402
 
 VOLUMES = "vispy_mri_head_256x256x256_uint8.raw,volpack_brainsmall_128x128x84_uint8.raw"
-CAMERA = {"azimuth": 30.0, "elevation": 20.0, "distance": 4.0, "fov": 35.0}  # the issue's
+CAMERA = {"azimuth": 30.0, "elevation": 20.0, "distance": 4.0, "fov": 35.0}  # bench_scale's
 EARLY_STOP = 1e-2
 
 

@@ -1,4 +1,4 @@
-"""Issue 19: the TF lookup inside every sample's classification, two ways, against the
+"""The TF lookup inside every sample's classification, two ways, against the
 number of control points per group K (what ``pixorjax.core.tf.RAMP_MAX_CONTROL`` is set from).
 
 ``lookup``: the opacity from the control points of the sample's segment (two gathers at

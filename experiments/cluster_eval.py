@@ -10,7 +10,7 @@ Fig. 4, the speed-accuracy chart, and the stability of the methods over the TFs.
              opacity spread goes from 0 (constant opacity per group: what a pattern of
              group ids sees) to 1 (the full random TFs): results/cluster/stability_<size>
              .json and .png;
-  report     Tables 4, 5, the rays each method cast, the issue's targets and Fig. 4 (as
+  report     Tables 4, 5, the rays each method cast, Algorithm 1's targets and Fig. 4 (as
              a table) over the volumes (the reports of one --size), as markdown; with
              --merge TAG, the methods of the <volume>_<size>_<TAG>.json runs replace the
              main reports' ones, a table sets each against the main report's (before ->

@@ -1,4 +1,4 @@
-"""Issue 14: which ray embedding is worth learning, measured against the strongest simple
+"""Which ray embedding is worth learning, measured against the strongest simple
 baselines on every volume, under two TF families, with the worst TF shown.
 
   run     for each volume: train (or reuse) the learned metric embedding
@@ -10,7 +10,7 @@ baselines on every volume, under two TF families, with the worst TF shown.
           Fig. 4 (2-30%) for the FIG4 volumes. Writes results/embedding/<volume>_<size>.json
           after each volume (a failing volume is recorded, the others still run) and the
           worst-TF grids results/embedding/<volume>_<size>_worst_<family>.png.
-  report  the tables: quality per family, issue 14's targets, the ablation of the
+  report  the tables: quality per family, the learned embedding's targets, the ablation of the
           rendering settings, re-render times and the learned models' training cost.
   sweep   the learned embedding's size and objective (SWEEP), each trained for
           --train-minutes, beside probe: results/embedding/metric_sweep_<size>.json.
@@ -182,7 +182,7 @@ def cmd_report(args) -> None:
         print(f"\nPSNR (dB), median / 5th percentile / min over {args.tfs} {fam} TFs, "
               f"{100 * args.ratio:g}% of the rays, main rendering settings:\n")
         print(rp.quality_table(reports, fam))
-    print("\nIssue 14's targets (the best learned method of each row):\n")
+    print("\nThe learned embedding's targets (the best learned method of each row):\n")
     print(rp.targets_table(reports, families))
     print("\nAblation (the same clusterings under each rendering setting):\n")
     print(rp.ablation_table(reports, families=families))

@@ -1,4 +1,4 @@
-"""The sweep behind Algorithm 1's rendering settings (issue 14): Eq. 4's value bins per
+"""The sweep behind Algorithm 1's rendering settings: Eq. 4's value bins per
 colour group, the representatives averaged per ray and the ridge of the regression.
 
 For each volume: one view clustered once per method (probe, probe64), then every setting

@@ -1,4 +1,4 @@
-"""Issue 15: how few Lloyd iterations the per-view k-means needs. One view, `probe`
+"""How few Lloyd iterations the per-view k-means needs. One view, `probe`
 features (8 TFs), 8.5% of the rays, main rendering settings; the JAX k-means at each
 --iters bound, seeding batch and --candidates (the restricted nearest-centre searches of
 the Lloyd steps and the RGB interpolation; 0: exact) against scikit-learn's KMeans and

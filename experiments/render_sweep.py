@@ -1,4 +1,4 @@
-"""Issue 19: the exact renderer's settings, swept one at a time around the defaults.
+"""The exact renderer's settings, swept one at a time around the defaults.
 
 For each volume and image size, in one run, round-robin (``--rounds`` rounds of
 ``--repeats`` frames, medians): the renderer before this sweep (probes, no tiles, chunks

@@ -1,4 +1,4 @@
-"""Issue 15: how many representatives the cluster re-render composites per chunk. The
+"""How many representatives the cluster re-render composites per chunk. The
 representatives are sorted by length (pixorjax.cluster.algorithm1.cluster_view), so a chunk stops at
 its own longest ray; smaller chunks stop earlier but loop more. For each volume and size:
 one view, `probe` features, the Viewer's k-means (ClusterSettings.interactive), 8.5% of

@@ -1,4 +1,4 @@
-"""Issue 15: where the cluster re-render's time goes, and what two changes saved. For each
+"""Where the cluster re-render's time goes, and what two changes saved. For each
 volume: one view, `probe` features, the Viewer's settings (ClusterSettings.interactive),
 8.5% of the rays; timed round-robin with the exact DVR (median of --repeats rounds over
 --tfs TFs):

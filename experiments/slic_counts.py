@@ -1,4 +1,4 @@
-"""Why masked SLIC casts fewer rays than its budget (issue 16, section 7): on the view and
+"""Why masked SLIC casts fewer rays than its budget: on the view and
 image the SLIC baseline of cluster_eval.py segments (same camera, palette and initial TF),
 the superpixel count scikit-image's masked SLIC makes for a sweep of requests, with the
 minimum piece size its connectivity step keeps (int(0.5 * foreground pixels /

@@ -1,6 +1,6 @@
-"""The size of the super-resolution network a scene needs (issue 18, point 1: "a short
-sweep of width and depth; the smallest network at the plateau; inference time counted
-in the total latency").
+"""The size of the super-resolution network a scene needs: a short
+sweep of width and depth, the smallest network at the plateau kept, its inference time
+counted in the total latency.
 
 For one volume and scale, every width x blocks network is trained with the same step
 budget and the same pairs (the settings of the README's auxiliary-input table by
@@ -160,7 +160,8 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train-steps", type=int, default=3000)
     ap.add_argument("--train-time", type=float, default=1200.0,
-                    help="wall-time cap of each training, seconds (issue 18's 20 minutes)")
+                    help="wall-time cap of each training, seconds (default: the 20 CPU "
+                         "minutes of the training target)")
     ap.add_argument("--train-colors", type=int, default=8)
     ap.add_argument("--background-weight", type=float, default=0.1)
     ap.add_argument("--loss", default=tc.loss, choices=sr.LOSSES)

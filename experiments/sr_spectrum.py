@@ -1,4 +1,4 @@
-"""Issue 18: how much of each scene's DVR images lies above the Nyquist frequency of the
+"""How much of each scene's DVR images lies above the Nyquist frequency of the
 partial image, which no linear upsampler can recover (no network needed).
 
 For each volume, the evaluation views and TFs of superres_eval.py (same --seed, --views,

@@ -176,13 +176,13 @@ def report(results: Path, size: int) -> str:
     return "\n".join(lines)
 
 
-GAIN_TARGET = {"2": 1.5, "4": 1.0}  # issue 18: SR(a) over bicubic(a), dB, on 5 of 7 volumes
+GAIN_TARGET = {"2": 1.5, "4": 1.0}  # SR(a) over bicubic(a), dB, on 5 of 7 volumes
 B_TARGET = 0.5  # SR(b) within this of SR(a), dB
 TRAIN_TARGET_S = 20 * 60  # CPU seconds of training per network
 
 
 def targets(results: Path, size: int) -> str:
-    """Issue 18's targets over every results/superres/<run>_<size>.json, as markdown: per
+    """The super-resolution targets over every results/superres/<run>_<size>.json, as markdown: per
     volume and scale the gain of SR(a) over bicubic(a), SR(b) - SR(a), the training
     seconds and whether the total latency of (b) is below the full-res DVR; then the
     count of volumes meeting each target."""
@@ -284,7 +284,7 @@ def main(argv=None) -> None:
     args.results = ce.RESULTS / "superres"
     if args.report:
         print(report(args.results, args.size))
-        print("\nIssue 18's targets:\n")
+        print("\nSuper-resolution targets:\n")
         print(targets(args.results, args.size))
         return
     args.volumes = [v for v in args.volumes.split(",") if v]
@@ -300,7 +300,7 @@ def main(argv=None) -> None:
         ap.error(f"--aux: distinct names of {nets_sr.AUX_INPUTS}, got {','.join(args.aux)!r}")
     args.train_time = args.train_time or None
     if args.views * args.tfs < 20:
-        print(f"note: {args.views * args.tfs} view/TF pairs (the issue asks for >= 20)",
+        print(f"note: {args.views * args.tfs} view/TF pairs (the targets are set on >= 20)",
               file=sys.stderr)
     for s in args.scales:
         try:

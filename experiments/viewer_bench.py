@@ -1,4 +1,4 @@
-"""Issue 15: a camera path timed end to end. Along --views views of an orbit (45 degrees
+"""A camera path timed end to end. Along --views views of an orbit (45 degrees
 apart, default VIEWS), the user
 changes the TF n times per view (n in --changes); each method pays its per-view setup
 (sampling, features, k-means, cluster view) and then re-renders, against the exact DVR of
@@ -63,7 +63,7 @@ def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
     np.asarray(warm.exact(tfs[0]))
     path = [cam(30.0 + 45.0 * i) for i in range(args.views)]
     peer = None
-    if args.vtk:  # VTK's fixed-point ray caster on the same frames (issue 19's peer)
+    if args.vtk:  # VTK's fixed-point ray caster on the same frames (pixorjax.bench.vtk_peer)
         from pixorjax.bench import vtk_peer
 
         peer = vtk_peer.VTKRayCaster(volume, (args.size, args.size))

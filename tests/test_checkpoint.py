@@ -127,7 +127,8 @@ def test_a_crash_at_any_step_of_a_save_leaves_the_newest_complete_state(tmp_path
 
 
 def test_the_state_between_the_two_renames_loads_the_new_one(tmp_path):
-    """The issue's kill -9: no checkpoint/, only checkpoint.old and a complete .tmp."""
+    """A kill -9 between the two renames: no checkpoint/, only checkpoint.old and a complete
+    .tmp."""
     out = tmp_path / "run" / "checkpoint"
     _save(out, 0)
     tmp = out.with_name("checkpoint.tmp")

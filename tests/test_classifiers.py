@@ -1,4 +1,4 @@
-"""One interface for every ray classifier (issue 14, part 4): the registry, every
+"""One interface for every ray classifier: the registry, every
 registered method through evaluate_view, the stronger non-learned bars, the oracle and
 the narrow-peak TF family."""
 
@@ -70,7 +70,7 @@ def test_every_registered_method_writes_the_table5_schema(every_method, tmp_path
 
 
 def test_what_a_camera_move_costs_each_method(every_method):
-    """setup_total_s, first_image_s and break_even_tfs (issue 15) recomputed from the
+    """setup_total_s, first_image_s and break_even_tfs recomputed from the
     breakdown in setup_s: a method pays the sampling pass and every step it used,
     including the features another method computed first (probe_histogram)."""
     rep, _ = every_method

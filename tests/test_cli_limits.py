@@ -1,5 +1,5 @@
 """The CLI refuses out-of-range options and requests that cannot fit in memory with one
-``error:`` line and exit 2, before any work or output (issue 16, sections 3 and 5).
+``error:`` line and exit 2, before any work or output.
 Every case here stops before rendering or training; "little memory" is simulated."""
 
 from __future__ import annotations

@@ -189,7 +189,7 @@ def test_pattern_encode_matches_the_ray_encode(view):
     assert enc(np.zeros((2, vol.max_samples(1.0)), np.int8)).shape == (2, 6)  # n: fits
 
 
-# seed 2: a second k-means++ start would end elsewhere (mutation testing, issue 16)
+# seed 2: a second k-means++ start would end elsewhere (found by mutation testing)
 @pytest.mark.parametrize("seed", [0, 2, 3])
 def test_lloyd_with_progress_is_one_uninterrupted_run(seed, monkeypatch):
     from sklearn.cluster import KMeans

@@ -1,4 +1,4 @@
-"""A compact volume (integer codes, issue 19) renders what its float32 volume renders:
+"""A compact volume (integer codes) renders what its float32 volume renders:
 the exact DVR, the sampling pass and the empty-space grid, inside and outside jit."""
 
 from __future__ import annotations

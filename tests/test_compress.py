@@ -2,7 +2,8 @@
 tests of the stream and image round trips, adversarial and corrupted inputs, the RGBA
 round trip of a tiny cluster-rendered scene, the comparisons and the command line.
 
-Small arrays only; the one 262k-symbol stream checks the speed the issue asks for."""
+Small arrays only; the one 262k-symbol stream checks the speed: under 5 s each way (about
+0.1 s when idle)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The JAX k-means (issue 15) against scikit-learn and plain numpy."""
+"""The JAX k-means against scikit-learn and plain numpy."""
 
 from __future__ import annotations
 

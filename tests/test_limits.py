@@ -1,7 +1,7 @@
-"""Tests for pixorjax.core.limits and the bounds the API entry points check before any work
-(issue 16, sections 3 and 5): scene and file sizes, image sizes, steps, seeds, fill
-values and outliers, complex volumes, non-finite cameras. Tiny inputs only; large
-requests are refused from their arguments, and "little memory" is simulated."""
+"""Tests for pixorjax.core.limits and the bounds the API entry points check before any work:
+scene and file sizes, image sizes, steps, seeds, fill values and outliers, complex volumes,
+non-finite cameras. Tiny inputs only; large requests are refused from their arguments, and
+"little memory" is simulated."""
 
 from __future__ import annotations
 

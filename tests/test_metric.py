@@ -1,4 +1,4 @@
-"""The learned metric embedding (issue 14): its geometry, losses, training, checkpoint and
+"""The learned metric embedding: its geometry, losses, training, checkpoint and
 its rows in the evaluation and the tables."""
 
 from __future__ import annotations

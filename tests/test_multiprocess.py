@@ -1,4 +1,4 @@
-"""The multi-process path (issue 17): two processes on localhost joined by
+"""The multi-process path: two processes on localhost joined by
 ``jax.distributed.initialize`` (CPU collectives over gloo) render one image over their 4
 devices; each process ends with the image one process renders alone."""
 

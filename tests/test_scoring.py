@@ -1,4 +1,4 @@
-"""One view's scores recomputed for every method from a plain implementation (issue 16).
+"""One view's scores recomputed for every method from a plain implementation.
 
 ``evaluate_view`` scores each method's re-render against the exact DVR image. Here the
 same view is done again in plain float64 numpy (``tests/reference.py``: per-ray loops

@@ -1,4 +1,5 @@
-"""Issue 18's training pairs from cached samples and the background-weighted loss."""
+"""The super-resolution network's training pairs from cached samples and the
+background-weighted loss."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""The super-resolution size sweep (issue 18): the FLOP count of a network against its
+"""The super-resolution size sweep: the FLOP count of a network against its
 traced graph, the scoring of several networks in one run, the choice of the network to
 keep, and the sweep script end to end (tiny scene, tiny networks)."""
 

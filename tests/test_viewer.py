@@ -1,4 +1,4 @@
-"""The interactive viewer (issue 15): each camera's setup once, renders as
+"""The interactive viewer: each camera's setup once, renders as
 cluster_view_for's, clear errors."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A camera path timed end to end (issue 15): what a user pays who moves the camera along
+"""A camera path timed end to end: what a user pays who moves the camera along
 a path and changes the TF ``n`` times at each view, against rendering every frame with the
 exact DVR.
 

@@ -1,5 +1,5 @@
-"""How the exact renderer scales (issue 17): one volume loaded and rendered in this
-process, on one device or over a mesh, with its time and peak memory.
+"""How the exact renderer scales with the volume and the devices: one volume loaded and
+rendered in this process, on one device or over a mesh, with its time and peak memory.
 
 :func:`measure_render` is one point of ``experiments/bench_scale.py``, which runs each
 point in a fresh process (so that its peak RSS is its own, and so that the number of
@@ -38,7 +38,7 @@ def _timed(fn, *args):
 
 def measure_render(spec: str, size: int, *, mode: str = "single", devices: int | None = None,
                    repeats: int = 2, reference: bool = False) -> dict:
-    """Load ``spec`` and render it at size x size (the issue's camera: azimuth 30,
+    """Load ``spec`` and render it at size x size (the benchmark camera: azimuth 30,
     elevation 20, distance 4, fov 35; TF ``random_tf(key(0), default_palette,
     alpha_max=0.3)``).
 

@@ -1,4 +1,4 @@
-"""How large a super-resolution network a scene needs (issue 18's size sweep):
+"""How large a super-resolution network a scene needs (a sweep of width and depth):
 :func:`score_sr_models` scores several trained networks on the held-out views and TFs
 of :func:`pixorjax.bench.superres.evaluate_superres` and times their inference
 round-robin against the full-res exact DVR, so that quality and latency come from one

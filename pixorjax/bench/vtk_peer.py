@@ -1,4 +1,4 @@
-"""The same image with VTK's CPU ray caster (issue 19): what a Python user on a CPU would
+"""The same image with VTK's CPU ray caster: what a Python user on a CPU would
 render instead (``vtkFixedPointVolumeRayCastMapper``: trilinear samples, no shading,
 space leaping, early termination), set up from a pixorjax volume, camera and TF so that
 the two images can be timed and compared side by side.

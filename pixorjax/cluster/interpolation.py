@@ -131,6 +131,6 @@ def interpolate_rgb(interp: Interpolation, rep_rgb):
     if interp.solve is not None:
         coef = interp.solve @ rep_rgb  # [D + 1, 3]
         # a product and a sum, not ``delta @ coef``: XLA's CPU dot with 3 output columns
-        # was slower (the same sums; throwaway timings at 512x512, issue 19)
+        # is slower (the same sums; timed at 512x512, no script)
         rgb = rgb + jnp.sum(interp.delta[:, :, None] * coef[None], axis=1)
     return jnp.clip(rgb, 0.0, 1.0)

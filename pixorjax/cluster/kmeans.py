@@ -1,4 +1,4 @@
-"""Weighted k-means in jitted JAX (issue 15): k-means++ seeding and Lloyd iterations as
+"""Weighted k-means in jitted JAX: k-means++ seeding and Lloyd iterations as
 chunked matrix products, so that the per-view clustering of Algorithm 1 runs where the
 renderer runs (CPU now, an accelerator later) instead of in scikit-learn on the host.
 

@@ -43,8 +43,8 @@ def trilinear(data, idx):
     x0, y0, z0 = i0[..., 0], i0[..., 1], i0[..., 2]
     fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
     flat = data.reshape(-1)
-    # unsigned: JAX wraps no negative index, one select less per gather (faster in
-    # throwaway timings, issue 19); limits.MAX_VOXELS keeps it in range
+    # unsigned: JAX wraps no negative index, one select less per gather (faster when
+    # timed, no script); limits.MAX_VOXELS keeps it in range
     base = ((z0 * ny + y0) * nx + x0).astype(jnp.uint32)
     sx, sy, sz = (1 if nx > 1 else 0), (nx if ny > 1 else 0), (nx * ny if nz > 1 else 0)
 

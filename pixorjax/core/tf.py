@@ -413,7 +413,7 @@ def classify(values, tf: TransferFunction, step: float = REFERENCE_STEP):
 
     The group parameters come from small-table gathers. (A chain of m selects is faster
     on CPU for whole [R, n] arrays but slower inside the renderer's marching loop, which
-    is what matters; measured with throwaway timing scripts during development.)
+    is what matters; timed on the CPU, no script kept.)
     """
     ids = group_ids(values, tf.edges)
     alpha = jnp.where(ids > 0, opacity_correction(_opacity(values, ids, tf), step), 0.0)

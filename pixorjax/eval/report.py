@@ -1,4 +1,4 @@
-"""Tables of issue 14 (which ray embedding is worth learning) from reports of
+"""Tables of which ray embedding is worth learning, from reports of
 :func:`pixorjax.eval.scoring.evaluate_view` run with ``families`` and ``variants``.
 
 Every PSNR statistic is over the TFs of one family: median, 5th percentile and minimum.
@@ -62,9 +62,9 @@ def best_learned(report: dict, family: str) -> str | None:
 
 
 def target_checks(report: dict, family: str) -> dict:
-    """Issue 14's targets for one family of one report: the best learned method against
-    ``probe`` (median, 5th percentile, minimum >= max(probe's, 25 dB)) and against the
-    best stronger non-learned bar (median); each {value, target, met}."""
+    """The learned embedding's targets for one family of one report: the best learned
+    method against ``probe`` (median, 5th percentile, minimum >= max(probe's, 25 dB))
+    and against the best stronger non-learned bar (median); each {value, target, met}."""
     ms = family_entries(report)[family]["methods"]
     learned = best_learned(report, family)
     if learned is None or "probe" not in ms:

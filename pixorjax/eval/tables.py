@@ -101,7 +101,10 @@ def _num_tfs(report: dict) -> int:
 
 
 def target_checks(report: dict) -> dict:
-    """Issue 4's targets on one report (its main ratio): each as value, target, met.
+    """The targets of Algorithm 1 on one report (its main ratio): pixornet's median PSNR
+    at least 8 dB over slic, 4 dB over lowres and not below probe, its 5th percentile at
+    least 28 dB, its re-render time at most 1/12 of the DVR's and at most the recomposite's;
+    each as value, target, met.
 
     PSNR gaps compare medians over the TFs; the floor is pixornet's 5th percentile;
     times are median re-render times measured side by side.

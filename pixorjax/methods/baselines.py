@@ -291,6 +291,7 @@ def upsample(rgba, height: int, width: int) -> np.ndarray:
     """Bicubic upsampling (Keys cubic convolution, ``jax.image.resize``) of premultiplied
     RGBA, clipped to [0, 1], float32 [height, width, 4]. Jitted once per shape; for
     40^2 -> 256^2 it took 1.2 ms here against 132 ms for scikit-image's spline
-    ``resize`` (throwaway timing), which had made the baseline's time mostly upsampling."""
+    ``resize`` (one timing, no script), which would make the baseline's time mostly
+    upsampling."""
     x = jnp.asarray(rgba, jnp.float32)
     return np.asarray(_resize_fn(tuple(x.shape), int(height), int(width))(x))

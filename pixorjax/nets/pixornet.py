@@ -24,9 +24,9 @@ Design choices:
 * Evaluation (exact, not an approximation): a sample's input depends on its
   (group id, index) only, so the per-sample layers run once on the (m + 1) x n grid of
   all such pairs (:meth:`PixOrNet.table`) and each ray takes its entries in the
-  max-pool. The cost no longer grows with batch x n x width^2 but with batch x n x L
-  (lookups); on the 2-core CPU this made a training step of the default scene about
-  10x faster than the literal per-sample layers (throwaway timing during development;
+  max-pool. The cost grows not with batch x n x width^2 but with batch x n x L
+  (lookups); on the 2-core CPU a training step of the default scene is about 10x
+  faster than with the literal per-sample layers (one timing, no script;
   ``experiments/train_sweep.py`` reports the step rate of every run). Inputs may be
   cut after their last non-zero column (k <= n); the missing tail counts as id-0
   samples with alpha 0, which gives the same outputs.
@@ -175,7 +175,7 @@ class PixOrNet(nnx.Module):
         # Max-pool over samples in two passes. (1) Without gradient, a scan over the k
         # positions keeps each feature's running max and its position: every step gathers
         # from one position's small [m + 1, L] slice of the table, and no [B, k, L] array
-        # is formed (4-5x faster than gather-then-argmax on the CPU; throwaway timing).
+        # is formed (4-5x faster than gather-then-argmax on the CPU; one timing, no script).
         # (2) The winning entries are gathered again, so gradients reach the table.
         by_pos = jnp.swapaxes(jax.lax.stop_gradient(table[:, :k]), 0, 1)  # [k, m + 1, L]
 

@@ -1,4 +1,4 @@
-"""A ray embedding trained for clustering (issue 14): a small network maps a cheap
+"""A ray embedding trained for clustering: a small network maps a cheap
 descriptor of a ray to a latent whose Euclidean distances follow how different the two
 rays' pixels are under random TFs.
 

@@ -1,4 +1,4 @@
-"""Training pairs and the loss of the super-resolution network (issue 18).
+"""Training pairs and the loss of the super-resolution network (paper Sec. 3.5.3).
 
 Pairs at almost no cost: a view is sampled once (the cached sampling pass); under a TF,
 one pass over the cached samples gives Eq. 2's per-group contributions, and every

@@ -1,4 +1,4 @@
-"""Data-parallel training and the k-means over 8 devices against one device (issue 17)."""
+"""Data-parallel training and the k-means over 8 devices against one device."""
 
 import jax
 import numpy as np

@@ -1,4 +1,4 @@
-"""The exact renderer over many devices (issue 17) against the one-device renderer."""
+"""The exact renderer over many devices against the one-device renderer."""
 
 import jax
 import numpy as np
@@ -12,7 +12,7 @@ from pixorjax.renderer.sharded import (
     shard_volume,
 )
 
-TOL = 1e-5  # the issue's tolerance: float rounding only (sums in another grouping)
+TOL = 1e-5  # float rounding only (sums in another grouping)
 CAMERAS = [(30.0, 20.0), (200.0, -60.0), (75.0, 89.0)]  # +z, -z and nearly along z
 
 
