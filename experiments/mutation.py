@@ -1,11 +1,18 @@
-"""Mutation testing of the core (issue 16): break the code on purpose, run the tests.
+"""Mutation testing of the core: break the code on purpose, run the tests.
 
 mutmut (the test extra; its settings are ``[tool.mutmut]`` in pyproject.toml) copies
-``pixorjax/`` to ``mutants/``, makes every small change it knows to the functions of
-``pixorjax/dvr.py``, ``cluster.py``, ``baselines.py``, ``compress.py`` and ``space.py`` (the
-empty-space code that was in ``dvr.py`` until issue 19's leaps; an operator
-swapped, a number moved by one, an argument dropped, ...) and runs the tests that reach
-the changed function against each. A *survivor* is a change no test notices.
+``pixorjax/`` to ``mutants/``, makes every small change it knows to the functions of the
+modules of ``MODULES`` (an operator swapped, a number moved by one, an argument dropped,
+...) and runs the tests that reach the changed function against each. A *survivor* is a
+change no test notices.
+
+A module is named by its path under ``pixorjax/`` without ``.py`` (MOD below, and in
+``--modules``): ``core/dvr`` is ``pixorjax/core/dvr.py``, its mutants are
+``pixorjax.core.dvr.x_*``, its verdicts ``mutants/pixorjax/core/dvr.py.meta``. The
+modules: ``core/dvr`` (sampling and compositing), ``core/space`` (the empty space),
+``cluster/clustering``, ``cluster/interpolation`` and ``cluster/algorithm1`` (the ray
+clusters, their interpolation and Algorithm 1), ``methods/baselines`` (the clustering
+baselines) and ``codec/compress`` (the image codec).
 
   run     ``mutmut run`` module by module (``--modules``, in that order) on the mutants
           without a verdict (mutmut keeps its verdicts, so a run that is stopped goes
@@ -20,22 +27,23 @@ the changed function against each. A *survivor* is a change no test notices.
           before is not run again):
           results/mutation_recheck.json, written after each; ``report`` then counts a
           survivor those tests kill as killed
-  save    copy mutmut's verdicts (``mutants/pixorjax/*.py.meta``) into
-          results/mutation_state/ (``run`` does it after each call of mutmut and
-          restores them on a machine without ``mutants/``): commit them to carry a
-          full run over sessions
+  save    copy mutmut's verdicts (``mutants/pixorjax/MOD.py.meta``) into
+          results/mutation_state/MOD.py.meta (``run`` does it after each call of
+          mutmut and restores them on a machine without ``mutants/``): commit them to
+          carry a full run from one machine or checkout to the next
 
 Keep a long run's checkout at one commit: mutmut reruns every mutant that a changed test
 file reaches (an update of tests/test_cluster.py took back all 404 cluster verdicts), so
 newer tests reach old survivors through ``recheck`` instead.
 
-  .venv/bin/python experiments/mutation.py run [--modules dvr,cluster] [--children 1]
+  .venv/bin/python experiments/mutation.py run [--modules core/dvr,cluster/clustering]
+                                               [--children 1]
   .venv/bin/python experiments/mutation.py run --sample 100 [--seed 0]
   .venv/bin/python experiments/mutation.py report [--diffs]
   .venv/bin/python experiments/mutation.py recheck --against ../main [--tests A,B]
 
-All of them (4,788 mutants of the five modules) take hours on 2 cores: a survivor runs
-every test that reaches its function, each compiling its own XLA programs. A random
+All of them (4,788 mutants at the full run's commit) take hours on 2 cores: a survivor
+runs every test that reaches its function, each compiling its own XLA programs. A random
 sample estimates each module's survival rate (a Wilson 95% interval in the report).
 
 Survivors are judged by hand in ``mutation_triage.json`` (beside this file): each entry
@@ -72,7 +80,9 @@ from pixorjax.io import safe_io
 ROOT = Path(__file__).resolve().parent
 REPO = ROOT.parent
 RESULTS = ROOT / "results"
-MODULES = ("dvr", "cluster", "baselines", "compress", "space")
+# each a path under pixorjax/ without ".py", in [tool.mutmut]'s only_mutate
+MODULES = ("core/dvr", "cluster/clustering", "cluster/interpolation", "cluster/algorithm1",
+           "methods/baselines", "codec/compress", "core/space")
 MUTMUT = Path(sys.executable).with_name("mutmut")
 TRIAGE = ROOT / "mutation_triage.json"
 SAMPLE = RESULTS / "mutation_sample.json"  # seed 0's; another seed's: mutation_sample_seedS
@@ -80,14 +90,24 @@ SAMPLE = RESULTS / "mutation_sample.json"  # seed 0's; another seed's: mutation_
 
 RECHECK = RESULTS / "mutation_recheck.json"
 STATE = RESULTS / "mutation_state"  # mutmut's verdicts per module, kept between machines
-RECHECK_TESTS = {"dvr": ("tests/test_render.py", "tests/test_compact.py",
-                         "tests/test_space_cache.py"),
-                 "cluster": ("tests/test_cluster.py", "tests/test_kmeans.py",
-                             "tests/test_viewer.py"),
-                 "baselines": ("tests/test_baselines.py", "tests/test_scoring.py"),
-                 "compress": ("tests/test_compress.py", "tests/test_compress_errors.py"),
-                 "space": ("tests/test_render.py", "tests/test_space_cache.py",
-                           "tests/test_compact.py")}
+# the test files that reach each module
+RECHECK_TESTS = {"core/dvr": ("tests/test_render.py", "tests/test_compact.py",
+                              "tests/test_space_cache.py"),
+                 "cluster/clustering": ("tests/test_cluster.py", "tests/test_kmeans.py",
+                                        "tests/test_viewer.py"),
+                 "cluster/interpolation": ("tests/test_cluster.py", "tests/test_viewer.py"),
+                 "cluster/algorithm1": ("tests/test_cluster.py", "tests/test_viewer.py"),
+                 "methods/baselines": ("tests/test_baselines.py", "tests/test_scoring.py"),
+                 "codec/compress": ("tests/test_compress.py",
+                                    "tests/test_compress_errors.py"),
+                 "core/space": ("tests/test_render.py", "tests/test_space_cache.py",
+                                "tests/test_compact.py")}
+
+
+def dotted(mod: str) -> str:
+    """The Python name of module MOD ("core/dvr": "pixorjax.core.dvr"), the start of its
+    mutants' keys."""
+    return "pixorjax." + mod.replace("/", ".")
 
 
 def _named(stem: str, seed: int, ext: str) -> Path:
@@ -152,7 +172,7 @@ def module_results(mod: str, keys=None, triage=(), rechecked=None) -> dict | Non
     the survivors (key, function, line, the changed line before and after, the verdict
     of ``triage``, else "killed" where ``rechecked`` {key: result} says newer tests kill
     it), or None before mutmut has made its mutants."""
-    meta = REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
+    meta = _meta(mod)
     if not meta.is_file():
         return None
     data = json.loads(meta.read_text())
@@ -219,9 +239,9 @@ def draw_sample(mod: str, n: int, seed: int) -> list[str]:
     (seed 0; mutation_sample_seedS.json for seed S).
     Drawn from mutmut's mutants as the last ``mutmut run`` made them (every run remakes
     those of changed files), so each module is drawn just before its own run."""
-    meta = REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
+    meta = _meta(mod)
     if not meta.is_file():
-        raise SystemExit(f"error: no mutants of {mod}.py yet: run "
+        raise SystemExit(f"error: no mutants of pixorjax/{mod}.py yet: run "
                          f"'experiments/mutation.py run --modules {mod}' once first")
     all_keys = sorted(json.loads(meta.read_text())["exit_code_by_key"])
     sample_path = _named("mutation_sample", seed, "json")
@@ -232,8 +252,9 @@ def draw_sample(mod: str, n: int, seed: int) -> list[str]:
         have = set(all_keys)  # less those whose function is gone
         keys = [k for k in old["keys"][mod] if k in have]
         if len(keys) < len(old["keys"][mod]):
-            print(f"   {len(old['keys'][mod]) - len(keys)} sampled mutants of {mod}.py no "
-                  "longer exist (their code changed or went)", flush=True)
+            print(f"   {len(old['keys'][mod]) - len(keys)} sampled mutants of "
+                  f"pixorjax/{mod}.py no longer exist (their code changed or went)",
+                  flush=True)
     else:
         rng = np.random.default_rng([seed, MODULES.index(mod)])
         keys = sorted(rng.choice(all_keys, size=min(n, len(all_keys)),
@@ -250,7 +271,7 @@ def unchecked(mod: str) -> list[str]:
     it stopped (a pattern such as ``pixorjax.core.dvr.*`` would start it over)."""
     meta = _meta(mod)
     if not meta.is_file():
-        return [f"pixorjax.{mod}.*"]
+        return [f"{dotted(mod)}.*"]
     codes = json.loads(meta.read_text())["exit_code_by_key"]
     return sorted(k for k, v in codes.items() if v is None)
 
@@ -259,17 +280,23 @@ STATS = REPO / "mutants" / "mutmut-stats.json"
 
 
 def _meta(mod: str) -> Path:
+    """Where mutmut keeps its verdicts of pixorjax/MOD.py."""
     return REPO / "mutants" / "pixorjax" / f"{mod}.py.meta"
+
+
+def _saved(mod: str) -> Path:
+    """Where the repository keeps them (``save``)."""
+    return STATE / f"{mod}.py.meta"
 
 
 def save_state(mod: str) -> bool:
     """Copy mutmut's verdicts of MOD (``mutants/pixorjax/MOD.py.meta``) into the repo
-    (``results/mutation_state/``), so that a full run spread over sessions, and over
-    machines whose ``mutants/`` is gone, goes on where it stopped. False when there is
-    nothing to save."""
+    (``results/mutation_state/MOD.py.meta``), so that a full run spread over several
+    calls, and over machines whose ``mutants/`` is gone, goes on where it stopped. False
+    when there is nothing to save."""
     if not _meta(mod).is_file():
         return False
-    safe_io.write_text(STATE / f"{mod}.py.meta", _meta(mod).read_text())
+    safe_io.write_text(_saved(mod), _meta(mod).read_text())
     if STATS.is_file():  # which tests reach which function (an hour to collect here)
         safe_io.write_text(STATE / STATS.name, STATS.read_text())
     return True
@@ -280,7 +307,7 @@ def restore_state(mod: str) -> bool:
     none. mutmut keeps a saved verdict only for functions whose code hash is unchanged
     (it remakes the mutants of a changed function without a verdict), so a state saved
     from older code is safe to restore. True when one was restored."""
-    saved = STATE / f"{mod}.py.meta"
+    saved = _saved(mod)
     if _meta(mod).is_file() or not saved.is_file():
         return False
     _meta(mod).parent.mkdir(parents=True, exist_ok=True)
@@ -298,7 +325,7 @@ def cmd_run(args) -> None:
         print(f"== mutmut on pixorjax/{mod}.py", flush=True)
         restored = not args.sample and restore_state(mod)
         if restored:
-            print(f"   verdicts restored from {STATE / (mod + '.py.meta')}", flush=True)
+            print(f"   verdicts restored from {_saved(mod)}", flush=True)
         names, rc = None, 0
         # a full run names the unchecked mutants of the meta it has; once mutmut has
         # remade the mutants of changed functions (the first call; after a restore with
@@ -390,10 +417,12 @@ def _retest(against: Path, mod: str, text: str, tests) -> str:
 
 
 # functions that moved to another module (or name) since a run's snapshot: a survivor of
-# the old place is rechecked in the new one (issue 19 moved the empty space to space.py)
-MOVED = {("dvr", "occupancy"): ("space", "occupancy"), ("dvr", "_probe"): ("space", "_probe"),
-         ("dvr", "probe_spacing"): ("space", "probe_spacing"),
-         ("dvr", "ray_ranges"): ("space", "probe_ranges")}
+# the old place is rechecked in the new one (the empty-space code went from core/dvr.py
+# to core/space.py)
+MOVED = {("core/dvr", "occupancy"): ("core/space", "occupancy"),
+         ("core/dvr", "_probe"): ("core/space", "_probe"),
+         ("core/dvr", "probe_spacing"): ("core/space", "probe_spacing"),
+         ("core/dvr", "ray_ranges"): ("core/space", "probe_ranges")}
 
 
 def cmd_recheck(args) -> None:
@@ -428,7 +457,9 @@ def main(argv=None) -> None:
                          "survivors (default this one)")
     ap.add_argument("--tests", default="",
                     help="recheck: test files, comma-separated (default RECHECK_TESTS)")
-    ap.add_argument("--modules", default=",".join(MODULES))
+    ap.add_argument("--modules", default=",".join(MODULES),
+                    help="comma-separated, run in this order; each a path under pixorjax/ "
+                         f"without .py (default all: {', '.join(MODULES)})")
     ap.add_argument("--children", type=int, default=1,
                     help="mutants run at once (one core each)")
     ap.add_argument("--diffs", action="store_true")
@@ -436,10 +467,11 @@ def main(argv=None) -> None:
                     help="mutants drawn at random per module (0: every mutant)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    args.modules = [m for m in args.modules.split(",") if m]
+    args.modules = [m.strip() for m in args.modules.split(",") if m.strip()]
     bad = [m for m in args.modules if m not in MODULES]
     if bad or not args.modules:
-        ap.error(f"--modules: give some of {', '.join(MODULES)}, got {bad or 'none'}")
+        ap.error(f"--modules: give some of {', '.join(MODULES)} (paths under pixorjax/ "
+                 f"without .py), got {', '.join(bad) or 'none'}")
     if args.sample < 0:
         ap.error(f"--sample must be >= 0, got {args.sample}")
     if args.children < 1:

@@ -225,26 +225,78 @@ def test_superres_eval_refuses_bad_scales_before_any_work(scales, capsys):
 
 def test_mutation_state_is_saved_and_restored_only_where_mutmut_has_none(tmp_path,
                                                                           monkeypatch):
-    # a full mutmut run spans sessions and machines: its verdicts go into the repo
-    # and come back only where mutants/ has none (never over newer verdicts)
+    # a full mutmut run spans several calls and machines: its verdicts go into the repo
+    # and come back only where mutants/ has none (never over newer verdicts); a module is
+    # its path under pixorjax/, kept in the same folders in both places
     import mutation
 
     monkeypatch.setattr(mutation, "REPO", tmp_path)
     monkeypatch.setattr(mutation, "STATE", tmp_path / "state")
     monkeypatch.setattr(mutation, "STATS", tmp_path / "mutants" / "mutmut-stats.json")
-    assert not mutation.save_state("dvr") and not mutation.restore_state("dvr")
-    meta = tmp_path / "mutants" / "pixorjax" / "dvr.py.meta"
+    assert not mutation.save_state("core/dvr") and not mutation.restore_state("core/dvr")
+    meta = tmp_path / "mutants" / "pixorjax" / "core" / "dvr.py.meta"
     meta.parent.mkdir(parents=True)
     meta.write_text('{"exit_code_by_key": {"a": 1, "b": null}}')
     (tmp_path / "mutants" / "mutmut-stats.json").write_text('{"tests": 1}')
-    assert mutation.save_state("dvr")
+    assert mutation.save_state("core/dvr")
     assert (tmp_path / "state" / "mutmut-stats.json").read_text() == '{"tests": 1}'
-    assert not mutation.restore_state("dvr")  # mutants/ has its own: kept
+    assert (tmp_path / "state" / "core" / "dvr.py.meta").read_text() == meta.read_text()
+    assert not mutation.restore_state("core/dvr")  # mutants/ has its own: kept
     meta.write_text('{"exit_code_by_key": {"a": 1, "b": 0}}')
-    assert mutation.unchecked("dvr") == []
+    assert mutation.unchecked("core/dvr") == []
     meta.unlink()
     (tmp_path / "mutants" / "mutmut-stats.json").unlink()
-    assert mutation.unchecked("dvr") == ["pixorjax.core.dvr.*"]
-    assert mutation.restore_state("dvr")
-    assert mutation.unchecked("dvr") == ["b"]  # the saved state, not the later edit
+    assert mutation.unchecked("core/dvr") == ["pixorjax.core.dvr.*"]
+    assert mutation.restore_state("core/dvr")
+    assert mutation.unchecked("core/dvr") == ["b"]  # the saved state, not the later edit
     assert (tmp_path / "mutants" / "mutmut-stats.json").read_text() == '{"tests": 1}'
+
+
+def test_mutation_modules_follow_only_mutate_and_have_their_tests(capsys):
+    # a module is its path under pixorjax/ (as --modules takes it), each one mutmut
+    # mutates, each with the test files that recheck runs, its mutants' keys dotted
+    import tomllib
+
+    import mutation
+
+    config = tomllib.loads((mutation.REPO / "pyproject.toml").read_text())["tool"]["mutmut"]
+    assert sorted(f"pixorjax/{m}.py" for m in mutation.MODULES) == sorted(config["only_mutate"])
+    for mod in mutation.MODULES:
+        assert (mutation.REPO / "pixorjax" / f"{mod}.py").is_file()
+        assert all((mutation.REPO / t).is_file() for t in mutation.RECHECK_TESTS[mod])
+    assert mutation.dotted("cluster/algorithm1") == "pixorjax.cluster.algorithm1"
+    for (old, _), (new, _) in mutation.MOVED.items():
+        assert {old, new} <= set(mutation.MODULES)
+    with pytest.raises(SystemExit):
+        mutation.main(["report", "--modules", "core/dvr,dvr"])
+    err = capsys.readouterr().err
+    assert "--modules: give some of core/dvr, cluster/clustering," in err
+    assert err.rstrip().endswith("got dvr")
+
+
+def test_mutation_saved_state_and_triage_name_the_modules_of_today():
+    # the verdicts kept in the repo, the triage and the recheck results use the names of
+    # MODULES (a module that moves or splits needs its keys converted, or they are lost)
+    import json
+
+    import mutation
+
+    prefixes = {mutation.dotted(m): m for m in mutation.MODULES}
+    for meta in sorted(mutation.STATE.rglob("*.py.meta")):
+        mod = meta.relative_to(mutation.STATE).as_posix().removesuffix(".py.meta")
+        assert mod in mutation.MODULES, meta
+        data = json.loads(meta.read_text())
+        for field, d in data.items():
+            if field != "hash_by_function_name":
+                assert all(k.startswith(mutation.dotted(mod) + ".x_") for k in d), field
+    stats = json.loads((mutation.STATE / "mutmut-stats.json").read_text())
+    assert all(k.rpartition(".x_")[0] in prefixes
+               for k in stats["tests_by_mangled_function_name"])
+    triage = json.loads(mutation.TRIAGE.read_text())
+    assert {t["module"] for t in triage} <= set(mutation.MODULES)
+    recheck = json.loads(mutation.RECHECK.read_text())
+    assert all(k.rpartition(".x_")[0] in prefixes for k in recheck)
+    for path in mutation.RESULTS.glob("mutation_sample*.json"):
+        for mod, keys in json.loads(path.read_text())["keys"].items():
+            assert {k.rpartition(".x_")[0] for k in keys} <= {mutation.dotted(mod)}, path
+            assert mod in mutation.MODULES, path
