@@ -23,14 +23,14 @@ from pixorjax.core.camera import generate_rays
 from pixorjax.core.tf import classify, group_mean_alpha
 from pixorjax.eval.timing import machine_info, peak_rss_mb, time_call
 from pixorjax.io import safe_io
-from pixorjax.renderer.exact import (
-    RenderConfig,
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.samples import (
     foreground,
     make_contributions_fn,
     make_recomposite_fn,
     make_sample_fn,
-    space_ranges,
 )
+from pixorjax.renderer.skipping import make_space_grid_fn, space_ranges
 
 REAL = "vispy_mri_head_256x256x256_uint8.raw"
 
@@ -50,7 +50,8 @@ def dvr_figures(vol, size, repeats, key):
     cam = pj.Camera.orbit(30.0, 20.0, 3.5, size=(size, size))
     cfg = RenderConfig()
     render = pj.make_render_fn(cfg)
-    t_dvr = time_call(render, vol, cam, tf, repeats=repeats)
+    grid = make_space_grid_fn  # each setting's empty-space grid, built once per volume
+    t_dvr = time_call(render, vol, cam, tf, grid(cfg)(vol, tf.edges[0]), repeats=repeats)
     # Sample counts: in-chord samples (what a ray caster without skipping must take),
     # samples actually marched after exact empty-space skipping, and rays x n_max.
     n_max = vol.max_samples(cfg.step)
@@ -64,11 +65,15 @@ def dvr_figures(vol, size, repeats, key):
     t_noskip = time_call(pj.make_render_fn(RenderConfig(skip_empty=False)), vol, cam, tf,
                          repeats=repeats)
     t_ert = time_call(pj.make_render_fn(RenderConfig(early_stop=1e-2)), vol, cam, tf,
-                      repeats=repeats)
+                      grid(cfg)(vol, tf.edges[0]), repeats=repeats)
     # The empty-space settings (the full sweep of every setting: render_sweep.py).
-    sweep = {f"{s}_brick{b}": time_call(pj.make_render_fn(RenderConfig(space=s, brick=b)),
-                                        vol, cam, tf, repeats=repeats)["median_s"]
-             for s in ("leap", "probe") for b in (2, 4)}
+    sweep = {}
+    for s in ("leap", "probe"):
+        for b in (2, 4):
+            c = RenderConfig(space=s, brick=b)
+            sweep[f"{s}_brick{b}"] = time_call(pj.make_render_fn(c), vol, cam, tf,
+                                               grid(c)(vol, tf.edges[0]),
+                                               repeats=repeats)["median_s"]
     img = render(vol, cam, tf)
     ert_err = float(jnp.abs(pj.make_render_fn(RenderConfig(early_stop=1e-2))(vol, cam, tf)
                             - img).max())

@@ -42,6 +42,7 @@ from pixorjax.bench import vtk_peer  # noqa: E402
 from pixorjax.eval import timing as bench  # noqa: E402
 from pixorjax.eval.timing import machine_info, peak_rss_mb, reset_peak_rss, time_round_robin  # noqa: E402,E501
 from pixorjax.renderer.exact import cached_fn, view_geometry  # noqa: E402
+from pixorjax.renderer.skipping import make_space_grid_fn  # noqa: E402
 
 VOLUMES = "vispy_mri_head_256x256x256_uint8.raw,volpack_brainsmall_128x128x84_uint8.raw"
 CAMERA = {"azimuth": 30.0, "elevation": 20.0, "distance": 4.0, "fov": 35.0}  # bench_scale's
@@ -64,6 +65,8 @@ def run(name: str, size: int, args, log) -> dict:
     cam = pj.Camera.orbit(size=(size, size), **CAMERA)
     exact = cached_fn(pj.make_render_fn, pj.RenderConfig())
     ert = cached_fn(pj.make_render_fn, pj.RenderConfig(early_stop=EARLY_STOP))
+    # the empty-space grid, built once per volume (as VTK builds its space-leaping tables)
+    occ = make_space_grid_fn(pj.RenderConfig())(vol, tf.edges[0])
     viewer = pj.Viewer(vol, palette=pal, method="probe",
                        settings=pj.ClusterSettings.interactive(distance=CAMERA["distance"]))
     viewer.view(cam)
@@ -72,24 +75,26 @@ def run(name: str, size: int, args, log) -> dict:
     peer.set_camera(cam)
     # exact_before: the exact DVR as it was before Chebyshev leaps and tiles (fixed-stride
     # probes of the occupancy grid, every ray sorted on its own, chunks of 8192 rays)
-    before = cached_fn(pj.make_render_fn, pj.RenderConfig(space="probe", tile=1, chunk=8192))
+    before_cfg = pj.RenderConfig(space="probe", tile=1, chunk=8192)
+    before = cached_fn(pj.make_render_fn, before_cfg)
+    occ_before = make_space_grid_fn(before_cfg)(vol, tf.edges[0])
     # *_lookup: the same, classifying by the segment lookup of the TF (before the ramps)
     with bench.opacity_form("lookup"):
         exact_lookup = pj.make_render_fn(pj.RenderConfig())
-        exact_lookup(vol, cam, tf)
+        exact_lookup(vol, cam, tf, occ)
         render_lookup = cluster.make_cluster_render_fns(
             cluster.ClusterRenderConfig(render=viewer.current.render_config))[0]
         lookup_view = dataclasses.replace(viewer.current, _render=render_lookup)
         lookup_view.image(tf)
-    calls = {"exact": (exact, (vol, cam, tf)), "ert": (ert, (vol, cam, tf)),
+    calls = {"exact": (exact, (vol, cam, tf, occ)), "ert": (ert, (vol, cam, tf, occ)),
              "cluster": (viewer.render, (tf,)), "vtk": (peer.render, ()),
-             "exact_before": (before, (vol, cam, tf)),
-             "exact_lookup": (exact_lookup, (vol, cam, tf)),
+             "exact_before": (before, (vol, cam, tf, occ_before)),
+             "exact_lookup": (exact_lookup, (vol, cam, tf, occ)),
              "cluster_lookup": (lookup_view.image, (tf,))}
     rounds = [time_round_robin(calls, repeats=args.repeats) for _ in range(args.rounds)]
     peaks = {"run": peak_rss_mb()}  # so far: loading, setups, VTK's copy, compiles, timing
     peaks.update({k: peak_of(fn, *a) for k, (fn, a) in calls.items()})
-    ours = np.asarray(exact(vol, cam, tf))
+    ours = np.asarray(exact(vol, cam, tf, occ))
     in_chord = view_geometry(vol, cam, pj.RenderConfig())[1].n_valid.sum()
     peer.render()
     theirs = peer.image()
@@ -99,7 +104,7 @@ def run(name: str, size: int, args, log) -> dict:
            **{f"{k}_s": float(np.median([r[k] for r in rounds])) for k in calls},
            "rounds": rounds,
            "psnr_vs_vtk": pj.psnr(ours[..., :3], theirs),
-           "psnr_ert_vs_exact": pj.psnr(ours, np.asarray(ert(vol, cam, tf))),
+           "psnr_ert_vs_exact": pj.psnr(ours, np.asarray(ert(vol, cam, tf, occ))),
            "msamples_per_s_in_chord": float(in_chord) / float(np.median(
                [r["exact"] for r in rounds])) / 1e6,
            "mean_alpha": float(ours[..., 3].mean()),

@@ -25,7 +25,8 @@ import jax
 import numpy as np
 
 from pixorjax.core import tf as tfmod
-from pixorjax.renderer.exact import make_recomposite_fn, make_sample_fn
+from pixorjax.renderer.samples import make_recomposite_fn, make_sample_fn
+from pixorjax.renderer.skipping import make_space_grid_fn  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
@@ -38,7 +39,7 @@ import pixorjax as pj  # noqa: E402
 # noqa: E402
 from pixorjax.eval.timing import OPACITY_FORMS as FORMS  # noqa: E402
 from pixorjax.eval.timing import machine_info, opacity_form, time_round_robin  # noqa: E402
-from pixorjax.renderer.exact import foreground  # noqa: E402
+from pixorjax.renderer.samples import foreground  # noqa: E402
 
 OUT = ROOT / "results" / "classify_sweep.json"
 
@@ -64,7 +65,8 @@ def run(name: str, args) -> dict:
         calls, imgs = {}, {}
         for form in FORMS:
             if what == "exact":
-                fn, a = pj.make_render_fn(cfg), (vol, cam, tf)
+                fn = pj.make_render_fn(cfg)
+                a = (vol, cam, tf, make_space_grid_fn(cfg)(vol, tf.edges[0]))
             else:
                 fn, a = make_recomposite_fn(cfg), (fg, tf)
             imgs[form] = traced_as(form, fn, *a)

@@ -33,6 +33,7 @@ in pixorjax (pipeline, cluster, baselines); this file only orchestrates.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -46,6 +47,7 @@ import numpy as np
 import pixorjax as pj
 from pixorjax import methods as classifiers
 from pixorjax.eval import scoring as pipeline
+from pixorjax.eval import tables
 from pixorjax.eval.timing import machine_info, peak_rss_mb
 from pixorjax.train import pixornet as train
 
@@ -191,12 +193,14 @@ def cmd_run(args) -> None:
         check_overwrite(results_path(name, args), args.methods)
     for name in args.volumes:
         volume, model, palette, step, align, folder = _load_for(name, args)
-        cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
+        cfg = pipeline.EvalConfig.of(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
                                   align=align, kmeans=args.kmeans, seed=args.seed,
                                   methods=args.methods)
         log(f"== {name} ({volume.name})")
         t0 = time.perf_counter()
-        report = pipeline.evaluate_view(model, volume, palette, cfg, ratios=args.ratios, log=log)
+        report = pipeline.evaluate_view(model, volume, palette,
+                                        dataclasses.replace(cfg,
+                                                            ratios=args.ratios), log=log)
         report.update(volume=volume.name, run=None if folder is None else str(folder),
                       seconds=time.perf_counter() - t0, machine=machine_info(),
                       peak_rss_mb=peak_rss_mb())
@@ -206,9 +210,9 @@ def cmd_run(args) -> None:
         _write(out, report)
         out = out.with_suffix("")
         if args.ratios:
-            for p in pipeline.plot_report(report, out):
+            for p in tables.plot_report(report, out):
                 print(p, file=sys.stderr)
-        print(pipeline.markdown_tables(report), flush=True)
+        print(tables.markdown_tables(report), flush=True)
 
 
 def cmd_stability(args) -> None:
@@ -217,16 +221,16 @@ def cmd_stability(args) -> None:
     path = RESULTS / "cluster" / f"stability_{args.size}.json"
     for name in args.volumes:
         volume, model, palette, step, align = _load(name)
-        cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
+        cfg = pipeline.EvalConfig.of(ratio=args.ratio, tfs=args.tfs, size=args.size, step=step,
                                   align=align, seed=args.seed, repeats=1, methods=args.methods,
                                   kmeans=args.kmeans)
         log(f"== {name}: spreads {args.spreads}")
-        report = pipeline.evaluate_view(model, volume, palette, cfg, spreads=args.spreads,
-                                        log=log)
+        report = pipeline.evaluate_view(
+            model, volume, palette, dataclasses.replace(cfg, spreads=tuple(args.spreads)), log=log)
         report["volume"] = volume.name
         out["volumes"][volume.name] = report
         _write(path, out)  # after each volume: nothing measured is lost
-    pipeline.plot_stability(out["volumes"], path.with_suffix(".png"))
+    tables.plot_stability(out["volumes"], path.with_suffix(".png"))
     for vol, report in out["volumes"].items():
         print(f"{vol}: " + "; ".join(
             f"spread {r['spread']:g}: " + ", ".join(
@@ -246,36 +250,36 @@ def cmd_report(args) -> None:
         if other is not None and other.is_file():
             later = json.loads(other.read_text())
             merged.append((report, later))
-            report = pipeline.merge_reports(report, later)
+            report = tables.merge_reports(report, later)
             if report.get("sweep"):  # Fig. 4 again, with the re-run methods (no speed
                 # chart: the times of the re-run methods come from another run)
                 out = path.with_name(f"{path.stem}_merged_{args.merge}")
-                for p in pipeline.plot_report(report, out, speed=False):
+                for p in tables.plot_report(report, out, speed=False):
                     print(p, file=sys.stderr)
         elif other is not None:
             print(f"(no {other.name}: {_stem(name)} as it was)", file=sys.stderr)
         reports.append(report)
-    print(pipeline.volume_tables(reports))
+    print(tables.volume_tables(reports))
     for r in reports:
         if r.get("sweep"):
-            print(f"\nFig. 4 ({pipeline.volume_name(r)}; median PSNR in dB):\n")
-            print(pipeline.sweep_table(r))
+            print(f"\nFig. 4 ({tables.volume_name(r)}; median PSNR in dB):\n")
+            print(tables.sweep_table(r))
     if merged:
         print(f"\nThe methods of the runs tagged {args.merge!r} against the main reports':\n")
-        print(pipeline.before_after_table(merged))
+        print(tables.before_after_table(merged))
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ec = pipeline.EvalConfig()
+    ec = pipeline.EvalConfig().record()  # the defaults by their flat names
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("part", choices=("run", "stability", "report"))
     ap.add_argument("--volumes", default=",".join(DEFAULT),
                     help="scene:NAME or a file name in shared/volumes, comma-separated")
     ap.add_argument("--size", type=int, default=None,
-                    help=f"image side (default {ec.size} for run and report, 256 for "
+                    help=f"image side (default {ec['size']} for run and report, 256 for "
                          "stability)")
-    ap.add_argument("--tfs", type=int, default=ec.tfs)
-    ap.add_argument("--ratio", type=float, default=ec.ratio)
+    ap.add_argument("--tfs", type=int, default=ec['tfs'])
+    ap.add_argument("--ratio", type=float, default=ec['ratio'])
     ap.add_argument("--ratios", default=",".join(map(str, RATIOS)),
                     help="run: further ratios for the figures ('' for none)")
     ap.add_argument("--spreads", default=",".join(map(str, SPREADS)))
@@ -285,8 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--run", default=None,
                     help="run: the model's folder in experiments/runs/ (one volume; its name "
                          "names the results), instead of the volume's default run")
-    ap.add_argument("--kmeans", default=ec.kmeans, choices=("kmeans", "minibatch"))
-    ap.add_argument("--seed", type=int, default=ec.seed)
+    ap.add_argument("--kmeans", default=ec['kmeans'], choices=("kmeans", "minibatch"))
+    ap.add_argument("--seed", type=int, default=ec['seed'])
     ap.add_argument("--tag", default=None,
                     help="run: name the results <volume>_<size>_<TAG>.json (a run that "
                          "leaves out methods of an existing results file needs one)")
@@ -294,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="report: the methods of the runs tagged TAG replace the main "
                          "reports' ones, and a before -> after table follows")
     add_model_free_options(ap, "runs without a trained model (only methods that need none)",
-                           ec.step, ec.align)
+                           ec['step'], ec['align'])
     add_root_options(ap)
     return ap
 
@@ -328,7 +332,7 @@ def main(argv=None) -> None:
     if args.tag is not None and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
         ap.error(f"--tag: letters, digits, '_', '.', '-' only, got {args.tag!r}")
     if args.size is None:
-        args.size = 256 if args.part == "stability" else pipeline.EvalConfig().size
+        args.size = 256 if args.part == "stability" else pipeline.EvalConfig().cluster.size
     {"run": cmd_run, "stability": cmd_stability, "report": cmd_report}[args.part](args)
 
 

@@ -3,7 +3,7 @@
 For each volume with a trained model in experiments/runs/ (see cluster_eval.py), one
 view is clustered once (PixOrNet latents, mini-batch k-means at --ratio) and rendered by
 Algorithm 1 under --tfs random TFs; every image is compressed by our lossless codec
-(:mod:`pixorjax.codec.compress`, with and without its 2-D prediction) and by JPEG, PNG, WebP
+(:mod:`pixorjax.codec.pxjc`, with and without its 2-D prediction) and by JPEG, PNG, WebP
 lossless, zlib, lzma and zstd (:mod:`pixorjax.eval.codecs`). Our decode is checked bit
 for bit against the 8-bit cluster-rendered image. Writes results/compress/table6_<size>
 .json (per-TF sizes, medians, targets, machine, command) and prints Table 6 as markdown
@@ -23,7 +23,7 @@ checked against the sizes that run recorded for the alpha streams of ours, ours_
 zlib, lzma and zstd (any difference is an error); the PNG of each plane is added to that
 run's JPEG RGB bytes, and the medians and targets are made again.
 
-Logic lives in pixorjax (applications, compress, compare_codecs); this file only
+Logic lives in pixorjax (applications, codec, compare_codecs); this file only
 orchestrates.
 """
 
@@ -42,10 +42,12 @@ import pixorjax as pj
 from pixorjax import methods as classifiers
 from pixorjax.apps import clustered as applications
 from pixorjax.cluster import clustering as cluster
-from pixorjax.codec import compress
+from pixorjax.codec.ids import cluster_ids, to_rgba
+from pixorjax.codec.pxjc import decode_image, encode_image
 from pixorjax.core.image import to_uint8
 from pixorjax.eval import codecs as compare_codecs
 from pixorjax.eval.timing import machine_info, peak_rss_mb
+from pixorjax.methods.settings import ClusterSettings
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cluster_eval as ce  # noqa: E402
@@ -66,7 +68,7 @@ def _median(values) -> float:
 
 def one_volume(name: str, args, log) -> dict:
     volume, model, palette, step, align = _load(name)
-    settings = applications.ClusterSettings(ratio=args.ratio, size=args.size,
+    settings = ClusterSettings.of(ratio=args.ratio, size=args.size,
                                             view=tuple(args.view), step=step, align=align,
                                             kmeans=args.kmeans, seed=args.seed)
     t0 = time.perf_counter()
@@ -78,11 +80,11 @@ def one_volume(name: str, args, log) -> dict:
     for i, key in enumerate(keys):
         tf = pj.random_tf(key, palette, alpha_max=args.alpha_max)
         img = cv.image(tf)
-        ids, alpha, colors = compress.cluster_ids(img, cv.index, cv.labels)
+        ids, alpha, colors = cluster_ids(img, cv.index, cv.labels)
         t1 = time.perf_counter()
-        data = compress.encode_image(ids, alpha, colors)
+        data = encode_image(ids, alpha, colors)
         t2 = time.perf_counter()
-        back = compress.to_rgba(*compress.decode_image(data))
+        back = to_rgba(*decode_image(data))
         t3 = time.perf_counter()
         exact = bool(np.array_equal(back, to_uint8(img)))
         if not exact:
@@ -151,7 +153,7 @@ def add_png_alpha(name: str, v: dict, config: dict, args, log) -> dict:
     ``_pngalpha`` JPEGs added to every TF's sizes (see the module docstring)."""
     volume = pj.load_volume(ce._spec(name))
     palette = pj.default_palette(volume, args.groups)
-    settings = applications.ClusterSettings(
+    settings = ClusterSettings.of(
         ratio=config["ratio"], size=config["size"], view=tuple(config["view"]),
         step=args.step, align=args.align, kmeans=config["kmeans"], seed=config["seed"])
     cv = applications.cluster_view_for(None, volume, palette, settings,
@@ -242,7 +244,7 @@ def markdown(report: dict) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    cs = applications.ClusterSettings()
+    cs = ClusterSettings()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("part", nargs="?", default="run", choices=("run", "alpha", "report"))
     ap.add_argument("--volumes", default=",".join(DEFAULT),

@@ -34,8 +34,7 @@ import time
 import traceback
 from pathlib import Path
 
-from pixorjax.apps import clustered
-from pixorjax.train import metric
+from pixorjax.cluster.clustering import KMEANS_CHOICES, KMeansSettings
 
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
@@ -45,8 +44,11 @@ import cluster_eval as ce  # noqa: E402
 import pixorjax as pj  # noqa: E402
 from pixorjax.eval import report as rp  # noqa: E402
 from pixorjax.eval import scoring as pipeline  # noqa: E402
+from pixorjax.eval import tables  # noqa: E402
 from pixorjax.eval.timing import machine_info, peak_rss_mb  # noqa: E402
+from pixorjax.nets.params import param_count  # noqa: E402
 from pixorjax.train import pixornet as train  # noqa: E402
+from pixorjax.train import runs  # noqa: E402
 from pixorjax.train.metric import MetricConfig  # noqa: E402
 
 METHODS = ("probe", "probe16", "probe32", "probe64", "probe_histogram", "histogram", "metric",
@@ -71,9 +73,9 @@ def _metric_model(name: str, volume, palette, minutes: float, fields: dict, log)
         return model, {**conf["info"], "run": str(folder), "reused": True,
                        "config": conf["metric"]}
     log(f"  metric model: training into {folder} (at most {minutes:g} min)")
-    model, info, _ = train.metric_volume(volume, folder, palette=palette, log=log,
-                                         cfg=MetricConfig(max_time_s=60.0 * minutes,
-                                                          **fields))
+    model, info, _ = runs.metric_volume(volume, folder, palette=palette,
+                                        cfg=MetricConfig(max_time_s=60.0 * minutes, **fields),
+                                        options=train.RunOptions(log=log))
     return model, {k: v for k, v in info.items() if k != "history"} | {
         "run": str(folder), "config": dataclasses.asdict(model.cfg)}
 
@@ -100,20 +102,20 @@ def run_volume(name: str, args, log) -> dict:
     pix = _pixornet(name, volume)
     if pix is not None:
         models["pixornet"], methods = pix, PIXORNET_METHODS + methods
-    cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
+    cfg = pipeline.EvalConfig.of(ratio=args.ratio, tfs=args.tfs, size=args.size,
                               seed=args.seed, methods=methods,
-                              **clustered.kmeans_fields(args.kmeans), **MAIN)
-    rep = pipeline.evaluate_view(models, volume, palette, cfg, families=FAMILIES,
-                                 variants=VARIANTS, keep_worst=True,
-                                 ratios=args.ratios if name in FIG4 else (), log=log)
+                              kmeans=KMeansSettings.named(args.kmeans), **MAIN)
+    cfg = dataclasses.replace(cfg, families=FAMILIES, variants=VARIANTS,
+                              ratios=tuple(args.ratios) if name in FIG4 else ())
+    rep = pipeline.evaluate_view(models, volume, palette, cfg, keep_worst=True, log=log)
     out = _path(name, args).with_suffix("")
     worst = {e.get("family", cfg.family): (e.pop("worst_images"), e)
              for e in (rep, *rep["families"])}
     rep.update(volume=volume.name, metric_training=info, seconds=time.perf_counter() - t0,
                machine=machine_info(), peak_rss_mb=peak_rss_mb())
     ce._write(out.with_suffix(".json"), rep)  # the numbers first, then the figures
-    figures = [lambda: pipeline.plot_report(rep, out)] if rep["sweep"] else []
-    figures += [lambda f=f, w=w: pipeline.plot_worst(
+    figures = [lambda: tables.plot_report(rep, out)] if rep["sweep"] else []
+    figures += [lambda f=f, w=w: tables.plot_worst(
         w[0], w[1], out.with_name(f"{out.name}_worst_{f}.png"),
         f"{volume.name}: each method's worst {f} TF") for f, w in worst.items()]
     for draw in figures:
@@ -168,7 +170,7 @@ def _reports(args) -> list:
         report = json.loads(path.read_text())
         other = _path(name, args, tag=args.merge) if args.merge else None
         if other is not None and other.is_file():
-            report = pipeline.merge_reports(report, json.loads(other.read_text()))
+            report = tables.merge_reports(report, json.loads(other.read_text()))
         elif other is not None:
             print(f"(no {other.name}: {ce._stem(name)} as it was)", file=sys.stderr)
         out.append(report)
@@ -258,18 +260,18 @@ def cmd_sweep(args) -> None:
             log(f"== {name}: {label}")
             model, info = pj.train_metric(volume, palette, mcfg, progress=False, log=log)
             refs = () if rows else SWEEP_REFERENCES
-            cfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
+            cfg = pipeline.EvalConfig.of(ratio=args.ratio, tfs=args.tfs, size=args.size,
                                       kmeans="minibatch", seed=args.seed, repeats=1,
                                       methods=(*refs, "metric"), **MAIN)
-            rep = pipeline.evaluate_view({"metric": model}, volume, palette, cfg,
-                                         families=FAMILIES, log=log)
+            rep = pipeline.evaluate_view({"metric": model}, volume, palette,
+                                         dataclasses.replace(cfg, families=FAMILIES), log=log)
             fams = rp.family_entries(rep)
             for ref in refs:
                 rows[f"{ref} (no training)"] = {
                     f: rp.stats(e["methods"][ref]["psnr"]) for f, e in fams.items()}
             rows[label] = {f: rp.stats(e["methods"]["metric"]["psnr"]) for f, e in fams.items()}
             rows[label]["training"] = {
-                "parameters": metric.param_count(model), "steps": info["steps"],
+                "parameters": param_count(model), "steps": info["steps"],
                 "train_s": info["train_s"], "data_s": info["data_s"],
                 "best_val_loss": info["best_val_loss"], "config": fields}
             out["volumes"][volume.name] = rows
@@ -304,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-minutes", type=float, default=3.0,
                     help="training budget of each learned metric embedding")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--kmeans", choices=clustered.KMEANS_CHOICES, default="minibatch",
+    ap.add_argument("--kmeans", choices=KMEANS_CHOICES, default="minibatch",
                     help="the k-means of every clustering (default minibatch, as the 256x256 "
                          "tables; interactive: the Viewer's JAX k-means)")
     ap.add_argument("--sweep", choices=tuple(SWEEP), default="size",

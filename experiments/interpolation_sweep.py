@@ -13,6 +13,7 @@ Writes results/interpolation_sweep.json (after each volume) and prints the table
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -44,11 +45,12 @@ def cmd_run(args) -> None:
     for name in args.volumes:
         volume = pj.load_volume(ce._spec(name))
         palette = pj.default_palette(volume)
-        cfg = pipeline.EvalConfig(size=args.size, tfs=args.tfs, kmeans="minibatch",
+        cfg = pipeline.EvalConfig.of(size=args.size, tfs=args.tfs, kmeans="minibatch",
                                   methods=METHODS, repeats=3, **BASE)
         log(f"== {name}")
-        rep = pipeline.evaluate_view(None, volume, palette, cfg, families=("gaussian",),
-                                     variants=[{**BASE, **g} for g in GRID], log=log)
+        cfg = dataclasses.replace(cfg, families=("gaussian",),
+                                  variants=tuple({**BASE, **g} for g in GRID))
+        rep = pipeline.evaluate_view(None, volume, palette, cfg, log=log)
         out["volumes"][volume.name] = rep
         ce._write(path, out)  # after each volume: nothing measured is lost
     print(table(out))

@@ -29,7 +29,7 @@ import numpy as np
 
 from pixorjax.cluster import algorithm1, interpolation
 from pixorjax.cluster import clustering as cluster_clustering
-from pixorjax.renderer.exact import foreground, make_sample_fn
+from pixorjax.renderer.samples import foreground, make_sample_fn
 
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))

@@ -29,7 +29,7 @@ import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
 from pixorjax.eval.timing import machine_info, time_round_robin  # noqa: E402
-from pixorjax.renderer.exact import RenderConfig  # noqa: E402
+from pixorjax.renderer.config import RenderConfig  # noqa: E402
 
 OUT = ROOT / "results" / "render_sweep.json"
 BEFORE = RenderConfig(space="probe", tile=1, chunk=8192)  # the defaults before the sweep

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pixorjax.cluster import clustering as cluster
-from pixorjax.renderer.exact import foreground, make_sample_fn
+from pixorjax.renderer.samples import foreground, make_sample_fn
 
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))

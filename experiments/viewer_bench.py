@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from pixorjax.apps import clustered
+from pixorjax.cluster.clustering import KMEANS_CHOICES, KMeansSettings
 from pixorjax.methods import base
 
 ROOT = Path(__file__).resolve().parent
@@ -52,7 +52,8 @@ def _models(name: str, volume, method: str, runs: Path) -> dict | None:
 
 
 def run_method(name, volume, palette, method, kmeans, args, log) -> dict:
-    settings = pj.ClusterSettings(ratio=args.ratio, **clustered.kmeans_fields(kmeans), **MAIN)
+    settings = pj.ClusterSettings.of(ratio=args.ratio, kmeans=KMeansSettings.named(kmeans),
+                                     **MAIN)
     models = _models(name, volume, method, args.metric_runs)
     tfs = [pj.random_tf(k, palette) for k in jax.random.split(jax.random.key(args.seed), 20)]
     cam = functools.partial(pj.Camera.orbit, elevation=20.0, distance=3.5,
@@ -120,7 +121,7 @@ def parse(argv=None):
     args.methods = [m for m in args.methods.split(",") if m]
     for spec in args.methods:  # refused before any work
         method, _, kmeans = spec.partition(":")
-        choices = clustered.KMEANS_CHOICES
+        choices = KMEANS_CHOICES
         if method not in base.names() or kmeans not in choices:
             ap.error(f"--methods: {spec!r} is not METHOD:KMEANS (methods: "
                      f"{', '.join(base.names())}; k-means: {', '.join(choices)})")
@@ -153,7 +154,9 @@ def main(argv=None) -> None:
             except Exception as err:  # recorded, not fatal
                 traceback.print_exc()
                 r = {"error": f"{type(err).__name__}: {err}"}
-            r["kmeans"] = clustered.kmeans_fields(kmeans)
+            r["kmeans"] = {k: v for k, v in pj.ClusterSettings(
+                kmeans=KMeansSettings.named(kmeans)).record().items()
+                if k in ("kmeans", "kmeans_iter", "kmeans_seed_batch", "candidates")}
             rep["methods"][spec] = r
             ce._write(out.with_suffix(".json"), rep)
             for n, p in r.get("paths", {}).items():

@@ -22,7 +22,7 @@ __version__ = "0.1.0"
 _EXPORTS = {
     # apps.clustered
     "cluster_view_for": "pixorjax.apps.clustered",
-    "ClusterSettings": "pixorjax.apps.clustered",
+    "ClusterSettings": "pixorjax.methods.settings",
     "explore_tf": "pixorjax.apps.clustered",
     # apps.fit
     "fit_tf": "pixorjax.apps.fit",
@@ -62,9 +62,10 @@ _EXPORTS = {
     "RenderConfig": "pixorjax.renderer.exact",
     # train.metric
     "train_metric": "pixorjax.train.metric",
-    # train.pixornet
-    "load_run": "pixorjax.train.pixornet",
-    "train_volume": "pixorjax.train.pixornet",
+    # train.checkpoints
+    "load_run": "pixorjax.train.checkpoints",
+    # train.runs
+    "train_volume": "pixorjax.train.runs",
 }
 _LAYERS = ("apps", "bench", "cli", "cluster", "codec", "core", "eval", "io", "methods",
            "nets", "renderer", "train")

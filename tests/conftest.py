@@ -16,7 +16,9 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax.renderer.exact import RenderConfig, cached_fn, foreground, make_sample_fn
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn
+from pixorjax.renderer.samples import foreground, make_sample_fn
 
 
 def pytest_configure(config):

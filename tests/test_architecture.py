@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from pixorjax import core as pixorjax_core
+
 ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "pixorjax"
 LINT = Path(sys.executable).with_name("lint-imports")
@@ -113,6 +115,6 @@ def test_every_public_name_and_layer_resolves():
     for name in pj.__all__:
         assert getattr(pj, name).__name__ == name
     assert set(pj.__all__) <= set(dir(pj))
-    assert pj.core.__name__ == "pixorjax.core"
+    assert pixorjax_core.__name__ == "pixorjax.core"
     with pytest.raises(AttributeError, match="no attribute 'nothing'"):
         pj.nothing  # noqa: B018

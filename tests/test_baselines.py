@@ -9,8 +9,8 @@ import pytest
 import pixorjax as pj
 from pixorjax.core import tf as core_tf
 from pixorjax.methods import baselines
-from pixorjax.renderer import exact
-from pixorjax.renderer.exact import make_contributions_fn
+from pixorjax.renderer import samples as exact
+from pixorjax.renderer.samples import make_contributions_fn
 
 
 @pytest.mark.parametrize("bins", [1, 3])
@@ -113,7 +113,7 @@ def _ring_image(shape=(64, 64)):
 
 
 def _mask_fg(mask):
-    from pixorjax.renderer.exact import ForegroundSamples
+    from pixorjax.renderer.samples import ForegroundSamples
 
     index = np.flatnonzero(mask)
     return ForegroundSamples(values=np.zeros((index.size, 1), np.float32),
@@ -436,7 +436,7 @@ def test_unit_variance_is_float32_of_total_variance_one():
 def test_probe_features_use_the_render_settings_given(view):
     """The probe features follow the renderer's settings (here the step, whose opacity
     correction changes every contribution)."""
-    from pixorjax.renderer.exact import contributions_under
+    from pixorjax.renderer.samples import contributions_under
 
     _, pal, _, fg = view
     tfs = baselines.probe_tfs(jax.random.key(2), pal, 2)

@@ -4,6 +4,7 @@ the narrow-peak TF family."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -16,6 +17,7 @@ from pixorjax.cluster import algorithm1 as cluster
 from pixorjax.core import tf as core_tf
 from pixorjax.core.tf import classify, group_mean_alpha
 from pixorjax.eval import scoring as pipeline
+from pixorjax.eval import tables
 from pixorjax.methods import baselines
 from pixorjax.nets.pixornet import ModelConfig, create_model
 
@@ -29,7 +31,7 @@ def scene():
 def _tiny_cfg(**kw):
     base = dict(ratio=0.2, tfs=2, size=16, repeats=1, probe_tfs=2, hist_bins=2, distance=3.0,
                 fit_views=3, fit_size=12)
-    return pipeline.EvalConfig(**{**base, **kw})
+    return pipeline.EvalConfig.of(**{**base, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def every_method(scene):
     model = create_model(ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0),
                                      widths=(4, 4, 6), opnet_widths=(8,)), jax.random.key(0))
     cfg = _tiny_cfg(methods=tuple(m for m in classifiers.names() if m != "metric"))
-    rep = pipeline.evaluate_view(model, vol, pal, cfg, families=("gaussian",),
+    rep = pipeline.evaluate_view(model, vol, pal, dataclasses.replace(cfg, families=("gaussian",)),
                                  keep_worst=True)
     return rep, cfg
 
@@ -62,11 +64,11 @@ def test_every_registered_method_writes_the_table5_schema(every_method, tmp_path
         assert pj.psnr(w["exact"], w["image"]) == pytest.approx(m["psnr"][w["tf"]], abs=1e-6)
     assert fam["family"] == "gaussian" and set(fam["methods"]) == set(cfg.methods)
     assert set(fam_worst) == set(cfg.methods)
-    png = pipeline.plot_worst(worst, rep, tmp_path / "worst.png", "tiny")
+    png = tables.plot_worst(worst, rep, tmp_path / "worst.png", "tiny")
     assert png.stat().st_size > 1000
-    s = pipeline.summary(rep)
+    s = tables.summary(rep)
     assert s["oracle"]["time_s"] is None and s["probe"]["time_s"] > 0
-    assert "not timed" in pipeline.markdown_tables(rep)
+    assert "not timed" in tables.markdown_tables(rep)
 
 
 def test_what_a_camera_move_costs_each_method(every_method):
@@ -87,7 +89,7 @@ def test_what_a_camera_move_costs_each_method(every_method):
     assert rep["setup_total_s"]["probe_histogram"] > s["sample"] + both
     timed = {n for n in rep["methods"] if not classifiers.get(n).reference}
     assert set(rep["first_image_s"]) == timed
-    table = pipeline.markdown_tables(rep)
+    table = tables.markdown_tables(rep)
     assert "first image after the move" in table
     assert f"| probe | {rep['setup_total_s']['probe']:.2f} |" in table
 
@@ -96,11 +98,11 @@ def test_unknown_method_names_are_refused_with_the_known_ones():
     with pytest.raises(ValueError, match="unknown method 'magic'; known: pixornet"):
         classifiers.get("magic")
     with pytest.raises(ValueError, match=r"unknown methods \['magic'\]; known: .*probe64"):
-        pipeline.EvalConfig(methods=("probe", "magic"))
+        pipeline.EvalConfig.of(methods=("probe", "magic"))
     with pytest.raises(ValueError, match="at least one"):
-        pipeline.EvalConfig(methods=())
+        pipeline.EvalConfig.of(methods=())
     with pytest.raises(ValueError, match="unknown TF family"):
-        pipeline.EvalConfig(family="flat")
+        pipeline.EvalConfig.of(family="flat")
     with pytest.raises(ValueError, match="taken"):
         classifiers.register(classifiers.get("probe"))
 
@@ -125,7 +127,7 @@ def test_probe_histogram_gives_both_blocks_the_same_weight(scene):
     left, right = f[:, :d_probe], f[:, d_probe:]
     assert left.var(0).sum() == pytest.approx(1.0, rel=1e-4)
     assert right.var(0).sum() == pytest.approx(1.0, rel=1e-4)
-    assert right.shape[1] == pal.num_groups * cfg.hist_bins
+    assert right.shape[1] == pal.num_groups * cfg.cluster.features.hist_bins
 
 
 def test_probe_variants_use_their_own_number_of_tfs(scene):
@@ -136,7 +138,7 @@ def test_probe_variants_use_their_own_number_of_tfs(scene):
     assert f16.shape == (view.num_fg, min(64, 16 * (pal.num_groups + 1), view.num_fg))
     # the same distances as the unreduced 16-TF features, up to what PCA dropped
     full = baselines.probe_features(view.fg, baselines.probe_tfs(
-        view.keys["probe"], pal, 16, alpha_max=cfg.alpha_max), view.render_config)
+        view.keys["probe"], pal, 16, alpha_max=cfg.cluster.alpha_max), view.render_config)
     kept = np.sum(f16.var(0)) / np.sum(full.var(0))
     assert 0.95 < kept <= 1.0 + 1e-4
 
@@ -160,7 +162,7 @@ def test_random_gaussian_tf_has_narrow_peaks(scene):
 
 def test_cluster_view_for_takes_any_registered_classifier(scene):
     vol, pal = scene
-    settings = pj.ClusterSettings(ratio=0.3, size=16, distance=3.0)
+    settings = pj.ClusterSettings.of(ratio=0.3, size=16, distance=3.0)
     cv = pj.cluster_view_for(None, vol, pal, settings, method="histogram")
     tf = pj.random_tf(jax.random.key(2), pal)
     approx, exact, db = cv.compare(vol, tf)
@@ -258,7 +260,7 @@ def test_alpha_bins_reach_the_cluster_render(scene):
     tf = core_tf.random_gaussian_tf(jax.random.key(7), pal)
     err = {}
     for bins in (1, 8):
-        settings = pj.ClusterSettings(ratio=1.0, size=16, distance=3.0, alpha_bins=bins)
+        settings = pj.ClusterSettings.of(ratio=1.0, size=16, distance=3.0, alpha_bins=bins)
         cv = pj.cluster_view_for(None, vol, pal, settings, method="probe")
         assert cv.view.counts.shape[1] == pal.num_groups * bins
         approx, exact, _ = cv.compare(vol, tf)
@@ -266,7 +268,7 @@ def test_alpha_bins_reach_the_cluster_render(scene):
         err[bins] = float(np.abs(approx[..., 3] - exact[..., 3]).mean())
     assert err[8] < 0.5 * err[1]
     with pytest.raises(ValueError, match="alpha_bins"):
-        pj.ClusterSettings(alpha_bins=0)
+        pj.ClusterSettings.of(alpha_bins=0)
 
 
 def test_variants_score_the_same_clusterings_as_a_run_with_those_settings(scene):
@@ -274,13 +276,13 @@ def test_variants_score_the_same_clusterings_as_a_run_with_those_settings(scene)
     methods = ("probe", "histogram", "slic", "oracle")
     main = _tiny_cfg(methods=methods, alpha_bins=4, rgb_neighbours=3, rgb_regression=True)
     paper = {"alpha_bins": 1, "rgb_neighbours": 1, "rgb_regression": False}
-    rep = pipeline.evaluate_view(None, vol, pal, main, families=("gaussian",),
-                                 variants=[paper])
+    rep = pipeline.evaluate_view(None, vol, pal, dataclasses.replace(
+        main, families=("gaussian",), variants=(paper,)))
     (var,) = rep["variants"]
     assert var["settings"] == paper and "oracle" not in var["methods"]
     assert set(var["timing_s"]) >= {"probe", "histogram", "slic", "dvr"}
-    alone = pipeline.evaluate_view(None, vol, pal, _tiny_cfg(methods=methods[:3]),
-                                   families=("gaussian",))
+    alone = pipeline.evaluate_view(None, vol, pal, dataclasses.replace(
+        _tiny_cfg(methods=methods[:3]), families=("gaussian",)))
     for name in methods[:3]:
         np.testing.assert_allclose(var["methods"][name]["psnr"],
                                    alone["methods"][name]["psnr"], atol=1e-9)
@@ -289,15 +291,15 @@ def test_variants_score_the_same_clusterings_as_a_run_with_those_settings(scene)
     # the main settings are restored after the variants
     assert rep["config"]["alpha_bins"] == 4
     with pytest.raises(ValueError, match="variants may set"):
-        pipeline.evaluate_view(None, vol, pal, main, variants=[{"ratio": 0.5}])
+        dataclasses.replace(main, variants=({"ratio": 0.5},))  # refused by the config
 
 
 def test_a_sweep_without_the_oracle_still_plots(scene, tmp_path):
     vol, pal = scene
-    rep = pipeline.evaluate_view(None, vol, pal, _tiny_cfg(methods=("probe", "oracle")),
-                                 ratios=(0.5,))
+    rep = pipeline.evaluate_view(None, vol, pal, dataclasses.replace(
+        _tiny_cfg(methods=("probe", "oracle")), ratios=(0.5,)))
     assert "oracle" in rep["methods"] and "oracle" not in rep["sweep"][0]["methods"]
-    paths = pipeline.plot_report(rep, tmp_path)
+    paths = tables.plot_report(rep, tmp_path)
     assert all(p.stat().st_size > 1000 for p in paths)
 
 
@@ -316,7 +318,7 @@ def test_a_new_classifier_is_an_entry_not_a_branch(scene):
     try:
         rep = pipeline.evaluate_view(None, vol, pal, _tiny_cfg(methods=("depth_test",)))
         assert len(rep["methods"]["depth_test"]["psnr"]) == 2
-        cv = pj.cluster_view_for(None, vol, pal, pj.ClusterSettings(size=16, distance=3.0),
+        cv = pj.cluster_view_for(None, vol, pal, pj.ClusterSettings.of(size=16, distance=3.0),
                                  method="depth_test")
         assert cv.num_clusters >= 1
     finally:

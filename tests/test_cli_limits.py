@@ -120,11 +120,11 @@ def test_compress_refusals(tmp_path, capsys, monkeypatch):
 
 
 def test_decompress_too_large_for_memory(tmp_path, capsys, monkeypatch):
-    from pixorjax.codec import compress
+    from pixorjax.codec.pxjc import encode_image
 
     src, out = tmp_path / "a.pxjc", tmp_path / "a.png"
     ids = np.zeros((8, 10), np.uint16)
-    src.write_bytes(compress.encode_image(ids, ids.astype(np.uint8), np.zeros((1, 3), np.uint8)))
+    src.write_bytes(encode_image(ids, ids.astype(np.uint8), np.zeros((1, 3), np.uint8)))
     monkeypatch.setattr(limits, "UNCHECKED_BYTES", 0)
     monkeypatch.setattr(limits, "available_bytes", lambda device=False: 1000)
     assert main(["decompress", str(src), "-o", str(out)]) == 2

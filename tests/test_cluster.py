@@ -11,7 +11,7 @@ from pixorjax.cluster import algorithm1, clustering, interpolation
 from pixorjax.core import buckets, dvr
 from pixorjax.core import tf as core_tf
 from pixorjax.nets.pixornet import ModelConfig, create_model
-from pixorjax.renderer.exact import make_recomposite_fn
+from pixorjax.renderer.samples import make_recomposite_fn
 
 
 def test_nearest_members_brute_force():
@@ -35,15 +35,17 @@ def test_nearest_members_brute_force():
 def test_cluster_rays_is_seeded_and_has_no_empty_cluster(method):
     rng = np.random.default_rng(1)
     f = np.concatenate([rng.normal(c, 0.05, size=(40, 2)) for c in (0.0, 1.0, 2.0)])
-    a = clustering.cluster_rays(f, 3, method=method, seed=4)
-    b = clustering.cluster_rays(f, 3, method=method, seed=4)
+    a = clustering.cluster_rays(f, 3, kmeans=clustering.KMeansSettings(method=method), seed=4)
+    b = clustering.cluster_rays(f, 3, kmeans=clustering.KMeansSettings(method=method), seed=4)
     np.testing.assert_array_equal(np.asarray(a.labels), np.asarray(b.labels))
     # the default seed is 0 (uniform points: another seed ends elsewhere)
     u = rng.uniform(size=(200, 2))
-    c0 = np.asarray(clustering.cluster_rays(u, 9, method=method, seed=0).centers)
-    np.testing.assert_array_equal(np.asarray(clustering.cluster_rays(u, 9, method=method).centers),
+    km = clustering.KMeansSettings(method)
+    c0 = np.asarray(clustering.cluster_rays(u, 9, km, seed=0).centers)
+    np.testing.assert_array_equal(np.asarray(clustering.cluster_rays(u, 9, km).centers),
                                   c0)
-    assert not np.array_equal(np.asarray(clustering.cluster_rays(u, 9, method=method,
+    assert not np.array_equal(np.asarray(clustering.cluster_rays(u, 9,
+                                                                 kmeans=clustering.KMeansSettings(method),
                                                               seed=1).centers), c0)
     labels = np.asarray(a.labels)
     assert a.num_clusters == 3 and set(labels) == {0, 1, 2}
@@ -65,13 +67,16 @@ def test_cluster_rays_bad_input():
     from pixorjax.renderer.mesh import device_mesh
     mesh = device_mesh()
     with pytest.raises(ValueError, match="mesh: only the 'jax' k-means"):
-        clustering.cluster_rays(f, 2, method="kmeans", mesh=mesh)
+        clustering.cluster_rays(f, 2, kmeans=clustering.KMeansSettings(method="kmeans"), mesh=mesh)
     g = np.random.default_rng(0).normal(size=(20, 2))
-    assert clustering.cluster_rays(g, 3, method="jax", mesh=mesh).num_clusters == 3
+    jax_km = clustering.KMeansSettings("jax")
+    assert clustering.cluster_rays(g, 3, jax_km, mesh=mesh).num_clusters == 3
     with pytest.raises(ValueError, match="num_clusters"):
         clustering.cluster_rays(f, 0)
-    with pytest.raises(ValueError, match="method"):
-        clustering.cluster_rays(f, 2, method="dbscan")
+    with pytest.raises(ValueError, match="kmeans must be one of"):
+        clustering.KMeansSettings(method="dbscan")
+    with pytest.raises(ValueError, match="kmeans must be a KMeansSettings, got str"):
+        clustering.cluster_rays(f, 2, "jax")
     with pytest.raises(ValueError, match="NaN"):
         clustering.cluster_rays(np.full((5, 2), np.nan), 2)
     with pytest.raises(ValueError, match="ratio"):
@@ -210,7 +215,7 @@ def test_lloyd_with_progress_is_one_uninterrupted_run(seed, monkeypatch):
     assert all(a >= b - 1e-3 for a, b in zip(inertia, inertia[1:], strict=False))
     np.testing.assert_allclose(inertia[-1], plain.inertia_, rtol=1e-5)
     seen = []
-    mb = clustering.cluster_rays(f, 12, method="minibatch",
+    mb = clustering.cluster_rays(f, 12, kmeans=clustering.KMeansSettings(method="minibatch"),
                                  progress=lambda i, e: seen.append((i, e)))
     assert len(seen) == 1 and seen[0][0] >= 1
     c = np.asarray(mb.centers, np.float64)[np.asarray(mb.labels)]  # the end's inertia
@@ -233,7 +238,7 @@ def test_float64_features_are_clustered_as_float32():
     base = np.random.default_rng(3).normal(size=(4, 3))
     x = np.concatenate([base, base + 1e-12])
     for method in clustering.METHODS:
-        c = clustering.cluster_rays(x, 6, method=method, seed=0)
+        c = clustering.cluster_rays(x, 6, kmeans=clustering.KMeansSettings(method=method), seed=0)
         assert c.num_clusters == 4, method
         labels = np.asarray(c.labels)
         np.testing.assert_array_equal(labels[:4], labels[4:])
@@ -253,7 +258,8 @@ def test_scikit_learn_methods_are_scikit_learns_with_their_settings(method, rows
 
     rng = np.random.default_rng(6)
     f = np.unique(rng.normal(size=(rows, 3)).astype(np.float32), axis=0)
-    got = clustering.cluster_rays(f, 8, method=method, seed=2, n_init=n_init)
+    got = clustering.cluster_rays(f, 8,
+                                  kmeans=clustering.KMeansSettings(method, n_init=n_init), seed=2)
     km = sk(n_init)
     want = km.fit_predict(f, sample_weight=np.ones(f.shape[0]))
     assert np.unique(want).size == 8  # no empty cluster: no Lloyd follow-up
@@ -329,7 +335,7 @@ def test_minibatch_uses_the_budget_when_k_nears_the_distinct_points():
     rng = np.random.default_rng(5)
     f = np.repeat(rng.normal(size=(300, 4)), rng.integers(1, 20, 300), axis=0)
     for method in clustering.METHODS:
-        c = clustering.cluster_rays(f, 240, method=method, seed=0)
+        c = clustering.cluster_rays(f, 240, kmeans=clustering.KMeansSettings(method=method), seed=0)
         assert c.num_clusters >= 235, method  # (sklearn may still leave a rare one empty)
 
 
@@ -419,7 +425,7 @@ def test_eq4_bound_is_the_views_largest_count(view, alpha_bins):
 # --------------------------------------------------------------------------- interpolation
 
 def _synthetic_clustering(x, k, seed=0):
-    return clustering.cluster_rays(x, k, method="kmeans", seed=seed)
+    return clustering.cluster_rays(x, k, kmeans=clustering.KMeansSettings("kmeans"), seed=seed)
 
 
 def test_interpolation_is_exact_for_rgb_linear_in_the_features():
@@ -577,7 +583,7 @@ def test_jax_kmeans_keeps_the_best_restart_and_reports_progress():
 
     x = np.random.default_rng(3).normal(size=(300, 3)).astype(np.float32)
     calls = []
-    got = clustering.cluster_rays(x, 9, method="jax", seed=2, n_init=3,
+    got = clustering.cluster_rays(x, 9, kmeans=clustering.KMeansSettings("jax", n_init=3), seed=2,
                                progress=lambda i, e: calls.append((i, e)))
     uniq, inverse = clustering._unique_rows(x)
     runs = [kmeans.kmeans(uniq, np.ones(uniq.shape[0]), 9,
@@ -617,7 +623,8 @@ def test_minibatch_follow_up_starts_from_its_centres():
     km = KMeans(n_clusters=240, init=mb.cluster_centers_, n_init=1,
                 max_iter=clustering.PROGRESS_ITERATIONS)
     want = km.fit_predict(uniq, sample_weight=w)[inverse.reshape(-1)]
-    got = np.asarray(clustering.cluster_rays(f, 240, method="minibatch", seed=0).labels)
+    mini = clustering.KMeansSettings("minibatch")
+    got = np.asarray(clustering.cluster_rays(f, 240, mini, seed=0).labels)
     np.testing.assert_array_equal(got, np.unique(want, return_inverse=True)[1].reshape(-1))
 
 
@@ -701,8 +708,8 @@ def test_jax_kmeans_uses_the_settings_it_is_given():
     uniq, inverse = clustering._unique_rows(x)
     out = {}
     for it, cand in ((0, 0), (100, 0), (100, 1)):
-        got = clustering.cluster_rays(x, 9, method="jax", seed=2, max_iter=it, seed_batch=4,
-                                   candidates=cand)
+        km = clustering.KMeansSettings("jax", max_iter=it, seed_batch=4, candidates=cand)
+        got = clustering.cluster_rays(x, 9, km, seed=2)
         want = kmeans.kmeans(uniq, np.ones(uniq.shape[0]), 9, jax.random.fold_in(
             jax.random.key(2), 0), kmeans.KMeansConfig(max_iter=it, seed_batch=4,
                                                        candidates=cand))[0]
@@ -741,7 +748,7 @@ def test_minibatch_follow_up_is_a_few_lloyd_iterations(monkeypatch):
     monkeypatch.setattr(sklearn.cluster, "KMeans", Recording)
     rng = np.random.default_rng(5)
     f = np.repeat(rng.normal(size=(300, 4)), rng.integers(1, 20, 300), axis=0)
-    clustering.cluster_rays(f, 240, method="minibatch", seed=0)
+    clustering.cluster_rays(f, 240, kmeans=clustering.KMeansSettings(method="minibatch"), seed=0)
     assert seen == [(clustering.PROGRESS_ITERATIONS, True)]
 
 
@@ -756,7 +763,7 @@ def test_assign_in_chunks_is_the_brute_force_argmin():
 
 def test_a_view_without_foreground_rays_packs():
     """No foreground ray (a camera that misses the volume): an empty view, no error."""
-    from pixorjax.renderer.exact import ForegroundSamples
+    from pixorjax.renderer.samples import ForegroundSamples
     fg = ForegroundSamples(values=np.zeros((0, 8), np.float32), length=np.zeros(0, np.int32),
                            index=np.zeros(0, np.int32), num_rays=16)
     none = np.zeros(0, np.int32)

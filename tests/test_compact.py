@@ -11,7 +11,9 @@ import pytest
 import pixorjax as pj
 from pixorjax.core import dvr as R
 from pixorjax.core import space as S
-from pixorjax.renderer.exact import RenderConfig, make_render_fn, make_sample_fn
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import make_render_fn
+from pixorjax.renderer.samples import make_sample_fn
 
 
 @pytest.fixture(scope="module")

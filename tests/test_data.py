@@ -8,7 +8,7 @@ import pytest
 
 import pixorjax as pj
 from pixorjax.core.camera import sphere_views
-from pixorjax.renderer.exact import make_sample_fn
+from pixorjax.renderer.samples import make_sample_fn
 from pixorjax.train import patterns as data
 from tests import reference as ref
 

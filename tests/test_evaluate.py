@@ -13,7 +13,9 @@ from pixorjax.core.tf import classify
 from pixorjax.eval import networks
 from pixorjax.nets.pixornet import ModelConfig, create_model
 from pixorjax.renderer import network
-from pixorjax.renderer.exact import RenderConfig, cached_fn, foreground, make_sample_fn
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn
+from pixorjax.renderer.samples import foreground, make_sample_fn
 from pixorjax.train import patterns as data
 
 

@@ -18,8 +18,9 @@ from pixorjax.apps import clustered as applications
 from pixorjax.apps.clustered import slic_view_for
 from pixorjax.core.tf import classify, group_tf
 from pixorjax.methods import baselines
+from pixorjax.methods.settings import ClusterSettings
 
-SETTINGS = applications.ClusterSettings(size=16, ratio=0.3, distance=3.0, kmeans="kmeans")
+SETTINGS = ClusterSettings.of(size=16, ratio=0.3, distance=3.0, kmeans="kmeans")
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ import pixorjax as pj
 from pixorjax.apps import fit
 from pixorjax.core import tf as core_tf
 from pixorjax.core.camera import generate_rays
-from pixorjax.renderer.exact import RenderConfig
+from pixorjax.renderer.config import RenderConfig
 
 SIZE = 12
 STEPS = 30
@@ -146,3 +146,17 @@ def test_bad_target_and_tf_are_refused(problem):
 def test_exported_from_the_package():
     assert pj.fit_tf is fit.fit_tf
     assert "fit_tf" in pj.__all__
+
+
+def test_a_fit_config_is_the_same_fit_as_its_fields(problem):
+    vol, cam, target, _, init = problem
+    cfg = fit.FitConfig(steps=2, lr=0.3, params=("colors",))
+    a, ha = fit.fit_tf(vol, cam, target, init, cfg)
+    b, hb = fit.fit_tf(vol, cam, target, init, steps=2, lr=0.3, params=("colors",))
+    assert ha["loss"] == hb["loss"] and ha["params"] == ["colors"]
+    np.testing.assert_array_equal(np.asarray(a.colors), np.asarray(b.colors))
+    assert cfg.render.differentiable  # the fit renders through the scan path
+    with pytest.raises(ValueError, match=r"give cfg or its fields, not both \(got \['lr'\]\)"):
+        fit.fit_tf(vol, cam, target, init, cfg, lr=0.1)
+    with pytest.raises(ValueError, match="rays_per_step must be None or an integer >= 1"):
+        fit.FitConfig(rays_per_step=0)

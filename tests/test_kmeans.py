@@ -14,13 +14,14 @@ from sklearn.metrics import adjusted_rand_score
 
 from pixorjax.cluster import clustering as cluster
 from pixorjax.cluster import kmeans as K
+from pixorjax.cluster.clustering import KMeansSettings
 
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_same_partition_and_inertia_as_scikit_learn_on_blobs(seed):
     x, truth = make_blobs(1500, centers=9, n_features=4, cluster_std=0.4, random_state=seed)
     x = x.astype(np.float32)
-    ours = cluster.cluster_rays(x, 9, method="jax", seed=seed, n_init=3)
+    ours = cluster.cluster_rays(x, 9, kmeans=cluster.KMeansSettings("jax", n_init=3), seed=seed)
     ref = KMeans(9, n_init=3, random_state=seed).fit(x)
     lab = np.asarray(ours.labels)
     assert adjusted_rand_score(ref.labels_, lab) == 1.0  # the same partition, relabelled
@@ -39,7 +40,8 @@ def test_seeding_in_rounds_matches_scikit_learn_on_continuous_data(seed_batch):
     ref = KMeans(64, n_init=1, random_state=0).fit(x).inertia_
 
     def inertia(**kw):
-        c = cluster.cluster_rays(x, 64, method="jax", seed=0, seed_batch=seed_batch, **kw)
+        km = cluster.KMeansSettings("jax", seed_batch=seed_batch, **kw)
+        c = cluster.cluster_rays(x, 64, km, seed=0)
         return np.sum((x - np.asarray(c.centers)[np.asarray(c.labels)]) ** 2)
 
     assert inertia() == pytest.approx(ref, rel=0.03)
@@ -111,7 +113,7 @@ def test_max_iter_bounds_the_lloyd_iterations():
     x, _ = make_blobs(800, centers=20, n_features=3, cluster_std=2.0, random_state=2)
     seen = []
     for it in (1, 100):
-        c = cluster.cluster_rays(x, 20, method="jax", seed=0, max_iter=it,
+        c = cluster.cluster_rays(x, 20, kmeans=cluster.KMeansSettings("jax", max_iter=it), seed=0,
                                  progress=lambda n, inertia: seen.append((n, inertia)))
         assert c.num_clusters == 20
     (n1, i1), (n100, i100) = seen
@@ -160,7 +162,8 @@ def test_seeding_in_rounds_follows_d2_sampling():
 def test_zero_iterations_keep_the_seeds_as_centres():
     x, _ = make_blobs(600, centers=12, n_features=3, random_state=3)
     x = x.astype(np.float32)
-    c = cluster.cluster_rays(x, 12, method="jax", seed=0, max_iter=0, seed_batch=4)
+    c = cluster.cluster_rays(x, 12,
+                             kmeans=cluster.KMeansSettings("jax", max_iter=0, seed_batch=4), seed=0)
     rep = np.asarray(c.representative)
     np.testing.assert_allclose(np.asarray(c.centers), x[rep], atol=1e-6)  # seeds are rows
     d = ((x[:, None] - x[rep][None]) ** 2).sum(-1)
@@ -256,5 +259,5 @@ def test_candidates_below_zero_are_refused():
     with pytest.raises(ValueError, match="candidates"):
         K.KMeansConfig(candidates=-1)
     with pytest.raises(ValueError, match="candidates"):
-        K.check_settings(1, 16, -2)
+        KMeansSettings("jax", max_iter=1, seed_batch=16, candidates=-2)
 

@@ -9,13 +9,13 @@ import optax
 import pytest
 from flax import nnx
 
+from pixorjax.nets.params import param_count
 from pixorjax.nets.pixornet import (
     ModelConfig,
     OpNet,
     PixOrNet,
     PixOrOpNet,
     create_model,
-    param_count,
     sinusoidal_encoding,
 )
 

@@ -11,6 +11,7 @@ import pytest
 
 import pixorjax as pj
 from pixorjax.eval import scoring as pipeline
+from pixorjax.eval import tables
 from pixorjax.nets.pixornet import ModelConfig, create_model
 
 
@@ -20,9 +21,9 @@ def report():
     pal = pj.default_palette(vol)
     model = create_model(ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0),
                                      widths=(4, 4, 6), opnet_widths=(8,)), jax.random.key(0))
-    cfg = pipeline.EvalConfig(ratio=0.2, tfs=2, size=16, repeats=1, probe_tfs=2, hist_bins=2,
+    cfg = pipeline.EvalConfig.of(ratio=0.2, tfs=2, size=16, repeats=1, probe_tfs=2, hist_bins=2,
                               distance=3.0, fit_views=3, fit_size=12)
-    return pipeline.evaluate_view(model, vol, pal, cfg, ratios=(0.5,)), cfg
+    return pipeline.evaluate_view(model, vol, pal, dataclasses.replace(cfg, ratios=(0.5,))), cfg
 
 
 def test_report_schema(report):
@@ -61,7 +62,7 @@ def test_more_rays_is_not_worse_for_probe_features(report):
     vol = pj.make_scene("tooth", resolution=16, seed=0)
     pal = pj.default_palette(vol)
     _, cfg = report
-    full = dataclasses.replace(cfg, ratio=1.0, methods=("probe",))
+    full = cfg.updated(ratio=1.0, methods=("probe",))
     rep = pipeline.evaluate_view(None, vol, pal, full)
     low = report[0]["methods"]["probe"]["psnr"]
     assert np.median(rep["methods"]["probe"]["psnr"]) >= np.median(low)
@@ -69,25 +70,25 @@ def test_more_rays_is_not_worse_for_probe_features(report):
 
 def test_bad_config():
     with pytest.raises(ValueError, match="ratio"):
-        pipeline.EvalConfig(ratio=0.0)
+        pipeline.EvalConfig.of(ratio=0.0)
     with pytest.raises(ValueError, match="ratio"):
-        pipeline.EvalConfig(ratio=1.2)
+        pipeline.EvalConfig.of(ratio=1.2)
     with pytest.raises(ValueError, match="unknown methods"):
-        pipeline.EvalConfig(methods=("pixornet", "magic"))
+        pipeline.EvalConfig.of(methods=("pixornet", "magic"))
     with pytest.raises(ValueError, match="spread"):
-        pipeline.EvalConfig(spread=1.5)
+        pipeline.EvalConfig.of(spread=1.5)
     with pytest.raises(ValueError, match="fit_views"):
-        pipeline.EvalConfig(fit_views=0)
+        pipeline.EvalConfig.of(fit_views=0)
     vol = pj.make_scene("tooth", resolution=16, seed=0)
     with pytest.raises(ValueError, match="trained model"):
         pipeline.evaluate_view(None, vol, pj.default_palette(vol),
-                               pipeline.EvalConfig(size=8, tfs=1))
+                               pipeline.EvalConfig.of(size=8, tfs=1))
 
 
 def test_target_checks_follow_the_report(report):
     rep, _ = report
-    checks = pipeline.target_checks(rep)
-    s = pipeline.summary(rep)
+    checks = tables.target_checks(rep)
+    s = tables.summary(rep)
     gap = s["pixornet"]["psnr"]["median"] - s["slic"]["psnr"]["median"]
     c = checks["pixornet - slic (dB)"]
     assert c["value"] == pytest.approx(gap) and c["target"] == 8.0 and c["met"] == (gap >= 8)
@@ -97,20 +98,20 @@ def test_target_checks_follow_the_report(report):
     assert c["met"] == (t["pixornet"] / t["dvr"] <= 1 / 12)
     assert checks["pixornet p5 (dB)"]["value"] == pytest.approx(
         np.percentile(rep["methods"]["pixornet"]["psnr"], 5))
-    assert pipeline.target_checks({**rep, "methods": {"slic": rep["methods"]["slic"]}}) == {}
+    assert tables.target_checks({**rep, "methods": {"slic": rep["methods"]["slic"]}}) == {}
 
 
 def test_volume_tables_and_figures(report, tmp_path):
     rep, _ = report
     two = [{**rep, "volume": "scene:a"}, {**rep, "volume": "b.raw"}]
-    md = pipeline.volume_tables(two)
+    md = tables.volume_tables(two)
     for name in ("Table 4", "Table 5", "Targets", "| scene:a |", "| b.raw |", "pixornet_views"):
         assert name in md
     med = np.median(rep["methods"]["probe"]["psnr"])
     assert f"{med:.2f}" in md
-    paths = pipeline.plot_report(rep, tmp_path)
+    paths = tables.plot_report(rep, tmp_path)
     runs = [{"spread": sp, "methods": rep["methods"]} for sp in (0.0, 1.0)]
-    paths.append(pipeline.plot_stability({"a": {**rep, "spreads": runs}}, tmp_path / "s.png"))
+    paths.append(tables.plot_stability({"a": {**rep, "spreads": runs}}, tmp_path / "s.png"))
     for p in paths:
         assert p.is_file() and p.stat().st_size > 1000
 
@@ -131,7 +132,7 @@ def _rerun_of(rep, methods, shift):
 def test_merge_reports_replaces_the_rerun_methods_only(report):
     rep, _ = report
     later = _rerun_of(rep, ["slic", "lowres"], 1.5)
-    merged = pipeline.merge_reports(rep, later)
+    merged = tables.merge_reports(rep, later)
     assert merged["merged"] == ["lowres", "slic"]
     for entry, main, new in ((merged, rep, later),
                              (merged["sweep"][0], rep["sweep"][0], later["sweep"][0])):
@@ -139,8 +140,8 @@ def test_merge_reports_replaces_the_rerun_methods_only(report):
         for m in entry["methods"]:
             assert entry["methods"][m] == (new if m in ("slic", "lowres") else main)["methods"][m]
     assert merged["timing_s"]["pixornet"] == rep["timing_s"]["pixornet"]
-    md = pipeline.before_after_table([(rep, later)])
-    s0, s1 = pipeline.summary(rep), pipeline.summary(later)
+    md = tables.before_after_table([(rep, later)])
+    s0, s1 = tables.summary(rep), tables.summary(later)
     for m in ("slic", "lowres"):
         assert f"| {s0[m]['rays_cast']} -> {s1[m]['rays_cast']} |" in md
         assert f"{s0[m]['psnr']['median']:.2f} ({s0[m]['psnr']['p5']:.2f}) -> " \
@@ -150,14 +151,14 @@ def test_merge_reports_replaces_the_rerun_methods_only(report):
     assert md.count("\n") == 1 + 2 * (1 + len(rep["sweep"]))  # 2 methods x 2 ratios
     other = {**later, "config": {**later["config"], "seed": 1}}
     with pytest.raises(ValueError, match="seed"):
-        pipeline.merge_reports(rep, other)
+        tables.merge_reports(rep, other)
     with pytest.raises(ValueError, match="rays"):
-        pipeline.merge_reports(rep, {**later, "rays": {**later["rays"], "rendered": 1}})
+        tables.merge_reports(rep, {**later, "rays": {**later["rays"], "rendered": 1}})
 
 
 def test_volume_tables_show_the_rays_each_method_cast(report):
     rep, _ = report
-    md = pipeline.volume_tables([rep])
+    md = tables.volume_tables([rep])
     lines = md[md.index("Rays cast per re-render"):].splitlines()
     head = lines[2].split(" | ")
     row = next(line for line in lines if line.startswith("| ")
@@ -177,9 +178,9 @@ def test_spread_zero_makes_pattern_clustering_exact_for_rgb():
     opacity itself); under the full random TFs it is not."""
     vol = pj.make_scene("tooth", resolution=16, seed=0)
     pal = pj.default_palette(vol)
-    cfg = pipeline.EvalConfig(ratio=1.0, tfs=2, size=16, repeats=1, methods=("histogram",),
+    cfg = pipeline.EvalConfig.of(ratio=1.0, tfs=2, size=16, repeats=1, methods=("histogram",),
                               hist_bins=vol.max_samples(1.0), distance=3.0)
-    rep = pipeline.evaluate_view(None, vol, pal, cfg, spreads=(0.0, 1.0))
+    rep = pipeline.evaluate_view(None, vol, pal, dataclasses.replace(cfg, spreads=(0.0, 1.0)))
     flat, full = rep["spreads"]
     assert flat["spread"] == 0.0 and "timing_s" not in flat
     assert min(flat["methods"]["histogram"]["psnr"]) > 90  # float32 round-off only
@@ -189,7 +190,7 @@ def test_spread_zero_makes_pattern_clustering_exact_for_rgb():
     alone = pipeline.evaluate_view(None, vol, pal, dataclasses.replace(cfg, spread=0.0))
     assert alone["methods"]["histogram"]["psnr"] == flat["methods"]["histogram"]["psnr"]
     with pytest.raises(ValueError, match="spreads"):
-        pipeline.evaluate_view(None, vol, pal, cfg, spreads=(2.0,))
+        pipeline.evaluate_view(None, vol, pal, dataclasses.replace(cfg, spreads=(2.0,)))
 
 
 # --------------------------------------------------------------------------- failing methods
@@ -240,19 +241,21 @@ class _Broken:
 def test_a_failing_method_is_recorded_and_the_others_are_scored():
     vol = pj.make_scene("tooth", resolution=16, seed=0)
     pal = pj.default_palette(vol)
-    cfg = pipeline.EvalConfig(ratio=0.2, tfs=2, size=16, repeats=1, probe_tfs=2, hist_bins=2,
+    cfg = pipeline.EvalConfig.of(ratio=0.2, tfs=2, size=16, repeats=1, probe_tfs=2, hist_bins=2,
                               distance=3.0, methods=("probe", "histogram"))
-    alone = pipeline.evaluate_view(None, vol, pal, cfg, ratios=(0.5,), families=("gaussian",))
+    alone = pipeline.evaluate_view(None, vol, pal,
+                                   dataclasses.replace(cfg,
+                                                       ratios=(0.5,), families=("gaussian",)))
     partials = []
     with _Broken() as broken:
         bad = dataclasses.replace(cfg, methods=("probe", "broken_test", "greedy_test",
                                                 "histogram"))
-        rep = pipeline.evaluate_view(None, vol, pal, bad, ratios=(0.5,), families=("gaussian",),
-                                     keep_images=True, keep_worst=True,
+        bad = dataclasses.replace(bad, ratios=(0.5,), families=("gaussian",))
+        rep = pipeline.evaluate_view(None, vol, pal, bad, keep_images=True, keep_worst=True,
                                      on_result=partials.append)
         # the failing preparation is not retried where it is reused (the family entry)
         assert len(broken.calls) == 2
-        md = pipeline.markdown_tables(rep)
+        md = tables.markdown_tables(rep)
     assert rep["errors"] == {"broken_test": "RuntimeError: no features here",
                              "greedy_test": "MemoryError: too many clusters"}
     (half,), (fam,) = rep["sweep"], rep["families"]
@@ -282,7 +285,7 @@ def test_a_failing_method_is_recorded_and_the_others_are_scored():
 
 def test_sweep_table_gives_each_budget_and_the_share_cast(report):
     rep, _ = report
-    md = pipeline.sweep_table(rep).splitlines()
+    md = tables.sweep_table(rep).splitlines()
     names = [c.strip() for c in md[0].strip("| ").split(" | ")][1:]
     assert len(md) == 2 + 1 + len(rep["sweep"])
     for line, entry in zip(md[2:], sorted([rep, *rep["sweep"]],
@@ -314,7 +317,7 @@ def test_merge_reports_takes_families_variants_setup_and_scaled_times():
 
     main = report(["probe", "metric"], 40.0, 1.0)
     later = report(["pixornet", "probe"], 30.0, 2.0)  # its DVR twice as slow
-    merged = pipeline.merge_reports(main, later)
+    merged = tables.merge_reports(main, later)
     for e, shift in ((merged, 0), (merged["families"][0], 100), (merged["variants"][0], 200)):
         assert e["methods"]["metric"]["psnr"] == [40.0 + shift]
         assert e["methods"]["probe"]["psnr"] == [30.0 + shift]

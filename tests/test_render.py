@@ -15,15 +15,15 @@ from pixorjax.core import dvr as R
 from pixorjax.core import space as S
 from pixorjax.core import tf as core_tf
 from pixorjax.core.camera import Rays, generate_rays, intersect_box
-from pixorjax.renderer.exact import (
-    RenderConfig,
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import make_render_fn
+from pixorjax.renderer.samples import (
     foreground,
     make_contributions_fn,
     make_recomposite_fn,
-    make_render_fn,
     make_sample_fn,
-    space_ranges,
 )
+from pixorjax.renderer.skipping import make_space_grid_fn, space_ranges
 from tests import reference as ref
 
 jax.config.update("jax_enable_x64", False)
@@ -653,9 +653,11 @@ def test_peak_memory_is_bounded_by_the_chunk(scene):
     step = 0.25
     n = vol.max_samples(step)
 
-    def temp_bytes(size, chunk):
-        fn = make_render_fn(RenderConfig(chunk=chunk, step=step))
-        return fn.lower(vol, _cam(size), tf).compile().memory_analysis().temp_size_in_bytes
+    def temp_bytes(size, chunk):  # a plain jax.jit function: lowered and compiled as such
+        cfg = RenderConfig(chunk=chunk, step=step)
+        occ = make_space_grid_fn(cfg)(vol, tf.edges[0])
+        exe = make_render_fn(cfg).lower(vol, _cam(size), tf, occ).compile()
+        return exe.memory_analysis().temp_size_in_bytes
 
     assert temp_bytes(64, 128) < temp_bytes(64, 4096)  # the chunk sets the working set
     per_ray = (temp_bytes(128, 128) - temp_bytes(64, 128)) / (128 * 128 - 64 * 64)
@@ -1001,7 +1003,8 @@ def test_march_of_given_ranges_with_early_termination(volume):
     nv, start, delta = (np.asarray(x) for x in (geom.n_valid, geom.start, geom.delta))
     first, last, stop = np.minimum(1, nv), np.maximum(nv - 1, 0), 0.1
     got = np.asarray(R.march(functools.partial(R.trilinear, jnp.asarray(data)), tf, geom, n_max,
-                             early_stop=stop, first=jnp.asarray(first), last=jnp.asarray(last)))
+                             R.MarchConfig(early_stop=stop), first=jnp.asarray(first),
+                             last=jnp.asarray(last)))
     edges, ar, ctl = (np.asarray(x) for x in (tf.edges, tf.alpha_range, tf.control))
     table = np.concatenate([np.zeros((1, 3)), np.asarray(tf.colors, np.float64)])
     vals = [ref.trilinear(data, start[r] + np.arange(nv[r])[:, None] * delta[r])
@@ -1051,8 +1054,8 @@ def test_march_defaults_and_fast_pow_shapes(volume):
     tf = pj.random_tf(jax.random.key(3), pj.default_palette(volume), alpha_max=0.9)
     sampler = functools.partial(R.trilinear, volume.data)
     plain = np.asarray(R.march(sampler, tf, geom, n_max))  # step 1, the fast path
-    np.testing.assert_array_equal(plain, np.asarray(R.march(sampler, tf, geom, n_max,
-                                                            step=1.0, differentiable=False)))
+    np.testing.assert_array_equal(plain, np.asarray(R.march(
+        sampler, tf, geom, n_max, R.MarchConfig(step=1.0, differentiable=False))))
     assert plain[:, 3].max() > 0.1
     # and no early termination: each pixel is the plain Eq. 1 loop (numpy) over every
     # sample of its chord

@@ -24,7 +24,9 @@ from pixorjax.core.camera import generate_rays
 from pixorjax.core.tf import family_tf, random_tf
 from pixorjax.eval import scoring as pipeline
 from pixorjax.nets.pixornet import ModelConfig, create_model
-from pixorjax.renderer.exact import RenderConfig, cached_fn, foreground, make_sample_fn
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn
+from pixorjax.renderer.samples import foreground, make_sample_fn
 from tests import reference as ref
 
 pytestmark = pytest.mark.xdist_group("scoring")
@@ -44,7 +46,7 @@ def case():
     pal = pj.default_palette(vol)
     model = create_model(ModelConfig(groups=pal.num_groups, samples=vol.max_samples(1.0),
                                      widths=(4, 4, 6), opnet_widths=(8,)), jax.random.key(0))
-    cfg = pipeline.EvalConfig(ratio=0.25, tfs=2, size=SIZE, repeats=1, probe_tfs=3,
+    cfg = pipeline.EvalConfig.of(ratio=0.25, tfs=2, size=SIZE, repeats=1, probe_tfs=3,
                               hist_bins=2, distance=3.0, fit_views=3, fit_size=12,
                               methods=METHODS)
     report = pipeline.evaluate_view(model, vol, pal, cfg)
@@ -56,12 +58,12 @@ def plain(case):
     """The view in plain numpy: each pixel's sample values, the foreground, the test TFs
     (drawn from the seed's first key as the pipeline documents) and their exact images."""
     vol, pal, _, cfg, _ = case
-    cam = pj.Camera.orbit(*cfg.view, cfg.distance, size=(SIZE, SIZE))
+    cam = pj.Camera.orbit(*cfg.cluster.view, cfg.cluster.distance, size=(SIZE, SIZE))
     values = _ray_values(vol, cam)
     edges = np.asarray(pal.edges, np.float64)
     fg = np.array([v.size > 0 and bool(np.any(v >= edges[0])) for v in values])
-    k_tfs = jax.random.split(jax.random.key(cfg.seed), 3)[0]
-    tfs = [family_tf(cfg.family, k, pal, alpha_max=cfg.alpha_max, spread=cfg.spread)
+    k_tfs = jax.random.split(jax.random.key(cfg.cluster.seed), 3)[0]
+    tfs = [family_tf(cfg.family, k, pal, alpha_max=cfg.cluster.alpha_max, spread=cfg.spread)
            for k in jax.random.split(k_tfs, cfg.tfs)]
     exact = [_exact(values, tf) for tf in tfs]
     return {"cam": cam, "values": values, "fg": fg, "tfs": tfs, "exact": exact}
@@ -71,12 +73,12 @@ def plain(case):
 def view(case, plain):
     """The library's sampled view (what every method prepares from)."""
     vol, pal, model, cfg, _ = case
-    rcfg = RenderConfig(step=cfg.step)
+    rcfg = RenderConfig(step=cfg.cluster.step)
     samples = cached_fn(make_sample_fn, rcfg)(vol, plain["cam"], pal.edges)
-    fgs = foreground(samples, pal.edges, shift=cfg.align == "first")
-    _, keys = classifiers.view_keys(cfg.seed)
+    fgs = foreground(samples, pal.edges, shift=cfg.cluster.align == "first")
+    _, keys = classifiers.view_keys(cfg.cluster.seed)
     return classifiers.View(volume=vol, palette=pal, camera=plain["cam"], fg=fgs,
-                            render_config=rcfg, settings=cfg, models={"pixornet": model},
+                            render_config=rcfg, settings=cfg.cluster, models={"pixornet": model},
                             keys=keys)
 
 
@@ -180,15 +182,15 @@ def test_the_foreground_and_its_rows_are_the_plain_ones(case, plain, view):
     f = int(plain["fg"].sum())
     rays = report["rays"]
     assert rays["total"] == SIZE * SIZE and rays["background"] == SIZE * SIZE - f
-    assert rays["rendered"] == max(1, round(case[3].ratio * f))
+    assert rays["rendered"] == max(1, round(case[3].cluster.ratio * f))
 
 
 def test_probe_and_histogram_features_are_their_definitions(case, plain, view):
     _, pal, _, cfg, _ = case
     pixels = np.asarray(view.fg.index)
-    k_probe = jax.random.split(jax.random.key(cfg.seed), 3)[2]
-    probes = [random_tf(k, pal, alpha_max=cfg.alpha_max)
-              for k in jax.random.split(k_probe, cfg.probe_tfs)]
+    k_probe = jax.random.split(jax.random.key(cfg.cluster.seed), 3)[2]
+    probes = [random_tf(k, pal, alpha_max=cfg.cluster.alpha_max)
+              for k in jax.random.split(k_probe, cfg.cluster.features.probe_tfs)]
     m = pal.num_groups
     want = []
     for p in pixels:
@@ -202,7 +204,7 @@ def test_probe_and_histogram_features_are_their_definitions(case, plain, view):
 
     edges = np.asarray(pal.edges, np.float64)
     aligned = [_aligned(plain["values"][p], edges) for p in pixels]
-    length, bins = max(v.size for v in aligned), cfg.hist_bins
+    length, bins = max(v.size for v in aligned), cfg.cluster.features.hist_bins
     want = np.zeros((pixels.size, m * bins))
     for r, v in enumerate(aligned):
         ids = ref.classify(v, pal.edges, np.zeros((m, 2)), np.zeros((m, 2)))[0]
@@ -236,9 +238,9 @@ def test_every_classifier_scores_as_algorithm1_in_numpy(case, plain, view, name)
     assert rep.size <= k and report["methods"][name]["rays_cast"] == rep.size
     if name == "slic":  # image space: the member pixel nearest the centroid of its pixels
         # segmented: the premultiplied RGB under the initial TF (the seed's second key)
-        k_init = jax.random.split(jax.random.key(case[3].seed), 3)[1]
+        k_init = jax.random.split(jax.random.key(case[3].cluster.seed), 3)[1]
         init = _exact(plain["values"], random_tf(k_init, view.palette,
-                                                 alpha_max=case[3].alpha_max))
+                                                 alpha_max=case[3].cluster.alpha_max))
         np.testing.assert_allclose(classifiers.get("slic").features(view), init[..., :3],
                                    atol=5e-5)
         yx = np.stack([pixels // SIZE, pixels % SIZE], 1).astype(np.float64)

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
-from pixorjax.apps import clustered
-from pixorjax.apps.clustered import ClusterSettings, cluster_view_for
+from pixorjax.apps.clustered import cluster_view_for
 from pixorjax.cluster import algorithm1, clustering
+from pixorjax.cluster.clustering import INTERACTIVE
 from pixorjax.eval.scoring import EvalConfig
+from pixorjax.methods.settings import ClusterSettings
 
-SETTINGS = ClusterSettings(ratio=0.2, kmeans="jax", alpha_bins=4, rgb_neighbours=2,
+SETTINGS = ClusterSettings.of(ratio=0.2, kmeans="jax", alpha_bins=4, rgb_neighbours=2,
                            rgb_regression=True)
 
 
@@ -66,7 +67,7 @@ def test_viewer_errors(scene):
     with pytest.raises(ValueError, match="unknown|known"):
         pj.Viewer(vol, method="nope")
     with pytest.raises(ValueError, match="kmeans"):
-        ClusterSettings(kmeans="faiss")
+        ClusterSettings.of(kmeans="faiss")
 
 
 def test_camera_path_totals_are_prefix_sums_of_measured_frames(scene):
@@ -145,28 +146,29 @@ def test_padded_view_renders_the_same_image(scene):
 def test_the_interactive_settings_reach_the_jax_kmeans(scene, monkeypatch):
     vol, pal = scene
     s = ClusterSettings.interactive(ratio=0.2)
-    assert s.kmeans == "jax" and s.ratio == 0.2
-    assert (s.kmeans_iter, s.kmeans_seed_batch) == (
-        clustered.INTERACTIVE_KMEANS["kmeans_iter"],
-        clustered.INTERACTIVE_KMEANS["kmeans_seed_batch"])
+    assert s.kmeans.method == "jax" and s.ratio == 0.2
+    assert (s.kmeans.max_iter, s.kmeans.seed_batch, s.kmeans.candidates) == (
+        INTERACTIVE["max_iter"], INTERACTIVE["seed_batch"], INTERACTIVE["candidates"])
     seen = []
     real = clustering.cluster_rays
 
-    def spy(*args, **kwargs):
-        seen.append(kwargs)
-        return real(*args, **kwargs)
+    def spy(features, k, kmeans, **kwargs):
+        seen.append(kmeans)
+        return real(features, k, kmeans, **kwargs)
 
     monkeypatch.setattr(clustering, "cluster_rays", spy)
     pj.Viewer(vol, palette=pal, method="probe").view(_cam(40.0))  # default: interactive
-    assert seen and seen[0]["max_iter"] == s.kmeans_iter
-    assert seen[0]["seed_batch"] == s.kmeans_seed_batch
-    assert seen[0]["candidates"] == s.candidates
+    assert seen == [s.kmeans]
 
 
-@pytest.mark.parametrize("field,value", [("kmeans_iter", -1), ("kmeans_seed_batch", 3),
-                                         ("kmeans_seed_batch", 0), ("candidates", -1)])
-def test_bad_kmeans_settings_are_refused_by_name(field, value):
-    with pytest.raises(ValueError, match=field):
-        ClusterSettings(**{field: value})
-    with pytest.raises(ValueError, match=field):
-        EvalConfig(**{field: value})
+@pytest.mark.parametrize("field,value,name", [
+    ("kmeans_iter", -1, "max_iter"), ("kmeans_seed_batch", 3, "seed_batch"),
+    ("kmeans_seed_batch", 0, "seed_batch"), ("candidates", -1, "candidates"),
+    ("kmeans", "dbscan", "kmeans must be one of")])
+def test_bad_kmeans_settings_are_refused_by_name(field, value, name):
+    with pytest.raises(ValueError, match=name):
+        ClusterSettings.of(**{field: value})
+    with pytest.raises(ValueError, match=name):
+        EvalConfig.of(**{field: value})
+    with pytest.raises(ValueError, match=r"unknown settings \['kmeans_iters'\]"):
+        ClusterSettings.of(kmeans_iters=3)

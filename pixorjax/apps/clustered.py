@@ -24,108 +24,15 @@ import numpy as np
 
 from pixorjax import methods as classifiers
 from pixorjax.cluster import algorithm1, clustering
-from pixorjax.cluster.kmeans import KMeansConfig, check_settings
 from pixorjax.core.camera import Camera
 from pixorjax.core.image import psnr
 from pixorjax.core.tf import Palette, TransferFunction, check_tf, group_tf
-from pixorjax.eval.scoring import EvalConfig
 from pixorjax.methods.builtin import Slic
-from pixorjax.renderer.exact import (
-    RenderConfig,
-    cached_fn,
-    foreground,
-    make_render_fn,
-    make_sample_fn,
-)
-
-# experiments/kmeans_iters.py (README, "The interactive loop"): at most 5 Lloyd
-# iterations, each row's assignment among the 16 centres nearest its own, after a seeding
-# of 64 centres per round (results/candidates)
-INTERACTIVE_KMEANS = {"kmeans_iter": 5, "kmeans_seed_batch": 64, "candidates": 16}
-KMEANS_CHOICES = (*clustering.METHODS, "interactive")
-
-
-def kmeans_fields(choice: str) -> dict:
-    """The ClusterSettings / EvalConfig k-means fields of a choice of KMEANS_CHOICES: a
-    method of :data:`pixorjax.cluster.clustering.METHODS` with its defaults, or "interactive" (the
-    JAX k-means as the Viewer runs it)."""
-    if choice == "interactive":
-        return {"kmeans": "jax", **INTERACTIVE_KMEANS}
-    if choice not in clustering.METHODS:
-        raise ValueError(f"kmeans must be one of {KMEANS_CHOICES}, got {choice!r}")
-    return {"kmeans": choice}
-
-
-@dataclasses.dataclass(frozen=True)
-class ClusterSettings:
-    """How one view is clustered (the :class:`~pixorjax.eval.scoring.EvalConfig` fields that
-    matter for one cluster-rendered image).
-
-    Attributes:
-      ratio: rays ray-cast per re-render / foreground rays (paper 8.5%).
-      size: image side in pixels.
-      view: (azimuth, elevation) in degrees.
-      distance: camera distance.
-      step: sample spacing in voxel units (must match the model's).
-      align: the model's pattern alignment ("first" or "entry").
-      kmeans: "kmeans" or "minibatch" (scikit-learn), or "jax" (:mod:`pixorjax.cluster.kmeans`).
-      kmeans_iter, kmeans_seed_batch: "jax" only: Lloyd iterations at most (0: the
-        seeds are the centres) and k-means++ centres per seeding round.
-      candidates: the nearest-centre searches after the seeding look only at this many
-        centres near each ray's own cluster (0: all; :class:`~pixorjax.eval.scoring.EvalConfig`).
-      seed: the k-means seed.
-      alpha_bins: Algorithm 1's alpha, Eq. 4 over this many value bins per colour group
-        (1: the paper's; :func:`pixorjax.cluster.algorithm1.ray_alpha`).
-      rgb_neighbours, rgb_regression: members' RGB from this many nearest representatives
-        in feature space, and the ridge correction fitted on them per TF
-        (:func:`pixorjax.cluster.interpolation.interpolation`; 1 and False: the paper's copy rule).
-    """
-
-    ratio: float = 0.085
-    size: int = 256
-    view: tuple[float, float] = (30.0, 20.0)
-    distance: float = 3.5
-    step: float = 1.0
-    align: str = "first"
-    kmeans: str = "minibatch"
-    kmeans_iter: int = KMeansConfig.max_iter
-    kmeans_seed_batch: int = 1
-    candidates: int = 0
-    seed: int = 0
-    alpha_bins: int = 1
-    rgb_neighbours: int = 1
-    rgb_regression: bool = False
-
-    def __post_init__(self):
-        if self.rgb_neighbours < 1:
-            raise ValueError(f"rgb_neighbours must be >= 1, got {self.rgb_neighbours}")
-        if self.alpha_bins < 1:
-            raise ValueError(f"alpha_bins must be >= 1, got {self.alpha_bins}")
-        if not 0 < self.ratio <= 1:
-            raise ValueError(f"ratio must be in (0, 1], got {self.ratio}")
-        if self.size < 1:
-            raise ValueError(f"size must be >= 1, got {self.size}")
-        if self.align not in ("first", "entry"):
-            raise ValueError(f"align must be 'first' or 'entry', got {self.align!r}")
-        if self.kmeans not in clustering.METHODS:
-            raise ValueError(f"kmeans must be one of {clustering.METHODS}, got {self.kmeans!r}")
-        check_settings(self.kmeans_iter, self.kmeans_seed_batch, self.candidates)
-
-    @classmethod
-    def interactive(cls, **overrides) -> ClusterSettings:
-        """The settings of the interactive loop (:class:`~pixorjax.apps.viewer.Viewer`):
-        the JAX k-means with ``INTERACTIVE_KMEANS`` (Lloyd iterations, seeding rounds and
-        candidate centres from ``experiments/kmeans_iters.py``: within 0.3 dB of
-        scikit-learn's ``KMeans`` at a fraction of its time) and the main rendering
-        settings (value-binned Eq. 4, 4 interpolating representatives with the ridge
-        correction); ``overrides`` are fields."""
-        return cls(**{**kmeans_fields("interactive"), "alpha_bins": 8,
-                      "rgb_neighbours": 4, "rgb_regression": True, **overrides})
-
-    def camera(self) -> Camera:
-        """The camera of the clustered view (orbit at ``view``, ``distance``, size x size)."""
-        return Camera.orbit(self.view[0], self.view[1], self.distance,
-                            size=(self.size, self.size))
+from pixorjax.methods.settings import ClusterSettings
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn, make_render_fn
+from pixorjax.renderer.samples import sample_view
+from pixorjax.renderer.skipping import SpaceGrids
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +48,8 @@ class ClusteredView:
       render_config: the exact renderer's settings of the view (its step).
       render_view: the view :meth:`image` renders (None: ``view``; :meth:`bucketed` sets
         it to ``view`` padded to buckets).
+      grids: the empty-space grids :meth:`exact` renders with (those of the caller that
+        owns the volume, e.g. a Viewer's; None: built at every exact render).
     """
 
     view: algorithm1.ClusterView
@@ -153,6 +62,7 @@ class ClusteredView:
     render_config: RenderConfig = RenderConfig()
     render_view: algorithm1.ClusterView | None = dataclasses.field(repr=False, compare=False,
                                                                 default=None)
+    grids: SpaceGrids | None = dataclasses.field(repr=False, compare=False, default=None)
 
     def bucketed(self) -> ClusteredView:
         """The same view, re-rendered from arrays padded to buckets
@@ -183,7 +93,9 @@ class ClusteredView:
             raise ValueError("this ClusteredView has no camera: build it with "
                              "cluster_view_for or slic_view_for, or pass camera=")
         check_tf(tf, what="tf")
-        return np.asarray(cached_fn(make_render_fn, self.render_config)(volume, self.camera, tf))
+        occ = None if self.grids is None else self.grids(volume, tf.edges[0])
+        render = cached_fn(make_render_fn, self.render_config)
+        return np.asarray(render(volume, self.camera, tf, occ))
 
     def compare(self, volume, tf) -> tuple[np.ndarray, np.ndarray, float]:
         """The cluster-rendered and the exact image under ``tf`` and the PSNR (dB) of the
@@ -226,45 +138,38 @@ class _Features(classifiers.Classifier):
 
 
 def _clustered(method, models: dict, volume, palette: Palette, settings: ClusterSettings,
-               keys: dict | None = None, camera: Camera | None = None) -> ClusteredView:
+               camera: Camera | None = None, grids: SpaceGrids | None = None) -> ClusteredView:
     """Sample the view of ``settings`` (or ``camera``) once and cluster it with ``method``
-    (a registered name or a :class:`~pixorjax.methods.base.Classifier`)."""
+    (a registered name or a :class:`~pixorjax.methods.base.Classifier`); ``grids``: the
+    volume's empty-space grids (a new :class:`SpaceGrids` when None)."""
     method = classifiers.get(method) if isinstance(method, str) else method
     if not isinstance(method, classifiers.Classifier):
         raise ValueError(f"method {method.name!r} is not a ray classifier (it makes no "
                          "clusters to re-render)")
-    rcfg = RenderConfig(step=settings.step)
+    rcfg = settings.render_config()
     cam = camera if camera is not None else settings.camera()
+    grids = SpaceGrids(rcfg) if grids is None else grids
     t0 = time.perf_counter()
-    samples = cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges)
-    fg = foreground(samples, palette.edges, shift=settings.align == "first")
-    if int(fg.values.shape[0]) == 0:
-        where = settings.view if camera is None else "of this camera"
-        raise ValueError(f"view {where} of {volume.name} shows no sample of any group")
+    _, fg = sample_view(volume, cam, palette.edges, rcfg, align=settings.align,
+                        occ=grids(volume, palette.edges[0]),
+                        label=str(settings.view) if camera is None else None)
     sample_s = time.perf_counter() - t0
-    ecfg = EvalConfig(ratio=settings.ratio, size=cam.width, view=settings.view,
-                      distance=settings.distance, step=settings.step, align=settings.align,
-                      kmeans=settings.kmeans, kmeans_iter=settings.kmeans_iter,
-                      kmeans_seed_batch=settings.kmeans_seed_batch,
-                      candidates=settings.candidates, seed=settings.seed,
-                      methods=("probe",),
-                      alpha_bins=settings.alpha_bins, rgb_neighbours=settings.rgb_neighbours,
-                      rgb_regression=settings.rgb_regression)
-    view = classifiers.View(volume=volume, palette=palette, camera=cam, fg=fg, render_config=rcfg,
-                         settings=ecfg, models=models,
-                         keys=keys or classifiers.view_keys(settings.seed)[1])
+    view = classifiers.View(volume=volume, palette=palette, camera=cam, fg=fg,
+                            render_config=rcfg, settings=settings, models=models,
+                            grids=grids, keys=classifiers.view_keys(settings.seed)[1])
     k = clustering.num_clusters_for(view.num_fg, settings.ratio)
     prepared = method.prepare(view, k)
     render, _, _ = view.cluster_fns()
     return ClusteredView(view=prepared.cluster_view, height=cam.height, width=cam.width,
                          num_clusters=prepared.clustering.num_clusters,
                          setup_s={"sample": sample_s, **view.setup_s}, _render=render,
-                         camera=cam, render_config=rcfg)
+                         camera=cam, render_config=rcfg, grids=grids)
 
 
 def cluster_view_for(model, volume, palette: Palette,
                      settings: ClusterSettings = ClusterSettings(), *, features=None,
-                     method="pixornet", camera: Camera | None = None) -> ClusteredView:
+                     method="pixornet", camera: Camera | None = None,
+                     grids: SpaceGrids | None = None) -> ClusteredView:
     """Cluster one view's foreground rays (Algorithm 1's setup) with a ray classifier.
 
     Args:
@@ -278,6 +183,9 @@ def cluster_view_for(model, volume, palette: Palette,
         the paper's "pixornet" latents) or a :class:`~pixorjax.methods.base.Classifier`.
       camera: the view's camera (default ``settings.camera()``, the orbit of
         ``settings.view``).
+      grids: the volume's empty-space grids, kept by the caller that owns the volume
+        (:class:`~pixorjax.renderer.skipping.SpaceGrids`; a Viewer passes its own);
+        None: new ones for this view.
 
     Raises ValueError when the view shows no sample of any group, or when the method needs
     a model that was not given.
@@ -294,7 +202,7 @@ def cluster_view_for(model, volume, palette: Palette,
                              "unless features= is given")
     if camera is not None and not isinstance(camera, Camera):
         raise ValueError(f"camera must be a pixorjax Camera, got {type(camera).__name__}")
-    return _clustered(method, models, volume, palette, settings, camera=camera)
+    return _clustered(method, models, volume, palette, settings, camera=camera, grids=grids)
 
 
 def slic_view_for(volume, palette: Palette, initial_tf: TransferFunction,

@@ -29,12 +29,8 @@ import optax
 
 from pixorjax.core.camera import Camera, generate_rays
 from pixorjax.core.tf import TransferFunction, check_tf
-from pixorjax.renderer.exact import (
-    RenderConfig,
-    cached_fn,
-    make_render_fn,
-    make_render_rays_fn,
-)
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn, make_render_fn, make_render_rays_fn
 
 FIT_FIELDS = ("colors", "alpha_range", "control")
 """The TF fields :func:`fit_tf` can optimise (``edges`` is not differentiable usefully)."""
@@ -163,9 +159,45 @@ def _check_target(target, camera: Camera) -> np.ndarray:
     return t
 
 
-def fit_tf(volume, camera: Camera, target, init_tf: TransferFunction, *, steps: int = 200,
-           lr: float = 0.05, params=("colors", "alpha_range"), rays_per_step: int | None = None,
-           key: jax.Array | None = None, cfg: RenderConfig | None = None, callback=None):
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """Settings of :func:`fit_tf`, validated once.
+
+    Attributes:
+      steps: Adam steps (>= 1).
+      lr: Adam's learning rate in logit space (> 0).
+      params: the fitted fields, among :data:`FIT_FIELDS`.
+      rays_per_step: optional, each step's loss on this many random pixels (a stochastic
+        fit, cheaper per step on large images); None uses every pixel.
+      render: the renderer's settings (``differentiable`` is set to True).
+    """
+
+    steps: int = 200
+    lr: float = 0.05
+    params: tuple[str, ...] = ("colors", "alpha_range")
+    rays_per_step: int | None = None
+    render: RenderConfig = RenderConfig(differentiable=True)
+
+    def __post_init__(self):
+        steps, lr, r = self.steps, self.lr, self.rays_per_step
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
+        if not (isinstance(lr, (int, float, np.floating)) and math.isfinite(lr) and lr > 0):
+            raise ValueError(f"lr must be a finite number > 0, got {lr!r}")
+        object.__setattr__(self, "params", _check_fields(self.params))
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, np.integer))
+                              or r < 1):
+            raise ValueError(f"rays_per_step must be None or an integer >= 1, got {r!r}")
+        object.__setattr__(self, "steps", int(steps))
+        object.__setattr__(self, "lr", float(lr))
+        object.__setattr__(self, "rays_per_step", None if r is None else int(r))
+        object.__setattr__(self, "render",
+                           dataclasses.replace(self.render, differentiable=True))
+
+
+def fit_tf(volume, camera: Camera, target, init_tf: TransferFunction,
+           cfg: FitConfig | None = None, *, key: jax.Array | None = None, callback=None,
+           **settings):
     """Fit a TF so that the exact DVR of ``volume`` from ``camera`` matches ``target``.
 
     Args:
@@ -174,15 +206,10 @@ def fit_tf(volume, camera: Camera, target, init_tf: TransferFunction, *, steps: 
       target: float, the image to match, RGB [H, W, 3] (compared with the rendered
         premultiplied RGB, i.e. over black) or premultiplied RGBA [H, W, 4].
       init_tf: the starting TF; its ``edges`` and the fields not in ``params`` are kept.
-      steps: Adam steps (>= 1).
-      lr: Adam's learning rate in logit space (> 0).
-      params: the fitted fields, among :data:`FIT_FIELDS`.
-      rays_per_step: optional, each step's loss on this many random pixels (a stochastic
-        fit, cheaper per step on large images); None uses every pixel.
+      cfg: the fit's settings (:class:`FitConfig`); or give its fields as ``settings``
+        (``steps=``, ``lr=``, ``params=``, ``rays_per_step=``, ``render=``).
       key: a ``jax.random.key``; required with ``rays_per_step`` (the same key gives the
         same fit).
-      cfg: the renderer's settings (``differentiable`` is set to True); default
-        ``RenderConfig(differentiable=True)``.
       callback: optional ``callback(step, loss)`` after each step (progress output).
 
     Returns:
@@ -193,11 +220,9 @@ def fit_tf(volume, camera: Camera, target, init_tf: TransferFunction, *, steps: 
 
     Raises ValueError naming the argument for a bad value.
     """
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
-        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
-    if not (isinstance(lr, (int, float, np.floating)) and math.isfinite(lr) and lr > 0):
-        raise ValueError(f"lr must be a finite number > 0, got {lr!r}")
-    fields = _check_fields(params)
+    if cfg is not None and settings:
+        raise ValueError(f"give cfg or its fields, not both (got {sorted(settings)})")
+    cfg = cfg if cfg is not None else FitConfig(**settings)
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a pixorjax Camera, got {type(camera).__name__}")
     if not isinstance(init_tf, TransferFunction):
@@ -205,17 +230,21 @@ def fit_tf(volume, camera: Camera, target, init_tf: TransferFunction, *, steps: 
     check_tf(init_tf, what="init_tf")
     t = _check_target(target, camera)
     num_rays = camera.height * camera.width
-    if rays_per_step is not None:
-        if (isinstance(rays_per_step, bool) or not isinstance(rays_per_step, (int, np.integer))
-                or not 1 <= rays_per_step <= num_rays):
+    if cfg.rays_per_step is not None:
+        if cfg.rays_per_step > num_rays:
             raise ValueError(f"rays_per_step must be None or an integer in [1, {num_rays}] "
-                             f"(the image's pixels), got {rays_per_step!r}")
+                             f"(the image's pixels), got {cfg.rays_per_step!r}")
         if key is None:
             raise ValueError("key: a jax.random.key is needed to draw each step's pixels "
                              "(rays_per_step is set)")
-        rays_per_step = int(rays_per_step)
-    cfg = dataclasses.replace(cfg or RenderConfig(), differentiable=True)
-    fns = make_fit_fns(fields, cfg, rays_per_step)
+    return _fit(volume, camera, t, init_tf, cfg, key, callback)
+
+
+def _fit(volume, camera, t, init_tf, cfg: FitConfig, key, callback):
+    """The optimisation of :func:`fit_tf` (arguments checked)."""
+    fields, steps, lr, rays_per_step = cfg.params, cfg.steps, cfg.lr, cfg.rays_per_step
+    rcfg = cfg.render
+    fns = make_fit_fns(fields, rcfg, rays_per_step)
     base = init_tf.replace(**{f: jnp.asarray(getattr(init_tf, f), jnp.float32) for f in fields})
     t0 = time.perf_counter()
     logits, opt_state, rays, target_rays = fns.init(base, volume, camera, t, float(lr))
@@ -230,7 +259,7 @@ def fit_tf(volume, camera: Camera, target, init_tf: TransferFunction, *, steps: 
     fitted = fns.tf(base, logits)
     # the whole image through the forward renderer (the compiled function pj.render uses
     # with these settings)
-    image = cached_fn(make_render_fn, dataclasses.replace(cfg, differentiable=False))(
+    image = cached_fn(make_render_fn, dataclasses.replace(rcfg, differentiable=False))(
         volume, camera, fitted)
     c = t.shape[-1]
     final = float(np.mean((np.asarray(image, np.float64)[..., :c] - t) ** 2))

@@ -1,4 +1,4 @@
-"""The interactive loop of ray classification (issue 15): the user moves the camera now and
+"""The interactive loop of ray classification: the user moves the camera now and
 then and changes the TF often. :class:`Viewer` pays each camera's setup once (sampling,
 features, clustering, Algorithm 1's cluster view; cached for the last few cameras) and
 re-renders every TF change of the current view from its representatives, from arrays
@@ -18,6 +18,8 @@ from pixorjax import methods as classifiers
 from pixorjax.apps.clustered import ClusteredView, ClusterSettings, cluster_view_for
 from pixorjax.core.camera import Camera
 from pixorjax.core.tf import Palette, TransferFunction, check_tf, default_palette
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.skipping import SpaceGrids
 
 
 def camera_key(camera: Camera) -> tuple:
@@ -57,6 +59,9 @@ class Viewer:
         self.palette = palette if palette is not None else default_palette(volume)
         self.settings, self.cache = settings or ClusterSettings.interactive(), cache
         self._views: collections.OrderedDict = collections.OrderedDict()
+        # the volume's empty-space grids: built once, used by every view's sampling pass
+        # and exact render
+        self.grids = SpaceGrids(RenderConfig(step=self.settings.step))
         self._current: ClusteredView | None = None
         self.log: list[dict] = []
 
@@ -72,7 +77,7 @@ class Viewer:
         else:
             self._views[key] = cluster_view_for(self.models, self.volume, self.palette,
                                                 self.settings, method=self.method,
-                                                camera=camera).bucketed()
+                                                camera=camera, grids=self.grids).bucketed()
             while len(self._views) > self.cache:
                 self._views.popitem(last=False)
         self._current = self._views[key]

@@ -19,13 +19,15 @@ from pixorjax.core.camera import Camera
 from pixorjax.core.tf import default_palette, random_tf
 from pixorjax.eval.timing import peak_rss_mb, reset_peak_rss
 from pixorjax.io.readers import load_volume
-from pixorjax.renderer.exact import RenderConfig, make_render_fn
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import make_render_fn
 from pixorjax.renderer.mesh import device_mesh
 from pixorjax.renderer.sharded import (
     make_bricked_render_fn,
     make_sharded_render_fn,
     shard_volume,
 )
+from pixorjax.renderer.skipping import make_space_grid_fn
 
 MODES = ("single", "sharded", "bricked")
 
@@ -73,7 +75,9 @@ def measure_render(spec: str, size: int, *, mode: str = "single", devices: int |
     n = 1 if mode == "single" else (devices or jax.device_count())
     mesh = device_mesh(jax.devices()[:n])
     if mode == "single":
-        fn, args = make_render_fn(cfg), (volume, cam, tf)
+        # the grid, built once per volume by its owner
+        fn, args = make_render_fn(cfg), (volume, cam, tf,
+                                         make_space_grid_fn(cfg)(volume, tf.edges[0]))
     elif mode == "sharded":
         fn, args = make_sharded_render_fn(cfg, mesh), (volume, cam, tf)
     else:

@@ -34,36 +34,39 @@ def _read_rgba(path: Path) -> np.ndarray:
 
 
 def cmd_compress(args) -> int:
-    from pixorjax.codec import compress
+    from pixorjax.codec import pxjc
+    from pixorjax.codec.bitio import CodecError
+    from pixorjax.codec.ids import cluster_ids, rgba_to_ids
 
     out = Path(args.out)
     check_out_file(out, "--out")
     filters = "none" if args.paper else "auto"
     if args.model:
         from pixorjax.apps import clustered as applications
+        from pixorjax.methods.settings import ClusterSettings
         from pixorjax.train import pixornet as train
 
         volume = volume_arg(args.input, args)
         model, palette, step, align = train.load_run(Path(args.model), volume)
         check_view(volume, args.size, step, palette.num_groups, "--size")
         limits.check_memory(args.size ** 2 * limits.PIXEL_BYTES, f"--size {args.size}")
-        settings = applications.ClusterSettings(
+        settings = ClusterSettings.of(
             ratio=args.ratio, size=args.size, view=tuple(args.view), distance=args.distance,
             step=step, align=align, kmeans=args.kmeans, seed=args.seed)
         cv = applications.cluster_view_for(model, volume, palette, settings)
         tf = pj.random_tf(jax.random.key(args.tf_seed), palette, alpha_max=args.alpha_max)
-        ids, alpha, colors = compress.cluster_ids(cv.image(tf), cv.index, cv.labels)
+        ids, alpha, colors = cluster_ids(cv.image(tf), cv.index, cv.labels)
         what = f"{cv.num_clusters} clusters"
     else:
         src = Path(args.input)
         try:
-            ids, alpha, colors = compress.rgba_to_ids(_read_rgba(src))
-        except compress.CodecError as exc:
+            ids, alpha, colors = rgba_to_ids(_read_rgba(src))
+        except CodecError as exc:
             raise ValueError(f"{src}: {exc}") from None
         what = "image"
-    data = compress.encode_image(ids, alpha, colors, filters=filters)
+    data = pxjc.encode_image(ids, alpha, colors, filters=filters)
     write_output(out, data)
-    s = compress.sizes(data)
+    s = pxjc.sizes(data)
     h, w = ids.shape
     print(out)
     print(f"{w}x{h} {what}, {colors.shape[0]} colours: {s['total']} bytes = "
@@ -75,7 +78,9 @@ def cmd_compress(args) -> int:
 def cmd_decompress(args) -> int:
     from PIL import Image
 
-    from pixorjax.codec import compress
+    from pixorjax.codec import pxjc
+    from pixorjax.codec.bitio import CodecError
+    from pixorjax.codec.ids import to_rgba
 
     src, out = Path(args.input), Path(args.out)
     check_out_file(out, "--out")
@@ -83,12 +88,12 @@ def cmd_decompress(args) -> int:
         raise FileNotFoundError(f"{src}: no such file")
     data = src.read_bytes()
     try:
-        shape = compress.sizes(data)
+        shape = pxjc.sizes(data)
         h, w = shape["height"], shape["width"]
         limits.image_rays(w, h, f"{src}: an image of")
         limits.check_memory(w * h * limits.PIXEL_BYTES, f"{src} ({w}x{h} pixels)")
-        rgba = compress.to_rgba(*compress.decode_image(data))
-    except compress.CodecError as exc:
+        rgba = to_rgba(*pxjc.decode_image(data))
+    except CodecError as exc:
         raise ValueError(f"{src}: {exc}") from None
     from pixorjax.io.safe_io import write_atomic
 

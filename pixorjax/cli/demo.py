@@ -29,21 +29,24 @@ import numpy as np
 import pixorjax as pj
 from pixorjax.core.camera import sphere_views
 from pixorjax.eval import scoring as pipeline
+from pixorjax.eval import tables
 from pixorjax.eval.timing import compile_timed, machine_info, median_time, timed
 from pixorjax.io.safe_io import write_text
 from pixorjax.io.scenes import DEFAULT_SCENE
-from pixorjax.renderer.exact import (
-    cached_fn,
+from pixorjax.renderer.exact import cached_fn
+from pixorjax.renderer.samples import (
     foreground,
     make_contributions_fn,
     make_recomposite_fn,
     make_sample_fn,
 )
+from pixorjax.renderer.skipping import SpaceGrids
 from pixorjax.train import pixornet as train
+from pixorjax.train import runs
 from pixorjax.train.patterns import PatternConfig
 from pixorjax.train.pixornet import TrainConfig
 
-DEMO_MODEL = Path(__file__).resolve().parent / "assets" / "demo_model"
+DEMO_MODEL = Path(__file__).resolve().parents[1] / "assets" / "demo_model"
 DEMO_METHODS = ("pixornet", "slic", "lowres")
 
 RECOLOR_REPEATS = 20  # timing repeats of the recolor step (median)
@@ -128,11 +131,13 @@ def run_demo(cfg: DemoConfig, out, *, volume=None, log=print) -> dict:
           flush=True)
 
     # One sampling pass per view: the background rays (no sample of any group).
+    grids = SpaceGrids(rcfg)  # the volume's empty-space grids, built once
+    occ = grids(volume, palette.edges[0])
     sample_exe, sample_compile_s = compile_timed(cached_fn(make_sample_fn, rcfg), volume,
-                                                 cams[0], palette.edges)
+                                                 cams[0], palette.edges, occ)
     view_records, samples0 = [], None
     for i, cam in enumerate(cams):
-        samples, sample_s = timed(sample_exe, volume, cam, palette.edges)
+        samples, sample_s = timed(sample_exe, volume, cam, palette.edges, occ)
         if i == 0:
             samples0 = samples
         view_records.append({
@@ -144,11 +149,11 @@ def run_demo(cfg: DemoConfig, out, *, volume=None, log=print) -> dict:
 
     # Exact renders.
     render_exe, render_compile_s = compile_timed(cached_fn(pj.make_render_fn, rcfg), volume,
-                                                 cams[0], tfs[0])
+                                                 cams[0], tfs[0], grids(volume, tfs[0].edges[0]))
     images = []
     for i, cam in enumerate(cams):
         for j, tf in enumerate(tfs):
-            image, render_s = timed(render_exe, volume, cam, tf)
+            image, render_s = timed(render_exe, volume, cam, tf, grids(volume, tf.edges[0]))
             name = f"view{i}_tf{j}.png"
             pj.save_png(out_dir / name, image)
             images.append({
@@ -178,8 +183,9 @@ def run_demo(cfg: DemoConfig, out, *, volume=None, log=print) -> dict:
     recomp_exe, _ = compile_timed(cached_fn(make_recomposite_fn, rcfg), fg, tf_new)
     recomp = np.asarray(recomp_exe(fg, tf_new)).reshape(h, w, 4)
     recomp_s = median_time(recomp_exe, fg, tf_new, repeats=FULL_REPEATS)
-    full = np.asarray(render_exe(volume, cams[0], tf_new))
-    full_s = median_time(render_exe, volume, cams[0], tf_new, repeats=FULL_REPEATS)
+    occ_new = grids(volume, tf_new.edges[0])
+    full = np.asarray(render_exe(volume, cams[0], tf_new, occ_new))
+    full_s = median_time(render_exe, volume, cams[0], tf_new, occ_new, repeats=FULL_REPEATS)
     pj.save_png(out_dir / "view0_tf0_recolored.png", full)
 
     def diff(ref):  # float, per-pixel max abs difference of Eq. 2 RGBA against ref, [H, W]
@@ -283,8 +289,9 @@ def demo_model(cfg: DemoConfig, volume, palette, out_dir: Path, log=print):
     log(f"model: training for at most {cfg.train_seconds:g} s on {cfg.train_cases} test "
         f"cases into {out_dir / 'model'}")
     t0 = time.perf_counter()
-    model, hist, pool, _ = train.train_volume(volume, out_dir / "model", palette=palette,
-                                              patterns=patterns, cfg=tcfg)
+    model, hist, pool, _ = runs.train_volume(volume, out_dir / "model",
+                                             net=runs.NetSpec(palette=palette),
+                                             patterns=patterns, cfg=tcfg)
     return model, {"source": str(out_dir / "model"), "trained_here": True,
                    "train_seconds": hist[-1]["seconds"], "epochs": len(hist),
                    "unique_patterns": int(len(pool)), "wall_s": time.perf_counter() - t0}
@@ -299,14 +306,16 @@ def _pipeline(cfg: DemoConfig, volume, palette, model, info: dict, out_dir: Path
               ) -> dict:
     """Step 3 of the module docstring: returns the JSON-ready part of the report."""
     t0 = time.perf_counter()
-    ecfg = pipeline.EvalConfig(ratio=cfg.ratio, tfs=cfg.eval_tfs, size=cfg.eval_size,
+    ecfg = pipeline.EvalConfig.of(ratio=cfg.ratio, tfs=cfg.eval_tfs, size=cfg.eval_size,
                                view=cfg.view, distance=cfg.distance, seed=cfg.seed,
                                kmeans=cfg.kmeans, repeats=cfg.repeats, methods=DEMO_METHODS,
                                step=cfg.step)
     log(f"ray classification: view {cfg.view}, {cfg.eval_size}x{cfg.eval_size}, "
         f"{cfg.eval_tfs} new random TFs, {100 * cfg.ratio:g}% of the rays "
         f"(and {', '.join(f'{100 * r:g}%' for r in cfg.ratios)})")
-    rep = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=cfg.ratios,
+    rep = pipeline.evaluate_view(model, volume, palette,
+                                 dataclasses.replace(ecfg,
+                                                     ratios=cfg.ratios),
                                  keep_images=True, log=lambda s: log("  " + s))
     rep["volume"] = volume.name
     images = rep.pop("images")
@@ -314,12 +323,12 @@ def _pipeline(cfg: DemoConfig, volume, palette, model, info: dict, out_dir: Path
     for name, img in images.items():
         files.append(pj.save_png(out_dir / f"classified_{name}.png", img).name)
     figures = [p.name for p in (
-        pipeline.plot_images({**rep, "images": images}, out_dir / "classified_comparison.png",
+        tables.plot_images({**rep, "images": images}, out_dir / "classified_comparison.png",
                              f"{volume.name}, first new TF, {100 * cfg.ratio:g}% of the rays"),
-        *pipeline.plot_report(rep, out_dir))]
-    md = pipeline.markdown_tables(rep)
+        *tables.plot_report(rep, out_dir))]
+    md = tables.markdown_tables(rep)
     write_text(out_dir / "report.md", f"# pixorjax demo: {volume.name}\n\nModel: "
                f"{info['source']}. Machine: {machine_info()['cpu']}.\n\n{md}\n", what="")
-    return {"model": info, "summary": pipeline.summary(rep),
-            "targets": pipeline.target_checks(rep), "evaluation": rep, "images": files,
+    return {"model": info, "summary": tables.summary(rep),
+            "targets": tables.target_checks(rep), "evaluation": rep, "images": files,
             "figures": figures, "seconds": time.perf_counter() - t0}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import sys
 from pathlib import Path
@@ -16,7 +17,9 @@ def cmd_evaluate(args) -> int:
     import json
 
     from pixorjax.eval import scoring as pipeline
+    from pixorjax.eval import tables
     from pixorjax.train import pixornet as train
+    from pixorjax.train import runs
     from pixorjax.train.patterns import PatternConfig
 
     if args.json:
@@ -56,10 +59,10 @@ def cmd_evaluate(args) -> int:
         out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
         print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")
         cfg = train.TrainConfig(max_time_s=60.0 * args.max_minutes)
-        model, _, _, palette = train.train_volume(volume, out, patterns=patterns, cfg=cfg,
-                                                  refine=args.refine)
+        model, _, _, palette = runs.train_volume(volume, out, patterns=patterns, cfg=cfg,
+                                                 net=runs.NetSpec(refine=args.refine))
         step, align = patterns.step, patterns.align
-    ecfg = pipeline.EvalConfig(ratio=args.ratio, tfs=args.tfs, size=args.size,
+    ecfg = pipeline.EvalConfig.of(ratio=args.ratio, tfs=args.tfs, size=args.size,
                                view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
                                kmeans_iter=args.kmeans_iter,
                                kmeans_seed_batch=args.kmeans_seed_batch,
@@ -73,16 +76,17 @@ def cmd_evaluate(args) -> int:
         def write(rep):
             write_output(path, json.dumps({**rep, "volume": volume.name}, indent=1).encode())
 
-    report = pipeline.evaluate_view(model, volume, palette, ecfg, ratios=args.ratios,
-                                    families=args.families,
+    report = pipeline.evaluate_view(model, volume, palette,
+                                    dataclasses.replace(ecfg,
+                                                        ratios=args.ratios, families=args.families),
                                     log=functools.partial(print, flush=True), on_result=write)
     report["volume"] = volume.name
-    print(pipeline.markdown_tables(report))
+    print(tables.markdown_tables(report))
     if write is not None:
         write(report)
         print(path)
     if args.figures:
-        for p in pipeline.plot_report(report, args.figures):
+        for p in tables.plot_report(report, args.figures):
             print(p)
     return _report_errors(report["errors"], len(methods))
 

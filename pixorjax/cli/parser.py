@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 
 import pixorjax as pj
-from pixorjax.apps.clustered import INTERACTIVE_KMEANS
 from pixorjax.cli.codec import cmd_compress, cmd_decompress
 from pixorjax.cli.evaluate import cmd_evaluate
 from pixorjax.cli.options import (
@@ -36,6 +35,7 @@ from pixorjax.cli.options import (
 from pixorjax.cli.render import cmd_demo, cmd_info, cmd_render
 from pixorjax.cli.training import cmd_train
 from pixorjax.cluster import clustering as cluster
+from pixorjax.cluster.clustering import INTERACTIVE
 from pixorjax.io.scenes import DEFAULT_SCENE
 from pixorjax.train.metric import MetricConfig
 
@@ -137,7 +137,7 @@ def _add_evaluate_parser(sub) -> None:
     from pixorjax.eval.scoring import EvalConfig
     from pixorjax.methods.base import names as method_names
 
-    ec = EvalConfig()
+    ec = EvalConfig().record()  # the defaults, by their flat (option) names
     e = sub.add_parser(
         "evaluate", help="Algorithm 1 against its baselines at the same ray budget",
         description="Cluster a view's rays by their PixOrNet latents (and by each baseline) "
@@ -157,43 +157,43 @@ def _add_evaluate_parser(sub) -> None:
     e.add_argument("--refine", type=positive_int, default=1, metavar="S",
                    help="when --model is not given: train on value-aware patterns, every "
                         "colour group split into S parts (default 1, the paper's)")
-    e.add_argument("--ratio", type=ratio_arg, default=ec.ratio,
-                   help=f"rays ray-cast / foreground rays (default {ec.ratio:g})")
+    e.add_argument("--ratio", type=ratio_arg, default=ec['ratio'],
+                   help=f"rays ray-cast / foreground rays (default {ec['ratio']:g})")
     e.add_argument("--ratios", type=ratios_arg, default=(), metavar="R,R,...",
                    help="further ratios to sweep for the figures (e.g. 0.02,0.05,0.15,0.3)")
-    e.add_argument("--tfs", type=positive_int, default=ec.tfs,
-                   help=f"random TFs scored (default {ec.tfs})")
-    e.add_argument("--size", type=eval_side, default=ec.size, metavar="N",
-                   help=f"image side (default {ec.size})")
-    e.add_argument("--view", type=view_arg, default=ec.view, metavar="AZ,EL",
+    e.add_argument("--tfs", type=positive_int, default=ec['tfs'],
+                   help=f"random TFs scored (default {ec['tfs']})")
+    e.add_argument("--size", type=eval_side, default=ec['size'], metavar="N",
+                   help=f"image side (default {ec['size']})")
+    e.add_argument("--view", type=view_arg, default=ec['view'], metavar="AZ,EL",
                    help="azimuth and elevation in degrees (default 30,20)")
-    e.add_argument("--seed", type=seed_arg, default=ec.seed, help="PRNG seed (default 0)")
-    e.add_argument("--spread", type=unit_closed, default=ec.spread, metavar="S",
+    e.add_argument("--seed", type=seed_arg, default=ec['seed'], help="PRNG seed (default 0)")
+    e.add_argument("--spread", type=unit_closed, default=ec['spread'], metavar="S",
                    help="within-group opacity spread of the random TFs, in [0, 1] (1, the "
                         "default: the full range; 0: constant opacity per group)")
-    e.add_argument("--fit-views", type=positive_int, default=ec.fit_views, metavar="V",
+    e.add_argument("--fit-views", type=positive_int, default=ec['fit_views'], metavar="V",
                    help="views whose ray patterns fit the view-independent centroids "
-                        f"(pixornet_views; default {ec.fit_views}, as training collects)")
-    e.add_argument("--kmeans", choices=cluster.METHODS, default=ec.kmeans,
+                        f"(pixornet_views; default {ec['fit_views']}, as training collects)")
+    e.add_argument("--kmeans", choices=cluster.METHODS, default=ec['kmeans'],
                    help="scikit-learn KMeans or MiniBatchKMeans, or the JAX k-means of "
                         "pixorjax.cluster.kmeans (default kmeans)")
-    e.add_argument("--kmeans-iter", type=int_in(0, 10_000), default=ec.kmeans_iter,
+    e.add_argument("--kmeans-iter", type=int_in(0, 10_000), default=ec['kmeans_iter'],
                    metavar="N", help="--kmeans jax: Lloyd iterations at most (0: the seeds "
-                   f"are the centres; default {ec.kmeans_iter}; the Viewer uses "
-                   f"{INTERACTIVE_KMEANS['kmeans_iter']})")
-    e.add_argument("--kmeans-seed-batch", type=seed_batch, default=ec.kmeans_seed_batch,
+                   f"are the centres; default {ec['kmeans_iter']}; the Viewer uses "
+                   f"{INTERACTIVE['max_iter']})")
+    e.add_argument("--kmeans-seed-batch", type=seed_batch, default=ec['kmeans_seed_batch'],
                    metavar="B", help="--kmeans jax: k-means++ centres drawn per seeding round, "
-                   f"a power of two (default {ec.kmeans_seed_batch}: classic k-means++; the "
-                   f"Viewer uses {INTERACTIVE_KMEANS['kmeans_seed_batch']})")
-    e.add_argument("--candidates", type=int_in(0, 1_000_000), default=ec.candidates,
+                   f"a power of two (default {ec['kmeans_seed_batch']}: classic k-means++; the "
+                   f"Viewer uses {INTERACTIVE['seed_batch']})")
+    e.add_argument("--candidates", type=int_in(0, 1_000_000), default=ec['candidates'],
                    metavar="M", help="nearest-centre searches after the seeding (--kmeans "
                    "jax's Lloyd steps, the RGB interpolation) look only at the M centres "
-                   f"nearest each ray's own (default {ec.candidates}: all; the Viewer uses "
-                   f"{INTERACTIVE_KMEANS.get('candidates', 0)})")
-    e.add_argument("--methods", type=methods_arg, default=ec.methods, metavar="A,B,...",
-                   help=f"methods to run (default {','.join(ec.methods)}; registered: "
+                   f"nearest each ray's own (default {ec['candidates']}: all; the Viewer uses "
+                   f"{INTERACTIVE['candidates']})")
+    e.add_argument("--methods", type=methods_arg, default=ec['methods'], metavar="A,B,...",
+                   help=f"methods to run (default {','.join(ec['methods'])}; registered: "
                         f"{','.join(method_names())})")
-    e.add_argument("--alpha-bins", type=positive_int, default=ec.alpha_bins, metavar="Q",
+    e.add_argument("--alpha-bins", type=positive_int, default=ec['alpha_bins'], metavar="Q",
                    help="Algorithm 1's alpha: Eq. 4 over Q value bins per colour group "
                         "(default 1, the paper's one alpha per group)")
     e.add_argument("--families", type=families_arg, default=(), metavar="F,F,...",
@@ -207,9 +207,9 @@ def _add_evaluate_parser(sub) -> None:
 
 
 def _add_compress_parsers(sub) -> None:
-    from pixorjax.apps.clustered import ClusterSettings
+    from pixorjax.methods.settings import ClusterSettings
 
-    cs = ClusterSettings()
+    cs = ClusterSettings().record()  # the defaults, by their flat (option) names
     c = sub.add_parser(
         "compress", help="lossless compression of a cluster-rendered image (PXJC)",
         description="Compress a cluster-rendered image losslessly (paper Sec. 3.5.2): each "
@@ -226,21 +226,21 @@ def _add_compress_parsers(sub) -> None:
     add_value_options(g)
     g.add_argument("--model", metavar="DIR",
                    help="a run folder of 'pixorjax train' for VOLUME")
-    g.add_argument("--size", type=side_arg, default=cs.size, metavar="N",
-                   help=f"image side (default {cs.size})")
-    g.add_argument("--ratio", type=ratio_arg, default=cs.ratio,
-                   help=f"rays ray-cast / foreground rays (default {cs.ratio:g})")
-    g.add_argument("--view", type=view_arg, default=cs.view, metavar="AZ,EL",
+    g.add_argument("--size", type=side_arg, default=cs['size'], metavar="N",
+                   help=f"image side (default {cs['size']})")
+    g.add_argument("--ratio", type=ratio_arg, default=cs['ratio'],
+                   help=f"rays ray-cast / foreground rays (default {cs['ratio']:g})")
+    g.add_argument("--view", type=view_arg, default=cs['view'], metavar="AZ,EL",
                    help="azimuth and elevation in degrees (default 30,20)")
-    g.add_argument("--distance", type=positive_float, default=cs.distance, metavar="D",
-                   help=f"camera distance (default {cs.distance:g})")
+    g.add_argument("--distance", type=positive_float, default=cs['distance'], metavar="D",
+                   help=f"camera distance (default {cs['distance']:g})")
     g.add_argument("--tf-seed", type=seed_arg, default=0, metavar="SEED",
                    help="random TF from jax.random.key(SEED) (default 0)")
     g.add_argument("--alpha-max", type=alpha_max, default=1.0, metavar="A",
                    help="upper opacity bound of the random TF (default 1)")
-    g.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=cs.kmeans,
-                   help=f"scikit-learn KMeans or MiniBatchKMeans (default {cs.kmeans})")
-    g.add_argument("--seed", type=seed_arg, default=cs.seed, help="k-means seed (default 0)")
+    g.add_argument("--kmeans", choices=("kmeans", "minibatch"), default=cs['kmeans'],
+                   help=f"scikit-learn KMeans or MiniBatchKMeans (default {cs['kmeans']})")
+    g.add_argument("--seed", type=seed_arg, default=cs['seed'], help="k-means seed (default 0)")
     c.set_defaults(func=cmd_compress)
     d = sub.add_parser("decompress", help="decode a PXJC file to an RGBA PNG",
                        description="Decode a file of 'pixorjax compress' to the 8-bit "

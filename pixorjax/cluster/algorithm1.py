@@ -14,7 +14,7 @@ import numpy as np
 from flax import struct
 
 from pixorjax.cluster.clustering import Clustering
-from pixorjax.cluster.interpolation import Interpolation, interpolate_rgb
+from pixorjax.cluster.interpolation import RIDGE, Interpolation, interpolate_rgb
 from pixorjax.core.buckets import bucket, geometric
 from pixorjax.core.dvr import PAD, eq4_transmittance, group_counts, num_bits
 from pixorjax.core.tf import (
@@ -27,12 +27,48 @@ from pixorjax.core.tf import (
     refine_edges,
     refined_ids,
 )
-from pixorjax.renderer.exact import (
-    ForegroundSamples,
-    RenderConfig,
-    make_recomposite_fn,
-    pad_foreground,
-)
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.samples import ForegroundSamples, make_recomposite_fn, pad_foreground
+
+
+@dataclasses.dataclass(frozen=True)
+class MemberSettings:
+    """How Algorithm 1 gives each member its RGBA (changes how a clustering re-renders,
+    not the clustering).
+
+    Attributes:
+      alpha_bins: Eq. 4 over this many equal value bins per colour group (1: the paper's
+        one alpha per group; :func:`ray_alpha`).
+      rgb_neighbours, rgb_regression: 1 and False copy each member's representative's RGB
+        (the paper); otherwise members take the inverse-distance mean of the
+        ``rgb_neighbours`` representatives nearest in feature space, corrected (with
+        ``rgb_regression``) by a ridge regression of RGB on the features fitted on the
+        representatives under each TF, with the relative ridge ``rgb_ridge``
+        (:func:`pixorjax.cluster.interpolation.interpolation`).
+    """
+
+    alpha_bins: int = 1
+    rgb_neighbours: int = 1
+    rgb_regression: bool = False
+    rgb_ridge: float = RIDGE
+
+    def __post_init__(self):
+        for name in ("alpha_bins", "rgb_neighbours"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if not (self.rgb_ridge > 0 and np.isfinite(self.rgb_ridge)):
+            raise ValueError(f"rgb_ridge must be > 0, got {self.rgb_ridge}")
+
+    @property
+    def interpolates(self) -> bool:
+        """Members' RGB interpolated (not copied from one representative)."""
+        return self.rgb_neighbours > 1 or self.rgb_regression
+
+    def key(self) -> str:
+        """A short name of the settings (cache keys, labels)."""
+        reg = f"_r{self.rgb_ridge:g}" if self.rgb_regression else ""
+        return f"a{self.alpha_bins}_q{self.rgb_neighbours}{reg}"
 
 
 @struct.dataclass

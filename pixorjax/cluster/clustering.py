@@ -1,6 +1,6 @@
 """Ray classification and the cluster renderer (paper Sec. 3.5.1, Algorithm 1).
 
-A view's foreground rays (:class:`~pixorjax.renderer.exact.ForegroundSamples`) are described by
+A view's foreground rays (:class:`~pixorjax.renderer.samples.ForegroundSamples`) are described by
 feature vectors (the PixOrNet latent, or a baseline's features) and grouped with k-means;
 each cluster's *representative* is its member nearest to the centroid. Under a new TF
 only the representatives are composited exactly from their cached samples, every member
@@ -13,24 +13,69 @@ function per configuration.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
-from pixorjax.cluster.kmeans import (
-    KMeansConfig,
-    kmeans,
-)
-from pixorjax.core.tf import (
-    group_ids,
-)
-from pixorjax.renderer.exact import (
-    ForegroundSamples,
-    map_chunks,
-)
+from pixorjax.cluster.kmeans import KMeansConfig, kmeans
+from pixorjax.core.tf import group_ids
+from pixorjax.renderer.exact import map_chunks
+from pixorjax.renderer.samples import ForegroundSamples
 
 METHODS = ("kmeans", "minibatch", "jax")
+# experiments/kmeans_iters.py: at most 5 Lloyd iterations, each row's assignment among the
+# 16 centres nearest its own, after a seeding of 64 centres per round (the interactive
+# loop's k-means: within 0.3 dB of scikit-learn's KMeans at a fraction of its time)
+INTERACTIVE = {"max_iter": 5, "seed_batch": 64, "candidates": 16}
+KMEANS_CHOICES = (*METHODS, "interactive")
+
+
+@dataclasses.dataclass(frozen=True)
+class KMeansSettings:
+    """Which k-means clusters the rays, and how (paper Sec. 4.4: scikit-learn's KMeans).
+
+    Attributes:
+      method: "kmeans" or "minibatch" (scikit-learn), or "jax"
+        (:mod:`pixorjax.cluster.kmeans`: k-means++ and Lloyd, jitted where the renderer
+        runs).
+      max_iter, seed_batch, candidates: "jax": Lloyd iterations at most (0: the seeds are
+        the centres), k-means++ centres per seeding round (a power of two) and the
+        centres each Lloyd assignment searches (0: all), as in
+        :class:`~pixorjax.cluster.kmeans.KMeansConfig`; ``candidates`` also bounds the
+        search of the representatives that members interpolate.
+      n_init: restarts.
+    """
+
+    method: str = "kmeans"
+    max_iter: int = KMeansConfig.max_iter
+    seed_batch: int = 1
+    candidates: int = 0
+    n_init: int = 1
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"kmeans must be one of {METHODS}, got {self.method!r}")
+        if not isinstance(self.n_init, int) or self.n_init < 1:
+            raise ValueError(f"n_init must be an integer >= 1, got {self.n_init!r}")
+        self.jax_config()  # the JAX k-means' settings, checked where they are defined
+
+    @classmethod
+    def named(cls, choice: str) -> KMeansSettings:
+        """The settings of a choice of :data:`KMEANS_CHOICES`: a method with its
+        defaults, or "interactive" (the JAX k-means as the Viewer runs it)."""
+        if choice == "interactive":
+            return cls("jax", **INTERACTIVE)
+        if choice not in METHODS:
+            raise ValueError(f"kmeans must be one of {KMEANS_CHOICES}, got {choice!r}")
+        return cls(choice)
+
+    def jax_config(self) -> KMeansConfig:
+        """The JAX k-means' settings."""
+        return KMeansConfig(max_iter=self.max_iter, seed_batch=self.seed_batch,
+                            candidates=self.candidates)
 
 
 @struct.dataclass
@@ -125,35 +170,27 @@ def nearest_members(features, labels, centers) -> np.ndarray:
     return order[first]
 
 
-def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: int = 0,
-                 n_init: int = 1, weights=None, progress=None,
-                 max_iter: int | None = None, seed_batch: int = 1, candidates: int = 0,
-                 mesh=None) -> Clustering:
-    """k-means on per-ray features (scikit-learn), with each cluster's representative.
+def cluster_rays(features, num_clusters: int, kmeans: KMeansSettings = KMeansSettings(), *,
+                 seed: int = 0, weights=None, progress=None, mesh=None) -> Clustering:
+    """k-means on per-ray features, with each cluster's representative.
 
     Args:
       features: float, one feature vector per foreground ray, [F, D].
       num_clusters: k, 1 <= k <= F.
-      method: "kmeans" (``KMeans``, Lloyd) or "minibatch" (``MiniBatchKMeans``; when it
-        leaves clusters empty, up to ``PROGRESS_ITERATIONS`` Lloyd iterations from its
-        centres follow, which move empty clusters onto the points farthest from their
-        centres, so that the ray budget is used), or "jax" (:mod:`pixorjax.cluster.kmeans`:
-        k-means++ and Lloyd in jitted JAX, where the renderer runs).
+      kmeans: which k-means (:class:`KMeansSettings`): "kmeans" (scikit-learn's
+        ``KMeans``, Lloyd) or "minibatch" (``MiniBatchKMeans``; when it leaves clusters
+        empty, up to ``PROGRESS_ITERATIONS`` Lloyd iterations from its centres follow,
+        which move empty clusters onto the points farthest from their centres, so that
+        the ray budget is used), or "jax" (:mod:`pixorjax.cluster.kmeans`: k-means++ and
+        Lloyd in jitted JAX, where the renderer runs, with its ``max_iter``,
+        ``seed_batch`` and ``candidates``).
       seed: the k-means ``random_state``; the same seed gives the same clusters.
-      n_init: k-means restarts.
       weights: optional float, the number of rays each row stands for, [F] (rows that
         are distinct patterns of many views, say); default one ray each.
       progress: optional ``progress(iterations, inertia)``, called every
         ``PROGRESS_ITERATIONS`` Lloyd iterations of "kmeans" (the run is resumed from
         its centres, which gives the same result as one uninterrupted run) and once at
         the end of "minibatch".
-      max_iter: "jax" only: Lloyd iterations at most (default
-        :class:`pixorjax.cluster.kmeans.KMeansConfig`'s; 0: the k-means++ seeds are the
-        centres).
-      seed_batch: "jax" only: centres per round of the k-means++ seeding (1: classic
-        k-means++; :class:`pixorjax.cluster.kmeans.KMeansConfig`).
-      candidates: "jax" only: Lloyd assignments look at the m centres nearest each
-        row's own (0: all; :class:`pixorjax.cluster.kmeans.KMeansConfig`).
       mesh: "jax" only: a 1-D device mesh (:func:`pixorjax.renderer.mesh.device_mesh`) over
         which the rows are split (:func:`pixorjax.cluster.kmeans.make_kmeans_fn`).
 
@@ -163,8 +200,6 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     Clusters that end empty (possible with mini-batches) are dropped, so the result may
     have fewer than ``num_clusters`` clusters, never an empty one.
     """
-    from sklearn.cluster import KMeans, MiniBatchKMeans
-
     x = np.asarray(features, np.float32)
     if x.ndim != 2 or x.shape[0] < 1:
         raise ValueError(f"features must have shape [F, D] with F >= 1, got {x.shape}")
@@ -173,8 +208,9 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     if not 1 <= num_clusters <= x.shape[0]:
         raise ValueError(f"num_clusters must be in [1, {x.shape[0]}] (the foreground rays), "
                          f"got {num_clusters}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not isinstance(kmeans, KMeansSettings):
+        raise ValueError(f"kmeans must be a KMeansSettings, got {type(kmeans).__name__}")
+    method, n_init = kmeans.method, kmeans.n_init
     if mesh is not None and method != "jax":
         raise ValueError(f"mesh: only the 'jax' k-means runs over devices, got {method!r}")
     w = np.ones(x.shape[0]) if weights is None else np.asarray(weights, np.float64)
@@ -188,27 +224,12 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
     if k == uniq.shape[0]:  # every distinct feature vector is its own cluster
         labels_u, centers = np.arange(k), uniq
     elif method == "jax":
-        cfg = KMeansConfig(seed_batch=seed_batch, candidates=int(candidates),
-                           **({} if max_iter is None else {"max_iter": int(max_iter)}))
-        labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress, cfg, mesh)
+        labels_u, centers = _jax_kmeans(uniq, weight, k, seed, n_init, progress,
+                                        kmeans.jax_config(), mesh)
     elif method == "kmeans" and progress is not None and n_init == 1:
         labels_u, centers = _lloyd_with_progress(uniq, weight, k, seed, progress)
     else:
-        if method == "kmeans":
-            km = KMeans(n_clusters=k, n_init=n_init, random_state=seed)
-        else:
-            km = MiniBatchKMeans(n_clusters=k, n_init=n_init, random_state=seed,
-                                 batch_size=4096)
-        labels_u = km.fit_predict(uniq, sample_weight=weight)
-        centers = km.cluster_centers_
-        if method == "minibatch" and np.unique(labels_u).size < k:
-            # Mini-batches leave clusters empty when k nears the distinct points; a few
-            # Lloyd iterations from its centres move them onto the farthest points.
-            km = KMeans(n_clusters=k, init=centers, n_init=1, max_iter=PROGRESS_ITERATIONS)
-            labels_u = km.fit_predict(uniq, sample_weight=weight)
-            centers = km.cluster_centers_
-        if progress is not None:
-            progress(int(km.n_iter_), float(km.inertia_))
+        labels_u, centers = _sklearn_kmeans(uniq, weight, k, kmeans, seed, progress)
     used, labels = np.unique(labels_u[inverse], return_inverse=True)  # drop empty clusters
     labels = labels.reshape(-1)
     centers = np.asarray(centers)[used]
@@ -219,6 +240,29 @@ def cluster_rays(features, num_clusters: int, *, method: str = "kmeans", seed: i
 
 
 PROGRESS_ITERATIONS = 10  # Lloyd iterations between progress reports
+
+
+def _sklearn_kmeans(x, weight, k: int, kmeans: KMeansSettings, seed: int, progress):
+    """scikit-learn's ``KMeans`` or ``MiniBatchKMeans`` on weighted rows ``x`` [U, D]:
+    (labels [U], centres [k, D]). Mini-batches leave clusters empty when k nears the
+    distinct points; a few Lloyd iterations from their centres then move empty clusters
+    onto the farthest points."""
+    from sklearn.cluster import KMeans, MiniBatchKMeans
+
+    if kmeans.method == "kmeans":
+        km = KMeans(n_clusters=k, n_init=kmeans.n_init, random_state=seed)
+    else:
+        km = MiniBatchKMeans(n_clusters=k, n_init=kmeans.n_init, random_state=seed,
+                             batch_size=4096)
+    labels = km.fit_predict(x, sample_weight=weight)
+    centers = km.cluster_centers_
+    if kmeans.method == "minibatch" and np.unique(labels).size < k:
+        km = KMeans(n_clusters=k, init=centers, n_init=1, max_iter=PROGRESS_ITERATIONS)
+        labels = km.fit_predict(x, sample_weight=weight)
+        centers = km.cluster_centers_
+    if progress is not None:
+        progress(int(km.n_iter_), float(km.inertia_))
+    return labels, centers
 
 
 def _unique_rows(x):

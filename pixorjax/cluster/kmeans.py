@@ -48,25 +48,15 @@ class KMeansConfig:
     candidates: int = 0
 
     def __post_init__(self):
-        if self.max_iter < 0 or self.chunk < 1 or not self.tol >= 0:
-            raise ValueError(f"max_iter must be >= 0, chunk >= 1 and tol >= 0, got {self}")
-        if self.candidates < 0:
-            raise ValueError(f"candidates must be >= 0, got {self.candidates}")
-        if self.seed_batch < 1 or self.seed_batch & (self.seed_batch - 1):
-            raise ValueError(f"seed_batch must be a power of two >= 1, got {self.seed_batch}")
-
-
-def check_settings(kmeans_iter: int, kmeans_seed_batch: int, candidates: int = 0) -> None:
-    """ValueError naming the setting unless ``kmeans_iter`` >= 0, ``kmeans_seed_batch``
-    is a power of two >= 1 and ``candidates`` >= 0 (the evaluation's and the viewer's
-    names of :class:`KMeansConfig`'s ``max_iter``, ``seed_batch`` and ``candidates``)."""
-    if not isinstance(kmeans_iter, int) or kmeans_iter < 0:
-        raise ValueError(f"kmeans_iter must be an integer >= 0, got {kmeans_iter!r}")
-    if not isinstance(candidates, int) or candidates < 0:
-        raise ValueError(f"candidates must be an integer >= 0, got {candidates!r}")
-    b = kmeans_seed_batch
-    if not isinstance(b, int) or b < 1 or b & (b - 1):
-        raise ValueError(f"kmeans_seed_batch must be a power of two >= 1, got {b!r}")
+        for name, low in (("max_iter", 0), ("chunk", 1), ("candidates", 0)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+        if not self.tol >= 0:
+            raise ValueError(f"tol must be >= 0, got {self.tol!r}")
+        b = self.seed_batch
+        if not isinstance(b, int) or b < 1 or b & (b - 1):
+            raise ValueError(f"seed_batch must be a power of two >= 1, got {b!r}")
 
 
 def sq_distances(x, c):

@@ -1,7 +1,7 @@
 """Algorithm 1 restricted to the sampling pattern of super-resolution (paper
 Sec. 3.5.3): only the representatives of the clusters that the pattern's foreground pixels
 belong to are composited (:func:`make_partial_cluster_fn`); see
-:mod:`pixorjax.renderer.exact.partial` for the pattern and its exact rays.
+:mod:`!split.partial` for the pattern and its exact rays.
 """
 
 from __future__ import annotations
@@ -15,11 +15,8 @@ from flax import struct
 
 from pixorjax.cluster.algorithm1 import ClusterRenderConfig, ray_alpha
 from pixorjax.core.tf import TransferFunction
-from pixorjax.renderer.exact import (
-    ForegroundSamples,
-    make_recomposite_fn,
-)
 from pixorjax.renderer.partial import lowres_pixels
+from pixorjax.renderer.samples import ForegroundSamples, make_recomposite_fn
 
 DEFAULT_CLUSTER = ClusterRenderConfig()
 

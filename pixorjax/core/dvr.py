@@ -13,6 +13,8 @@ value ``PAD`` (below every group, so "no sample", alpha 0).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -296,10 +298,29 @@ def collect_samples(sampler, geom: RayGeometry, n_max: int, *, block: int = 16, 
     return v.transpose(1, 0, 2).reshape(r, n_blocks * block)[:, :n_max]
 
 
-def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block: int = 16,
-          early_stop: float = 0.0, differentiable: bool = False, first=None, last=None,
-          step: float = 1.0):
-    """Exact DVR of a batch of rays, marching front to back S samples at a time.
+@dataclasses.dataclass(frozen=True)
+class MarchConfig:
+    """Static settings of :func:`march`.
+
+    Attributes:
+      block: S, samples per ray per loop iteration.
+      early_stop: transmittance threshold for early ray termination (0 disables).
+      differentiable: a fixed-length ``lax.scan`` over ceil(n_max / S) blocks (reverse-mode
+        differentiable); otherwise a ``lax.while_loop`` that ends once every ray of the batch
+        is done or terminated (faster, forward only).
+      step: the sample spacing in voxels (the TF's opacities are corrected to it,
+        :func:`pixorjax.core.tf.opacity_correction`).
+    """
+
+    block: int = 16
+    early_stop: float = 0.0
+    differentiable: bool = False
+    step: float = 1.0
+
+
+def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int,
+          cfg: MarchConfig = MarchConfig(), *, first=None, last=None):
+    """Exact DVR (Eq. 1) of a batch of rays, marching front to back S samples at a time.
 
     Ray r takes samples ``first[r] + j`` for ``j = 0, 1, ...`` while below ``last[r]``
     (default the whole chord: 0 and ``n_valid``).
@@ -309,17 +330,13 @@ def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block
       tf: transfer function.
       geom: ray set-up for R rays.
       n_max: static, maximum samples per ray.
-      block: static, S, samples per ray per loop iteration.
-      early_stop: transmittance threshold for early ray termination (0 disables).
-      differentiable: a fixed-length ``lax.scan`` over ceil(n_max / S) blocks (reverse-mode
-        differentiable); otherwise a ``lax.while_loop`` that ends once every ray of the batch
-        is done or terminated (faster, forward only).
-      step: static, the sample spacing in voxels (the TF's opacities are corrected to
-        it, :func:`pixorjax.core.tf.opacity_correction`).
+      cfg: static, the block, early stop, loop form and step (:class:`MarchConfig`).
+      first, last: int32, each ray's sample range [first, last), [R] each.
 
     Returns:
       float32, premultiplied RGBA, [R, 4].
     """
+    block, early_stop, step = cfg.block, cfg.early_stop, cfg.step
     r = geom.n_valid.shape[0]
     first = jnp.zeros((r,), jnp.int32) if first is None else first
     last = geom.n_valid if last is None else last
@@ -333,7 +350,7 @@ def march(sampler, tf: TransferFunction, geom: RayGeometry, n_max: int, *, block
         return composite_block(rgb, trans, ids, alpha, tf.colors, early_stop), None
 
     init = (jnp.zeros((r, 3), jnp.float32), jnp.ones((r,), jnp.float32))
-    if differentiable:
+    if cfg.differentiable:
         n_blocks = -(-n_max // block)
         (rgb, trans), _ = jax.lax.scan(body, init, jnp.arange(n_blocks, dtype=jnp.int32) * block)
     else:

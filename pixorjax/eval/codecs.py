@@ -1,5 +1,5 @@
-"""Standard codecs on the same cluster-rendered images as :mod:`pixorjax.codec.compress`
-(paper Table 6).
+"""Standard codecs on the same cluster-rendered images as our PXJC files
+(:mod:`pixorjax.codec.pxjc`, paper Table 6).
 
 Every size is in bytes of the compressed data alone (no container of ours around it)
 and is set against the original of 4 x 8-bit RGBA per pixel, split as Table 6 splits it:
@@ -9,7 +9,7 @@ pixel, the alpha part to 1 byte), so that 0.75 * id % + 0.25 * alpha % = total %
 
 The codecs (Pillow, the standard library, zstandard):
 
-* ``ours`` and ``ours_paper``: :func:`pixorjax.codec.compress.encode_image` with the 2-D
+* ``ours`` and ``ours_paper``: :func:`pixorjax.codec.pxjc.encode_image` with the 2-D
   prediction chosen per stream, and without it (the paper's flattened streams). The id
   part holds the id stream and the colour table; the total adds the 37-byte header.
 * ``jpeg75`` / ``jpeg95``: JPEG (Pillow's defaults: 4:2:0 chroma subsampling, optimized
@@ -40,7 +40,8 @@ import zlib
 
 import numpy as np
 
-from pixorjax.codec import compress
+from pixorjax.codec import pxjc
+from pixorjax.codec.ids import to_rgba
 from pixorjax.core.image import psnr
 
 LOSSLESS = ("ours", "ours_paper", "png", "webp", "zlib", "lzma", "zstd")
@@ -132,14 +133,14 @@ def codec_sizes(ids, alpha, colors, *, codecs=LOSSLESS + LOSSY) -> dict:
       the RGB), ``lossless`` (checked), ``alpha_lossless`` (``_pngalpha`` ones, checked)};
       a codec whose library is missing is left out.
     """
-    rgba = compress.to_rgba(ids, alpha, colors)
+    rgba = to_rgba(ids, alpha, colors)
     out, rgb_entries = {}, {}
     for name in codecs:
         if name in ("ours", "ours_paper"):
-            data = compress.encode_image(ids, alpha, colors,
-                                         filters="auto" if name == "ours" else "none")
-            s = compress.sizes(data)
-            got = compress.to_rgba(*compress.decode_image(data))
+            data = pxjc.encode_image(ids, alpha, colors,
+                                     filters="auto" if name == "ours" else "none")
+            s = pxjc.sizes(data)
+            got = to_rgba(*pxjc.decode_image(data))
             out[name] = {"bytes": s["total"], "id_bytes": s["ids"] + s["colors"],
                          "alpha_bytes": s["alpha"], "colors_bytes": s["colors"],
                          "filters": [s["id_filter"], s["alpha_filter"], s["color_filter"]],

@@ -14,18 +14,12 @@ import numpy as np
 
 from pixorjax.core.camera import Camera
 from pixorjax.core.image import psnr, ssim
-from pixorjax.core.tf import (
-    Palette,
-    random_tf,
-)
-from pixorjax.renderer.exact import (
-    RenderConfig,
-    cached_fn,
-    foreground,
-    make_render_fn,
-    make_sample_fn,
-)
+from pixorjax.core.tf import Palette, random_tf
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn, make_render_fn
 from pixorjax.renderer.network import make_network_render_fn
+from pixorjax.renderer.samples import view_foreground
+from pixorjax.renderer.skipping import SpaceGrids
 from pixorjax.train import patterns as data
 
 
@@ -104,8 +98,8 @@ def network_quality(model, volume, palette: Palette, cfg: QualityConfig = Qualit
     median and minimum.
     """
     rcfg = RenderConfig(step=step)
-    sample = cached_fn(make_sample_fn, rcfg)
     exact = cached_fn(make_render_fn, rcfg)
+    grids = SpaceGrids(rcfg)  # the volume's empty-space grids, for every view
     net = make_network_render_fn(model, step=step)
     keys = jax.random.split(jax.random.key(cfg.seed), cfg.tfs)
     tfs = [random_tf(k, palette, alpha_max=cfg.alpha_max) for k in keys]
@@ -113,10 +107,10 @@ def network_quality(model, volume, palette: Palette, cfg: QualityConfig = Qualit
     total = len(cfg.views) * len(tfs)
     for az, el in cfg.views:
         cam = Camera.orbit(az, el, cfg.distance, size=(cfg.size, cfg.size))
-        fg = foreground(sample(volume, cam, palette.edges), palette.edges,
-                        shift=align == "first")
+        _, fg = view_foreground(volume, cam, palette.edges, rcfg, align=align,
+                                occ=grids(volume, palette.edges[0]))
         for i, tf in enumerate(tfs):
-            ref = np.asarray(exact(volume, cam, tf))
+            ref = np.asarray(exact(volume, cam, tf, grids(volume, tf.edges[0])))
             img = np.asarray(net(fg, tf)).reshape(cam.height, cam.width, 4)
             scores.append({"view": [az, el], "tf": i, "psnr": psnr(ref, img),
                            "ssim": ssim(ref, img)})

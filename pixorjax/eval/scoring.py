@@ -5,8 +5,9 @@
 no per-method branches), re-renders under many random TFs and scores each image against
 the exact DVR image (PSNR, SSIM on premultiplied RGBA), timing every re-render side by
 side (round-robin: one call of each method and of the exact references in turn, so that
-load on the machine hits all of them alike). The JSON-ready result has the schema of
-issue 4: ``rays``, ``methods`` (per-TF ``psnr`` / ``ssim`` lists), ``timing_s``.
+load on the machine hits all of them alike). The JSON-ready result holds ``rays`` (total,
+background, rendered, ratio), ``methods`` (per-TF ``psnr`` / ``ssim`` lists) and
+``timing_s`` (median seconds per re-render).
 """
 
 from __future__ import annotations
@@ -19,27 +20,29 @@ import jax
 import numpy as np
 
 from pixorjax import methods as classifiers
-from pixorjax.cluster import clustering, interpolation
-from pixorjax.cluster.kmeans import KMeansConfig, check_settings
-from pixorjax.core.camera import Camera
+from pixorjax.cluster import clustering
+from pixorjax.cluster.algorithm1 import MemberSettings
+from pixorjax.cluster.clustering import KMeansSettings
 from pixorjax.core.image import psnr, ssim
 from pixorjax.core.tf import TF_FAMILIES, Palette, family_tf
 from pixorjax.eval.timing import time_round_robin
-from pixorjax.renderer.exact import (
-    RenderConfig,
-    cached_fn,
-    foreground,
-    make_recomposite_fn,
-    make_render_fn,
-    make_sample_fn,
-)
+from pixorjax.methods.settings import ClusterSettings
+from pixorjax.renderer.exact import cached_fn, make_render_fn
 from pixorjax.renderer.network import refine_factor
-from pixorjax.train.patterns import PatternConfig
+from pixorjax.renderer.samples import make_recomposite_fn, make_sample_fn, sample_view
+from pixorjax.renderer.skipping import SpaceGrids
 
-# The paper's rows and the baselines of issue 4 (the default set), then issue 14's
-# stronger non-learned bars and the oracle ceiling; ``classifiers.names()`` lists all.
+# The default set: the paper's rows (PixOrNet, SLIC) and the baselines at the same budget
+# (low-res, histogram, probe-TF features, OpNet); ``classifiers.names()`` lists all,
+# the learned metric embedding and the oracle ceiling among them.
 METHODS = ("pixornet", "pixornet_views", "slic", "lowres", "histogram", "probe", "opnet")
-_PATTERNS = PatternConfig()
+
+
+# Algorithm 1's rendering settings: they change how a clustering re-renders, not the
+# clustering, so that ``variants`` of them are scored on the same clusterings.
+RENDER_FIELDS = tuple(f.name for f in dataclasses.fields(MemberSettings))
+# the view of an evaluation: 512 x 512 (the paper's) and scikit-learn's KMeans (Sec. 4.4)
+EVAL_CLUSTER = ClusterSettings.of(size=512, kmeans=KMeansSettings("kmeans"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,89 +50,85 @@ class EvalConfig:
     """One view, many TFs, every method at the same ray budget.
 
     Attributes:
-      ratio: rays ray-cast per re-render / foreground rays (paper 8.5%).
+      cluster: how the view is clustered and re-rendered (its ``ratio`` gives the main
+        report, its ``alpha_max`` bounds the TFs' opacities, its ``seed`` fixes them).
       tfs: random TFs scored (each method gets the same TFs).
-      size: image side in pixels.
-      view: (azimuth, elevation) in degrees.
-      distance: camera distance.
-      seed: fixes the TFs, the initial TF of SLIC, the probe TFs and k-means.
-      alpha_max: upper bound of the random TFs' opacities.
-      kmeans: "kmeans" or "minibatch" (scikit-learn), or "jax" (:mod:`pixorjax.cluster.kmeans`).
-      kmeans_iter, kmeans_seed_batch: "jax" only: Lloyd iterations at most (0: the
-        seeds are the centres) and k-means++ centres per seeding round
-        (:class:`pixorjax.cluster.kmeans.KMeansConfig`).
-      candidates: m > 0: the nearest-centre searches after the seeding (the "jax"
-        k-means' Lloyd assignments, the RGB interpolation's neighbours) look only at the
-        m centres or representatives nearest each ray's own cluster's (0: at all of them).
-      probe_tfs: K, TFs of the probe-TF features.
-      hist_bins: depth bins of the histogram features.
       repeats: timing repeats (median).
       methods: which registered methods to run (``pixorjax.methods.base.names()``).
-      step: sample spacing in voxel units (must match the model's).
-      align: the model's pattern alignment ("first" or "entry").
-      fit_views, fit_size: "pixornet_views" (the view-independent mode) fits its
-        centroids on the ray patterns of this many views over the sphere at this image
-        side, each pattern weighted by its ray count; the defaults are the views the
-        training collects its patterns from (:class:`~pixorjax.train.patterns.PatternConfig`).
       spread: the random TFs' within-group opacity spread (:func:`random_tf`; 1 = the
         full range, 0 = constant opacity inside each group).
       family: the TF family of the main report (``pixorjax.core.tf.TF_FAMILIES``: "random",
         or "gaussian", narrow opacity peaks).
-      alpha_bins: Algorithm 1's alpha: Eq. 4 over this many equal value bins per colour
-        group (1: the paper's Eq. 4 with one alpha per group; see
-        :func:`pixorjax.cluster.algorithm1.ray_alpha`).
-      rgb_neighbours, rgb_regression: Algorithm 1's RGB: 1 and False copy each member's
-        representative (the paper); otherwise members take the inverse-distance mean of
-        the ``rgb_neighbours`` representatives nearest in feature space, corrected (with
-        ``rgb_regression``) by a ridge regression of RGB on the features fitted on the
-        representatives under each TF (:func:`pixorjax.cluster.interpolation.interpolation`), with
-        the relative ridge ``rgb_ridge``.
+      ratios: further ray budgets swept with the same TFs (Fig. 4, speed against
+        accuracy; the reference methods are left out).
+      spreads: within-group opacity spreads of further random TF sets, scored on the main
+        ratio's clusterings (the stability study).
+      families: further TF families scored the same way.
+      variants: further settings of Algorithm 1's rendering (dicts of
+        :data:`RENDER_FIELDS`), scored and timed on the same clusterings.
     """
 
-    ratio: float = 0.085
+    cluster: ClusterSettings = EVAL_CLUSTER
     tfs: int = 20
-    size: int = 512
-    view: tuple[float, float] = (30.0, 20.0)
-    distance: float = 3.5
-    seed: int = 0
-    alpha_max: float = 1.0
-    kmeans: str = "kmeans"
-    kmeans_iter: int = KMeansConfig.max_iter
-    kmeans_seed_batch: int = 1
-    candidates: int = 0
-    probe_tfs: int = 8
-    hist_bins: int = 8
     repeats: int = 5
     methods: tuple[str, ...] = METHODS
-    step: float = 1.0
-    align: str = "first"
-    fit_views: int = _PATTERNS.views
-    fit_size: int = _PATTERNS.size
     spread: float = 1.0
     family: str = "random"
-    alpha_bins: int = 1
-    rgb_neighbours: int = 1
-    rgb_regression: bool = False
-    rgb_ridge: float = interpolation.RIDGE
+    ratios: tuple[float, ...] = ()
+    spreads: tuple[float, ...] = ()
+    families: tuple[str, ...] = ()
+    variants: tuple[dict, ...] = ()
 
     def __post_init__(self):
+        if not isinstance(self.cluster, ClusterSettings):
+            raise ValueError(f"cluster must be a ClusterSettings, got "
+                             f"{type(self.cluster).__name__}")
+        for name in ("tfs", "repeats"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        object.__setattr__(self, "methods", classifiers.check_names(self.methods))
         if not 0 <= self.spread <= 1:
             raise ValueError(f"spread must be in [0, 1], got {self.spread}")
-        if not 0 < self.ratio <= 1:
-            raise ValueError(f"ratio must be in (0, 1], got {self.ratio}")
-        object.__setattr__(self, "methods", classifiers.check_names(self.methods))
-        if self.family not in TF_FAMILIES:
-            raise ValueError(f"unknown TF family {self.family!r}; known: "
-                             f"{', '.join(TF_FAMILIES)}")
-        if not (self.rgb_ridge > 0 and np.isfinite(self.rgb_ridge)):
-            raise ValueError(f"rgb_ridge must be > 0, got {self.rgb_ridge}")
-        if self.kmeans not in clustering.METHODS:
-            raise ValueError(f"kmeans must be one of {clustering.METHODS}, got {self.kmeans!r}")
-        check_settings(self.kmeans_iter, self.kmeans_seed_batch, self.candidates)
-        for name in ("tfs", "size", "probe_tfs", "hist_bins", "repeats", "fit_views",
-                     "fit_size", "alpha_bins", "rgb_neighbours"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not all(0 <= sp <= 1 for sp in self.spreads):
+            raise ValueError(f"spreads must be in [0, 1], got {list(self.spreads)}")
+        for r in self.ratios:
+            if not 0 < r <= 1:
+                raise ValueError(f"ratios must be in (0, 1], got {r}")
+        for fam in (self.family, *self.families):
+            if fam not in TF_FAMILIES:
+                raise ValueError(f"unknown TF family {fam!r}; known: {', '.join(TF_FAMILIES)}")
+        for v in self.variants:
+            bad = sorted(set(v) - set(RENDER_FIELDS))
+            if bad:
+                raise ValueError(f"variants may set {', '.join(RENDER_FIELDS)}, not {bad}")
+            self.cluster.updated(**v)  # validates the values
+        for name in ("ratios", "spreads", "families", "variants"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+    @classmethod
+    def of(cls, **flat) -> EvalConfig:
+        """An evaluation from flat names: this class's fields and those of
+        :meth:`ClusterSettings.of <pixorjax.methods.settings.ClusterSettings.of>` (over
+        :data:`EVAL_CLUSTER`)."""
+        own = {f.name for f in dataclasses.fields(cls)} - {"cluster"}
+        args = {k: flat.pop(k) for k in list(flat) if k in own}
+        return cls(cluster=EVAL_CLUSTER.updated(**flat), **args)
+
+    def updated(self, **flat) -> EvalConfig:
+        """This evaluation with some settings changed, by the flat names of :meth:`of`."""
+        own = {f.name for f in dataclasses.fields(self)} - {"cluster"}
+        args = {k: flat.pop(k) for k in list(flat) if k in own}
+        return dataclasses.replace(self, cluster=self.cluster.updated(**flat), **args)
+
+    def record(self) -> dict:
+        """The flat names and values of :meth:`of`, JSON-ready (a report's ``config``)."""
+        out = self.cluster.record()
+        for f in dataclasses.fields(self):
+            if f.name != "cluster":
+                v = getattr(self, f.name)
+                out[f.name] = [dict(x) for x in v] if f.name == "variants" else (
+                    list(v) if isinstance(v, tuple) else v)
+        return out
 
 
 def _scores(ref, img) -> tuple[float, float]:
@@ -146,25 +145,24 @@ def _models(model) -> dict:
 
 def _sample_view(volume, palette: Palette, cfg: EvalConfig, models: dict, say):
     """The view of ``cfg`` sampled once, as a :class:`classifiers.View`, and the TFs' key."""
-    rcfg = RenderConfig(step=cfg.step)
-    cam = Camera.orbit(cfg.view[0], cfg.view[1], cfg.distance, size=(cfg.size, cfg.size))
-    sample = cached_fn(make_sample_fn, rcfg)
-    jax.block_until_ready(sample(volume, cam, palette.edges))  # compiled before the timing
-    t0 = time.perf_counter()
-    samples = sample(volume, cam, palette.edges)
-    fg = foreground(samples, palette.edges, shift=cfg.align == "first")
-    if int(fg.values.shape[0]) == 0:
-        raise ValueError(f"view {cfg.view} of {volume.name} shows no sample of any group")
+    cs = cfg.cluster
+    rcfg, cam = cs.render_config(), cs.camera()
+    grids = SpaceGrids(rcfg)  # the volume's empty-space grids, for every render of the view
+    occ = grids(volume, palette.edges[0])
+    jax.block_until_ready(cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges, occ))
+    t0 = time.perf_counter()  # (compiled above: the pass alone is timed)
+    _, fg = sample_view(volume, cam, palette.edges, rcfg, align=cs.align, occ=occ,
+                        label=str(cs.view))
     sample_s = time.perf_counter() - t0
-    k_tfs, keys = classifiers.view_keys(cfg.seed)
+    k_tfs, keys = classifiers.view_keys(cs.seed)
     view = classifiers.View(volume=volume, palette=palette, camera=cam, fg=fg,
-                         render_config=rcfg, settings=cfg, models=models, keys=keys, log=say,
-                         setup_s={"sample": sample_s})
+                         render_config=rcfg, settings=cs, models=models, keys=keys, log=say,
+                         setup_s={"sample": sample_s}, grids=grids)
     return view, k_tfs
 
 
 def user_costs(setup_s: dict, used: dict, timing: dict) -> dict:
-    """What a camera move costs each timed method (issue 15): ``setup_total_s`` (the
+    """What a camera move costs each timed method: ``setup_total_s`` (the
     view's sampling pass plus every per-view step the method used: features, fits,
     clustering, packing, in ``setup_s``), ``first_image_s`` (that plus one re-render)
     and ``break_even_tfs`` (TF changes on one view before the method beats rendering
@@ -179,11 +177,6 @@ def user_costs(setup_s: dict, used: dict, timing: dict) -> dict:
         out["first_image_s"][name] = setup + timing[name]
         out["break_even_tfs"][name] = setup / gain if gain > 0 else None
     return out
-
-
-# Algorithm 1's rendering settings: they change how a clustering re-renders, not the
-# clustering, so that ``variants`` of them are scored on the same clusterings.
-RENDER_FIELDS = ("alpha_bins", "rgb_neighbours", "rgb_regression", "rgb_ridge")
 
 
 def error_text(exc: BaseException) -> str:
@@ -216,21 +209,23 @@ class _Scoring:
         """(TFs, exact images) of a family; the same keys for every set (paired)."""
         if (family, spread) not in self.tf_sets:
             cfg, v = self.cfg, self.view
-            tfs = [family_tf(family, kk, v.palette, alpha_max=cfg.alpha_max, spread=spread)
+            tfs = [family_tf(family, kk, v.palette, alpha_max=cfg.cluster.alpha_max,
+                             spread=spread)
                    for kk in jax.random.split(self.k_tfs, cfg.tfs)]
-            self.tf_sets[(family, spread)] = (tfs, [np.asarray(self.exact(v.volume, v.camera, tf))
-                                                    for tf in tfs])
+            refs = [np.asarray(self.exact(v.volume, v.camera, tf, v.occ(tf.edges)))
+                    for tf in tfs]
+            self.tf_sets[(family, spread)] = (tfs, refs)
         return self.tf_sets[(family, spread)]
 
     def use(self, render: dict) -> None:
         """Score with these rendering settings (RENDER_FIELDS) from now on."""
-        self.cfg = dataclasses.replace(self.cfg, **render)
-        self.view.settings = self.cfg
+        self.cfg = dataclasses.replace(self.cfg, cluster=self.cfg.cluster.updated(**render))
+        self.view.settings = self.cfg.cluster
 
     def prepare(self, method, k):
         """``method.prepare(view, k)``, once per budget and rendering settings; a failure
         is kept and raised again (as a ``RuntimeError`` with the first one's text)."""
-        key = (method.name, k, tuple(getattr(self.cfg, f) for f in RENDER_FIELDS))
+        key = (method.name, k, self.cfg.cluster.members)
         if key not in self.prepared:
             self.view.trace = []  # the per-view steps this preparation uses (user_costs)
             try:
@@ -271,7 +266,7 @@ class _Scoring:
         methods, kept, worst_images, errors = {}, {}, {}, {}
         out = {"rays": {"total": v.height * v.width, "background": v.height * v.width - v.num_fg,
                         "rendered": k, "ratio": ratio}, "methods": methods, "errors": errors}
-        calls = {"dvr": (self.exact, (v.volume, v.camera, tfs[0])),
+        calls = {"dvr": (self.exact, (v.volume, v.camera, tfs[0], v.occ(tfs[0].edges))),
                  "recomposite": (self.recomposite, (v.fg, tfs[0]))}
         for method in self.methods:
             if method.per_tf_cost and not references:
@@ -298,7 +293,7 @@ class _Scoring:
                 progress(out)
         if timed:
             out["timing_s"] = self._time(calls)
-            render = tuple(getattr(self.cfg, f) for f in RENDER_FIELDS)
+            render = self.cfg.cluster.members
             out.update(user_costs(v.setup_s, {n: self.used.get((n, k, render), [])
                                               for n in methods}, out["timing_s"]))
         if keep:
@@ -324,8 +319,8 @@ class _Repeated(RuntimeError):
 
 
 def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(), *,
-                  ratios=(), spreads=(), families=(), variants=(), keep_images: bool = False,
-                  keep_worst: bool = False, log=None, on_result=None) -> dict:
+                  keep_images: bool = False, keep_worst: bool = False, log=None,
+                  on_result=None) -> dict:
     """Score and time every method of ``cfg.methods`` on one view (see module docstring).
 
     Args:
@@ -333,21 +328,15 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         kind (``{"pixornet": ..., "metric": ...}``), or None; each method says which
         kinds it needs (:attr:`pixorjax.methods.base.Method.needs`).
       volume, palette: the scene and its colour groups (the model's).
-      cfg: the evaluation settings; ``cfg.ratio`` gives the main report.
-      ratios: further ray budgets to sweep (Fig. 4, speed against accuracy); each adds
-        an entry to ``sweep`` with the same TFs, exact images and features (reference
-        methods, the oracle, are left out of it).
-      spreads: within-group opacity spreads of further random TF sets (the stability
-        study): each adds an entry to ``spreads`` (``spread``, ``rays``, ``methods``, no
-        timing) that scores the main ratio's clusterings under TFs drawn from the same
-        keys with that spread.
-      families: further TF families (``pixorjax.core.tf.TF_FAMILIES``) scored the same way,
-        each an entry of ``families`` (``family``, ``rays``, ``methods``).
-      variants: further settings of Algorithm 1's rendering (dicts of RENDER_FIELDS:
-        ``alpha_bins``, ``rgb_neighbours``, ``rgb_regression``) scored, timed, on the
-        same clusterings at the main ratio, under the main TFs and every family: each an
-        entry of ``variants`` (``settings``, ``rays``, ``methods``, ``timing_s``,
-        ``families``); the oracle (a clustering per TF) is left out of them.
+      cfg: the evaluation settings: ``cfg.cluster.ratio`` gives the main report;
+        ``cfg.ratios`` add entries to ``sweep`` (the same TFs, exact images and
+        features; reference methods, the oracle, left out), ``cfg.spreads`` to
+        ``spreads`` (``spread``, ``rays``, ``methods``, no timing: the main ratio's
+        clusterings under TFs drawn from the same keys with that spread),
+        ``cfg.families`` to ``families`` (``family``, ``rays``, ``methods``) and
+        ``cfg.variants`` (Algorithm 1's rendering settings) to ``variants``
+        (``settings``, ``rays``, ``methods``, ``timing_s``, ``families``; the oracle
+        left out), all at the main ratio unless said otherwise.
       keep_images: also return ``images``: float32 RGBA [H, W, 4] of the first TF at the
         main ratio, ``exact`` and one per method (not JSON; pop it before writing).
       keep_worst: also return ``worst_images`` in the main report and in each family's
@@ -373,36 +362,37 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     """
     say = log or (lambda s: None)
     models = _models(model)
-    methods, variants = _checked_args(cfg, models, ratios, spreads, families, variants)
+    methods = _checked_methods(cfg, models)
     view, k_tfs = _sample_view(volume, palette, cfg, models, say)
     run = _Scoring(view, methods, cfg, k_tfs)
-    say(f"view {cfg.view}: {view.num_fg} foreground rays of {view.height * view.width}, "
-        f"{cfg.tfs} {cfg.family} TFs")
+    ratio = cfg.cluster.ratio
+    say(f"view {cfg.cluster.view}: {view.num_fg} foreground rays of "
+        f"{view.height * view.width}, {cfg.tfs} {cfg.family} TFs")
     main = {}
     publish = _publisher(main, run, cfg, on_result)
     main_set = run.tf_set(cfg.family, cfg.spread)
-    main.update(run.score(cfg.ratio, main_set, keep=keep_images, worst=keep_worst,
+    main.update(run.score(ratio, main_set, keep=keep_images, worst=keep_worst,
                           progress=publish(None)))
     main["sweep"], main["spreads"], main["families"], main["variants"] = [], [], [], []
-    for r in ratios:
+    for r in cfg.ratios:
         main["sweep"].append(run.score(r, main_set, references=False,
                                        progress=publish("sweep")))
-    for spread in spreads:  # the same clusterings under TFs of another spread
+    for spread in cfg.spreads:  # the same clusterings under TFs of another spread
         say(f"  TFs with within-group opacity spread {spread:g}")
         main["spreads"].append({"spread": spread, **run.score(
-            cfg.ratio, run.tf_set("random", spread), timed=False,
+            ratio, run.tf_set("random", spread), timed=False,
             progress=publish("spreads", spread=spread))})
-    for fam in families:
+    for fam in cfg.families:
         say(f"  TF family {fam}")
         main["families"].append({"family": fam, **run.score(
-            cfg.ratio, run.tf_set(fam, 1.0), timed=False, worst=keep_worst,
+            ratio, run.tf_set(fam, 1.0), timed=False, worst=keep_worst,
             progress=publish("families", family=fam))})
-    for v in variants:
-        main["variants"].append(_variant(run, v, main_set, families))
+    for v in cfg.variants:
+        main["variants"].append(_variant(run, dict(v), main_set, cfg.families))
         publish("variants")(None)
-    run.use({f: getattr(cfg, f) for f in RENDER_FIELDS})
+    run.use(dataclasses.asdict(cfg.cluster.members))
     main["setup_s"] = view.setup_s
-    main["config"] = dataclasses.asdict(cfg)
+    main["config"] = cfg.record()
     main["model"] = _model_info(models, palette)
     if not main["model"]:
         del main["model"]
@@ -410,28 +400,13 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     return main
 
 
-def _checked_args(cfg: EvalConfig, models: dict, ratios, spreads, families, variants):
-    """The methods of ``cfg`` and the variants as dicts; ValueError for a bad argument."""
+def _checked_methods(cfg: EvalConfig, models: dict) -> list:
+    """The methods of ``cfg``; ValueError naming those that need a missing model."""
     methods = [classifiers.get(name) for name in cfg.methods]
     missing = sorted({m.name for m in methods for kind in m.needs if models.get(kind) is None})
     if missing:
         raise ValueError(f"methods {missing} need a trained model")
-    for r in ratios:
-        if not 0 < r <= 1:
-            raise ValueError(f"ratios must be in (0, 1], got {r}")
-    for sp in spreads:
-        if not 0 <= sp <= 1:
-            raise ValueError(f"spreads must be in [0, 1], got {sp}")
-    for fam in families:
-        if fam not in TF_FAMILIES:
-            raise ValueError(f"unknown TF family {fam!r}; known: {', '.join(TF_FAMILIES)}")
-    variants = [dict(v) for v in variants]
-    for v in variants:
-        bad = sorted(set(v) - set(RENDER_FIELDS))
-        if bad:
-            raise ValueError(f"variants may set {', '.join(RENDER_FIELDS)}, not {bad}")
-        dataclasses.replace(cfg, **v)  # validates the values
-    return methods, variants
+    return methods
 
 
 _NOT_JSON = ("images", "worst_images")
@@ -460,7 +435,7 @@ def _publisher(main: dict, run: _Scoring, cfg: EvalConfig, on_result):
                 rep.update(_json_part(entry))
             elif key is not None and entry is not None:
                 rep[key] = [*rep.get(key, []), _json_part({**extra, **entry})]
-            rep.update(setup_s=dict(run.view.setup_s), config=dataclasses.asdict(cfg),
+            rep.update(setup_s=dict(run.view.setup_s), config=cfg.record(),
                        errors=dict(run.errors), partial=True)
             on_result(json.loads(json.dumps(rep)))  # a copy that later results leave alone
 
@@ -473,8 +448,9 @@ def _variant(run: _Scoring, render: dict, main_set, families) -> dict:
     """One entry of ``variants``: the same clusterings rendered with ``render``."""
     run.use(render)
     run.view.say(f"  rendering variant {render}")
-    out = {"settings": render, **run.score(run.cfg.ratio, main_set, references=False)}
-    out["families"] = [{"family": f, **run.score(run.cfg.ratio, run.tf_set(f, 1.0),
+    ratio = run.cfg.cluster.ratio
+    out = {"settings": render, **run.score(ratio, main_set, references=False)}
+    out["families"] = [{"family": f, **run.score(ratio, run.tf_set(f, 1.0),
                                                  timed=False, references=False)}
                        for f in families]
     return out

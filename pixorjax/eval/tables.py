@@ -8,7 +8,6 @@ Pipeline layer: reads report dicts, computes nothing of the views.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -222,7 +221,7 @@ def _check_same_view(a: dict, b: dict) -> None:
     a report made before it existed does not name counts as its default)."""
     from pixorjax.eval.scoring import EvalConfig  # (the pipeline imports these tables)
 
-    base = dataclasses.asdict(EvalConfig())
+    base = EvalConfig().record()
     ca, cb = (json.loads(json.dumps({**base, **r["config"]})) for r in (a, b))  # lists
     bad = [f for f in SAME_VIEW if ca.get(f) != cb.get(f)]
     if bad or a["rays"] != b["rays"]:

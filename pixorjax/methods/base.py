@@ -26,7 +26,11 @@ from pixorjax.cluster import algorithm1, interpolation
 from pixorjax.cluster import clustering as cluster_clustering
 from pixorjax.core.camera import Camera
 from pixorjax.core.tf import Palette, TransferFunction
-from pixorjax.renderer.exact import ForegroundSamples, RenderConfig, cached_fn
+from pixorjax.methods.settings import ClusterSettings
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn
+from pixorjax.renderer.samples import ForegroundSamples
+from pixorjax.renderer.skipping import SpaceGrids
 
 
 @dataclasses.dataclass
@@ -38,8 +42,9 @@ class View:
       camera: the view's camera.
       fg: the view's foreground rays (cached samples, aligned as ``settings.align``).
       render_config: the exact renderer's settings (the step).
-      settings: the evaluation settings (:class:`~pixorjax.eval.scoring.EvalConfig` or any
-        object with its fields); each method reads the fields it needs.
+      settings: how the view is clustered and re-rendered
+        (:class:`~pixorjax.methods.settings.ClusterSettings`); each method reads the parts
+        it needs.
       models: trained models by kind (``"pixornet"``: a PixOrOpNet, ``"metric"``: a
         :class:`~pixorjax.train.metric.MetricNet`, ...).
       keys: named PRNG keys of the view's random choices (``"init"``: SLIC's initial TF,
@@ -49,6 +54,8 @@ class View:
       log: optional ``log(str)`` for progress lines.
       trace: None, or a list to which :meth:`once` appends every step's name it is asked
         for, computed or kept (what one method's preparation uses).
+      grids: the volume's empty-space grids (:meth:`occ`), kept for the view's lifetime
+        (None: made on first use).
     """
 
     volume: object
@@ -56,18 +63,26 @@ class View:
     camera: Camera
     fg: ForegroundSamples
     render_config: RenderConfig
-    settings: object
+    settings: ClusterSettings
     models: dict = dataclasses.field(default_factory=dict)
     keys: dict = dataclasses.field(default_factory=dict)
     setup_s: dict = dataclasses.field(default_factory=dict)
     log: Callable | None = None
     trace: list | None = None
+    grids: SpaceGrids | None = None
     _memo: dict = dataclasses.field(default_factory=dict, repr=False)
     _nested_s: float = dataclasses.field(default=0.0, repr=False)
 
     @property
     def height(self) -> int:
         return self.camera.height
+
+    def occ(self, edges):
+        """The volume's empty-space grid at ``edges[0]`` (a TF's or a palette's edges),
+        for the ``occ`` argument of the render functions."""
+        if self.grids is None:
+            self.grids = SpaceGrids(self.render_config)
+        return self.grids(self.volume, edges[0])
 
     @property
     def width(self) -> int:
@@ -87,30 +102,27 @@ class View:
         """The ``setup_s`` / cache name of packing ``name``'s k clusters with the current
         rendering settings."""
         s = self.settings
-        ridge = getattr(s, "rgb_ridge", interpolation.RIDGE)
-        reg = f"_r{ridge:g}" if getattr(s, "rgb_regression", False) else ""
-        cand = f"_c{m}" if (m := getattr(s, "candidates", 0)) else ""
-        return (f"{name}_pack_k{k}_a{getattr(s, 'alpha_bins', 1)}"
-                f"_q{getattr(s, 'rgb_neighbours', 1)}{reg}{cand}")
+        cand = f"_c{m}" if (m := s.kmeans.candidates) else ""
+        return f"{name}_pack_k{k}_{s.members.key()}{cand}"
 
     def pack(self, clustering: cluster_clustering.Clustering,
              features=None) -> algorithm1.ClusterView:
-        """Algorithm 1's view of a clustering: Eq. 4 over ``settings.alpha_bins`` value
-        bins per group; members' RGB copied from their representative (the paper), or,
-        given the rays' ``features`` [F, D] and ``settings.rgb_neighbours`` > 1 or
-        ``settings.rgb_regression``, interpolated from the representatives nearest in
-        feature space (:func:`pixorjax.cluster.interpolation.interpolation`; searched among
-        ``settings.candidates`` of them when it is > 0)."""
-        s = self.settings
-        q, reg = getattr(s, "rgb_neighbours", 1), getattr(s, "rgb_regression", False)
-        interp = None
-        if features is not None and (q > 1 or reg):
-            ridge = getattr(s, "rgb_ridge", interpolation.RIDGE)
-            interp = interpolation.interpolation(features, clustering, neighbours=q,
-                                           ridge=ridge if reg else None,
-                                           candidates=getattr(s, "candidates", 0))
-        return algorithm1.cluster_view(self.fg, clustering, self.palette.edges, self.max_samples,
-                                    alpha_bins=getattr(s, "alpha_bins", 1), interp=interp)
+        """Algorithm 1's view of a clustering with the settings' members rule
+        (:class:`~pixorjax.cluster.algorithm1.MemberSettings`): Eq. 4 over its
+        ``alpha_bins`` value bins per group; members' RGB copied from their representative
+        (the paper), or, given the rays' ``features`` [F, D] and a rule that
+        interpolates, from the representatives nearest in feature space
+        (:func:`pixorjax.cluster.interpolation.interpolation`; searched among the k-means'
+        ``candidates`` of them when it is > 0)."""
+        mem, interp = self.settings.members, None
+        if features is not None and mem.interpolates:
+            interp = interpolation.interpolation(
+                features, clustering, neighbours=mem.rgb_neighbours,
+                ridge=mem.rgb_ridge if mem.rgb_regression else None,
+                candidates=self.settings.kmeans.candidates)
+        return algorithm1.cluster_view(self.fg, clustering, self.palette.edges,
+                                       self.max_samples, alpha_bins=mem.alpha_bins,
+                                       interp=interp)
 
     def say(self, line: str) -> None:
         if self.log is not None:
@@ -160,12 +172,8 @@ class View:
                          f"inertia {inertia:.4g}")
 
         s = self.settings
-        if s.kmeans == "jax":
-            kwargs.setdefault("max_iter", getattr(s, "kmeans_iter", None))
-            kwargs.setdefault("seed_batch", getattr(s, "kmeans_seed_batch", 1))
-            kwargs.setdefault("candidates", getattr(s, "candidates", 0))
-        return cluster_clustering.cluster_rays(features, k, method=s.kmeans, seed=s.seed,
-                                    progress=report, **kwargs)
+        return cluster_clustering.cluster_rays(features, k, s.kmeans, seed=s.seed,
+                                               progress=report, **kwargs)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,7 +30,8 @@ import numpy as np
 from pixorjax.cluster.clustering import Clustering, nearest_members
 from pixorjax.core import limits
 from pixorjax.core.tf import Palette, group_ids, random_tf
-from pixorjax.renderer.exact import ForegroundSamples, RenderConfig, contributions_under
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.samples import ForegroundSamples, contributions_under
 
 
 def histogram_features(fg: ForegroundSamples, edges, bins: int) -> np.ndarray:
@@ -65,7 +66,7 @@ def probe_features(fg: ForegroundSamples, tfs, cfg: RenderConfig | None = None
                    ) -> np.ndarray:
     """Exact group contributions and 1 - alpha_acc of each ray under each probe TF,
     float32 [F, len(tfs) * (m + 1)] (TF-major; one jitted call,
-    :func:`~pixorjax.renderer.exact.contributions_under`)."""
+    :func:`~pixorjax.renderer.samples.contributions_under`)."""
     out = contributions_under(fg.values, tfs, cfg)
     return out.reshape(out.shape[0], -1)
 

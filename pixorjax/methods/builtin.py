@@ -17,8 +17,9 @@ from pixorjax.cluster import clustering as cluster
 from pixorjax.core.tf import random_tf, refine_palette
 from pixorjax.methods import baselines
 from pixorjax.methods.base import Classifier, Method, Prepared, View, register
-from pixorjax.renderer.exact import cached_fn, make_recomposite_fn, make_render_fn
+from pixorjax.renderer.exact import cached_fn, make_render_fn
 from pixorjax.renderer.network import make_network_render_fn, refine_factor
+from pixorjax.renderer.samples import make_recomposite_fn
 from pixorjax.train.patterns import PatternConfig, collect_patterns, trim
 
 
@@ -40,7 +41,7 @@ class PixOrNet(Classifier):
 
 class PixOrNetViews(Classifier):
     """The view-independent mode: centroids fitted once on the count-weighted patterns of
-    ``settings.fit_views`` views over the sphere, this view's rays assigned to the nearest
+    ``settings.features.fit_views`` views over the sphere, this view's rays assigned to the nearest
     one (centroids no ray of the view picks cost nothing)."""
 
     name, needs = "pixornet_views", ("pixornet",)
@@ -58,28 +59,28 @@ class PixOrNetViews(Classifier):
     @staticmethod
     def _fit_data(view):
         s = view.settings
-        pcfg = PatternConfig(views=s.fit_views, size=s.fit_size, distance=s.distance,
-                             step=s.step, align=s.align)
+        pcfg = PatternConfig(views=s.features.fit_views, size=s.features.fit_size,
+                             distance=s.distance, step=s.step, align=s.align)
         pats, counts = collect_patterns(view.volume, _model_palette(view), pcfg,
                                         return_counts=True)
         view.say(f"  view-independent fit: {pats.shape[0]} patterns of {int(counts.sum())} "
-                 f"rays from {s.fit_views} views")
+                 f"rays from {s.features.fit_views} views")
         return cluster.make_pattern_encode_fn(view.model("pixornet"))(trim(pats)), counts
 
 
 class Histogram(Classifier):
-    """k-means on each ray's group counts in ``settings.hist_bins`` depth bins."""
+    """k-means on each ray's group counts in ``settings.features.hist_bins`` depth bins."""
 
     name = "histogram"
 
     def features(self, view):
         return baselines.histogram_features(view.fg, view.palette.edges,
-                                            view.settings.hist_bins)
+                                            view.settings.features.hist_bins)
 
 
 class Probe(Classifier):
     """k-means on each ray's exact Eq. 2 contributions and transmittance under fixed
-    random probe TFs (``settings.probe_tfs`` of them unless ``tfs`` is given), optionally
+    random probe TFs (``settings.features.probe_tfs`` of them unless ``tfs`` is given), optionally
     reduced by PCA to ``pca`` dimensions (scikit-learn)."""
 
     def __init__(self, name: str, tfs: int | None = None, pca: int | None = None):
@@ -87,7 +88,7 @@ class Probe(Classifier):
 
     def features(self, view):
         s = view.settings
-        count = self.tfs or s.probe_tfs
+        count = self.tfs or s.features.probe_tfs
         tfs = view.once(f"probe_tfs_{count}", lambda: baselines.probe_tfs(
             view.keys["probe"], view.palette, count, alpha_max=s.alpha_max), timed=False)
         feats = baselines.probe_features(view.fg, tfs, view.render_config)
@@ -117,7 +118,8 @@ class Slic(Classifier):
     def features(self, view):
         tf = self.tf if self.tf is not None else random_tf(
             view.keys["init"], view.palette, alpha_max=view.settings.alpha_max)
-        image = cached_fn(make_render_fn, view.render_config)(view.volume, view.camera, tf)
+        image = cached_fn(make_render_fn, view.render_config)(view.volume, view.camera, tf,
+                                                              view.occ(tf.edges))
         return np.asarray(image)[..., :3]
 
     def clustering(self, view, k):
@@ -156,7 +158,7 @@ class LowRes(Method):
         h, w = view.height, view.width
 
         def image(tf):
-            return baselines.upsample(exact(view.volume, low, tf), h, w)
+            return baselines.upsample(exact(view.volume, low, tf, view.occ(tf.edges)), h, w)
 
         return Prepared(image=image, rays_cast=lw * lh,
                         calls=lambda tf: {self.name: (image, (tf,))})

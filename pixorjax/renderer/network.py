@@ -11,16 +11,9 @@ import jax.numpy as jnp
 from flax import nnx
 
 from pixorjax.core.dvr import recolor
-from pixorjax.core.tf import (
-    TransferFunction,
-    classify,
-    group_ids,
-    refine_edges,
-)
-from pixorjax.renderer.exact import (
-    ForegroundSamples,
-    map_chunks,
-)
+from pixorjax.core.tf import TransferFunction, classify, group_ids, refine_edges
+from pixorjax.renderer.exact import map_chunks
+from pixorjax.renderer.samples import ForegroundSamples
 
 
 def make_network_render_fn(model, *, chunk: int = 8192, step: float = 1.0):

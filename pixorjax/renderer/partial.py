@@ -29,13 +29,12 @@ import numpy as np
 from pixorjax.core.camera import Camera, generate_rays
 from pixorjax.core.dvr import group_counts
 from pixorjax.core.tf import TransferFunction, group_ids
-from pixorjax.renderer.exact import (
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn, make_render_rays_fn
+from pixorjax.renderer.samples import (
     ForegroundSamples,
-    RenderConfig,
     ViewSamples,
-    cached_fn,
     foreground,
-    make_render_rays_fn,
     make_sample_fn,
 )
 
@@ -75,22 +74,20 @@ def lowres_image(image, scale: int) -> np.ndarray:
 def make_partial_exact_fn(scale: int, cfg: RenderConfig = DEFAULT_RENDER):
     """Input (a): exact DVR of the sampling pattern's rays only (the full-res camera's
     rays through :func:`lowres_pixels`), jitted once per (scale, config):
-    ``fn(volume, camera, tf) -> float32 RGBA [H / s, W / s, 4]``."""
+    ``fn(volume, camera, tf, occ=None) -> float32 RGBA [H / s, W / s, 4]`` (``occ``: the
+    volume's empty-space grid, as :func:`pixorjax.renderer.exact.make_render_fn` takes
+    it). A camera whose size ``scale`` does not divide is refused (ValueError) when the
+    function is traced for it."""
     render_rays = make_render_rays_fn(cfg)
 
-    def fn(volume, camera: Camera, tf: TransferFunction):
+    def fn(volume, camera: Camera, tf: TransferFunction, occ=None):
+        check_scale(camera.height, camera.width, scale)  # static sizes: at trace time
         pix = lowres_pixels(camera.height, camera.width, scale)  # static
         rays = generate_rays(camera, volume.box_min, volume.box_max)
-        rgba = render_rays(volume, jax.tree.map(lambda a: a[pix], rays), tf)
+        rgba = render_rays(volume, jax.tree.map(lambda a: a[pix], rays), tf, occ)
         return rgba.reshape(camera.height // scale, camera.width // scale, 4)
 
-    jitted = jax.jit(fn)
-
-    def call(volume, camera: Camera, tf: TransferFunction):
-        check_scale(camera.height, camera.width, scale)
-        return jitted(volume, camera, tf)
-
-    return call
+    return jax.jit(fn)
 
 
 def partial_exact(volume, camera: Camera, tf: TransferFunction, scale: int, **settings):
@@ -104,13 +101,14 @@ def cached_partial_exact_fn(scale: int, cfg: RenderConfig):
 
 
 def pattern_foreground(volume, camera: Camera, edges, scale: int,
-                       cfg: RenderConfig = DEFAULT_RENDER, *, align: str = "first"
-                       ) -> ForegroundSamples:
+                       cfg: RenderConfig = DEFAULT_RENDER, *, align: str = "first",
+                       occ=None) -> ForegroundSamples:
     """The cached samples of the pattern's foreground rays (``index`` = low-res pixel), so
     that input (a) can also be recomposited without volume access (the honest time
-    reference of a cached renderer, as :func:`pixorjax.renderer.exact.make_recomposite_fn`)."""
+    reference of a cached renderer, as :func:`pixorjax.renderer.samples.make_recomposite_fn`).
+    ``occ``: the volume's empty-space grid at ``edges[0]``, or None."""
     check_scale(camera.height, camera.width, scale)
-    samples = cached_fn(make_sample_fn, cfg)(volume, camera, edges)
+    samples = cached_fn(make_sample_fn, cfg)(volume, camera, edges, occ)
     pix = lowres_pixels(camera.height, camera.width, scale)
     sub = ViewSamples(values=samples.values[pix], hit=samples.hit[pix],
                       width=camera.width // scale, height=camera.height // scale)

@@ -1,4 +1,4 @@
-"""The exact renderer on many devices with JAX's own sharding (issue 17).
+"""The exact renderer on many devices with JAX's own sharding.
 
 Two ways to split one frame over the devices of a 1-D mesh (:func:`device_mesh`):
 
@@ -33,21 +33,17 @@ from pixorjax.core import dvr as R
 from pixorjax.core.camera import Camera
 from pixorjax.core.tf import TransferFunction
 from pixorjax.core.volume import Volume
-from pixorjax.renderer.exact import (
-    ForegroundSamples,
-    RenderConfig,
-    ViewSamples,
-    make_contributions_fn,
-    map_chunks,
-    march_rays,
-    ranges_of,
-    recomposite_rows,
-    sampler_of,
-    space_ranges,
-    view_geometry,
-)
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import map_chunks, march_rays, sampler_of, view_geometry
 from pixorjax.renderer.mesh import AXIS, device_mesh
 from pixorjax.renderer.mesh import mesh_size as _axis_size
+from pixorjax.renderer.samples import (
+    ForegroundSamples,
+    ViewSamples,
+    make_contributions_fn,
+    recomposite_rows,
+)
+from pixorjax.renderer.skipping import ranges_of, space_ranges
 
 
 def _interleave(x, d: int):
@@ -104,7 +100,7 @@ def make_sharded_sample_fn(cfg: RenderConfig | None = None, mesh: Mesh | None = 
     """The sampling pass with the rays sharded over ``mesh`` (the volume replicated):
     ``fn(volume, camera, edges) -> ViewSamples``, jitted; its ``values`` stay split over
     the devices by rows (contiguous blocks of the image's rows, no gather), the same
-    values as :func:`pixorjax.renderer.exact.make_sample_fn`'s."""
+    values as :func:`pixorjax.renderer.samples.make_sample_fn`'s."""
     cfg = RenderConfig() if cfg is None else cfg
     mesh = device_mesh() if mesh is None else mesh
     d = _axis_size(mesh)
@@ -137,7 +133,7 @@ def make_sharded_contributions_fn(cfg: RenderConfig | None = None, mesh: Mesh | 
     """Eq. 2's terms from cached samples with the rays split over ``mesh``:
     ``fn(values [R, n], tf) -> (contrib [R, m], trans [R], counts [R, m])``, jitted, each
     split over the devices by rows like ``values`` (contiguous blocks); the one-device
-    :func:`pixorjax.renderer.exact.make_contributions_fn`'s terms."""
+    :func:`pixorjax.renderer.samples.make_contributions_fn`'s terms."""
     mesh = device_mesh() if mesh is None else mesh
     d = _axis_size(mesh)
     inner = make_contributions_fn(RenderConfig() if cfg is None else cfg)
@@ -156,7 +152,7 @@ def make_sharded_recomposite_fn(cfg: RenderConfig | None = None, mesh: Mesh | No
     ``mesh`` (row i on device i mod D, so every device gets short and long rays):
     ``fn(fg, tf) -> float32 RGBA [R, 4]``, jitted, on every device (each device
     scatters its rays into the image, then one ``psum``); the same image as
-    :func:`pixorjax.renderer.exact.make_recomposite_fn`'s."""
+    :func:`pixorjax.renderer.samples.make_recomposite_fn`'s."""
     cfg = RenderConfig() if cfg is None else cfg
     mesh = device_mesh() if mesh is None else mesh
     d = _axis_size(mesh)

@@ -32,9 +32,10 @@ def test_data_parallel_training_equals_one_device(setup):
     """The same steps on 8 devices (each batch of 80 cases split 10 per device; the
     validation batches of 40 too): the same weights and losses up to float rounding."""
     pool, mcfg, cfg, meta = setup
-    one, hist_one = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
-    many, hist_many = train.train(pool, mcfg, cfg, metadata=meta, progress=False,
-                                  mesh=device_mesh())
+    one, hist_one = train.train(pool, mcfg, cfg, metadata=meta,
+                                options=train.RunOptions(progress=False))
+    many, hist_many = train.train(pool, mcfg, cfg, metadata=meta,
+                                  options=train.RunOptions(progress=False, mesh=device_mesh()))
     for a, b in zip(hist_one, hist_many, strict=True):
         assert abs(a["train_loss"] - b["train_loss"]) <= 1e-5 * max(1.0, a["train_loss"])
         assert abs(a["val_loss"] - b["val_loss"]) <= 1e-5 * max(1.0, a["val_loss"])
@@ -141,4 +142,4 @@ def test_cluster_rays_over_the_mesh_is_the_one_device_clustering():
     np.testing.assert_array_equal(np.asarray(many.representative),
                                   np.asarray(one.representative))
     with pytest.raises(ValueError, match="only the 'jax' k-means runs over devices"):
-        cluster.cluster_rays(x, 6, method="kmeans", mesh=device_mesh())
+        cluster.cluster_rays(x, 6, kmeans=cluster.KMeansSettings("kmeans"), mesh=device_mesh())

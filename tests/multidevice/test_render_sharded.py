@@ -113,7 +113,7 @@ def test_sharded_sampling_pass_and_recomposite_equal_one_device(scene, devices):
     """The sampling pass with its rays split over the devices gives the one-device
     samples (kept split by rows), Eq. 2's terms from them the one-device terms, and the
     recomposite the one-device image."""
-    from pixorjax.renderer.exact import foreground, make_recomposite_fn, make_sample_fn
+    from pixorjax.renderer.samples import foreground, make_recomposite_fn, make_sample_fn
     from pixorjax.renderer.sharded import make_sharded_recomposite_fn, make_sharded_sample_fn
 
     vol, tf = scene
@@ -124,7 +124,7 @@ def test_sharded_sampling_pass_and_recomposite_equal_one_device(scene, devices):
     assert len(got.values.sharding.device_set) == devices
     np.testing.assert_allclose(np.asarray(got.values), np.asarray(ref.values), rtol=0, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(got.hit), np.asarray(ref.hit))
-    from pixorjax.renderer.exact import make_contributions_fn
+    from pixorjax.renderer.samples import make_contributions_fn
     from pixorjax.renderer.sharded import make_sharded_contributions_fn
 
     terms = make_sharded_contributions_fn(mesh=mesh)(got.values, tf)
