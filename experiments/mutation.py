@@ -12,7 +12,9 @@ A module is named by its path under ``pixorjax/`` without ``.py`` (MOD below, an
 modules: ``core/dvr`` (sampling and compositing), ``core/space`` (the empty space),
 ``cluster/clustering``, ``cluster/interpolation`` and ``cluster/algorithm1`` (the ray
 clusters, their interpolation and Algorithm 1), ``methods/baselines`` (the clustering
-baselines) and ``codec/compress`` (the image codec).
+baselines) and the image codec: ``codec/bitio`` (varints and bit fields),
+``codec/huffman`` (the Huffman codes), ``codec/stream`` (the stream coder),
+``codec/pxjc`` (the file and its 2-D filters) and ``codec/ids`` (the id form of an image).
 
   run     ``mutmut run`` module by module (``--modules``, in that order) on the mutants
           without a verdict (mutmut keeps its verdicts, so a run that is stopped goes
@@ -82,7 +84,9 @@ REPO = ROOT.parent
 RESULTS = ROOT / "results"
 # each a path under pixorjax/ without ".py", in [tool.mutmut]'s only_mutate
 MODULES = ("core/dvr", "cluster/clustering", "cluster/interpolation", "cluster/algorithm1",
-           "methods/baselines", "codec/compress", "core/space")
+           "methods/baselines", "codec/bitio", "codec/huffman", "codec/stream", "codec/pxjc",
+           "codec/ids", "core/space")
+CODEC_TESTS = ("tests/test_compress.py", "tests/test_compress_errors.py")
 MUTMUT = Path(sys.executable).with_name("mutmut")
 TRIAGE = ROOT / "mutation_triage.json"
 SAMPLE = RESULTS / "mutation_sample.json"  # seed 0's; another seed's: mutation_sample_seedS
@@ -98,8 +102,9 @@ RECHECK_TESTS = {"core/dvr": ("tests/test_render.py", "tests/test_compact.py",
                  "cluster/interpolation": ("tests/test_cluster.py", "tests/test_viewer.py"),
                  "cluster/algorithm1": ("tests/test_cluster.py", "tests/test_viewer.py"),
                  "methods/baselines": ("tests/test_baselines.py", "tests/test_scoring.py"),
-                 "codec/compress": ("tests/test_compress.py",
-                                    "tests/test_compress_errors.py"),
+                 "codec/bitio": CODEC_TESTS, "codec/huffman": CODEC_TESTS,
+                 "codec/stream": CODEC_TESTS, "codec/pxjc": CODEC_TESTS,
+                 "codec/ids": CODEC_TESTS,
                  "core/space": ("tests/test_render.py", "tests/test_space_cache.py",
                                 "tests/test_compact.py")}
 

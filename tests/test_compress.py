@@ -23,7 +23,10 @@ from PIL import Image
 import pixorjax as pj
 from pixorjax.apps import clustered as applications
 from pixorjax.cli import main
-from pixorjax.codec import compress as C
+from pixorjax.codec import huffman, pxjc
+from pixorjax.codec.bitio import CodecError, put_varint
+from pixorjax.codec.ids import cluster_ids, rgba_to_ids, to_rgba
+from pixorjax.codec.stream import decode_stream, encode_stream, entropy_bits
 from pixorjax.core.image import to_uint8
 from pixorjax.eval import codecs as compare_codecs
 from pixorjax.methods import baselines
@@ -47,8 +50,8 @@ def run_arrays(draw):
                  hnp.arrays(np.uint8, st.integers(0, 400), elements=st.integers(0, 3)),
                  run_arrays()))
 def test_stream_round_trip(s):
-    data = C.encode_stream(s)
-    np.testing.assert_array_equal(C.decode_stream(data), s.astype(np.int64))
+    data = encode_stream(s)
+    np.testing.assert_array_equal(decode_stream(data), s.astype(np.int64))
 
 
 @pytest.mark.parametrize("s", [
@@ -61,15 +64,15 @@ def test_stream_round_trip(s):
     np.repeat(np.arange(40, dtype=np.uint16), 2 ** np.arange(40) % 997 + 1),  # odd lengths
 ], ids=["empty", "one", "max", "distinct", "alternating", "long-run", "odd-runs"])
 def test_stream_adversarial(s):
-    data = C.encode_stream(s)
-    np.testing.assert_array_equal(C.decode_stream(data), s.astype(np.int64))
+    data = encode_stream(s)
+    np.testing.assert_array_equal(decode_stream(data), s.astype(np.int64))
 
 
 def test_stream_refuses_bad_symbols():
-    with pytest.raises(C.CodecError, match="non-negative"):
-        C.encode_stream(np.array([1, -1]))
-    with pytest.raises(C.CodecError, match="integers"):
-        C.encode_stream(np.array([1.5]))
+    with pytest.raises(CodecError, match="non-negative"):
+        encode_stream(np.array([1, -1]))
+    with pytest.raises(CodecError, match="integers"):
+        encode_stream(np.array([1.5]))
 
 
 def _huffman_cost(freq) -> int:
@@ -90,11 +93,11 @@ def _huffman_cost(freq) -> int:
 @given(st.lists(st.integers(0, 10 ** 6), min_size=1, max_size=300).filter(any))
 def test_huffman_lengths_are_optimal_and_complete(freq):
     f = np.asarray(freq)
-    ln = C.huffman_lengths(f)
+    ln = huffman.huffman_lengths(f)
     assert np.all((ln > 0) == (f > 0))
     kraft = np.sum(2.0 ** -ln[ln > 0])
     assert kraft == pytest.approx(1.0) or (f > 0).sum() == 1
-    if ln.max() <= C.MAX_BITS:
+    if ln.max() <= huffman.MAX_BITS:
         assert int((ln * f).sum()) == _huffman_cost(f)
 
 
@@ -103,12 +106,12 @@ def test_huffman_length_limit_keeps_a_prefix_code():
     while len(fib) < 24:
         fib.append(fib[-1] + fib[-2])
     f = np.asarray(fib)  # 121392 symbols whose Huffman code is 23 bits deep
-    assert C.huffman_lengths(f, max_bits=64).max() == 23
-    ln = C.huffman_lengths(f, max_bits=12)
+    assert huffman.huffman_lengths(f, max_bits=64).max() == 23
+    ln = huffman.huffman_lengths(f, max_bits=12)
     assert ln.max() == 12 and np.sum(2.0 ** -ln) == 1.0
     s = np.repeat(np.arange(24), f)
     np.random.default_rng(1).shuffle(s)  # MAX_BITS = 20 < 23: the limit is used
-    np.testing.assert_array_equal(C.decode_stream(C.encode_stream(s)), s)
+    np.testing.assert_array_equal(decode_stream(encode_stream(s)), s)
 
 
 def test_size_against_the_entropy():
@@ -119,21 +122,21 @@ def test_size_against_the_entropy():
     p = 0.5 ** np.arange(1, 13)
     s = rng.choice(12, size=20000, p=p / p.sum())
     s = s[np.r_[True, s[1:] != s[:-1]]]  # no runs
-    bits = 8 * len(C.encode_stream(s))
-    h = C.entropy_bits(s)
+    bits = 8 * len(encode_stream(s))
+    h = entropy_bits(s)
     assert h <= bits <= h + s.size + 8 * 64, (h / s.size, bits / s.size)
     # runs: far below the order-0 entropy of the pixels
     r = np.repeat(rng.integers(0, 50, 500), rng.integers(20, 200, 500))
-    assert 8 * len(C.encode_stream(r)) < 0.1 * C.entropy_bits(r)
+    assert 8 * len(encode_stream(r)) < 0.1 * entropy_bits(r)
 
 
 def test_stream_speed_262k_symbols():
     rng = np.random.default_rng(3)
     s = np.repeat(rng.integers(0, 4000, 80000), rng.integers(1, 6, 80000))[:262144]
     t0 = time.perf_counter()
-    data = C.encode_stream(s)
+    data = encode_stream(s)
     t1 = time.perf_counter()
-    np.testing.assert_array_equal(C.decode_stream(data), s)
+    np.testing.assert_array_equal(decode_stream(data), s)
     t2 = time.perf_counter()
     assert t1 - t0 < 5 and t2 - t1 < 5, (t1 - t0, t2 - t1)  # ~0.1 s each when idle
 
@@ -142,19 +145,19 @@ def test_stream_speed_262k_symbols():
 @given(st.data())
 def test_corrupted_stream_raises_codec_error_only(data):
     s = data.draw(st.one_of(hnp.arrays(np.uint16, st.integers(1, 200)), run_arrays()))
-    enc = bytearray(C.encode_stream(s))
+    enc = bytearray(encode_stream(s))
     cut = data.draw(st.integers(0, len(enc) - 1))
-    with pytest.raises(C.CodecError) as err:
-        C.decode_stream(bytes(enc[:cut]))  # every truncation is detected
+    with pytest.raises(CodecError) as err:
+        decode_stream(bytes(enc[:cut]))  # every truncation is detected
     _says_what(err.value)
-    with pytest.raises(C.CodecError) as err:
-        C.decode_stream(bytes(enc) + b"\0")
+    with pytest.raises(CodecError) as err:
+        decode_stream(bytes(enc) + b"\0")
     _says_what(err.value)
     at = data.draw(st.integers(0, len(enc) - 1))
     enc[at] ^= data.draw(st.integers(1, 255))
     try:  # without a checksum a flip may decode to other symbols, but never crashes
-        C.decode_stream(bytes(enc), max_symbols=1 << 20)
-    except C.CodecError as exc:
+        decode_stream(bytes(enc), max_symbols=1 << 20)
+    except CodecError as exc:
         _says_what(exc)
 
 
@@ -170,15 +173,15 @@ def test_every_bit_flip_of_a_stream_is_refused_with_a_reason_or_decodes():
     token with no value before it."""
     rng = np.random.default_rng(0)
     s = np.repeat(rng.integers(0, 5, 40), np.random.default_rng(9).integers(1, 6, 40))
-    enc = C.encode_stream(s.astype(np.uint16))
+    enc = encode_stream(s.astype(np.uint16))
     said = set()
     for at in range(len(enc)):
         for bit in range(8):
             bad = bytearray(enc)
             bad[at] ^= 1 << bit
             try:
-                C.decode_stream(bytes(bad), max_symbols=1 << 16)
-            except C.CodecError as exc:
+                decode_stream(bytes(bad), max_symbols=1 << 16)
+            except CodecError as exc:
                 _says_what(exc)
                 said.add(str(exc))
     assert "corrupted data: a repeat without a value in the stream" in said
@@ -186,11 +189,11 @@ def test_every_bit_flip_of_a_stream_is_refused_with_a_reason_or_decodes():
 
 def test_a_cut_inside_the_code_table_says_so():
     s = np.random.default_rng(2).integers(0, 300, 5000).astype(np.uint16)  # a raw table
-    enc = C.encode_stream(s)
+    enc = encode_stream(s)
     said = set()
     for cut in range(len(enc)):
-        with pytest.raises(C.CodecError) as err:
-            C.decode_stream(enc[:cut])
+        with pytest.raises(CodecError) as err:
+            decode_stream(enc[:cut])
         said.add(str(err.value))
     # the code table is itself a stream with a raw (fixed-width) code table
     assert "truncated data: the end came inside the stream's code table's code table" in said
@@ -213,13 +216,13 @@ def images(draw):
                                   ("up", "up")]))
 def test_image_round_trip(img, filters):
     ids, alpha, colors = img
-    data = C.encode_image(ids, alpha, colors, filters=filters)
-    i2, a2, c2 = C.decode_image(data)
+    data = pxjc.encode_image(ids, alpha, colors, filters=filters)
+    i2, a2, c2 = pxjc.decode_image(data)
     assert i2.dtype == np.uint16 and a2.dtype == np.uint8 and c2.dtype == np.uint8
     np.testing.assert_array_equal(i2, ids)
     np.testing.assert_array_equal(a2, alpha)
     np.testing.assert_array_equal(c2, colors)
-    s = C.sizes(data)
+    s = pxjc.sizes(data)
     assert s["total"] == len(data) == s["header"] + s["colors"] + s["ids"] + s["alpha"]
 
 
@@ -230,21 +233,21 @@ def test_image_odd_shapes_and_max_id(shape):
     ids.reshape(-1)[:1] = 65535
     colors = rng.integers(0, 256, (65536, 3)).astype(np.uint8)
     alpha = rng.integers(0, 256, shape).astype(np.uint8)
-    out = C.decode_image(C.encode_image(ids, alpha, colors))
-    np.testing.assert_array_equal(C.to_rgba(*out), C.to_rgba(ids, alpha, colors))
+    out = pxjc.decode_image(pxjc.encode_image(ids, alpha, colors))
+    np.testing.assert_array_equal(to_rgba(*out), to_rgba(ids, alpha, colors))
 
 
 def test_encode_image_refuses_bad_input():
     ids = np.array([[0, 3]], np.uint16)
     a = np.zeros((1, 2), np.uint8)
-    with pytest.raises(C.CodecError, match="colour table"):
-        C.encode_image(ids, a, np.zeros((3, 3), np.uint8))
-    with pytest.raises(C.CodecError, match="alpha"):
-        C.encode_image(ids, a.astype(np.float32), np.zeros((4, 3), np.uint8))
-    with pytest.raises(C.CodecError, match="colors"):
-        C.encode_image(ids, a, np.zeros((4, 4), np.uint8))
-    with pytest.raises(C.CodecError, match="filters"):
-        C.encode_image(ids, a, np.zeros((4, 3), np.uint8), filters=("left", "none"))
+    with pytest.raises(CodecError, match="colour table"):
+        pxjc.encode_image(ids, a, np.zeros((3, 3), np.uint8))
+    with pytest.raises(CodecError, match="alpha"):
+        pxjc.encode_image(ids, a.astype(np.float32), np.zeros((4, 3), np.uint8))
+    with pytest.raises(CodecError, match="colors"):
+        pxjc.encode_image(ids, a, np.zeros((4, 4), np.uint8))
+    with pytest.raises(CodecError, match="filters"):
+        pxjc.encode_image(ids, a, np.zeros((4, 3), np.uint8), filters=("left", "none"))
 
 
 @pytest.fixture(scope="module")
@@ -253,20 +256,20 @@ def small_file():
     ids = np.repeat(rng.integers(0, 9, (6, 5)), 3, axis=1).astype(np.uint16)
     alpha = rng.integers(0, 256, ids.shape).astype(np.uint8)
     colors = rng.integers(0, 256, (9, 3)).astype(np.uint8)
-    return C.encode_image(ids, alpha, colors), (ids, alpha, colors)
+    return pxjc.encode_image(ids, alpha, colors), (ids, alpha, colors)
 
 
 def test_every_flip_and_truncation_is_an_error(small_file):
     data, _ = small_file
     for cut in range(len(data)):
-        with pytest.raises(C.CodecError):
-            C.decode_image(data[:cut])
+        with pytest.raises(CodecError):
+            pxjc.decode_image(data[:cut])
     for at in range(len(data)):
         for bit in (0, 7):
             bad = bytearray(data)
             bad[at] ^= 1 << bit
-            with pytest.raises(C.CodecError):
-                C.decode_image(bytes(bad))
+            with pytest.raises(CodecError):
+                pxjc.decode_image(bytes(bad))
 
 
 def _with_crc(head: bytes, body: bytes) -> bytes:
@@ -276,90 +279,90 @@ def _with_crc(head: bytes, body: bytes) -> bytes:
 
 def test_decode_errors_name_the_problem(small_file):
     data, (ids, alpha, colors) = small_file
-    hs = C._HEADER.size
-    with pytest.raises(C.CodecError, match="bad magic"):
-        C.decode_image(b"PNG0" + data[4:])
-    with pytest.raises(C.CodecError, match="unknown PXJC version 9"):
-        C.decode_image(_with_crc(data[:4] + b"\x09" + data[5:hs], data[hs:]))
-    with pytest.raises(C.CodecError, match="checksum"):
-        C.decode_image(data[:-1] + bytes([data[-1] ^ 1]))
-    with pytest.raises(C.CodecError, match="truncated"):
-        C.decode_image(data[:-3])
-    with pytest.raises(C.CodecError, match="after"):
-        C.decode_image(data + b"\0")
+    hs = pxjc._HEADER.size
+    with pytest.raises(CodecError, match="bad magic"):
+        pxjc.decode_image(b"PNG0" + data[4:])
+    with pytest.raises(CodecError, match="unknown PXJC version 9"):
+        pxjc.decode_image(_with_crc(data[:4] + b"\x09" + data[5:hs], data[hs:]))
+    with pytest.raises(CodecError, match="checksum"):
+        pxjc.decode_image(data[:-1] + bytes([data[-1] ^ 1]))
+    with pytest.raises(CodecError, match="truncated"):
+        pxjc.decode_image(data[:-3])
+    with pytest.raises(CodecError, match="after"):
+        pxjc.decode_image(data + b"\0")
     # a well-formed file (right sizes and checksum) whose ids point past its colour table
-    col = b"".join(C.encode_stream(colors[:4, c]) for c in range(3))
-    body = col + C.encode_stream(ids) + C.encode_stream(alpha)
-    head = C._HEADER.pack(C.MAGIC, C.VERSION, 0, 0, 0, 0, *ids.shape, 4, len(col),
-                          len(body) - len(col) - len(C.encode_stream(alpha)),
-                          len(C.encode_stream(alpha)), 0)
-    with pytest.raises(C.CodecError, match="outside the colour table of 4"):
-        C.decode_image(_with_crc(head, body))
-    assert C.sizes(data)["num_colors"] == 9 and ids.max() >= 4
+    col = b"".join(encode_stream(colors[:4, c]) for c in range(3))
+    body = col + encode_stream(ids) + encode_stream(alpha)
+    head = pxjc._HEADER.pack(pxjc.MAGIC, pxjc.VERSION, 0, 0, 0, 0, *ids.shape, 4, len(col),
+                             len(body) - len(col) - len(encode_stream(alpha)),
+                             len(encode_stream(alpha)), 0)
+    with pytest.raises(CodecError, match="outside the colour table of 4"):
+        pxjc.decode_image(_with_crc(head, body))
+    assert pxjc.sizes(data)["num_colors"] == 9 and ids.max() >= 4
 
 
 def _file(ids, alpha, channels, ncol):
     """A well-formed file (sizes and checksum right) from the given streams' values."""
-    col = b"".join(C.encode_stream(c) for c in channels)
-    sid, sal = C.encode_stream(ids), C.encode_stream(alpha)
-    head = C._HEADER.pack(C.MAGIC, C.VERSION, 0, 0, 0, 0, *ids.shape, ncol, len(col),
-                          len(sid), len(sal), 0)
+    col = b"".join(encode_stream(c) for c in channels)
+    sid, sal = encode_stream(ids), encode_stream(alpha)
+    head = pxjc._HEADER.pack(pxjc.MAGIC, pxjc.VERSION, 0, 0, 0, 0, *ids.shape, ncol, len(col),
+                             len(sid), len(sal), 0)
     return _with_crc(head, col + sid + sal)
 
 
 def test_well_formed_files_with_wrong_contents_are_named(small_file):
     _, (ids, alpha, colors) = small_file
     ch = [colors[:, c].astype(np.uint16) for c in range(3)]
-    C.decode_image(_file(ids, alpha, ch, 9))  # the helper makes a valid file
+    pxjc.decode_image(_file(ids, alpha, ch, 9))  # the helper makes a valid file
     wide = [c.copy() for c in ch]
     wide[1][2] = 256  # a colour channel value past 8 bits
-    with pytest.raises(C.CodecError, match="corrupted data: .*colour table"):
-        C.decode_image(_file(ids, alpha, wide, 9))
-    with pytest.raises(C.CodecError, match="corrupted data: .*colour table"):
-        C.decode_image(_file(ids, alpha, [c[:8] for c in ch], 9))
-    with pytest.raises(C.CodecError, match="corrupted data: the alpha stream holds 29"):
-        C.decode_image(_file(ids, alpha.reshape(-1)[:29], ch, 9))
+    with pytest.raises(CodecError, match="corrupted data: .*colour table"):
+        pxjc.decode_image(_file(ids, alpha, wide, 9))
+    with pytest.raises(CodecError, match="corrupted data: .*colour table"):
+        pxjc.decode_image(_file(ids, alpha, [c[:8] for c in ch], 9))
+    with pytest.raises(CodecError, match="corrupted data: the alpha stream holds 29"):
+        pxjc.decode_image(_file(ids, alpha.reshape(-1)[:29], ch, 9))
     # the header's colour-table size one byte off (the id stream's one byte shorter)
     good = _file(ids, alpha, ch, 9)
-    f = list(C._HEADER.unpack(good[:C._HEADER.size]))
+    f = list(pxjc._HEADER.unpack(good[:pxjc._HEADER.size]))
     f[-4], f[-3] = f[-4] + 1, f[-3] - 1
-    with pytest.raises(C.CodecError, match="colour table's size does not match"):
-        C.decode_image(_with_crc(C._HEADER.pack(*f), good[C._HEADER.size:]))
+    with pytest.raises(CodecError, match="colour table's size does not match"):
+        pxjc.decode_image(_with_crc(pxjc._HEADER.pack(*f), good[pxjc._HEADER.size:]))
 
 
 def test_rgba_to_ids_round_trip_and_limit():
     rng = np.random.default_rng(6)
     rgba = rng.integers(0, 256, (9, 11, 4)).astype(np.uint8)
     rgba[:3, :3] = 0
-    ids, alpha, colors = C.rgba_to_ids(rgba)
-    np.testing.assert_array_equal(C.to_rgba(ids, alpha, colors), rgba)
+    ids, alpha, colors = rgba_to_ids(rgba)
+    np.testing.assert_array_equal(to_rgba(ids, alpha, colors), rgba)
     assert np.all(colors[0] == 0) and np.all(ids[:3, :3] == 0)
-    keys = C._key(colors[1:])
+    keys = colors[1:].astype(np.int64) @ np.array([1 << 16, 1 << 8, 1])
     assert np.all(np.diff(keys) > 0)  # colour order
     many = np.zeros((256, 257, 4), np.uint8)
     k = np.arange(256 * 257) + 1
     many[..., 0], many[..., 1], many[..., 2] = ((k >> 16) & 255).reshape(256, 257), \
         ((k >> 8) & 255).reshape(256, 257), (k & 255).reshape(256, 257)
-    with pytest.raises(C.CodecError, match="65535"):
-        C.rgba_to_ids(many)
+    with pytest.raises(CodecError, match="65535"):
+        rgba_to_ids(many)
     # the limit exactly: 65535 non-black colours fit (id 0 is black), 65536 do not
     for count, fits in ((65535, True), (65536, False)):
         img = many.reshape(-1, 4)[:count].reshape(1, count, 4)
         if fits:
-            ids, alpha, colors = C.rgba_to_ids(img)  # no black pixel: ids from 1
+            ids, alpha, colors = rgba_to_ids(img)  # no black pixel: ids from 1
             assert int(ids.min()) == 1 and int(ids.max()) == 65535
-            np.testing.assert_array_equal(C.to_rgba(ids, alpha, colors), img)
+            np.testing.assert_array_equal(to_rgba(ids, alpha, colors), img)
         else:
-            with pytest.raises(C.CodecError, match="65536 distinct non-black"):
-                C.rgba_to_ids(img)
+            with pytest.raises(CodecError, match="65536 distinct non-black"):
+                rgba_to_ids(img)
 
 
 def test_rgba_to_ids_refuses_what_is_not_uint8_rgba():
     for bad in (np.zeros((2, 2, 4), np.uint16), np.zeros((2, 2, 4), np.float32),
                 np.zeros((2, 2), np.uint8), np.zeros((2, 2, 3), np.uint8)):
-        with pytest.raises(C.CodecError, match=r"expected a uint8 RGBA image \[H, W, 4\], "
-                                               f"got {bad.dtype}"):
-            C.rgba_to_ids(bad)
+        with pytest.raises(CodecError, match=r"expected a uint8 RGBA image \[H, W, 4\], "
+                                             f"got {bad.dtype}"):
+            rgba_to_ids(bad)
 
 
 # --------------------------------------------------------------------------- cluster images
@@ -387,15 +390,15 @@ def cluster_image():
 def test_cluster_image_round_trip_bit_for_bit(cluster_image, merge):
     _, cv, img = cluster_image
     assert img.shape == (16, 16, 4) and 0 < cv.num_clusters < cv.index.size
-    ids, alpha, colors = C.cluster_ids(img, cv.index, cv.labels, merge=merge)
+    ids, alpha, colors = cluster_ids(img, cv.index, cv.labels, merge=merge)
     if not merge:  # the paper's ids: one per cluster, 0 on the background
         assert colors.shape[0] == cv.num_clusters + 1
         bg = np.ones(256, bool)
         bg[cv.index] = False
         assert np.all(ids.reshape(-1)[bg] == 0) and np.all(ids.reshape(-1)[~bg] > 0)
     for filters in ("auto", "none"):
-        data = C.encode_image(ids, alpha, colors, filters=filters)
-        np.testing.assert_array_equal(C.to_rgba(*C.decode_image(data)), to_uint8(img))
+        data = pxjc.encode_image(ids, alpha, colors, filters=filters)
+        np.testing.assert_array_equal(to_rgba(*pxjc.decode_image(data)), to_uint8(img))
 
 
 def test_cluster_ids_with_baseline_features_and_refusals(cluster_image):
@@ -403,16 +406,16 @@ def test_cluster_ids_with_baseline_features_and_refusals(cluster_image):
     cv = applications.cluster_view_for(
         None, vol, pal, SETTINGS, features=lambda fg, e: baselines.histogram_features(fg, e, 2))
     img = cv.image(pj.random_tf(jax.random.key(2), pal))
-    ids, alpha, colors = C.cluster_ids(img, cv.index, cv.labels)
-    np.testing.assert_array_equal(C.to_rgba(ids, alpha, colors), to_uint8(img))
+    ids, alpha, colors = cluster_ids(img, cv.index, cv.labels)
+    np.testing.assert_array_equal(to_rgba(ids, alpha, colors), to_uint8(img))
     other = np.roll(cv.labels, 1)  # not this image's clusters
-    with pytest.raises(C.CodecError, match="different 8-bit RGB"):
-        C.cluster_ids(img, cv.index, other)
+    with pytest.raises(CodecError, match="different 8-bit RGB"):
+        cluster_ids(img, cv.index, other)
 
 
 def test_codec_comparisons(cluster_image):
     _, cv, img = cluster_image
-    ids, alpha, colors = C.cluster_ids(img, cv.index, cv.labels)
+    ids, alpha, colors = cluster_ids(img, cv.index, cv.labels)
     sizes = compare_codecs.codec_sizes(ids, alpha, colors)
     assert set(sizes) >= {"ours", "ours_paper", "png", "webp", "zlib", "lzma", "jpeg75",
                           "jpeg95"}
@@ -423,7 +426,7 @@ def test_codec_comparisons(cluster_image):
     t = compare_codecs.table6_entry(sizes["ours"], 16, 16)
     assert t["rate"] == pytest.approx(1024 / sizes["ours"]["bytes"])
     # Table 6's split: 0.75 * id % + 0.25 * alpha % = total % less the header
-    header_pct = 100 * C._HEADER.size / 1024
+    header_pct = 100 * pxjc._HEADER.size / 1024
     assert 0.75 * t["id_pct"] + 0.25 * t["alpha_pct"] + header_pct == pytest.approx(t["pct"])
 
 
@@ -435,7 +438,7 @@ def test_jpeg_with_png_alpha_stores_the_same_rgba(cluster_image):
     from PIL import Image
 
     _, cv, img = cluster_image
-    ids, alpha, colors = C.cluster_ids(img, cv.index, cv.labels)
+    ids, alpha, colors = cluster_ids(img, cv.index, cv.labels)
     sizes = compare_codecs.codec_sizes(ids, alpha, colors)
     buf = io.BytesIO()
     Image.fromarray(alpha).save(buf, format="PNG", optimize=True)
@@ -511,7 +514,7 @@ def test_cli_compress_volume_with_model(tmp_path, capsys, cluster_image):
                  "--ratio", "0.2", "--kmeans", "kmeans", "--tf-seed", "3", "-o",
                  str(out)]) == 0
     assert f"{cv.num_clusters} clusters" in capsys.readouterr().out
-    ids, alpha, colors = C.decode_image(out.read_bytes())
+    ids, alpha, colors = pxjc.decode_image(out.read_bytes())
     assert ids.shape == (16, 16) and np.any(alpha > 0)
     assert np.all(ids.reshape(-1)[np.setdiff1d(np.arange(256), cv.index)] == 0)
 
@@ -526,20 +529,20 @@ def test_auto_filters_keep_the_smallest_of_every_candidate():
     alpha = np.clip(np.add.outer(np.arange(h) * 7, np.arange(w) * 3), 0, 255)  # a ramp
     alpha = alpha.astype(np.uint8)
     colors = rng.integers(0, 256, (40, 3)).astype(np.uint8)
-    auto = len(C.encode_image(ids, alpha, colors))
-    fixed = {(f, a): len(C.encode_image(ids, alpha, colors, filters=(f, a)))
-             for f in C.ID_FILTERS for a in C.ALPHA_FILTERS}
+    auto = len(pxjc.encode_image(ids, alpha, colors))
+    fixed = {(f, a): len(pxjc.encode_image(ids, alpha, colors, filters=(f, a)))
+             for f in pxjc.ID_FILTERS for a in pxjc.ALPHA_FILTERS}
     assert auto == min(fixed.values())
     assert max(fixed.values()) > min(fixed.values())  # the choice matters here
     best = min(fixed, key=fixed.get)
-    assert best[0] != C.ID_FILTERS[0] and best[1] != C.ALPHA_FILTERS[0]  # not the first
-    chosen = C.sizes(C.encode_image(ids, alpha, colors))
+    assert best[0] != pxjc.ID_FILTERS[0] and best[1] != pxjc.ALPHA_FILTERS[0]  # not the first
+    chosen = pxjc.sizes(pxjc.encode_image(ids, alpha, colors))
     assert fixed[(chosen["id_filter"], chosen["alpha_filter"])] == auto
     # the colour table too: the smaller of its filters
     for table in (colors, np.sort(colors, axis=0)):  # random: "none"; smooth: "delta"
-        per = {f: sum(len(C.encode_stream(c)) for c in C._color_filter(table, f))
-               for f in C.COLOR_FILTERS}
-        got = C.sizes(C.encode_image(ids, alpha, table))
+        per = {f: sum(len(encode_stream(c)) for c in pxjc._color_filter(table, f))
+               for f in pxjc.COLOR_FILTERS}
+        got = pxjc.sizes(pxjc.encode_image(ids, alpha, table))
         assert got["colors"] == min(per.values())
         assert per[got["color_filter"]] == min(per.values())
     assert len({min(per, key=per.get), "none"}) == 2  # the sorted table needs "delta"
@@ -550,19 +553,19 @@ def test_cluster_ids_merge_equal_colours_by_default():
     rgba.reshape(-1, 4)[[0, 1, 2, 4]] = [[0.5, 0.2, 0.1, 0.9], [0.5, 0.2, 0.1, 0.4],
                                          [0.1, 0.7, 0.3, 0.8], [0.1, 0.7, 0.3, 0.8]]
     index, labels = np.array([0, 1, 2, 4]), np.array([0, 1, 2, 2])  # 0 and 1: one colour
-    ids, _, colors = C.cluster_ids(rgba, index, labels)
+    ids, _, colors = cluster_ids(rgba, index, labels)
     assert colors.shape[0] == 3 and ids.reshape(-1)[0] == ids.reshape(-1)[1]
-    ids, _, colors = C.cluster_ids(rgba, index, labels, merge=False)
+    ids, _, colors = cluster_ids(rgba, index, labels, merge=False)
     assert colors.shape[0] == 4 and ids.reshape(-1)[0] != ids.reshape(-1)[1]
     # a label no ray has (1 of 0..2) takes no id and no colour row
-    ids, _, colors = C.cluster_ids(rgba, index, np.array([0, 0, 2, 2]), merge=False)
-    ids2, _, colors2 = C.cluster_ids(rgba, index, np.array([0, 0, 1, 1]), merge=False)
+    ids, _, colors = cluster_ids(rgba, index, np.array([0, 0, 2, 2]), merge=False)
+    ids2, _, colors2 = cluster_ids(rgba, index, np.array([0, 0, 1, 1]), merge=False)
     np.testing.assert_array_equal(ids, ids2)
     np.testing.assert_array_equal(colors, colors2)
     assert colors.shape[0] == 3 and sorted(np.unique(ids).tolist()) == [0, 1, 2]
     # a lit pixel that no foreground ray names
-    with pytest.raises(C.CodecError, match="pixels of no foreground ray are not transparent"):
-        C.cluster_ids(rgba, index[:3], labels[:3])
+    with pytest.raises(CodecError, match="pixels of no foreground ray are not transparent"):
+        cluster_ids(rgba, index[:3], labels[:3])
 
 
 @pytest.mark.parametrize("kind", ["ramp", "noise"])
@@ -578,9 +581,9 @@ def test_each_stream_takes_its_smallest_filter(kind):
         ids = rng.integers(1, 30, (h, w)).astype(np.uint16)
         alpha = rng.integers(0, 256, (h, w)).astype(np.uint8)
     colors = rng.integers(0, 256, (30, 3)).astype(np.uint8)
-    got = C.sizes(C.encode_image(ids, alpha, colors))
-    per_id = {f: len(C.encode_stream(C._id_filter(ids, f, 30))) for f in C.ID_FILTERS}
-    per_alpha = {f: len(C.encode_stream(C._alpha_filter(alpha, f))) for f in C.ALPHA_FILTERS}
+    got = pxjc.sizes(pxjc.encode_image(ids, alpha, colors))
+    per_id = {f: len(encode_stream(pxjc._id_filter(ids, f, 30))) for f in pxjc.ID_FILTERS}
+    per_alpha = {f: len(encode_stream(pxjc._alpha_filter(alpha, f))) for f in pxjc.ALPHA_FILTERS}
     assert per_id[got["id_filter"]] == min(per_id.values())
     assert per_alpha[got["alpha_filter"]] == min(per_alpha.values())
     # the smallest is not the first name in any order here
@@ -589,48 +592,48 @@ def test_each_stream_takes_its_smallest_filter(kind):
 
 def test_cluster_ids_and_varints_refuse_with_a_reason():
     rgba = np.zeros((2, 2, 4), np.float32)
-    with pytest.raises(C.CodecError, match="index and labels must have one entry"):
-        C.cluster_ids(rgba, np.array([0, 9]), np.array([0, 0]))
+    with pytest.raises(CodecError, match="index and labels must have one entry"):
+        cluster_ids(rgba, np.array([0, 9]), np.array([0, 0]))
     with pytest.raises(ValueError, match="varints are unsigned"):
-        C._put_varint(bytearray(), -1)
+        put_varint(bytearray(), -1)
 
 
 def test_cluster_ids_refuse_other_shapes_and_a_pixel_named_twice():
     for shape in ((2, 2), (2, 2, 3), (2, 2, 4, 1)):  # not [H, W, 4]
-        with pytest.raises(C.CodecError, match=r"expected an RGBA image \[H, W, 4\], got"):
-            C.cluster_ids(np.zeros(shape, np.float32), np.array([0]), np.array([0]))
+        with pytest.raises(CodecError, match=r"expected an RGBA image \[H, W, 4\], got"):
+            cluster_ids(np.zeros(shape, np.float32), np.array([0]), np.array([0]))
     rgba = np.zeros((2, 2, 4), np.float32)
-    with pytest.raises(C.CodecError, match="index names a pixel twice"):
-        C.cluster_ids(rgba, np.array([1, 1]), np.array([0, 0]))  # exactly twice
-    with pytest.raises(C.CodecError, match="index names a pixel twice"):
-        C.cluster_ids(rgba, np.array([1, 3, 1, 1]), np.array([0, 0, 0, 0]))
+    with pytest.raises(CodecError, match="index names a pixel twice"):
+        cluster_ids(rgba, np.array([1, 1]), np.array([0, 0]))  # exactly twice
+    with pytest.raises(CodecError, match="index names a pixel twice"):
+        cluster_ids(rgba, np.array([1, 3, 1, 1]), np.array([0, 0, 0, 0]))
     for merge in (True, False):  # a view with no foreground ray: all id 0, no colour
-        ids, alpha, colors = C.cluster_ids(rgba, np.zeros(0, int), np.zeros(0, int),
-                                           merge=merge)
+        ids, alpha, colors = cluster_ids(rgba, np.zeros(0, int), np.zeros(0, int),
+                                         merge=merge)
         assert not ids.any() and not alpha.any() and colors.shape[1] == 3
         assert not colors.any()
-    assert C.entropy_bits(np.zeros(0, np.uint16)) == 0.0  # nothing to code
-    assert C.entropy_bits(np.array([[3, 3], [5, 5]])) == 4.0  # 2-D: all symbols together
+    assert entropy_bits(np.zeros(0, np.uint16)) == 0.0  # nothing to code
+    assert entropy_bits(np.array([[3, 3], [5, 5]])) == 4.0  # 2-D: all symbols together
 
 
 def test_header_fields_are_checked_at_their_boundaries(small_file):
     """Each header field one past its range (its own, the others valid) is refused."""
     data, (ids, alpha, colors) = small_file
-    with pytest.raises(C.CodecError, match="truncated data: the end came inside the header"):
-        C.decode_image(C.MAGIC)  # the magic alone
-    hs = C._HEADER.size
-    good = list(C._HEADER.unpack(data[:hs]))
-    for at, value in [(2, 1), (3, len(C.ID_FILTERS)), (4, len(C.ALPHA_FILTERS)),
-                      (5, len(C.COLOR_FILTERS)), (8, 0), (8, 65537)]:
+    with pytest.raises(CodecError, match="truncated data: the end came inside the header"):
+        pxjc.decode_image(pxjc.MAGIC)  # the magic alone
+    hs = pxjc._HEADER.size
+    good = list(pxjc._HEADER.unpack(data[:hs]))
+    for at, value in [(2, 1), (3, len(pxjc.ID_FILTERS)), (4, len(pxjc.ALPHA_FILTERS)),
+                      (5, len(pxjc.COLOR_FILTERS)), (8, 0), (8, 65537)]:
         f = list(good)
         f[at] = value
-        with pytest.raises(C.CodecError, match="header fields out of range"):
-            C.decode_image(_with_crc(C._HEADER.pack(*f), data[hs:]))
-    for at, last in [(3, len(C.ID_FILTERS)), (4, len(C.ALPHA_FILTERS)),
-                     (5, len(C.COLOR_FILTERS))]:  # the last filter of each is accepted
+        with pytest.raises(CodecError, match="header fields out of range"):
+            pxjc.decode_image(_with_crc(pxjc._HEADER.pack(*f), data[hs:]))
+    for at, last in [(3, len(pxjc.ID_FILTERS)), (4, len(pxjc.ALPHA_FILTERS)),
+                     (5, len(pxjc.COLOR_FILTERS))]:  # the last filter of each is accepted
         f = list(good)
         f[at] = last - 1
-        C.sizes(_with_crc(C._HEADER.pack(*f), data[hs:]))
+        pxjc.sizes(_with_crc(pxjc._HEADER.pack(*f), data[hs:]))
 
 
 def test_an_up_escape_in_the_first_row_is_named(small_file):
@@ -638,48 +641,48 @@ def test_an_up_escape_in_the_first_row_is_named(small_file):
     ch = [colors[:, c].astype(np.uint16) for c in range(3)]
     sym = ids.astype(np.uint16).copy()
     sym[0, 1] = 9  # the escape of the 'up' filter (one past the 9 colours)
-    f = list(C._HEADER.unpack(_file(sym, alpha, ch, 9)[:C._HEADER.size]))
-    f[3] = C.ID_FILTERS.index("up")
-    body = _file(sym, alpha, ch, 9)[C._HEADER.size:]
-    with pytest.raises(C.CodecError, match="an 'up' escape in the first row of ids"):
-        C.decode_image(_with_crc(C._HEADER.pack(*f), body))
+    f = list(pxjc._HEADER.unpack(_file(sym, alpha, ch, 9)[:pxjc._HEADER.size]))
+    f[3] = pxjc.ID_FILTERS.index("up")
+    body = _file(sym, alpha, ch, 9)[pxjc._HEADER.size:]
+    with pytest.raises(CodecError, match="an 'up' escape in the first row of ids"):
+        pxjc.decode_image(_with_crc(pxjc._HEADER.pack(*f), body))
 
 
 def test_image_and_stream_limits_hold_at_the_boundary(monkeypatch):
     a = np.zeros((1, 2), np.uint8)
-    with pytest.raises(C.CodecError, match=r"ids must be a 2-D integer array \[H, W\]"):
-        C.encode_image(np.zeros((1, 2, 1), np.uint16), a, np.zeros((1, 3), np.uint8))
+    with pytest.raises(CodecError, match=r"ids must be a 2-D integer array \[H, W\]"):
+        pxjc.encode_image(np.zeros((1, 2, 1), np.uint16), a, np.zeros((1, 3), np.uint8))
     wide = np.broadcast_to(np.zeros((1, 1), np.uint8), (1, 1 << 32))  # no memory
-    with pytest.raises(C.CodecError, match="image too large"):
-        C.encode_image(wide, wide, np.zeros((1, 3), np.uint8))
-    monkeypatch.setattr(C, "_MAX_SYMBOLS", 10)
-    C.encode_stream(np.zeros(10, np.uint8))  # exactly the limit
-    with pytest.raises(C.CodecError, match="at most 10 symbols per stream, got 11"):
-        C.encode_stream(np.zeros(11, np.uint8))
+    with pytest.raises(CodecError, match="image too large"):
+        pxjc.encode_image(wide, wide, np.zeros((1, 3), np.uint8))
+    monkeypatch.setattr("pixorjax.codec.stream._MAX_SYMBOLS", 10)
+    encode_stream(np.zeros(10, np.uint8))  # exactly the limit
+    with pytest.raises(CodecError, match="at most 10 symbols per stream, got 11"):
+        encode_stream(np.zeros(11, np.uint8))
 
 
 def test_cluster_ids_refuse_an_index_one_past_the_image():
     rgba = np.zeros((2, 2, 4), np.float32)
-    C.cluster_ids(rgba, np.array([3]), np.array([0]))  # the last pixel
-    with pytest.raises(C.CodecError, match="the index inside the image"):
-        C.cluster_ids(rgba, np.array([4]), np.array([0]))
+    cluster_ids(rgba, np.array([3]), np.array([0]))  # the last pixel
+    with pytest.raises(CodecError, match="the index inside the image"):
+        cluster_ids(rgba, np.array([4]), np.array([0]))
 
 
 def test_huffman_limits_and_cluster_limit_say_what_is_wrong():
     freq = np.ones(17, np.int64)  # 17 symbols need 5 bits
-    assert C.huffman_lengths(np.ones(16, np.int64), max_bits=4).max() == 4  # 16 fit
+    assert huffman.huffman_lengths(np.ones(16, np.int64), max_bits=4).max() == 4  # 16 fit
     with pytest.raises(ValueError, match="17 symbols do not fit codes of at most 4 bits"):
-        C.huffman_lengths(freq, max_bits=4)
+        huffman.huffman_lengths(freq, max_bits=4)
     rgba = np.zeros((1, 65536, 4), np.float32)
     rgba[0, :, 0] = 1.0  # one colour, but 65,536 clusters
-    with pytest.raises(C.CodecError, match=r"65536 clusters: ids are uint16 \(at most"):
-        C.cluster_ids(rgba, np.arange(65536), np.arange(65536), merge=False)
-    ids, _, colors = C.cluster_ids(rgba[:, :65535], np.arange(65535), np.arange(65535),
-                                   merge=False)  # 65535 clusters: the most that fit
+    with pytest.raises(CodecError, match=r"65536 clusters: ids are uint16 \(at most"):
+        cluster_ids(rgba, np.arange(65536), np.arange(65536), merge=False)
+    ids, _, colors = cluster_ids(rgba[:, :65535], np.arange(65535), np.arange(65535),
+                                 merge=False)  # 65535 clusters: the most that fit
     assert int(ids.max()) == 65535 and colors.shape[0] == 65536
 
 
 def test_a_stream_past_the_alphabet_names_both_sizes():
-    data = C.encode_stream(np.arange(300))
-    with pytest.raises(C.CodecError, match="symbols up to 299, at most 255 allowed"):
-        C.decode_stream(data, max_alphabet=256)
+    data = encode_stream(np.arange(300))
+    with pytest.raises(CodecError, match="symbols up to 299, at most 255 allowed"):
+        decode_stream(data, max_alphabet=256)
