@@ -1,5 +1,6 @@
-"""Tests for pixorjax.io.scenes: procedural stand-ins for Tooth, Vertebra, Miranda, Richtmyer
-and the Marschner-Lobb signal (shape, determinism, palettes, structure, speed)."""
+"""Tests for pixorjax.io.scenes, scene_fields and scene_noise: procedural stand-ins for
+Tooth, Vertebra, Miranda, Richtmyer and the Marschner-Lobb signal (shape, determinism,
+palettes, structure, speed, slabs, noise)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,11 @@ import pytest
 
 import pixorjax as pj
 from pixorjax.io import scenes
+from pixorjax.io.scene_noise import fractal_noise
 from pixorjax.io.scenes import (
     DEFAULT_RESOLUTION,
     DEFAULT_SCENE,
     SCENE_NAMES,
-    fractal_noise,
     make_scene,
     scene_description,
     scene_shape,
@@ -298,7 +299,7 @@ def test_slab_by_slab_equals_whole(name, monkeypatch):
 
 
 def test_noise_rows_join_and_normalize():
-    from pixorjax.io.scenes import Noise
+    from pixorjax.io.scene_noise import Noise
 
     shape = (21, 17, 19)
     noise = Noise(np.random.default_rng(3), shape, base_cells=3.0, octaves=3)
