@@ -42,8 +42,9 @@ _EXPORTS = {
     "group_tf": "pixorjax.core.tf",
     "make_tf": "pixorjax.core.tf",
     "Palette": "pixorjax.core.tf",
-    "random_tf": "pixorjax.core.tf",
     "TransferFunction": "pixorjax.core.tf",
+    # core.tf_families
+    "random_tf": "pixorjax.core.tf_families",
     # core.volume
     "Volume": "pixorjax.core.volume",
     "volume_from_array": "pixorjax.core.volume",

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pixorjax.core import tf as tfm
+from pixorjax.core import tf_families
 from pixorjax.eval import timing as bench
 
 
@@ -62,9 +63,8 @@ def test_opacity_form_switches_the_classification_while_tracing(form):
     keep = tfm.RAMP_MAX_CONTROL
     k = 4 if form == "lookup" else keep + 8
     edges = jnp.asarray([0.1, 0.4, 0.7, 1.0], jnp.float32)
-    tf = tfm.random_tf(jax.random.key(1), tfm.Palette(edges=edges,
-                                                      colors=jnp.ones((3, 3), jnp.float32)),
-                       control_points=k)
+    palette = tfm.Palette(edges=edges, colors=jnp.ones((3, 3), jnp.float32))
+    tf = tf_families.random_tf(jax.random.key(1), palette, control_points=k)
     values = np.random.default_rng(0).uniform(0.0, 1.0, 4096).astype(np.float32)
     seen = []
     real = tfm._opacity_ramps

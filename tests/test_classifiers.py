@@ -14,7 +14,7 @@ import pytest
 import pixorjax as pj
 from pixorjax import methods as classifiers
 from pixorjax.cluster import algorithm1 as cluster
-from pixorjax.core import tf as core_tf
+from pixorjax.core import tf_families
 from pixorjax.core.tf import classify, group_mean_alpha
 from pixorjax.eval import scoring as pipeline
 from pixorjax.eval import tables
@@ -145,8 +145,8 @@ def test_probe_variants_use_their_own_number_of_tfs(scene):
 
 def test_random_gaussian_tf_has_narrow_peaks(scene):
     _, pal = scene
-    a = core_tf.random_gaussian_tf(jax.random.key(1), pal)
-    b = core_tf.random_gaussian_tf(jax.random.key(1), pal)
+    a = tf_families.random_gaussian_tf(jax.random.key(1), pal)
+    b = tf_families.random_gaussian_tf(jax.random.key(1), pal)
     np.testing.assert_array_equal(np.asarray(a.alpha_range), np.asarray(b.alpha_range))
     # opacity over the value range: mostly zero, peaks at most 1
     v = np.linspace(float(pal.edges[0]), 1.0, 4001).astype(np.float32)
@@ -155,9 +155,9 @@ def test_random_gaussian_tf_has_narrow_peaks(scene):
     assert 0.2 * 0.99 <= alpha.max() <= 1.0
     assert np.mean(alpha > 0.05 * alpha.max()) < 0.5  # narrow: most of the range is clear
     with pytest.raises(ValueError, match="peaks"):
-        core_tf.random_gaussian_tf(jax.random.key(1), pal, peaks=(0, 2))
+        tf_families.random_gaussian_tf(jax.random.key(1), pal, peaks=(0, 2))
     with pytest.raises(ValueError, match="unknown TF family"):
-        core_tf.family_tf("flat", jax.random.key(0), pal)
+        tf_families.family_tf("flat", jax.random.key(0), pal)
 
 
 def test_cluster_view_for_takes_any_registered_classifier(scene):
@@ -215,7 +215,7 @@ def test_value_binned_eq4_matches_numpy(scene, bins):
     vol, pal = scene
     cfg = _tiny_cfg()
     view, _ = pipeline._sample_view(vol, pal, cfg, {}, None)
-    tf = core_tf.random_gaussian_tf(jax.random.key(4), pal)
+    tf = tf_families.random_gaussian_tf(jax.random.key(4), pal)
     counts = cluster.bin_counts(view.fg.values, pal.edges, bins)
     assert counts.shape == (view.num_fg, pal.num_groups * bins)
     ref_counts_total = np.sum(np.asarray(view.fg.values) >= float(pal.edges[0]), axis=-1)
@@ -243,7 +243,7 @@ def test_value_binned_eq4_tends_to_the_exact_alpha(scene):
         counts = cluster.bin_counts(view.fg.values, pal.edges, bins)
         e = []
         for seed in range(4):
-            tf = core_tf.random_gaussian_tf(jax.random.key(seed), pal)
+            tf = tf_families.random_gaussian_tf(jax.random.key(seed), pal)
             exact = _exact_transmittance(view.fg.values, tf)
             got = 1.0 - np.asarray(cluster.ray_alpha(counts, tf, view.max_samples,
                                                      alpha_bins=bins))
@@ -257,7 +257,7 @@ def test_alpha_bins_reach_the_cluster_render(scene):
     """Every ray its own cluster: RGB exact whatever the bins; alpha nearer the exact one
     with bins than with the paper's one alpha per group."""
     vol, pal = scene
-    tf = core_tf.random_gaussian_tf(jax.random.key(7), pal)
+    tf = tf_families.random_gaussian_tf(jax.random.key(7), pal)
     err = {}
     for bins in (1, 8):
         settings = pj.ClusterSettings.of(ratio=1.0, size=16, distance=3.0, alpha_bins=bins)
@@ -331,7 +331,7 @@ def test_exact_rgb_has_the_exact_rgb_and_algorithm_1s_alpha(scene):
     vol, pal = scene
     cfg = _tiny_cfg(methods=("exact_rgb",), alpha_bins=4)
     view, _ = pipeline._sample_view(vol, pal, cfg, {}, None)
-    tf = core_tf.random_gaussian_tf(jax.random.key(5), pal)
+    tf = tf_families.random_gaussian_tf(jax.random.key(5), pal)
     img = classifiers.get("exact_rgb").prepare(view, 3).image(tf)
     exact = np.asarray(pj.render(vol, view.camera, tf))
     np.testing.assert_allclose(img[..., :3], exact[..., :3], atol=2e-5)

@@ -21,7 +21,7 @@ from skimage.metrics import structural_similarity
 import pixorjax as pj
 from pixorjax import methods as classifiers
 from pixorjax.core.camera import generate_rays
-from pixorjax.core.tf import family_tf, random_tf
+from pixorjax.core.tf_families import family_tf, random_tf
 from pixorjax.eval import scoring as pipeline
 from pixorjax.nets.pixornet import ModelConfig, create_model
 from pixorjax.renderer.config import RenderConfig

@@ -21,13 +21,12 @@ from pixorjax.core.tf import (
     check_tf,
     classify,
     default_palette,
-    gaussian_tf,
     group_mean_alpha,
     make_tf,
     opacity_bounds,
-    random_tf,
     validate_edges,
 )
+from pixorjax.core.tf_families import gaussian_tf, random_tf
 from pixorjax.core.volume import volume_from_array
 from pixorjax.io import tf_files
 from pixorjax.io.tf_files import TF_FORMAT, TF_VERSION, load_paraview_colors, load_tf, save_tf

@@ -16,7 +16,8 @@ import jax
 import numpy as np
 
 from pixorjax.core.camera import Camera
-from pixorjax.core.tf import default_palette, random_tf
+from pixorjax.core.tf import default_palette
+from pixorjax.core.tf_families import random_tf
 from pixorjax.eval.timing import peak_rss_mb, reset_peak_rss
 from pixorjax.io.readers import load_volume
 from pixorjax.renderer.config import RenderConfig

@@ -18,7 +18,8 @@ import numpy as np
 from pixorjax.cluster.algorithm1 import ClusterRenderConfig
 from pixorjax.cluster.partial import cached_cluster_fn, partial_cluster_view
 from pixorjax.core.camera import Camera
-from pixorjax.core.tf import Palette, random_tf
+from pixorjax.core.tf import Palette
+from pixorjax.core.tf_families import random_tf
 from pixorjax.nets.sr import make_sr_fn, upsample
 from pixorjax.renderer.exact import (
     RenderConfig,

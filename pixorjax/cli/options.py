@@ -197,7 +197,7 @@ def methods_arg(text: str) -> tuple[str, ...]:
 
 
 def families_arg(text: str) -> tuple[str, ...]:
-    from pixorjax.core.tf import TF_FAMILIES
+    from pixorjax.core.tf_families import TF_FAMILIES
 
     fams = tuple(f for f in text.split(",") if f)
     bad = [f for f in fams if f not in TF_FAMILIES]

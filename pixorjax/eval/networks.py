@@ -14,7 +14,8 @@ import numpy as np
 
 from pixorjax.core.camera import Camera
 from pixorjax.core.image import psnr, ssim
-from pixorjax.core.tf import Palette, random_tf
+from pixorjax.core.tf import Palette
+from pixorjax.core.tf_families import random_tf
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.exact import cached_fn, make_render_fn
 from pixorjax.renderer.network import make_network_render_fn

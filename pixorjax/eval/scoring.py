@@ -24,7 +24,8 @@ from pixorjax.cluster import clustering
 from pixorjax.cluster.algorithm1 import MemberSettings
 from pixorjax.cluster.clustering import KMeansSettings
 from pixorjax.core.image import psnr, ssim
-from pixorjax.core.tf import TF_FAMILIES, Palette, family_tf
+from pixorjax.core.tf import Palette
+from pixorjax.core.tf_families import TF_FAMILIES, family_tf
 from pixorjax.eval.timing import time_round_robin
 from pixorjax.methods.settings import ClusterSettings
 from pixorjax.renderer.exact import cached_fn, make_render_fn
@@ -57,7 +58,7 @@ class EvalConfig:
       methods: which registered methods to run (``pixorjax.methods.base.names()``).
       spread: the random TFs' within-group opacity spread (:func:`random_tf`; 1 = the
         full range, 0 = constant opacity inside each group).
-      family: the TF family of the main report (``pixorjax.core.tf.TF_FAMILIES``: "random",
+      family: the TF family of the main report (``pixorjax.core.tf_families.TF_FAMILIES``: "random",
         or "gaussian", narrow opacity peaks).
       ratios: further ray budgets swept with the same TFs (Fig. 4, speed against
         accuracy; the reference methods are left out).

@@ -29,7 +29,8 @@ import numpy as np
 
 from pixorjax.cluster.clustering import Clustering, nearest_members
 from pixorjax.core import limits
-from pixorjax.core.tf import Palette, group_ids, random_tf
+from pixorjax.core.tf import Palette, group_ids
+from pixorjax.core.tf_families import random_tf
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.samples import ForegroundSamples, contributions_under
 

@@ -14,7 +14,8 @@ import hashlib
 import numpy as np
 
 from pixorjax.cluster import clustering as cluster
-from pixorjax.core.tf import random_tf, refine_palette
+from pixorjax.core.tf import refine_palette
+from pixorjax.core.tf_families import random_tf
 from pixorjax.methods import baselines
 from pixorjax.methods.base import Classifier, Method, Prepared, View, register
 from pixorjax.renderer.exact import cached_fn, make_render_fn

@@ -15,7 +15,7 @@ computes it for any set.
 
 :class:`MetricNet` learns it. Its input is the weighted contributions of the ray under
 ``probe_tfs`` fixed TFs (the probe features, standardized); its target, the *teacher*, is
-the same under ``teacher_tfs`` TFs of both families (:data:`pixorjax.core.tf.TF_FAMILIES`),
+the same under ``teacher_tfs`` TFs of both families (:data:`pixorjax.core.tf_families.TF_FAMILIES`),
 computed on the foreground rays of ``views`` training views (never the evaluated one):
 
 with the training objective ``objective`` (:mod:`pixorjax.train.objectives`): ``distill``
@@ -45,7 +45,8 @@ from flax import nnx
 from pixorjax.core.buckets import geometric
 from pixorjax.core.camera import Camera, sphere_views
 from pixorjax.core.dvr import PAD
-from pixorjax.core.tf import Palette, TransferFunction, bin_mean_alpha, family_tf
+from pixorjax.core.tf import Palette, TransferFunction, bin_mean_alpha
+from pixorjax.core.tf_families import family_tf
 from pixorjax.renderer.exact import (
     ForegroundSamples,
     RenderConfig,

@@ -25,7 +25,8 @@ import optax
 from flax import nnx
 
 from pixorjax.core.camera import Camera
-from pixorjax.core.tf import Palette, random_tf
+from pixorjax.core.tf import Palette
+from pixorjax.core.tf_families import random_tf
 from pixorjax.nets.sr import SRConfig, SRNet, create_sr, sr_input
 from pixorjax.renderer.exact import RenderConfig, cached_fn, make_render_fn, make_sample_fn
 from pixorjax.renderer.partial import is_int, lowres_image, view_aux
@@ -65,7 +66,7 @@ class SRTrainConfig:
       seed: fixes the views, the TFs, the initialisation and the crops.
       log_every: steps between history records (and progress updates).
       alpha_max: the training TFs' opacities are drawn in [0, alpha_max]
-        (:func:`pixorjax.core.tf.random_tf`): train for the TFs the network will see.
+        (:func:`pixorjax.core.tf_families.random_tf`): train for the TFs the network will see.
     """
 
     steps: int = 2000

@@ -21,7 +21,8 @@ import numpy as np
 
 from pixorjax.core.camera import Camera
 from pixorjax.core.dvr import recolor
-from pixorjax.core.tf import Palette, random_tf
+from pixorjax.core.tf import Palette
+from pixorjax.core.tf_families import random_tf
 from pixorjax.renderer.exact import (
     RenderConfig,
     cached_fn,
