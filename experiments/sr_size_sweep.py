@@ -35,6 +35,7 @@ from cluster_eval import _write
 from superres_eval import _scene, _sr_model
 
 from pixorjax.bench import sr_size
+from pixorjax.bench.superres import SREvalConfig
 from pixorjax.eval.timing import machine_info, peak_rss_mb
 from pixorjax.nets import sr as nets_sr
 from pixorjax.renderer import partial
@@ -72,9 +73,9 @@ def run(args, log) -> dict | None:
     if args.stage == "train":
         return None
     views = sr.random_views(jax.random.fold_in(jax.random.key(args.seed), 1000), args.views)
-    report = sr_size.score_sr_models(volume, palette, models, views, tfs_per_view=args.tfs,
-                               size=args.size, step=step, seed=args.seed,
-                               repeats=args.repeats, log=log)
+    cfg = SREvalConfig.of(tfs_per_view=args.tfs, size=args.size, step=step, seed=args.seed,
+                          repeats=args.repeats)
+    report = sr_size.score_sr_models(volume, palette, models, views, cfg, log=log)
     keep = sr_size.smallest_at_plateau(report["summary"]["networks"], args.tolerance)
     for k, n in report["summary"]["networks"].items():
         n["training"] = {x: info[k].get(x) for x in ("train_seconds", "steps", "final_loss",

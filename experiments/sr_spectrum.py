@@ -51,9 +51,10 @@ def run(args) -> dict:
         log(f"== {name}")
         try:
             volume = pj.load_volume(ce._spec(name))
-            rep = superres.spectrum_report(volume, pj.default_palette(volume), views,
-                                    scales=args.scales, tfs_per_view=args.tfs,
-                                    size=args.size, seed=args.seed, log=log)
+            cfg = superres.SREvalConfig.of(tfs_per_view=args.tfs, size=args.size,
+                                           seed=args.seed)
+            rep = superres.spectrum_report(volume, pj.default_palette(volume), views, cfg,
+                                           scales=args.scales, log=log)
             out["volumes"][volume.name] = rep
         except Exception as err:  # recorded, not fatal
             traceback.print_exc()

@@ -111,12 +111,13 @@ def run_volume(name: str, args, log) -> dict:
     if args.features == "histogram":
         features = lambda fg, e: baselines.histogram_features(fg, e, args.hist_bins)
     views = sr.random_views(jax.random.fold_in(jax.random.key(args.seed), 1000), args.views)
-    report = superres.evaluate_superres(
-        model, volume, palette, sr_models, views, tfs_per_view=args.tfs, size=args.size,
+    cfg = superres.SREvalConfig.of(
+        tfs_per_view=args.tfs, repeats=args.repeats,
+        method="probe" if args.features == "probe" else "pixornet", size=args.size,
         distance=args.distance, step=step, align=align, ratio=args.ratio, kmeans=args.kmeans,
-        seed=args.seed, repeats=args.repeats, features=features,
-        method="probe" if args.features == "probe" else "pixornet",
-        alpha_max=args.alpha_max, log=log)
+        seed=args.seed, alpha_max=args.alpha_max)
+    report = superres.evaluate_superres(model, volume, palette, sr_models, views, cfg,
+                                        features=features, log=log)
     images_fig = report.pop("images")
     report.update(volume=volume.name, run=run, features=args.features, sr=sr_info,
                   seconds=time.perf_counter() - t0, machine=machine_info(),

@@ -14,6 +14,8 @@ import pytest
 
 import pixorjax as pj
 from pixorjax.bench import sr_size
+from pixorjax.bench.superres import SREvalConfig, spectrum_report
+from pixorjax.methods.settings import ClusterSettings
 from pixorjax.nets import sr
 
 AUX = ("groups", "depth", "mask")
@@ -100,6 +102,42 @@ def test_every_table_draws_the_same_held_out_tfs(scene):
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_the_evaluation_config_defaults_flat_names_and_refusals(scene):
+    """One config for the three held-out tables: the documented defaults, flat names
+    in and out, one-line refusals naming the field, and a setting a table does not read
+    refused rather than ignored."""
+    cfg = SREvalConfig()
+    assert (cfg.tfs_per_view, cfg.repeats, cfg.method) == (2, 3, "pixornet")
+    c = cfg.cluster
+    assert (c.size, c.distance, c.step, c.align, c.ratio, c.kmeans.method, c.seed,
+            c.alpha_max) == (256, 3.5, 1.0, "first", 0.085, "minibatch", 0, 1.0)
+    assert sr_size.SCORE_DEFAULTS == SREvalConfig(repeats=5)
+    got = SREvalConfig.of(tfs_per_view=3, repeats=2, method="probe", size=32, kmeans="kmeans",
+                          alpha_max=0.5)
+    assert got.cluster == ClusterSettings.of(size=32, kmeans="kmeans", alpha_max=0.5)
+    assert SREvalConfig.of(**got.record()) == got
+    assert got.updated(cluster=ClusterSettings(), repeats=1) == SREvalConfig(repeats=1,
+                                                                             tfs_per_view=3,
+                                                                             method="probe")
+    for x, y in zip(jax.tree.leaves(got.camera(25.0, 15.0)),
+                    jax.tree.leaves(pj.Camera.orbit(25.0, 15.0, 3.5, size=(32, 32))), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for flat, msg in (({"tfs_per_view": 0}, "tfs_per_view must be"),
+                      ({"repeats": 1.5}, "repeats must be"),
+                      ({"method": "nope"}, "method must be one of"),
+                      ({"ratio": 2.0}, "ratio must be"), ({"colour": 1}, "unknown settings")):
+        with pytest.raises(ValueError, match=msg):
+            SREvalConfig.of(**flat)
+    with pytest.raises(ValueError, match="cluster must be a ClusterSettings"):
+        SREvalConfig(cluster={"size": 32})
+    vol, pal = scene
+    with pytest.raises(ValueError, match="spectrum_report does not read alpha_max: leave it"):
+        spectrum_report(vol, pal, [VIEW], SREvalConfig.of(alpha_max=0.5))
+    with pytest.raises(ValueError, match="does not read repeats, align, kmeans: leave them"):
+        spectrum_report(vol, pal, [VIEW], SREvalConfig.of(repeats=1, align="entry",
+                                                          kmeans_iter=3))
+
+
 def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
     """An untrained network is the bicubic upsampling, times the mask when it takes one:
     their scores must equal the baselines' from the same run; the summary's ratio is
@@ -108,8 +146,8 @@ def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
     models = {"plain": sr.create_sr(sr.SRConfig(scale=2, width=4, blocks=0), jax.random.key(0)),
               "aux": sr.create_sr(sr.SRConfig(scale=4, width=4, blocks=1, aux=AUX,
                                             groups=pal.num_groups), jax.random.key(1))}
-    rep = sr_size.score_sr_models(vol, pal, models, [VIEW, (200.0, -30.0)], tfs_per_view=1,
-                            size=16, distance=3.0, repeats=1)
+    cfg = SREvalConfig.of(tfs_per_view=1, size=16, distance=3.0, repeats=1)
+    rep = sr_size.score_sr_models(vol, pal, models, [VIEW, (200.0, -30.0)], cfg)
     assert len(rep["pairs"]) == 2
     for p in rep["pairs"]:
         sc = p["scores"]
@@ -128,12 +166,13 @@ def test_untrained_networks_score_as_bicubic_and_as_masked_bicubic(scene):
         sr.conv_flops(models["aux"].cfg, 4, 4) / 1e9)
     with pytest.raises(ValueError, match="models is empty"):
         sr_size.score_sr_models(vol, pal, {}, [VIEW])
-    with pytest.raises(ValueError, match="repeats"):
-        sr_size.score_sr_models(vol, pal, models, [VIEW], repeats=0)
+    with pytest.raises(ValueError, match="does not read ratio, kmeans"):
+        sr_size.score_sr_models(vol, pal, models, [VIEW],
+                                cfg.updated(ratio=0.2, kmeans="kmeans"))
     with pytest.raises(ValueError, match="taken by the baselines"):
         sr_size.score_sr_models(vol, pal, {"bicubic_x2": models["plain"]}, [VIEW])
     with pytest.raises(ValueError, match="at least one pair"):
-        sr_size.score_sr_models(vol, pal, models, [], tfs_per_view=1)
+        sr_size.score_sr_models(vol, pal, models, [], cfg)
 
 
 def test_the_sweep_script_trains_scores_resumes_and_reports(tmp_path, capsys):

@@ -217,6 +217,10 @@ def test_evaluation_refuses_missing_models(scene):
         superres.evaluate_superres(None, vol, pal, {2: None}, [VIEW])
     with pytest.raises(ValueError, match="no super-resolution model"):
         superres.evaluate_superres(None, vol, pal, {}, [VIEW], features=lambda fg, e: None)
+    # a setting the evaluation does not read is refused, not ignored
+    with pytest.raises(ValueError, match="does not read view"):
+        superres.evaluate_superres(None, vol, pal, {2: None}, [VIEW],
+                                   superres.SREvalConfig.of(view=VIEW, method="probe"))
 
 
 # --------------------------------------------------------------------------- spectrum
@@ -273,7 +277,9 @@ def test_spectrum_fractions_and_the_report_against_an_explicit_dft(scene):
     assert np.isnan(sp["same_error_above"]) and sp["band_limited_psnr"] > 200  # rounding
     volume, palette = scene
     views = np.array([[30.0, 20.0]])
-    rep = superres.spectrum_report(volume, palette, views, scales=(2, 4), tfs_per_view=1, size=16)
+    rep = superres.spectrum_report(volume, palette, views,
+                                   superres.SREvalConfig.of(tfs_per_view=1, size=16),
+                                   scales=(2, 4))
     cam = pj.Camera.orbit(30.0, 20.0, 3.5, size=(16, 16))
     tf = pj.random_tf(jax.random.split(jax.random.key(0), 1)[0], palette)
     ref = np.asarray(pj.render(volume, cam, tf), np.float64)
@@ -390,9 +396,9 @@ def test_evaluation_end_to_end_with_probe_clustering_and_auxiliary_inputs(scene)
     plain = nets_sr.create_sr(NET, jax.random.key(0))
     aux = nets_sr.create_sr(nets_sr.SRConfig(scale=4, width=8, blocks=1, aux=AUX,
                                  groups=pal.num_groups), jax.random.key(1))
-    rep = superres.evaluate_superres(None, vol, pal, {2: plain, 4: aux}, [VIEW], tfs_per_view=1,
-                              size=32, distance=DIST, ratio=0.3, repeats=1,
-                              kmeans="kmeans", method="probe")
+    cfg = superres.SREvalConfig.of(tfs_per_view=1, size=32, distance=DIST, ratio=0.3,
+                                   repeats=1, kmeans="kmeans", method="probe")
+    rep = superres.evaluate_superres(None, vol, pal, {2: plain, 4: aux}, [VIEW], cfg)
     (pair,) = rep["pairs"]
     sc = pair["scales"]["2"]["scores"]
     assert sc["sr_a"]["psnr"] == pytest.approx(sc["bicubic_a"]["psnr"], abs=1e-4)

@@ -15,90 +15,108 @@ from pathlib import Path
 
 import numpy as np
 
-from pixorjax.bench.superres import bicubic_fn, held_out_tfs, sr_scores
-from pixorjax.core.camera import Camera
+from pixorjax.bench.superres import SREvalConfig, bicubic_fn, held_out_tfs, sr_scores
 from pixorjax.core.tf import Palette
 from pixorjax.eval.timing import time_round_robin
 from pixorjax.nets.sr import conv_flops, make_sr_fn, param_count
-from pixorjax.renderer.exact import RenderConfig, cached_fn, make_render_fn, make_sample_fn
+from pixorjax.renderer.exact import cached_fn, make_render_fn
 from pixorjax.renderer.partial import cached_partial_exact_fn, check_scale, view_aux
+from pixorjax.renderer.samples import make_sample_fn
+from pixorjax.renderer.skipping import SpaceGrids
+
+SCORE_READS = ("size", "distance", "step", "seed", "alpha_max", "tfs_per_view", "repeats")
+SCORE_DEFAULTS = SREvalConfig(repeats=5)  # the sweep's: five timing rounds
 
 
-def score_sr_models(volume, palette: Palette, models: dict, views, *, tfs_per_view: int = 2,
-                    size: int = 256, distance: float = 3.5, step: float = 1.0, seed: int = 0,
-                    alpha_max: float = 1.0, repeats: int = 5, log=None) -> dict:
+def score_sr_models(volume, palette: Palette, models: dict, views,
+                    cfg: SREvalConfig = SCORE_DEFAULTS, *, log=None) -> dict:
     """SR(a) of each network of ``models`` against the full-res exact image, and its
-    inference time beside the full-res exact DVR's.
+    inference time beside the full-res exact DVR's (paper Sec. 5.5).
 
     The views and TFs are :func:`evaluate_superres`'s for the same ``views`` and
-    ``seed`` (so the scores compare with its tables). For each view/TF pair the full DVR
+    ``cfg`` (so the scores compare with its tables). For each view/TF pair the full DVR
     and every network's SR call (input (a), the pattern's exact render, with the view's
-    auxiliary maps where the network takes them) are timed in ``repeats`` round-robin
+    auxiliary maps where the network takes them) are timed in ``cfg.repeats`` round-robin
     rounds (:func:`pixorjax.eval.timing.time_round_robin`).
 
     Args:
       models: {name: trained SRNet}; scales may differ.
       views: float, (azimuth, elevation) in degrees, [V, 2].
+      cfg: read for :data:`SCORE_READS` only; ValueError when another of its settings
+        is not at its default.
       log: optional ``log(str)``, a line per pair.
 
     Returns:
       dict: ``pairs`` (view, tf, ``time_s`` per call, ``scores``: per scale the
       bicubic(a) PSNR/SSIM (and, with auxiliary maps, bicubic(a) times the full-res
       foreground mask's: what the mask alone gives, without learning), per network its
-      SR(a)'s) and ``summary`` (per network: its settings, parameters, convolution
+      SR(a)'s), ``summary`` (per network: its settings, parameters, convolution
       FLOPs, median PSNR, SSIM, gain over bicubic(a) in dB, masked bicubic's PSNR and
       the gain over it, SR ms and SR time over the full DVR's, all medians over the
-      pairs; gains are medians of the pairs' differences).
+      pairs; gains are medians of the pairs' differences) and ``config``.
     """
-    if not models:
-        raise ValueError("models is empty: no super-resolution network to score")
-    if repeats < 1:
-        raise ValueError(f"repeats must be >= 1, got {repeats}")
-    clash = [k for k in models if k == "full_dvr" or str(k).startswith("bicubic_")]
-    if clash:
-        raise ValueError(f"models: the names {clash} are taken by the baselines' scores")
-    if len(views) < 1 or tfs_per_view < 1:
-        raise ValueError(f"views and tfs_per_view must give at least one pair, got "
-                         f"{len(views)} views x {tfs_per_view}")
-    say = log or (lambda s: None)
+    _check_scoring(models, views, cfg)
+    say, c = log or (lambda s: None), cfg.cluster
     scales = sorted({m.cfg.scale for m in models.values()})
-    for s in scales:
-        check_scale(size, size, s)
-    rcfg = RenderConfig(step=step)
+    rcfg = cfg.render_config()
     full_fn = cached_fn(make_render_fn, rcfg)
+    grids = SpaceGrids(rcfg)  # the volume's empty-space grids, for every view
     exact_fns = {s: cached_partial_exact_fn(s, rcfg) for s in scales}
     sr_fns = {k: make_sr_fn(m) for k, m in models.items()}
     pairs = []
-    for az, el, tfs in held_out_tfs(views, tfs_per_view, palette, seed, alpha_max):
-        cam = Camera.orbit(az, el, distance, size=(size, size))
+    for az, el, tfs in held_out_tfs(views, cfg.tfs_per_view, palette, c.seed, c.alpha_max):
+        cam = cfg.camera(az, el)
         aux = None
         if any(m.cfg.aux for m in models.values()):  # TF-independent: once a view
-            aux = view_aux(cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges),
-                           palette.edges)
+            aux = view_aux(cached_fn(make_sample_fn, rcfg)(
+                volume, cam, palette.edges, grids(volume, palette.edges[0])), palette.edges)
         for t, tf in enumerate(tfs):
-            ref = np.asarray(full_fn(volume, cam, tf))
+            occ = grids(volume, tf.edges[0])
+            ref = np.asarray(full_fn(volume, cam, tf, occ))
             low = {s: exact_fns[s](volume, cam, tf) for s in scales}
             args = {k: (low[m.cfg.scale], aux if m.cfg.aux else None)
                     for k, m in models.items()}
-            scores = {}
-            for s in scales:
-                bic = np.asarray(bicubic_fn(low[s], s))
-                scores[f"bicubic_x{s}"] = sr_scores(ref, bic)
-                if aux is not None:  # the mask alone: no learning, the known background
-                    scores[f"bicubic_masked_x{s}"] = sr_scores(ref, bic * aux["mask"])
+            scores = _baseline_scores(ref, low, aux)
             scores.update({k: sr_scores(ref, sr_fns[k](*a)) for k, a in args.items()})
-            times = time_round_robin({"full_dvr": (full_fn, (volume, cam, tf)),
+            times = time_round_robin({"full_dvr": (full_fn, (volume, cam, tf, occ)),
                                       **{k: (sr_fns[k], a) for k, a in args.items()}},
-                                     repeats=repeats)
+                                     repeats=cfg.repeats)
             pairs.append({"view": [az, el], "tf": t, "time_s": times,
                           "scores": scores})
             say(f"  view ({az:6.1f}, {el:5.1f}) tf {t}: full DVR "
                 f"{1e3 * times['full_dvr']:.1f} ms; " + ", ".join(
                     f"{k} {scores[k]['psnr']:.2f} dB {1e3 * times[k]:.1f} ms" for k in models))
-    return {"pairs": pairs, "summary": _summary(models, pairs, size),
-            "config": {"tfs_per_view": tfs_per_view, "size": size, "distance": distance,
-                       "step": step, "seed": seed, "alpha_max": alpha_max,
-                       "repeats": repeats}}
+    return {"pairs": pairs, "summary": _summary(models, pairs, c.size),
+            "config": {"tfs_per_view": cfg.tfs_per_view, "size": c.size,
+                       "distance": c.distance, "step": c.step, "seed": c.seed,
+                       "alpha_max": c.alpha_max, "repeats": cfg.repeats}}
+
+
+def _check_scoring(models: dict, views, cfg: SREvalConfig) -> None:
+    cfg.refuse_unused(SCORE_READS, "score_sr_models")
+    if not models:
+        raise ValueError("models is empty: no super-resolution network to score")
+    clash = [k for k in models if k == "full_dvr" or str(k).startswith("bicubic_")]
+    if clash:
+        raise ValueError(f"models: the names {clash} are taken by the baselines' scores")
+    if len(views) < 1:
+        raise ValueError(f"views and tfs_per_view must give at least one pair, got "
+                         f"{len(views)} views x {cfg.tfs_per_view}")
+    for s in sorted({m.cfg.scale for m in models.values()}):
+        check_scale(cfg.cluster.size, cfg.cluster.size, s)
+
+
+def _baseline_scores(ref, low: dict, aux) -> dict:
+    """Per scale of ``low`` ({scale: input (a)}), bicubic(a)'s scores against ``ref``
+    and, with auxiliary maps, bicubic(a) times the mask's (no learning, the known
+    background)."""
+    scores = {}
+    for s, a in low.items():
+        bic = np.asarray(bicubic_fn(a, s))
+        scores[f"bicubic_x{s}"] = sr_scores(ref, bic)
+        if aux is not None:
+            scores[f"bicubic_masked_x{s}"] = sr_scores(ref, bic * aux["mask"])
+    return scores
 
 
 def _summary(models: dict, pairs: list, size: int) -> dict:
