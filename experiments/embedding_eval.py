@@ -154,7 +154,7 @@ def cmd_run(args) -> None:
                       {"volume": name, "error": f"{type(err).__name__}: {err}"})
             continue
         for fam, e in rp.family_entries(rep).items():
-            log(f"  {fam}: " + ", ".join(f"{m} {rp.stats(v['psnr'])['median']:.2f}"
+            log(f"  {fam}: " + ", ".join(f"{m} {tables.stats(v['psnr'])['median']:.2f}"
                                          for m, v in e["methods"].items()))
 
 
@@ -268,8 +268,8 @@ def cmd_sweep(args) -> None:
             fams = rp.family_entries(rep)
             for ref in refs:
                 rows[f"{ref} (no training)"] = {
-                    f: rp.stats(e["methods"][ref]["psnr"]) for f, e in fams.items()}
-            rows[label] = {f: rp.stats(e["methods"]["metric"]["psnr"]) for f, e in fams.items()}
+                    f: tables.stats(e["methods"][ref]["psnr"]) for f, e in fams.items()}
+            rows[label] = {f: tables.stats(e["methods"]["metric"]["psnr"]) for f, e in fams.items()}
             rows[label]["training"] = {
                 "parameters": param_count(model), "steps": info["steps"],
                 "train_s": info["train_s"], "data_s": info["data_s"],

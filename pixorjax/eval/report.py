@@ -6,20 +6,13 @@ Every PSNR statistic is over the TFs of one family: median, 5th percentile and m
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
+from pixorjax.eval.tables import stats, volume_name
 from pixorjax.methods.base import get, names
 
 LEARNED = ("metric", "pixornet", "pixornet_views")  # methods with a trained model
 BARS = ("probe16", "probe32", "probe64", "probe_histogram")  # stronger non-learned bars
-
-
-def stats(values) -> dict:
-    v = np.asarray(values, np.float64)
-    return {"median": float(np.median(v)), "p5": float(np.percentile(v, 5)),
-            "min": float(v.min())}
 
 
 def family_entries(report: dict) -> dict:
@@ -28,10 +21,6 @@ def family_entries(report: dict) -> dict:
     for f in report.get("families", []):
         out[f["family"]] = f
     return out
-
-
-def _vol(report: dict) -> str:
-    return Path(str(report.get("volume", "?"))).name
 
 
 def quality_table(reports: list, family: str) -> str:
@@ -50,7 +39,7 @@ def quality_table(reports: list, family: str) -> str:
                 continue
             s = stats(ms[m]["psnr"])
             cells.append(f"{s['median']:.2f} / {s['p5']:.2f} / {s['min']:.2f}")
-        lines.append(f"| {_vol(r)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {volume_name(r)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -61,7 +50,7 @@ def best_learned(report: dict, family: str) -> str | None:
     return max(cands, key=lambda m: np.median(ms[m]["psnr"])) if cands else None
 
 
-def target_checks(report: dict, family: str) -> dict:
+def embedding_targets(report: dict, family: str) -> dict:
     """The learned embedding's targets for one family of one report: the best learned
     method against ``probe`` (median, 5th percentile, minimum >= max(probe's, 25 dB))
     and against the best stronger non-learned bar (median); each {value, target, met}."""
@@ -92,7 +81,7 @@ def targets_table(reports: list, families=("random", "gaussian")) -> str:
         for fam in families:
             if fam not in family_entries(r):
                 continue
-            c = target_checks(r, fam)
+            c = embedding_targets(r, fam)
             if not c:
                 continue
             bar = next((k for k in c if k.startswith("median - best bar")), None)
@@ -102,7 +91,7 @@ def targets_table(reports: list, families=("random", "gaussian")) -> str:
                 return f"{v['value']:+.2f} {'yes' if v['met'] else '**no**'}"
 
             mn = c["min (dB)"]
-            rows.append(f"| {_vol(r)} | {fam} | {c['method']} | "
+            rows.append(f"| {volume_name(r)} | {fam} | {c['method']} | "
                         f"{cell('median - probe median (dB)')} | {cell('p5 - probe p5 (dB)')} | "
                         f"{mn['value']:.2f} ({mn['target']:.2f}) "
                         f"{'yes' if mn['met'] else '**no**'} | "
@@ -155,7 +144,7 @@ def timing_table(reports: list) -> str:
     lines = ["| volume | DVR (ms) | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     for r in reports:
         t = r.get("timing_s", {})
-        lines.append(f"| {_vol(r)} | {1e3 * t['dvr']:.1f} | " + " | ".join(
+        lines.append(f"| {volume_name(r)} | {1e3 * t['dvr']:.1f} | " + " | ".join(
             f"{100 * t[m] / t['dvr']:.2f}%" if m in t else "" for m in cols) + " |")
     return "\n".join(lines)
 
@@ -173,7 +162,7 @@ def setup_table(reports: list) -> str:
         for m in cols:
             f, c = s.get(f"{m}_features"), s.get(f"{m}_clustering_k{k}")
             cells.append(f"{f:.1f} + {c:.1f}" if f is not None and c is not None else "")
-        lines.append(f"| {_vol(r)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {volume_name(r)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -190,9 +179,9 @@ def ablation_time_table(reports: list, method: str = "probe64") -> str:
             if method in t:
                 lab = _settings_label(st)
                 labels.append(lab)
-                cells[(lab, _vol(r))] = 100 * t[method] / t["dvr"]
+                cells[(lab, volume_name(r))] = 100 * t[method] / t["dvr"]
     labels = list(dict.fromkeys(labels))
-    vols = [_vol(r) for r in reports]
+    vols = [volume_name(r) for r in reports]
     lines = [f"| {method} re-render / DVR | " + " | ".join(vols) + " |",
              "|---|" + "---|" * len(vols)]
     for lab in labels:

@@ -17,7 +17,9 @@ from pixorjax.io.safe_io import save_figure
 from pixorjax.methods import base
 
 
-def _stats(values) -> dict:
+def stats(values) -> dict:
+    """Median, 5th percentile and minimum of the finite ``values`` (all of them when none
+    is finite), floats."""
     v = np.asarray(values, np.float64)
     v = v[np.isfinite(v)] if np.isfinite(v).any() else v
     return {"median": float(np.median(v)), "p5": float(np.percentile(v, 5)),
@@ -30,7 +32,7 @@ def summary(report: dict) -> dict:
     out = {}
     for name, m in report["methods"].items():
         time_s = t.get(name)  # None: not timed (a reference, or an untimed TF set)
-        out[name] = {"psnr": _stats(m["psnr"]), "ssim": _stats(m["ssim"]),
+        out[name] = {"psnr": stats(m["psnr"]), "ssim": stats(m["ssim"]),
                      "time_s": time_s,
                      "time_vs_dvr": None if time_s is None else time_s / t["dvr"],
                      "rays_cast": m["rays_cast"]}
@@ -306,6 +308,7 @@ def before_after_table(pairs) -> str:
 
 
 def volume_name(report: dict) -> str:
+    """The file name of a report's volume (a scene's ``scene:NAME``)."""
     return Path(str(report.get("volume", "?"))).name
 
 
