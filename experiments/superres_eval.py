@@ -37,6 +37,7 @@ from pixorjax.bench import superres
 from pixorjax.eval.timing import machine_info, peak_rss_mb
 from pixorjax.methods import baselines
 from pixorjax.nets import sr as nets_sr
+from pixorjax.nets.params import param_count
 from pixorjax.renderer import partial
 from pixorjax.train import sr
 
@@ -65,7 +66,7 @@ def _sr_model(volume, palette, scale, tcfg, net, folder: Path, images, retrain, 
                        "train": conf["train"], "final_loss": hist[-1]["loss"] if hist else None,
                        "train_seconds": hist[-1]["seconds"] if hist else None,
                        "steps": hist[-1]["step"] if hist else None,
-                       "params": nets_sr.param_count(model)}
+                       "params": param_count(model)}
     cfg = dataclasses.replace(net, scale=scale)
     log(f"  x{scale}: training {cfg} ({tcfg.steps} steps"
         + (f", at most {tcfg.max_time_s:g} s" if tcfg.max_time_s else "") + ")")
@@ -75,7 +76,7 @@ def _sr_model(volume, palette, scale, tcfg, net, folder: Path, images, retrain, 
     return model, {"checkpoint": str(folder), "loaded": False,
                    "model": dataclasses.asdict(cfg), "train": dataclasses.asdict(tcfg),
                    "final_loss": hist[-1]["loss"], "train_seconds": hist[-1]["seconds"],
-                   "steps": hist[-1]["step"], "params": nets_sr.param_count(model)}
+                   "steps": hist[-1]["step"], "params": param_count(model)}
 
 
 def run_volume(name: str, args, log) -> dict:

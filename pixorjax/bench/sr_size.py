@@ -18,7 +18,8 @@ import numpy as np
 from pixorjax.bench.superres import SREvalConfig, bicubic_fn, held_out_tfs, sr_scores
 from pixorjax.core.tf import Palette
 from pixorjax.eval.timing import time_round_robin
-from pixorjax.nets.sr import conv_flops, make_sr_fn, param_count
+from pixorjax.nets.params import param_count
+from pixorjax.nets.sr import conv_flops, make_sr_fn
 from pixorjax.renderer.exact import cached_fn, make_render_fn
 from pixorjax.renderer.partial import cached_partial_exact_fn, check_scale, view_aux
 from pixorjax.renderer.samples import make_sample_fn

@@ -1,2 +1,2 @@
-"""The networks (flax NNX): PixOrNet+OpNet (:mod:`.pixornet`) and the super-resolution
-network (:mod:`.sr`)."""
+"""The networks (flax NNX): PixOrNet+OpNet (:mod:`.pixornet`), the super-resolution
+network (:mod:`.sr`) and their parameter count (:mod:`.params`)."""

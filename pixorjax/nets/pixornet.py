@@ -51,7 +51,6 @@ __all__ = [
     "PixOrNet",
     "PixOrOpNet",
     "create_model",
-    "param_count",
     "sinusoidal_encoding",
 ]
 
@@ -303,9 +302,3 @@ class PixOrOpNet(nnx.Module):
 def create_model(cfg: ModelConfig, key: jax.Array) -> PixOrOpNet:
     """Build a PixOrOpNet with parameters initialised from ``key`` (a PRNG key)."""
     return PixOrOpNet(cfg, rngs=nnx.Rngs(params=key))
-
-
-def param_count(model: nnx.Module) -> int:
-    """Total number of scalar entries in the model's ``nnx.Param`` variables."""
-    state = nnx.state(model, nnx.Param)
-    return int(sum(x.size for x in jax.tree_util.tree_leaves(state)))

@@ -202,10 +202,6 @@ def create_sr(cfg: SRConfig, key: jax.Array) -> SRNet:
     return SRNet(cfg, rngs=nnx.Rngs(params=key))
 
 
-def param_count(model) -> int:
-    return int(sum(np.size(x) for x in jax.tree.leaves(nnx.state(model, nnx.Param))))
-
-
 def conv_flops(cfg: SRConfig, h: int, w: int) -> int:
     """Floating-point operations of the convolutions of one :class:`SRNet` call on an
     ``h`` x ``w`` partial image (2 per multiply-add of each 3x3 kernel tap, biases
