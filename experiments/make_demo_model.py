@@ -19,8 +19,9 @@ from pathlib import Path
 
 import pixorjax as pj
 from pixorjax.cli.demo import DEMO_MODEL, DemoConfig
-from pixorjax.nets import pixornet
+from pixorjax.nets.params import param_count
 from pixorjax.train import pixornet as train
+from pixorjax.train import runs
 from pixorjax.train.pixornet import TrainConfig
 
 ROOT = Path(__file__).resolve().parent
@@ -38,15 +39,15 @@ def main(argv=None) -> None:
     volume = pj.load_volume(cfg.scene)
     palette = pj.default_palette(volume, cfg.groups)
     if args.train_minutes is not None:
-        train.train_volume(volume, args.run, palette=palette,
-                           cfg=TrainConfig(max_time_s=60 * args.train_minutes))
+        runs.train_volume(volume, args.run, net=runs.NetSpec(palette=palette),
+                          cfg=TrainConfig(max_time_s=60 * args.train_minutes))
     meta = train.scene_metadata(volume, palette, cfg.step)
     model, conf = train.load_checkpoint(args.run / "checkpoint", meta)  # refuses a mismatch
     mcfg = dataclasses.replace(model.cfg)
     tcfg = TrainConfig(**conf["train"])
     out = train.save_checkpoint(args.out, model, mcfg, tcfg, conf["scene"], conf["history"])
     hist = conf["history"]
-    print(f"{out}: {pixornet.param_count(model):,} parameters, {len(hist)} epochs, "
+    print(f"{out}: {param_count(model):,} parameters, {len(hist)} epochs, "
           f"{hist[-1]['seconds']:.0f} s of training, best validation MSE "
           f"{min(h['val_loss'] for h in hist):.3e}")
 

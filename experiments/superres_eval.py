@@ -72,7 +72,7 @@ def _sr_model(volume, palette, scale, tcfg, net, folder: Path, images, retrain, 
         + (f", at most {tcfg.max_time_s:g} s" if tcfg.max_time_s else "") + ")")
     imgs, maps = images()
     model, hist = sr.train_sr(imgs, cfg, tcfg, metadata=meta, out=folder,
-                             aux=maps if cfg.aux else None, index=sr.aux_index(tcfg))
+                             aux=maps if cfg.aux else None)
     return model, {"checkpoint": str(folder), "loaded": False,
                    "model": dataclasses.asdict(cfg), "train": dataclasses.asdict(tcfg),
                    "final_loss": hist[-1]["loss"], "train_seconds": hist[-1]["seconds"],

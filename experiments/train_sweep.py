@@ -60,10 +60,13 @@ import jax
 import pixorjax as pj
 from pixorjax.eval import networks as evaluate
 from pixorjax.eval import scoring as pipeline
+from pixorjax.eval import tables
 from pixorjax.eval.timing import machine_info, peak_rss_mb
-from pixorjax.nets.pixornet import ModelConfig, param_count
+from pixorjax.nets.params import param_count
+from pixorjax.nets.pixornet import ModelConfig
 from pixorjax.train import patterns as data
 from pixorjax.train import pixornet as train
+from pixorjax.train import runs as train_runs
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
@@ -154,8 +157,8 @@ def _summary(model, hist, wall) -> dict:
 def _run(volume, palette, pool, model_cfg, cfg, *, every_s, step=1.0):
     meta = train.scene_metadata(volume, palette, step)
     t0 = time.perf_counter()
-    model, hist = train.train(pool, model_cfg, cfg, metadata=meta, progress=False,
-                              callback=_quick_callback(volume, palette, every_s, step))
+    model, hist = train.train(pool, model_cfg, cfg, metadata=meta, options=train.RunOptions(
+        progress=False, callback=_quick_callback(volume, palette, every_s, step)))
     return model, _summary(model, hist, time.perf_counter() - t0)
 
 
@@ -223,9 +226,10 @@ def cmd_scenes(args):
         run_dir = RUNS / re.sub(r"[^A-Za-z0-9_.-]", "_", Path(vol.name).name)
         print(f"{vol.name}: training into {run_dir}", flush=True)
         t0 = time.perf_counter()
-        model, hist, pool, pal = train.train_volume(
-            vol, run_dir, palette=pal, patterns=pcfg, cfg=cfg, progress=False,
-            callback=_quick_callback(vol, pal, 60 * args.minutes / 8, pcfg.step))
+        model, hist, pool, pal = train_runs.train_volume(
+            vol, run_dir, net=train_runs.NetSpec(palette=pal), patterns=pcfg, cfg=cfg,
+            options=train.RunOptions(progress=False, callback=_quick_callback(
+                vol, pal, 60 * args.minutes / 8, pcfg.step)))
         res = _summary(model, hist, time.perf_counter() - t0)
         print(f"{vol.name}: {len(pool)} unique patterns, n = {pool.shape[1]}", flush=True)
         err = evaluate.contribution_errors(model, pool, train.data_key(cfg.seed),
@@ -301,7 +305,7 @@ def _points(args):
 
 
 def _eval_config(args) -> pipeline.EvalConfig:
-    return pipeline.EvalConfig(methods=("pixornet",), size=args.size, tfs=args.tfs,
+    return pipeline.EvalConfig.of(methods=("pixornet",), size=args.size, tfs=args.tfs,
                                kmeans="minibatch", repeats=1, view=EVAL_VIEW, seed=args.seed)
 
 
@@ -328,7 +332,7 @@ def _untrained(vol, pal, mcfg, ecfg, seed) -> dict:
     model = create_model(mcfg, train._keys(seed)[0])  # the init of every trained point
     rep = pipeline.evaluate_view(model, vol, pal, ecfg,
                                  log=lambda line: print("   ", line, flush=True))
-    s = pipeline.summary(rep)["pixornet"]
+    s = tables.summary(rep)["pixornet"]
     print(f"  untrained: PSNR median {s['psnr']['median']:.2f} dB", flush=True)
     return {"psnr_median": s["psnr"]["median"], "psnr_p5": s["psnr"]["p5"],
             "psnr_min": s["psnr"]["min"], "ssim_median": s["ssim"]["median"],
@@ -343,8 +347,8 @@ def _point(vol, pal, pool, mcfg, cfg, ecfg, step) -> dict:
     compile_s = train.precompile(pool, mcfg, cfg)
     print(f"  compiled the training step in {compile_s:.1f} s", flush=True)
     t0 = time.perf_counter()
-    model, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False,
-                              callback=_progress(max(5.0, (cfg.max_time_s or 600) / 10)))
+    model, hist = train.train(pool, mcfg, cfg, metadata=meta, options=train.RunOptions(
+        progress=False, callback=_progress(max(5.0, (cfg.max_time_s or 600) / 10))))
     res = _summary(model, hist, time.perf_counter() - t0)
     res["train_wall_seconds"] = res.pop("wall_seconds_with_scoring")  # no scoring here
     res["stop"] = train.stop_reason(hist, cfg)
@@ -355,7 +359,7 @@ def _point(vol, pal, pool, mcfg, cfg, ecfg, step) -> dict:
     t0 = time.perf_counter()
     rep = pipeline.evaluate_view(model, vol, pal, ecfg,
                                  log=lambda line: print("   ", line, flush=True))
-    s = pipeline.summary(rep)["pixornet"]
+    s = tables.summary(rep)["pixornet"]
     res.update({
         "psnr_median": s["psnr"]["median"], "psnr_p5": s["psnr"]["p5"],
         "psnr_min": s["psnr"]["min"], "ssim_median": s["ssim"]["median"],
@@ -374,8 +378,8 @@ def _sweep_header(args, pcfg, pool, pattern_s, cfg, ecfg) -> dict:
         "minutes_each": args.minutes, "seed": args.seed, "scene": "scene:tooth",
         "unique_patterns": int(len(pool)), "samples": int(pool.shape[1]),
         "pattern_seconds": pattern_s, "patterns": dataclasses.asdict(pcfg),
-        "train": dataclasses.asdict(cfg), "eval": dataclasses.asdict(ecfg),
-        "eval_view_angle_to_training_views_deg": data.angle_to_views(ecfg.view, pcfg),
+        "train": dataclasses.asdict(cfg), "eval": ecfg.record(),
+        "eval_view_angle_to_training_views_deg": data.angle_to_views(ecfg.cluster.view, pcfg),
         "plateau_rule": f"smallest value whose median PSNR is within {args.tol:g} dB of the "
                         "best (evaluate.plateau)",
         "points": []}

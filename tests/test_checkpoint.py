@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 import warnings
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -255,3 +256,73 @@ def test_update_config_keeps_the_manifest_right(saved):
     assert ckpt.verify(saved)
     assert train.load_checkpoint(saved, META)[1]["history"][-1]["epoch"] == 9
     assert sorted(p.name for p in saved.parent.iterdir()) == ["checkpoint"]
+
+
+# --------------------------------------------------------------------------- v1 runs
+
+V1_RUN = Path(__file__).resolve().parent / "data" / "pixornet_v1_run"
+
+
+@pytest.fixture(scope="module")
+def v1_scene():
+    """The scene, patterns and model of tests/data/pixornet_v1_run: 2 epochs of a run
+    written by the two-state trainer (checkpoint v1; ``uninterrupted.json``: the same
+    run's 4 epochs without a stop, from the same trainer)."""
+    import pixorjax as pj
+    from pixorjax.train import patterns as data
+
+    vol = pj.make_scene("tooth", resolution=16, seed=0)
+    pal = pj.default_palette(vol)
+    pool = data.collect_patterns(vol, pal, data.PatternConfig(views=2, size=10))
+    mcfg = ModelConfig(groups=pal.num_groups, samples=pool.shape[1], widths=(4, 4, 6),
+                       opnet_widths=(8,))
+    ref = json.loads((V1_RUN / "uninterrupted.json").read_text())
+    return pool, mcfg, train.TrainConfig(**ref["train"]), train.scene_metadata(vol, pal, 1.0), ref
+
+
+def test_a_v1_run_loads_and_resumes_as_it_would_have_continued(v1_scene, tmp_path):
+    """The v1 state (two Adam states) becomes the partitioned state: the same moments,
+    counts and (plateau-reduced) learning rates; the resumed run's epochs are the old
+    trainer's uninterrupted ones."""
+    from pixorjax.train import checkpoints, optim
+
+    pool, mcfg, cfg, meta, ref = v1_scene
+    out = tmp_path / "run" / "checkpoint"
+    shutil.copytree(V1_RUN / "checkpoint", out)
+    model, conf = train.load_checkpoint(out, meta)
+    assert conf["version"] == 1 and model.cfg == mcfg
+    from pixorjax.train.loop import TrainState
+
+    state, _ = checkpoints.restore_state(out, conf, _fresh_state(mcfg, cfg))
+    assert isinstance(state, TrainState) and int(state.step) == conf["run"]["steps"] == 8
+    assert optim.get_rates(state.opt_state) == pytest.approx(
+        {"pixornet": cfg.lr_pixornet * 0.5, "opnet": cfg.lr_opnet * 0.5})
+    for label in ("pixornet", "opnet"):  # each network's Adam count is its steps
+        inner = state.opt_state.inner_states[label].inner_state
+        assert int(inner.count) == int(inner.inner_state[0].count) == 8
+    _, hist = train.train(pool, mcfg, cfg, metadata=meta, out=out, resume=True,
+                          options=train.RunOptions(progress=False))
+    want = ref["history"]
+    assert [h["epoch"] for h in hist] == [0, 1, 2, 3]
+    assert [h["lr_scale"] for h in hist] == [h["lr_scale"] for h in want]
+    np.testing.assert_allclose([h["val_loss"] for h in hist], [h["val_loss"] for h in want],
+                               rtol=1e-5)
+    assert json.loads((out / "config.json").read_text())["version"] == train.CHECKPOINT_VERSION
+
+
+def _fresh_state(mcfg, cfg):
+    from pixorjax.train import loop, optim
+
+    return loop.init_state(create_model(mcfg, jax.random.key(0)),
+                           optim.adam(cfg.rates, optim.submodule_labels))[1]
+
+
+def test_an_unknown_version_is_refused(saved):
+    conf = json.loads((saved / "config.json").read_text())
+    assert conf["version"] == train.CHECKPOINT_VERSION == 2
+    conf["version"] = 3
+    (saved / "config.json").write_text(json.dumps(conf))
+    (saved / ckpt.MANIFEST).unlink()
+    with pytest.raises(ValueError, match="not a pixorjax-pixornet v2 checkpoint"), \
+            pytest.warns(UserWarning):
+        train.load_checkpoint(saved, META)

@@ -15,12 +15,15 @@ import pixorjax as pj
 from pixorjax.core import tf as core_tf
 from pixorjax.eval import report as rp
 from pixorjax.eval import scoring as pipeline
-from pixorjax.renderer.exact import RenderConfig, make_contributions_fn
-from pixorjax.train import metric, objectives
+from pixorjax.nets.params import param_count
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.samples import make_contributions_fn
+from pixorjax.train import metric, objectives, runs
 from pixorjax.train import pixornet as train
 from pixorjax.train.metric import MetricConfig
 from pixorjax.train.objectives import OBJECTIVES
 
+QUIET = train.RunOptions(progress=False)
 TINY = MetricConfig(views=3, size=12, max_steps=60, val_every=20, teacher_tfs=6, probe_tfs=3,
                     widths=(16,), latent=4, batch=64, bank_tfs=8, step_tfs=4)
 
@@ -35,7 +38,7 @@ def scene():
 def trained(scene, tmp_path_factory):
     vol, pal = scene
     out = tmp_path_factory.mktemp("metric") / "run"
-    model, info, _ = train.metric_volume(vol, out, palette=pal, cfg=TINY, progress=False)
+    model, info, _ = runs.metric_volume(vol, out, palette=pal, cfg=TINY, options=QUIET)
     return model, info, out
 
 
@@ -167,8 +170,8 @@ def test_every_objective_trains_and_round_trips(scene, tmp_path, objective):
     cfg = dataclasses.replace(TINY, objective=objective, bank_tfs=6, step_tfs=4, skip=True,
                               neighbours=2, decoder_widths=(8,), decoder_tfs=2,
                               activation="gelu", schedule="cosine")
-    model, info, _ = train.metric_volume(vol, tmp_path / "run", palette=pal, cfg=cfg,
-                                         progress=False)
+    model, info, _ = runs.metric_volume(vol, tmp_path / "run", palette=pal, cfg=cfg,
+                                        options=QUIET)
     assert info["best_val_loss"] < info["history"][0]["val_loss"] or \
         info["history"][-1]["val_loss"] < info["history"][0]["val_loss"]
     again, _, _, _ = train.load_metric_run(tmp_path / "run", vol)
@@ -205,7 +208,7 @@ def test_training_lowers_the_loss_and_the_checkpoint_round_trips(trained, scene)
     vol, _ = scene
     h = info["history"]
     assert h[-1]["val_loss"] < h[0]["val_loss"] or info["best_val_loss"] < h[0]["val_loss"]
-    assert info["parameters"] == metric.param_count(model) > 0
+    assert info["parameters"] == param_count(model) > 0
     again, _, step, align = train.load_metric_run(out, vol)
     x = np.random.default_rng(0).uniform(size=(6, 20)).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(model(jnp.asarray(model.descriptor(x)))),
@@ -219,16 +222,16 @@ def test_training_lowers_the_loss_and_the_checkpoint_round_trips(trained, scene)
 def test_metric_rows_in_the_evaluation_and_the_tables(trained, scene):
     model, _, _ = trained
     vol, pal = scene
-    cfg = pipeline.EvalConfig(ratio=0.2, tfs=3, size=16, repeats=1, probe_tfs=2, hist_bins=2,
+    cfg = pipeline.EvalConfig.of(ratio=0.2, tfs=3, size=16, repeats=1, probe_tfs=2, hist_bins=2,
                               distance=3.0, methods=("probe", "probe16", "metric", "oracle"),
                               alpha_bins=4, rgb_neighbours=2, rgb_regression=True)
-    rep = pipeline.evaluate_view({"metric": model}, vol, pal, cfg, families=("gaussian",),
-                                 variants=[{"alpha_bins": 1, "rgb_neighbours": 1,
-                                            "rgb_regression": False}])
+    paper = {"alpha_bins": 1, "rgb_neighbours": 1, "rgb_regression": False}
+    rep = pipeline.evaluate_view({"metric": model}, vol, pal, dataclasses.replace(
+        cfg, families=("gaussian",), variants=(paper,)))
     rep["volume"] = vol.name
     ms = rep["methods"]
     assert len(ms["metric"]["psnr"]) == 3 and "metric" in rep["timing_s"]
-    c = rp.target_checks(rep, "random")
+    c = rp.embedding_targets(rep, "random")
     assert c["method"] == "metric"
     want = np.median(ms["metric"]["psnr"]) - np.median(ms["probe"]["psnr"])
     assert c["median - probe median (dB)"]["value"] == pytest.approx(want)
@@ -239,7 +242,7 @@ def test_metric_rows_in_the_evaluation_and_the_tables(trained, scene):
     assert "4 bin(s)/group, RGB 2-NN + ridge" in ablation
     assert "metric" in rp.quality_table([rep], "gaussian")
     with pytest.raises(ValueError, match="metric model is needed"):
-        pj.cluster_view_for(None, vol, pal, pj.ClusterSettings(size=16), method="metric")
+        pj.cluster_view_for(None, vol, pal, pj.ClusterSettings.of(size=16), method="metric")
 
 
 def test_bad_metric_config():

@@ -9,7 +9,8 @@ import pytest
 import pixorjax as pj
 from pixorjax.nets import sr as nets_sr
 from pixorjax.train import sr
-from pixorjax.train.sr_pairs import masked_loss, pair_images, view_pair_images
+from pixorjax.train.loop import RunOptions
+from pixorjax.train.sr_pairs import PairConfig, masked_loss, pair_images, view_pair_images
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,7 @@ def test_pairs_are_the_exact_renders_of_their_tfs(scene):
     vol, pal = scene
     cam = pj.Camera.orbit(40.0, 15.0, 3.5, size=(18, 16))
     keys = jax.random.split(jax.random.key(3), 2)
-    imgs = view_pair_images(vol, pal, cam, keys, colors_per_tf=3)
+    imgs = view_pair_images(vol, pal, cam, keys, PairConfig(colors_per_tf=3))
     assert imgs.shape == (6, 16, 18, 4) and imgs.dtype == np.float32
     render = pj.make_render_fn()
     for t, key in enumerate(keys):
@@ -51,7 +52,7 @@ def test_training_images_from_cached_samples(scene):
     np.testing.assert_allclose(imgs[0], one[0], rtol=0, atol=2e-4)  # same view and TF
     np.testing.assert_allclose(imgs[6], one[3], rtol=0, atol=2e-4)
     np.testing.assert_allclose(
-        pair_images(vol, pal, [[10.0, 5.0]], 1, jax.random.key(0), size=16)[0],
+        pair_images(vol, pal, [[10.0, 5.0]], jax.random.key(0), PairConfig(size=16))[0],
         np.asarray(pj.make_render_fn()(vol, pj.Camera.orbit(10.0, 5.0, 3.5, size=(16, 16)),
                                        pj.random_tf(jax.random.split(jax.random.key(0), 1)[0],
                                                     pal))), rtol=0, atol=2e-4)
@@ -81,6 +82,12 @@ def test_bad_background_weight():
         sr.SRTrainConfig(background_weight=2.0)
     with pytest.raises(ValueError, match="colors_per_tf must be a positive integer"):
         sr.SRTrainConfig(colors_per_tf=0)
+    with pytest.raises(ValueError, match="PairConfig.tfs_per_view must be a positive"):
+        PairConfig(tfs_per_view=0)
+    with pytest.raises(ValueError, match="alpha_max in"):
+        PairConfig(alpha_max=1.5)
+    assert sr.SRTrainConfig(colors_per_tf=3, size=32).pairs == PairConfig(
+        tfs_per_view=2, colors_per_tf=3, size=32)
 
 
 def test_training_with_a_light_background_weight(scene):
@@ -93,7 +100,7 @@ def test_training_with_a_light_background_weight(scene):
     hist = {}
     for w in (1.0, 0.1):
         cfg = sr.SRTrainConfig(**base, background_weight=w)
-        _, hist[w] = sr.train_sr(images, net, cfg, progress=False)
+        _, hist[w] = sr.train_sr(images, net, cfg, options=RunOptions(progress=False))
     assert all(np.isfinite(h["loss"]) for h in hist[0.1])
     assert hist[0.1][0]["loss"] != pytest.approx(hist[1.0][0]["loss"], rel=1e-3)
 

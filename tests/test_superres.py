@@ -21,14 +21,11 @@ from pixorjax.cluster import clustering as cluster_clustering
 from pixorjax.methods import baselines
 from pixorjax.nets import sr as nets_sr
 from pixorjax.renderer import partial as renderer_partial
-from pixorjax.renderer.exact import (
-    RenderConfig,
-    cached_fn,
-    foreground,
-    make_recomposite_fn,
-    make_sample_fn,
-)
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn
+from pixorjax.renderer.samples import foreground, make_recomposite_fn, make_sample_fn
 from pixorjax.train import sr
+from pixorjax.train.loop import RunOptions
 
 SIZE = 16
 VIEW = (25.0, 15.0)
@@ -36,6 +33,7 @@ DIST = 3.0
 TCFG = sr.SRTrainConfig(steps=60, batch=4, patch=None, lr=3e-3, loss="l2", views=2,
                        tfs_per_view=2, size=SIZE, distance=DIST, seed=1, log_every=10)
 NET = nets_sr.SRConfig(scale=2, width=8, blocks=1)
+QUIET = RunOptions(progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +51,8 @@ def clustered(scene):
     fg = foreground(cached_fn(make_sample_fn, RenderConfig())(vol, cam, pal.edges), pal.edges)
     feats = baselines.histogram_features(fg, pal.edges, 2)
     k = cluster_clustering.num_clusters_for(int(fg.values.shape[0]), 0.3)
-    clustering = cluster_clustering.cluster_rays(feats, k, method="kmeans", seed=0)
+    clustering = cluster_clustering.cluster_rays(feats, k, cluster_clustering.KMeansSettings(),
+                                                 seed=0)
     view = algorithm1.cluster_view(fg, clustering, pal.edges, vol.max_samples(1.0))
     cv = applications.ClusteredView(view=view, height=SIZE, width=SIZE,
                                     num_clusters=clustering.num_clusters, setup_s={})
@@ -67,7 +66,7 @@ def trained(scene, tmp_path_factory):
     images = sr.render_training_images(vol, pal, TCFG)
     meta = sr.sr_metadata(vol, pal, NET.scale, TCFG)
     out = tmp_path_factory.mktemp("sr") / "sr_x2"
-    model, hist = sr.train_sr(images, NET, TCFG, metadata=meta, out=out, progress=False)
+    model, hist = sr.train_sr(images, NET, TCFG, metadata=meta, out=out, options=QUIET)
     return images, model, hist, meta, out
 
 
@@ -191,9 +190,9 @@ def test_checkpoint_round_trip_and_refusals(scene, trained, tmp_path):
     with pytest.raises(FileNotFoundError, match="no config.json"):
         sr.load_sr(tmp_path / "missing", meta)
     with pytest.raises(ValueError, match="metadata"):
-        sr.train_sr(images, NET, TCFG, out=tmp_path / "x", progress=False)
+        sr.train_sr(images, NET, TCFG, out=tmp_path / "x", options=QUIET)
     with pytest.raises(ValueError, match="scale 2 does not divide"):
-        sr.train_sr(images[:, :15], NET, TCFG, progress=False)
+        sr.train_sr(images[:, :15], NET, TCFG, options=QUIET)
     # a flipped byte in the parameters is refused, naming the file (checksum manifest)
     import shutil
 
@@ -356,9 +355,18 @@ def test_a_network_with_auxiliary_inputs_trains_saves_and_refuses_inputs_without
     cfg = dataclasses.replace(NET, aux=AUX, groups=pal.num_groups)
     meta = sr.sr_metadata(vol, pal, 2, tcfg)
     with pytest.raises(ValueError, match="auxiliary"):
-        sr.train_sr(images, cfg, tcfg, progress=False)
-    model, _ = sr.train_sr(images, cfg, tcfg, aux=maps, index=index, metadata=meta,
-                          out=tmp_path / "aux", progress=False)
+        sr.train_sr(images, cfg, tcfg, options=QUIET)
+    model, _ = sr.train_sr(images, cfg, tcfg, aux=maps, metadata=meta, out=tmp_path / "aux",
+                          options=QUIET)
+    # the maps of the 2 views go to their images as aux_index says: the same run as with
+    # the maps given per image
+    per_image, _ = sr.train_sr(images, cfg, tcfg, aux={k: v[index] for k, v in maps.items()},
+                               options=QUIET)
+    for a, b in zip(jax.tree.leaves(nnx.state(model)), jax.tree.leaves(nnx.state(per_image)),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="maps must be of V views"):
+        sr.train_sr(images[:7], cfg, tcfg, aux=maps, options=QUIET)
     loaded, conf = sr.load_sr(tmp_path / "aux", meta)
     assert tuple(conf["model"]["aux"]) == AUX and loaded.cfg == cfg
     fn = nets_sr.make_sr_fn(loaded)
@@ -381,7 +389,7 @@ def test_the_l1_plus_ssim_loss_is_the_mix_of_the_reported_scores(trained):
 
     images = trained[0][:1]
     cfg = dataclasses.replace(TCFG, steps=1, batch=1, log_every=1, loss="l1+ssim")
-    _, hist = sr.train_sr(images, NET, cfg, progress=False)
+    _, hist = sr.train_sr(images, NET, cfg, options=QUIET)
     pred = np.asarray(nets_sr.upsample(jnp.asarray(renderer_partial.lowres_image(images, 2)), 2))[0]
     want = ((1 - SSIM_WEIGHT) * np.mean(np.abs(pred - images[0]))
             + SSIM_WEIGHT * (1 - reported(images[0], pred)))

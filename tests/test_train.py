@@ -13,6 +13,9 @@ import pixorjax as pj
 from pixorjax.nets.pixornet import ModelConfig
 from pixorjax.train import patterns as data
 from pixorjax.train import pixornet as train
+from pixorjax.train import runs
+
+QUIET = train.RunOptions(progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,7 @@ TCFG = train.TrainConfig(num_cases=1200, batch=200, epochs=6, patience=100, lr_p
 def trained(setup, tmp_path_factory):
     _, _, pool, mcfg, meta = setup
     out = tmp_path_factory.mktemp("ckpt") / "model"
-    model, hist = train.train(pool, mcfg, TCFG, metadata=meta, out=out, progress=False)
+    model, hist = train.train(pool, mcfg, TCFG, metadata=meta, out=out, options=QUIET)
     return model, hist, out
 
 
@@ -82,8 +85,8 @@ def test_the_same_scene_rounded_elsewhere_still_fits_and_another_volume_does_not
         train.load_checkpoint(out, other)
     conf = json.loads((out / "config.json").read_text())
     assert "volume_sketch" in conf["scene"]
-    old = train._same_sketch(None, moved["volume_sketch"])  # a checkpoint without one
-    assert not old and not train._same_sketch(moved["volume_sketch"][:-1],
+    old = train.same_sketch(None, moved["volume_sketch"])  # a checkpoint without one
+    assert not old and not train.same_sketch(moved["volume_sketch"][:-1],
                                               moved["volume_sketch"])
 
 
@@ -101,7 +104,7 @@ def test_same_seed_same_weights(setup, trained):
     _, _, pool, mcfg, meta = setup
     model, _, _ = trained
     cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": TCFG.epochs})
-    again, _ = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
+    again, _ = train.train(pool, mcfg, cfg, metadata=meta, options=QUIET)
     a = jax.tree.leaves(pj_state(model))
     b = jax.tree.leaves(pj_state(again))
     for x, y in zip(a, b, strict=True):
@@ -111,13 +114,13 @@ def test_same_seed_same_weights(setup, trained):
 def test_resume_equals_an_uninterrupted_run(setup, tmp_path, monkeypatch):
     _, _, pool, mcfg, meta = setup
     cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": 4})
-    straight, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
+    straight, hist = train.train(pool, mcfg, cfg, metadata=meta, options=QUIET)
     out = tmp_path / "run"
     half = train.TrainConfig(**{**TCFG.__dict__, "epochs": 2})
-    train.train(pool, mcfg, half, metadata=meta, out=out, progress=False)
+    train.train(pool, mcfg, half, metadata=meta, out=out, options=QUIET)
     assert json.loads((out / "config.json").read_text())["run"]["epoch"] == 2
     resumed, hist2 = train.train(pool, mcfg, cfg, metadata=meta, out=out, resume=True,
-                                 progress=False)
+                                 options=QUIET)
     assert [h["epoch"] for h in hist2] == [0, 1, 2, 3]
     np.testing.assert_array_equal([h["val_loss"] for h in hist2], [h["val_loss"] for h in hist])
     for x, y in zip(jax.tree.leaves(pj_state(straight)), jax.tree.leaves(pj_state(resumed)),
@@ -139,8 +142,8 @@ def test_resume_equals_an_uninterrupted_run(setup, tmp_path, monkeypatch):
     # as in a terminal (a suite started in the background inherits SIGINT ignored)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     with pytest.raises(KeyboardInterrupt):
-        train.train(pool, mcfg, cfg, metadata=meta, out=out2, progress=False,
-                    callback=interrupt)
+        train.train(pool, mcfg, cfg, metadata=meta, out=out2,
+                    options=train.RunOptions(progress=False, callback=interrupt))
     monkeypatch.undo()
     assert json.loads((out2 / "config.json").read_text())["run"]["epoch"] == 2
     # a second Ctrl-C waits for the save after the first one (not for the others)
@@ -148,18 +151,18 @@ def test_resume_equals_an_uninterrupted_run(setup, tmp_path, monkeypatch):
     assert signal.getsignal(signal.SIGINT) is not signal.SIG_IGN  # and was restored
     signal.signal(signal.SIGINT, previous)
     _, hist3 = train.train(pool, mcfg, cfg, metadata=meta, out=out2, resume=True,
-                           progress=False)
+                           options=QUIET)
     np.testing.assert_array_equal([h["val_loss"] for h in hist3], [h["val_loss"] for h in hist])
     # A changed learning rate cannot resume the run; a changed epoch bound can.
     other = train.TrainConfig(**{**cfg.__dict__, "lr_opnet": 1e-2})
     with pytest.raises(ValueError, match="lr_opnet"):
-        train.train(pool, mcfg, other, metadata=meta, out=out, resume=True, progress=False)
+        train.train(pool, mcfg, other, metadata=meta, out=out, resume=True, options=QUIET)
     with pytest.raises(ValueError, match="widths"):
         train.train(pool, ModelConfig(**{**mcfg.__dict__, "widths": (8, 8, 8)}), cfg,
-                    metadata=meta, out=out, resume=True, progress=False)
+                    metadata=meta, out=out, resume=True, options=QUIET)
     with pytest.raises(ValueError, match="align"):
         train.train(pool, mcfg, cfg, metadata=dict(meta, align="entry"), out=out,
-                    resume=True, progress=False)
+                    resume=True, options=QUIET)
 
 
 def test_callback_records_and_early_stopping(setup):
@@ -172,7 +175,8 @@ def test_callback_records_and_early_stopping(setup):
 
     cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": 50, "patience": 2, "lr_patience": 1,
                                "min_delta": 1.0})  # nothing counts as improvement
-    _, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False, callback=cb)
+    _, hist = train.train(pool, mcfg, cfg, metadata=meta,
+                          options=train.RunOptions(progress=False, callback=cb))
     assert len(hist) == 3 and seen == [0, 1, 2]  # first epoch improves on inf, then 2 stale
     assert [h["extra"] for h in hist] == [0, 2, 4]
     assert [h["lr_scale"] for h in hist] == [1.0, 0.5, 0.25]  # reduce on plateau
@@ -180,7 +184,7 @@ def test_callback_records_and_early_stopping(setup):
     assert train.stop_reason(hist, cfg) == "early_stopping"
     # A time budget that ends the run before the patience runs out.
     timed = train.TrainConfig(**{**cfg.__dict__, "max_time_s": 1e-9})
-    _, hist = train.train(pool, mcfg, timed, metadata=meta, progress=False)
+    _, hist = train.train(pool, mcfg, timed, metadata=meta, options=QUIET)
     assert len(hist) == 1 and train.stop_reason(hist, timed) == "max_time"
 
 
@@ -207,16 +211,19 @@ def pj_state(model):
     return nnx.state(model, nnx.Param)
 
 
-def test_set_lr_changes_the_update():
-    import optax
+def test_set_rates_changes_the_update_of_its_label_only():
+    from pixorjax.train import optim
 
-    tx = optax.inject_hyperparams(optax.adam)(learning_rate=1e-2)
-    params = {"w": np.ones(3, np.float32)}
-    grads = {"w": np.full(3, 0.5, np.float32)}
+    tx = optim.adam({"a": 1e-2, "b": 1e-2}, lambda p: {"w": "a", "v": "b"})
+    params = {"w": np.ones(3, np.float32), "v": np.ones(2, np.float32)}
+    grads = {"w": np.full(3, 0.5, np.float32), "v": np.full(2, 0.5, np.float32)}
     state = tx.init(params)
     u1, _ = tx.update(grads, state, params)
-    u2, _ = tx.update(grads, train._set_lr(state, 2.5e-3), params)
+    slow = optim.set_rates(state, {"a": 2.5e-3})
+    u2, _ = tx.update(grads, slow, params)
     np.testing.assert_allclose(np.asarray(u2["w"]), np.asarray(u1["w"]) / 4, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(u2["v"]), np.asarray(u1["v"]))
+    assert optim.get_rates(slow) == pytest.approx({"a": 2.5e-3, "b": 1e-2})
 
 
 def test_bad_config():
@@ -232,10 +239,9 @@ def test_value_aware_run_round_trip(tmp_path):
     vol = pj.make_scene("tooth", resolution=16, seed=0)
     cfg = train.TrainConfig(num_cases=600, batch=200, epochs=1, seed=0)
     pcfg = data.PatternConfig(views=2, size=10)
-    model, _, pool, base = train.train_volume(vol, tmp_path / "run", refine=2, patterns=pcfg,
-                                              cfg=cfg, model={"widths": (4, 4, 6),
-                                                              "opnet_widths": (8,)},
-                                              progress=False)
+    net = runs.NetSpec(refine=2, model={"widths": (4, 4, 6), "opnet_widths": (8,)})
+    model, _, pool, base = runs.train_volume(vol, tmp_path / "run", net=net, patterns=pcfg,
+                                             cfg=cfg, options=QUIET)
     m = pj.default_palette(vol).num_groups
     assert base.num_groups == m and model.cfg.groups == 2 * m and pool.max() > m
     conf = json.loads((tmp_path / "run" / "run.json").read_text())["scene"]
@@ -263,13 +269,13 @@ def test_precompile_leaves_nothing_to_compile_in_the_run(setup):
 
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
-        model, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
+        model, hist = train.train(pool, mcfg, cfg, metadata=meta, options=QUIET)
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == [] and len(hist) == 2
     # The run is the one without precompiling (same seed, same weights).
     train._train_fns.cache_clear()
-    again, hist2 = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
+    again, hist2 = train.train(pool, mcfg, cfg, metadata=meta, options=QUIET)
     assert [h["val_loss"] for h in hist] == [h["val_loss"] for h in hist2]
     for x, y in zip(jax.tree.leaves(pj_state(model)), jax.tree.leaves(pj_state(again)),
                     strict=True):
@@ -280,13 +286,13 @@ def test_resume_never_restarts_silently(setup, tmp_path):
     vol, _, pool, mcfg, meta = setup
     with pytest.raises(ValueError, match="nothing to resume"):
         train.train(pool, mcfg, TCFG, metadata=meta, out=tmp_path / "none", resume=True,
-                    progress=False)
+                    options=QUIET)
     with pytest.raises(ValueError, match="needs the checkpoint folder"):
-        train.train(pool, mcfg, TCFG, metadata=meta, resume=True, progress=False)
+        train.train(pool, mcfg, TCFG, metadata=meta, resume=True, options=QUIET)
     out = tmp_path / "run"
     with pytest.raises(ValueError, match="nothing to resume"):  # before any work
-        train.train_volume(vol, out, patterns=data.PatternConfig(views=2, size=10),
-                           cfg=TCFG, resume=True, progress=False)
+        runs.train_volume(vol, out, patterns=data.PatternConfig(views=2, size=10),
+                          cfg=TCFG, resume=True, options=QUIET)
     assert not (out / "run.json").exists() and not (out / "patterns.npy").exists()
 
 
@@ -298,10 +304,10 @@ def test_resume_after_a_crash_between_the_two_renames(setup, tmp_path, monkeypat
 
     _, _, pool, mcfg, meta = setup
     cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": 4})
-    _, hist = train.train(pool, mcfg, cfg, metadata=meta, progress=False)
+    _, hist = train.train(pool, mcfg, cfg, metadata=meta, options=QUIET)
     out = tmp_path / "run" / "checkpoint"
     train.train(pool, mcfg, train.TrainConfig(**{**TCFG.__dict__, "epochs": 2}),
-                metadata=meta, out=out, progress=False)
+                metadata=meta, out=out, options=QUIET)
     real = ckpt._rename
 
     def crash_on_the_second(src, dst):
@@ -312,14 +318,14 @@ def test_resume_after_a_crash_between_the_two_renames(setup, tmp_path, monkeypat
     monkeypatch.setattr(ckpt, "_rename", crash_on_the_second)
     with pytest.raises(SystemExit):
         train.train(pool, mcfg, train.TrainConfig(**{**TCFG.__dict__, "epochs": 3}),
-                    metadata=meta, out=out, resume=True, progress=False)
+                    metadata=meta, out=out, resume=True, options=QUIET)
     monkeypatch.undo()
     assert sorted(p.name for p in out.parent.iterdir()) == ["checkpoint.old", "checkpoint.tmp"]
     with pytest.warns(UserWarning, match="interrupted"):
         _, conf = train.load_checkpoint(out, meta)
     assert conf["run"]["epoch"] == 3
     _, hist2 = train.train(pool, mcfg, cfg, metadata=meta, out=out, resume=True,
-                           progress=False)
+                           options=QUIET)
     assert sorted(p.name for p in out.parent.iterdir()) == ["checkpoint"]
     assert [h["epoch"] for h in hist2] == [0, 1, 2, 3]
     np.testing.assert_array_equal([h["val_loss"] for h in hist2], [h["val_loss"] for h in hist])

@@ -9,7 +9,8 @@ from pixorjax.cli.codec import write_output
 from pixorjax.cli.common import check_run_folder, check_view, volume_arg
 from pixorjax.core import limits
 from pixorjax.eval import networks as evaluate
-from pixorjax.train import metric
+from pixorjax.train import metric, runs
+from pixorjax.train.loop import RunOptions
 
 
 def cmd_train(args) -> int:
@@ -36,10 +37,11 @@ def cmd_train(args) -> int:
                             lr_opnet=args.lr_opnet, seed=args.seed,
                             max_time_s=None if args.max_minutes is None
                             else 60.0 * args.max_minutes)
-    model, history, pool, palette = train.train_volume(
-        volume, args.out, groups=args.groups, refine=args.refine, patterns=patterns, cfg=cfg,
-        resume=args.resume,
-        model={"widths": args.widths, "opnet_widths": args.opnet_widths})
+    net = runs.NetSpec(groups=args.groups, refine=args.refine,
+                       model={"widths": args.widths, "opnet_widths": args.opnet_widths})
+    model, history, pool, palette = runs.train_volume(volume, args.out, net=net,
+                                                      patterns=patterns, cfg=cfg,
+                                                      resume=args.resume)
     out = Path(args.out)
     best = min(history, key=lambda h: h["val_loss"]) if history else None
     print(f"{len(pool)} unique ray patterns (n = {model.cfg.samples}); "
@@ -76,15 +78,16 @@ def _check_training(args, volume, views: int) -> None:
 
 
 def _train_metric(args, volume) -> int:
-    from pixorjax.train import pixornet as train
+    from pixorjax.core.tf import default_palette
     from pixorjax.train.metric import MetricConfig
 
     minutes = 5.0 if args.max_minutes is None else args.max_minutes
     cfg = MetricConfig(views=args.views or MetricConfig().views, seed=args.seed,
                        max_time_s=60.0 * minutes)
-    model, info, _ = train.metric_volume(volume, args.out, groups=args.groups, cfg=cfg,
-                                         step=args.step, align=args.align,
-                                         log=functools.partial(print, flush=True))
+    model, info, _ = runs.metric_volume(
+        volume, args.out, palette=default_palette(volume, args.groups), cfg=cfg,
+        step=args.step, align=args.align,
+        options=RunOptions(log=functools.partial(print, flush=True)))
     print(f"metric embedding: {info['parameters']} parameters, {info['steps']} steps in "
           f"{info['train_s']:.0f} s on {info['train_rays']} rays; best validation loss "
           f"{info['best_val_loss']:.3g}")

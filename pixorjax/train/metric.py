@@ -33,6 +33,7 @@ Models layer: flax NNX and optax, the renderer's contributions below it.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 
@@ -47,15 +48,16 @@ from pixorjax.core.camera import Camera, sphere_views
 from pixorjax.core.dvr import PAD
 from pixorjax.core.tf import Palette, TransferFunction, bin_mean_alpha
 from pixorjax.core.tf_families import family_tf
-from pixorjax.renderer.exact import (
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.samples import (
     ForegroundSamples,
-    RenderConfig,
-    cached_fn,
     contributions_under,
-    foreground,
-    make_sample_fn,
+    view_foreground,
 )
+from pixorjax.renderer.skipping import SpaceGrids
+from pixorjax.train import loop
 from pixorjax.train.objectives import DECODER_OBJECTIVES, OBJECTIVES
+from pixorjax.train.optim import SINGLE, adam
 
 ACTIVATIONS = {"relu": jax.nn.relu, "gelu": jax.nn.gelu}
 SCHEDULES = ("constant", "cosine")
@@ -199,12 +201,11 @@ def training_rays(volume, palette: Palette, cfg: MetricConfig, rcfg: RenderConfi
                   align: str = "first") -> np.ndarray:
     """float32, the foreground rays' samples of ``cfg.views`` views over the sphere at
     ``cfg.size`` pixels (PAD after each ray's end), [N, L]."""
-    sample = cached_fn(make_sample_fn, rcfg)
+    occ = SpaceGrids(rcfg)(volume, palette.edges[0])  # one grid for every view
     rows = []
     for az, el in sphere_views(cfg.views):
         cam = Camera.orbit(float(az), float(el), cfg.distance, size=(cfg.size, cfg.size))
-        fg = foreground(sample(volume, cam, palette.edges), palette.edges,
-                        shift=align == "first")
+        _, fg = view_foreground(volume, cam, palette.edges, rcfg, align=align, occ=occ)
         rows.append(np.asarray(fg.values))
     if not rows or sum(r.shape[0] for r in rows) == 0:
         raise ValueError(f"no training view of {volume.name} shows a sample of any group")
@@ -403,54 +404,44 @@ def _schedule(cfg: MetricConfig):
                                               cfg.max_steps)
 
 
+def loop_config(cfg: MetricConfig) -> loop.LoopConfig:
+    """The loop settings of ``cfg``: a validation every ``val_every`` steps, early
+    stopping on a relative improvement of 1e-3 (``patience`` validations), the time
+    budget checked at each validation."""
+    return loop.LoopConfig(max_steps=cfg.max_steps, period=cfg.val_every,
+                           patience=cfg.patience, min_delta=1e-3, relative=True,
+                           max_time_s=cfg.max_time_s, keep_best=True, desc="metric",
+                           record=("step", "train_loss", "val_loss", "seconds"))
+
+
 def _fit(model, obj, data, vdata, cfg: MetricConfig, key, progress):
-    """Adam on batches of ``data`` with early stopping on ``vdata``; returns the best state.
-    The validation loss is the mean over 4 fixed batches of ``vdata``."""
-    opt = nnx.Optimizer(model, optax.adam(_schedule(cfg)), wrt=nnx.Param)
+    """Adam on batches of ``data`` (the objective's batch drawn inside the step from
+    ``fold_in(key, step)``) with early stopping on ``vdata``, through
+    :func:`pixorjax.train.loop.fit`; returns (best state, history, info). The
+    validation loss is the mean over 4 fixed batches of ``vdata``."""
 
-    @nnx.jit
-    def step(model, opt, data, key):
-        loss, grads = nnx.value_and_grad(obj.loss)(model, obj.batch(data, key, cfg))
-        opt.update(model, grads)
-        return loss
+    def batch_fn(arrays, k):
+        return obj.batch(arrays, k, cfg)
 
-    @nnx.jit
-    def evaluate(model, vdata, keys):
-        return jnp.mean(jnp.stack([obj.loss(model, obj.batch(vdata, k, cfg)) for k in keys]))
+    def val_batches(arrays, keys):
+        return [obj.batch(arrays, k, cfg) for k in keys]
 
+    def mean_loss(model, batches):
+        return jnp.mean(jnp.stack([obj.loss(model, b) for b in batches]))
+
+    tx = adam({SINGLE: _schedule(cfg)})  # (a schedule: the step reads it from tx)
+    graphdef, state = loop.init_state(model, tx)
+    step = loop.make_step(graphdef, tx, obj.loss, batch_fn).step
+    evaluate = loop.make_evaluate(graphdef, mean_loss, val_batches)
     k_val, key = jax.random.split(key)
     val_keys = list(jax.random.split(k_val, 4))
-    best_val, best, stale, history = math.inf, nnx.state(model), 0, []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
 
-        bar = tqdm(total=cfg.max_steps, desc="metric", unit="step")
-    t0, steps, losses = time.perf_counter(), 0, []
-    while steps < cfg.max_steps:
-        losses.append(step(model, opt, data, jax.random.fold_in(key, steps)))
-        steps += 1
-        if steps % cfg.val_every == 0 or steps == cfg.max_steps:
-            v = float(evaluate(model, vdata, val_keys))
-            rec = {"step": steps, "train_loss": float(np.mean(jax.device_get(losses))),
-                   "val_loss": v, "seconds": time.perf_counter() - t0}
-            history.append(rec)
-            losses = []
-            if bar is not None:
-                bar.set_postfix(train=f"{rec['train_loss']:.3g}", val=f"{v:.3g}")
-                bar.update(cfg.val_every)
-            if v < best_val * (1 - 1e-3):
-                best_val, best, stale = v, jax.tree.map(jnp.copy, nnx.state(model)), 0
-            else:
-                stale += 1
-            if stale >= cfg.patience or rec["seconds"] > cfg.max_time_s:
-                break
-    if bar is not None:
-        bar.close()
-    return best, history, {"steps": steps, "train_s": time.perf_counter() - t0,
-                           "best_val_loss": best_val}
+    def feed(_period, steps):
+        return ((data, jax.random.fold_in(key, s)) for s in itertools.count(steps))
 
-
-def param_count(model: MetricNet) -> int:
-    """Trainable parameters of the network."""
-    return int(sum(x.size for x in jax.tree.leaves(nnx.state(model, nnx.Param))))
+    end = loop.fit(step, loop.Snapshot(state, None, []), feed, loop_config(cfg),
+                   lambda st: float(evaluate(st, vdata, val_keys)),
+                   loop.Hooks(progress=progress))
+    best = nnx.state(loop.merge(graphdef, end.state, end.best))
+    return best, end.history, {"steps": end.progress.steps, "train_s": end.progress.seconds,
+                               "best_val_loss": end.progress.best}

@@ -2,10 +2,11 @@
 
 It is trained (:func:`train_sr`) on pairs of pattern images and full-resolution exact DVR
 images of random views and random TFs of one scene (:func:`render_training_images`, or
-many pairs from one sampling pass a view: :mod:`pixorjax.train.sr_pairs`), with Adam in
-the functional split/merge style of :mod:`pixorjax.train.pixornet` (one jitted step per
-configuration), and checkpointed with orbax (:func:`save_sr`, :func:`load_sr`; scene
-metadata, refusal of a mismatching checkpoint, atomic writes, a checksum manifest).
+many pairs from one sampling pass a view: :mod:`pixorjax.train.sr_pairs`), with Adam
+through the loop of :mod:`pixorjax.train.loop` (the model gives its batch of random crops
+and its loss; one jitted step per configuration), and checkpointed with orbax
+(:func:`save_sr`, :func:`load_sr`; scene metadata, refusal of a mismatching checkpoint,
+atomic writes, a checksum manifest).
 
 Arrays are "dtype, meaning, [shape]"; images are premultiplied RGBA float32, [H, W, 4].
 """
@@ -14,23 +15,30 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import math
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import nnx
 
 from pixorjax.core.camera import Camera
 from pixorjax.core.tf import Palette
 from pixorjax.core.tf_families import random_tf
+from pixorjax.io import checkpoint as ckpt
 from pixorjax.nets.sr import SRConfig, SRNet, create_sr, sr_input
-from pixorjax.renderer.exact import RenderConfig, cached_fn, make_render_fn, make_sample_fn
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn, make_render_fn
 from pixorjax.renderer.partial import is_int, lowres_image, view_aux
-from pixorjax.train.sr_pairs import masked_loss, pair_images, ssim
+from pixorjax.renderer.samples import make_sample_fn
+from pixorjax.renderer.skipping import SpaceGrids
+from pixorjax.train import loop
+from pixorjax.train.checkpoints import check_scene, read_config, scene_metadata
+from pixorjax.train.loop import RunOptions
+from pixorjax.train.optim import SINGLE, adam
+from pixorjax.train.sr_pairs import PairConfig, masked_loss, pair_images, ssim
 
 CHECKPOINT_FORMAT = "pixorjax-superres"
 CHECKPOINT_VERSION = 1
@@ -108,6 +116,13 @@ class SRTrainConfig:
         if not self.distance > 0 or not self.step > 0:
             raise ValueError("SRTrainConfig.distance and step must be > 0")
 
+    @property
+    def pairs(self) -> PairConfig:
+        """The settings of the training pairs (:func:`pixorjax.train.sr_pairs.pair_images`)."""
+        return PairConfig(tfs_per_view=self.tfs_per_view, colors_per_tf=self.colors_per_tf,
+                          size=self.size, distance=self.distance, step=self.step,
+                          alpha_max=self.alpha_max)
+
 
 def random_views(key: jax.Array, n: int, *, max_elevation: float = 80.0) -> np.ndarray:
     """``n`` random view directions, uniform on the sphere band |elevation| <=
@@ -140,23 +155,22 @@ def render_training_images(volume, palette: Palette, cfg: SRTrainConfig, *, prog
     k_views, k_tfs, _, _ = _keys(cfg.seed)
     views = random_views(k_views, cfg.views)
     if cfg.colors_per_tf > 1:  # cached samples: one sampling pass a view
-        return pair_images(volume, palette, views, cfg.tfs_per_view, k_tfs, size=cfg.size,
-                           colors_per_tf=cfg.colors_per_tf, distance=cfg.distance,
-                           step=cfg.step, progress=progress, aux=aux,
-                           alpha_max=cfg.alpha_max)
+        return pair_images(volume, palette, views, k_tfs, dataclasses.replace(cfg.pairs, aux=aux),
+                           progress=progress)
     rcfg = RenderConfig(step=cfg.step)
     render = cached_fn(make_render_fn, rcfg)
+    grids = SpaceGrids(rcfg)  # the volume's empty-space grids, for every view
     tf_keys = jax.random.split(k_tfs, cfg.views * cfg.tfs_per_view)
     out, maps, total = [], [], cfg.views * cfg.tfs_per_view
     for v, (az, el) in enumerate(views):
         cam = Camera.orbit(float(az), float(el), cfg.distance, size=(cfg.size, cfg.size))
         if aux:
-            maps.append(view_aux(cached_fn(make_sample_fn, rcfg)(volume, cam, palette.edges),
-                                 palette.edges))
+            maps.append(view_aux(cached_fn(make_sample_fn, rcfg)(
+                volume, cam, palette.edges, grids(volume, palette.edges[0])), palette.edges))
         for t in range(cfg.tfs_per_view):
             tf = random_tf(tf_keys[v * cfg.tfs_per_view + t], palette,
                            alpha_max=cfg.alpha_max)
-            out.append(np.asarray(render(volume, cam, tf)))
+            out.append(np.asarray(render(volume, cam, tf, grids(volume, tf.edges[0]))))
             if progress is not None:
                 progress(len(out), total)
     if not aux:
@@ -169,16 +183,12 @@ def aux_index(cfg: SRTrainConfig) -> np.ndarray:
     return np.repeat(np.arange(cfg.views), cfg.tfs_per_view * cfg.colors_per_tf)
 
 
-def _split(model):
-    return nnx.split(model, nnx.Param, ...)
-
-
 def make_sr_train_step(graphdef, tx, scale: int, patch: int | None, batch: int, loss: str,
-                       background_weight: float = 1.0):
-    """The jitted step: ``step(params, rest, opt, key, low, full) -> (params, opt, loss)``
-    with ``low`` float32 [N, h, w, in_channels] (:func:`sr_input`) and ``full`` [N, h s,
-    w s, 4]; the step draws ``batch`` aligned random crops (``patch`` low-res pixels a
-    side) from them."""
+                       background_weight: float = 1.0) -> loop.StepFns:
+    """The jitted step (:func:`pixorjax.train.loop.make_step`): ``step(state, key, low,
+    full) -> (state, loss)`` with ``low`` float32 [N, h, w, in_channels]
+    (:func:`sr_input`) and ``full`` [N, h s, w s, 4]; the batch is ``batch`` aligned
+    random crops (``patch`` low-res pixels a side) of them drawn from ``key``."""
 
     def crops(key, low, full):
         n, h, w, _ = low.shape
@@ -199,8 +209,9 @@ def make_sr_train_step(graphdef, tx, scale: int, patch: int | None, batch: int, 
 
     pixel = "l2" if loss == "l2" else "l1"
 
-    def loss_fn(params, rest, x, y):
-        pred = nnx.merge(graphdef, params, rest)(x)
+    def loss_fn(model, batch):
+        x, y = batch
+        pred = model(x)
         if background_weight != 1.0:
             value = masked_loss(pred, y, pixel, background_weight)
         else:
@@ -210,114 +221,102 @@ def make_sr_train_step(graphdef, tx, scale: int, patch: int | None, batch: int, 
             value = (1.0 - SSIM_WEIGHT) * value + SSIM_WEIGHT * (1.0 - ssim(pred, y))
         return value
 
-    @jax.jit
-    def step(params, rest, opt, key, low, full):
-        x, y = crops(key, low, full)
-        value, grads = jax.value_and_grad(loss_fn)(params, rest, x, y)
-        updates, opt = tx.update(grads, opt, params)
-        return optax.apply_updates(params, updates), opt, value
-
-    return step
+    return loop.make_step(graphdef, tx, loss_fn, crops)
 
 
 @functools.lru_cache(maxsize=16)
 def _train_fns(sr_cfg: SRConfig, patch: int | None, batch: int, loss: str,
-               background_weight: float = 1.0):
+               background_weight: float = 1.0) -> loop.StepFns:
     """The jitted step of a configuration, built once (sweeps and tests reuse it); the
     learning rate is read from the optimizer state (``inject_hyperparams``)."""
-    graphdef = _split(create_sr(sr_cfg, jax.random.key(0)))[0]
-    tx = optax.inject_hyperparams(optax.adam)(learning_rate=1.0)
-    return make_sr_train_step(graphdef, tx, sr_cfg.scale, patch, batch, loss,
-                              background_weight)
+    graphdef = nnx.split(create_sr(sr_cfg, jax.random.key(0)), nnx.Param, ...)[0]
+    return make_sr_train_step(graphdef, adam({SINGLE: 1.0}), sr_cfg.scale, patch, batch,
+                              loss, background_weight)
 
 
-def train_sr(images, sr_cfg: SRConfig, cfg: SRTrainConfig, *, metadata: dict | None = None,
-             out=None, progress: bool = True, log=None, aux: dict | None = None,
-             index=None):
-    """Train an :class:`SRNet` on full-res exact images and their pattern images.
+def loop_config(cfg: SRTrainConfig, scale: int) -> loop.LoopConfig:
+    """The loop settings of ``cfg``: ``steps`` steps, a record every ``log_every``, the
+    time budget checked after every step, no evaluation."""
+    return loop.LoopConfig(max_steps=cfg.steps, period=cfg.log_every,
+                           max_time_s=cfg.max_time_s, time_check="step",
+                           record=("step", "loss", "seconds"),
+                           desc=f"super-resolution x{scale}")
+
+
+def _network_input(full: np.ndarray, sr_cfg: SRConfig, aux: dict | None) -> np.ndarray:
+    """float32, the network input of each image [N, h, w, in_channels]: its partial
+    image and the auxiliary maps of its view (maps of V views for N images, image i
+    of view i // (N / V): view-major, as :func:`render_training_images` makes them)."""
+    low = lowres_image(full, sr_cfg.scale)
+    if not (sr_cfg.aux or aux):
+        return low
+    rows = None
+    if aux:
+        views = {int(np.shape(v)[0]) for v in aux.values()}
+        if len(views) != 1 or len(full) % next(iter(views)):
+            raise ValueError(f"the auxiliary maps must be of V views for the {len(full)} "
+                             f"images (V dividing it), got {sorted(views)} views")
+        per_view = len(full) // views.pop()
+        rows = {k: np.repeat(np.asarray(v), per_view, axis=0) for k, v in aux.items()}
+    return sr_input(low, rows, sr_cfg)
+
+
+def train_sr(images, sr_cfg: SRConfig, cfg: SRTrainConfig, *, aux: dict | None = None,
+             metadata: dict | None = None, out=None, options: RunOptions | None = None):
+    """Train an :class:`SRNet` on full-res exact images and their pattern images, through
+    :func:`pixorjax.train.loop.fit`.
 
     Args:
       images: float32, full-res exact DVR images, [N, H, W, 4] (H, W divisible by s).
       sr_cfg, cfg: network and training settings.
-      aux: the full-res maps of ``sr_cfg.aux`` ({name: float32 [V, H, W, c]},
-        :func:`render_training_images` with ``aux=True``); required with them.
-      index: int, the maps (0..V-1) of each image, [N] (default: image i has map i).
+      aux: the full-res maps of ``sr_cfg.aux`` of V views ({name: float32 [V, H, W, c]},
+        :func:`render_training_images` with ``aux=True``: image i of view
+        i // (N / V), :func:`aux_index`); required with them.
       metadata: :func:`sr_metadata` of the scene (saved with the checkpoint; required
         with ``out``).
       out: optional checkpoint folder, written atomically at the end (and on
-        KeyboardInterrupt, with the steps done).
-      progress: show a tqdm bar with the loss.
-      log: optional ``log(record)`` for each history record.
+        KeyboardInterrupt, with the last record's steps).
+      options: RunOptions (default RunOptions()): the progress bar and an optional
+        ``callback(record, model)`` after each history record (a mesh is refused).
 
     Returns:
       (model, history): the trained model and a list of dicts (step, loss: mean training
       loss since the previous record, seconds: training wall time).
     """
+    options = options if options is not None else RunOptions()
     full = np.asarray(images, np.float32)
     if full.ndim != 4 or full.shape[-1] != sr_cfg.channels or full.shape[0] < 1:
         raise ValueError(f"images must have shape [N, H, W, {sr_cfg.channels}], "
                          f"got {full.shape}")
     if out is not None and metadata is None:
         raise ValueError("saving a checkpoint needs the scene metadata (sr_metadata)")
-    low = lowres_image(full, sr_cfg.scale)
-    if sr_cfg.aux or aux:
-        index = np.arange(len(full)) if index is None else np.asarray(index)
-        if index.shape != (len(full),):
-            raise ValueError(f"index must give the maps of each of the {len(full)} images, "
-                             f"got shape {index.shape}")
-        low = sr_input(low, None if aux is None else {k: np.asarray(v)[index]
-                                                      for k, v in aux.items()}, sr_cfg)
+    if options.mesh is not None:
+        raise ValueError("super-resolution training runs on one device (no mesh)")
+    low_j, full_j = jnp.asarray(_network_input(full, sr_cfg, aux)), jnp.asarray(full)
     _, _, k_init, k_crops = _keys(cfg.seed)
-    graphdef, params, rest = _split(create_sr(sr_cfg, k_init))
-    opt = optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr).init(params)
-    step = _train_fns(sr_cfg, cfg.patch, cfg.batch, cfg.loss, cfg.background_weight)
-    low_j, full_j = jnp.asarray(low), jnp.asarray(full)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
+    graphdef, state = loop.init_state(create_sr(sr_cfg, k_init), adam({SINGLE: cfg.lr}))
+    fns = _train_fns(sr_cfg, cfg.patch, cfg.batch, cfg.loss, cfg.background_weight)
 
-        bar = tqdm(total=cfg.steps, desc=f"super-resolution x{sr_cfg.scale}", unit="step")
-    history, pending, seconds, done = [], [], 0.0, 0
-    t0 = time.perf_counter()
-    try:
-        while done < cfg.steps:
-            params, opt, loss = step(params, rest, opt, jax.random.fold_in(k_crops, done),
-                                     low_j, full_j)
-            pending.append(loss)  # no host sync per step
-            done += 1
-            over = cfg.max_time_s is not None and time.perf_counter() - t0 > cfg.max_time_s
-            if done % cfg.log_every == 0 or done == cfg.steps or over:
-                losses = jax.device_get(pending)
-                seconds = time.perf_counter() - t0
-                record = {"step": done, "loss": float(np.mean(losses)), "seconds": seconds}
-                history.append(record)
-                if log is not None:
-                    log(dict(record))
-                if bar is not None:
-                    bar.set_postfix(loss=f"{record['loss']:.3e}")
-                    bar.update(len(pending))
-                pending = []
-            if over:
-                break
-    except KeyboardInterrupt:
-        if out is not None and done:
-            save_sr(out, nnx.merge(graphdef, params, rest), cfg, metadata, history)
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-    model = nnx.merge(graphdef, params, rest)
-    if out is not None:
-        save_sr(out, model, cfg, metadata, history)
-    return model, history
+    def feed(_period, steps):
+        return ((jax.random.fold_in(k_crops, s), low_j, full_j) for s in itertools.count(steps))
+
+    def save(snap: loop.Snapshot):
+        save_sr(out, loop.merge(graphdef, snap.state), cfg, metadata, snap.history)
+
+    callback = options.callback
+    hooks = loop.Hooks(progress=options.progress, save=None if out is None else save,
+                       on_record=None if callback is None else (
+                           lambda record, st: callback(record, loop.merge(graphdef, st))))
+    end = loop.fit(fns.step, loop.Snapshot(state, None, []), feed,
+                   loop_config(cfg, sr_cfg.scale), hooks=hooks)
+    return loop.merge(graphdef, end.state), end.history
 
 
 def sr_metadata(volume, palette: Palette, scale: int, cfg: SRTrainConfig) -> dict:
-    """What an SR checkpoint must match: the scene (:func:`pixorjax.train.pixornet.scene_metadata`:
-    volume digest, shape, groups, partition, step), the scale and the image size and
-    camera distance of the training images."""
-    from pixorjax.train.pixornet import scene_metadata
-
+    """What an SR checkpoint must match: the scene
+    (:func:`pixorjax.train.checkpoints.scene_metadata`: volume digest, shape, groups,
+    partition, step), the scale and the image size and camera distance of the training
+    images."""
     meta = scene_metadata(volume, palette, cfg.step)
     meta.pop("align")  # pattern alignment: PixOrNet's, not the SR network's
     return {**meta, "scale": int(scale), "size": int(cfg.size),
@@ -327,13 +326,11 @@ def sr_metadata(volume, palette: Palette, scale: int, cfg: SRTrainConfig) -> dic
 def save_sr(out, model: SRNet, cfg: SRTrainConfig, metadata: dict, history=()) -> Path:
     """Write ``out/`` atomically (a temporary folder, then renames): ``params/`` (orbax)
     and ``config.json`` (format, SRConfig, SRTrainConfig, scene metadata, history)."""
-    from pixorjax.io.checkpoint import write_checkpoint
-
     conf = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "model": dataclasses.asdict(model.cfg), "train": dataclasses.asdict(cfg),
             "scene": metadata, "history": list(history)}
-    return write_checkpoint(out, {"params": nnx.to_pure_dict(nnx.state(model, nnx.Param))},
-                            conf)
+    return ckpt.write_checkpoint(
+        out, {"params": nnx.to_pure_dict(nnx.state(model, nnx.Param))}, conf)
 
 
 _SR_FIELDS = {"model": dict, "train": dict, "scene": dict, "history": list}
@@ -342,11 +339,8 @@ _SR_FIELDS = {"model": dict, "train": dict, "scene": dict, "history": list}
 def read_sr_config(path) -> dict:
     """The ``config.json`` of an SR checkpoint folder (format and fields checked; after
     a save that died, of its newest complete state), without loading."""
-    from pixorjax.io.checkpoint import locate
-    from pixorjax.train.pixornet import read_config
-
-    return read_config(locate(path, "super-resolution"), CHECKPOINT_FORMAT,
-                        CHECKPOINT_VERSION, "super-resolution", _SR_FIELDS)
+    return read_config(ckpt.locate(path, "super-resolution"), CHECKPOINT_FORMAT,
+                       CHECKPOINT_VERSION, "super-resolution", _SR_FIELDS)
 
 
 def load_sr(path, metadata: dict | None = None):
@@ -358,9 +352,6 @@ def load_sr(path, metadata: dict | None = None):
     Returns:
       (model, config dict).
     """
-    from pixorjax.io import checkpoint as ckpt
-    from pixorjax.train.pixornet import check_scene
-
     path = ckpt.locate(path, "super-resolution")
     ckpt.verify(path)
     conf = read_sr_config(path)
