@@ -33,7 +33,7 @@ import jax
 from cluster_eval import DEFAULT, _load, _run_folder, _spec, _stem, _write
 
 import pixorjax as pj
-from pixorjax.bench import superres
+from pixorjax.bench import sr_figures, superres
 from pixorjax.eval.timing import machine_info, peak_rss_mb
 from pixorjax.methods import baselines
 from pixorjax.nets import sr as nets_sr
@@ -127,9 +127,11 @@ def run_volume(name: str, args, log) -> dict:
     _write(Path(f"{out}.json"), report)
     if report["pairs"]:
         title = f"{volume.name}, {args.size}x{args.size}, {len(report['pairs'])} view/TF pairs"
-        for p in (superres.plot_latency(report["summary"], Path(f"{out}_fig6_latency.png"), title),
-                  superres.plot_comparison(images_fig, Path(f"{out}_fig7_comparison.png"),
-                                    f"{volume.name}, first view/TF pair")):
+        fig6 = sr_figures.plot_latency(report["summary"], Path(f"{out}_fig6_latency.png"),
+                                       title)
+        fig7 = sr_figures.plot_comparison(images_fig, Path(f"{out}_fig7_comparison.png"),
+                                          f"{volume.name}, first view/TF pair")
+        for p in (fig6, fig7):
             print(p, file=sys.stderr)
     for s, sm in report["summary"].items():
         t, sc = sm["median_time_s"], sm["median_scores"]

@@ -30,6 +30,7 @@ from pixorjax.codec.stream import decode_stream, encode_stream, entropy_bits
 from pixorjax.core.image import to_uint8
 from pixorjax.eval import codecs as compare_codecs
 from pixorjax.methods import baselines
+from pixorjax.methods.settings import ClusterSettings
 
 FAST = settings(max_examples=60, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -367,7 +368,7 @@ def test_rgba_to_ids_refuses_what_is_not_uint8_rgba():
 
 # --------------------------------------------------------------------------- cluster images
 
-SETTINGS = applications.ClusterSettings(size=16, ratio=0.2, distance=3.0, kmeans="kmeans")
+SETTINGS = ClusterSettings.of(size=16, ratio=0.2, distance=3.0, kmeans="kmeans")
 SPEC = "scene:tooth?resolution=16"
 
 

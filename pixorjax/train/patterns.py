@@ -24,7 +24,10 @@ import numpy as np
 from pixorjax.core import dvr
 from pixorjax.core.camera import Camera, sphere_views
 from pixorjax.core.tf import Palette
-from pixorjax.renderer.exact import RenderConfig, cached_fn, make_sample_fn
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn
+from pixorjax.renderer.samples import make_sample_fn
+from pixorjax.renderer.skipping import SpaceGrids
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,13 +85,14 @@ def collect_patterns(volume, palette: Palette, cfg: PatternConfig = PatternConfi
     m = palette.num_groups
     if m > 127:
         raise ValueError(f"at most 127 colour groups fit int8 patterns, got {m}")
-    sample = cached_fn(make_sample_fn, RenderConfig(step=cfg.step))
+    rcfg = RenderConfig(step=cfg.step)
+    sample, grids = cached_fn(make_sample_fn, rcfg), SpaceGrids(rcfg)
     edges = palette.edges
     found = []
     views = sphere_views(cfg.views)
     for i, (az, el) in enumerate(views):
         cam = Camera.orbit(float(az), float(el), cfg.distance, size=(cfg.size, cfg.size))
-        samples = sample(volume, cam, edges)
+        samples = sample(volume, cam, edges, grids(volume, edges[0]))
         pat = np.asarray(samples.pattern(edges), np.int8)
         pat = pat[(pat != 0).any(axis=1)]  # background rays carry no pattern
         if cfg.align == "first":

@@ -129,15 +129,13 @@ def test_kmeans_wrapper_pads_rows_for_the_mesh():
 
 
 def test_cluster_rays_over_the_mesh_is_the_one_device_clustering():
-    """cluster_rays(method="jax", mesh=...): the same clusters and representatives as
-    on one device (deduplicated, weighted rows split over 8 devices)."""
-    pass
-
+    """cluster_rays with the "jax" k-means and a mesh: the same clusters and
+    representatives as on one device (deduplicated, weighted rows split over 8 devices)."""
     x, _ = _blobs(n_per=90, k=6, seed=7)
     x = np.concatenate([x, x[:50]])  # duplicates: weighted rows
-    kw = {"method": "jax", "seed": 1, "max_iter": 10, "seed_batch": 4}
-    one = cluster.cluster_rays(x, 6, **kw)
-    many = cluster.cluster_rays(x, 6, mesh=device_mesh(), **kw)
+    km = cluster.KMeansSettings("jax", max_iter=10, seed_batch=4)
+    one = cluster.cluster_rays(x, 6, km, seed=1)
+    many = cluster.cluster_rays(x, 6, km, seed=1, mesh=device_mesh())
     np.testing.assert_array_equal(np.asarray(many.labels), np.asarray(one.labels))
     np.testing.assert_array_equal(np.asarray(many.representative),
                                   np.asarray(one.representative))
