@@ -77,9 +77,10 @@ def run(name, args, log) -> dict:
             raise SystemExit(f"error: --add: {path} holds another view ({old['rays']} rays)")
         out["rows"] = old["rows"]
     for method, it, b, m in runs:
-        fit = functools.partial(cluster_clustering.cluster_rays, feats, k, method=method, seed=0,
-                                **({"max_iter": it, "seed_batch": b, "candidates": m}
-                                   if method == "jax" else {}))
+        km = cluster_clustering.KMeansSettings(
+            method, **({"max_iter": it, "seed_batch": b, "candidates": m}
+                       if method == "jax" else {}))
+        fit = functools.partial(cluster_clustering.cluster_rays, feats, k, km, seed=0)
         if method == "jax":
             fit()  # compiled (scikit-learn's compile nothing: one call)
         t0 = time.perf_counter()

@@ -91,6 +91,33 @@ def test_no_private_name_is_imported_across_modules():
     assert crossing == []
 
 
+MAX_MODULE_LINES, MAX_FUNCTION_LINES, MAX_PARAMETERS = 500, 80, 8
+
+
+def test_modules_and_functions_stay_small():
+    """No module over 500 lines; outside cli/, no function over 80 lines (decorators and
+    docstring included) or with more than 8 parameters (self and cls not counted)."""
+    long_modules, long_functions, many_params = [], [], []
+    for name, path in _modules():
+        text = path.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            long_modules.append(name)
+        if name.startswith("pixorjax.cli"):
+            continue
+        for node in ast.walk(ast.parse(text)):
+            if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            first = min([d.lineno for d in node.decorator_list], default=node.lineno)
+            if node.end_lineno - first + 1 > MAX_FUNCTION_LINES:
+                long_functions.append(f"{name}.{node.name}")
+            a = node.args
+            params = [*a.posonlyargs, *a.args, *a.kwonlyargs, a.vararg, a.kwarg]
+            count = sum(p is not None and p.arg not in ("self", "cls") for p in params)
+            if count > MAX_PARAMETERS:
+                many_params.append(f"{name}.{node.name}")
+    assert (long_modules, long_functions, many_params) == ([], [], [])
+
+
 def test_the_top_level_import_is_small_and_lazy():
     code = textwrap.dedent("""
         import json, sys, time

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -246,7 +244,9 @@ def _inertia(x, c):
 def test_candidate_lloyd_never_raises_the_inertia_and_is_exact_with_every_centre():
     rng = np.random.default_rng(0)
     x = (rng.normal(size=(3000, 6)) * np.linspace(1, 0.3, 6)).astype(np.float32)
-    fit = functools.partial(cluster.cluster_rays, x, 100, method="jax", seed=0, seed_batch=16)
+    def fit(**kw):
+        return cluster.cluster_rays(x, 100, KMeansSettings("jax", seed_batch=16, **kw), seed=0)
+
     exact, every = fit(max_iter=4), fit(max_iter=4, candidates=256)
     np.testing.assert_array_equal(np.asarray(exact.labels), np.asarray(every.labels))
     seq = [_inertia(x, fit(max_iter=i, candidates=8)) for i in range(5)]
