@@ -155,7 +155,7 @@ def test_rerender_parts_writes_every_part_and_its_report(tmp_path, capsys):
     assert "| scene:tooth | 24 |" in capsys.readouterr().out
 
 
-def test_bench_scale_writes_the_summary_the_issue_asks_for(tmp_path, monkeypatch, capsys):
+def test_bench_scale_writes_its_summary(tmp_path, monkeypatch, capsys):
     """Two tiny points, each in its own process (one device; the rays sharded over 2
     simulated devices): the JSON's summary keys, the sharded image against one device,
     the chart, and --report."""
@@ -300,3 +300,18 @@ def test_mutation_saved_state_and_triage_name_the_modules_of_today():
         for mod, keys in json.loads(path.read_text())["keys"].items():
             assert {k.rpartition(".x_")[0] for k in keys} <= {mutation.dotted(mod)}, path
             assert mod in mutation.MODULES, path
+
+
+def test_bench_import_times_this_checkout_in_fresh_processes(tmp_path, capsys, monkeypatch):
+    import json
+
+    import bench_import
+
+    out = tmp_path / "import.json"
+    monkeypatch.setattr(sys, "argv", ["bench_import.py", "--out", str(out), "--rounds", "1"])
+    bench_import.main()
+    rep = json.loads(out.read_text())
+    (summary,) = rep["summary"].values()
+    assert summary["modules"] == 1 and summary["jax_loaded"] is False  # lazy: nothing else
+    assert 0 < summary["import_s_median"] < summary["first_name_s_median"]
+    assert "import" in capsys.readouterr().out
