@@ -4,8 +4,6 @@ through the network (:func:`make_network_render_fn`).
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -18,8 +16,8 @@ from pixorjax.renderer.samples import ForegroundSamples
 
 def make_network_render_fn(model, *, chunk: int = 8192, step: float = 1.0):
     """PixOrNet+OpNet as the renderer (paper Sec. 3.4): every foreground ray goes
-    through the network. Jitted once per model:
-    ``fn(fg: ForegroundSamples, tf) -> float32 premultiplied RGBA [R, 4]``.
+    through the network. A plain ``jax.jit`` function of the model's weights (closed
+    over): ``fn(fg: ForegroundSamples, tf) -> float32 premultiplied RGBA [R, 4]``.
 
     The samples' group ids form the pattern and their TF opacities the alphas; the
     predicted group contributions are recoloured with the TF's colours (Eq. 2) and the
@@ -28,13 +26,18 @@ def make_network_render_fn(model, *, chunk: int = 8192, step: float = 1.0):
     of value-aware patterns (``refine`` s: its groups are the TF's split in s parts)
     reads the refined ids, and its refined contributions are summed per colour group.
     ``step`` (static, voxels): the sample spacing, to which the TF's opacities are
-    corrected (:func:`pixorjax.core.tf.opacity_correction`).
+    corrected (:func:`pixorjax.core.tf.opacity_correction`). Rays of more samples than
+    the model's n, or a TF whose groups do not divide the model's, are refused
+    (ValueError) when the function is traced for them.
     """
     graphdef, state = nnx.split(model)
-    m = model.cfg.groups
+    m, n = model.cfg.groups, model.cfg.samples
 
-    @functools.partial(jax.jit, static_argnums=3)
-    def fn(state, fg: ForegroundSamples, tf: TransferFunction, refine: int):
+    def fn(fg: ForegroundSamples, tf: TransferFunction):
+        if fg.values.shape[-1] > n:  # static shapes: checked at trace time
+            raise ValueError(f"rays hold {fg.values.shape[-1]} samples but the model was "
+                             f"trained for n = {n}: other step or scene?")
+        refine = refine_factor(model, tf.num_groups)
         net = nnx.merge(graphdef, state)
         ids, alpha = classify(fg.values, tf, step)  # PAD: id 0, alpha 0
         if refine > 1:
@@ -45,13 +48,7 @@ def make_network_render_fn(model, *, chunk: int = 8192, step: float = 1.0):
         rgba = jnp.concatenate([rgb, 1.0 - pred[:, m:]], axis=-1)
         return jnp.zeros((fg.num_rays, 4), jnp.float32).at[fg.index].set(rgba)
 
-    def call(fg: ForegroundSamples, tf: TransferFunction):
-        if fg.values.shape[-1] > model.cfg.samples:
-            raise ValueError(f"rays hold {fg.values.shape[-1]} samples but the model was "
-                             f"trained for n = {model.cfg.samples}: other step or scene?")
-        return fn(state, fg, tf, refine_factor(model, tf.num_groups))
-
-    return call
+    return jax.jit(fn)
 
 
 def refine_factor(model, groups: int) -> int:
