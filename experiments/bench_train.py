@@ -207,10 +207,11 @@ def bench_pixornet(a: Api, vol, pal, p: dict) -> dict:
 
 
 def bench_metric(a: Api, vol, pal, p: dict) -> dict:
-    cfg = a.metric.MetricConfig(views=p["views"], size=p["size"], max_steps=p["max_steps"],
-                                val_every=p["val_every"], patience=10_000, max_time_s=3600.0)
+    cfg = a.metric.MetricConfig.of(views=p["views"], size=p["size"], max_steps=p["max_steps"],
+                                   val_every=p["val_every"], patience=10_000,
+                                   max_time_s=3600.0)
     _, info = a.metric.train_metric(vol, pal, cfg, progress=False)
-    return {"config": dataclasses.asdict(cfg), "train_rays": info["train_rays"],
+    return {"config": cfg.record(), "train_rays": info["train_rays"],
             "loop": loop_rate(info["history"], "step")}
 
 

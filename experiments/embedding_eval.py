@@ -73,11 +73,11 @@ def _metric_model(name: str, volume, palette, minutes: float, fields: dict, log)
         return model, {**conf["info"], "run": str(folder), "reused": True,
                        "config": conf["metric"]}
     log(f"  metric model: training into {folder} (at most {minutes:g} min)")
-    model, info, _ = runs.metric_volume(volume, folder, palette=palette,
-                                        cfg=MetricConfig(max_time_s=60.0 * minutes, **fields),
+    cfg = MetricConfig.of(max_time_s=60.0 * minutes, **fields)
+    model, info, _ = runs.metric_volume(volume, folder, palette=palette, cfg=cfg,
                                         options=train.RunOptions(log=log))
     return model, {k: v for k, v in info.items() if k != "history"} | {
-        "run": str(folder), "config": dataclasses.asdict(model.cfg)}
+        "run": str(folder), "config": cfg.record()}
 
 
 def _pixornet(name: str, volume):
@@ -256,7 +256,7 @@ def cmd_sweep(args) -> None:
         palette = pj.default_palette(volume)
         rows = {}
         for label, fields in SWEEP[args.sweep]:
-            mcfg = MetricConfig(max_time_s=60.0 * args.train_minutes, **fields)
+            mcfg = MetricConfig.of(max_time_s=60.0 * args.train_minutes, **fields)
             log(f"== {name}: {label}")
             model, info = pj.train_metric(volume, palette, mcfg, progress=False, log=log)
             refs = () if rows else SWEEP_REFERENCES

@@ -284,7 +284,7 @@ def _add_train_parser(sub) -> None:
     g = t.add_argument_group("ray patterns")
     g.add_argument("--views", type=positive_int, default=None, metavar="V",
                    help=f"views over the sphere (default {pc.views}; with --embedding "
-                        f"metric {MetricConfig().views})")
+                        f"metric {MetricConfig().record()['views']})")
     g.add_argument("--size", type=side_arg, default=pc.size, metavar="N",
                    help=f"image side per view, one ray per pixel (default {pc.size})")
     g.add_argument("--step", type=positive_float, default=pc.step, metavar="S",

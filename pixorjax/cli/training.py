@@ -26,8 +26,8 @@ def cmd_train(args) -> int:
                          "--overwrite to train it again)")
     volume = volume_arg(args.volume, args)
     if args.embedding == "metric":
-        check_view(volume, metric.MetricConfig().size, args.step, args.groups or 9, "size",
-                    views=args.views or metric.MetricConfig().views)
+        check_view(volume, metric.MetricConfig().data.size, args.step, args.groups or 9, "size",
+                    views=args.views or metric.MetricConfig().data.views)
         return _train_metric(args, volume)
     patterns = PatternConfig(views=args.views or PatternConfig().views, size=args.size,
                              step=args.step, align=args.align)
@@ -82,8 +82,8 @@ def _train_metric(args, volume) -> int:
     from pixorjax.train.metric import MetricConfig
 
     minutes = 5.0 if args.max_minutes is None else args.max_minutes
-    cfg = MetricConfig(views=args.views or MetricConfig().views, seed=args.seed,
-                       max_time_s=60.0 * minutes)
+    cfg = MetricConfig.of(views=args.views or MetricConfig().record()["views"],
+                          seed=args.seed, max_time_s=60.0 * minutes)
     model, info, _ = runs.metric_volume(
         volume, args.out, palette=default_palette(volume, args.groups), cfg=cfg,
         step=args.step, align=args.align,

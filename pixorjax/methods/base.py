@@ -46,7 +46,7 @@ class View:
         (:class:`~pixorjax.methods.settings.ClusterSettings`); each method reads the parts
         it needs.
       models: trained models by kind (``"pixornet"``: a PixOrOpNet, ``"metric"``: a
-        :class:`~pixorjax.train.metric.MetricNet`, ...).
+        :class:`~pixorjax.nets.metric.MetricNet`, ...).
       keys: named PRNG keys of the view's random choices (``"init"``: SLIC's initial TF,
         ``"probe"``: the probe TFs).
       setup_s: seconds of every per-view step, by name (the sampling pass, features,

@@ -6,7 +6,7 @@ from pixorjax.methods.base import Classifier, register
 
 
 class Metric(Classifier):
-    """k-means on the latent of a :class:`~pixorjax.train.metric.MetricNet` (a latent
+    """k-means on the latent of a :class:`~pixorjax.nets.metric.MetricNet` (a latent
     trained so that its distances follow the rays' RGB differences under random TFs)."""
 
     name, needs = "metric", ("metric",)

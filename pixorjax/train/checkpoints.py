@@ -362,12 +362,13 @@ def checkpoint_kind(path) -> str:
 
 # --------------------------------------------------------------------------- metric nets
 
-def save_metric(out, model, info: dict, metadata: dict) -> Path:
-    """Write a :class:`~pixorjax.train.metric.MetricNet` to folder ``out`` atomically:
-    ``state/`` (orbax: parameters, probe TFs, standardization) and ``config.json``
-    (format, MetricConfig, scene metadata, training info)."""
+def save_metric(out, model, cfg, info: dict, metadata: dict) -> Path:
+    """Write a :class:`~pixorjax.nets.metric.MetricNet` trained under ``cfg`` (a
+    MetricConfig) to folder ``out`` atomically: ``state/`` (orbax: parameters, probe TFs,
+    standardization) and ``config.json`` (format, the flat ``cfg.record()``, scene
+    metadata, training info)."""
     conf = {"format": METRIC_FORMAT, "version": METRIC_VERSION,
-            "metric": dataclasses.asdict(model.cfg), "scene": metadata,
+            "metric": cfg.record(), "scene": metadata,
             "descriptor": int(model.mean.shape[-1]),
             "probe_shapes": {k: list(np.shape(v)) for k, v in
                              dataclasses.asdict(model.probe.get_value()).items()},
@@ -384,7 +385,8 @@ def load_metric(path, metadata: dict | None = None):
       (model, config dict).
     """
     from pixorjax.core.tf import TransferFunction
-    from pixorjax.train.metric import MetricConfig, MetricNet
+    from pixorjax.nets.metric import MetricNet
+    from pixorjax.train.metric import MetricConfig
 
     path = ckpt.locate(path, "metric")
     ckpt.verify(path)
@@ -395,7 +397,8 @@ def load_metric(path, metadata: dict | None = None):
         probe = TransferFunction(**{k: jnp.zeros(v, jnp.float32)
                                     for k, v in conf["probe_shapes"].items()})
         d = conf["descriptor"]
-        model = MetricNet(mcfg, probe, np.zeros(d), np.ones(d), rngs=nnx.Rngs(params=0))
+        model = MetricNet(mcfg.net, probe, np.zeros(d), np.ones(d),
+                          decoder=mcfg.objective.has_decoder, rngs=nnx.Rngs(params=0))
     except (TypeError, ValueError) as err:
         raise ValueError(f"{path / 'config.json'}: damaged metric settings ({err})") from None
     _restore_params(model, path, "state")

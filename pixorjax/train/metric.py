@@ -10,10 +10,11 @@ contributions, a = sum c = 1 - transmittance). The ideal embedding is therefore 
 *weighted contributions* ``[c / 2, sqrt(3) a / 2]`` concatenated over infinitely many
 opacity TFs (divided by the root of their count): k-means on it, with the member nearest
 each centroid as representative, minimizes the expected RGB error of Algorithm 1 over the
-TF distribution. Probe-TF features estimate it with a few TFs; :func:`rgb_features`
-computes it for any set.
+TF distribution. Probe-TF features estimate it with a few TFs;
+:func:`~pixorjax.nets.metric.rgb_features` computes it for any set.
 
-:class:`MetricNet` learns it. Its input is the weighted contributions of the ray under
+:class:`~pixorjax.nets.metric.MetricNet` learns it. Its input is the weighted contributions
+of the ray under
 ``probe_tfs`` fixed TFs (the probe features, standardized); its target, the *teacher*, is
 the same under ``teacher_tfs`` TFs of both families (:data:`pixorjax.core.tf_families.TF_FAMILIES`),
 computed on the foreground rays of ``views`` training views (never the evaluated one):
@@ -21,11 +22,11 @@ computed on the foreground rays of ``views`` training views (never the evaluated
 with the training objective ``objective`` (:mod:`pixorjax.train.objectives`): ``distill``
 (the teacher's principal components), ``pairwise`` and ``stress`` (latent distances against
 the teacher's; ``stress`` on a bank of ``bank_tfs`` TFs with near-neighbour batches),
-``decoder`` (a TF-conditioned decoder, :class:`TFDecoder`, reconstructs the ray's
-contributions under any TF from the latent) and ``stress+decoder``. With ``skip`` the
-network is a linear map started at the descriptor's principal components (k-means on it is
-then ``probe`` with PCA) plus an MLP whose last layer starts at zero, so training starts at
-the probe metric and only has to improve on it.
+``decoder`` (a TF-conditioned decoder, :class:`~pixorjax.nets.metric.TFDecoder`,
+reconstructs the ray's contributions under any TF from the latent) and ``stress+decoder``.
+With ``skip`` the network is a linear map started at the descriptor's principal components
+(k-means on it is then ``probe`` with PCA) plus an MLP whose last layer starts at zero, so
+training starts at the probe metric and only has to improve on it.
 
 Models layer: flax NNX and optax, the renderer's contributions below it.
 """
@@ -34,7 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import math
 import time
 
 import jax
@@ -43,15 +43,13 @@ import numpy as np
 import optax
 from flax import nnx
 
-from pixorjax.core.buckets import geometric
 from pixorjax.core.camera import Camera, sphere_views
 from pixorjax.core.dvr import PAD
-from pixorjax.core.tf import Palette, TransferFunction, bin_mean_alpha
+from pixorjax.core.tf import Palette, TransferFunction
 from pixorjax.core.tf_families import family_tf
+from pixorjax.nets.metric import MetricNet, MetricNetConfig, rgb_features, tf_code
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.samples import (
-    ForegroundSamples,
-    contributions_under,
     view_foreground,
 )
 from pixorjax.renderer.skipping import SpaceGrids
@@ -59,70 +57,105 @@ from pixorjax.train import loop
 from pixorjax.train.objectives import DECODER_OBJECTIVES, OBJECTIVES
 from pixorjax.train.optim import SINGLE, adam
 
-ACTIVATIONS = {"relu": jax.nn.relu, "gelu": jax.nn.gelu}
 SCHEDULES = ("constant", "cosine")
-# MetricConfig fields added after the first saved runs, with the values those runs used
+# flat fields added after the first saved runs, with the values those runs used
 LEGACY = {"skip": False, "activation": "relu", "schedule": "constant"}
 
 
-@dataclasses.dataclass(frozen=True)
-class MetricConfig:
-    """The metric embedding and its training.
+def _at_least_one(part, names) -> None:
+    for name in names:
+        if int(getattr(part, name)) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(part, name)}")
 
-    The defaults are the best of ``embedding_eval.py sweep --sweep objective`` (tooth,
-    128x128; results/embedding/metric_sweep_objective_128.json): the log-ratio ``stress``
-    on a bank of 512 random TFs, random pairs, a 16-TF descriptor, a skip path and three
-    GELU layers of 256, 4000 steps (about 100 s on one core).
+
+@dataclasses.dataclass(frozen=True)
+class MetricObjective:
+    """The training objective of the metric embedding.
 
     Attributes:
-      latent: embedding width (the paper's latent is 64).
-      widths: hidden widths of the MLP (with ``distill``, the size sweep of
-        results/embedding/metric_sweep_128.json found one layer of 64 best, 42.2 dB,
-        against 40.1 for 256-256: the distilled net must stay near a linear map; with
-        ``skip`` the linear map is built in and the MLP only corrects it).
-      activation: "relu" or "gelu".
-      skip: add a linear path started at the descriptor's first ``latent`` principal
-        components, and start the MLP's last layer at zero (module docstring).
-      probe_tfs: fixed random TFs of the input descriptor.
-      teacher_tfs: TFs of the teacher embedding of ``distill`` and ``pairwise``;
+      name: str, one of :data:`pixorjax.train.objectives.OBJECTIVES` (flat field
+        ``objective``).
+      teacher_tfs: int, TFs of the teacher embedding of ``distill`` and ``pairwise``;
         ``gaussian_fraction`` of them (and of the bank) of the narrow-peak family, the rest
         of ``random_tf``'s.
-      gaussian_fraction: in [0, 1].
-      objective: one of :data:`pixorjax.train.objectives.OBJECTIVES`.
-      bank_tfs, step_tfs: the bank of TFs of ``stress`` and ``decoder``, and the TFs of it
-        drawn for each step's target.
-      neighbours: near neighbours of each anchor in a ``stress`` batch (0: random pairs).
-      decoder_widths, tf_code_bins, decoder_weight, decoder_tfs: the TF-conditioned
-        decoder's hidden widths, the opacity bins per group of its TF code, its term's
-        weight in ``stress+decoder``, and how many of a step's TFs it decodes (its cost per
-        step grows with batch x TFs).
-      views, size, distance: training views over the sphere, image side, camera distance.
-      batch, lr, schedule: Adam steps on batches of rays, the learning rate constant or
-        decayed along a cosine over ``max_steps`` (after a 5% warm-up).
-      max_steps, max_time_s: bounds of the run; ``patience`` validations (every
-        ``val_every`` steps) without improvement stop it earlier.
-      alpha_max: opacity bound of every TF drawn.
-      seed: fixes the probe, teacher and bank TFs, the initialisation and the batches.
+      gaussian_fraction: float in [0, 1].
+      bank_tfs, step_tfs: int, the bank of TFs of ``stress`` and ``decoder``, and the TFs of
+        it drawn for each step's target.
+      neighbours: int, near neighbours of each anchor in a ``stress`` batch (0: random
+        pairs).
+      decoder_weight, decoder_tfs: float and int, the decoder term's weight in
+        ``stress+decoder`` and how many of a step's TFs it decodes (its cost per step grows
+        with batch x TFs).
     """
 
-    latent: int = 64
-    widths: tuple[int, ...] = (256, 256, 256)
-    activation: str = "gelu"
-    skip: bool = True
-    probe_tfs: int = 16
+    name: str = "stress"
     teacher_tfs: int = 128
     gaussian_fraction: float = 0.0
-    objective: str = "stress"
     bank_tfs: int = 512
     step_tfs: int = 64
     neighbours: int = 0
-    decoder_widths: tuple[int, ...] = (128, 128)
-    tf_code_bins: int = 16
     decoder_weight: float = 1.0
     decoder_tfs: int = 16
+
+    def __post_init__(self):
+        if self.name not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {tuple(OBJECTIVES)}, got {self.name!r}")
+        _at_least_one(self, ("teacher_tfs", "bank_tfs", "step_tfs", "decoder_tfs"))
+        if self.neighbours < 0:
+            raise ValueError(f"neighbours must be >= 0, got {self.neighbours}")
+        if not 0 <= self.gaussian_fraction <= 1:
+            raise ValueError(f"gaussian_fraction must be in [0, 1], got "
+                             f"{self.gaussian_fraction}")
+        if not self.decoder_weight >= 0:
+            raise ValueError(f"decoder_weight must be >= 0, got {self.decoder_weight}")
+
+    @property
+    def uses_bank(self) -> bool:
+        """bool, whether the objective draws from the bank of per-TF contributions."""
+        return OBJECTIVES[self.name].bank
+
+    @property
+    def has_decoder(self) -> bool:
+        """bool, whether the objective trains a TF-conditioned decoder."""
+        return self.name in DECODER_OBJECTIVES
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricData:
+    """The training rays of the metric embedding.
+
+    Attributes:
+      views: int, training views over the sphere.
+      size: int, image side in pixels.
+      distance: float, camera distance.
+      alpha_max: float in (0, 1], opacity bound of every TF drawn.
+    """
+
     views: int = 12
     size: int = 64
     distance: float = 3.5
+    alpha_max: float = 1.0
+
+    def __post_init__(self):
+        _at_least_one(self, ("views", "size"))
+        if not self.distance > 0:
+            raise ValueError(f"distance must be > 0, got {self.distance}")
+        if not 0 < self.alpha_max <= 1:
+            raise ValueError(f"alpha_max must be in (0, 1], got {self.alpha_max}")
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricOptim:
+    """The optimizer and loop of the metric embedding.
+
+    Attributes:
+      batch, lr, schedule: int, float and str, Adam steps on batches of rays, the learning
+        rate constant or decayed along a cosine over ``max_steps`` (after a 5% warm-up).
+      max_steps, max_time_s: int and float, bounds of the run; ``patience`` validations
+        (int, every ``val_every`` steps) without improvement stop it earlier.
+      seed: int, fixes the probe, teacher and bank TFs, the initialisation and the batches.
+    """
+
     batch: int = 512
     lr: float = 1e-3
     schedule: str = "cosine"
@@ -130,63 +163,86 @@ class MetricConfig:
     max_time_s: float = 300.0
     val_every: int = 250
     patience: int = 8
-    alpha_max: float = 1.0
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("widths", "decoder_widths"):
-            object.__setattr__(self, name, tuple(int(w) for w in getattr(self, name)))
-        for name in ("latent", "probe_tfs", "teacher_tfs", "views", "size", "batch",
-                     "max_steps", "val_every", "patience", "bank_tfs", "step_tfs",
-                     "tf_code_bins", "decoder_tfs"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.neighbours < 0 or self.neighbours + 1 > self.batch:
-            raise ValueError(f"neighbours must be in [0, batch - 1], got {self.neighbours}")
-        for name in ("widths", "decoder_widths"):
-            if not getattr(self, name) or min(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name, value, known in (("objective", self.objective, tuple(OBJECTIVES)),
-                                   ("activation", self.activation, tuple(ACTIVATIONS)),
-                                   ("schedule", self.schedule, SCHEDULES)):
-            if value not in known:
-                raise ValueError(f"{name} must be one of {known}, got {value!r}")
-        if not 0 <= self.gaussian_fraction <= 1:
-            raise ValueError(f"gaussian_fraction must be in [0, 1], got "
-                             f"{self.gaussian_fraction}")
-        if not (self.lr > 0 and self.max_time_s > 0 and self.distance > 0
-                and self.decoder_weight >= 0):
-            raise ValueError("lr, max_time_s and distance must be > 0, decoder_weight >= 0")
-        if not 0 < self.alpha_max <= 1:
-            raise ValueError(f"alpha_max must be in (0, 1], got {self.alpha_max}")
+        _at_least_one(self, ("batch", "max_steps", "val_every", "patience"))
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        for name in ("lr", "max_time_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+
+
+# flat field name -> (part, field) for the fields whose names differ
+_RENAMED = {"objective": ("objective", "name")}
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricConfig:
+    """The metric embedding and its training: ``net`` (MetricNetConfig), ``objective``
+    (MetricObjective), ``data`` (MetricData), ``optim`` (MetricOptim).
+
+    The defaults are the best of ``embedding_eval.py sweep --sweep objective`` (tooth,
+    128x128; results/embedding/metric_sweep_objective_128.json): the log-ratio ``stress``
+    on a bank of 512 random TFs, random pairs, a 16-TF descriptor, a skip path and three
+    GELU layers of 256, 4000 steps (about 100 s on one core). With ``distill``, the size
+    sweep of results/embedding/metric_sweep_128.json found one layer of 64 best, 42.2 dB,
+    against 40.1 for 256-256: the distilled net must stay near a linear map; with ``skip``
+    the linear map is built in and the MLP only corrects it.
+
+    :meth:`of` and :meth:`record` read and write the flat field names of saved runs.
+    """
+
+    net: MetricNetConfig = dataclasses.field(default_factory=MetricNetConfig)
+    objective: MetricObjective = dataclasses.field(default_factory=MetricObjective)
+    data: MetricData = dataclasses.field(default_factory=MetricData)
+    optim: MetricOptim = dataclasses.field(default_factory=MetricOptim)
+
+    def __post_init__(self):
+        if self.objective.neighbours + 1 > self.optim.batch:
+            raise ValueError(f"neighbours must be in [0, batch - 1], got "
+                             f"{self.objective.neighbours}")
+
+    @staticmethod
+    def _fields() -> dict:
+        """dict, flat field name -> (part, field) of every field of the parts."""
+        out = {}
+        for part, kind in (("net", MetricNetConfig), ("objective", MetricObjective),
+                           ("data", MetricData), ("optim", MetricOptim)):
+            for f in dataclasses.fields(kind):
+                out[f.name] = (part, f.name)
+        out = {k: v for k, v in out.items() if v not in _RENAMED.values()}
+        return {**out, **_RENAMED}
+
+    @classmethod
+    def of(cls, **flat) -> MetricConfig:
+        """The config of flat field names (those of :meth:`record`), the rest defaults."""
+        where = cls._fields()
+        unknown = sorted(set(flat) - set(where))
+        if unknown:
+            raise TypeError(f"unknown MetricConfig field(s): {', '.join(unknown)}")
+        parts = {"net": {}, "objective": {}, "data": {}, "optim": {}}
+        for key, value in flat.items():
+            part, name = where[key]
+            parts[part][name] = value
+        return cls(net=MetricNetConfig(**parts["net"]),
+                   objective=MetricObjective(**parts["objective"]),
+                   data=MetricData(**parts["data"]), optim=MetricOptim(**parts["optim"]))
+
+    def record(self) -> dict:
+        """dict, the flat field name -> value of every field (what checkpoints save)."""
+        return {key: getattr(getattr(self, part), name)
+                for key, (part, name) in self._fields().items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> MetricConfig:
-        """The config saved as ``d`` (fields added since take the values older runs used,
-        :data:`LEGACY`)."""
-        return cls(**{**LEGACY, **d})
-
-    @property
-    def uses_bank(self) -> bool:
-        return OBJECTIVES[self.objective].bank
-
-    @property
-    def has_decoder(self) -> bool:
-        return self.objective in DECODER_OBJECTIVES
+        """The config saved as the flat dict ``d`` (fields added since take the values
+        older runs used, :data:`LEGACY`)."""
+        return cls.of(**{**LEGACY, **d})
 
 
 # --------------------------------------------------------------------------- features
-
-def rgb_features(values, tfs, cfg: RenderConfig | None = None) -> np.ndarray:
-    """The weighted contributions of each ray under each TF (module docstring), float32
-    [R, len(tfs) * (m + 1)]: squared distances are the mean over the TFs of the
-    expected squared RGB difference under random colours."""
-    out = np.array(contributions_under(values, tfs, cfg))  # [R, T, m + 1], writable
-    scale = 1.0 / math.sqrt(len(tfs))
-    out[..., :-1] *= 0.5 * scale
-    out[..., -1] = math.sqrt(0.75) * scale * (1.0 - out[..., -1])
-    return out.reshape(out.shape[0], -1)
-
 
 def draw_tfs(key: jax.Array, palette: Palette, count: int, gaussian_fraction: float,
              alpha_max: float) -> list[TransferFunction]:
@@ -197,7 +253,7 @@ def draw_tfs(key: jax.Array, palette: Palette, count: int, gaussian_fraction: fl
                       alpha_max=alpha_max) for i, k in enumerate(jax.random.split(key, count))]
 
 
-def training_rays(volume, palette: Palette, cfg: MetricConfig, rcfg: RenderConfig,
+def training_rays(volume, palette: Palette, cfg: MetricData, rcfg: RenderConfig,
                   align: str = "first") -> np.ndarray:
     """float32, the foreground rays' samples of ``cfg.views`` views over the sphere at
     ``cfg.size`` pixels (PAD after each ray's end), [N, L]."""
@@ -212,115 +268,6 @@ def training_rays(volume, palette: Palette, cfg: MetricConfig, rcfg: RenderConfi
     width = max(r.shape[1] for r in rows)
     return np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1])), constant_values=PAD)
                            for r in rows])
-
-
-# --------------------------------------------------------------------------- the network
-
-def tf_code(tf: TransferFunction, bins: int):
-    """float32, what the TF-conditioned decoder reads of a TF: each group's mean opacity in
-    ``bins`` equal value bins, [m * bins] (colours need no code: Eq. 2 recolours)."""
-    return bin_mean_alpha(tf, bins)
-
-
-def _mlp(sizes, rngs: nnx.Rngs, zero_last: bool = False) -> nnx.List:
-    layers = [nnx.Linear(a, b, rngs=rngs) for a, b in zip(sizes[:-1], sizes[1:], strict=True)]
-    if zero_last:
-        layers[-1].kernel.set_value(jnp.zeros_like(layers[-1].kernel.get_value()))
-    return nnx.List(layers)
-
-
-def _run(layers, h, act):
-    for i, layer in enumerate(layers):
-        h = layer(h)
-        if i < len(layers) - 1:
-            h = act(h)
-    return h
-
-
-class TFDecoder(nnx.Module):
-    """The TF-conditioned decoder: (latent [..., latent], TF code [..., C]) -> the ray's
-    weighted Eq. 2 contributions and opacity under that TF, float32 [..., m + 1] (the
-    layout of :func:`rgb_features` for one TF)."""
-
-    def __init__(self, cfg: MetricConfig, code_dims: int, outputs: int, *, rngs: nnx.Rngs):
-        self.act = ACTIVATIONS[cfg.activation]
-        self.layers = _mlp((cfg.latent + code_dims, *cfg.decoder_widths, outputs), rngs)
-
-    def __call__(self, z, code):
-        """float32 [B, T, m + 1] of latents ``z`` [B, latent] and TF codes ``code`` [T, C].
-        The first layer is applied to each part apart and the two summed, which is the
-        layer on their concatenation without forming the [B, T, latent + C] array."""
-        first, rest = self.layers[0], self.layers[1:]
-        k = first.kernel[...]
-        n = z.shape[-1]
-        h = (z @ k[:n])[:, None, :] + (code @ k[n:])[None, :, :] + first.bias[...]
-        return _run(rest, self.act(h), self.act) if len(rest) else h
-
-
-class MetricNet(nnx.Module):
-    """The learned embedding: standardized probe descriptor -> MLP (plus a linear path with
-    ``cfg.skip``) -> latent; with a decoder objective, also a :class:`TFDecoder`.
-
-    Attributes (besides the layers): ``probe`` (the fixed probe TFs, stacked),
-    ``mean`` and ``std`` (the descriptor's standardization), all non-trainable.
-    """
-
-    def __init__(self, cfg: MetricConfig, probe: TransferFunction, mean, std, *,
-                 rngs: nnx.Rngs):
-        self.cfg = cfg
-        self.probe = nnx.Variable(jax.tree.map(jnp.asarray, probe))
-        self.mean = nnx.Variable(jnp.asarray(mean, jnp.float32))
-        self.std = nnx.Variable(jnp.asarray(std, jnp.float32))
-        dims = int(self.mean.shape[-1])
-        self.act = ACTIVATIONS[cfg.activation]
-        self.layers = _mlp((dims, *cfg.widths, cfg.latent), rngs, zero_last=cfg.skip)
-        self.linear = nnx.Linear(dims, cfg.latent, rngs=rngs) if cfg.skip else None
-        m = int(probe.colors.shape[-2])
-        self.decoder = TFDecoder(cfg, m * cfg.tf_code_bins, m + 1, rngs=rngs) \
-            if cfg.has_decoder else None
-
-    def __call__(self, descriptor):
-        """float32 latent [..., latent] of float32 descriptors [..., D]."""
-        h = (descriptor - self.mean[...]) / self.std[...]
-        z = _run(self.layers, h, self.act)
-        return z + self.linear(h) if self.linear is not None else z
-
-    def decode(self, z, code):
-        """float32, the decoder's weighted contributions of latents ``z`` [B, latent] under
-        the TFs of codes ``code`` [T, C], [B, T, m + 1]."""
-        return self.decoder(z, code)
-
-    def init_linear(self, descriptor: np.ndarray) -> None:
-        """Start the linear path at the principal axes of ``descriptor`` [N, D] (unscaled:
-        latent distances are then the descriptor's distances in that subspace)."""
-        x = descriptor - descriptor.mean(0)
-        _, _, vt = np.linalg.svd(x, full_matrices=False)
-        w = np.zeros((x.shape[1], self.cfg.latent), np.float32)
-        d = min(self.cfg.latent, vt.shape[0])
-        w[:, :d] = np.asarray(self.std[...])[:, None] * vt[:d].T
-        self.linear.kernel.set_value(jnp.asarray(w))
-        self.linear.bias.set_value(jnp.zeros(self.cfg.latent, jnp.float32))
-
-    def probe_tfs(self) -> list[TransferFunction]:
-        """The fixed probe TFs of the descriptor."""
-        p = self.probe.get_value()
-        return [jax.tree.map(lambda x, i=i: x[i], p) for i in range(self.cfg.probe_tfs)]
-
-    def descriptor(self, values, rcfg: RenderConfig | None = None) -> np.ndarray:
-        """float32, the network's input for rays' samples ``values`` [R, L], [R, D]."""
-        return rgb_features(values, self.probe_tfs(), rcfg)
-
-    def embed(self, fg: ForegroundSamples, rcfg: RenderConfig | None = None) -> np.ndarray:
-        """float32, the latent of every foreground ray, [F, latent]."""
-        desc = self.descriptor(fg.values, rcfg)
-        f = desc.shape[0]  # rows padded to a bucket: a new view reuses the compilation
-        desc = np.pad(desc, ((0, geometric(f) - f), (0, 0)))
-        return np.asarray(_apply(self, jnp.asarray(desc)))[:f]
-
-
-@nnx.jit
-def _apply(model: MetricNet, desc):
-    return model(desc)
 
 
 def _stack(tfs: list[TransferFunction]) -> TransferFunction:
@@ -342,16 +289,17 @@ def _arrays(values, palette, cfg: MetricConfig, rcfg, keys) -> tuple[dict, dict]
     the descriptor and either the teacher (its PCA for ``distill``) or the bank of per-TF
     contributions with the bank TFs' codes. Returns (arrays, sizes for the log)."""
     k_probe, k_teacher = keys
-    probe = draw_tfs(k_probe, palette, cfg.probe_tfs, 0.0, cfg.alpha_max)
+    net, ob, alpha_max = cfg.net, cfg.objective, cfg.data.alpha_max
+    probe = draw_tfs(k_probe, palette, net.probe_tfs, 0.0, alpha_max)
     out = {"probe": probe, "desc": rgb_features(values, probe, rcfg)}
-    if cfg.uses_bank:
-        tfs = draw_tfs(k_teacher, palette, cfg.bank_tfs, cfg.gaussian_fraction, cfg.alpha_max)
+    if ob.uses_bank:
+        tfs = draw_tfs(k_teacher, palette, ob.bank_tfs, ob.gaussian_fraction, alpha_max)
         out["bank"] = np.stack([rgb_features(values, [tf], rcfg) for tf in tfs], axis=1)
-        out["code"] = np.stack([np.asarray(tf_code(tf, cfg.tf_code_bins)) for tf in tfs])
+        out["code"] = np.stack([np.asarray(tf_code(tf, net.tf_code_bins)) for tf in tfs])
         return out, {"bank": tuple(out["bank"].shape)}
-    teacher = rgb_features(values, draw_tfs(k_teacher, palette, cfg.teacher_tfs,
-                                            cfg.gaussian_fraction, cfg.alpha_max), rcfg)
-    out["target"] = _pca(teacher, cfg.latent, cfg.seed) if cfg.objective == "distill" \
+    teacher = rgb_features(values, draw_tfs(k_teacher, palette, ob.teacher_tfs,
+                                            ob.gaussian_fraction, alpha_max), rcfg)
+    out["target"] = _pca(teacher, net.latent, cfg.optim.seed) if ob.name == "distill" \
         else teacher
     return out, {"teacher": teacher.shape[1]}
 
@@ -372,24 +320,25 @@ def train_metric(volume, palette: Palette, cfg: MetricConfig = MetricConfig(), *
     rcfg = rcfg or RenderConfig()
     say = log or (lambda s: None)
     t0 = time.perf_counter()
-    k_probe, k_teacher, k_init, k_batch = jax.random.split(jax.random.key(cfg.seed), 4)
-    values = training_rays(volume, palette, cfg, rcfg, align)
+    k_probe, k_teacher, k_init, k_batch = jax.random.split(jax.random.key(cfg.optim.seed), 4)
+    values = training_rays(volume, palette, cfg.data, rcfg, align)
     arrays, sizes = _arrays(values, palette, cfg, rcfg, (k_probe, k_teacher))
     n = values.shape[0]
-    order = np.random.default_rng(cfg.seed).permutation(n)
+    order = np.random.default_rng(cfg.optim.seed).permutation(n)
     n_val = max(2, min(n // 10, 8192))
     val, tr = np.sort(order[:n_val]), np.sort(order[n_val:])
-    obj = OBJECTIVES[cfg.objective]
+    obj = OBJECTIVES[cfg.objective.name]
     data, vdata = obj.data(_split(arrays, tr), cfg), obj.data(_split(arrays, val), cfg)
     arrays.pop("bank", None)  # the device copies in data and vdata are all that is kept
     data_s = time.perf_counter() - t0
     desc = arrays["desc"]
-    say(f"metric ({cfg.objective}): {n} training rays from {cfg.views} views, descriptor "
+    say(f"metric ({cfg.objective.name}): {n} training rays from {cfg.data.views} views, descriptor "
         f"{desc.shape[1]}, " + ", ".join(f"{k} {v}" for k, v in sizes.items())
         + f" ({data_s:.1f} s)")
-    model = MetricNet(cfg, _stack(arrays["probe"]), desc[tr].mean(0), desc[tr].std(0) + 1e-6,
+    model = MetricNet(cfg.net, _stack(arrays["probe"]), desc[tr].mean(0),
+                      desc[tr].std(0) + 1e-6, decoder=cfg.objective.has_decoder,
                       rngs=nnx.Rngs(params=k_init))
-    if cfg.skip:
+    if cfg.net.skip:
         model.init_linear(desc[tr])
     best, history, info = _fit(model, obj, data, vdata, cfg, k_batch, progress)
     nnx.update(model, best)
@@ -397,14 +346,14 @@ def train_metric(volume, palette: Palette, cfg: MetricConfig = MetricConfig(), *
     return model, info
 
 
-def _schedule(cfg: MetricConfig):
+def _schedule(cfg: MetricOptim):
     if cfg.schedule == "constant":
         return cfg.lr
     return optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(1, cfg.max_steps // 20),
                                               cfg.max_steps)
 
 
-def loop_config(cfg: MetricConfig) -> loop.LoopConfig:
+def loop_config(cfg: MetricOptim) -> loop.LoopConfig:
     """The loop settings of ``cfg``: a validation every ``val_every`` steps, early
     stopping on a relative improvement of 1e-3 (``patience`` validations), the time
     budget checked at each validation."""
@@ -427,11 +376,14 @@ def _fit(model, obj, data, vdata, cfg: MetricConfig, key, progress):
         return [obj.batch(arrays, k, cfg) for k in keys]
 
     def mean_loss(model, batches):
-        return jnp.mean(jnp.stack([obj.loss(model, b) for b in batches]))
+        return jnp.mean(jnp.stack([obj.loss(model, b, cfg) for b in batches]))
 
-    tx = adam({SINGLE: _schedule(cfg)})  # (a schedule: the step reads it from tx)
+    def loss(model, batch):
+        return obj.loss(model, batch, cfg)
+
+    tx = adam({SINGLE: _schedule(cfg.optim)})  # (a schedule: the step reads it from tx)
     graphdef, state = loop.init_state(model, tx)
-    step = loop.make_step(graphdef, tx, obj.loss, batch_fn).step
+    step = loop.make_step(graphdef, tx, loss, batch_fn).step
     evaluate = loop.make_evaluate(graphdef, mean_loss, val_batches)
     k_val, key = jax.random.split(key)
     val_keys = list(jax.random.split(k_val, 4))
@@ -439,7 +391,7 @@ def _fit(model, obj, data, vdata, cfg: MetricConfig, key, progress):
     def feed(_period, steps):
         return ((data, jax.random.fold_in(key, s)) for s in itertools.count(steps))
 
-    end = loop.fit(step, loop.Snapshot(state, None, []), feed, loop_config(cfg),
+    end = loop.fit(step, loop.Snapshot(state, None, []), feed, loop_config(cfg.optim),
                    lambda st: float(evaluate(st, vdata, val_keys)),
                    loop.Hooks(progress=progress))
     best = nnx.state(loop.merge(graphdef, end.state, end.best))

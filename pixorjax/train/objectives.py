@@ -13,7 +13,7 @@ on it (pure jnp). The training loop (``metric._fit``) knows nothing else.
   pairs. A batch is ``B / (n + 1)`` anchors and ``n`` near neighbours of each (under the
   first 64 TFs of the bank); its target is the mean over ``step_tfs`` TFs drawn from a bank
   of ``bank_tfs`` TFs whose weighted contributions were computed once on the training rays.
-* ``decoder``: a TF-conditioned decoder (:class:`~pixorjax.train.metric.TFDecoder`): from
+* ``decoder``: a TF-conditioned decoder (:class:`~pixorjax.nets.metric.TFDecoder`): from
   the latent and a code of one TF (each group's mean opacity in ``tf_code_bins`` value
   bins) it predicts the ray's weighted Eq. 2 contributions and opacity under that TF, the
   loss their squared error relative to the target's energy. The latent must then hold
@@ -41,8 +41,9 @@ REFERENCE_TFS = 64  # bank TFs whose features pick each anchor's near neighbours
 @dataclasses.dataclass(frozen=True)
 class Objective:
     """One training objective: ``data(arrays, cfg) -> dict``, ``batch(data, key, cfg) ->
-    pytree``, ``loss(model, batch) -> float32 scalar``; ``bank`` says whether ``arrays``
-    must hold the bank of per-TF contributions (else the teacher features)."""
+    pytree``, ``loss(model, batch, cfg) -> float32 scalar`` (``cfg`` a MetricConfig);
+    ``bank`` says whether ``arrays`` must hold the bank of per-TF contributions (else the
+    teacher features)."""
 
     name: str
     data: Callable
@@ -80,16 +81,16 @@ def _rows_data(arrays, cfg):
 
 def _rows_batch(data, key, cfg):
     n = data["x"].shape[0]
-    idx = jax.random.choice(key, n, (min(cfg.batch, n),), replace=False)
+    idx = jax.random.choice(key, n, (min(cfg.optim.batch, n),), replace=False)
     return data["x"][idx], data["y"][idx]
 
 
-def _distill_loss(model, batch):
+def _distill_loss(model, batch, cfg):
     x, y = batch
     return jnp.mean(jnp.sum((model(x) - y) ** 2, axis=-1))
 
 
-def _pairwise_loss(model, batch):
+def _pairwise_loss(model, batch, cfg):
     x, y = batch
     eps = 1e-6
     return _off_mean((jnp.sqrt(sqdist(model(x)) + eps) - jnp.sqrt(sqdist(y) + eps)) ** 2)
@@ -115,9 +116,9 @@ def neighbours(features: np.ndarray, count: int, seed: int) -> np.ndarray:
 
 def _bank_data(arrays, cfg):
     bank = arrays["bank"]  # [N, P, m + 1]
-    if cfg.neighbours:  # each ray's 4 * neighbours nearest, of which a batch draws some
+    if cfg.objective.neighbours:  # each ray's 4 * neighbours nearest, a batch draws some
         near = neighbours(bank[:, :REFERENCE_TFS].reshape(bank.shape[0], -1),
-                          4 * cfg.neighbours, cfg.seed)
+                          4 * cfg.objective.neighbours, cfg.optim.seed)
     else:
         near = np.zeros((bank.shape[0], 1), np.int32)
     return {"x": jnp.asarray(arrays["desc"]), "bank": jnp.asarray(bank),
@@ -128,40 +129,41 @@ def _bank_batch(data, key, cfg):
     """Anchors and near neighbours of each, and ``step_tfs`` TFs of the bank."""
     n, p = data["bank"].shape[:2]
     k_a, k_n, k_t = jax.random.split(key, 3)
-    per = cfg.neighbours + 1
-    anchors = jax.random.choice(k_a, n, (max(1, min(n, cfg.batch // per)),), replace=False)
-    if cfg.neighbours:
-        pick = jax.random.randint(k_n, (anchors.shape[0], cfg.neighbours), 0,
+    per = cfg.objective.neighbours + 1
+    anchors = jax.random.choice(k_a, n, (max(1, min(n, cfg.optim.batch // per)),),
+                                replace=False)
+    if cfg.objective.neighbours:
+        pick = jax.random.randint(k_n, (anchors.shape[0], cfg.objective.neighbours), 0,
                                   data["near"].shape[1])
         near = jnp.take_along_axis(data["near"][anchors], pick, axis=1).reshape(-1)
         idx = jnp.concatenate([anchors, near])
     else:
         idx = anchors
-    sel = jax.random.randint(k_t, (cfg.step_tfs,), 0, p)
+    sel = jax.random.randint(k_t, (cfg.objective.step_tfs,), 0, p)
     return {"x": data["x"][idx], "y": data["bank"][idx[:, None], sel[None, :]],
             "code": data["code"][sel]}
 
 
-def _stress_loss(model, batch):
+def _stress_loss(model, batch, cfg):
     y = batch["y"]  # [B, T, m + 1]: the target is the mean over the T TFs
     dy = sqdist(y.reshape(y.shape[0], -1) / math.sqrt(y.shape[1]))
     return log_stress(sqdist(model(batch["x"])), dy)
 
 
-def _reconstruction(model, z, batch):
-    t = model.cfg.decoder_tfs  # the first t of the batch's TFs (drawn at random)
+def _reconstruction(model, z, batch, cfg):
+    t = cfg.objective.decoder_tfs  # the first t of the batch's TFs (drawn at random)
     return relative_error(model.decode(z, batch["code"][:t]), batch["y"][:, :t])
 
 
-def _decoder_loss(model, batch):
-    return _reconstruction(model, model(batch["x"]), batch)
+def _decoder_loss(model, batch, cfg):
+    return _reconstruction(model, model(batch["x"]), batch, cfg)
 
 
-def _both_loss(model, batch):
+def _both_loss(model, batch, cfg):
     z = model(batch["x"])
     y = batch["y"]
     stress = log_stress(sqdist(z), sqdist(y.reshape(y.shape[0], -1) / math.sqrt(y.shape[1])))
-    return stress + model.cfg.decoder_weight * _reconstruction(model, z, batch)
+    return stress + cfg.objective.decoder_weight * _reconstruction(model, z, batch, cfg)
 
 
 OBJECTIVES = {

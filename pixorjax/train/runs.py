@@ -158,8 +158,8 @@ def metric_volume(volume, out, *, palette=None, cfg=None, step: float = 1.0,
                                progress=options.progress, log=options.log)
     info["parameters"] = param_count(model)
     out.mkdir(parents=True, exist_ok=True)
-    save_metric(out / "checkpoint", model, info, metadata)
-    _atomic_json(out / "run.json", {"metric": dataclasses.asdict(cfg), "scene": metadata,
+    save_metric(out / "checkpoint", model, cfg, info, metadata)
+    _atomic_json(out / "run.json", {"metric": cfg.record(), "scene": metadata,
                                     **{k: v for k, v in info.items() if k != "history"}})
     return model, info, palette
 
