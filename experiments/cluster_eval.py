@@ -49,7 +49,7 @@ from pixorjax import methods as classifiers
 from pixorjax.eval import scoring as pipeline
 from pixorjax.eval import tables
 from pixorjax.eval.timing import machine_info, peak_rss_mb
-from pixorjax.train import pixornet as train
+from pixorjax.train import checkpoints
 
 ROOT = Path(__file__).resolve().parent
 RESULTS = ROOT / "results"
@@ -146,7 +146,7 @@ def _write(path: Path, obj) -> Path:
 
 def _load(name: str, run: str | None = None):
     volume = pj.load_volume(_spec(name))
-    model, palette, step, align = train.load_run(RUNS / run if run else _run_folder(name),
+    model, palette, step, align = checkpoints.load_run(RUNS / run if run else _run_folder(name),
                                                  volume)
     return volume, model, palette, step, align
 

@@ -47,8 +47,7 @@ from pixorjax.eval import scoring as pipeline  # noqa: E402
 from pixorjax.eval import tables  # noqa: E402
 from pixorjax.eval.timing import machine_info, peak_rss_mb  # noqa: E402
 from pixorjax.nets.params import param_count  # noqa: E402
-from pixorjax.train import pixornet as train  # noqa: E402
-from pixorjax.train import runs  # noqa: E402
+from pixorjax.train import checkpoints, loop, runs  # noqa: E402
 from pixorjax.train.metric import MetricConfig  # noqa: E402
 
 METHODS = ("probe", "probe16", "probe32", "probe64", "probe_histogram", "histogram", "metric",
@@ -67,15 +66,15 @@ def _metric_model(name: str, volume, palette, minutes: float, fields: dict, log)
     folder, else trained."""
     folder = ce.RUNS / f"{ce._stem(name)}_metric"
     if (folder / "checkpoint" / "config.json").is_file():
-        model, _, _, _ = train.load_metric_run(folder, volume)
-        conf = train.read_metric_config(folder)
+        model, _, _, _ = checkpoints.load_metric_run(folder, volume)
+        conf = checkpoints.read_metric_config(folder)
         log(f"  metric model: {folder} (reused)")
         return model, {**conf["info"], "run": str(folder), "reused": True,
                        "config": conf["metric"]}
     log(f"  metric model: training into {folder} (at most {minutes:g} min)")
     cfg = MetricConfig.of(max_time_s=60.0 * minutes, **fields)
     model, info, _ = runs.metric_volume(volume, folder, palette=palette, cfg=cfg,
-                                        options=train.RunOptions(log=log))
+                                        options=loop.RunOptions(log=log))
     return model, {k: v for k, v in info.items() if k != "history"} | {
         "run": str(folder), "config": cfg.record()}
 

@@ -20,8 +20,7 @@ from pathlib import Path
 import pixorjax as pj
 from pixorjax.cli.demo import DEMO_MODEL, DemoConfig
 from pixorjax.nets.params import param_count
-from pixorjax.train import pixornet as train
-from pixorjax.train import runs
+from pixorjax.train import checkpoints, runs
 from pixorjax.train.pixornet import TrainConfig
 
 ROOT = Path(__file__).resolve().parent
@@ -41,11 +40,11 @@ def main(argv=None) -> None:
     if args.train_minutes is not None:
         runs.train_volume(volume, args.run, net=runs.NetSpec(palette=palette),
                           cfg=TrainConfig(max_time_s=60 * args.train_minutes))
-    meta = train.scene_metadata(volume, palette, cfg.step)
-    model, conf = train.load_checkpoint(args.run / "checkpoint", meta)  # refuses a mismatch
+    meta = checkpoints.scene_metadata(volume, palette, cfg.step)
+    model, conf = checkpoints.load_checkpoint(args.run / "checkpoint", meta)  # refuses a mismatch
     mcfg = dataclasses.replace(model.cfg)
     tcfg = TrainConfig(**conf["train"])
-    out = train.save_checkpoint(args.out, model, mcfg, tcfg, conf["scene"], conf["history"])
+    out = checkpoints.save_checkpoint(args.out, model, mcfg, tcfg, conf["scene"], conf["history"])
     hist = conf["history"]
     print(f"{out}: {param_count(model):,} parameters, {len(hist)} epochs, "
           f"{hist[-1]['seconds']:.0f} s of training, best validation MSE "

@@ -64,6 +64,7 @@ from pixorjax.eval import tables
 from pixorjax.eval.timing import machine_info, peak_rss_mb
 from pixorjax.nets.params import param_count
 from pixorjax.nets.pixornet import ModelConfig
+from pixorjax.train import checkpoints, loop
 from pixorjax.train import patterns as data
 from pixorjax.train import pixornet as train
 from pixorjax.train import runs as train_runs
@@ -155,9 +156,9 @@ def _summary(model, hist, wall) -> dict:
 
 
 def _run(volume, palette, pool, model_cfg, cfg, *, every_s, step=1.0):
-    meta = train.scene_metadata(volume, palette, step)
+    meta = checkpoints.scene_metadata(volume, palette, step)
     t0 = time.perf_counter()
-    model, hist = train.train(pool, model_cfg, cfg, metadata=meta, options=train.RunOptions(
+    model, hist = train.train(pool, model_cfg, cfg, metadata=meta, options=loop.RunOptions(
         progress=False, callback=_quick_callback(volume, palette, every_s, step)))
     return model, _summary(model, hist, time.perf_counter() - t0)
 
@@ -228,7 +229,7 @@ def cmd_scenes(args):
         t0 = time.perf_counter()
         model, hist, pool, pal = train_runs.train_volume(
             vol, run_dir, net=train_runs.NetSpec(palette=pal), patterns=pcfg, cfg=cfg,
-            options=train.RunOptions(progress=False, callback=_quick_callback(
+            options=loop.RunOptions(progress=False, callback=_quick_callback(
                 vol, pal, 60 * args.minutes / 8, pcfg.step)))
         res = _summary(model, hist, time.perf_counter() - t0)
         print(f"{vol.name}: {len(pool)} unique patterns, n = {pool.shape[1]}", flush=True)
@@ -343,11 +344,11 @@ def _point(vol, pal, pool, mcfg, cfg, ecfg, step) -> dict:
     """Train one point of a sweep and score it after ray classification. XLA compiles
     first (train.precompile, timed apart), so the training seconds and the --minutes cap
     hold training only."""
-    meta = train.scene_metadata(vol, pal, step)
+    meta = checkpoints.scene_metadata(vol, pal, step)
     compile_s = train.precompile(pool, mcfg, cfg)
     print(f"  compiled the training step in {compile_s:.1f} s", flush=True)
     t0 = time.perf_counter()
-    model, hist = train.train(pool, mcfg, cfg, metadata=meta, options=train.RunOptions(
+    model, hist = train.train(pool, mcfg, cfg, metadata=meta, options=loop.RunOptions(
         progress=False, callback=_progress(max(5.0, (cfg.max_time_s or 600) / 10))))
     res = _summary(model, hist, time.perf_counter() - t0)
     res["train_wall_seconds"] = res.pop("wall_seconds_with_scoring")  # no scoring here
@@ -758,7 +759,7 @@ def cmd_tables(args):
     for name in names:
         volume, model, palette, step, align = ce._load(name)
         folder = ce._run_folder(name)
-        conf = train.read_checkpoint_config(folder / "checkpoint")
+        conf = checkpoints.read_checkpoint_config(folder / "checkpoint")
         tcfg = train.TrainConfig(**conf["train"])
         pool = np.load(folder / "patterns.npy")
         hist = conf["history"]

@@ -37,7 +37,7 @@ import cluster_eval as ce  # noqa: E402
 import pixorjax as pj  # noqa: E402
 from pixorjax.bench.path import camera_path  # noqa: E402
 from pixorjax.eval.timing import machine_info  # noqa: E402
-from pixorjax.train import pixornet as train  # noqa: E402
+from pixorjax.train import checkpoints  # noqa: E402
 
 MAIN = {"alpha_bins": 8, "rgb_neighbours": 4, "rgb_regression": True}  # embedding_eval's
 VIEWS = 8  # views along the orbit, 45 degrees apart, elevation 20
@@ -47,7 +47,7 @@ WARMUP_AZIMUTH = 5.0  # a view off the path that compiles every function first
 def _models(name: str, volume, method: str, runs: Path) -> dict | None:
     if method != "metric":
         return None
-    model, _, _, _ = train.load_metric_run(runs / f"{ce._stem(name)}_metric", volume)
+    model, _, _, _ = checkpoints.load_metric_run(runs / f"{ce._stem(name)}_metric", volume)
     return {"metric": model}
 
 

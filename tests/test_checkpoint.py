@@ -14,6 +14,7 @@ import pytest
 
 from pixorjax.io import checkpoint as ckpt
 from pixorjax.nets.pixornet import ModelConfig, create_model
+from pixorjax.train import checkpoints, loop
 from pixorjax.train import pixornet as train
 
 MCFG = ModelConfig(groups=3, samples=8, widths=(4, 4), opnet_widths=(4,))
@@ -24,7 +25,7 @@ def _save(out, seed: int):
     """Save model ``seed`` with a history of ``seed`` + 1 epochs (to tell states apart)."""
     model = create_model(MCFG, jax.random.key(seed))
     hist = [{"epoch": e, "val_loss": 1.0 / (e + 1)} for e in range(seed + 1)]
-    train.save_checkpoint(out, model, MCFG, train.TrainConfig(), META, hist)
+    checkpoints.save_checkpoint(out, model, MCFG, train.TrainConfig(), META, hist)
     return model
 
 
@@ -37,7 +38,7 @@ def _weights(model):
 def _load_quietly(out):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return train.load_checkpoint(out, META)
+        return checkpoints.load_checkpoint(out, META)
 
 
 def _listing(root):
@@ -123,7 +124,7 @@ def test_a_crash_at_any_step_of_a_save_leaves_the_newest_complete_state(tmp_path
                 assert json.loads((out / "config.json").read_text()) == conf
             _save(out, 2)  # the next save (which recovers first) and load work
             assert sorted(p.name for p in out.parent.iterdir()) == ["checkpoint"]
-            assert len(train.load_checkpoint(out, META)[1]["history"]) == 3
+            assert len(checkpoints.load_checkpoint(out, META)[1]["history"]) == 3
     assert seen[True] and seen[False]  # crashes came before and after the new state was done
 
 
@@ -136,13 +137,13 @@ def test_the_state_between_the_two_renames_loads_the_new_one(tmp_path):
     new = _save(tmp_path / "other" / "checkpoint", 1)
     shutil.copytree(tmp_path / "other" / "checkpoint", tmp)
     out.rename(out.with_name("checkpoint.old"))
-    assert train.checkpoint_folder(out.parent) == out
+    assert checkpoints.checkpoint_folder(out.parent) == out
     with pytest.warns(UserWarning, match="a save was interrupted"):
-        model, conf = train.load_checkpoint(out, META)
+        model, conf = checkpoints.load_checkpoint(out, META)
     assert len(conf["history"]) == 2
     for a, b in zip(_weights(model), _weights(new), strict=True):
         np.testing.assert_array_equal(a, b)
-    assert train.checkpoint_kind(out.parent) == "pixornet"
+    assert checkpoints.checkpoint_kind(out.parent) == "pixornet"
     # without its manifest (a writer without checksums), a .tmp with no checkpoint/ is
     # still the finished one; with checkpoint/ in place it is a save that did not finish
     (tmp / ckpt.MANIFEST).unlink()
@@ -154,7 +155,7 @@ def test_the_state_between_the_two_renames_loads_the_new_one(tmp_path):
     shutil.rmtree(out)
     assert ckpt.recover(out) is None
     with pytest.raises(FileNotFoundError, match="no config.json"):
-        train.load_checkpoint(out, META)
+        checkpoints.load_checkpoint(out, META)
 
 
 @pytest.fixture
@@ -175,7 +176,7 @@ def test_a_flipped_byte_is_refused_naming_the_file(saved):
     data[len(data) // 2] ^= 0x10
     f.write_bytes(bytes(data))
     with pytest.raises(ValueError, match=f"{f.name}: damaged, its sha256 differs"):
-        train.load_checkpoint(saved, META)
+        checkpoints.load_checkpoint(saved, META)
 
 
 @pytest.mark.parametrize("damage", ["delete", "empty"])
@@ -188,7 +189,7 @@ def test_a_deleted_or_emptied_file_is_refused_naming_it(saved, damage):
         f.write_bytes(b"")
         match = f"{f.name}: damaged, 0 bytes"
     with pytest.raises(ValueError, match=match):
-        train.load_checkpoint(saved, META)
+        checkpoints.load_checkpoint(saved, META)
 
 
 def test_config_json_edited_is_refused_by_its_checksum(saved):
@@ -196,7 +197,7 @@ def test_config_json_edited_is_refused_by_its_checksum(saved):
     del conf["model"]
     (saved / "config.json").write_text(json.dumps(conf))
     with pytest.raises(ValueError, match="config.json: damaged"):
-        train.load_checkpoint(saved, META)
+        checkpoints.load_checkpoint(saved, META)
 
 
 @pytest.mark.parametrize(("edit", "match"), [
@@ -213,7 +214,7 @@ def test_a_legacy_checkpoint_with_a_damaged_config_is_refused(saved, edit, match
     (saved / "config.json").write_text(json.dumps(conf))
     with pytest.raises(ValueError, match=match) as err, pytest.warns(UserWarning,
                                                                      match="no checksums"):
-        train.load_checkpoint(saved, None)
+        checkpoints.load_checkpoint(saved, None)
     assert "config.json" in str(err.value)
 
 
@@ -224,7 +225,7 @@ def test_a_legacy_checkpoint_with_damaged_params_is_refused(saved, damage):
     f.unlink() if damage == "delete" else f.write_bytes(b"")
     with pytest.raises(ValueError, match="params: damaged, orbax cannot read it") as err, \
             pytest.warns(UserWarning):
-        train.load_checkpoint(saved, META)
+        checkpoints.load_checkpoint(saved, META)
     assert len(str(err.value)) < 500 and "\n" not in str(err.value)
 
 
@@ -232,7 +233,7 @@ def test_a_legacy_checkpoint_loads_with_a_warning(saved):
     want = _weights(_load_quietly(saved)[0])
     (saved / ckpt.MANIFEST).unlink()
     with pytest.warns(UserWarning, match="no checksums.json"):
-        model, _ = train.load_checkpoint(saved, META)
+        model, _ = checkpoints.load_checkpoint(saved, META)
     for a, b in zip(_weights(model), want, strict=True):
         np.testing.assert_array_equal(a, b)
 
@@ -246,7 +247,7 @@ def test_the_shipped_demo_model_is_verified():
 def test_a_bad_manifest_is_refused(saved):
     (saved / ckpt.MANIFEST).write_text("{not json")
     with pytest.raises(ValueError, match="unreadable checksum manifest"):
-        train.load_checkpoint(saved, META)
+        checkpoints.load_checkpoint(saved, META)
 
 
 def test_update_config_keeps_the_manifest_right(saved):
@@ -254,7 +255,7 @@ def test_update_config_keeps_the_manifest_right(saved):
     conf["history"].append({"epoch": 9, "val_loss": 0.5})
     ckpt.update_config(saved, conf)
     assert ckpt.verify(saved)
-    assert train.load_checkpoint(saved, META)[1]["history"][-1]["epoch"] == 9
+    assert checkpoints.load_checkpoint(saved, META)[1]["history"][-1]["epoch"] == 9
     assert sorted(p.name for p in saved.parent.iterdir()) == ["checkpoint"]
 
 
@@ -277,7 +278,8 @@ def v1_scene():
     mcfg = ModelConfig(groups=pal.num_groups, samples=pool.shape[1], widths=(4, 4, 6),
                        opnet_widths=(8,))
     ref = json.loads((V1_RUN / "uninterrupted.json").read_text())
-    return pool, mcfg, train.TrainConfig(**ref["train"]), train.scene_metadata(vol, pal, 1.0), ref
+    meta = checkpoints.scene_metadata(vol, pal, 1.0)
+    return pool, mcfg, train.TrainConfig(**ref["train"]), meta, ref
 
 
 def test_a_v1_run_loads_and_resumes_as_it_would_have_continued(v1_scene, tmp_path):
@@ -289,7 +291,7 @@ def test_a_v1_run_loads_and_resumes_as_it_would_have_continued(v1_scene, tmp_pat
     pool, mcfg, cfg, meta, ref = v1_scene
     out = tmp_path / "run" / "checkpoint"
     shutil.copytree(V1_RUN / "checkpoint", out)
-    model, conf = train.load_checkpoint(out, meta)
+    model, conf = checkpoints.load_checkpoint(out, meta)
     assert conf["version"] == 1 and model.cfg == mcfg
     from pixorjax.train.loop import TrainState
 
@@ -301,13 +303,14 @@ def test_a_v1_run_loads_and_resumes_as_it_would_have_continued(v1_scene, tmp_pat
         inner = state.opt_state.inner_states[label].inner_state
         assert int(inner.count) == int(inner.inner_state[0].count) == 8
     _, hist = train.train(pool, mcfg, cfg, metadata=meta, out=out, resume=True,
-                          options=train.RunOptions(progress=False))
+                          options=loop.RunOptions(progress=False))
     want = ref["history"]
     assert [h["epoch"] for h in hist] == [0, 1, 2, 3]
     assert [h["lr_scale"] for h in hist] == [h["lr_scale"] for h in want]
     np.testing.assert_allclose([h["val_loss"] for h in hist], [h["val_loss"] for h in want],
                                rtol=1e-5)
-    assert json.loads((out / "config.json").read_text())["version"] == train.CHECKPOINT_VERSION
+    saved_version = json.loads((out / "config.json").read_text())["version"]
+    assert saved_version == checkpoints.CHECKPOINT_VERSION
 
 
 def _fresh_state(mcfg, cfg):
@@ -319,10 +322,10 @@ def _fresh_state(mcfg, cfg):
 
 def test_an_unknown_version_is_refused(saved):
     conf = json.loads((saved / "config.json").read_text())
-    assert conf["version"] == train.CHECKPOINT_VERSION == 2
+    assert conf["version"] == checkpoints.CHECKPOINT_VERSION == 2
     conf["version"] = 3
     (saved / "config.json").write_text(json.dumps(conf))
     (saved / ckpt.MANIFEST).unlink()
     with pytest.raises(ValueError, match="not a pixorjax-pixornet v2 checkpoint"), \
             pytest.warns(UserWarning):
-        train.load_checkpoint(saved, META)
+        checkpoints.load_checkpoint(saved, META)

@@ -320,12 +320,12 @@ def test_shipped_demo_model_fits_the_default_scene():
     """``make demo`` on a fresh clone loads the shipped checkpoint instead of training."""
     import pixorjax as pj
     from pixorjax.cli.demo import DEMO_MODEL, DemoConfig
-    from pixorjax.train import pixornet as train
+    from pixorjax.train import checkpoints
 
     cfg = DemoConfig()
     vol = pj.load_volume(cfg.scene)
-    model, conf = train.load_checkpoint(
-        DEMO_MODEL, train.scene_metadata(vol, pj.default_palette(vol, cfg.groups), cfg.step))
+    model, conf = checkpoints.load_checkpoint(
+        DEMO_MODEL, checkpoints.scene_metadata(vol, pj.default_palette(vol, cfg.groups), cfg.step))
     assert model.cfg.samples == vol.max_samples(cfg.step)
     assert conf["history"] and not (DEMO_MODEL / "state").exists()
 

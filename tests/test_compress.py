@@ -504,12 +504,13 @@ def test_cli_png_round_trip_and_errors(tmp_path, capsys, cluster_image):
 
 
 def test_cli_compress_volume_with_model(tmp_path, capsys, cluster_image):
+    from pixorjax.train import checkpoints
     from pixorjax.train import pixornet as train
 
     (vol, pal, model, mcfg), cv, _ = cluster_image
     run = tmp_path / "run"
-    train.save_checkpoint(run / "checkpoint", model, mcfg, train.TrainConfig(),
-                          train.scene_metadata(vol, pal, 1.0))
+    checkpoints.save_checkpoint(run / "checkpoint", model, mcfg, train.TrainConfig(),
+                          checkpoints.scene_metadata(vol, pal, 1.0))
     out = tmp_path / "v.pxjc"
     assert main(["compress", SPEC, "--model", str(run), "--size", "16", "--distance", "3",
                  "--ratio", "0.2", "--kmeans", "kmeans", "--tf-seed", "3", "-o",

@@ -20,12 +20,11 @@ from pixorjax.nets.metric import MetricNet, MetricNetConfig, tf_code
 from pixorjax.nets.params import param_count
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.samples import make_contributions_fn
-from pixorjax.train import metric, objectives, runs
-from pixorjax.train import pixornet as train
+from pixorjax.train import checkpoints, loop, metric, objectives, runs
 from pixorjax.train.metric import MetricConfig, MetricData, MetricObjective, MetricOptim
 from pixorjax.train.objectives import OBJECTIVES
 
-QUIET = train.RunOptions(progress=False)
+QUIET = loop.RunOptions(progress=False)
 TINY = MetricConfig.of(views=3, size=12, max_steps=60, val_every=20, teacher_tfs=6,
                        probe_tfs=3, widths=(16,), latent=4, batch=64, bank_tfs=8, step_tfs=4)
 
@@ -178,9 +177,9 @@ def test_every_objective_trains_and_round_trips(scene, tmp_path, objective):
                                         options=QUIET)
     assert info["best_val_loss"] < info["history"][0]["val_loss"] or \
         info["history"][-1]["val_loss"] < info["history"][0]["val_loss"]
-    again, _, _, _ = train.load_metric_run(tmp_path / "run", vol)
+    again, _, _, _ = checkpoints.load_metric_run(tmp_path / "run", vol)
     assert again.cfg == cfg.net and (again.decoder is None) == (not cfg.objective.has_decoder)
-    assert MetricConfig.from_dict(train.read_metric_config(tmp_path / "run")["metric"]) == cfg
+    assert MetricConfig.from_dict(checkpoints.read_metric_config(tmp_path / "run")["metric"]) == cfg
     x = np.random.default_rng(0).uniform(size=(6, 20)).astype(np.float32)
     z = model(jnp.asarray(model.descriptor(x)))
     np.testing.assert_array_equal(np.asarray(z), np.asarray(again(jnp.asarray(
@@ -214,14 +213,14 @@ def test_training_lowers_the_loss_and_the_checkpoint_round_trips(trained, scene)
     h = info["history"]
     assert h[-1]["val_loss"] < h[0]["val_loss"] or info["best_val_loss"] < h[0]["val_loss"]
     assert info["parameters"] == param_count(model) > 0
-    again, _, step, align = train.load_metric_run(out, vol)
+    again, _, step, align = checkpoints.load_metric_run(out, vol)
     x = np.random.default_rng(0).uniform(size=(6, 20)).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(model(jnp.asarray(model.descriptor(x)))),
                                   np.asarray(again(jnp.asarray(again.descriptor(x)))))
-    assert train.checkpoint_kind(out) == "metric" and step == 1.0 and align == "first"
+    assert checkpoints.checkpoint_kind(out) == "metric" and step == 1.0 and align == "first"
     other = pj.make_scene("tooth", resolution=16, seed=1)
     with pytest.raises(ValueError, match="does not match the scene"):
-        train.load_metric_run(out, other)
+        checkpoints.load_metric_run(out, other)
 
 
 def test_metric_rows_in_the_evaluation_and_the_tables(trained, scene):

@@ -11,11 +11,11 @@ import pytest
 
 import pixorjax as pj
 from pixorjax.nets.pixornet import ModelConfig
+from pixorjax.train import checkpoints, loop, runs
 from pixorjax.train import patterns as data
 from pixorjax.train import pixornet as train
-from pixorjax.train import runs
 
-QUIET = train.RunOptions(progress=False)
+QUIET = loop.RunOptions(progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,7 @@ def setup():
     pool = data.collect_patterns(vol, pal, data.PatternConfig(views=3, size=12))
     mcfg = ModelConfig(groups=pal.num_groups, samples=pool.shape[1], widths=(8, 8, 16),
                        opnet_widths=(32, 32))
-    meta = train.scene_metadata(vol, pal, 1.0)
+    meta = checkpoints.scene_metadata(vol, pal, 1.0)
     return vol, pal, pool, mcfg, meta
 
 
@@ -55,15 +55,15 @@ def test_checkpoint_round_trip_and_refusal(setup, trained):
     assert not out.with_name(out.name + ".tmp").exists()
     conf = json.loads((out / "config.json").read_text())
     assert conf["scene"]["groups"] == pal.num_groups and conf["train"]["seed"] == 1
-    loaded, _ = train.load_checkpoint(out, meta)
+    loaded, _ = checkpoints.load_checkpoint(out, meta)
     fn = data.make_batch_fn(pal.num_groups)
     p, a, _, _ = fn(jax.random.key(5), np.arange(32), pool)
     np.testing.assert_array_equal(np.asarray(model(p, a)), np.asarray(loaded(p, a)))
     other = dict(meta, groups=meta["groups"] + 1, edges=meta["edges"][:-1])
     with pytest.raises(ValueError, match="groups"):
-        train.load_checkpoint(out, other)
+        checkpoints.load_checkpoint(out, other)
     with pytest.raises(FileNotFoundError):
-        train.load_checkpoint(out.parent / "missing", meta)
+        checkpoints.load_checkpoint(out.parent / "missing", meta)
 
 
 def test_the_same_scene_rounded_elsewhere_still_fits_and_another_volume_does_not(setup,
@@ -75,18 +75,18 @@ def test_the_same_scene_rounded_elsewhere_still_fits_and_another_volume_does_not
     v = np.asarray(vol.values)
     ulps = np.where(np.arange(v.size).reshape(v.shape) % 7 == 0,
                     np.nextafter(np.nextafter(v, 2), 2), v)  # 1 voxel in 7, 2 ulps up
-    moved = train.scene_metadata(vol.replace(data=ulps), pal, 1.0)
+    moved = checkpoints.scene_metadata(vol.replace(data=ulps), pal, 1.0)
     assert moved["volume_sha256_16"] != meta["volume_sha256_16"]
-    train.load_checkpoint(out, moved)
+    checkpoints.load_checkpoint(out, moved)
     edited = v.copy()
     edited[:4, :4, :4] += 0.01  # one small edit in one block: another volume
-    other = train.scene_metadata(vol.replace(data=edited), pal, 1.0)
+    other = checkpoints.scene_metadata(vol.replace(data=edited), pal, 1.0)
     with pytest.raises(ValueError, match="volume_sha256_16"):
-        train.load_checkpoint(out, other)
+        checkpoints.load_checkpoint(out, other)
     conf = json.loads((out / "config.json").read_text())
     assert "volume_sketch" in conf["scene"]
-    old = train.same_sketch(None, moved["volume_sketch"])  # a checkpoint without one
-    assert not old and not train.same_sketch(moved["volume_sketch"][:-1],
+    old = checkpoints.same_sketch(None, moved["volume_sketch"])  # a checkpoint without one
+    assert not old and not checkpoints.same_sketch(moved["volume_sketch"][:-1],
                                               moved["volume_sketch"])
 
 
@@ -97,7 +97,7 @@ def test_volume_sketch_is_the_mean_of_each_array_split_block():
         parts = [np.array_split(np.arange(n), min(4, n)) for n in shape]
         ref = [v[np.ix_(a, b, c)].astype(np.float64).mean()
                for a in parts[0] for b in parts[1] for c in parts[2]]
-        np.testing.assert_allclose(train.volume_sketch(v), ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(checkpoints.volume_sketch(v), ref, rtol=0, atol=1e-9)
 
 
 def test_same_seed_same_weights(setup, trained):
@@ -132,7 +132,7 @@ def test_resume_equals_an_uninterrupted_run(setup, tmp_path, monkeypatch):
             raise KeyboardInterrupt
 
     out2 = tmp_path / "interrupted"
-    seen_handlers, real_save = [], train.save_checkpoint
+    seen_handlers, real_save = [], checkpoints.save_checkpoint
 
     def save(*args, **kwargs):
         seen_handlers.append(signal.getsignal(signal.SIGINT))
@@ -143,7 +143,7 @@ def test_resume_equals_an_uninterrupted_run(setup, tmp_path, monkeypatch):
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     with pytest.raises(KeyboardInterrupt):
         train.train(pool, mcfg, cfg, metadata=meta, out=out2,
-                    options=train.RunOptions(progress=False, callback=interrupt))
+                    options=loop.RunOptions(progress=False, callback=interrupt))
     monkeypatch.undo()
     assert json.loads((out2 / "config.json").read_text())["run"]["epoch"] == 2
     # a second Ctrl-C waits for the save after the first one (not for the others)
@@ -176,7 +176,7 @@ def test_callback_records_and_early_stopping(setup):
     cfg = train.TrainConfig(**{**TCFG.__dict__, "epochs": 50, "patience": 2, "lr_patience": 1,
                                "min_delta": 1.0})  # nothing counts as improvement
     _, hist = train.train(pool, mcfg, cfg, metadata=meta,
-                          options=train.RunOptions(progress=False, callback=cb))
+                          options=loop.RunOptions(progress=False, callback=cb))
     assert len(hist) == 3 and seen == [0, 1, 2]  # first epoch improves on inf, then 2 stale
     assert [h["extra"] for h in hist] == [0, 2, 4]
     assert [h["lr_scale"] for h in hist] == [1.0, 0.5, 0.25]  # reduce on plateau
@@ -246,14 +246,14 @@ def test_value_aware_run_round_trip(tmp_path):
     assert base.num_groups == m and model.cfg.groups == 2 * m and pool.max() > m
     conf = json.loads((tmp_path / "run" / "run.json").read_text())["scene"]
     assert conf["refine"] == 2 and conf["groups"] == 2 * m
-    loaded, pal, step, align = train.load_run(tmp_path / "run", vol)
+    loaded, pal, step, align = checkpoints.load_run(tmp_path / "run", vol)
     np.testing.assert_array_equal(np.asarray(pal.edges), np.asarray(base.edges))
     p = np.asarray(pool[:5], np.int32)
     a = np.full(p.shape, 0.3, np.float32)
     np.testing.assert_array_equal(np.asarray(loaded(p, a)), np.asarray(model(p, a)))
     assert (step, align) == (1.0, "first")
     with pytest.raises(ValueError, match="does not match"):
-        train.load_run(tmp_path / "run", pj.make_scene("tooth", resolution=18, seed=0))
+        checkpoints.load_run(tmp_path / "run", pj.make_scene("tooth", resolution=18, seed=0))
 
 
 def test_precompile_leaves_nothing_to_compile_in_the_run(setup):
@@ -322,7 +322,7 @@ def test_resume_after_a_crash_between_the_two_renames(setup, tmp_path, monkeypat
     monkeypatch.undo()
     assert sorted(p.name for p in out.parent.iterdir()) == ["checkpoint.old", "checkpoint.tmp"]
     with pytest.warns(UserWarning, match="interrupted"):
-        _, conf = train.load_checkpoint(out, meta)
+        _, conf = checkpoints.load_checkpoint(out, meta)
     assert conf["run"]["epoch"] == 3
     _, hist2 = train.train(pool, mcfg, cfg, metadata=meta, out=out, resume=True,
                            options=QUIET)

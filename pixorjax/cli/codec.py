@@ -44,10 +44,10 @@ def cmd_compress(args) -> int:
     if args.model:
         from pixorjax.apps import clustered as applications
         from pixorjax.methods.settings import ClusterSettings
-        from pixorjax.train import pixornet as train
+        from pixorjax.train import checkpoints
 
         volume = volume_arg(args.input, args)
-        model, palette, step, align = train.load_run(Path(args.model), volume)
+        model, palette, step, align = checkpoints.load_run(Path(args.model), volume)
         check_view(volume, args.size, step, palette.num_groups, "--size")
         limits.check_memory(args.size ** 2 * limits.PIXEL_BYTES, f"--size {args.size}")
         settings = ClusterSettings.of(

@@ -41,8 +41,7 @@ from pixorjax.renderer.samples import (
     make_sample_fn,
 )
 from pixorjax.renderer.skipping import SpaceGrids
-from pixorjax.train import pixornet as train
-from pixorjax.train import runs
+from pixorjax.train import checkpoints, runs
 from pixorjax.train.patterns import PatternConfig
 from pixorjax.train.pixornet import TrainConfig
 
@@ -264,16 +263,16 @@ def demo_model(cfg: DemoConfig, volume, palette, out_dir: Path, log=print):
     its scene metadata matches (volume digest, palette, samples per ray, step); else one
     trained into ``out_dir/model`` for at most ``cfg.train_seconds``.
     """
-    meta = train.scene_metadata(volume, palette, cfg.step)
+    meta = checkpoints.scene_metadata(volume, palette, cfg.step)
     if cfg.model is not None:
-        path = train.checkpoint_folder(cfg.model)
-        model, conf = train.load_checkpoint(path, meta)
+        path = checkpoints.checkpoint_folder(cfg.model)
+        model, conf = checkpoints.load_checkpoint(path, meta)
         log(f"model: {path}")
         return model, {"source": str(path), "trained_here": False,
                        "train_seconds": _trained_s(conf)}
     if not cfg.train and (DEMO_MODEL / "config.json").is_file():
         try:
-            model, conf = train.load_checkpoint(DEMO_MODEL, meta)
+            model, conf = checkpoints.load_checkpoint(DEMO_MODEL, meta)
         except ValueError as err:
             log(f"model: the shipped one does not fit ({err}); training one")
         else:

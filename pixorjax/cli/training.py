@@ -98,15 +98,15 @@ def _train_metric(args, volume) -> int:
 def load_models(dirs, volume):
     """The models of run folders (``--model``, repeatable): {kind: model}, with the
     palette, step and alignment they agree on."""
-    from pixorjax.train import pixornet as train
+    from pixorjax.train import checkpoints
 
     models, found = {}, None
     for d in dirs:
-        if train.checkpoint_kind(Path(d)) == "metric":
-            model, palette, step, align = train.load_metric_run(Path(d), volume)
+        if checkpoints.checkpoint_kind(Path(d)) == "metric":
+            model, palette, step, align = checkpoints.load_metric_run(Path(d), volume)
             kind = "metric"
         else:
-            model, palette, step, align = train.load_run(Path(d), volume)
+            model, palette, step, align = checkpoints.load_run(Path(d), volume)
             kind = "pixornet"
         if kind in models:
             raise ValueError(f"--model {d}: a second {kind} model")

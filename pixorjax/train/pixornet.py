@@ -27,40 +27,26 @@ from pixorjax.renderer.mesh import replicate, shard_rows
 from pixorjax.train import loop
 from pixorjax.train import patterns as data
 from pixorjax.train.checkpoints import (
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_VERSION,
-    RUN_BOUNDS,
     check_resumable,
-    check_scene,
-    checkpoint_folder,
-    checkpoint_kind,
-    load_checkpoint,
-    load_metric,
-    load_metric_run,
-    load_run,
-    read_checkpoint_config,
-    read_config,
-    read_metric_config,
     restore_state,
     rewrite_history,
     run_progress,
     run_record,
-    same_sketch,
     save_checkpoint,
-    save_metric,
-    scene_metadata,
-    volume_sketch,
 )
 from pixorjax.train.loop import RunOptions, Snapshot
 from pixorjax.train.optim import adam, submodule_labels
 
-__all__ = [  # this module's own names and the checkpoint functions it passes on
-    "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "RECORD", "RUN_BOUNDS", "RunOptions",
-    "TrainConfig", "check_resumable", "check_scene", "checkpoint_folder", "checkpoint_kind",
-    "data_key", "load_checkpoint", "load_metric", "load_metric_run", "load_run",
-    "loop_config", "make_train_step", "mean_loss", "precompile", "read_checkpoint_config",
-    "read_config", "read_metric_config", "same_sketch", "save_checkpoint", "save_metric",
-    "scene_metadata", "stop_reason", "train", "volume_sketch",
+__all__ = [
+    "RECORD",
+    "TrainConfig",
+    "data_key",
+    "loop_config",
+    "make_train_step",
+    "mean_loss",
+    "precompile",
+    "stop_reason",
+    "train",
 ]
 
 

@@ -9,6 +9,7 @@ import pixorjax as pj
 from pixorjax.cluster import clustering as cluster
 from pixorjax.nets.pixornet import ModelConfig
 from pixorjax.renderer.mesh import device_mesh
+from pixorjax.train import checkpoints, loop
 from pixorjax.train import patterns as data
 from pixorjax.train import pixornet as train
 
@@ -21,7 +22,7 @@ def setup():
     mcfg = ModelConfig(groups=pal.num_groups, samples=pool.shape[1], widths=(8, 8, 16),
                        opnet_widths=(16, 16))
     cfg = train.TrainConfig(num_cases=400, batch=80, epochs=2, patience=100, seed=3)
-    return pool, mcfg, cfg, train.scene_metadata(vol, pal, 1.0)
+    return pool, mcfg, cfg, checkpoints.scene_metadata(vol, pal, 1.0)
 
 
 def _leaves(model):
@@ -33,9 +34,9 @@ def test_data_parallel_training_equals_one_device(setup):
     validation batches of 40 too): the same weights and losses up to float rounding."""
     pool, mcfg, cfg, meta = setup
     one, hist_one = train.train(pool, mcfg, cfg, metadata=meta,
-                                options=train.RunOptions(progress=False))
+                                options=loop.RunOptions(progress=False))
     many, hist_many = train.train(pool, mcfg, cfg, metadata=meta,
-                                  options=train.RunOptions(progress=False, mesh=device_mesh()))
+                                  options=loop.RunOptions(progress=False, mesh=device_mesh()))
     for a, b in zip(hist_one, hist_many, strict=True):
         assert abs(a["train_loss"] - b["train_loss"]) <= 1e-5 * max(1.0, a["train_loss"])
         assert abs(a["val_loss"] - b["val_loss"]) <= 1e-5 * max(1.0, a["val_loss"])
