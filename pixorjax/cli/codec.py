@@ -9,7 +9,7 @@ import jax
 import numpy as np
 
 import pixorjax as pj
-from pixorjax.cli.common import check_out_file, check_view, volume_arg
+from pixorjax.cli.common import check_paths, check_view, volume_arg
 from pixorjax.core import limits
 
 
@@ -39,7 +39,12 @@ def cmd_compress(args) -> int:
     from pixorjax.codec.ids import cluster_ids, rgba_to_ids
 
     out = Path(args.out)
-    check_out_file(out, "--out")
+    check_paths(inputs=[("INPUT", args.input), ("--model", args.model)],
+                files=[("--out", out)])
+    if not args.model:
+        from pixorjax.io.safe_io import check_input
+
+        check_input(args.input, "INPUT")
     filters = "none" if args.paper else "auto"
     if args.model:
         from pixorjax.apps import clustered as applications
@@ -81,11 +86,11 @@ def cmd_decompress(args) -> int:
     from pixorjax.codec import pxjc
     from pixorjax.codec.bitio import CodecError
     from pixorjax.codec.ids import to_rgba
+    from pixorjax.io.safe_io import check_input
 
     src, out = Path(args.input), Path(args.out)
-    check_out_file(out, "--out")
-    if not src.is_file():
-        raise FileNotFoundError(f"{src}: no such file")
+    check_paths(inputs=[("IN.pxjc", src)], files=[("--out", out)])
+    check_input(src, "")
     data = src.read_bytes()
     try:
         shape = pxjc.sizes(data)

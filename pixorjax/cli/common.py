@@ -44,26 +44,39 @@ def default_tf(volume, groups):
     return pj.make_tf(palette, alpha_range=[list(DEFAULT_ALPHA_RANGE)] * palette.num_groups)
 
 
-def check_out_file(path: Path, option: str) -> None:
-    """Refuse, before any work, an output that cannot be written as a file: a directory,
-    a device node or FIFO, a path under a file (:func:`pixorjax.io.safe_io.check_output`)."""
-    from pixorjax.io.safe_io import check_output
+def check_paths(*, inputs=(), files=(), folders=()) -> None:
+    """Every output of a command checked before any work, each error naming its option
+    (:mod:`pixorjax.io.safe_io`): ``files`` (option, path) pairs are written as files,
+    ``folders`` as folders (made if missing); each must be writable, and none may be
+    one of ``inputs`` (option, path) pairs (also through a symlink or a hard link), a
+    file inside an input folder, or another output. None paths are skipped."""
+    from pixorjax.io.safe_io import check_distinct, check_folder, check_output
 
-    check_output(path, option)
+    files = [(w, p) for w, p in files if p is not None]
+    folders = [(w, p) for w, p in folders if p is not None]
+    for what, path in files:
+        check_output(path, what)
+    for what, path in folders:
+        check_folder(path, what)
+    check_distinct(inputs, [*files, *folders])
 
 
-def check_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
-    """``train --out``: a folder (or one to make), and not a run with a checkpoint to
-    replace unless ``--overwrite`` (``--resume`` continues it)."""
+def check_run_folder(out: Path, resume: bool, overwrite: bool, option: str = "--out") -> None:
+    """A run folder to write (``train --out``, ``evaluate --train-out``): a folder (or
+    one to make), and not a run with a checkpoint to replace unless ``overwrite``
+    (``resume`` continues it)."""
     from pixorjax.io.safe_io import check_folder
 
-    check_folder(out, "--out")
+    check_folder(out, option)
     if resume or overwrite:
         return
     held = [n for n in ("checkpoint", "checkpoint.tmp", "checkpoint.old") if (out / n).exists()]
-    if held:
+    if held and option == "--out":
         raise ValueError(f"--out {out}: holds a run ({', '.join(held)}); give --resume to "
                          "continue it or --overwrite to replace it")
+    if held:
+        raise ValueError(f"{option} {out}: holds a run ({', '.join(held)}); give it with "
+                         "--model to use it, or another folder to train a new one")
 
 
 def fmt(values, digits: int = 4) -> str:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pixorjax as pj
 from pixorjax.cli.codec import write_output
-from pixorjax.cli.common import check_out_file, check_view, volume_arg
+from pixorjax.cli.common import check_paths, check_run_folder, check_view, volume_arg
 from pixorjax.cli.training import load_models
 
 
@@ -22,12 +22,10 @@ def cmd_evaluate(args) -> int:
     from pixorjax.train import runs
     from pixorjax.train.patterns import PatternConfig
 
-    if args.json:
-        check_out_file(Path(args.json), "--json")
-    if args.figures:
-        from pixorjax.io.safe_io import check_folder
-
-        check_folder(args.figures, "--figures")
+    train_out = None if args.model else args.train_out
+    check_paths(inputs=[("VOLUME", args.volume), *(("--model", m) for m in args.model or ())],
+                files=[("--json", args.json)],
+                folders=[("--figures", args.figures), ("--train-out", train_out)])
     if args.figures and not args.ratios:
         raise ValueError("--figures needs --ratios (the ray budgets to plot)")
     from pixorjax.methods.base import get as method
@@ -57,6 +55,9 @@ def cmd_evaluate(args) -> int:
         patterns = PatternConfig()
         check(patterns.step, pj.default_palette(volume))
         out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
+        check_run_folder(out, False, False, "--train-out")
+        check_paths(inputs=[("VOLUME", args.volume)],
+                    files=[("--json", args.json)], folders=[("--train-out", out)])
         print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")
         cfg = train.TrainConfig(max_time_s=60.0 * args.max_minutes)
         model, _, _, palette = runs.train_volume(volume, out, patterns=patterns, cfg=cfg,

@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 import pixorjax as pj
-from pixorjax.cli.common import check_out_file, check_view, default_tf, fmt, volume_arg
+from pixorjax.cli.common import check_paths, check_view, default_tf, fmt, volume_arg
 from pixorjax.core import limits
 from pixorjax.eval.timing import compile_timed, timed
 from pixorjax.renderer.exact import cached_fn
@@ -18,9 +18,8 @@ from pixorjax.renderer.exact import cached_fn
 
 def cmd_render(args) -> int:
     out = Path(args.out)
-    check_out_file(out, "--out")
-    if args.save_tf:
-        check_out_file(Path(args.save_tf), "--save-tf")
+    check_paths(inputs=[("VOLUME", args.volume), ("--tf", args.tf)],
+                files=[("--out", out), ("--save-tf", args.save_tf)])
     w, h = args.size
     limits.check_memory(limits.render_bytes(w * h), f"--size {w},{h}", device=True)
     volume = volume_arg(args.volume, args)
@@ -92,9 +91,8 @@ def cmd_demo(args) -> int:
                      train_seconds=args.train_seconds, train_cases=args.train_cases,
                      eval_size=args.eval_size, eval_tfs=args.eval_tfs, ratio=args.ratio,
                      ratios=tuple(args.ratios), kmeans=args.kmeans)
-    from pixorjax.io.safe_io import check_folder
-
-    check_folder(args.out, "--out")
+    check_paths(inputs=[("--scene", args.scene), ("--model", args.model)],
+                folders=[("--out", args.out)])
     w, h = args.size
     limits.check_memory(limits.render_bytes(w * h), f"--size {w},{h}", device=True)
     volume = volume_arg(args.scene, args)

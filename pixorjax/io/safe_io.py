@@ -1,8 +1,10 @@
 """Output files written atomically, and never in place of what they should not replace.
 
 Every writer of the package (PNGs, TF JSON, reports, compressed images, pattern pools)
-goes through :func:`write_atomic`: the data go to a temporary file beside the file the
-path names, which then replaces it in one rename, so a crash leaves the old file or the
+goes through :func:`write_atomic`: the data go to a new temporary file of a unique name
+beside the file the path names (created with ``O_EXCL``, never through a link, so no
+file of the user's is opened or consumed), flushed to disk, given the mode of the file
+it replaces, and then renamed over it in one step, so a crash leaves the old file or the
 new one. The checks of :func:`check_output`, which the CLI also runs on every output path
 before any work starts:
 
@@ -11,7 +13,11 @@ before any work starts:
 * an existing directory, device node, FIFO or socket is refused (ValueError), never
   replaced by a regular file;
 * the folder the file goes in may be missing (it is created), but the nearest existing
-  one must be a folder, not a file.
+  one must be a folder, not a file, and one this process can create files in.
+
+:func:`check_distinct` refuses, before the work, an output that is one of the inputs
+(by name, through a symlink or a hard link), a file inside an input folder, or two
+outputs at one file.
 
 Pure file handling, no pixorjax imports.
 """
@@ -20,6 +26,7 @@ from __future__ import annotations
 
 import os
 import stat
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -51,12 +58,28 @@ def check_output(path, what: str = "output") -> Path:
     if mode is not None and not stat.S_ISREG(mode):
         raise ValueError(f"{shown}: exists and is not a regular file (a device, FIFO or "
                          "socket); refusing to replace it")
-    folder = t.parent
+    if mode is not None and not os.access(t, os.W_OK):
+        raise ValueError(f"{shown}: is read-only; refusing to replace it")
+    _check_writable(t.parent, shown)
+    return t
+
+
+def _check_writable(folder: Path, shown: str) -> None:
+    """The nearest existing folder at or above ``folder`` is a folder this process can
+    create files in: a file is made there (unique name) and removed. ValueError naming
+    ``shown`` otherwise."""
     while not folder.exists() and folder != folder.parent:
         folder = folder.parent
     if not folder.is_dir():
         raise ValueError(f"{shown}: {folder} is a file, not a folder")
-    return t
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".pixorjax-write-check.", dir=folder)
+    except OSError as err:
+        reason = err.strerror or type(err).__name__
+        raise ValueError(f"{shown}: cannot be written: no file can be made in {folder} "
+                         f"({reason})") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def check_folder(path, what: str = "output folder") -> Path:
@@ -66,31 +89,168 @@ def check_folder(path, what: str = "output folder") -> Path:
     shown = f"{what} {path}" if what else str(path)
     if p.exists() and not p.is_dir():
         raise ValueError(f"{shown}: exists and is not a folder")
-    folder = p
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
-    if not folder.is_dir():
-        raise ValueError(f"{shown}: {folder} is a file, not a folder")
+    _check_writable(p, shown)
     return p
+
+
+def check_input(path, what: str = "input") -> Path:
+    """Check that ``path`` names a regular file to read (through symlinks): returns it.
+    FileNotFoundError when nothing is there; ValueError for a directory, a FIFO, a
+    device or a socket (reading a FIFO would wait for a writer)."""
+    p = Path(path)
+    shown = f"{what} {path}" if what else str(path)
+    try:
+        mode = p.stat().st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        raise FileNotFoundError(f"{shown}: no such file") from None
+    except OSError as err:
+        raise ValueError(f"{shown}: cannot be read ({err.strerror})") from None
+    if stat.S_ISDIR(mode):
+        raise ValueError(f"{shown}: is a directory, expected a file")
+    if not stat.S_ISREG(mode):
+        kind = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else (
+            "a device")
+        raise ValueError(f"{shown}: is {kind}, not a regular file")
+    return p
+
+
+def check_distinct(inputs, outputs) -> None:
+    """Refuse (ValueError), before any work, outputs that would destroy an input or
+    each other.
+
+    Args:
+      inputs: (option, path) pairs of what the command reads: files or folders; a path
+        that does not exist (a scene name, None) is skipped.
+      outputs: (option, path) pairs of what it writes (None skipped).
+
+    Refused: an output that is an input (the same path, a symlink to it, a hard link
+    of it), an existing file inside an input folder, an output folder that is an input
+    folder, and two outputs at one file. The messages name both options.
+    """
+    ins = [(w, *_identity(p)) for w, p in inputs if p is not None]
+    ins = [(w, real, st) for w, real, st in ins if st is not None]
+    seen = []
+    for what, path in outputs:
+        if path is None:
+            continue
+        real, st = _identity(path)
+        for iwhat, ireal, ist in ins:
+            if _same(real, st, ireal, ist):
+                raise ValueError(f"{what} {path}: is the input {iwhat}; refusing to "
+                                 "overwrite it")
+            if (st is not None and not stat.S_ISDIR(st.st_mode)
+                    and stat.S_ISDIR(ist.st_mode) and ireal in real.parents):
+                raise ValueError(f"{what} {path}: is a file inside the input {iwhat}; "
+                                 "refusing to overwrite it")
+        for owhat, oreal, ost in seen:
+            if _same(real, st, oreal, ost):
+                raise ValueError(f"{what} {path}: is also the path of {owhat}; give "
+                                 "each output its own file")
+        seen.append((what, real, st))
+
+
+def _identity(path):
+    """(the real path, its os.stat or None when it does not exist) of ``path``."""
+    real = Path(os.path.realpath(path))
+    try:
+        return real, real.stat()
+    except OSError:
+        return real, None
+
+
+def _same(a: Path, sa, b: Path, sb) -> bool:
+    """Whether two (real path, stat) name one file: equal paths or one inode."""
+    return a == b or (sa is not None and sb is not None
+                      and (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino))
 
 
 def write_atomic(path, write: Callable[[Path], object], *, what: str = "output",
                  suffix: str = ".tmp") -> Path:
-    """``write(tmp)`` into ``TARGET + suffix`` beside the file ``path`` names (through a
-    symlink), then rename it over that file; missing folders are made. The checks of
-    :func:`check_output` come first; the temporary file is removed when ``write``
-    fails. ``suffix`` keeps an extension for writers that read it (".tmp.png").
-    Returns ``path``."""
+    """``write(tmp)`` into a new temporary file beside the file ``path`` names (through a
+    symlink), then rename it over that file; missing folders are made.
+
+    The checks of :func:`check_output` come first. The temporary file has a unique name
+    (``.NAME.XXXXXXXX`` + ``suffix``, made with ``O_EXCL``), so an existing file of that
+    name, or a link there, is never opened; it is flushed to disk and given the mode of
+    the file it replaces (a new file: the default mode under the process umask) before
+    the rename, and removed when anything fails. ``suffix`` keeps an extension for
+    writers that read it (".tmp.png"). An OSError names ``what`` and ``path``, not the
+    temporary file. Returns ``path``.
+    """
     t = check_output(path, what)
-    t.parent.mkdir(parents=True, exist_ok=True)
-    tmp = t.with_name(t.name + suffix)
+    shown = f"{what} {path}" if what else str(path)
+    try:
+        mode = stat.S_IMODE(t.stat().st_mode)
+    except FileNotFoundError:
+        mode = 0o666 & ~_umask()
+    try:
+        t.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix=f".{t.name}.", suffix=suffix, dir=t.parent)
+    except OSError as err:
+        raise _named(err, shown) from None
+    os.close(fd)
+    tmp = Path(name)
     try:
         write(tmp)
+        _finish(tmp, mode)
         os.replace(tmp, t)
-    except BaseException:
+    except BaseException as err:
         tmp.unlink(missing_ok=True)
+        if isinstance(err, OSError) and not isinstance(err, _NamedError):
+            raise _named(err, shown) from err
         raise
+    _sync_folder(t.parent)
     return Path(path)
+
+
+class _NamedError(OSError):
+    """An OSError whose message already names the output (one line, no "[Errno N]")."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+def _named(err: OSError, shown: str) -> OSError:
+    reason = err.strerror or str(err) or type(err).__name__
+    return _NamedError(err.errno, f"{shown}: cannot be written ({reason})")
+
+
+def _finish(tmp: Path, mode: int) -> None:
+    """The temporary file flushed to disk with its final mode, before the rename."""
+    os.chmod(tmp, mode)
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _sync_folder(folder: Path) -> None:
+    """The rename made durable (best effort: some file systems refuse a folder fsync)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _umask() -> int:
+    """This process's umask, read without changing it where Linux tells it."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def write_bytes(path, data: bytes, **kwargs) -> Path:

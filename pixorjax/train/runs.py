@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shutil
+import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -115,6 +118,8 @@ def train_volume(volume, out, *, net: NetSpec | None = None,
     if bar is not None:
         bar.close()
     out.mkdir(parents=True, exist_ok=True)
+    if not resume:  # the new run's files never sit beside the old run's checkpoint
+        _retire_checkpoint(out)
     _atomic_npy(out / "patterns.npy", pool)
     _atomic_json(out / "run.json", {
         "patterns": dataclasses.asdict(patterns), "model": dataclasses.asdict(model_cfg),
@@ -158,10 +163,26 @@ def metric_volume(volume, out, *, palette=None, cfg=None, step: float = 1.0,
                                progress=options.progress, log=options.log)
     info["parameters"] = param_count(model)
     out.mkdir(parents=True, exist_ok=True)
+    _retire_checkpoint(out)
     save_metric(out / "checkpoint", model, cfg, info, metadata)
     _atomic_json(out / "run.json", {"metric": cfg.record(), "scene": metadata,
                                     **{k: v for k, v in info.items() if k != "history"}})
     return model, info, palette
+
+
+def _retire_checkpoint(out: Path) -> None:
+    """Remove the checkpoint a new run replaces (``checkpoint`` and the ``.tmp`` and
+    ``.old`` folders of a save that died) and its ``run.json``, before the new run
+    writes its own: each is first renamed into one hidden folder, so a crash part-way
+    leaves no half-removed checkpoint under its own name."""
+    held = [out / n for n in ("checkpoint", "checkpoint.tmp", "checkpoint.old", "run.json")
+            if (out / n).exists() or (out / n).is_symlink()]
+    if not held:
+        return
+    trash = Path(tempfile.mkdtemp(prefix=".replaced-run.", dir=out))
+    for path in held:
+        os.replace(path, trash / path.name)
+    shutil.rmtree(trash, ignore_errors=True)
 
 
 def _atomic_json(path: Path, obj) -> None:
