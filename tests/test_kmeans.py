@@ -261,3 +261,18 @@ def test_candidates_below_zero_are_refused():
     with pytest.raises(ValueError, match="candidates"):
         KMeansSettings("jax", max_iter=1, seed_batch=16, candidates=-2)
 
+
+
+def test_a_seeding_batch_larger_than_the_rows():
+    """A view of a few rays: the rows (and their bucket) are fewer than a seeding round's
+    draws; one round then draws every seed, and the clusters are the blobs."""
+    x, truth = make_blobs(12, centers=3, n_features=4, cluster_std=0.05, random_state=2)
+    x = x.astype(np.float32)
+    c = cluster.cluster_rays(x, 3, KMeansSettings("jax", **cluster.INTERACTIVE), seed=0)
+    assert adjusted_rand_score(truth, np.asarray(c.labels)) == 1.0
+    seeds, lab, _ = (np.asarray(a) for a in K.kmeans_plusplus_rounds(
+        jnp.asarray(x), jnp.ones(12), 5, 64, jax.random.key(0), 64))
+    rows = [np.flatnonzero((x == r).all(1)) for r in seeds[:5]]
+    assert all(r.size == 1 for r in rows) and len({int(r[0]) for r in rows}) == 5
+    np.testing.assert_array_equal(seeds[5:], 0.0)
+    assert lab.max() < 5

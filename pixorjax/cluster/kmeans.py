@@ -93,12 +93,14 @@ def kmeans_plusplus_rounds(x, w, k, kmax: int, key, batch: int, axis: str | None
     ``w`` alone) without replacement (Gumbel top-``batch``), then updates d2 with one
     [rows, batch] distance product: ceil(k / batch) sequential steps instead of k, at
     the cost of one Lloyd assignment in all. ``batch`` = 1 is k-means++ itself. ``kmax`` must
-    be a multiple of ``batch``. Inside ``shard_map`` over mesh axis ``axis`` the rows
-    are this device's block of the rows (blocks in device order): the draws are the same
-    as on one device (the noise of every row, the top-``batch`` over all of them).
+    be a multiple of ``batch``. A batch larger than the rows is cut to the rows (one round
+    then draws every centre: k <= the rows). Inside ``shard_map`` over mesh axis ``axis``
+    the rows are this device's block of the rows (blocks in device order): the draws are
+    the same as on one device (the noise of every row, the top-``batch`` over all of them).
     """
     n = x.shape[0]
     total, offset = _global_rows(n, axis)
+    batch = min(batch, total)  # a round cannot draw more rows than there are
     centers = jnp.zeros((kmax, x.shape[1]), x.dtype)
 
     def body(r, state):
