@@ -398,10 +398,11 @@ def _checked_range(value_range, name) -> tuple[float, float]:
 
 def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8, *,
                extrema: tuple[float, float] | None = None) -> tuple[float, float]:
-    """(lo, hi) of the values left after peeling, from either end, outliers: values set
-    apart from all the others by a gap more than ``gap`` times the others' spread, that
-    are one repeated value (a fill value) or at most ``OUTLIER_SHARE`` of the voxels (a
-    well-separated mode of a phantom is kept); the min and max when there are none.
+    """(lo, hi) of the values left after peeling outliers: values set apart from all the
+    others by a gap more than ``gap`` times the others' spread, that are one repeated
+    value (a fill value) or at most ``OUTLIER_SHARE`` of the voxels (a well-separated mode
+    of a phantom is kept); from either end, or from both at once when the others lie
+    between them (e.g. fill values -1e20 and 1e20); the min and max when there are none.
 
     Args:
       values: float, finite, any shape.
@@ -419,9 +420,29 @@ def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8, *,
             hi = top
         elif bottom < hi and _apart(v, bottom, lo, above=False, spread=hi - bottom, gap=gap):
             lo = bottom
+        elif (middle := _middle(v, lo, hi, gap)) is not None:
+            lo, hi = middle
         else:
             break
     return lo, hi
+
+
+def _middle(v, lo: float, hi: float, gap: float) -> tuple[float, float] | None:
+    """(min, max) of the values more than ``(hi - lo) / gap`` inside both ends, when the
+    values beyond them, below and above, are both set apart (:func:`_apart`); else None."""
+    band = (hi - lo) / gap
+
+    def inside(x):
+        return (x > lo + band) & (x < hi - band)
+
+    m_lo, m_hi = _reduce(v, np.min, inside, hi), _reduce(v, np.max, inside, lo)
+    if not m_hi > m_lo:  # none inside, or one value
+        return None
+    spread = m_hi - m_lo
+    if (_apart(v, m_lo, lo, above=False, spread=spread, gap=gap)
+            and _apart(v, m_hi, hi, above=True, spread=spread, gap=gap)):
+        return m_lo, m_hi
+    return None
 
 
 def _apart(v, edge: float, end: float, *, above: bool, spread: float, gap: float) -> bool:
@@ -451,7 +472,8 @@ def _warn_outliers(vals, lo, hi, name) -> None:
         f"{name}: {int(far.sum())} voxels ({text}) lie far outside the other values "
         f"({clo:.7g} .. {chi:.7g}), which they squeeze into {(chi - clo) / (hi - lo):.2g} "
         f"of the normalized range; if they are fill values give value_range=({clo:.7g}, "
-        f"{chi:.7g}) (CLI: --value-range {clo:.7g},{chi:.7g}) or clip_percentile=",
+        f"{chi:.7g}) (CLI: --value-range {clo:.7g},{chi:.7g}) or clip_percentile= "
+        "(CLI: --clip-percentile)",
         stacklevel=4)
 
 

@@ -4,6 +4,8 @@ RGBA read back with its size checked first (:func:`read_rgba8`).
 
 from __future__ import annotations
 
+import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -11,16 +13,76 @@ import numpy as np
 from pixorjax.core.image import over_background, to_uint8
 
 
+def check_png_path(path, what: str = "path") -> Path:
+    """``path`` as a Path, checked to name a PNG file: a str or os.PathLike whose suffix
+    is ``.png`` (any case). Nothing is opened; the CLI calls it on an image output before
+    any work. ``what`` names the argument or option in the errors.
+
+    Raises:
+      TypeError: ``path`` is not a str or os.PathLike (e.g. None).
+      ValueError: its suffix is not ``.png`` (PNG bytes in a ``.jpg`` would mislead).
+    """
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"{what}: expected a file path (str or os.PathLike), got {path!r}")
+    p = Path(os.fspath(path))
+    if p.suffix.lower() != ".png":
+        raise ValueError(f"{what} {p}: a PNG image is written, so the name must end in .png "
+                         f"(got {p.suffix or 'no suffix'!r})")
+    return p
+
+
 def save_png(path, rgba, background=(0.0, 0.0, 0.0)) -> Path:
     """Write a premultiplied RGBA image as an RGB PNG over ``background``, atomically
     (:func:`pixorjax.io.safe_io.write_atomic`: through a symlink; a device or FIFO is
-    refused)."""
+    refused).
+
+    Args:
+      path: str or os.PathLike ending in ``.png`` (:func:`check_png_path`).
+      rgba: real, premultiplied RGBA in [0, 1] (clipped), [H, W, 4]; every value finite.
+      background: three finite floats, the opaque RGB colour under it.
+
+    Returns:
+      The path written. TypeError (``path`` or ``rgba`` None) or ValueError (a suffix
+    other than .png, a wrong shape, NaN or infinite values) is raised before writing.
+    """
     from PIL import Image
 
     from pixorjax.io.safe_io import write_atomic
 
-    pixels = Image.fromarray(to_uint8(over_background(rgba, background)))
-    return write_atomic(Path(path), lambda tmp: pixels.save(tmp, format="PNG"), what="")
+    path = check_png_path(path, "save_png: path")
+    pixels = Image.fromarray(to_uint8(over_background(_checked_rgba(rgba), _checked_rgb(
+        background))))
+    return write_atomic(path, lambda tmp: pixels.save(tmp, format="PNG"), what="")
+
+
+def _checked_rgba(rgba) -> np.ndarray:
+    """float32 ``rgba`` [H, W, 4], refused (naming ``rgba``) when missing, of another
+    shape or kind, or with NaN or infinite values (the count of such pixels)."""
+    if rgba is None:
+        raise TypeError("save_png: rgba must be an image array [H, W, 4], got None")
+    img = np.asarray(rgba)
+    if img.ndim != 3 or img.shape[-1] != 4 or img.dtype.kind not in "biuf":
+        raise ValueError(f"save_png: rgba must be a real RGBA image [H, W, 4], got shape "
+                         f"{img.shape} of {img.dtype}")
+    img = img.astype(np.float32)
+    bad = int(np.count_nonzero(~np.isfinite(img).all(axis=-1)))
+    if bad:
+        h, w = img.shape[:2]
+        raise ValueError(f"save_png: rgba has {bad} of {h * w} pixels ({w}x{h}) with NaN or "
+                         "infinite values, which have no colour")
+    return img
+
+
+def _checked_rgb(background) -> tuple[float, float, float]:
+    """``background`` as three finite floats, else ValueError naming it."""
+    try:
+        rgb = tuple(float(c) for c in background)
+    except (TypeError, ValueError):
+        rgb = ()
+    if len(rgb) != 3 or not all(math.isfinite(c) for c in rgb):
+        raise ValueError(f"save_png: background must be three finite numbers (RGB), got "
+                         f"{background!r}")
+    return rgb
 
 
 def read_rgba8(path, *, per_pixel: int = 0) -> np.ndarray:

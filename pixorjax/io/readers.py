@@ -4,29 +4,32 @@ Every reader returns a :class:`~pixorjax.core.volume.Volume` built by
 :func:`~pixorjax.core.volume.volume_from_array` (which normalizes the values and refuses
 constant, non-3-D, empty or non-finite volumes), so ``data`` is always indexed [Z, Y, X]
 and spacing is always (sx, sy, sz). Errors about a file raise :class:`VolumeError` with
-the path in the message; a missing file raises :class:`FileNotFoundError`.
+the path in the message; a missing file raises :class:`FileNotFoundError`. A path that
+is not a regular file (a directory, FIFO, socket or device) is refused before anything
+opens it (:func:`pixorjax.io.volume_formats.check_volume_file`).
 
 Sources:
   ``scene:NAME`` or ``scene:NAME?resolution=64&seed=3``: :func:`pixorjax.io.scenes.make_scene`.
   ``name_XxYxZ_dtype.raw``: headerless little-endian samples, x fastest (Open SciVis).
-  ``.nrrd`` / ``.nhdr``: NRRD (pynrrd), spacing from ``space directions`` or ``spacings``.
-  ``.nii`` / ``.nii.gz``: NIfTI (nibabel), spacing from the header zooms. Voxel index order
-    is kept; the affine's orientation (flips, rotations) is not applied.
+  ``.nrrd`` / ``.nhdr``: NRRD (pynrrd), spacing from ``space directions`` or ``spacings``
+    (:mod:`pixorjax.io.volume_formats`; a non-finite or non-positive one is refused).
+  ``.nii`` / ``.nii.gz``: NIfTI (nibabel), spacing from the header zooms (a zero or
+    non-finite one is refused). Voxel index order is kept; the affine's orientation
+    (flips, rotations) is not applied. A gzipped file's CRC and length are checked.
   ``.npy``: a numpy array already indexed [Z, Y, X]; spacing (1, 1, 1) unless given.
 """
 
 from __future__ import annotations
 
-import math
 import os
 import re
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from pixorjax.core import limits
 from pixorjax.core.volume import Volume, VolumeError, volume_from_array
+from pixorjax.io.volume_formats import check_volume_file, read_nifti, read_nrrd
 
 SCENE_PREFIX = "scene:"
 SCENE_OPTIONS = ("resolution", "seed")
@@ -69,7 +72,8 @@ def load_volume(
       resolution: int or None, grid size passed to ``make_scene``; ignored for files.
       seed: int, random seed passed to ``make_scene``; ignored for files.
       spacing: optional (sx, sy, sz) floats > 0 overriding the spacing stored in the file
-        (or the default (1, 1, 1)); not accepted for scenes.
+        (or the default (1, 1, 1)), which is then neither read nor checked; not accepted
+        for scenes.
       value_range: optional (lo, hi) of the file's values mapped to [0, 1] (values
         outside are clipped), instead of their min and max; for volumes with fill values
         or outliers. Not accepted for scenes.
@@ -80,8 +84,11 @@ def load_volume(
       A :class:`Volume` with ``data`` float32 in [0, 1], [Z, Y, X], named ``str(source)``.
 
     Raises:
+      TypeError: ``source`` is not a str or os.PathLike (e.g. None).
       FileNotFoundError: the file does not exist (message names the path).
-      VolumeError: unreadable, malformed or unusable file or array (message names it).
+      VolumeError: not a regular file (a directory, FIFO, socket or device: refused
+        before it is opened), or an unreadable, malformed or unusable file or array
+        (message names it).
       ValueError: malformed ``scene:`` source (bad option or value), or a volume or
         scene too large for the memory available (the message gives the estimate).
     """
@@ -96,21 +103,20 @@ def load_volume(
 
         return make_scene(name, resolution=kwargs["resolution"], seed=kwargs["seed"])
 
-    path = Path(os.fspath(source))
+    if not isinstance(source, str | os.PathLike):
+        raise TypeError(f"load_volume: source must be a file path (str or os.PathLike) or "
+                        f"'scene:NAME', got {source!r}")
+    path = check_volume_file(source)  # before anything opens it: a FIFO would block
     suffix = _suffix(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such volume file")
-    if path.is_dir():
-        raise VolumeError(f"{path}: is a directory, expected a volume file")
     reader = _READERS.get(suffix)
     if reader is None:
         raise VolumeError(
             f"{path}: unknown volume file type {suffix or '(no suffix)'!r}; supported: "
             f"{', '.join(SUPPORTED_SUFFIXES)} or 'scene:NAME'"
         )
-    array, file_spacing = reader(path)
-    return _finish(array, spacing if spacing is not None else file_spacing, path,
-                   value_range=value_range, clip_percentile=clip_percentile)
+    array, spacing = reader(path, spacing)
+    return _finish(array, spacing, path, value_range=value_range,
+                   clip_percentile=clip_percentile)
 
 
 def parse_scene_source(source: str) -> tuple[str, dict[str, int]]:
@@ -190,8 +196,10 @@ def parse_raw_name(path: str | os.PathLike) -> tuple[str, tuple[int, int, int], 
     return m["stem"], dims, RAW_DTYPES[token]
 
 
-def read_raw(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
-    """Read an Open SciVis ``.raw`` file: array [Z, Y, X] of the named dtype, spacing 1."""
+def read_raw(path, spacing=None) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """Read an Open SciVis ``.raw`` file: array [Z, Y, X] of the named dtype (memory-mapped)
+    and ``spacing`` (the caller's (sx, sy, sz)), default (1, 1, 1)."""
+    path = check_volume_file(path)
     _, (nx, ny, nz), dtype = parse_raw_name(path)
     actual = path.stat().st_size
     if actual == 0:
@@ -206,7 +214,8 @@ def read_raw(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
     _check_size(path, (nz, ny, nx), dtype)
     # memory-mapped: the loader reads it a slab at a time (and keeps 8-/16-bit data
     # with the range starting at 0 as they are), so no whole float copy is made
-    return np.memmap(path, dtype=dtype, mode="r", shape=(nz, ny, nx)), (1.0, 1.0, 1.0)
+    data = np.memmap(path, dtype=dtype, mode="r", shape=(nz, ny, nx))
+    return data, spacing if spacing is not None else (1.0, 1.0, 1.0)
 
 
 def save_raw(
@@ -253,84 +262,13 @@ def save_raw(
     return path
 
 
-# --------------------------------------------------------------------------- other formats
+# --------------------------------------------------------------------------- npy files
 
 
-def read_nrrd(path: Path) -> tuple[np.ndarray, tuple[float, ...]]:
-    """Read a ``.nrrd`` / ``.nhdr`` file: array [Z, Y, X] (C index order) and spacing.
-
-    Spacing (per file axis, x first) comes from the norms of ``space directions`` when
-    present, else ``spacings``; unknown entries (``none`` / NaN) count as 1.
-    """
-    import nrrd
-
-    try:
-        header = nrrd.read_header(str(path))
-        shape, itemsize = [int(n) for n in header["sizes"]], _nrrd_itemsize(header)
-    except Exception:  # let the full read below report what is wrong
-        shape = None
-    if shape is not None:
-        limits.check_volume_shape(shape[::-1], itemsize, str(path))
-    try:
-        data, header = nrrd.read(str(path), index_order="C")
-    except Exception as exc:  # pynrrd raises NRRDError, ValueError, OSError, zlib.error...
-        raise VolumeError(f"{path}: cannot read NRRD file: {exc}") from exc
-    n = data.ndim
-    spacing = [1.0] * n
-    try:
-        if header.get("space directions") is not None:
-            rows = header["space directions"]
-            spacing = [_norm_or_one(r) for r in rows][:n]
-        elif header.get("spacings") is not None:
-            spacing = [_finite_or_one(s) for s in header["spacings"]][:n]
-    except (TypeError, ValueError) as exc:
-        raise VolumeError(f"{path}: malformed NRRD spacing fields: {exc}") from exc
-    spacing += [1.0] * (n - len(spacing))
-    # C order reverses the file axes: data.shape == sizes[::-1].
-    return _drop_extra_singletons(data, spacing)
-
-
-def read_nifti(path: Path) -> tuple[np.ndarray, tuple[float, ...]]:
-    """Read a ``.nii`` / ``.nii.gz`` file: array [Z, Y, X] and the header zooms as spacing.
-
-    nibabel's array is [X, Y, Z(, T...)]; trailing singleton axes are dropped and any
-    other 4-D (or higher) image is refused.
-    """
-    import nibabel as nib
-
-    try:
-        img = nib.load(str(path))
-        shape, dtype = img.shape, img.get_data_dtype()
-    except Exception as exc:  # ImageFileError, EOFError, OSError, ValueError...
-        raise VolumeError(f"{path}: cannot read NIfTI file: {exc}") from exc
-    _check_size(path, shape[::-1], dtype)
-    try:
-        data = np.asanyarray(img.dataobj)
-        zooms = [float(z) for z in img.header.get_zooms()]
-    except Exception as exc:  # EOFError, OSError, ValueError (short data)...
-        raise VolumeError(f"{path}: cannot read NIfTI file: {exc}") from exc
-    # nibabel memory-maps an uncompressed, unscaled file: keep the map (read by slabs)
-    data = data if isinstance(data, np.ndarray) else np.asarray(data)
-    while data.ndim > 3 and data.shape[-1] == 1:
-        data = data[..., 0]
-    if data.ndim > 3:
-        raise VolumeError(
-            f"{path}: expected a 3-D volume, got a {data.ndim}-D image of shape {data.shape} "
-            "(only trailing singleton axes are dropped)"
-        )
-    spacing = zooms[: data.ndim] + [1.0] * (data.ndim - len(zooms))
-    bad = [s for s in spacing if not (s > 0 and math.isfinite(s))]
-    if bad:
-        warnings.warn(
-            f"{path}: invalid voxel sizes {tuple(spacing)} in the header; using 1 for those",
-            stacklevel=3,
-        )
-        spacing = [s if (s > 0 and math.isfinite(s)) else 1.0 for s in spacing]
-    return np.transpose(data), tuple(spacing)  # [X, Y, Z] -> [Z, Y, X]
-
-
-def read_npy(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
-    """Read a ``.npy`` file holding an array already indexed [Z, Y, X]; spacing 1."""
+def read_npy(path, spacing=None) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """Read a ``.npy`` file holding an array already indexed [Z, Y, X] (memory-mapped),
+    and ``spacing`` (the caller's (sx, sy, sz)), default (1, 1, 1)."""
+    path = check_volume_file(path)
     header = _npy_header(path)
     if header is not None:
         _check_size(path, *header)
@@ -342,7 +280,7 @@ def read_npy(path: Path) -> tuple[np.ndarray, tuple[float, float, float]]:
         if hasattr(data, "close"):
             data.close()
         raise VolumeError(f"{path}: not a single .npy array (got {type(data).__name__})")
-    return data, (1.0, 1.0, 1.0)
+    return data, spacing if spacing is not None else (1.0, 1.0, 1.0)
 
 
 _READERS = {
@@ -365,16 +303,6 @@ def _suffix(path: Path) -> str:
     return path.suffix.lower()
 
 
-def _nrrd_itemsize(header) -> int:
-    """Bytes per sample of an NRRD header's type (8 when pynrrd cannot say)."""
-    import nrrd
-
-    try:
-        return int(nrrd.reader._determine_datatype(header).itemsize)
-    except Exception:  # a private helper of pynrrd: any failure means "unknown"
-        return 8
-
-
 def _npy_header(path: Path):
     """(shape, dtype) from a ``.npy`` header, None when it cannot be read (np.load then
     says what is wrong)."""
@@ -387,29 +315,6 @@ def _npy_header(path: Path):
     except Exception:  # bad magic or header, pickled dtypes, ...
         return None
     return shape, dtype
-
-
-def _finite_or_one(value) -> float:
-    v = float(value)
-    return v if (v > 0 and math.isfinite(v)) else 1.0
-
-
-def _norm_or_one(row) -> float:
-    if row is None:
-        return 1.0
-    return _finite_or_one(np.linalg.norm(np.asarray(row, dtype=np.float64)))
-
-
-def _drop_extra_singletons(data: np.ndarray, spacing: list[float]):
-    """Drop singleton NRRD file axes beyond the first three (e.g. a one-frame time axis).
-
-    ``spacing`` is per file axis (x first); the C-order array has the file axes reversed,
-    so the extra file axes are its leading axes.
-    """
-    while data.ndim > 3 and data.shape[0] == 1:
-        data = data[0]
-    # Anything still not 3-D is left for volume_from_array to refuse with its shape.
-    return data, tuple(spacing[:3])
 
 
 def _finish(array: np.ndarray, spacing, path: Path, **normalize) -> Volume:
