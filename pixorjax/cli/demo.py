@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 import pixorjax as pj
+from pixorjax.core import limits
 from pixorjax.core.camera import sphere_views
 from pixorjax.eval import scoring as pipeline
 from pixorjax.eval import tables
@@ -85,6 +86,41 @@ class DemoConfig:
     kmeans: str = "minibatch"
     repeats: int = 3
 
+    def __post_init__(self):
+        """The counts checked before any work (:func:`check_counts`), the training cases
+        (``limits.check_cases``), and the evaluation of step 3 built once."""
+        if self.model is not None and self.train:
+            raise ValueError("model and train: give one (train makes a model, model "
+                             "loads one)")
+        check_counts(self.views, self.tfs, self.size, self.eval_tfs, self.eval_size)
+        limits.check_cases(self.train_cases, "train_cases")
+        eval_config(self)
+
+
+def check_counts(views, tfs, size, eval_tfs, eval_size, *, names=None, out=None,
+                 groups=None) -> None:
+    """Refuse (ValueError) before any work a demo whose ``views`` x ``tfs`` renders at
+    ``size`` (W, H) cannot fit in memory (their cameras, TFs and report records) or,
+    given ``out``, whose PNGs and TF files cannot fit on its disk
+    (``limits.check_image_grid``; ``groups`` colour groups, default 9), or whose
+    ``eval_tfs`` scored TFs at ``eval_size`` cannot fit (``limits.check_tfs``).
+    ``names`` maps these field names to the names the messages use (the CLI's options)."""
+    n = {k: k for k in ("views", "tfs", "size", "eval_tfs")} | dict(names or {})
+    limits.check_int(views, n["views"], 1, limits.INT32_MAX)
+    limits.check_int(tfs, n["tfs"], 1, limits.INT32_MAX)
+    w, h = size
+    limits.check_image_grid(views, tfs, (w, h), f"{n['views']} {views} x {n['tfs']} {tfs} "
+                            f"at {n['size']} {w},{h}", out=out, groups=groups or 9)
+    limits.check_tfs(eval_tfs, eval_size ** 2, n["eval_tfs"])
+
+
+def eval_config(cfg: DemoConfig) -> pipeline.EvalConfig:
+    """The evaluation of step 3 (one view, ``DEMO_METHODS``, ``cfg.eval_tfs`` TFs)."""
+    return pipeline.EvalConfig.of(ratio=cfg.ratio, tfs=cfg.eval_tfs, size=cfg.eval_size,
+                                  view=cfg.view, distance=cfg.distance, seed=cfg.seed,
+                                  kmeans=cfg.kmeans, repeats=cfg.repeats,
+                                  methods=DEMO_METHODS, step=cfg.step, ratios=cfg.ratios)
+
 
 def _write_json(path: Path, obj) -> None:
     write_text(path, json.dumps(obj, indent=1) + "\n", what="")
@@ -105,6 +141,8 @@ def run_demo(cfg: DemoConfig, out, *, volume=None, log=print) -> dict:
     volume = pj.load_volume(cfg.scene) if volume is None else volume
     palette = pj.default_palette(volume, cfg.groups)
     m = palette.num_groups
+    check_counts(cfg.views, cfg.tfs, cfg.size, cfg.eval_tfs, cfg.eval_size, out=out_dir,
+                 groups=m)  # the files' disk, before any is written
     rcfg = pj.RenderConfig(step=cfg.step, early_stop=cfg.early_stop)
     n = volume.max_samples(cfg.step)
     w, h = cfg.size
@@ -305,17 +343,12 @@ def _pipeline(cfg: DemoConfig, volume, palette, model, info: dict, out_dir: Path
               ) -> dict:
     """Step 3 of the module docstring: returns the JSON-ready part of the report."""
     t0 = time.perf_counter()
-    ecfg = pipeline.EvalConfig.of(ratio=cfg.ratio, tfs=cfg.eval_tfs, size=cfg.eval_size,
-                               view=cfg.view, distance=cfg.distance, seed=cfg.seed,
-                               kmeans=cfg.kmeans, repeats=cfg.repeats, methods=DEMO_METHODS,
-                               step=cfg.step)
+    ecfg = eval_config(cfg)
     log(f"ray classification: view {cfg.view}, {cfg.eval_size}x{cfg.eval_size}, "
         f"{cfg.eval_tfs} new random TFs, {100 * cfg.ratio:g}% of the rays "
         f"(and {', '.join(f'{100 * r:g}%' for r in cfg.ratios)})")
-    rep = pipeline.evaluate_view(model, volume, palette,
-                                 dataclasses.replace(ecfg,
-                                                     ratios=cfg.ratios),
-                                 keep_images=True, log=lambda s: log("  " + s))
+    rep = pipeline.evaluate_view(model, volume, palette, ecfg, keep_images=True,
+                                 log=lambda s: log("  " + s))
     rep["volume"] = volume.name
     images = rep.pop("images")
     files = []

@@ -15,7 +15,26 @@ RANDOM_ALPHA_MAX = 0.3  # default upper opacity bound of random TFs (--random-tf
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse, but usage errors are one line: ``PROG: error: MESSAGE (see PROG -h)``."""
+    """argparse, but usage errors are one line: ``PROG: error: MESSAGE (see PROG -h)``;
+    and checks of several options together (:meth:`add_check`) run once they are all
+    parsed, before any work, their ValueError such a line."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.checks = []
+
+    def add_check(self, check) -> None:
+        """Run ``check(namespace)`` after this parser's options are parsed."""
+        self.checks.append(check)
+
+    def parse_known_args(self, args=None, namespace=None):
+        namespace, rest = super().parse_known_args(args, namespace)
+        for check in self.checks:
+            try:
+                check(namespace)
+            except ValueError as err:
+                self.error(" ".join(str(err).split()))
+        return namespace, rest
 
     def error(self, message):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} -h')\n")
@@ -54,12 +73,20 @@ def size_arg(text: str) -> tuple[int, int]:
     return wh[0], wh[1]
 
 
-def _check(fn, *args):
-    """``fn(*args)`` with its ValueError as an argparse error."""
+def _check(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` with its ValueError as an argparse error."""
     try:
-        return fn(*args)
+        return fn(*args, **kwargs)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err).strip()) from None
+
+
+def _int(text: str):
+    """``text`` as an int, or as it is (for the check to name it)."""
+    try:
+        return int(text)
+    except ValueError:
+        return text
 
 
 def int_in(lo: int, hi: int, why: str = ""):
@@ -168,7 +195,7 @@ def add_camera_options(p: argparse.ArgumentParser) -> None:
 
 
 
-def widths_arg(text: str) -> tuple[int, ...]:
+def _widths(text: str) -> tuple[int, ...]:
     try:
         w = tuple(int(p) for p in text.split(","))
     except ValueError:
@@ -179,29 +206,89 @@ def widths_arg(text: str) -> tuple[int, ...]:
     return w
 
 
+def widths_arg(text: str) -> tuple[int, ...]:
+    """PixOrNet's layer widths: from the embedding and positional features of a sample,
+    their training bounded by memory (``limits.check_widths``)."""
+    from pixorjax.nets.pixornet import ModelConfig
+
+    mc = ModelConfig(1, 1)
+    return _check(limits.check_widths, _widths(text), "", inputs=mc.embed + mc.pos_features)
+
+
+def opnet_widths_arg(text: str) -> tuple[int, ...]:
+    """OpNet's hidden widths, their training bounded by memory with the least input (one
+    sample's alpha and a latent of one) and output (one group and the transmittance)."""
+    return _check(limits.check_widths, _widths(text), "", inputs=2, outputs=2)
+
+
+def refine_arg(text: str) -> int:
+    """``--refine S``: at most ``limits.MAX_PATTERN_GROUPS`` (int8 ray patterns)."""
+    return _check(limits.check_pattern_groups, 1, _int(text), "")
+
+
+def cases_arg(text: str) -> int:
+    """Test cases of a 4:1:1 split (``limits.check_cases``)."""
+    return _check(limits.check_cases, _int(text), "")
+
+
+def fit_views_arg(text: str) -> int:
+    """``evaluate --fit-views V``: the fit's patterns (``FeatureSettings.fit_size``
+    rays a view, at least one sample each) bounded by memory (``limits.check_views``)."""
+    from pixorjax.methods.settings import FeatureSettings
+
+    side = FeatureSettings().fit_size
+    return _check(limits.check_views, _int(text), side * side, 1, "", least=True)
+
+
+def tfs_arg(text: str) -> int:
+    """``evaluate --tfs T``: the TFs and their exact images bounded by memory
+    (``limits.check_tfs``) at the least image side; ``EvalConfig`` checks them at the
+    image size."""
+    return _check(limits.check_tfs, _int(text), limits.MIN_SSIM_SIDE ** 2, "", least=True)
+
+
+def _items(text: str, what: str) -> list[str]:
+    """The non-empty entries of a comma-separated list; an error for none."""
+    items = [p for p in text.split(",") if p]
+    if not items:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of {what}, got "
+                                         f"{text!r}")
+    return items
+
+
+def _distinct(values, text: str) -> None:
+    twice = sorted({str(v) for i, v in enumerate(values) if v in values[:i]})
+    if twice:
+        raise argparse.ArgumentTypeError(f"{', '.join(twice)} given more than once in "
+                                         f"{text!r}")
+
+
 def ratio_arg(text: str) -> float:
     return float_in(0.0, 1.0, lo_open=True, hi_open=False)(text)
 
 
 def ratios_arg(text: str) -> tuple[float, ...]:
-    return tuple(ratio_arg(p) for p in text.split(","))
+    ratios = [ratio_arg(p) for p in _items(text, "ratios in (0, 1]")]
+    _distinct(ratios, text)
+    return tuple(ratios)
 
 
 def methods_arg(text: str) -> tuple[str, ...]:
     from pixorjax.methods.base import check_names
 
-    try:
+    try:  # an empty list, unknown names, a name twice: the check of EvalConfig
         return check_names(m for m in text.split(",") if m)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
+    except ValueError as err:  # (argparse names the option: not "methods: " again)
+        raise argparse.ArgumentTypeError(str(err).removeprefix("methods: ")) from None
 
 
 def families_arg(text: str) -> tuple[str, ...]:
     from pixorjax.core.tf_families import TF_FAMILIES
 
-    fams = tuple(f for f in text.split(",") if f)
+    fams = _items(text, f"TF families ({', '.join(TF_FAMILIES)})")
     bad = [f for f in fams if f not in TF_FAMILIES]
     if bad:
         raise argparse.ArgumentTypeError(f"unknown TF families {bad}; known: "
                                          f"{', '.join(TF_FAMILIES)}")
-    return fams
+    _distinct(fams, text)
+    return tuple(fams)

@@ -13,21 +13,26 @@ from pixorjax.cli.options import (
     add_camera_options,
     add_value_options,
     alpha_max,
+    cases_arg,
     eval_side,
     families_arg,
+    fit_views_arg,
     float_in,
     groups_arg,
     int_in,
     methods_arg,
+    opnet_widths_arg,
     positive_float,
     positive_int,
     ratio_arg,
     ratios_arg,
+    refine_arg,
     rgb_arg,
     seed_arg,
     seed_batch,
     side_arg,
     size_arg,
+    tfs_arg,
     unit_closed,
     view_arg,
     widths_arg,
@@ -90,20 +95,24 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--alpha-max", type=alpha_max, default=RANDOM_ALPHA_MAX, metavar="A",
                    help=f"upper opacity bound of the random TFs (default {RANDOM_ALPHA_MAX})")
     add_camera_options(d)
+    import dataclasses
+    import types
+
     from pixorjax.cli.demo import DemoConfig
 
-    dc = DemoConfig()
+    dc = types.SimpleNamespace(**{f.name: f.default for f in dataclasses.fields(DemoConfig)})
     add_value_options(d)
-    d.add_argument("--model", metavar="DIR",
+    g = d.add_mutually_exclusive_group()
+    g.add_argument("--model", metavar="DIR",
                    help="PixOrNet checkpoint or run folder (default: the shipped one if it "
                         "matches the scene, else train one)")
-    d.add_argument("--train", action="store_true",
+    g.add_argument("--train", action="store_true",
                    help="train a model here even where the shipped one matches")
     d.add_argument("--train-seconds", type=float_in(0.0, 1e9, lo_open=True, hi_open=False,
                                                      unit="s"),
                    default=dc.train_seconds, metavar="S",
                    help=f"training budget when a model is trained (default {dc.train_seconds:g})")
-    d.add_argument("--train-cases", type=positive_int, default=dc.train_cases, metavar="N",
+    d.add_argument("--train-cases", type=cases_arg, default=dc.train_cases, metavar="N",
                    help=f"test cases when a model is trained (default {dc.train_cases})")
     d.add_argument("--eval-size", type=eval_side, default=dc.eval_size, metavar="N",
                    help=f"image side of the ray-classification view (default {dc.eval_size})")
@@ -116,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
                         + ",".join(f"{r:g}" for r in dc.ratios) + ")")
     d.add_argument("--kmeans", choices=cluster.METHODS, default=dc.kmeans)
     d.set_defaults(func=cmd_demo, distance=dc.distance)  # the patterns' distance
+    d.add_check(_check_demo)
 
     i = sub.add_parser("info", help="describe a volume",
                        description="Print shape, dtype, value range, spacing, box, "
@@ -137,7 +147,7 @@ def _add_evaluate_parser(sub) -> None:
     from pixorjax.eval.scoring import EvalConfig
     from pixorjax.methods.base import names as method_names
 
-    ec = EvalConfig().record()  # the defaults, by their flat (option) names
+    ec = EvalConfig.default_record()  # the defaults, by their flat (option) names
     e = sub.add_parser(
         "evaluate", help="Algorithm 1 against its baselines at the same ray budget",
         description="Cluster a view's rays by their PixOrNet latents (and by each baseline) "
@@ -154,14 +164,14 @@ def _add_evaluate_parser(sub) -> None:
                         "runs/<volume>)")
     e.add_argument("--max-minutes", type=positive_float, default=10.0, metavar="MIN",
                    help="training budget when --model is not given (default 10)")
-    e.add_argument("--refine", type=positive_int, default=1, metavar="S",
+    e.add_argument("--refine", type=refine_arg, default=1, metavar="S",
                    help="when --model is not given: train on value-aware patterns, every "
                         "colour group split into S parts (default 1, the paper's)")
     e.add_argument("--ratio", type=ratio_arg, default=ec['ratio'],
                    help=f"rays ray-cast / foreground rays (default {ec['ratio']:g})")
     e.add_argument("--ratios", type=ratios_arg, default=(), metavar="R,R,...",
                    help="further ratios to sweep for the figures (e.g. 0.02,0.05,0.15,0.3)")
-    e.add_argument("--tfs", type=positive_int, default=ec['tfs'],
+    e.add_argument("--tfs", type=tfs_arg, default=ec['tfs'],
                    help=f"random TFs scored (default {ec['tfs']})")
     e.add_argument("--size", type=eval_side, default=ec['size'], metavar="N",
                    help=f"image side (default {ec['size']})")
@@ -171,7 +181,7 @@ def _add_evaluate_parser(sub) -> None:
     e.add_argument("--spread", type=unit_closed, default=ec['spread'], metavar="S",
                    help="within-group opacity spread of the random TFs, in [0, 1] (1, the "
                         "default: the full range; 0: constant opacity per group)")
-    e.add_argument("--fit-views", type=positive_int, default=ec['fit_views'], metavar="V",
+    e.add_argument("--fit-views", type=fit_views_arg, default=ec['fit_views'], metavar="V",
                    help="views whose ray patterns fit the view-independent centroids "
                         f"(pixornet_views; default {ec['fit_views']}, as training collects)")
     e.add_argument("--kmeans", choices=cluster.METHODS, default=ec['kmeans'],
@@ -274,11 +284,12 @@ def _add_train_parser(sub) -> None:
                         "metric embedding of 'evaluate --methods metric' (pixorjax.learn."
                         "metric, MetricConfig's defaults: the log-ratio stress on a bank of "
                         "TFs; its options: --max-minutes, --seed, --views, --step)")
-    t.add_argument("--resume", action="store_true",
+    g = t.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true",
                    help="continue the run saved in --out (same settings; --epochs and "
                         "--max-minutes may change; after a save that died, from its newest "
                         "complete state)")
-    t.add_argument("--overwrite", action="store_true",
+    g.add_argument("--overwrite", action="store_true",
                    help="replace the run already in --out (without it, and without "
                         "--resume, such a folder is refused)")
     g = t.add_argument_group("ray patterns")
@@ -292,17 +303,18 @@ def _add_train_parser(sub) -> None:
     g.add_argument("--align", choices=("first", "entry"), default=pc.align,
                    help="patterns start at the first sample (default) or at the box entry "
                         "(the paper)")
-    g.add_argument("--refine", type=positive_int, default=1, metavar="S",
+    g.add_argument("--refine", type=refine_arg, default=1, metavar="S",
                    help="value-aware patterns: split every colour group into S equal parts "
                         "(default 1: the paper's patterns of group ids)")
     g = t.add_argument_group("model")
     g.add_argument("--widths", type=widths_arg, default=mc.widths, metavar="W,W,L",
                    help=f"PixOrNet layer widths, the last is the latent size (default "
                         f"{','.join(map(str, mc.widths))})")
-    g.add_argument("--opnet-widths", type=widths_arg, default=mc.opnet_widths, metavar="W,W,W",
+    g.add_argument("--opnet-widths", type=opnet_widths_arg, default=mc.opnet_widths,
+                   metavar="W,W,W",
                    help=f"OpNet hidden widths (default {','.join(map(str, mc.opnet_widths))})")
     g = t.add_argument_group("training")
-    g.add_argument("--num-cases", type=positive_int, default=tc.num_cases, metavar="N",
+    g.add_argument("--num-cases", type=cases_arg, default=tc.num_cases, metavar="N",
                    help=f"test cases over the 4:1:1 splits (default {tc.num_cases})")
     g.add_argument("--batch", type=positive_int, default=tc.batch,
                    help=f"cases per step (default {tc.batch})")
@@ -325,3 +337,28 @@ def _add_train_parser(sub) -> None:
     g.add_argument("--eval-size", type=eval_side, default=qc.size, metavar="N",
                    help=f"image side for Table 3 (default {qc.size})")
     t.set_defaults(func=cmd_train)
+    t.add_check(_check_train)
+
+
+# --------------------------------------------------------------------------- the checks
+# of several options together, run once they are parsed (before any work): the checks
+# of the library's configurations (pixorjax.core.limits), each count named by its option
+
+
+def _check_demo(args) -> None:
+    from pixorjax.cli.demo import check_counts
+
+    check_counts(args.views, args.tfs, args.size, args.eval_tfs, args.eval_size,
+                 names={"views": "--views", "tfs": "--tfs", "size": "--size",
+                        "eval_tfs": "--eval-tfs"}, out=args.out, groups=args.groups)
+
+
+def _check_train(args) -> None:
+    from pixorjax.core import limits
+
+    if args.groups is not None:
+        limits.check_pattern_groups(args.groups, args.refine, "--refine")
+    if not args.no_eval:  # Table 3: every TF held, two views' scores each
+        limits.check_count(args.eval_tfs, "--eval-tfs",
+                           limits.TF_BYTES + 2 * limits.IMAGE_RECORD_BYTES,
+                           "a random TF and its two views' score records")

@@ -44,6 +44,7 @@ import numpy as np
 from pixorjax.codec.bitio import CodecError
 from pixorjax.codec.ids import check_image
 from pixorjax.codec.stream import decode_stream_at, encode_stream
+from pixorjax.core import limits
 
 MAGIC = b"PXJC"
 VERSION = 1
@@ -207,10 +208,14 @@ def sizes(data) -> dict:
 def decode_image(data):
     """Invert :func:`encode_image`: (ids uint16 [H, W], alpha uint8 [H, W], colors uint8
     [n, 3]). Raises :class:`CodecError` naming the problem on any bad input; the
-    checksum makes a corrupted file an error, never a wrong image."""
+    checksum makes a corrupted file an error, never a wrong image. An image of more
+    than ``limits.MAX_RAYS`` pixels, or one whose decoding (``limits.PIXEL_BYTES`` per
+    pixel, as ``decompress`` checks) cannot fit in memory, is refused (ValueError)
+    before anything is decoded."""
     data = bytes(data)
     head = _parse_header(data)
     h, w, ncol = head["height"], head["width"], head["colors"]
+    limits.check_image_size(w, h, "the PXJC data")
     nc, ni, na = head["sizes"]
     buf = memoryview(data)
     pos = _HEADER.size

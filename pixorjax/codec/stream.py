@@ -54,6 +54,7 @@ from pixorjax.codec.bitio import (
     put_varint,
 )
 from pixorjax.codec.huffman import MAX_BITS, canonical_codes, decode_table, huffman_lengths
+from pixorjax.core import limits
 
 _TABLE_BITS = 5  # raw code lengths of the inner (code-length) table
 _MAX_SYMBOLS = 1 << 31  # symbols of one stream
@@ -182,6 +183,8 @@ def _decode(buf, pos: int, raw_table: bool, max_symbols: int, max_alphabet: int,
     if pos + nbytes > len(buf):
         raise CodecError(f"truncated data: the {what}'s payload needs {nbytes} bytes, "
                          f"{len(buf) - pos} left")
+    limits.check_memory(n * limits.STREAM_SYMBOL_BYTES + nbytes * limits.STREAM_PAYLOAD_BYTES,
+                        f"the {what} ({n} symbols from {nbytes} bytes)")
     payload = np.frombuffer(bytes(buf[pos:pos + nbytes]), np.uint8)
     pos += nbytes
     tok, rep = _decode_tokens(payload, ntok, lengths, alphabet, what)
@@ -253,6 +256,10 @@ def decode_stream(data, *, max_symbols: int = _MAX_SYMBOLS,
                   max_alphabet: int = MAX_ALPHABET) -> np.ndarray:
     """Invert :func:`encode_stream`: int64 [N]. Raises :class:`CodecError` on data that is
     not exactly one stream (truncated, corrupted or followed by other bytes).
+
+    A stream whose decoding (``limits.STREAM_SYMBOL_BYTES`` per symbol,
+    ``limits.STREAM_PAYLOAD_BYTES`` per payload byte) cannot fit in memory is refused
+    (ValueError) before its payload is decoded.
 
     Args:
       data: bytes, one stream.

@@ -23,6 +23,7 @@ from pixorjax import methods as classifiers
 from pixorjax.cluster import clustering
 from pixorjax.cluster.algorithm1 import MemberSettings
 from pixorjax.cluster.clustering import KMeansSettings
+from pixorjax.core import limits
 from pixorjax.core.image import psnr, ssim
 from pixorjax.core.tf import Palette
 from pixorjax.core.tf_families import TF_FAMILIES, family_tf
@@ -53,7 +54,8 @@ class EvalConfig:
     Attributes:
       cluster: how the view is clustered and re-rendered (its ``ratio`` gives the main
         report, its ``alpha_max`` bounds the TFs' opacities, its ``seed`` fixes them).
-      tfs: random TFs scored (each method gets the same TFs).
+      tfs: random TFs scored (each method gets the same TFs); every TF set keeps its
+        exact images, so that ``limits.check_tfs`` bounds them by memory.
       repeats: timing repeats (median).
       methods: which registered methods to run (``pixorjax.methods.base.names()``).
       spread: the random TFs' within-group opacity spread (:func:`random_tf`; 1 = the
@@ -84,10 +86,15 @@ class EvalConfig:
         if not isinstance(self.cluster, ClusterSettings):
             raise ValueError(f"cluster must be a ClusterSettings, got "
                              f"{type(self.cluster).__name__}")
-        for name in ("tfs", "repeats"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if not isinstance(self.repeats, int) or self.repeats < 1:
+            raise ValueError(f"repeats must be an integer >= 1, got {self.repeats!r}")
         object.__setattr__(self, "methods", classifiers.check_names(self.methods))
+        for name in ("ratios", "spreads", "families"):
+            _check_distinct(name, getattr(self, name))
+        # every TF set (the main one, each spread and family) keeps its TFs' exact images
+        limits.check_tfs(self.tfs, self.cluster.size ** 2, "tfs",
+                         sets=1 + len(self.spreads) + len(self.families))
+        self.cluster.features.check_fit_views(1, least=True)  # the scene's n: the method
         if not 0 <= self.spread <= 1:
             raise ValueError(f"spread must be in [0, 1], got {self.spread}")
         if not all(0 <= sp <= 1 for sp in self.spreads):
@@ -123,13 +130,31 @@ class EvalConfig:
 
     def record(self) -> dict:
         """The flat names and values of :meth:`of`, JSON-ready (a report's ``config``)."""
-        out = self.cluster.record()
-        for f in dataclasses.fields(self):
-            if f.name != "cluster":
-                v = getattr(self, f.name)
-                out[f.name] = [dict(x) for x in v] if f.name == "variants" else (
-                    list(v) if isinstance(v, tuple) else v)
-        return out
+        return _record(self.cluster, {f.name: getattr(self, f.name)
+                                      for f in dataclasses.fields(self) if f.name != "cluster"})
+
+    @classmethod
+    def default_record(cls) -> dict:
+        """The :meth:`record` of ``EvalConfig()``, without building one (the command
+        line's defaults: its checks run on what is asked for, not on the defaults)."""
+        return _record(EVAL_CLUSTER, {f.name: f.default for f in dataclasses.fields(cls)
+                                      if f.name != "cluster"})
+
+
+def _record(cluster: ClusterSettings, own: dict) -> dict:
+    out = cluster.record()
+    for name, v in own.items():
+        out[name] = [dict(x) for x in v] if name == "variants" else (
+            list(v) if isinstance(v, tuple) else v)
+    return out
+
+
+def _check_distinct(name: str, values) -> None:
+    """ValueError naming ``name`` when ``values`` holds an entry twice (scored twice)."""
+    values = list(values)
+    twice = sorted({str(v) for i, v in enumerate(values) if v in values[:i]})
+    if twice:
+        raise ValueError(f"{name}: {', '.join(twice)} given more than once")
 
 
 def _scores(ref, img) -> tuple[float, float]:
@@ -319,7 +344,7 @@ class _Repeated(RuntimeError):
     """A preparation that failed before, raised again with its first text."""
 
 
-def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(), *,
+def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig | None = None, *,
                   keep_images: bool = False, keep_worst: bool = False, log=None,
                   on_result=None) -> dict:
     """Score and time every method of ``cfg.methods`` on one view (see module docstring).
@@ -329,8 +354,8 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
         kind (``{"pixornet": ..., "metric": ...}``), or None; each method says which
         kinds it needs (:attr:`pixorjax.methods.base.Method.needs`).
       volume, palette: the scene and its colour groups (the model's).
-      cfg: the evaluation settings: ``cfg.cluster.ratio`` gives the main report;
-        ``cfg.ratios`` add entries to ``sweep`` (the same TFs, exact images and
+      cfg: the evaluation settings (default ``EvalConfig()``): ``cluster.ratio`` gives
+        the main report; ``cfg.ratios`` add entries to ``sweep`` (the same TFs, exact images and
         features; reference methods, the oracle, left out), ``cfg.spreads`` to
         ``spreads`` (``spread``, ``rays``, ``methods``, no timing: the main ratio's
         clusterings under TFs drawn from the same keys with that spread),
@@ -361,9 +386,9 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
       clusterings, once per view), ``sweep`` (one such dict per ratio), ``spreads``,
       ``families`` and ``config``.
     """
-    say = log or (lambda s: None)
+    say, cfg = log or (lambda s: None), EvalConfig() if cfg is None else cfg
     models = _models(model)
-    methods = _checked_methods(cfg, models)
+    methods = _checked_methods(cfg, models, volume, palette)
     view, k_tfs = _sample_view(volume, palette, cfg, models, say)
     run = _Scoring(view, methods, cfg, k_tfs)
     ratio = cfg.cluster.ratio
@@ -401,12 +426,16 @@ def evaluate_view(model, volume, palette: Palette, cfg: EvalConfig = EvalConfig(
     return main
 
 
-def _checked_methods(cfg: EvalConfig, models: dict) -> list:
-    """The methods of ``cfg``; ValueError naming those that need a missing model."""
+def _checked_methods(cfg: EvalConfig, models: dict, volume, palette: Palette) -> list:
+    """The methods of ``cfg``; ValueError naming those that need a missing model, or
+    what a method cannot do on ``volume`` (:meth:`~pixorjax.methods.base.Method.check`),
+    before any work."""
     methods = [classifiers.get(name) for name in cfg.methods]
     missing = sorted({m.name for m in methods for kind in m.needs if models.get(kind) is None})
     if missing:
         raise ValueError(f"methods {missing} need a trained model")
+    for m in methods:
+        m.check(volume, palette, cfg.cluster)
     return methods
 
 

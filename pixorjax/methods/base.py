@@ -222,6 +222,11 @@ class Method:
     def prepare(self, view: View, k: int) -> Prepared:
         raise NotImplementedError
 
+    def check(self, volume, palette: Palette, settings: ClusterSettings) -> None:
+        """Refuse (ValueError), before any work on the view, what this method cannot do
+        with ``settings`` on ``volume`` and ``palette`` (e.g. memory its features would
+        take); default: nothing."""
+
 
 class Classifier(Method):
     """A ray classifier: Algorithm 1 on a clustering of the view's foreground rays.
@@ -302,13 +307,17 @@ def get(name: str) -> Method:
 
 def check_names(methods) -> tuple[str, ...]:
     """``methods`` as a tuple of registered names; ValueError naming the unknown ones
-    (and the known ones) or an empty list."""
+    (and the known ones), those given twice, or an empty list."""
     methods = tuple(methods)
     if not methods:
         raise ValueError(f"methods: give at least one of {', '.join(_REGISTRY)}")
     bad = [m for m in methods if m not in _REGISTRY]
     if bad:
         raise ValueError(f"unknown methods {bad}; known: {', '.join(_REGISTRY)}")
+    twice = sorted({m for m in methods if methods.count(m) > 1})
+    if twice:
+        raise ValueError(f"methods: {', '.join(twice)} given more than once (each is scored "
+                         "once)")
     return methods
 
 

@@ -14,6 +14,7 @@ import hashlib
 import numpy as np
 
 from pixorjax.cluster import clustering as cluster
+from pixorjax.core import limits
 from pixorjax.core.tf import refine_palette
 from pixorjax.core.tf_families import random_tf
 from pixorjax.methods import baselines
@@ -57,9 +58,13 @@ class PixOrNetViews(Classifier):
     def ray_features(self, view):
         return PIXORNET.view_features(view)
 
-    @staticmethod
-    def _fit_data(view):
+    def check(self, volume, palette, settings):
+        """The fit's ray patterns must fit in memory at the scene's samples per ray."""
+        settings.features.check_fit_views(volume.max_samples(settings.step))
+
+    def _fit_data(self, view):
         s = view.settings
+        self.check(view.volume, view.palette, s)  # before any view is sampled
         pcfg = PatternConfig(views=s.features.fit_views, size=s.features.fit_size,
                              distance=s.distance, step=s.step, align=s.align)
         pats, counts = collect_patterns(view.volume, _model_palette(view), pcfg,
@@ -74,6 +79,11 @@ class Histogram(Classifier):
 
     name = "histogram"
 
+    def check(self, volume, palette, settings):
+        rays, m = settings.size ** 2, palette.num_groups  # float32 [F, m x bins], F <= rays
+        limits.check_count(settings.features.hist_bins, "hist_bins", rays * m * 4,
+                           f"depth bins of {m} group counts on {rays} rays")
+
     def features(self, view):
         return baselines.histogram_features(view.fg, view.palette.edges,
                                             view.settings.features.hist_bins)
@@ -86,6 +96,12 @@ class Probe(Classifier):
 
     def __init__(self, name: str, tfs: int | None = None, pca: int | None = None):
         self.name, self.tfs, self.pca = name, tfs, pca
+
+    def check(self, volume, palette, settings):
+        rays, m = settings.size ** 2, palette.num_groups  # float32 [F, K x (m + 1)]
+        limits.check_count(self.tfs or settings.features.probe_tfs, "probe_tfs",
+                           limits.TF_BYTES + rays * (m + 1) * 4,
+                           f"probe TFs and their {m + 1} contributions on {rays} rays")
 
     def features(self, view):
         s = view.settings
@@ -101,6 +117,10 @@ class ProbeHistogram(Classifier):
     variance so that neither dominates the k-means distance."""
 
     name = "probe_histogram"
+
+    def check(self, volume, palette, settings):
+        PROBE.check(volume, palette, settings)
+        HISTOGRAM.check(volume, palette, settings)
 
     def features(self, view):
         blocks = [PROBE.view_features(view), HISTOGRAM.view_features(view)]

@@ -15,6 +15,7 @@ import dataclasses
 
 from pixorjax.cluster.algorithm1 import MemberSettings
 from pixorjax.cluster.clustering import KMeansSettings
+from pixorjax.core import limits
 from pixorjax.core.camera import Camera
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.samples import ALIGNS
@@ -34,6 +35,9 @@ class FeatureSettings:
         centroids on the ray patterns of this many views over the sphere at this image
         side, each pattern weighted by its ray count; the defaults are the views the
         training collects its patterns from (:class:`~pixorjax.train.patterns.PatternConfig`).
+        Their patterns must fit in memory (:meth:`check_fit_views`: an evaluation checks
+        at least one sample per ray, the method the scene's samples per ray, before any
+        work).
     """
 
     probe_tfs: int = 8
@@ -43,9 +47,14 @@ class FeatureSettings:
 
     def __post_init__(self):
         for name in ("probe_tfs", "hist_bins", "fit_views", "fit_size"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+            limits.check_int(getattr(self, name), name, 1, limits.INT32_MAX)
+        limits.image_rays(self.fit_size, self.fit_size, "fit_size")
+
+    def check_fit_views(self, samples: int, *, least: bool = False) -> None:
+        """Refuse (ValueError naming ``fit_views``) a view-independent fit whose ray
+        patterns, ``samples`` per ray, cannot fit in memory (``limits.check_views``)."""
+        limits.check_views(self.fit_views, self.fit_size ** 2, samples, "fit_views",
+                           least=least)
 
 
 _PARTS = {"kmeans": (KMeansSettings, {"kmeans": "method", "kmeans_iter": "max_iter",
@@ -102,6 +111,7 @@ class ClusterSettings:
                 raise ValueError(f"{name} must be a {kind.__name__}, got "
                                  f"{type(getattr(self, name)).__name__}")
         object.__setattr__(self, "view", tuple(float(x) for x in self.view))
+        limits.image_rays(self.size, self.size, "size")
 
     @classmethod
     def of(cls, **flat) -> ClusterSettings:

@@ -62,7 +62,9 @@ class TrainConfig:
     make an epoch 196 steps, a few seconds here, so early stopping checks often.
 
     Attributes:
-      num_cases: test cases over the three splits (4:1:1).
+      num_cases: test cases over the three splits (4:1:1), at least
+        ``limits.MIN_CASES`` (one validation and one test case) and at most
+        ``limits.MAX_CASES`` (int32 case ids).
       batch: cases per step (paper 2048).
       epochs: upper bound on epochs (paper 1000).
       patience: epochs without an improvement of at least ``min_delta`` before stopping
@@ -90,7 +92,8 @@ class TrainConfig:
 
     def __post_init__(self):
         limits.check_seed(self.seed)
-        for name in ("num_cases", "batch", "epochs", "patience"):
+        limits.check_cases(self.num_cases, "num_cases")  # before any pattern is collected
+        for name in ("batch", "epochs", "patience"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("lr_pixornet", "lr_opnet"):
