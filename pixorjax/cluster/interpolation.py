@@ -24,6 +24,7 @@ from pixorjax.core.buckets import bucket, geometric
 # RIDGE x the mean diagonal of X_r^T X_r; chosen by experiments/interpolation_sweep.py
 # (results/interpolation_sweep.json; the README gives the table).
 RIDGE = 1e-3
+EPS = 1e-30  # the least distance term of the inverse-distance weights (a normal float32)
 
 
 @struct.dataclass
@@ -111,9 +112,10 @@ def _interp_fn(q: int, regression: bool, m: int = 0):
         d2 = jnp.sum((x[:, None, :] - xr[nb]) ** 2, axis=-1)  # exact, no cancellation
         order = jnp.argsort(d2, axis=1, stable=True)
         nb, d2 = jnp.take_along_axis(nb, order, 1), jnp.take_along_axis(d2, order, 1)
-        scale = jnp.maximum(jnp.sum(jnp.where(valid[:, None], d2, 0.0))
-                            / (jnp.sum(valid) * q), 1e-30)
-        w = 1.0 / (d2 + 1e-9 * scale)
+        scale = jnp.sum(jnp.where(valid[:, None], d2, 0.0)) / (jnp.sum(valid) * q)
+        # a ray at a representative (d2 = 0) takes nearly all the weight; the floor is a
+        # normal float32 (1e-9 x a tiny mean would flush to 0: 1 / 0, then inf / inf)
+        w = 1.0 / (d2 + jnp.maximum(1e-9 * scale, EPS))
         w = w / jnp.sum(w, axis=1, keepdims=True)
         if not regression:
             return nb, w, jnp.zeros((x.shape[0], 0), jnp.float32)
