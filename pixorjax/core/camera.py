@@ -7,18 +7,29 @@ row 0 at the top of the image.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import numbers
+import operator
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
 from pixorjax.core import limits
 
+FRAME = ("eye", "forward", "right", "up")  # a camera's pytree leaves
+STATIC = ("width", "height", "fov", "orthographic", "ortho_height")  # its static fields
 
-@struct.dataclass
+
+@dataclasses.dataclass(frozen=True)
 class Camera:
     """A pinhole (perspective) or orthographic camera.
+
+    A pytree of its four vectors (the static fields are not leaves). Building one checks
+    every field (:meth:`__post_init__`); JAX rebuilding one from its leaves (jit, vmap,
+    grad, ``jax.tree.map``) does not, so that tracers, gradients and zeros are leaves too.
 
     Attributes:
       eye: float32, camera position in world space, [3].
@@ -34,11 +45,42 @@ class Camera:
     forward: jnp.ndarray
     right: jnp.ndarray
     up: jnp.ndarray
-    width: int = struct.field(pytree_node=False, default=256)
-    height: int = struct.field(pytree_node=False, default=256)
-    fov: float = struct.field(pytree_node=False, default=30.0)
-    orthographic: bool = struct.field(pytree_node=False, default=False)
-    ortho_height: float = struct.field(pytree_node=False, default=2.0)
+    width: int = 256
+    height: int = 256
+    fov: float = 30.0
+    orthographic: bool = False
+    ortho_height: float = 2.0
+
+    def __post_init__(self):
+        """Refuse, in one line naming the field, a size that is not positive integers
+        within int32 ray indices and the memory free, a fov outside (0, 180) degrees
+        (perspective), an ortho_height that is not > 0, or vectors that are not finite
+        3-vectors ([3], or a stack [..., 3]) with non-zero forward, right and up (ValueError;
+        TypeError for a value of the wrong type). Traced vectors are not checked; lists
+        and tuples become float32 arrays."""
+        for name in ("width", "height"):
+            object.__setattr__(self, name, _size(name, getattr(self, name)))
+        rays = limits.image_rays(self.width, self.height, "width x height")
+        limits.check_memory(limits.render_bytes(rays),
+                            f"camera {self.width}x{self.height} ({rays} rays)", device=True)
+        if not isinstance(self.orthographic, (bool, np.bool_)):
+            raise TypeError(f"orthographic must be a bool, got "
+                            f"{type(self.orthographic).__name__}")
+        object.__setattr__(self, "orthographic", bool(self.orthographic))
+        fov, height = _real("fov", self.fov), _real("ortho_height", self.ortho_height)
+        if not self.orthographic and not 0.0 < fov < 180.0:
+            raise ValueError(f"fov must be in (0, 180) degrees, got {self.fov!r}")
+        if not height > 0:
+            raise ValueError(f"ortho_height must be > 0, got {self.ortho_height!r}")
+        object.__setattr__(self, "fov", fov)
+        object.__setattr__(self, "ortho_height", height)
+        for name in FRAME:
+            object.__setattr__(self, name,
+                               _frame_vector(name, getattr(self, name), basis=name != "eye"))
+
+    def replace(self, **updates) -> Camera:
+        """A copy with some fields replaced (checked as a new camera)."""
+        return dataclasses.replace(self, **updates)
 
     @property
     def num_rays(self) -> int:
@@ -118,6 +160,77 @@ class Camera:
             orthographic=bool(orthographic),
             ortho_height=float(ortho_height if ortho_height is not None else 2 * math.sqrt(3)),
         )
+
+
+def _size(name: str, value) -> int:
+    """A width or height: a positive int (TypeError for a non-integer type)."""
+    if isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be an integer number of pixels, got bool")
+    try:
+        v = operator.index(value)
+    except TypeError:
+        raise TypeError(f"{name} must be an integer number of pixels, got "
+                        f"{type(value).__name__} {value!r}") from None
+    if v < 1:
+        raise ValueError(f"{name} must be >= 1 pixel, got {v}")
+    return int(v)
+
+
+def _real(name: str, value) -> float:
+    """A finite real number as a float (TypeError for another type)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return float(value)
+
+
+def _frame_vector(name: str, value, basis: bool):
+    """A frame vector checked to be a finite [..., 3] array (and, for a ``basis`` vector,
+    non-zero), a list or tuple made a float32 array; a traced or abstract one unchecked."""
+    if isinstance(value, (list, tuple)):
+        try:
+            value = jnp.asarray(value, jnp.float32)
+        except (TypeError, ValueError):
+            raise TypeError(f"{name} must be a float 3-vector, got a {type(value).__name__} "
+                            "of non-numbers") from None
+    if isinstance(value, (jax.core.Tracer, jax.ShapeDtypeStruct)):
+        return value
+    try:
+        if not isinstance(value, (np.ndarray, jax.Array)):
+            raise TypeError
+        v = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a float 3-vector, got {type(value).__name__}") from None
+    if v.ndim < 1 or v.shape[-1] != 3:
+        raise ValueError(f"{name} must be a 3-vector, shape [3], got shape {v.shape}")
+    shown = v.tolist() if v.size <= 3 else f"a stack of shape {v.shape}"
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be finite, got {shown}")
+    if basis and not np.all(np.any(v != 0, axis=-1)):
+        raise ValueError(f"{name} must be a non-zero vector, got {shown}")
+    return value
+
+
+def _flatten_with_keys(camera: Camera):
+    return ([(jax.tree_util.GetAttrKey(n), getattr(camera, n)) for n in FRAME],
+            tuple(getattr(camera, n) for n in STATIC))
+
+
+def _flatten(camera: Camera):
+    return [getattr(camera, n) for n in FRAME], tuple(getattr(camera, n) for n in STATIC)
+
+
+def _unflatten(static, leaves) -> Camera:
+    """A camera from its leaves, unchecked: inside JAX's transformations the leaves are
+    tracers, gradients or placeholders (None, object()), not a camera's vectors."""
+    camera = object.__new__(Camera)
+    for name, value in zip(FRAME + STATIC, (*leaves, *static), strict=True):
+        object.__setattr__(camera, name, value)
+    return camera
+
+
+jax.tree_util.register_pytree_with_keys(Camera, _flatten_with_keys, _unflatten, _flatten)
 
 
 @struct.dataclass
@@ -205,11 +318,31 @@ def sphere_views(n: int, *, seed_offset: float = 0.5) -> np.ndarray:
       float64, (azimuth, elevation) in degrees, [n, 2]; elevations stay strictly inside
       (-90, 90) so :meth:`Camera.orbit` accepts them.
     """
-    if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
+    n = _view_count(n)
     i = np.arange(n, dtype=np.float64) + seed_offset
     z = 1.0 - 2.0 * i / n
     el = np.degrees(np.arcsin(np.clip(z, -1 + 1e-9, 1 - 1e-9)))
     el = np.clip(el, -89.0, 89.0)
     az = np.degrees((np.pi * (3.0 - np.sqrt(5.0)) * i) % (2 * np.pi))
     return np.stack([az, el], axis=-1)
+
+
+VIEW_BYTES = 64  # float64 work of sphere_views per view: the lattice, its angles, the result
+
+
+def _view_count(n) -> int:
+    """``n`` of :func:`sphere_views` checked: an integer in [1, int32 max] whose views fit
+    in memory."""
+    if isinstance(n, (bool, np.bool_)):
+        raise TypeError("n must be an integer number of views, got bool")
+    try:
+        count = operator.index(n)
+    except TypeError:
+        raise TypeError(f"n must be an integer number of views, got "
+                        f"{type(n).__name__} {n!r}") from None
+    if count < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if count > limits.INT32_MAX:
+        raise ValueError(f"n must be at most {limits.INT32_MAX} views, got {n}")
+    limits.check_memory(count * VIEW_BYTES, f"sphere_views: n = {count} views")
+    return count
