@@ -19,6 +19,7 @@ from pixorjax.apps.clustered import ClusteredView, ClusterSettings, cluster_view
 from pixorjax.core.camera import Camera
 from pixorjax.core.tf import Palette, TransferFunction, check_tf, default_palette
 from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import check_types
 from pixorjax.renderer.skipping import SpaceGrids
 
 
@@ -52,6 +53,9 @@ class Viewer:
     def __init__(self, volume, models=None, *, palette: Palette | None = None,
                  method: str = "probe", settings: ClusterSettings | None = None,
                  cache: int = 8):
+        check_types(volume=volume)
+        if palette is not None and not isinstance(palette, Palette):
+            raise TypeError(f"palette must be a pixorjax Palette, got {type(palette).__name__}")
         classifiers.check_names((method,))
         if cache < 1:
             raise ValueError(f"cache must be >= 1, got {cache}")
@@ -96,6 +100,7 @@ class Viewer:
     def render(self, tf: TransferFunction) -> np.ndarray:
         """float32, the current view cluster-rendered under ``tf``, premultiplied RGBA
         [H, W, 4]."""
+        check_types(tf=tf)
         view = self.current
         check_tf(tf, what="tf")
         if tf.num_groups != self.palette.num_groups:
@@ -105,4 +110,5 @@ class Viewer:
 
     def exact(self, tf: TransferFunction) -> np.ndarray:
         """float32, the exact DVR image of the current view under ``tf``, [H, W, 4]."""
+        check_types(tf=tf)
         return self.current.exact(self.volume, tf)

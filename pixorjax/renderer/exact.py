@@ -155,6 +155,19 @@ def make_render_rays_fn(cfg: RenderConfig = RenderConfig()):
     return jax.jit(fn)
 
 
+ARGUMENT_TYPES = {"volume": Volume, "camera": Camera, "tf": TransferFunction}
+
+
+def check_types(**args) -> None:
+    """Refuse (TypeError, one line naming it) an argument of :data:`ARGUMENT_TYPES`'s names
+    that is not an instance of its type."""
+    for name, value in args.items():
+        kind = ARGUMENT_TYPES[name]
+        if not isinstance(value, kind):
+            raise TypeError(f"{name} must be a pixorjax {kind.__name__}, got "
+                            f"{type(value).__name__}")
+
+
 @functools.lru_cache(maxsize=32)
 def cached_fn(factory, cfg: RenderConfig):
     """``factory(cfg)`` built once per (factory, config), so that repeated calls (CLI,
@@ -167,7 +180,9 @@ def render(volume: Volume, camera: Camera, tf: TransferFunction, **settings) -> 
 
     ``settings`` are :class:`RenderConfig` fields; the jitted function is built once per
     distinct configuration. Pass ``differentiable=True`` to take gradients through it.
+    TypeError, naming the argument, for one of another type (None, say).
     """
+    check_types(volume=volume, camera=camera, tf=tf)
     if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tf)):
         check_tf(tf)
     return cached_fn(make_render_fn, RenderConfig(**settings))(volume, camera, tf)
