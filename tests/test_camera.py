@@ -443,7 +443,7 @@ def test_sphere_views_deterministic():
 
 @pytest.mark.parametrize("n", [0, -1, -100])
 def test_sphere_views_bad_n(n):
-    with pytest.raises(ValueError, match="n must be >= 1"):
+    with pytest.raises(ValueError, match=r"^n must be an integer in \[1, "):
         sphere_views(n)
 
 

@@ -135,12 +135,11 @@ def test_checked_cameras_still_go_through_jax():
 
 
 def test_sphere_views_bounds_its_count(monkeypatch):
-    with pytest.raises(ValueError, match=r"^n must be at most \d+ views"):
-        sphere_views(10**10)
-    with pytest.raises(TypeError, match="n must be an integer"):
-        sphere_views(2.0)
+    for n in (10**10, 2.5, None):
+        with pytest.raises(ValueError, match=r"^n must be an integer in \[1, 2147483647\]"):
+            sphere_views(n)
     monkeypatch.setattr(limits, "available_bytes", lambda device=False: 10**6)
-    with pytest.raises(ValueError, match="sphere_views: n = 10000000 views needs about"):
+    with pytest.raises(ValueError, match=r"^n 10000000 \(.*views\) needs about 480 MB"):
         sphere_views(10**7)
 
 

@@ -317,8 +317,11 @@ def sphere_views(n: int, *, seed_offset: float = 0.5) -> np.ndarray:
     Returns:
       float64, (azimuth, elevation) in degrees, [n, 2]; elevations stay strictly inside
       (-90, 90) so :meth:`Camera.orbit` accepts them.
+
+    ValueError, naming ``n``, unless it is an integer in [1, int32 max] whose views fit
+    in memory (:func:`pixorjax.core.limits.check_count`).
     """
-    n = _view_count(n)
+    n = limits.check_count(n, "n", limits.VIEW_BYTES, "views")  # int32, and memory
     i = np.arange(n, dtype=np.float64) + seed_offset
     z = 1.0 - 2.0 * i / n
     el = np.degrees(np.arcsin(np.clip(z, -1 + 1e-9, 1 - 1e-9)))
@@ -326,23 +329,3 @@ def sphere_views(n: int, *, seed_offset: float = 0.5) -> np.ndarray:
     az = np.degrees((np.pi * (3.0 - np.sqrt(5.0)) * i) % (2 * np.pi))
     return np.stack([az, el], axis=-1)
 
-
-VIEW_BYTES = 64  # float64 work of sphere_views per view: the lattice, its angles, the result
-
-
-def _view_count(n) -> int:
-    """``n`` of :func:`sphere_views` checked: an integer in [1, int32 max] whose views fit
-    in memory."""
-    if isinstance(n, (bool, np.bool_)):
-        raise TypeError("n must be an integer number of views, got bool")
-    try:
-        count = operator.index(n)
-    except TypeError:
-        raise TypeError(f"n must be an integer number of views, got "
-                        f"{type(n).__name__} {n!r}") from None
-    if count < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
-    if count > limits.INT32_MAX:
-        raise ValueError(f"n must be at most {limits.INT32_MAX} views, got {n}")
-    limits.check_memory(count * VIEW_BYTES, f"sphere_views: n = {count} views")
-    return count
