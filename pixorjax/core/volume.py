@@ -428,17 +428,22 @@ def core_range(values, gap: float = OUTLIER_GAP, rounds: int = 8, *,
 
 
 def _middle(v, lo: float, hi: float, gap: float) -> tuple[float, float] | None:
-    """(min, max) of the values more than ``(hi - lo) / gap`` inside both ends, when the
-    values beyond them, below and above, are both set apart (:func:`_apart`); else None."""
+    """(min, max) of the values more than ``band = (hi - lo) / gap`` inside both ends, if
+    the values beyond, below and above, are both set apart (:func:`_apart`), else None;
+    their spread must be below ``band`` (a subsample, 32 a side, wider ends the search)."""
     band = (hi - lo) / gap
-
-    def inside(x):
-        return (x > lo + band) & (x < hi - band)
-
-    m_lo, m_hi = _reduce(v, np.min, inside, hi), _reduce(v, np.max, inside, lo)
-    if not m_hi > m_lo:  # none inside, or one value
+    sub = v[tuple(slice(None, None, -(-int(n) // 32)) for n in v.shape)].astype(np.float64)
+    sub = sub[(sub > lo + band) & (sub < hi - band)]
+    if sub.size and not np.ptp(sub) < band:
         return None
+    m_lo, m_hi = hi, lo
+    for x in (v[rows].astype(np.float64) for rows in _slabs(v)):
+        inside = (x > lo + band) & (x < hi - band)
+        m_lo = min(m_lo, float(np.min(x, where=inside, initial=hi)))
+        m_hi = max(m_hi, float(np.max(x, where=inside, initial=lo)))
     spread = m_hi - m_lo
+    if not 0 < spread < band:  # none inside, one value, or too wide to be set apart
+        return None
     if (_apart(v, m_lo, lo, above=False, spread=spread, gap=gap)
             and _apart(v, m_hi, hi, above=True, spread=spread, gap=gap)):
         return m_lo, m_hi
