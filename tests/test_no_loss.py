@@ -157,8 +157,8 @@ def test_compress_and_decompress_say_what_their_input_is(tmp_path, capsys, kind)
     src = tmp_path / "in"
     src.mkdir() if kind == "dir" else os.mkfifo(src)
     expected = "is a directory" if kind == "dir" else "is a FIFO"
-    for cmd in ("compress", "decompress"):
-        assert main([cmd, str(src), "-o", str(tmp_path / "o")]) == 2
+    for cmd, out in (("compress", "o.pxjc"), ("decompress", "o.png")):
+        assert main([cmd, str(src), "-o", str(tmp_path / out)]) == 2
         assert expected in _error(capsys)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]
 
@@ -283,3 +283,23 @@ def test_a_replaced_run_never_mixes_with_the_old_checkpoint(tmp_path, monkeypatc
         runs.train_volume(pj.load_volume(TOOTH), out)
     assert sorted(p.name for p in out.iterdir()) == ["patterns.npy", "run.json"]
     assert "old" not in (out / "run.json").read_text()
+
+
+def test_an_image_output_must_be_named_png(inputs, capsys):
+    held = _tree(inputs)
+    assert main(["render", TOOTH, "--out", str(inputs / "x.jpg")]) == 2
+    assert "--out" in (line := _error(capsys)) and ".png" in line
+    assert main(["decompress", str(inputs / "a.pxjc"), "-o", str(inputs / "b.jpg")]) == 2
+    assert "--out" in _error(capsys)
+    assert _tree(inputs) == held
+
+
+def test_a_detached_nrrd_data_file_is_an_input(tmp_path, capsys):
+    np.arange(64, dtype=np.uint8).tofile(tmp_path / "v.raw")
+    (tmp_path / "v.nhdr").write_text("NRRD0004\ntype: uint8\ndimension: 3\nsizes: 4 4 4\n"
+                                     "encoding: raw\ndata file: v.raw\n")
+    held = _tree(tmp_path)
+    assert main(["render", str(tmp_path / "v.nhdr"), "--out", str(tmp_path / "x.png"),
+                 "--save-tf", str(tmp_path / "v.raw")]) == 2
+    assert "--save-tf" in (line := _error(capsys)) and "data file" in line
+    assert _tree(tmp_path) == held

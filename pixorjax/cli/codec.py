@@ -9,7 +9,7 @@ import jax
 import numpy as np
 
 import pixorjax as pj
-from pixorjax.cli.common import check_paths, check_view, volume_arg
+from pixorjax.cli.common import check_paths, check_view, volume_arg, volume_inputs
 from pixorjax.core import limits
 
 
@@ -39,7 +39,7 @@ def cmd_compress(args) -> int:
     from pixorjax.codec.ids import cluster_ids, rgba_to_ids
 
     out = Path(args.out)
-    check_paths(inputs=[("INPUT", args.input), ("--model", args.model)],
+    check_paths(inputs=[*volume_inputs(args.input, "INPUT"), ("--model", args.model)],
                 files=[("--out", out)])
     if not args.model:
         from pixorjax.io.safe_io import check_input
@@ -86,9 +86,10 @@ def cmd_decompress(args) -> int:
     from pixorjax.codec import pxjc
     from pixorjax.codec.bitio import CodecError
     from pixorjax.codec.ids import to_rgba
+    from pixorjax.io.png import check_png_path
     from pixorjax.io.safe_io import check_input
 
-    src, out = Path(args.input), Path(args.out)
+    src, out = Path(args.input), check_png_path(args.out, "--out")
     check_paths(inputs=[("IN.pxjc", src)], files=[("--out", out)])
     check_input(src, "")
     data = src.read_bytes()

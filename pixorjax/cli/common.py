@@ -44,6 +44,19 @@ def default_tf(volume, groups):
     return pj.make_tf(palette, alpha_range=[list(DEFAULT_ALPHA_RANGE)] * palette.num_groups)
 
 
+def volume_inputs(source, option: str = "VOLUME") -> list:
+    """(option, path) pairs of the files reading the volume ``source`` reads: the file,
+    and a detached NRRD header's data file (none for a scene)."""
+    from pixorjax.io.volume_formats import nrrd_data_files
+
+    if not isinstance(source, str) or source.startswith("scene:"):
+        return []
+    pairs = [(option, source)]
+    if source.lower().endswith(".nhdr") and Path(source).is_file():
+        pairs += [(f"{option}'s data file", f) for f in nrrd_data_files(source)]
+    return pairs
+
+
 def check_paths(*, inputs=(), files=(), folders=()) -> None:
     """Every output of a command checked before any work, each error naming its option
     (:mod:`pixorjax.io.safe_io`): ``files`` (option, path) pairs are written as files,

@@ -9,7 +9,13 @@ from pathlib import Path
 
 import pixorjax as pj
 from pixorjax.cli.codec import write_output
-from pixorjax.cli.common import check_paths, check_run_folder, check_view, volume_arg
+from pixorjax.cli.common import (
+    check_paths,
+    check_run_folder,
+    check_view,
+    volume_arg,
+    volume_inputs,
+)
 from pixorjax.cli.training import load_models
 
 
@@ -23,7 +29,7 @@ def cmd_evaluate(args) -> int:
     from pixorjax.train.patterns import PatternConfig
 
     train_out = None if args.model else args.train_out
-    check_paths(inputs=[("VOLUME", args.volume), *(("--model", m) for m in args.model or ())],
+    check_paths(inputs=[*volume_inputs(args.volume), *(("--model", m) for m in args.model or ())],
                 files=[("--json", args.json)],
                 folders=[("--figures", args.figures), ("--train-out", train_out)])
     if args.figures and not args.ratios:
@@ -56,7 +62,7 @@ def cmd_evaluate(args) -> int:
         check(patterns.step, pj.default_palette(volume))
         out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
         check_run_folder(out, False, False, "--train-out")
-        check_paths(inputs=[("VOLUME", args.volume)],
+        check_paths(inputs=volume_inputs(args.volume),
                     files=[("--json", args.json)], folders=[("--train-out", out)])
         print(f"no --model: training one into {out} (at most {args.max_minutes:g} min)")
         cfg = train.TrainConfig(max_time_s=60.0 * args.max_minutes)

@@ -4,21 +4,29 @@ from __future__ import annotations
 
 import functools
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 
 import pixorjax as pj
-from pixorjax.cli.common import check_paths, check_view, default_tf, fmt, volume_arg
+from pixorjax.cli.common import (
+    check_paths,
+    check_view,
+    default_tf,
+    fmt,
+    volume_arg,
+    volume_inputs,
+)
 from pixorjax.core import limits
 from pixorjax.eval.timing import compile_timed, timed
 from pixorjax.renderer.exact import cached_fn
 
 
 def cmd_render(args) -> int:
-    out = Path(args.out)
-    check_paths(inputs=[("VOLUME", args.volume), ("--tf", args.tf)],
+    from pixorjax.io.png import check_png_path
+
+    out = check_png_path(args.out, "--out")
+    check_paths(inputs=[*volume_inputs(args.volume), ("--tf", args.tf)],
                 files=[("--out", out), ("--save-tf", args.save_tf)])
     w, h = args.size
     limits.check_memory(limits.render_bytes(w * h), f"--size {w},{h}", device=True)
@@ -91,7 +99,7 @@ def cmd_demo(args) -> int:
                      train_seconds=args.train_seconds, train_cases=args.train_cases,
                      eval_size=args.eval_size, eval_tfs=args.eval_tfs, ratio=args.ratio,
                      ratios=tuple(args.ratios), kmeans=args.kmeans)
-    check_paths(inputs=[("--scene", args.scene), ("--model", args.model)],
+    check_paths(inputs=[*volume_inputs(args.scene, "--scene"), ("--model", args.model)],
                 folders=[("--out", args.out)])
     w, h = args.size
     limits.check_memory(limits.render_bytes(w * h), f"--size {w},{h}", device=True)

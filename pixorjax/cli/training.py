@@ -6,7 +6,13 @@ import functools
 from pathlib import Path
 
 from pixorjax.cli.codec import write_output
-from pixorjax.cli.common import check_paths, check_run_folder, check_view, volume_arg
+from pixorjax.cli.common import (
+    check_paths,
+    check_run_folder,
+    check_view,
+    volume_arg,
+    volume_inputs,
+)
 from pixorjax.core import limits
 from pixorjax.eval import networks as evaluate
 from pixorjax.train import metric, runs
@@ -21,7 +27,7 @@ def cmd_train(args) -> int:
     from pixorjax.train.patterns import PatternConfig
 
     check_run_folder(Path(args.out), args.resume, args.overwrite)
-    check_paths(inputs=[("VOLUME", args.volume)], folders=[("--out", args.out)])
+    check_paths(inputs=volume_inputs(args.volume), folders=[("--out", args.out)])
     if args.embedding == "metric" and args.resume:
         raise ValueError("--resume: a metric embedding run cannot be resumed (give "
                          "--overwrite to train it again)")

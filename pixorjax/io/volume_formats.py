@@ -103,6 +103,22 @@ def read_nrrd(path, spacing=None) -> tuple[np.ndarray, tuple[float, ...]]:
     return data, tuple(file_spacing)
 
 
+def nrrd_data_files(path) -> list[Path]:
+    """The data file a detached NRRD header (``.nhdr``) names, as a list ([] for an
+    attached ``.nrrd``, an unreadable header or a list of data files): what reading
+    ``path`` reads besides the header, so that no output replaces it."""
+    import nrrd
+
+    try:
+        header = nrrd.read_header(str(path))
+    except Exception:  # the reader reports a bad header when the volume is loaded
+        return []
+    data_file = header.get("datafile", header.get("data file"))
+    if not isinstance(data_file, str) or data_file.upper().startswith("LIST"):
+        return []
+    return [Path(path).parent / data_file]
+
+
 def _nrrd_spacing(header, n: int, path: Path) -> list[float]:
     """Spacing per file axis (x first) of the first min(n, 3) axes, from ``space
     directions`` (row norms) or ``spacings``; refused when not finite and positive."""
