@@ -303,3 +303,17 @@ def test_a_detached_nrrd_data_file_is_an_input(tmp_path, capsys):
                  "--save-tf", str(tmp_path / "v.raw")]) == 2
     assert "--save-tf" in (line := _error(capsys)) and "data file" in line
     assert _tree(tmp_path) == held
+
+
+def test_tf_files_name_a_bad_argument(tmp_path):
+    import pixorjax as pj
+
+    os.mkfifo(tmp_path / "t.json")
+    with pytest.raises(ValueError, match="t.json: is a FIFO"):
+        pj.load_tf(tmp_path / "t.json")  # refused, not opened (it would wait for a writer)
+    with pytest.raises(TypeError, match="load_tf: path"):
+        pj.load_tf(None)
+    with pytest.raises(TypeError, match="save_tf: tf must be a TransferFunction"):
+        pj.save_tf(None, tmp_path / "u.json")
+    with pytest.raises(FileNotFoundError, match="no such TF file"):
+        pj.load_tf(tmp_path / "none.json")

@@ -649,9 +649,9 @@ def test_load_tf_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.json"):
         load_tf(path)
     with pytest.raises(FileNotFoundError, match="sub"):
-        load_tf(tmp_path / "sub")  # a directory is no TF file either
+        load_tf(tmp_path / "sub")  # nothing there
     (tmp_path / "sub").mkdir()
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(ValueError, match="sub: is a directory"):
         load_tf(tmp_path / "sub")
 
 

@@ -5,6 +5,7 @@ ParaView colormap colours (:func:`load_paraview_colors`); errors name the file a
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -53,15 +54,29 @@ def tf_from_dict(d: dict, *, what: str = "transfer function") -> TransferFunctio
 
 def save_tf(tf: TransferFunction, path) -> Path:
     """Write ``tf`` as JSON atomically (:func:`pixorjax.io.safe_io.write_atomic`: temp file
-    + rename, through a symlink; a device or FIFO is refused)."""
+    + rename, through a symlink; a device or FIFO is refused). TypeError when ``tf`` is
+    not a TransferFunction or ``path`` not a path."""
     from pixorjax.io.safe_io import write_text
 
-    return write_text(Path(path), json.dumps(tf_to_dict(tf), indent=1), what="")
+    if not isinstance(tf, TransferFunction):
+        raise TypeError(f"save_tf: tf must be a TransferFunction, got {type(tf).__name__}")
+    return write_text(_as_path(path, "save_tf: path"), json.dumps(tf_to_dict(tf), indent=1),
+                      what="")
+
+
+def _as_path(path, what: str) -> Path:
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"{what} must be a file path (str or os.PathLike), got {path!r}")
+    return Path(path)
 
 
 def _read_json(path: Path, what: str):
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such {what} file")
+    from pixorjax.io.safe_io import check_input
+
+    try:
+        check_input(path, "")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such {what} file") from None
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -70,7 +85,7 @@ def _read_json(path: Path, what: str):
 
 def load_tf(path) -> TransferFunction:
     """Read a TF written by :func:`save_tf`; errors name the file."""
-    path = Path(path)
+    path = _as_path(path, "load_tf: path")
     return tf_from_dict(_read_json(path, "TF"), what=str(path))
 
 
@@ -80,7 +95,7 @@ def load_paraview_colors(path, palette: Palette) -> Palette:
     The colormap's x range is stretched over the palette's value range [edges[0], edges[m]]
     and sampled (linear interpolation in RGB) at each group's interval centre.
     """
-    path = Path(path)
+    path = _as_path(path, "load_paraview_colors: path")
     doc = _read_json(path, "colormap")
     entry = doc[0] if isinstance(doc, list) and doc else doc
     if not isinstance(entry, dict) or "RGBPoints" not in entry:
