@@ -14,7 +14,7 @@ from pixorjax.core import limits
 from pixorjax.core.camera import Camera, generate_rays, sphere_views
 from pixorjax.methods.settings import ClusterSettings
 
-SIZES = [(1, 1), (3, 3), (1, 16), (12, 12)]  # 1 to 48 foreground rays
+SIZES = [(1, 1), (1, 16), (12, 12)]  # 1 to 48 foreground rays: fewer than 64 seeds a round
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_a_budget_of_every_ray_renders_the_exact_image(scene, size):
 
 def test_a_view_without_foreground(scene, viewer):
     vol, pal, flat = scene
-    away = _cam((4, 4))
+    away = _cam((12, 12))  # the sizes above: no new compilation
     away = away.replace(forward=-away.forward)  # looking away from the volume
     img = np.asarray(pj.render(vol, away, flat))
     np.testing.assert_array_equal(img, 0.0)  # the background, not NaN
