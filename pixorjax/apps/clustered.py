@@ -23,6 +23,7 @@ import jax
 import numpy as np
 
 from pixorjax import methods as classifiers
+from pixorjax.apps.progressive import RefineInputs
 from pixorjax.cluster import algorithm1, clustering
 from pixorjax.core.camera import Camera
 from pixorjax.core.image import psnr
@@ -31,7 +32,7 @@ from pixorjax.methods.builtin import Slic
 from pixorjax.methods.settings import ClusterSettings
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.exact import cached_fn, make_render_fn
-from pixorjax.renderer.samples import sample_view
+from pixorjax.renderer.samples import ForegroundSamples, pad_foreground, sample_view
 from pixorjax.renderer.skipping import SpaceGrids
 
 
@@ -50,6 +51,8 @@ class ClusteredView:
         it to ``view`` padded to buckets).
       grids: the empty-space grids :meth:`exact` renders with (those of the caller that
         owns the volume, e.g. a Viewer's; None: built at every exact render).
+      samples: the view's cached foreground samples (padded to buckets, on the device),
+        which :meth:`refine_inputs` recomposites exactly; None when not kept.
     """
 
     view: algorithm1.ClusterView
@@ -63,6 +66,18 @@ class ClusteredView:
     render_view: algorithm1.ClusterView | None = dataclasses.field(repr=False, compare=False,
                                                                 default=None)
     grids: SpaceGrids | None = dataclasses.field(repr=False, compare=False, default=None)
+    samples: ForegroundSamples | None = dataclasses.field(repr=False, compare=False,
+                                                          default=None)
+
+    def refine_inputs(self) -> RefineInputs:
+        """What :func:`pixorjax.apps.progressive.refine` needs of this view (ValueError
+        when its samples were not kept)."""
+        if self.samples is None:
+            raise ValueError("this ClusteredView keeps no samples to refine from")
+        return RefineInputs(samples=self.samples, rays=int(self.view.labels.shape[0]),
+                            labels=self.labels, num_clusters=self.num_clusters,
+                            pixels=self.index, shape=(self.height, self.width),
+                            render_config=self.render_config)
 
     def bucketed(self) -> ClusteredView:
         """The same view, re-rendered from arrays padded to buckets
@@ -163,7 +178,8 @@ def _clustered(method, models: dict, volume, palette: Palette, settings: Cluster
     return ClusteredView(view=prepared.cluster_view, height=cam.height, width=cam.width,
                          num_clusters=prepared.clustering.num_clusters,
                          setup_s={"sample": sample_s, **view.setup_s}, _render=render,
-                         camera=cam, render_config=rcfg, grids=grids)
+                         camera=cam, render_config=rcfg, grids=grids,
+                         samples=jax.device_put(pad_foreground(fg)))
 
 
 def cluster_view_for(model, volume, palette: Palette,

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import collections
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
 from pixorjax import methods as classifiers
+from pixorjax.apps import progressive
 from pixorjax.apps.clustered import ClusteredView, ClusterSettings, cluster_view_for
+from pixorjax.apps.progressive import DEFAULT_STEPS, Budget, RefineStep
 from pixorjax.core.camera import Camera
 from pixorjax.core.tf import Palette, TransferFunction, check_tf, default_palette
 from pixorjax.renderer.config import RenderConfig
@@ -67,6 +70,7 @@ class Viewer:
         # and exact render
         self.grids = SpaceGrids(RenderConfig(step=self.settings.step))
         self._current: ClusteredView | None = None
+        self._frame_s: dict = {}
         self.log: list[dict] = []
 
     def view(self, camera: Camera) -> ClusteredView:
@@ -97,16 +101,58 @@ class Viewer:
             raise ValueError("no view yet: call Viewer.view(camera) first")
         return self._current
 
-    def render(self, tf: TransferFunction) -> np.ndarray:
-        """float32, the current view cluster-rendered under ``tf``, premultiplied RGBA
-        [H, W, 4]."""
-        check_types(tf=tf)
+    def render(self, tf: TransferFunction, budget: Budget | None = None, **refine):
+        """The current view under ``tf``.
+
+        Without ``budget``: float32, the cluster-rendered premultiplied RGBA image
+        [H, W, 4] (Algorithm 1). With a :class:`~pixorjax.apps.progressive.Budget`: the
+        last :class:`~pixorjax.apps.progressive.RefineStep` of :meth:`refine` within it
+        (its ``image``, ``rays_refined``, ``estimated_psnr``, ``elapsed_s``).
+        ``refine``: :meth:`refine`'s other options (``estimator``, ``steps``, ``seed``).
+        """
+        if budget is None:
+            if refine:
+                raise ValueError(f"{sorted(refine)}: refinement options need a budget")
+            return self.current.image(self._checked(tf))
+        return collections.deque(self.refine(tf, budget, **refine), maxlen=1)[0]
+
+    def refine(self, tf: TransferFunction, budget: Budget | None = None, *,
+               estimator="check", steps: int = DEFAULT_STEPS, seed: int = 0
+               ) -> Iterator[RefineStep]:
+        """Stream improving images of the current view under ``tf``: the cluster image
+        first, then its rays made exact in order of the estimator's error, until
+        ``budget`` (:class:`~pixorjax.apps.progressive.Budget`; None: the exact image).
+        See :func:`pixorjax.apps.progressive.refine`; every step's ``image`` is one
+        buffer, written in place. A ``fraction`` budget is of this view's exact frame
+        time, measured once per view (:meth:`frame_time`)."""
+        tf = self._checked(tf)
+        if budget is not None and not isinstance(budget, Budget):
+            raise TypeError(f"budget must be a pixorjax Budget, got {type(budget).__name__}")
         view = self.current
+        if budget is not None and budget.fraction is not None:
+            budget = budget.with_frame(self.frame_time(tf))
+        return progressive.refine(view.refine_inputs(), tf, lambda: view.image(tf),
+                                  estimator=estimator, budget=budget, steps=steps, seed=seed)
+
+    def frame_time(self, tf: TransferFunction) -> float:
+        """Seconds of one exact frame of the current view (compiled; measured the first
+        time it is asked for a view, then kept)."""
+        key = camera_key(self.current.camera)
+        if key not in self._frame_s:
+            self.exact(tf)  # compiled and warm
+            t0 = time.perf_counter()
+            self.exact(tf)
+            self._frame_s[key] = time.perf_counter() - t0
+        return self._frame_s[key]
+
+    def _checked(self, tf) -> TransferFunction:
+        check_types(tf=tf)
+        self.current  # noqa: B018 (raises before the first view)
         check_tf(tf, what="tf")
         if tf.num_groups != self.palette.num_groups:
             raise ValueError(f"tf has {tf.num_groups} colour groups, the viewer's palette "
                              f"{self.palette.num_groups}")
-        return view.image(tf)
+        return tf
 
     def exact(self, tf: TransferFunction) -> np.ndarray:
         """float32, the exact DVR image of the current view under ``tf``, [H, W, 4]."""

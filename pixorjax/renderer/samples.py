@@ -189,6 +189,22 @@ def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
     return jax.jit(fn)
 
 
+def make_rows_fn(cfg: RenderConfig = RenderConfig()):
+    """Exact RGBA of chosen rows of cached samples, jitted:
+    ``fn(values [F, L], length int32 [F], rows int32 [B], tf) -> float32 [B, 4]``.
+
+    The rows are gathered inside the function, so the cached samples stay on the device;
+    give them in ascending order (rows of :class:`ForegroundSamples` are sorted by
+    length, so each chunk then stops at its own longest ray). A fixed ``B`` per view
+    (the caller pads ``rows``) keeps one compilation for every batch.
+    """
+
+    def fn(values, length, rows, tf: TransferFunction):
+        return recomposite_rows(values[rows], length[rows], tf, cfg)
+
+    return jax.jit(fn)
+
+
 def recomposite_rows(values, length, tf: TransferFunction, cfg: RenderConfig):
     """float32, premultiplied RGBA of each row of cached samples (``values`` [F, L],
     ``length`` int32 [F], rows sorted by length), [F, 4]: Eq. 1 in chunks, each chunk

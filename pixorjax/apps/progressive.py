@@ -1,0 +1,367 @@
+"""Progressive re-rendering with error control: the cluster image of a TF at once, then
+its foreground rays made exact in order of an estimated error, ending at the exact
+image.
+
+A TF change first gives Algorithm 1's image (paper Sec. 3.5.1): every member takes its
+representative's RGB and its own Eq. 4 alpha. :func:`refine` then recomposites the
+members from the view's cached samples (Eq. 1, no volume access), a batch of rays at a
+time, and writes them into one image buffer. The order comes from an
+:class:`Estimator`: ``"check"`` makes a few members of every cluster exact first and
+refines the clusters whose checked members were most wrong; ``"random"`` is uniform
+random order, the baseline an estimator must beat. After each batch the estimator also
+says how wrong the rest of the image still is (``estimated_psnr``), from the errors seen
+so far. When every foreground ray is refined the image is the exact one.
+
+Arrays are "dtype, meaning, [shape]"; F foreground rays, k clusters, R pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+from pixorjax.core.buckets import geometric
+from pixorjax.core.image import psnr_of_mse
+from pixorjax.renderer.config import RenderConfig
+from pixorjax.renderer.exact import cached_fn
+from pixorjax.renderer.samples import ForegroundSamples, make_rows_fn
+
+DEFAULT_STEPS = 16  # batches to the exact image: how often the image is shown improved
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """When refinement stops: at the first of the limits given (none: at the exact image).
+
+    Attributes:
+      seconds: float > 0, wall time from the TF change (the cluster image included); the
+        last batch may end past it (at most one batch over).
+      fraction: float > 0, the same as a fraction of the view's exact frame time (the
+        caller converts it, e.g. :meth:`pixorjax.apps.viewer.Viewer.refine`).
+      rays: int >= 0, foreground rays refined at most (exactly this many, when there
+        are as many).
+      target_psnr: float, dB: stop once the estimated PSNR reaches it.
+    """
+
+    seconds: float | None = None
+    fraction: float | None = None
+    rays: int | None = None
+    target_psnr: float | None = None
+
+    def __post_init__(self):
+        for name in ("seconds", "fraction"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int | float) and not isinstance(v, bool)
+                                      and math.isfinite(v) and v > 0):
+                raise ValueError(f"budget {name} must be a finite number > 0, got {v!r}")
+        if self.rays is not None and (isinstance(self.rays, bool)
+                                      or not isinstance(self.rays, int | np.integer)
+                                      or self.rays < 0):
+            raise ValueError(f"budget rays must be an integer >= 0, got {self.rays!r}")
+        t = self.target_psnr
+        if t is not None and not (isinstance(t, int | float) and not isinstance(t, bool)
+                                  and math.isfinite(t)):
+            raise ValueError(f"budget target_psnr must be a finite number of dB, got {t!r}")
+
+    def with_frame(self, frame_s: float) -> Budget:
+        """``fraction`` turned into ``seconds`` (the smaller of the two when both are
+        given), for an exact frame of ``frame_s`` seconds."""
+        if self.fraction is None:
+            return self
+        s = self.fraction * frame_s
+        return dataclasses.replace(self, fraction=None,
+                                   seconds=s if self.seconds is None else min(s, self.seconds))
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineStep:
+    """One image of a refinement.
+
+    Attributes:
+      image: float32, premultiplied RGBA [H, W, 4]: the one buffer that every step
+        writes into (copy it to keep a step's image).
+      rays_refined: foreground rays made exact so far.
+      rays: foreground rays of the view.
+      estimated_psnr: dB, the estimator's PSNR of ``image`` against the exact image
+        (inf once every ray is refined; None before any error was seen).
+      elapsed_s: seconds since the TF change.
+      done: every foreground ray is refined (``image`` is the exact image).
+    """
+
+    image: np.ndarray
+    rays_refined: int
+    rays: int
+    estimated_psnr: float | None
+    elapsed_s: float
+    done: bool
+
+
+@dataclasses.dataclass
+class RefineState:
+    """What an estimator sees: the clustering and the errors found so far.
+
+    Attributes:
+      labels: int64, cluster of each foreground ray, [F].
+      num_clusters: k.
+      refined: bool, rays already exact, [F].
+      error: float64, squared RGBA error of each refined ray's cluster-rendered value
+        against its exact one (0 where not refined), [F].
+      num_pixels: R, pixels of the image (the PSNR's mean runs over all of them).
+      alpha: float64, each ray's alpha in the cluster image (Eq. 4), [F].
+    """
+
+    labels: np.ndarray
+    num_clusters: int
+    refined: np.ndarray
+    error: np.ndarray
+    num_pixels: int
+    alpha: np.ndarray
+
+    def record(self, rows: np.ndarray, error: np.ndarray) -> None:
+        self.refined[rows] = True
+        self.error[rows] = error
+
+
+class Estimator:
+    """How refinement orders rays and estimates the error left.
+
+    ``first(state, rng)`` gives the rows refined before any error is known;
+    ``order(state, rng)`` the remaining rows, most wrong first, once those are seen;
+    ``remaining(state)`` the estimated sum of squared errors of the unrefined rays.
+    """
+
+    name = "estimator"
+
+    def first(self, state: RefineState, rng: np.random.Generator) -> np.ndarray:
+        raise NotImplementedError
+
+    def order(self, state: RefineState, rng: np.random.Generator) -> np.ndarray:
+        raise NotImplementedError
+
+    def remaining(self, state: RefineState) -> float:
+        raise NotImplementedError
+
+
+class RandomOrder(Estimator):
+    """Uniform random order; the error left is the mean error seen so far times the rays
+    left (unbiased: the refined rays are a uniform sample). ``first`` refines as many
+    rays as ``checks`` per cluster, so that it starts where :class:`CheckRays` does."""
+
+    name = "random"
+
+    def __init__(self, checks: int = 1):
+        self.checks = _checks(checks)
+
+    def first(self, state, rng):
+        f = state.labels.size
+        n = min(f, self.checks * state.num_clusters)
+        return np.sort(rng.choice(f, size=n, replace=False))
+
+    def order(self, state, rng):
+        return rng.permutation(np.flatnonzero(~state.refined))
+
+    def remaining(self, state):
+        seen = state.refined.sum()
+        left = state.refined.size - seen
+        return 0.0 if left == 0 else float(state.error[state.refined].mean()) * left
+
+
+class CheckRays(Estimator):
+    """``checks`` random members of every cluster are made exact first; a cluster's
+    error per ray is then the mean squared error of its members refined so far, and the
+    clusters are refined in decreasing order of it (each cluster's members in random
+    order, so the running mean stays a uniform sample of the cluster)."""
+
+    name = "check"
+
+    def __init__(self, checks: int = 1):
+        self.checks = _checks(checks)
+
+    def first(self, state, rng):
+        # a random rank of every ray within its cluster; the first `checks` are drawn
+        order = rng.permutation(state.labels.size)
+        by_cluster = order[np.argsort(state.labels[order], kind="stable")]
+        sizes = np.bincount(state.labels, minlength=state.num_clusters)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        rank = np.empty(state.labels.size, np.int64)
+        rank[by_cluster] = np.arange(state.labels.size) - np.repeat(starts, sizes)
+        return np.flatnonzero(rank < self.checks)
+
+    def per_ray(self, state) -> np.ndarray:
+        """float64, mean squared error of each cluster's refined members, [k]."""
+        k = state.num_clusters
+        seen = np.bincount(state.labels, weights=state.refined, minlength=k)
+        total = np.bincount(state.labels, weights=state.error, minlength=k)
+        return total / np.maximum(seen, 1)
+
+    def order(self, state, rng):
+        rows = rng.permutation(np.flatnonzero(~state.refined))
+        worst = -self.per_ray(state)[state.labels[rows]]
+        return rows[np.argsort(worst, kind="stable")]
+
+    def remaining(self, state):
+        left = np.bincount(state.labels, weights=~state.refined,
+                           minlength=state.num_clusters)
+        return float(np.dot(self.per_ray(state), left))
+
+
+class CheckAlpha(CheckRays):
+    """:class:`CheckRays` with each ray's error scaled by its own opacity: premultiplied
+    colours are at most the ray's alpha, so a cluster's checked errors give a rate per
+    unit of alpha^2, and every unrefined ray is expected to be that rate times its own
+    (cluster-image) alpha^2. Rays, not clusters, are ordered by it."""
+
+    name = "check_alpha"
+
+    def expected(self, state) -> np.ndarray:
+        """float64, expected squared error of every ray, [F]."""
+        k = state.num_clusters
+        a2 = state.alpha ** 2 + 1e-6
+        seen = np.bincount(state.labels, weights=state.refined * a2, minlength=k)
+        total = np.bincount(state.labels, weights=state.error, minlength=k)
+        rate = total / np.maximum(seen, 1e-12)
+        return rate[state.labels] * a2
+
+    def order(self, state, rng):
+        rows = rng.permutation(np.flatnonzero(~state.refined))
+        return rows[np.argsort(-self.expected(state)[rows], kind="stable")]
+
+    def remaining(self, state):
+        return float(self.expected(state)[~state.refined].sum())
+
+
+def _checks(checks) -> int:
+    if isinstance(checks, bool) or not isinstance(checks, int) or checks < 1:
+        raise ValueError(f"checks must be an integer >= 1, got {checks!r}")
+    return checks
+
+
+ESTIMATORS: dict[str, type[Estimator]] = {"check": CheckRays, "check_alpha": CheckAlpha,
+                                          "random": RandomOrder}
+
+
+def get_estimator(estimator) -> Estimator:
+    """An :class:`Estimator` instance, or one built from its registered name."""
+    if isinstance(estimator, Estimator):
+        return estimator
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {sorted(ESTIMATORS)} or an Estimator, "
+                         f"got {estimator!r}")
+    return ESTIMATORS[estimator]()
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineInputs:
+    """A view ready for refinement under one TF.
+
+    Attributes:
+      samples: the view's cached foreground samples (rows in :class:`ForegroundSamples`
+        order, may be padded), on the device.
+      rays: F, foreground rays (the first F rows of ``samples``).
+      labels: int64, cluster of each foreground ray, [F].
+      num_clusters: k.
+      pixels: int64, pixel (row-major) of each foreground ray, [F].
+      shape: (H, W), the image size.
+      render_config: the renderer's settings (step, early stop) of the exact image.
+    """
+
+    samples: ForegroundSamples
+    rays: int
+    labels: np.ndarray
+    num_clusters: int
+    pixels: np.ndarray
+    shape: tuple[int, int]
+    render_config: RenderConfig = RenderConfig()
+
+
+def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
+           estimator="check", budget: Budget | None = None, steps: int = DEFAULT_STEPS,
+           seed: int = 0, clock: Callable[[], float] = time.perf_counter
+           ) -> Iterator[RefineStep]:
+    """Yield the cluster image of ``tf``, then images refined batch by batch, until the
+    budget is spent or the image is exact.
+
+    Args:
+      inputs: the view (:class:`RefineInputs`).
+      tf: the TF (of the view's palette).
+      first_image: returns float32 [H, W, 4], the cluster-rendered image of ``tf``
+        (timed as part of the refinement).
+      estimator: a registered name (``ESTIMATORS``) or an :class:`Estimator`.
+      budget: when to stop (:class:`Budget` with ``fraction`` already converted; None:
+        at the exact image).
+      steps: int >= 1, batches from the cluster image to the exact one (the first
+        batch is the estimator's ``first`` rows, the others equal).
+      seed: the random draws of the estimator (check rays, random order).
+      clock: the timer (tests give a fake one).
+    """
+    est, budget = get_estimator(estimator), budget or Budget()
+    if budget.fraction is not None:
+        raise ValueError("budget fraction: convert it with Budget.with_frame(frame_s)")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
+    t0 = clock()
+    h, w = inputs.shape
+    buffer = np.array(first_image(), np.float32).reshape(h * w, 4)
+    f = inputs.rays
+    state = RefineState(labels=inputs.labels, num_clusters=inputs.num_clusters,
+                        refined=np.zeros(f, bool), error=np.zeros(f), num_pixels=h * w,
+                        alpha=buffer[inputs.pixels, 3].astype(np.float64))
+    rng = np.random.default_rng(seed)
+    refine_rows = _batch_fn(inputs, tf)
+
+    def step(estimated):
+        done = bool(state.refined.all())
+        return RefineStep(image=buffer.reshape(h, w, 4), rays_refined=int(state.refined.sum()),
+                          rays=f, estimated_psnr=math.inf if done else estimated,
+                          elapsed_s=clock() - t0, done=done)
+
+    current = step(None)
+    yield current
+    limit = f if budget.rays is None else min(f, budget.rays)
+    batch = max(1, -(-f // steps))
+    pending = np.asarray(est.first(state, rng), np.int64)
+    queue = None
+    while not current.done and current.rays_refined < limit and not _spent(current, budget):
+        if queue is None and pending.size == 0:
+            queue = est.order(state, rng)
+        rows = pending if queue is None else queue[:batch]
+        rows = rows[:limit - current.rays_refined]
+        if queue is not None:
+            queue = queue[rows.size:]
+        pending = pending[:0]
+        exact = refine_rows(rows)
+        pix = inputs.pixels[rows]
+        state.record(rows, np.sum((exact.astype(np.float64) - buffer[pix]) ** 2, axis=1))
+        buffer[pix] = exact
+        current = step(psnr_of_mse(est.remaining(state) / (h * w * 4)))
+        yield current
+
+
+def _spent(step: RefineStep, budget: Budget) -> bool:
+    if budget.seconds is not None and step.elapsed_s >= budget.seconds:
+        return True
+    return (budget.target_psnr is not None and step.estimated_psnr is not None
+            and step.estimated_psnr >= budget.target_psnr)
+
+
+def _batch_fn(inputs: RefineInputs, tf) -> Callable[[np.ndarray], np.ndarray]:
+    """``rows -> float32 [len(rows), 4]``: the exact RGBA of those rows, from one jitted
+    function whose batch is padded to a geometric bucket (one compilation per bucket)."""
+    fn = cached_fn(make_rows_fn, inputs.render_config)
+    values, length = inputs.samples.values, inputs.samples.length
+
+    def run(rows: np.ndarray) -> np.ndarray:
+        order = np.argsort(rows, kind="stable")  # ascending rows: ascending lengths
+        n = rows.size
+        padded = np.full(geometric(n), rows[order[-1]], np.int32)
+        padded[:n] = rows[order]
+        out = np.asarray(fn(values, length, padded, tf))[:n]
+        result = np.empty_like(out)
+        result[order] = out
+        return result
+
+    return run
