@@ -317,3 +317,15 @@ def test_tf_files_name_a_bad_argument(tmp_path):
         pj.save_tf(None, tmp_path / "u.json")
     with pytest.raises(FileNotFoundError, match="no such TF file"):
         pj.load_tf(tmp_path / "none.json")
+
+
+def test_every_guarantee_names_a_test_that_exists():
+    import re
+
+    root = Path(__file__).parents[1]
+    text = (root / "docs" / "guarantees.md").read_text()
+    cited = re.findall(r"`(test_\w+\.py)::(test_\w+)`", text)
+    assert len(cited) >= 40
+    missing = [f"{f}::{t}" for f, t in cited
+               if not re.search(rf"^def {t}\(", (root / "tests" / f).read_text(), re.M)]
+    assert not missing
