@@ -304,3 +304,19 @@ def test_widths_bounded_by_their_parameters(monkeypatch):
         limits.check_widths((1024, 512), "widths", inputs=16)
     with pytest.raises(ValueError, match=r"^widths must be positive integers, got \(4, 0\)"):
         limits.check_widths((4, 0), "widths", inputs=16)
+
+
+def test_the_file_estimates_bound_the_files(tmp_path, tooth):
+    """An incompressible PNG and a TF of many groups stay within what the disk check
+    counts for them."""
+    import jax
+    from PIL import Image
+
+    noise = np.random.default_rng(0).integers(0, 256, (48, 80, 4), dtype=np.uint8)
+    Image.fromarray(noise).save(tmp_path / "n.png")
+    assert 0.9 * limits.png_bytes(80, 48) < (tmp_path / "n.png").stat().st_size \
+        <= limits.png_bytes(80, 48)
+    palette = pj.default_palette(tooth[0], 64)
+    pj.save_tf(pj.random_tf(jax.random.key(0), palette), tmp_path / "t.json")
+    assert (tmp_path / "t.json").stat().st_size <= (limits.TF_FILE_BYTES
+                                                     + 64 * limits.TF_GROUP_FILE_BYTES)

@@ -133,7 +133,7 @@ def available_bytes(device: bool = False) -> int | None:
 def disk_free(path) -> int | None:
     """int, bytes free on the file system that holds ``path`` (or would: its nearest
     existing parent folder); None when nothing can be read."""
-    import shutil
+    import shutil  # (here: the module stays light for every reader and the CLI's start)
     from pathlib import Path
 
     p = Path(path).absolute()
@@ -310,8 +310,8 @@ def check_image_grid(views: int, tfs: int, size, what: str, *, out=None,
     """Refuse a ``views`` x ``tfs`` grid of renders of ``size`` (W, H) whose cameras,
     TFs and report records (one per image) cannot fit in memory, or whose PNGs and TF
     files (written under ``out``, when given) cannot fit on its disk."""
-    w, h = (int(s) for s in size)
-    images = int(views) * int(tfs)
+    (w, h), views, tfs = (int(s) for s in size), int(views), int(tfs)
+    images = views * tfs
     check_memory(views * (VIEW_BYTES + CAMERA_BYTES) + tfs * TF_BYTES
                  + images * IMAGE_RECORD_BYTES,
                  f"{what} ({images} images: the cameras, TFs and report records)")
