@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import types
 
 import pixorjax as pj
 from pixorjax.cli.codec import cmd_compress, cmd_decompress
@@ -95,9 +97,6 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--alpha-max", type=alpha_max, default=RANDOM_ALPHA_MAX, metavar="A",
                    help=f"upper opacity bound of the random TFs (default {RANDOM_ALPHA_MAX})")
     add_camera_options(d)
-    import dataclasses
-    import types
-
     from pixorjax.cli.demo import DemoConfig
 
     dc = types.SimpleNamespace(**{f.name: f.default for f in dataclasses.fields(DemoConfig)})

@@ -94,7 +94,7 @@ class EvalConfig:
         # every TF set (the main one, each spread and family) keeps its TFs' exact images
         limits.check_tfs(self.tfs, self.cluster.size ** 2, "tfs",
                          sets=1 + len(self.spreads) + len(self.families))
-        self.cluster.features.check_fit_views(1, least=True)  # the scene's n: the method
+        self.cluster.features.check_fit_views(1, least=True)  # the method: at its n
         if not 0 <= self.spread <= 1:
             raise ValueError(f"spread must be in [0, 1], got {self.spread}")
         if not all(0 <= sp <= 1 for sp in self.spreads):
