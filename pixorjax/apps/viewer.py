@@ -113,7 +113,8 @@ class Viewer:
         if budget is None:
             if refine:
                 raise ValueError(f"{sorted(refine)}: refinement options need a budget")
-            return self.current.image(self._checked(tf))
+            tf = self._checked(tf)
+            return self.current.image(tf)
         return collections.deque(self.refine(tf, budget, **refine), maxlen=1)[0]
 
     def refine(self, tf: TransferFunction, budget: Budget | None = None, *,

@@ -95,9 +95,7 @@ def cmd_decompress(args) -> int:
     data = src.read_bytes()
     try:
         shape = pxjc.sizes(data)
-        h, w = shape["height"], shape["width"]
-        limits.image_rays(w, h, f"{src}: an image of")
-        limits.check_memory(w * h * limits.PIXEL_BYTES, f"{src} ({w}x{h} pixels)")
+        limits.check_image_size(shape["width"], shape["height"], str(src))
         rgba = to_rgba(*pxjc.decode_image(data))
     except CodecError as exc:
         raise ValueError(f"{src}: {exc}") from None

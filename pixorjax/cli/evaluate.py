@@ -17,6 +17,7 @@ from pixorjax.cli.common import (
     volume_inputs,
 )
 from pixorjax.cli.training import load_models
+from pixorjax.core import limits
 
 
 def cmd_evaluate(args) -> int:
@@ -50,16 +51,28 @@ def cmd_evaluate(args) -> int:
         if missing:
             raise ValueError(f"--methods needs a {' and a '.join(missing)} model: give its "
                              "run folder with --model")
-        check(step, palette)
     elif needs - {"pixornet"}:
         raise ValueError("--methods metric needs --model DIR (a run of 'pixorjax train "
                          "--embedding metric')")
     elif not needs:  # no method needs a model: nothing to train
         model, palette, step, align = None, pj.default_palette(volume), 1.0, "first"
-        check(step, palette)
-    else:
+    else:  # trained below, once everything is checked
         patterns = PatternConfig()
-        check(patterns.step, pj.default_palette(volume))
+        model, palette = None, pj.default_palette(volume)
+        step, align = patterns.step, patterns.align
+        limits.check_pattern_groups(palette.num_groups, args.refine, "--refine")
+    check(step, palette)
+    ecfg = pipeline.EvalConfig.of(ratio=args.ratio, tfs=args.tfs, size=args.size,
+                               view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
+                               kmeans_iter=args.kmeans_iter,
+                               kmeans_seed_batch=args.kmeans_seed_batch,
+                               candidates=args.candidates,
+                               methods=methods, step=step, align=align, spread=args.spread,
+                               fit_views=args.fit_views, alpha_bins=args.alpha_bins)
+    ecfg = dataclasses.replace(ecfg, ratios=args.ratios, families=args.families)
+    for name in methods:  # what each method cannot do here, before any training
+        method(name).check(volume, palette, ecfg.cluster)
+    if model is None and needs:
         out = Path(args.train_out or Path("runs") / Path(volume.name).name.replace(":", "_"))
         check_run_folder(out, False, False, "--train-out")
         check_paths(inputs=volume_inputs(args.volume),
@@ -68,14 +81,6 @@ def cmd_evaluate(args) -> int:
         cfg = train.TrainConfig(max_time_s=60.0 * args.max_minutes)
         model, _, _, palette = runs.train_volume(volume, out, patterns=patterns, cfg=cfg,
                                                  net=runs.NetSpec(refine=args.refine))
-        step, align = patterns.step, patterns.align
-    ecfg = pipeline.EvalConfig.of(ratio=args.ratio, tfs=args.tfs, size=args.size,
-                               view=tuple(args.view), seed=args.seed, kmeans=args.kmeans,
-                               kmeans_iter=args.kmeans_iter,
-                               kmeans_seed_batch=args.kmeans_seed_batch,
-                               candidates=args.candidates,
-                               methods=methods, step=step, align=align, spread=args.spread,
-                               fit_views=args.fit_views, alpha_bins=args.alpha_bins)
     write = None
     if args.json:  # written as results arrive ("partial": true), so a crash keeps them
         path = Path(args.json)
@@ -83,9 +88,7 @@ def cmd_evaluate(args) -> int:
         def write(rep):
             write_output(path, json.dumps({**rep, "volume": volume.name}, indent=1).encode())
 
-    report = pipeline.evaluate_view(model, volume, palette,
-                                    dataclasses.replace(ecfg,
-                                                        ratios=args.ratios, families=args.families),
+    report = pipeline.evaluate_view(model, volume, palette, ecfg,
                                     log=functools.partial(print, flush=True), on_result=write)
     report["volume"] = volume.name
     print(tables.markdown_tables(report))

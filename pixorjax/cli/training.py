@@ -39,11 +39,14 @@ def cmd_train(args) -> int:
     patterns = PatternConfig(views=args.views or PatternConfig().views, size=args.size,
                              step=args.step, align=args.align)
     _check_training(args, volume, patterns.views)
-    cfg = train.TrainConfig(num_cases=args.num_cases, batch=args.batch, epochs=args.epochs,
-                            patience=args.patience, lr_pixornet=args.lr_pixornet,
-                            lr_opnet=args.lr_opnet, seed=args.seed,
-                            max_time_s=None if args.max_minutes is None
-                            else 60.0 * args.max_minutes)
+    try:
+        cfg = train.TrainConfig(num_cases=args.num_cases, batch=args.batch, epochs=args.epochs,
+                                patience=args.patience, lr_pixornet=args.lr_pixornet,
+                                lr_opnet=args.lr_opnet, seed=args.seed,
+                                max_time_s=None if args.max_minutes is None
+                                else 60.0 * args.max_minutes)
+    except ValueError as err:  # the settings by their option names
+        raise ValueError(str(err).replace("num_cases", "--num-cases")) from None
     net = runs.NetSpec(groups=args.groups, refine=args.refine,
                        model={"widths": args.widths, "opnet_widths": args.opnet_widths})
     model, history, pool, palette = runs.train_volume(volume, args.out, net=net,
@@ -75,11 +78,23 @@ def cmd_train(args) -> int:
 def _check_training(args, volume, views: int) -> None:
     """Refuse, before anything is written, a run whose pattern collection, training
     step or scoring cannot fit in memory."""
-    m = (args.groups or 9) * args.refine
+    from pixorjax.core.tf import default_palette
+
+    groups = default_palette(volume, args.groups).num_groups
+    limits.check_pattern_groups(groups, args.refine, "--refine")
+    m = groups * args.refine
     n = check_view(volume, args.size, args.step, m, "--size", views=views)
+    from pixorjax.nets.pixornet import ModelConfig
+
+    mc = ModelConfig(groups=m, samples=n)
+    latent = args.widths[-1]
+    limits.check_widths(args.widths, "--widths", inputs=mc.embed + mc.pos_features)
+    limits.check_widths(args.opnet_widths, "--opnet-widths", inputs=n + latent, outputs=m + 1)
     step_bytes = args.batch * n * (sum(args.widths) + m) * limits.ACTIVATION_BYTES
     limits.check_memory(step_bytes + args.num_cases * 8,
-                        f"--batch {args.batch} ({n} samples per pattern)", device=True)
+                        f"--batch {args.batch} with --widths "
+                        f"{','.join(map(str, args.widths))} ({n} samples per pattern)",
+                        device=True)
     if not args.no_eval:
         check_view(volume, args.eval_size, args.step, m, "--eval-size")
 
