@@ -93,24 +93,38 @@ def check_folder(path, what: str = "output folder") -> Path:
     return p
 
 
-def check_input(path, what: str = "input") -> Path:
-    """Check that ``path`` names a regular file to read (through symlinks): returns it.
-    FileNotFoundError when nothing is there; ValueError for a directory, a FIFO, a
-    device or a socket (reading a FIFO would wait for a writer)."""
-    p = Path(path)
-    shown = f"{what} {path}" if what else str(path)
+_NOT_REGULAR = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"),
+                (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+                (stat.S_ISBLK, "a block device"))
+
+
+def check_input(path, what: str = "input", *, noun: str = "file",
+                error: type[Exception] = ValueError) -> Path:
+    """Check, without opening it, that ``path`` names a regular file to read (a symlink
+    counts as what it points to): returns it as a Path. ``what`` prefixes the name in
+    the errors, ``noun`` names what was looked for ("no such volume file").
+
+    Raises:
+      TypeError: ``path`` is not a str or os.PathLike (e.g. None).
+      FileNotFoundError: nothing is there.
+      error (ValueError by default): it is a directory, FIFO, socket or device ("is a
+        FIFO, not a regular file"; reading a FIFO would wait for a writer), or cannot
+        be looked at.
+    """
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"{what or 'path'}: expected a file path (str or os.PathLike), got "
+                        f"{path!r}")
+    p = Path(os.fspath(path))
+    shown = f"{what} {p}" if what else str(p)
     try:
         mode = p.stat().st_mode
     except (FileNotFoundError, NotADirectoryError):
-        raise FileNotFoundError(f"{shown}: no such file") from None
+        raise FileNotFoundError(f"{shown}: no such {noun}") from None
     except OSError as err:
-        raise ValueError(f"{shown}: cannot be read ({err.strerror})") from None
-    if stat.S_ISDIR(mode):
-        raise ValueError(f"{shown}: is a directory, expected a file")
+        raise error(f"{shown}: cannot be read ({err.strerror})") from None
     if not stat.S_ISREG(mode):
-        kind = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else (
-            "a device")
-        raise ValueError(f"{shown}: is {kind}, not a regular file")
+        kind = next((k for test, k in _NOT_REGULAR if test(mode)), "not a file")
+        raise error(f"{shown}: is {kind}, not a regular file")
     return p
 
 

@@ -73,10 +73,7 @@ def _as_path(path, what: str) -> Path:
 def _read_json(path: Path, what: str):
     from pixorjax.io.safe_io import check_input
 
-    try:
-        check_input(path, "")
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no such {what} file") from None
+    check_input(path, "", noun=f"{what} file")
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:

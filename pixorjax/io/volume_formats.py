@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import gzip
 import math
-import os
-import stat
 import zlib
 from pathlib import Path
 
@@ -26,10 +24,8 @@ import numpy as np
 
 from pixorjax.core import limits
 from pixorjax.core.volume import VolumeError
+from pixorjax.io.safe_io import check_input
 
-_NOT_REGULAR = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"),
-                (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
-                (stat.S_ISBLK, "a block device"))
 _OVERRIDE = "give load_volume a spacing=(sx, sy, sz) to override it"
 
 
@@ -44,21 +40,7 @@ def check_volume_file(path, what: str = "") -> Path:
       VolumeError: it is a directory, FIFO, socket or device ("is a FIFO, not a regular
         file").
     """
-    if not isinstance(path, str | os.PathLike):
-        raise TypeError(f"{what or 'path'}: expected a file path (str or os.PathLike), got "
-                        f"{path!r}")
-    path = Path(os.fspath(path))
-    shown = f"{what} {path}" if what else str(path)
-    try:
-        mode = path.stat().st_mode
-    except (FileNotFoundError, NotADirectoryError):
-        raise FileNotFoundError(f"{shown}: no such volume file") from None
-    except OSError as exc:
-        raise VolumeError(f"{shown}: cannot be read ({exc.strerror})") from None
-    if not stat.S_ISREG(mode):
-        kind = next((k for test, k in _NOT_REGULAR if test(mode)), "not a file")
-        raise VolumeError(f"{shown}: is {kind}, not a regular file")
-    return path
+    return check_input(path, what, noun="volume file", error=VolumeError)
 
 
 # --------------------------------------------------------------------------- NRRD
