@@ -1,0 +1,495 @@
+"""Progressive re-rendering measured: how fast each estimator's refinement
+(:func:`pixorjax.apps.progressive.refine`) climbs from the cluster image to the exact
+one, against the cluster image alone, the exact recomposite of every foreground ray from
+the view's cache (one batch) and the exact DVR frame.
+
+:func:`measure_view` times one orbit view of a volume under the TFs of each family
+(:mod:`pixorjax.core.tf_families`), round-robin per TF: the exact DVR frame, then the
+other methods in a rotating order. Every time is a fraction of the exact frame of the
+same round (same view, same TF). A refinement is timed by a clock that stops while its
+steps are scored, so the scoring (true PSNR of the step's image against the exact
+image) costs it nothing. :func:`summarize` gives the time to a PSNR, the PSNR at a time,
+the rays to a PSNR and how well each estimator ranks the clusters' errors;
+:func:`plot_view` charts PSNR against time.
+
+Arrays are "dtype, meaning, [shape]"; F foreground rays, k clusters.
+
+Benchmarks layer: built on :class:`pixorjax.apps.viewer.Viewer`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fractions
+import math
+import time
+import traceback
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from pixorjax.apps import progressive
+from pixorjax.apps.progressive import DEFAULT_STEPS, ESTIMATORS, CheckAlpha, CheckRays
+from pixorjax.apps.viewer import Viewer
+from pixorjax.core.camera import Camera
+from pixorjax.core.image import psnr_of_mse
+from pixorjax.core.tf_families import TF_FAMILIES, family_tf
+from pixorjax.eval.timing import machine_info, timed
+from pixorjax.renderer.exact import cached_fn
+from pixorjax.renderer.samples import make_recomposite_fn
+
+SINGLE = ("cluster", "recomposite", "exact")  # methods of one image each
+PLOT_CAP_DB = 60.0  # the chart's ceiling (the exact image's PSNR is unbounded)
+
+
+@dataclasses.dataclass(frozen=True)
+class ProgressiveConfig:
+    """Settings of the progressive benchmark.
+
+    Attributes:
+      size: image side in pixels.
+      tfs: TFs per family (after one warm-up TF per family, which pays the compiles).
+      families: TF families (:data:`pixorjax.core.tf_families.TF_FAMILIES`).
+      estimators: refinement orders (:data:`pixorjax.apps.progressive.ESTIMATORS`).
+      steps: batches from the cluster image to the exact one (``refine``'s ``steps``).
+      seed: the TFs' keys and the estimators' draws.
+      azimuth, elevation, distance: the orbit camera of the view (degrees, degrees,
+        volume units).
+      thresholds: dB, the PSNRs of ``time_to_db`` and ``rays_to_db``.
+      fractions: times, as fractions of the exact frame, of ``psnr_at``.
+    """
+
+    size: int = 256
+    tfs: int = 20
+    families: tuple[str, ...] = ("random", "gaussian")
+    estimators: tuple[str, ...] = ("check", "check_alpha", "random")
+    steps: int = DEFAULT_STEPS
+    seed: int = 0
+    azimuth: float = 30.0
+    elevation: float = 20.0
+    distance: float = 3.5
+    thresholds: tuple[float, ...] = (35.0, 40.0)
+    fractions: tuple[float, ...] = (1 / 12, 1 / 6, 1 / 3)
+
+    def __post_init__(self):
+        for name in ("size", "tfs", "steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        bad = [f for f in self.families if f not in TF_FAMILIES]
+        bad += [e for e in self.estimators if e not in ESTIMATORS]
+        if bad or not self.families or not self.estimators:
+            raise ValueError(f"unknown or no families/estimators: {bad} (families "
+                             f"{sorted(TF_FAMILIES)}, estimators {sorted(ESTIMATORS)})")
+        if not self.fractions or min(self.fractions) <= 0:
+            raise ValueError(f"fractions must be > 0, got {self.fractions}")
+
+    def camera(self) -> Camera:
+        """The view's orbit camera."""
+        return Camera.orbit(self.azimuth, self.elevation, self.distance,
+                            size=(self.size, self.size))
+
+    def record(self) -> dict:
+        """The settings, JSON-ready."""
+        return {f.name: (list(v) if isinstance(v, tuple) else v)
+                for f in dataclasses.fields(self) for v in [getattr(self, f.name)]}
+
+
+class PausableClock:
+    """``time.perf_counter`` less the time spent inside :meth:`paused` blocks (the
+    scoring between a refinement's steps)."""
+
+    def __init__(self):
+        self.excluded = 0.0
+
+    def __call__(self) -> float:
+        return time.perf_counter() - self.excluded
+
+    def exclude(self, seconds: float) -> None:
+        self.excluded += seconds
+
+
+def fraction_label(f: float) -> str:
+    """A fraction as a JSON key: 1/12 -> "1/12"."""
+    return str(fractions.Fraction(f).limit_denominator(1000))
+
+
+def _mse(image: np.ndarray, exact: np.ndarray) -> float:
+    d = np.asarray(image, np.float64) - np.asarray(exact, np.float64)
+    return float(np.mean(d * d))
+
+
+def run_refinement(viewer: Viewer, tf, estimator: str, exact: np.ndarray, *, steps: int,
+                   seed: int) -> dict:
+    """One refinement of the current view under ``tf`` to the exact image, each step
+    scored against ``exact`` (float32 [H, W, 4]) with the clock stopped.
+
+    Returns:
+      dict of lists, one entry per step (the cluster image first): ``elapsed_s`` (s,
+      from the TF change, scoring excluded), ``rays_refined``, ``psnr`` (dB, true),
+      ``estimated_psnr`` (dB; None before any error is seen); and ``rays`` (F).
+    """
+    view, clock = viewer.current, PausableClock()
+    out = {"elapsed_s": [], "rays_refined": [], "psnr": [], "estimated_psnr": []}
+    gen = progressive.refine(view.refine_inputs(), tf, lambda: view.image(tf),
+                             estimator=estimator, steps=steps, seed=seed, clock=clock)
+    step = None
+    for step in gen:
+        t0 = time.perf_counter()
+        out["elapsed_s"].append(step.elapsed_s)
+        out["rays_refined"].append(step.rays_refined)
+        out["psnr"].append(psnr_of_mse(_mse(step.image, exact)))
+        out["estimated_psnr"].append(step.estimated_psnr)
+        clock.exclude(time.perf_counter() - t0)
+    out["rays"] = step.rays
+    return out
+
+
+def cluster_errors(viewer: Viewer, cluster: np.ndarray, exact: np.ndarray) -> np.ndarray:
+    """float64, squared RGBA error of each foreground ray's cluster-rendered value
+    (``cluster``) against its exact one (``exact``), [F] (rows of the view's labels)."""
+    pix = viewer.current.index
+    c, e = (np.asarray(a, np.float64).reshape(-1, 4)[pix] for a in (cluster, exact))
+    return np.sum((e - c) ** 2, axis=1)
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """float64, the rank of each value of ``x`` (ties get their mean rank), [n]."""
+    order = np.argsort(x, kind="stable")
+    ranks = np.empty(x.size, np.float64)
+    ranks[order] = np.arange(x.size)
+    _, tie = np.unique(x, return_inverse=True)
+    return (np.bincount(tie, weights=ranks) / np.bincount(tie))[tie]
+
+
+def rank_correlation(a, b) -> float | None:
+    """Spearman's rank correlation of two float vectors [n]: the Pearson correlation of
+    their ranks, ties averaged (scipy.stats.spearmanr's); None for n < 3 or a constant
+    vector."""
+    a, b = np.asarray(a, np.float64).ravel(), np.asarray(b, np.float64).ravel()
+    if a.size < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return None
+    r = float(np.corrcoef(_ranks(a), _ranks(b))[0, 1])
+    return r if math.isfinite(r) else None
+
+
+def first_batch_spearman(viewer: Viewer, estimator: str, errors: np.ndarray, alpha, *,
+                         seed: int) -> float | None:
+    """How well ``estimator`` ranks the clusters after its first (check) batch: the
+    Spearman correlation, over the clusters with members still unrefined, between the
+    estimated and the true mean squared error of a member (``errors``: float64 [F],
+    :func:`cluster_errors`; ``alpha``: float64, each ray's cluster-image alpha, [F]).
+    The estimate is :meth:`CheckRays.per_ray` (``check``) or the cluster's mean of
+    :meth:`CheckAlpha.expected` (``check_alpha``); None for an estimator without one
+    (``random``). The first batch is the one ``refine`` draws with the same ``seed``."""
+    est = progressive.get_estimator(estimator)
+    if not isinstance(est, CheckRays):
+        return None
+    view = viewer.current
+    labels, k = view.labels, view.num_clusters
+    state = progressive.RefineState(labels=labels, num_clusters=k,
+                                    refined=np.zeros(labels.size, bool),
+                                    error=np.zeros(labels.size), num_pixels=view.height
+                                    * view.width, alpha=np.asarray(alpha, np.float64))
+    rows = est.first(state, np.random.default_rng(seed))
+    state.record(rows, errors[rows])
+    sizes = np.maximum(np.bincount(labels, minlength=k), 1)
+    if isinstance(est, CheckAlpha):
+        estimate = np.bincount(labels, weights=est.expected(state), minlength=k) / sizes
+    else:
+        estimate = est.per_ray(state)
+    true = np.bincount(labels, weights=errors, minlength=k) / sizes
+    left = np.bincount(labels, weights=~state.refined, minlength=k) > 0
+    return rank_correlation(estimate[left], true[left])
+
+
+def _attempt(errors: dict, name: str, fn, *args):
+    """``fn(*args)``, or None with the failure recorded in ``errors[name]``."""
+    try:
+        return fn(*args)
+    except Exception as err:  # recorded, not fatal
+        traceback.print_exc()
+        errors[name] = f"{type(err).__name__}: {err}"
+        return None
+
+
+def measure_tf(viewer: Viewer, tf, config: ProgressiveConfig, turn: int = 0) -> dict:
+    """Every method once on the current view under ``tf``: the exact frame first (the
+    reference), then the others in an order rotated by ``turn``.
+
+    Returns:
+      dict: ``exact_s``; ``cluster`` and ``recomposite`` {time_s, psnr}; ``progressive``
+      {estimator: :func:`run_refinement`'s dict plus ``spearman``}; ``errors`` {method:
+      message} of the methods that failed.
+    """
+    errors, rec = {}, {"progressive": {}}
+    exact, rec["exact_s"] = timed(viewer.exact, tf)
+    exact = np.asarray(exact)
+    recomp_fn = cached_fn(make_recomposite_fn, viewer.current.render_config)
+    view = viewer.current
+    names = ["cluster", *config.estimators, "recomposite"]
+    turn %= len(names)
+    images = {}
+    for name in names[turn:] + names[:turn]:
+        if name in ("cluster", "recomposite"):
+            call = ((lambda: viewer.render(tf)) if name == "cluster" else
+                    lambda: np.asarray(recomp_fn(view.samples, tf)).reshape(exact.shape))
+            out = _attempt(errors, name, timed, call)
+            if out is not None:
+                images[name] = np.asarray(out[0])
+                rec[name] = {"time_s": out[1], "psnr": psnr_of_mse(_mse(out[0], exact))}
+            continue
+        run = _attempt(errors, name, lambda e: run_refinement(
+            viewer, tf, e, exact, steps=config.steps, seed=config.seed), name)
+        if run is not None:
+            rec["progressive"][name] = run
+    if "cluster" in images:
+        err = cluster_errors(viewer, images["cluster"], images.get("recomposite", exact))
+        alpha = images["cluster"].reshape(-1, 4)[view.index, 3]
+        for name, run in rec["progressive"].items():
+            run["spearman"] = _attempt(errors, f"{name} spearman", lambda e: first_batch_spearman(
+                viewer, e, err, alpha, seed=config.seed), name)
+    rec["errors"] = errors
+    return rec
+
+
+def family_tfs(family: str, palette, config: ProgressiveConfig) -> list:
+    """The warm-up TF and the ``config.tfs`` measured TFs of ``family`` (the same seed
+    gives the same TFs)."""
+    key = jax.random.fold_in(jax.random.key(config.seed), sorted(TF_FAMILIES).index(family))
+    return [family_tf(family, k, palette) for k in jax.random.split(key, config.tfs + 1)]
+
+
+def warm_up(viewer: Viewer, tf, config: ProgressiveConfig) -> dict:
+    """Every method once on the current view under ``tf`` (the compiles paid):
+    seconds of each, cold (:func:`measure_tf`'s record, times only)."""
+    rec = measure_tf(viewer, tf, config)
+    cold = {"exact": rec["exact_s"]}
+    cold.update({m: rec[m]["time_s"] for m in ("cluster", "recomposite") if m in rec})
+    cold.update({e: r["elapsed_s"][-1] for e, r in rec["progressive"].items()})
+    return {"cold_s": cold, "errors": rec["errors"]}
+
+
+def curves(rec: dict) -> dict:
+    """Each method's images of one TF record (:func:`measure_tf`) as a curve: {method:
+    {"t": float64, time as a fraction of the round's exact frame, [S]; "psnr": float64,
+    dB, [S]; "rays": float64, fraction of foreground rays refined, [S] (estimators)}}."""
+    ex = rec["exact_s"]
+    out = {"exact": {"t": np.array([1.0]), "psnr": np.array([math.inf])}}
+    for m in ("cluster", "recomposite"):
+        if m in rec:
+            out[m] = {"t": np.array([rec[m]["time_s"] / ex]), "psnr": np.array([rec[m]["psnr"]])}
+    for e, r in rec["progressive"].items():
+        out[e] = {"t": np.asarray(r["elapsed_s"], np.float64) / ex,
+                  "psnr": np.asarray(r["psnr"], np.float64),
+                  "rays": np.asarray(r["rays_refined"], np.float64) / max(r["rays"], 1)}
+    return out
+
+
+def psnr_at(curve: dict, t: float) -> float:
+    """dB, the PSNR of the last image of ``curve`` shown at or before time ``t``
+    (-inf before the first)."""
+    shown = np.flatnonzero(curve["t"] <= t)
+    return float(curve["psnr"][shown[-1]]) if shown.size else -math.inf
+
+
+def first_reaching(curve: dict, db: float, axis: str = "t") -> float:
+    """The ``axis`` value ("t" or "rays") of the first image of ``curve`` at ``db`` dB or
+    more (inf if none)."""
+    hit = np.flatnonzero(curve["psnr"] >= db)
+    return float(curve[axis][hit[0]]) if hit.size else math.inf
+
+
+def _mid(values) -> float:
+    """The median (nan for none, or for a middle pair of -inf and inf)."""
+    with np.errstate(invalid="ignore"):
+        return float(np.median(values)) if len(values) else math.nan
+
+
+def _median(values) -> float | None:
+    """The median; None when it is not finite (never reached / nothing shown yet)."""
+    m = _mid(values)
+    return m if math.isfinite(m) else None
+
+
+def _spread(values) -> dict:
+    """{median, p5, min} of PSNRs (-inf, nothing shown yet, and nan read None; inf, the
+    exact image, stays)."""
+    v = np.asarray(values, np.float64)
+    out = {"median": _mid(v), "p5": float(np.percentile(v, 5, method="lower")),
+           "min": float(v.min())}
+    return {k: (None if x == -math.inf or math.isnan(x) else x) for k, x in out.items()}
+
+
+def _estimate_errors(runs: list) -> dict:
+    """Median |estimated - true| and median (estimated - true) PSNR, dB, over the steps
+    of ``runs`` where both are finite."""
+    d = [e - p for r in runs for e, p in zip(r["estimated_psnr"], r["psnr"], strict=True)
+         if e is not None and math.isfinite(e) and math.isfinite(p)]
+    return {"abs": _median(np.abs(d)), "bias": _median(d)}
+
+
+def summarize(records: list, config: ProgressiveConfig) -> dict:
+    """Medians over the TFs of one family (:func:`measure_tf` records): times are
+    fractions of the exact frame of the same round.
+
+    Returns:
+      dict: ``time_to_db`` {method: {dB: median time of the first image at dB or more}},
+      ``time_to_exact`` {method: median time of the exact image}, ``psnr_at`` {method:
+      {fraction: {median, p5, min} PSNR of the last image shown by then}}, ``rays_to_db``
+      {estimator: {dB: median fraction of foreground rays refined}},
+      ``estimator_spearman`` {estimator: median of :func:`first_batch_spearman`},
+      ``estimate_error_db`` / ``estimate_bias_db`` {estimator: median |est - true| /
+      (est - true) over the steps}, ``step_time`` {estimator: {first, batch}: median
+      times of the first image and of one later batch}, ``frame_s`` (median exact frame,
+      s) and ``tfs``.
+    """
+    cs = [curves(r) for r in records]
+    methods = [m for m in ("cluster", *config.estimators, "recomposite", "exact")
+               if all(m in c for c in cs)]
+    dbs = [f"{d:g}" for d in config.thresholds]
+    out = {"tfs": len(records), "frame_s": _median([r["exact_s"] for r in records]),
+           "time_to_db": {}, "time_to_exact": {}, "psnr_at": {}, "rays_to_db": {},
+           "estimator_spearman": {}, "estimate_error_db": {}, "estimate_bias_db": {},
+           "step_time": {}}
+    for m in methods:
+        out["time_to_db"][m] = {k: _median([first_reaching(c[m], d) for c in cs])
+                                for k, d in zip(dbs, config.thresholds, strict=True)}
+        out["time_to_exact"][m] = (None if m == "cluster"
+                                   else _median([c[m]["t"][-1] for c in cs]))
+        out["psnr_at"][m] = {fraction_label(f): _spread([psnr_at(c[m], f) for c in cs])
+                             for f in config.fractions}
+        if m not in config.estimators:
+            continue
+        runs = [r["progressive"][m] for r in records]
+        out["rays_to_db"][m] = {k: _median([first_reaching(c[m], d, "rays") for c in cs])
+                                for k, d in zip(dbs, config.thresholds, strict=True)}
+        rho = [r.get("spearman") for r in runs]
+        out["estimator_spearman"][m] = _median([x for x in rho if x is not None])
+        errs = _estimate_errors(runs)
+        out["estimate_error_db"][m], out["estimate_bias_db"][m] = errs["abs"], errs["bias"]
+        out["step_time"][m] = {"first": _median([c[m]["t"][0] for c in cs]),
+                               "batch": _median([x for c in cs for x in np.diff(c[m]["t"][1:])])}
+    return out
+
+
+def measure_view(volume, config: ProgressiveConfig, *, log=None, write=None) -> dict:
+    """The benchmark on one view of ``volume`` (its default palette, the Viewer's
+    interactive settings): each family's warm-up TF, then its ``config.tfs`` TFs
+    (:func:`measure_tf`, round-robin), summarized (:func:`summarize`).
+
+    Args:
+      log: optional ``log(line)``: a line per TF.
+      write: optional ``write(report)`` after each family (partial results).
+
+    Returns:
+      dict: ``volume``, ``size``, ``config``, ``machine``, ``settings`` (the Viewer's),
+      ``setup_s``, ``rays`` (F), ``clusters`` (k), ``viewer_frame_time_s``
+      (:meth:`Viewer.frame_time`) and ``families`` {family: {``cold_s`` (the warm-up's
+      seconds per method), ``cold`` (as fractions of the family's median warm exact
+      frame), ``summary``, ``tfs`` (the records), ``errors``}}.
+    """
+    say = log or (lambda s: None)
+    viewer = Viewer(volume)
+    t0 = time.perf_counter()
+    view = viewer.view(config.camera())
+    rep = {"volume": volume.name, "size": config.size, "config": config.record(),
+           "machine": machine_info(), "settings": viewer.settings.record(),
+           "setup_s": time.perf_counter() - t0, "rays": int(view.labels.size),
+           "clusters": int(view.num_clusters), "families": {}}
+    say(f"  view: {rep['rays']} foreground rays, {rep['clusters']} clusters, setup "
+        f"{rep['setup_s']:.2f} s")
+    for family in config.families:
+        tfs = family_tfs(family, viewer.palette, config)
+        warm = warm_up(viewer, tfs[0], config)
+        rep.setdefault("viewer_frame_time_s", viewer.frame_time(tfs[0]))
+        fam = {"cold_s": warm["cold_s"], "errors": warm["errors"], "tfs": []}
+        rep["families"][family] = fam
+        for i, tf in enumerate(tfs[1:]):
+            rec = measure_tf(viewer, tf, config, turn=i)
+            fam["tfs"].append(rec)
+            c = curves(rec)
+            say(f"  {family} TF {i + 1}/{config.tfs}: exact {1e3 * rec['exact_s']:.1f} ms; "
+                + ", ".join(f"{m} {c[m]['t'][-1]:.2f} frames" for m in c if m != "exact")
+                + (f"; cluster {rec['cluster']['psnr']:.1f} dB" if "cluster" in rec else "")
+                + (f"; failed: {', '.join(rec['errors'])}" if rec["errors"] else ""))
+        fam["summary"] = summarize(fam["tfs"], config)
+        frame = fam["summary"]["frame_s"] or math.nan
+        fam["cold"] = {m: s / frame for m, s in fam["cold_s"].items()}
+        if write is not None:
+            write(rep)
+    return rep
+
+
+def plot_view(rep: dict, path) -> None:
+    """PSNR (median over the TFs) against time as a fraction of the exact frame, one
+    line per estimator (from the time every TF shows an image), the cluster image and
+    the exact recomposite as points, one panel per family; written to ``path`` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pixorjax.io.safe_io import save_figure
+
+    fams = [f for f, v in rep["families"].items() if v.get("tfs")]
+    fig, axes = plt.subplots(1, max(1, len(fams)), figsize=(5.5 * max(1, len(fams)), 4),
+                             squeeze=False)
+    for ax, fam in zip(axes[0], fams, strict=False):
+        cs = [curves(r) for r in rep["families"][fam]["tfs"]]
+        lo = max(1e-3, min(0.05, 0.8 * min(c[m]["t"][0] for c in cs for m in c)))
+        grid = np.geomspace(lo, 2.0, 300)
+        for m in rep["config"]["estimators"]:
+            if all(m in c for c in cs):
+                at = np.array([[psnr_at(c[m], t) for c in cs] for t in grid])
+                shown = ~(at == -np.inf).any(axis=1)
+                y = np.full(grid.size, np.nan)
+                y[shown] = np.median(at[shown], axis=1)
+                ax.step(grid, np.minimum(y, PLOT_CAP_DB), where="post", label=m)
+        for m, mark in (("cluster", "ko"), ("recomposite", "k^")):
+            if all(m in c for c in cs):
+                ax.plot(np.median([c[m]["t"][0] for c in cs]),
+                        min(np.median([c[m]["psnr"][0] for c in cs]), PLOT_CAP_DB), mark,
+                        label=f"{m} only")
+        ax.axvline(1.0, color="k", ls="--", lw=0.8, label="exact DVR frame")
+        ax.set_xscale("log")
+        ticks = [t for t in sorted({*rep["config"]["fractions"], 0.05, 0.5, 1.0, 2.0})
+                 if t >= lo]
+        ax.set_xticks(ticks, [fraction_label(t) for t in ticks], minor=False)
+        ax.set_xticks([], minor=True)
+        ax.set_xlim(lo, 2.0)
+        ax.set_ylim(bottom=15, top=PLOT_CAP_DB + 2)
+        ax.set_xlabel("time / exact DVR frame")
+        ax.set_ylabel(f"PSNR (dB, median of {len(cs)} TFs; {PLOT_CAP_DB:g} = exact)")
+        ax.set_title(f"{Path(rep['volume']).name} {rep['size']}x{rep['size']}, {fam} TFs",
+                     fontsize=9)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def table(reps: list) -> str:
+    """A markdown table of reports (:func:`measure_view`): per volume, size and family
+    the cluster image's PSNR, each method's PSNR at 1/6 of the exact frame (median /
+    min), time to the exact image, rays to 35 dB and the estimators' rank correlation."""
+    def num(x, f="{:.1f}"):
+        return "-" if x is None else f.format(x)
+
+    lines = ["| volume | size | family | method | PSNR at 1/6 frame: median / min (dB) | "
+             "time to exact (frames) | rays to 35 dB | Spearman |", "|---" * 8 + "|"]
+    for rep in reps:
+        for fam, v in rep.get("families", {}).items():
+            s = v.get("summary")
+            if s is None:
+                continue
+            for m, at in s["psnr_at"].items():
+                p = at.get("1/6", {})
+                lines.append(
+                    f"| {Path(rep['volume']).name} | {rep['size']} | {fam} | {m} | "
+                    f"{num(p.get('median'))} / {num(p.get('min'))} | "
+                    f"{num(s['time_to_exact'].get(m), '{:.2f}')} | "
+                    f"{num(s['rays_to_db'].get(m, {}).get('35'), '{:.2f}')} | "
+                    f"{num(s['estimator_spearman'].get(m), '{:.2f}')} |")
+    return "\n".join(lines)
