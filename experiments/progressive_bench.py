@@ -46,8 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--estimators", default=",".join(ESTIMATORS),
                     help=f"refinement orders, comma-separated (of {', '.join(ESTIMATORS)})")
     ap.add_argument("--steps", type=int, default=DEFAULT_STEPS,
-                    help=f"batches from the cluster image to the exact one "
-                         f"(default {DEFAULT_STEPS})")
+                    help="equal batches from the cluster image to the exact one "
+                         "(default: batches that double in size)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--distance", type=float, default=bench.ProgressiveConfig.distance,
                     help="the orbit camera's distance (azimuth 30, elevation 20)")

@@ -44,6 +44,8 @@ def test_full_refinement_is_the_exact_image(viewer, tfs, estimator, family):
     assert np.abs(first - exact).max() > 1e-3  # the cluster image was not exact already
     counts = [s.rays_refined for s in steps]
     assert counts[0] == 0 and all(a < b for a, b in itertools.pairwise(counts))
+    batches = np.diff(counts[1:])  # after the first batch, each doubles (the last: the rest)
+    assert all(b == 2 * a for a, b in itertools.pairwise(batches[:-1]))
 
 
 def test_the_first_step_is_the_cluster_image(viewer, tfs):
@@ -121,6 +123,8 @@ def test_bad_refinement_arguments_are_named(viewer, tfs):
         next(viewer.refine(tfs["random"], estimator="oracle"))
     with pytest.raises(ValueError, match="steps must be"):
         next(viewer.refine(tfs["random"], steps=0))
+    with pytest.raises(ValueError, match="prior must be"):
+        P.CheckRays(prior=-1.0)
     with pytest.raises(TypeError, match="budget must be a pixorjax Budget"):
         viewer.refine(tfs["random"], {"rays": 3})
     other = pj.random_tf(jax.random.key(0), pj.default_palette(viewer.volume, 3))
@@ -143,12 +147,21 @@ def test_a_cluster_of_identical_members_has_no_estimated_error():
     # cluster 0: members identical to their representative (error 0 when checked);
     # cluster 1: two distinct members (the checked one is wrong by 0.5)
     state = _state([0, 0, 0, 1, 1], [0, 0, 0, 0.5, 0], [1, 0, 0, 1, 0])
-    est = P.CheckRays()
+    est = P.CheckRays(prior=0.0)
     assert est.per_ray(state).tolist() == [0.0, 0.5]
     assert est.remaining(state) == pytest.approx(0.5)  # one unrefined ray of cluster 1
     order = est.order(state, np.random.default_rng(0))
     assert order[0] == 4 and sorted(order[1:]) == [1, 2]  # the wrong cluster first
     assert P.RandomOrder().remaining(state) == pytest.approx(0.25 * 3)
+    # the default shrinks each cluster's mean toward the mean of all refined rays (0.25)
+    # by one ray's weight: (0 + 0.25) / 2 and (0.5 + 0.25) / 2
+    shrunk = P.CheckRays()
+    assert shrunk.per_ray(state).tolist() == pytest.approx([0.125, 0.375])
+    assert shrunk.remaining(state) == pytest.approx(2 * 0.125 + 0.375)
+    assert shrunk.order(state, np.random.default_rng(0))[0] == 4
+    # a cluster found right again and again tends to 0
+    state = _state([0] * 9 + [1], [0] * 9 + [0.5], [1] * 8 + [0, 1])
+    assert shrunk.per_ray(state)[0] == pytest.approx((0.5 / 9) / 9)
 
 
 def test_check_rays_draw_the_asked_number_of_members_of_every_cluster():
@@ -173,8 +186,8 @@ def test_the_estimate_follows_the_true_error_on_a_planted_view(viewer, tfs):
     planted[cv.index[bad]] += 0.25
     planted = planted.reshape(exact.shape)
     steps, true = [], []
-    for step in P.refine(cv.refine_inputs(), tf, lambda: planted, estimator="check",
-                         steps=cv.labels.size):
+    for step in P.refine(cv.refine_inputs(), tf, lambda: planted,
+                         estimator=P.CheckRays(prior=0.0), steps=cv.labels.size):
         steps.append(step)
         true.append(pj.psnr(exact, step.image))  # the buffer changes at the next step
     checked = steps[1].rays_refined  # one check ray per cluster

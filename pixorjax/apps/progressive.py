@@ -30,7 +30,10 @@ from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.exact import cached_fn
 from pixorjax.renderer.samples import ForegroundSamples, make_rows_fn
 
-DEFAULT_STEPS = 16  # batches to the exact image: how often the image is shown improved
+DEFAULT_STEPS = None  # batches double in size from the first (see refine)
+GROWTH = 2  # each batch this many times the last: a call costs a fixed ~0.6 ms on the
+# CPU besides its rays (experiments/progressive_bench.py), so doubling keeps the calls to
+# about log2(F / first batch) while the first improvements come after few rays
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,14 +175,18 @@ class RandomOrder(Estimator):
 
 class CheckRays(Estimator):
     """``checks`` random members of every cluster are made exact first; a cluster's
-    error per ray is then the mean squared error of its members refined so far, and the
+    error per ray is then the mean squared error of its members refined so far (shrunk
+    toward the mean of all refined rays by ``prior`` rays: :meth:`per_ray`), and the
     clusters are refined in decreasing order of it (each cluster's members in random
     order, so the running mean stays a uniform sample of the cluster)."""
 
     name = "check"
 
-    def __init__(self, checks: int = 1):
+    def __init__(self, checks: int = 1, prior: float = 1.0):
         self.checks = _checks(checks)
+        if not (math.isfinite(prior) and prior >= 0):
+            raise ValueError(f"prior must be a finite number >= 0, got {prior!r}")
+        self.prior = float(prior)
 
     def first(self, state, rng):
         # a random rank of every ray within its cluster; the first `checks` are drawn
@@ -192,11 +199,17 @@ class CheckRays(Estimator):
         return np.flatnonzero(rank < self.checks)
 
     def per_ray(self, state) -> np.ndarray:
-        """float64, mean squared error of each cluster's refined members, [k]."""
+        """float64, each cluster's expected squared error per ray, [k]: the mean of its
+        refined members, shrunk toward the mean of all refined rays by ``prior`` rays
+        there. A few checks of a cluster whose errors are skewed (most members right, a
+        few far off) miss its rare large errors more often than not; without the
+        shrinkage the clusters that looked right are refined last, and the error left
+        is underestimated (the estimate optimistic)."""
         k = state.num_clusters
         seen = np.bincount(state.labels, weights=state.refined, minlength=k)
         total = np.bincount(state.labels, weights=state.error, minlength=k)
-        return total / np.maximum(seen, 1)
+        overall = state.error[state.refined].mean() if state.refined.any() else 0.0
+        return (total + self.prior * overall) / (seen + self.prior)
 
     def order(self, state, rng):
         rows = rng.permutation(np.flatnonzero(~state.refined))
@@ -279,7 +292,7 @@ class RefineInputs:
 
 
 def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
-           estimator="check", budget: Budget | None = None, steps: int = DEFAULT_STEPS,
+           estimator="check", budget: Budget | None = None, steps: int | None = DEFAULT_STEPS,
            seed: int = 0, clock: Callable[[], float] = time.perf_counter
            ) -> Iterator[RefineStep]:
     """Yield the cluster image of ``tf``, then images refined batch by batch, until the
@@ -293,16 +306,18 @@ def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
       estimator: a registered name (``ESTIMATORS``) or an :class:`Estimator`.
       budget: when to stop (:class:`Budget` with ``fraction`` already converted; None:
         at the exact image).
-      steps: int >= 1, batches from the cluster image to the exact one (the first
-        batch is the estimator's ``first`` rows, the others equal).
+      steps: None (default): after the estimator's ``first`` rows, each batch is
+        ``GROWTH`` times the last; an int >= 1: that many equal batches from the cluster
+        image to the exact one (the first being the ``first`` rows).
       seed: the random draws of the estimator (check rays, random order).
       clock: the timer (tests give a fake one).
     """
     est, budget = get_estimator(estimator), budget or Budget()
     if budget.fraction is not None:
         raise ValueError("budget fraction: convert it with Budget.with_frame(frame_s)")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int)
+                              or steps < 1):
+        raise ValueError(f"steps must be None or an integer >= 1, got {steps!r}")
     t0 = clock()
     h, w = inputs.shape
     buffer = np.array(first_image(), np.float32).reshape(h * w, 4)
@@ -322,13 +337,16 @@ def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
     current = step(None)
     yield current
     limit = f if budget.rays is None else min(f, budget.rays)
-    batch = max(1, -(-f // steps))
     pending = np.asarray(est.first(state, rng), np.int64)
+    batch = max(1, -(-f // steps)) if steps is not None else max(1, pending.size)
     queue = None
     while not current.done and current.rays_refined < limit and not _spent(current, budget):
         if queue is None and pending.size == 0:
             queue = est.order(state, rng)
-        rows = pending if queue is None else queue[:batch]
+        if queue is None:
+            rows = pending
+        else:
+            rows, batch = queue[:batch], batch if steps is not None else batch * GROWTH
         rows = rows[:limit - current.rays_refined]
         if queue is not None:
             queue = queue[rows.size:]

@@ -118,7 +118,7 @@ class Viewer:
         return collections.deque(self.refine(tf, budget, **refine), maxlen=1)[0]
 
     def refine(self, tf: TransferFunction, budget: Budget | None = None, *,
-               estimator="check", steps: int = DEFAULT_STEPS, seed: int = 0
+               estimator="check", steps: int | None = DEFAULT_STEPS, seed: int = 0
                ) -> Iterator[RefineStep]:
         """Stream improving images of the current view under ``tf``: the cluster image
         first, then its rays made exact in order of the estimator's error, until

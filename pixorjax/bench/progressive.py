@@ -64,7 +64,7 @@ class ProgressiveConfig:
     tfs: int = 20
     families: tuple[str, ...] = ("random", "gaussian")
     estimators: tuple[str, ...] = ("check", "check_alpha", "random")
-    steps: int = DEFAULT_STEPS
+    steps: int | None = DEFAULT_STEPS
     seed: int = 0
     azimuth: float = 30.0
     elevation: float = 20.0
@@ -75,6 +75,8 @@ class ProgressiveConfig:
     def __post_init__(self):
         for name in ("size", "tfs", "steps"):
             v = getattr(self, name)
+            if name == "steps" and v is None:  # refine's doubling batches
+                continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         bad = [f for f in self.families if f not in TF_FAMILIES]
@@ -120,7 +122,7 @@ def _mse(image: np.ndarray, exact: np.ndarray) -> float:
     return float(np.mean(d * d))
 
 
-def run_refinement(viewer: Viewer, tf, estimator: str, exact: np.ndarray, *, steps: int,
+def run_refinement(viewer: Viewer, tf, estimator: str, exact: np.ndarray, *, steps: int | None,
                    seed: int) -> dict:
     """One refinement of the current view under ``tf`` to the exact image, each step
     scored against ``exact`` (float32 [H, W, 4]) with the clock stopped.
