@@ -222,39 +222,13 @@ class CheckRays(Estimator):
         return float(np.dot(self.per_ray(state), left))
 
 
-class CheckAlpha(CheckRays):
-    """:class:`CheckRays` with each ray's error scaled by its own opacity: premultiplied
-    colours are at most the ray's alpha, so a cluster's checked errors give a rate per
-    unit of alpha^2, and every unrefined ray is expected to be that rate times its own
-    (cluster-image) alpha^2. Rays, not clusters, are ordered by it."""
-
-    name = "check_alpha"
-
-    def expected(self, state) -> np.ndarray:
-        """float64, expected squared error of every ray, [F]."""
-        k = state.num_clusters
-        a2 = state.alpha ** 2 + 1e-6
-        seen = np.bincount(state.labels, weights=state.refined * a2, minlength=k)
-        total = np.bincount(state.labels, weights=state.error, minlength=k)
-        rate = total / np.maximum(seen, 1e-12)
-        return rate[state.labels] * a2
-
-    def order(self, state, rng):
-        rows = rng.permutation(np.flatnonzero(~state.refined))
-        return rows[np.argsort(-self.expected(state)[rows], kind="stable")]
-
-    def remaining(self, state):
-        return float(self.expected(state)[~state.refined].sum())
-
-
 def _checks(checks) -> int:
     if isinstance(checks, bool) or not isinstance(checks, int) or checks < 1:
         raise ValueError(f"checks must be an integer >= 1, got {checks!r}")
     return checks
 
 
-ESTIMATORS: dict[str, type[Estimator]] = {"check": CheckRays, "check_alpha": CheckAlpha,
-                                          "random": RandomOrder}
+ESTIMATORS: dict[str, type[Estimator]] = {"check": CheckRays, "random": RandomOrder}
 
 
 def get_estimator(estimator) -> Estimator:

@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from pixorjax.apps import progressive
-from pixorjax.apps.progressive import DEFAULT_STEPS, ESTIMATORS, CheckAlpha, CheckRays
+from pixorjax.apps.progressive import DEFAULT_STEPS, ESTIMATORS, CheckRays
 from pixorjax.apps.viewer import Viewer
 from pixorjax.core.camera import Camera
 from pixorjax.core.image import psnr_of_mse
@@ -63,7 +63,7 @@ class ProgressiveConfig:
     size: int = 256
     tfs: int = 20
     families: tuple[str, ...] = ("random", "gaussian")
-    estimators: tuple[str, ...] = ("check", "check_alpha", "random")
+    estimators: tuple[str, ...] = ("check", "random")
     steps: int | None = DEFAULT_STEPS
     seed: int = 0
     azimuth: float = 30.0
@@ -182,9 +182,8 @@ def first_batch_spearman(viewer: Viewer, estimator: str, errors: np.ndarray, alp
     Spearman correlation, over the clusters with members still unrefined, between the
     estimated and the true mean squared error of a member (``errors``: float64 [F],
     :func:`cluster_errors`; ``alpha``: float64, each ray's cluster-image alpha, [F]).
-    The estimate is :meth:`CheckRays.per_ray` (``check``) or the cluster's mean of
-    :meth:`CheckAlpha.expected` (``check_alpha``); None for an estimator without one
-    (``random``). The first batch is the one ``refine`` draws with the same ``seed``."""
+    The estimate is :meth:`CheckRays.per_ray` (``check``); None for an estimator
+    without one (``random``). The first batch is the one ``refine`` draws with the same ``seed``."""
     est = progressive.get_estimator(estimator)
     if not isinstance(est, CheckRays):
         return None
@@ -197,10 +196,7 @@ def first_batch_spearman(viewer: Viewer, estimator: str, errors: np.ndarray, alp
     rows = est.first(state, np.random.default_rng(seed))
     state.record(rows, errors[rows])
     sizes = np.maximum(np.bincount(labels, minlength=k), 1)
-    if isinstance(est, CheckAlpha):
-        estimate = np.bincount(labels, weights=est.expected(state), minlength=k) / sizes
-    else:
-        estimate = est.per_ray(state)
+    estimate = est.per_ray(state)
     true = np.bincount(labels, weights=errors, minlength=k) / sizes
     left = np.bincount(labels, weights=~state.refined, minlength=k) > 0
     return rank_correlation(estimate[left], true[left])
