@@ -9,7 +9,7 @@ each family (partial results) and each volume and size, and a chart
 <volume>_<size>.png of PSNR against time, one line per method, one panel per family.
 
   .venv/bin/python experiments/progressive_bench.py [--volumes scene:tooth,...]
-      [--sizes 256,512] [--tfs 20] [--estimators check,random] [--steps 16]
+      [--sizes 256,512] [--tfs 20] [--estimators bound,check,random] [--steps 16]
       [--seed 0] [--distance 3.5] [--results DIR]
   .venv/bin/python experiments/progressive_bench.py --report [JSON ...]
 

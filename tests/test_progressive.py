@@ -197,3 +197,49 @@ def test_the_estimate_follows_the_true_error_on_a_planted_view(viewer, tfs):
     assert steps[1 + left].rays_refined == checked + left
     assert true[left] < np.inf and true[1 + left] == np.inf
     assert steps[1 + left].estimated_psnr == np.inf or steps[1 + left].estimated_psnr > 100
+
+
+# --------------------------------------------------------------------------- error bounds
+
+def test_sample_opacity_bounds_bracket_every_sample(tfs):
+    from pixorjax.core.tf import classify, group_ids, opacity_bounds, sample_opacity_bounds
+
+    values = jax.random.uniform(jax.random.key(5), (4000,), minval=-0.1, maxval=1.1)
+    for tf in tfs.values():
+        for step in (1.0, 0.5):
+            lo, hi = sample_opacity_bounds(values, tf, step)
+            _, alpha = classify(values, tf, step)
+            assert np.all(np.asarray(lo) <= np.asarray(alpha) + 1e-6)
+            assert np.all(np.asarray(alpha) <= np.asarray(hi) + 1e-6)
+        # a segment's bounds are within its group's, and narrower where K > 2
+        g = np.asarray(group_ids(values, tf.edges))
+        glo, ghi = (np.concatenate([[0.0], np.asarray(x)]) for x in opacity_bounds(tf))
+        lo, hi = (np.asarray(x) for x in sample_opacity_bounds(values, tf))
+        assert np.all(lo >= glo[g] - 1e-6) and np.all(hi <= ghi[g] + 1e-6)
+        segments = tf.control.shape[-1] - 1  # 3 (random) or 31 (gaussian)
+        assert np.mean(hi - lo) < (0.25 if segments > 10 else 0.75) * np.mean(ghi[g] - glo[g])
+
+
+@pytest.mark.parametrize("family", ["random", "gaussian"])
+def test_the_error_bound_holds_for_every_ray_and_every_step(viewer, tfs, family):
+    tf = tfs[family]
+    cv = viewer.current
+    exact = viewer.exact(tf).reshape(-1, 4)[cv.index]
+    approx = viewer.render(tf).reshape(-1, 4)[cv.index]
+    bound = P._bounds(cv.refine_inputs(), tf, approx)
+    true = np.sum((exact.astype(np.float64) - approx) ** 2, axis=1)
+    assert np.all(true <= bound + 1e-6)
+    assert np.median(bound) < 4.0  # not the trivial bound (4: every channel off by 1)
+    full = viewer.exact(tf)
+    for step in viewer.refine(tf, estimator="bound"):
+        if step.estimated_psnr is not None:
+            assert step.estimated_psnr <= pj.psnr(full, step.image) + 1e-6
+
+
+def test_error_bounds_by_hand():
+    # a ray whose exact alpha lies in [0.2, 0.5], colours at most 0.8: its RGB in
+    # [0, 0.4] per channel; the approximation (0.1, 0.4, 0, 0.3) is at most 0.3, 0.4,
+    # 0.4 and 0.2 from the farthest corner of that box
+    b = P.error_bounds(np.array([[0.1, 0.4, 0.0, 0.3]]), np.array([0.2]), np.array([0.5]),
+                       np.array([[0.8, 0.2, 0.8], [0.1, 0.8, 0.5]]))
+    assert b.tolist() == pytest.approx([0.3 ** 2 + 0.4 ** 2 + 0.4 ** 2 + 0.2 ** 2])

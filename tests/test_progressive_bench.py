@@ -17,7 +17,7 @@ from pixorjax.bench import progressive as bench
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 VOLUME = "scene:tooth?resolution=32"
-ESTIMATORS = ("check", "random")
+ESTIMATORS = ("bound", "check", "random")
 
 
 @pytest.fixture(scope="module")

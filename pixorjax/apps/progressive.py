@@ -28,7 +28,7 @@ from pixorjax.core.buckets import geometric
 from pixorjax.core.image import psnr_of_mse
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.exact import cached_fn
-from pixorjax.renderer.samples import ForegroundSamples, make_rows_fn
+from pixorjax.renderer.samples import ForegroundSamples, make_alpha_bounds_fn, make_rows_fn
 
 DEFAULT_STEPS = None  # batches double in size from the first (see refine)
 GROWTH = 2  # each batch this many times the last: a call costs a fixed ~0.6 ms on the
@@ -115,6 +115,8 @@ class RefineState:
         against its exact one (0 where not refined), [F].
       num_pixels: R, pixels of the image (the PSNR's mean runs over all of them).
       alpha: float64, each ray's alpha in the cluster image (Eq. 4), [F].
+      bound: float64, an upper bound on each ray's squared RGBA error in the cluster
+        image (:func:`error_bounds`), [F]; None unless the estimator ``needs_bound``.
     """
 
     labels: np.ndarray
@@ -123,6 +125,7 @@ class RefineState:
     error: np.ndarray
     num_pixels: int
     alpha: np.ndarray
+    bound: np.ndarray | None = None
 
     def record(self, rows: np.ndarray, error: np.ndarray) -> None:
         self.refined[rows] = True
@@ -138,6 +141,7 @@ class Estimator:
     """
 
     name = "estimator"
+    needs_bound = False  # refine computes RefineState.bound for it
 
     def first(self, state: RefineState, rng: np.random.Generator) -> np.ndarray:
         raise NotImplementedError
@@ -222,13 +226,50 @@ class CheckRays(Estimator):
         return float(np.dot(self.per_ray(state), left))
 
 
+class ErrorBound(Estimator):
+    """Guaranteed: every ray's squared error is bounded from its samples' opacity bounds
+    (:func:`error_bounds`), the rays are refined in decreasing order of their bound, and
+    the error left is the sum of the unrefined rays' bounds, so ``estimated_psnr`` is a
+    lower bound on the true PSNR (not an estimate). Rays whose samples all lie where
+    the TF is (nearly) transparent have bounds near 0 and come last."""
+
+    name = "bound"
+    needs_bound = True
+
+    def first(self, state, rng):
+        return np.zeros(0, np.int64)
+
+    def order(self, state, rng):
+        rows = np.flatnonzero(~state.refined)
+        return rows[np.argsort(-state.bound[rows], kind="stable")]
+
+    def remaining(self, state):
+        return float(state.bound[~state.refined].sum())
+
+
+def error_bounds(approx: np.ndarray, alpha_lo: np.ndarray, alpha_hi: np.ndarray,
+                 colors: np.ndarray) -> np.ndarray:
+    """float64, an upper bound on the squared RGBA error of each ray's approximate value,
+    [F]. The exact premultiplied RGB of a ray lies in [0, alpha * max colour] per
+    channel and its alpha in [``alpha_lo``, ``alpha_hi``] (float [F] each); the bound is
+    the squared distance from ``approx`` (float [F, 4]) to the farthest point of that
+    box. ``colors``: the TF's group colours, [m, 3]."""
+    top = np.asarray(colors, np.float64).max(axis=0)  # [3]
+    a = np.asarray(approx, np.float64)
+    hi_rgb = np.asarray(alpha_hi, np.float64)[:, None] * top[None, :]
+    rgb = np.maximum(np.abs(a[:, :3]), np.abs(a[:, :3] - hi_rgb))
+    alpha = np.maximum(np.abs(a[:, 3] - alpha_lo), np.abs(a[:, 3] - alpha_hi))
+    return np.sum(rgb ** 2, axis=1) + alpha ** 2
+
+
 def _checks(checks) -> int:
     if isinstance(checks, bool) or not isinstance(checks, int) or checks < 1:
         raise ValueError(f"checks must be an integer >= 1, got {checks!r}")
     return checks
 
 
-ESTIMATORS: dict[str, type[Estimator]] = {"check": CheckRays, "random": RandomOrder}
+ESTIMATORS: dict[str, type[Estimator]] = {"bound": ErrorBound, "check": CheckRays,
+                                          "random": RandomOrder}
 
 
 def get_estimator(estimator) -> Estimator:
@@ -301,6 +342,8 @@ def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
                         alpha=buffer[inputs.pixels, 3].astype(np.float64))
     rng = np.random.default_rng(seed)
     refine_rows = _batch_fn(inputs, tf)
+    if est.needs_bound:
+        state.bound = _bounds(inputs, tf, buffer[inputs.pixels])
 
     def step(estimated):
         done = bool(state.refined.all())
@@ -312,7 +355,8 @@ def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
     yield current
     limit = f if budget.rays is None else min(f, budget.rays)
     pending = np.asarray(est.first(state, rng), np.int64)
-    batch = max(1, -(-f // steps)) if steps is not None else max(1, pending.size)
+    batch = (max(1, -(-f // steps)) if steps is not None
+             else max(1, pending.size or inputs.num_clusters))
     queue = None
     while not current.done and current.rays_refined < limit and not _spent(current, budget):
         if queue is None and pending.size == 0:
@@ -338,6 +382,17 @@ def _spent(step: RefineStep, budget: Budget) -> bool:
         return True
     return (budget.target_psnr is not None and step.estimated_psnr is not None
             and step.estimated_psnr >= budget.target_psnr)
+
+
+def _bounds(inputs: RefineInputs, tf, approx: np.ndarray) -> np.ndarray:
+    """:func:`error_bounds` of the foreground rays' cluster-image values ``approx``
+    [F, 4] under ``tf`` (alpha bounds from the cached samples; with early stop the exact
+    alpha may be lower, so its lower bound is 0)."""
+    fn = cached_fn(make_alpha_bounds_fn, inputs.render_config)
+    lo, hi = (np.asarray(x, np.float64)[:inputs.rays] for x in fn(inputs.samples.values, tf))
+    if inputs.render_config.early_stop > 0:
+        lo = np.zeros_like(lo)
+    return error_bounds(approx, lo, hi, np.asarray(tf.colors))
 
 
 def _batch_fn(inputs: RefineInputs, tf) -> Callable[[np.ndarray], np.ndarray]:

@@ -63,7 +63,7 @@ class ProgressiveConfig:
     size: int = 256
     tfs: int = 20
     families: tuple[str, ...] = ("random", "gaussian")
-    estimators: tuple[str, ...] = ("check", "random")
+    estimators: tuple[str, ...] = ("bound", "check", "random")
     steps: int | None = DEFAULT_STEPS
     seed: int = 0
     azimuth: float = 30.0

@@ -332,6 +332,33 @@ def opacity_bounds(tf: TransferFunction):
     return jnp.minimum(x1, x2), jnp.maximum(x1, x2)
 
 
+def segment_opacity_bounds(tf: TransferFunction):
+    """The least and the greatest opacity of each linear segment of every group (between
+    consecutive control points), float32 [m, K - 1] each: exact, as the opacity is
+    linear on a segment (so its extremes are at the segment's ends)."""
+    a, b = tf.alpha_range[:, 0:1], tf.alpha_range[:, 1:2]
+    ends = a + (b - a) * tf.control  # [m, K]
+    return (jnp.minimum(ends[:, :-1], ends[:, 1:]), jnp.maximum(ends[:, :-1], ends[:, 1:]))
+
+
+def sample_opacity_bounds(values, tf: TransferFunction, step: float = REFERENCE_STEP):
+    """Bounds on each sample's opacity from its group and segment alone, float32 [...]
+    each (0 for no sample): the least and the greatest opacity of its segment
+    (:func:`segment_opacity_bounds`), corrected to ``step``. One gather per sample instead
+    of the K - 1 ramps of :func:`classify`, and ``lo <= classify(values)[1] <= hi``."""
+    k = tf.control.shape[-1]
+    ids = group_ids(values, tf.edges)
+    g = jnp.clip(ids - 1, 0, tf.num_groups - 1)
+    lo_e, hi_e = tf.edges[g], tf.edges[g + 1]
+    pos = jnp.clip((values - lo_e) / (hi_e - lo_e), 0.0, 1.0) * (k - 1)
+    j = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, k - 2)
+    seg_lo, seg_hi = segment_opacity_bounds(tf)
+    flat = g * (k - 1) + j
+    lo = jnp.where(ids > 0, seg_lo.reshape(-1)[flat], 0.0)
+    hi = jnp.where(ids > 0, seg_hi.reshape(-1)[flat], 0.0)
+    return opacity_correction(lo, step), opacity_correction(hi, step)
+
+
 def group_mean_alpha(tf: TransferFunction, mode: str = "midrange"):
     """The per-group alpha used by Eq. 4, float32 [m].
 

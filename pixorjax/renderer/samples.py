@@ -15,7 +15,7 @@ from flax import struct
 from pixorjax.core import dvr as R
 from pixorjax.core.buckets import geometric
 from pixorjax.core.camera import Camera
-from pixorjax.core.tf import TransferFunction, classify, group_ids
+from pixorjax.core.tf import TransferFunction, classify, group_ids, sample_opacity_bounds
 from pixorjax.core.volume import Volume
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.exact import cached_fn, map_chunks, sampler_of, view_geometry
@@ -201,6 +201,26 @@ def make_rows_fn(cfg: RenderConfig = RenderConfig()):
 
     def fn(values, length, rows, tf: TransferFunction):
         return recomposite_rows(values[rows], length[rows], tf, cfg)
+
+    return jax.jit(fn)
+
+
+def make_alpha_bounds_fn(cfg: RenderConfig = RenderConfig()):
+    """Bounds on every ray's exact alpha (Eq. 1 with no early stop) from its cached
+    samples, without compositing, jitted: ``fn(values [F, L], tf) -> (lo, hi)``, float32
+    [F] each, with ``lo <= alpha <= hi``: the alpha is ``1 - prod(1 - a_i)`` over the
+    samples, whatever their order, and each ``a_i`` lies within the bounds of
+    :func:`pixorjax.core.tf.sample_opacity_bounds`. (With ``early_stop`` > 0 the exact
+    alpha may fall below ``lo``; the caller must not use ``lo`` then.)"""
+
+    def fn(values, tf: TransferFunction):
+        def one(v):
+            lo, hi = sample_opacity_bounds(v, tf, cfg.step)
+            log_t_hi = jnp.sum(jnp.log1p(-jnp.minimum(lo, 1.0)), axis=-1)
+            log_t_lo = jnp.sum(jnp.log1p(-jnp.minimum(hi, 1.0)), axis=-1)
+            return -jnp.expm1(log_t_hi), -jnp.expm1(log_t_lo)
+
+        return map_chunks(one, values, max(1, cfg.chunk // 4), R.PAD)
 
     return jax.jit(fn)
 
