@@ -140,7 +140,7 @@ def _state(labels, error, refined):
     labels = np.asarray(labels)
     return P.RefineState(labels=labels, num_clusters=int(labels.max()) + 1,
                          refined=np.asarray(refined, bool), error=np.asarray(error, float),
-                         num_pixels=100, alpha=np.ones(labels.size))
+                         num_pixels=100)
 
 
 def test_a_cluster_of_identical_members_has_no_estimated_error():

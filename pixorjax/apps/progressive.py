@@ -114,7 +114,6 @@ class RefineState:
       error: float64, squared RGBA error of each refined ray's cluster-rendered value
         against its exact one (0 where not refined), [F].
       num_pixels: R, pixels of the image (the PSNR's mean runs over all of them).
-      alpha: float64, each ray's alpha in the cluster image (Eq. 4), [F].
       bound: float64, an upper bound on each ray's squared RGBA error in the cluster
         image (:func:`error_bounds`), [F]; None unless the estimator ``needs_bound``.
     """
@@ -124,7 +123,6 @@ class RefineState:
     refined: np.ndarray
     error: np.ndarray
     num_pixels: int
-    alpha: np.ndarray
     bound: np.ndarray | None = None
 
     def record(self, rows: np.ndarray, error: np.ndarray) -> None:
@@ -338,8 +336,7 @@ def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
     buffer = np.array(first_image(), np.float32).reshape(h * w, 4)
     f = inputs.rays
     state = RefineState(labels=inputs.labels, num_clusters=inputs.num_clusters,
-                        refined=np.zeros(f, bool), error=np.zeros(f), num_pixels=h * w,
-                        alpha=buffer[inputs.pixels, 3].astype(np.float64))
+                        refined=np.zeros(f, bool), error=np.zeros(f), num_pixels=h * w)
     rng = np.random.default_rng(seed)
     refine_rows = _batch_fn(inputs, tf)
     if est.needs_bound:

@@ -176,12 +176,12 @@ def rank_correlation(a, b) -> float | None:
     return r if math.isfinite(r) else None
 
 
-def first_batch_spearman(viewer: Viewer, estimator: str, errors: np.ndarray, alpha, *,
+def first_batch_spearman(viewer: Viewer, estimator: str, errors: np.ndarray, *,
                          seed: int) -> float | None:
     """How well ``estimator`` ranks the clusters after its first (check) batch: the
     Spearman correlation, over the clusters with members still unrefined, between the
     estimated and the true mean squared error of a member (``errors``: float64 [F],
-    :func:`cluster_errors`; ``alpha``: float64, each ray's cluster-image alpha, [F]).
+    :func:`cluster_errors`).
     The estimate is :meth:`CheckRays.per_ray` (``check``); None for an estimator
     without one (``random``). The first batch is the one ``refine`` draws with the same ``seed``."""
     est = progressive.get_estimator(estimator)
@@ -191,8 +191,8 @@ def first_batch_spearman(viewer: Viewer, estimator: str, errors: np.ndarray, alp
     labels, k = view.labels, view.num_clusters
     state = progressive.RefineState(labels=labels, num_clusters=k,
                                     refined=np.zeros(labels.size, bool),
-                                    error=np.zeros(labels.size), num_pixels=view.height
-                                    * view.width, alpha=np.asarray(alpha, np.float64))
+                                    error=np.zeros(labels.size),
+                                    num_pixels=view.height * view.width)
     rows = est.first(state, np.random.default_rng(seed))
     state.record(rows, errors[rows])
     sizes = np.maximum(np.bincount(labels, minlength=k), 1)
@@ -244,10 +244,9 @@ def measure_tf(viewer: Viewer, tf, config: ProgressiveConfig, turn: int = 0) -> 
             rec["progressive"][name] = run
     if "cluster" in images:
         err = cluster_errors(viewer, images["cluster"], images.get("recomposite", exact))
-        alpha = images["cluster"].reshape(-1, 4)[view.index, 3]
         for name, run in rec["progressive"].items():
             run["spearman"] = _attempt(errors, f"{name} spearman", lambda e: first_batch_spearman(
-                viewer, e, err, alpha, seed=config.seed), name)
+                viewer, e, err, seed=config.seed), name)
     rec["errors"] = errors
     return rec
 
