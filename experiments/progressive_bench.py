@@ -9,7 +9,7 @@ each family (partial results) and each volume and size, and a chart
 <volume>_<size>.png of PSNR against time, one line per method, one panel per family.
 
   .venv/bin/python experiments/progressive_bench.py [--volumes scene:tooth,...]
-      [--sizes 256,512] [--tfs 20] [--estimators bound,check,random] [--steps 16]
+      [--sizes 256,512] [--tfs 20] [--estimators spread,bound,check,random] [--steps 16]
       [--seed 0] [--distance 3.5] [--results DIR]
   .venv/bin/python experiments/progressive_bench.py --report [JSON ...]
 
@@ -31,7 +31,8 @@ sys.path.insert(0, str(ROOT))
 import cluster_eval as ce  # noqa: E402
 
 import pixorjax as pj  # noqa: E402
-from pixorjax.apps.progressive import DEFAULT_STEPS, ESTIMATORS  # noqa: E402
+from pixorjax.apps.estimators import ESTIMATORS  # noqa: E402
+from pixorjax.apps.progressive import DEFAULT_STEPS  # noqa: E402
 from pixorjax.bench import progressive as bench  # noqa: E402
 from pixorjax.eval.timing import machine_info  # noqa: E402
 

@@ -1,5 +1,7 @@
-"""Progressive re-rendering (pixorjax.apps.progressive): the cluster image first, rays made
-exact in the estimator's order, the exact image at the end; budgets and estimates."""
+"""Progressive re-rendering (pixorjax.apps.progressive, pixorjax.apps.estimators and
+pixorjax.cluster.error): the cluster image first, then clipped to every ray's bounds, rays
+made exact in the estimator's order, the exact image at the end; budgets, estimates and
+bounds."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import numpy as np
 import pytest
 
 import pixorjax as pj
+from pixorjax.apps import estimators as E
 from pixorjax.apps import progressive as P
 from pixorjax.core.tf_families import family_tf
 
@@ -30,7 +33,7 @@ def tfs(viewer):
             "gaussian": family_tf("gaussian", jax.random.key(2), viewer.palette)}
 
 
-@pytest.mark.parametrize("estimator", sorted(P.ESTIMATORS))
+@pytest.mark.parametrize("estimator", sorted(E.ESTIMATORS))
 @pytest.mark.parametrize("family", ["random", "gaussian"])
 def test_full_refinement_is_the_exact_image(viewer, tfs, estimator, family):
     tf = tfs[family]
@@ -39,13 +42,21 @@ def test_full_refinement_is_the_exact_image(viewer, tfs, estimator, family):
     assert np.array_equal(steps[0].image, steps[-1].image)  # one buffer, written in place
     first = viewer.render(tf)
     last = steps[-1]
-    assert last.done and last.rays_refined == last.rays and last.estimated_psnr == np.inf
+    assert last.done and last.rays_refined + last.rays_bounded == last.rays
+    assert last.estimated_psnr == np.inf
     np.testing.assert_allclose(last.image, exact, atol=1e-5)
     assert np.abs(first - exact).max() > 1e-3  # the cluster image was not exact already
     counts = [s.rays_refined for s in steps]
-    assert counts[0] == 0 and all(a < b for a, b in itertools.pairwise(counts))
-    batches = np.diff(counts[1:])  # after the first batch, each doubles (the last: the rest)
-    assert all(b == 2 * a for a, b in itertools.pairwise(batches[:-1]))
+    # then the representatives, which the cluster render composited (none is bounded
+    # without bounds), with the bounds if the estimator has them
+    k = viewer.current.num_clusters
+    bounded = E.get_estimator(estimator).needs_bound
+    assert counts[0] == 0 and steps[0].rays_bounded == 0
+    assert counts[1] == k if not bounded else 0 < counts[1] <= k
+    assert all(a < b for a, b in itertools.pairwise(counts[1:]))
+    batches = np.diff(counts[1:])  # after the first batch, each GROWTH times the last
+    assert all(b == P.GROWTH * a for a, b in itertools.pairwise(batches[:-1]))
+    assert len(steps) <= 4 + int(np.log(last.rays) / np.log(P.GROWTH))
 
 
 def test_the_first_step_is_the_cluster_image(viewer, tfs):
@@ -74,6 +85,12 @@ def test_each_step_writes_the_exact_value_of_the_rays_it_refined(viewer, tfs):
         unchanged = np.all(img[pixels] == first[pixels], axis=1)
         assert np.all(now_exact | unchanged)
         assert now_exact.sum() >= step.rays_refined
+    # with bounds: a ray is exact, or its value lies in its box (clipped), never farther
+    # from the exact value than in the cluster image, channel by channel
+    for step in viewer.refine(tf, estimator="spread"):
+        img = step.image.reshape(-1, 4)[pixels]
+        assert np.all(np.abs(img - exact[pixels]) <= np.abs(first[pixels] - exact[pixels])
+                      + 1e-6)
 
 
 def test_a_ray_budget_is_met_exactly(viewer, tfs):
@@ -124,7 +141,7 @@ def test_bad_refinement_arguments_are_named(viewer, tfs):
     with pytest.raises(ValueError, match="steps must be"):
         next(viewer.refine(tfs["random"], steps=0))
     with pytest.raises(ValueError, match="prior must be"):
-        P.CheckRays(prior=-1.0)
+        E.CheckRays(prior=-1.0)
     with pytest.raises(TypeError, match="budget must be a pixorjax Budget"):
         viewer.refine(tfs["random"], {"rays": 3})
     other = pj.random_tf(jax.random.key(0), pj.default_palette(viewer.volume, 3))
@@ -136,26 +153,28 @@ def test_bad_refinement_arguments_are_named(viewer, tfs):
 
 # --------------------------------------------------------------------------- estimators
 
-def _state(labels, error, refined):
+def _state(labels, error, refined, **kw):
     labels = np.asarray(labels)
-    return P.RefineState(labels=labels, num_clusters=int(labels.max()) + 1,
-                         refined=np.asarray(refined, bool), error=np.asarray(error, float),
-                         num_pixels=100)
+    f = labels.size
+    return E.RefineState(labels=labels, num_clusters=int(labels.max()) + 1, num_pixels=100,
+                         values=np.zeros((f, 4), np.float32), refined=np.asarray(refined, bool),
+                         bounded=np.zeros(f, bool), error=np.asarray(error, float), **kw)
 
 
 def test_a_cluster_of_identical_members_has_no_estimated_error():
     # cluster 0: members identical to their representative (error 0 when checked);
     # cluster 1: two distinct members (the checked one is wrong by 0.5)
     state = _state([0, 0, 0, 1, 1], [0, 0, 0, 0.5, 0], [1, 0, 0, 1, 0])
-    est = P.CheckRays(prior=0.0)
+    est = E.CheckRays(prior=0.0)
     assert est.per_ray(state).tolist() == [0.0, 0.5]
     assert est.remaining(state) == pytest.approx(0.5)  # one unrefined ray of cluster 1
+    assert est.estimate(state).tolist() == [0.0, 0.0, 0.0, 0.0, 0.5]
     order = est.order(state, np.random.default_rng(0))
     assert order[0] == 4 and sorted(order[1:]) == [1, 2]  # the wrong cluster first
-    assert P.RandomOrder().remaining(state) == pytest.approx(0.25 * 3)
+    assert E.RandomOrder().remaining(state) == pytest.approx(0.25 * 3)
     # the default shrinks each cluster's mean toward the mean of all refined rays (0.25)
     # by one ray's weight: (0 + 0.25) / 2 and (0.5 + 0.25) / 2
-    shrunk = P.CheckRays()
+    shrunk = E.CheckRays()
     assert shrunk.per_ray(state).tolist() == pytest.approx([0.125, 0.375])
     assert shrunk.remaining(state) == pytest.approx(2 * 0.125 + 0.375)
     assert shrunk.order(state, np.random.default_rng(0))[0] == 4
@@ -164,12 +183,49 @@ def test_a_cluster_of_identical_members_has_no_estimated_error():
     assert shrunk.per_ray(state)[0] == pytest.approx((0.5 / 9) / 9)
 
 
+class _Interp:
+    """RefineInputs' fields that NeighbourSpread reads."""
+
+    def __init__(self, reps, neighbours, weights):
+        self.representatives = np.asarray(reps)
+        self.neighbours = np.asarray(neighbours, np.int32)
+        self.weights = np.asarray(weights, np.float32)
+        self.clusters_padded = 0
+        self.render_config = pj.RenderConfig()
+
+
+def test_members_whose_representatives_agree_have_no_estimated_spread():
+    # rays 0 and 3 are the representatives of clusters 0 and 1; ray 1 sits between two
+    # representatives of one colour, ray 2 between two of different colours, ray 4
+    # copies its representative and has a wrong alpha bound
+    reps = [0, 3]
+    inputs = _Interp(reps, [[0, 0], [0, 0], [0, 1], [1, 1], [1, 1]],
+                     [[1, 0], [0.5, 0.5], [0.5, 0.5], [1, 0], [1, 0]])
+    state = _state([0, 0, 1, 1, 1], np.zeros(5), [1, 0, 0, 1, 0], inputs=inputs,
+                   bound=np.array([0, 9, 9, 0, 0.01]), alpha_width=np.array([0, 0, 0, 0, 0.2]))
+    state.values[[0, 1]] = [0.2, 0.2, 0.2, 0.5]
+    state.values[[3, 4]] = [0.6, 0.2, 0.2, 0.5]
+    state.values[2] = [0.4, 0.2, 0.2, 0.5]  # the mean of its two representatives
+    est = E.NeighbourSpread()
+    assert est.first(state, None).tolist() == []  # both representatives are exact
+    s = est.scores(state)
+    # ray 2: half of (0.2)^2 from each; ray 4: 0.2^2 from its alpha, capped at its bound
+    assert s[[1, 2, 4]].tolist() == pytest.approx([0.0, 0.04, 0.01])
+    assert est.order(state, None).tolist() == [2, 4, 1]
+    assert est.remaining(state) == pytest.approx(0.05)
+    # once ray 2 is refined and found off by 0.08 (twice its estimate), the others'
+    # estimates double, still capped at their bounds
+    state.record(np.array([2]), np.array([[0.4, 0.2, 0.2 + 0.08 ** 0.5, 0.5]], np.float32))
+    assert est.estimate(state)[[1, 4]].tolist() == pytest.approx([0.0, 0.01])
+    assert est.remaining(state) == pytest.approx(0.01)
+
+
 def test_check_rays_draw_the_asked_number_of_members_of_every_cluster():
     labels = np.repeat(np.arange(5), [1, 2, 3, 10, 4])
     state = _state(labels, np.zeros(labels.size), np.zeros(labels.size))
     rng = np.random.default_rng(0)
     for checks in (1, 2, 3):
-        rows = P.CheckRays(checks).first(state, rng)
+        rows = E.CheckRays(checks).first(state, rng)
         assert np.bincount(labels[rows], minlength=5).tolist() == [
             min(checks, n) for n in (1, 2, 3, 10, 4)]
         assert rows.size == np.unique(rows).size
@@ -187,7 +243,7 @@ def test_the_estimate_follows_the_true_error_on_a_planted_view(viewer, tfs):
     planted = planted.reshape(exact.shape)
     steps, true = [], []
     for step in P.refine(cv.refine_inputs(), tf, lambda: planted,
-                         estimator=P.CheckRays(prior=0.0), steps=cv.labels.size):
+                         estimator=E.CheckRays(prior=0.0), steps=cv.labels.size):
         steps.append(step)
         true.append(pj.psnr(exact, step.image))  # the buffer changes at the next step
     checked = steps[1].rays_refined  # one check ray per cluster
@@ -201,45 +257,130 @@ def test_the_estimate_follows_the_true_error_on_a_planted_view(viewer, tfs):
 
 # --------------------------------------------------------------------------- error bounds
 
-def test_sample_opacity_bounds_bracket_every_sample(tfs):
-    from pixorjax.core.tf import classify, group_ids, opacity_bounds, sample_opacity_bounds
+def test_bin_opacity_bounds_bracket_every_sample(tfs):
+    from pixorjax.core.tf import bin_opacity_bounds, classify, opacity_bounds, refined_ids
 
-    values = jax.random.uniform(jax.random.key(5), (4000,), minval=-0.1, maxval=1.1)
+    values = jax.random.uniform(jax.random.key(5), (20000,), minval=0.0, maxval=1.1)
     for tf in tfs.values():
-        for step in (1.0, 0.5):
-            lo, hi = sample_opacity_bounds(values, tf, step)
-            _, alpha = classify(values, tf, step)
-            assert np.all(np.asarray(lo) <= np.asarray(alpha) + 1e-6)
-            assert np.all(np.asarray(alpha) <= np.asarray(hi) + 1e-6)
-        # a segment's bounds are within its group's, and narrower where K > 2
-        g = np.asarray(group_ids(values, tf.edges))
-        glo, ghi = (np.concatenate([[0.0], np.asarray(x)]) for x in opacity_bounds(tf))
-        lo, hi = (np.asarray(x) for x in sample_opacity_bounds(values, tf))
-        assert np.all(lo >= glo[g] - 1e-6) and np.all(hi <= ghi[g] + 1e-6)
-        segments = tf.control.shape[-1] - 1  # 3 (random) or 31 (gaussian)
-        assert np.mean(hi - lo) < (0.25 if segments > 10 else 0.75) * np.mean(ghi[g] - glo[g])
+        for bins in (1, 8):
+            for step in (1.0, 0.5):
+                lo, hi = (np.concatenate([[0.0], np.asarray(x)])
+                          for x in bin_opacity_bounds(tf, bins, step))
+                ids, alpha = classify(values, tf, step)
+                b = np.asarray(refined_ids(values, tf.edges, bins))
+                alpha = np.asarray(alpha)
+                assert np.all(lo[b] <= alpha + 1e-6) and np.all(alpha <= hi[b] + 1e-6)
+                # every bound is reached (to the sampling): not a loose one
+                for j in np.unique(b[b > 0]):
+                    assert alpha[b == j].max() > hi[j] - 0.05
+        # one bin per group: the group's bounds; eight: narrower
+        glo, ghi = (np.asarray(x) for x in opacity_bounds(tf))
+        lo, hi = (np.asarray(x) for x in bin_opacity_bounds(tf, 1))
+        np.testing.assert_allclose(lo, glo, atol=1e-6)
+        np.testing.assert_allclose(hi, ghi, atol=1e-6)
+        lo8, hi8 = (np.asarray(x).reshape(-1, 8) for x in bin_opacity_bounds(tf, 8))
+        assert np.mean(hi8 - lo8) < 0.75 * np.mean(ghi - glo)
+
+
+def test_a_ray_box_by_hand():
+    from pixorjax.cluster.error import farthest, ray_box
+
+    # two groups of one bin each; group 1 has opacity 0.5 and colour (0.2, 0.4, 0.6),
+    # group 2 opacity in [0, 0.25] and colour (1, 0, 0)
+    tf = pj.TransferFunction(edges=np.array([0.0, 0.5, 1.0], np.float32),
+                             colors=np.array([[0.2, 0.4, 0.6], [1, 0, 0]], np.float32),
+                             alpha_range=np.array([[0.5, 0.5], [0.0, 0.25]], np.float32),
+                             control=np.array([[0, 1], [0, 1]], np.float32))
+    counts = np.array([[3, 0], [0, 2], [1, 1], [0, 0]], np.float32)
+    lo, hi = (np.asarray(x) for x in ray_box(counts, tf))
+    a = 1 - 0.5 ** 3  # three samples of opacity 0.5: alpha and colour known exactly
+    np.testing.assert_allclose(lo[0], [0.2 * a, 0.4 * a, 0.6 * a, a], rtol=1e-6)
+    np.testing.assert_allclose(hi[0], lo[0], rtol=1e-6)
+    b = 1 - 0.75 ** 2  # two samples of opacity in [0, 0.25]
+    np.testing.assert_allclose(lo[1], [0, 0, 0, 0], atol=1e-7)
+    np.testing.assert_allclose(hi[1], [b, 0, 0, b], rtol=1e-6)
+    c_lo, c_hi = 0.5, 1 - 0.5 * 0.75  # one of each: colours of both groups possible
+    np.testing.assert_allclose(lo[2], [0.2 * c_lo, 0, 0, c_lo], rtol=1e-6)
+    np.testing.assert_allclose(hi[2], [c_hi, 0.4 * c_hi, 0.6 * c_hi, c_hi], rtol=1e-6)
+    np.testing.assert_array_equal(hi[3], 0)  # no sample: exactly transparent
+    # early stop: the ray may end before its last samples, so alpha may be lower
+    lo_e, _ = (np.asarray(x) for x in ray_box(counts, tf, early_stop=0.01))
+    np.testing.assert_array_equal(lo_e, 0)
+    # the farthest corner of [0, 1]^4 from 0.25 everywhere is 0.75 away per channel
+    d = farthest(np.full((1, 4), 0.25), np.zeros((1, 4)), np.ones((1, 4)))
+    assert float(d[0]) == pytest.approx(4 * 0.75 ** 2)
 
 
 @pytest.mark.parametrize("family", ["random", "gaussian"])
-def test_the_error_bound_holds_for_every_ray_and_every_step(viewer, tfs, family):
+def test_every_exact_ray_lies_in_its_box(viewer, tfs, family):
+    from pixorjax.cluster.error import ray_box
+
     tf = tfs[family]
     cv = viewer.current
     exact = viewer.exact(tf).reshape(-1, 4)[cv.index]
+    counts = np.asarray(cv.view.counts)
+    lo, hi = (np.asarray(x) for x in ray_box(counts, tf))
+    assert np.all(lo <= exact + 1e-6) and np.all(exact <= hi + 1e-6)
     approx = viewer.render(tf).reshape(-1, 4)[cv.index]
-    bound = P._bounds(cv.refine_inputs(), tf, approx)
-    true = np.sum((exact.astype(np.float64) - approx) ** 2, axis=1)
-    assert np.all(true <= bound + 1e-6)
-    assert np.median(bound) < 4.0  # not the trivial bound (4: every channel off by 1)
+    width = np.sum((hi - lo) ** 2, axis=1)
+    # not the trivial box (4: every channel in [0, 1]); far narrower for narrow peaks
+    assert np.median(width) < (2.5 if family == "random" else 0.5)
+    if family == "gaussian":  # narrow peaks: rays that see none are exactly transparent
+        zero = np.all(hi == 0, axis=1)
+        assert zero.mean() > 0.05 and np.all(exact[zero] < 1e-6)
+        assert np.abs(approx[zero]).max() > 1e-3  # which the cluster image did not know
+
+
+@pytest.mark.parametrize("family", ["random", "gaussian"])
+def test_the_bound_estimate_is_a_lower_bound_at_every_step(viewer, tfs, family):
+    tf = tfs[family]
     full = viewer.exact(tf)
-    for step in viewer.refine(tf, estimator="bound"):
-        if step.estimated_psnr is not None:
-            assert step.estimated_psnr <= pj.psnr(full, step.image) + 1e-6
+    for name in ("bound", "spread"):
+        run = P.Refinement(viewer.current.refine_inputs(), tf, viewer.render(tf), name)
+        run.clip_to_bounds()
+        true = np.sum((full.reshape(-1, 4)[viewer.current.index]
+                       - run.state.values.astype(np.float64)) ** 2, axis=1)
+        assert np.all(true <= run.state.bound + 1e-6)
+        if name == "bound":
+            for step in viewer.refine(tf, estimator="bound"):
+                if step.estimated_psnr is not None and not step.done:  # done: exact
+                    assert step.estimated_psnr <= pj.psnr(full, step.image) + 1e-6
 
 
-def test_error_bounds_by_hand():
-    # a ray whose exact alpha lies in [0.2, 0.5], colours at most 0.8: its RGB in
-    # [0, 0.4] per channel; the approximation (0.1, 0.4, 0, 0.3) is at most 0.3, 0.4,
-    # 0.4 and 0.2 from the farthest corner of that box
-    b = P.error_bounds(np.array([[0.1, 0.4, 0.0, 0.3]]), np.array([0.2]), np.array([0.5]),
-                       np.array([[0.8, 0.2, 0.8], [0.1, 0.8, 0.5]]))
-    assert b.tolist() == pytest.approx([0.3 ** 2 + 0.4 ** 2 + 0.4 ** 2 + 0.2 ** 2])
+def test_bounded_rays_are_exact_without_compositing(viewer, tfs):
+    tf = tfs["gaussian"]
+    exact = viewer.exact(tf).reshape(-1, 4)
+    cv = viewer.current
+    steps = viewer.refine(tf, estimator="bound")
+    next(steps)
+    clipped = next(steps)
+    run = P.Refinement(cv.refine_inputs(), tf, viewer.render(tf), "bound")
+    run.clip_to_bounds()
+    rows = np.flatnonzero(run.state.bounded)
+    assert rows.size == clipped.rays_bounded > 0
+    # the representatives come with the clipped image, those bounded excepted
+    assert clipped.rays_refined == np.sum(~run.state.bounded[cv.representatives])
+    err = np.abs(clipped.image.reshape(-1, 4)[cv.index[rows]] - exact[cv.index[rows]])
+    assert err.max() <= 1e-6
+    last = list(steps)[-1]
+    assert last.done and last.rays_refined == last.rays - clipped.rays_bounded
+
+
+def test_the_spread_order_beats_random_on_a_view(viewer, tfs):
+    """The ray count to 35 dB and the rank correlation with the true error, against
+    random order, on the test scene (the benchmark measures the real volumes)."""
+    from pixorjax.bench.progressive import first_batch_spearman
+
+    tf = tfs["random"]
+    exact = viewer.exact(tf)
+    cluster = viewer.render(tf)
+    rho = first_batch_spearman(viewer, tf, "spread", cluster, exact, seed=0)
+    assert rho is not None and rho > 0.5
+    assert first_batch_spearman(viewer, tf, "random", cluster, exact, seed=0) is None
+
+    def mse_after(estimator, rays):
+        step = viewer.render(tf, P.Budget(rays=rays), estimator=estimator, seed=0)
+        return float(np.mean((step.image - exact) ** 2))
+
+    k = viewer.current.num_clusters
+    assert mse_after("spread", 3 * k) < 0.7 * mse_after("random", 3 * k)

@@ -17,7 +17,7 @@ from pixorjax.bench import progressive as bench
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 VOLUME = "scene:tooth?resolution=32"
-ESTIMATORS = ("bound", "check", "random")
+ESTIMATORS = ("bound", "check", "random", "spread")
 
 
 @pytest.fixture(scope="module")
@@ -76,8 +76,9 @@ def test_refinements_end_exact_and_grow_in_rays(report):
             for est in ESTIMATORS:
                 run = rec["progressive"][est]
                 rays, t = run["rays_refined"], run["elapsed_s"]
-                assert rays[0] == 0 and rays[-1] == run["rays"] == report["rays"]
-                assert all(a < b for a, b in itertools.pairwise(rays))
+                known = np.add(rays, run["rays_bounded"])
+                assert rays[0] == 0 and known[-1] == run["rays"] == report["rays"]
+                assert all(a < b for a, b in itertools.pairwise(known))
                 assert all(a <= b for a, b in itertools.pairwise(t))
                 assert run["psnr"][-1] > 90 and run["estimated_psnr"][-1] == math.inf
                 assert run["psnr"][0] == pytest.approx(rec["cluster"]["psnr"])

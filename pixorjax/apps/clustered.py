@@ -53,6 +53,10 @@ class ClusteredView:
         owns the volume, e.g. a Viewer's; None: built at every exact render).
       samples: the view's cached foreground samples (padded to buckets, on the device),
         which :meth:`refine_inputs` recomposites exactly; None when not kept.
+      representatives: int64, the foreground row of each cluster's representative, [k]
+        (None when not kept).
+      bound_counts: float32, the render view's Eq. 4 counts on the device, for the
+        error bounds of refinement (:meth:`bucketed` converts them once, not per TF).
     """
 
     view: algorithm1.ClusterView
@@ -68,16 +72,29 @@ class ClusteredView:
     grids: SpaceGrids | None = dataclasses.field(repr=False, compare=False, default=None)
     samples: ForegroundSamples | None = dataclasses.field(repr=False, compare=False,
                                                           default=None)
+    representatives: np.ndarray | None = dataclasses.field(repr=False, compare=False,
+                                                           default=None)
+    bound_counts: object = dataclasses.field(repr=False, compare=False, default=None)
 
     def refine_inputs(self) -> RefineInputs:
         """What :func:`pixorjax.apps.progressive.refine` needs of this view (ValueError
-        when its samples were not kept)."""
-        if self.samples is None:
+        when its samples or representatives were not kept)."""
+        if self.samples is None or self.representatives is None:
             raise ValueError("this ClusteredView keeps no samples to refine from")
+        view = self.view if self.render_view is None else self.render_view
+        if view.interp is None:
+            neighbours = np.asarray(view.labels, np.int32)[:, None]
+            weights = np.ones(neighbours.shape, np.float32)
+        else:
+            neighbours, weights = view.interp.neighbours, view.interp.weights
         return RefineInputs(samples=self.samples, rays=int(self.view.labels.shape[0]),
                             labels=self.labels, num_clusters=self.num_clusters,
                             pixels=self.index, shape=(self.height, self.width),
-                            render_config=self.render_config)
+                            render_config=self.render_config,
+                            counts=view.counts if self.bound_counts is None else self.bound_counts,
+                            representatives=self.representatives, neighbours=neighbours,
+                            weights=weights,
+                            clusters_padded=int(view.representatives.values.shape[0]))
 
     def bucketed(self) -> ClusteredView:
         """The same view, re-rendered from arrays padded to buckets
@@ -85,7 +102,10 @@ class ClusteredView:
         compilation of the re-render, so a camera move costs no compile. Padded on the
         host, then put on the device once: a view of numpy arrays would be copied in at
         every re-render (19 of 70 ms at 512x512 on the CPU, measured)."""
-        return dataclasses.replace(self, render_view=jax.device_put(algorithm1.pad_view(self.view)))
+        padded = algorithm1.pad_view(self.view)
+        return dataclasses.replace(self, render_view=jax.device_put(padded),
+                                   bound_counts=jax.device_put(
+                                       np.asarray(padded.counts, np.float32)))
 
     @property
     def index(self) -> np.ndarray:
@@ -101,6 +121,15 @@ class ClusteredView:
         """float32, the cluster-rendered premultiplied RGBA image under ``tf``, [H, W, 4]."""
         view = self.view if self.render_view is None else self.render_view
         return np.asarray(self._render(view, tf)).reshape(self.height, self.width, 4)
+
+    def image_and_representatives(self, tf) -> tuple[np.ndarray, np.ndarray]:
+        """The cluster image under ``tf`` (:meth:`image`) and the exact premultiplied RGBA
+        of each cluster's representative, which it composites anyway: (float32 [H, W,
+        4], float32 [k, 4])."""
+        view = self.view if self.render_view is None else self.render_view
+        image, reps = self._render(view, tf, representatives=True)
+        return (np.asarray(image).reshape(self.height, self.width, 4),
+                np.asarray(reps)[:self.num_clusters])
 
     def exact(self, volume, tf) -> np.ndarray:
         """float32, the exact DVR image of the same view under ``tf``, [H, W, 4]."""
@@ -179,7 +208,9 @@ def _clustered(method, models: dict, volume, palette: Palette, settings: Cluster
                          num_clusters=prepared.clustering.num_clusters,
                          setup_s={"sample": sample_s, **view.setup_s}, _render=render,
                          camera=cam, render_config=rcfg, grids=grids,
-                         samples=jax.device_put(pad_foreground(fg)))
+                         samples=jax.device_put(pad_foreground(fg)),
+                         representatives=np.asarray(prepared.clustering.representative,
+                                                    np.int64))
 
 
 def cluster_view_for(model, volume, palette: Palette,

@@ -2,15 +2,14 @@
 its foreground rays made exact in order of an estimated error, ending at the exact
 image.
 
-A TF change first gives Algorithm 1's image (paper Sec. 3.5.1): every member takes its
-representative's RGB and its own Eq. 4 alpha. :func:`refine` then recomposites the
-members from the view's cached samples (Eq. 1, no volume access), a batch of rays at a
-time, and writes them into one image buffer. The order comes from an
-:class:`Estimator`: ``"check"`` makes a few members of every cluster exact first and
-refines the clusters whose checked members were most wrong; ``"random"`` is uniform
-random order, the baseline an estimator must beat. After each batch the estimator also
-says how wrong the rest of the image still is (``estimated_psnr``), from the errors seen
-so far. When every foreground ray is refined the image is the exact one.
+A TF change first gives Algorithm 1's image (paper Sec. 3.5.1): every member takes an
+RGB interpolated from representatives and its own Eq. 4 alpha. :func:`refine` then
+clips it to the box of values each ray's exact RGBA can take (from its Eq. 4 counts;
+rays whose box is a point are then exact, "bounded") and recomposites the other rays
+from the view's cached samples (Eq. 1, no volume access), a batch at a time, into one
+image buffer. The order comes from an estimator (:mod:`pixorjax.apps.estimators`),
+which also says how wrong the rest of the image still is (``estimated_psnr``). When
+every foreground ray is refined or bounded the image is the exact one.
 
 Arrays are "dtype, meaning, [shape]"; F foreground rays, k clusters, R pixels.
 """
@@ -24,14 +23,15 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from pixorjax.core.buckets import geometric
+from pixorjax.apps.estimators import Estimator, RefineState, get_estimator
+from pixorjax.cluster.error import make_error_fns
 from pixorjax.core.image import psnr_of_mse
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.exact import cached_fn
-from pixorjax.renderer.samples import ForegroundSamples, make_alpha_bounds_fn, make_rows_fn
+from pixorjax.renderer.samples import ForegroundSamples, make_rows_fn
 
 DEFAULT_STEPS = None  # batches double in size from the first (see refine)
-GROWTH = 2  # each batch this many times the last: a call costs a fixed ~0.6 ms on the
+GROWTH = 4  # each batch this many times the last: a call costs a fixed ~0.6 ms on the
 # CPU besides its rays (experiments/progressive_bench.py), so doubling keeps the calls to
 # about log2(F / first batch) while the first improvements come after few rays
 
@@ -87,197 +87,22 @@ class RefineStep:
     Attributes:
       image: float32, premultiplied RGBA [H, W, 4]: the one buffer that every step
         writes into (copy it to keep a step's image).
-      rays_refined: foreground rays made exact so far.
+      rays_refined: foreground rays made exact by compositing so far.
+      rays_bounded: foreground rays exact from their bounds alone (no compositing).
       rays: foreground rays of the view.
       estimated_psnr: dB, the estimator's PSNR of ``image`` against the exact image
-        (inf once every ray is refined; None before any error was seen).
+        (inf once every ray is exact; None before any error was seen).
       elapsed_s: seconds since the TF change.
-      done: every foreground ray is refined (``image`` is the exact image).
+      done: every foreground ray is exact (``image`` is the exact image).
     """
 
     image: np.ndarray
     rays_refined: int
+    rays_bounded: int
     rays: int
     estimated_psnr: float | None
     elapsed_s: float
     done: bool
-
-
-@dataclasses.dataclass
-class RefineState:
-    """What an estimator sees: the clustering and the errors found so far.
-
-    Attributes:
-      labels: int64, cluster of each foreground ray, [F].
-      num_clusters: k.
-      refined: bool, rays already exact, [F].
-      error: float64, squared RGBA error of each refined ray's cluster-rendered value
-        against its exact one (0 where not refined), [F].
-      num_pixels: R, pixels of the image (the PSNR's mean runs over all of them).
-      bound: float64, an upper bound on each ray's squared RGBA error in the cluster
-        image (:func:`error_bounds`), [F]; None unless the estimator ``needs_bound``.
-    """
-
-    labels: np.ndarray
-    num_clusters: int
-    refined: np.ndarray
-    error: np.ndarray
-    num_pixels: int
-    bound: np.ndarray | None = None
-
-    def record(self, rows: np.ndarray, error: np.ndarray) -> None:
-        self.refined[rows] = True
-        self.error[rows] = error
-
-
-class Estimator:
-    """How refinement orders rays and estimates the error left.
-
-    ``first(state, rng)`` gives the rows refined before any error is known;
-    ``order(state, rng)`` the remaining rows, most wrong first, once those are seen;
-    ``remaining(state)`` the estimated sum of squared errors of the unrefined rays.
-    """
-
-    name = "estimator"
-    needs_bound = False  # refine computes RefineState.bound for it
-
-    def first(self, state: RefineState, rng: np.random.Generator) -> np.ndarray:
-        raise NotImplementedError
-
-    def order(self, state: RefineState, rng: np.random.Generator) -> np.ndarray:
-        raise NotImplementedError
-
-    def remaining(self, state: RefineState) -> float:
-        raise NotImplementedError
-
-
-class RandomOrder(Estimator):
-    """Uniform random order; the error left is the mean error seen so far times the rays
-    left (unbiased: the refined rays are a uniform sample). ``first`` refines as many
-    rays as ``checks`` per cluster, so that it starts where :class:`CheckRays` does."""
-
-    name = "random"
-
-    def __init__(self, checks: int = 1):
-        self.checks = _checks(checks)
-
-    def first(self, state, rng):
-        f = state.labels.size
-        n = min(f, self.checks * state.num_clusters)
-        return np.sort(rng.choice(f, size=n, replace=False))
-
-    def order(self, state, rng):
-        return rng.permutation(np.flatnonzero(~state.refined))
-
-    def remaining(self, state):
-        seen = state.refined.sum()
-        left = state.refined.size - seen
-        return 0.0 if left == 0 else float(state.error[state.refined].mean()) * left
-
-
-class CheckRays(Estimator):
-    """``checks`` random members of every cluster are made exact first; a cluster's
-    error per ray is then the mean squared error of its members refined so far (shrunk
-    toward the mean of all refined rays by ``prior`` rays: :meth:`per_ray`), and the
-    clusters are refined in decreasing order of it (each cluster's members in random
-    order, so the running mean stays a uniform sample of the cluster)."""
-
-    name = "check"
-
-    def __init__(self, checks: int = 1, prior: float = 1.0):
-        self.checks = _checks(checks)
-        if not (math.isfinite(prior) and prior >= 0):
-            raise ValueError(f"prior must be a finite number >= 0, got {prior!r}")
-        self.prior = float(prior)
-
-    def first(self, state, rng):
-        # a random rank of every ray within its cluster; the first `checks` are drawn
-        order = rng.permutation(state.labels.size)
-        by_cluster = order[np.argsort(state.labels[order], kind="stable")]
-        sizes = np.bincount(state.labels, minlength=state.num_clusters)
-        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        rank = np.empty(state.labels.size, np.int64)
-        rank[by_cluster] = np.arange(state.labels.size) - np.repeat(starts, sizes)
-        return np.flatnonzero(rank < self.checks)
-
-    def per_ray(self, state) -> np.ndarray:
-        """float64, each cluster's expected squared error per ray, [k]: the mean of its
-        refined members, shrunk toward the mean of all refined rays by ``prior`` rays
-        there. A few checks of a cluster whose errors are skewed (most members right, a
-        few far off) miss its rare large errors more often than not; without the
-        shrinkage the clusters that looked right are refined last, and the error left
-        is underestimated (the estimate optimistic)."""
-        k = state.num_clusters
-        seen = np.bincount(state.labels, weights=state.refined, minlength=k)
-        total = np.bincount(state.labels, weights=state.error, minlength=k)
-        overall = state.error[state.refined].mean() if state.refined.any() else 0.0
-        return (total + self.prior * overall) / (seen + self.prior)
-
-    def order(self, state, rng):
-        rows = rng.permutation(np.flatnonzero(~state.refined))
-        worst = -self.per_ray(state)[state.labels[rows]]
-        return rows[np.argsort(worst, kind="stable")]
-
-    def remaining(self, state):
-        left = np.bincount(state.labels, weights=~state.refined,
-                           minlength=state.num_clusters)
-        return float(np.dot(self.per_ray(state), left))
-
-
-class ErrorBound(Estimator):
-    """Guaranteed: every ray's squared error is bounded from its samples' opacity bounds
-    (:func:`error_bounds`), the rays are refined in decreasing order of their bound, and
-    the error left is the sum of the unrefined rays' bounds, so ``estimated_psnr`` is a
-    lower bound on the true PSNR (not an estimate). Rays whose samples all lie where
-    the TF is (nearly) transparent have bounds near 0 and come last."""
-
-    name = "bound"
-    needs_bound = True
-
-    def first(self, state, rng):
-        return np.zeros(0, np.int64)
-
-    def order(self, state, rng):
-        rows = np.flatnonzero(~state.refined)
-        return rows[np.argsort(-state.bound[rows], kind="stable")]
-
-    def remaining(self, state):
-        return float(state.bound[~state.refined].sum())
-
-
-def error_bounds(approx: np.ndarray, alpha_lo: np.ndarray, alpha_hi: np.ndarray,
-                 colors: np.ndarray) -> np.ndarray:
-    """float64, an upper bound on the squared RGBA error of each ray's approximate value,
-    [F]. The exact premultiplied RGB of a ray lies in [0, alpha * max colour] per
-    channel and its alpha in [``alpha_lo``, ``alpha_hi``] (float [F] each); the bound is
-    the squared distance from ``approx`` (float [F, 4]) to the farthest point of that
-    box. ``colors``: the TF's group colours, [m, 3]."""
-    top = np.asarray(colors, np.float64).max(axis=0)  # [3]
-    a = np.asarray(approx, np.float64)
-    hi_rgb = np.asarray(alpha_hi, np.float64)[:, None] * top[None, :]
-    rgb = np.maximum(np.abs(a[:, :3]), np.abs(a[:, :3] - hi_rgb))
-    alpha = np.maximum(np.abs(a[:, 3] - alpha_lo), np.abs(a[:, 3] - alpha_hi))
-    return np.sum(rgb ** 2, axis=1) + alpha ** 2
-
-
-def _checks(checks) -> int:
-    if isinstance(checks, bool) or not isinstance(checks, int) or checks < 1:
-        raise ValueError(f"checks must be an integer >= 1, got {checks!r}")
-    return checks
-
-
-ESTIMATORS: dict[str, type[Estimator]] = {"bound": ErrorBound, "check": CheckRays,
-                                          "random": RandomOrder}
-
-
-def get_estimator(estimator) -> Estimator:
-    """An :class:`Estimator` instance, or one built from its registered name."""
-    if isinstance(estimator, Estimator):
-        return estimator
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"estimator must be one of {sorted(ESTIMATORS)} or an Estimator, "
-                         f"got {estimator!r}")
-    return ESTIMATORS[estimator]()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,6 +118,14 @@ class RefineInputs:
       pixels: int64, pixel (row-major) of each foreground ray, [F].
       shape: (H, W), the image size.
       render_config: the renderer's settings (step, early stop) of the exact image.
+      counts: int32, Eq. 4's samples per value bin of every ray, [F', m * bins] (F' >= F
+        rows padded with zeros, on the device); None: no bounds.
+      representatives: int64, the foreground row of each cluster's representative, [k].
+      neighbours, weights: int32 and float32, each ray's interpolating representatives
+        and their weights, [F', q] (:class:`pixorjax.cluster.interpolation.
+        Interpolation`; q = 1 and weight 1 for a view that copies its representative's
+        RGB).
+      clusters_padded: k' >= k, the rows ``neighbours`` index into after padding.
     """
 
     samples: ForegroundSamples
@@ -302,10 +135,99 @@ class RefineInputs:
     pixels: np.ndarray
     shape: tuple[int, int]
     render_config: RenderConfig = RenderConfig()
+    counts: object = None
+    representatives: np.ndarray | None = None
+    neighbours: object = None
+    weights: object = None
+    clusters_padded: int = 0
+
+
+RESOLVED = 1e-12  # squared error bound under which a ray counts as exact: 1e-6 a channel
+
+
+class Refinement:
+    """The host-side bookkeeping of one refinement: the image buffer, the estimator's
+    :class:`RefineState` and the jitted exact rows.
+
+    Args:
+      inputs: the view (:class:`RefineInputs`).
+      tf: the TF (of the view's palette).
+      image: float32, the cluster image of ``tf``, [H, W, 4] (copied into the buffer).
+      estimator: a registered name (:data:`pixorjax.apps.estimators.ESTIMATORS`) or an
+        :class:`~pixorjax.apps.estimators.Estimator`.
+    """
+
+    def __init__(self, inputs: RefineInputs, tf, image, estimator="spread"):
+        self.inputs, self.tf = inputs, tf
+        self.estimator: Estimator = get_estimator(estimator)
+        h, w = inputs.shape
+        self.buffer = np.array(image, np.float32).reshape(h * w, 4)
+        f = inputs.rays
+        self.state = RefineState(labels=inputs.labels, num_clusters=inputs.num_clusters,
+                                 num_pixels=h * w, values=self.buffer[inputs.pixels],
+                                 refined=np.zeros(f, bool), bounded=np.zeros(f, bool),
+                                 free=np.zeros(f, bool), error=np.zeros(f), inputs=inputs)
+        self._rows = _batch_fn(inputs, tf)
+
+    def clip_to_bounds(self) -> None:
+        """Clip every ray's value to its box of possible exact values, fill the state's
+        ``bound`` and ``alpha_width`` and mark the rays whose bound is at most
+        ``RESOLVED`` as bounded (exact without compositing)."""
+        inputs, f = self.inputs, self.inputs.rays
+        if inputs.counts is None:
+            raise ValueError(f"estimator {self.estimator.name!r} needs the view's Eq. 4 "
+                             "counts (RefineInputs.counts)")
+        box = cached_fn(make_error_fns, inputs.render_config)[0]
+        approx = np.zeros((int(inputs.counts.shape[0]), 4), np.float32)
+        approx[:f] = self.state.values
+        clipped, bound, width = (np.asarray(x)[:f] for x in box(inputs.counts, self.tf, approx))
+        self.state.values[:] = clipped
+        self.buffer[inputs.pixels] = clipped
+        self.state.bound = bound.astype(np.float64)
+        self.state.alpha_width = width.astype(np.float64)
+        self.state.bounded[:] = self.state.bound <= RESOLVED
+
+    def refine(self, rows: np.ndarray) -> None:
+        """Make the foreground rows ``rows`` (int [B]) exact in the buffer."""
+        if rows.size == 0:
+            return
+        exact = self._rows(rows)
+        self.state.record(rows, exact)
+        self.buffer[self.inputs.pixels[rows]] = exact
+
+    def take_representatives(self, exact: np.ndarray, limit: int) -> None:
+        """Write the representatives' exact values ``exact`` (float32 [k, 4], cluster
+        order: what the cluster render composited anyway) into the buffer, as refined
+        rays that cost nothing (``RefineState.free``); at most ``limit`` of them."""
+        reps = np.asarray(self.inputs.representatives, np.int64)
+        keep = np.flatnonzero(self.state.left[reps])[:max(0, limit)]
+        rows = reps[keep]
+        self.state.record(rows, np.asarray(exact, np.float32)[keep])
+        self.state.free[rows] = True
+        self.buffer[self.inputs.pixels[rows]] = self.state.values[rows]
+
+    def step(self, elapsed_s: float, estimated: float | None) -> RefineStep:
+        """The :class:`RefineStep` of the buffer now."""
+        s, (h, w) = self.state, self.inputs.shape
+        done = not s.left.any()
+        return RefineStep(image=self.buffer.reshape(h, w, 4),
+                          rays_refined=int(s.refined.sum()), rays_bounded=int(s.bounded.sum()),
+                          rays=self.inputs.rays,
+                          estimated_psnr=math.inf if done else estimated,
+                          elapsed_s=elapsed_s, done=done)
+
+    def estimated_psnr(self) -> float | None:
+        """dB, the estimator's PSNR of the buffer against the exact image (None when it
+        has no estimate yet)."""
+        s = self.state
+        if not s.left.any():
+            return math.inf
+        left = self.estimator.remaining(s)
+        return None if left is None else psnr_of_mse(left / (s.num_pixels * 4))
 
 
 def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
-           estimator="check", budget: Budget | None = None, steps: int | None = DEFAULT_STEPS,
+           estimator="spread", budget: Budget | None = None, steps: int | None = DEFAULT_STEPS,
            seed: int = 0, clock: Callable[[], float] = time.perf_counter
            ) -> Iterator[RefineStep]:
     """Yield the cluster image of ``tf``, then images refined batch by batch, until the
@@ -315,13 +237,16 @@ def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
       inputs: the view (:class:`RefineInputs`).
       tf: the TF (of the view's palette).
       first_image: returns float32 [H, W, 4], the cluster-rendered image of ``tf``
-        (timed as part of the refinement).
-      estimator: a registered name (``ESTIMATORS``) or an :class:`Estimator`.
+        (timed as part of the refinement), or that image and the exact RGBA of the
+        representatives, float32 [k, 4] (the cluster render composites them anyway:
+        :meth:`~pixorjax.apps.clustered.ClusteredView.image_and_representatives`), which
+        are then shown at once with the bounds.
+      estimator: a registered name (:data:`pixorjax.apps.estimators.ESTIMATORS`) or an
+        :class:`~pixorjax.apps.estimators.Estimator`.
       budget: when to stop (:class:`Budget` with ``fraction`` already converted; None:
         at the exact image).
-      steps: None (default): after the estimator's ``first`` rows, each batch is
-        ``GROWTH`` times the last; an int >= 1: that many equal batches from the cluster
-        image to the exact one (the first being the ``first`` rows).
+      steps: None (default): after the estimator's first rows, each batch is ``GROWTH``
+        times the one before; an int >= 1: batches of F / ``steps`` rays after those.
       seed: the random draws of the estimator (check rays, random order).
       clock: the timer (tests give a fake one).
     """
@@ -332,78 +257,62 @@ def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
                               or steps < 1):
         raise ValueError(f"steps must be None or an integer >= 1, got {steps!r}")
     t0 = clock()
-    h, w = inputs.shape
-    buffer = np.array(first_image(), np.float32).reshape(h * w, 4)
-    f = inputs.rays
-    state = RefineState(labels=inputs.labels, num_clusters=inputs.num_clusters,
-                        refined=np.zeros(f, bool), error=np.zeros(f), num_pixels=h * w)
-    rng = np.random.default_rng(seed)
-    refine_rows = _batch_fn(inputs, tf)
-    if est.needs_bound:
-        state.bound = _bounds(inputs, tf, buffer[inputs.pixels])
-
-    def step(estimated):
-        done = bool(state.refined.all())
-        return RefineStep(image=buffer.reshape(h, w, 4), rays_refined=int(state.refined.sum()),
-                          rays=f, estimated_psnr=math.inf if done else estimated,
-                          elapsed_s=clock() - t0, done=done)
-
-    current = step(None)
+    image, reps = first_image(), None
+    if isinstance(image, tuple):
+        image, reps = image
+    run = Refinement(inputs, tf, image, est)
+    current = run.step(clock() - t0, None)
     yield current
-    limit = f if budget.rays is None else min(f, budget.rays)
-    pending = np.asarray(est.first(state, rng), np.int64)
-    batch = (max(1, -(-f // steps)) if steps is not None
-             else max(1, pending.size or inputs.num_clusters))
+    rng = np.random.default_rng(seed)
+    limit = inputs.rays if budget.rays is None else min(inputs.rays, budget.rays)
+    if (est.needs_bound or reps is not None) and not _spent(current, budget, limit):
+        if est.needs_bound:
+            run.clip_to_bounds()  # no compositing
+        if reps is not None and inputs.representatives is not None:
+            run.take_representatives(reps, limit)
+        current = run.step(clock() - t0, run.estimated_psnr())
+        yield current
+    first = np.asarray(est.first(run.state, rng), np.int64)
+    batch = (max(1, -(-inputs.rays // steps)) if steps is not None
+             else max(1, first.size * GROWTH if first.size else inputs.num_clusters))
     queue = None
-    while not current.done and current.rays_refined < limit and not _spent(current, budget):
-        if queue is None and pending.size == 0:
-            queue = est.order(state, rng)
-        if queue is None:
-            rows = pending
+    while not _spent(current, budget, limit):
+        if first.size:
+            rows, first = first, first[:0]
         else:
-            rows, batch = queue[:batch], batch if steps is not None else batch * GROWTH
-        rows = rows[:limit - current.rays_refined]
-        if queue is not None:
-            queue = queue[rows.size:]
-        pending = pending[:0]
-        exact = refine_rows(rows)
-        pix = inputs.pixels[rows]
-        state.record(rows, np.sum((exact.astype(np.float64) - buffer[pix]) ** 2, axis=1))
-        buffer[pix] = exact
-        current = step(psnr_of_mse(est.remaining(state) / (h * w * 4)))
+            queue = est.order(run.state, rng) if queue is None else queue
+            rows, queue = queue[:batch], queue[batch:]
+            batch = batch if steps is not None else batch * GROWTH
+        run.refine(rows[:limit - current.rays_refined])
+        current = run.step(clock() - t0, run.estimated_psnr())
         yield current
 
 
-def _spent(step: RefineStep, budget: Budget) -> bool:
+def _spent(step: RefineStep, budget: Budget, limit: int) -> bool:
+    if step.done or step.rays_refined >= limit:
+        return True
     if budget.seconds is not None and step.elapsed_s >= budget.seconds:
         return True
     return (budget.target_psnr is not None and step.estimated_psnr is not None
             and step.estimated_psnr >= budget.target_psnr)
 
 
-def _bounds(inputs: RefineInputs, tf, approx: np.ndarray) -> np.ndarray:
-    """:func:`error_bounds` of the foreground rays' cluster-image values ``approx``
-    [F, 4] under ``tf`` (alpha bounds from the cached samples; with early stop the exact
-    alpha may be lower, so its lower bound is 0)."""
-    fn = cached_fn(make_alpha_bounds_fn, inputs.render_config)
-    lo, hi = (np.asarray(x, np.float64)[:inputs.rays] for x in fn(inputs.samples.values, tf))
-    if inputs.render_config.early_stop > 0:
-        lo = np.zeros_like(lo)
-    return error_bounds(approx, lo, hi, np.asarray(tf.colors))
-
-
 def _batch_fn(inputs: RefineInputs, tf) -> Callable[[np.ndarray], np.ndarray]:
     """``rows -> float32 [len(rows), 4]``: the exact RGBA of those rows, from one jitted
-    function whose batch is padded to a geometric bucket (one compilation per bucket)."""
+    function of a fixed batch (the view's padded rows; the count is traced), so that no
+    batch size compiles anew. The chunks are the renderer's: smaller ones, which stop
+    sooner in a sparse batch of rows, were no faster from a tenth of the rays up, and
+    slower at a quarter and more (experiments/rows_chunk_sweep.py)."""
     fn = cached_fn(make_rows_fn, inputs.render_config)
     values, length = inputs.samples.values, inputs.samples.length
+    size = int(length.shape[0])
 
     def run(rows: np.ndarray) -> np.ndarray:
-        order = np.argsort(rows, kind="stable")  # ascending rows: ascending lengths
+        order = np.argsort(rows)  # ascending rows: ascending lengths
         n = rows.size
-        padded = np.full(geometric(n), rows[order[-1]], np.int32)
+        padded = np.full(size, rows[order[-1]], np.int32)
         padded[:n] = rows[order]
-        out = np.asarray(fn(values, length, padded, tf))[:n]
+        out = np.asarray(fn(values, length, padded, np.int32(n), tf))[:n]
         result = np.empty_like(out)
         result[order] = out
         return result

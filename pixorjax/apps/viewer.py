@@ -118,7 +118,7 @@ class Viewer:
         return collections.deque(self.refine(tf, budget, **refine), maxlen=1)[0]
 
     def refine(self, tf: TransferFunction, budget: Budget | None = None, *,
-               estimator="check", steps: int | None = DEFAULT_STEPS, seed: int = 0
+               estimator="spread", steps: int | None = DEFAULT_STEPS, seed: int = 0
                ) -> Iterator[RefineStep]:
         """Stream improving images of the current view under ``tf``: the cluster image
         first, then its rays made exact in order of the estimator's error, until
@@ -132,7 +132,8 @@ class Viewer:
         view = self.current
         if budget is not None and budget.fraction is not None:
             budget = budget.with_frame(self.frame_time(tf))
-        return progressive.refine(view.refine_inputs(), tf, lambda: view.image(tf),
+        return progressive.refine(view.refine_inputs(), tf,
+                                  lambda: view.image_and_representatives(tf),
                                   estimator=estimator, budget=budget, steps=steps, seed=seed)
 
     def frame_time(self, tf: TransferFunction) -> float:

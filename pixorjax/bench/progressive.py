@@ -30,7 +30,8 @@ import jax
 import numpy as np
 
 from pixorjax.apps import progressive
-from pixorjax.apps.progressive import DEFAULT_STEPS, ESTIMATORS, CheckRays
+from pixorjax.apps.estimators import ESTIMATORS
+from pixorjax.apps.progressive import DEFAULT_STEPS
 from pixorjax.apps.viewer import Viewer
 from pixorjax.core.camera import Camera
 from pixorjax.core.image import psnr_of_mse
@@ -51,7 +52,7 @@ class ProgressiveConfig:
       size: image side in pixels.
       tfs: TFs per family (after one warm-up TF per family, which pays the compiles).
       families: TF families (:data:`pixorjax.core.tf_families.TF_FAMILIES`).
-      estimators: refinement orders (:data:`pixorjax.apps.progressive.ESTIMATORS`).
+      estimators: refinement orders (:data:`pixorjax.apps.estimators.ESTIMATORS`).
       steps: batches from the cluster image to the exact one (``refine``'s ``steps``).
       seed: the TFs' keys and the estimators' draws.
       azimuth, elevation, distance: the orbit camera of the view (degrees, degrees,
@@ -63,7 +64,7 @@ class ProgressiveConfig:
     size: int = 256
     tfs: int = 20
     families: tuple[str, ...] = ("random", "gaussian")
-    estimators: tuple[str, ...] = ("bound", "check", "random")
+    estimators: tuple[str, ...] = ("spread", "bound", "check", "random")
     steps: int | None = DEFAULT_STEPS
     seed: int = 0
     azimuth: float = 30.0
@@ -133,27 +134,22 @@ def run_refinement(viewer: Viewer, tf, estimator: str, exact: np.ndarray, *, ste
       ``estimated_psnr`` (dB; None before any error is seen); and ``rays`` (F).
     """
     view, clock = viewer.current, PausableClock()
-    out = {"elapsed_s": [], "rays_refined": [], "psnr": [], "estimated_psnr": []}
-    gen = progressive.refine(view.refine_inputs(), tf, lambda: view.image(tf),
+    out = {"elapsed_s": [], "rays_refined": [], "rays_bounded": [], "psnr": [],
+           "estimated_psnr": []}
+    gen = progressive.refine(view.refine_inputs(), tf,
+                             lambda: view.image_and_representatives(tf),
                              estimator=estimator, steps=steps, seed=seed, clock=clock)
     step = None
     for step in gen:
         t0 = time.perf_counter()
         out["elapsed_s"].append(step.elapsed_s)
         out["rays_refined"].append(step.rays_refined)
+        out["rays_bounded"].append(step.rays_bounded)
         out["psnr"].append(psnr_of_mse(_mse(step.image, exact)))
         out["estimated_psnr"].append(step.estimated_psnr)
         clock.exclude(time.perf_counter() - t0)
     out["rays"] = step.rays
     return out
-
-
-def cluster_errors(viewer: Viewer, cluster: np.ndarray, exact: np.ndarray) -> np.ndarray:
-    """float64, squared RGBA error of each foreground ray's cluster-rendered value
-    (``cluster``) against its exact one (``exact``), [F] (rows of the view's labels)."""
-    pix = viewer.current.index
-    c, e = (np.asarray(a, np.float64).reshape(-1, 4)[pix] for a in (cluster, exact))
-    return np.sum((e - c) ** 2, axis=1)
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
@@ -176,29 +172,29 @@ def rank_correlation(a, b) -> float | None:
     return r if math.isfinite(r) else None
 
 
-def first_batch_spearman(viewer: Viewer, estimator: str, errors: np.ndarray, *,
-                         seed: int) -> float | None:
-    """How well ``estimator`` ranks the clusters after its first (check) batch: the
-    Spearman correlation, over the clusters with members still unrefined, between the
-    estimated and the true mean squared error of a member (``errors``: float64 [F],
-    :func:`cluster_errors`).
-    The estimate is :meth:`CheckRays.per_ray` (``check``); None for an estimator
-    without one (``random``). The first batch is the one ``refine`` draws with the same ``seed``."""
-    est = progressive.get_estimator(estimator)
-    if not isinstance(est, CheckRays):
-        return None
+def first_batch_spearman(viewer: Viewer, tf, estimator: str, cluster: np.ndarray,
+                         exact: np.ndarray, *, seed: int) -> float | None:
+    """How well ``estimator`` ranks the rays' errors once its first rows are exact: the
+    Spearman correlation, over the rays still neither refined nor bounded, between its
+    per-ray estimate (:meth:`~pixorjax.apps.estimators.Estimator.estimate`) and the true
+    squared error of their values then, against ``exact`` (float32 [H, W, 4]). ``cluster``
+    is the cluster image of ``tf``; as in ``refine``, the values are clipped to their
+    bounds (if the estimator uses them), the representatives are exact, and the first
+    rows are those ``refine`` draws with the same ``seed``. None for an estimator
+    without a per-ray estimate (``random``)."""
     view = viewer.current
-    labels, k = view.labels, view.num_clusters
-    state = progressive.RefineState(labels=labels, num_clusters=k,
-                                    refined=np.zeros(labels.size, bool),
-                                    error=np.zeros(labels.size),
-                                    num_pixels=view.height * view.width)
-    rows = est.first(state, np.random.default_rng(seed))
-    state.record(rows, errors[rows])
-    sizes = np.maximum(np.bincount(labels, minlength=k), 1)
-    estimate = est.per_ray(state)
-    true = np.bincount(labels, weights=errors, minlength=k) / sizes
-    left = np.bincount(labels, weights=~state.refined, minlength=k) > 0
+    run = progressive.Refinement(view.refine_inputs(), tf, cluster, estimator)
+    rng = np.random.default_rng(seed)
+    if run.estimator.needs_bound:
+        run.clip_to_bounds()
+    run.take_representatives(view.image_and_representatives(tf)[1], view.labels.size)
+    run.refine(np.asarray(run.estimator.first(run.state, rng), np.int64))
+    estimate = run.estimator.estimate(run.state)
+    if estimate is None:
+        return None
+    left = run.state.left
+    truth = np.asarray(exact, np.float64).reshape(-1, 4)[view.index]
+    true = np.sum((truth - run.state.values) ** 2, axis=1)
     return rank_correlation(estimate[left], true[left])
 
 
@@ -243,10 +239,9 @@ def measure_tf(viewer: Viewer, tf, config: ProgressiveConfig, turn: int = 0) -> 
         if run is not None:
             rec["progressive"][name] = run
     if "cluster" in images:
-        err = cluster_errors(viewer, images["cluster"], images.get("recomposite", exact))
         for name, run in rec["progressive"].items():
             run["spearman"] = _attempt(errors, f"{name} spearman", lambda e: first_batch_spearman(
-                viewer, e, err, seed=config.seed), name)
+                viewer, tf, e, images["cluster"], exact, seed=config.seed), name)
     rec["errors"] = errors
     return rec
 

@@ -237,7 +237,10 @@ class ClusterRenderConfig:
 def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
     """Algorithm 1, jitted once per configuration. Returns three functions:
 
-    ``render(view, tf) -> float32 RGBA [R, 4]`` (the whole re-render),
+    ``render(view, tf) -> float32 RGBA [R, 4]`` (the whole re-render; with
+    ``representatives=True``, ``(image, reps)`` where ``reps`` is float32 [k', 4], the
+    exact RGBA of each cluster's representative, which the re-render composites anyway:
+    rows past the view's k are padding),
     ``rgb(view, tf) -> float32 [F, 3]`` (representatives composited, RGB shared, or
     interpolated when the view carries an :class:`Interpolation`) and
     ``alpha(view, tf) -> float32 [F]`` (Eq. 4 with each ray's own counts), so that the
@@ -245,13 +248,17 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
     """
     recomposite = make_recomposite_fn(dataclasses.replace(cfg.render, chunk=cfg.rep_chunk))
 
-    def rgb(view: ClusterView, tf: TransferFunction):
-        rep_rgb = recomposite(view.representatives, tf)[:, :3]
+    def shade(view: ClusterView, tf: TransferFunction):
+        reps = recomposite(view.representatives, tf)  # exact RGBA, [k, 4]
         if view.order is not None:
-            rep_rgb = rep_rgb[view.order]
+            reps = reps[view.order]  # cluster order
+        rep_rgb = reps[:, :3]
         if view.interp is None:
-            return rep_rgb[view.labels]
-        return interpolate_rgb(view.interp, rep_rgb)
+            return rep_rgb[view.labels], reps
+        return interpolate_rgb(view.interp, rep_rgb), reps
+
+    def rgb(view: ClusterView, tf: TransferFunction):
+        return shade(view, tf)[0]
 
     def alpha(view: ClusterView, tf: TransferFunction):
         return ray_alpha(view.counts, tf, view.max_samples, alpha_bins=view.alpha_bins,
@@ -263,11 +270,13 @@ def make_cluster_render_fns(cfg: ClusterRenderConfig = ClusterRenderConfig()):
         return jnp.zeros((view.num_rays, 4), jnp.float32).at[view.index].set(rgba,
                                                                               mode="drop")
 
-    rgb, alpha, place = jax.jit(rgb), jax.jit(alpha), jax.jit(place)
+    shade, rgb, alpha, place = jax.jit(shade), jax.jit(rgb), jax.jit(alpha), jax.jit(place)
 
-    def render(view: ClusterView, tf: TransferFunction):
+    def render(view: ClusterView, tf: TransferFunction, *, representatives: bool = False):
         # three programs, not one: XLA's CPU backend fuses the two halves into one
         # program about 1.5x slower than the two apart (48 against 31 ms at 512x512)
-        return place(view, rgb(view, tf), alpha(view, tf))
+        colour, reps = shade(view, tf)
+        image = place(view, colour, alpha(view, tf))
+        return (image, reps) if representatives else image
 
     return render, rgb, alpha

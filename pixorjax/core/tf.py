@@ -332,31 +332,24 @@ def opacity_bounds(tf: TransferFunction):
     return jnp.minimum(x1, x2), jnp.maximum(x1, x2)
 
 
-def segment_opacity_bounds(tf: TransferFunction):
-    """The least and the greatest opacity of each linear segment of every group (between
-    consecutive control points), float32 [m, K - 1] each: exact, as the opacity is
-    linear on a segment (so its extremes are at the segment's ends)."""
-    a, b = tf.alpha_range[:, 0:1], tf.alpha_range[:, 1:2]
-    ends = a + (b - a) * tf.control  # [m, K]
-    return (jnp.minimum(ends[:, :-1], ends[:, 1:]), jnp.maximum(ends[:, :-1], ends[:, 1:]))
-
-
-def sample_opacity_bounds(values, tf: TransferFunction, step: float = REFERENCE_STEP):
-    """Bounds on each sample's opacity from its group and segment alone, float32 [...]
-    each (0 for no sample): the least and the greatest opacity of its segment
-    (:func:`segment_opacity_bounds`), corrected to ``step``. One gather per sample instead
-    of the K - 1 ramps of :func:`classify`, and ``lo <= classify(values)[1] <= hi``."""
-    k = tf.control.shape[-1]
-    ids = group_ids(values, tf.edges)
-    g = jnp.clip(ids - 1, 0, tf.num_groups - 1)
-    lo_e, hi_e = tf.edges[g], tf.edges[g + 1]
-    pos = jnp.clip((values - lo_e) / (hi_e - lo_e), 0.0, 1.0) * (k - 1)
-    j = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, k - 2)
-    seg_lo, seg_hi = segment_opacity_bounds(tf)
-    flat = g * (k - 1) + j
-    lo = jnp.where(ids > 0, seg_lo.reshape(-1)[flat], 0.0)
-    hi = jnp.where(ids > 0, seg_hi.reshape(-1)[flat], 0.0)
-    return opacity_correction(lo, step), opacity_correction(hi, step)
+def bin_opacity_bounds(tf: TransferFunction, bins: int, step: float = REFERENCE_STEP):
+    """The least and the greatest opacity over each of ``bins`` equal value bins of every
+    group (the bins of :func:`refine_edges`, group-major), corrected to ``step``, float32
+    [m * bins] each: exact, as the opacity is linear between control points, so its
+    extremes over a bin are at the bin's ends or at a control point inside it. Every
+    sample whose value lies in a bin has an opacity within its bin's bounds (to float
+    rounding), whatever the ray: what bounds the exact alpha of a ray from its Eq. 4
+    counts alone."""
+    m, k = tf.num_groups, tf.control.shape[-1]
+    fine = refine_edges(tf.edges, bins)
+    lo_v, hi_v = fine[:-1, None], fine[1:, None]  # [m * bins, 1]
+    g = jnp.repeat(jnp.arange(m), bins)
+    knots = tf.edges[g][:, None] + (tf.edges[g + 1] - tf.edges[g])[:, None] * (
+        jnp.arange(k, dtype=jnp.float32) / (k - 1))[None, :]
+    where = jnp.concatenate([lo_v, hi_v, jnp.clip(knots, lo_v, hi_v)], axis=1)  # [., K + 2]
+    op = _opacity(where, jnp.broadcast_to((g + 1)[:, None], where.shape), tf)
+    return (opacity_correction(jnp.min(op, axis=1), step),
+            opacity_correction(jnp.max(op, axis=1), step))
 
 
 def group_mean_alpha(tf: TransferFunction, mode: str = "midrange"):

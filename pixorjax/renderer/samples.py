@@ -15,7 +15,7 @@ from flax import struct
 from pixorjax.core import dvr as R
 from pixorjax.core.buckets import geometric
 from pixorjax.core.camera import Camera
-from pixorjax.core.tf import TransferFunction, classify, group_ids, sample_opacity_bounds
+from pixorjax.core.tf import TransferFunction, classify, group_ids
 from pixorjax.core.volume import Volume
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.exact import cached_fn, map_chunks, sampler_of, view_geometry
@@ -190,37 +190,30 @@ def make_recomposite_fn(cfg: RenderConfig = RenderConfig()):
 
 
 def make_rows_fn(cfg: RenderConfig = RenderConfig()):
-    """Exact RGBA of chosen rows of cached samples, jitted:
-    ``fn(values [F, L], length int32 [F], rows int32 [B], tf) -> float32 [B, 4]``.
+    """Exact RGBA of the first ``n`` of chosen rows of cached samples, jitted:
+    ``fn(values [F, L], length int32 [F], rows int32 [B], n int32, tf) -> float32 [B, 4]``
+    (rows past ``n`` are not composited and read 0).
 
-    The rows are gathered inside the function, so the cached samples stay on the device;
-    give them in ascending order (rows of :class:`ForegroundSamples` are sorted by
-    length, so each chunk then stops at its own longest ray). A fixed ``B`` per view
-    (the caller pads ``rows``) keeps one compilation for every batch.
+    The rows are gathered inside the function, so the cached samples stay on the device,
+    and ``n`` is a traced count: a fixed ``B`` per view (the caller pads ``rows``) keeps
+    one compilation for every batch size, and a batch costs its ``ceil(n / chunk)``
+    chunks only. Give the rows in ascending order (rows of :class:`ForegroundSamples`
+    are sorted by length, so each chunk then stops at its own longest ray).
     """
 
-    def fn(values, length, rows, tf: TransferFunction):
-        return recomposite_rows(values[rows], length[rows], tf, cfg)
+    def fn(values, length, rows, n, tf: TransferFunction):
+        b = rows.shape[0]
+        c = min(cfg.chunk, b)
+        padded = jnp.pad(rows, (0, -b % c), mode="edge")
 
-    return jax.jit(fn)
+        def body(i, out):
+            r = jax.lax.dynamic_slice_in_dim(padded, i * c, c)
+            rgba = recomposite_rows(values[r], length[r], tf, cfg)
+            return jax.lax.dynamic_update_slice_in_dim(out, rgba, i * c, axis=0)
 
-
-def make_alpha_bounds_fn(cfg: RenderConfig = RenderConfig()):
-    """Bounds on every ray's exact alpha (Eq. 1 with no early stop) from its cached
-    samples, without compositing, jitted: ``fn(values [F, L], tf) -> (lo, hi)``, float32
-    [F] each, with ``lo <= alpha <= hi``: the alpha is ``1 - prod(1 - a_i)`` over the
-    samples, whatever their order, and each ``a_i`` lies within the bounds of
-    :func:`pixorjax.core.tf.sample_opacity_bounds`. (With ``early_stop`` > 0 the exact
-    alpha may fall below ``lo``; the caller must not use ``lo`` then.)"""
-
-    def fn(values, tf: TransferFunction):
-        def one(v):
-            lo, hi = sample_opacity_bounds(v, tf, cfg.step)
-            log_t_hi = jnp.sum(jnp.log1p(-jnp.minimum(lo, 1.0)), axis=-1)
-            log_t_lo = jnp.sum(jnp.log1p(-jnp.minimum(hi, 1.0)), axis=-1)
-            return -jnp.expm1(log_t_hi), -jnp.expm1(log_t_lo)
-
-        return map_chunks(one, values, max(1, cfg.chunk // 4), R.PAD)
+        out = jnp.zeros((padded.shape[0], 4), jnp.float32)
+        out = jax.lax.fori_loop(0, (n + c - 1) // c, body, out)
+        return jnp.where((jnp.arange(b) < n)[:, None], out[:b], 0.0)
 
     return jax.jit(fn)
 
