@@ -34,6 +34,7 @@ import pixorjax as pj  # noqa: E402
 from pixorjax.apps.estimators import ESTIMATORS  # noqa: E402
 from pixorjax.apps.progressive import DEFAULT_STEPS  # noqa: E402
 from pixorjax.bench import progressive as bench  # noqa: E402
+from pixorjax.bench import progressive_summary as summary  # noqa: E402
 from pixorjax.eval.timing import machine_info  # noqa: E402
 
 
@@ -48,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"refinement orders, comma-separated (of {', '.join(ESTIMATORS)})")
     ap.add_argument("--steps", type=int, default=DEFAULT_STEPS,
                     help="equal batches from the cluster image to the exact one "
-                         "(default: batches that double in size)")
+                         "(default: batches that grow geometrically)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--distance", type=float, default=bench.ProgressiveConfig.distance,
                     help="the orbit camera's distance (azimuth 30, elevation 20)")
@@ -93,8 +94,8 @@ def main(argv=None) -> None:
                        "machine": machine_info(), "error": f"{type(err).__name__}: {err}"}
             ce._write(out, rep)
             if rep.get("families"):
-                bench.plot_view(rep, out.with_suffix(".png"))
-                log(bench.table([rep]))
+                summary.plot_view(rep, out.with_suffix(".png"))
+                log(summary.table([rep]))
 
 
 if __name__ == "__main__":
@@ -102,6 +103,6 @@ if __name__ == "__main__":
         a = build_parser().parse_args()
         ce.apply_root_options(a)
         paths = a.report or sorted((ce.RESULTS / "progressive").glob("*.json"))
-        print(bench.table([json.loads(Path(p).read_text()) for p in paths]))
+        print(summary.table([json.loads(Path(p).read_text()) for p in paths]))
     else:
         main()

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from pixorjax.bench import progressive as bench
+from pixorjax.bench import progressive_summary as summary
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 VOLUME = "scene:tooth?resolution=32"
@@ -56,6 +57,10 @@ def test_the_report_holds_every_field(report):
         rho = s["estimator_spearman"]["check"]
         assert rho is None or -1 <= rho <= 1
         assert set(fam["cold"]) == methods and set(s["estimate_error_db"]) == set(ESTIMATORS)
+        # VTK's frame on the same view where it is installed (its version), else why not
+        assert isinstance(report["vtk"], str)
+        if s["vtk_frames"] is not None:
+            assert s["vtk_frames"] > 0 and all(r["vtk_s"] > 0 for r in fam["tfs"])
 
 
 def test_times_are_positive_fractions_of_the_exact_frame(report):
@@ -87,10 +92,10 @@ def test_refinements_end_exact_and_grow_in_rays(report):
 def test_psnr_at_a_time_is_the_last_image_shown():
     curve = {"t": np.array([0.1, 0.3, 0.6]), "psnr": np.array([20.0, 30.0, np.inf]),
              "rays": np.array([0.0, 0.5, 1.0])}
-    assert bench.psnr_at(curve, 0.05) == -math.inf
-    assert bench.psnr_at(curve, 0.3) == 30.0 and bench.psnr_at(curve, 1.0) == math.inf
-    assert bench.first_reaching(curve, 25.0) == 0.3
-    assert bench.first_reaching(curve, 25.0, "rays") == 0.5
-    assert bench.first_reaching({"t": curve["t"], "psnr": curve["psnr"][:2]}, 35) == math.inf
+    assert summary.psnr_at(curve, 0.05) == -math.inf
+    assert summary.psnr_at(curve, 0.3) == 30.0 and summary.psnr_at(curve, 1.0) == math.inf
+    assert summary.first_reaching(curve, 25.0) == 0.3
+    assert summary.first_reaching(curve, 25.0, "rays") == 0.5
+    assert summary.first_reaching({"t": curve["t"], "psnr": curve["psnr"][:2]}, 35) == math.inf
     assert bench.rank_correlation([1, 2, 3, 4], [10, 30, 20, 40]) == pytest.approx(0.8)
     assert bench.rank_correlation([1, 1, 1], [1, 2, 3]) is None

@@ -8,9 +8,10 @@ the view's cache (one batch) and the exact DVR frame.
 other methods in a rotating order. Every time is a fraction of the exact frame of the
 same round (same view, same TF). A refinement is timed by a clock that stops while its
 steps are scored, so the scoring (true PSNR of the step's image against the exact
-image) costs it nothing. :func:`summarize` gives the time to a PSNR, the PSNR at a time,
-the rays to a PSNR and how well each estimator ranks the clusters' errors;
-:func:`plot_view` charts PSNR against time.
+image) costs it nothing. VTK's ray caster is timed on the same view where it is
+installed. :mod:`pixorjax.bench.progressive_summary` gives the time to a PSNR, the PSNR
+at a time, the rays to a PSNR and how well each estimator ranks the rays' errors, and
+charts PSNR against time.
 
 Arrays are "dtype, meaning, [shape]"; F foreground rays, k clusters.
 
@@ -20,11 +21,9 @@ Benchmarks layer: built on :class:`pixorjax.apps.viewer.Viewer`.
 from __future__ import annotations
 
 import dataclasses
-import fractions
 import math
 import time
 import traceback
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -33,15 +32,13 @@ from pixorjax.apps import progressive
 from pixorjax.apps.estimators import ESTIMATORS
 from pixorjax.apps.progressive import DEFAULT_STEPS
 from pixorjax.apps.viewer import Viewer
+from pixorjax.bench.progressive_summary import curves, summarize
 from pixorjax.core.camera import Camera
 from pixorjax.core.image import psnr_of_mse
 from pixorjax.core.tf_families import TF_FAMILIES, family_tf
 from pixorjax.eval.timing import machine_info, timed
 from pixorjax.renderer.exact import cached_fn
 from pixorjax.renderer.samples import make_recomposite_fn
-
-SINGLE = ("cluster", "recomposite", "exact")  # methods of one image each
-PLOT_CAP_DB = 60.0  # the chart's ceiling (the exact image's PSNR is unbounded)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,11 +108,6 @@ class PausableClock:
 
     def exclude(self, seconds: float) -> None:
         self.excluded += seconds
-
-
-def fraction_label(f: float) -> str:
-    """A fraction as a JSON key: 1/12 -> "1/12"."""
-    return str(fractions.Fraction(f).limit_denominator(1000))
 
 
 def _mse(image: np.ndarray, exact: np.ndarray) -> float:
@@ -208,18 +200,26 @@ def _attempt(errors: dict, name: str, fn, *args):
         return None
 
 
-def measure_tf(viewer: Viewer, tf, config: ProgressiveConfig, turn: int = 0) -> dict:
+def measure_tf(viewer: Viewer, tf, config: ProgressiveConfig, turn: int = 0,
+               vtk=None) -> dict:
     """Every method once on the current view under ``tf``: the exact frame first (the
-    reference), then the others in an order rotated by ``turn``.
+    reference), VTK's frame of the same view (``vtk``: a
+    :class:`~pixorjax.bench.vtk_peer.VTKRayCaster` of its camera, or None), then the
+    others in an order rotated by ``turn``.
 
     Returns:
-      dict: ``exact_s``; ``cluster`` and ``recomposite`` {time_s, psnr}; ``progressive``
-      {estimator: :func:`run_refinement`'s dict plus ``spearman``}; ``errors`` {method:
-      message} of the methods that failed.
+      dict: ``exact_s``; ``vtk_s`` (with ``vtk``); ``cluster`` and ``recomposite``
+      {time_s, psnr}; ``progressive`` {estimator: :func:`run_refinement`'s dict plus
+      ``spearman``}; ``errors`` {method: message} of the methods that failed.
     """
     errors, rec = {}, {"progressive": {}}
     exact, rec["exact_s"] = timed(viewer.exact, tf)
     exact = np.asarray(exact)
+    if vtk is not None:
+        _attempt(errors, "vtk", vtk.set_tf, tf)  # the TF's tables: not timed
+        out = _attempt(errors, "vtk", timed, vtk.render)
+        if out is not None:
+            rec["vtk_s"] = out[1]
     recomp_fn = cached_fn(make_recomposite_fn, viewer.current.render_config)
     view = viewer.current
     names = ["cluster", *config.estimators, "recomposite"]
@@ -253,117 +253,14 @@ def family_tfs(family: str, palette, config: ProgressiveConfig) -> list:
     return [family_tf(family, k, palette) for k in jax.random.split(key, config.tfs + 1)]
 
 
-def warm_up(viewer: Viewer, tf, config: ProgressiveConfig) -> dict:
+def warm_up(viewer: Viewer, tf, config: ProgressiveConfig, vtk=None) -> dict:
     """Every method once on the current view under ``tf`` (the compiles paid):
     seconds of each, cold (:func:`measure_tf`'s record, times only)."""
-    rec = measure_tf(viewer, tf, config)
+    rec = measure_tf(viewer, tf, config, vtk=vtk)
     cold = {"exact": rec["exact_s"]}
     cold.update({m: rec[m]["time_s"] for m in ("cluster", "recomposite") if m in rec})
     cold.update({e: r["elapsed_s"][-1] for e, r in rec["progressive"].items()})
     return {"cold_s": cold, "errors": rec["errors"]}
-
-
-def curves(rec: dict) -> dict:
-    """Each method's images of one TF record (:func:`measure_tf`) as a curve: {method:
-    {"t": float64, time as a fraction of the round's exact frame, [S]; "psnr": float64,
-    dB, [S]; "rays": float64, fraction of foreground rays refined, [S] (estimators)}}."""
-    ex = rec["exact_s"]
-    out = {"exact": {"t": np.array([1.0]), "psnr": np.array([math.inf])}}
-    for m in ("cluster", "recomposite"):
-        if m in rec:
-            out[m] = {"t": np.array([rec[m]["time_s"] / ex]), "psnr": np.array([rec[m]["psnr"]])}
-    for e, r in rec["progressive"].items():
-        out[e] = {"t": np.asarray(r["elapsed_s"], np.float64) / ex,
-                  "psnr": np.asarray(r["psnr"], np.float64),
-                  "rays": np.asarray(r["rays_refined"], np.float64) / max(r["rays"], 1)}
-    return out
-
-
-def psnr_at(curve: dict, t: float) -> float:
-    """dB, the PSNR of the last image of ``curve`` shown at or before time ``t``
-    (-inf before the first)."""
-    shown = np.flatnonzero(curve["t"] <= t)
-    return float(curve["psnr"][shown[-1]]) if shown.size else -math.inf
-
-
-def first_reaching(curve: dict, db: float, axis: str = "t") -> float:
-    """The ``axis`` value ("t" or "rays") of the first image of ``curve`` at ``db`` dB or
-    more (inf if none)."""
-    hit = np.flatnonzero(curve["psnr"] >= db)
-    return float(curve[axis][hit[0]]) if hit.size else math.inf
-
-
-def _mid(values) -> float:
-    """The median (nan for none, or for a middle pair of -inf and inf)."""
-    with np.errstate(invalid="ignore"):
-        return float(np.median(values)) if len(values) else math.nan
-
-
-def _median(values) -> float | None:
-    """The median; None when it is not finite (never reached / nothing shown yet)."""
-    m = _mid(values)
-    return m if math.isfinite(m) else None
-
-
-def _spread(values) -> dict:
-    """{median, p5, min} of PSNRs (-inf, nothing shown yet, and nan read None; inf, the
-    exact image, stays)."""
-    v = np.asarray(values, np.float64)
-    out = {"median": _mid(v), "p5": float(np.percentile(v, 5, method="lower")),
-           "min": float(v.min())}
-    return {k: (None if x == -math.inf or math.isnan(x) else x) for k, x in out.items()}
-
-
-def _estimate_errors(runs: list) -> dict:
-    """Median |estimated - true| and median (estimated - true) PSNR, dB, over the steps
-    of ``runs`` where both are finite."""
-    d = [e - p for r in runs for e, p in zip(r["estimated_psnr"], r["psnr"], strict=True)
-         if e is not None and math.isfinite(e) and math.isfinite(p)]
-    return {"abs": _median(np.abs(d)), "bias": _median(d)}
-
-
-def summarize(records: list, config: ProgressiveConfig) -> dict:
-    """Medians over the TFs of one family (:func:`measure_tf` records): times are
-    fractions of the exact frame of the same round.
-
-    Returns:
-      dict: ``time_to_db`` {method: {dB: median time of the first image at dB or more}},
-      ``time_to_exact`` {method: median time of the exact image}, ``psnr_at`` {method:
-      {fraction: {median, p5, min} PSNR of the last image shown by then}}, ``rays_to_db``
-      {estimator: {dB: median fraction of foreground rays refined}},
-      ``estimator_spearman`` {estimator: median of :func:`first_batch_spearman`},
-      ``estimate_error_db`` / ``estimate_bias_db`` {estimator: median |est - true| /
-      (est - true) over the steps}, ``step_time`` {estimator: {first, batch}: median
-      times of the first image and of one later batch}, ``frame_s`` (median exact frame,
-      s) and ``tfs``.
-    """
-    cs = [curves(r) for r in records]
-    methods = [m for m in ("cluster", *config.estimators, "recomposite", "exact")
-               if all(m in c for c in cs)]
-    dbs = [f"{d:g}" for d in config.thresholds]
-    out = {"tfs": len(records), "frame_s": _median([r["exact_s"] for r in records]),
-           "time_to_db": {}, "time_to_exact": {}, "psnr_at": {}, "rays_to_db": {},
-           "estimator_spearman": {}, "estimate_error_db": {}, "estimate_bias_db": {},
-           "step_time": {}}
-    for m in methods:
-        out["time_to_db"][m] = {k: _median([first_reaching(c[m], d) for c in cs])
-                                for k, d in zip(dbs, config.thresholds, strict=True)}
-        out["time_to_exact"][m] = (None if m == "cluster"
-                                   else _median([c[m]["t"][-1] for c in cs]))
-        out["psnr_at"][m] = {fraction_label(f): _spread([psnr_at(c[m], f) for c in cs])
-                             for f in config.fractions}
-        if m not in config.estimators:
-            continue
-        runs = [r["progressive"][m] for r in records]
-        out["rays_to_db"][m] = {k: _median([first_reaching(c[m], d, "rays") for c in cs])
-                                for k, d in zip(dbs, config.thresholds, strict=True)}
-        rho = [r.get("spearman") for r in runs]
-        out["estimator_spearman"][m] = _median([x for x in rho if x is not None])
-        errs = _estimate_errors(runs)
-        out["estimate_error_db"][m], out["estimate_bias_db"][m] = errs["abs"], errs["bias"]
-        out["step_time"][m] = {"first": _median([c[m]["t"][0] for c in cs]),
-                               "batch": _median([x for c in cs for x in np.diff(c[m]["t"][1:])])}
-    return out
 
 
 def measure_view(volume, config: ProgressiveConfig, *, log=None, write=None) -> dict:
@@ -390,16 +287,17 @@ def measure_view(volume, config: ProgressiveConfig, *, log=None, write=None) -> 
            "machine": machine_info(), "settings": viewer.settings.record(),
            "setup_s": time.perf_counter() - t0, "rays": int(view.labels.size),
            "clusters": int(view.num_clusters), "families": {}}
+    vtk = _vtk_peer(volume, viewer, config, rep)
     say(f"  view: {rep['rays']} foreground rays, {rep['clusters']} clusters, setup "
         f"{rep['setup_s']:.2f} s")
     for family in config.families:
         tfs = family_tfs(family, viewer.palette, config)
-        warm = warm_up(viewer, tfs[0], config)
+        warm = warm_up(viewer, tfs[0], config, vtk)
         rep.setdefault("viewer_frame_time_s", viewer.frame_time(tfs[0]))
         fam = {"cold_s": warm["cold_s"], "errors": warm["errors"], "tfs": []}
         rep["families"][family] = fam
         for i, tf in enumerate(tfs[1:]):
-            rec = measure_tf(viewer, tf, config, turn=i)
+            rec = measure_tf(viewer, tf, config, turn=i, vtk=vtk)
             fam["tfs"].append(rec)
             c = curves(rec)
             say(f"  {family} TF {i + 1}/{config.tfs}: exact {1e3 * rec['exact_s']:.1f} ms; "
@@ -414,74 +312,19 @@ def measure_view(volume, config: ProgressiveConfig, *, log=None, write=None) -> 
     return rep
 
 
-def plot_view(rep: dict, path) -> None:
-    """PSNR (median over the TFs) against time as a fraction of the exact frame, one
-    line per estimator (from the time every TF shows an image), the cluster image and
-    the exact recomposite as points, one panel per family; written to ``path`` (PNG)."""
-    import matplotlib
+def _vtk_peer(volume, viewer: Viewer, config: ProgressiveConfig, rep: dict):
+    """VTK's ray caster of the benchmark's view (its default threads), or None when VTK
+    is not installed (``rep["vtk"]`` says which)."""
+    from pixorjax.bench.vtk_peer import VTKRayCaster, require_vtk
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from pixorjax.io.safe_io import save_figure
-
-    fams = [f for f, v in rep["families"].items() if v.get("tfs")]
-    fig, axes = plt.subplots(1, max(1, len(fams)), figsize=(5.5 * max(1, len(fams)), 4),
-                             squeeze=False)
-    for ax, fam in zip(axes[0], fams, strict=False):
-        cs = [curves(r) for r in rep["families"][fam]["tfs"]]
-        lo = max(1e-3, min(0.05, 0.8 * min(c[m]["t"][0] for c in cs for m in c)))
-        grid = np.geomspace(lo, 2.0, 300)
-        for m in rep["config"]["estimators"]:
-            if all(m in c for c in cs):
-                at = np.array([[psnr_at(c[m], t) for c in cs] for t in grid])
-                shown = ~(at == -np.inf).any(axis=1)
-                y = np.full(grid.size, np.nan)
-                y[shown] = np.median(at[shown], axis=1)
-                ax.step(grid, np.minimum(y, PLOT_CAP_DB), where="post", label=m)
-        for m, mark in (("cluster", "ko"), ("recomposite", "k^")):
-            if all(m in c for c in cs):
-                ax.plot(np.median([c[m]["t"][0] for c in cs]),
-                        min(np.median([c[m]["psnr"][0] for c in cs]), PLOT_CAP_DB), mark,
-                        label=f"{m} only")
-        ax.axvline(1.0, color="k", ls="--", lw=0.8, label="exact DVR frame")
-        ax.set_xscale("log")
-        ticks = [t for t in sorted({*rep["config"]["fractions"], 0.05, 0.5, 1.0, 2.0})
-                 if t >= lo]
-        ax.set_xticks(ticks, [fraction_label(t) for t in ticks], minor=False)
-        ax.set_xticks([], minor=True)
-        ax.set_xlim(lo, 2.0)
-        ax.set_ylim(bottom=15, top=PLOT_CAP_DB + 2)
-        ax.set_xlabel("time / exact DVR frame")
-        ax.set_ylabel(f"PSNR (dB, median of {len(cs)} TFs; {PLOT_CAP_DB:g} = exact)")
-        ax.set_title(f"{Path(rep['volume']).name} {rep['size']}x{rep['size']}, {fam} TFs",
-                     fontsize=9)
-        ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
+    try:
+        rep["vtk"] = require_vtk().vtkVersion.GetVTKVersion()
+    except ImportError as err:
+        rep["vtk"] = str(err)
+        return None
+    peer = VTKRayCaster(volume, (config.size, config.size),
+                        sample_distance=viewer.settings.step)
+    peer.set_camera(config.camera())
+    return peer
 
 
-def table(reps: list) -> str:
-    """A markdown table of reports (:func:`measure_view`): per volume, size and family
-    the cluster image's PSNR, each method's PSNR at 1/6 of the exact frame (median /
-    min), time to the exact image, rays to 35 dB and the estimators' rank correlation."""
-    def num(x, f="{:.1f}"):
-        return "-" if x is None else f.format(x)
-
-    lines = ["| volume | size | family | method | PSNR at 1/6 frame: median / min (dB) | "
-             "time to exact (frames) | rays to 35 dB | Spearman |", "|---" * 8 + "|"]
-    for rep in reps:
-        for fam, v in rep.get("families", {}).items():
-            s = v.get("summary")
-            if s is None:
-                continue
-            for m, at in s["psnr_at"].items():
-                p = at.get("1/6", {})
-                lines.append(
-                    f"| {Path(rep['volume']).name} | {rep['size']} | {fam} | {m} | "
-                    f"{num(p.get('median'))} / {num(p.get('min'))} | "
-                    f"{num(s['time_to_exact'].get(m), '{:.2f}')} | "
-                    f"{num(s['rays_to_db'].get(m, {}).get('35'), '{:.2f}')} | "
-                    f"{num(s['estimator_spearman'].get(m), '{:.2f}')} |")
-    return "\n".join(lines)
