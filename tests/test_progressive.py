@@ -39,8 +39,9 @@ def test_full_refinement_is_the_exact_image(viewer, tfs, estimator, family):
     tf = tfs[family]
     exact = viewer.exact(tf)
     steps = list(viewer.refine(tf, estimator=estimator))
-    assert np.array_equal(steps[0].image, steps[-1].image)  # one buffer, written in place
     first = viewer.render(tf)
+    np.testing.assert_array_equal(steps[0].image, first)  # the cluster image, as rendered
+    assert all(s.image is steps[1].image for s in steps[1:])  # then one buffer, in place
     last = steps[-1]
     assert last.done and last.rays_refined + last.rays_bounded == last.rays
     assert last.estimated_psnr == np.inf

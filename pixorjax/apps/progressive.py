@@ -85,8 +85,9 @@ class RefineStep:
     """One image of a refinement.
 
     Attributes:
-      image: float32, premultiplied RGBA [H, W, 4]: the one buffer that every step
-        writes into (copy it to keep a step's image).
+      image: float32, premultiplied RGBA [H, W, 4]: the first step's is the cluster
+        image as rendered (read-only); every later step's is one buffer, a copy of it
+        made once, that each step writes into (copy a step's image to keep it).
       rays_refined: foreground rays made exact by compositing so far.
       rays_bounded: foreground rays exact from their bounds alone (no compositing).
       rays: foreground rays of the view.
@@ -162,6 +163,7 @@ class Refinement:
         self.estimator: Estimator = get_estimator(estimator)
         h, w = inputs.shape
         self.buffer = np.array(image, np.float32).reshape(h * w, 4)
+        self.image = self.buffer.reshape(h, w, 4)  # the one image every step shows
         f = inputs.rays
         self.state = RefineState(labels=inputs.labels, num_clusters=inputs.num_clusters,
                                  num_pixels=h * w, values=self.buffer[inputs.pixels],
@@ -208,9 +210,9 @@ class Refinement:
 
     def step(self, elapsed_s: float, estimated: float | None) -> RefineStep:
         """The :class:`RefineStep` of the buffer now."""
-        s, (h, w) = self.state, self.inputs.shape
+        s = self.state
         done = not s.left.any()
-        return RefineStep(image=self.buffer.reshape(h, w, 4),
+        return RefineStep(image=self.image,
                           rays_refined=int(s.refined.sum()), rays_bounded=int(s.bounded.sum()),
                           rays=self.inputs.rays,
                           estimated_psnr=math.inf if done else estimated,
@@ -260,9 +262,11 @@ def refine(inputs: RefineInputs, tf, first_image: Callable[[], np.ndarray], *,
     image, reps = first_image(), None
     if isinstance(image, tuple):
         image, reps = image
-    run = Refinement(inputs, tf, image, est)
-    current = run.step(clock() - t0, None)
+    # the cluster image as rendered, before any bookkeeping (the buffer is a copy)
+    current = RefineStep(image=image, rays_refined=0, rays_bounded=0, rays=inputs.rays,
+                         estimated_psnr=None, elapsed_s=clock() - t0, done=inputs.rays == 0)
     yield current
+    run = Refinement(inputs, tf, image, est)
     rng = np.random.default_rng(seed)
     limit = inputs.rays if budget.rays is None else min(inputs.rays, budget.rays)
     if (est.needs_bound or reps is not None) and not _spent(current, budget, limit):
