@@ -30,6 +30,8 @@ def pytest_configure(config):
         os.environ["PIXORJAX_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="pixorjax-jax-cache-")
         config._pixorjax_cache_owner = True
     jax.config.update("jax_compilation_cache_dir", os.environ["PIXORJAX_TEST_JAX_CACHE"])
+    # the CLI and Viewers in subprocesses: the same folder, never the user's own cache
+    os.environ["PIXORJAX_COMPILATION_CACHE"] = os.environ["PIXORJAX_TEST_JAX_CACHE"]
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 

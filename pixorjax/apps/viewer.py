@@ -21,6 +21,7 @@ from pixorjax.apps.clustered import ClusteredView, ClusterSettings, cluster_view
 from pixorjax.apps.progressive import DEFAULT_STEPS, Budget, RefineStep
 from pixorjax.core.camera import Camera
 from pixorjax.core.tf import Palette, TransferFunction, check_tf, default_palette
+from pixorjax.renderer.compile_cache import use_compilation_cache
 from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.exact import check_types
 from pixorjax.renderer.skipping import SpaceGrids
@@ -47,6 +48,10 @@ class Viewer:
         ``ClusterSettings.interactive()``: the fast JAX k-means and the main rendering
         settings; its ``view`` and ``size`` are not used: the camera gives them).
       cache: how many cameras' setups are kept (least recently used dropped).
+      compilation_cache: JAX's persistent compilation cache
+        (:func:`pixorjax.renderer.compile_cache.use_compilation_cache`): True (default)
+        in its default folder, a folder, or False to leave it off (one already set for
+        JAX is kept).
 
     Attributes:
       log: one dict per :meth:`view` call: ``setup_s`` (0 when cached), ``cached``,
@@ -55,13 +60,14 @@ class Viewer:
 
     def __init__(self, volume, models=None, *, palette: Palette | None = None,
                  method: str = "probe", settings: ClusterSettings | None = None,
-                 cache: int = 8):
+                 cache: int = 8, compilation_cache=True):
         check_types(volume=volume)
         if palette is not None and not isinstance(palette, Palette):
             raise TypeError(f"palette must be a pixorjax Palette, got {type(palette).__name__}")
         classifiers.check_names((method,))
         if cache < 1:
             raise ValueError(f"cache must be >= 1, got {cache}")
+        use_compilation_cache(compilation_cache)
         self.volume, self.models, self.method = volume, models, method
         self.palette = palette if palette is not None else default_palette(volume)
         self.settings, self.cache = settings or ClusterSettings.interactive(), cache

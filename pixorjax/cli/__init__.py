@@ -13,6 +13,10 @@ Default transfer function (``render`` without ``--tf`` / ``--random-tf``): the r
 of ``default_palette(volume, --groups)`` with an opacity rising linearly from 0 to 0.1
 inside every group (``make_tf(palette, alpha_range=[[0, 0.1]] * m)``): translucent enough
 to show inner structure at step 1.
+
+Compiled programs are kept in JAX's persistent compilation cache
+(:mod:`pixorjax.renderer.compile_cache`), so that the next run does not compile them
+again; ``--no-compilation-cache`` or ``PIXORJAX_COMPILATION_CACHE=off`` turns it off.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import warnings
 
 from pixorjax.cli.options import EXIT_USAGE
 from pixorjax.cli.parser import build_parser
+from pixorjax.renderer.compile_cache import use_compilation_cache
 
 __all__ = ["build_parser", "main"]
 
@@ -37,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     shown = warnings.formatwarning
     warnings.formatwarning = _format_warning
     try:
+        use_compilation_cache(not args.no_compilation_cache)
         return args.func(args)
     except (OSError, ValueError) as exc:  # FileNotFoundError, VolumeError, bad TF, ...
         msg = " ".join(str(exc).split()) or type(exc).__name__

@@ -52,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = Parser(prog="pixorjax", description=pixorjax.cli.__doc__.split("\n\n")[0])
     parser.add_argument("--version", action="version", version=f"pixorjax {pj.__version__}")
+    parser.add_argument("--no-compilation-cache", action="store_true",
+                        help="compile without JAX's persistent compilation cache (default: "
+                             "on, in $PIXORJAX_COMPILATION_CACHE or ~/.cache/pixorjax/jax)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("render", help="render one image of a volume",
