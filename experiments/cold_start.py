@@ -1,6 +1,7 @@
 """A fresh process's first frames with JAX's persistent compilation cache off, empty and
-filled by the process before (pixorjax.bench.cold_start): the first exact frame, the
-first camera's setup and its first re-render, cold and warm, in exact frames. Writes
+filled by the process before (pixorjax.bench.cold_start): at each of three cameras, the
+first image after the move (exact), the setup finished and the first re-render, in
+exact frames. Writes
 results/cold_start/<volume>_<size>.json after each volume and prints a table.
 
   PYTHONPATH=. .venv/bin/python experiments/cold_start.py [--volumes scene:tooth,...]
@@ -33,9 +34,9 @@ def main(argv=None) -> None:
     ce.add_root_options(ap)
     args = ap.parse_args(argv)
     ce.apply_root_options(args)
-    rows = ["| volume | size | cache | exact frame: first / third camera | setup: first / "
-            "second / third camera | re-render: first / second / third | import and load "
-            "(s) |", "|---" * 7 + "|"]
+    rows = ["| volume | size | cache | first image (exact): first / second / third camera "
+            "| setup finished: first / second / third | re-render: first / second / third "
+            "| import and load (s) |", "|---" * 7 + "|"]
     for name in [v for v in args.volumes.split(",") if v]:
         for size in ce.int_list(ap, "--sizes", args.sizes, 8):
             rep = {"volume": name, "size": size, "method": args.method,
@@ -50,8 +51,8 @@ def main(argv=None) -> None:
                         continue
                     cams = [out[c] for c in CAMERAS]
                     rows.append(f"| {Path(name).name} | {size} | {mode} | "
-                                f"{cams[0]['exact_frames']:.1f} / {cams[-1]['exact_frames']:.1f}"
-                                " | " + " / ".join(f"{c['setup_frames']:.1f}" for c in cams)
+                                + " / ".join(f"{c['first_image_frames']:.1f}" for c in cams)
+                                + " | " + " / ".join(f"{c['setup_frames']:.1f}" for c in cams)
                                 + " | " + " / ".join(f"{c['render_frames']:.1f}" for c in cams)
                                 + f" | {out['import_s']:.1f} |")
                     print(rows[-1], flush=True)

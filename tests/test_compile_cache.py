@@ -98,6 +98,6 @@ def test_the_fresh_process_benchmark_measures_every_step():
     assert out["import_s"] > 0 and out["frame_s"] > 0
     assert out["compilation_cache"] == str(cc.in_use())
     for cam in CAMERAS:
-        for step in ("setup", "exact", "render"):
+        for step in ("first_image", "setup", "exact", "render"):
             s, f = out[cam][f"{step}_s"], out[cam][f"{step}_frames"]
             assert s > 0 and f == pytest.approx(s / out["frame_s"])

@@ -172,3 +172,39 @@ def test_bad_kmeans_settings_are_refused_by_name(field, value, name):
         EvalConfig.of(**{field: value})
     with pytest.raises(ValueError, match=r"unknown settings \['kmeans_iters'\]"):
         ClusterSettings.of(kmeans_iters=3)
+
+
+def test_a_move_shows_the_exact_image_first_and_sets_up_behind_it(scene, monkeypatch):
+    vol, pal = scene
+    viewer = pj.Viewer(vol, palette=pal, method="probe", settings=SETTINGS)
+    tf = pj.random_tf(jax.random.key(4), pal)
+    first = viewer.move(_cam(40.0), tf)
+    assert viewer._pending is not None  # the setup runs in the background
+    # the view is the new camera's once settled, and the first image was its exact image
+    from pixorjax.apps.viewer import camera_key
+
+    assert camera_key(viewer.current.camera) == camera_key(_cam(40.0))
+    assert viewer._pending is None
+    np.testing.assert_array_equal(first, viewer.exact(tf))
+    assert viewer.log[-1]["setup_s"] > 0 and not viewer.log[-1]["cached"]
+    ref = cluster_view_for(None, vol, pal, SETTINGS, method="probe", camera=_cam(40.0))
+    np.testing.assert_allclose(viewer.render(tf), ref.image(tf), atol=1e-6)
+    # a second move: the image is of the new camera, not the old one
+    second = viewer.move(_cam(80.0), tf)
+    assert np.abs(second - first).max() > 1e-3
+    np.testing.assert_array_equal(second, viewer.exact(tf))
+    # back to a cached camera: current at once, no setup
+    again = viewer.move(_cam(40.0), tf)
+    assert viewer._pending is None and viewer.log[-1]["cached"]
+    np.testing.assert_array_equal(again, first)
+    # a setup that fails raises at the next call that needs the view
+    monkeypatch.setattr(viewer, "_setup", lambda camera: (_ for _ in ()).throw(
+        ValueError("view of this camera shows no sample")))
+    viewer.move(_cam(120.0), tf)
+    with pytest.raises(ValueError, match="shows no sample"):
+        viewer.render(tf)
+    with pytest.raises(ValueError, match="camera must be"):
+        viewer.move("front", tf)
+    other = pj.random_tf(jax.random.key(0), pj.default_palette(vol, 3))
+    with pytest.raises(ValueError, match="tf has 3 colour groups"):
+        viewer.move(_cam(50.0), other)

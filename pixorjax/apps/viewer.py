@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -23,7 +24,7 @@ from pixorjax.core.camera import Camera
 from pixorjax.core.tf import Palette, TransferFunction, check_tf, default_palette
 from pixorjax.renderer.compile_cache import use_compilation_cache
 from pixorjax.renderer.config import RenderConfig
-from pixorjax.renderer.exact import check_types
+from pixorjax.renderer.exact import cached_fn, check_types, make_render_fn
 from pixorjax.renderer.skipping import SpaceGrids
 
 
@@ -76,6 +77,8 @@ class Viewer:
         # and exact render
         self.grids = SpaceGrids(RenderConfig(step=self.settings.step))
         self._current: ClusteredView | None = None
+        self._pending = None  # (key, future, start) of move's setup in the background
+        self._executor: ThreadPoolExecutor | None = None
         self._frame_s: dict = {}
         self.log: list[dict] = []
 
@@ -83,26 +86,72 @@ class Viewer:
         """Make ``camera`` the current view, clustering it unless it is cached."""
         if not isinstance(camera, Camera):
             raise ValueError(f"camera must be a pixorjax Camera, got {type(camera).__name__}")
+        self._settle()
         key = camera_key(camera)
         t0 = time.perf_counter()
         cached = key in self._views
         if cached:
             self._views.move_to_end(key)
         else:
-            self._views[key] = cluster_view_for(self.models, self.volume, self.palette,
-                                                self.settings, method=self.method,
-                                                camera=camera, grids=self.grids).bucketed()
-            while len(self._views) > self.cache:
-                self._views.popitem(last=False)
+            self._store(key, self._setup(camera))
         self._current = self._views[key]
-        self.log.append({"setup_s": 0.0 if cached else time.perf_counter() - t0,
-                         "cached": cached, "rays": int(self._current.labels.size),
-                         "clusters": self._current.num_clusters})
+        self._record(time.perf_counter() - t0, cached)
         return self._current
+
+    def move(self, camera: Camera, tf: TransferFunction) -> np.ndarray:
+        """A camera move as the user sees it: float32, the exact image of ``tf`` from
+        ``camera``, [H, W, 4], after one exact frame; the camera's setup (:meth:`view`)
+        then runs in the background while the user looks at it, and the camera becomes
+        the current view. The next call that needs the view (:meth:`render`,
+        :meth:`refine`, :attr:`current`, :meth:`view`, :meth:`move`) waits for its setup,
+        and raises what the setup raised. A cached camera is current at once."""
+        if not isinstance(camera, Camera):
+            raise ValueError(f"camera must be a pixorjax Camera, got {type(camera).__name__}")
+        self._settle()  # one setup at a time
+        tf = self._checked_tf(tf)
+        t0 = time.perf_counter()
+        occ = self.grids(self.volume, tf.edges[0])
+        render = cached_fn(make_render_fn, self.settings.render_config())
+        image = np.asarray(render(self.volume, camera, tf, occ))
+        key = camera_key(camera)
+        if key in self._views:
+            self.view(camera)
+        else:
+            if self._executor is None:
+                self._executor = ThreadPoolExecutor(max_workers=1,
+                                                    thread_name_prefix="pixorjax-setup")
+            self._pending = (key, self._executor.submit(self._setup, camera), t0)
+        return image
+
+    def _setup(self, camera: Camera) -> ClusteredView:
+        return cluster_view_for(self.models, self.volume, self.palette, self.settings,
+                                method=self.method, camera=camera, grids=self.grids).bucketed()
+
+    def _store(self, key, view: ClusteredView) -> None:
+        self._views[key] = view
+        while len(self._views) > self.cache:
+            self._views.popitem(last=False)
+
+    def _record(self, setup_s: float, cached: bool) -> None:
+        self.log.append({"setup_s": 0.0 if cached else setup_s, "cached": cached,
+                         "rays": int(self._current.labels.size),
+                         "clusters": self._current.num_clusters})
+
+    def _settle(self) -> None:
+        """Wait for the setup :meth:`move` started, if any, and make its view current."""
+        if self._pending is None:
+            return
+        key, future, t0 = self._pending
+        self._pending = None
+        self._store(key, future.result())
+        self._current = self._views[key]
+        self._record(time.perf_counter() - t0, False)
 
     @property
     def current(self) -> ClusteredView:
-        """The current view's clustering (raises before the first :meth:`view`)."""
+        """The current view's clustering (raises before the first :meth:`view`; waits for
+        the setup of a :meth:`move`)."""
+        self._settle()
         if self._current is None:
             raise ValueError("no view yet: call Viewer.view(camera) first")
         return self._current
@@ -154,8 +203,12 @@ class Viewer:
         return self._frame_s[key]
 
     def _checked(self, tf) -> TransferFunction:
-        check_types(tf=tf)
+        tf = self._checked_tf(tf)
         self.current  # noqa: B018 (raises before the first view)
+        return tf
+
+    def _checked_tf(self, tf) -> TransferFunction:
+        check_types(tf=tf)
         check_tf(tf, what="tf")
         if tf.num_groups != self.palette.num_groups:
             raise ValueError(f"tf has {tf.num_groups} colour groups, the viewer's palette "

@@ -35,10 +35,11 @@ def _timed(fn, *args):
 def measure(volume: str, size: int, method: str, t_start: float) -> dict:
     """One fresh process's times (seconds and exact frames): ``import_s`` (from
     ``t_start``, the process's clock when it began, through importing pixorjax and
-    loading the volume), then cold ``exact_s``, ``setup_s``, ``render_s`` (the first
-    camera), then the same for a second and a third camera of the same orbit (a new view
-    may still compile for its own shape buckets; by the third, those of nearby views
-    are compiled)."""
+    loading the volume), then for each of three cameras of one orbit (a new view may
+    still compile for its own shape buckets; by the third, those of nearby views are):
+    ``first_image_s`` (:meth:`~pixorjax.apps.viewer.Viewer.move`'s exact image),
+    ``setup_s`` (from the move to the setup finished), ``exact_s`` (an exact frame of the
+    camera after it) and ``render_s`` (its first re-render)."""
     import pixorjax as pj  # noqa: PLC0415
     from pixorjax.renderer.compile_cache import in_use  # noqa: PLC0415
 
@@ -50,11 +51,14 @@ def measure(volume: str, size: int, method: str, t_start: float) -> dict:
            "compilation_cache": None if in_use() is None else str(in_use())}
     for name, cam in zip(CAMERAS, cams, strict=True):
         t0 = time.perf_counter()
-        viewer.view(cam)
+        viewer.move(cam, tf)  # the exact image first; the setup behind it
+        first = time.perf_counter() - t0
+        viewer.current  # noqa: B018 (waits for the setup)
         setup = time.perf_counter() - t0
         _, exact = _timed(viewer.exact, tf)
         _, render = _timed(viewer.render, tf)
-        out[name] = {"setup_s": setup, "exact_s": exact, "render_s": render}
+        out[name] = {"first_image_s": first, "setup_s": setup, "exact_s": exact,
+                     "render_s": render}
     _, frame = _timed(viewer.exact, tf)  # warm, the last camera
     out["frame_s"] = frame
     for name in CAMERAS:
