@@ -3,6 +3,8 @@ then and changes the TF often. :class:`Viewer` pays each camera's setup once (sa
 features, clustering, Algorithm 1's cluster view; cached for the last few cameras) and
 re-renders every TF change of the current view from its representatives, from arrays
 padded to buckets so that a new view does not recompile the re-render.
+:meth:`Viewer.move` shows the exact image of a new camera first and sets it up behind
+that image, in a background thread that the Viewer owns.
 
 Applications layer: built on :func:`pixorjax.apps.clustered.cluster_view_for`.
 """
