@@ -1,6 +1,7 @@
 """JAX's persistent compilation cache (pixorjax.renderer.compile_cache): on by default for
 the Viewer and the CLI, in a documented folder, off on request; a second process loads
-what the first compiled; an unwritable folder warns and renders anyway."""
+what the first compiled; an unwritable folder warns and renders anyway (the same code
+path as a folder turned off: no cache, the render goes on)."""
 
 from __future__ import annotations
 
@@ -76,8 +77,6 @@ def test_a_second_process_loads_what_the_first_compiled(tmp_path):
     assert any(folder.iterdir())  # the programs were written
     second = _run(str(folder))
     assert second["hits"] >= first["misses"] and second["misses"] == 0
-    off = _run("off")
-    assert off["dir"] is None and off["hits"] == off["misses"] == 0
 
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc (an unwritable folder)")

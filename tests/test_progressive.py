@@ -265,15 +265,20 @@ def test_bin_opacity_bounds_bracket_every_sample(tfs):
     for tf in tfs.values():
         for bins in (1, 8):
             for step in (1.0, 0.5):
-                lo, hi = (np.concatenate([[0.0], np.asarray(x)])
-                          for x in bin_opacity_bounds(tf, bins, step))
-                ids, alpha = classify(values, tf, step)
-                b = np.asarray(refined_ids(values, tf.edges, bins))
-                alpha = np.asarray(alpha)
+                @jax.jit
+                def both(values, tf, bins=bins, step=step):
+                    return (bin_opacity_bounds(tf, bins, step), classify(values, tf, step)[1],
+                            refined_ids(values, tf.edges, bins))
+
+                (lo, hi), alpha, b = both(values, tf)
+                lo, hi = (np.concatenate([[0.0], np.asarray(x)]) for x in (lo, hi))
+                alpha, b = np.asarray(alpha), np.asarray(b)
                 assert np.all(lo[b] <= alpha + 1e-6) and np.all(alpha <= hi[b] + 1e-6)
                 # every bound is reached (to the sampling): not a loose one
-                for j in np.unique(b[b > 0]):
-                    assert alpha[b == j].max() > hi[j] - 0.05
+                top = np.full(hi.size, -1.0)
+                np.maximum.at(top, b, alpha)
+                seen = np.unique(b[b > 0])
+                assert np.all(top[seen] > hi[seen] - 0.05)
         # one bin per group: the group's bounds; eight: narrower
         glo, ghi = (np.asarray(x) for x in opacity_bounds(tf))
         lo, hi = (np.asarray(x) for x in bin_opacity_bounds(tf, 1))
