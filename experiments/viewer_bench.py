@@ -169,7 +169,8 @@ def main(argv=None) -> None:
 
 def _row(volume: str, label: str, r: dict) -> str:
     setup = [v["setup_s"] for v in r["views"]]
-    first = next(iter(r["paths"].values()))["first_image_s"]
+    first = next(iter(r["paths"].values())).get("fast_image_s",
+                                                  next(iter(r["paths"].values()))["first_image_s"])
     ren = np.median([x for v in r["views"] for x in v["render_s"][1:]] or [np.nan])
     ex = np.median([x for v in r["views"] for x in v["exact_s"]])
     cells = [f"{r['paths'][str(n)]['speedup']:.2f}x, {r['paths'][str(n)]['mean_psnr']:.2f} dB"

@@ -85,6 +85,11 @@ def test_camera_path_totals_are_prefix_sums_of_measured_frames(scene):
     assert p4["exact_s"] == pytest.approx(sum(sum(x["exact_s"]) for x in v))
     assert p4["speedup"] == pytest.approx(p4["exact_s"] / p4["viewer_s"])
     assert p4["min_psnr"] <= p4["mean_psnr"] and p1 == path_totals(v, 1)
+    # the first image of a move is the exact one, before the setup is finished
+    assert all(0 < x["first_image_s"] < x["setup_s"] for x in v)
+    assert p1["first_image_frames"] == pytest.approx(
+        np.mean([x["first_image_s"] / x["exact_s"][0] for x in v]))
+    assert p1["fast_image_s"] == pytest.approx(want / 2)
     # frame 3 of a view reuses tfs[0]: the same image as frame 0 of that view, same PSNR
     assert v[0]["psnr"][3] == pytest.approx(v[0]["psnr"][0])
     with pytest.raises(ValueError, match="non-empty"):

@@ -2,7 +2,8 @@
 a path and changes the TF ``n`` times at each view, against rendering every frame with the
 exact DVR.
 
-At each view the :class:`~pixorjax.apps.viewer.Viewer` pays its setup, then re-renders
+At each view the :class:`~pixorjax.apps.viewer.Viewer` moves (the exact image of the
+first TF at once, the setup behind it), then re-renders
 the TFs one by one; the exact renderer renders the same frames, round-robin with it (view
 by view). The path with ``n`` changes per view is the prefix of the longest one, so one
 pass gives every ``n`` of ``changes``: each total is a sum of measured times of the frames
@@ -45,11 +46,12 @@ def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None,
     Returns:
       dict: ``views`` (per view: setup_s, its steps setup_steps_s (sampling, features,
       clustering, packing), render_s and exact_s lists (and peer_s with ``peer``), psnr
-      list) and
-      ``paths`` {n: viewer_s, exact_s, speedup, mean_psnr, min_psnr, setup_s,
-      first_image_s (the mean over the views of setup + first re-render: what a camera
-      move costs before the first fast frame); with ``peer`` also peer_s and
-      speedup_vs_peer}.
+      list; first_image_s: the exact image of :meth:`Viewer.move`, the setup behind it)
+      and ``paths`` {n: viewer_s, exact_s, speedup, mean_psnr, min_psnr, setup_s (from the
+      move to the setup finished), first_image_s and first_image_frames (the first image
+      after a move, in seconds and in exact frames of the view), fast_image_s (setup +
+      first re-render: what a move costs before the first fast frame), setup_frames
+      (the setup in exact frames); with ``peer`` also peer_s and speedup_vs_peer}.
     """
     changes = tuple(sorted({int(n) for n in changes}))
     if not cameras or not tfs or changes[0] < 1:
@@ -57,9 +59,11 @@ def camera_path(viewer: Viewer, cameras, tfs, changes=(1, 10, 50), *, log=None,
     n_max, views = changes[-1], []
     for i, cam in enumerate(cameras):
         t0 = time.perf_counter()
-        viewer.view(cam)
-        rec = {"setup_s": time.perf_counter() - t0, "render_s": [], "exact_s": [], "psnr": [],
-               "setup_steps_s": dict(viewer.current.setup_s)}
+        viewer.move(cam, tfs[0])  # the exact image first, the setup behind it
+        first = time.perf_counter() - t0
+        steps = dict(viewer.current.setup_s)  # (waits for the setup)
+        rec = {"setup_s": time.perf_counter() - t0, "first_image_s": first, "render_s": [],
+               "exact_s": [], "psnr": [], "setup_steps_s": steps}
         if peer is not None:
             peer.set_camera(cam)
             rec["peer_s"] = []
@@ -89,10 +93,15 @@ def path_totals(views: list, n: int) -> dict:
     ours = setup + sum(sum(v["render_s"][:n]) for v in views)
     exact = sum(sum(v["exact_s"][:n]) for v in views)
     p = [x for v in views for x in v["psnr"][:n]]
-    first = [v["setup_s"] + v["render_s"][0] for v in views]
+    fast = [v["setup_s"] + v["render_s"][0] for v in views]
+    first = [v.get("first_image_s", f) for v, f in zip(views, fast, strict=True)]
     out = {"viewer_s": ours, "exact_s": exact, "speedup": exact / ours, "setup_s": setup,
-           "first_image_s": float(np.mean(first)), "mean_psnr": float(np.mean(p)),
-           "min_psnr": float(np.min(p))}
+           "first_image_s": float(np.mean(first)), "fast_image_s": float(np.mean(fast)),
+           "first_image_frames": float(np.mean([f / v["exact_s"][0]
+                                                for v, f in zip(views, first, strict=True)])),
+           "setup_frames": float(np.mean([v["setup_s"] / np.median(v["exact_s"])
+                                          for v in views])),
+           "mean_psnr": float(np.mean(p)), "min_psnr": float(np.min(p))}
     if all("peer_s" in v for v in views):
         out["peer_s"] = sum(sum(v["peer_s"][:n]) for v in views)
         out["speedup_vs_peer"] = out["peer_s"] / ours
