@@ -17,6 +17,7 @@ clustering.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -55,8 +56,6 @@ class ClusteredView:
         which :meth:`refine_inputs` recomposites exactly; None when not kept.
       representatives: int64, the foreground row of each cluster's representative, [k]
         (None when not kept).
-      bound_counts: float32, the render view's Eq. 4 counts on the device, for the
-        error bounds of refinement (:meth:`bucketed` converts them once, not per TF).
     """
 
     view: algorithm1.ClusterView
@@ -74,7 +73,6 @@ class ClusteredView:
                                                           default=None)
     representatives: np.ndarray | None = dataclasses.field(repr=False, compare=False,
                                                            default=None)
-    bound_counts: object = dataclasses.field(repr=False, compare=False, default=None)
 
     def refine_inputs(self) -> RefineInputs:
         """What :func:`pixorjax.apps.progressive.refine` needs of this view (ValueError
@@ -91,10 +89,19 @@ class ClusteredView:
                             labels=self.labels, num_clusters=self.num_clusters,
                             pixels=self.index, shape=(self.height, self.width),
                             render_config=self.render_config,
-                            counts=view.counts if self.bound_counts is None else self.bound_counts,
+                            counts=self._bound_counts,
                             representatives=self.representatives, neighbours=neighbours,
                             weights=weights,
                             clusters_padded=int(view.representatives.values.shape[0]))
+
+    @functools.cached_property
+    def _bound_counts(self):
+        """float32, the render view's Eq. 4 counts on the device, for the error bounds of
+        refinement: converted on the first refinement of the view, then kept (the
+        conversion costs about as much as the bounds themselves, per TF; a view that is
+        never refined keeps no copy)."""
+        view = self.view if self.render_view is None else self.render_view
+        return jax.device_put(np.asarray(view.counts, np.float32))
 
     def bucketed(self) -> ClusteredView:
         """The same view, re-rendered from arrays padded to buckets
@@ -102,10 +109,7 @@ class ClusteredView:
         compilation of the re-render, so a camera move costs no compile. Padded on the
         host, then put on the device once: a view of numpy arrays would be copied in at
         every re-render (19 of 70 ms at 512x512 on the CPU, measured)."""
-        padded = algorithm1.pad_view(self.view)
-        return dataclasses.replace(self, render_view=jax.device_put(padded),
-                                   bound_counts=jax.device_put(
-                                       np.asarray(padded.counts, np.float32)))
+        return dataclasses.replace(self, render_view=jax.device_put(algorithm1.pad_view(self.view)))
 
     @property
     def index(self) -> np.ndarray:

@@ -30,10 +30,12 @@ from pixorjax.renderer.config import RenderConfig
 from pixorjax.renderer.exact import cached_fn
 from pixorjax.renderer.samples import ForegroundSamples, make_rows_fn
 
-DEFAULT_STEPS = None  # batches double in size from the first (see refine)
-GROWTH = 4  # each batch this many times the last: a call costs a fixed ~0.6 ms on the
-# CPU besides its rays (experiments/progressive_bench.py), so doubling keeps the calls to
-# about log2(F / first batch) while the first improvements come after few rays
+DEFAULT_STEPS = None  # batches grow geometrically from the first (see refine)
+GROWTH = 4  # each batch this many times the last: a call has a fixed cost besides its
+# rays, and batches cost more per ray than one pass over all of them
+# (experiments/rows_chunk_sweep.py), so the calls stay few, about log4(F / first batch),
+# while the first batches stay small. (Not tuned: it quantizes rays_to_db in
+# experiments/progressive_bench.py to steps of about 17% and 51% of the rays.)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,8 +121,8 @@ class RefineInputs:
       pixels: int64, pixel (row-major) of each foreground ray, [F].
       shape: (H, W), the image size.
       render_config: the renderer's settings (step, early stop) of the exact image.
-      counts: int32, Eq. 4's samples per value bin of every ray, [F', m * bins] (F' >= F
-        rows padded with zeros, on the device); None: no bounds.
+      counts: float32 (or int), Eq. 4's samples per value bin of every ray, [F', m *
+        bins] (F' >= F rows padded with zeros, on the device); None: no bounds.
       representatives: int64, the foreground row of each cluster's representative, [k].
       neighbours, weights: int32 and float32, each ray's interpolating representatives
         and their weights, [F', q] (:class:`pixorjax.cluster.interpolation.
@@ -305,8 +307,8 @@ def _batch_fn(inputs: RefineInputs, tf) -> Callable[[np.ndarray], np.ndarray]:
     """``rows -> float32 [len(rows), 4]``: the exact RGBA of those rows, from one jitted
     function of a fixed batch (the view's padded rows; the count is traced), so that no
     batch size compiles anew. The chunks are the renderer's: smaller ones, which stop
-    sooner in a sparse batch of rows, were no faster from a tenth of the rays up, and
-    slower at a quarter and more (experiments/rows_chunk_sweep.py)."""
+    sooner in a sparse batch of rows, were faster only on some volumes below a quarter of
+    the rays, and slower from a quarter up (experiments/rows_chunk_sweep.py)."""
     fn = cached_fn(make_rows_fn, inputs.render_config)
     values, length = inputs.samples.values, inputs.samples.length
     size = int(length.shape[0])

@@ -25,8 +25,9 @@ import jax
 ENV = "PIXORJAX_COMPILATION_CACHE"
 OFF = ("0", "off", "false", "no", "none", "")
 MAX_BYTES = 1 << 30  # at most 1 GiB on disk, the least recently used programs dropped
-MIN_COMPILE_S = 0.0  # every program: a camera move's cold cost is many compiles of
-# 0.05-2 s each on the CPU, none of which is worth compiling twice
+# (a bound on disk use, not tuned: the demo and one viewer benchmark filled 3 MB)
+MIN_COMPILE_S = 0.0  # every program: a camera move's cold cost is the sum of many
+# small compiles (experiments/cold_start.py); JAX by default skips those under 1 s
 
 
 def default_dir() -> Path | None:
